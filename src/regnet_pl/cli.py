@@ -1,0 +1,49 @@
+"""The ``regnet`` (and ``lightning``) command.
+
+``fit``/``validate``/``test``/``predict`` go to LightningCLI (jsonargparse configs); every other
+subcommand is a small tool that lives next to what it drives and exposes ``main(argv) -> int``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
+TOOLS: dict[str, tuple[str, str]] = {
+    "synth": ("regnet_pl.data.synthetic.cli:main", "generate synthetic drives in the KITTI raw layout"),
+    "check": ("regnet_pl.data.rig:main", "check an own-rig / KITTI folder and say what is wrong with it"),
+}
+LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def _usage() -> str:
+    lines = ["usage: regnet <command> [options]", "", "training (LightningCLI, see `regnet fit --help`):"]
+    lines += [f"  {c}" for c in LIGHTNING_SUBCOMMANDS]
+    lines += ["", "tools:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in TOOLS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    command = argv[0]
+    if command in TOOLS:
+        target, _ = TOOLS[command]
+        module_name, func_name = target.split(":")
+        func = getattr(importlib.import_module(module_name), func_name)
+        return int(func(argv[1:]) or 0)
+    if command in LIGHTNING_SUBCOMMANDS or command.startswith("-"):
+        from regnet_pl.training import run_lightning_cli
+
+        run_lightning_cli(argv)
+        return 0
+    print(f"regnet: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Frame sources (KITTI raw, KITTI odometry, own rig, synthetic), decalibration sampling, DataModule."""

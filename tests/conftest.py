@@ -1,0 +1,37 @@
+"""Shared fixtures: the real KITTI raw sample in ../shared/data and a deterministic torch."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _kitti_sample() -> Path | None:
+    env = os.environ.get("REGNET_KITTI_SAMPLE")
+    candidates = [Path(env)] if env else []
+    candidates += [REPO_ROOT.parent / "shared" / "data" / "kitti_raw_sample", REPO_ROOT / "shared" / "data" /
+                   "kitti_raw_sample"]
+    for c in candidates:
+        if (c / "2011_09_26" / "calib_cam_to_cam.txt").is_file():
+            return c
+    return None
+
+
+@pytest.fixture(scope="session")
+def kitti_sample_root() -> Path:
+    """Root of the real KITTI raw sample (date 2011_09_26, drive 'unknown', 10 frames)."""
+    root = _kitti_sample()
+    if root is None:
+        pytest.skip("real KITTI sample not found: set REGNET_KITTI_SAMPLE or provide ../shared/data/kitti_raw_sample")
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _seed_torch():
+    torch.manual_seed(0)
+    yield
