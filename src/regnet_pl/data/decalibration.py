@@ -1,0 +1,95 @@
+"""Random decalibrations φ (the paper's training strategy, Sec. III-A) and perturbation CSV files.
+
+φ acts in the LiDAR frame: ``H_init = H_gt @ φ``. Each of the six parameters (roll, pitch, yaw about the
+LiDAR x, y, z axes; x, y, z translation in metres) is drawn uniformly in ``[-max, max]``, as in the paper.
+
+A perturbation CSV fixes the draws so two runs — or two projects — evaluate on exactly the same
+decalibrations. Its header is ``id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m``, one decalibration per row.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from regnet_pl.data.frame import DataError
+from regnet_pl.geometry import check_ranges, params_to_se3, se3_to_params
+
+CSV_COLUMNS = ("id", "roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+
+
+def sample_params(
+    n: int, max_rotation_deg: float, max_translation_m: float, generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float64,
+) -> Tensor:
+    """``n×6`` parameters [roll, pitch, yaw (rad), x, y, z (m)], each uniform in its symmetric range."""
+    check_ranges(max_rotation_deg, max_translation_m)
+    u = torch.rand(n, 6, generator=generator, dtype=dtype) * 2.0 - 1.0
+    scale = torch.tensor([math.radians(max_rotation_deg)] * 3 + [max_translation_m] * 3, dtype=dtype)
+    return u * scale
+
+
+def sample_decalibration(
+    n: int, max_rotation_deg: float, max_translation_m: float, generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float64,
+) -> Tensor:
+    """``n×4×4`` random decalibrations φ, every parameter uniform in ``[-max, max]``."""
+    return params_to_se3(sample_params(n, max_rotation_deg, max_translation_m, generator, dtype))
+
+
+def fixed_decalibrations(n: int, max_rotation_deg: float, max_translation_m: float, seed: int) -> Tensor:
+    """The same ``n×4×4`` φ for the same seed on every machine (CPU generator, float64)."""
+    return sample_decalibration(n, max_rotation_deg, max_translation_m, torch.Generator().manual_seed(seed))
+
+
+def write_perturbations(path: str | os.PathLike, phis: Tensor) -> Path:
+    """Write ``n×4×4`` decalibrations as a perturbation CSV (atomically: temp file, then rename)."""
+    path = Path(path)
+    params = se3_to_params(phis.to(torch.float64)).tolist()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(CSV_COLUMNS)
+            for i, p in enumerate(params):
+                writer.writerow([i, *(f"{math.degrees(v):.12g}" for v in p[:3]), *(f"{v:.12g}" for v in p[3:])])
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_perturbations(path: str | os.PathLike) -> Tensor:
+    """Read a perturbation CSV into ``n×4×4`` float64 decalibrations; errors name the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: perturbation file not found")
+    with path.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or tuple(c.strip() for c in rows[0]) != CSV_COLUMNS:
+        got = ",".join(rows[0]) if rows else "<empty file>"
+        raise DataError(f"{path}: header must be {','.join(CSV_COLUMNS)!r}, got {got!r}")
+    params = []
+    for line, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        if len(row) != len(CSV_COLUMNS):
+            raise DataError(f"{path}:{line}: expected {len(CSV_COLUMNS)} columns, got {len(row)}")
+        try:
+            values = [float(v) for v in row[1:]]
+        except ValueError as exc:
+            raise DataError(f"{path}:{line}: not a number ({exc})") from None
+        if not all(math.isfinite(v) for v in values):
+            raise DataError(f"{path}:{line}: NaN or inf value")
+        params.append([math.radians(v) for v in values[:3]] + values[3:])
+    if not params:
+        raise DataError(f"{path}: no perturbations (only a header)")
+    return params_to_se3(torch.tensor(params, dtype=torch.float64))

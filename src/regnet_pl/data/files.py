@@ -1,0 +1,171 @@
+"""Reading and writing the files every source shares: RGB images, LiDAR point files, atomic text writes.
+
+Every reader raises :class:`~regnet_pl.data.frame.DataError` naming the file and the fault, so a bad
+file never surfaces as a numpy or PIL traceback.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pykitti.utils
+from PIL import Image, UnidentifiedImageError
+
+from regnet_pl.data.frame import DataError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+POINT_SUFFIXES = (".bin", ".npy")
+_BYTES_PER_POINT = 16  # KITTI .bin: float32 x, y, z, reflectance
+
+
+def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np.ndarray:
+    """H×W×3 uint8 RGB image; its (height, width) must equal ``expected_size`` (stated by ``size_source``)."""
+    try:
+        with Image.open(path) as im:
+            # The size is in the header: compare it before paying for the decode.
+            width, height = im.size
+            if (height, width) != tuple(expected_size):
+                raise DataError(
+                    f"{path}: image is {height}x{width} (height x width) but {size_source} says "
+                    f"{expected_size[0]}x{expected_size[1]}"
+                )
+            # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
+            # (not asarray) so the frame is writable, which torch.from_numpy wants.
+            return np.array(im if im.mode == "RGB" else im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, SyntaxError) as err:
+        raise DataError(f"{path}: unreadable image ({err})") from err
+
+
+def image_header_size(path: Path) -> tuple[int, int]:
+    """(height, width) of an image from its header, without decoding the pixels."""
+    try:
+        with Image.open(path) as im:
+            return im.size[1], im.size[0]
+    except (UnidentifiedImageError, OSError) as err:
+        raise DataError(f"{path}: unreadable image ({err})") from err
+
+
+def load_points(path: Path) -> np.ndarray:
+    """N×4 float32 (x, y, z, reflectance) in the LiDAR frame, metres, from a KITTI ``.bin`` or a ``.npy``.
+
+    ``.npy`` may be N×3 (reflectance set to 0) or N×4. Non-finite points are dropped with a warning
+    naming the file and the count; an empty scan (before or after dropping) is a DataError.
+    """
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        points = _load_bin(path)
+    elif suffix == ".npy":
+        points = _load_npy(path)
+    else:
+        raise DataError(f"{path}: unknown point file type {path.suffix!r} (expected one of {POINT_SUFFIXES})")
+    if not np.isfinite(points).all():  # the per-point mask costs 25x more: only build it when needed
+        finite = np.isfinite(points).all(axis=1)
+        bad = int((~finite).sum())
+        warnings.warn(f"{path}: dropped {bad} of {len(points)} points with NaN/inf values", stacklevel=2)
+        points = points[finite]
+    if len(points) == 0:
+        raise DataError(f"{path}: empty scan (no finite points)")
+    return points
+
+
+def _load_bin(path: Path) -> np.ndarray:
+    try:
+        size = path.stat().st_size
+    except OSError as err:
+        raise DataError(f"{path}: cannot read point file ({err})") from err
+    if size % _BYTES_PER_POINT:
+        raise DataError(
+            f"{path}: size {size} bytes is not a multiple of {_BYTES_PER_POINT} "
+            "(expected float32 x, y, z, reflectance per point); the file is truncated or not a KITTI scan"
+        )
+    return pykitti.utils.load_velo_scan(str(path))
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        array = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise DataError(f"{path}: unreadable .npy point file ({err})") from err
+    if array.ndim != 2 or array.shape[1] not in (3, 4):
+        raise DataError(f"{path}: points have shape {array.shape}, expected N×3 (x,y,z) or N×4 (x,y,z,r)")
+    if not np.issubdtype(array.dtype, np.floating):
+        # Integer points would be in unknown units (mm? cm?): refuse rather than guess.
+        raise DataError(f"{path}: points have dtype {array.dtype}, expected float32/float64 metres")
+    points = np.zeros((len(array), 4), dtype=np.float32)
+    points[:, : array.shape[1]] = array
+    return points
+
+
+def pair_by_stem(
+    first: dict[str, Path], second: dict[str, Path], first_dir: Path, second_dir: Path
+) -> list[str]:
+    """Sorted stems present in both; a stem in only one folder is a DataError naming both folders."""
+    only_first = sorted(set(first) - set(second))
+    only_second = sorted(set(second) - set(first))
+    if only_first or only_second:
+
+        def _some(stems: list[str]) -> str:
+            return ", ".join(stems[:5]) + (f" ... (+{len(stems) - 5})" if len(stems) > 5 else "")
+
+        parts = [f"{first_dir} has {len(first)} files, {second_dir} has {len(second)}"]
+        if only_first:
+            parts.append(f"only in {first_dir.name}/: {_some(only_first)}")
+        if only_second:
+            parts.append(f"only in {second_dir.name}/: {_some(only_second)}")
+        raise DataError("images and scans do not pair up: " + "; ".join(parts))
+    if not first:
+        raise DataError(f"{first_dir} and {second_dir} hold no frames")
+    return sorted(first)
+
+
+def list_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    """stem -> file for the files in ``folder`` with one of ``suffixes``; the folder must exist."""
+    if not folder.is_dir():
+        raise DataError(f"{folder}: missing folder")
+    files: dict[str, Path] = {}
+    for path in folder.iterdir():
+        if path.suffix.lower() not in suffixes:
+            continue
+        if path.stem in files:
+            raise DataError(
+                f"{folder}: two files for frame {path.stem!r}: {files[path.stem].name}, {path.name}"
+            )
+        files[path.stem] = path
+    return files
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename: never half-written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:
+    """``T`` as a 4×4 float64 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise DataError(f"{what}: expected a 4x4 transform, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise DataError(f"{what}: transform has NaN/inf entries")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise DataError(f"{what}: last row must be 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > tol or np.linalg.det(R) < 0:
+        raise DataError(f"{what}: rotation part is not a proper rotation (|R R^T - I| = {err:.2e})")
+    return T

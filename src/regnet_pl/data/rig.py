@@ -1,0 +1,289 @@
+"""Own-rig folders (a user's camera + LiDAR), layout detection, and the ``regnet check PATH`` command.
+
+Own-rig layout (documented in docs/own_rig.md)::
+
+    my_rig/
+      calib.yaml     K: 3×3 (pixels), T_cam_velo: 4×4 (LiDAR → camera, metres), image_size: [height, width]
+      images/        <stem>.png | .jpg | .jpeg   (RGB or grey, all image_size)
+      points/        <stem>.bin (float32 x,y,z,r like KITTI) | <stem>.npy (N×3 or N×4 float, metres)
+
+Frames pair by file stem. :func:`open_source` opens this layout or a KITTI raw drive or KITTI odometry
+sequence folder, whichever ``path`` is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from regnet_pl.data.files import (
+    IMAGE_SUFFIXES,
+    POINT_SUFFIXES,
+    atomic_write_text,
+    check_rigid,
+    list_by_stem,
+    pair_by_stem,
+)
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.kitti import (
+    CAM_TO_CAM,
+    ODOMETRY_CALIB,
+    RAW_DRIVE_PATTERN,
+    KittiOdometrySequence,
+    KittiRawDrive,
+)
+from regnet_pl.data.paired import PairedFrames
+
+RIG_CALIB = "calib.yaml"
+KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
+
+
+def _check_K(K: object, where: str) -> np.ndarray:
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise DataError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DataError(f"{where}: K's focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    return K
+
+
+def _check_image_size(size: object, where: str) -> tuple[int, int]:
+    ok = isinstance(size, list | tuple) and len(size) == 2
+    ok = ok and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+    if not ok:
+        raise DataError(
+            f"{where}: image_size must be [height, width] in pixels (two positive integers), got {size!r}"
+        )
+    return int(size[0]), int(size[1])
+
+
+def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """(K 3×3 pixels, T_cam_velo 4×4 LiDAR → camera metres, image_size (height, width)) from calib.yaml."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: missing calibration file")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: not valid YAML ({err})") from err
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
+    for key in ("K", "T_cam_velo", "image_size"):
+        if key not in data:
+            raise DataError(f"{path}: missing key {key!r}")
+    K = _check_K(data["K"], str(path))
+    try:
+        T = np.asarray(data["T_cam_velo"], dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: T_cam_velo must be a 4x4 matrix of numbers ({err})") from err
+    T = check_rigid(T, f"{path}: T_cam_velo")
+    return K, T, _check_image_size(data["image_size"], str(path))
+
+
+def write_rig_calib(
+    path: Path | str, K: np.ndarray, T_cam_velo: np.ndarray, image_size: tuple[int, int]
+) -> Path:
+    """Write an own-rig calib.yaml atomically (values round-trip exactly: Python's shortest float repr)."""
+    path = Path(path)
+    K = _check_K(K, f"{path}: K")
+    T = check_rigid(T_cam_velo, f"{path}: T_cam_velo")
+    height, width = _check_image_size([int(v) for v in image_size], f"{path}: image_size")
+
+    def rows(M: np.ndarray) -> str:
+        return "".join("  - [" + ", ".join(repr(float(v)) for v in row) + "]\n" for row in M)
+
+    text = (
+        "# regnet-pl own-rig calibration (docs/own_rig.md)\n"
+        "# K: camera intrinsics, pixels. T_cam_velo: LiDAR -> camera, metres. image_size: [height, width].\n"
+        f"K:\n{rows(K)}T_cam_velo:\n{rows(T)}image_size: [{height}, {width}]\n"
+    )
+    return atomic_write_text(path, text)
+
+
+class OwnRigFolder(PairedFrames):
+    """An own-rig folder (see the module docstring): ``images/``, ``points/``, ``calib.yaml``.
+
+    ``crop`` = (height, width), see :mod:`regnet_pl.data.crop`.
+    """
+
+    def __init__(self, root: Path | str, crop: Sequence[int] | None = None) -> None:
+        self.folder = Path(root)
+        if not self.folder.is_dir():
+            raise DataError(f"{self.folder}: missing folder")
+        self.calib_file = self.folder / RIG_CALIB
+        K, T, image_size = read_rig_calib(self.calib_file)
+        image_dir, point_dir = self.folder / "images", self.folder / "points"
+        images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(point_dir, POINT_SUFFIXES)
+        stems = pair_by_stem(images, scans, image_dir, point_dir)
+        name = Path(os.path.abspath(self.folder)).name
+        super().__init__(
+            name=name,
+            frame_ids=[f"{name}/{s}" for s in stems],
+            image_files=[images[s] for s in stems],
+            point_files=[scans[s] for s in stems],
+            K=K,
+            T_cam_velo=T,
+            image_size=image_size,
+            size_source=f"{self.calib_file} (image_size)",
+            crop=crop,
+        )
+
+    def write_calibration(self, T_cam_velo: np.ndarray, path: Path | str) -> Path:
+        """Write ``T_cam_velo`` as a calib.yaml at ``path``, with this rig's K and image size (uncropped)."""
+        return write_rig_calib(path, self.calib_K, T_cam_velo, self.calib_image_size)
+
+
+def detect_layout(path: Path | str) -> str:
+    """Which of :data:`KINDS` the folder ``path`` is; a DataError says what it looks like otherwise."""
+    path = Path(os.path.abspath(path))
+    if not path.is_dir():
+        raise DataError(f"{path}: missing folder")
+    if RAW_DRIVE_PATTERN.match(path.name):
+        return "kitti_raw"
+    if (path / ODOMETRY_CALIB).is_file() or (path / "velodyne").is_dir():
+        return "kitti_odometry"
+    if (path / RIG_CALIB).is_file() or (path / "images").is_dir() or (path / "points").is_dir():
+        return "own_rig"
+    if (path / CAM_TO_CAM).is_file():
+        drives = sorted(p.name for p in path.iterdir() if RAW_DRIVE_PATTERN.match(p.name))
+        raise DataError(
+            f"{path}: a KITTI raw date folder; pass one drive folder in it: {', '.join(drives) or 'none'}"
+        )
+    if (path / "sequences").is_dir():
+        raise DataError(
+            f"{path}: a KITTI odometry root; pass one sequence folder, e.g. {path / 'sequences' / '00'}"
+        )
+    raise DataError(
+        f"{path}: unknown layout; expected a KITTI raw drive folder (<date>_drive_<NNNN>_sync), a KITTI "
+        f"odometry sequence folder (calib.txt, image_2/, velodyne/) or an own-rig folder "
+        f"({RIG_CALIB}, images/, points/; see docs/own_rig.md)"
+    )
+
+
+def open_source(
+    path: Path | str, camera: int = 2, crop: Sequence[int] | None = None
+) -> KittiRawDrive | KittiOdometrySequence | OwnRigFolder:
+    """Open ``path`` as whichever source its layout is (each a FrameSource with ``write_calibration``).
+
+    ``camera`` applies to KITTI only (a rig has one camera).
+    """
+    kind = detect_layout(path)
+    if kind == "kitti_raw":
+        return KittiRawDrive.from_folder(path, camera=camera, crop=crop)
+    if kind == "kitti_odometry":
+        return KittiOdometrySequence.from_folder(path, camera=camera, crop=crop)
+    return OwnRigFolder(path, crop=crop)
+
+
+@dataclass
+class CheckReport:
+    """What ``regnet check`` found: the layout, the opened source (None if it failed), problems, warnings."""
+
+    path: Path
+    kind: str | None = None
+    source: PairedFrames | None = None
+    frames_checked: int = 0
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def inspect_folder(
+    path: Path | str,
+    camera: int = 2,
+    crop: Sequence[int] | None = None,
+    max_frames: int | None = None,
+    progress: bool = False,
+) -> CheckReport:
+    """Open ``path`` and load every frame (or the first ``max_frames``), collecting each problem found."""
+    report = CheckReport(Path(path))
+    try:
+        report.kind = detect_layout(path)
+        source = open_source(path, camera=camera, crop=crop)
+    except DataError as err:
+        report.problems.append(str(err))
+        return report
+    report.source = source
+    n = len(source) if max_frames is None else min(len(source), max_frames)
+    for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                source[i]
+            except DataError as err:
+                report.problems.append(str(err))
+        report.warnings.extend(str(w.message) for w in caught)
+    report.frames_checked = n
+    return report
+
+
+def check_folder(path: Path | str) -> list[str]:
+    """Problems with the data folder ``path`` (own rig, KITTI raw drive or odometry sequence); [] = usable."""
+    return inspect_folder(path).problems
+
+
+def _print_some(title: str, lines: list[str], limit: int = 20) -> None:
+    print(f"{title} ({len(lines)}):")
+    for line in lines[:limit]:
+        print(f"  - {line}")
+    if len(lines) > limit:
+        print(f"  ... and {len(lines) - limit} more")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``regnet check PATH``: say what the folder is and what is wrong with it; exit 1 on problems."""
+    parser = argparse.ArgumentParser(
+        prog="regnet check",
+        description="Check an own-rig folder, KITTI raw drive folder or KITTI odometry sequence folder.",
+    )
+    parser.add_argument("path", type=Path, help="the folder to check")
+    parser.add_argument("--camera", type=int, default=2, help="KITTI camera index (default: 2)")
+    parser.add_argument(
+        "--crop", type=int, nargs=2, metavar=("HEIGHT", "WIDTH"), help="crop to check, pixels"
+    )
+    parser.add_argument("--max-frames", type=int, help="load only the first N frames (default: all)")
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        report = inspect_folder(
+            args.path,
+            camera=args.camera,
+            crop=args.crop,
+            max_frames=args.max_frames,
+            progress=sys.stderr.isatty(),
+        )
+    except ValueError as err:  # a bad option value (camera, crop), not bad data
+        parser.error(str(err))
+    print(f"path:       {report.path}")
+    print(f"kind:       {report.kind or 'unknown'}")
+    source = report.source
+    if source is not None:
+        print(f"name:       {source.name}")
+        print(f"frames:     {len(source)} ({report.frames_checked} loaded)")
+        print(f"image size: {source.image_size[0]}x{source.image_size[1]} (height x width)", end="")
+        print(
+            f", cropped from {source.calib_image_size[0]}x{source.calib_image_size[1]}" if source.crop else ""
+        )
+        with np.printoptions(precision=6, suppress=True):
+            print("K (pixels):\n" + "\n".join("  " + line for line in str(source.K).splitlines()))
+            print("T_cam_velo (LiDAR -> camera, metres):")
+            print("\n".join("  " + line for line in str(source.T_cam_velo).splitlines()))
+    if report.warnings:
+        _print_some("warnings", report.warnings)
+    if report.problems:
+        _print_some("problems", report.problems)
+        return 1
+    print("ok: no problems found")
+    return 0

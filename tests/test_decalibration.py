@@ -1,0 +1,76 @@
+"""Decalibration sampling (paper Sec. III-A) and perturbation CSVs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy import stats
+
+from regnet_pl.data.decalibration import (
+    fixed_decalibrations,
+    read_perturbations,
+    sample_decalibration,
+    sample_params,
+    write_perturbations,
+)
+from regnet_pl.data.frame import DataError
+from regnet_pl.geometry import se3_to_params
+
+
+@pytest.mark.parametrize("max_rot,max_t", [(20.0, 1.5), (1.0, 0.1)])
+def test_sampler_bounds_and_uniformity(max_rot, max_t):
+    p = sample_params(20000, max_rot, max_t, torch.Generator().manual_seed(1))
+    scale = torch.tensor([math.radians(max_rot)] * 3 + [max_t] * 3, dtype=torch.float64)
+    u = p / scale
+    assert u.abs().max() <= 1.0
+    for k in range(6):  # each parameter uniform on [-max, max]
+        assert stats.kstest(u[:, k].numpy(), "uniform", args=(-1, 2)).pvalue > 1e-3
+    assert torch.corrcoef(u.T).sub(torch.eye(6, dtype=torch.float64)).abs().max() < 0.05
+
+
+def test_sampled_transforms_carry_the_sampled_parameters():
+    g = torch.Generator().manual_seed(3)
+    phis = sample_decalibration(500, 20.0, 1.5, g)
+    params = se3_to_params(phis)
+    assert params[:, :3].abs().max() <= math.radians(20.0) + 1e-12
+    assert params[:, 3:].abs().max() <= 1.5
+
+
+def test_same_seed_same_perturbations_other_seed_other():
+    a = fixed_decalibrations(50, 10.0, 0.25, seed=7)
+    torch.testing.assert_close(a, fixed_decalibrations(50, 10.0, 0.25, seed=7), atol=0, rtol=0)
+    assert not torch.allclose(a, fixed_decalibrations(50, 10.0, 0.25, seed=8))
+
+
+def test_csv_round_trip(tmp_path):
+    phis = fixed_decalibrations(20, 20.0, 1.5, seed=0)
+    path = write_perturbations(tmp_path / "p.csv", phis)
+    torch.testing.assert_close(read_perturbations(path), phis, atol=1e-10, rtol=0)
+    assert [p.name for p in tmp_path.iterdir()] == ["p.csv"]  # no temp file left behind
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m\n0,1,2,3,4,5\n", "header must be"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,4,5\n", r"p.csv:2: expected 7 columns, got 6"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,x,4,5,6\n", "p.csv:2: not a number"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,nan,4,5,6\n", "NaN"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n", "no perturbations"),
+    ("", "header must be"),
+])
+def test_bad_csv_names_file_and_fault(tmp_path, text, msg):
+    path = tmp_path / "p.csv"
+    path.write_text(text)
+    with pytest.raises(DataError, match=msg):
+        read_perturbations(path)
+
+
+def test_missing_csv(tmp_path):
+    with pytest.raises(DataError, match="perturbation file not found"):
+        read_perturbations(tmp_path / "nope.csv")
+
+
+def test_bad_range():
+    with pytest.raises(ValueError, match="max_translation_m"):
+        sample_decalibration(1, 20.0, 0.0)

@@ -1,0 +1,333 @@
+"""Own-rig folders built from the real sample, layout detection, `regnet check`."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from regnet_pl.cli import main as regnet_main
+from regnet_pl.data.frame import DataError, FrameSource
+from regnet_pl.data.kitti import KittiOdometrySequence, KittiRawDrive
+from regnet_pl.data.rig import (
+    OwnRigFolder,
+    check_folder,
+    detect_layout,
+    main,
+    open_source,
+    read_rig_calib,
+    write_rig_calib,
+)
+from regnet_pl.data.splits import load_split, load_split_folders, split_root
+
+DATE, DRIVE = "2011_09_26", "unknown"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def drive(kitti_sample_root: Path) -> KittiRawDrive:
+    return KittiRawDrive(kitti_sample_root, DATE, DRIVE)
+
+
+def make_rig(drive: KittiRawDrive, root: Path) -> Path:
+    """3 frames: frame 0 as .bin, 1 as N×4 float32 .npy, 2 as N×3 float64 .npy; calib from the drive."""
+    (root / "images").mkdir(parents=True)
+    (root / "points").mkdir()
+    for i in range(3):
+        (root / "images" / f"{i:06d}.png").symlink_to(drive.image_files[i])
+    shutil.copy(drive.point_files[0], root / "points" / "000000.bin")
+    np.save(root / "points" / "000001.npy", drive[1].points)
+    np.save(root / "points" / "000002.npy", drive[2].points[:, :3].astype(np.float64))
+    write_rig_calib(root / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
+    return root
+
+
+@pytest.fixture
+def rig(drive: KittiRawDrive, tmp_path: Path) -> Path:
+    return make_rig(drive, tmp_path / "my_rig")
+
+
+def test_rig_frames_match_the_kitti_frames(rig: Path, drive: KittiRawDrive) -> None:
+    source = OwnRigFolder(rig)
+    assert isinstance(source, FrameSource) and len(source) == 3 and source.name == "my_rig"
+    np.testing.assert_array_equal(source.K, drive.K)
+    np.testing.assert_array_equal(source.T_cam_velo, drive.T_cam_velo)
+    assert source.image_size == (375, 1242)
+    for i in range(3):
+        ours, ref = source[i], drive[i]
+        assert ours.frame_id == f"my_rig/{i:06d}" and ours.points.dtype == np.float32
+        np.testing.assert_array_equal(ours.image, ref.image)
+        if i < 2:
+            np.testing.assert_array_equal(ours.points, ref.points)
+    xyz_only = source[2].points
+    np.testing.assert_array_equal(xyz_only[:, :3], drive[2].points[:, :3])
+    assert (xyz_only[:, 3] == 0).all()
+
+
+def test_calib_yaml_round_trips_exactly(tmp_path: Path, drive: KittiRawDrive) -> None:
+    path = write_rig_calib(tmp_path / "calib.yaml", drive.K, drive.T_cam_velo, (375, 1242))
+    K, T, size = read_rig_calib(path)
+    np.testing.assert_array_equal(K, drive.K)
+    np.testing.assert_array_equal(T, drive.T_cam_velo)
+    assert size == (375, 1242)
+    data = yaml.safe_load(path.read_text())  # plain YAML any tool can read
+    assert np.asarray(data["T_cam_velo"]).shape == (4, 4) and data["image_size"] == [375, 1242]
+    assert [p.name for p in tmp_path.iterdir()] == ["calib.yaml"]
+
+
+def test_rig_write_calibration_keeps_uncropped_K(rig: Path, drive: KittiRawDrive, tmp_path: Path) -> None:
+    source = OwnRigFolder(rig, crop=(352, 1216))
+    assert source.image_size == (352, 1216) and source[0].image.shape == (352, 1216, 3)
+    T_new = drive.T_cam_velo.copy()
+    T_new[:3, 3] += [0.01, -0.02, 0.03]
+    out = source.write_calibration(T_new, tmp_path / "out" / "calib.yaml")
+    K, T, size = read_rig_calib(out)
+    np.testing.assert_array_equal(K, drive.K)
+    np.testing.assert_array_equal(T, T_new)
+    assert size == (375, 1242)
+
+
+def rewrite_calib(rig: Path, **changes: object) -> None:
+    data = yaml.safe_load((rig / "calib.yaml").read_text())
+    for key, value in changes.items():
+        if value is None:
+            del data[key]
+        else:
+            data[key] = value
+    (rig / "calib.yaml").write_text(yaml.safe_dump(data))
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"K": None}, "missing key 'K'"),
+        ({"image_size": None}, "missing key 'image_size'"),
+        ({"K": [[700, 0, 600], [0, 700, 180]]}, "K must be a finite 3x3 matrix"),
+        ({"K": [[700, 0, 600], [0, 700, 180], [0, 0, 2]]}, r"K must be \[\[fx, s, cx\]"),
+        ({"K": [[-700, 0, 600], [0, 700, 180], [0, 0, 1]]}, "K's focal lengths must be positive"),
+        ({"T_cam_velo": np.eye(4)[:3].tolist()}, "T_cam_velo: expected a 4x4 transform"),
+        ({"T_cam_velo": (2 * np.eye(4)).tolist()}, "T_cam_velo: last row must be 0 0 0 1"),
+        (
+            {"T_cam_velo": np.diag([1.0, 1.0, -1.0, 1.0]).tolist()},
+            "T_cam_velo: rotation part is not a proper",
+        ),
+        ({"image_size": [1242.0, 375]}, r"image_size must be \[height, width\]"),
+        ({"image_size": [375]}, r"image_size must be \[height, width\]"),
+    ],
+)
+def test_bad_calib_yaml(rig: Path, changes: dict, message: str) -> None:
+    rewrite_calib(rig, **changes)
+    with pytest.raises(DataError, match=rf"{rig / 'calib.yaml'}: {message}"):
+        OwnRigFolder(rig)
+
+
+def test_calib_not_yaml_or_missing(rig: Path) -> None:
+    (rig / "calib.yaml").write_text("K: [1, 2\n  oops: [")
+    with pytest.raises(DataError, match="calib.yaml: not valid YAML"):
+        OwnRigFolder(rig)
+    (rig / "calib.yaml").unlink()
+    with pytest.raises(DataError, match="calib.yaml: missing calibration file"):
+        OwnRigFolder(rig)
+
+
+def test_rig_image_size_differs_from_calib(rig: Path) -> None:
+    rewrite_calib(rig, image_size=[370, 1224])
+    with pytest.raises(
+        DataError, match=r"000000.png: image is 375x1242 .*calib.yaml \(image_size\) says 370x1224"
+    ):
+        OwnRigFolder(rig)[0]
+
+
+def test_rig_unpaired_stems_name_both_folders(rig: Path) -> None:
+    (rig / "points" / "000001.npy").unlink()
+    with pytest.raises(DataError) as err:
+        OwnRigFolder(rig)
+    assert f"{rig / 'images'} has 3 files, {rig / 'points'} has 2" in str(err.value)
+    assert "only in images/: 000001" in str(err.value)
+
+
+def test_rig_duplicate_stem(rig: Path) -> None:
+    shutil.copy(rig / "points" / "000000.bin", rig / "points" / "000000.npy")
+    with pytest.raises(DataError, match=r"points: two files for frame '000000'"):
+        OwnRigFolder(rig)
+
+
+@pytest.mark.parametrize(
+    ("array", "message"),
+    [
+        (np.zeros((10, 5), np.float32), r"points have shape \(10, 5\), expected N×3"),
+        (np.zeros(12, np.float32), r"points have shape \(12,\)"),
+        (np.ones((10, 3), np.int32), "points have dtype int32, expected float32/float64 metres"),
+    ],
+)
+def test_rig_bad_npy(rig: Path, array: np.ndarray, message: str) -> None:
+    np.save(rig / "points" / "000001.npy", array)
+    with pytest.raises(DataError, match=rf"000001.npy: {message}"):
+        OwnRigFolder(rig)[1]
+
+
+def test_rig_npy_nan_and_garbage(rig: Path) -> None:
+    points = np.load(rig / "points" / "000001.npy")
+    points[:4, 1] = np.nan
+    np.save(rig / "points" / "000001.npy", points)
+    with pytest.warns(UserWarning, match=rf"000001.npy: dropped 4 of {len(points)} points"):
+        assert len(OwnRigFolder(rig)[1].points) == len(points) - 4
+    (rig / "points" / "000001.npy").write_bytes(b"garbage")
+    with pytest.raises(DataError, match="000001.npy: unreadable .npy point file"):
+        OwnRigFolder(rig)[1]
+
+
+def test_missing_rig_folders(tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="nowhere: missing folder"):
+        OwnRigFolder(tmp_path / "nowhere")
+    (tmp_path / "rig").mkdir()
+    write_rig_calib(tmp_path / "rig" / "calib.yaml", np.eye(3), np.eye(4), (10, 10))
+    with pytest.raises(DataError, match=r"rig/images: missing folder"):
+        OwnRigFolder(tmp_path / "rig")
+
+
+# --- layout detection, open_source, regnet check ---------------------------------------------------
+
+
+def test_detect_and_open_each_layout(rig: Path, drive: KittiRawDrive, tmp_path: Path) -> None:
+    assert detect_layout(rig) == "own_rig" and isinstance(open_source(rig), OwnRigFolder)
+    assert detect_layout(drive.folder) == "kitti_raw"
+    opened = open_source(drive.folder, crop=(370, 1224))
+    assert isinstance(opened, KittiRawDrive) and opened.image_size == (370, 1224)
+    seq = tmp_path / "odo" / "sequences" / "03"
+    (seq / "velodyne").mkdir(parents=True)
+    (seq / "image_2").mkdir()
+    (seq / "calib.txt").write_text(
+        "P2: "
+        + " ".join(map(str, np.hstack([drive.K, np.zeros((3, 1))]).ravel()))
+        + "\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n"
+    )
+    for i in range(2):
+        (seq / "image_2" / f"{i:06d}.png").symlink_to(drive.image_files[i])
+        (seq / "velodyne" / f"{i:06d}.bin").symlink_to(drive.point_files[i])
+    assert detect_layout(seq) == "kitti_odometry"
+    odo = open_source(seq)
+    assert isinstance(odo, KittiOdometrySequence) and len(odo) == 2 and odo.name == "odometry_03"
+
+
+def test_detect_layout_explains(tmp_path: Path, kitti_sample_root: Path) -> None:
+    with pytest.raises(
+        DataError, match="a KITTI raw date folder; pass one drive folder in it: 2011_09_26_drive"
+    ):
+        detect_layout(kitti_sample_root / DATE)
+    (tmp_path / "sequences").mkdir()
+    with pytest.raises(DataError, match="a KITTI odometry root; pass one sequence folder"):
+        detect_layout(tmp_path)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="empty: unknown layout; expected a KITTI raw drive folder"):
+        detect_layout(tmp_path / "empty")
+
+
+def test_check_folder(rig: Path, drive: KittiRawDrive) -> None:
+    assert check_folder(rig) == []
+    assert check_folder(drive.folder) == []
+    (rig / "points" / "000000.bin").write_bytes(b"\0" * 20)
+    (rig / "images" / "000002.png").unlink()
+    (rig / "images" / "000002.png").write_bytes(b"broken")
+    problems = check_folder(rig)
+    assert len(problems) == 2
+    assert "000000.bin: size 20 bytes is not a multiple of 16" in problems[0]
+    assert "000002.png: unreadable image" in problems[1]
+    assert check_folder(rig.parent / "nope") == [f"{rig.parent / 'nope'}: missing folder"]
+
+
+def test_check_main_ok(rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([str(rig)]) == 0
+    out = capsys.readouterr().out
+    assert "kind:       own_rig" in out and "frames:     3 (3 loaded)" in out
+    assert "image size: 375x1242 (height x width)" in out and "721.5377" in out and "609.5593" in out
+    assert "ok: no problems found" in out
+    assert main([str(rig), "--crop", "352", "1216", "--max-frames", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "352x1216 (height x width), cropped from 375x1242" in out and "(1 loaded)" in out
+    assert "596.5593" in out  # cx shifted by the 13 px left margin
+
+
+def test_check_main_problems(rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    points = np.load(rig / "points" / "000001.npy")
+    points[0, 0] = np.inf
+    np.save(rig / "points" / "000001.npy", points)
+    rewrite_calib(rig, image_size=[370, 1224])
+    assert main([str(rig)]) == 1
+    out = capsys.readouterr().out
+    assert "problems (3):" in out and "says 370x1224" in out
+    assert main([str(rig), "--crop", "400", "1224"]) == 1
+    assert "crop 400x1224 (height x width) is larger than the image, 370x1224" in capsys.readouterr().out
+    rewrite_calib(rig, image_size=[375, 1242])
+    assert main([str(rig)]) == 0  # a NaN/inf point is a warning, not a problem
+    assert "warnings (1):" in capsys.readouterr().out
+
+
+def test_check_via_regnet_cli(
+    drive: KittiRawDrive, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert regnet_main(["check", str(drive.folder), "--max-frames", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "kind:       kitti_raw" in out and "frames:     10 (2 loaded)" in out
+    assert regnet_main(["check", str(tmp_path)]) == 1
+    assert "unknown layout" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_:
+        main([str(drive.folder), "--camera", "7"])
+    assert exit_.value.code == 2
+
+
+# --- the paper's split ----------------------------------------------------------------------------
+
+
+def test_paper_split() -> None:
+    path = REPO / "conf" / "splits" / "kitti_paper.yaml"
+    split = load_split(path)
+    assert split["val"] == [(DATE, "0005"), (DATE, "0070")]
+    assert split["test"] == [("2011_09_30", "0028")]
+    train = split["train"]
+    assert len(train) == 43 and all(date == DATE for date, _ in train)
+    assert (DATE, "0005") not in train and (DATE, "0070") not in train and (DATE, "0119") not in train
+    assert [d for _, d in train][:3] == ["0001", "0002", "0009"] and train[-1] == (DATE, "0117")
+    assert split_root(path) == Path("data/kitti_raw")
+    folders = load_split_folders(path)
+    assert folders["test"] == ["2011_09_30/2011_09_30_drive_0028_sync"] and len(folders["train"]) == 43
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("train: [{date: 2011_09_26, drives: ['0001']}]", "train\\[0\\].date: expected a quoted"),
+        ("train: [{date: '2011_09_26', drives: [0070]}]", "drive 56 must be a quoted string"),
+        (
+            "train: [{date: '2011_09_26', drives: ['0001']}]\nval: [{date: '2011_09_26', drives: ['0001']}]",
+            "val\\[0\\].drives: 2011_09_26 drive 0001 is already in train",
+        ),
+        ("tran: []", "unknown keys \\['tran'\\]"),
+        ("train: [{date: '2011_09_26'}]", "expected \\{date: ..., drives: \\[...\\]\\}"),
+    ],
+)
+def test_bad_split_files(tmp_path: Path, text: str, message: str) -> None:
+    """Regression: YAML reads unquoted 0070 as octal 56 and 2011_09_26 as 20110926; both must be refused."""
+    path = tmp_path / "split.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_split(path)
+
+
+def test_write_rig_calib_refuses_bad_values_without_writing(tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="T_cam_velo: rotation part"):
+        write_rig_calib(tmp_path / "calib.yaml", np.eye(3), np.diag([2.0, 1, 1, 1]), (10, 10))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_rig_grey_jpeg_becomes_rgb(rig: Path, drive: KittiRawDrive) -> None:
+    from PIL import Image
+
+    (rig / "images" / "000001.png").unlink()
+    Image.open(drive.image_files[1]).convert("L").save(rig / "images" / "000001.JPG", quality=95)
+    image = OwnRigFolder(rig)[1].image
+    assert image.shape == (375, 1242, 3) and image.dtype == np.uint8 and image.flags.writeable
+    assert (image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all()
