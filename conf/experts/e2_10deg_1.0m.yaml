@@ -1,0 +1,6 @@
+# Expert 2 of the paper's cascade: decalibrations up to ±10° and ±1.0 m (Sec. IV-C).
+model:
+  max_rotation_deg: 10
+  max_translation_m: 1.0
+checkpoint:
+  dirpath: runs/experts/e2_10deg_1.0m/checkpoints

@@ -1,0 +1,6 @@
+# Expert 3 of the paper's cascade: decalibrations up to ±5° and ±0.5 m (Sec. IV-C).
+model:
+  max_rotation_deg: 5
+  max_translation_m: 0.5
+checkpoint:
+  dirpath: runs/experts/e3_5deg_0.5m/checkpoints

@@ -1,0 +1,27 @@
+# The paper's settings (Schneider et al. 2017, Sec. III-D, IV-A): KITTI raw, train on 2011_09_26 except
+# drives 0005/0070, validate on those, test on 2011_09_30 drive 0028; dual quaternions, f = 100,
+# Adam lr 1e-5 (betas 0.9/0.999, eps 1e-8), batch size 1, 3 M iterations, first expert 20° / 1.5 m.
+# Set data.root to your KITTI raw folder (the one holding 2011_09_26/, 2011_09_30/).
+seed_everything: 0
+model:
+  representation: dual_quaternion
+  f: 100.0
+  max_rotation_deg: 20.0
+  max_translation_m: 1.5
+  width: 1.0
+  lr: 1.0e-5
+data:
+  root: /data/kitti_raw
+  split: conf/splits/kitti_paper.yaml
+  crop: [370, 1224]   # the smallest KITTI raw size (2011_09_30 is 1226×370), so all dates share one input
+  scale: 1.0
+  batch_size: 1
+  num_workers: 6
+  pin_memory: true
+  persistent_workers: true
+  val_perturbations: conf/perturbations/kitti_val_20deg_1.5m.csv
+  test_perturbations: conf/perturbations/kitti_test_20deg_1.5m.csv
+trainer:
+  max_steps: 3000000
+  val_check_interval: 20000
+  check_val_every_n_epoch: null

@@ -1,0 +1,314 @@
+"""LightningDataModule: frames → random decalibration → inverse-depth projection → network inputs.
+
+Training draws a fresh φ for every sample every epoch (unlimited data from one calibrated rig, paper
+Sec. III-A). Validation and test use fixed φ — from a seed or a perturbation CSV — so every run evaluates
+on exactly the same decalibrations. Frame ``i`` of the validation set uses row ``i mod n`` of the CSV.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from regnet_pl.data.decalibration import (
+    fixed_decalibrations,
+    read_perturbations,
+    sample_decalibration,
+    write_perturbations,
+)
+from regnet_pl.data.frame import DataError, Frame, FrameSource
+from regnet_pl.data.rig import open_source
+from regnet_pl.data.splits import load_split_folders
+from regnet_pl.geometry import check_ranges, check_representation, encode
+from regnet_pl.projection import densify, project_inverse_depth
+
+
+def scale_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
+    """Intrinsics after resizing the image by ``scale`` (pixel centres at integer coordinates)."""
+    S = np.diag([scale, scale, 1.0])
+    K = S @ K
+    # a pixel centre c maps to (c + 0.5)·s − 0.5
+    K[0, 2] += 0.5 * scale - 0.5
+    K[1, 2] += 0.5 * scale - 0.5
+    return K
+
+
+class FrameInputs:
+    """Turns a :class:`Frame` and a decalibration φ into one network sample (all in network resolution)."""
+
+    def __init__(self, scale: float, densify_kernel: int, min_depth: float, representation: str,
+                 max_rotation_deg: float, max_translation_m: float, f: float) -> None:
+        self.scale = scale
+        self.densify_kernel = densify_kernel
+        self.min_depth = min_depth
+        self.encode_args = (representation, max_rotation_deg, max_translation_m, f)
+
+    def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
+        h, w = image_size
+        return round(h * self.scale), round(w * self.scale)
+
+    def image_tensor(self, frame: Frame) -> torch.Tensor:
+        img = frame.image
+        if self.scale != 1.0:
+            h, w = self.network_size(frame.image_size)
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+
+    def __call__(self, frame: Frame, phi: torch.Tensor) -> dict[str, Any]:
+        K = torch.from_numpy(scale_intrinsics(frame.K, self.scale))
+        T_gt = torch.from_numpy(frame.T_cam_velo).to(torch.float64)
+        T_init = T_gt @ phi
+        size = self.network_size(frame.image_size)
+        points = torch.from_numpy(frame.points[:, :3])
+        depth = project_inverse_depth(points, K.float(), T_init.float(), size, min_depth=self.min_depth)
+        depth = densify(depth, self.densify_kernel)
+        return {
+            "image": self.image_tensor(frame),
+            "depth": depth.unsqueeze(0).float(),
+            "target": encode(phi, *self.encode_args).float(),
+            "phi": phi,
+            "T_init": T_init,
+            "T_gt": T_gt,
+            "K": K,
+            "frame_id": frame.frame_id,
+        }
+
+
+class _Frames(Dataset):
+    """Concatenation of frame sources, with an optional in-memory cache of decoded frames."""
+
+    def __init__(self, sources: Sequence[FrameSource], cache: bool) -> None:
+        self.sources = list(sources)
+        self.offsets = np.cumsum([0] + [len(s) for s in self.sources])
+        self.cache: dict[int, Frame] | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def frame(self, index: int) -> Frame:
+        if self.cache is not None and index in self.cache:
+            return self.cache[index]
+        s = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        frame = self.sources[s][index - int(self.offsets[s])]
+        if self.cache is not None:
+            self.cache[index] = frame
+        return frame
+
+
+class TrainingSamples(_Frames):
+    """Every access draws a new φ (uniform in the expert's range) for the frame."""
+
+    def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, max_rotation_deg: float,
+                 max_translation_m: float, seed: int, cache: bool = False) -> None:
+        super().__init__(sources, cache)
+        self.inputs = inputs
+        self.range = (max_rotation_deg, max_translation_m)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reseed(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        phi = sample_decalibration(1, *self.range, generator=self.generator)[0]
+        return self.inputs(self.frame(index), phi)
+
+
+class FixedSamples(_Frames):
+    """Frame ``i`` is decalibrated by ``phis[i % len(phis)]`` — the same on every run."""
+
+    def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, phis: torch.Tensor,
+                 cache: bool = False) -> None:
+        super().__init__(sources, cache)
+        self.inputs = inputs
+        self.phis = phis
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.inputs(self.frame(index), self.phis[index % len(self.phis)])
+
+
+def _worker_init(worker_id: int) -> None:
+    # Each worker (and each epoch, for non-persistent workers) gets its own φ stream from torch's
+    # per-worker seed, which Lightning's seed_everything makes reproducible.
+    info = torch.utils.data.get_worker_info()
+    if info is not None and isinstance(info.dataset, TrainingSamples):
+        info.dataset.reseed(info.seed % 2**63)
+
+
+def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path]:
+    """Entries are folders (drive, sequence or own-rig) relative to ``root``; glob patterns allowed."""
+    root = Path(root)
+    out: list[Path] = []
+    for entry in entries:
+        pattern = str(root / entry)
+        matches = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+        if not matches:
+            raise DataError(f"{pattern}: no folder matches this data entry")
+        out += [Path(m) for m in matches]
+    return out
+
+
+class CalibrationDataModule(L.LightningDataModule):
+    """RegNet training data from any frame source (synthetic and KITTI raw by default, odometry, own rig).
+
+    Args:
+        root: folder the ``train``/``val``/``test`` entries are relative to.
+        train, val, test: drive / sequence / own-rig folders (glob patterns allowed).
+        split: a split file (``conf/splits/*.yaml``, KITTI raw date/drive lists) that fills any of
+            ``train``/``val``/``test`` left empty.
+        crop: (height, width) every image is cropped to (K adjusted); ``None`` keeps the source's size.
+        scale: resize factor from the crop to the network input (K scaled, points projected at that size).
+        densify_kernel: max-pool window (pixels at network size) that upsamples the sparse depth image.
+        min_depth: points closer to the camera than this (metres) are dropped.
+        representation, f, max_rotation_deg, max_translation_m: the expert's target encoding and range
+            (linked from the model's arguments by the CLI, so they are given once).
+        val_perturbations, test_perturbations: perturbation CSVs; when the file is missing it is written
+            from ``seed`` so later runs reuse exactly the same draws.
+        normalization_samples: training samples used for the input mean statistics.
+        cache_frames: keep decoded frames in memory (small data sets; saves PNG decoding per sample).
+    """
+
+    def __init__(
+        self,
+        root: str = "data/synthetic",
+        train: list[str] | None = None,
+        val: list[str] | None = None,
+        test: list[str] | None = None,
+        split: str | None = None,
+        crop: tuple[int, int] | None = None,
+        scale: float = 1.0,
+        densify_kernel: int = 5,
+        min_depth: float = 1.0,
+        representation: str = "dual_quaternion",
+        f: float = 100.0,
+        max_rotation_deg: float = 20.0,
+        max_translation_m: float = 1.5,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        persistent_workers: bool = False,
+        seed: int = 0,
+        val_perturbations: str | None = None,
+        test_perturbations: str | None = None,
+        normalization_samples: int = 64,
+        cache_frames: bool = False,
+    ) -> None:
+        super().__init__()
+        check_representation(representation)
+        check_ranges(max_rotation_deg, max_translation_m, f)
+        if not 0 < scale <= 4:
+            raise ValueError(f"data.scale must be in (0, 4], got {scale!r}")
+        if densify_kernel < 1 or densify_kernel % 2 == 0:
+            raise ValueError(f"data.densify_kernel must be a positive odd number, got {densify_kernel!r}")
+        if batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {batch_size!r}")
+        if num_workers < 0:
+            raise ValueError(f"data.num_workers must be >= 0, got {num_workers!r}")
+        if min_depth <= 0:
+            raise ValueError(f"data.min_depth must be > 0, got {min_depth!r}")
+        if crop is not None and (len(crop) != 2 or min(crop) < 1):
+            raise ValueError(f"data.crop must be [height, width] of positive ints, got {crop!r}")
+        self.save_hyperparameters()
+        self.root = root
+        self.entries = {"train": train or [], "val": val or [], "test": test or []}
+        if split is not None:
+            for name, folders in load_split_folders(split).items():
+                self.entries[name] = self.entries[name] or folders
+        self.crop = tuple(crop) if crop is not None else None
+        self.inputs = FrameInputs(scale, densify_kernel, min_depth, representation, max_rotation_deg,
+                                  max_translation_m, f)
+        self.range = (max_rotation_deg, max_translation_m)
+        self.loader_args = {"batch_size": batch_size, "num_workers": num_workers, "pin_memory": pin_memory,
+                            "persistent_workers": persistent_workers and num_workers > 0}
+        self.seed = seed
+        self.perturbation_files = {"val": val_perturbations, "test": test_perturbations}
+        self.normalization_samples = normalization_samples
+        self.cache_frames = cache_frames
+        self.normalization: dict[str, list[float]] | None = None
+        self.datasets: dict[str, Dataset] = {}
+        self._sources: dict[str, list[FrameSource]] = {}
+
+    # -- sources ----------------------------------------------------------------------------------------
+    def sources(self, split: str) -> list[FrameSource]:
+        """The opened frame sources of a split (calibration parsed once, here)."""
+        if split not in self._sources:
+            if not self.entries[split]:
+                raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
+            self._sources[split] = [open_source(p, crop=self.crop) for p in resolve_drives(self.root,
+                                                                                           self.entries[split])]
+        return self._sources[split]
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(height, width) of the network input."""
+        size = self.crop if self.crop is not None else self.sources(self._first_split()).image_size
+        return self.inputs.network_size(tuple(size))
+
+    def _first_split(self) -> str:
+        return next((s for s in ("train", "val", "test") if self.entries[s]), "train")
+
+    # -- fixed perturbations ------------------------------------------------------------------------------
+    def perturbations(self, split: str, n: int) -> torch.Tensor:
+        """φ for the validation/test split: from its CSV, or drawn from the seed (and written to the CSV)."""
+        path = self.perturbation_files.get(split)
+        if path and Path(path).is_file():
+            return read_perturbations(path)
+        phis = fixed_decalibrations(n, *self.range, seed=self.seed + {"val": 1, "test": 2}[split])
+        if path:
+            write_perturbations(path, phis)
+        return phis
+
+    # -- Lightning hooks --------------------------------------------------------------------------------
+    def setup(self, stage: str | None = None) -> None:
+        if stage in ("fit", None) and "train" not in self.datasets:
+            self.datasets["train"] = TrainingSamples(self.sources("train"), self.inputs, *self.range,
+                                                     seed=self.seed, cache=self.cache_frames)
+            self.normalization = self.compute_normalization()
+        splits = {"fit": ["val"], "validate": ["val"], "test": ["test"], "predict": ["test"],
+                  None: ["val", "test"]}[stage]
+        for split in splits:
+            if split not in self.datasets and self.entries[split]:
+                n = sum(len(s) for s in self.sources(split))
+                self.datasets[split] = FixedSamples(self.sources(split), self.inputs,
+                                                    self.perturbations(split, n), cache=self.cache_frames)
+
+    def compute_normalization(self) -> dict[str, list[float]]:
+        """Mean RGB (per channel, [0, 1]) and mean densified inverse depth over training samples."""
+        data = self.datasets["train"]
+        rng = np.random.default_rng(self.seed)
+        n = min(self.normalization_samples, len(data))
+        if n == 0:
+            raise DataError(f"{self.root}: the training split has no frames")
+        saved = self.datasets["train"].generator.get_state()
+        rgb, depth = torch.zeros(3, dtype=torch.float64), 0.0
+        for i in rng.choice(len(data), size=n, replace=False):
+            sample = data[int(i)]
+            rgb += sample["image"].double().mean(dim=(1, 2))
+            depth += sample["depth"].double().mean().item()
+        data.generator.set_state(saved)
+        return {"rgb_mean": (rgb / n).tolist(), "depth_mean": [depth / n]}
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        if split not in self.datasets:
+            raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
+        return DataLoader(self.datasets[split], shuffle=shuffle, worker_init_fn=_worker_init, **self.loader_args)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)

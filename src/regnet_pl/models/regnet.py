@@ -1,0 +1,241 @@
+"""The RegNet LightningModule: one expert network trained on one decalibration range.
+
+Batches are the DataModule's dicts (``image`` B×3×H×W RGB [0, 1], ``depth`` B×1×H×W inverse depth 1/m,
+``target`` B×D = ``encode(φ)``, ``T_init`` / ``T_gt`` B×4×4 float64, ``frame_id``); mean adjustment with the
+statistics stored in the model (buffers ``rgb_mean``, ``depth_mean``) happens inside :meth:`RegNet.forward`,
+so inference always applies the training statistics.
+
+Loss: Caffe's ``EuclideanLoss`` as in the paper, ``1/(2B) · Σ_b ‖ŷ_b − y_b‖²`` on the encoded targets.
+
+Logged names (stable: sweeps, checkpoint monitors and MLflow compare views use them):
+
+* ``train/loss`` (every step), ``val/loss``, ``test/loss`` (epoch means);
+* for ``val/`` and ``test/``, on decoded transforms ``Ĥ = T_init · φ̂⁻¹`` against ``T_gt`` (see
+  :mod:`regnet_pl.metrics`), epoch means over all items: ``roll_deg``, ``pitch_deg``, ``yaw_deg``,
+  ``x_m``, ``y_m``, ``z_m`` (per-axis absolute errors, i.e. MAE), ``angle_deg`` (geodesic angle),
+  ``translation_m`` (translation error norm), ``rotation_mae_deg`` (mean of the three angle MAEs) and
+  ``translation_mae_m`` (mean of the three translation MAEs), e.g. ``val/rotation_mae_deg``.
+
+Checkpoints carry every hyperparameter (representation, range, f, input size, width, …) and the
+normalisation buffers; :meth:`RegNet.load_expert` rebuilds an eval-mode model from one.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
+from regnet_pl.metrics import PoseErrorMetrics
+from regnet_pl.models.nin import RegNetNetwork, check_input_size
+
+
+def euclidean_loss(pred: Tensor, target: Tensor) -> Tensor:
+    """Caffe ``EuclideanLoss``: ``Σ (pred − target)² / (2·B)`` for B×D tensors."""
+    return 0.5 * (pred - target).pow(2).sum(dim=-1).mean()
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+class RegNet(L.LightningModule):
+    """RegNet (Schneider et al. 2017) expert: NiN two-stream network regressing a decalibration φ.
+
+    representation: ``"euler"`` | ``"quaternion"`` | ``"dual_quaternion"`` (output size 6, 7, 8).
+    f: rotational scale factor of the targets (paper: 100).
+    max_rotation_deg, max_translation_m: the expert's decalibration range (degrees, metres).
+    input_size: network input (height, width) in pixels.
+    width, depth_width: channel multipliers (1.0 / 0.5 = the paper's network; smaller for CPU runs).
+    lr, betas, eps: Adam settings (paper: 1e-5, (0.9, 0.999), 1e-8, fixed learning rate).
+    rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
+        :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = Xavier only.
+        Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
+    """
+
+    def __init__(
+        self,
+        representation: str = "dual_quaternion",
+        f: float = 100.0,
+        max_rotation_deg: float = 20.0,
+        max_translation_m: float = 1.5,
+        input_size: tuple[int, int] = (375, 1242),
+        width: float = 1.0,
+        depth_width: float = 0.5,
+        lr: float = 1e-5,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+        rgb_weights: str | None = None,
+    ) -> None:
+        super().__init__()
+        check_representation(representation)
+        check_ranges(max_rotation_deg, max_translation_m, f)
+        if (
+            not isinstance(input_size, Sequence)
+            or len(input_size) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in input_size)
+        ):
+            raise ValueError(f"input_size must be (height, width) in pixels, got {input_size!r}")
+        input_size = (int(input_size[0]), int(input_size[1]))
+        check_input_size(*input_size, key="input_size")
+        _check_positive("width", width)
+        _check_positive("depth_width", depth_width)
+        _check_positive("lr", lr)
+        _check_positive("eps", eps)
+        if len(betas) != 2 or not all(isinstance(b, int | float) and 0.0 <= b < 1.0 for b in betas):
+            raise ValueError(f"betas must be two numbers in [0, 1), got {betas!r}")
+        betas = (float(betas[0]), float(betas[1]))
+        self.save_hyperparameters()
+
+        self.network = RegNetNetwork(
+            output_dim(representation), input_size=input_size, width=width, depth_width=depth_width
+        )
+        with torch.no_grad():
+            # The targets are symmetric around "no decalibration", so start the regression there: with
+            # f = 100 the real part's w is ~100, which a zero-bias output needs hundreds of steps to reach.
+            identity = encode(torch.eye(4, dtype=torch.float64), representation, max_rotation_deg,
+                              max_translation_m, f)
+            self.network.fc2.bias.copy_(identity.to(self.network.fc2.bias.dtype))
+        if rgb_weights is not None:
+            try:
+                self.network.load_rgb_weights(rgb_weights)
+            except FileNotFoundError as err:
+                raise FileNotFoundError(
+                    f"rgb_weights: {err} (to load a trained checkpoint use RegNet.load_expert, "
+                    f"which does not need this file)"
+                ) from None
+            except ValueError as err:
+                raise ValueError(f"rgb_weights: {err}") from None
+        self.register_buffer("rgb_mean", torch.zeros(3))
+        self.register_buffer("depth_mean", torch.zeros(1))
+        self.val_metrics = PoseErrorMetrics()
+        self.test_metrics = PoseErrorMetrics()
+
+    # ------------------------------------------------------------------------------------ inference
+
+    def set_normalization(
+        self, rgb_mean: Sequence[float] | Tensor, depth_mean: Sequence[float] | float | Tensor
+    ) -> None:
+        """Store the mean-adjustment statistics: per-channel RGB mean in [0, 1] units, depth mean in 1/m."""
+        for name, value, size in (("rgb_mean", rgb_mean, 3), ("depth_mean", depth_mean, 1)):
+            t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+            if t.numel() != size or not torch.isfinite(t).all():
+                raise ValueError(f"{name} must be {size} finite number(s), got {value!r}")
+            getattr(self, name).copy_(t)
+
+    def forward(self, image: Tensor, depth: Tensor) -> Tensor:
+        """image B×3×H×W RGB [0, 1], depth B×1×H×W inverse depth (1/m), not mean-adjusted → B×D raw output."""
+        image = image - self.rgb_mean.view(1, 3, 1, 1)
+        depth = depth - self.depth_mean.view(1, 1, 1, 1)
+        return self.network(image, depth)
+
+    def decode(self, output: Tensor) -> Tensor:
+        """Raw network output B×D → decalibration estimates φ̂ B×4×4 float64."""
+        hp = self.hparams
+        return decode(output.double(), hp.representation, hp.max_rotation_deg, hp.max_translation_m, hp.f)
+
+    def predict_phi(self, image: Tensor, depth: Tensor) -> Tensor:
+        """Estimated decalibration φ̂ (B×4×4 float64, LiDAR frame) for image/depth as in :meth:`forward`."""
+        return self.decode(self(image, depth))
+
+    def _corrected(self, output: Tensor, T_init: Tensor) -> Tensor:
+        # paper Sec. III-C: Ĥ = H_init · φ̂⁻¹
+        return T_init.double() @ se3_inverse(self.decode(output))
+
+    # ------------------------------------------------------------------------------------- training
+
+    def _shared_step(self, batch: Mapping[str, Any], stage: str, metrics: PoseErrorMetrics | None) -> Tensor:
+        output = self(batch["image"], batch["depth"])
+        loss = euclidean_loss(output, batch["target"].to(output.dtype))
+        n = output.shape[0]
+        if stage == "train":
+            self.log("train/loss", loss, on_step=True, on_epoch=False, prog_bar=True, batch_size=n)
+        else:
+            self.log(f"{stage}/loss", loss, on_epoch=True, prog_bar=True, sync_dist=True, batch_size=n)
+        if metrics is not None:
+            metrics.update(self._corrected(output.detach(), batch["T_init"]), batch["T_gt"])
+        return loss
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        return self._shared_step(batch, "train", None)
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        return self._shared_step(batch, "val", self.val_metrics)
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        return self._shared_step(batch, "test", self.test_metrics)
+
+    def _log_metrics(self, stage: str, metrics: PoseErrorMetrics) -> None:
+        # compute() already reduced the states over DDP ranks, so every rank holds the same values and
+        # sync_dist only averages equal numbers (and keeps Lightning's epoch-level DDP warning quiet)
+        values = {f"{stage}/{k}": v.float() for k, v in metrics.compute().items()}
+        self.log_dict(values, sync_dist=True)
+        metrics.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val", self.val_metrics)
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test", self.test_metrics)
+
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
+        """Dict on CPU: ``output`` B×D raw, ``phi_hat`` B×4×4 float64, and when the batch has them
+        ``T_hat`` = T_init · φ̂⁻¹ (B×4×4 float64) and ``frame_id``."""
+        output = self(batch["image"], batch["depth"])
+        result: dict[str, Any] = {"output": output.cpu(), "phi_hat": self.decode(output).cpu()}
+        if "T_init" in batch:
+            result["T_hat"] = self._corrected(output, batch["T_init"]).cpu()
+        if "frame_id" in batch:
+            result["frame_id"] = list(batch["frame_id"])
+        return result
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        hp = self.hparams
+        return torch.optim.Adam(self.parameters(), lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
+
+    def on_fit_start(self) -> None:
+        """Adopt the DataModule's training statistics (``normalization``) when it provides them."""
+        datamodule = getattr(self.trainer, "datamodule", None)
+        norm = getattr(datamodule, "normalization", None)
+        if norm is None:
+            return
+        if not isinstance(norm, Mapping) or not {"rgb_mean", "depth_mean"} <= set(norm):
+            raise ValueError(
+                f"datamodule.normalization must be a mapping with 'rgb_mean' and 'depth_mean', got {norm!r}"
+            )
+        self.set_normalization(norm["rgb_mean"], norm["depth_mean"])
+
+    # ---------------------------------------------------------------------------------- checkpoints
+
+    @classmethod
+    def load_expert(cls, path: str | os.PathLike[str], map_location: Any = "cpu") -> RegNet:
+        """Load a trained expert checkpoint (hyperparameters, weights, normalisation) in eval mode.
+
+        Reads tensors and plain values only (``torch.load(weights_only=True)``), so loading a checkpoint
+        runs no code from it. The NiN ImageNet file named by ``rgb_weights`` is not needed (the trained
+        weights are in the checkpoint); its name stays in ``hparams`` for provenance.
+        """
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"expert checkpoint not found: {path}")
+        try:
+            checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as err:  # unpickling raises many types for a foreign or corrupt file
+            raise ValueError(f"{path}: cannot read as a checkpoint ({type(err).__name__}: {err})") from err
+        if not isinstance(checkpoint, Mapping) or not {"hyper_parameters", "state_dict"} <= set(checkpoint):
+            raise ValueError(f"{path}: not a RegNet checkpoint (needs 'hyper_parameters' and 'state_dict')")
+        saved = dict(checkpoint["hyper_parameters"])
+        # keep only constructor arguments (LightningCLI adds e.g. '_instantiator')
+        names = inspect.signature(cls.__init__).parameters
+        model = cls(**{k: v for k, v in saved.items() if k in names and k != "rgb_weights"})
+        model.load_state_dict(checkpoint["state_dict"])
+        model.hparams.rgb_weights = saved.get("rgb_weights")
+        return model.eval()

@@ -1,0 +1,69 @@
+"""LightningCLI entry behind ``regnet fit|validate|test|predict`` and ``lightning fit --config …``.
+
+The expert's representation, f and range are given once, on the model, and linked into the data module;
+the network input size flows the other way, from the data (crop × scale) into the model.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lightning.pytorch import LightningModule, Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.loggers import MLFlowLogger
+
+from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.models.regnet import RegNet
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+
+class LogConfigToMLflow(SaveConfigCallback):
+    """Saves the resolved config next to the checkpoints and as an artifact of the MLflow run."""
+
+    def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        text = self.parser.dump(self.config, skip_none=False)
+        for logger in trainer.loggers:
+            if isinstance(logger, MLFlowLogger):
+                logger.experiment.log_text(logger.run_id, text, "config.yaml")
+
+
+class RegNetCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser) -> None:
+        for key in ("representation", "f", "max_rotation_deg", "max_translation_m"):
+            parser.link_arguments(f"model.{key}", f"data.{key}")
+        parser.link_arguments("data.input_size", "model.input_size", apply_on="instantiate")
+        parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        parser.set_defaults({
+            "checkpoint.dirpath": "runs/regnet/checkpoints",
+            "checkpoint.filename": "best",
+            "checkpoint.monitor": "val/loss",
+            "checkpoint.mode": "min",
+            "checkpoint.save_last": True,
+        })
+        parser.add_lightning_class_args(RichProgressBar, "progress_bar")
+
+
+def trainer_defaults() -> dict[str, Any]:
+    return {
+        "logger": {
+            "class_path": "lightning.pytorch.loggers.MLFlowLogger",
+            "init_args": {"experiment_name": "regnet", "tracking_uri": DEFAULT_TRACKING_URI, "log_model": False},
+        },
+        "accelerator": "auto",
+        "devices": 1,
+    }
+
+
+def run_lightning_cli(argv: list[str]) -> RegNetCLI:
+    """Run LightningCLI on ``argv`` (e.g. ``["fit", "--config", "conf/synthetic.yaml"]``)."""
+    return RegNetCLI(
+        RegNet,
+        CalibrationDataModule,
+        args=argv,
+        save_config_callback=LogConfigToMLflow,
+        save_config_kwargs={"overwrite": True},
+        trainer_defaults=trainer_defaults(),
+        seed_everything_default=0,
+    )

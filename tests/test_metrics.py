@@ -1,0 +1,88 @@
+"""PoseErrorMetrics against hand-computed errors, accumulation, and DDP-style state merging."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from regnet_pl.geometry import params_to_se3
+from regnet_pl.metrics import METRIC_NAMES, PoseErrorMetrics
+
+
+def _T(roll=0.0, pitch=0.0, yaw=0.0, x=0.0, y=0.0, z=0.0) -> torch.Tensor:
+    """One 4×4 float64 transform from degrees and metres."""
+    angles = [math.radians(a) for a in (roll, pitch, yaw)]
+    return params_to_se3(torch.tensor([*angles, x, y, z], dtype=torch.float64))
+
+
+def _random_rigid(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    p = torch.cat([(torch.rand(n, 3, generator=g) - 0.5) * 1.0, torch.randn(n, 3, generator=g)], dim=1)
+    return params_to_se3(p.double())
+
+
+def test_hand_computed_means():
+    # residuals: yaw 10° with t = (0.1, -0.2, 0.3); roll -4° with t = (0, 0, -0.5)
+    deltas = torch.stack([_T(yaw=10, x=0.1, y=-0.2, z=0.3), _T(roll=-4, z=-0.5)])
+    T_gt = _random_rigid(2, seed=0)
+    metric = PoseErrorMetrics()
+    metric.update(T_gt[:1] @ deltas[:1], T_gt[:1])  # T_est = T_gt · Δ, so inverse(T_gt) · T_est = Δ
+    metric.update(T_gt[1:] @ deltas[1:], T_gt[1:])
+    out = metric.compute()
+    expected = {
+        "roll_deg": 2.0,
+        "pitch_deg": 0.0,
+        "yaw_deg": 5.0,
+        "x_m": 0.05,
+        "y_m": 0.1,
+        "z_m": 0.4,
+        "angle_deg": 7.0,
+        "translation_m": (math.sqrt(0.01 + 0.04 + 0.09) + 0.5) / 2,
+        "rotation_mae_deg": 7.0 / 3,
+        "translation_mae_m": 0.55 / 3,
+    }
+    assert set(out) == set(METRIC_NAMES) == set(expected)
+    for name, value in expected.items():
+        assert out[name].dtype == torch.float64
+        assert out[name].item() == pytest.approx(value, abs=1e-9), name
+
+
+def test_batches_accumulate_like_one_update():
+    T_gt, T_est = _random_rigid(7, seed=1), _random_rigid(7, seed=2)
+    split, whole = PoseErrorMetrics(), PoseErrorMetrics()
+    split.update(T_est[:3], T_gt[:3])
+    split.update(T_est[3:], T_gt[3:])
+    whole.update(T_est, T_gt)
+    a, b = split.compute(), whole.compute()
+    for name in METRIC_NAMES:
+        torch.testing.assert_close(a[name], b[name])
+
+
+def test_merge_state_is_a_sum_like_ddp_ranks():
+    """Two "ranks" with unequal batch counts combine to the mean over all items (sum reduction)."""
+    T_gt, T_est = _random_rigid(5, seed=3), _random_rigid(5, seed=4)
+    rank0, rank1, single = PoseErrorMetrics(), PoseErrorMetrics(), PoseErrorMetrics()
+    rank0.update(T_est[:1], T_gt[:1])
+    rank1.update(T_est[1:], T_gt[1:])
+    rank0.merge_state(rank1)
+    single.update(T_est, T_gt)
+    merged, expected = rank0.compute(), single.compute()
+    for name in METRIC_NAMES:
+        torch.testing.assert_close(merged[name], expected[name])
+
+
+def test_reset_and_float32_input():
+    metric = PoseErrorMetrics()
+    metric.update(_T(yaw=30)[None], torch.eye(4, dtype=torch.float64)[None])
+    metric.reset()
+    metric.update(_T(pitch=3)[None].float(), torch.eye(4)[None])
+    out = metric.compute()
+    assert out["pitch_deg"].item() == pytest.approx(3.0, abs=1e-4)
+    assert out["yaw_deg"].item() == pytest.approx(0.0, abs=1e-4)
+
+
+def test_shape_mismatch_raises():
+    with pytest.raises(ValueError, match="T_est and T_gt must both be B×4×4"):
+        PoseErrorMetrics().update(torch.eye(4).expand(2, 4, 4), torch.eye(4).expand(3, 4, 4))

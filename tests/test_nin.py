@@ -1,0 +1,195 @@
+"""RegNet's network: shapes, minimum input size, ReLU placement, Xavier init, NiN ImageNet weight loading."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from regnet_pl.models.nin import (
+    CAFFE_RGB_LAYERS,
+    NiNBlock,
+    RegNetNetwork,
+    check_input_size,
+    feature_size,
+    min_input_size,
+)
+
+SMALL = (64, 192)
+
+
+def _inputs(batch: int, size: tuple[int, int], seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(batch, 3, *size, generator=g) - 0.5, torch.rand(batch, 1, *size, generator=g) - 0.5
+
+
+def _caffe_state(net: RegNetNetwork) -> dict[str, torch.Tensor]:
+    """The network's RGB stream as a NiN ImageNet file with Caffe layer names (the documented format)."""
+    blocks = [m for m in net.rgb if isinstance(m, NiNBlock)]
+    state = {}
+    for names, block in zip(CAFFE_RGB_LAYERS, blocks, strict=True):
+        for name, conv in zip(names, block.convs, strict=True):
+            state[f"{name}.weight"] = conv.weight.detach().clone()
+            state[f"{name}.bias"] = conv.bias.detach().clone()
+    return state
+
+
+@pytest.mark.parametrize("dim", [6, 7, 8])
+def test_output_shape_per_representation(dim):
+    net = RegNetNetwork(dim, input_size=SMALL, width=0.25)
+    out = net(*_inputs(2, SMALL))
+    assert out.shape == (2, dim) and out.dtype == torch.float32
+
+
+@pytest.mark.parametrize(
+    "width, depth_width, size",
+    [(0.25, 0.5, (64, 192)), (0.5, 0.25, (96, 320)), (0.125, 1.0, (188, 621)), (0.1, 0.5, (23, 23))],
+)
+def test_width_and_input_size_variants(width, depth_width, size):
+    net = RegNetNetwork(8, input_size=size, width=width, depth_width=depth_width)
+    image, depth = _inputs(1, size)
+    rgb, dep = net.rgb(image), net.depth(depth)
+    assert rgb.shape[1] == round(384 * width) and dep.shape[1] == round(384 * width * depth_width)
+    feats = net.matching(torch.cat([rgb, dep], dim=1))
+    assert tuple(feats.shape[-2:]) == feature_size(*size)
+    assert net.fc1.in_features == feats[0].numel()
+    assert net(image, depth).shape == (1, 8)
+
+
+def test_full_kitti_size():
+    net = RegNetNetwork(8)  # paper network at KITTI raw 375×1242
+    assert feature_size(375, 1242) == (3, 10)
+    assert net.fc1.in_features == 512 * 3 * 10
+    with torch.no_grad():
+        out = net(*_inputs(1, (375, 1242)))
+    assert out.shape == (1, 8) and torch.isfinite(out).all()
+
+
+@settings(max_examples=20, deadline=None)
+@given(h=st.integers(23, 160), w=st.integers(23, 160))
+def test_feature_size_matches_torch(h, w):
+    """The analytic size plan (used for the FC and the config check) agrees with torch's layers."""
+    net = RegNetNetwork(6, input_size=(h, w), width=0.05)
+    with torch.no_grad():
+        image, depth = _inputs(1, (h, w))
+        feats = net.matching(torch.cat([net.rgb(image), net.depth(depth)], dim=1))
+    assert tuple(feats.shape[-2:]) == feature_size(h, w)
+
+
+def test_min_input_size_is_tight():
+    n = min_input_size()
+    RegNetNetwork(6, input_size=(n, n), width=0.1)(*_inputs(1, (n, n)))
+    with pytest.raises(ValueError, match=rf"input_size .*\({n - 1}, {n}\).*minimum of {n}×{n}"):
+        check_input_size(n - 1, n)
+    with pytest.raises(ValueError, match="input_size"):
+        RegNetNetwork(6, input_size=(n, n - 1), width=0.1)
+    # torch itself rejects the smaller input, so the minimum is not conservative
+    stream = RegNetNetwork(6, input_size=(n, n), width=0.1).rgb
+    with pytest.raises(RuntimeError):
+        stream(torch.zeros(1, 3, n - 1, n - 1))
+
+
+def test_forward_rejects_other_input_size():
+    net = RegNetNetwork(6, input_size=SMALL, width=0.1)
+    with pytest.raises(ValueError, match=r"image must be B×3×64×192"):
+        net(*_inputs(1, (64, 200)))
+    image, _ = _inputs(1, SMALL)
+    with pytest.raises(ValueError, match=r"depth must be B×1×64×192"):
+        net(image, torch.zeros(1, 2, *SMALL))
+
+
+def test_nin_block_relu_placement():
+    x = torch.randn(4, 3, 9, 9)
+    block = NiNBlock(3, 5, 3, padding=1)
+    assert len(block.convs) == 3 and [c.kernel_size for c in block.convs] == [(3, 3), (1, 1), (1, 1)]
+    assert (block(x) >= 0).all()
+    linear_end = NiNBlock(3, 5, 3, padding=1, final_relu=False)
+    assert (linear_end(x) < 0).any()
+
+
+def test_relu_after_every_layer_but_the_last():
+    net = RegNetNetwork(8, input_size=SMALL, width=0.25)
+    seen: dict[str, torch.Tensor] = {}
+    net.fc1.register_forward_pre_hook(lambda m, args: seen.__setitem__("fc1_in", args[0].clone()))
+    net.fc2.register_forward_pre_hook(lambda m, args: seen.__setitem__("fc2_in", args[0].clone()))
+    with torch.no_grad():
+        out = net(*_inputs(16, SMALL))
+    assert (seen["fc1_in"] >= 0).all() and (seen["fc2_in"] >= 0).all()
+    assert (seen["fc2_in"] == 0).any()  # ReLU did clip
+    assert (out < 0).any() and (out > 0).any()  # the output layer is linear
+
+
+def test_xavier_initialisation():
+    net = RegNetNetwork(8, input_size=SMALL, width=0.5)
+    layers = [m for m in net.modules() if isinstance(m, nn.Conv2d | nn.Linear)]
+    assert len(layers) == 3 * 3 * 3 + 2
+    for layer in layers:
+        fan_in, fan_out = nn.init._calculate_fan_in_and_fan_out(layer.weight)
+        bound = math.sqrt(6.0 / (fan_in + fan_out))
+        w = layer.weight.detach().double()
+        assert w.abs().max() <= bound
+        if w.numel() >= 2000:  # uniform(-b, b) has std b/√3
+            assert abs(w.std().item() / (bound / math.sqrt(3)) - 1) < 0.1, layer
+        assert (layer.bias == 0).all()
+
+
+def test_load_rgb_weights_round_trip(tmp_path):
+    source = RegNetNetwork(8, input_size=SMALL)
+    target = RegNetNetwork(8, input_size=SMALL)
+    depth_before = {k: v.clone() for k, v in target.depth.state_dict().items()}
+    state = _caffe_state(source)
+    state["conv4-1024.weight"] = torch.zeros(1024, 384, 3, 3)  # last NiN block: present but unused
+    path = tmp_path / "nin_imagenet.pth"
+    torch.save({"state_dict": state}, path)
+    target.load_rgb_weights(path, input_convention="rgb_01")
+    for key, value in source.rgb.state_dict().items():
+        torch.testing.assert_close(target.rgb.state_dict()[key], value, rtol=0, atol=0)
+    for key, value in target.depth.state_dict().items():
+        torch.testing.assert_close(value, depth_before[key], rtol=0, atol=0)
+
+
+def test_load_rgb_weights_caffe_bgr_255_is_equivalent(tmp_path):
+    """Caffe filters on BGR 0–255 input == converted filters on our RGB [0, 1] input (float64 oracle)."""
+    g = torch.Generator().manual_seed(1)
+    net = RegNetNetwork(6, input_size=SMALL)
+    state = _caffe_state(net)
+    state["conv1.weight"] = torch.randn(96, 3, 11, 11, generator=g) * 0.01
+    path = tmp_path / "nin.pth"
+    torch.save(state, path)
+    net.load_rgb_weights(path)  # default: caffe_bgr_255
+    rgb01 = torch.rand(1, 3, 40, 40, generator=g, dtype=torch.float64)
+    bgr255 = rgb01.flip(1) * 255.0
+    conv1 = net.rgb[0].convs[0]
+    ours = nn.functional.conv2d(rgb01, conv1.weight.double(), conv1.bias.double(), stride=4)
+    w, b = state["conv1.weight"].double(), state["conv1.bias"].double()
+    caffe = nn.functional.conv2d(bgr255, w, b, stride=4)
+    torch.testing.assert_close(ours, caffe, rtol=1e-5, atol=1e-4)
+
+
+def test_load_rgb_weights_errors(tmp_path):
+    full = _caffe_state(RegNetNetwork(6, input_size=SMALL))
+    narrow = RegNetNetwork(6, input_size=SMALL, width=0.5)
+    path = tmp_path / "nin.pth"
+    torch.save(full, path)
+    shapes = r"conv1.weight has shape \(96, 3, 11, 11\).*expects \(48, 3, 11, 11\).*width=1"
+    with pytest.raises(ValueError, match=shapes):
+        narrow.load_rgb_weights(path)
+
+    net = RegNetNetwork(6, input_size=SMALL)
+    torch.save({k: v for k, v in full.items() if k != "cccp4.bias"}, path)
+    with pytest.raises(ValueError, match=r"missing NiN ImageNet keys \['cccp4.bias'\]"):
+        net.load_rgb_weights(path)
+    torch.save({f"features.{k}": v for k, v in full.items()}, path)
+    with pytest.raises(ValueError, match=r"features\.cccp1"):  # the message shows the file's keys
+        net.load_rgb_weights(path)
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        net.load_rgb_weights(tmp_path / "nope.pth")
+    (tmp_path / "junk.pth").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match=r"junk.pth: not a torch state-dict file"):
+        net.load_rgb_weights(tmp_path / "junk.pth")
+    with pytest.raises(ValueError, match="input_convention"):
+        net.load_rgb_weights(path, input_convention="bgr")

@@ -1,0 +1,239 @@
+"""The RegNet LightningModule: hparam checks, mean adjustment, loss, overfit, logged names, checkpoints."""
+
+from __future__ import annotations
+
+import lightning as L
+import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from torch.nn import functional as F
+from torch.utils.data import DataLoader, Dataset
+
+from regnet_pl.geometry import check_rigid, encode, params_to_se3
+from regnet_pl.metrics import METRIC_NAMES
+from regnet_pl.models import RegNet, euclidean_loss
+from regnet_pl.models.nin import CAFFE_RGB_LAYERS, NiNBlock
+
+SIZE = (64, 192)
+SMALL = {"input_size": SIZE, "width": 0.25}
+
+
+class FakeCalibration(Dataset):
+    """In-memory batches in the DataModule's format: smooth random scenes, random φ within the range."""
+
+    def __init__(self, n: int, representation: str, f: float = 100.0, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+
+        def smooth(channels: int) -> torch.Tensor:
+            # low-frequency content: i.i.d. pixel noise averages out to the same features for every sample
+            return F.interpolate(torch.rand(n, channels, 4, 12, generator=g), size=SIZE, mode="bilinear")
+
+        self.image, self.depth = smooth(3), smooth(1)
+        rot = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * torch.deg2rad(torch.tensor(40.0))
+        trans = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * 3.0
+        self.phi = params_to_se3(torch.cat([rot, trans], dim=1))
+        gt = torch.cat([torch.randn(n, 3, generator=g) * 0.1, torch.randn(n, 3, generator=g)], 1).double()
+        self.T_gt = params_to_se3(gt)
+        self.T_init = self.T_gt @ self.phi
+        self.target = encode(self.phi, representation, 20.0, 1.5, f).float()
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+    def __getitem__(self, i: int) -> dict:
+        return {
+            "image": self.image[i],
+            "depth": self.depth[i],
+            "target": self.target[i],
+            "phi": self.phi[i],
+            "T_init": self.T_init[i],
+            "T_gt": self.T_gt[i],
+            "K": torch.eye(3, dtype=torch.float64),
+            "frame_id": f"fake/{i:04d}",
+        }
+
+
+class FakeDataModule(L.LightningDataModule):
+    def __init__(self, representation: str, n: int = 4, batch_size: int = 4) -> None:
+        super().__init__()
+        self.data = FakeCalibration(n, representation)
+        self.batch_size = batch_size
+        self.normalization = {
+            "rgb_mean": self.data.image.mean(dim=(0, 2, 3)).tolist(),
+            "depth_mean": self.data.depth.mean().item(),
+        }
+
+    def _loader(self) -> DataLoader:
+        return DataLoader(self.data, batch_size=self.batch_size)
+
+    train_dataloader = val_dataloader = test_dataloader = predict_dataloader = _loader
+
+
+def _trainer(tmp_path, **kwargs) -> L.Trainer:
+    defaults = dict(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+    )
+    return L.Trainer(**{**defaults, **kwargs})
+
+
+@pytest.mark.parametrize(
+    "kwargs, error",
+    [
+        ({"representation": "rodrigues"}, "representation"),
+        ({"max_rotation_deg": -5.0}, "max_rotation_deg"),
+        ({"max_rotation_deg": 0.0}, "max_rotation_deg"),
+        ({"max_translation_m": 0.0}, "max_translation_m"),
+        ({"max_translation_m": float("nan")}, "max_translation_m"),
+        ({"f": 0.0}, "^f must"),
+        ({"f": -100.0}, "^f must"),
+        ({"input_size": (16, 192)}, r"input_size \(height, width\) = \(16, 192\) is smaller"),
+        ({"input_size": (64,)}, "input_size must be"),
+        ({"input_size": (64.5, 192)}, "input_size must be"),
+        ({"width": 0.0}, "^width"),
+        ({"depth_width": -1.0}, "^depth_width"),
+        ({"lr": 0.0}, "^lr"),
+        ({"eps": -1e-8}, "^eps"),
+        ({"betas": (1.0, 0.999)}, "^betas"),
+    ],
+)
+def test_bad_hparams_raise_naming_the_key(kwargs, error):
+    with pytest.raises(ValueError, match=error):
+        RegNet(**{**SMALL, **kwargs})
+
+
+def test_missing_rgb_weights_file_names_the_key(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"rgb_weights: .*nin\.pth.*load_expert"):
+        RegNet(**SMALL, rgb_weights=str(tmp_path / "nin.pth"))
+
+
+@pytest.mark.parametrize("representation, dim", [("euler", 6), ("quaternion", 7), ("dual_quaternion", 8)])
+def test_output_shapes_and_decoded_phi(representation, dim):
+    model = RegNet(representation=representation, **SMALL).eval()
+    batch = FakeCalibration(3, representation)
+    with torch.no_grad():
+        out = model(batch.image, batch.depth)
+        phi = model.predict_phi(batch.image, batch.depth)
+    assert out.shape == (3, dim) and out.dtype == torch.float32
+    assert phi.shape == (3, 4, 4) and phi.dtype == torch.float64
+    check_rigid(phi)
+
+
+def test_mean_adjustment_uses_the_buffers():
+    model = RegNet(**SMALL).eval()
+    data = FakeCalibration(2, "dual_quaternion")
+    model.set_normalization(torch.tensor([0.1, 0.2, 0.3]), 0.05)
+    assert model.rgb_mean.tolist() == pytest.approx([0.1, 0.2, 0.3]) and model.depth_mean.shape == (1,)
+    with torch.no_grad():
+        ours = model(data.image, data.depth)
+        manual = model.network(data.image - torch.tensor([0.1, 0.2, 0.3]).view(1, 3, 1, 1), data.depth - 0.05)
+        unadjusted = model.network(data.image, data.depth)
+    torch.testing.assert_close(ours, manual)
+    assert not torch.allclose(ours, unadjusted)
+    with pytest.raises(ValueError, match="rgb_mean must be 3"):
+        model.set_normalization([0.1, 0.2], 0.0)
+    with pytest.raises(ValueError, match="depth_mean must be 1"):
+        model.set_normalization([0.1, 0.2, 0.3], float("nan"))
+
+
+def test_euclidean_loss_is_caffes():
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.randn(2, 5, 8, generator=g, dtype=torch.float64)
+    expected = sum(((pred[b] - target[b]) ** 2).sum() for b in range(5)) / (2 * 5)
+    torch.testing.assert_close(euclidean_loss(pred, target), expected)
+
+
+def test_tiny_overfit_loss_falls(tmp_path):
+    torch.manual_seed(0)
+    dm = FakeDataModule("euler")
+    model = RegNet(representation="euler", lr=1e-3, **SMALL)
+    data = dm.data
+
+    def loss() -> float:
+        with torch.no_grad():
+            return euclidean_loss(model(data.image, data.depth), data.target).item()
+
+    model.set_normalization(**dm.normalization)
+    before = loss()
+    _trainer(tmp_path, max_steps=100, limit_val_batches=0).fit(model, datamodule=dm)
+    after = loss()
+    mean_predictor = euclidean_loss(data.target.mean(0, keepdim=True).expand_as(data.target), data.target)
+    assert after < 0.05 * before
+    assert after < 0.05 * mean_predictor.item()  # it tells the samples apart, not just their mean
+
+
+def test_fit_checkpoint_round_trip_and_logged_names(tmp_path):
+    torch.manual_seed(0)
+    dm = FakeDataModule("quaternion", n=4, batch_size=2)
+    model = RegNet(representation="quaternion", max_rotation_deg=10.0, max_translation_m=1.0, f=50.0, **SMALL)
+    ckpt = ModelCheckpoint(dirpath=tmp_path, monitor="val/loss", save_last=True)
+    trainer = _trainer(tmp_path, max_steps=2, enable_checkpointing=True, callbacks=[ckpt])
+    trainer.fit(model, datamodule=dm)
+
+    # on_fit_start adopted the DataModule's statistics
+    assert model.rgb_mean.tolist() == pytest.approx(dm.normalization["rgb_mean"])
+    assert model.depth_mean.item() == pytest.approx(dm.normalization["depth_mean"])
+    assert model.depth_mean.item() != 0
+    logged = set(trainer.callback_metrics)
+    assert {"train/loss", "val/loss"} | {f"val/{name}" for name in METRIC_NAMES} <= logged
+
+    restored = RegNet.load_expert(tmp_path / "last.ckpt")
+    assert not restored.training
+    assert dict(restored.hparams) == dict(model.hparams)
+    assert restored.hparams.input_size == SIZE and restored.hparams.representation == "quaternion"
+    torch.testing.assert_close(restored.rgb_mean, model.rgb_mean)
+    torch.testing.assert_close(restored.depth_mean, model.depth_mean)
+    model.eval()
+    with torch.no_grad():
+        image, depth = dm.data.image, dm.data.depth
+        torch.testing.assert_close(restored(image, depth), model(image, depth))
+
+    tested = _trainer(tmp_path).test(restored, datamodule=dm)[0]
+    assert {f"test/{name}" for name in METRIC_NAMES} | {"test/loss"} <= set(tested)
+    predictions = _trainer(tmp_path).predict(restored, datamodule=dm)
+    assert predictions[0]["phi_hat"].shape == (2, 4, 4) and predictions[0]["output"].shape == (2, 7)
+    assert predictions[0]["T_hat"].dtype == torch.float64
+    assert predictions[0]["frame_id"] == ["fake/0000", "fake/0001"]
+
+
+def test_corrected_estimate_is_exact_for_a_perfect_prediction():
+    """Ĥ = T_init · φ̂⁻¹ recovers T_gt when the network outputs encode(φ): all errors ≈ 0."""
+    model = RegNet(representation="dual_quaternion", **SMALL)
+    data = FakeCalibration(3, "dual_quaternion")
+    model.val_metrics.update(model._corrected(data.target.double(), data.T_init), data.T_gt)
+    errors = model.val_metrics.compute()
+    assert all(errors[name].item() < 1e-3 for name in METRIC_NAMES)
+
+
+def test_load_expert_does_not_need_the_imagenet_file(tmp_path):
+    source = RegNet(input_size=SIZE)  # width 1: the size NiN ImageNet weights fit
+    blocks = [m for m in source.network.rgb if isinstance(m, NiNBlock)]
+    state = {
+        f"{name}.{p}": getattr(conv, p).detach() * 0 + i
+        for i, (names, block) in enumerate(zip(CAFFE_RGB_LAYERS, blocks, strict=True))
+        for name, conv in zip(names, block.convs, strict=True)
+        for p in ("weight", "bias")
+    }
+    weights = tmp_path / "nin_imagenet.pth"
+    torch.save(state, weights)
+    model = RegNet(input_size=SIZE, rgb_weights=str(weights))
+    assert (model.network.rgb[2].convs[0].weight == 1).all()  # conv2 got block index 1
+    path = tmp_path / "expert.ckpt"
+    torch.save({"hyper_parameters": dict(model.hparams), "state_dict": model.state_dict()}, path)
+    weights.unlink()
+    restored = RegNet.load_expert(path)
+    assert restored.hparams.rgb_weights == str(weights)
+    assert (restored.network.rgb[2].convs[0].weight == 1).all()
+
+
+def test_load_expert_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="expert checkpoint not found: .*missing.ckpt"):
+        RegNet.load_expert(tmp_path / "missing.ckpt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.ckpt")
+    with pytest.raises(ValueError, match="other.ckpt: not a RegNet checkpoint"):
+        RegNet.load_expert(tmp_path / "other.ckpt")
