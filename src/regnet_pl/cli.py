@@ -13,6 +13,10 @@ import sys
 TOOLS: dict[str, tuple[str, str]] = {
     "synth": ("regnet_pl.data.synthetic.cli:main", "generate synthetic drives in the KITTI raw layout"),
     "check": ("regnet_pl.data.rig:main", "check an own-rig / KITTI folder and say what is wrong with it"),
+    "experts": ("regnet_pl.experts:main", "train the five experts and write the cascade files"),
+    "evaluate": ("regnet_pl.evaluation:main", "evaluate a cascade with the paper's protocol (MLflow)"),
+    "demo": ("regnet_pl.demo:main", "the main job on the embedded synthetic data: synth, train, evaluate"),
+    "sweep": ("regnet_pl.sweep:main", "run an Optuna study (sweeps/*.yaml), tracked in MLflow"),
 }
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 

@@ -6,6 +6,7 @@ the network input size flows the other way, from the data (crop × scale) into t
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from lightning.pytorch import LightningModule, Trainer
@@ -24,6 +25,14 @@ class LogConfigToMLflow(SaveConfigCallback):
 
     def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
         text = self.parser.dump(self.config, skip_none=False)
+        ckpt = trainer.checkpoint_callback
+        if trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
+            # beside best.ckpt/last.ckpt rather than in the working directory (MLflow has no log_dir)
+            path = Path(ckpt.dirpath) / "config.yaml"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".yaml.tmp")
+            tmp.write_text(text)
+            tmp.replace(path)
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
@@ -63,7 +72,7 @@ def run_lightning_cli(argv: list[str]) -> RegNetCLI:
         CalibrationDataModule,
         args=argv,
         save_config_callback=LogConfigToMLflow,
-        save_config_kwargs={"overwrite": True},
+        save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
         trainer_defaults=trainer_defaults(),
         seed_everything_default=0,
     )

@@ -1,0 +1,100 @@
+"""``regnet synth``: write synthetic drives in the KITTI raw layout (see :mod:`.writer`).
+
+Options not given on the command line come from ``--preset`` (a YAML file of the same keys, by name
+from ``conf/synthetic/<name>.yaml`` or by path), then from the defaults below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import yaml
+
+from regnet_pl.data.synthetic.drive import RIGS
+from regnet_pl.data.synthetic.writer import generate
+
+DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1}
+_TYPES = {"drives": int, "frames": int, "seed": int, "date": str, "rig": str, "workers": int}
+PRESET_DIRS = (Path("conf") / "synthetic", Path(__file__).resolve().parents[4] / "conf" / "synthetic")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet synth",
+        description="Generate synthetic street drives (camera 2 + HDL-64E-like LiDAR + OXTS) in the KITTI "
+        "raw layout, readable by pykitti.raw and regnet's KITTI loader. Same seed -> identical files. "
+        "Complete drives already in --out are skipped, interrupted ones resumed.",
+    )
+    p.add_argument(
+        "--out", required=True, type=Path, help="output root (gets <date>/<date>_drive_NNNN_sync/)"
+    )
+    p.add_argument("--drives", type=int, help=f"number of drives (default {DEFAULTS['drives']})")
+    p.add_argument("--frames", type=int, help=f"frames per drive, 10 Hz (default {DEFAULTS['frames']})")
+    p.add_argument("--seed", type=int, help=f"random seed (default {DEFAULTS['seed']})")
+    p.add_argument(
+        "--date",
+        help=f"date folder YYYY_MM_DD (default {DEFAULTS['date']}); with --rig random the "
+        "first of consecutive dates, one per drive",
+    )
+    p.add_argument(
+        "--rig",
+        choices=RIGS,
+        help="kitti: KITTI's 2011_09_26 camera 2 + LiDAR for all drives; "
+        "random: a different plausible mounting and camera per drive (default kitti)",
+    )
+    p.add_argument("--preset", help="YAML preset: a name in conf/synthetic/ (e.g. tiny, demo) or a path")
+    p.add_argument("--workers", type=int, help="parallel processes (default 1); does not change the output")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def load_preset(name: str) -> dict:
+    """The options of preset ``name`` (a path, or a name looked up in ``PRESET_DIRS``)."""
+    candidates = (
+        [Path(name)]
+        if name.endswith((".yaml", ".yml")) or "/" in name
+        else [d / f"{name}.yaml" for d in PRESET_DIRS]
+    )
+    path = next((c for c in candidates if c.is_file()), None)
+    if path is None:
+        known = sorted({f.stem for d in PRESET_DIRS if d.is_dir() for f in d.glob("*.yaml")})
+        raise ValueError(
+            f"preset {name!r} not found (looked at {', '.join(map(str, candidates))}); "
+            f"known presets: {', '.join(known) or 'none'}"
+        )
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: not valid YAML ({err})") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a preset must be a mapping of options, got {type(data).__name__}")
+    for key, value in data.items():
+        if key not in _TYPES:
+            raise ValueError(f"{path}: unknown key {key!r}; expected some of {sorted(_TYPES)}")
+        if not isinstance(value, _TYPES[key]) or isinstance(value, bool):
+            raise ValueError(f"{path}: key {key!r} must be {_TYPES[key].__name__}, got {value!r}")
+    return data
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        options = dict(DEFAULTS)
+        if args.preset:
+            options.update(load_preset(args.preset))
+        options.update({k: v for k, v in vars(args).items() if k in DEFAULTS and v is not None})
+        folders = generate(args.out, progress=not args.quiet, **options)
+    except ValueError as err:
+        print(f"regnet synth: error: {err}", file=sys.stderr)
+        return 2
+    print(f"regnet synth: {len(folders)} drive(s) of {options['frames']} frames in {args.out}")
+    for folder in folders:
+        print(f"  {folder}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

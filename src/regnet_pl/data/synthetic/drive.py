@@ -1,0 +1,89 @@
+"""One synthetic drive: a street, a rig and a trajectory, rendered frame by frame.
+
+Everything is a function of (seed, drive index, number of frames, rig kind): the street, the rig,
+and every frame's sensor noise come from their own NumPy ``SeedSequence`` streams, so frames can be
+rendered in any order or in parallel with identical results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from regnet_pl.data.synthetic import camera, lidar
+from regnet_pl.data.synthetic.oxts import frame_time
+from regnet_pl.data.synthetic.raycast import BOX, CYLINDER, SPHEROID
+from regnet_pl.data.synthetic.rig import Rig, kitti_rig, random_rig
+from regnet_pl.data.synthetic.scene import Primitives, Scene, build_scene
+
+RIGS = ("kitti", "random")
+_SCENE, _RIG, _FRAME = 0, 1, 2  # SeedSequence stream tags
+
+
+@dataclass(frozen=True)
+class DriveSpec:
+    """What determines a drive: the seed, its 0-based index, its length in frames, the rig kind."""
+
+    seed: int
+    index: int
+    frames: int
+    rig: str
+
+    def rng(self, *stream: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([self.seed, self.index, *stream]))
+
+
+class Drive:
+    """Renders the frames of a ``DriveSpec``: camera-2 image and HDL-64E scan at 10 Hz."""
+
+    def __init__(self, spec: DriveSpec) -> None:
+        if spec.rig not in RIGS:
+            raise ValueError(f"rig: expected one of {RIGS}, got {spec.rig!r}")
+        self.spec = spec
+
+    @cached_property
+    def scene(self) -> Scene:
+        return build_scene(self.spec.rng(_SCENE), frame_time(self.spec.frames))
+
+    @cached_property
+    def rig(self) -> Rig:
+        return kitti_rig() if self.spec.rig == "kitti" else random_rig(self.spec.rng(_RIG))
+
+    def poses(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(T_street_velo, T_street_cam) 4×4 sensor → street poses at frame ``k``."""
+        T_street_imu = self.scene.trajectory.pose(frame_time(k))
+        T_street_velo = T_street_imu @ np.linalg.inv(self.rig.T_velo_imu)
+        return T_street_velo, T_street_velo @ np.linalg.inv(self.rig.T_cam_velo)
+
+    def primitives(self, k: int) -> dict[int, Primitives]:
+        """The scene's primitive batches (kind → batch) at frame ``k``."""
+        boxes, cylinders, spheroids = self.scene.at(frame_time(k))
+        return {BOX: boxes, CYLINDER: cylinders, SPHEROID: spheroids}
+
+    def depth(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of frame ``k``'s image: (H×W depth in metres, inf = sky; H×W ``Mat`` material)."""
+        return camera.depth_material(
+            self.primitives(k), self.scene.street, self.rig.K, self.rig.image_size, self.poses(k)[1]
+        )
+
+    def frame(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H×W×3 uint8 RGB image, N×4 float32 velodyne points) of frame ``k``."""
+        prims = self.primitives(k)
+        T_street_velo, T_street_cam = self.poses(k)
+        rng_cam, rng_lidar = (
+            np.random.default_rng(s)
+            for s in np.random.SeedSequence([self.spec.seed, self.spec.index, _FRAME, k]).spawn(2)
+        )
+        image = camera.render(
+            prims,
+            self.scene.street,
+            self.scene.lighting,
+            self.rig.K,
+            self.rig.image_size,
+            T_street_cam,
+            rng_cam,
+        )
+        points = lidar.scan(prims, self.scene.street, T_street_velo, rng_lidar)
+        return image, points

@@ -1,0 +1,298 @@
+"""Writing synthetic drives in the KITTI raw "sync" layout, atomically and resumably.
+
+Layout (what ``pykitti.raw(out_dir, date, drive)`` and :class:`~regnet_pl.data.kitti.KittiRawDrive` read)::
+
+    <out>/<date>/calib_cam_to_cam.txt, calib_velo_to_cam.txt, calib_imu_to_velo.txt
+    <out>/<date>/<date>_drive_<NNNN>_sync/
+        image_02/data/0000000000.png ...      image_02/timestamps.txt
+        velodyne_points/data/0000000000.bin   velodyne_points/timestamps{,_start,_end}.txt
+        oxts/data/0000000000.txt              oxts/timestamps.txt, oxts/dataformat.txt
+        synthetic.json                        (what made the drive; "complete" once all is written)
+
+KITTI keeps one calibration per date, so with ``rig="kitti"`` all drives share ``date``, numbered
+0001..N; with ``rig="random"`` drive i gets its own rig and therefore its own date folder, ``date``
+plus i days (2011_09_26, 2011_09_27, ...), still numbered 0001..N.
+
+Every file is written under a hidden temporary name in its folder and renamed when complete, so an
+interrupted run never leaves a file that looks whole; the timestamps files (which pykitti needs) and
+the manifest's ``"complete": true`` come last, so an interrupted drive is never mistaken for a whole
+one. Re-running into the same ``out_dir``: drives whose manifest says complete with the same
+parameters are skipped, incomplete ones are resumed (frames already on disk are kept, they are
+deterministic), and a folder holding a different drive, a calibration that differs, or data not
+written by this generator is refused with a ValueError, before anything is written.
+
+Determinism: the same arguments give byte-identical files with the same NumPy and OpenCV versions on
+the same kind of CPU (NumPy's SIMD math functions and zlib may round or compress differently
+elsewhere; the geometry then still agrees to float32 precision).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import multiprocessing
+import os
+import re
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from regnet_pl.data.synthetic import oxts
+from regnet_pl.data.synthetic.drive import RIGS, Drive, DriveSpec
+
+FORMAT_VERSION = 1
+MANIFEST = "synthetic.json"
+_DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
+_DAY_START_S = 8 * 3600  # drives start at 08:00 plus 10 minutes per drive index
+_CHUNK_FRAMES = 8  # frames per parallel task
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a hidden temporary file in the same folder and a rename."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def drive_location(date: str, index: int, rig: str) -> tuple[str, str]:
+    """(date folder name, 4-digit drive number) of the drive with 0-based ``index``."""
+    if rig == "random":
+        day = dt.datetime.strptime(date, "%Y_%m_%d") + dt.timedelta(days=index)
+        date = day.strftime("%Y_%m_%d")
+    return date, f"{index + 1:04d}"
+
+
+def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int) -> None:
+    for key, value in (("drives", drives), ("frames", frames), ("workers", workers)):
+        if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{key}: expected a positive integer, got {value!r}")
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    if rig not in RIGS:
+        raise ValueError(f"rig: expected one of {RIGS}, got {rig!r}")
+    try:
+        ok = bool(_DATE.match(date)) and dt.datetime.strptime(date, "%Y_%m_%d") is not None
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"date: expected a date as YYYY_MM_DD (like 2011_09_26), got {date!r}")
+
+
+def _frame_files(folder: Path, k: int) -> tuple[Path, Path, Path]:
+    name = f"{k:010d}"
+    return (
+        folder / "image_02" / "data" / f"{name}.png",
+        folder / "velodyne_points" / "data" / f"{name}.bin",
+        folder / "oxts" / "data" / f"{name}.txt",
+    )
+
+
+def write_frame(drive: Drive, folder: Path, k: int) -> None:
+    """Render frame ``k`` and write its image, scan and OXTS packet (each atomically)."""
+    image, points = drive.frame(k)
+    write_files(folder, k, image, points, oxts.format_packet(oxts.packet(drive.scene, oxts.frame_time(k))))
+
+
+def write_files(folder: Path, k: int, image: np.ndarray, points: np.ndarray, packet: str) -> None:
+    """Write frame ``k``'s PNG (from H×W×3 RGB), KITTI .bin (N×4 float32) and OXTS line, each atomically."""
+    png, bin_, txt = _frame_files(folder, k)
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"{png}: PNG encoding failed")
+    atomic_write(png, encoded.tobytes())
+    atomic_write(bin_, np.ascontiguousarray(points, dtype="<f4").tobytes())
+    atomic_write(txt, packet.encode())
+
+
+def _write_timestamps(folder: Path, date: str, spec: DriveSpec) -> None:
+    start = _DAY_START_S + 600 * (spec.index % 96)
+    period = 100_000_000  # ns, 10 Hz
+
+    def lines(offset_ns: int) -> bytes:
+        return "".join(
+            oxts.format_timestamp(date, start, k * period + offset_ns) + "\n" for k in range(spec.frames)
+        ).encode()
+
+    # The camera is triggered when the spinning LiDAR faces forward, mid-sweep.
+    atomic_write(folder / "oxts" / "timestamps.txt", lines(0))
+    atomic_write(folder / "image_02" / "timestamps.txt", lines(350_000))
+    atomic_write(folder / "velodyne_points" / "timestamps.txt", lines(-500_000))
+    atomic_write(folder / "velodyne_points" / "timestamps_start.txt", lines(-50_500_000))
+    atomic_write(folder / "velodyne_points" / "timestamps_end.txt", lines(49_500_000))
+    atomic_write(folder / "oxts" / "dataformat.txt", oxts.DATAFORMAT.encode())
+
+
+def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
+    return {
+        "generator": "regnet_pl.data.synthetic",
+        "format_version": FORMAT_VERSION,
+        "seed": int(spec.seed),
+        "drive_index": spec.index,
+        "frames": spec.frames,
+        "rig": spec.rig,
+        "date": date,
+        "complete": complete,
+    }
+
+
+def _calibration_files(spec: DriveSpec) -> dict[str, str]:
+    rig = Drive(spec).rig
+    return {
+        "calib_cam_to_cam.txt": rig.cam_to_cam,
+        "calib_velo_to_cam.txt": rig.velo_to_cam,
+        "calib_imu_to_velo.txt": rig.imu_to_velo,
+    }
+
+
+def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[Path, bool]:
+    """What is on disk for this drive → (folder, complete); a ValueError if it must not be touched."""
+    date_dir = out_dir / date
+    folder = date_dir / f"{date}_drive_{drive_no}_sync"
+    manifest = folder / MANIFEST
+    if manifest.is_file():
+        try:
+            have = json.loads(manifest.read_text())
+        except (OSError, ValueError) as err:
+            raise ValueError(
+                f"{manifest}: unreadable manifest ({err}); delete the drive folder to regenerate it"
+            ) from err
+        want = _manifest(spec, date, complete=False)
+        diff = [
+            f"{k}={have.get(k)!r} (asked {v!r})"
+            for k, v in want.items()
+            if k != "complete" and have.get(k) != v
+        ]
+        if diff:
+            raise ValueError(
+                f"{folder}: already holds another synthetic drive: {', '.join(diff)}; "
+                "delete it or choose another --out"
+            )
+        if have.get("complete"):
+            return folder, True
+    elif folder.exists() and any(folder.iterdir()):
+        raise ValueError(
+            f"{folder}: exists and was not written by `regnet synth` (no {MANIFEST}); refusing to "
+            "overwrite it, choose another --out"
+        )
+    for name, text in _calibration_files(spec).items():
+        path = date_dir / name
+        if path.is_file() and path.read_text() != text:
+            raise ValueError(
+                f"{path}: exists with a different calibration than this drive's rig ({spec.rig}); "
+                "choose another --out (or --date)"
+            )
+    return folder, False
+
+
+def _setup(spec: DriveSpec, date: str, folder: Path) -> None:
+    """Calibration files of the date (if absent), the drive's folders, and its 'incomplete' manifest."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in _calibration_files(spec).items():
+        path = folder.parent / name
+        if not path.is_file():
+            atomic_write(path, text.encode())
+    for sub in ("image_02/data", "velodyne_points/data", "oxts/data"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    for stale in folder.rglob(".*.tmp-*"):  # left by a killed run
+        stale.unlink()
+    atomic_write(folder / MANIFEST, json.dumps(_manifest(spec, date, complete=False), indent=2).encode())
+
+
+def _finish(folder: Path, spec: DriveSpec, date: str) -> None:
+    _write_timestamps(folder, date, spec)
+    atomic_write(folder / MANIFEST, json.dumps(_manifest(spec, date, complete=True), indent=2).encode())
+
+
+def _render_chunk(spec: DriveSpec, folder: str, frames: list[int]) -> int:
+    cv2.setNumThreads(1)
+    drive = Drive(spec)
+    for k in frames:
+        write_frame(drive, Path(folder), k)
+    return len(frames)
+
+
+def _missing(folder: Path, frames: int) -> list[int]:
+    return [k for k in range(frames) if not all(p.is_file() for p in _frame_files(folder, k))]
+
+
+def generate(
+    out_dir: Path | str,
+    drives: int,
+    frames: int,
+    seed: int,
+    date: str = "2011_09_26",
+    rig: str = "kitti",
+    workers: int = 1,
+    progress: bool = True,
+    on_frame: Callable[[], None] | None = None,
+) -> list[Path]:
+    """Write ``drives`` synthetic drives of ``frames`` frames each under ``out_dir``; → their drive folders.
+
+    Same arguments → byte-identical files (``workers`` does not change them). ``rig``: "kitti" (KITTI's
+    2011_09_26 rig for all drives) or "random" (a plausible other rig per drive, see :mod:`.rig`).
+    ``on_frame`` is called after each frame is written (for tests and progress hooks).
+    """
+    _check(drives, frames, seed, date, rig, workers)
+    out_dir = Path(out_dir)
+    plan = []
+    for i in range(drives):  # check every drive before writing anything
+        spec = DriveSpec(int(seed), i, frames, rig)
+        d, number = drive_location(date, i, rig)
+        plan.append((spec, d, *_inspect(out_dir, spec, d, number)))
+    for spec, d, folder, complete in plan:
+        if not complete:
+            _setup(spec, d, folder)
+    plan = [
+        (spec, d, folder, [] if complete else _missing(folder, frames), complete)
+        for spec, d, folder, complete in plan
+    ]
+
+    total = drives * frames
+    with tqdm(total=total, desc="regnet synth", unit="frame", disable=not progress) as bar:
+        bar.update(sum(frames - len(todo) for *_, todo, _ in plan))
+        for _, _, folder, todo, complete in plan:
+            if progress and (complete or len(todo) < frames):
+                state = "complete, skipped" if complete else f"resumed ({frames - len(todo)} frames kept)"
+                bar.write(f"regnet synth: {folder}: {state}")
+
+        def done(n: int) -> None:
+            bar.update(n)
+            for _ in range(n):
+                if on_frame is not None:
+                    on_frame()
+
+        if workers == 1:
+            for spec, _, folder, todo, _ in plan:
+                drive = Drive(spec)
+                for k in todo:
+                    write_frame(drive, folder, k)
+                    done(1)
+        else:
+            _parallel(plan, workers, done)
+    for spec, d, folder, _, complete in plan:
+        if not complete:
+            _finish(folder, spec, d)
+    return [folder for _, _, folder, _, _ in plan]
+
+
+def _parallel(plan: Iterable, workers: int, done: Callable[[int], None]) -> None:
+    tasks = [
+        (spec, str(folder), todo[i : i + _CHUNK_FRAMES])
+        for spec, _, folder, todo, _ in plan
+        for i in range(0, len(todo), _CHUNK_FRAMES)
+    ]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pending = {pool.submit(_render_chunk, *task) for task in tasks}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                done(f.result())

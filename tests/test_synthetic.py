@@ -1,0 +1,659 @@
+"""Synthetic drives: KITTI raw layout (pykitti, KittiRawDrive), sensors, determinism, atomic writes."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pykitti
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from regnet_pl.data.synthetic import BEAM_ELEVATIONS_DEG, MAX_RANGE_M, Drive, DriveSpec, generate, kitti_rig
+from regnet_pl.data.synthetic.cli import main as synth_main
+from regnet_pl.data.synthetic.raycast import (
+    BOX,
+    CYLINDER,
+    SPHEROID,
+    RayGrid,
+    cast,
+    pinhole_bounds,
+    spherical_bounds,
+)
+from regnet_pl.data.synthetic.rig import KITTI_CAM_TO_CAM, KITTI_VELO_TO_CAM, random_rig
+from regnet_pl.data.synthetic.scene import Mat, Primitives
+from regnet_pl.data.synthetic.writer import MANIFEST
+
+DATE = "2011_09_26"
+FRAMES = 3
+
+
+def _tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="session")
+def kitti_out(tmp_path_factory) -> Path:
+    """2 drives × 3 frames, KITTI rig, seed 0 (the `tiny` preset)."""
+    root = tmp_path_factory.mktemp("synth_kitti")
+    generate(root, drives=2, frames=FRAMES, seed=0, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def random_out(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth_random")
+    generate(root, drives=2, frames=1, seed=1, rig="random", progress=False)
+    return root
+
+
+def _project(points: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, z) of the points in front of the camera (float64)."""
+    X = points[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    X = X[X[:, 2] > 0.5]
+    uvw = X @ K.T
+    return uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2], X[:, 2]
+
+
+# ------------------------------------------------------------------------------------------ layout, readers
+
+
+def test_pykitti_reads_a_generated_drive(kitti_out):
+    data = pykitti.raw(str(kitti_out), DATE, "0001")
+    assert len(data) == FRAMES
+    assert data.get_cam2(0).size == (1242, 375)
+    velo = data.get_velo(0)
+    assert velo.ndim == 2 and velo.shape[1] == 4 and velo.dtype == np.float32
+    assert len(data.oxts) == FRAMES
+    # pykitti keeps only the x offset of P_rect_02; KITTI's y/z offsets are 0.4 mm / 2.7 mm.
+    np.testing.assert_allclose(data.calib.T_cam2_velo, kitti_rig().T_cam_velo, atol=3e-3)
+    np.testing.assert_allclose(data.calib.K_cam2, kitti_rig().K)
+
+
+def test_kitti_raw_drive_reads_a_generated_drive(kitti_out):
+    kitti = pytest.importorskip("regnet_pl.data.kitti")
+    source = kitti.KittiRawDrive(kitti_out, DATE, "0002")
+    rig = Drive(DriveSpec(0, 1, FRAMES, "kitti")).rig
+    assert len(source) == FRAMES and source.image_size == (375, 1242)
+    np.testing.assert_allclose(source.T_cam_velo, rig.T_cam_velo, atol=1e-12)
+    np.testing.assert_allclose(source.K, rig.K, atol=1e-12)
+    frame = source[FRAMES - 1]
+    assert frame.image.shape == (375, 1242, 3) and frame.image.dtype == np.uint8
+    np.testing.assert_array_equal(
+        frame.points, pykitti.raw(str(kitti_out), DATE, "0002").get_velo(FRAMES - 1)
+    )
+
+
+def test_kitti_rig_calibration_is_the_official_file(kitti_out, kitti_sample_root):
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        assert (kitti_out / DATE / name).read_bytes() == (kitti_sample_root / DATE / name).read_bytes(), name
+
+
+def test_kitti_rig_mounting_heights():
+    drive = Drive(DriveSpec(0, 0, 1, "kitti"))
+    T_street_velo, T_street_cam = drive.poses(0)
+    assert abs(T_street_velo[2, 3] - 1.73) < 0.02
+    assert abs(T_street_cam[2, 3] - 1.65) < 0.02
+
+
+def test_kitti_rig_T_cam_velo_is_the_devkit_projection():
+    cam = {line.split(":")[0]: line.split(":")[1] for line in KITTI_CAM_TO_CAM.splitlines()}
+    velo = {line.split(":")[0]: line.split(":")[1] for line in KITTI_VELO_TO_CAM.splitlines()}
+    P = np.array(cam["P_rect_02"].split(), float).reshape(3, 4)
+    R_rect = np.eye(4)
+    R_rect[:3, :3] = np.array(cam["R_rect_00"].split(), float).reshape(3, 3)
+    Rt = np.eye(4)
+    Rt[:3, :3] = np.array(velo["R"].split(), float).reshape(3, 3)
+    Rt[:3, 3] = np.array(velo["T"].split(), float)
+    rig = kitti_rig()
+    X = np.array([[10.0, 2.0, -1.0, 1.0], [30.0, -5.0, 0.5, 1.0]])
+    devkit = (P @ R_rect @ Rt @ X.T).T
+    ours = (rig.K @ (rig.T_cam_velo @ X.T)[:3]).T
+    np.testing.assert_allclose(ours[:, :2] / ours[:, 2:], devkit[:, :2] / devkit[:, 2:], atol=1e-9)
+    assert rig.image_size == (375, 1242)
+
+
+def test_oxts_follow_the_trajectory(kitti_out):
+    data = pykitti.raw(str(kitti_out), DATE, "0001")
+    traj = Drive(DriveSpec(0, 0, FRAMES, "kitti")).scene.trajectory
+    p = traj.position(np.arange(FRAMES) / 10.0)
+    for k, packet in enumerate(data.oxts):
+        # pykitti's Mercator poses give back the distance travelled (ENU is the street turned about z).
+        assert np.linalg.norm(packet.T_w_imu[:3, 3]) == pytest.approx(np.linalg.norm(p[k] - p[0]), abs=1e-6)
+    step = np.linalg.norm(data.oxts[1].T_w_imu[:3, 3] - data.oxts[0].T_w_imu[:3, 3])
+    assert data.oxts[0].packet.vf == pytest.approx(step / 0.1, rel=0.05)
+    heading = np.arctan2(*(data.oxts[1].T_w_imu[1::-1, 3] - data.oxts[0].T_w_imu[1::-1, 3]))
+    assert np.angle(np.exp(1j * (heading - data.oxts[0].packet.yaw))) == pytest.approx(0.0, abs=0.05)
+    assert data.oxts[0].packet.az == pytest.approx(9.81, abs=0.5)  # specific force: gravity included
+    # Rates and accelerations agree with the change of the poses and velocities between packets.
+    a, b = data.oxts[0].packet, data.oxts[1].packet
+    assert (b.yaw - a.yaw) / 0.1 == pytest.approx((a.wu + b.wu) / 2, abs=1e-4)
+    assert (b.vf - a.vf) / 0.1 == pytest.approx((a.af + b.af) / 2, abs=1e-2)
+    assert np.hypot(a.vn, a.ve) == pytest.approx(np.hypot(a.vf, a.vl), rel=1e-6)
+    dt = np.diff([t.timestamp() for t in data.timestamps])
+    np.testing.assert_allclose(dt, 0.1, atol=1e-6)
+    folder = kitti_out / DATE / f"{DATE}_drive_0001_sync"
+    for name in (
+        "image_02/timestamps.txt",
+        "velodyne_points/timestamps.txt",
+        "velodyne_points/timestamps_start.txt",
+        "velodyne_points/timestamps_end.txt",
+    ):
+        assert len((folder / name).read_text().splitlines()) == FRAMES
+
+
+def test_random_rig_gives_each_drive_its_date_and_rig(random_out):
+    rigs = []
+    for i, date in enumerate((DATE, "2011_09_27")):
+        data = pykitti.raw(str(random_out), date, f"{i + 1:04d}")
+        rig = Drive(DriveSpec(1, i, 1, "random")).rig
+        # No y/z offsets in the random rigs' P_rect_02: pykitti's T_cam2_velo is exact.
+        np.testing.assert_allclose(data.calib.T_cam2_velo, rig.T_cam_velo, atol=1e-9)
+        width, height = data.get_cam2(0).size
+        assert (height, width) == rig.image_size
+        assert 370 <= height <= 400 and 1224 <= width <= 1300 and 650 <= rig.K[0, 0] <= 800
+        rigs.append(rig)
+    kitti = kitti_rig()
+    for rig in rigs:
+        delta = np.linalg.inv(kitti.T_cam_velo) @ rig.T_cam_velo  # the LiDAR's move, in its own frame
+        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+        assert 0.1 < angle < 4.0 * np.sqrt(3) + 0.1
+        assert 0.005 < np.linalg.norm(delta[:3, 3]) < 0.25 * np.sqrt(3) + 0.01
+    assert not np.allclose(rigs[0].T_cam_velo, rigs[1].T_cam_velo)
+
+
+def test_random_rig_files_match_its_matrices():
+    kitti = pytest.importorskip("regnet_pl.data.kitti")
+    rig = random_rig(np.random.default_rng(5))
+    parsed = {
+        k: np.array(v.split(), float)
+        for k, v in (line.split(":", 1) for line in rig.cam_to_cam.splitlines()[1:])
+    }
+    assert {
+        f"{key}_0{i}" for key in ("S", "K", "D", "R", "T", "S_rect", "R_rect", "P_rect") for i in range(4)
+    } <= set(parsed)
+    P = parsed["P_rect_02"].reshape(3, 4)
+    np.testing.assert_allclose(kitti.camera_offset(P, "test")[:3, 3], [P[0, 3] / P[0, 0], 0, 0], atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------- the sensors
+
+
+def test_scans_have_hdl64_point_counts_ranges_and_reflectance(kitti_out):
+    for drive in ("0001", "0002"):
+        data = pykitti.raw(str(kitti_out), DATE, drive)
+        for k in range(FRAMES):
+            points = data.get_velo(k)
+            assert 95_000 <= len(points) <= 135_000, len(points)
+            r = np.linalg.norm(points[:, :3], axis=1)
+            assert np.isfinite(points).all() and r.min() >= 1.9 and r.max() <= MAX_RANGE_M + 0.2
+            assert points[:, 3].min() >= 0 and points[:, 3].max() <= 1
+            np.testing.assert_allclose(points[:, 3] * 100, np.round(points[:, 3] * 100), atol=1e-3)
+
+
+def test_scans_have_64_rings_at_the_claimed_elevations(kitti_out):
+    points = pykitti.raw(str(kitti_out), DATE, "0001").get_velo(0)
+    el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    nearest = np.abs(el[:, None] - BEAM_ELEVATIONS_DEG[None, :])
+    assert nearest.min(1).max() < 0.01  # every point lies on one of the 64 claimed cones
+    ring = nearest.argmin(1)
+    counts = np.bincount(ring, minlength=64)
+    assert (counts > 0).all()
+    # The lower block sees the ground all around: full 360° sweeps.
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    for b in range(40, 64):
+        assert len(np.unique(np.floor(az[ring == b] / 10))) == 36
+    assert np.all(np.diff(ring) >= 0)  # stored ring by ring, top beam first, like KITTI's files
+
+
+def _check_lidar_matches_camera(data: pykitti.raw, drive: Drive, k: int) -> None:
+    depth, mat = drive.depth(k)
+    height, width = drive.rig.image_size
+    u, v, z = _project(data.get_velo(k), drive.rig.K, drive.rig.T_cam_velo)
+    inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+    ui, vi, z = np.round(u[inside]).astype(int), np.round(v[inside]).astype(int), z[inside]
+    assert len(z) > 8_000
+    seen = depth[vi, ui]
+    # No LiDAR return where the camera sees sky (a few at silhouettes, from the sensors' parallax).
+    assert np.isinf(seen).mean() < 0.003
+    agree = np.abs(seen - z) < np.maximum(0.1, 0.02 * z)
+    assert agree.mean() > 0.95
+    car = np.isin(mat[vi, ui], [Mat.CAR_BODY, Mat.CAR_CABIN, Mat.WHEEL])
+    assert car.sum() > 100 and agree[car].mean() > 0.9
+
+
+def test_lidar_sees_what_the_camera_sees(kitti_out):
+    data = pykitti.raw(str(kitti_out), DATE, "0001")
+    drive = Drive(DriveSpec(0, 0, FRAMES, "kitti"))
+    for k in range(FRAMES):
+        _check_lidar_matches_camera(data, drive, k)
+
+
+def test_lidar_sees_what_the_camera_sees_on_random_rigs(random_out):
+    for i, date in enumerate((DATE, "2011_09_27")):
+        _check_lidar_matches_camera(
+            pykitti.raw(str(random_out), date, f"{i + 1:04d}"), Drive(DriveSpec(1, i, 1, "random")), 0
+        )
+
+
+def test_images_look_like_a_street(kitti_out):
+    data = pykitti.raw(str(kitti_out), DATE, "0001")
+    drive = Drive(DriveSpec(0, 0, FRAMES, "kitti"))
+    image = np.asarray(data.get_cam2(0)).astype(float)
+    depth, mat = drive.depth(0)
+    sky, road = image[mat == Mat.SKY], image[mat == Mat.ROAD]
+    assert len(sky) > 1000 and len(road) > 50_000
+    assert sky.mean() > road.mean()  # bright sky over dark asphalt
+    assert np.abs(road - road.mean(1, keepdims=True)).mean() < 8  # asphalt is grey
+    # Edges without depth edges (lane markings, windows, tiles): strong image gradients where the
+    # depth is smooth, as well as at the depth discontinuities.
+    grey = cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(float)
+    grad = np.hypot(cv2.Sobel(grey, cv2.CV_64F, 1, 0), cv2.Sobel(grey, cv2.CV_64F, 0, 1))
+    logd = np.log(np.minimum(depth, 1e3))
+    smooth = np.hypot(*np.gradient(logd)) < 0.02
+    assert (grad[smooth] > 150).sum() > 2000
+    noise = image[mat == Mat.ROAD] - cv2.GaussianBlur(image, (0, 0), 3)[mat == Mat.ROAD]
+    assert 0.5 < noise.std() < 15  # a little sensor noise and texture, not a flat fill
+
+
+def _edge_score(image: np.ndarray, points: np.ndarray, K: np.ndarray, T: np.ndarray) -> float:
+    """Mean image gradient at LiDAR depth discontinuities (Levinson & Thrun's alignment cue)."""
+    grey = cv2.GaussianBlur(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.5)
+    grad = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+    r = np.linalg.norm(points[:, :3], axis=1)
+    jump = np.zeros(len(r), bool)
+    jump[1:] |= r[:-1] - r[1:] > 0.8  # nearer than its predecessor on the ring: a foreground edge
+    jump[:-1] |= r[1:] - r[:-1] > 0.8
+    u, v, _ = _project(points[jump], K, T)
+    inside = (u >= 0) & (u < image.shape[1] - 1) & (v >= 0) & (v < image.shape[0] - 1)
+    return float(grad[np.round(v[inside]).astype(int), np.round(u[inside]).astype(int)].mean())
+
+
+def _decalibrations(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    """φ with a 1° rotation about a random axis and a 5 cm translation in a random direction."""
+    out = []
+    for _ in range(n):
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        axis, shift = axis / np.linalg.norm(axis), shift / np.linalg.norm(shift)
+        R, _ = cv2.Rodrigues(axis * np.radians(1.0))
+        phi = np.eye(4)
+        phi[:3, :3], phi[:3, 3] = R, 0.05 * shift
+        out.append(phi)
+    return out
+
+
+def _scores(kitti_out: Path, score) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    true, off = [], []
+    for drive in ("0001", "0002"):
+        data = pykitti.raw(str(kitti_out), DATE, drive)
+        rig = Drive(DriveSpec(0, int(drive) - 1, FRAMES, "kitti")).rig
+        for k in range(FRAMES):
+            image, points = np.asarray(data.get_cam2(k)), data.get_velo(k)
+            true.append(float(score(image, points, rig.K, rig.T_cam_velo)))
+            off.append(
+                [float(score(image, points, rig.K, rig.T_cam_velo @ phi)) for phi in _decalibrations(rng, 4)]
+            )
+    return np.array(true), np.array(off)
+
+
+def test_depth_edges_align_with_image_edges_only_at_the_true_calibration(kitti_out):
+    true, off = _scores(kitti_out, _edge_score)
+    assert (true[:, None] > off).mean() > 0.9
+    assert true.mean() > 1.15 * off.mean()
+
+
+def test_the_same_edge_cue_separates_calibrations_on_the_real_sample(kitti_sample_root):
+    """The reference for the test above: real KITTI frames show the property the synthetic ones must have."""
+    kitti = pytest.importorskip("regnet_pl.data.kitti")
+    source = kitti.KittiRawDrive(kitti_sample_root, DATE, "unknown")
+    rng = np.random.default_rng(0)
+    true, off = [], []
+    for k in range(0, len(source), 2):
+        f = source[k]
+        true.append(_edge_score(f.image, f.points, f.K, f.T_cam_velo))
+        off.append(
+            [_edge_score(f.image, f.points, f.K, f.T_cam_velo @ phi) for phi in _decalibrations(rng, 4)]
+        )
+    true, off = np.array(true), np.array(off)
+    assert (true[:, None] > off).mean() > 0.85
+    assert true.mean() > 1.1 * off.mean()
+
+
+def test_alignment_score_prefers_the_true_calibration(kitti_out):
+    alignment = pytest.importorskip("regnet_pl.alignment")
+    true, off = _scores(kitti_out, alignment.alignment_score)
+    assert (true[:, None] > off).mean() > 0.85
+    assert true.mean() > off.mean()
+
+
+# ------------------------------------------------------------------------------------ ray casting oracles
+
+
+@np.errstate(all="ignore")  # inf / NaN are part of the arithmetic here
+def _box_oracle(d: np.ndarray, c: np.ndarray, h: np.ndarray, yaw: float) -> np.ndarray:
+    """float64 slab test from the origin, rays d (n×3)."""
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    o, dl = R.T @ -c, d @ R
+    t1, t2 = (-h - o) / dl, (h - o) / dl
+    tn, tf = np.minimum(t1, t2).max(1), np.maximum(t1, t2).min(1)
+    return np.where((tn <= tf) & (tn > 0), tn, np.inf)
+
+
+@np.errstate(all="ignore")  # inf / NaN are part of the arithmetic here
+def _cylinder_oracle(d, c, r, height):
+    a = d[:, 0] ** 2 + d[:, 1] ** 2
+    b = -2 * (c[0] * d[:, 0] + c[1] * d[:, 1])
+    cc = c[0] ** 2 + c[1] ** 2 - r * r
+    disc = b * b - 4 * a * cc
+    t = (-b - np.sqrt(disc)) / (2 * a)
+    z = t * d[:, 2]
+    side = np.where((disc >= 0) & (t > 0) & (z >= c[2]) & (z <= c[2] + height), t, np.inf)
+    tc = (c[2] + height) / d[:, 2]
+    q = tc[:, None] * d[:, :2] - c[:2]
+    cap = np.where((tc > 0) & ((q**2).sum(1) <= r * r), tc, np.inf)
+    return np.minimum(side, cap)
+
+
+@np.errstate(all="ignore")  # inf / NaN are part of the arithmetic here
+def _spheroid_oracle(d, c, rh, rv):
+    s = np.array([1 / rh, 1 / rh, 1 / rv])
+    ds, cs = d * s, c * s
+    a, b, cc = (ds**2).sum(1), -2 * ds @ cs, (cs**2).sum() - 1
+    disc = b * b - 4 * a * cc
+    t = (-b - np.sqrt(disc)) / (2 * a)
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def _one(center, size, yaw=0.0) -> Primitives:
+    z = np.zeros((1, 3))
+    return Primitives(
+        np.array([center], float),
+        np.array([size], float),
+        np.array([yaw]),
+        np.zeros((1, 2)),
+        np.array([int(Mat.BUILDING)]),
+        z,
+        np.zeros((1, 4)),
+    )
+
+
+def _small_camera(pitch: float, yaw: float):
+    K = np.array([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]])
+    size = (60, 80)
+    # camera (x right, y down, z forward) looking along street x, turned by yaw and pitched.
+    base = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # street → camera
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    R_street_cam = Rz @ Ry @ base.T
+    u, v = np.meshgrid(np.arange(size[1]), np.arange(size[0]))
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    return K, size, R_street_cam, d_cam @ R_street_cam.T
+
+
+def _full_bounds(rows: int, cols: int):
+    def bounds(center, half, yaw):
+        n = len(center)
+        return np.zeros(n, int), np.full(n, rows), np.zeros(n, int), np.full(n, cols)
+
+    return bounds
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    kind=st.sampled_from([BOX, CYLINDER, SPHEROID]),
+    center=st.tuples(st.floats(-30, 30), st.floats(-30, 30), st.floats(-3, 6)),
+    size=st.tuples(st.floats(0.1, 8), st.floats(0.1, 8), st.floats(0.1, 8)),
+    yaw=st.floats(-3.2, 3.2),
+    pitch=st.floats(-0.3, 0.3),
+    cam_yaw=st.floats(-3.2, 3.2),
+)
+def test_camera_cast_matches_float64_oracle_and_culling_loses_nothing(
+    kind, center, size, yaw, pitch, cam_yaw
+):
+    K, shape, R_street_cam, dirs = _small_camera(pitch, cam_yaw)
+    origin = np.array([0.0, 0.0, 10.0])  # ground far below: the object decides
+    if kind == CYLINDER:
+        size = (size[0], size[0], size[2])
+    if kind == SPHEROID:
+        size = (size[0], size[0], size[2])
+    c = np.array(center) + origin * [0, 0, 1]
+    rel = c - origin
+    # The camera outside the object, 10 cm off its surfaces and their planes: no ray runs along a face,
+    # where float32 and float64 may rightly disagree.
+    if kind == BOX:
+        cy_, sy_ = np.cos(yaw), np.sin(yaw)
+        o_local = np.abs([cy_ * rel[0] + sy_ * rel[1], -sy_ * rel[0] + cy_ * rel[1], rel[2]])
+        assume(np.all(np.abs(o_local - np.array(size)) > 0.1) and np.any(o_local > np.array(size)))
+    elif kind == CYLINDER:
+        assume(abs(np.hypot(rel[0], rel[1]) - size[0]) > 0.1 and abs(rel[2]) > 0.1)
+        assume(abs(rel[2] + size[2]) > 0.1 and np.hypot(rel[0], rel[1]) > size[0])
+    else:
+        assume(np.sum((rel / (np.array(size) + 0.1)) ** 2) > 1.0)
+    prim = _one(c, size, yaw if kind == BOX else 0.0)
+    grid = RayGrid.from_dirs(dirs.astype(np.float32), (16, 16))
+    culled = cast(grid, pinhole_bounds(K, R_street_cam.T, shape), {kind: prim}, origin, 500.0)
+    full = cast(grid, _full_bounds(*shape), {kind: prim}, origin, 500.0)
+    t_culled, t_full = grid.untile(culled.t), grid.untile(full.t)
+    np.testing.assert_array_equal(t_culled, t_full)  # culling never drops a hit
+    d = dirs.reshape(-1, 3)
+    if kind == BOX:
+        oracle = _box_oracle(d, rel, np.array(size), yaw)
+    elif kind == CYLINDER:
+        oracle = _cylinder_oracle(d, rel, size[0], size[2])
+    else:
+        oracle = _spheroid_oracle(d, rel, size[0], size[2])
+    with np.errstate(divide="ignore", over="ignore"):
+        ground = np.where(d[:, 2] < 0, -origin[2] / d[:, 2], np.inf)
+    oracle = np.minimum(oracle, ground).reshape(shape)
+    # Near-horizontal rays meet the ground beyond 10 km, where float32 and float64 differ: the horizon.
+    far = 1e4
+    oracle, t_full = np.where(oracle > far, np.inf, oracle), np.where(t_full > far, np.inf, t_full)
+    close = np.isclose(t_full, oracle, rtol=1e-4, atol=1e-4) | (np.isinf(t_full) & np.isinf(oracle))
+    assert close.mean() > 0.995
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    center=st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-4, 6)),
+    size=st.tuples(st.floats(0.1, 10), st.floats(0.1, 10), st.floats(0.1, 6)),
+    yaw=st.floats(-3.2, 3.2),
+    tilt=st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1), st.floats(-3.2, 3.2)),
+)
+def test_lidar_culling_loses_nothing(center, size, yaw, tilt):
+    roll, pitch, heading = tilt
+    R = cv2.Rodrigues(np.array([roll, pitch, 0.0]))[0] @ cv2.Rodrigues(np.array([0, 0, heading]))[0]
+    elev = np.radians(np.linspace(-24.8, 2.0, 16))
+    n_az = 256
+    az = -np.pi + (np.arange(n_az) + 0.3) * 2 * np.pi / n_az
+    d_velo = np.stack(
+        [
+            np.cos(elev)[:, None] * np.cos(az),
+            np.cos(elev)[:, None] * np.sin(az),
+            np.broadcast_to(np.sin(elev)[:, None], (16, n_az)),
+        ],
+        -1,
+    )
+    grid = RayGrid.from_dirs((d_velo @ R.T).astype(np.float32), (8, 32), wrap=True)
+    origin = np.array([0.0, 0.0, 1.73])
+    prim = _one(np.array(center) + [0, 0, 1.73], size, yaw)
+    culled = cast(grid, spherical_bounds(R.T, elev, -np.pi, n_az), {BOX: prim}, origin, 500.0)
+    full = cast(grid, _full_bounds(16, n_az), {BOX: prim}, origin, 500.0)
+    np.testing.assert_array_equal(grid.untile(culled.t), grid.untile(full.t))
+
+
+@np.errstate(all="ignore")  # inf / NaN are part of the arithmetic here
+def _shadow_oracle(
+    points: np.ndarray, s: np.ndarray, kind: int, c: np.ndarray, size, yaw: float
+) -> np.ndarray:
+    """float64: does the ray from each point (n×3) towards the sun s meet the primitive?"""
+    q = points - c
+    if kind == BOX:
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        o, d = q @ R, s @ R
+        t1, t2 = (-np.array(size) - o) / d, (np.array(size) - o) / d
+        tn, tf = np.minimum(t1, t2).max(1), np.maximum(t1, t2).min(1)
+        return (tn <= tf) & (tf > 0)
+    if kind == CYLINDER:
+        r, height = size[0], size[2]
+        a, b = s[0] ** 2 + s[1] ** 2, q[:, 0] * s[0] + q[:, 1] * s[1]
+        disc = b * b - a * (q[:, 0] ** 2 + q[:, 1] ** 2 - r * r)
+        t1, t2 = (-b - np.sqrt(disc)) / a, (-b + np.sqrt(disc)) / a
+        return (disc >= 0) & (t2 > 0) & (q[:, 2] + t2 * s[2] >= 0) & (q[:, 2] + t1 * s[2] <= height)
+    k = np.array([1 / size[0], 1 / size[0], 1 / size[2]])
+    qs, ds = q * k, s * k
+    a, b, cc = ds @ ds, qs @ ds, (qs**2).sum(1) - 1
+    return (b * b - a * cc >= 0) & (-b + np.sqrt(b * b - a * cc) > 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    kind=st.sampled_from([BOX, CYLINDER, SPHEROID]),
+    center=st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0.5, 8)),
+    size=st.tuples(st.floats(0.2, 8), st.floats(0.2, 8), st.floats(0.2, 8)),
+    yaw=st.floats(-3.2, 3.2),
+    sun=st.tuples(st.floats(-3.2, 3.2), st.floats(0.15, 1.4)),
+    seed=st.integers(0, 2**16),
+)
+def test_shadows_match_float64_shadow_rays(kind, center, size, yaw, sun, seed):
+    shadows = pytest.importorskip("regnet_pl.data.synthetic.shadows")
+    if kind != BOX:
+        size, yaw = (size[0], size[0], size[2]), 0.0
+    az, el = sun
+    s = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    points = np.random.default_rng(seed).uniform([-40, -40, 0], [40, 40, 4], (2000, 3))
+    c = np.array(center)
+    prim = _one(c, size, yaw)
+    prim.mat[:] = int(Mat.CAR_BODY)
+    got = shadows.in_shadow(points.T.astype(np.float32), s, {kind: prim})
+    want = _shadow_oracle(points, s, kind, c, size, yaw)
+    # Near-tangent rays may flip in float32.
+    assert (got == want).mean() > 0.995
+
+
+# ------------------------------------------------------------------------------- determinism, atomic writes
+
+
+def test_same_seed_gives_identical_bytes_other_seed_differs(kitti_out, tmp_path):
+    again = tmp_path / "again"
+    generate(again, drives=1, frames=FRAMES, seed=0, progress=False)
+    ours = _tree_digest(again)
+    theirs = {k: v for k, v in _tree_digest(kitti_out).items() if "drive_0002" not in k}
+    assert ours == theirs
+    other = tmp_path / "other"
+    generate(other, drives=1, frames=1, seed=1, progress=False)
+    for sub in ("image_02/data/0000000000.png", "velodyne_points/data/0000000000.bin"):
+        rel = f"{DATE}/{DATE}_drive_0001_sync/{sub}"
+        assert (other / rel).read_bytes() != (kitti_out / rel).read_bytes()
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_an_interrupted_run_leaves_no_whole_looking_drive_and_resumes(kitti_out, tmp_path):
+    out = tmp_path / "interrupted"
+    written = []
+
+    def stop_after_one() -> None:
+        written.append(1)
+        if len(written) == 1:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        generate(out, drives=1, frames=FRAMES, seed=0, progress=False, on_frame=stop_after_one)
+    folder = out / DATE / f"{DATE}_drive_0001_sync"
+    assert not list(out.rglob(".*.tmp-*"))
+    assert [p.name for p in (folder / "image_02" / "data").iterdir()] == ["0000000000.png"]
+    assert json.loads((folder / MANIFEST).read_text())["complete"] is False
+    with pytest.raises(FileNotFoundError):  # no timestamps yet: readers refuse the drive
+        pykitti.raw(str(out), DATE, "0001")
+    # A run killed mid-write leaves only a hidden temporary, which no reader lists and the resume removes.
+    (folder / "image_02" / "data" / ".0000000001.png.tmp-999").write_bytes(b"\x89PNG half")
+    generate(out, drives=1, frames=FRAMES, seed=0, progress=False)
+    assert not list(out.rglob(".*.tmp-*"))
+    assert _tree_digest(out) == {k: v for k, v in _tree_digest(kitti_out).items() if "drive_0002" not in k}
+
+
+def test_rerun_skips_complete_drives_and_refuses_other_ones(kitti_out):
+    png = kitti_out / DATE / f"{DATE}_drive_0001_sync" / "image_02" / "data" / "0000000000.png"
+    before = png.stat().st_mtime_ns
+    folders = generate(kitti_out, drives=2, frames=FRAMES, seed=0, progress=False)
+    assert png.stat().st_mtime_ns == before
+    assert [f.name for f in folders] == [f"{DATE}_drive_0001_sync", f"{DATE}_drive_0002_sync"]
+    with pytest.raises(ValueError, match="seed=0"):
+        generate(kitti_out, drives=1, frames=FRAMES, seed=7, progress=False)
+    with pytest.raises(ValueError, match="frames"):
+        generate(kitti_out, drives=1, frames=FRAMES + 1, seed=0, progress=False)
+
+
+def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
+    foreign = tmp_path / "a" / DATE / f"{DATE}_drive_0001_sync" / "image_02"
+    foreign.mkdir(parents=True)
+    (foreign / "x.png").write_bytes(b"")
+    with pytest.raises(ValueError, match="not written by"):
+        generate(tmp_path / "a", drives=1, frames=1, seed=0, progress=False)
+    # Every drive is checked before anything is written: drive 0002 in the way → no drive 0001 either.
+    foreign.rename(foreign.parent.parent / "stash")
+    second = tmp_path / "a" / DATE / f"{DATE}_drive_0002_sync"
+    second.mkdir()
+    (second / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="drive_0002_sync: exists and was not written by"):
+        generate(tmp_path / "a", drives=2, frames=1, seed=0, progress=False)
+    assert not (tmp_path / "a" / DATE / f"{DATE}_drive_0001_sync" / MANIFEST).exists()
+    (tmp_path / "b" / DATE).mkdir(parents=True)
+    (tmp_path / "b" / DATE / "calib_velo_to_cam.txt").write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
+    with pytest.raises(ValueError, match="different calibration"):
+        generate(tmp_path / "b", drives=1, frames=1, seed=0, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "key"),
+    [
+        ({"frames": 0}, "frames"),
+        ({"drives": -1}, "drives"),
+        ({"seed": -3}, "seed"),
+        ({"date": "2011-09-26"}, "date"),
+        ({"rig": "velodyne"}, "rig"),
+        ({"workers": 0}, "workers"),
+    ],
+)
+def test_bad_arguments_name_the_key(tmp_path, kwargs, key):
+    args = {"drives": 1, "frames": 1, "seed": 0, **kwargs}
+    with pytest.raises(ValueError, match=key):
+        generate(tmp_path, progress=False, **args)
+    assert not any(tmp_path.iterdir())
+
+
+def test_cli(tmp_path, capsys):
+    assert (
+        synth_main(
+            ["--out", str(tmp_path / "o"), "--preset", "tiny", "--drives", "1", "--frames", "1", "--quiet"]
+        )
+        == 0
+    )
+    assert "1 drive(s)" in capsys.readouterr().out
+    assert (tmp_path / "o" / DATE / f"{DATE}_drive_0001_sync" / "oxts" / "timestamps.txt").is_file()
+    assert synth_main(["--out", str(tmp_path / "p"), "--frames", "0", "--quiet"]) == 2
+    assert "frames" in capsys.readouterr().err
+    assert synth_main(["--out", str(tmp_path / "p"), "--preset", "nope", "--quiet"]) == 2
+    assert "tiny" in capsys.readouterr().err  # lists the known presets
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("drives: 1\nframez: 3\n")
+    assert synth_main(["--out", str(tmp_path / "p"), "--preset", str(bad), "--quiet"]) == 2
+    assert "framez" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_workers_do_not_change_the_output(kitti_out, tmp_path):
+    generate(tmp_path, drives=2, frames=FRAMES, seed=0, workers=2, progress=False)
+    assert _tree_digest(tmp_path) == _tree_digest(kitti_out)
