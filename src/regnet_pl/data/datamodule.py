@@ -69,8 +69,8 @@ class FrameInputs:
         T_init = T_gt @ phi
         size = self.network_size(frame.image_size)
         points = torch.from_numpy(frame.points[:, :3])
-        depth = project_inverse_depth(points, K.float(), T_init.float(), size, min_depth=self.min_depth)
-        depth = densify(depth, self.densify_kernel)
+        depth = project_inverse_depth(points, K, T_init, size, min_depth=self.min_depth)
+        depth = densify(depth, self.densify_kernel, out=depth)
         return {
             "image": self.image_tensor(frame),
             "depth": depth.unsqueeze(0).float(),

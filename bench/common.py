@@ -1,0 +1,127 @@
+"""Helpers shared by the bench/ scripts: the machine a number came from, timing, atomic JSON results."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def cpu_model() -> str:
+    """The CPU's marketing name (Linux /proc/cpuinfo, else platform.processor())."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository the benchmark runs from, or None outside git."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() or None
+
+
+def machine_info() -> dict:
+    """Where a number came from: CPU, cores usable by this process, library versions, torch threads."""
+    import numpy as np
+    import torch
+
+    info = {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpus_allowed": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "numpy": np.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "git_commit": git_commit(),
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        import cv2
+
+        info["opencv"] = cv2.__version__
+        info["opencv_threads"] = cv2.getNumThreads()
+    except ImportError:
+        pass
+    return info
+
+
+def use_one_core() -> int:
+    """Pin this process to one CPU and make torch and OpenCV single-threaded; returns that CPU.
+
+    BLAS threads of NumPy must be limited before NumPy is imported: set OMP_NUM_THREADS /
+    OPENBLAS_NUM_THREADS / MKL_NUM_THREADS = 1 at the top of the script (see bench_projection.py).
+    """
+    import torch
+
+    cpu = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else -1
+    if cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
+    torch.set_num_threads(1)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:
+        pass
+    return cpu
+
+
+def summary(seconds: list[float]) -> dict:
+    """Median, 10th/90th percentile and minimum of per-call times, in milliseconds."""
+    q = statistics.quantiles(seconds, n=10) if len(seconds) >= 2 else [seconds[0]] * 9
+    return {
+        "median_ms": statistics.median(seconds) * 1e3,
+        "p10_ms": q[0] * 1e3,
+        "p90_ms": q[-1] * 1e3,
+        "min_ms": min(seconds) * 1e3,
+        "runs": len(seconds),
+    }
+
+
+def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
+                     warmup: int) -> dict[str, list[float]]:
+    """Seconds per call of each function, calling them in turn (a, b, c, a, b, c, …).
+
+    Interleaving makes a ratio of medians robust to the load of a shared machine changing over time.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def write_result(name: str, result: dict) -> Path:
+    """Write ``bench/results/<name>.json`` atomically (temp file + rename); returns its path."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, sort_keys=False, default=str) + "\n")
+    os.replace(tmp, path)
+    return path

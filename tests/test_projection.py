@@ -1,0 +1,359 @@
+"""regnet_pl.projection: z-buffered inverse-depth projection and max-pool densification.
+
+Oracles: a brute-force float64 reference (a Python loop over the points, keeping the nearest per pixel)
+on the real KITTI sample and on random clouds; constructed occluders for the z-buffer semantics; torch's
+max_pool2d for densify. Every projection test runs on both implementations: the CPU fast path and the
+device-generic torch path (what runs on a GPU), forced onto the CPU here.
+"""
+
+from __future__ import annotations
+
+import math
+from itertools import permutations
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from regnet_pl import projection
+from regnet_pl.projection import densify, project_inverse_depth, project_points
+
+DATE = "2011_09_26"
+DRIVE = "2011_09_26_drive_unknown_sync"
+
+
+# ------------------------------------------------------------------------------------------- oracles
+
+
+def reference_inverse_depth(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, int],
+                            min_depth: float = 0.1) -> np.ndarray:
+    """Brute force in float64: camera frame, then pixels, then one point at a time keeping the nearest."""
+    H, W = size
+    cam = points[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    pix = cam @ K.T
+    out = np.zeros((H, W))
+    for (x, y, _), z in zip(pix, cam[:, 2], strict=True):
+        if not z >= min_depth:  # also drops NaN
+            continue
+        col, row = math.floor(x / z + 0.5), math.floor(y / z + 0.5)
+        if 0 <= col < W and 0 <= row < H:
+            out[row, col] = max(out[row, col], 1 / z)
+    return out
+
+
+def _read_calib(path: Path) -> dict[str, np.ndarray]:
+    values = {}
+    for line in path.read_text().splitlines():
+        key, _, rest = line.partition(":")
+        try:
+            values[key] = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            continue  # calib_time: a date
+    return values
+
+
+def load_kitti_sample(root: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int], list[np.ndarray],
+                                          list[Path]]:
+    """K, T_cam_velo, (H, W), scans and image paths of the sample, parsed independently of regnet_pl.
+
+    T_cam_velo = [I | K⁻¹ P_rect_02[:, 3]] · R_rect_00 · [R | T], so K · T_cam_velo[:3] is the devkit's
+    P_rect_02 · R_rect_00 · [R | T] (pykitti's T_cam2_velo keeps only the x part of that offset).
+    """
+    cam = _read_calib(root / DATE / "calib_cam_to_cam.txt")
+    velo = _read_calib(root / DATE / "calib_velo_to_cam.txt")
+    P = cam["P_rect_02"].reshape(3, 4)
+    K = P[:, :3].copy()
+    offset, rect, rt = np.eye(4), np.eye(4), np.eye(4)
+    offset[:3, 3] = np.linalg.solve(K, P[:, 3])
+    rect[:3, :3] = cam["R_rect_00"].reshape(3, 3)
+    rt[:3, :3], rt[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
+    T = offset @ rect @ rt
+    assert np.allclose(K @ T[:3], P @ rect @ rt, atol=1e-9)
+    width, height = cam["S_rect_02"]
+    scans = sorted((root / DATE / DRIVE / "velodyne_points" / "data").glob("*.bin"))
+    images = sorted((root / DATE / DRIVE / "image_02" / "data").glob("*.png"))
+    points = [np.fromfile(p, dtype=np.float32).reshape(-1, 4) for p in scans]
+    return K, T, (int(height), int(width)), points, images
+
+
+@pytest.fixture(scope="module")
+def kitti(kitti_sample_root: Path):
+    return load_kitti_sample(kitti_sample_root)
+
+
+@pytest.fixture(scope="module")
+def kitti_references(kitti) -> list[np.ndarray]:
+    K, T, size, scans, _ = kitti
+    return [reference_inverse_depth(points, K, T, size) for points in scans]
+
+
+@pytest.fixture(params=["cpu_fast_path", "generic_torch_path"])
+def path(request, monkeypatch) -> str:
+    monkeypatch.setattr(projection, "_CPU_FAST_PATH", request.param == "cpu_fast_path")
+    return request.param
+
+
+# A small camera for constructed scenes: f = 10 px, principal point at the centre of a 10×8 image.
+K_SMALL = np.array([[10.0, 0, 4.5], [0, 10.0, 3.5], [0, 0, 1]])
+SIZE_SMALL = (8, 10)
+
+
+def at_pixel(u: float, v: float, z: float) -> list[float]:
+    """A camera-frame point (T = I) that projects to (u, v) at depth z under K_SMALL."""
+    return [(u - 4.5) * z / 10, (v - 3.5) * z / 10, z, 0.0]
+
+
+def project_small(points: list[list[float]], dtype=torch.float64, **kw) -> torch.Tensor:
+    return project_inverse_depth(torch.tensor(points, dtype=dtype), K_SMALL, np.eye(4), SIZE_SMALL, **kw)
+
+
+# ------------------------------------------------------------------------------ real data vs the oracle
+
+
+def test_float64_equals_brute_force_reference_on_every_real_frame(kitti, kitti_references, path):
+    K, T, size, scans, _ = kitti
+    for points, ref in zip(scans, kitti_references, strict=True):
+        ours = project_inverse_depth(torch.from_numpy(points).double(), K, T, size).numpy()
+        assert (ref > 0).sum() > 14_000  # ~16k pixels per KITTI frame
+        np.testing.assert_array_equal(ours > 0, ref > 0)
+        np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=0)
+
+
+def test_float32_agrees_with_float64_up_to_boundary_rounding(kitti, path):
+    # float32 puts u ≈ 1000 px at ±6e-5 px, so of ~16k points about 2 cross a pixel border: allow 0.1 %.
+    K, T, size, scans, _ = kitti
+    for points in scans[:3]:
+        p = torch.from_numpy(points)
+        d64 = project_inverse_depth(p.double(), K, T, size).numpy()
+        d32 = project_inverse_depth(p, torch.tensor(K, dtype=torch.float32),
+                                    torch.tensor(T, dtype=torch.float32), size)
+        assert d32.dtype == torch.float32
+        d32 = d32.double().numpy()
+        budget = 1e-3 * (d64 > 0).sum()
+        assert ((d64 > 0) != (d32 > 0)).sum() <= budget
+        both = (d64 > 0) & (d32 > 0)
+        assert (np.abs(d32 - d64)[both] > 1e-5 * d64[both]).sum() <= budget
+
+
+def test_numpy_inputs_and_point_layouts(kitti):
+    K, T, size, scans, _ = kitti
+    points = scans[0]
+    expected = project_inverse_depth(torch.from_numpy(points), torch.from_numpy(K), torch.from_numpy(T), size)
+    assert torch.equal(project_inverse_depth(points, K, T, size), expected)
+    # x, y, z only, and a strided view of the N×4 scan (what a Frame's points[:, :3] gives)
+    assert torch.equal(project_inverse_depth(np.ascontiguousarray(points[:, :3]), K, T, size), expected)
+    assert torch.equal(project_inverse_depth(torch.from_numpy(points)[:, :3], K, T, size), expected)
+
+
+def test_batched_with_padding_equals_per_item(kitti, path):
+    K, T, size, scans, _ = kitti
+    shift = np.eye(4)
+    shift[:3, 3] = [0.3, -0.1, 0.2]
+    items = [(scans[0], T), (scans[1][:90_000], T @ shift), (scans[2][:50_000], shift @ T)]
+    N = max(len(p) for p, _ in items)
+    for dtype in (torch.float64, torch.float32):
+        # padding that would land in the image (1 m in front of the camera) must be ignored
+        padded = torch.zeros(len(items), N, 4, dtype=dtype)
+        padded[:, :, 0] = 1.0
+        valid = torch.zeros(len(items), N, dtype=torch.bool)
+        for b, (p, _) in enumerate(items):
+            padded[b, : len(p)] = torch.from_numpy(p)
+            valid[b, : len(p)] = True
+        Ts = torch.from_numpy(np.stack([t for _, t in items]))
+        batched = project_inverse_depth(padded, K, Ts, size, valid=valid)
+        assert batched.shape == (3, *size) and batched.dtype == dtype
+        for b, (p, t) in enumerate(items):
+            single = project_inverse_depth(torch.from_numpy(p).to(dtype), K, t, size)
+            torch.testing.assert_close(batched[b], single, rtol=1e-6, atol=0)
+    # one K and one T shared by the batch
+    same = project_inverse_depth(torch.from_numpy(np.stack([scans[0], scans[0]])), K, T, size)
+    assert torch.equal(same[0], same[1])
+    assert torch.equal(same[0], project_inverse_depth(torch.from_numpy(scans[0]), K, T, size))
+
+
+def test_fast_path_and_generic_path_give_identical_images(kitti, monkeypatch):
+    K, T, size, scans, _ = kitti
+    images = []
+    for fast in (True, False):
+        monkeypatch.setattr(projection, "_CPU_FAST_PATH", fast)
+        images.append(project_inverse_depth(torch.from_numpy(scans[4]), K, T, size))
+    assert torch.equal(*images)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(kitti):
+    K, T, size, scans, _ = kitti
+    points = torch.from_numpy(np.stack([scans[0][:100_000], scans[1][:100_000]]))
+    for dtype in (torch.float32, torch.float64):
+        cpu = project_inverse_depth(points.to(dtype), K, T, size)
+        gpu = project_inverse_depth(points.to("cuda", dtype), torch.from_numpy(K).cuda(),
+                                    torch.from_numpy(T).cuda(), size)
+        assert gpu.device.type == "cuda" and gpu.dtype == dtype
+        gpu = gpu.cpu()
+        assert ((cpu > 0) != (gpu > 0)).sum() <= 1e-3 * (cpu > 0).sum()
+        both = (cpu > 0) & (gpu > 0)
+        torch.testing.assert_close(gpu[both], cpu[both], rtol=1e-5, atol=0)
+        torch.testing.assert_close(densify(gpu.cuda()).cpu(), densify(gpu))
+
+
+# -------------------------------------------------------------------------------- z-buffer semantics
+
+
+def test_nearest_point_wins_whatever_the_order(path):
+    # regression: public reimplementations keep the last write, so the far point wins when written last
+    pts = [at_pixel(5, 3, 5.0), at_pixel(5.2, 2.9, 2.0), at_pixel(4.8, 3.3, 8.0)]
+    for order in permutations(pts):
+        image = project_small(list(order))
+        assert image[3, 5] == 0.5
+        assert (image > 0).sum() == 1
+
+
+def test_ties_and_independent_pixels(path):
+    image = project_small([at_pixel(2, 2, 4.0), at_pixel(2.1, 1.9, 4.0), at_pixel(7, 6, 3.0)])
+    assert image[2, 2] == 0.25 and image[6, 7] == 1 / 3
+    assert (image > 0).sum() == 2
+
+
+def test_min_depth_is_inclusive_and_a_nearer_dropped_point_does_not_occlude(path):
+    image = project_small([at_pixel(5, 3, 0.05), at_pixel(5, 3, 3.0), at_pixel(2, 2, 0.5),
+                           at_pixel(7, 2, 0.49)], min_depth=0.5)
+    assert image[3, 5] == 1 / 3  # 0.05 m < min_depth: dropped, the point behind it shows
+    assert image[2, 2] == 2.0  # exactly min_depth: kept
+    assert image[2, 7] == 0  # just closer: dropped
+
+
+def test_points_behind_the_camera_or_not_finite_are_dropped(path):
+    behind = [[x * -2, y * -2, -2.0, 0] for x, y, _, _ in [at_pixel(5, 3, 1.0), at_pixel(1, 1, 1.0)]]
+    bad = [[0, 0, 0, 0], [np.nan, 0, 5, 0], [0, np.inf, 5, 0], [0, 0, np.inf, 0], [np.nan] * 4]
+    image = project_small(behind + bad)
+    assert torch.isfinite(image).all() and (image == 0).all()
+    # one good point among them still shows
+    assert project_small(behind + bad + [at_pixel(1, 1, 2.0)])[1, 1] == 0.5
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_rounding_to_the_nearest_pixel_centre(path, dtype):
+    # K = I, T = I: u = x / z exactly; col = floor(u + 0.5), pixel centres at integer coordinates
+    size = (20, 20)
+
+    def where(u: float, v: float) -> list[tuple[int, int]]:
+        image = project_inverse_depth(torch.tensor([[u, v, 1.0, 0]], dtype=dtype), np.eye(3), np.eye(4), size)
+        return [tuple(rc) for rc in image.nonzero().tolist()]
+
+    assert where(9.49, 3.0) == [(3, 9)]
+    assert where(9.5, 3.0) == [(3, 10)]
+    assert where(3.0, 9.49) == [(9, 3)]
+    assert where(3.0, 9.5) == [(10, 3)]
+    assert where(-0.5, 0.0) == [(0, 0)]  # the first pixel covers [-0.5, 0.5)
+    assert where(-0.51, 0.0) == []
+    assert where(19.49, 19.49) == [(19, 19)]
+    assert where(19.5, 3.0) == []  # the last pixel ends at W - 0.5
+    assert where(3.0, 19.5) == []
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 300))
+def test_random_clouds_equal_the_reference_and_ignore_order(seed, n):
+    rng = np.random.default_rng(seed)
+    # points around and behind the camera, many sharing pixels (the image is small)
+    points = np.concatenate([rng.uniform(-4, 4, (n, 2)), rng.uniform(-2, 10, (n, 1)),
+                             rng.uniform(0, 1, (n, 1))], axis=1)
+    angle = rng.uniform(-0.3, 0.3)
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+    T[:3, 3] = rng.uniform(-0.5, 0.5, 3)
+    ref = reference_inverse_depth(points, K_SMALL, T, SIZE_SMALL, min_depth=0.2)
+    order = rng.permutation(n)
+    for fast in (True, False):
+        projection._CPU_FAST_PATH = fast
+        try:
+            ours = project_inverse_depth(points, K_SMALL, T, SIZE_SMALL, min_depth=0.2).numpy()
+            shuffled = project_inverse_depth(points[order], K_SMALL, T, SIZE_SMALL, min_depth=0.2).numpy()
+        finally:
+            projection._CPU_FAST_PATH = True
+        np.testing.assert_array_equal(ours > 0, ref > 0)
+        np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=0)
+        np.testing.assert_array_equal(shuffled, ours)
+
+
+def test_project_points_matches_the_pinhole_model(kitti):
+    K, T, _, scans, _ = kitti
+    p = scans[0][:1000]
+    uv, z = project_points(torch.from_numpy(p).double(), K, T)
+    cam = p[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    pix = cam @ K.T
+    np.testing.assert_allclose(z.numpy(), cam[:, 2], rtol=1e-12)
+    np.testing.assert_allclose(uv.numpy(), pix[:, :2] / pix[:, 2:], rtol=1e-9, atol=1e-9)
+    # broadcasting: two point sets, one K, two T
+    uv2, z2 = project_points(torch.from_numpy(np.stack([p, p])), K, np.stack([T, T]))
+    assert uv2.shape == (2, 1000, 2) and z2.shape == (2, 1000) and uv2.dtype == torch.float32
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"points": np.zeros((5, 2))}, "points"),
+    ({"points": np.zeros((5, 4), np.int32)}, "points"),
+    ({"points": np.zeros((2, 3, 5, 4))}, "points"),
+    ({"K": np.eye(4)}, "K"),
+    ({"T_cam_velo": np.eye(3)}, "T_cam_velo"),
+    ({"image_size": (0, 10)}, "image_size"),
+    ({"image_size": (8, 10, 3)}, "image_size"),
+    ({"min_depth": 0.0}, "min_depth"),
+    ({"valid": np.ones(4, bool)}, "valid"),
+    ({"valid": np.ones(5, np.float32)}, "valid"),
+    ({"T_cam_velo": np.stack([np.eye(4)] * 2)}, "batch"),
+])
+def test_bad_input_names_the_argument(kwargs, match):
+    args = {"points": np.zeros((5, 4)), "K": K_SMALL, "T_cam_velo": np.eye(4), "image_size": SIZE_SMALL}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        project_inverse_depth(**args)
+
+
+# ----------------------------------------------------------------------------------------- densify
+
+
+@pytest.mark.parametrize("kernel", [1, 3, 5, (7, 3), (1, 5)])
+@pytest.mark.parametrize("shape", [(30, 41), (2, 30, 41), (2, 1, 30, 41)])
+def test_densify_equals_max_pool2d(kernel, shape):
+    depth = torch.zeros(shape, dtype=torch.float64)
+    flat = depth.view(-1)
+    flat[torch.randperm(flat.numel())[:100]] = torch.rand(100, dtype=torch.float64) + 0.01
+    kh, kw = (kernel, kernel) if isinstance(kernel, int) else kernel
+    expected = F.max_pool2d(depth.reshape(-1, 1, 30, 41), (kh, kw), 1, (kh // 2, kw // 2)).view(shape)
+    assert torch.equal(densify(depth, kernel), expected)
+    assert torch.equal(densify(depth.float(), kernel), expected.float())
+    in_place = depth.clone()
+    assert densify(in_place, kernel, out=in_place) is in_place
+    assert torch.equal(in_place, expected)
+
+
+def test_densify_keeps_the_nearest_point_and_the_real_frame(kitti):
+    depth = torch.zeros(9, 9)
+    depth[4, 4], depth[4, 6] = 0.1, 0.5  # far (10 m) and near (2 m) neighbours
+    dense = densify(depth, 5)
+    assert dense[4, 4] == 0.5  # the far point's own pixel shows the near point 2 px away
+    assert dense[4, 8] == 0.5 and dense[4, 3] == 0.1 and dense[4, 1] == 0 and dense[0, 0] == 0
+    K, T, size, scans, _ = kitti
+    sparse = project_inverse_depth(scans[0], K, T, size)
+    dense = densify(sparse)
+    assert torch.equal(dense, F.max_pool2d(sparse[None, None], 5, 1, 2)[0, 0])
+    assert (dense > 0).sum() > 5 * (sparse > 0).sum()  # the 5×5 window fills the gaps between rings
+    assert sparse.equal(project_inverse_depth(scans[0], K, T, size))  # not modified without out=
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"kernel": 4}, "kernel"),
+    ({"kernel": (3, 0)}, "kernel"),
+    ({"depth": torch.zeros(2, 3, 8, 8)}, "depth"),
+    ({"depth": torch.zeros(8, 8, dtype=torch.int32)}, "depth"),
+    ({"out": torch.zeros(8, 9)}, "out"),
+])
+def test_densify_bad_input(kwargs, match):
+    args = {"depth": torch.zeros(8, 8), "kernel": 3}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        densify(**args)
