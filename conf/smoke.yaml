@@ -21,7 +21,8 @@ data:
 checkpoint:
   dirpath: runs/smoke/checkpoints
 trainer:
-  max_steps: 3
+  max_steps: 4
+  log_every_n_steps: 1
   limit_val_batches: 2
   limit_test_batches: 2
   num_sanity_val_steps: 0

@@ -35,3 +35,13 @@ def kitti_sample_root() -> Path:
 def _seed_torch():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def tiny_synthetic_root(tmp_path_factory) -> Path:
+    """Two synthetic drives of three frames (KITTI raw layout), generated once per test session."""
+    from regnet_pl.data.synthetic import generate
+
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(root, drives=2, frames=3, seed=0, progress=False)
+    return root

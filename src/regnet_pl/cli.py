@@ -2,11 +2,13 @@
 
 ``fit``/``validate``/``test``/``predict`` go to LightningCLI (jsonargparse configs); every other
 subcommand is a small tool that lives next to what it drives and exposes ``main(argv) -> int``.
+Bad input ends with one line naming the file or key and exit code 2 (``REGNET_DEBUG=1`` shows the traceback).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
@@ -35,18 +37,24 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     command = argv[0]
-    if command in TOOLS:
-        target, _ = TOOLS[command]
-        module_name, func_name = target.split(":")
-        func = getattr(importlib.import_module(module_name), func_name)
-        return int(func(argv[1:]) or 0)
-    if command in LIGHTNING_SUBCOMMANDS or command.startswith("-"):
+    if command not in TOOLS and command not in LIGHTNING_SUBCOMMANDS and not command.startswith("-"):
+        print(f"regnet: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    try:
+        if command in TOOLS:
+            module_name, func_name = TOOLS[command][0].split(":")
+            func = getattr(importlib.import_module(module_name), func_name)
+            return int(func(argv[1:]) or 0)
         from regnet_pl.training import run_lightning_cli
 
         run_lightning_cli(argv)
         return 0
-    print(f"regnet: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
-    return 2
+    except (ValueError, FileNotFoundError, NotADirectoryError) as err:
+        # bad input (DataError is a ValueError): one clear line naming the file or key, not a traceback
+        if os.environ.get("REGNET_DEBUG"):
+            raise
+        print(f"regnet {command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

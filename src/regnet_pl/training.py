@@ -6,6 +6,7 @@ the network input size flows the other way, from the data (crop × scale) into t
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,8 @@ def run_lightning_cli(argv: list[str]) -> RegNetCLI:
     return RegNetCLI(
         RegNet,
         CalibrationDataModule,
-        args=argv,
+        # None = "parse sys.argv", which LightningCLI prefers when they are the same arguments
+        args=None if argv == sys.argv[1:] else argv,
         save_config_callback=LogConfigToMLflow,
         save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
         trainer_defaults=trainer_defaults(),

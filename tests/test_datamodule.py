@@ -1,0 +1,143 @@
+"""The DataModule: fresh φ per training sample, fixed and reproducible validation perturbations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from regnet_pl.data.datamodule import CalibrationDataModule, scale_intrinsics
+from regnet_pl.data.decalibration import read_perturbations
+from regnet_pl.data.frame import DataError
+from regnet_pl.geometry import decode, se3_inverse, se3_to_params
+from regnet_pl.projection import project_points
+
+DRIVE = "2011_09_26/2011_09_26_drive_unknown_sync"
+
+
+def make_dm(root, **kw) -> CalibrationDataModule:
+    args = dict(root=str(root), train=[DRIVE], val=[DRIVE], test=[DRIVE], crop=(370, 1224), scale=0.25,
+                densify_kernel=3, normalization_samples=4, max_rotation_deg=10.0, max_translation_m=0.5)
+    return CalibrationDataModule(**(args | kw))
+
+
+def test_batch_contents_on_real_sample(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, batch_size=2)
+    dm.setup("fit")
+    assert dm.input_size == (92, 306)
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (2, 3, 92, 306) and batch["image"].dtype == torch.float32
+    assert 0.0 <= batch["image"].min() and batch["image"].max() <= 1.0
+    assert batch["depth"].shape == (2, 1, 92, 306)
+    assert (batch["depth"] > 0).float().mean() > 0.05  # densified, not empty
+    assert batch["target"].shape == (2, 8)
+    # the target decodes to the φ that produced H_init = H_gt · φ
+    phi = decode(batch["target"].double(), "dual_quaternion", 10.0, 0.5, 100.0)
+    torch.testing.assert_close(phi, batch["phi"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(batch["T_gt"] @ batch["phi"], batch["T_init"], atol=1e-12, rtol=0)
+    params = se3_to_params(batch["phi"])
+    assert params[:, :3].abs().max() <= math.radians(10.0) and params[:, 3:].abs().max() <= 0.5
+    assert len(batch["frame_id"]) == 2
+
+
+def test_depth_is_projection_with_the_decalibrated_transform(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, densify_kernel=1)
+    dm.setup("fit")
+    sample = dm.datasets["train"][0]
+    frame = dm.datasets["train"].frame(0)
+    uv, z = project_points(torch.from_numpy(frame.points[:, :3]).double(), sample["K"], sample["T_init"])
+    col, row = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+    ok = (z >= 1.0) & (col >= 0) & (col < 306) & (row >= 0) & (row < 92)
+    depth = sample["depth"][0]
+    # every projected point's pixel holds at least its inverse depth (z-buffer keeps the nearest)
+    assert (depth[row[ok], col[ok]] >= (1.0 / z[ok]).float() - 1e-6).all()
+    assert (depth > 0).sum() <= ok.sum()
+
+
+def test_fresh_decalibration_every_access(kitti_sample_root):
+    dm = make_dm(kitti_sample_root)
+    dm.setup("fit")
+    a, b = dm.datasets["train"][0]["phi"], dm.datasets["train"][0]["phi"]
+    assert not torch.allclose(a, b)
+
+
+def test_validation_perturbations_fixed_and_written(kitti_sample_root, tmp_path):
+    csv = tmp_path / "val.csv"
+    dm = make_dm(kitti_sample_root, val_perturbations=str(csv))
+    dm.setup("fit")
+    first = [dm.datasets["val"][i]["phi"] for i in range(3)]
+    again = [dm.datasets["val"][i]["phi"] for i in range(3)]
+    for x, y in zip(first, again, strict=True):
+        torch.testing.assert_close(x, y, atol=0, rtol=0)
+    assert csv.is_file()
+    phis = read_perturbations(csv)
+    assert len(phis) == len(dm.datasets["val"])
+    # a second data module (another run) reads the same file and gets the same perturbations
+    dm2 = make_dm(kitti_sample_root, val_perturbations=str(csv), seed=123)
+    dm2.setup("validate")
+    torch.testing.assert_close(dm2.datasets["val"][2]["phi"], phis[2], atol=0, rtol=0)
+
+
+def test_normalization_statistics(kitti_sample_root):
+    dm = make_dm(kitti_sample_root)
+    dm.setup("fit")
+    norm = dm.normalization
+    assert len(norm["rgb_mean"]) == 3 and all(0.05 < v < 0.95 for v in norm["rgb_mean"])
+    assert 0.0 < norm["depth_mean"][0] < 1.0
+
+
+def test_scale_intrinsics_maps_pixel_centres():
+    K = np.array([[700.0, 0, 600.0], [0, 700.0, 180.0], [0, 0, 1]])
+    Ks = scale_intrinsics(K, 0.5)
+    # pixel centre 1 at full size (covering [0.5, 1.5]) lies at 0.25 in the half-size image
+    p = np.array([1.0, 1.0, 1.0])
+    full = np.linalg.inv(K) @ p
+    assert np.allclose((Ks @ full)[:2], [0.25, 0.25])
+
+
+def test_split_file_fills_entries(tmp_path, kitti_sample_root):
+    split = tmp_path / "split.yaml"
+    split.write_text('train: [{date: "2011_09_26", drives: ["unknown"]}]\n')
+    dm = CalibrationDataModule(root=str(kitti_sample_root), split=str(split), crop=(370, 1224), scale=0.25,
+                               normalization_samples=2)
+    dm.setup("fit")
+    assert len(dm.datasets["train"]) == 10
+
+
+@pytest.mark.parametrize("kw,key", [
+    ({"representation": "euler_zyx"}, "unknown representation"),
+    ({"max_translation_m": -1.0}, "max_translation_m"),
+    ({"f": 0.0}, "f must be"),
+    ({"scale": 0.0}, "data.scale"),
+    ({"densify_kernel": 4}, "data.densify_kernel"),
+    ({"batch_size": 0}, "data.batch_size"),
+    ({"crop": (10,)}, "data.crop"),
+])
+def test_bad_values_name_the_key(tmp_path, kw, key):
+    with pytest.raises(ValueError, match=key):
+        CalibrationDataModule(root=str(tmp_path), train=["x"], **kw)
+
+
+def test_missing_drive_folder(tmp_path):
+    dm = CalibrationDataModule(root=str(tmp_path), train=["2011_09_26/nothing_*"])
+    with pytest.raises(DataError, match="no folder matches"):
+        dm.setup("fit")
+
+
+def test_empty_split_is_a_clear_error(tmp_path):
+    dm = CalibrationDataModule(root=str(tmp_path))
+    with pytest.raises(ValueError, match="data.train is empty"):
+        dm.setup("fit")
+
+
+def test_synthetic_drives_load_through_the_same_path(tiny_synthetic_root):
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=["2011_09_26/*_sync"], crop=(370, 1224),
+                               scale=0.25, normalization_samples=2)
+    dm.setup("fit")
+    assert len(dm.datasets["train"]) == 6
+    sample = dm.datasets["train"][5]
+    assert sample["depth"].shape == (1, 92, 306)
+    # calib files hold R to ~1e-8 (like KITTI), so the closed-form inverse is exact only to that
+    torch.testing.assert_close(se3_inverse(sample["T_gt"]) @ sample["T_init"], sample["phi"], atol=1e-6, rtol=0)

@@ -1,0 +1,91 @@
+"""`regnet fit` / `lightning fit --config …`: configs, checkpoints, resume, MLflow, bad configs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import pytest
+import torch
+
+from regnet_pl.cli import main
+from regnet_pl.models.regnet import RegNet
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def smoke_args(data_root: Path, tmp: Path, *extra: str) -> list[str]:
+    return ["--config", str(REPO / "conf" / "smoke.yaml"), "--data.root", str(data_root),
+            "--checkpoint.dirpath", str(tmp / "ckpt"),
+            "--trainer.logger.init_args.tracking_uri", f"sqlite:///{tmp / 'mlflow.db'}",
+            "--trainer.logger.init_args.save_dir", str(tmp / "mlruns"), *extra]
+
+
+def test_lightning_fit_config_in_subprocess(tiny_synthetic_root, tmp_path):
+    cmd = [str(BIN / "lightning"), "fit", *smoke_args(tiny_synthetic_root, tmp_path)]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (tmp_path / "ckpt" / "best.ckpt").is_file() and (tmp_path / "ckpt" / "last.ckpt").is_file()
+    assert (tmp_path / "ckpt" / "config.yaml").is_file()
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
+    assert {"train/loss", "val/loss", "val/rotation_mae_deg", "val/translation_mae_m"} <= set(run.data.metrics)
+    assert run.data.params["representation"] == "dual_quaternion"
+    assert "config.yaml" in [a.path for a in client.list_artifacts(run.info.run_id)]
+
+
+def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_synthetic_root, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path)]) == 0
+    last = tmp_path / "ckpt" / "last.ckpt"
+    model = RegNet.load_expert(last)
+    assert model.hparams.representation == "dual_quaternion"
+    assert (model.hparams.max_rotation_deg, model.hparams.max_translation_m, model.hparams.f) == (20.0, 1.5, 100.0)
+    assert tuple(model.hparams.input_size) == (74, 245)  # crop 370×1224 at scale 0.2
+    assert model.rgb_mean.abs().sum() > 0 and model.depth_mean.item() > 0  # training statistics stored
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    assert ckpt["datamodule_hyper_parameters"]["scale"] == 0.2
+    assert ckpt["global_step"] == 4
+    # resume: continues from step 4 instead of starting over
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
+                                    "--trainer.max_steps", "6")]) == 0
+    assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
+
+
+@pytest.mark.parametrize("override,message", [
+    (["--model.representation", "axis_angle"], "unknown representation 'axis_angle'"),
+    (["--model.max_translation_m", "-1"], "max_translation_m must be"),
+    (["--model.f", "0"], "f must be"),
+    (["--data.scale", "0.01"], "input_size"),
+])
+def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
+                                                         override, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *override)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "ckpt").exists()
+
+
+def test_python_dash_m_and_help():
+    out = subprocess.run([sys.executable, "-m", "regnet_pl", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for command in ("fit", "validate", "test", "predict", "synth", "check", "evaluate", "sweep"):
+        assert command in out.stdout
+
+
+def test_unknown_command():
+    assert main(["frobnicate"]) == 2
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(tiny_synthetic_root, tmp_path):
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    cmd = [str(BIN / "regnet"), "fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.strategy", "ddp",
+                                                   "--trainer.accelerator", "cpu", "--trainer.devices", "2")]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (tmp_path / "ckpt" / "last.ckpt").is_file()
