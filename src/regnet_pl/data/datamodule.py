@@ -63,7 +63,8 @@ class FrameInputs:
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
 
-    def __call__(self, frame: Frame, phi: torch.Tensor) -> dict[str, Any]:
+    def __call__(self, frame: Frame, phi: torch.Tensor, image: torch.Tensor | None = None) -> dict[str, Any]:
+        """One sample; ``image`` is :meth:`image_tensor` of the frame when the caller already has it."""
         K = torch.from_numpy(scale_intrinsics(frame.K, self.scale))
         T_gt = torch.from_numpy(frame.T_cam_velo).to(torch.float64)
         T_init = T_gt @ phi
@@ -72,7 +73,7 @@ class FrameInputs:
         depth = project_inverse_depth(points, K, T_init, size, min_depth=self.min_depth)
         depth = densify(depth, self.densify_kernel, out=depth)
         return {
-            "image": self.image_tensor(frame),
+            "image": self.image_tensor(frame) if image is None else image,
             "depth": depth.unsqueeze(0).float(),
             "target": encode(phi, *self.encode_args).float(),
             "phi": phi,
@@ -84,24 +85,37 @@ class FrameInputs:
 
 
 class _Frames(Dataset):
-    """Concatenation of frame sources, with an optional in-memory cache of decoded frames."""
+    """Concatenation of frame sources, with an optional in-memory cache of decoded frames.
 
-    def __init__(self, sources: Sequence[FrameSource], cache: bool) -> None:
+    The cache also keeps each frame's image at network resolution, so a cached sample costs only the
+    projection (the resize is as expensive as the projection itself).
+    """
+
+    def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, cache: bool) -> None:
         self.sources = list(sources)
+        self.inputs = inputs
         self.offsets = np.cumsum([0] + [len(s) for s in self.sources])
-        self.cache: dict[int, Frame] | None = {} if cache else None
+        self.cache: dict[int, tuple[Frame, torch.Tensor]] | None = {} if cache else None
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
     def frame(self, index: int) -> Frame:
+        return self._frame_and_image(index)[0]
+
+    def _frame_and_image(self, index: int) -> tuple[Frame, torch.Tensor | None]:
         if self.cache is not None and index in self.cache:
             return self.cache[index]
         s = int(np.searchsorted(self.offsets, index, side="right") - 1)
         frame = self.sources[s][index - int(self.offsets[s])]
-        if self.cache is not None:
-            self.cache[index] = frame
-        return frame
+        if self.cache is None:
+            return frame, None
+        self.cache[index] = (frame, self.inputs.image_tensor(frame))
+        return self.cache[index]
+
+    def sample(self, index: int, phi: torch.Tensor) -> dict[str, Any]:
+        frame, image = self._frame_and_image(index)
+        return self.inputs(frame, phi, image)
 
 
 class TrainingSamples(_Frames):
@@ -109,8 +123,7 @@ class TrainingSamples(_Frames):
 
     def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, max_rotation_deg: float,
                  max_translation_m: float, seed: int, cache: bool = False) -> None:
-        super().__init__(sources, cache)
-        self.inputs = inputs
+        super().__init__(sources, inputs, cache)
         self.range = (max_rotation_deg, max_translation_m)
         self.generator = torch.Generator().manual_seed(seed)
 
@@ -118,8 +131,7 @@ class TrainingSamples(_Frames):
         self.generator.manual_seed(seed)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        phi = sample_decalibration(1, *self.range, generator=self.generator)[0]
-        return self.inputs(self.frame(index), phi)
+        return self.sample(index, sample_decalibration(1, *self.range, generator=self.generator)[0])
 
 
 class FixedSamples(_Frames):
@@ -127,12 +139,11 @@ class FixedSamples(_Frames):
 
     def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, phis: torch.Tensor,
                  cache: bool = False) -> None:
-        super().__init__(sources, cache)
-        self.inputs = inputs
+        super().__init__(sources, inputs, cache)
         self.phis = phis
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.inputs(self.frame(index), self.phis[index % len(self.phis)])
+        return self.sample(index, self.phis[index % len(self.phis)])
 
 
 def _worker_init(worker_id: int) -> None:
