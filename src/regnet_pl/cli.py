@@ -19,6 +19,9 @@ TOOLS: dict[str, tuple[str, str]] = {
     "evaluate": ("regnet_pl.evaluation:main", "evaluate a cascade with the paper's protocol (MLflow)"),
     "demo": ("regnet_pl.demo:main", "the main job on the embedded synthetic data: synth, train, evaluate"),
     "sweep": ("regnet_pl.sweep:main", "run an Optuna study (sweeps/*.yaml), tracked in MLflow"),
+    "calibrate": ("regnet_pl.calibrate:main", "estimate T_cam_velo of a drive or own rig with a cascade"),
+    "monitor": ("regnet_pl.monitor:main", "stream frames, filter online, flag a decalibration"),
+    "export": ("regnet_pl.export:main", "export experts or a cascade as TorchScript / torch.export / ONNX"),
 }
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
