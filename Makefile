@@ -23,3 +23,15 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench
+
+SWEEP ?= sweeps/representations.yaml
+SWEEP_ARGS ?=
+
+sweep: $(STAMP)
+	$(BIN)/regnet synth --out data/synthetic --preset demo --quiet
+	$(BIN)/regnet sweep --config $(SWEEP) $(SWEEP_ARGS)
+
+ui: $(STAMP)
+	@echo "MLflow UI on http://127.0.0.1:5000 - open an experiment ('regnet-demo', 'representations', ...),"
+	@echo "expand the parent run, tick the child runs, Compare, and plot e.g. val/rotation_mae_deg against step."
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///mlflow.db --host 127.0.0.1 --port 5000

@@ -19,8 +19,9 @@ data:
   num_workers: 6
   pin_memory: true
   persistent_workers: true
-  val_perturbations: conf/perturbations/kitti_val_20deg_1.5m.csv
-  test_perturbations: conf/perturbations/kitti_test_20deg_1.5m.csv
+  # validation draws per expert range, written on first use; the test protocol's CSVs are in conf/perturbations/
+  val_perturbations: runs/kitti_val_{max_rotation_deg}deg_{max_translation_m}m.csv
+  test_perturbations: runs/kitti_test_{max_rotation_deg}deg_{max_translation_m}m.csv
 trainer:
   max_steps: 3000000
   val_check_interval: 20000

@@ -141,3 +141,15 @@ def test_synthetic_drives_load_through_the_same_path(tiny_synthetic_root):
     assert sample["depth"].shape == (1, 92, 306)
     # calib files hold R to ~1e-8 (like KITTI), so the closed-form inverse is exact only to that
     torch.testing.assert_close(se3_inverse(sample["T_gt"]) @ sample["T_init"], sample["phi"], atol=1e-6, rtol=0)
+
+
+def test_perturbation_path_names_the_range_and_wrong_range_is_refused(kitti_sample_root, tmp_path):
+    pattern = str(tmp_path / "val_{max_rotation_deg}deg_{max_translation_m}m.csv")
+    dm = make_dm(kitti_sample_root, val_perturbations=pattern)  # 10° / 0.5 m
+    dm.setup("validate")
+    assert (tmp_path / "val_10deg_0.5m.csv").is_file()
+    # regression: an expert of a smaller range must not validate on the larger range's draws
+    wrong = make_dm(kitti_sample_root, val_perturbations=str(tmp_path / "val_10deg_0.5m.csv"),
+                    max_rotation_deg=2.0, max_translation_m=0.2)
+    with pytest.raises(DataError, match="exceed the expert's range"):
+        wrong.setup("validate")

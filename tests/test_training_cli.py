@@ -30,7 +30,7 @@ def test_lightning_fit_config_in_subprocess(tiny_synthetic_root, tmp_path):
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert (tmp_path / "ckpt" / "best.ckpt").is_file() and (tmp_path / "ckpt" / "last.ckpt").is_file()
-    assert (tmp_path / "ckpt" / "config.yaml").is_file()
+    assert (tmp_path / "config.yaml").is_file()  # beside the checkpoints folder
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
     assert {"train/loss", "val/loss", "val/rotation_mae_deg", "val/translation_mae_m"} <= set(run.data.metrics)

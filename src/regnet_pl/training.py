@@ -6,7 +6,7 @@ the network input size flows the other way, from the data (crop × scale) into t
 
 from __future__ import annotations
 
-import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +28,9 @@ class LogConfigToMLflow(SaveConfigCallback):
         text = self.parser.dump(self.config, skip_none=False)
         ckpt = trainer.checkpoint_callback
         if trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
-            # beside best.ckpt/last.ckpt rather than in the working directory (MLflow has no log_dir)
-            path = Path(ckpt.dirpath) / "config.yaml"
+            # next to the checkpoints folder rather than in the working directory (MLflow has no log_dir);
+            # not inside it, where ModelCheckpoint would warn that the folder is not empty
+            path = Path(ckpt.dirpath).parent / "config.yaml"
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".yaml.tmp")
             tmp.write_text(text)
@@ -59,22 +60,30 @@ def trainer_defaults() -> dict[str, Any]:
     return {
         "logger": {
             "class_path": "lightning.pytorch.loggers.MLFlowLogger",
-            "init_args": {"experiment_name": "regnet", "tracking_uri": DEFAULT_TRACKING_URI, "log_model": False},
+            "init_args": {
+                "experiment_name": "regnet", "tracking_uri": DEFAULT_TRACKING_URI, "log_model": False,
+            },
         },
         "accelerator": "auto",
         "devices": 1,
     }
 
 
-def run_lightning_cli(argv: list[str]) -> RegNetCLI:
-    """Run LightningCLI on ``argv`` (e.g. ``["fit", "--config", "conf/synthetic.yaml"]``)."""
-    return RegNetCLI(
-        RegNet,
-        CalibrationDataModule,
-        # None = "parse sys.argv", which LightningCLI prefers when they are the same arguments
-        args=None if argv == sys.argv[1:] else argv,
-        save_config_callback=LogConfigToMLflow,
-        save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
-        trainer_defaults=trainer_defaults(),
-        seed_everything_default=0,
-    )
+def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
+    """Run LightningCLI on ``argv`` (e.g. ``["fit", "--config", "conf/synthetic.yaml"]``).
+
+    ``kwargs`` go to LightningCLI (e.g. ``run=False`` to build model, data and trainer without running).
+    """
+    with warnings.catch_warnings():
+        # LightningCLI warns when `args` differ from sys.argv; callers such as `regnet sweep` mean it
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        return RegNetCLI(
+            RegNet,
+            CalibrationDataModule,
+            args=argv,
+            save_config_callback=LogConfigToMLflow,
+            save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
+            trainer_defaults=trainer_defaults(),
+            seed_everything_default=0,
+            **kwargs,
+        )

@@ -8,6 +8,7 @@ on exactly the same decalibrations. Frame ``i`` of the validation set uses row `
 from __future__ import annotations
 
 import glob
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,7 +29,7 @@ from regnet_pl.data.decalibration import (
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
-from regnet_pl.geometry import check_ranges, check_representation, encode
+from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
 from regnet_pl.projection import densify, project_inverse_depth
 
 
@@ -182,7 +183,9 @@ class CalibrationDataModule(L.LightningDataModule):
         representation, f, max_rotation_deg, max_translation_m: the expert's target encoding and range
             (linked from the model's arguments by the CLI, so they are given once).
         val_perturbations, test_perturbations: perturbation CSVs; when the file is missing it is written
-            from ``seed`` so later runs reuse exactly the same draws.
+            from ``seed`` so later runs reuse exactly the same draws. ``{max_rotation_deg}`` and
+            ``{max_translation_m}`` in the path are replaced by the expert's range, so one config serves
+            all five experts.
         normalization_samples: training samples used for the input mean statistics.
         cache_frames: keep decoded frames in memory (small data sets; saves PNG decoding per sample).
     """
@@ -267,11 +270,32 @@ class CalibrationDataModule(L.LightningDataModule):
         return next((s for s in ("train", "val", "test") if self.entries[s]), "train")
 
     # -- fixed perturbations ------------------------------------------------------------------------------
-    def perturbations(self, split: str, n: int) -> torch.Tensor:
-        """φ for the validation/test split: from its CSV, or drawn from the seed (and written to the CSV)."""
+    def perturbation_file(self, split: str) -> Path | None:
+        """The split's CSV path, with ``{max_rotation_deg}`` / ``{max_translation_m}`` filled in."""
         path = self.perturbation_files.get(split)
-        if path and Path(path).is_file():
-            return read_perturbations(path)
+        if not path:
+            return None
+        rot, trans = self.range
+        return Path(path.format(max_rotation_deg=f"{rot:g}", max_translation_m=f"{trans:g}"))
+
+    def perturbations(self, split: str, n: int) -> torch.Tensor:
+        """φ for the validation/test split: from its CSV, or drawn from the seed (and written to the CSV).
+
+        A CSV whose draws exceed the expert's range is refused: validating a 2° expert on 20° draws
+        would silently report meaningless numbers.
+        """
+        path = self.perturbation_file(split)
+        if path is not None and path.is_file():
+            phis = read_perturbations(path)
+            params = se3_to_params(phis)
+            rot, trans = self.range
+            if params[:, :3].abs().max() > math.radians(rot) + 1e-9 or params[:, 3:].abs().max() > trans + 1e-9:
+                raise DataError(
+                    f"{path}: perturbations exceed the expert's range ±{rot:g}° / ±{trans:g} m; use a CSV "
+                    f"drawn for this range (e.g. put {{max_rotation_deg}} and {{max_translation_m}} in "
+                    f"data.{split}_perturbations)"
+                )
+            return phis
         phis = fixed_decalibrations(n, *self.range, seed=self.seed + {"val": 1, "test": 2}[split])
         if path:
             write_perturbations(path, phis)

@@ -1,0 +1,857 @@
+"""``regnet sweep``: an Optuna study over ``regnet fit`` configurations, tracked in MLflow.
+
+A sweep file (``sweeps/*.yaml``, schema in ``sweeps/README.md``) names the study, the fit configs and
+overrides every trial starts from, the search space (dotted fit keys such as ``model.lr`` plus ``range``,
+the expert's (max_rotation_deg, max_translation_m) pair), the objective metric and direction, the trial
+budget, the sampler and the pruner.
+
+Each trial is a ``regnet fit`` in this process: the same LightningCLI (:class:`RegNetCLI`), configs and
+defaults, with optuna-integration's Lightning pruning callback reporting the objective after every
+validation epoch. Optuna's storage (a journal file by default, PostgreSQL for several machines) holds the
+study, so a second invocation resumes it and any number of processes or machines can work on one study;
+``n_trials`` counts the study's finished (complete + pruned) trials, whoever ran them.
+
+MLflow (``--tracking-uri``, default the project's ``sqlite:///mlflow.db``): experiment = study name, one
+parent run per study (found again on resume by its ``regnet.study`` tag) and one child run per trial
+(``mlflow.parentRunId``) holding the fit's own params and metrics (``train/loss``, ``val/…``, the names
+``regnet fit`` logs), so MLflow's compare view lines trials up directly. After the study the parent gets
+``optimization_history.png``, ``param_importances.png``, ``rotation_mae_vs_step.png`` (paper Fig. 4:
+``val/rotation_mae_deg`` against training step, one colour per representation) and ``trials.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import itertools
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import warnings
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NoReturn
+
+import mlflow
+import optuna
+import sqlalchemy.exc
+import yaml
+from lightning.pytorch import Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from mlflow.exceptions import MlflowException
+from optuna.distributions import CategoricalDistribution
+from optuna.storages.journal import JournalFileBackend
+from optuna.trial import FrozenTrial, TrialState
+from optuna_integration import PyTorchLightningPruningCallback
+
+from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.geometry import REPRESENTATIONS, check_ranges
+from regnet_pl.metrics import METRIC_NAMES
+from regnet_pl.models.regnet import RegNet
+from regnet_pl.training import DEFAULT_TRACKING_URI, RegNetCLI, run_lightning_cli
+
+DEFAULT_STORAGE = "optuna.journal"
+FIG4_METRIC = "val/rotation_mae_deg"
+FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
+# trials that hold (or will hold) a place in the budget: a worker stops when these reach n_trials
+LIVE = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
+
+TOP_KEYS = ("name", "storage", "fit", "objective", "n_trials", "timeout_s", "sampler", "pruner", "space",
+            "runs_dir")
+FIT_KEYS = ("configs", "overrides")
+OBJECTIVE_KEYS = ("metric", "direction")
+PARAM_KINDS = ("choice", "uniform", "log_uniform", "int")
+RANGE_KEYS = ("model.max_rotation_deg", "model.max_translation_m")
+# the sweep sets these per trial: one MLflow child run and one output folder each
+SWEEP_OWNED = ("trainer.logger", "trainer.default_root_dir", "checkpoint.dirpath")
+SAMPLERS = {"tpe": optuna.samplers.TPESampler, "random": optuna.samplers.RandomSampler, "grid": None}
+PRUNERS = {
+    "none": optuna.pruners.NopPruner,
+    "median": optuna.pruners.MedianPruner,
+    "percentile": optuna.pruners.PercentilePruner,
+    "successive_halving": optuna.pruners.SuccessiveHalvingPruner,
+    "hyperband": optuna.pruners.HyperbandPruner,
+    "threshold": optuna.pruners.ThresholdPruner,
+}
+OBJECTIVE_METRICS = ("train/loss", "val/loss", *(f"val/{m}" for m in METRIC_NAMES))
+
+
+# --------------------------------------------------------------------------------------- sweep file
+
+
+def _fail(path: str, key: str, message: str) -> NoReturn:
+    raise ValueError(f"{path}: {key}: {message}")
+
+
+def _init_args(cls: type, exclude: Sequence[str] = ()) -> set[str]:
+    names = set(inspect.signature(cls.__init__).parameters) - {"self", "args", "kwargs"}
+    return names - set(exclude)
+
+
+def fit_keys() -> dict[str, set[str]]:
+    """Fields a sweep may set per section of ``regnet fit``'s config (linked data keys: from the model)."""
+    return {
+        "model": _init_args(RegNet, ["input_size"]),
+        "data": _init_args(CalibrationDataModule, ["representation", "f", "max_rotation_deg",
+                                                   "max_translation_m"]),
+        "trainer": _init_args(Trainer),
+        "checkpoint": _init_args(ModelCheckpoint),
+        "progress_bar": _init_args(RichProgressBar),
+    }
+
+
+def _check_fit_key(path: str, where: str, key: str, sections: Sequence[str]) -> None:
+    if key == "seed_everything":
+        return
+    if key in SWEEP_OWNED:
+        _fail(path, f"{where}.{key}", "is set by the sweep (one MLflow child run and folder per trial)")
+    section, _, name = key.partition(".")
+    fields = fit_keys()
+    if section not in sections or not name or "." in name:
+        _fail(path, f"{where}.{key}", f"unknown parameter: use seed_everything or <section>.<argument> with "
+                                      f"section one of {', '.join(sections)}")
+    if name not in fields[section]:
+        _fail(path, f"{where}.{key}", f"unknown parameter: {section} has no argument {name!r} "
+                                      f"(known: {', '.join(sorted(fields[section]))})")
+
+
+def _number(path: str, key: str, value: Any, integer: bool = False) -> float:
+    ok = isinstance(value, int) if integer else isinstance(value, int | float)
+    if isinstance(value, bool) or not ok or not math.isfinite(value):
+        _fail(path, key, f"must be a finite {'integer' if integer else 'number'}, got {value!r}")
+    return value
+
+
+def range_label(max_rotation_deg: float, max_translation_m: float) -> str:
+    """Optuna/MLflow value of a ``range`` choice, e.g. ``20deg/1.5m``."""
+    return f"{max_rotation_deg:g}deg/{max_translation_m:g}m"
+
+
+@dataclass(frozen=True)
+class Param:
+    """One search-space dimension: ``name`` is a dotted fit key, ``seed_everything`` or ``range``."""
+
+    name: str
+    kind: str
+    choices: tuple[Any, ...] = ()
+    low: float = 0.0
+    high: float = 0.0
+    ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+    def suggest(self, trial: optuna.Trial) -> Any:
+        if self.kind == "choice":
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if self.kind == "int":
+            return trial.suggest_int(self.name, int(self.low), int(self.high))
+        return trial.suggest_float(self.name, self.low, self.high, log=self.kind == "log_uniform")
+
+    def fit_values(self, value: Any) -> dict[str, Any]:
+        """Fit config keys this value sets."""
+        if self.name == "range":
+            return dict(zip(RANGE_KEYS, self.ranges[value], strict=True))
+        return {self.name: value}
+
+    def first(self) -> Any:
+        if self.kind == "choice":
+            return self.choices[0]
+        return int(self.low) if self.kind == "int" else self.low
+
+
+def _param(path: str, name: str, spec: Any) -> Param:
+    key = f"space.{name}"
+    if not isinstance(spec, Mapping) or len(spec) != 1 or next(iter(spec)) not in PARAM_KINDS:
+        _fail(path, key, f"must be a mapping with exactly one of {', '.join(PARAM_KINDS)}, got {spec!r}")
+    kind, value = next(iter(spec.items()))
+    key = f"{key}.{kind}"
+    if kind == "choice":
+        if not isinstance(value, list) or not value:
+            _fail(path, key, f"empty choice list (need at least one value), got {value!r}")
+        if name == "range":
+            ranges: dict[str, tuple[float, float]] = {}
+            for i, pair in enumerate(value):
+                if not isinstance(pair, list) or len(pair) != 2:
+                    _fail(path, f"{key}[{i}]", f"must be [max_rotation_deg, max_translation_m], got {pair!r}")
+                deg, m = (_number(path, f"{key}[{i}]", v) for v in pair)
+                try:
+                    check_ranges(deg, m)
+                except ValueError as err:
+                    _fail(path, f"{key}[{i}]", str(err))
+                ranges[range_label(deg, m)] = (float(deg), float(m))
+            if len(ranges) != len(value):
+                _fail(path, key, f"duplicate ranges in {value!r}")
+            return Param(name, kind, tuple(ranges), ranges=ranges)
+        for i, v in enumerate(value):
+            if v is not None and not isinstance(v, str | int | float | bool):
+                _fail(path, f"{key}[{i}]", f"choices must be numbers, strings, booleans or null, got {v!r}")
+        if len(set(map(repr, value))) != len(value):
+            _fail(path, key, f"duplicate choices in {value!r}")
+        return Param(name, kind, tuple(value))
+    if not isinstance(value, list) or len(value) != 2:
+        _fail(path, key, f"must be [low, high], got {value!r}")
+    low, high = (_number(path, key, v, integer=kind == "int") for v in value)
+    if low >= high:
+        _fail(path, key, f"low must be < high, got [{low!r}, {high!r}]")
+    if kind == "log_uniform" and low <= 0:
+        _fail(path, key, f"log_uniform needs low > 0, got {low!r}")
+    return Param(name, kind, low=low, high=high)
+
+
+def _component(path: str, key: str, spec: Any, table: Mapping[str, Any], default: str) -> tuple[str, dict]:
+    spec = {"type": default} if spec is None else spec
+    if not isinstance(spec, Mapping):
+        _fail(path, key, f"must be a mapping with 'type' and its arguments, got {spec!r}")
+    args = dict(spec)
+    kind = args.pop("type", default)
+    if kind not in table:
+        _fail(path, f"{key}.type", f"unknown {key} {kind!r} (one of {', '.join(table)})")
+    return kind, args
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep file; see ``sweeps/README.md`` for the schema."""
+
+    path: str
+    name: str
+    configs: tuple[str, ...]
+    overrides: Mapping[str, Any]
+    space: Mapping[str, Param]
+    metric: str = FIG4_METRIC
+    direction: str = "minimize"
+    n_trials: int = 1
+    timeout_s: float | None = None
+    sampler: str = "tpe"
+    sampler_args: Mapping[str, Any] = field(default_factory=dict)
+    pruner: str = "none"
+    pruner_args: Mapping[str, Any] = field(default_factory=dict)
+    storage: str = DEFAULT_STORAGE
+    runs_dir: str = "runs/sweeps"
+
+    def make_sampler(self, seed: int | None = None) -> optuna.samplers.BaseSampler:
+        """The sampler; ``seed`` replaces the file's seed (several workers need different ones)."""
+        if self.sampler == "grid":
+            return CoverGridSampler({k: p.choices for k, p in self.space.items()})
+        args = dict(self.sampler_args)
+        if seed is not None:
+            args["seed"] = seed
+        return SAMPLERS[self.sampler](**args)
+
+    def make_pruner(self) -> optuna.pruners.BasePruner:
+        return PRUNERS[self.pruner](**self.pruner_args)
+
+    def identity(self) -> str:
+        """What a resumed study must share with the one in storage (JSON)."""
+        space = {k: {"kind": p.kind, "choices": list(p.choices), "low": p.low, "high": p.high}
+                 for k, p in self.space.items()}
+        return json.dumps({"configs": list(self.configs), "overrides": dict(self.overrides), "space": space,
+                           "metric": self.metric, "direction": self.direction}, sort_keys=True, default=str)
+
+    def describe(self) -> dict[str, str]:
+        return {"sweep.file": self.path, "sweep.metric": self.metric, "sweep.direction": self.direction,
+                "sweep.sampler": json.dumps({"type": self.sampler, **self.sampler_args}),
+                "sweep.pruner": json.dumps({"type": self.pruner, **self.pruner_args})}
+
+
+def load_sweep(path: str | os.PathLike[str]) -> Sweep:
+    """Read and validate a sweep file; every problem is a ``ValueError`` naming the file and key."""
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            raw = yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"sweep file not found: {path}") from None
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: not valid YAML ({err})") from None
+    if not isinstance(raw, Mapping):
+        raise ValueError(f"{path}: a sweep file is a mapping with keys {', '.join(TOP_KEYS)}")
+    for key in raw:
+        if key not in TOP_KEYS:
+            _fail(path, str(key), f"unknown key (known: {', '.join(TOP_KEYS)})")
+    for key in ("name", "fit", "n_trials", "space"):
+        if key not in raw:
+            _fail(path, key, "missing")
+
+    name = raw["name"]
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+        _fail(path, "name", f"must be letters, digits, '_', '.', '-', got {name!r}")
+
+    fit = raw["fit"]
+    if not isinstance(fit, Mapping):
+        _fail(path, "fit", f"must be a mapping with {', '.join(FIT_KEYS)}")
+    for key in fit:
+        if key not in FIT_KEYS:
+            _fail(path, f"fit.{key}", f"unknown key (known: {', '.join(FIT_KEYS)})")
+    configs = fit.get("configs")
+    if not isinstance(configs, list) or not configs or not all(isinstance(c, str) for c in configs):
+        _fail(path, "fit.configs", f"must be a non-empty list of fit config files, got {configs!r}")
+    for i, config in enumerate(configs):
+        if not os.path.isfile(config):
+            _fail(path, f"fit.configs[{i}]", f"{config} not found (paths are relative to the working "
+                                            f"directory, {os.getcwd()})")
+    overrides = fit.get("overrides") or {}
+    if not isinstance(overrides, Mapping):
+        _fail(path, "fit.overrides", f"must be a mapping of dotted fit keys to values, got {overrides!r}")
+    for key in overrides:
+        _check_fit_key(path, "fit.overrides", str(key), ("model", "data", "trainer", "checkpoint",
+                                                          "progress_bar"))
+
+    space_raw = raw["space"]
+    if not isinstance(space_raw, Mapping) or not space_raw:
+        _fail(path, "space", "must be a non-empty mapping of parameters to distributions")
+    space: dict[str, Param] = {}
+    for key, spec in space_raw.items():
+        key = str(key)
+        if key != "range":
+            _check_fit_key(path, "space", key, ("model", "data", "trainer"))
+        if key in overrides:
+            _fail(path, f"space.{key}", "is also in fit.overrides: set it in one place")
+        space[key] = _param(path, key, spec)
+    if "range" in space:
+        for key in RANGE_KEYS:
+            if key in space or key in overrides:
+                _fail(path, "space.range", f"sets {key}: remove {key} from the sweep or drop range")
+
+    objective = raw.get("objective") or {}
+    if not isinstance(objective, Mapping):
+        _fail(path, "objective", f"must be a mapping with {', '.join(OBJECTIVE_KEYS)}")
+    for key in objective:
+        if key not in OBJECTIVE_KEYS:
+            _fail(path, f"objective.{key}", f"unknown key (known: {', '.join(OBJECTIVE_KEYS)})")
+    metric = objective.get("metric", FIG4_METRIC)
+    if metric not in OBJECTIVE_METRICS:
+        _fail(path, "objective.metric", f"unknown metric {metric!r} (one of {', '.join(OBJECTIVE_METRICS)})")
+    direction = objective.get("direction", "minimize")
+    if direction not in ("minimize", "maximize"):
+        _fail(path, "objective.direction", f"must be minimize or maximize, got {direction!r}")
+
+    n_trials = raw["n_trials"]
+    if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
+        _fail(path, "n_trials", f"must be an integer >= 1, got {n_trials!r}")
+    timeout_s = raw.get("timeout_s")
+    if timeout_s is not None and _number(path, "timeout_s", timeout_s) <= 0:
+        _fail(path, "timeout_s", f"must be > 0 seconds or null, got {timeout_s!r}")
+
+    sampler, sampler_args = _component(path, "sampler", raw.get("sampler"), SAMPLERS, "tpe")
+    if sampler == "grid":
+        if sampler_args:
+            _fail(path, "sampler", f"grid takes no arguments (it visits every point), got {sampler_args}")
+        for key, p in space.items():
+            if p.kind != "choice":
+                _fail(path, f"space.{key}", "the grid sampler needs choice parameters only")
+    else:
+        _check_args(path, "sampler", SAMPLERS[sampler], sampler_args)
+    pruner, pruner_args = _component(path, "pruner", raw.get("pruner"), PRUNERS, "none")
+    _check_args(path, "pruner", PRUNERS[pruner], pruner_args)
+
+    storage = raw.get("storage", DEFAULT_STORAGE)
+    runs_dir = raw.get("runs_dir", "runs/sweeps")
+    for key, value in (("storage", storage), ("runs_dir", runs_dir)):
+        if not isinstance(value, str) or not value:
+            _fail(path, key, f"must be a non-empty string, got {value!r}")
+    return Sweep(path=path, name=name, configs=tuple(configs), overrides=dict(overrides), space=space,
+                 metric=metric, direction=direction, n_trials=n_trials, timeout_s=timeout_s, sampler=sampler,
+                 sampler_args=sampler_args, pruner=pruner, pruner_args=pruner_args, storage=storage,
+                 runs_dir=runs_dir)
+
+
+def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None:
+    known = _init_args(cls)
+    for name in args:
+        if name not in known:
+            _fail(path, f"{key}.{name}",
+                  f"unknown argument of {cls.__name__} (known: {', '.join(sorted(known))})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            cls(**args)
+    except (TypeError, ValueError) as err:
+        _fail(path, key, f"{cls.__name__}({args}) rejected: {err}")
+
+
+class CoverGridSampler(optuna.samplers.BaseSampler):
+    """Every combination of the choice parameters (the last one varies fastest), then again, fewest first.
+
+    Unlike Optuna's GridSampler a failed trial does not use up its grid point: a study interrupted
+    mid-trial (recorded as failed) reruns that point when it is resumed. Points are chosen from the
+    trials in storage, so workers on one study share the grid.
+    """
+
+    def __init__(self, space: Mapping[str, Sequence[Any]]) -> None:
+        self._names = list(space)
+        self._distributions = {k: CategoricalDistribution(list(v)) for k, v in space.items()}
+        self._points = list(itertools.product(*space.values()))
+
+    def infer_relative_search_space(self, study: optuna.Study, trial: FrozenTrial) -> dict[str, Any]:
+        return dict(self._distributions)
+
+    def sample_relative(self, study: optuna.Study, trial: FrozenTrial, search_space: dict[str, Any]) -> dict:
+        if not search_space:
+            return {}
+        taken = Counter(tuple(t.params.get(k) for k in self._names)
+                        for t in study.get_trials(deepcopy=False, states=LIVE) if t.number != trial.number)
+        point = min(self._points, key=lambda p: taken[p])
+        return dict(zip(self._names, point, strict=True))
+
+    def sample_independent(self, study: optuna.Study, trial: FrozenTrial, param_name: str,
+                           param_distribution: Any) -> Any:
+        raise ValueError(f"grid sampler: {param_name!r} is not in the sweep's space")
+
+
+# ------------------------------------------------------------------------------------------ storage
+
+
+def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
+    """``spec``: an RDB URL (``postgresql://…``, ``sqlite:///…``) or a journal file path (one machine)."""
+    if "://" not in spec:
+        return optuna.storages.JournalStorage(JournalFileBackend(spec))
+    if spec.startswith("sqlite") and workers > 1:
+        raise ValueError(
+            f"--storage {spec} with --workers {workers}: SQLite is not safe for several writing processes; "
+            f"use a journal file (--storage {DEFAULT_STORAGE}) on one machine or PostgreSQL "
+            f"(--storage postgresql://user:password@host:5432/db) for several machines"
+        )
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            # heartbeats turn the trials of a killed worker (left RUNNING) into failed ones after the grace
+            # period
+            return optuna.storages.RDBStorage(spec, heartbeat_interval=60, grace_period=180)
+    except ImportError as err:
+        raise ValueError(f"--storage {redact(spec)}: no database driver ({err}); for PostgreSQL: "
+                         f"pip install 'regnet-pl[postgres]'") from None
+    except sqlalchemy.exc.SQLAlchemyError as err:
+        reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
+        raise ValueError(f"--storage {redact(spec)}: cannot open the database ({reason})") from None
+
+
+def redact(url: str) -> str:
+    """A storage URL without its password, for logs and tags."""
+    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
+
+
+# ------------------------------------------------------------------------------------------- MLflow
+
+
+def experiment_id(client: mlflow.MlflowClient, name: str) -> str:
+    """The MLflow experiment named ``name`` (created, or restored when it was deleted in the UI)."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is not None:
+        if experiment.lifecycle_stage == "deleted":
+            client.restore_experiment(experiment.experiment_id)
+        return experiment.experiment_id
+    try:
+        return client.create_experiment(name)
+    except MlflowException:  # another worker created it first
+        return client.get_experiment_by_name(name).experiment_id
+
+
+def parent_run(client: mlflow.MlflowClient, exp_id: str, study_name: str) -> str:
+    """The study's parent run: found by its tags, else created (a twin created concurrently is removed)."""
+    query = f"tags.`regnet.study` = '{study_name}' AND tags.`regnet.role` = 'study'"
+
+    def oldest() -> str | None:
+        runs = client.search_runs([exp_id], query, order_by=["attributes.start_time ASC"], max_results=1)
+        return runs[0].info.run_id if runs else None
+
+    run_id = oldest()
+    if run_id is None:
+        mine = client.create_run(exp_id, run_name=study_name,
+                                 tags={"regnet.study": study_name, "regnet.role": "study"}).info.run_id
+        run_id = oldest()
+        if run_id != mine:
+            client.delete_run(mine)
+    return run_id
+
+
+# -------------------------------------------------------------------------------------------- trials
+
+
+def _fit_cli(args: list[str]) -> RegNetCLI:
+    # `regnet fit`'s construction without running a subcommand, raising instead of exiting on a config
+    # error so the trial is recorded as failed
+    return run_lightning_cli(args, run=False, parser_kwargs={"exit_on_error": False})
+
+
+def _arg(key: str, value: Any) -> str:
+    # jsonargparse takes a string as it is and parses anything else as YAML, of which JSON is a subset
+    return f"--{key}={value if isinstance(value, str) else json.dumps(value)}"
+
+
+def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: Any) -> list[str]:
+    """The ``regnet fit`` arguments of one trial (``values``: fit key → value, after the space)."""
+    args = [a for c in sweep.configs for a in ("--config", c)]
+    args += [_arg(k, v) for k, v in sweep.overrides.items()]
+    if any(k in values for k in RANGE_KEYS) and not any(
+        k in sweep.overrides for k in ("data.val_perturbations", "data.test_perturbations")
+    ):
+        # a perturbation file holds draws for one range: each range validates on draws from its own
+        # range, fixed by data.seed
+        args += [_arg("data.val_perturbations", None), _arg("data.test_perturbations", None)]
+    args += [_arg(k, v) for k, v in values.items()]
+    args += [_arg("trainer.logger", logger), _arg("trainer.default_root_dir", str(trial_dir)),
+             _arg("checkpoint.dirpath", str(trial_dir / "checkpoints"))]
+    if "checkpoint.monitor" not in sweep.overrides:
+        args += [_arg("checkpoint.monitor", sweep.metric),
+                 _arg("checkpoint.mode", "min" if sweep.direction == "minimize" else "max")]
+    return args
+
+
+def preflight(sweep: Sweep) -> None:
+    """Build the first point's fit (model, data, trainer) and open its drives: config errors surface once,
+    before any trial."""
+    values: dict[str, Any] = {}
+    for p in sweep.space.values():
+        values.update(p.fit_values(p.first()))
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            cli = _fit_cli(fit_args(sweep, values, Path(tmp), False))
+            for split in ("train", "val"):
+                if cli.datamodule.entries[split]:
+                    cli.datamodule.sources(split)
+        except Exception as err:  # whatever stops this fit would fail every trial
+            raise ValueError(f"{sweep.path}: the fit config of the first trial is rejected: "
+                             f"{type(err).__name__}: {err}") from None
+
+
+class Objective:
+    """One trial = one ``regnet fit`` with the trial's values, logged to its own MLflow child run."""
+
+    def __init__(self, sweep: Sweep, n_trials: int, study_name: str, tracking_uri: str,
+                 parent_id: str) -> None:
+        self.sweep = sweep
+        self.n_trials = n_trials
+        self.study_name = study_name
+        self.tracking_uri = tracking_uri
+        self.parent_id = parent_id
+        self.client = mlflow.MlflowClient(tracking_uri)
+        self.experiment_id = self.client.get_run(parent_id).info.experiment_id
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        earlier = [t for t in trial.study.get_trials(deepcopy=False, states=LIVE) if t.number < trial.number]
+        if len(earlier) >= self.n_trials:
+            # another worker took the budget's last place between our check and this trial's start
+            trial.study.stop()
+            raise RuntimeError(f"surplus trial: the study already has {self.n_trials} trials")
+        chosen = {name: p.suggest(trial) for name, p in self.sweep.space.items()}
+        values: dict[str, Any] = {}
+        for name, p in self.sweep.space.items():
+            values.update(p.fit_values(chosen[name]))
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+
+        run = self.client.create_run(
+            self.experiment_id, run_name=f"trial-{trial.number:03d}",
+            tags={"mlflow.parentRunId": self.parent_id, "regnet.study": self.study_name,
+                  "regnet.role": "trial", "optuna.trial_number": str(trial.number),
+                  "optuna.worker": trial.user_attrs["worker"]},
+        )
+        run_id = run.info.run_id
+        trial.set_user_attr("mlflow_run_id", run_id)
+        # model.* and data.* reach MLflow as the fit's hyperparameters; log the rest under the sweep's names
+        for name, value in chosen.items():
+            if not name.startswith(("model.", "data.")):
+                self.client.log_param(run_id, name, value)
+
+        trial_dir = Path(self.sweep.runs_dir) / self.study_name / f"trial-{trial.number:03d}"
+        logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
+                  "init_args": {"tracking_uri": self.tracking_uri, "run_id": run_id, "log_model": False}}
+        state, status = "FAIL", "FAILED"
+        try:
+            cli = _fit_cli(fit_args(self.sweep, values, trial_dir, logger))
+            cli.trainer.callbacks.insert(0, PyTorchLightningPruningCallback(trial, monitor=self.sweep.metric))
+            try:
+                cli.trainer.fit(cli.model, datamodule=cli.datamodule)
+            except SystemExit as exit_:
+                # Lightning turns Ctrl-C into sys.exit(1) and ignores further SIGINTs: hand Optuna the
+                # interrupt back so the trial is recorded as failed and the study stops, resumable
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                raise KeyboardInterrupt from exit_
+            value = cli.trainer.callback_metrics.get(self.sweep.metric)
+            if value is None:
+                raise ValueError(f"trial {trial.number}: the fit logged no {self.sweep.metric}: does it "
+                                 f"validate (data.val, trainer.limit_val_batches, trainer.max_epochs)?")
+            if not math.isfinite(float(value)):
+                raise ValueError(f"trial {trial.number}: {self.sweep.metric} is {float(value)} (diverged?)")
+            best = cli.trainer.checkpoint_callback.best_model_path if cli.trainer.checkpoint_callback else ""
+            if best:
+                trial.set_user_attr("checkpoint", best)
+                self.client.set_tag(run_id, "checkpoint", best)
+            state, status = "COMPLETE", "FINISHED"
+            return float(value)
+        except optuna.TrialPruned:
+            state, status = "PRUNED", "KILLED"
+            raise
+        except KeyboardInterrupt:
+            status = "KILLED"
+            raise
+        except Exception as err:
+            self.client.set_tag(run_id, "error", f"{type(err).__name__}: {err}"[:5000])
+            raise
+        finally:
+            self.client.set_tag(run_id, "optuna.state", state)
+            self.client.set_terminated(run_id, status)
+
+
+def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, tracking_uri: str, parent_id: str,
+               seed: int | None) -> None:
+    """Run trials of the study until it has ``n_trials`` finished ones (this and any other worker's)."""
+    study = optuna.load_study(study_name=study_name, storage=open_storage(storage),
+                              sampler=sweep.make_sampler(seed), pruner=sweep.make_pruner())
+    finished = len(study.get_trials(deepcopy=False, states=FINISHED))
+    remaining = n_trials - finished
+    if remaining <= 0:
+        print(f"regnet sweep: study {study_name!r} already has {finished} finished trials (n_trials "
+              f"{n_trials}); raise --n-trials to run more", file=sys.stderr)
+        return
+    study.optimize(
+        Objective(sweep, n_trials, study_name, tracking_uri, parent_id),
+        n_trials=remaining,  # bounds this worker's attempts when trials keep failing
+        timeout=sweep.timeout_s,
+        callbacks=[optuna.study.MaxTrialsCallback(n_trials, states=LIVE)],
+        catch=(Exception,),
+        gc_after_trial=True,
+    )
+
+
+# ----------------------------------------------------------------------------------------- artifacts
+
+
+def plot_rotation_mae(client: mlflow.MlflowClient, trials: Sequence[FrozenTrial], space: Mapping[str, Param]):
+    """Paper Fig. 4: ``val/rotation_mae_deg`` against training step, one colour per representation."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 5), layout="constrained")
+    ax = fig.add_subplot()
+    colours = dict(zip(REPRESENTATIONS, ("tab:blue", "tab:orange", "tab:green"), strict=True))
+    drawn = Counter()
+    for t in sorted(trials, key=lambda t: t.number):
+        run_id = t.user_attrs.get("mlflow_run_id")
+        if t.state not in FINISHED or run_id is None:
+            continue
+        history = sorted(client.get_metric_history(run_id, FIG4_METRIC), key=lambda m: m.step)
+        if not history:
+            continue
+        representation = client.get_run(run_id).data.params.get("representation", "?")
+        extra = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                          for k, v in t.params.items() if k != "model.representation" and k in space)
+        label = f"{representation} (trial {t.number}{', ' + extra if extra else ''}"
+        label += ", pruned)" if t.state == TrialState.PRUNED else ")"
+        ax.plot([m.step for m in history], [m.value for m in history], marker=".",
+                color=colours.get(representation, "k"), label=label,
+                linestyle=("-", "--", ":", "-.")[drawn[representation] % 4])
+        drawn[representation] += 1
+    ax.set_xlabel("training step")
+    ax.set_ylabel("validation rotation MAE [deg]")
+    ax.set_title("Rotation MAE per representation (cf. RegNet Fig. 4)")
+    ax.grid(True, alpha=0.3)
+    if drawn:
+        ax.legend(fontsize="small")
+    return fig
+
+
+def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str,
+                    out: Path) -> list[str]:
+    """Plots and the trial table into ``out``, logged on the parent run; returns notes on what was skipped."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+    import optuna.visualization.matplotlib as ovm
+
+    notes: list[str] = []
+    trials = study.get_trials(deepcopy=False)
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    # rc_context: Optuna's plots switch matplotlib to its own style, for them only
+    with warnings.catch_warnings(), plt.rc_context():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        target = sweep.metric
+        plots = {"optimization_history.png": lambda: ovm.plot_optimization_history(study, target_name=target)}
+        if len(complete) >= 2:
+            plots["param_importances.png"] = lambda: ovm.plot_param_importances(study, target_name=target)
+        else:
+            notes.append(f"param_importances.png skipped: needs 2 complete trials, the study has "
+                         f"{len(complete)}")
+        for name, make in plots.items():
+            try:
+                ax = make()
+            except (ValueError, RuntimeError) as err:  # e.g. zero variance among the trials
+                notes.append(f"{name} skipped: {err}")
+                continue
+            ax.figure.savefig(out / name, dpi=120, bbox_inches="tight")
+            plt.close(ax.figure)
+    plot_rotation_mae(client, trials, sweep.space).savefig(out / "rotation_mae_vs_step.png", dpi=120)
+    study.trials_dataframe().to_csv(out / "trials.csv", index=False)
+    Path(out / "sweep.yaml").write_text(Path(sweep.path).read_text(encoding="utf-8"), encoding="utf-8")
+    for path in sorted(out.iterdir()):
+        client.log_artifact(parent_id, str(path))
+    return notes
+
+
+def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> None:
+    """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr."""
+    trials = study.get_trials(deepcopy=False)
+    counts = Counter(t.state.name.lower() for t in trials)
+    for state in ("complete", "pruned", "fail"):
+        client.log_metric(parent_id, f"trials_{state}", counts.get(state, 0))
+    with tempfile.TemporaryDirectory() as tmp:
+        notes = write_artifacts(study, sweep, client, parent_id, Path(tmp))
+    for note in notes:
+        print(f"regnet sweep: {note}", file=sys.stderr)
+    client.set_tag(parent_id, "artifacts.skipped", "; ".join(notes) or "none")
+    print(f"regnet sweep: study {study.study_name!r}: {counts.get('complete', 0)} complete, "
+          f"{counts.get('pruned', 0)} pruned, {counts.get('fail', 0)} failed", file=sys.stderr)
+    if counts.get("complete"):
+        best = study.best_trial
+        client.log_metric(parent_id, f"best/{sweep.metric}", best.value)
+        client.set_tag(parent_id, "best_trial", str(best.number))
+        client.set_tag(parent_id, "best_run_id", best.user_attrs.get("mlflow_run_id", ""))
+        client.set_tag(parent_id, "best_checkpoint", best.user_attrs.get("checkpoint", ""))
+        print(f"regnet sweep: best trial {best.number}: {sweep.metric} = {best.value:.4g} with {best.params}"
+              f"\n  checkpoint {best.user_attrs.get('checkpoint', '-')}", file=sys.stderr)
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet sweep",
+        description="Run (or resume) an Optuna study described by a sweep file; each trial is a `regnet fit` "
+                    "logged as an MLflow child run of the study's parent run.",
+    )
+    p.add_argument("--config", required=True, help="sweep file (sweeps/*.yaml)")
+    p.add_argument("--storage", help=f"Optuna storage: a journal file (default: the sweep's, else "
+                                     f"{DEFAULT_STORAGE}) or an RDB URL, e.g. postgresql://user:pw@host/db "
+                                     f"for several machines")
+    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine (default 1)")
+    p.add_argument("--n-trials", type=int,
+                   help="finished trials the study should reach, earlier ones too (default: the sweep's)")
+    p.add_argument("--study-name", help="Optuna study and MLflow experiment (default: the sweep's name)")
+    p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
+                   help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
+    p.add_argument("--seed", type=int, help="sampler seed (default: the sweep's); workers use seed + index")
+    p.add_argument("--parent-run-id", help=argparse.SUPPRESS)  # set for the workers --workers spawns
+    p.add_argument("--worker-index", type=int, default=0, help=argparse.SUPPRESS)
+    return p
+
+
+def _worker_seed(sweep: Sweep, seed: int | None, index: int) -> int | None:
+    base = seed if seed is not None else sweep.sampler_args.get("seed")
+    return None if base is None else base + index
+
+
+def _spawn(argv: list[str], workers: int, parent_id: str) -> int:
+    env = dict(os.environ)
+    # N workers share the cores instead of each starting one thread per core
+    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
+    procs = [subprocess.Popen([sys.executable, "-m", "regnet_pl", "sweep", *argv, "--workers", "1",
+                               "--parent-run-id", parent_id, "--worker-index", str(i)], env=env)
+             for i in range(workers)]
+    try:
+        codes = [p.wait() for p in procs]
+    except KeyboardInterrupt:
+        # the terminal's Ctrl-C reached the workers too: let them record their trials, then stop them
+        for p in procs:
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.terminate()
+        raise
+    failed = [i for i, c in enumerate(codes) if c != 0]
+    if failed:
+        print(f"regnet sweep: worker(s) {failed} exited with {[codes[i] for i in failed]}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        sweep = load_sweep(args.config)
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if args.n_trials is not None and args.n_trials < 1:
+            raise ValueError(f"--n-trials must be >= 1, got {args.n_trials}")
+        storage = args.storage or sweep.storage
+        study_name = args.study_name or sweep.name
+        n_trials = args.n_trials or sweep.n_trials
+        open_storage(storage, args.workers)  # refuses SQLite for several workers before anything runs
+    except (ValueError, FileNotFoundError) as err:
+        print(f"regnet sweep: {err}", file=sys.stderr)
+        return 2
+    client = mlflow.MlflowClient(args.tracking_uri)
+
+    if args.parent_run_id is not None:  # a worker spawned by --workers
+        signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated worker records its trial as failed
+        try:
+            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, args.parent_run_id,
+                       _worker_seed(sweep, args.seed, args.worker_index))
+        except KeyboardInterrupt:
+            return 130
+        return 0
+
+    try:
+        preflight(sweep)
+    except ValueError as err:
+        print(f"regnet sweep: {err}", file=sys.stderr)
+        return 2
+    study = optuna.create_study(study_name=study_name, storage=open_storage(storage, args.workers),
+                                direction=sweep.direction, load_if_exists=True)
+    stored = study.user_attrs.get("regnet.sweep")
+    if stored is None:
+        study.set_user_attr("regnet.sweep", sweep.identity())
+    elif stored != sweep.identity():
+        print(f"regnet sweep: {sweep.path}: study {study_name!r} in {redact(storage)} was created from a "
+              f"different sweep (configs, overrides, space or objective differ); resume it with the original "
+              f"file or start a new study with --study-name", file=sys.stderr)
+        return 2
+    if study.direction.name.lower() != sweep.direction:
+        print(f"regnet sweep: {sweep.path}: objective.direction: study {study_name!r} already exists with "
+              f"direction {study.direction.name.lower()}", file=sys.stderr)
+        return 2
+
+    parent_id = parent_run(client, experiment_id(client, study_name), study_name)
+    client.update_run(parent_id, status="RUNNING")
+    tags = {**sweep.describe(), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
+    for key, value in tags.items():
+        client.set_tag(parent_id, key, value)
+    print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {args.tracking_uri} experiment "
+          f"{study_name!r} (parent run {parent_id})", file=sys.stderr)
+
+    status, code = "FINISHED", 0
+    try:
+        if args.workers == 1:
+            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, parent_id,
+                       _worker_seed(sweep, args.seed, 0))
+        else:
+            argv_ = ["--config", args.config, "--storage", storage, "--study-name", study_name,
+                     "--n-trials", str(n_trials), "--tracking-uri", args.tracking_uri]
+            if args.seed is not None:
+                argv_ += ["--seed", str(args.seed)]
+            code = _spawn(argv_, args.workers, parent_id)
+            status = "FAILED" if code else status
+    except KeyboardInterrupt:
+        status, code = "KILLED", 130
+        print(f"regnet sweep: interrupted; run the same command again to resume study {study_name!r}",
+              file=sys.stderr)
+    finally:
+        study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
+        summarize(study, sweep, client, parent_id)
+        client.set_terminated(parent_id, status)
+    print(f"regnet sweep: compare the trials with `mlflow ui --backend-store-uri {args.tracking_uri}` "
+          f"(experiment {study_name!r})", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,253 @@
+"""`regnet sweep`: the smoke study end to end (Optuna journal + MLflow sqlite in a temp folder), resume,
+pruned and failed trials, the grid sampler, and strict sweep-file validation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mlflow
+import optuna
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from regnet_pl.data.synthetic.cli import main as synth_main
+from regnet_pl.sweep import CoverGridSampler, load_sweep, main, open_storage, redact
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "sweeps" / "smoke.yaml"
+PLOTS = {"optimization_history.png", "param_importances.png", "rotation_mae_vs_step.png"}
+
+
+def smoke_sweep(path: Path, data_root: Path, **changes) -> Path:
+    """sweeps/smoke.yaml on ``data_root``, absolute config paths, top-level keys replaced by ``changes``."""
+    sweep = yaml.safe_load(SMOKE.read_text())
+    sweep["fit"]["configs"] = [str(REPO / c) for c in sweep["fit"]["configs"]]
+    sweep["fit"]["overrides"]["data.root"] = str(data_root)
+    sweep.update(changes)
+    path.write_text(yaml.safe_dump(sweep, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """A working directory holding the tiny synthetic drives, mlflow.db, journals and runs/."""
+    root = tmp_path_factory.mktemp("sweep")
+    assert synth_main(["--out", str(root / "data"), "--drives", "2", "--frames", "4", "--seed", "0",
+                       "--preset", "tiny", "--quiet"]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)  # MLflow's artifacts (./mlruns) and the trials' runs/ stay in the temp folder
+        yield root
+
+
+def tracking(work: Path) -> str:
+    return f"sqlite:///{work / 'mlflow.db'}"
+
+
+def run_sweep(work: Path, sweep: Path, study: str, *extra: str) -> int:
+    return main(["--config", str(sweep), "--storage", str(work / f"{study}.journal"), "--study-name", study,
+                 "--tracking-uri", tracking(work), *extra])
+
+
+def load(work: Path, study: str) -> optuna.Study:
+    return optuna.load_study(study_name=study, storage=open_storage(str(work / f"{study}.journal")))
+
+
+def runs(work: Path, study: str) -> tuple[mlflow.entities.Run, list[mlflow.entities.Run]]:
+    client = mlflow.MlflowClient(tracking(work))
+    experiment = client.get_experiment_by_name(study)
+    found = client.search_runs([experiment.experiment_id])
+    parents = [r for r in found if r.data.tags.get("regnet.role") == "study"]
+    assert len(parents) == 1, "one parent run per study"
+    children = [r for r in found if r.data.tags.get("regnet.role") == "trial"]
+    return parents[0], children
+
+
+@pytest.fixture(scope="module")
+def smoke(work):
+    sweep = smoke_sweep(work / "smoke.yaml", work / "data")
+    assert run_sweep(work, sweep, "smoke") == 0
+    return sweep
+
+
+def test_smoke_sweep_completes_its_trials(work, smoke):
+    study = load(work, "smoke")
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 3
+    assert all(t.value > 0 for t in study.trials)
+    assert len({t.params["model.representation"] for t in study.trials}) >= 2
+
+
+def test_mlflow_holds_parent_and_child_runs(work, smoke):
+    client = mlflow.MlflowClient(tracking(work))
+    parent, children = runs(work, "smoke")
+    assert parent.info.status == "FINISHED"
+    assert PLOTS | {"trials.csv", "sweep.yaml"} <= {a.path for a in client.list_artifacts(parent.info.run_id)}
+    assert parent.data.metrics["trials_complete"] == 3
+    assert parent.data.tags["best_run_id"] in {c.info.run_id for c in children}
+
+    trials = {t.user_attrs["mlflow_run_id"]: t for t in load(work, "smoke").trials}
+    assert sorted(c.info.run_id for c in children) == sorted(trials)
+    for child in children:
+        trial = trials[child.info.run_id]
+        params = child.data.params
+        assert child.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        assert child.info.status == "FINISHED"
+        assert params["representation"] == trial.params["model.representation"]
+        assert float(params["f"]) == pytest.approx(trial.params["model.f"])
+        assert float(params["lr"]) == pytest.approx(trial.params["model.lr"])
+        assert params["range"] == trial.params["range"]
+        expert_range = (float(params["max_rotation_deg"]), float(params["max_translation_m"]))
+        assert params["range"] == {(20, 1.5): "20deg/1.5m", (10, 1.0): "10deg/1m"}[expert_range]
+        # the metric names `regnet fit` logs, with one value per validation epoch
+        history = client.get_metric_history(child.info.run_id, "val/rotation_mae_deg")
+        assert len(history) == 2
+        assert child.data.metrics["val/rotation_mae_deg"] == pytest.approx(trial.value)
+        assert client.get_metric_history(child.info.run_id, "train/loss")
+        assert "val/translation_mae_m" in child.data.metrics
+
+
+def test_second_invocation_resumes_the_study(work):
+    sweep = smoke_sweep(work / "resume.yaml", work / "data", n_trials=1)
+    assert run_sweep(work, sweep, "resume") == 0
+    assert run_sweep(work, sweep, "resume") == 0  # the budget is reached: nothing new
+    assert len(load(work, "resume").trials) == 1
+    assert run_sweep(work, sweep, "resume", "--n-trials", "2") == 0
+    study = load(work, "resume")
+    assert [(t.number, t.state) for t in study.trials] == [(0, TrialState.COMPLETE), (1, TrialState.COMPLETE)]
+    parent, children = runs(work, "resume")
+    assert len(children) == 2
+    assert parent.data.tags["sweep.n_trials"] == "2"
+
+
+def test_resuming_with_a_different_sweep_is_refused(work, smoke, capsys):
+    changed = smoke_sweep(work / "changed.yaml", work / "data",
+                          space={"model.representation": {"choice": ["euler"]}})
+    assert run_sweep(work, changed, "smoke") == 2
+    assert "different sweep" in capsys.readouterr().err
+    assert len(load(work, "smoke").trials) == 3
+
+
+def test_pruned_trial_is_recorded_as_pruned(work):
+    # any rotation error is above 0°, so the first validation prunes
+    sweep = smoke_sweep(work / "prune.yaml", work / "data", n_trials=1,
+                        pruner={"type": "threshold", "upper": 0.0})
+    assert run_sweep(work, sweep, "prune") == 0
+    (trial,) = load(work, "prune").trials
+    assert trial.state == TrialState.PRUNED
+    assert trial.intermediate_values  # reported by the pruning callback before it pruned
+    parent, (child,) = runs(work, "prune")
+    assert child.info.status == "KILLED"
+    assert child.data.tags["optuna.state"] == "PRUNED"
+    assert parent.data.metrics["trials_pruned"] == 1
+
+
+def test_failed_trial_is_recorded_as_failed(work):
+    # the grid runs width 0.125 (also the preflight's point), then -1, which RegNet rejects
+    sweep = smoke_sweep(work / "fail.yaml", work / "data", n_trials=2, sampler={"type": "grid"},
+                        pruner={"type": "none"}, space={"model.width": {"choice": [0.125, -1.0]}})
+    assert run_sweep(work, sweep, "fail") == 0
+    study = load(work, "fail")
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL]
+    _, children = runs(work, "fail")
+    failed = [c for c in children if c.data.tags["optuna.state"] == "FAIL"]
+    assert len(failed) == 1 and failed[0].info.status == "FAILED"
+    assert "width" in failed[0].data.tags["error"]
+
+
+def test_grid_reruns_a_point_whose_trial_failed():
+    # regression: Optuna's GridSampler counts a failed (e.g. interrupted) trial as visited, so a resumed
+    # study never reran that point
+    study = optuna.create_study(sampler=CoverGridSampler({"x": ["a", "b", "c"]}))
+    seen = []
+
+    def objective(trial):
+        x = trial.suggest_categorical("x", ["a", "b", "c"])
+        seen.append(x)
+        if len(seen) == 2:
+            raise RuntimeError("interrupted")
+        return 0.0
+
+    study.optimize(objective, n_trials=4, catch=(RuntimeError,))
+    assert seen == ["a", "b", "b", "c"]
+
+
+def test_storage_spec():
+    assert isinstance(open_storage("x.journal"), optuna.storages.JournalStorage)
+    assert redact("postgresql://user:secret@127.0.0.1:5432/db") == "postgresql://user:***@127.0.0.1:5432/db"
+
+
+def test_sqlite_is_refused_for_several_workers(work, capsys):
+    sweep = smoke_sweep(work / "sqlite.yaml", work / "data")
+    assert main(["--config", str(sweep), "--storage", "sqlite:///optuna.db", "--workers", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "SQLite is not safe" in err and "postgresql://" in err
+
+
+def _malformed(raw: dict, key: str, value) -> dict:
+    raw = yaml.safe_load(yaml.safe_dump(raw))
+    node = raw
+    *parents, leaf = key
+    for p in parents:
+        node = node[p]
+    if value is None:
+        del node[leaf]
+    else:
+        node[leaf] = value
+    return raw
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        (("space", "model.bogus"), {"choice": [1]}, "space.model.bogus: unknown parameter"),
+        (("space", "bogus"), {"choice": [1]}, "space.bogus: unknown parameter"),
+        (("space", "model.representation"), {"choice": []}, "model.representation.choice: empty choice"),
+        (("space", "model.lr"), {"log_uniform": [1e-3, 1e-4]}, "model.lr.log_uniform: low must be < high"),
+        (("space", "model.lr"), {"normal": [0, 1]}, "space.model.lr: must be a mapping with exactly one of"),
+        (("space", "range"), {"choice": [[20, -1.5]]}, "space.range.choice[0]"),
+        (("objective", "direction"), "minimise", "objective.direction: must be minimize or maximize"),
+        (("objective", "metric"), "val/rotation", "objective.metric: unknown metric"),
+        (("pruner",), {"type": "median-ish"}, "pruner.type: unknown pruner 'median-ish'"),
+        (("pruner", "warmup"), 3, "pruner.warmup: unknown argument of MedianPruner"),
+        (("sampler",), {"type": "grid"}, "space.model.f: the grid sampler needs choice parameters only"),
+        (("n_trials",), 0, "n_trials: must be an integer >= 1"),
+        (("trials",), 3, "trials: unknown key"),
+        (("fit", "overrides", "trainer.logger"), False, "fit.overrides.trainer.logger: is set by the sweep"),
+        (("fit", "overrides", "model.max_rotation_deg"), 5, "space.range: sets model.max_rotation_deg"),
+        (("fit", "configs"), ["conf/missing.yaml"], "fit.configs[0]: conf/missing.yaml not found"),
+        (("name",), None, "name: missing"),
+    ],
+)
+def test_malformed_sweep_file_names_file_and_key(tmp_path, key, value, message):
+    raw = yaml.safe_load(smoke_sweep(tmp_path / "ok.yaml", tmp_path).read_text())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(_malformed(raw, key, value)))
+    with pytest.raises(ValueError) as err:
+        load_sweep(bad)
+    assert str(err.value).startswith(f"{bad}: ")
+    assert message in str(err.value)
+
+
+def test_malformed_sweep_file_fails_the_command(tmp_path, capsys):
+    raw = yaml.safe_load(smoke_sweep(tmp_path / "ok.yaml", tmp_path).read_text())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(_malformed(raw, ("objective", "direction"), "up")))
+    assert main(["--config", str(bad)]) == 2
+    assert f"{bad}: objective.direction" in capsys.readouterr().err
+
+
+def test_shipped_sweeps_are_valid(monkeypatch):
+    monkeypatch.chdir(REPO)  # their fit configs are relative to the repository root
+    names = {load_sweep(p.relative_to(REPO)).name for p in sorted((REPO / "sweeps").glob("*.yaml"))}
+    assert {"representations", "ranges", "smoke"} <= names
+
+
+@pytest.mark.slow
+def test_two_workers_share_a_journal_study(work):
+    sweep = smoke_sweep(work / "journal.yaml", work / "data", n_trials=4, pruner={"type": "none"})
+    assert run_sweep(work, sweep, "journal", "--workers", "2") == 0
+    finished = [t for t in load(work, "journal").trials if t.state == TrialState.COMPLETE]
+    assert len(finished) == 4
+    assert len({t.user_attrs["worker"] for t in finished}) == 2
+    _, children = runs(work, "journal")
+    assert len(children) == 4
