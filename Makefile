@@ -35,3 +35,13 @@ ui: $(STAMP)
 	@echo "MLflow UI on http://127.0.0.1:5000 - open an experiment ('regnet-demo', 'representations', ...),"
 	@echo "expand the parent run, tick the child runs, Compare, and plot e.g. val/rotation_mae_deg against step."
 	$(BIN)/mlflow ui --backend-store-uri sqlite:///mlflow.db --host 127.0.0.1 --port 5000
+
+# Speed benchmarks (CPU, ~10 minutes on 2 cores): JSON under bench/results/, summary in bench/results/SUMMARY.md
+BENCH_ARGS ?=
+bench: $(STAMP)
+	$(BIN)/python bench/bench_projection.py $(BENCH_ARGS)
+	$(BIN)/python bench/bench_datamodule.py $(BENCH_ARGS)
+	$(BIN)/python bench/bench_synthetic.py $(BENCH_ARGS)
+	$(BIN)/python bench/bench_model.py $(BENCH_ARGS)
+	$(BIN)/python bench/bench_cascade.py $(BENCH_ARGS)
+	$(BIN)/python bench/summary.py

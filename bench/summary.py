@@ -1,0 +1,89 @@
+"""Collect bench/results/*.json into bench/results/SUMMARY.md (the page the README links to).
+
+    .venv/bin/python bench/summary.py
+
+Each benchmark writes its own JSON with the machine it ran on; this page shows the headline numbers and
+where each came from. Missing results are listed as not run.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _ms(x: float) -> str:
+    return f"{x:.2f} ms"
+
+
+def projection(d: dict) -> list[str]:
+    s = d["single_frame"]
+    return [f"projection + densify of a real 114k-point KITTI frame, one core: {_ms(s['regnet_pl']['median_ms'])} "
+            f"(in place {_ms(s['regnet_pl_densify_in_place']['median_ms'])}) vs naive NumPy "
+            f"{_ms(s['naive_numpy']['median_ms'])}: {s['speedup_median']:.2f}× "
+            f"({s['speedup_median_densify_in_place']:.2f}× in place); targets {d['targets']} met: {d['meets_targets']}"]
+
+
+def model(d: dict) -> list[str]:
+    out = []
+    for name, c in d["configs"].items():
+        out.append(f"{name} {c['input_size_hw'][0]}×{c['input_size_hw'][1]} width {c['width']}: "
+                   f"{c['forward_flops_batch1'] / 1e9:.2f} GFLOP/forward, {c['forward_batch1']['median_s'] * 1e3:.1f} ms "
+                   f"(batch 1), {c['forward_batch1_best_fraction_of_matmul']:.0%} of the measured fp32 matmul rate "
+                   f"({c['matmul_2048_fp32_gflops']:.0f} GFLOP/s); training {c['train_samples_per_s']:.1f} samples/s")
+    return out
+
+
+def synthetic(d: dict) -> list[str]:
+    f = d["frames_per_s"]
+    return [f"synthetic frames (1242×375 image + scan, written) per core: median {f['median']:.2f}/s, best "
+            f"{f['best']:.2f}/s, end to end {f['end_to_end_generate']:.2f}/s; "
+            f"{d['points_per_scan']['median']:.0f} points per scan (target ≥ {d['target_frames_per_s']}/s)"]
+
+
+def datamodule(d: dict) -> list[str]:
+    return [f"DataModule, one worker, {r['input_size'][0]}×{r['input_size'][1]}, cache={r['cache_frames']}: "
+            f"{r['samples_per_s_per_worker']:.0f} samples/s → {r['workers_for_300_per_s']} workers for 300 samples/s"
+            for r in d["rows"]]
+
+
+def generic(d: dict) -> list[str]:
+    return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
+
+
+FORMATS: dict[str, Callable[[dict], list[str]]] = {
+    "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
+}
+
+
+def main() -> int:
+    lines = ["# Benchmark results", "",
+             "Written by `bench/summary.py` from `bench/results/*.json` (`make bench`). Absolute times depend on",
+             "the machine named with each result; ratios were measured side by side in one run.", ""]
+    for path in sorted(RESULTS.glob("*.json")):
+        if path.stem.endswith("_quick"):
+            continue
+        data = json.loads(path.read_text())
+        m = data.get("machine", {})
+        lines += [f"## {path.stem}", "",
+                  f"machine: {m.get('cpu_model', '?')}, torch {m.get('torch', '?')}, threads "
+                  f"{m.get('torch_threads', '?')}, load {m.get('load_average', '?')}", ""]
+        try:
+            rows = FORMATS.get(path.stem, generic)(data)
+        except (KeyError, TypeError) as err:
+            rows = [f"(unexpected layout: {err!r})", *generic(data)]
+        lines += [f"- {r}" for r in rows] + [""]
+    out = RESULTS / "SUMMARY.md"
+    tmp = out.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines))
+    tmp.replace(out)
+    print(out.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
