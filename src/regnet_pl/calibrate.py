@@ -1,0 +1,899 @@
+"""``regnet calibrate``: a rig's ``T_cam_velo`` from a recording and a cascade — no ground truth needed.
+
+Pipeline: open the data folder (KITTI raw drive, KITTI odometry sequence or own-rig folder, cropped to the
+cascade's crop) → start from an initial calibration H_init (``--init``; default: the folder's own) → run the
+cascade on every selected frame, batched → reject unusable frames → filter the per-frame estimates over the
+sequence (:func:`regnet_pl.filtering.filter_estimates`, median by default, the paper's best) → write.
+
+Conventions as in :mod:`regnet_pl.geometry`: ``T_cam_velo`` maps LiDAR points (metres) into the camera; the
+estimated decalibration of frame i is ``φ̂_i = inverse(Ĥ_i) · H_init`` (LiDAR frame), so the result is
+``Ĥ = H_init · φ̄⁻¹`` with φ̄ the filtered φ̂_i. Angles are in degrees, lengths in metres.
+
+Rejected frames (counted by reason in every output):
+
+* ``too_few_points``: fewer than ``min_points`` LiDAR points project into the (cropped) image under H_init,
+  at least the first expert's ``min_depth`` in front of the camera — nothing for the network to match;
+* ``not_finite``: the cascade's estimate has NaN/inf entries;
+* ``outlier``: φ̂_i lies more than ``outlier_sigma`` robust standard deviations from the median of the
+  remaining frames in any of roll, pitch, yaw, x, y, z. The robust σ is 1.4826 · MAD, floored at
+  0.05° / 5 mm so that a tight cluster does not reject frames for differences nobody could see. One
+  pass, applied only when at least 4 frames are left; ``outlier_sigma = 0`` turns it off.
+
+Outputs: each run writes a new folder ``DIR/run-NNN`` (NNN one more than the highest run there), assembled
+under a hidden temporary name and renamed into place when complete — a run folder is whole or absent,
+earlier runs are never touched, and nothing is ever written next to the input. ``DIR/latest`` is a symlink
+to the newest run. A run folder holds:
+
+* the estimate in the input's own format: ``calib_velo_to_cam.txt`` (KITTI raw), ``calib.txt`` (KITTI
+  odometry) or ``calib.yaml`` (own rig), written by the source's ``write_calibration``;
+* ``calibration.yaml`` / ``calibration.json``: T_cam_velo, its parameters, the correction of H_init, the
+  per-axis spread of the per-frame estimates, frames used/rejected, inputs, and — when the initial
+  calibration is not the folder's own — the error before and after against the folder's calibration;
+* ``estimates.csv``: every frame's φ̂_i, points in view and status;
+* ``overlays/*.png``: the points projected with H_init and with the estimate on a few frames;
+* ``report.md``: the same in words.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import io
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pykitti.utils
+import torch
+import yaml
+from tqdm import tqdm
+
+from regnet_pl import plots
+from regnet_pl.cascade import Cascade
+from regnet_pl.data.files import atomic_write_text, check_rigid
+from regnet_pl.data.frame import DataError, Frame
+from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
+from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, open_source
+from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
+from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
+from regnet_pl.projection import project_points
+
+__all__ = [
+    "AXES",
+    "CalibrationRun",
+    "calibrate",
+    "estimate",
+    "load_frames",
+    "main",
+    "points_in_view",
+    "read_calibration",
+    "reject_outliers",
+    "select_frames",
+    "spread",
+    "transform_from_params",
+    "write_run",
+]
+
+AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+FORMAT_VERSION = 1
+MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
+SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metres
+MIN_FRAMES_FOR_OUTLIERS = 4
+RUN_PATTERN = re.compile(r"^run-(\d+)$")
+
+
+# ------------------------------------------------------------------------------------ calibration files
+
+
+def _matrix(values: Any, where: str) -> np.ndarray:
+    try:
+        T = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{where}: expected a 4x4 (or 3x4) matrix of numbers ({err})") from None
+    if T.size == 12:
+        T = np.vstack([T.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]])
+    elif T.size == 16:
+        T = T.reshape(4, 4)
+    else:
+        raise DataError(f"{where}: expected a 4x4 (or 3x4) matrix, got {T.size} values")
+    return check_rigid(T, where)
+
+
+def read_calibration(path: Path | str, source: Any) -> np.ndarray:
+    """``T_cam_velo`` (4×4, LiDAR → this source's camera, metres) from a calibration file.
+
+    Formats: a KITTI raw ``calib_velo_to_cam.txt`` (``R``, ``T``; needs a KITTI raw ``source`` for its
+    rectification), a KITTI odometry ``calib.txt`` (``Tr``; needs an odometry ``source``), an own-rig
+    ``calib.yaml`` or this command's ``calibration.yaml``/``.json`` (key ``T_cam_velo``), a bare 4×4 or 3×4
+    matrix in ``.yaml``/``.json``/``.txt`` (whitespace-separated numbers) or ``.npy``.
+    """
+    path = Path(path)
+    where = str(path)
+    if not path.is_file():
+        raise DataError(f"{where}: calibration file not found")
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        try:
+            return _matrix(np.load(path, allow_pickle=False), where)
+        except (OSError, ValueError) as err:
+            raise DataError(f"{where}: unreadable .npy file ({err})") from None
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{where}: unreadable calibration file ({err})") from None
+    if suffix in (".yaml", ".yml", ".json"):
+        try:
+            data = yaml.safe_load(text)  # YAML is a superset of JSON
+        except yaml.YAMLError as err:
+            raise DataError(f"{where}: not valid YAML/JSON ({err})") from None
+        if isinstance(data, Mapping):
+            if "T_cam_velo" not in data:
+                raise DataError(f"{where}: expected a key 'T_cam_velo' (a 4x4 matrix, LiDAR -> camera)")
+            data = data["T_cam_velo"]
+        return _matrix(data, f"{where}: T_cam_velo")
+    if ":" not in text:
+        try:
+            values = np.loadtxt(io.StringIO(text), dtype=np.float64)
+        except ValueError as err:
+            raise DataError(f"{where}: expected 16 (or 12) numbers of a 4x4 matrix ({err})") from None
+        return _matrix(values, where)
+    try:
+        keys = pykitti.utils.read_calib_file(str(path))
+    except (ValueError, OSError) as err:
+        raise DataError(f"{where}: malformed KITTI calibration file ({err})") from None
+    if "R" in keys and "T" in keys:
+        if not isinstance(source, KittiRawDrive):
+            raise DataError(
+                f"{where}: a KITTI raw {VELO_TO_CAM} (R, T) needs a KITTI raw drive as --data "
+                f"(its rectification turns it into T_cam_velo)"
+            )
+        velo_to_cam = _matrix(np.hstack([keys["R"].reshape(3, 3), keys["T"].reshape(3, 1)]), f"{where}: R, T")
+        # the drive's own T_cam_velo = rect · velo_to_cam, so rect = T_cam_velo · inverse(velo_to_cam)
+        return source.T_cam_velo @ np.linalg.inv(source.T_velo_to_cam) @ velo_to_cam
+    if "Tr" in keys:
+        if not isinstance(source, KittiOdometrySequence):
+            raise DataError(
+                f"{where}: a KITTI odometry {ODOMETRY_CALIB} (Tr) needs a KITTI odometry sequence as --data"
+            )
+        return source.T_cam_velo @ np.linalg.inv(source.Tr) @ _matrix(keys["Tr"], f"{where}: Tr")
+    raise DataError(
+        f"{where}: a KITTI calibration file needs R and T (calib_velo_to_cam.txt) or Tr "
+        f"(odometry calib.txt); found keys {sorted(keys)}"
+    )
+
+
+def native_calibration_name(source: Any) -> str:
+    """File name of the source's own calibration format (what ``source.write_calibration`` writes)."""
+    if isinstance(source, KittiRawDrive):
+        return VELO_TO_CAM
+    if isinstance(source, KittiOdometrySequence):
+        return ODOMETRY_CALIB
+    if isinstance(source, OwnRigFolder):
+        return RIG_CALIB
+    raise TypeError(f"no native calibration format for {type(source).__name__}")
+
+
+def input_calibration_files(source: Any) -> list[Path]:
+    """The calibration files the source was opened from (never to be written)."""
+    if isinstance(source, KittiRawDrive):
+        return [source.cam_to_cam_file, source.velo_to_cam_file]
+    return [source.calib_file]
+
+
+# --------------------------------------------------------------------------------------- estimation
+
+
+def points_in_view(
+    points: np.ndarray, K: np.ndarray, T_cam_velo: np.ndarray, image_size: tuple[int, int], min_depth: float
+) -> int:
+    """How many points land in the image (height, width) under ``T_cam_velo``, ``min_depth`` m or further."""
+    uv, z = project_points(points, K, T_cam_velo)
+    col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # projection's pixel convention
+    H, W = image_size
+    ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    return int(ok.sum())
+
+
+def _params(T: torch.Tensor) -> np.ndarray:
+    """``...×4×4`` → ``...×6`` (roll, pitch, yaw in degrees, x, y, z in metres)."""
+    p = se3_to_params(T.double()).numpy().copy()
+    p[..., :3] = np.degrees(p[..., :3])
+    return p
+
+
+def reject_outliers(params: np.ndarray, sigma: float) -> np.ndarray:
+    """Boolean mask of the rows of F×6 ``params`` (deg, m) more than ``sigma`` robust σ from the median.
+
+    See the module docstring; all False when ``sigma`` is 0 or fewer than 4 rows are given.
+    """
+    if sigma <= 0 or len(params) < MIN_FRAMES_FOR_OUTLIERS:
+        return np.zeros(len(params), dtype=bool)
+    median = np.median(params, axis=0)
+    robust = np.maximum(MAD_TO_SIGMA * np.median(np.abs(params - median), axis=0), SIGMA_FLOOR)
+    return (np.abs(params - median) > sigma * robust).any(axis=1)
+
+
+def spread(params: np.ndarray, method: str) -> dict[str, dict[str, float]]:
+    """Per-axis spread of per-frame estimates (F×6, deg / m): std, MAD-based σ, IQR and standard error.
+
+    The standard error of the filtered value assumes independent frames (consecutive frames are not), so
+    it is a lower bound; for the median it is 1.2533 · σ_MAD / √F, for the mean std / √F.
+    """
+    n = len(params)
+    std = params.std(axis=0, ddof=1) if n > 1 else np.zeros(6)
+    sigma = MAD_TO_SIGMA * np.median(np.abs(params - np.median(params, axis=0)), axis=0)
+    q25, q75 = np.percentile(params, [25, 75], axis=0)
+    stderr = (1.2533 * sigma if method == "median" else std) / math.sqrt(n)
+    return {
+        axis: {
+            "std": float(std[i]),
+            "sigma_mad": float(sigma[i]),
+            "iqr": float(q75[i] - q25[i]),
+            "standard_error": float(stderr[i]),
+        }
+        for i, axis in enumerate(AXES)
+    }
+
+
+@dataclass
+class CalibrationRun:
+    """What :func:`estimate` computed (float64; transforms are T_cam_velo, LiDAR → camera, metres).
+
+    T_stages: F×(S+1)×4×4 per-frame estimates after each stage (stage 0 = T_init).
+    filtered: (S+1)×4×4 the filtered estimate after each stage over the used frames; ``T_final`` = the last.
+    status: F strings, ``"used"`` or the reason the frame was rejected (see the module docstring).
+    overlay_frames: the frames kept for the overlay images, by position in ``frame_ids``.
+    """
+
+    T_init: np.ndarray
+    T_final: np.ndarray
+    T_stages: np.ndarray
+    filtered: np.ndarray
+    frame_ids: list[str]
+    indices: list[int]
+    points_in_view: np.ndarray
+    status: list[str]
+    method: str
+    stage_names: list[str]
+    seconds: float
+    overlay_frames: dict[int, Frame]
+
+    @property
+    def used(self) -> np.ndarray:
+        return np.array([s == "used" for s in self.status], dtype=bool)
+
+    def rejected(self) -> dict[str, int]:
+        """Reason → number of frames rejected for it."""
+        counts: dict[str, int] = {}
+        for s in self.status:
+            if s != "used":
+                counts[s] = counts.get(s, 0) + 1
+        return counts
+
+    def frame_params(self) -> np.ndarray:
+        """F×6 (deg, m) estimated decalibrations φ̂_i of H_init after the last stage."""
+        return _params(
+            estimated_decalibrations(torch.from_numpy(self.T_stages[:, -1]), torch.from_numpy(self.T_init))
+        )
+
+
+def transform_from_params(values: Sequence[float]) -> np.ndarray:
+    """4×4 from (roll, pitch, yaw in degrees, x, y, z in metres), R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    if len(values) != 6:
+        raise ValueError(f"a transform needs 6 values (roll, pitch, yaw °, x, y, z m), got {len(values)}")
+    p = torch.tensor([*np.radians(values[:3]), *values[3:]], dtype=torch.float64)
+    return params_to_se3(p).numpy()
+
+
+def select_frames(n: int, step: int = 1, max_frames: int | None = None) -> list[int]:
+    """Indices ``0, step, 2·step, …`` of ``n`` frames, at most ``max_frames`` of them."""
+    if step < 1:
+        raise ValueError(f"--frames-step must be >= 1, got {step}")
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
+    return list(range(0, n, step))[:max_frames]
+
+
+def refusal(err: DataError, data: Path | str | None) -> DataError:
+    """``err`` (from opening or loading ``data``) with the hint that ``regnet check`` lists every problem."""
+    if data is None:
+        return err
+    return DataError(f"{err} (refusing {data}; `regnet check {data}` lists every problem)")
+
+
+def load_frames(source: Any, indices: Sequence[int], data: Path | str | None = None) -> list[Frame]:
+    """``source[i]`` for each index; a bad frame is a DataError naming the file (and ``regnet check``)."""
+    try:
+        return [source[i] for i in indices]
+    except DataError as err:
+        raise refusal(err, data) from None
+
+
+def estimate(
+    cascade: Cascade,
+    source: Any,
+    T_init: np.ndarray,
+    indices: Sequence[int],
+    *,
+    batch_size: int = 8,
+    method: str = "median",
+    min_points: int = 500,
+    outlier_sigma: float = 3.5,
+    overlays: int = 3,
+    progress: bool = True,
+    data_hint: Path | str | None = None,
+) -> CalibrationRun:
+    """Run the cascade from ``T_init`` on the frames ``indices`` of ``source`` (cropped to the cascade's
+    crop), reject unusable frames and filter the rest. A DataError if no frame is usable.
+
+    ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read."""
+    if method not in METHODS:
+        raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    if not indices:
+        raise DataError(f"{source.name}: no frames selected")
+    T_init = check_rigid(T_init, "initial calibration")
+    T0 = torch.from_numpy(T_init)
+    min_depth = cascade.experts[0].preprocessing.min_depth
+    picks = (
+        set(np.linspace(0, len(indices) - 1, overlays).round().astype(int).tolist())
+        if overlays > 0
+        else set()
+    )
+    T_stages = np.empty((len(indices), len(cascade) + 1, 4, 4))
+    in_view = np.empty(len(indices), dtype=np.int64)
+    frame_ids: list[str] = []
+    kept: dict[int, Frame] = {}
+    t0 = time.perf_counter()
+    with tqdm(total=len(indices), desc="regnet calibrate", unit="frame", disable=not progress) as bar:
+        for start in range(0, len(indices), batch_size):
+            chunk = range(start, min(start + batch_size, len(indices)))
+            frames = load_frames(source, [indices[j] for j in chunk], data_hint)
+            result = cascade.run_frames(frames, T0)
+            T_stages[chunk.start : chunk.stop] = result.T.transpose(0, 1).numpy()
+            for j, frame in zip(chunk, frames, strict=True):
+                in_view[j] = points_in_view(frame.points, frame.K, T_init, frame.image_size, min_depth)
+                frame_ids.append(frame.frame_id)
+                if j in picks:
+                    kept[j] = frame
+            bar.update(len(frames))
+    seconds = time.perf_counter() - t0
+
+    status = ["used"] * len(indices)
+    for j in range(len(indices)):
+        if in_view[j] < min_points:
+            status[j] = "too_few_points"
+        elif not np.isfinite(T_stages[j]).all():
+            status[j] = "not_finite"
+    candidates = [j for j, s in enumerate(status) if s == "used"]
+    if candidates:
+        phi = _params(estimated_decalibrations(torch.from_numpy(T_stages[candidates, -1]), T0))
+        for j, out in zip(candidates, reject_outliers(phi, outlier_sigma), strict=True):
+            if out:
+                status[j] = "outlier"
+    used = [j for j, s in enumerate(status) if s == "used"]
+    if not used:
+        counts = {s: status.count(s) for s in sorted(set(status))}
+        raise DataError(
+            f"{source.name}: no usable frame among {len(indices)} "
+            f"({', '.join(f'{n} {s}' for s, n in counts.items())}; --min-points is {min_points})"
+        )
+    # stage by stage: (S+1)×F×4×4 estimates of the used frames → (S+1)×4×4
+    per_stage = torch.from_numpy(T_stages[used]).transpose(0, 1)
+    filtered = filter_estimates(per_stage, T0.expand(per_stage.shape[0], 4, 4), method).numpy()
+    return CalibrationRun(
+        T_init,
+        filtered[-1],
+        T_stages,
+        filtered,
+        frame_ids,
+        [int(i) for i in indices],
+        in_view,
+        status,
+        method,
+        [e.name for e in cascade.experts],
+        seconds,
+        kept,
+    )
+
+
+# ------------------------------------------------------------------------------------------- outputs
+
+
+def _pose(T: np.ndarray) -> dict[str, float]:
+    return {k: float(v) for k, v in zip(AXES, _params(torch.from_numpy(T)), strict=True)}
+
+
+def _magnitude(phi: np.ndarray) -> dict[str, float]:
+    """Geodesic angle (deg) and translation norm (m) of a 4×4 transform."""
+    t = torch.from_numpy(phi)
+    return {
+        "angle_deg": float(torch.rad2deg(rotation_angle(t[:3, :3]))),
+        "translation_m": float(t[:3, 3].norm()),
+    }
+
+
+def _error(T: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
+    return {k: float(v) for k, v in pose_error(torch.from_numpy(T), torch.from_numpy(T_ref)).items()}
+
+
+def _matrix_list(T: np.ndarray) -> list[list[float]]:
+    return [[float(v) for v in row] for row in T]
+
+
+def summarize(
+    run: CalibrationRun,
+    *,
+    cascade: Cascade,
+    cascade_file: str | None,
+    data: Path,
+    kind: str,
+    source: Any,
+    T_reference: np.ndarray | None,
+    init_description: str,
+) -> dict[str, Any]:
+    """The contents of calibration.yaml / .json (plain values)."""
+    used = run.used
+    correction = se3_inverse(torch.from_numpy(run.T_final)) @ torch.from_numpy(run.T_init)
+    result: dict[str, Any] = {
+        "format": FORMAT_VERSION,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "T_cam_velo": _matrix_list(run.T_final),
+        "T_cam_velo_params": _pose(run.T_final),
+        "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),
+        "T_init": _matrix_list(run.T_init),
+        "initial_calibration": init_description,
+        "correction": {**_pose(correction.numpy()), **_magnitude(correction.numpy())},
+        "spread": spread(run.frame_params()[used], run.method),
+        "filter": run.method,
+        "frames": {
+            "total": len(source),
+            "selected": len(run.status),
+            "used": int(used.sum()),
+            "rejected": int((~used).sum()),
+            "rejected_by_reason": run.rejected(),
+        },
+        "stages": [
+            {
+                "index": k,
+                "name": "initial" if k == 0 else run.stage_names[k - 1],
+                "correction": _magnitude(
+                    (se3_inverse(torch.from_numpy(T)) @ torch.from_numpy(run.T_init)).numpy()
+                ),
+            }
+            for k, T in enumerate(run.filtered)
+        ],
+        "cascade": {**cascade.describe(), "file": cascade_file},
+        "data": {
+            "path": str(data),
+            "kind": kind,
+            "name": source.name,
+            "crop": list(cascade.crop) if cascade.crop else None,
+            "calibration_files": [str(p) for p in input_calibration_files(source)],
+        },
+        "time": {
+            "seconds": run.seconds,
+            "ms_per_frame": 1e3 * run.seconds / len(run.status),
+            "device": str(cascade.device),
+        },
+    }
+    if T_reference is not None:
+        result["reference"] = {
+            "what": "the data folder's own calibration (the initial calibration differs from it)",
+            "error_before": _error(run.T_init, T_reference),
+            "error_after": _error(run.T_final, T_reference),
+        }
+        for stage, T in zip(result["stages"], run.filtered, strict=True):
+            stage["error"] = _error(T, T_reference)
+    return result
+
+
+def _estimates_csv(run: CalibrationRun, T_reference: np.ndarray | None) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    extra = ["error_angle_deg", "error_translation_m"] if T_reference is not None else []
+    writer.writerow(
+        ["frame_id", "index", "status", "points_in_view", *AXES, "angle_deg", "translation_m", *extra]
+    )
+    params = run.frame_params()
+    for j, fid in enumerate(run.frame_ids):
+        phi = np.linalg.inv(run.T_stages[j, -1]) @ run.T_init
+        row = [
+            fid,
+            run.indices[j],
+            run.status[j],
+            int(run.points_in_view[j]),
+            *(f"{v:.6g}" for v in params[j]),
+            *(f"{v:.6g}" for v in _magnitude(phi).values()),
+        ]
+        if T_reference is not None:
+            err = _error(run.T_stages[j, -1], T_reference)
+            row += [f"{err['angle_deg']:.6g}", f"{err['translation_m']:.6g}"]
+        writer.writerow(row)
+    return buf.getvalue()
+
+
+def _fmt_pose(p: Mapping[str, float]) -> str:
+    return (
+        f"roll {p['roll_deg']:+.3f}°, pitch {p['pitch_deg']:+.3f}°, yaw {p['yaw_deg']:+.3f}°, "
+        f"x {p['x_m']:+.4f} m, y {p['y_m']:+.4f} m, z {p['z_m']:+.4f} m"
+    )
+
+
+def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) -> str:
+    fr, corr = summary["frames"], summary["correction"]
+    lines = [
+        f"# Calibration of {summary['data']['name']}",
+        "",
+        f"* data: `{summary['data']['path']}` ({summary['data']['kind']}), cascade: "
+        f"`{summary['cascade']['file']}` ({len(summary['cascade']['experts'])} experts, "
+        f"{summary['time']['device']})",
+        f"* initial calibration: {summary['initial_calibration']}",
+        f"* frames: {fr['selected']} of {fr['total']} selected, **{fr['used']} used**, "
+        f"{fr['rejected']} rejected"
+        + (
+            f" ({', '.join(f'{n} {r}' for r, n in fr['rejected_by_reason'].items())})"
+            if fr["rejected"]
+            else ""
+        ),
+        f"* filter: {summary['filter']} over the used frames",
+        "",
+        "## Estimate",
+        "",
+        f"`T_cam_velo` (LiDAR → camera, metres), also in the input's own format as `{native}`:",
+        "",
+        "```",
+        *("  ".join(f"{v: .9f}" for v in row) for row in summary["T_cam_velo"]),
+        "```",
+        "",
+        f"Correction of the initial calibration (its estimated decalibration φ̄, LiDAR frame; "
+        f"T_cam_velo = T_init · φ̄⁻¹): {_fmt_pose(corr)} — {corr['angle_deg']:.3f}° / "
+        f"{corr['translation_m']:.4f} m.",
+        "",
+        "Spread of the per-frame estimates (a per-axis uncertainty of one frame; the standard error of the "
+        "filtered value assumes independent frames, so it is a lower bound):",
+        "",
+        "| axis | std | σ (MAD) | IQR | standard error |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for axis, s in summary["spread"].items():
+        lines.append(
+            f"| {axis} | {s['std']:.4g} | {s['sigma_mad']:.4g} | {s['iqr']:.4g} | {s['standard_error']:.4g} |"
+        )
+    if "reference" in summary:
+        ref = summary["reference"]
+        lines += [
+            "",
+            "## Error against the data folder's calibration",
+            "",
+            "| stage | angle (°) | translation (m) |",
+            "| --- | --- | --- |",
+        ]
+        for st in summary["stages"]:
+            lines.append(
+                f"| {st['index']} {st['name']} | {st['error']['angle_deg']:.3f} | "
+                f"{st['error']['translation_m']:.4f} |"
+            )
+        lines += [
+            "",
+            f"Before: {_fmt_pose(ref['error_before'])}.",
+            "",
+            f"After: {_fmt_pose(ref['error_after'])}.",
+        ]
+    overlays = [f for f in files if f.startswith("overlays/")]
+    if overlays:
+        lines += [
+            "",
+            "## Overlays",
+            "",
+            "Top: the initial calibration; below: the estimate"
+            + (", the data folder's calibration" if "reference" in summary else "")
+            + ".",
+        ]
+        lines += [f"![{Path(f).stem}]({f})" for f in overlays]
+    lines += [
+        "",
+        "Per-frame estimates: `estimates.csv`. Full record: `calibration.yaml` / `calibration.json`.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_run(
+    run: CalibrationRun,
+    summary: dict[str, Any],
+    source: Any,
+    folder: Path,
+    T_reference: np.ndarray | None,
+    min_depth: float,
+) -> list[str]:
+    """Every output file of one run into ``folder`` (an empty, private folder); → their relative names."""
+    native = native_calibration_name(source)
+    source.write_calibration(run.T_final, folder / native)
+    files = [native]
+    for _, frame in sorted(run.overlay_frames.items()):
+        stages, labels = [run.T_init, run.T_final], ["initial", "estimate"]
+        if T_reference is not None:  # OpenCV's font has no degree sign
+            labels = [
+                f"{label}: {e['angle_deg']:.2f} deg, {100 * e['translation_m']:.1f} cm off"
+                for label, e in zip(labels, (_error(T, T_reference) for T in stages), strict=True)
+            ]
+            stages, labels = [*stages, T_reference], [*labels, "data folder's calibration"]
+        name = f"overlays/{frame.frame_id.replace('/', '_')}.png"
+        plots.draw_overlays(
+            frame.image, frame.points, frame.K, stages, labels, folder / name, min_depth=min_depth
+        )
+        files.append(name)
+    atomic_write_text(folder / "estimates.csv", _estimates_csv(run, T_reference))
+    files.append("estimates.csv")
+    summary["files"] = sorted([*files, "calibration.yaml", "calibration.json", "report.md"])
+    atomic_write_text(
+        folder / "calibration.yaml",
+        "# regnet calibrate: estimated LiDAR -> camera calibration (docs/calibrate.md)\n"
+        + yaml.safe_dump(summary, sort_keys=False, allow_unicode=True, default_flow_style=None, width=120),
+    )
+    atomic_write_text(folder / "calibration.json", json.dumps(summary, indent=2, ensure_ascii=False) + "\n")
+    atomic_write_text(folder / "report.md", _report_md(summary, files, native))
+    return summary["files"]
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_out_dir(out: Path, data: Path, source: Any) -> None:
+    """Refuse an output folder that is the input folder or the folder of the input calibration."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    forbidden = [(data, "the input folder")]
+    forbidden += [
+        (p.parent, f"the folder of the input calibration {p.name}") for p in input_calibration_files(source)
+    ]
+    for path, what in forbidden:
+        if _same_path(out, path):
+            raise ValueError(
+                f"--out {out}: is {what}; calibrate never writes next to its input, choose another folder"
+            )
+
+
+def _next_run_number(out: Path) -> int:
+    numbers = [int(m.group(1)) for p in out.iterdir() if (m := RUN_PATTERN.match(p.name))]
+    return max(numbers, default=0) + 1
+
+
+def publish(tmp: Path, out: Path) -> Path:
+    """Rename the finished run folder ``tmp`` to the next free ``out/run-NNN``; point ``out/latest`` at it."""
+    # mkdtemp and atomic_write_text create owner-only entries; a published run is as readable as any file
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [tmp, *tmp.rglob("*")]:
+        os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~umask)
+    while True:
+        final = out / f"run-{_next_run_number(out):03d}"
+        try:
+            os.rename(tmp, final)  # atomic; fails if a concurrent run took the name and filled it
+            break
+        except OSError:
+            if not final.exists():
+                raise
+    link = out / f".latest.tmp-{os.getpid()}"
+    link.unlink(missing_ok=True)
+    try:
+        os.symlink(final.name, link)
+        os.replace(link, out / "latest")
+    except OSError as err:  # e.g. a file system without symlinks, or 'latest' is a real folder
+        link.unlink(missing_ok=True)
+        print(f"regnet calibrate: note: could not update {out / 'latest'} ({err})", file=sys.stderr)
+    return final
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet calibrate",
+        description="Estimate T_cam_velo of a KITTI raw drive, KITTI odometry sequence or own-rig folder "
+        "with "
+        "a cascade, filtered over the sequence; no ground truth needed. Writes a new DIR/run-NNN folder "
+        "(see docs/calibrate.md).",
+    )
+    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/offline.yaml")
+    p.add_argument(
+        "--data",
+        required=True,
+        type=Path,
+        help="KITTI raw drive folder, KITTI odometry sequence folder or own-rig folder",
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        help="initial calibration: calib_velo_to_cam.txt, odometry calib.txt, calib.yaml, "
+        "calibration.yaml, or a 4x4 in .txt/.npy/.yaml/.json (default: the folder's own)",
+    )
+    p.add_argument(
+        "--inject-decalibration",
+        type=float,
+        nargs=6,
+        metavar=("ROLL", "PITCH", "YAW", "X", "Y", "Z"),
+        help="demo/test: start from the initial calibration decalibrated by this φ (degrees, "
+        "metres; H_init · φ); the folder's calibration then serves as the reference",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="output folder (default runs/calibrate/<data name>); each run writes a new run-NNN folder in it",
+    )
+    p.add_argument(
+        "--filter",
+        default="median",
+        choices=METHODS,
+        help="temporal filter over the sequence (default median, the paper's best)",
+    )
+    p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+    p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
+    p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
+    p.add_argument(
+        "--min-points",
+        type=int,
+        default=500,
+        help="reject frames with fewer LiDAR points in the image under the initial calibration (default 500)",
+    )
+    p.add_argument(
+        "--outlier-sigma",
+        type=float,
+        default=3.5,
+        help="reject frames this many robust σ from the median in any axis (default 3.5; 0 = off)",
+    )
+    p.add_argument(
+        "--overlays", type=int, default=3, help="frames to draw before/after overlays of (default 3)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def calibrate(
+    cascade: Cascade,
+    data: Path,
+    out: Path | None = None,
+    init: Path | None = None,
+    inject: Sequence[float] | None = None,
+    *,
+    cascade_file: str | None = None,
+    method: str = "median",
+    batch_size: int = 8,
+    max_frames: int | None = None,
+    frames_step: int = 1,
+    min_points: int = 500,
+    outlier_sigma: float = 3.5,
+    overlays: int = 3,
+    progress: bool = True,
+) -> tuple[Path, dict[str, Any]]:
+    """Calibrate the recording ``data`` with ``cascade`` and write a run folder; → (its path, the summary)."""
+    data = Path(data)
+    try:
+        kind = detect_layout(data)
+        source = open_source(data, crop=cascade.crop)
+    except DataError as err:
+        raise refusal(err, data) from None
+    out = Path(out) if out is not None else Path("runs") / "calibrate" / source.name
+    check_out_dir(out, data, source)
+    T_folder = np.asarray(source.T_cam_velo, dtype=np.float64)
+    if init is not None:
+        T_init, description = read_calibration(init, source), f"{init}"
+    else:
+        T_init, description = (
+            T_folder.copy(),
+            f"the data folder's own ({input_calibration_files(source)[-1]})",
+        )
+    if inject is not None:
+        T_init = T_init @ transform_from_params(inject)
+        description += (
+            f", decalibrated by φ = roll {inject[0]}°, pitch {inject[1]}°, yaw {inject[2]}°, "
+            f"x {inject[3]} m, y {inject[4]} m, z {inject[5]} m (--inject-decalibration)"
+        )
+    T_reference = None if np.allclose(T_init, T_folder, rtol=0, atol=1e-9) else T_folder
+    indices = select_frames(len(source), frames_step, max_frames)
+    run = estimate(
+        cascade,
+        source,
+        T_init,
+        indices,
+        batch_size=batch_size,
+        method=method,
+        min_points=min_points,
+        outlier_sigma=outlier_sigma,
+        overlays=overlays,
+        progress=progress,
+        data_hint=data,
+    )
+    summary = summarize(
+        run,
+        cascade=cascade,
+        cascade_file=cascade_file,
+        data=data,
+        kind=kind,
+        source=source,
+        T_reference=T_reference,
+        init_description=description,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".run-", suffix=".tmp", dir=out))
+    try:
+        write_run(run, summary, source, tmp, T_reference, cascade.experts[0].preprocessing.min_depth)
+        final = publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final, summary
+
+
+def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
+    fr, corr = summary["frames"], summary["correction"]
+    rejected = ", ".join(f"{n} {r}" for r, n in fr["rejected_by_reason"].items())
+    print(
+        f"{summary['data']['name']} ({summary['data']['kind']}): {fr['selected']} frames, {fr['used']} used, "
+        f"{fr['rejected']} rejected{f' ({rejected})' if rejected else ''}; {summary['filter']} filter; "
+        f"{summary['time']['ms_per_frame']:.1f} ms/frame on {summary['time']['device']}"
+    )
+    print("estimated T_cam_velo (LiDAR -> camera, metres):")
+    for row in summary["T_cam_velo"]:
+        print("  " + "  ".join(f"{v: .9f}" for v in row))
+    print(
+        f"correction of the initial calibration: {_fmt_pose(corr)} ({corr['angle_deg']:.3f}° / "
+        f"{corr['translation_m']:.4f} m)"
+    )
+    sig = summary["spread"]
+    print(
+        "per-frame spread (σ from MAD): "
+        + ", ".join(
+            f"{a.rsplit('_', 1)[0]} {sig[a]['sigma_mad']:.3g}{'°' if a.endswith('deg') else ' m'}"
+            for a in AXES
+        )
+    )
+    if "reference" in summary:
+        b, a = summary["reference"]["error_before"], summary["reference"]["error_after"]
+        print(
+            f"error against the data folder's calibration: before {b['angle_deg']:.3f}° / "
+            f"{b['translation_m']:.4f} m, after {a['angle_deg']:.3f}° / {a['translation_m']:.4f} m"
+        )
+    print(f"wrote {folder} ({', '.join(summary['files'])})")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
+    from regnet_pl.evaluation import resolve_device
+
+    args = _parser().parse_args(argv)
+    cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
+    folder, summary = calibrate(
+        cascade,
+        args.data,
+        args.out,
+        args.init,
+        args.inject_decalibration,
+        cascade_file=str(args.cascade),
+        method=args.filter,
+        batch_size=args.batch_size,
+        max_frames=args.max_frames,
+        frames_step=args.frames_step,
+        min_points=args.min_points,
+        outlier_sigma=args.outlier_sigma,
+        overlays=args.overlays,
+        progress=not args.quiet,
+    )
+    print_summary(summary, folder)
+    return 0

@@ -1,0 +1,515 @@
+"""Iterative refinement with expert networks (paper Sec. III-C, IV-C): the cascade.
+
+Each stage re-projects the LiDAR points with the current estimate, at its own expert's network
+resolution and with its own preprocessing, and applies the expert's prediction:
+``Ĥ ← Ĥ · φ̂⁻¹`` (Ĥ = H_init before the first stage). Conventions as in :mod:`regnet_pl.geometry`:
+``T_cam_velo`` maps LiDAR points (metres) into the camera frame, φ acts in the LiDAR frame.
+
+A cascade file (``conf/cascade/*.yaml``) names its experts in stage order::
+
+    name: offline
+    representation: dual_quaternion      # optional: every expert must have been trained for it
+    tracking_uri: sqlite:///mlflow.db    # optional: resolves runs:/ and models:/ URIs (else the caller's)
+    experts:
+      - runs/experts/e1_20deg_1.5m/checkpoints/best.ckpt      # path, relative to the working directory
+      - name: e2                                               # or a mapping
+        checkpoint: runs:/<run_id>/checkpoints/best.ckpt       # MLflow artifact / model URIs work too
+        preprocessing: {crop: [370, 1224], scale: 0.25, densify_kernel: 3, min_depth: 1.0}
+
+Preprocessing (crop, scale, densify kernel, minimum depth) comes from each expert's checkpoint (the
+DataModule's hyperparameters Lightning stores in it), so an expert trained at scale 0.25 sees a 0.25-scale
+projection. A ``preprocessing`` mapping in the cascade file is only needed for checkpoints that lack them.
+
+One input for the whole cascade: all experts must share the crop (frames are cropped once, by the
+source: ``open_source(path, crop=cascade.crop)``); scale, densify kernel and minimum depth may differ per
+expert, because every stage projects afresh anyway.
+
+Batched: a batch of B frames is padded once (points + valid mask) and moved to the device once
+(:meth:`Cascade.prepare`); each stage is then one batched projection, one densify and one forward.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+import torch
+import yaml
+from torch import Tensor
+
+from regnet_pl.data.datamodule import scale_intrinsics
+from regnet_pl.data.frame import Frame
+from regnet_pl.geometry import check_representation, se3_inverse
+from regnet_pl.projection import densify, project_inverse_depth
+
+__all__ = ["Cascade", "CascadeError", "CascadeResult", "Expert", "PhiPredictor", "PreparedBatch",
+           "Preprocessing", "resolve_checkpoint"]
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+_MLFLOW_SCHEMES = ("runs:/", "models:/", "mlflow-artifacts:/")
+_FILE_KEYS = {"name", "representation", "tracking_uri", "experts"}
+_EXPERT_KEYS = {"name", "checkpoint", "preprocessing"}
+
+
+class CascadeError(ValueError):
+    """A cascade file or its experts cannot be used; the message names the file and what is wrong."""
+
+
+class PhiPredictor(Protocol):
+    """What a stage needs from an expert model (``RegNet`` implements it)."""
+
+    def predict_phi(self, image: Tensor, depth: Tensor) -> Tensor:
+        """image B×3×H×W RGB [0, 1], depth B×1×H×W densified inverse depth (1/m) → φ̂ B×4×4 float64."""
+        ...
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """How an expert's inputs were made in training (the DataModule's settings).
+
+    crop: (height, width) the source crops every frame to, None = the source's own size.
+    scale: resize factor from the crop to the network input. densify_kernel: max-pool window (pixels at
+    network size). min_depth: points closer to the camera are dropped (metres).
+    """
+
+    crop: tuple[int, int] | None
+    scale: float
+    densify_kernel: int
+    min_depth: float
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], where: str) -> Preprocessing:
+        """From the DataModule's hyperparameters (or a cascade file's ``preprocessing``); errors name
+        ``where``."""
+        missing = [k for k in ("scale", "densify_kernel", "min_depth") if k not in values]
+        if missing:
+            raise CascadeError(f"{where}: preprocessing lacks {', '.join(missing)}")
+        crop = values.get("crop")
+        try:
+            crop = None if crop is None else (int(crop[0]), int(crop[1]))
+            out = cls(crop, float(values["scale"]), int(values["densify_kernel"]), float(values["min_depth"]))
+        except (TypeError, ValueError, IndexError) as err:
+            raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} ({err})") from None
+        if crop is not None and (len(values["crop"]) != 2 or min(crop) < 1):
+            raise CascadeError(f"{where}: preprocessing crop must be [height, width], got {values['crop']!r}")
+        if not (out.scale > 0 and out.min_depth > 0 and out.densify_kernel >= 1 and out.densify_kernel % 2):
+            raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} (needs scale > 0, min_depth > 0 "
+                               f"and an odd densify_kernel)")
+        return out
+
+    def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
+        """Network input (height, width) for a cropped image of ``image_size`` (as the DataModule rounds)."""
+        return round(image_size[0] * self.scale), round(image_size[1] * self.scale)
+
+
+@dataclass
+class Expert:
+    """One stage: a model predicting φ̂ and the preprocessing it was trained with.
+
+    ``max_rotation_deg`` / ``max_translation_m`` / ``representation`` describe its training range
+    (from the checkpoint; None for models that do not say). ``source`` names where it came from.
+    """
+
+    model: PhiPredictor
+    preprocessing: Preprocessing
+    name: str
+    source: str = "<memory>"
+    max_rotation_deg: float | None = None
+    max_translation_m: float | None = None
+    representation: str | None = None
+    input_size: tuple[int, int] | None = None
+
+    @classmethod
+    def from_model(cls, model: Any, preprocessing: Preprocessing, name: str | None = None,
+                   source: str = "<memory>") -> Expert:
+        """Wrap a model (a ``RegNet`` or any :class:`PhiPredictor` with ``hparams``) for a stage."""
+        hp = getattr(model, "hparams", None) or {}
+        get = hp.get if isinstance(hp, Mapping) else lambda k, d=None: getattr(hp, k, d)
+        size = get("input_size")
+        rot, trans = get("max_rotation_deg"), get("max_translation_m")
+        if name is None:
+            name = f"{rot:g}deg_{trans:g}m" if rot is not None and trans is not None else type(model).__name__
+        return cls(model, preprocessing, name, source,
+                   None if rot is None else float(rot), None if trans is None else float(trans),
+                   get("representation"), None if size is None else (int(size[0]), int(size[1])))
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, name: str | None = None,
+                        preprocessing: Preprocessing | None = None, source: str | None = None) -> Expert:
+        """Load a Lightning checkpoint of :class:`~regnet_pl.models.regnet.RegNet` (eval mode, CPU).
+
+        The preprocessing is read from the checkpoint's ``datamodule_hyper_parameters`` unless given.
+        """
+        from regnet_pl.models.regnet import RegNet  # the cascade itself needs only PhiPredictor
+
+        path = os.fspath(path)
+        source = source or path
+        model = RegNet.load_expert(path)
+        if preprocessing is None:
+            # mmap: reading the DataModule's few values does not load the weights a second time
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            dm = checkpoint.get("datamodule_hyper_parameters")
+            if not isinstance(dm, Mapping):
+                raise CascadeError(
+                    f"{source}: the checkpoint stores no DataModule hyperparameters (crop, scale, "
+                    f"densify_kernel, min_depth); give them as 'preprocessing' for this expert in the "
+                    f"cascade file"
+                )
+            preprocessing = Preprocessing.from_mapping(dm, f"{source} (datamodule_hyper_parameters)")
+        expert = cls.from_model(model, preprocessing, name, source)
+        if expert.input_size is not None and preprocessing.crop is not None:
+            expected = preprocessing.network_size(preprocessing.crop)
+            if expected != expert.input_size:
+                raise CascadeError(
+                    f"{source}: model input_size {expert.input_size} does not match its preprocessing "
+                    f"(crop {preprocessing.crop} × scale {preprocessing.scale} = {expected})"
+                )
+        return expert
+
+    def describe(self) -> dict[str, Any]:
+        """Plain values for reports (JSON, MLflow params)."""
+        p = self.preprocessing
+        return {"name": self.name, "source": self.source, "representation": self.representation,
+                "max_rotation_deg": self.max_rotation_deg, "max_translation_m": self.max_translation_m,
+                "input_size": list(self.input_size) if self.input_size else None,
+                "crop": list(p.crop) if p.crop else None, "scale": p.scale,
+                "densify_kernel": p.densify_kernel, "min_depth": p.min_depth}
+
+
+@dataclass
+class PreparedBatch:
+    """A batch of frames on the cascade's device, reusable for any number of initial calibrations.
+
+    points: B×N×C float32 (LiDAR frame, metres), zero-padded; valid: B×N bool, None when nothing is padded.
+    images / K: per network scale, B×3×h×w RGB [0, 1] float32 and B×3×3 float64 intrinsics (pixels).
+    image_size: (height, width) of the (cropped) frames.
+    """
+
+    points: Tensor
+    valid: Tensor | None
+    images: dict[float, Tensor]
+    K: dict[float, Tensor]
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass
+class CascadeResult:
+    """Estimates of every stage, on the CPU, float64.
+
+    T: (S+1)×B×4×4 ``T_cam_velo`` estimates; ``T[0]`` = H_init, ``T[k]`` after stage k.
+    phi: S×B×4×4, each stage's own prediction φ̂ (``T[k] = T[k-1] · φ̂_k⁻¹``).
+    seconds: S wall-clock seconds of each stage for the whole batch (projection, densify, forward, update).
+    stage_names: S expert names.
+    """
+
+    T: Tensor
+    phi: Tensor
+    seconds: list[float]
+    stage_names: list[str]
+    prepare_seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def final(self) -> Tensor:
+        """B×4×4: the cascade's estimate after its last stage."""
+        return self.T[-1]
+
+    def decalibration(self) -> Tensor:
+        """(S+1)×B×4×4: the estimated decalibration after each stage, φ̂ = inverse(Ĥ) · H_init."""
+        return se3_inverse(self.T) @ self.T[0]
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _as_batch(x: Tensor | np.ndarray, batch: int, name: str, shape: tuple[int, int]) -> Tensor:
+    t = torch.as_tensor(x, dtype=torch.float64)
+    if t.shape == shape:
+        t = t.expand(batch, *shape)
+    if t.shape != (batch, *shape):
+        raise ValueError(f"{name}: expected {shape[0]}×{shape[1]} or {batch}×{shape[0]}×{shape[1]}, "
+                         f"got {tuple(t.shape)}")
+    return t
+
+
+class Cascade:
+    """Experts applied in order, each re-projecting with the estimate of the one before (paper Sec. III-C).
+
+    ``Cascade(experts, device=...)`` or :meth:`from_yaml`. All experts must share the crop (see the module
+    docstring). ``run(images, points, K, T_init)`` → :class:`CascadeResult`.
+    """
+
+    def __init__(self, experts: Sequence[Expert], name: str = "cascade", device: str | torch.device = "cpu",
+                 source: str = "<memory>") -> None:
+        if not experts:
+            raise CascadeError(f"{source}: a cascade needs at least one expert")
+        first = experts[0]
+        for e in experts[1:]:
+            if e.preprocessing.crop != first.preprocessing.crop:
+                raise CascadeError(
+                    f"{source}: expert {e.name!r} ({e.source}) was trained on crop {e.preprocessing.crop} "
+                    f"but the first expert {first.name!r} ({first.source}) on {first.preprocessing.crop}; "
+                    f"a cascade takes one input, so all its experts must share the crop (height, width)"
+                )
+        ranges = [(e.max_rotation_deg, e.max_translation_m) for e in experts]
+        for i in range(1, len(ranges)):
+            prev, cur = ranges[i - 1], ranges[i]
+            if None not in prev and None not in cur and (cur[0] > prev[0] or cur[1] > prev[1]):
+                warnings.warn(f"{source}: expert {experts[i].name!r} has a larger range {cur} than the "
+                              f"stage before it {prev}; experts usually go from large to small ranges",
+                              stacklevel=2)
+        self.experts = list(experts)
+        self.name = name
+        self.source = source
+        self.device = torch.device("cpu")
+        self.to(device)
+
+    # -------------------------------------------------------------------------------------- building
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
+                  tracking_uri: str | None = None) -> Cascade:
+        """Load a cascade file (format in the module docstring).
+
+        ``tracking_uri`` resolves MLflow URIs of a file that names none (default sqlite:///mlflow.db).
+        """
+        path = Path(path)
+        where = str(path)
+        if not path.is_file():
+            raise CascadeError(f"{where}: cascade file not found")
+        try:
+            data = yaml.safe_load(path.read_text())
+        except (yaml.YAMLError, UnicodeDecodeError) as err:
+            raise CascadeError(f"{where}: not valid YAML ({err})") from None
+        if not isinstance(data, Mapping) or "experts" not in data:
+            raise CascadeError(f"{where}: a cascade file is a mapping with an 'experts' list")
+        unknown = set(data) - _FILE_KEYS
+        if unknown:
+            raise CascadeError(f"{where}: unknown key(s) {sorted(unknown)}; expected some of "
+                               f"{sorted(_FILE_KEYS)}")
+        entries = data["experts"]
+        if not isinstance(entries, list) or not entries:
+            raise CascadeError(f"{where}: 'experts' must be a non-empty list of checkpoints")
+        representation = data.get("representation")
+        if representation is not None:
+            try:
+                check_representation(representation)
+            except ValueError as err:
+                raise CascadeError(f"{where}: representation: {err}") from None
+        uri = data.get("tracking_uri") or tracking_uri or DEFAULT_TRACKING_URI
+        experts = []
+        for i, entry in enumerate(entries):
+            spot = f"{where}: experts[{i}]"
+            if isinstance(entry, str):
+                entry = {"checkpoint": entry}
+            if not isinstance(entry, Mapping) or "checkpoint" not in entry:
+                raise CascadeError(f"{spot}: expected a checkpoint path/URI or a mapping with 'checkpoint'")
+            unknown = set(entry) - _EXPERT_KEYS
+            if unknown:
+                raise CascadeError(f"{spot}: unknown key(s) {sorted(unknown)}; expected some of "
+                                   f"{sorted(_EXPERT_KEYS)}")
+            prep = entry.get("preprocessing")
+            if prep is not None:
+                if not isinstance(prep, Mapping):
+                    raise CascadeError(f"{spot}: 'preprocessing' must be a mapping")
+                prep = Preprocessing.from_mapping(prep, f"{spot} preprocessing")
+            ref = str(entry["checkpoint"])
+            with resolve_checkpoint(ref, uri, where) as local:
+                try:
+                    expert = Expert.from_checkpoint(local, entry.get("name"), prep, source=ref)
+                except (FileNotFoundError, ValueError) as err:
+                    if isinstance(err, CascadeError):
+                        raise CascadeError(f"{where}: {err}") from None
+                    raise CascadeError(f"{where}: expert {ref}: {err}") from None
+            if representation is not None and expert.representation != representation:
+                raise CascadeError(
+                    f"{where}: expert {ref} was trained for representation {expert.representation!r}, "
+                    f"but the cascade file says {representation!r}"
+                )
+            experts.append(expert)
+        return cls(experts, name=str(data.get("name") or path.stem), device=device, source=where)
+
+    def to(self, device: str | torch.device) -> Cascade:
+        """Move every expert model to ``device`` (models without ``.to`` stay where they are)."""
+        self.device = torch.device(device)
+        for e in self.experts:
+            if hasattr(e.model, "to"):
+                e.model.to(self.device)
+        return self
+
+    def subset(self, indices: Sequence[int]) -> Cascade:
+        """A cascade of some of these experts (same device), e.g. ``[k]`` to run expert k alone."""
+        return Cascade([self.experts[i] for i in indices], self.name, self.device, self.source)
+
+    @property
+    def crop(self) -> tuple[int, int] | None:
+        """(height, width) every frame must be cropped to (pass it to ``open_source``), None = uncropped."""
+        return self.experts[0].preprocessing.crop
+
+    def __len__(self) -> int:
+        return len(self.experts)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, "file": self.source, "crop": list(self.crop) if self.crop else None,
+                "experts": [e.describe() for e in self.experts]}
+
+    # --------------------------------------------------------------------------------------- running
+
+    def prepare(self, images: Sequence[np.ndarray] | np.ndarray, points: Sequence[np.ndarray | Tensor],
+                K: Tensor | np.ndarray) -> PreparedBatch:
+        """Pad, resize and move a batch of frames once; the result serves any number of ``run_prepared``.
+
+        images: B images H×W×3 uint8 RGB (or one B×H×W×3 array), already cropped to :attr:`crop`.
+        points: B scans N_i×3 or N_i×4 (LiDAR frame, metres). K: 3×3 or B×3×3 intrinsics of the crop (pixels).
+        """
+        batch = len(images)
+        if batch == 0 or len(points) != batch:
+            raise ValueError(f"prepare: need as many point clouds as images (>= 1), got {len(points)} "
+                             f"and {batch}")
+        sizes = {tuple(int(s) for s in im.shape[:2]) for im in images}
+        if len(sizes) != 1:
+            raise ValueError(f"prepare: all images of a batch must have one size, got {sorted(sizes)}")
+        size = sizes.pop()
+        if self.crop is not None and size != self.crop:
+            raise ValueError(f"prepare: images are {size[0]}×{size[1]} but the cascade's experts were "
+                             f"trained on the crop {self.crop[0]}×{self.crop[1]}; open the source with "
+                             f"crop=cascade.crop")
+        for e in self.experts:
+            if e.input_size is not None and e.preprocessing.network_size(size) != e.input_size:
+                raise ValueError(f"prepare: images of {size[0]}×{size[1]} at scale {e.preprocessing.scale} "
+                                 f"give {e.preprocessing.network_size(size)}, but expert {e.name!r} "
+                                 f"({e.source}) takes {e.input_size}")
+        K = _as_batch(K, batch, "K", (3, 3))
+        clouds = [torch.as_tensor(p, dtype=torch.float32) for p in points]
+        width = {int(p.shape[-1]) for p in clouds}
+        if len(width) != 1 or width.pop() not in (3, 4) or any(p.ndim != 2 for p in clouds):
+            raise ValueError("prepare: every point cloud must be N×3 or N×4 (the same for the whole batch)")
+        n = max(int(p.shape[0]) for p in clouds)
+        padded = torch.zeros(batch, n, clouds[0].shape[1], dtype=torch.float32)
+        valid = torch.zeros(batch, n, dtype=torch.bool)
+        for i, p in enumerate(clouds):
+            padded[i, : p.shape[0]] = p
+            valid[i, : p.shape[0]] = True
+        scales = sorted({e.preprocessing.scale for e in self.experts})
+        prepared = PreparedBatch(
+            points=padded.to(self.device),
+            valid=None if bool(valid.all()) else valid.to(self.device),
+            images={s: self._image_tensor(images, s, size).to(self.device) for s in scales},
+            K={s: torch.from_numpy(np.stack([scale_intrinsics(k.numpy(), s) for k in K])).to(self.device)
+               for s in scales},
+            image_size=size,
+        )
+        return prepared
+
+    @staticmethod
+    def _image_tensor(images: Sequence[np.ndarray], scale: float, size: tuple[int, int]) -> Tensor:
+        # the DataModule's resize (FrameInputs.image_tensor): cv2 INTER_AREA, then [0, 1] floats
+        h, w = round(size[0] * scale), round(size[1] * scale)
+        out = np.stack([im if scale == 1.0 else cv2.resize(np.ascontiguousarray(im), (w, h),
+                                                           interpolation=cv2.INTER_AREA) for im in images])
+        return torch.from_numpy(out).permute(0, 3, 1, 2).float().div_(255.0)
+
+    @torch.inference_mode()
+    def run_prepared(self, batch: PreparedBatch, T_init: Tensor | np.ndarray) -> CascadeResult:
+        """Every stage on a prepared batch, from initial calibrations T_init (4×4 or B×4×4, LiDAR→camera)."""
+        B = len(batch)
+        T = _as_batch(T_init, B, "T_init", (4, 4)).to(self.device)
+        estimates, phis, seconds = [T], [], []
+        for e in self.experts:
+            p = e.preprocessing
+            _sync(self.device)
+            t0 = time.perf_counter()
+            size = p.network_size(batch.image_size)
+            sparse = project_inverse_depth(batch.points, batch.K[p.scale], T, size, min_depth=p.min_depth,
+                                           valid=batch.valid)
+            depth = densify(sparse, p.densify_kernel).unsqueeze(1)
+            phi = e.model.predict_phi(batch.images[p.scale], depth).to(self.device, torch.float64)
+            if phi.shape != (B, 4, 4):
+                raise ValueError(f"expert {e.name!r} ({e.source}) returned φ̂ of shape {tuple(phi.shape)}, "
+                                 f"expected {(B, 4, 4)}")
+            T = T @ se3_inverse(phi)  # paper Sec. III-C: Ĥ = H_init · φ̂⁻¹, iterated
+            _sync(self.device)
+            seconds.append(time.perf_counter() - t0)
+            estimates.append(T)
+            phis.append(phi)
+        return CascadeResult(torch.stack(estimates).cpu(), torch.stack(phis).cpu(), seconds,
+                             [e.name for e in self.experts])
+
+    def run(self, images: Sequence[np.ndarray] | np.ndarray, points: Sequence[np.ndarray | Tensor],
+            K: Tensor | np.ndarray, T_init: Tensor | np.ndarray) -> CascadeResult:
+        """The cascade on a batch of frames (inputs as for :meth:`prepare`) from T_init (4×4 or B×4×4)."""
+        t0 = time.perf_counter()
+        batch = self.prepare(images, points, K)
+        prepare_seconds = time.perf_counter() - t0
+        result = self.run_prepared(batch, T_init)
+        result.prepare_seconds = prepare_seconds
+        return result
+
+    def prepare_frames(self, frames: Sequence[Frame]) -> PreparedBatch:
+        """:meth:`prepare` for :class:`~regnet_pl.data.frame.Frame` objects (cropped to :attr:`crop`)."""
+        return self.prepare([f.image for f in frames], [f.points for f in frames],
+                            np.stack([f.K for f in frames]))
+
+    def run_frames(self, frames: Sequence[Frame], T_init: Tensor | np.ndarray | None = None) -> CascadeResult:
+        """The cascade on frames; T_init defaults to each frame's ``T_cam_velo`` (the rig's calibration)."""
+        if T_init is None:
+            T_init = torch.from_numpy(np.stack([f.T_cam_velo for f in frames]))
+        return self.run_prepared(self.prepare_frames(frames), T_init)
+
+
+class resolve_checkpoint:
+    """Context manager: a local checkpoint file for a path or an MLflow URI (downloaded to a temp folder).
+
+    Paths are relative to the working directory. URIs (``runs:/<run>/<path>``, ``models:/<name>/<ver>``,
+    ``mlflow-artifacts:/…``) are downloaded with ``mlflow.artifacts.download_artifacts`` from
+    ``tracking_uri``; a download that is a folder (an MLflow model) must hold exactly one ``*.ckpt``.
+    """
+
+    def __init__(self, ref: str, tracking_uri: str, where: str) -> None:
+        self.ref, self.tracking_uri, self.where = ref, tracking_uri, where
+        self._tmp: tempfile.TemporaryDirectory | None = None
+
+    def __enter__(self) -> Path:
+        if not self.ref.startswith(_MLFLOW_SCHEMES):
+            path = Path(self.ref).expanduser()
+            if not path.is_file():
+                raise CascadeError(f"{self.where}: expert checkpoint not found: {self.ref} "
+                                   f"(relative paths are taken from the working directory {Path.cwd()})")
+            return path
+        import mlflow.artifacts
+        from mlflow.exceptions import MlflowException
+
+        self._tmp = tempfile.TemporaryDirectory(prefix="regnet-cascade-")
+        try:
+            local = Path(mlflow.artifacts.download_artifacts(artifact_uri=self.ref, dst_path=self._tmp.name,
+                                                             tracking_uri=self.tracking_uri))
+        except (MlflowException, OSError) as err:
+            self.__exit__()
+            raise CascadeError(f"{self.where}: cannot fetch expert {self.ref} from MLflow at "
+                               f"{self.tracking_uri} ({err})") from None
+        if local.is_dir():
+            found = sorted(local.rglob("*.ckpt"))
+            if len(found) != 1:
+                self.__exit__()
+                raise CascadeError(f"{self.where}: {self.ref} holds {len(found)} .ckpt files, expected "
+                                   f"exactly one")
+            local = found[0]
+        return local
+
+    def __exit__(self, *exc: object) -> None:
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None

@@ -1,0 +1,178 @@
+"""``regnet demo`` (``make demo``): the whole method on the embedded synthetic data, on a CPU, in minutes.
+
+1. generates the synthetic drives (:func:`regnet_pl.data.synthetic.generate`; drives already there are kept);
+2. trains the five experts with :func:`regnet_pl.experts.train_experts` (short CPU schedule);
+3. evaluates the offline cascade with the paper's protocol (:func:`regnet_pl.evaluation.evaluate`) on the
+   held-out test drive and prints the table: the error before the cascade and after every stage;
+4. logs everything to MLflow — one ``demo`` parent run with the expert trainings and the evaluation as
+   children — and says how to open it (``make ui``).
+
+Settings come from ``conf/demo.yaml`` (keys documented there); a few can be overridden on the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
+from regnet_pl.data.frame import DataError
+
+DEFAULT_CONFIG = Path("conf/demo.yaml")
+_KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "out_dir", "evaluate", "tracking_uri",
+         "experiment", "torch_threads"}
+_EVAL_KEYS = {"data", "perturbations", "passes", "filter", "batch_size"}
+
+
+def load_settings(path: Path) -> dict[str, Any]:
+    """``conf/demo.yaml``-style settings; a ValueError names the file and the key that is wrong."""
+    if not path.is_file():
+        raise ValueError(f"{path}: demo settings not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: not valid YAML ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of settings")
+    for key, allowed in (("", _KEYS), ("evaluate.", _EVAL_KEYS)):
+        section = data if not key else data.get("evaluate") or {}
+        unknown = set(section) - allowed
+        if unknown:
+            raise ValueError(f"{path}: unknown key(s) {', '.join(key + k for k in sorted(unknown))}")
+    missing = [k for k in ("synthetic", "fit_configs", "experts", "out_dir", "evaluate") if k not in data]
+    if missing:
+        raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
+    if not isinstance(data["experts"], dict):
+        raise ValueError(f"{path}: experts must map expert names (e1 … e5) to their fit overrides")
+    return data
+
+
+def _overrides(values: dict[str, Any] | None) -> list[str]:
+    """``{"trainer.max_steps": 500}`` → ``["--trainer.max_steps=500"]``."""
+    return [f"--{k}={v}" for k, v in (values or {}).items()]
+
+
+def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | None = None,
+             tracking_uri: str | None = None, experiment: str | None = None) -> int:
+    """Run the demo; → 0 when the error fell at every stage, 1 otherwise."""
+    from mlflow import MlflowClient
+
+    from regnet_pl.data.synthetic import generate
+    from regnet_pl.evaluation import evaluate, falls_stage_by_stage
+    from regnet_pl.experts import expert_configs, train_experts
+
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    if settings.get("torch_threads"):
+        # One intra-op thread per process: with data loading in a worker process the two processes fill two
+        # cores, and small tensor ops do not stall on oversubscribed OpenMP threads (on a shared machine a
+        # 2-thread training ran 3-8x slower than a 1-thread one, see conf/demo.yaml).
+        torch.set_num_threads(int(settings["torch_threads"]))
+    uri = tracking_uri or settings.get("tracking_uri", DEFAULT_TRACKING_URI)
+    exp_name = experiment or settings.get("experiment", "regnet-demo")
+    out_dir = Path(settings["out_dir"])
+
+    synth = dict(settings["synthetic"])
+    data_dir = Path(synth.pop("out"))
+    print(f"[1/3] synthetic drives → {data_dir} ({synth})", flush=True)
+    generate(data_dir, progress=True, **synth)
+    timings["synthetic_s"] = time.perf_counter() - t0
+
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(exp_name)
+    exp_id = exp.experiment_id if exp else client.create_experiment(exp_name)
+    parent = client.create_run(exp_id, run_name="demo", tags={"regnet.kind": "demo"}).info.run_id
+    status = "FAILED"
+    try:
+        all_experts = expert_configs()
+        per_expert: dict[str, list[str]] = {}
+        for token, values in settings["experts"].items():
+            names = [n for n in all_experts if n == token or n.split("_")[0] == token]
+            if not names:
+                raise ValueError(f"demo settings: experts: no expert {token!r}; known: "
+                                 f"{', '.join(all_experts)}")
+            values = dict(values or {})
+            if steps_scale != 1.0 and "trainer.max_steps" in values:
+                values["trainer.max_steps"] = max(1, round(values["trainer.max_steps"] * steps_scale))
+            per_expert[names[0]] = _overrides(values)
+        only = ",".join(per_expert)
+        print(f"[2/3] training {len(per_expert)} experts ({only})", flush=True)
+        t1 = time.perf_counter()
+        train_experts([Path(c) for c in settings["fit_configs"]], out_dir / "experts", only=only,
+                      cascade_dir=out_dir, tracking_uri=uri, experiment=exp_name, parent_run_id=parent,
+                      per_expert_overrides=per_expert, warm_start=bool(settings.get("warm_start", False)))
+        timings["training_s"] = time.perf_counter() - t1
+
+        ev = settings["evaluate"]
+        print("[3/3] evaluating the offline cascade with the paper's protocol", flush=True)
+        t2 = time.perf_counter()
+        cascade_file = out_dir / "offline.yaml"
+        cascade = Cascade.from_yaml(cascade_file)
+        filter_method = ev.get("filter", "median")
+        results = evaluate(cascade, cascade_file, [str(data_dir / d) for d in ev["data"]],
+                           Path(ev["perturbations"]), passes=passes or ev.get("passes"),
+                           filter_method=None if filter_method == "none" else filter_method,
+                           batch_size=ev.get("batch_size", 16), out=out_dir / "results.json",
+                           tracking_uri=uri, experiment=exp_name, run_name="evaluate offline",
+                           parent_run_id=parent)
+        timings["evaluation_s"] = time.perf_counter() - t2
+        timings["total_s"] = time.perf_counter() - t0
+        for key, value in timings.items():
+            client.log_metric(parent, f"demo/{key}", value)
+        status = "FINISHED"
+    finally:
+        client.set_terminated(parent, status)
+
+    print(f"\ntime: {timings['total_s'] / 60:.1f} min (synthetic data {timings['synthetic_s']:.0f} s, "
+          f"training {timings['training_s']:.0f} s, evaluation {timings['evaluation_s']:.0f} s)")
+    verdicts = {}
+    for mode in ("single", "filtered"):
+        if results["stages"][0][mode] is not None:
+            verdicts[mode] = falls_stage_by_stage(results["stages"], mode)
+    ok = True
+    for mode, problems in verdicts.items():
+        label = "single-shot" if mode == "single" else "filtered"
+        if problems:
+            ok = False
+            print(f"{label}: the mean error did NOT fall at every stage: {'; '.join(problems)}")
+        else:
+            print(f"{label}: the mean angle and translation errors fall at every stage "
+                  f"({len(results['stages']) - 1} stages)")
+    print(f"results: {out_dir / 'results.json'} (plots in {out_dir / 'results_plots'})")
+    print(f"MLflow: experiment {exp_name!r} in {uri}; open it with `make ui` (http://127.0.0.1:5000)")
+    return 0 if ok else 1
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet demo",
+        description="Generate synthetic drives, train the five experts briefly on the CPU, evaluate the "
+        "cascade with the paper's protocol, log everything to MLflow and print the per-stage table.")
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
+                   help=f"demo settings (default {DEFAULT_CONFIG})")
+    p.add_argument("--steps-scale", type=float, default=1.0,
+                   help="multiply every expert's trainer.max_steps (e.g. 0.1 for a smoke run)")
+    p.add_argument("--passes", type=int, help="evaluation passes (default from the settings)")
+    p.add_argument("--tracking-uri", help="MLflow tracking URI (default from the settings)")
+    p.add_argument("--experiment", help="MLflow experiment (default from the settings)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if not args.steps_scale > 0:
+        print("regnet demo: error: --steps-scale must be > 0", file=sys.stderr)
+        return 2
+    try:
+        return run_demo(load_settings(args.config), args.steps_scale, args.passes, args.tracking_uri,
+                        args.experiment)
+    except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
+        print(f"regnet demo: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,496 @@
+"""``regnet evaluate``: a cascade under the paper's protocol (Sec. IV-D), tracked in MLflow.
+
+Protocol: decalibration φ_p (row p of a perturbation CSV) is fixed for one pass over the test sequence(s)
+(``H_init = H_gt · φ_p`` for every frame), then the next row; N passes (100 in the paper). Frames are
+loaded once, in batches, and every pass runs on the batch already in memory.
+
+Reported after each stage (stage 0 = before the cascade, i.e. H_init), on the residual
+``inverse(H_gt) · Ĥ`` (see :func:`regnet_pl.geometry.pose_error`):
+
+* ``single``: every (pass, frame) estimate on its own — single-shot calibration;
+* ``filtered``: one estimate per (pass, sequence) from :func:`regnet_pl.filtering.filter_estimates`
+  (median by default, the paper's best) over the sequence's frames;
+
+each as the mean and median of the per-axis absolute errors (``roll_deg`` … ``z_m``), of the geodesic
+angle (``angle_deg``) and translation norm (``translation_m``), success rates ``success_1deg_2.5cm`` and
+``success_2deg_5cm`` (both bounds met), and each stage's time per frame. Results go to a JSON file
+(atomic), a printed table, and one MLflow run: metrics ``eval/single/<name>`` and ``eval/filtered/<name>``
+with step = stage index, ``eval/time_ms_per_frame``; the cascade and perturbation files as params and
+artifacts; the plots of :mod:`regnet_pl.plots`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import math
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from rich.console import Console
+from rich.table import Table
+from torch import Tensor
+from tqdm import tqdm
+
+from regnet_pl import plots
+from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
+from regnet_pl.data.datamodule import resolve_drives
+from regnet_pl.data.decalibration import read_perturbations
+from regnet_pl.data.files import atomic_write_text
+from regnet_pl.data.frame import DataError, FrameSource
+from regnet_pl.data.rig import open_source
+from regnet_pl.data.splits import load_split_folders
+from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
+from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
+from regnet_pl.metrics import COMPONENTS
+
+__all__ = ["DEFAULT_EXPERIMENT", "SUCCESS", "ProtocolRun", "error_stats", "evaluate", "falls_stage_by_stage",
+           "main", "open_sequences", "print_tables", "run_protocol"]
+
+DEFAULT_EXPERIMENT = "regnet-evaluate"
+# (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
+SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
+FORMAT_VERSION = 1
+
+
+# ------------------------------------------------------------------------------------------ the data
+
+
+def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[FrameSource]:
+    """Test sequences from drive / sequence / own-rig folders (glob patterns allowed) or one data config.
+
+    A data config is a LightningCLI YAML file (e.g. ``conf/synthetic.yaml``) whose ``data.root`` with
+    ``data.test`` (or the test part of ``data.split``) names the test drives. Frames are cropped to ``crop``.
+    """
+    if len(data) == 1 and data[0].endswith((".yaml", ".yml")):
+        path = Path(data[0])
+        if not path.is_file():
+            raise DataError(f"{path}: data config not found")
+        try:
+            config = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as err:
+            raise DataError(f"{path}: not valid YAML ({err})") from None
+        section = config.get("data") if isinstance(config, dict) else None
+        if not isinstance(section, dict):
+            raise DataError(f"{path}: a data config needs a 'data' mapping (root, test or split)")
+        entries = section.get("test") or []
+        if not entries and section.get("split"):
+            entries = load_split_folders(section["split"]).get("test", [])
+        if not entries:
+            raise DataError(f"{path}: data.test (or data.split's test part) names no drives")
+        folders = resolve_drives(section.get("root", "."), entries)
+    else:
+        folders = resolve_drives(".", data)
+    return [open_source(folder, crop=crop) for folder in folders]
+
+
+# -------------------------------------------------------------------------------------- the protocol
+
+
+@dataclass
+class ProtocolRun:
+    """Raw results of :func:`run_protocol` (CPU, float64).
+
+    T: P×F×(S+1)×4×4 estimates (pass, frame, stage; stage 0 = H_init). T_gt: F×4×4.
+    sequence: F indices of each frame's source.
+    seconds: S summed wall-clock seconds per stage over all P·F frames. phis: P×4×4 decalibrations.
+    single_expert: expert name → P'·B' estimates of that expert alone on H_init (for Fig. 5), with
+    ``single_expert_init``, the matching H_init, and ``single_expert_gt``.
+    overlay_frames: a few (frame index, Frame) pairs kept for the overlay plots.
+    """
+
+    T: Tensor
+    T_gt: Tensor
+    sequence: Tensor
+    seconds: np.ndarray
+    phis: Tensor
+    single_expert: dict[str, Tensor]
+    single_expert_init: Tensor
+    single_expert_gt: Tensor
+    overlay_frames: list
+    wall_seconds: float
+
+
+def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor, batch_size: int = 16,
+                 progress: bool = True, fig5_items: int = 256, overlay_frames: int = 3) -> ProtocolRun:
+    """Every decalibration in ``phis`` (P×4×4) for one pass over all frames of ``sources``, batched.
+
+    Each batch of frames is loaded and prepared once and then serves all P passes.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
+    P, S = len(phis), len(cascade)
+    F = sum(len(s) for s in sources)
+    if F == 0:
+        raise DataError("the test sequences hold no frames")
+    T_all = torch.empty(P, F, S + 1, 4, 4, dtype=torch.float64)
+    T_gt_all = torch.empty(F, 4, 4, dtype=torch.float64)
+    sequence = torch.empty(F, dtype=torch.long)
+    seconds = np.zeros(S)
+    single: dict[str, list[Tensor]] = {e.name: [] for e in cascade.experts}
+    single_init: list[Tensor] = []
+    single_gt: list[Tensor] = []
+    kept = []
+    t_start = time.perf_counter()
+    offset = 0
+    with tqdm(total=P * F, desc="regnet evaluate", unit="frame", disable=not progress) as bar:
+        for s_index, source in enumerate(sources):
+            for start in range(0, len(source), batch_size):
+                frames = [source[i] for i in range(start, min(start + batch_size, len(source)))]
+                idx = slice(offset, offset + len(frames))
+                if len(kept) < overlay_frames:
+                    kept += [(offset + i, f) for i, f in enumerate(frames[: overlay_frames - len(kept)])]
+                prepared = cascade.prepare_frames(frames)
+                T_gt = torch.from_numpy(np.stack([f.T_cam_velo for f in frames])).double()
+                T_gt_all[idx] = T_gt
+                sequence[idx] = s_index
+                for p in range(P):
+                    result = cascade.run_prepared(prepared, T_gt @ phis[p])
+                    T_all[p, idx] = result.T.transpose(0, 1)
+                    seconds += result.seconds
+                    bar.update(len(frames))
+                # Fig. 5: each expert alone on H_init, on the first batches, for as many passes as fit
+                room = fig5_items - sum(len(t) for t in single_init)
+                for p in range(min(P, max(0, room) // len(frames))):
+                    T_init = T_gt @ phis[p]
+                    for k, e in enumerate(cascade.experts):
+                        single[e.name].append(cascade.subset([k]).run_prepared(prepared, T_init).final)
+                    single_init.append(T_init)
+                    single_gt.append(T_gt)
+                offset += len(frames)
+    return ProtocolRun(T_all, T_gt_all, sequence, seconds, phis, {k: torch.cat(v) for k, v in single.items()},
+                       torch.cat(single_init), torch.cat(single_gt), kept, time.perf_counter() - t_start)
+
+
+def filtered_estimates(run: ProtocolRun, method: str) -> tuple[Tensor, Tensor]:
+    """(P×Q×(S+1)×4×4 filtered estimates, Q×4×4 ground truth) for Q sequences, per pass and stage."""
+    out, gts = [], []
+    for q in run.sequence.unique(sorted=True).tolist():
+        idx = (run.sequence == q).nonzero().squeeze(1)
+        T_hat = run.T[:, idx].transpose(1, 2)  # P×(S+1)×F_q×4×4
+        T_ref = run.T[:, idx[0], 0].unsqueeze(1).expand(-1, T_hat.shape[1], 4, 4)  # this pass's H_init
+        out.append(filter_estimates(T_hat, T_ref, method))
+        gts.append(run.T_gt[idx[0]])
+    return torch.stack(out, dim=1), torch.stack(gts)
+
+
+def error_stats(T_est: Tensor, T_gt: Tensor) -> dict[str, float]:
+    """Mean and median of every pose-error component and the success rates over N estimates (N×4×4)."""
+    errors = pose_error(T_est.double(), T_gt.double())
+    stats: dict[str, float] = {}
+    for name in COMPONENTS:
+        stats[f"{name}_mean"] = float(errors[name].mean())
+        stats[f"{name}_median"] = float(torch.quantile(errors[name].double(), 0.5))
+    for name, angle, translation in SUCCESS:
+        ok = (errors["angle_deg"] < angle) & (errors["translation_m"] < translation)
+        stats[name] = float(ok.double().mean())
+    stats["count"] = int(errors["angle_deg"].numel())
+    return stats
+
+
+def _signed_errors(T_est: Tensor, T_gt: Tensor) -> np.ndarray:
+    """N×6 signed residual parameters (roll, pitch, yaw in degrees; x, y, z in metres)."""
+    p = se3_to_params(se3_inverse(T_gt.double()) @ T_est.double())
+    return torch.cat([torch.rad2deg(p[..., :3]), p[..., 3:]], dim=-1).numpy()
+
+
+def summarize(cascade: Cascade, run: ProtocolRun,
+              method: str | None) -> tuple[list[dict[str, Any]], tuple[Tensor, Tensor] | None]:
+    """Per-stage results (single-shot, filtered, timing) and the filtered estimates with their ground
+    truth, as :func:`filtered_estimates` returns them (None without a filter)."""
+    P, F, S1 = run.T.shape[:3]
+    gt = run.T_gt.unsqueeze(0).expand(P, F, 4, 4).reshape(-1, 4, 4)
+    filtered, filtered_gt = filtered_estimates(run, method) if method else (None, None)
+    stages = []
+    for k in range(S1):
+        expert = cascade.experts[k - 1] if k else None
+        stage: dict[str, Any] = {
+            "index": k,
+            "name": expert.name if expert else "initial",
+            "max_rotation_deg": expert.max_rotation_deg if expert else None,
+            "max_translation_m": expert.max_translation_m if expert else None,
+            "time_ms_per_frame": float(run.seconds[k - 1] * 1e3 / (P * F)) if k else 0.0,
+            "single": error_stats(run.T[:, :, k].reshape(-1, 4, 4), gt),
+            "filtered": None,
+        }
+        if filtered is not None:
+            Q = filtered.shape[1]
+            stage["filtered"] = error_stats(filtered[:, :, k].reshape(-1, 4, 4),
+                                            filtered_gt.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
+        stages.append(stage)
+    return stages, None if filtered is None else (filtered, filtered_gt)
+
+
+def falls_stage_by_stage(stages: Sequence[dict[str, Any]], mode: str = "single",
+                         keys: Sequence[str] = ("angle_deg_mean", "translation_m_mean")) -> list[str]:
+    """The stages at which an error in ``keys`` did not fall (empty: it fell at every stage)."""
+    bad = []
+    for prev, cur in zip(stages[:-1], stages[1:], strict=True):
+        if prev[mode] is None:
+            return []
+        for key in keys:
+            if not cur[mode][key] < prev[mode][key]:
+                bad.append(f"stage {cur['index']} ({cur['name']}): {key} {prev[mode][key]:.4g} -> "
+                           f"{cur[mode][key]:.4g}")
+    return bad
+
+
+# ------------------------------------------------------------------------------------------- output
+
+
+def print_tables(results: dict[str, Any], console: Console | None = None) -> None:
+    """The per-stage tables (single-shot, and filtered when there is a filter) with rich."""
+    console = console or Console()
+    if not console.is_terminal:
+        console = Console(width=150)  # logs and pipes: no terminal width to fit, keep the columns readable
+    modes = [("single", "single-shot")]
+    if results["filter"]:
+        modes.append(("filtered", f"temporally filtered ({results['filter']} over each sequence)"))
+    for mode, title in modes:
+        n = results["stages"][0][mode]["count"]
+        table = Table(title=f"{results['cascade']['name']}: {title}, {n} estimates, "
+                            f"{results['perturbations']['passes']} passes")
+        for col in ("stage", "expert", "angle° mean", "median", "trans cm mean", "median",
+                    "roll/pitch/yaw° mean", "x/y/z cm mean", "<1°&2.5cm", "<2°&5cm", "ms/frame"):
+            table.add_column(col, justify="left" if col in ("stage", "expert") else "right")
+        for st in results["stages"]:
+            m = st[mode]
+            table.add_row(
+                str(st["index"]), st["name"], f"{m['angle_deg_mean']:.3f}", f"{m['angle_deg_median']:.3f}",
+                f"{100 * m['translation_m_mean']:.2f}", f"{100 * m['translation_m_median']:.2f}",
+                "/".join(f"{m[f'{a}_deg_mean']:.2f}" for a in ("roll", "pitch", "yaw")),
+                "/".join(f"{100 * m[f'{a}_m_mean']:.1f}" for a in "xyz"),
+                f"{100 * m['success_1deg_2.5cm']:.1f}%", f"{100 * m['success_2deg_5cm']:.1f}%",
+                f"{st['time_ms_per_frame']:.2f}" if st["index"] else "",
+            )
+        console.print(table)
+
+
+def make_plots(cascade: Cascade, run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None,
+               out_dir: Path) -> list[Path]:
+    """The evaluation's figures (see :mod:`regnet_pl.plots`) into ``out_dir``; ``filtered`` as from
+    :func:`summarize`."""
+    files = []
+    init = pose_error(run.single_expert_init, run.single_expert_gt)
+    errors = {name: {k: v.numpy() for k, v in pose_error(T, run.single_expert_gt).items()}
+              for name, T in run.single_expert.items()}
+    files.append(plots.plot_error_vs_magnitude({k: v.numpy() for k, v in init.items()}, errors,
+                                               out_dir / "fig5_error_vs_initial_decalibration.png"))
+    if filtered is not None:
+        filtered, gts = filtered
+        P, Q = filtered.shape[:2]
+        signed = _signed_errors(filtered[:, :, -1].reshape(-1, 4, 4),
+                                gts.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
+        files.append(plots.plot_filtered_boxplots(
+            signed, out_dir / "fig7_filtered_errors.png",
+            f"Filtered errors after {len(cascade)} stages, {P} passes × {Q} sequence(s)"))
+        idx = (run.sequence == 0).nonzero().squeeze(1)
+        H_init = run.T[0, idx[0], 0]
+        phi_hat = estimated_decalibrations(run.T[0, idx, -1], H_init)
+        as_deg = lambda p: torch.cat([torch.rad2deg(p[..., :3]), p[..., 3:]], -1).numpy()  # noqa: E731
+        files.append(plots.plot_sequence_distribution(
+            as_deg(se3_to_params(phi_hat)), as_deg(se3_to_params(run.phis[0])),
+            as_deg(se3_to_params(se3_inverse(filtered[0, 0, -1]) @ H_init)),
+            out_dir / "fig7_pass0_estimates.png", f"Pass 0: estimated decalibrations over {len(idx)} frames"))
+    for i, frame in run.overlay_frames:
+        stages = [run.T[0, i, k].numpy() for k in range(run.T.shape[2])] + [run.T_gt[i].numpy()]
+        err = pose_error(run.T[0, i], run.T_gt[i].expand(run.T.shape[2], 4, 4))
+        labels = [f"{'initial' if k == 0 else f'stage {k} ' + cascade.experts[k - 1].name}: "
+                  f"{err['angle_deg'][k]:.2f} deg, {100 * err['translation_m'][k]:.1f} cm"
+                  for k in range(run.T.shape[2])] + ["ground truth"]
+        safe = frame.frame_id.replace("/", "_")
+        files.append(plots.draw_overlays(frame.image, frame.points, frame.K, stages, labels,
+                                         out_dir / f"overlay_{safe}.png",
+                                         min_depth=cascade.experts[0].preprocessing.min_depth))
+    return files
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequence[Path], tracking_uri: str,
+                  experiment: str, run_name: str | None = None, parent_run_id: str | None = None) -> str:
+    """One MLflow run holding the metrics (step = stage index), params, inputs and plots; → its run id."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric, Param
+
+    client = MlflowClient(tracking_uri)
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+    tags = {"regnet.kind": "evaluation"}
+    if parent_run_id:
+        tags["mlflow.parentRunId"] = parent_run_id
+    run = client.create_run(exp_id, run_name=run_name or f"evaluate {results['cascade']['name']}", tags=tags)
+    run_id = run.info.run_id
+    try:
+        params = {
+            "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
+            "cascade.experts": ", ".join(e["source"] for e in results["cascade"]["experts"]),
+            "cascade.sha256": results["cascade"].get("sha256"),
+            "perturbations.file": results["perturbations"]["file"],
+            "perturbations.sha256": results["perturbations"]["sha256"],
+            "perturbations.passes": results["perturbations"]["passes"], "filter": results["filter"] or "none",
+            "device": results["device"], "batch_size": results["batch_size"],
+            "data.sequences": ", ".join(s["name"] for s in results["data"]["sequences"]),
+            "data.frames": results["data"]["frames"],
+        }
+        client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
+        now = int(time.time() * 1000)
+        metrics = []
+        for st in results["stages"]:
+            metrics.append(Metric("eval/time_ms_per_frame", st["time_ms_per_frame"], now, st["index"]))
+            for mode in ("single", "filtered"):
+                for key, value in (st[mode] or {}).items():
+                    if key != "count":
+                        metrics.append(Metric(f"eval/{mode}/{key}", value, now, st["index"]))
+        for i in range(0, len(metrics), 1000):
+            client.log_batch(run_id, metrics=metrics[i:i + 1000])
+        for path in inputs:
+            client.log_artifact(run_id, str(path), "inputs")
+        for path in files:
+            client.log_artifact(run_id, str(path), "plots" if path.suffix == ".png" else None)
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        raise
+    client.set_terminated(run_id)
+    return run_id
+
+
+def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturbations: Path,
+             passes: int | None = None, filter_method: str | None = "median", batch_size: int = 16,
+             out: Path | None = None, plots_dir: Path | None = None,
+             tracking_uri: str | None = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
+             run_name: str | None = None, parent_run_id: str | None = None, progress: bool = True,
+             console: Console | None = None) -> dict[str, Any]:
+    """The whole evaluation: protocol, summary, table, JSON (if ``out``), plots, MLflow (unless no URI)."""
+    if filter_method is not None and filter_method not in METHODS:
+        raise ValueError(f"--filter must be one of {(*METHODS, 'none')}, got {filter_method!r}")
+    phis = read_perturbations(perturbations)
+    rows = len(phis)
+    if passes is None:
+        passes = len(phis)
+    if not 1 <= passes <= len(phis):
+        raise ValueError(f"--passes must be between 1 and the {rows} rows of {perturbations}, got {passes}")
+    phis = phis[:passes]
+    sources = open_sequences(data, cascade.crop)
+    run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
+    stages, filtered = summarize(cascade, run, filter_method)
+    params = se3_to_params(phis)
+    results: dict[str, Any] = {
+        "format": FORMAT_VERSION,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "cascade": {**cascade.describe(), "file": str(cascade_file),
+                    "sha256": _sha256(cascade_file) if cascade_file.is_file() else None},
+        "data": {"sequences": [{"name": s.name, "frames": len(s)} for s in sources],
+                 "frames": int(run.T.shape[1]), "crop": list(cascade.crop) if cascade.crop else None},
+        "perturbations": {"file": str(perturbations), "sha256": _sha256(perturbations), "rows": rows,
+                          "passes": passes,
+            "max_abs_rotation_deg": float(torch.rad2deg(params[:, :3]).abs().max()),
+            "max_abs_translation_m": float(params[:, 3:].abs().max())},
+        "filter": filter_method,
+        "device": str(cascade.device),
+        "batch_size": batch_size,
+        "time": {"wall_s": run.wall_seconds,
+                 "cascade_ms_per_frame": float(run.seconds.sum() * 1e3 / (run.T.shape[0] * run.T.shape[1]))},
+        "stages": stages,
+        "success_thresholds": [{"name": n, "angle_deg": a, "translation_m": t} for n, a, t in SUCCESS],
+    }
+    print_tables(results, console)
+    with tempfile.TemporaryDirectory(prefix="regnet-eval-") as tmp:
+        plot_dir = plots_dir or (out.with_name(out.stem + "_plots") if out else Path(tmp))
+        files = make_plots(cascade, run, filtered, plot_dir)
+        results["plots"] = [str(f) for f in files] if (plots_dir or out) else [f.name for f in files]
+        if tracking_uri:
+            results["mlflow"] = {"tracking_uri": tracking_uri, "experiment": experiment, "run_id": None}
+            json_tmp = Path(tmp) / "results.json"
+            atomic_write_text(json_tmp, json.dumps(results, indent=2) + "\n")
+            inputs = [p for p in (cascade_file, perturbations) if p.is_file()]
+            run_id = log_to_mlflow(results, [*files, json_tmp], inputs, tracking_uri, experiment, run_name,
+                                   parent_run_id)
+            results["mlflow"]["run_id"] = run_id
+        if out:
+            atomic_write_text(out, json.dumps(results, indent=2) + "\n")
+    return results
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet evaluate",
+        description="Evaluate a cascade with the paper's protocol: each perturbation-CSV row is a "
+        "decalibration fixed for one pass over the test sequence(s); errors single-shot and temporally "
+        "filtered after each stage; a table, a JSON file and an MLflow run with plots.")
+    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/offline.yaml")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="test drive / sequence / own-rig folder(s) (globs allowed) or one data config YAML "
+                   "(its data.root + data.test)")
+    p.add_argument("--perturbations", required=True, type=Path,
+                   help="perturbation CSV (id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m), e.g. "
+                   "conf/perturbations/synthetic_test_20deg_1.5m.csv")
+    p.add_argument("--passes", type=int, help="number of passes = CSV rows used (default: all rows)")
+    p.add_argument("--filter", default="median", choices=(*METHODS, "none"),
+                   help="temporal filter over each sequence (default median, the paper's best)")
+    p.add_argument("--out", type=Path, help="results JSON (plots go next to it, in <name>_plots/)")
+    p.add_argument("--plots-dir", type=Path, help="folder for the plots (default: next to --out)")
+    p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
+                   help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
+    p.add_argument("--experiment", default=DEFAULT_EXPERIMENT,
+                   help=f"MLflow experiment (default {DEFAULT_EXPERIMENT})")
+    p.add_argument("--run-name", help="MLflow run name")
+    p.add_argument("--parent-run-id", help="make the MLflow run a child of this run")
+    p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+    p.add_argument("--batch-size", type=int, default=16, help="frames per batch (default 16)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` → cuda if available else cpu; anything else must be a torch device that exists."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"--device: {err}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device),
+                                    tracking_uri=None if args.no_mlflow else args.tracking_uri)
+        results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,
+                           None if args.filter == "none" else args.filter, args.batch_size, args.out,
+                           args.plots_dir, None if args.no_mlflow else args.tracking_uri, args.experiment,
+                           args.run_name, args.parent_run_id, progress=not args.quiet)
+    except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
+        print(f"regnet evaluate: error: {err}", file=sys.stderr)
+        return 2
+    final = results["stages"][-1]["filtered" if results["filter"] else "single"]
+    print(f"final: {final['angle_deg_mean']:.3f}° / {100 * final['translation_m_mean']:.2f} cm mean "
+          f"({'filtered' if results['filter'] else 'single-shot'})")
+    if args.out:
+        print(f"results: {args.out}")
+    if "mlflow" in results:
+        print(f"MLflow run {results['mlflow']['run_id']} in {results['mlflow']['tracking_uri']} "
+              f"(experiment {results['mlflow']['experiment']}); open it with `make ui`")
+    if not all(math.isfinite(v) for v in (final["angle_deg_mean"], final["translation_m_mean"])):
+        return 1
+    return 0

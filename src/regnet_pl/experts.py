@@ -1,0 +1,263 @@
+"""``regnet experts``: train the paper's five expert networks one after the other, then write cascade files.
+
+Each expert is one LightningCLI ``fit`` of
+``--config <data> --config <preset> --config conf/experts/<e>.yaml`` (plus overrides), so it is exactly
+what ``regnet fit`` with those files trains; its checkpoints go to
+``<out-dir>/<expert>/checkpoints/best.ckpt`` (lowest ``val/loss``; ``last.ckpt`` beside it). All runs
+are children of one MLflow parent run. With ``--warm-start`` every expert after the first starts from the
+weights of the one before it (:class:`InitFromCheckpoint`; its own range, data, optimizer and step count):
+a training-schedule choice for short budgets, where small-range experts trained from scratch can collapse
+to a constant output. Afterwards ``<cascade-dir>/offline.yaml`` (all five,
+20°/1.5 m → 1°/0.1 m) and ``online.yaml`` (2°/0.2 m → 1°/0.1 m, paper Sec. IV-C) name the checkpoints,
+ready for ``regnet evaluate --cascade``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+import yaml
+from lightning.pytorch import Callback, LightningModule, Trainer
+
+from regnet_pl.cascade import DEFAULT_TRACKING_URI
+from regnet_pl.data.files import atomic_write_text
+
+__all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
+           "train_expert", "train_experts", "write_cascade_file"]
+
+EXPERT_DIR = Path("conf") / "experts"
+ONLINE = ("e4", "e5")  # the paper's online cascade: 2°/0.2 m, then 1°/0.1 m
+DEFAULT_EXPERIMENT = "regnet-experts"
+
+
+class InitFromCheckpoint(Callback):
+    """Start a fit from the network weights of another checkpoint (not its optimizer, step or statistics).
+
+    The mean-adjustment buffers are left to the model (it takes them from this fit's DataModule), so only
+    the network weights carry over; the architecture (input size, width, representation) must match.
+    """
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not Path(self.path).is_file():
+            raise FileNotFoundError(f"InitFromCheckpoint: checkpoint not found: {self.path}")
+        state = torch.load(self.path, map_location=pl_module.device, weights_only=True)["state_dict"]
+        network = {k: v for k, v in state.items() if k.startswith("network.")}
+        try:
+            result = pl_module.load_state_dict(network, strict=False)
+        except RuntimeError as err:
+            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model ({err})") from None
+        missing = [k for k in result.missing_keys if k.startswith("network.")]
+        if missing:
+            raise ValueError(f"InitFromCheckpoint: {self.path} lacks {len(missing)} network weights, e.g. "
+                             f"{missing[0]}")
+
+
+def expert_configs(expert_dir: Path = EXPERT_DIR) -> dict[str, Path]:
+    """Expert name (file stem, e.g. ``e1_20deg_1.5m``) → its config, in stage order (by name)."""
+    files = sorted(Path(expert_dir).glob("e*.yaml"))
+    if not files:
+        raise FileNotFoundError(f"{expert_dir}: no expert configs (e*.yaml) found")
+    return {f.stem: f for f in files}
+
+
+def select_experts(configs: dict[str, Path], only: str | None) -> dict[str, Path]:
+    """The experts named in ``only`` ("e1,e3" or full names); all of them when None."""
+    if not only:
+        return dict(configs)
+    chosen = {}
+    for token in (t.strip() for t in only.split(",") if t.strip()):
+        matches = [n for n in configs if n == token or n.split("_")[0] == token]
+        if not matches:
+            raise ValueError(f"--only: no expert {token!r}; known: {', '.join(configs)}")
+        chosen.update({n: configs[n] for n in matches})
+    return {n: configs[n] for n in configs if n in chosen}
+
+
+def _relative(path: Path) -> str:
+    """``path`` relative to the working directory when it lies below it (keeps cascade files portable)."""
+    try:
+        return str(Path(os.path.abspath(path)).relative_to(Path.cwd()))
+    except ValueError:
+        return str(Path(os.path.abspath(path)))
+
+
+def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_dir: Path,
+                 overrides: Sequence[str] = (), tracking_uri: str = DEFAULT_TRACKING_URI,
+                 experiment: str = DEFAULT_EXPERIMENT, parent_run_id: str | None = None,
+                 init_from: Path | None = None) -> Path:
+    """One LightningCLI fit of expert ``name``; → its best checkpoint (``last.ckpt`` if none was ranked).
+
+    ``init_from``: a checkpoint whose network weights the fit starts from (:class:`InitFromCheckpoint`).
+    """
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = out_dir / name / "checkpoints"
+    tags = {"regnet.expert": name}
+    if parent_run_id:
+        tags["mlflow.parentRunId"] = parent_run_id
+    if init_from is not None:
+        tags["regnet.init_from"] = str(init_from)
+    logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
+              "init_args": {"experiment_name": experiment, "tracking_uri": tracking_uri, "run_name": name,
+                            "tags": tags, "log_model": False}}
+    argv = ["fit"]
+    for c in (*configs, expert_config):
+        argv += ["--config", str(c)]
+    argv += [f"--checkpoint.dirpath={ckpt_dir}", "--checkpoint.filename=best",
+             # re-training replaces best.ckpt instead of writing best-v1.ckpt beside a stale one
+             "--checkpoint.enable_version_counter=false", f"--trainer.logger={json.dumps(logger)}",
+             *overrides]
+    if init_from is not None:
+        callback = {"class_path": "regnet_pl.experts.InitFromCheckpoint",
+                    "init_args": {"path": str(init_from)}}
+        argv.append(f"--trainer.callbacks+={json.dumps(callback)}")
+    cli = run_lightning_cli(argv)
+    callback = cli.trainer.checkpoint_callback
+    best = Path(callback.best_model_path) if callback and callback.best_model_path else ckpt_dir / "last.ckpt"
+    if not best.is_file():
+        raise FileNotFoundError(f"expert {name}: training wrote no checkpoint in {ckpt_dir}")
+    return best
+
+
+def write_cascade_file(path: Path, name: str, checkpoints: Sequence[Path], representation: str | None,
+                       comment: str) -> Path:
+    """A cascade file (see :mod:`regnet_pl.cascade`) naming ``checkpoints`` in stage order, atomically."""
+    body = {"name": name, "experts": [_relative(c) for c in checkpoints]}
+    if representation:
+        body["representation"] = representation
+    text = "".join(f"# {line}\n" for line in comment.splitlines()) + yaml.safe_dump(body, sort_keys=False)
+    return atomic_write_text(path, text)
+
+
+def _representation(configs: Sequence[Path]) -> str | None:
+    """The model.representation the configs set (the last one wins, as in LightningCLI)."""
+    value = None
+    for c in configs:
+        data = yaml.safe_load(Path(c).read_text()) or {}
+        value = (data.get("model") or {}).get("representation", value)
+    return value
+
+
+def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = None,
+                  overrides: Sequence[str] = (), cascade_dir: Path | None = None,
+                  tracking_uri: str = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
+                  expert_dir: Path = EXPERT_DIR, parent_run_id: str | None = None,
+                  per_expert_overrides: dict[str, Sequence[str]] | None = None,
+                  warm_start: bool = False) -> dict[str, Path]:
+    """Train the selected experts in stage order and write ``offline.yaml`` / ``online.yaml``.
+
+    ``warm_start``: every expert after the first starts from the previous expert's best checkpoint
+    (trained now, or before under ``out_dir``). Returns expert name → best checkpoint. The cascade files
+    name all experts' checkpoint paths under ``out_dir`` (trained now or before), so training a subset
+    (``only``) keeps the others.
+    """
+    from mlflow import MlflowClient
+
+    for c in configs:
+        if not Path(c).is_file():
+            raise FileNotFoundError(f"config not found: {c}")
+    all_experts = expert_configs(expert_dir)
+    chosen = select_experts(all_experts, only)
+    client = MlflowClient(tracking_uri)
+    own_parent = parent_run_id is None
+    if own_parent:
+        exp = client.get_experiment_by_name(experiment)
+        exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+        run = client.create_run(exp_id, run_name="experts", tags={"regnet.kind": "experts"})
+        parent_run_id = run.info.run_id
+        client.log_param(parent_run_id, "configs", ", ".join(map(str, configs)))
+        client.log_param(parent_run_id, "experts", ", ".join(chosen))
+    trained: dict[str, Path] = {}
+    status = "FAILED"
+    try:
+        names = list(all_experts)
+        for name, cfg in chosen.items():
+            extra = [*overrides, *((per_expert_overrides or {}).get(name, ()))]
+            before = names[names.index(name) - 1] if names.index(name) > 0 else None
+            init = None
+            if warm_start and before is not None:
+                init = trained.get(before, out_dir / before / "checkpoints" / "best.ckpt")
+            print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
+                  + (f", starting from {init}" if init else ""), flush=True)
+            trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
+                                         parent_run_id, init)
+        status = "FINISHED"
+    finally:
+        if own_parent:
+            client.set_terminated(parent_run_id, status)
+    checkpoints = {n: trained.get(n, out_dir / n / "checkpoints" / "best.ckpt") for n in all_experts}
+    representation = _representation(configs)
+    cascade_dir = cascade_dir or out_dir
+    origin = f"written by `regnet experts` from {', '.join(map(str, configs))}"
+    write_cascade_file(cascade_dir / "offline.yaml", "offline", list(checkpoints.values()), representation,
+                       f"Offline cascade (paper Sec. IV-C): all experts, largest range first.\n{origin}")
+    online = [p for n, p in checkpoints.items() if n.split("_")[0] in ONLINE]
+    write_cascade_file(cascade_dir / "online.yaml", "online", online, representation,
+                       f"Online cascade (paper Sec. IV-C, Fig. 8): the 2°/0.2 m and 1°/0.1 m experts."
+                       f"\n{origin}")
+    missing = [n for n, p in checkpoints.items() if not p.is_file()]
+    if missing:
+        print(f"regnet experts: note: no checkpoint yet for {', '.join(missing)}; the cascade files name "
+              f"where they will be", file=sys.stderr)
+    return trained
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet experts",
+        description="Train the five RegNet experts (conf/experts/e*.yaml) one after the other with "
+        "LightningCLI, then write the offline (all five) and online (e4, e5) cascade files. Arguments "
+        "after -- go to every `fit` (e.g. -- --trainer.accelerator=gpu).")
+    p.add_argument("--data-config", type=Path, default=Path("conf/synthetic.yaml"),
+                   help="data (and model) config (default conf/synthetic.yaml)")
+    p.add_argument("--preset", type=Path, action="append",
+                   help="further config(s) composed after the data config (default conf/cpu_small.yaml; "
+                   "repeatable; --preset none for none)")
+    p.add_argument("--max-steps", type=int, help="trainer.max_steps for every expert")
+    p.add_argument("--max-epochs", type=int, help="trainer.max_epochs for every expert")
+    p.add_argument("--only", help="comma-separated experts to train, e.g. e1,e2 (default all)")
+    p.add_argument("--out-dir", type=Path, default=Path("runs/experts"), help="default runs/experts")
+    p.add_argument("--warm-start", action="store_true",
+                   help="start every expert after the first from the previous expert's weights")
+    p.add_argument("--cascade-dir", type=Path, help="where offline.yaml / online.yaml go (default --out-dir)")
+    p.add_argument("--expert-dir", type=Path, default=EXPERT_DIR,
+                   help=f"expert configs (default {EXPERT_DIR})")
+    p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
+                   help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
+    p.add_argument("--experiment", default=DEFAULT_EXPERIMENT,
+                   help=f"MLflow experiment (default {DEFAULT_EXPERIMENT})")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    passthrough = argv[argv.index("--") + 1:] if "--" in argv else []
+    args = _parser().parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    presets = args.preset or [Path("conf/cpu_small.yaml")]
+    configs = [args.data_config, *(p for p in presets if str(p) != "none")]
+    overrides = list(passthrough)
+    if args.max_steps is not None:
+        overrides.append(f"--trainer.max_steps={args.max_steps}")
+    if args.max_epochs is not None:
+        overrides.append(f"--trainer.max_epochs={args.max_epochs}")
+    try:
+        trained = train_experts(configs, args.out_dir, args.only, overrides, args.cascade_dir,
+                                args.tracking_uri, args.experiment, args.expert_dir,
+                                warm_start=args.warm_start)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"regnet experts: error: {err}", file=sys.stderr)
+        return 2
+    cascade_dir = args.cascade_dir or args.out_dir
+    for name, path in trained.items():
+        print(f"  {name}: {path}")
+    print(f"cascades: {cascade_dir / 'offline.yaml'}, {cascade_dir / 'online.yaml'}")
+    return 0

@@ -1,0 +1,566 @@
+"""``regnet export``: trained experts, or a whole cascade, as programs that need nothing but torch.
+
+Formats: ``torchscript`` (``torch.jit.trace``, a ``.pt`` file: ``torch.jit.load(path)``), ``export``
+(``torch.export``, a ``.pt2`` file: ``torch.export.load(path).module()``) and, with the ``onnx`` extra
+(onnx + onnxscript, used by torch's ONNX exporter), ``onnx`` (``.onnx``, opset 18, for any ONNX runtime).
+The batch size (and for the cascade the number of points) is dynamic; everything else is fixed. A program
+runs on the device it was exported on (``--device``): tracing records where tensors are created.
+
+**One expert** (:class:`ExpertProgram`), per file ``<name>.{pt,pt2,onnx}``:
+
+* inputs ``image`` B×3×h×w float32, RGB in [0, 1], and ``depth`` B×1×h×w float32, inverse depth (1/m,
+  0 = no point), at the expert's network size (h, w) — exactly as the cascade makes them: the cropped
+  image resized by ``scale`` with ``cv2.resize(..., INTER_AREA)``; the LiDAR points projected with the
+  current calibration at network size (z-buffer, points nearer than ``min_depth`` dropped) and densified
+  by a ``densify_kernel`` max pool. Not mean-adjusted: the training statistics are applied inside.
+* outputs ``output`` B×D float32 (the raw representation) and ``phi`` B×4×4 float64, the decoded
+  decalibration φ̂ (LiDAR frame); the corrected calibration is ``T_init · inverse(φ̂)``.
+
+**The whole cascade** (:class:`CascadeProgram`, ``--whole-cascade``), ``cascade.{pt,pt2,onnx}``: every
+stage re-projects the points with the current estimate in torch (the z-buffer is one
+``scatter_reduce(amax)``), densifies, runs its expert and composes. It needs one network scale for all
+experts (one image input). Inputs ``image`` B×3×h×w float32 [0, 1] (as above), ``points`` B×N×C float32
+(LiDAR frame, metres, C = 3 or 4, zero-padded), ``valid`` B×N bool (False = padding), ``K`` B×3×3 float64
+(intrinsics of the crop, pixels; scaled inside), ``T_init`` B×4×4 float64 → ``T`` (S+1)×B×4×4 float64:
+``T[0] = T_init``, ``T[k]`` after stage k (as :class:`regnet_pl.cascade.CascadeResult.T`).
+
+Beside every program a ``<name>.json`` states its inputs, outputs, representation, range, f, input size,
+preprocessing, normalisation, the torch version, its SHA-256, and the largest difference between the file,
+loaded back, and the model it came from on random inputs. Files are written under a temporary name and
+renamed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import importlib.util
+import json
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from regnet_pl.cascade import Cascade, Expert
+from regnet_pl.data.files import atomic_write_text
+from regnet_pl.geometry import decode, se3_inverse
+
+__all__ = [
+    "FORMATS",
+    "CascadeProgram",
+    "ExpertProgram",
+    "export_cascade",
+    "export_expert",
+    "load_program",
+    "main",
+    "pixel_map",
+    "project_inverse_depth_torch",
+]
+
+FORMATS = {"torchscript": ".pt", "export": ".pt2", "onnx": ".onnx"}
+LOADERS = {
+    "torchscript": "torch.jit.load(path)",
+    "export": "torch.export.load(path).module()",
+    "onnx": "onnxruntime.InferenceSession(path) (or any ONNX runtime)",
+}
+ONNX_OPSET = 18  # ScatterElements with reduction="max", the cascade's z-buffer
+FORMAT_VERSION = 1
+VERIFY_ATOL = 1e-4
+
+
+# ------------------------------------------------------------------------------------------ modules
+
+
+class ExpertProgram(nn.Module):
+    """A RegNet expert for deployment: mean adjustment, network, decode — plain torch, no Lightning.
+
+    ``forward(image, depth) → (output B×D float32, phi B×4×4 float64)``; see the module docstring.
+    """
+
+    def __init__(self, model: Any) -> None:
+        super().__init__()
+        hp = model.hparams
+        self.network = copy.deepcopy(model.network)
+        self.register_buffer("rgb_mean", model.rgb_mean.detach().clone().view(1, 3, 1, 1))
+        self.register_buffer("depth_mean", model.depth_mean.detach().clone().view(1, 1, 1, 1))
+        self.representation = str(hp.representation)
+        self.max_rotation_deg = float(hp.max_rotation_deg)
+        self.max_translation_m = float(hp.max_translation_m)
+        self.f = float(hp.f)
+        self.input_size = (int(hp.input_size[0]), int(hp.input_size[1]))
+        self.eval().requires_grad_(False)
+
+    def forward(self, image: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
+        output = self.network(image - self.rgb_mean, depth - self.depth_mean)
+        phi = decode(
+            output.double(), self.representation, self.max_rotation_deg, self.max_translation_m, self.f
+        )
+        return output, phi
+
+
+def pixel_map(image_size: tuple[int, int]) -> Tensor:
+    """5×3 float64 ``G`` of :func:`regnet_pl.projection._weights`: rows X', Y', Z (loose field-of-view test)
+    and X + Z/2, Y + Z/2 (pixel) from the homogeneous pixel coordinates (X, Y, Z) = K·T·x."""
+    H, W = image_size
+    cu, cv, hu, hv = (W - 1) / 2, (H - 1) / 2, W / 2 + 1, H / 2 + 1
+    return torch.tensor(
+        [[1 / hu, 0, -cu / hu], [0, 1 / hv, -cv / hv], [0, 0, 1], [1, 0, 0.5], [0, 1, 0.5]],
+        dtype=torch.float64,
+    )
+
+
+def _projection_weights(K: Tensor, T: Tensor, G: Tensor, channels: int) -> Tensor:
+    """B×5×(C+1) float64: the affine maps of :func:`regnet_pl.projection._weights`, in torch."""
+    M = K.double() @ T.double()[:, :3, :]
+    linear = G @ M[:, :, :3]
+    zeros = [torch.zeros_like(linear[:, :, :1])] * (channels - 3)  # the reflectance column
+    return torch.cat([linear, *zeros, (M[:, :, 3] @ G.T).unsqueeze(-1)], dim=-1)
+
+
+def project_inverse_depth_torch(
+    points: Tensor,
+    valid: Tensor,
+    K: Tensor,
+    T_cam_velo: Tensor,
+    image_size: tuple[int, int],
+    min_depth: float,
+    grid: Tensor | None = None,
+) -> Tensor:
+    """B×H×W sparse inverse depth (1/m) — :func:`regnet_pl.projection.project_inverse_depth` for export.
+
+    The same arithmetic (loose field-of-view test, ``floor(u + 0.5)`` pixels, amax z-buffer), but in torch
+    only and without compaction: every point goes through the z-buffer, rejected ones with index 0 and
+    value 0, so no shape depends on the data. points B×N×C float32 (LiDAR, metres), valid B×N bool,
+    K B×3×3, T_cam_velo B×4×4; ``grid``: :func:`pixel_map` of ``image_size`` (made here if not given).
+    Identical images for one frame; in batches a pixel-boundary rounding may differ in float32 (a few
+    pixels of ~50 000 at KITTI's full size, none seen at network sizes).
+    """
+    B, _, C = points.shape
+    H, W = image_size
+    G = pixel_map(image_size).to(K.device) if grid is None else grid
+    A = _projection_weights(K, T_cam_velo, G, C).to(points.dtype)
+    rows = torch.bmm(A[:, :, :C], points.mT).add_(A[:, :, C:])  # B×5×N: X', Y', Z, X + Z/2, Y + Z/2
+    Z = rows[:, 2]
+    keep = (Z >= rows[:, :2].abs().amax(1).clamp(min=min_depth)) & valid
+    cr = torch.floor(rows[:, 3:] / Z.unsqueeze(1))
+    col, row = cr[:, 0], cr[:, 1]
+    ok = keep & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    batch = torch.arange(B, device=points.device).unsqueeze(1)
+    flat = torch.where(ok, (batch * H + row.long()) * W + col.long(), 0).reshape(-1)
+    inv = torch.where(ok, 1 / Z, 0).reshape(-1)
+    return inv.new_zeros(B * H * W).scatter_reduce(0, flat, inv, reduce="amax").view(B, H, W)
+
+
+class CascadeProgram(nn.Module):
+    """The whole cascade with its re-projection in torch: ``forward(image, points, valid, K, T_init) → T``.
+
+    Built from a :class:`~regnet_pl.cascade.Cascade` of RegNet experts sharing one network scale.
+    """
+
+    def __init__(self, cascade: Cascade) -> None:
+        super().__init__()
+        scales = {e.preprocessing.scale for e in cascade.experts}
+        if len(scales) != 1:
+            raise ValueError(
+                f"{cascade.source}: the experts use the network scales {sorted(scales)}; a "
+                f"whole-cascade program takes one image, so all experts must share the scale "
+                f"(export the experts one by one instead)"
+            )
+        if cascade.crop is None:
+            raise ValueError(
+                f"{cascade.source}: the experts state no crop; a whole-cascade program needs "
+                f"the crop to fix its network size"
+            )
+        self.scale = scales.pop()
+        self.crop = cascade.crop
+        self.image_size = cascade.experts[0].preprocessing.network_size(cascade.crop)
+        self.stages = nn.ModuleList(ExpertProgram(e.model) for e in cascade.experts)
+        self.kernels = [e.preprocessing.densify_kernel for e in cascade.experts]
+        self.min_depths = [e.preprocessing.min_depth for e in cascade.experts]
+        s = self.scale
+        # regnet_pl.data.datamodule.scale_intrinsics: K' = diag(s, s, 1)·K, centres shift by (s - 1)/2
+        self.register_buffer("k_scale", torch.diag(torch.tensor([s, s, 1.0], dtype=torch.float64)))
+        shift = torch.zeros(3, 3, dtype=torch.float64)
+        shift[0, 2] = shift[1, 2] = 0.5 * s - 0.5
+        self.register_buffer("k_shift", shift)
+        self.register_buffer("grid", pixel_map(self.image_size))
+        self.eval().requires_grad_(False)
+
+    def forward(self, image: Tensor, points: Tensor, valid: Tensor, K: Tensor, T_init: Tensor) -> Tensor:
+        K = self.k_scale @ K.double() + self.k_shift
+        T = T_init.double()
+        estimates = [T]
+        for stage, kernel, min_depth in zip(self.stages, self.kernels, self.min_depths, strict=True):
+            sparse = project_inverse_depth_torch(points, valid, K, T, self.image_size, min_depth, self.grid)
+            depth = F.max_pool2d(sparse.unsqueeze(1), kernel, stride=1, padding=kernel // 2)
+            _, phi = stage(image, depth)
+            T = T @ se3_inverse(phi)  # paper Sec. III-C: Ĥ = H_init · φ̂⁻¹, iterated
+            estimates.append(T)
+        return torch.stack(estimates)
+
+
+# ------------------------------------------------------------------------------------- example inputs
+
+
+def expert_inputs(
+    size: tuple[int, int], batch: int = 2, seed: int = 0, device: str | torch.device = "cpu"
+) -> tuple[Tensor, Tensor]:
+    """Random image and sparse inverse-depth inputs of an expert (for tracing and checks)."""
+    g = torch.Generator().manual_seed(seed)
+    image = torch.rand(batch, 3, *size, generator=g)
+    depth = torch.rand(batch, 1, *size, generator=g) * 0.5
+    depth = depth * (torch.rand(batch, 1, *size, generator=g) < 0.2)
+    return image.to(device), depth.to(device)
+
+
+def cascade_inputs(
+    program: CascadeProgram,
+    batch: int = 2,
+    points: int = 4096,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> tuple[Tensor, ...]:
+    """Random inputs of a cascade: points in the view of a generic camera (T_init = identity)."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = program.crop
+    focal = 0.8 * W
+    K = torch.tensor([[focal, 0, (W - 1) / 2], [0, focal, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    z = 2 + 38 * torch.rand(batch, points, generator=g)
+    u, v = W * torch.rand(batch, points, generator=g), H * torch.rand(batch, points, generator=g)
+    xyz = torch.stack([(u - K[0, 2]) * z / focal, (v - K[1, 2]) * z / focal, z], dim=-1)
+    pts = torch.cat([xyz, torch.rand(batch, points, 1, generator=g)], dim=-1).float()
+    valid = torch.ones(batch, points, dtype=torch.bool)
+    valid[1:, points // 2 :] = False  # exercise the padding
+    image, _ = expert_inputs(program.image_size, batch, seed)
+    T = torch.eye(4, dtype=torch.float64).expand(batch, 4, 4).clone()
+    return tuple(t.to(device) for t in (image, pts, valid, K.expand(batch, 3, 3).clone(), T))
+
+
+# ------------------------------------------------------------------------------------------- writing
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+
+
+def _check_onnx() -> None:
+    missing = [m for m in ("onnx", "onnxscript") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ValueError(
+            f"--format onnx needs {' and '.join(missing)} (torch's ONNX exporter uses both): "
+            f"pip install 'regnet-pl[onnx]'"
+        )
+
+
+def _dynamic(names: Sequence[str], per_point: Sequence[str]) -> dict[str, Any]:
+    """Dynamic batch for every input; also a dynamic number of points for ``per_point``."""
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    n = torch.export.Dim("points", min=1, max=2**24)
+    return {name: {0: batch, 1: n} if name in per_point else {0: batch} for name in names}
+
+
+def save_program(
+    module: nn.Module,
+    inputs: tuple[Tensor, ...],
+    names: Sequence[str],
+    outputs: Sequence[str],
+    fmt: str,
+    path: Path,
+    per_point: Sequence[str] = (),
+) -> None:
+    """Write ``module`` traced/exported on ``inputs`` as ``fmt`` to ``path`` (atomically)."""
+    tmp = _tmp_name(path)
+    try:
+        with torch.no_grad():
+            if fmt == "torchscript":
+                torch.jit.save(torch.jit.trace(module, inputs, check_trace=False), str(tmp))
+            else:
+                dynamic = _dynamic(names, per_point)
+                if fmt == "export":
+                    torch.export.save(torch.export.export(module, inputs, dynamic_shapes=dynamic), str(tmp))
+                else:
+                    program = torch.onnx.export(
+                        module,
+                        inputs,
+                        dynamo=True,
+                        dynamic_shapes=dynamic,
+                        input_names=list(names),
+                        output_names=list(outputs),
+                        opset_version=ONNX_OPSET,
+                        verbose=False,
+                    )
+                    program.save(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_program(path: Path | str, fmt: str, device: str | torch.device = "cpu") -> Any:
+    """A callable for a program written by :func:`save_program` (ONNX: an onnxruntime session wrapper)."""
+    path = str(path)
+    if fmt == "torchscript":
+        return torch.jit.load(path, map_location=device)
+    if fmt == "export":
+        return torch.export.load(path).module()
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+
+    def run(*inputs: Tensor) -> tuple[Tensor, ...]:
+        feed = {i.name: t.detach().cpu().numpy() for i, t in zip(session.get_inputs(), inputs, strict=True)}
+        return tuple(torch.from_numpy(o) for o in session.run(None, feed))
+
+    return run
+
+
+def _max_diff(a: Tensor | Sequence[Tensor], b: Tensor | Sequence[Tensor]) -> float:
+    a = a if isinstance(a, tuple | list) else (a,)
+    b = b if isinstance(b, tuple | list) else (b,)
+    return max(
+        float((x.detach().cpu().double() - y.detach().cpu().double()).abs().max())
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+def _verify(
+    module: nn.Module, path: Path, fmt: str, inputs: tuple[Tensor, ...], device: torch.device
+) -> float:
+    """Largest difference between ``module`` and the file loaded back on ``inputs`` (another batch size)."""
+    if fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
+        return float("nan")  # nothing to run an ONNX file with here; onnx.checker ran in the exporter
+    loaded = load_program(path, fmt, device)
+    with torch.no_grad():
+        diff = _max_diff(module(*inputs), loaded(*inputs))
+    if not diff <= VERIFY_ATOL:
+        raise RuntimeError(
+            f"{path}: the exported program differs from the model by {diff:.3g} "
+            f"(> {VERIFY_ATOL}) on the check inputs"
+        )
+    return diff
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
+    p = expert.preprocessing
+    h, w = program.input_size
+    return {
+        "name": expert.name,
+        "source": expert.source,
+        "representation": program.representation,
+        "max_rotation_deg": program.max_rotation_deg,
+        "max_translation_m": program.max_translation_m,
+        "f": program.f,
+        "input_size": [h, w],
+        "preprocessing": {
+            "crop": list(p.crop) if p.crop else None,
+            "scale": p.scale,
+            "densify_kernel": p.densify_kernel,
+            "min_depth": p.min_depth,
+            "image": "the crop (centred horizontally, bottom-aligned) resized by scale with cv2.resize "
+            "INTER_AREA, RGB, /255",
+            "depth": "inverse depth 1/m of the LiDAR points projected at network size with K scaled by "
+            "scale (pixel centres at integer coordinates), nearest point per pixel, points nearer than "
+            "min_depth dropped, then a densify_kernel×densify_kernel max pool (stride 1)",
+        },
+        "normalisation": {
+            "rgb_mean": program.rgb_mean.flatten().tolist(),
+            "depth_mean": program.depth_mean.flatten().tolist(),
+            "applied": "inside the program (subtracted from image and depth): do not subtract",
+        },
+        "inputs": [
+            {"name": "image", "shape": ["B", 3, h, w], "dtype": "float32", "unit": "RGB in [0, 1]"},
+            {
+                "name": "depth",
+                "shape": ["B", 1, h, w],
+                "dtype": "float32",
+                "unit": "inverse depth 1/m, 0 = no point",
+            },
+        ],
+        "outputs": [
+            {
+                "name": "output",
+                "shape": ["B", program.network.fc2.out_features],
+                "dtype": "float32",
+                "meaning": f"raw {program.representation} representation",
+            },
+            {
+                "name": "phi",
+                "shape": ["B", 4, 4],
+                "dtype": "float64",
+                "meaning": "decalibration φ̂ (LiDAR frame); corrected T_cam_velo = T_init · inverse(φ̂)",
+            },
+        ],
+    }
+
+
+def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified: float) -> Path:
+    meta = {
+        "format": FORMAT_VERSION,
+        "kind": kind,
+        "program": fmt,
+        "file": path.name,
+        "load": LOADERS[fmt],
+        "sha256": _sha256(path),
+        "torch_version": torch.__version__,
+        "verified_max_abs_diff": None if math.isnan(verified) else verified,
+        **body,
+    }
+    return atomic_write_text(
+        path.with_name(path.name + ".json"), json.dumps(meta, indent=2, ensure_ascii=False) + "\n"
+    )
+
+
+def export_expert(expert: Expert, out: Path, name: str, fmt: str, device: str | torch.device = "cpu") -> Path:
+    """Write one expert as ``out/<name>.<ext>`` with its ``.json`` metadata; → the program's path."""
+    device = torch.device(device)
+    program = ExpertProgram(expert.model).to(device)
+    path = Path(out) / f"{name}{FORMATS[fmt]}"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_program(
+        program,
+        expert_inputs(program.input_size, 2, device=device),
+        ("image", "depth"),
+        ("output", "phi"),
+        fmt,
+        path,
+    )
+    verified = _verify(
+        program, path, fmt, expert_inputs(program.input_size, 3, seed=1, device=device), device
+    )
+    _write_meta(path, fmt, "expert", _expert_meta(expert, program), verified)
+    return path
+
+
+def export_cascade(
+    cascade: Cascade, out: Path, fmt: str, device: str | torch.device = "cpu", name: str = "cascade"
+) -> Path:
+    """Write the whole cascade (:class:`CascadeProgram`) as ``out/<name>.<ext>`` with its ``.json``."""
+    device = torch.device(device)
+    program = CascadeProgram(cascade).to(device)
+    path = Path(out) / f"{name}{FORMATS[fmt]}"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = ("image", "points", "valid", "K", "T_init")
+    save_program(
+        program,
+        cascade_inputs(program, 2, device=device),
+        names,
+        ("T",),
+        fmt,
+        path,
+        per_point=("points", "valid"),
+    )
+    verified = _verify(program, path, fmt, cascade_inputs(program, 3, 3000, seed=1, device=device), device)
+    h, w = program.image_size
+    body = {
+        "name": cascade.name,
+        "source": cascade.source,
+        "crop": list(program.crop),
+        "scale": program.scale,
+        "input_size": [h, w],
+        "stages": [
+            {**_expert_meta(e, s), "stage": k + 1}
+            for k, (e, s) in enumerate(zip(cascade.experts, program.stages, strict=True))
+        ],
+        "inputs": [
+            {
+                "name": "image",
+                "shape": ["B", 3, h, w],
+                "dtype": "float32",
+                "unit": "RGB in [0, 1], the crop resized by scale with cv2.resize INTER_AREA",
+            },
+            {
+                "name": "points",
+                "shape": ["B", "N", "3 or 4"],
+                "dtype": "float32",
+                "unit": "LiDAR frame, metres (x, y, z[, reflectance]), zero-padded",
+            },
+            {"name": "valid", "shape": ["B", "N"], "dtype": "bool", "unit": "False = padding"},
+            {"name": "K", "shape": ["B", 3, 3], "dtype": "float64", "unit": "intrinsics of the crop, pixels"},
+            {
+                "name": "T_init",
+                "shape": ["B", 4, 4],
+                "dtype": "float64",
+                "unit": "initial T_cam_velo, LiDAR -> camera, metres",
+            },
+        ],
+        "outputs": [
+            {
+                "name": "T",
+                "shape": ["S+1", "B", 4, 4],
+                "dtype": "float64",
+                "meaning": "T_cam_velo estimates: T[0] = T_init, T[k] after stage k",
+            }
+        ],
+    }
+    _write_meta(path, fmt, "cascade", body, verified)
+    return path
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet export",
+        description="Export trained experts (or a whole cascade with its re-projection) as TorchScript, "
+        "torch.export or ONNX programs that need nothing but torch (ONNX: an ONNX runtime).",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--cascade", type=Path, help="cascade file: export each of its experts")
+    src.add_argument("--checkpoint", type=Path, nargs="+", help="expert checkpoint(s) (.ckpt)")
+    p.add_argument(
+        "--format",
+        nargs="+",
+        default=["torchscript"],
+        choices=tuple(FORMATS),
+        help="torchscript (.pt), export (torch.export, .pt2), onnx (needs the onnx extra); "
+        "default torchscript",
+    )
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument(
+        "--whole-cascade",
+        action="store_true",
+        help="also export the whole cascade with its re-projection (needs --cascade)",
+    )
+    p.add_argument("--device", default="cpu", help="device the programs will run on (default cpu)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``regnet export``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
+    from regnet_pl.evaluation import resolve_device
+
+    args = _parser().parse_args(argv)
+    device = resolve_device(args.device)
+    if "onnx" in args.format:
+        _check_onnx()
+    if args.whole_cascade and args.cascade is None:
+        raise ValueError("--whole-cascade needs --cascade")
+    if args.cascade is not None:
+        cascade = Cascade.from_yaml(args.cascade, device=device)
+        named = [(f"stage{k + 1}_{e.name}", e) for k, e in enumerate(cascade.experts)]
+    else:
+        experts = [Expert.from_checkpoint(c) for c in args.checkpoint]
+        cascade = None
+        names = [e.name for e in experts]
+        named = [
+            (n if names.count(n) == 1 else f"{n}_{k + 1}", e)
+            for k, (n, e) in enumerate(zip(names, experts, strict=True))
+        ]
+    if cascade is not None and args.whole_cascade:
+        CascadeProgram(cascade)  # refuse before writing anything
+    for fmt in args.format:
+        for name, expert in named:
+            print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")
+        if cascade is not None and args.whole_cascade:
+            print(f"wrote {export_cascade(cascade, args.out, fmt, device)}")
+    return 0

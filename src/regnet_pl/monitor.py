@@ -1,0 +1,382 @@
+"""``regnet monitor``: watch a rig's calibration online and flag when it drifts out of tolerance.
+
+The paper's "monitor and correct calibration errors online" (Sec. IV-C): frames are streamed in order
+through the online cascade (``conf/cascade/online.yaml``, the two smallest experts) from one initial
+calibration H_init (``--init``; default: the data folder's own), and a sliding-window filter
+(:class:`regnet_pl.filtering.OnlineFilter`: a moving average by default, or a sliding median) combines the
+last ``window`` per-frame estimates into the current calibration Ĥ. Its estimated decalibration of H_init,
+``φ̄ = inverse(Ĥ) · H_init`` (LiDAR frame), is compared with the tolerance: once the window is full
+(``warmup`` frames, default ``window``), a geodesic angle above ``tolerance_deg`` or a translation norm
+above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
+
+    DECALIBRATION frame 57 (drive/0000000057): 1.30° / 0.120 m exceeds tolerance 0.50° / 0.050 m
+
+and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
+throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
+
+``--inject-step FRAME ROLL PITCH YAW X Y Z`` (degrees, metres) is for demos and tests: from frame FRAME on
+the LiDAR is moved by φ (:class:`StepDecalibration`), i.e. its points become ``φ · p``, so that the true
+calibration becomes ``H · φ⁻¹`` while the monitor keeps projecting with H_init = H — a knock to the sensor
+half-way through a drive. A monitor that works reports φ̄ ≈ φ once the window has passed the step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from regnet_pl.calibrate import (
+    AXES,
+    load_frames,
+    read_calibration,
+    refusal,
+    select_frames,
+    transform_from_params,
+)
+from regnet_pl.cascade import Cascade
+from regnet_pl.data.files import atomic_write_text, check_rigid
+from regnet_pl.data.frame import DataError, Frame
+from regnet_pl.data.rig import open_source
+from regnet_pl.filtering import METHODS, OnlineFilter
+from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
+
+__all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "StepDecalibration", "main", "monitor", "stream"]
+
+EXIT_OK = 0
+EXIT_FLAGGED = 3
+
+
+class StepDecalibration:
+    """``source`` with its LiDAR moved by φ (4×4, LiDAR frame) from frame ``start`` on.
+
+    Frames from ``start`` carry the points ``φ · p`` and, as their (true) ``T_cam_velo``, ``H · φ⁻¹``; the
+    source's own ``T_cam_velo`` (the calibration before the knock) is unchanged. A FrameSource itself.
+    """
+
+    def __init__(self, source: Any, start: int, phi: np.ndarray) -> None:
+        if not 0 <= start < len(source):
+            raise ValueError(
+                f"--inject-step frame must be in 0..{len(source) - 1} (the data has {len(source)} "
+                f"frames), got {start}"
+            )
+        self.source = source
+        self.start = int(start)
+        self.phi = check_rigid(phi, "step decalibration")
+        self.name = f"{source.name} (step at frame {start})"
+        self.K, self.T_cam_velo, self.image_size = source.K, source.T_cam_velo, source.image_size
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> Frame:
+        frame = self.source[index]
+        if index % len(self) < self.start:
+            return frame
+        points = frame.points.copy()
+        R, t = self.phi[:3, :3], self.phi[:3, 3]
+        points[:, :3] = (points[:, :3].astype(np.float64) @ R.T + t).astype(np.float32)
+        return Frame(frame.image, points, frame.K, frame.T_cam_velo @ np.linalg.inv(self.phi), frame.frame_id)
+
+
+@dataclass
+class MonitorStep:
+    """The monitor's state after one frame (transforms T_cam_velo, LiDAR → camera, metres, float64).
+
+    decalibration: φ̄ of H_init as (roll, pitch, yaw °, x, y, z m); angle_deg / translation_m: its geodesic
+    angle and translation norm. warm: the window is full (only then can it be flagged). T_true: the frame's
+    own T_cam_velo (the truth where it is known, e.g. with :class:`StepDecalibration`).
+    """
+
+    position: int
+    index: int
+    frame_id: str
+    T_frame: np.ndarray
+    T_filtered: np.ndarray
+    T_true: np.ndarray
+    decalibration: np.ndarray
+    angle_deg: float
+    translation_m: float
+    warm: bool
+    exceeded: bool
+
+
+def stream(
+    cascade: Cascade,
+    source: Any,
+    T_init: np.ndarray,
+    indices: Sequence[int],
+    *,
+    window: int = 20,
+    tolerance_deg: float = 0.5,
+    tolerance_m: float = 0.05,
+    method: str = "mean",
+    warmup: int | None = None,
+    batch_size: int = 1,
+    data_hint: Path | str | None = None,
+) -> Iterator[MonitorStep]:
+    """Run the cascade frame by frame (``indices`` in order, ``batch_size`` at a time) and yield the state.
+
+    ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read."""
+    if method not in METHODS:
+        raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
+    if not (tolerance_deg >= 0 and tolerance_m >= 0):
+        raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    warmup = window if warmup is None else warmup
+    if warmup < 1:
+        raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
+    T0 = torch.from_numpy(check_rigid(T_init, "initial calibration"))
+    online = OnlineFilter(T0, window, method)
+    position = 0
+    for start in range(0, len(indices), batch_size):
+        chunk = indices[start : start + batch_size]
+        frames = load_frames(source, chunk, data_hint)
+        T_frame = cascade.run_frames(frames, T0).final
+        T_filtered = online.update(T_frame)
+        phi = se3_inverse(T_filtered) @ T0
+        params = se3_to_params(phi).numpy().copy()
+        params[:, :3] = np.degrees(params[:, :3])
+        angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
+        norms = phi[:, :3, 3].norm(dim=-1).numpy()
+        for k, (index, frame) in enumerate(zip(chunk, frames, strict=True)):
+            warm = position + 1 >= warmup
+            exceeded = bool(angles[k] > tolerance_deg or norms[k] > tolerance_m)
+            yield MonitorStep(
+                position,
+                int(index),
+                frame.frame_id,
+                T_frame[k].numpy(),
+                T_filtered[k].numpy(),
+                frame.T_cam_velo,
+                params[k],
+                float(angles[k]),
+                float(norms[k]),
+                warm,
+                warm and exceeded,
+            )
+            position += 1
+
+
+def _fmt(step: MonitorStep) -> str:
+    d = step.decalibration
+    state = "EXCEEDS" if step.exceeded else ("ok" if step.warm else "warming up")
+    return (
+        f"frame {step.index} {step.frame_id}: φ̄ roll {d[0]:+.3f}° pitch {d[1]:+.3f}° yaw {d[2]:+.3f}° "
+        f"x {d[3]:+.4f} y {d[4]:+.4f} z {d[5]:+.4f} m | {step.angle_deg:.3f}° / {step.translation_m:.4f} m "
+        f"[{state}]"
+    )
+
+
+def monitor(
+    cascade: Cascade,
+    source: Any,
+    T_init: np.ndarray,
+    indices: Sequence[int],
+    *,
+    window: int = 20,
+    tolerance_deg: float = 0.5,
+    tolerance_m: float = 0.05,
+    method: str = "mean",
+    warmup: int | None = None,
+    batch_size: int = 1,
+    every: int = 1,
+    quiet: bool = False,
+    csv_path: Path | None = None,
+    data_hint: Path | str | None = None,
+) -> tuple[int, list[MonitorStep], list[str]]:
+    """Stream, print the state every ``every`` frames and flag leaving the tolerance.
+
+    → (exit status: :data:`EXIT_OK` or :data:`EXIT_FLAGGED`, every step, the flag/unflag log lines).
+    """
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    steps: list[MonitorStep] = []
+    events: list[str] = []
+    flagged = False
+    t0 = time.perf_counter()
+    try:
+        for step in stream(
+            cascade,
+            source,
+            T_init,
+            indices,
+            window=window,
+            tolerance_deg=tolerance_deg,
+            tolerance_m=tolerance_m,
+            method=method,
+            warmup=warmup,
+            batch_size=batch_size,
+            data_hint=data_hint,
+        ):
+            steps.append(step)
+            if not quiet and step.position % every == 0:
+                print(_fmt(step), flush=True)
+            if step.exceeded != flagged:
+                flagged = step.exceeded
+                if flagged:
+                    line = (
+                        f"DECALIBRATION frame {step.index} ({step.frame_id}): {step.angle_deg:.2f}° / "
+                        f"{step.translation_m:.3f} m exceeds tolerance {tolerance_deg:g}° / {tolerance_m:g} m"
+                    )
+                else:
+                    line = (
+                        f"back within tolerance at frame {step.index} ({step.frame_id}): "
+                        f"{step.angle_deg:.2f}° / {step.translation_m:.3f} m"
+                    )
+                events.append(line)
+                sys.stdout.flush()
+                print(line, file=sys.stderr, flush=True)
+    finally:
+        if csv_path is not None and steps:  # also after an interruption: the frames seen so far
+            atomic_write_text(csv_path, _csv(steps))
+    seconds = time.perf_counter() - t0
+    if steps:
+        print(
+            f"{len(steps)} frames, {1e3 * seconds / len(steps):.1f} ms/frame; "
+            f"{sum(e.startswith('DECALIBRATION') for e in events)} decalibration(s) flagged"
+        )
+        last = steps[-1]
+        print(
+            "current T_cam_velo (LiDAR -> camera, metres, filtered over the last "
+            f"{min(window, len(steps))} frames):"
+        )
+        for row in last.T_filtered:
+            print("  " + "  ".join(f"{v: .9f}" for v in row))
+    status = EXIT_FLAGGED if any(s.exceeded for s in steps) else EXIT_OK
+    return status, steps, events
+
+
+def _csv(steps: Sequence[MonitorStep]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(
+        ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded"]
+    )
+    for s in steps:
+        writer.writerow(
+            [
+                s.position,
+                s.index,
+                s.frame_id,
+                *(f"{v:.6g}" for v in s.decalibration),
+                f"{s.angle_deg:.6g}",
+                f"{s.translation_m:.6g}",
+                int(s.warm),
+                int(s.exceeded),
+            ]
+        )
+    return buf.getvalue()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="regnet monitor",
+        description="Stream frames in order through the online cascade, filter over a sliding window and "
+        "flag "
+        "a decalibration beyond the tolerance. Exit status 0: within tolerance throughout; 3: flagged; "
+        "2: bad input (see docs/calibrate.md).",
+    )
+    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/online.yaml")
+    p.add_argument(
+        "--data",
+        required=True,
+        type=Path,
+        help="KITTI raw drive folder, KITTI odometry sequence folder or own-rig folder",
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        help="initial calibration (formats as for regnet calibrate; default: the data folder's own)",
+    )
+    p.add_argument("--window", type=int, default=20, help="frames in the sliding window (default 20)")
+    p.add_argument(
+        "--filter",
+        default="mean",
+        choices=METHODS,
+        help="mean = moving average (default), median = sliding median",
+    )
+    p.add_argument(
+        "--tolerance-deg",
+        type=float,
+        default=0.5,
+        help="flag a rotation (geodesic angle) above this, degrees (default 0.5)",
+    )
+    p.add_argument(
+        "--tolerance-m", type=float, default=0.05, help="flag a translation above this, metres (default 0.05)"
+    )
+    p.add_argument("--warmup", type=int, help="frames before anything can be flagged (default: --window)")
+    p.add_argument("--every", type=int, default=1, help="print the estimate every K frames (default 1)")
+    p.add_argument(
+        "--inject-step",
+        type=float,
+        nargs=7,
+        metavar=("FRAME", "ROLL", "PITCH", "YAW", "X", "Y", "Z"),
+        help="demo/test: move the LiDAR by φ (degrees, metres) from frame FRAME on",
+    )
+    p.add_argument("--max-frames", type=int, help="stop after N frames")
+    p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=1,
+        help="frames per cascade call when replaying a recording (default 1; results are the same)",
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+    p.add_argument("--csv", type=Path, help="write every frame's state to this CSV file")
+    p.add_argument("--quiet", action="store_true", help="print only flags and the summary")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``regnet monitor``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
+    from regnet_pl.evaluation import resolve_device
+
+    args = _parser().parse_args(argv)
+    if args.window < 1:
+        raise ValueError(f"--window must be >= 1 frame, got {args.window}")
+    cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
+    try:
+        source = open_source(args.data, crop=cascade.crop)
+    except DataError as err:
+        raise refusal(err, args.data) from None
+    T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
+    if args.inject_step is not None:
+        frame = args.inject_step[0]
+        if frame != int(frame):
+            raise ValueError(f"--inject-step: FRAME must be a frame index, got {frame}")
+        source = StepDecalibration(source, int(frame), transform_from_params(args.inject_step[1:]))
+    indices = select_frames(len(source), args.frames_step, args.max_frames)
+    status, steps, _ = monitor(
+        cascade,
+        source,
+        T_init,
+        indices,
+        window=args.window,
+        tolerance_deg=args.tolerance_deg,
+        tolerance_m=args.tolerance_m,
+        method=args.filter,
+        warmup=args.warmup,
+        batch_size=args.batch_size,
+        every=args.every,
+        quiet=args.quiet,
+        csv_path=args.csv,
+        data_hint=args.data,
+    )
+    if args.inject_step is not None and steps:
+        err = pose_error(torch.from_numpy(steps[-1].T_filtered), torch.from_numpy(steps[-1].T_true))
+        print(
+            f"injected step at frame {source.start}; the last estimate is {float(err['angle_deg']):.3f}° / "
+            f"{float(err['translation_m']):.4f} m from the true calibration"
+        )
+    return status

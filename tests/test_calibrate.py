@@ -1,0 +1,480 @@
+"""`regnet calibrate`: every output file, runs that never touch earlier ones, the native calibration formats,
+frame rejection, initial-calibration files, and one clear message per bad input.
+
+Two kinds of cascade: a 4-step smoke expert (trained once per session) drives the command end to end — it
+does not calibrate, so it tests files, messages and plumbing; an exact expert that knows the true
+calibration (:class:`Oracle`) tests that calibrate reduces the error (to zero), and that filtering and
+rejection give the right numbers. (An expert trained for a few hundred CPU steps does not reduce a 1.5° /
+15 cm error yet, so no CPU-sized test can show a trained cascade doing it.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import regnet_pl.calibrate as calibrate_module
+import regnet_pl.cascade as cascade_module
+from regnet_pl.calibrate import calibrate, read_calibration, reject_outliers, transform_from_params
+from regnet_pl.cascade import Cascade, Expert, Preprocessing
+from regnet_pl.cli import main
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.kitti import KittiRawDrive, write_odometry_calib
+from regnet_pl.data.rig import open_source, write_rig_calib
+from regnet_pl.geometry import params_to_se3, pose_error, se3_inverse
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVE = "2011_09_26/2011_09_26_drive_{:04d}_sync"
+CROP = (370, 1224)
+PHI = [4.0, -3.0, 2.0, 0.3, -0.2, 0.1]  # roll, pitch, yaw (deg), x, y, z (m)
+
+
+def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
+    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
+    if not (ckpt_dir / "last.ckpt").is_file():
+        run_lightning_cli(
+            [
+                "fit",
+                "--config",
+                str(REPO / "conf" / "smoke.yaml"),
+                f"--data.root={data_root}",
+                f"--checkpoint.dirpath={ckpt_dir}",
+                "--trainer.logger=false",
+            ]
+        )
+    return ckpt_dir / "last.ckpt"
+
+
+@pytest.fixture(scope="module")
+def cascade_file(tmp_path_factory, tiny_synthetic_root) -> Path:
+    ckpt = smoke_expert(tmp_path_factory, tiny_synthetic_root)
+    path = tmp_path_factory.mktemp("calibrate_cascade") / "cascade.yaml"
+    path.write_text(f"name: tiny\nexperts:\n  - {ckpt}\n  - {{name: again, checkpoint: {ckpt}}}\n")
+    return path
+
+
+def _copy_frames(root: Path, images: Path, points: Path, image_suffix: str = ".png") -> None:
+    """The 6 frames of both tiny synthetic drives, renumbered 000000…"""
+    images.mkdir(parents=True)
+    points.mkdir(parents=True)
+    k = 0
+    for d in (1, 2):
+        drive = root / DRIVE.format(d)
+        for img in sorted((drive / "image_02" / "data").glob("*.png")):
+            shutil.copy(img, images / f"{k:06d}{image_suffix}")
+            shutil.copy(drive / "velodyne_points" / "data" / f"{img.stem}.bin", points / f"{k:06d}.bin")
+            k += 1
+
+
+def make_rig(root: Path, dest: Path) -> Path:
+    """An own-rig folder holding the tiny synthetic frames, with the synthetic rig's calibration."""
+    drive = KittiRawDrive.from_folder(root / DRIVE.format(1))
+    _copy_frames(root, dest / "images", dest / "points")
+    write_rig_calib(dest / "calib.yaml", drive.calib_K, drive.T_cam_velo, drive.calib_image_size)
+    return dest
+
+
+def make_odometry(root: Path, dest: Path) -> Path:
+    """A KITTI odometry sequence folder holding the tiny synthetic frames."""
+    drive = KittiRawDrive.from_folder(root / DRIVE.format(1))
+    seq = dest / "sequences" / "00"
+    _copy_frames(root, seq / "image_2", seq / "velodyne")
+    write_odometry_calib(
+        seq / "calib.txt", {"P0": drive.P_rect, "P2": drive.P_rect}, drive.R_rect_00 @ drive.T_velo_to_cam
+    )
+    return seq
+
+
+@pytest.fixture(scope="module")
+def layouts(tiny_synthetic_root, tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("layouts")
+    return {
+        "kitti_raw": tiny_synthetic_root / DRIVE.format(1),
+        "kitti_odometry": make_odometry(tiny_synthetic_root, base / "odometry"),
+        "own_rig": make_rig(tiny_synthetic_root, base / "rig"),
+    }
+
+
+# ------------------------------------------------------------------------------------ exact expert
+
+
+class Oracle:
+    """Knows the true calibration: returns the decalibration of the projection each stage was given, times
+    ``noise[i]`` (6 params, LiDAR frame) for the i-th frame it sees, if given. Exact without noise."""
+
+    def __init__(self, truth: np.ndarray, noise: np.ndarray | None = None) -> None:
+        self.truth = torch.from_numpy(truth)
+        self.noise = None if noise is None else params_to_se3(torch.from_numpy(noise))
+        self.seen = 0
+        self.calls: list[torch.Tensor] = []
+        self.hparams = {
+            "max_rotation_deg": 20.0,
+            "max_translation_m": 1.5,
+            "representation": "dual_quaternion",
+            "input_size": Preprocessing(CROP, 0.2, 3, 1.0).network_size(CROP),
+        }
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        T = self.calls[-1]
+        phi = se3_inverse(self.truth) @ T
+        if self.noise is not None:
+            phi = phi @ self.noise[self.seen : self.seen + len(T)]
+        self.seen += len(T)
+        return phi
+
+
+def oracle_cascade(monkeypatch, truth, noise=None) -> tuple[Cascade, Oracle]:
+    oracle = Oracle(truth, noise)
+    real = cascade_module.project_inverse_depth
+
+    def spy(points, K, T, *args, **kwargs):
+        oracle.calls.append(T.detach().clone().cpu())
+        return real(points, K, T, *args, **kwargs)
+
+    monkeypatch.setattr(cascade_module, "project_inverse_depth", spy)
+    return Cascade([Expert.from_model(oracle, Preprocessing(CROP, 0.2, 3, 1.0), name="oracle")]), oracle
+
+
+def _truth(path: Path) -> np.ndarray:
+    return open_source(path, crop=CROP).T_cam_velo
+
+
+# ---------------------------------------------------------------------------- end to end (smoke model)
+
+
+def _hashes(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
+    cascade_file, layouts, tmp_path, capsys, monkeypatch
+):
+    data, out = layouts["kitti_raw"], tmp_path / "out"
+    args = [
+        "calibrate",
+        "--cascade",
+        str(cascade_file),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--quiet",
+        "--inject-decalibration",
+        *map(str, PHI),
+    ]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    run1 = out / "run-001"
+    assert os.readlink(out / "latest") == "run-001"
+    names = {str(p.relative_to(run1)) for p in run1.rglob("*") if p.is_file()}
+    overlays = sorted(n for n in names if n.startswith("overlays/"))
+    assert (
+        names
+        == {
+            "calib_velo_to_cam.txt",
+            "calibration.yaml",
+            "calibration.json",
+            "estimates.csv",
+            "report.md",
+            *overlays,
+        }
+        and len(overlays) == 3
+    )
+    image = cv2.imread(str(run1 / overlays[0]))
+    assert image.shape[0] / image.shape[1] == pytest.approx(3 * CROP[0] / CROP[1], rel=0.01)  # 3 panels:
+    # initial, estimate, the folder's calibration
+
+    summary = yaml.safe_load((run1 / "calibration.yaml").read_text())
+    assert json.loads((run1 / "calibration.json").read_text()) == summary
+    assert summary["frames"] == {
+        "total": 3,
+        "selected": 3,
+        "used": 3,
+        "rejected": 0,
+        "rejected_by_reason": {},
+    }
+    assert set(summary["spread"]) == {"roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m"}
+    assert set(summary["spread"]["yaw_deg"]) == {"std", "sigma_mad", "iqr", "standard_error"}
+    assert summary["filter"] == "median" and summary["data"]["kind"] == "kitti_raw"
+    assert summary["cascade"]["file"] == str(cascade_file) and len(summary["cascade"]["experts"]) == 2
+    assert [s["name"] for s in summary["stages"]] == ["initial", "20deg_1.5m", "again"]
+    T = np.array(summary["T_cam_velo"])
+    # the native file reads back as the estimate
+    source = open_source(data, crop=CROP)
+    np.testing.assert_allclose(read_calibration(run1 / "calib_velo_to_cam.txt", source), T, atol=1e-9)
+    # ground truth present: the error before is the injected decalibration, and it is printed
+    phi = torch.from_numpy(transform_from_params(PHI))
+    before = summary["reference"]["error_before"]
+    assert before["angle_deg"] == pytest.approx(
+        float(pose_error(phi, torch.eye(4, dtype=torch.float64))["angle_deg"]), rel=1e-6
+    )
+    assert before["translation_m"] == pytest.approx(math.dist(PHI[3:], [0, 0, 0]), rel=1e-6)
+    assert "error against the data folder's calibration: before" in printed
+    assert len((run1 / "estimates.csv").read_text().splitlines()) == 4
+    assert "## Overlays" in (run1 / "report.md").read_text()
+
+    # a second run gets its own folder; the first is byte for byte what it was
+    first = _hashes(run1)
+    assert main([*args, "--filter", "mean", "--max-frames", "2", "--overlays", "1"]) == 0
+    assert _hashes(run1) == first
+    assert os.readlink(out / "latest") == "run-002"
+    assert yaml.safe_load((out / "run-002" / "calibration.yaml").read_text())["frames"]["selected"] == 2
+
+    # an interrupted run leaves nothing behind (and no half-written folder)
+    def broken(run, summary, source, folder, *a):
+        (folder / "calibration.yaml").write_text("half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(calibrate_module, "write_run", broken)
+    with pytest.raises(KeyboardInterrupt):
+        main(args)
+    assert sorted(p.name for p in out.iterdir()) == ["latest", "run-001", "run-002"]
+    assert _hashes(run1) == first
+
+
+@pytest.mark.parametrize(
+    "kind, message",
+    [
+        ("missing_calib", "calib.yaml: missing calibration file"),
+        ("unpaired", "images and scans do not pair up"),
+        ("bad_image", "unreadable image"),
+        ("out_is_input", "is the input folder; calibrate never writes next to its input"),
+        ("no_usable_frame", "no usable frame among 6 (6 too_few_points; --min-points is 1000000000)"),
+    ],
+)
+def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_path, capsys, kind, message):
+    rig = make_rig(tiny_synthetic_root, tmp_path / "rig")
+    extra = []
+    if kind == "missing_calib":
+        (rig / "calib.yaml").unlink()
+    elif kind == "unpaired":
+        (rig / "points" / "000004.bin").unlink()
+    elif kind == "bad_image":
+        (rig / "images" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    elif kind == "no_usable_frame":
+        extra = ["--min-points", "1000000000"]
+    out = rig if kind == "out_is_input" else tmp_path / "out"
+    rc = main(
+        [
+            "calibrate",
+            "--cascade",
+            str(cascade_file),
+            "--data",
+            str(rig),
+            "--out",
+            str(out),
+            "--quiet",
+            *extra,
+        ]
+    )
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert err.count("\n") == 0 and err.startswith("regnet calibrate: error: "), err
+    assert message in err
+    if kind in ("missing_calib", "unpaired", "bad_image"):
+        assert f"regnet check {rig}" in err
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").glob("run-*"))
+    assert sorted(p.name for p in rig.iterdir()) == (
+        ["images", "points"] if kind == "missing_calib" else ["calib.yaml", "images", "points"]
+    )
+
+
+def test_out_may_not_be_the_folder_of_the_input_calibration(cascade_file, tiny_synthetic_root, capsys):
+    date = tiny_synthetic_root / "2011_09_26"
+    rc = main(
+        [
+            "calibrate",
+            "--cascade",
+            str(cascade_file),
+            "--data",
+            str(date / "2011_09_26_drive_0001_sync"),
+            "--out",
+            str(date),
+            "--quiet",
+        ]
+    )
+    assert rc == 2
+    assert "is the folder of the input calibration calib_cam_to_cam.txt" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------- oracle
+
+
+@pytest.mark.parametrize(
+    "kind, native",
+    [("kitti_raw", "calib_velo_to_cam.txt"), ("kitti_odometry", "calib.txt"), ("own_rig", "calib.yaml")],
+)
+def test_exact_expert_recovers_an_injected_decalibration_in_every_layout(
+    layouts, tmp_path, monkeypatch, kind, native
+):
+    data = layouts[kind]
+    truth = _truth(data)
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    folder, summary = calibrate(cascade, data, tmp_path / "out", inject=PHI, overlays=0, progress=False)
+    T = np.array(summary["T_cam_velo"])
+    # not to 1e-12: KITTI's published R_rect_00 is orthonormal only to ~1e-7, and the pipeline inverts
+    # transforms as rigid ones
+    np.testing.assert_allclose(T, truth, atol=1e-6)
+    assert summary["reference"]["error_after"]["angle_deg"] < 1e-4
+    assert summary["reference"]["error_after"]["translation_m"] < 1e-6
+    assert summary["reference"]["error_before"]["angle_deg"] > 5
+    # the correction is the injected φ, in the same parameters
+    assert [
+        summary["correction"][k] for k in ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+    ] == pytest.approx(PHI, abs=1e-5)
+    np.testing.assert_allclose(read_calibration(folder / native, open_source(data)), T, atol=1e-9)
+    assert summary["data"]["kind"] == kind
+
+
+def test_without_init_the_folders_calibration_is_the_start_and_there_is_no_reference(
+    layouts, tmp_path, monkeypatch
+):
+    data = layouts["own_rig"]
+    cascade, oracle = oracle_cascade(
+        monkeypatch, _truth(data) @ transform_from_params([0.5, 0, 0, 0, 0.02, 0])
+    )
+    _, summary = calibrate(cascade, data, tmp_path / "out", overlays=0, progress=False)
+    assert "reference" not in summary
+    np.testing.assert_allclose(oracle.calls[0][0].numpy(), _truth(data), atol=0)
+    assert summary["correction"]["roll_deg"] == pytest.approx(-0.5, abs=1e-5)  # the folder's is 0.5° off
+
+
+def test_init_file_is_the_start(layouts, tmp_path, monkeypatch):
+    data = layouts["kitti_raw"]
+    truth = _truth(data)
+    source = open_source(data)
+    init = source.write_calibration(truth @ transform_from_params(PHI), tmp_path / "calib_velo_to_cam.txt")
+    cascade, oracle = oracle_cascade(monkeypatch, truth)
+    _, summary = calibrate(cascade, data, tmp_path / "out", init=init, overlays=0, progress=False)
+    np.testing.assert_allclose(oracle.calls[0][0].numpy(), truth @ transform_from_params(PHI), atol=1e-9)
+    np.testing.assert_allclose(np.array(summary["T_cam_velo"]), truth, atol=1e-6)
+    assert summary["initial_calibration"] == str(init)
+
+
+def test_sparse_frames_and_outliers_are_rejected_and_counted(tiny_synthetic_root, tmp_path, monkeypatch):
+    rig = make_rig(tiny_synthetic_root, tmp_path / "rig")
+    scan = np.fromfile(rig / "points" / "000001.bin", dtype=np.float32).reshape(-1, 4)
+    ahead = np.flatnonzero(scan[:, 0] > 0)[100:]
+    scan[ahead, 0] *= -1  # the camera looks along LiDAR +x: only 100 points stay in front of it
+    scan.tofile(rig / "points" / "000001.bin")
+    truth = _truth(rig)
+    # noise well below the robust σ's floor (0.05°, 5 mm), so only the gross error can be an outlier
+    noise = np.random.default_rng(0).normal(0, [0.0002] * 3 + [0.001] * 3, (6, 6))
+    noise[4, 2] += math.radians(5.0)  # a gross yaw error in frame 4
+    for method in ("median", "mean"):
+        cascade, _ = oracle_cascade(monkeypatch, truth, noise)
+        folder, summary = calibrate(
+            cascade, rig, tmp_path / "out", inject=PHI, method=method, overlays=0, progress=False
+        )
+        assert summary["frames"]["used"] == 4
+        assert summary["frames"]["rejected_by_reason"] == {"too_few_points": 1, "outlier": 1}
+        err = summary["reference"]["error_after"]
+        assert err["angle_deg"] < 0.05 and err["translation_m"] < 0.003, (method, err)
+        rows = (folder / "estimates.csv").read_text()
+        assert rows.count(",outlier,") == 1 and rows.count(",too_few_points,") == 1
+    # without the rejection the outlier drags the mean
+    cascade, _ = oracle_cascade(monkeypatch, truth, noise)
+    _, summary = calibrate(
+        cascade, rig, tmp_path / "out", inject=PHI, method="mean", outlier_sigma=0, overlays=0, progress=False
+    )
+    assert summary["frames"]["used"] == 5 and summary["reference"]["error_after"]["angle_deg"] > 0.8
+
+
+def test_reject_outliers_floors_the_robust_sigma():
+    params = np.zeros((6, 6))
+    params[3, 0] = 0.1  # 0.1° from an identical cluster: within 3.5 × the 0.05° floor
+    assert not reject_outliers(params, 3.5).any()
+    params[3, 0] = 0.2
+    assert reject_outliers(params, 3.5).tolist() == [False, False, False, True, False, False]
+    assert not reject_outliers(params[:3], 3.5).any()  # too few frames to judge
+    assert not reject_outliers(params, 0).any()
+
+
+# ------------------------------------------------------------------------------ calibration files
+
+
+def test_read_calibration_formats(layouts, tmp_path):
+    raw, odo, rig = (open_source(layouts[k]) for k in ("kitti_raw", "kitti_odometry", "own_rig"))
+    T = raw.T_cam_velo @ transform_from_params([1.0, -2.0, 0.5, 0.1, 0.2, -0.3])
+    files = {
+        "velo_to_cam": (raw.write_calibration(T, tmp_path / "calib_velo_to_cam.txt"), raw),
+        "odometry": (odo.write_calibration(T, tmp_path / "calib.txt"), odo),
+        "rig": (rig.write_calibration(T, tmp_path / "calib.yaml"), rig),
+    }
+    np.save(tmp_path / "T.npy", T)
+    np.savetxt(tmp_path / "T.txt", T)
+    np.savetxt(tmp_path / "T34.txt", T[:3].reshape(1, 12))
+    (tmp_path / "T.yaml").write_text(yaml.safe_dump(T.tolist()))
+    (tmp_path / "T.json").write_text(json.dumps({"T_cam_velo": T.tolist(), "other": 1}))
+    for name in ("T.npy", "T.txt", "T34.txt", "T.yaml", "T.json"):
+        files[name] = (tmp_path / name, rig)
+    for name, (path, source) in files.items():
+        np.testing.assert_allclose(read_calibration(path, source), T, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "content, source, message",
+    [
+        ("1 0 0\n0 1 0\n", "rig", "expected a 4x4 (or 3x4) matrix, got 6 values"),
+        ("2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", "rig", "not a proper rotation"),
+        (
+            "R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n",
+            "rig",
+            "a KITTI raw calib_velo_to_cam.txt (R, T) needs a KITTI raw drive",
+        ),
+        ("P2: 1 2 3\n", "raw", "needs R and T (calib_velo_to_cam.txt) or Tr"),
+    ],
+)
+def test_bad_calibration_files(layouts, tmp_path, content, source, message):
+    path = tmp_path / "init.txt"
+    path.write_text(content)
+    src = open_source(layouts["own_rig" if source == "rig" else "kitti_raw"])
+    with pytest.raises(DataError, match=re.escape(message)):
+        read_calibration(path, src)
+    with pytest.raises(DataError, match="calibration file not found"):
+        read_calibration(tmp_path / "missing.yaml", src)
+
+
+def test_real_kitti_drive_writes_a_calib_velo_to_cam_that_kitti_reads(
+    kitti_sample_root, tmp_path, monkeypatch
+):
+    data = kitti_sample_root / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    official = read_calibration(data.parent / "calib_velo_to_cam.txt", open_source(data))
+    # started from the folder's own calibration, an exact expert writes KITTI's own R and T back
+    cascade, _ = oracle_cascade(monkeypatch, _truth(data))
+    folder, _ = calibrate(cascade, data, tmp_path / "same", overlays=0, progress=False)
+    keys = {line.split(":")[0]: line for line in (folder / "calib_velo_to_cam.txt").read_text().splitlines()}
+    assert set(keys) >= {"R", "T"}
+    np.testing.assert_allclose(
+        read_calibration(folder / "calib_velo_to_cam.txt", open_source(data)), official, atol=1e-6
+    )
+    # from a decalibrated start: a date folder with the written file opens as a drive with the estimate
+    cascade, _ = oracle_cascade(monkeypatch, _truth(data))
+    folder, summary = calibrate(cascade, data, tmp_path / "out", inject=PHI, overlays=1, progress=False)
+    assert summary["reference"]["error_after"]["angle_deg"] < 1e-4 and summary["frames"]["used"] == 10
+    date = tmp_path / "kitti" / "2011_09_26"
+    date.mkdir(parents=True)
+    shutil.copy(data.parent / "calib_cam_to_cam.txt", date)
+    shutil.copy(folder / "calib_velo_to_cam.txt", date)
+    (date / data.name).symlink_to(data)
+    np.testing.assert_allclose(
+        open_source(date / data.name).T_cam_velo, np.array(summary["T_cam_velo"]), atol=1e-9
+    )

@@ -1,0 +1,264 @@
+"""The cascade: composition Ĥ ← Ĥ·φ̂⁻¹ in stage order, re-projection with the current estimate, per-expert
+preprocessing, padded batches, and cascade files (paths, MLflow URIs, clear errors)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import regnet_pl.cascade as cascade_module
+from regnet_pl.cascade import Cascade, CascadeError, Expert, Preprocessing
+from regnet_pl.geometry import params_to_se3, pose_error, se3_inverse, se3_to_params
+from regnet_pl.models.regnet import RegNet
+
+H, W = 64, 200
+K = np.array([[150.0, 0.0, 99.5], [0.0, 150.0, 31.5], [0.0, 0.0, 1.0]])
+# camera looks along LiDAR +x (KITTI-like axes), slightly offset
+T_GT = torch.tensor([[0.0, -1.0, 0.0, 0.05], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27], [0, 0, 0, 1.0]],
+                    dtype=torch.float64)
+RANGES = [(20.0, 1.5), (10.0, 1.0), (5.0, 0.5), (2.0, 0.2), (1.0, 0.1)]
+PHI = params_to_se3(torch.tensor([math.radians(15), math.radians(-12), math.radians(8), 1.2, -0.9, 0.5],
+                                 dtype=torch.float64))
+
+
+def _points(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xyz = np.stack([rng.uniform(4, 40, n), rng.uniform(-15, 15, n), rng.uniform(-2, 3, n)], axis=1)
+    return np.concatenate([xyz, rng.uniform(0, 1, (n, 1))], axis=1).astype(np.float32)
+
+
+def _image(seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
+
+
+class ProjectionSpy:
+    """Wraps the cascade's projection and records the calibration every stage projected with."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.calls: list[torch.Tensor] = []
+        real = cascade_module.project_inverse_depth
+
+        def spy(points, K, T, *args, **kwargs):
+            self.calls.append(T.detach().clone().cpu())
+            return real(points, K, T, *args, **kwargs)
+
+        monkeypatch.setattr(cascade_module, "project_inverse_depth", spy)
+
+
+class OracleExpert:
+    """Knows H_gt: returns ``gain`` × the true decalibration of the projection it was given, each parameter
+    clipped to its range — exact on its range when gain = 1."""
+
+    def __init__(self, spy: ProjectionSpy, T_gt: torch.Tensor, rot_deg: float, trans_m: float, gain: float,
+                 input_size: tuple[int, int]) -> None:
+        self.spy, self.T_gt, self.gain = spy, T_gt, gain
+        self.limit = torch.tensor([math.radians(rot_deg)] * 3 + [trans_m] * 3, dtype=torch.float64)
+        self.hparams = {"max_rotation_deg": rot_deg, "max_translation_m": trans_m,
+                        "representation": "dual_quaternion", "input_size": input_size}
+        self.seen_shapes: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        self.seen_shapes.append((tuple(image.shape), tuple(depth.shape)))
+        T_current = self.spy.calls[-1]
+        phi_true = se3_inverse(self.T_gt) @ T_current  # T_current = T_gt · φ_remaining
+        params = torch.maximum(torch.minimum(se3_to_params(phi_true), self.limit), -self.limit)
+        return params_to_se3(self.gain * params)
+
+
+def _oracle_cascade(spy, gain, ranges=RANGES, scale=0.5) -> tuple[Cascade, list[OracleExpert]]:
+    prep = Preprocessing(crop=(H, W), scale=scale, densify_kernel=3, min_depth=1.0)
+    size = prep.network_size((H, W))
+    models = [OracleExpert(spy, T_GT, r, t, gain, size) for r, t in ranges]
+    return Cascade([Expert.from_model(m, prep) for m in models]), models
+
+
+def _run(cascade: Cascade, phi: torch.Tensor, batch: int = 1):
+    T_init = (T_GT @ phi).expand(batch, 4, 4)
+    return cascade.run([_image(i) for i in range(batch)], [_points(500 + 10 * i, i) for i in range(batch)], K,
+                       T_init)
+
+
+def test_exact_experts_recover_the_ground_truth(monkeypatch):
+    spy = ProjectionSpy(monkeypatch)
+    cascade, _ = _oracle_cascade(spy, gain=1.0)
+    result = _run(cascade, PHI)
+    assert result.T.shape == (6, 1, 4, 4) and result.phi.shape == (5, 1, 4, 4)
+    torch.testing.assert_close(result.T[0, 0], T_GT @ PHI)
+    # the first expert covers φ, so it alone lands on H_gt; the later ones then have nothing to correct
+    torch.testing.assert_close(result.T[1, 0], T_GT, atol=1e-12, rtol=0)
+    torch.testing.assert_close(result.final[0], T_GT, atol=1e-12, rtol=0)
+    torch.testing.assert_close(result.decalibration()[-1, 0], PHI, atol=1e-12, rtol=0)
+
+
+def test_stages_compose_in_order_and_strictly_improve(monkeypatch):
+    """Experts that halve the error on their range (clipping beyond it): every stage must get better, the
+    estimates must follow Ĥ_k = Ĥ_{k-1}·φ̂_k⁻¹, and stage k must project with Ĥ_{k-1}."""
+    spy = ProjectionSpy(monkeypatch)
+    cascade, models = _oracle_cascade(spy, gain=0.5)
+    result = _run(cascade, PHI)
+    errors = pose_error(result.T[:, 0], T_GT.expand(6, 4, 4))
+    for key in ("angle_deg", "translation_m"):
+        assert (errors[key][1:] < errors[key][:-1]).all(), (key, errors[key])
+    # independent reference of the recursion, stage by stage
+    T = T_GT @ PHI
+    for k, model in enumerate(models):
+        torch.testing.assert_close(spy.calls[k][0], T, atol=1e-12, rtol=0)  # re-projected with Ĥ_{k-1}
+        params = se3_to_params(se3_inverse(T_GT) @ T).clamp(-model.limit, model.limit)
+        T = T @ se3_inverse(params_to_se3(0.5 * params))
+        torch.testing.assert_close(result.T[k + 1, 0], T, atol=1e-12, rtol=0)
+    assert result.stage_names == ["20deg_1.5m", "10deg_1m", "5deg_0.5m", "2deg_0.2m", "1deg_0.1m"]
+    assert len(result.seconds) == 5 and all(s >= 0 for s in result.seconds)
+
+
+def test_batched_run_equals_one_frame_at_a_time(monkeypatch):
+    """Frames with different point counts are padded; each frame's result must not depend on its batch."""
+    spy = ProjectionSpy(monkeypatch)
+    cascade, _ = _oracle_cascade(spy, gain=0.5)
+    phis = params_to_se3(torch.tensor([[0.1, -0.2, 0.05, 0.3, -0.4, 0.2], [-0.3, 0.1, 0.2, -1.0, 0.5, 0.1],
+                                       [0.0, 0.0, 0.3, 0.2, 0.2, -0.3]], dtype=torch.float64))
+    images = [_image(i) for i in range(3)]
+    points = [_points(n, i) for i, n in enumerate((400, 700, 550))]
+    batched = cascade.run(images, points, K, T_GT @ phis)
+    for i in range(3):
+        alone = cascade.run(images[i:i + 1], points[i:i + 1], K, T_GT @ phis[i])
+        torch.testing.assert_close(batched.T[:, i], alone.T[:, 0], atol=1e-12, rtol=0)
+
+
+def test_padded_batch_gives_the_same_network_inputs():
+    """A real (untrained) RegNet: padding points must not change the projection the network sees."""
+    prep = Preprocessing(crop=(H, W), scale=0.5, densify_kernel=3, min_depth=1.0)
+    model = RegNet(input_size=prep.network_size((H, W)), width=0.125).eval()
+    cascade = Cascade([Expert.from_model(model, prep), Expert.from_model(model, prep)])
+    images = [_image(i) for i in range(2)]
+    points = [_points(n, i) for i, n in enumerate((300, 900))]
+    T_init = T_GT @ params_to_se3(torch.tensor([0.05, -0.03, 0.02, 0.1, 0.05, -0.1], dtype=torch.float64))
+    batched = cascade.run(images, points, K, T_init)
+    for i in range(2):
+        alone = cascade.run(images[i:i + 1], points[i:i + 1], K, T_init)
+        torch.testing.assert_close(batched.T[:, i], alone.T[:, 0], atol=1e-5, rtol=1e-5)
+
+
+def test_each_expert_gets_its_own_network_size(monkeypatch):
+    spy = ProjectionSpy(monkeypatch)
+    experts, models = [], []
+    for scale in (0.5, 0.25):
+        prep = Preprocessing(crop=(H, W), scale=scale, densify_kernel=1, min_depth=1.0)
+        m = OracleExpert(spy, T_GT, 20.0, 1.5, 0.5, prep.network_size((H, W)))
+        models.append(m)
+        experts.append(Expert.from_model(m, prep))
+    _run(Cascade(experts), PHI, batch=2)
+    assert models[0].seen_shapes == [((2, 3, 32, 100), (2, 1, 32, 100))]
+    assert models[1].seen_shapes == [((2, 3, 16, 50), (2, 1, 16, 50))]
+
+
+def test_experts_must_share_the_crop(monkeypatch):
+    spy = ProjectionSpy(monkeypatch)
+    a = Preprocessing(crop=(H, W), scale=0.5, densify_kernel=3, min_depth=1.0)
+    b = Preprocessing(crop=(H, W - 10), scale=0.5, densify_kernel=3, min_depth=1.0)
+    experts = [Expert.from_model(OracleExpert(spy, T_GT, 20, 1.5, 1, (32, 100)), a, name="first"),
+               Expert.from_model(OracleExpert(spy, T_GT, 10, 1.0, 1, (32, 95)), b, name="second")]
+    with pytest.raises(CascadeError, match="'second'.*crop \\(64, 190\\).*share the crop"):
+        Cascade(experts)
+
+
+def test_images_of_another_size_are_refused(monkeypatch):
+    spy = ProjectionSpy(monkeypatch)
+    cascade, _ = _oracle_cascade(spy, gain=1.0)
+    with pytest.raises(ValueError, match="crop=cascade.crop"):
+        cascade.run([np.zeros((H + 2, W, 3), np.uint8)], [_points(10, 0)], K, T_GT)
+
+
+# ------------------------------------------------------------------------------------- cascade files
+
+
+def _save_expert(path, rot=20.0, trans=1.5, representation="dual_quaternion", crop=(H, W), scale=0.5,
+                 datamodule=True):
+    prep = Preprocessing(crop=crop, scale=scale, densify_kernel=3, min_depth=1.0)
+    model = RegNet(representation=representation, max_rotation_deg=rot, max_translation_m=trans,
+                   input_size=prep.network_size(crop), width=0.125)
+    checkpoint = {"hyper_parameters": dict(model.hparams), "state_dict": model.state_dict()}
+    if datamodule:
+        checkpoint["datamodule_hyper_parameters"] = {"crop": list(crop), "scale": scale, "densify_kernel": 3,
+                                                     "min_depth": 1.0, "batch_size": 4}
+    torch.save(checkpoint, path)
+    return path
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_from_yaml_loads_experts_with_their_preprocessing(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _save_expert(tmp_path / "e1.ckpt", 20, 1.5, scale=0.5)
+    _save_expert(tmp_path / "e2.ckpt", 10, 1.0, scale=0.4)
+    path = _write(tmp_path / "c.yaml", "name: two\nrepresentation: dual_quaternion\nexperts:\n"
+                  "  - e1.ckpt\n  - {name: second, checkpoint: e2.ckpt}\n")
+    cascade = Cascade.from_yaml(path)
+    assert cascade.name == "two" and cascade.crop == (H, W)
+    assert [e.name for e in cascade.experts] == ["20deg_1.5m", "second"]
+    assert [e.preprocessing.scale for e in cascade.experts] == [0.5, 0.4]
+    assert [e.input_size for e in cascade.experts] == [(32, 100), (26, 80)]
+    result = cascade.run([_image(0)], [_points(300, 0)], K, T_GT)
+    assert result.T.shape == (3, 1, 4, 4) and torch.isfinite(result.T).all()
+
+
+def test_from_yaml_resolves_an_mlflow_runs_uri(tmp_path, monkeypatch):
+    import mlflow
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = mlflow.MlflowClient(uri)
+    exp = client.create_experiment("t", artifact_location=(tmp_path / "artifacts").as_uri())
+    run = client.create_run(exp)
+    (tmp_path / "ckpt").mkdir()
+    _save_expert(tmp_path / "ckpt" / "best.ckpt")
+    client.log_artifact(run.info.run_id, str(tmp_path / "ckpt" / "best.ckpt"), "checkpoints")
+    path = _write(tmp_path / "c.yaml", f"tracking_uri: {uri}\nexperts:\n"
+                  f"  - runs:/{run.info.run_id}/checkpoints/best.ckpt\n")
+    cascade = Cascade.from_yaml(path)
+    assert cascade.experts[0].source == f"runs:/{run.info.run_id}/checkpoints/best.ckpt"
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("experts: [missing.ckpt]\n", r"c.yaml: expert checkpoint not found: missing.ckpt"),
+    ("experts: [e1.ckpt]\nrepresentation: euler\n", r"c.yaml: expert e1.ckpt was trained for representation "
+                                                     r"'dual_quaternion', but the cascade file says 'euler'"),
+    ("experts: [e1.ckpt, crop.ckpt]\n", r"c.yaml: expert '10deg_1m' \(crop.ckpt\) was trained on crop "
+                                        r"\(64, 180\).*share the crop"),
+    ("experts: [nodm.ckpt]\n", r"nodm.ckpt: the checkpoint stores no DataModule hyperparameters"),
+    ("experts: [e1.ckpt\n", r"c.yaml: not valid YAML"),
+    ("experts: []\n", r"c.yaml: 'experts' must be a non-empty list"),
+    ("checkpoints: [e1.ckpt]\n", r"c.yaml: a cascade file is a mapping with an 'experts' list"),
+    ("experts: [e1.ckpt]\nrepresentaton: euler\n", r"c.yaml: unknown key\(s\) \['representaton'\]"),
+    ("experts: [bad.ckpt]\n", r"c.yaml: expert bad.ckpt: .*bad.ckpt: cannot read as a checkpoint"),
+])
+def test_bad_cascade_files_fail_with_a_clear_message(tmp_path, monkeypatch, text, message):
+    monkeypatch.chdir(tmp_path)
+    _save_expert(tmp_path / "e1.ckpt")
+    _save_expert(tmp_path / "crop.ckpt", 10, 1.0, crop=(H, 180))
+    _save_expert(tmp_path / "nodm.ckpt", datamodule=False)
+    (tmp_path / "bad.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CascadeError, match=message):
+        Cascade.from_yaml(_write(tmp_path / "c.yaml", text))
+
+
+def test_missing_cascade_file(tmp_path):
+    with pytest.raises(CascadeError, match="nope.yaml: cascade file not found"):
+        Cascade.from_yaml(tmp_path / "nope.yaml")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_run_matches_cpu():
+    prep = Preprocessing(crop=(H, W), scale=0.5, densify_kernel=3, min_depth=1.0)
+    model = RegNet(input_size=prep.network_size((H, W)), width=0.125).eval()
+    images, points = [_image(i) for i in range(2)], [_points(n, i) for i, n in enumerate((300, 900))]
+    T_init = (T_GT @ PHI).expand(2, 4, 4)
+    cpu = Cascade([Expert.from_model(model, prep)] * 2).run(images, points, K, T_init)
+    gpu = Cascade([Expert.from_model(model, prep)] * 2, device="cuda").run(images, points, K, T_init)
+    assert gpu.T.device.type == "cpu"
+    torch.testing.assert_close(gpu.T, cpu.T, atol=1e-4, rtol=1e-4)

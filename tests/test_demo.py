@@ -1,0 +1,118 @@
+"""`regnet demo` settings, and (slow) the whole demo on a tiny synthetic set in a scratch folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from regnet_pl.demo import load_settings, main
+
+REPO = Path(__file__).resolve().parents[1]
+BASE = "synthetic: {}\nfit_configs: []\nexperts: {}\nout_dir: x\n"
+EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
+
+
+def test_shipped_demo_settings_load():
+    settings = load_settings(REPO / "conf" / "demo.yaml")
+    assert list(settings["experts"]) == ["e1", "e2", "e3", "e4", "e5"]
+    for config in settings["fit_configs"]:
+        assert (REPO / config).is_file(), config
+    assert (REPO / settings["evaluate"]["perturbations"]).is_file()
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("synthetic: {}\n", "missing key\\(s\\) fit_configs, experts, out_dir, evaluate"),
+    (BASE + "evaluate: {passes: 2}\nextra: 1\n", "unknown key\\(s\\) extra"),
+    (BASE + "evaluate: {passes: 2, filtr: mean}\n", "unknown key\\(s\\) evaluate.filtr"),
+    ("[1, 2\n", "not valid YAML"),
+])
+def test_bad_settings_name_the_file_and_key(tmp_path, text, message):
+    path = tmp_path / "demo.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=f"demo.yaml: {message}"):
+        load_settings(path)
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_on_a_tiny_set(tmp_path, monkeypatch):
+    from mlflow import MlflowClient
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "conf").symlink_to(REPO / "conf")
+    fit = {
+        "seed_everything": 0,
+        "model": {"width": 0.125, "lr": 1e-4},
+        "data": {"root": "data", "train": ["2011_09_26/2011_09_26_drive_0001_sync"],
+                 "val": ["2011_09_26/2011_09_26_drive_0002_sync"], "crop": [370, 1224], "scale": 0.2,
+                 "densify_kernel": 3, "batch_size": 2, "normalization_samples": 2},
+        "trainer": {"max_epochs": -1, "max_steps": 2, "limit_val_batches": 1, "num_sanity_val_steps": 0,
+                    "enable_model_summary": False},
+    }
+    (tmp_path / "fit.yaml").write_text(yaml.safe_dump(fit))
+    settings = {
+        "synthetic": {"out": "data", "drives": 2, "frames": 3, "seed": 0},
+        "fit_configs": ["fit.yaml"],
+        "experts": {f"e{i}": {"trainer.max_steps": 2} for i in range(1, 6)},
+        "out_dir": "runs/demo",
+        "evaluate": {"data": ["2011_09_26/2011_09_26_drive_0002_sync"],
+                     "perturbations": "conf/perturbations/synthetic_test_20deg_1.5m.csv", "passes": 2,
+                     "filter": "median", "batch_size": 3},
+        "tracking_uri": f"sqlite:///{tmp_path / 'mlflow.db'}",
+        "experiment": "demo-test",
+    }
+    (tmp_path / "demo.yaml").write_text(yaml.safe_dump(settings))
+    rc = main(["--config", "demo.yaml"])
+    assert rc in (0, 1)  # 1 = an untrained tiny cascade need not improve; the pipeline must still finish
+    results = json.loads((tmp_path / "runs" / "demo" / "results.json").read_text())
+    assert len(results["stages"]) == 6
+    cascade = yaml.safe_load((tmp_path / "runs" / "demo" / "offline.yaml").read_text())
+    assert cascade["experts"] == [f"runs/demo/experts/{n}/checkpoints/best.ckpt" for n in EXPERTS]
+    online = yaml.safe_load((tmp_path / "runs" / "demo" / "online.yaml").read_text())
+    assert online["experts"] == cascade["experts"][3:]
+    client = MlflowClient(settings["tracking_uri"])
+    exp = client.get_experiment_by_name("demo-test")
+    runs = client.search_runs([exp.experiment_id])
+    parent = next(r for r in runs if r.info.run_name == "demo")
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+    assert sorted(r.info.run_name for r in children) == sorted([*EXPERTS, "evaluate offline"])
+    assert parent.info.status == "FINISHED" and "demo/total_s" in parent.data.metrics
+
+
+def test_select_experts_by_short_or_full_name():
+    from regnet_pl.experts import expert_configs, select_experts
+
+    configs = expert_configs(REPO / "conf" / "experts")
+    assert list(configs) == EXPERTS
+    assert list(select_experts(configs, "e4,e1")) == ["e1_20deg_1.5m", "e4_2deg_0.2m"]  # stage order kept
+    assert list(select_experts(configs, "e5_1deg_0.1m")) == ["e5_1deg_0.1m"]
+    with pytest.raises(ValueError, match="--only: no expert 'e9'"):
+        select_experts(configs, "e9")
+
+
+def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
+    import torch
+
+    from regnet_pl.experts import InitFromCheckpoint
+    from regnet_pl.models.regnet import RegNet
+
+    source = RegNet(input_size=(40, 120), width=0.125, max_rotation_deg=5, max_translation_m=0.5)
+    source.set_normalization([0.1, 0.2, 0.3], 0.05)
+    torch.save({"state_dict": source.state_dict()}, tmp_path / "e3.ckpt")
+    target = RegNet(input_size=(40, 120), width=0.125, max_rotation_deg=2, max_translation_m=0.2)
+    target.set_normalization([0.5, 0.5, 0.5], 0.07)
+    InitFromCheckpoint(str(tmp_path / "e3.ckpt")).on_fit_start(None, target)
+    for (name, a), b in zip(source.network.state_dict().items(), target.network.state_dict().values(),
+                            strict=True):
+        assert torch.equal(a, b), name
+    assert torch.allclose(target.rgb_mean, torch.tensor([0.5, 0.5, 0.5]))
+    assert float(target.depth_mean) == pytest.approx(0.07)
+    assert target.hparams.max_rotation_deg == 2
+    other = RegNet(input_size=(40, 160), width=0.125)
+    with pytest.raises(ValueError, match="e3.ckpt does not fit this model"):
+        InitFromCheckpoint(str(tmp_path / "e3.ckpt")).on_fit_start(None, other)
+    torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
+    with pytest.raises(ValueError, match="foreign.ckpt lacks .* network weights"):
+        InitFromCheckpoint(str(tmp_path / "foreign.ckpt")).on_fit_start(None, target)

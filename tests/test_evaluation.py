@@ -1,0 +1,149 @@
+"""`regnet evaluate` end to end on a tiny synthetic drive with a quickly trained expert, its JSON and MLflow
+run, the protocol's bookkeeping, clear errors, and the shipped perturbation files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations
+from regnet_pl.evaluation import SUCCESS, error_stats, falls_stage_by_stage, main
+from regnet_pl.geometry import params_to_se3
+from regnet_pl.metrics import COMPONENTS
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVE = "2011_09_26/2011_09_26_drive_{:04d}_sync"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict[str, Path]:
+    """A 2×3-frame synthetic set and an expert trained for 3 steps through the LightningCLI (smoke config)."""
+    from regnet_pl.data.synthetic import generate
+    from regnet_pl.training import run_lightning_cli
+
+    root = tmp_path_factory.mktemp("eval")
+    data = root / "data"
+    generate(data, drives=2, frames=3, seed=0, progress=False)
+    ckpt_dir = root / "ckpt"
+    run_lightning_cli(["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={data}",
+                       f"--checkpoint.dirpath={ckpt_dir}", "--trainer.logger=false",
+                       ])
+    cascade = root / "cascade.yaml"
+    cascade.write_text(f"name: tiny\nrepresentation: dual_quaternion\nexperts:\n"
+                       f"  - {ckpt_dir / 'last.ckpt'}\n"
+                       f"  - name: again\n    checkpoint: {ckpt_dir / 'last.ckpt'}\n")
+    return {"root": root, "data": data, "cascade": cascade, "ckpt": ckpt_dir / "last.ckpt"}
+
+
+def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkeypatch):
+    from mlflow import MlflowClient
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "results.json"
+    csv = REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(csv), "--passes", "3", "--filter", "median", "--out", str(out),
+               "--tracking-uri", uri, "--experiment", "test-eval", "--batch-size", "2", "--quiet"])
+    assert rc == 0
+    results = json.loads(out.read_text())
+    assert results["perturbations"]["passes"] == 3 and results["perturbations"]["rows"] == 100
+    assert results["data"]["frames"] == 3 and results["filter"] == "median"
+    stages = results["stages"]
+    assert [s["name"] for s in stages] == ["initial", "20deg_1.5m", "again"]
+    expected = {f"{c}_{s}" for c in COMPONENTS for s in ("mean", "median")}
+    expected |= {n for n, _, _ in SUCCESS} | {"count"}
+    for s in stages:
+        assert set(s["single"]) == expected and set(s["filtered"]) == expected
+        assert s["single"]["count"] == 9 and s["filtered"]["count"] == 3
+        assert s["time_ms_per_frame"] >= 0
+    # stage 0 is H_init = H_gt·φ: its errors are those of the CSV's decalibrations
+    phis = read_perturbations(csv)[:3]
+    eye = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)
+    init = error_stats(eye @ phis, eye)
+    assert stages[0]["filtered"]["angle_deg_mean"] == pytest.approx(init["angle_deg_mean"], rel=1e-6)
+    assert stages[0]["single"]["translation_m_median"] == pytest.approx(init["translation_m_median"],
+                                                                        rel=1e-6)
+
+    plots = {Path(p).name for p in results["plots"]}
+    assert {"fig5_error_vs_initial_decalibration.png", "fig7_filtered_errors.png",
+            "fig7_pass0_estimates.png"} <= plots
+    assert sum(p.startswith("overlay_") for p in plots) == 3
+    assert all(Path(p).is_file() for p in results["plots"])
+
+    client = MlflowClient(uri)
+    run = client.get_run(results["mlflow"]["run_id"])
+    assert run.info.status == "FINISHED"
+    assert run.data.params["perturbations.file"] == str(csv)
+    assert run.data.params["cascade.file"] == str(trained["cascade"])
+    history = client.get_metric_history(run.info.run_id, "eval/filtered/angle_deg_mean")
+    assert sorted(m.step for m in history) == [0, 1, 2]
+    assert {m.step: m.value for m in history}[2] == pytest.approx(stages[2]["filtered"]["angle_deg_mean"])
+    assert "eval/single/success_1deg_2.5cm" in run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "plots")}
+    assert "plots/fig5_error_vs_initial_decalibration.png" in artifacts and len(artifacts) == len(plots)
+    inputs = {a.path for a in client.list_artifacts(run.info.run_id, "inputs")}
+    assert inputs == {"inputs/cascade.yaml", "inputs/synthetic_test_20deg_1.5m.csv"}
+    assert "results.json" in {a.path for a in client.list_artifacts(run.info.run_id)}
+
+
+def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,0.1,0.2\n")
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(bad), "--no-mlflow", "--quiet"])
+    assert rc == 2
+    assert "bad.csv:2: expected 7 columns, got 6" in capsys.readouterr().err
+
+
+def test_missing_checkpoint_named_with_the_cascade_file(tmp_path, capsys):
+    cascade = tmp_path / "c.yaml"
+    cascade.write_text("experts: [runs/nothing/best.ckpt]\n")
+    rc = main(["--cascade", str(cascade), "--data", str(tmp_path), "--perturbations", "x.csv", "--no-mlflow"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "c.yaml: expert checkpoint not found: runs/nothing/best.ckpt" in err
+
+
+def test_too_many_passes(trained, capsys):
+    csv = REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(csv), "--passes", "101", "--no-mlflow", "--quiet"])
+    assert rc == 2 and "--passes must be between 1 and the 100 rows" in capsys.readouterr().err
+
+
+def test_falls_stage_by_stage_names_the_stage_that_did_not():
+    def stage(i, angle, trans):
+        return {"index": i, "name": f"s{i}", "single": {"angle_deg_mean": angle, "translation_m_mean": trans}}
+
+    assert falls_stage_by_stage([stage(0, 10, 1), stage(1, 5, 0.5), stage(2, 1, 0.1)]) == []
+    bad = falls_stage_by_stage([stage(0, 10, 1), stage(1, 5, 0.5), stage(2, 6, 0.1)])
+    assert len(bad) == 1 and bad[0].startswith("stage 2 (s2): angle_deg_mean")
+
+
+def test_success_rates_need_both_bounds():
+    T = params_to_se3(torch.tensor([[0.0, 0.0, np.radians(0.5), 0.01, 0, 0],   # both within 1°/2.5 cm
+                                    [0.0, 0.0, np.radians(0.5), 0.03, 0, 0],   # translation too large
+                                    [0.0, 0.0, np.radians(1.5), 0.01, 0, 0]], dtype=torch.float64))
+    stats = error_stats(T, torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
+    assert stats["success_1deg_2.5cm"] == pytest.approx(1 / 3)
+    assert stats["success_2deg_5cm"] == pytest.approx(1.0)
+    assert stats["yaw_deg_median"] == pytest.approx(0.5) and stats["x_m_mean"] == pytest.approx(0.05 / 3)
+
+
+# the files documented in conf/perturbations/README.md: (name, max rotation °, max translation m, seed)
+SHIPPED = [("kitti_val_20deg_1.5m", 20, 1.5, 1001), ("kitti_test_20deg_1.5m", 20, 1.5, 1002),
+           ("kitti_test_10deg_0.25m", 10, 0.25, 1003), ("kitti_test_2deg_0.2m", 2, 0.2, 1004),
+           ("synthetic_test_20deg_1.5m", 20, 1.5, 2002), ("synthetic_test_10deg_0.25m", 10, 0.25, 2003),
+           ("synthetic_test_2deg_0.2m", 2, 0.2, 2004)]
+
+
+@pytest.mark.parametrize(("name", "rot", "trans", "seed"), SHIPPED)
+def test_shipped_perturbations_are_their_seeds_draws(name, rot, trans, seed):
+    phis = read_perturbations(REPO / "conf" / "perturbations" / f"{name}.csv")
+    assert phis.shape == (100, 4, 4)
+    torch.testing.assert_close(phis, fixed_decalibrations(100, rot, trans, seed), atol=1e-10, rtol=0)

@@ -1,0 +1,266 @@
+"""`regnet export`: exported experts and the whole cascade give the checkpoint's / the Python cascade's
+outputs, load with nothing but torch, and carry their metadata; the torch projection equals the fast one."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from regnet_pl.cascade import Cascade, Expert, Preprocessing
+from regnet_pl.cli import main
+from regnet_pl.data.datamodule import scale_intrinsics
+from regnet_pl.data.rig import open_source
+from regnet_pl.export import CascadeProgram, export_cascade, load_program, project_inverse_depth_torch
+from regnet_pl.geometry import params_to_se3
+from regnet_pl.models.regnet import RegNet
+from regnet_pl.projection import project_inverse_depth
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVE = "2011_09_26/2011_09_26_drive_{:04d}_sync"
+HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxscript"))
+HAS_ORT = importlib.util.find_spec("onnxruntime") is not None
+
+
+def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
+    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
+    if not (ckpt_dir / "last.ckpt").is_file():
+        run_lightning_cli(
+            [
+                "fit",
+                "--config",
+                str(REPO / "conf" / "smoke.yaml"),
+                f"--data.root={data_root}",
+                f"--checkpoint.dirpath={ckpt_dir}",
+                "--trainer.logger=false",
+            ]
+        )
+    return ckpt_dir / "last.ckpt"
+
+
+@pytest.fixture(scope="module")
+def expert_ckpt(tmp_path_factory, tiny_synthetic_root) -> Path:
+    return smoke_expert(tmp_path_factory, tiny_synthetic_root)
+
+
+@pytest.fixture(scope="module")
+def cascade_file(expert_ckpt, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("export_cascade") / "cascade.yaml"
+    path.write_text(
+        f"name: tiny\nexperts:\n  - {expert_ckpt}\n  - {{name: again, checkpoint: {expert_ckpt}}}\n"
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def frames(tiny_synthetic_root, expert_ckpt):
+    crop = Expert.from_checkpoint(expert_ckpt).preprocessing.crop
+    source = open_source(tiny_synthetic_root / DRIVE.format(1), crop=crop)
+    return [source[i] for i in range(2)]
+
+
+LOAD_WITH_TORCH_ONLY = """
+import importlib.abc, sys
+
+
+class Refuse(importlib.abc.MetaPathFinder):  # deployment has torch only: make everything else unimportable
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('regnet_pl', 'lightning', 'pytorch_lightning', 'roma', 'torchmetrics'):
+            raise ImportError(f'{name} is not available when deploying')
+
+
+sys.meta_path.insert(0, Refuse())
+import torch
+
+files, inputs_path, out_path = sys.argv[1:-2], sys.argv[-2], sys.argv[-1]
+inputs = torch.load(inputs_path)
+load = {'.pt': torch.jit.load, '.pt2': lambda f: torch.export.load(f).module()}
+outputs = {f: load[f[f.rindex('.'):]](f)(*inputs) for f in files}
+torch.save(outputs, out_path)
+"""
+
+
+def _run_with_torch_only(files, inputs, tmp_path):
+    torch.save(inputs, tmp_path / "inputs.pt")
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            LOAD_WITH_TORCH_ONLY,
+            *map(str, files),
+            str(tmp_path / "inputs.pt"),
+            str(tmp_path / "outputs.pt"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return torch.load(tmp_path / "outputs.pt")
+
+
+def test_exported_expert_gives_the_checkpoints_outputs_with_torch_only(expert_ckpt, tmp_path):
+    out = tmp_path / "exported"
+    assert (
+        main(
+            [
+                "export",
+                "--checkpoint",
+                str(expert_ckpt),
+                "--format",
+                "torchscript",
+                "export",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    model = RegNet.load_expert(expert_ckpt)
+    h, w = model.hparams.input_size
+    files = [out / "20deg_1.5m.pt", out / "20deg_1.5m.pt2"]
+    g = torch.Generator().manual_seed(3)
+    image = torch.rand(5, 3, h, w, generator=g)  # a batch size the programs were not traced with
+    depth = torch.rand(5, 1, h, w, generator=g) * (torch.rand(5, 1, h, w, generator=g) < 0.1)
+    outputs = _run_with_torch_only(files, (image, depth), tmp_path)
+    with torch.no_grad():
+        raw, phi = model(image, depth), model.predict_phi(image, depth)
+    for f in files:
+        got_raw, got_phi = outputs[str(f)]
+        assert got_phi.dtype == torch.float64 and got_phi.shape == (5, 4, 4)
+        torch.testing.assert_close(got_raw, raw, atol=1e-5, rtol=0)
+        torch.testing.assert_close(got_phi, phi, atol=1e-5, rtol=0)
+        meta = json.loads(f.with_name(f.name + ".json").read_text())
+        assert meta["kind"] == "expert" and meta["program"] == (
+            "torchscript" if f.suffix == ".pt" else "export"
+        )
+        assert meta["representation"] == "dual_quaternion" and meta["f"] == 100.0
+        assert (meta["max_rotation_deg"], meta["max_translation_m"]) == (20.0, 1.5)
+        assert meta["input_size"] == [h, w]
+        assert meta["preprocessing"]["scale"] == 0.2 and meta["preprocessing"]["crop"] == [370, 1224]
+        assert meta["normalisation"]["rgb_mean"] == pytest.approx(model.rgb_mean.tolist())
+        assert meta["verified_max_abs_diff"] <= 1e-5
+        assert [i["name"] for i in meta["inputs"]] == ["image", "depth"]
+
+
+def test_torch_projection_equals_the_fast_projection(frames):
+    """The export's projection (torch only, no compaction) against regnet_pl.projection on a real frame."""
+    f = frames[0]
+    phi = params_to_se3(torch.tensor([0.02, -0.01, 0.03, 0.1, -0.05, 0.2], dtype=torch.float64))
+    T = (torch.from_numpy(f.T_cam_velo) @ phi)[None]
+    points = torch.from_numpy(f.points)[None]
+    valid = torch.ones(points.shape[:2], dtype=torch.bool)
+    for scale in (1.0, 0.2):
+        K = torch.from_numpy(scale_intrinsics(f.K, scale))[None]
+        size = (round(f.image_size[0] * scale), round(f.image_size[1] * scale))
+        ref = project_inverse_depth(points, K, T, size, min_depth=1.0)
+        got = project_inverse_depth_torch(points, valid, K, T, size, 1.0)
+        assert (ref > 0).sum() > 5000
+        # float32 pixel-boundary rounding may differ between the two matrix products; never more than a few
+        assert (ref != got).sum() <= 1e-4 * (ref > 0).sum(), (ref != got).sum()
+    # padding is ignored
+    padded = torch.cat([points, torch.zeros(1, 100, 4)], dim=1)
+    mask = torch.cat([valid, torch.zeros(1, 100, dtype=torch.bool)], dim=1)
+    torch.testing.assert_close(
+        project_inverse_depth_torch(padded, mask, K, T, size, 1.0), got, atol=0, rtol=0
+    )
+
+
+def _cascade_inputs(cascade, frames, phi):
+    prepared = cascade.prepare_frames(frames)
+    scale = cascade.experts[0].preprocessing.scale
+    K = torch.from_numpy(np.stack([f.K for f in frames]))
+    T_init = torch.from_numpy(np.stack([f.T_cam_velo for f in frames])) @ phi
+    valid = (
+        prepared.valid
+        if prepared.valid is not None
+        else torch.ones(prepared.points.shape[:2], dtype=torch.bool)
+    )
+    return prepared, (prepared.images[scale], prepared.points, valid, K, T_init)
+
+
+def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, frames, tmp_path):
+    cascade = Cascade.from_yaml(cascade_file)
+    path = export_cascade(cascade, tmp_path, "torchscript")
+    program = load_program(path, "torchscript")
+    phi = params_to_se3(
+        torch.tensor(
+            [[0.05, -0.03, 0.02, 0.3, -0.2, 0.1], [-0.1, 0.02, 0.04, -0.5, 0.1, 0.2]], dtype=torch.float64
+        )
+    )
+    for batch in (frames[:1], frames):  # one frame; two frames of different point counts (padded)
+        prepared, inputs = _cascade_inputs(cascade, batch, phi[: len(batch)])
+        expected = cascade.run_prepared(prepared, inputs[-1]).T
+        with torch.no_grad():
+            got = program(*inputs)
+        assert got.shape == expected.shape == (3, len(batch), 4, 4)
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+    meta = json.loads((tmp_path / "cascade.pt.json").read_text())
+    assert meta["kind"] == "cascade" and [s["stage"] for s in meta["stages"]] == [1, 2]
+    assert [i["name"] for i in meta["inputs"]] == ["image", "points", "valid", "K", "T_init"]
+
+
+def test_whole_cascade_needs_one_network_scale():
+    experts = [
+        Expert.from_model(
+            RegNet(input_size=Preprocessing((96, 200), s, 3, 1.0).network_size((96, 200)), width=0.125),
+            Preprocessing((64, 200), s, 3, 1.0),
+        )
+        for s in (0.5, 0.25)
+    ]
+    with pytest.raises(ValueError, match=r"network scales \[0.25, 0.5\].*export the experts one by one"):
+        CascadeProgram(Cascade(experts))
+
+
+def test_whole_cascade_needs_a_cascade_file(expert_ckpt, tmp_path, capsys):
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--whole-cascade", "--out", str(tmp_path)]) == 2
+    assert "--whole-cascade needs --cascade" in capsys.readouterr().err
+
+
+def test_onnx_without_the_extra_says_what_to_install(expert_ckpt, tmp_path, capsys, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "onnxscript" else real(name, *a)
+    )
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--format", "onnx", "--out", str(tmp_path)]) == 2
+    assert "--format onnx needs onnxscript" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(
+    not (HAS_ONNX and HAS_ORT), reason="needs the onnx extra (onnx, onnxscript) and onnxruntime"
+)
+def test_onnx_expert_gives_the_checkpoints_outputs(expert_ckpt, tmp_path):
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--format", "onnx", "--out", str(tmp_path)]) == 0
+    model = RegNet.load_expert(expert_ckpt)
+    h, w = model.hparams.input_size
+    image, depth = torch.rand(3, 3, h, w), torch.rand(3, 1, h, w) * 0.3
+    raw, phi = load_program(tmp_path / "20deg_1.5m.onnx", "onnx")(image, depth)
+    with torch.no_grad():
+        torch.testing.assert_close(raw, model(image, depth), atol=1e-5, rtol=0)
+        torch.testing.assert_close(phi, model.predict_phi(image, depth), atol=1e-5, rtol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fmt", ["export", "onnx"])
+def test_whole_cascade_as_torch_export_and_onnx(cascade_file, frames, tmp_path, fmt):
+    if fmt == "onnx" and not (HAS_ONNX and HAS_ORT):
+        pytest.skip("needs the onnx extra (onnx, onnxscript) and onnxruntime")
+    cascade = Cascade.from_yaml(cascade_file)
+    program = load_program(export_cascade(cascade, tmp_path, fmt), fmt)
+    phi = params_to_se3(torch.tensor([[0.05, -0.03, 0.02, 0.3, -0.2, 0.1]] * 2, dtype=torch.float64))
+    prepared, inputs = _cascade_inputs(cascade, frames, phi)
+    expected = cascade.run_prepared(prepared, inputs[-1]).T
+    with torch.no_grad():
+        got = program(*inputs)
+    torch.testing.assert_close(got[0] if isinstance(got, tuple) else got, expected, atol=1e-5, rtol=0)

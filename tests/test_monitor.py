@@ -1,0 +1,246 @@
+"""`regnet monitor`: a step decalibration injected half-way through a synthetic drive is flagged once the
+sliding window sees it (exact expert), the exit status and log lines, and the injection itself.
+
+The exact expert (:class:`TruthOracle`) knows each frame's true calibration, so the numbers are exact; the
+4-step smoke expert drives the command end to end (exit codes, printed lines, the CSV log).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import regnet_pl.cascade as cascade_module
+from regnet_pl.calibrate import transform_from_params
+from regnet_pl.cascade import Cascade, Expert, Preprocessing
+from regnet_pl.cli import main
+from regnet_pl.data.rig import open_source
+from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, StepDecalibration, monitor
+
+REPO = Path(__file__).resolve().parents[1]
+CROP = (370, 1224)
+STEP = [0.8, 0.0, 0.0, 0.12, 0.0, 0.0]  # roll 0.8°, x 12 cm: the translation is what leaves 0.5° / 5 cm
+
+
+def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
+    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
+    if not (ckpt_dir / "last.ckpt").is_file():
+        run_lightning_cli(
+            [
+                "fit",
+                "--config",
+                str(REPO / "conf" / "smoke.yaml"),
+                f"--data.root={data_root}",
+                f"--checkpoint.dirpath={ckpt_dir}",
+                "--trainer.logger=false",
+            ]
+        )
+    return ckpt_dir / "last.ckpt"
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Path:
+    """One synthetic drive of 8 frames (KITTI raw layout)."""
+    from regnet_pl.data.synthetic import generate
+
+    (folder,) = generate(tmp_path_factory.mktemp("monitor"), drives=1, frames=8, seed=1, progress=False)
+    return folder
+
+
+class TruthOracle:
+    """An exact expert: the decalibration of the projection it was given against each frame's true
+    calibration, which :class:`Recording` notes as the frames are read."""
+
+    def __init__(self) -> None:
+        self.projected: list[torch.Tensor] = []
+        self.truths: list[np.ndarray] = []
+        self.hparams = {"input_size": Preprocessing(CROP, 0.2, 3, 1.0).network_size(CROP)}
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        T = self.projected[-1]
+        truth = torch.from_numpy(np.stack(self.truths[-len(T) :]))
+        return torch.linalg.inv(truth) @ T
+
+
+class Recording:
+    """A source wrapper that tells the oracle the true calibration of every frame it hands out."""
+
+    def __init__(self, source, oracle: TruthOracle) -> None:
+        self.source, self.oracle = source, oracle
+        self.name, self.K, self.T_cam_velo, self.image_size = (
+            source.name,
+            source.K,
+            source.T_cam_velo,
+            source.image_size,
+        )
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i):
+        frame = self.source[i]
+        self.oracle.truths.append(frame.T_cam_velo)
+        return frame
+
+
+def oracle_setup(monkeypatch, source) -> tuple[Cascade, Recording]:
+    oracle = TruthOracle()
+    real = cascade_module.project_inverse_depth
+
+    def spy(points, K, T, *args, **kwargs):
+        oracle.projected.append(T.detach().clone().cpu())
+        return real(points, K, T, *args, **kwargs)
+
+    monkeypatch.setattr(cascade_module, "project_inverse_depth", spy)
+    cascade = Cascade([Expert.from_model(oracle, Preprocessing(CROP, 0.2, 3, 1.0), name="oracle")])
+    return cascade, Recording(source, oracle)
+
+
+def test_a_step_half_way_is_flagged_once_the_window_sees_it(drive, monkeypatch, capsys):
+    source = StepDecalibration(open_source(drive, crop=CROP), 4, transform_from_params(STEP))
+    cascade, recording = oracle_setup(monkeypatch, source)
+    status, steps, events = monitor(
+        cascade,
+        recording,
+        source.T_cam_velo,
+        range(8),
+        window=4,
+        tolerance_deg=0.5,
+        tolerance_m=0.05,
+        batch_size=3,
+    )
+    assert status == EXIT_FLAGGED
+    # mean over 4 frames: after the 1st frame past the step 3 cm, after the 2nd 6 cm > 5 cm
+    assert [s.exceeded for s in steps] == [False] * 5 + [True] * 3
+    assert [s.warm for s in steps] == [False] * 3 + [True] * 5
+    assert [s.translation_m for s in steps[4:]] == pytest.approx([0.03, 0.06, 0.09, 0.12], abs=1e-6)
+    assert events == [
+        "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.40° / 0.060 m exceeds "
+        "tolerance 0.5° / 0.05 m"
+    ]
+    # once the window holds only frames past the step, the estimate is the step and the new true calibration
+    assert steps[-1].decalibration == pytest.approx(STEP, abs=1e-5)
+    np.testing.assert_allclose(steps[-1].T_filtered, steps[-1].T_true, atol=1e-6)
+    out, err = capsys.readouterr()
+    assert err.strip() == events[0]
+    assert sum(line.startswith("frame ") for line in out.splitlines()) == 8
+    assert "[warming up]" in out and "[EXCEEDS]" in out
+
+
+def test_within_tolerance_throughout_exits_0(drive, monkeypatch, capsys):
+    source = open_source(drive, crop=CROP)
+    cascade, recording = oracle_setup(monkeypatch, source)
+    status, steps, events = monitor(cascade, recording, source.T_cam_velo, range(8), window=3, quiet=True)
+    assert status == EXIT_OK and events == [] and len(steps) == 8
+    assert max(s.angle_deg for s in steps) < 1e-4 and max(s.translation_m for s in steps) < 1e-6
+    assert "frame 0" not in capsys.readouterr().out  # quiet: only the summary
+
+
+def test_a_step_that_is_undone_comes_back_within_tolerance(drive, monkeypatch):
+    phi = transform_from_params(STEP)
+    source = StepDecalibration(
+        StepDecalibration(open_source(drive, crop=CROP), 2, phi), 5, np.linalg.inv(phi)
+    )
+    cascade, recording = oracle_setup(monkeypatch, source)
+    status, steps, events = monitor(
+        cascade, recording, source.T_cam_velo, range(8), window=2, warmup=1, method="median"
+    )
+    assert status == EXIT_FLAGGED
+    assert [s.exceeded for s in steps] == [False, False, True, True, True, True, False, False]
+    assert events[0].startswith("DECALIBRATION frame 2 ") and events[1].startswith(
+        "back within tolerance at frame 6 "
+    )
+
+
+def test_step_injection_moves_the_lidar_not_the_world(drive):
+    """Points of the moved LiDAR, through the new true calibration, are where the old ones were (camera)."""
+    plain = open_source(drive, crop=CROP)
+    phi = transform_from_params([3.0, -2.0, 1.0, 0.4, -0.3, 0.2])
+    stepped = StepDecalibration(plain, 2, phi)
+    before, after = plain[5], stepped[5]
+    np.testing.assert_allclose(after.T_cam_velo, plain.T_cam_velo @ np.linalg.inv(phi), atol=1e-12)
+
+    def in_camera(frame):
+        return frame.points[:, :3].astype(np.float64) @ frame.T_cam_velo[:3, :3].T + frame.T_cam_velo[:3, 3]
+
+    np.testing.assert_allclose(in_camera(after), in_camera(before), atol=1e-4)  # points are stored as float32
+    np.testing.assert_array_equal(stepped[1].points, plain[1].points)  # before the step: untouched
+    with pytest.raises(ValueError, match="--inject-step frame must be in 0..7"):
+        StepDecalibration(plain, 8, phi)
+
+
+# ---------------------------------------------------------------------------------- the command
+
+
+@pytest.fixture(scope="module")
+def cascade_file(tmp_path_factory, tiny_synthetic_root) -> Path:
+    path = tmp_path_factory.mktemp("monitor_cascade") / "online.yaml"
+    path.write_text(f"name: tiny\nexperts:\n  - {smoke_expert(tmp_path_factory, tiny_synthetic_root)}\n")
+    return path
+
+
+def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsys):
+    base = [
+        "monitor",
+        "--cascade",
+        str(cascade_file),
+        "--data",
+        str(drive),
+        "--max-frames",
+        "4",
+        "--window",
+        "2",
+    ]
+    assert (
+        main([*base, "--tolerance-deg", "90", "--tolerance-m", "10", "--csv", str(tmp_path / "log.csv")]) == 0
+    )
+    out, err = capsys.readouterr()
+    assert sum(line.startswith("frame ") for line in out.splitlines()) == 4 and "DECALIBRATION" not in err
+    assert len((tmp_path / "log.csv").read_text().splitlines()) == 5
+    # the 4-step expert is no judge of calibration, but any estimate leaves a zero tolerance
+    rc = main(
+        [
+            *base,
+            "--tolerance-deg",
+            "0",
+            "--tolerance-m",
+            "0",
+            "--inject-step",
+            "2",
+            "1",
+            "0",
+            "0",
+            "0.1",
+            "0",
+            "0",
+            "--quiet",
+        ]
+    )
+    out, err = capsys.readouterr()
+    assert rc == 3
+    assert err.startswith("DECALIBRATION frame 1 (2011_09_26_drive_0001/0000000001): ")
+    assert "injected step at frame 2" in out
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--inject-step", "9", "1", "0", "0", "0", "0", "0"], "--inject-step frame must be in 0..7"),
+        (
+            ["--inject-step", "1.5", "1", "0", "0", "0", "0", "0"],
+            "--inject-step: FRAME must be a frame index",
+        ),
+        (["--window", "0"], "--window must be >= 1 frame"),
+        (["--init", "missing.yaml"], "missing.yaml: calibration file not found"),
+    ],
+)
+def test_monitor_bad_options(cascade_file, drive, capsys, extra, message):
+    assert main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.strip().count("\n") == 0
