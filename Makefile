@@ -24,6 +24,18 @@ test-all: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench
 
+# The main job on the embedded synthetic default (settings in conf/demo.yaml): synth → 5 experts → evaluate
+DEMO_ARGS ?=
+demo: $(STAMP)
+	$(BIN)/regnet demo $(DEMO_ARGS)
+
+# The five experts (paper ranges) on any data config; writes runs/experts/{offline,online}.yaml
+DATA_CONFIG ?= conf/synthetic.yaml
+PRESET ?= conf/cpu_small.yaml
+EXPERTS_ARGS ?=
+experts: $(STAMP)
+	$(BIN)/regnet experts --data-config $(DATA_CONFIG) $(if $(PRESET),--preset $(PRESET)) $(EXPERTS_ARGS)
+
 SWEEP ?= sweeps/representations.yaml
 SWEEP_ARGS ?=
 
