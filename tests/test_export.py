@@ -233,7 +233,8 @@ def test_onnx_without_the_extra_says_what_to_install(expert_ckpt, tmp_path, caps
         importlib.util, "find_spec", lambda name, *a: None if name == "onnxscript" else real(name, *a)
     )
     assert main(["export", "--checkpoint", str(expert_ckpt), "--format", "onnx", "--out", str(tmp_path)]) == 2
-    assert "--format onnx needs onnxscript" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--format onnx needs" in err and "onnxscript" in err and "pip install 'regnet-pl[onnx]'" in err
     assert not list(tmp_path.iterdir())
 
 
