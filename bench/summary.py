@@ -32,7 +32,8 @@ def model(d: dict) -> list[str]:
     out = []
     for name, c in d["configs"].items():
         out.append(f"{name} {c['input_size_hw'][0]}×{c['input_size_hw'][1]} width {c['width']}: "
-                   f"{c['forward_flops_batch1'] / 1e9:.2f} GFLOP/forward, {c['forward_batch1']['median_s'] * 1e3:.1f} ms "
+                   f"{c['forward_flops_batch1'] / 1e9:.2f} GFLOP/forward, "
+                   f"{c['forward_batch1']['median_s'] * 1e3:.1f} ms "
                    f"(batch 1), {c['forward_batch1_best_fraction_of_matmul']:.0%} of the measured fp32 matmul rate "
                    f"({c['matmul_2048_fp32_gflops']:.0f} GFLOP/s); training {c['train_samples_per_s']:.1f} samples/s")
     return out

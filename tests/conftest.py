@@ -45,3 +45,14 @@ def tiny_synthetic_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synthetic")
     generate(root, drives=2, frames=3, seed=0, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def smoke_expert_ckpt(tmp_path_factory, tiny_synthetic_root) -> Path:
+    """An expert trained for 4 steps with conf/smoke.yaml, once per session (no learning: plumbing only)."""
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = tmp_path_factory.mktemp("smoke_expert")
+    run_lightning_cli(["fit", "--config", str(REPO_ROOT / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
+                       f"--checkpoint.dirpath={ckpt_dir}", "--trainer.logger=false"])
+    return ckpt_dir / "last.ckpt"

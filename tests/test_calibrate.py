@@ -40,28 +40,10 @@ CROP = (370, 1224)
 PHI = [4.0, -3.0, 2.0, 0.3, -0.2, 0.1]  # roll, pitch, yaw (deg), x, y, z (m)
 
 
-def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
-    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
-    from regnet_pl.training import run_lightning_cli
-
-    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
-    if not (ckpt_dir / "last.ckpt").is_file():
-        run_lightning_cli(
-            [
-                "fit",
-                "--config",
-                str(REPO / "conf" / "smoke.yaml"),
-                f"--data.root={data_root}",
-                f"--checkpoint.dirpath={ckpt_dir}",
-                "--trainer.logger=false",
-            ]
-        )
-    return ckpt_dir / "last.ckpt"
-
 
 @pytest.fixture(scope="module")
-def cascade_file(tmp_path_factory, tiny_synthetic_root) -> Path:
-    ckpt = smoke_expert(tmp_path_factory, tiny_synthetic_root)
+def cascade_file(tmp_path_factory, smoke_expert_ckpt) -> Path:
+    ckpt = smoke_expert_ckpt
     path = tmp_path_factory.mktemp("calibrate_cascade") / "cascade.yaml"
     path.write_text(f"name: tiny\nexperts:\n  - {ckpt}\n  - {{name: again, checkpoint: {ckpt}}}\n")
     return path

@@ -28,28 +28,10 @@ HAS_ONNX = all(importlib.util.find_spec(m) for m in ("onnx", "onnxscript"))
 HAS_ORT = importlib.util.find_spec("onnxruntime") is not None
 
 
-def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
-    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
-    from regnet_pl.training import run_lightning_cli
-
-    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
-    if not (ckpt_dir / "last.ckpt").is_file():
-        run_lightning_cli(
-            [
-                "fit",
-                "--config",
-                str(REPO / "conf" / "smoke.yaml"),
-                f"--data.root={data_root}",
-                f"--checkpoint.dirpath={ckpt_dir}",
-                "--trainer.logger=false",
-            ]
-        )
-    return ckpt_dir / "last.ckpt"
-
 
 @pytest.fixture(scope="module")
-def expert_ckpt(tmp_path_factory, tiny_synthetic_root) -> Path:
-    return smoke_expert(tmp_path_factory, tiny_synthetic_root)
+def expert_ckpt(smoke_expert_ckpt) -> Path:
+    return smoke_expert_ckpt
 
 
 @pytest.fixture(scope="module")

@@ -25,24 +25,6 @@ CROP = (370, 1224)
 STEP = [0.8, 0.0, 0.0, 0.12, 0.0, 0.0]  # roll 0.8°, x 12 cm: the translation is what leaves 0.5° / 5 cm
 
 
-def smoke_expert(tmp_path_factory: pytest.TempPathFactory, data_root: Path) -> Path:
-    """An expert trained for 4 steps with conf/smoke.yaml, once per session (shared by the test modules)."""
-    from regnet_pl.training import run_lightning_cli
-
-    ckpt_dir = tmp_path_factory.getbasetemp() / "smoke_expert"
-    if not (ckpt_dir / "last.ckpt").is_file():
-        run_lightning_cli(
-            [
-                "fit",
-                "--config",
-                str(REPO / "conf" / "smoke.yaml"),
-                f"--data.root={data_root}",
-                f"--checkpoint.dirpath={ckpt_dir}",
-                "--trainer.logger=false",
-            ]
-        )
-    return ckpt_dir / "last.ckpt"
-
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory) -> Path:
@@ -179,9 +161,9 @@ def test_step_injection_moves_the_lidar_not_the_world(drive):
 
 
 @pytest.fixture(scope="module")
-def cascade_file(tmp_path_factory, tiny_synthetic_root) -> Path:
+def cascade_file(tmp_path_factory, smoke_expert_ckpt) -> Path:
     path = tmp_path_factory.mktemp("monitor_cascade") / "online.yaml"
-    path.write_text(f"name: tiny\nexperts:\n  - {smoke_expert(tmp_path_factory, tiny_synthetic_root)}\n")
+    path.write_text(f"name: tiny\nexperts:\n  - {smoke_expert_ckpt}\n")
     return path
 
 
