@@ -31,7 +31,7 @@ out_dir: runs/demo   # experts in runs/demo/experts/<expert>/, cascades and resu
 evaluate:
   data: ["2011_09_26/2011_09_26_drive_0004_sync"]   # relative to synthetic.out
   perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv
-  passes: 20
+  passes: 100      # the paper's 100 passes (~40 s here)
   filter: median
   batch_size: 16
 

@@ -56,6 +56,7 @@ def test_demo_end_to_end_on_a_tiny_set(tmp_path, monkeypatch):
         "synthetic": {"out": "data", "drives": 2, "frames": 3, "seed": 0},
         "fit_configs": ["fit.yaml"],
         "experts": {f"e{i}": {"trainer.max_steps": 2} for i in range(1, 6)},
+        "warm_start": True,
         "out_dir": "runs/demo",
         "evaluate": {"data": ["2011_09_26/2011_09_26_drive_0002_sync"],
                      "perturbations": "conf/perturbations/synthetic_test_20deg_1.5m.csv", "passes": 2,
@@ -64,8 +65,7 @@ def test_demo_end_to_end_on_a_tiny_set(tmp_path, monkeypatch):
         "experiment": "demo-test",
     }
     (tmp_path / "demo.yaml").write_text(yaml.safe_dump(settings))
-    rc = main(["--config", "demo.yaml"])
-    assert rc in (0, 1)  # 1 = an untrained tiny cascade need not improve; the pipeline must still finish
+    assert main(["--config", "demo.yaml"]) == 0  # not --strict: a 2-step cascade need not improve
     results = json.loads((tmp_path / "runs" / "demo" / "results.json").read_text())
     assert len(results["stages"]) == 6
     cascade = yaml.safe_load((tmp_path / "runs" / "demo" / "offline.yaml").read_text())
@@ -79,6 +79,8 @@ def test_demo_end_to_end_on_a_tiny_set(tmp_path, monkeypatch):
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert sorted(r.info.run_name for r in children) == sorted([*EXPERTS, "evaluate offline"])
     assert parent.info.status == "FINISHED" and "demo/total_s" in parent.data.metrics
+    e2 = next(r for r in children if r.info.run_name == "e2_10deg_1.0m")
+    assert e2.data.tags["regnet.init_from"].endswith("e1_20deg_1.5m/checkpoints/best.ckpt")
 
 
 def test_select_experts_by_short_or_full_name():

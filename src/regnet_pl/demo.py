@@ -60,8 +60,8 @@ def _overrides(values: dict[str, Any] | None) -> list[str]:
 
 
 def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | None = None,
-             tracking_uri: str | None = None, experiment: str | None = None) -> int:
-    """Run the demo; → 0 when the error fell at every stage, 1 otherwise."""
+             tracking_uri: str | None = None, experiment: str | None = None, strict: bool = False) -> int:
+    """Run the demo; → 0, or 1 with ``strict`` when the mean error did not fall at every stage."""
     from mlflow import MlflowClient
 
     from regnet_pl.data.synthetic import generate
@@ -147,7 +147,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
                   f"({len(results['stages']) - 1} stages)")
     print(f"results: {out_dir / 'results.json'} (plots in {out_dir / 'results_plots'})")
     print(f"MLflow: experiment {exp_name!r} in {uri}; open it with `make ui` (http://127.0.0.1:5000)")
-    return 0 if ok else 1
+    return 1 if strict and not ok else 0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -162,6 +162,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--passes", type=int, help="evaluation passes (default from the settings)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default from the settings)")
     p.add_argument("--experiment", help="MLflow experiment (default from the settings)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when the mean angle or translation error does not fall at every stage")
     return p
 
 
@@ -172,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return run_demo(load_settings(args.config), args.steps_scale, args.passes, args.tracking_uri,
-                        args.experiment)
+                        args.experiment, args.strict)
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
         print(f"regnet demo: error: {err}", file=sys.stderr)
         return 2

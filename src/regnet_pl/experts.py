@@ -231,6 +231,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cascade-dir", type=Path, help="where offline.yaml / online.yaml go (default --out-dir)")
     p.add_argument("--expert-dir", type=Path, default=EXPERT_DIR,
                    help=f"expert configs (default {EXPERT_DIR})")
+    p.add_argument("--threads", type=int,
+                   help="torch intra-op threads of the training process (e.g. 1 when data.num_workers=1 on "
+                   "2 cores: small ops stall on oversubscribed threads)")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
                    help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
     p.add_argument("--experiment", default=DEFAULT_EXPERIMENT,
@@ -242,6 +245,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     passthrough = argv[argv.index("--") + 1:] if "--" in argv else []
     args = _parser().parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    if args.threads is not None:
+        if args.threads < 1:
+            print("regnet experts: error: --threads must be >= 1", file=sys.stderr)
+            return 2
+        torch.set_num_threads(args.threads)
     presets = args.preset or [Path("conf/cpu_small.yaml")]
     configs = [args.data_config, *(p for p in presets if str(p) != "none")]
     overrides = list(passthrough)
