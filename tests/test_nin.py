@@ -1,4 +1,4 @@
-"""RegNet's network: shapes, minimum input size, ReLU placement, Xavier init, NiN ImageNet weight loading."""
+"""RegNet's network: shapes, minimum input size, ReLU placement, Kaiming/Xavier init, NiN ImageNet weight loading."""
 
 from __future__ import annotations
 
@@ -124,7 +124,7 @@ def test_relu_after_every_layer_but_the_last():
 
 
 def test_xavier_initialisation():
-    net = RegNetNetwork(8, input_size=SMALL, width=0.5)
+    net = RegNetNetwork(8, input_size=SMALL, width=0.5, init="xavier")
     layers = [m for m in net.modules() if isinstance(m, nn.Conv2d | nn.Linear)]
     assert len(layers) == 3 * 3 * 3 + 2
     for layer in layers:
@@ -135,6 +135,39 @@ def test_xavier_initialisation():
         if w.numel() >= 2000:  # uniform(-b, b) has std b/√3
             assert abs(w.std().item() / (bound / math.sqrt(3)) - 1) < 0.1, layer
         assert (layer.bias == 0).all()
+
+
+def test_kaiming_initialisation():
+    net = RegNetNetwork(8, input_size=SMALL, width=0.5)
+    for layer in (m for m in net.modules() if isinstance(m, nn.Conv2d | nn.Linear)):
+        fan_in, _ = nn.init._calculate_fan_in_and_fan_out(layer.weight)
+        gain = 1.0 if layer is net.fc2 else math.sqrt(2.0)
+        w = layer.weight.detach().double()
+        if w.numel() >= 2000:
+            assert abs(w.std().item() / (gain / math.sqrt(fan_in)) - 1) < 0.1, layer
+        assert (layer.bias == 0).all()
+
+
+def _fc1_input_rms(init: str) -> float:
+    torch.manual_seed(0)
+    net = RegNetNetwork(8, input_size=SMALL, width=0.5, init=init)
+    seen = {}
+    net.fc1.register_forward_pre_hook(lambda _m, args: seen.update(x=args[0]))
+    image, depth = _inputs(4, SMALL)
+    with torch.no_grad():
+        net(image, depth)
+    return seen["x"].pow(2).mean().sqrt().item() / torch.cat([image, depth], 1).pow(2).mean().sqrt().item()
+
+
+def test_regression_xavier_init_attenuates_signal_before_fc1():
+    # Xavier shrank the signal ~600× by fc1, so from-scratch experts learned nothing for hundreds of steps
+    assert _fc1_input_rms("xavier") < 0.05
+    assert 0.1 < _fc1_input_rms("kaiming") < 10
+
+
+def test_unknown_init_is_refused():
+    with pytest.raises(ValueError, match="init must be one of kaiming, xavier"):
+        RegNetNetwork(8, input_size=SMALL, init="orthogonal")
 
 
 def test_load_rgb_weights_round_trip(tmp_path):

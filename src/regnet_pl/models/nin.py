@@ -21,8 +21,12 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   126 M at stride 32), in the spirit of the paper's "low-memory network"; flattening rather than
   global pooling keeps where in the image features matched, which the regression needs.
 * ReLU follows every layer except the final FC layer, whose output is the raw representation.
-* Every weight is Xavier (Glorot uniform) initialised, biases zero; :meth:`RegNetNetwork.
-  load_rgb_weights` then overwrites the RGB stream with NiN ImageNet weights.
+* Initialisation (``init``): ``"kaiming"`` (default) draws every weight followed by a ReLU from
+  He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), biases zero, so activations
+  keep their scale through the 14 layers; ``"xavier"`` (Glorot uniform, Caffe's ``xavier``) shrinks
+  them by ~600× at fc1 at init, and from-scratch experts then stay at the zero-prediction loss for
+  hundreds of steps. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the RGB stream with NiN
+  ImageNet weights.
 
 Tensors: image B×3×H×W (RGB), depth B×1×H×W (inverse depth, 1/m), both already mean-adjusted; output
 B×D float. The FC input size depends on the input size, so a network is built for one (H, W).
@@ -44,6 +48,7 @@ CAFFE_RGB_LAYERS: tuple[tuple[str, str, str], ...] = (
     ("conv3", "cccp5", "cccp6"),
 )
 INPUT_CONVENTIONS: tuple[str, ...] = ("caffe_bgr_255", "rgb_01")
+INITS: tuple[str, ...] = ("kaiming", "xavier")
 
 # (out_channels, kernel, stride, padding) of the three NiN ImageNet blocks kept per stream.
 _STREAM_BLOCKS: tuple[tuple[int, int, int, int], ...] = ((96, 11, 4, 0), (256, 5, 1, 2), (384, 3, 1, 1))
@@ -158,6 +163,7 @@ class RegNetNetwork(nn.Module):
         give CPU-scale variants. NiN ImageNet weights only fit ``width=1``.
     depth_width: depth-stream channels relative to the RGB stream's.
     fusion_channels, fc_hidden: feature-matching channels and hidden FC size at ``width=1``.
+    init: weight initialisation, one of :data:`INITS` (module docstring).
     """
 
     def __init__(
@@ -168,8 +174,11 @@ class RegNetNetwork(nn.Module):
         depth_width: float = 0.5,
         fusion_channels: int = 512,
         fc_hidden: int = 512,
+        init: str = "kaiming",
     ) -> None:
         super().__init__()
+        if init not in INITS:
+            raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
         if representation_dim < 1:
             raise ValueError(f"representation_dim must be >= 1, got {representation_dim}")
         if not width > 0:
@@ -195,13 +204,19 @@ class RegNetNetwork(nn.Module):
         hidden = _scaled(fc_hidden, width)
         self.fc1 = nn.Linear(fusion_ch * fh * fw, hidden)
         self.fc2 = nn.Linear(hidden, representation_dim)
+        self.init = init
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Xavier (Glorot uniform) weights and zero biases for every layer, as in Caffe's ``xavier``."""
+        """Weights by ``self.init`` (module docstring), zero biases."""
         for m in self.modules():
             if isinstance(m, nn.Conv2d | nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
+                if self.init == "xavier":
+                    nn.init.xavier_uniform_(m.weight)
+                else:
+                    # fc2 is the only layer without a ReLU after it
+                    gain = "linear" if m is self.fc2 else "relu"
+                    nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity=gain)
                 nn.init.zeros_(m.bias)
 
     def forward(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:

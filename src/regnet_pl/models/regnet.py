@@ -55,9 +55,10 @@ class RegNet(L.LightningModule):
     max_rotation_deg, max_translation_m: the expert's decalibration range (degrees, metres).
     input_size: network input (height, width) in pixels.
     width, depth_width: channel multipliers (1.0 / 0.5 = the paper's network; smaller for CPU runs).
+    init: weight initialisation, ``"kaiming"`` or ``"xavier"`` (see :mod:`regnet_pl.models.nin`).
     lr, betas, eps: Adam settings (paper: 1e-5, (0.9, 0.999), 1e-8, fixed learning rate).
     rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
-        :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = Xavier only.
+        :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = ``init`` only.
         Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
     """
 
@@ -74,6 +75,7 @@ class RegNet(L.LightningModule):
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
         rgb_weights: str | None = None,
+        init: str = "kaiming",
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -96,7 +98,7 @@ class RegNet(L.LightningModule):
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
-            output_dim(representation), input_size=input_size, width=width, depth_width=depth_width
+            output_dim(representation), input_size=input_size, width=width, depth_width=depth_width, init=init
         )
         with torch.no_grad():
             # The targets are symmetric around "no decalibration", so start the regression there: with
