@@ -10,9 +10,11 @@ from pathlib import Path
 import mlflow
 import pytest
 import torch
+from lightning.pytorch.callbacks import RichProgressBar
 
 from regnet_pl.cli import main
 from regnet_pl.models.regnet import RegNet
+from regnet_pl.training import run_lightning_cli
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -61,6 +63,7 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     (["--model.max_translation_m", "-1"], "max_translation_m must be"),
     (["--model.f", "0"], "f must be"),
     (["--data.scale", "0.01"], "input_size"),
+    (["--model.init", "orthogonal"], "init must be one of kaiming, xavier"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
                                                          override, message):
@@ -68,6 +71,26 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *override)]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "ckpt").exists()
+
+
+def test_regression_disabling_the_progress_bar_drops_the_rich_bar(tiny_synthetic_root, tmp_path, monkeypatch):
+    # Lightning refused `--trainer.enable_progress_bar false` because the CLI always adds a RichProgressBar
+    monkeypatch.chdir(tmp_path)
+    cli = run_lightning_cli([*smoke_args(tiny_synthetic_root, tmp_path, "--trainer.enable_progress_bar",
+                                                "false")], run=False)
+    assert not any(isinstance(c, RichProgressBar) for c in cli.trainer.callbacks)
+    assert cli.trainer.progress_bar_callback is None
+
+
+def test_regression_last_ckpt_is_the_final_step_when_the_monitored_value_did_not_improve(
+        tiny_synthetic_root, tmp_path, monkeypatch):
+    # Lightning 2.6 wrote last.ckpt only together with a new best one; monitoring `step` in mode min
+    # makes every later validation "not improved"
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--checkpoint.monitor=step",
+                                    "--checkpoint.mode=min", "--trainer.logger=false")]) == 0
+    load = lambda name: torch.load(tmp_path / "ckpt" / name, map_location="cpu", weights_only=False)  # noqa: E731
+    assert load("best.ckpt")["global_step"] == 2 and load("last.ckpt")["global_step"] == 4
 
 
 def test_python_dash_m_and_help():

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from lightning.pytorch import LightningModule, Trainer
-from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
+from lightning.pytorch.callbacks import RichProgressBar
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 
@@ -40,6 +41,34 @@ class LogConfigToMLflow(SaveConfigCallback):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
 
 
+class ModelCheckpoint(_LightningModelCheckpoint):
+    """Lightning's ModelCheckpoint whose ``last.ckpt`` is written at every validation and at the end of fit.
+
+    Lightning 2.6 refreshes ``last.ckpt`` only when a top-k checkpoint is written at the same step, so after a
+    validation that did not improve the monitored loss it kept an older step: a resume went back in training
+    and ``last.ckpt`` was not the weights training ended with.
+    """
+
+    def _refresh_last(self, trainer: Trainer) -> None:
+        if (self.save_last and trainer.state.fn == "fit" and not trainer.sanity_checking
+                and not trainer.fast_dev_run and self._last_global_step_saved != trainer.global_step):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+    def on_validation_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_validation_end(trainer, pl_module)
+        if not self._should_save_on_train_epoch_end(trainer):
+            self._refresh_last(trainer)
+
+    def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_train_epoch_end(trainer, pl_module)
+        if self._should_save_on_train_epoch_end(trainer):
+            self._refresh_last(trainer)
+
+    def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_train_end(trainer, pl_module)
+        self._refresh_last(trainer)
+
+
 class RegNetCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         for key in ("representation", "f", "max_rotation_deg", "max_translation_m"):
@@ -54,6 +83,13 @@ class RegNetCLI(LightningCLI):
             "checkpoint.save_last": True,
         })
         parser.add_lightning_class_args(RichProgressBar, "progress_bar")
+
+    def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
+        # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
+        # false` must then drop it rather than make Lightning refuse the bar it was given
+        if config.get("enable_progress_bar") is False:
+            callbacks = [c for c in callbacks if not isinstance(c, RichProgressBar)]
+        return super()._instantiate_trainer(config, callbacks)
 
 
 def trainer_defaults() -> dict[str, Any]:
