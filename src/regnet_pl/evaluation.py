@@ -17,6 +17,25 @@ angle (``angle_deg``) and translation norm (``translation_m``), success rates ``
 (atomic), a printed table, and one MLflow run: metrics ``eval/single/<name>`` and ``eval/filtered/<name>``
 with step = stage index, ``eval/time_ms_per_frame``; the cascade and perturbation files as params and
 artifacts; the plots of :mod:`regnet_pl.plots`.
+
+Classical baselines (``--method edge|mi``, :mod:`regnet_pl.baselines`) run under the same protocol and
+report the same fields, with stage 1 named after the method. They are multi-frame methods, so their
+counterpart of the filtered row is not a median of per-frame estimates but a joint estimate: each
+sequence is split into windows of at most ``--window`` consecutive frames (balanced,
+:func:`regnet_pl.baselines.protocol.split_windows`), every window of every pass is estimated jointly from
+``H_init``, and every frame of the window is scored with the window's estimate (``filter: "joint"``;
+counts are P·F). ``single`` is every frame estimated on its own. Each window is prepared once for all
+passes; that preparation's time is ``time.baseline_prepare_ms_per_frame``, the joint estimates'
+``time.baseline_joint_ms_per_frame``, the single-frame estimates' the stage's ``time_ms_per_frame``.
+
+``--refine edge`` appends a stage ``refine_edge`` to the cascade, edge alignment with
+:data:`regnet_pl.baselines.REFINE_SEARCH` (a small search: the cascade is already close):
+
+* ``single``: each frame refined on its own from its own single-shot cascade estimate — still a
+  single-shot calibration;
+* ``filtered``: each window refined jointly from its sequence's filtered cascade estimate, the windows of
+  a sequence then combined by ``--filter`` (one window: its estimate), so the row keeps one estimate per
+  (pass, sequence) like the cascade's filtered rows.
 """
 
 from __future__ import annotations
@@ -30,7 +49,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,25 +61,29 @@ from rich.table import Table
 from torch import Tensor
 from tqdm import tqdm
 
-from regnet_pl import plots
+from regnet_pl import baselines, plots
+from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.datamodule import resolve_drives
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text
-from regnet_pl.data.frame import DataError, FrameSource
+from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.metrics import COMPONENTS
 
-__all__ = ["DEFAULT_EXPERIMENT", "SUCCESS", "ProtocolRun", "error_stats", "evaluate", "falls_stage_by_stage",
-           "main", "open_sequences", "print_tables", "run_protocol"]
+__all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "SUCCESS", "ProtocolRun", "error_stats",
+           "evaluate", "evaluate_baseline", "falls_stage_by_stage", "main", "open_sequences", "print_tables",
+           "refine_cascade", "run_protocol"]
 
 DEFAULT_EXPERIMENT = "regnet-evaluate"
+METHODS_EVALUATED = ("cascade", *baselines.METHODS)
+REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: method, baseline, refine; cascade None for a baseline
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -104,6 +127,8 @@ class ProtocolRun:
     T: P×F×(S+1)×4×4 estimates (pass, frame, stage; stage 0 = H_init). T_gt: F×4×4.
     sequence: F indices of each frame's source.
     seconds: S summed wall-clock seconds per stage over all P·F frames. phis: P×4×4 decalibrations.
+    stages: (name, max rotation in degrees, max translation in metres; None where there is no range) of
+    stages 1…S.
     single_expert: expert name → P'·B' estimates of that expert alone on H_init (for Fig. 5), with
     ``single_expert_init``, the matching H_init, and ``single_expert_gt``.
     overlay_frames: a few (frame index, Frame) pairs kept for the overlay plots.
@@ -114,6 +139,7 @@ class ProtocolRun:
     sequence: Tensor
     seconds: np.ndarray
     phis: Tensor
+    stages: list[tuple[str, float | None, float | None]]
     single_expert: dict[str, Tensor]
     single_expert_init: Tensor
     single_expert_gt: Tensor
@@ -168,8 +194,67 @@ def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor,
                     single_init.append(T_init)
                     single_gt.append(T_gt)
                 offset += len(frames)
-    return ProtocolRun(T_all, T_gt_all, sequence, seconds, phis, {k: torch.cat(v) for k, v in single.items()},
-                       torch.cat(single_init), torch.cat(single_gt), kept, time.perf_counter() - t_start)
+    return ProtocolRun(T_all, T_gt_all, sequence, seconds, phis,
+                       [(e.name, e.max_rotation_deg, e.max_translation_m) for e in cascade.experts],
+                       {k: torch.cat(v) for k, v in single.items()}, torch.cat(single_init), torch.cat(single_gt),
+                       kept, time.perf_counter() - t_start)
+
+
+def refine_cascade(run: ProtocolRun, filtered: tuple[Tensor, Tensor], sources: Sequence[FrameSource],
+                   method: str, window: int, filter_method: str, search: baselines.SearchConfig,
+                   device: torch.device | str = "cpu", progress: bool = True) -> tuple[ProtocolRun,
+                                                                                     tuple[Tensor, Tensor],
+                                                                                     WindowRun]:
+    """``run`` and ``filtered`` (as :func:`filtered_estimates`) with one more stage, ``refine_<method>``.
+
+    Single-shot: every frame refined on its own from its last-stage estimate; filtered: every window
+    of ``window`` frames refined jointly from its sequence's last-stage filtered estimate, a sequence's
+    windows combined by ``filter_method`` relative to its H_init. ``sources`` are the run's sequences.
+    """
+    P, S1 = run.T.shape[0], run.T.shape[2]
+    T_filtered, gts = filtered
+    order = run.sequence.unique(sorted=True).tolist()  # the column of each sequence in T_filtered
+
+    def starts(w: Window, frames: Sequence[Frame]) -> tuple[Tensor, Tensor]:
+        return (run.T[:, w.frames.start:w.frames.stop, S1 - 1],
+                T_filtered[:, order.index(w.sequence), S1 - 1])
+
+    windows = run_windows(method, sources, starts, P, window, search, progress, desc=f"refine {method}",
+                          device=device)
+    per_sequence = []
+    for q in order:
+        H_init = run.T[:, int((run.sequence == q).nonzero()[0, 0]), 0]
+        joint = windows.T_joint[:, [w.index for w in windows.windows if w.sequence == q]]
+        per_sequence.append(filter_estimates(joint, H_init, filter_method))
+    run = replace(run, T=torch.cat([run.T, windows.T_single[:, :, None]], dim=2),
+                  seconds=np.append(run.seconds, windows.seconds["single"]),
+                  stages=[*run.stages, (f"refine_{method}", None, None)],
+                  wall_seconds=run.wall_seconds + windows.wall_seconds)
+    return run, (torch.cat([T_filtered, torch.stack(per_sequence, 1)[:, :, None]], dim=2), gts), windows
+
+
+def run_baseline(method: str, sources: Sequence[FrameSource], phis: Tensor, window: int,
+                 search: baselines.SearchConfig | None = None, device: torch.device | str = "cpu",
+                 progress: bool = True, **options: object) -> tuple[ProtocolRun, tuple[Tensor, Tensor], WindowRun]:
+    """A baseline under the protocol: (the run, stage 1 = single-frame estimates; P×F×2×4×4 "filtered"
+    estimates, every frame with its window's joint estimate, with the F×4×4 ground truth; the raw run).
+
+    options: the method's ``estimate`` options (e.g. ``max_points`` of MI)."""
+    P = len(phis)
+
+    def starts(w: Window, frames: Sequence[Frame]) -> tuple[Tensor, Tensor]:
+        T_gt = torch.from_numpy(np.stack([f.T_cam_velo for f in frames])).double()
+        return T_gt[None] @ phis[:, None], T_gt[0] @ phis
+
+    windows = run_windows(method, sources, starts, P, window, search, progress, overlay_frames=3,
+                          desc=f"regnet evaluate --method {method}", device=device, **options)
+    H_init = windows.T_gt[None] @ phis[:, None]
+    gt = windows.T_gt.expand(P, -1, 4, 4).reshape(-1, 4, 4)
+    run = ProtocolRun(torch.stack([H_init, windows.T_single], dim=2), windows.T_gt, windows.sequence,
+                      np.array([windows.seconds["single"]]), phis, [(method, None, None)],
+                      {method: windows.T_single.reshape(-1, 4, 4)}, H_init.reshape(-1, 4, 4), gt,
+                      windows.overlay_frames, windows.wall_seconds)
+    return run, (torch.stack([H_init, windows.joint_per_frame()], dim=2), windows.T_gt), windows
 
 
 def filtered_estimates(run: ProtocolRun, method: str) -> tuple[Tensor, Tensor]:
@@ -204,31 +289,30 @@ def _signed_errors(T_est: Tensor, T_gt: Tensor) -> np.ndarray:
     return torch.cat([torch.rad2deg(p[..., :3]), p[..., 3:]], dim=-1).numpy()
 
 
-def summarize(cascade: Cascade, run: ProtocolRun,
-              method: str | None) -> tuple[list[dict[str, Any]], tuple[Tensor, Tensor] | None]:
-    """Per-stage results (single-shot, filtered, timing) and the filtered estimates with their ground
-    truth, as :func:`filtered_estimates` returns them (None without a filter)."""
+def summarize(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None) -> list[dict[str, Any]]:
+    """Per-stage results (single-shot, filtered, timing); ``filtered``: (P×Q×(S+1)×4×4 estimates, Q×4×4
+    ground truth) as :func:`filtered_estimates` returns them, or None without a filter."""
     P, F, S1 = run.T.shape[:3]
     gt = run.T_gt.unsqueeze(0).expand(P, F, 4, 4).reshape(-1, 4, 4)
-    filtered, filtered_gt = filtered_estimates(run, method) if method else (None, None)
     stages = []
     for k in range(S1):
-        expert = cascade.experts[k - 1] if k else None
+        name, max_rotation, max_translation = run.stages[k - 1] if k else ("initial", None, None)
         stage: dict[str, Any] = {
             "index": k,
-            "name": expert.name if expert else "initial",
-            "max_rotation_deg": expert.max_rotation_deg if expert else None,
-            "max_translation_m": expert.max_translation_m if expert else None,
+            "name": name,
+            "max_rotation_deg": max_rotation,
+            "max_translation_m": max_translation,
             "time_ms_per_frame": float(run.seconds[k - 1] * 1e3 / (P * F)) if k else 0.0,
             "single": error_stats(run.T[:, :, k].reshape(-1, 4, 4), gt),
             "filtered": None,
         }
         if filtered is not None:
-            Q = filtered.shape[1]
-            stage["filtered"] = error_stats(filtered[:, :, k].reshape(-1, 4, 4),
-                                            filtered_gt.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
+            T_f, gt_f = filtered
+            Q = T_f.shape[1]
+            stage["filtered"] = error_stats(T_f[:, :, k].reshape(-1, 4, 4),
+                                            gt_f.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
         stages.append(stage)
-    return stages, None if filtered is None else (filtered, filtered_gt)
+    return stages
 
 
 def falls_stage_by_stage(stages: Sequence[dict[str, Any]], mode: str = "single",
@@ -254,32 +338,47 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
     if not console.is_terminal:
         console = Console(width=150)  # logs and pipes: no terminal width to fit, keep the columns readable
     modes = [("single", "single-shot")]
-    if results["filter"]:
+    if results["filter"] == "joint":
+        modes.append(("filtered", f"joint estimate over windows of <= {results['baseline']['window']} frames"))
+    elif results["filter"]:
         modes.append(("filtered", f"temporally filtered ({results['filter']} over each sequence)"))
     for mode, title in modes:
         n = results["stages"][0][mode]["count"]
-        table = Table(title=f"{results['cascade']['name']}: {title}, {n} estimates, "
+        table = Table(title=f"{_label(results)}: {title}, {n} estimates, "
                             f"{results['perturbations']['passes']} passes")
-        for col in ("stage", "expert", "angle° mean", "median", "trans cm mean", "median",
+        for col in ("stage", "name", "angle° mean", "median", "trans cm mean", "median",
                     "roll/pitch/yaw° mean", "x/y/z cm mean", "<1°&2.5cm", "<2°&5cm", "ms/frame"):
-            table.add_column(col, justify="left" if col in ("stage", "expert") else "right")
+            table.add_column(col, justify="left" if col in ("stage", "name") else "right")
+        last = results["stages"][-1]["index"]
+        joint_ms = results["time"]["baseline_joint_ms_per_frame"]
         for st in results["stages"]:
             m = st[mode]
+            # a baseline's (or refinement's) filtered row is its joint estimate, which has its own cost
+            ms = joint_ms if mode == "filtered" and joint_ms is not None and st["index"] == last else (
+                st["time_ms_per_frame"])
             table.add_row(
                 str(st["index"]), st["name"], f"{m['angle_deg_mean']:.3f}", f"{m['angle_deg_median']:.3f}",
                 f"{100 * m['translation_m_mean']:.2f}", f"{100 * m['translation_m_median']:.2f}",
                 "/".join(f"{m[f'{a}_deg_mean']:.2f}" for a in ("roll", "pitch", "yaw")),
                 "/".join(f"{100 * m[f'{a}_m_mean']:.1f}" for a in "xyz"),
                 f"{100 * m['success_1deg_2.5cm']:.1f}%", f"{100 * m['success_2deg_5cm']:.1f}%",
-                f"{st['time_ms_per_frame']:.2f}" if st["index"] else "",
+                f"{ms:.2f}" if st["index"] else "",
             )
         console.print(table)
 
 
-def make_plots(cascade: Cascade, run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None,
-               out_dir: Path) -> list[Path]:
-    """The evaluation's figures (see :mod:`regnet_pl.plots`) into ``out_dir``; ``filtered`` as from
-    :func:`summarize`."""
+def _label(results: dict[str, Any]) -> str:
+    """What was evaluated, for titles: the cascade's name (+ refine stage) or the baseline method."""
+    if results["cascade"] is None:
+        return results["method"]
+    refine = results["refine"]
+    return results["cascade"]["name"] + (f" + refine {refine['method']}" if refine else "")
+
+
+def make_plots(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None, out_dir: Path,
+               min_depth: float) -> list[Path]:
+    """The evaluation's figures (see :mod:`regnet_pl.plots`) into ``out_dir``; ``filtered`` as for
+    :func:`summarize`; overlays leave out points closer than ``min_depth`` metres."""
     files = []
     init = pose_error(run.single_expert_init, run.single_expert_gt)
     errors = {name: {k: v.numpy() for k, v in pose_error(T, run.single_expert_gt).items()}
@@ -293,7 +392,7 @@ def make_plots(cascade: Cascade, run: ProtocolRun, filtered: tuple[Tensor, Tenso
                                 gts.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
         files.append(plots.plot_filtered_boxplots(
             signed, out_dir / "fig7_filtered_errors.png",
-            f"Filtered errors after {len(cascade)} stages, {P} passes × {Q} sequence(s)"))
+            f"Filtered errors after {len(run.stages)} stage(s), {P} passes × {Q} estimates"))
         idx = (run.sequence == 0).nonzero().squeeze(1)
         H_init = run.T[0, idx[0], 0]
         phi_hat = estimated_decalibrations(run.T[0, idx, -1], H_init)
@@ -305,13 +404,12 @@ def make_plots(cascade: Cascade, run: ProtocolRun, filtered: tuple[Tensor, Tenso
     for i, frame in run.overlay_frames:
         stages = [run.T[0, i, k].numpy() for k in range(run.T.shape[2])] + [run.T_gt[i].numpy()]
         err = pose_error(run.T[0, i], run.T_gt[i].expand(run.T.shape[2], 4, 4))
-        labels = [f"{'initial' if k == 0 else f'stage {k} ' + cascade.experts[k - 1].name}: "
+        labels = [f"{'initial' if k == 0 else f'stage {k} ' + run.stages[k - 1][0]}: "
                   f"{err['angle_deg'][k]:.2f} deg, {100 * err['translation_m'][k]:.1f} cm"
                   for k in range(run.T.shape[2])] + ["ground truth"]
         safe = frame.frame_id.replace("/", "_")
         files.append(plots.draw_overlays(frame.image, frame.points, frame.K, stages, labels,
-                                         out_dir / f"overlay_{safe}.png",
-                                         min_depth=cascade.experts[0].preprocessing.min_depth))
+                                         out_dir / f"overlay_{safe}.png", min_depth=min_depth))
     return files
 
 
@@ -331,13 +429,20 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
     tags = {"regnet.kind": "evaluation"}
     if parent_run_id:
         tags["mlflow.parentRunId"] = parent_run_id
-    run = client.create_run(exp_id, run_name=run_name or f"evaluate {results['cascade']['name']}", tags=tags)
+    run = client.create_run(exp_id, run_name=run_name or f"evaluate {_label(results)}", tags=tags)
     run_id = run.info.run_id
     try:
-        params = {
-            "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
-            "cascade.experts": ", ".join(e["source"] for e in results["cascade"]["experts"]),
-            "cascade.sha256": results["cascade"].get("sha256"),
+        params: dict[str, Any] = {"method": results["method"]}
+        if results["cascade"] is not None:
+            params |= {
+                "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
+                "cascade.experts": ", ".join(e["source"] for e in results["cascade"]["experts"]),
+                "cascade.sha256": results["cascade"].get("sha256")}
+        for key in ("baseline", "refine"):
+            if results[key] is not None:
+                params |= {f"{key}.method": results[key]["method"], f"{key}.window": results[key]["window"],
+                           f"{key}.search": json.dumps(results[key]["search"])}
+        params |= {
             "perturbations.file": results["perturbations"]["file"],
             "perturbations.sha256": results["perturbations"]["sha256"],
             "perturbations.passes": results["perturbations"]["passes"], "filter": results["filter"] or "none",
@@ -367,61 +472,152 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
     return run_id
 
 
-def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturbations: Path,
-             passes: int | None = None, filter_method: str | None = "median", batch_size: int = 16,
-             out: Path | None = None, plots_dir: Path | None = None,
-             tracking_uri: str | None = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
-             run_name: str | None = None, parent_run_id: str | None = None, progress: bool = True,
-             console: Console | None = None) -> dict[str, Any]:
-    """The whole evaluation: protocol, summary, table, JSON (if ``out``), plots, MLflow (unless no URI)."""
-    if filter_method is not None and filter_method not in METHODS:
-        raise ValueError(f"--filter must be one of {(*METHODS, 'none')}, got {filter_method!r}")
+def _check_window(window: int) -> None:
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ValueError(f"--window must be a positive number of frames, got {window!r}")
+
+
+def _check_refine(refine: str | None, filter_method: str | None) -> None:
+    if refine is None:
+        return
+    if refine not in REFINE_METHODS:
+        raise ValueError(f"--refine: unknown method {refine!r}; expected one of {list(REFINE_METHODS)}")
+    if filter_method is None:
+        raise ValueError(f"--refine {refine} starts from the filtered cascade estimate: it needs --filter "
+                         f"{' or '.join(METHODS)}, not none")
+
+
+def _read_passes(perturbations: Path, passes: int | None) -> tuple[Tensor, int]:
+    """The first ``passes`` decalibrations (P×4×4) of the perturbation CSV (default: all) and its rows."""
     phis = read_perturbations(perturbations)
     rows = len(phis)
-    if passes is None:
-        passes = len(phis)
-    if not 1 <= passes <= len(phis):
+    passes = rows if passes is None else passes
+    if not 1 <= passes <= rows:
         raise ValueError(f"--passes must be between 1 and the {rows} rows of {perturbations}, got {passes}")
-    phis = phis[:passes]
-    sources = open_sequences(data, cascade.crop)
-    run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
-    stages, filtered = summarize(cascade, run, filter_method)
-    params = se3_to_params(phis)
-    results: dict[str, Any] = {
+    return phis[:passes], rows
+
+
+def _baseline_fields(method: str | None, window: int, search: baselines.SearchConfig, windows: WindowRun | None,
+                     options: dict[str, object] | None = None) -> tuple[dict[str, Any] | None,
+                                                                         dict[str, float | None]]:
+    """(the results' ``baseline`` / ``refine`` entry, the baseline's share of ``time``); Nones without one."""
+    if windows is None:
+        return None, {"baseline_prepare_ms_per_frame": None, "baseline_joint_ms_per_frame": None}
+    P, F = windows.T_single.shape[:2]
+    return ({"method": method, "window": window, "search": asdict(search), "options": dict(options or {}),
+             "kept_start": windows.kept_start},
+            {"baseline_prepare_ms_per_frame": windows.seconds["prepare"] * 1e3 / F,
+             "baseline_joint_ms_per_frame": windows.seconds["joint"] * 1e3 / (P * F)})
+
+
+def _results(method: str, sources: Sequence[FrameSource], run: ProtocolRun, perturbations: Path, rows: int,
+             crop: tuple[int, int] | None, **fields: Any) -> dict[str, Any]:
+    """The results every method shares, around ``fields`` (cascade, baseline, refine, filter, device,
+    batch_size, time, stages)."""
+    params = se3_to_params(run.phis)
+    return {
         "format": FORMAT_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "cascade": {**cascade.describe(), "file": str(cascade_file),
-                    "sha256": _sha256(cascade_file) if cascade_file.is_file() else None},
+        "method": method,
         "data": {"sequences": [{"name": s.name, "frames": len(s)} for s in sources],
-                 "frames": int(run.T.shape[1]), "crop": list(cascade.crop) if cascade.crop else None},
+                 "frames": int(run.T.shape[1]), "crop": list(crop) if crop else None},
         "perturbations": {"file": str(perturbations), "sha256": _sha256(perturbations), "rows": rows,
-                          "passes": passes,
+                          "passes": len(run.phis),
             "max_abs_rotation_deg": float(torch.rad2deg(params[:, :3]).abs().max()),
             "max_abs_translation_m": float(params[:, 3:].abs().max())},
-        "filter": filter_method,
-        "device": str(cascade.device),
-        "batch_size": batch_size,
-        "time": {"wall_s": run.wall_seconds,
-                 "cascade_ms_per_frame": float(run.seconds.sum() * 1e3 / (run.T.shape[0] * run.T.shape[1]))},
-        "stages": stages,
+        **fields,
         "success_thresholds": [{"name": n, "angle_deg": a, "translation_m": t} for n, a, t in SUCCESS],
     }
+
+
+def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None,
+            min_depth: float, inputs: Sequence[Path], out: Path | None, plots_dir: Path | None,
+            tracking_uri: str | None, experiment: str, run_name: str | None, parent_run_id: str | None,
+            console: Console | None) -> dict[str, Any]:
+    """Table, plots, MLflow run (unless no URI) and JSON (if ``out``) of finished ``results``."""
     print_tables(results, console)
     with tempfile.TemporaryDirectory(prefix="regnet-eval-") as tmp:
         plot_dir = plots_dir or (out.with_name(out.stem + "_plots") if out else Path(tmp))
-        files = make_plots(cascade, run, filtered, plot_dir)
+        files = make_plots(run, filtered, plot_dir, min_depth)
         results["plots"] = [str(f) for f in files] if (plots_dir or out) else [f.name for f in files]
         if tracking_uri:
             results["mlflow"] = {"tracking_uri": tracking_uri, "experiment": experiment, "run_id": None}
             json_tmp = Path(tmp) / "results.json"
             atomic_write_text(json_tmp, json.dumps(results, indent=2) + "\n")
-            inputs = [p for p in (cascade_file, perturbations) if p.is_file()]
-            run_id = log_to_mlflow(results, [*files, json_tmp], inputs, tracking_uri, experiment, run_name,
-                                   parent_run_id)
+            run_id = log_to_mlflow(results, [*files, json_tmp], [p for p in inputs if p.is_file()],
+                                   tracking_uri, experiment, run_name, parent_run_id)
             results["mlflow"]["run_id"] = run_id
         if out:
             atomic_write_text(out, json.dumps(results, indent=2) + "\n")
     return results
+
+
+def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturbations: Path,
+             passes: int | None = None, filter_method: str | None = "median", batch_size: int = 16,
+             out: Path | None = None, plots_dir: Path | None = None,
+             tracking_uri: str | None = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
+             run_name: str | None = None, parent_run_id: str | None = None, progress: bool = True,
+             console: Console | None = None, refine: str | None = None, window: int = DEFAULT_WINDOW,
+             refine_search: baselines.SearchConfig = baselines.REFINE_SEARCH) -> dict[str, Any]:
+    """The whole evaluation: protocol, summary, table, JSON (if ``out``), plots, MLflow (unless no URI).
+
+    refine: a baseline method (``"edge"``) run as a last stage over windows of ``window`` frames, with
+    ``refine_search`` (see the module docstring).
+    """
+    if filter_method is not None and filter_method not in METHODS:
+        raise ValueError(f"--filter must be one of {(*METHODS, 'none')}, got {filter_method!r}")
+    _check_refine(refine, filter_method)
+    _check_window(window)
+    phis, rows = _read_passes(perturbations, passes)
+    sources = open_sequences(data, cascade.crop)
+    run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
+    P, F = run.T.shape[:2]
+    cascade_ms = float(run.seconds.sum() * 1e3 / (P * F))
+    filtered = filtered_estimates(run, filter_method) if filter_method else None
+    windows = None
+    if refine is not None:
+        run, filtered, windows = refine_cascade(run, filtered, sources, refine, window, filter_method,
+                                                refine_search, cascade.device, progress)
+    refine_entry, baseline_times = _baseline_fields(refine, window, refine_search, windows)
+    results = _results(
+        "cascade", sources, run, perturbations, rows, cascade.crop,
+        cascade={**cascade.describe(), "file": str(cascade_file),
+                 "sha256": _sha256(cascade_file) if cascade_file.is_file() else None},
+        baseline=None, refine=refine_entry, filter=filter_method, device=str(cascade.device),
+        batch_size=batch_size,
+        time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": cascade_ms, **baseline_times},
+        stages=summarize(run, filtered))
+    return _report(results, run, filtered, cascade.experts[0].preprocessing.min_depth,
+                   [cascade_file, perturbations], out, plots_dir, tracking_uri, experiment, run_name,
+                   parent_run_id, console)
+
+
+def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, passes: int | None = None,
+                      window: int = DEFAULT_WINDOW, search: baselines.SearchConfig | None = None,
+                      device: torch.device | str = "cpu", out: Path | None = None, plots_dir: Path | None = None,
+                      tracking_uri: str | None = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
+                      run_name: str | None = None, parent_run_id: str | None = None, progress: bool = True,
+                      console: Console | None = None, **options: object) -> dict[str, Any]:
+    """:func:`evaluate` for a classical baseline (``"edge"``, ``"mi"``) on the uncropped frames.
+
+    search: None for the method's default; device: where candidates are scored; options: the method's
+    ``estimate`` options (e.g. ``max_points`` of MI).
+    """
+    if method not in baselines.METHODS:
+        raise ValueError(f"--method: unknown baseline {method!r}; expected one of {list(METHODS_EVALUATED)}")
+    _check_window(window)
+    search = baselines.METHODS[method].SEARCH if search is None else search
+    phis, rows = _read_passes(perturbations, passes)
+    sources = open_sequences(data, None)
+    run, filtered, windows = run_baseline(method, sources, phis, window, search, device, progress, **options)
+    entry, baseline_times = _baseline_fields(method, window, search, windows, options)
+    results = _results(
+        method, sources, run, perturbations, rows, None, cascade=None, baseline=entry, refine=None,
+        filter="joint", device=str(device), batch_size=None,
+        time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": None, **baseline_times},
+        stages=summarize(run, filtered))
+    return _report(results, run, filtered, baselines.METHODS[method].MIN_DEPTH_M, [perturbations], out,
+                   plots_dir, tracking_uri, experiment, run_name, parent_run_id, console)
 
 
 # --------------------------------------------------------------------------------------------- CLI
@@ -430,10 +626,17 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="regnet evaluate",
-        description="Evaluate a cascade with the paper's protocol: each perturbation-CSV row is a "
-        "decalibration fixed for one pass over the test sequence(s); errors single-shot and temporally "
-        "filtered after each stage; a table, a JSON file and an MLflow run with plots.")
-    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/offline.yaml")
+        description="Evaluate a cascade, or a classical baseline, with the paper's protocol: each "
+        "perturbation-CSV row is a decalibration fixed for one pass over the test sequence(s); errors "
+        "single-shot and temporally filtered after each stage; a table, a JSON file and an MLflow run with "
+        "plots. See docs/baselines.md for --method edge|mi and --refine edge.")
+    p.add_argument("--method", default="cascade", choices=METHODS_EVALUATED,
+                   help="what to evaluate: the learned cascade (default), or a classical baseline on the "
+                   "uncropped frames: edge (Levinson & Thrun edge alignment) or mi (Pandey et al. mutual "
+                   "information, ~10 s per estimate); a baseline's filtered row is its joint estimate over "
+                   "each window of --window frames")
+    p.add_argument("--cascade", type=Path,
+                   help="cascade file, e.g. conf/cascade/offline.yaml (required with --method cascade)")
     p.add_argument("--data", required=True, nargs="+",
                    help="test drive / sequence / own-rig folder(s) (globs allowed) or one data config YAML "
                    "(its data.root + data.test)")
@@ -441,8 +644,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="perturbation CSV (id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m), e.g. "
                    "conf/perturbations/synthetic_test_20deg_1.5m.csv")
     p.add_argument("--passes", type=int, help="number of passes = CSV rows used (default: all rows)")
-    p.add_argument("--filter", default="median", choices=(*METHODS, "none"),
-                   help="temporal filter over each sequence (default median, the paper's best)")
+    p.add_argument("--filter", choices=(*METHODS, "none"),
+                   help="the cascade's temporal filter over each sequence (default median, the paper's best)")
+    p.add_argument("--refine", metavar="METHOD",
+                   help="with --method cascade: one more stage, refine_METHOD, refining the cascade's "
+                   "estimates with a small search of a baseline (only edge: --refine edge): single-shot per "
+                   "frame, filtered jointly per window from the filtered cascade estimate")
+    p.add_argument("--window", type=int, default=DEFAULT_WINDOW,
+                   help=f"frames per joint baseline estimate (--method edge|mi, --refine): each sequence "
+                   f"split into balanced windows of at most this many consecutive frames (default "
+                   f"{DEFAULT_WINDOW})")
     p.add_argument("--out", type=Path, help="results JSON (plots go next to it, in <name>_plots/)")
     p.add_argument("--plots-dir", type=Path, help="folder for the plots (default: next to --out)")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
@@ -452,10 +663,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--run-name", help="MLflow run name")
     p.add_argument("--parent-run-id", help="make the MLflow run a child of this run")
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
-    p.add_argument("--batch-size", type=int, default=16, help="frames per batch (default 16)")
+    p.add_argument("--device", default="cpu",
+                   help="cpu, cuda, cuda:1, … or auto (default cpu); the baselines score candidates there")
+    p.add_argument("--batch-size", type=int, default=16, help="frames per cascade batch (default 16)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def _filter_method(args: argparse.Namespace) -> str | None:
+    """The cascade's --filter: median unless given, None for "none"."""
+    return None if args.filter == "none" else args.filter or "median"
+
+
+def _check_method_args(args: argparse.Namespace) -> None:
+    """The option combinations that only one kind of --method takes, before anything is loaded."""
+    if args.method == "cascade":
+        if args.cascade is None:
+            raise ValueError("--cascade FILE is required with --method cascade (the default)")
+        _check_refine(args.refine, _filter_method(args))
+    else:
+        for flag, value, why in (
+                ("--cascade", args.cascade, "names the cascade of --method cascade"),
+                ("--refine", args.refine, "refines a cascade's estimates"),
+                ("--filter", args.filter, "is the cascade's; a baseline's filtered row is its joint estimate "
+                                          "over each --window")):
+            if value is not None:
+                raise ValueError(f"{flag} {why}: it needs --method cascade, not --method {args.method}")
+    _check_window(args.window)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -473,13 +707,22 @@ def resolve_device(name: str) -> torch.device:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    tracking_uri = None if args.no_mlflow else args.tracking_uri
     try:
-        cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device),
-                                    tracking_uri=None if args.no_mlflow else args.tracking_uri)
-        results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,
-                           None if args.filter == "none" else args.filter, args.batch_size, args.out,
-                           args.plots_dir, None if args.no_mlflow else args.tracking_uri, args.experiment,
-                           args.run_name, args.parent_run_id, progress=not args.quiet)
+        _check_method_args(args)
+        if args.method == "cascade":
+            cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device), tracking_uri=tracking_uri)
+            results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,
+                               _filter_method(args), args.batch_size,
+                               args.out, args.plots_dir, tracking_uri, args.experiment, args.run_name,
+                               args.parent_run_id, progress=not args.quiet, refine=args.refine,
+                               window=args.window)
+        else:
+            results = evaluate_baseline(args.method, args.data, args.perturbations, args.passes, args.window,
+                                        device=resolve_device(args.device), out=args.out,
+                                        plots_dir=args.plots_dir, tracking_uri=tracking_uri,
+                                        experiment=args.experiment, run_name=args.run_name,
+                                        parent_run_id=args.parent_run_id, progress=not args.quiet)
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
         print(f"regnet evaluate: error: {err}", file=sys.stderr)
         return 2

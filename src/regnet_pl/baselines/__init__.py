@@ -9,6 +9,9 @@ own ``T_cam_velo``, and search six degrees of freedom around it (:mod:`.optimize
     prepared = baselines.prepare("edge", frames)          # per-frame work, once
     result = baselines.estimate("edge", prepared, T_init)  # all frames jointly → one calibration
     T_hat = baselines.estimate_per_frame("edge", prepared, T_init_per_frame)  # B×4×4, one per frame
+
+Over whole test sequences in windows of frames, as ``regnet evaluate --method edge|mi`` and
+``--refine edge`` run them: :mod:`.protocol` (not imported here).
 """
 
 from __future__ import annotations

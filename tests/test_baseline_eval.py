@@ -1,0 +1,178 @@
+"""`regnet evaluate --method edge|mi` and `--refine edge`: the classical baselines under the paper's protocol,
+in windows of frames (regnet_pl.baselines.protocol), with the cascade's JSON, table and MLflow run."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+
+from regnet_pl import cli
+from regnet_pl.baselines import REFINE_SEARCH, SearchConfig
+from regnet_pl.baselines.protocol import run_windows, split_windows
+from regnet_pl.data.decalibration import read_perturbations
+from regnet_pl.data.rig import open_source
+from regnet_pl.evaluation import error_stats, evaluate_baseline, main
+from regnet_pl.geometry import params_to_se3
+
+REPO = Path(__file__).resolve().parents[1]
+PERTURBATIONS = REPO / "conf" / "perturbations"
+SYNTHETIC_DRIVE = "2011_09_26/2011_09_26_drive_{:04d}_sync"
+
+
+def kitti_drive(root: Path) -> str:
+    return str(root / "2011_09_26" / "2011_09_26_drive_unknown_sync")
+
+
+def key_sets(results: dict) -> dict[str, set[str]]:
+    """The JSON's keys that every --method must share: top level (but ``mlflow``, there when logged), time,
+    stages and their statistics."""
+    stage = results["stages"][-1]
+    return {"top": set(results) - {"mlflow"}, "time": set(results["time"]), "stage": set(stage),
+            "single": set(stage["single"]), "filtered": set(stage["filtered"])}
+
+
+@pytest.fixture(scope="module")
+def refined(tmp_path_factory, smoke_expert_ckpt, tiny_synthetic_root) -> dict:
+    """`--method cascade --refine edge` of the smoke expert on both tiny synthetic drives, 2 passes at ±2°."""
+    tmp = tmp_path_factory.mktemp("refine")
+    cascade = tmp / "cascade.yaml"
+    cascade.write_text(f"name: smoke\nexperts:\n  - {smoke_expert_ckpt}\n")
+    out = tmp / "results.json"
+    rc = main(["--cascade", str(cascade), "--refine", "edge", "--data", str(tiny_synthetic_root / "2011_09_26/*_sync"),
+               "--perturbations", str(PERTURBATIONS / "synthetic_test_2deg_0.2m.csv"), "--passes", "2",
+               "--out", str(out), "--no-mlflow", "--quiet"])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def test_windows_are_balanced_runs_of_consecutive_frames():
+    windows = split_windows([23, 0, 10, 3], 10)
+    assert [(w.sequence, len(w.frames)) for w in windows] == [(0, 8), (0, 8), (0, 7), (2, 10), (3, 3)]
+    assert [w.frames.start for w in windows] == [0, 8, 16, 23, 33] and [w.index for w in windows] == [0, 1, 2, 3, 4]
+    assert [len(w.frames) for w in split_windows([5], 1)] == [1] * 5
+    for bad in (0, -3, 2.5):
+        with pytest.raises(ValueError, match="window must be a positive number of frames"):
+            split_windows([5], bad)
+
+
+def test_edge_on_the_kitti_sample_reduces_the_error_like_the_cascade_reports(kitti_sample_root, refined, tmp_path,
+                                                                             capsys):
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "edge.json"
+    csv = PERTURBATIONS / "kitti_test_2deg_0.2m.csv"  # ±2° / ±0.2 m, where the method is meant to work
+    rc = main(["--method", "edge", "--data", kitti_drive(kitti_sample_root), "--perturbations", str(csv),
+               "--passes", "2", "--out", str(out), "--tracking-uri", uri, "--experiment", "test-baselines",
+               "--quiet"])
+    assert rc == 0
+    results = json.loads(out.read_text())
+    printed = capsys.readouterr().out
+    assert "edge: single-shot, 20 estimates, 2 passes" in printed
+    assert "edge: joint estimate over windows of <= 10 frames" in printed
+    assert key_sets(results) == key_sets(refined)
+    assert results["method"] == "edge" and results["cascade"] is None and results["filter"] == "joint"
+    assert results["baseline"]["window"] == 10 and results["baseline"]["kept_start"] == {"single": 0, "joint": 0}
+    initial, final = results["stages"]
+    assert [initial["name"], final["name"]] == ["initial", "edge"]
+    # 10 frames × 2 passes: every frame scored on its own and with its window's (here: the sequence's) estimate
+    assert initial["single"]["count"] == final["filtered"]["count"] == 20
+    eye = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
+    init = error_stats(eye @ read_perturbations(csv)[:2], eye)
+    assert initial["filtered"]["angle_deg_mean"] == pytest.approx(init["angle_deg_mean"], rel=1e-6)
+    # measured 1.90° → 0.31°, 18.5 → 2.6 cm (joint); the single-frame estimates 0.49°, 11.2 cm
+    for key in ("angle_deg_mean", "translation_m_mean"):
+        assert final["filtered"][key] < 0.5 * initial["filtered"][key], key
+    assert final["single"]["angle_deg_mean"] < initial["single"]["angle_deg_mean"]
+    assert final["time_ms_per_frame"] > 0 and results["time"]["baseline_prepare_ms_per_frame"] > 0
+    assert results["time"]["baseline_joint_ms_per_frame"] > 0 and results["time"]["cascade_ms_per_frame"] is None
+    assert {"fig5_error_vs_initial_decalibration.png", "fig7_filtered_errors.png"} <= {
+        Path(p).name for p in results["plots"]}
+
+    run = MlflowClient(uri).get_run(results["mlflow"]["run_id"])
+    assert run.info.status == "FINISHED" and run.info.run_name == "evaluate edge"
+    assert run.data.params["method"] == "edge" and run.data.params["baseline.window"] == "10"
+    assert "cascade.file" not in run.data.params
+    history = MlflowClient(uri).get_metric_history(run.info.run_id, "eval/filtered/angle_deg_mean")
+    assert {m.step: m.value for m in history} == pytest.approx({0: initial["filtered"]["angle_deg_mean"],
+                                                                1: final["filtered"]["angle_deg_mean"]})
+
+
+def test_cascade_with_edge_refinement_adds_a_stage(refined):
+    names = [s["name"] for s in refined["stages"]]
+    assert len(names) == 3 and names[0] == "initial" and names[-1] == "refine_edge"
+    assert refined["refine"]["method"] == "edge" and refined["refine"]["search"] == asdict(REFINE_SEARCH)
+    assert refined["baseline"] is None and refined["filter"] == "median"
+    # single: 2 passes × 6 frames, each refined on its own; filtered: 2 passes × 2 sequences, as the cascade's
+    for stage in refined["stages"]:
+        assert stage["single"]["count"] == 12 and stage["filtered"]["count"] == 4
+    cascade, refine = refined["stages"][1:]
+    # the smoke expert barely moves H_init (measured 1.37° / 21.7 cm filtered); edge alignment from there:
+    # 0.48° / 5.6 cm
+    for key in ("angle_deg_mean", "translation_m_mean"):
+        assert refine["filtered"][key] < 0.7 * cascade["filtered"][key], key
+    assert refine["time_ms_per_frame"] > 0 and refined["time"]["baseline_joint_ms_per_frame"] > 0
+    assert refined["time"]["cascade_ms_per_frame"] > 0
+
+
+def test_mi_with_a_small_search_writes_the_results(tiny_synthetic_root, tmp_path):
+    out = tmp_path / "mi.json"
+    search = SearchConfig(rotation_step_deg=0.5, translation_step_m=0.05, min_rotation_step_deg=0.25,
+                          min_translation_step_m=0.025, fine=None)
+    results = evaluate_baseline("mi", [str(tiny_synthetic_root / SYNTHETIC_DRIVE.format(1))],
+                                PERTURBATIONS / "synthetic_test_2deg_0.2m.csv", passes=1, search=search, out=out,
+                                tracking_uri=None, progress=False, max_points=4_000)
+    assert json.loads(out.read_text())["stages"] == results["stages"]
+    assert results["baseline"]["options"] == {"max_points": 4000} and results["baseline"]["search"]["fine"] is None
+    initial, final = results["stages"]
+    assert final["name"] == "mi" and final["single"]["count"] == 3
+    # measured 1.31° / 22.6 cm → 0.10° / 2.0 cm (joint over the drive's 3 frames)
+    for key in ("angle_deg_mean", "translation_m_mean"):
+        assert final["filtered"][key] < 0.5 * initial["filtered"][key], key
+
+
+@pytest.mark.slow
+def test_mi_through_the_cli_with_its_default_search(tiny_synthetic_root, tmp_path):
+    out = tmp_path / "mi.json"  # ~30 s: 4 estimates of ~6 s
+    rc = main(["--method", "mi", "--data", str(tiny_synthetic_root / SYNTHETIC_DRIVE.format(1)), "--perturbations",
+               str(PERTURBATIONS / "synthetic_test_2deg_0.2m.csv"), "--passes", "1", "--out", str(out),
+               "--no-mlflow", "--quiet"])
+    assert rc == 0
+    initial, final = json.loads(out.read_text())["stages"]
+    assert final["filtered"]["angle_deg_mean"] < 0.5 * initial["filtered"]["angle_deg_mean"]
+
+
+def test_an_estimate_with_nothing_in_view_keeps_its_start(tiny_synthetic_root):
+    source = open_source(tiny_synthetic_root / SYNTHETIC_DRIVE.format(1))
+    # the scan a kilometre behind the camera: no LiDAR depth edge near the image
+    behind = torch.from_numpy(source.T_cam_velo) @ params_to_se3(torch.tensor([0, 0, 0, 0, 0, -1000.0],
+                                                                               dtype=torch.float64))
+    run = run_windows("edge", [source], lambda w, frames: (behind.expand(1, len(frames), 4, 4), behind[None]),
+                      passes=1, progress=False)
+    assert run.kept_start == {"single": 3, "joint": 1}
+    torch.testing.assert_close(run.joint_per_frame(), behind.expand(1, 3, 4, 4))
+    torch.testing.assert_close(run.T_single, behind.expand(1, 3, 4, 4))
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--method", "mi", "--refine", "edge"], "--refine refines a cascade's estimates: it needs --method cascade, "
+                                             "not --method mi"),
+    (["--cascade", "c.yaml", "--refine", "sift"], "--refine: unknown method 'sift'; expected one of ['edge']"),
+    (["--cascade", "c.yaml", "--refine", "edge", "--filter", "none"], "needs --filter median or mean, not none"),
+    (["--method", "edge", "--window", "0"], "--window must be a positive number of frames, got 0"),
+    (["--cascade", "c.yaml", "--refine", "edge", "--window", "-1"], "--window must be a positive number"),
+    ([], "--cascade FILE is required with --method cascade"),
+    (["--method", "edge", "--cascade", "c.yaml"], "--cascade names the cascade of --method cascade"),
+    (["--method", "edge", "--filter", "mean"], "--filter is the cascade's"),
+])
+def test_bad_option_combinations_fail_in_one_line_before_loading_anything(args, message, tmp_path, capsys):
+    # neither the cascade file nor the data exist: the options are checked first
+    rc = cli.main(["evaluate", *args, "--data", str(tmp_path / "none"), "--perturbations", str(tmp_path / "x.csv"),
+                   "--no-mlflow"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("regnet evaluate: error: ") and err.count("\n") == 1
