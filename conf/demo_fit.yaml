@@ -2,6 +2,10 @@
 # a short CPU schedule by steps (not epochs) with validation every `val_check_interval` steps.
 model:
   lr: 1.0e-3        # measured on e1 (1000 steps, batch 8): 1e-3 learns z and the rotation a little faster than 3e-4
+  # the demo's warm-started schedule and learning rates (conf/demo.yaml) were tuned with Xavier; with the
+  # default Kaiming init the same schedule ends at 3.18° / 125 cm (median-filtered, drive 0004) and the
+  # angle rises at e4 and e5, against 2.21° / 123 cm falling at every stage with Xavier
+  init: xavier
 data:
   num_workers: 1    # data loading (the larger part of a step) in a 1-thread worker, the model in the main process
   persistent_workers: true

@@ -1,11 +1,11 @@
 """`regnet calibrate`: every output file, runs that never touch earlier ones, the native calibration formats,
 frame rejection, initial-calibration files, and one clear message per bad input.
 
-Two kinds of cascade: a 4-step smoke expert (trained once per session) drives the command end to end — it
+Three kinds of cascade: a 4-step smoke expert (trained once per session) drives the command end to end — it
 does not calibrate, so it tests files, messages and plumbing; an exact expert that knows the true
 calibration (:class:`Oracle`) tests that calibrate reduces the error (to zero), and that filtering and
-rejection give the right numbers. (An expert trained for a few hundred CPU steps does not reduce a 1.5° /
-15 cm error yet, so no CPU-sized test can show a trained cascade doing it.)
+rejection give the right numbers; and a quickly trained expert (800 CPU steps, ~45 s) that calibrates a
+held-out synthetic drive for real.
 """
 
 from __future__ import annotations
@@ -129,6 +129,60 @@ def oracle_cascade(monkeypatch, truth, noise=None) -> tuple[Cascade, Oracle]:
 
     monkeypatch.setattr(cascade_module, "project_inverse_depth", spy)
     return Cascade([Expert.from_model(oracle, Preprocessing(CROP, 0.2, 3, 1.0), name="oracle")]), oracle
+
+
+# ---------------------------------------------------------------------------------- trained expert
+
+
+@pytest.fixture(scope="module")
+def quick_cascade(tmp_path_factory) -> tuple[Path, Path]:
+    """(cascade file, held-out drive): an expert for ±10° / ±0.4 m trained for 800 steps on two synthetic
+    drives of 16 frames with the demo's CPU schedule (but Kaiming init: with Xavier the second case fails, 7.5° →
+    4.6°), run twice as a two-stage cascade; drive 0003 is unseen."""
+    from regnet_pl.data.synthetic import generate
+    from regnet_pl.training import run_lightning_cli
+
+    root = tmp_path_factory.mktemp("quick_synthetic")
+    generate(root, drives=3, frames=16, seed=0, progress=False)
+    ckpt = tmp_path_factory.mktemp("quick_expert")
+    held_out = DRIVE.format(3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the data worker takes the other core (conf/demo.yaml)
+    try:
+        run_lightning_cli([
+            "fit", "--config", str(REPO / "conf" / "synthetic.yaml"), "--config", str(REPO / "conf" / "cpu_small.yaml"),
+            "--config", str(REPO / "conf" / "demo_fit.yaml"), f"--data.root={root}", f"--data.val=[{held_out}]",
+            f"--data.test=[{held_out}]", "--model.init=kaiming", "--model.max_rotation_deg=10",
+            "--model.max_translation_m=0.4",
+            "--trainer.max_steps=800", "--trainer.val_check_interval=200", f"--checkpoint.dirpath={ckpt}",
+            "--trainer.logger=false", "--trainer.enable_progress_bar=false",
+        ])
+    finally:
+        torch.set_num_threads(threads)
+    cascade = ckpt / "cascade.yaml"
+    cascade.write_text(f"name: quick\nexperts:\n  - {ckpt / 'last.ckpt'}\n  - {{name: again, checkpoint: "
+                       f"{ckpt / 'last.ckpt'}}}\n")
+    return cascade, root / held_out
+
+
+@pytest.mark.parametrize("phi", [[6.0, -5.0, 3.0, 0.1, -0.1, 0.25], [-5.0, 4.0, -4.0, -0.15, 0.1, -0.2]])
+def test_quickly_trained_cascade_reduces_an_injected_decalibration(quick_cascade, tmp_path, capsys, phi):
+    cascade, drive = quick_cascade
+    out = tmp_path / "out"
+    args = ["calibrate", "--cascade", str(cascade), "--data", str(drive), "--out", str(out), "--quiet",
+            "--overlays", "1", "--inject-decalibration", *map(str, phi)]
+    assert main(args) == 0
+    summary = yaml.safe_load((out / "run-001" / "calibration.yaml").read_text())
+    before, after = summary["reference"]["error_before"], summary["reference"]["error_after"]
+    # measured: 8.5° → 2.6° and 7.5° → 1.1°; 0.29 → 0.24 m and 0.27 → 0.24 m. This budget learns the rotation
+    # and z; x and y (which need the image and depth streams matched) barely move
+    assert after["angle_deg"] < 0.4 * before["angle_deg"]
+    assert after["translation_m"] < before["translation_m"]
+    assert summary["frames"]["used"] == 16
+    first = _hashes(out / "run-001")
+    assert main(args) == 0  # a second run goes next to the first and leaves it as it was
+    assert _hashes(out / "run-001") == first and (out / "run-002" / "calibration.yaml").is_file()
+    assert "error" in capsys.readouterr().out
 
 
 def _truth(path: Path) -> np.ndarray:

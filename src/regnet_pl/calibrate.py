@@ -702,6 +702,17 @@ def publish(tmp: Path, out: Path) -> Path:
 # --------------------------------------------------------------------------------------------- CLI
 
 
+def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, init_help: str) -> None:
+    """The options ``regnet calibrate`` and ``regnet monitor`` share: cascade, recording, start, frames, device."""
+    p.add_argument("--cascade", required=True, type=Path, help=f"cascade file, e.g. {cascade_example}")
+    p.add_argument("--data", required=True, type=Path,
+                   help="KITTI raw drive folder, KITTI odometry sequence folder or own-rig folder")
+    p.add_argument("--init", type=Path, help=init_help)
+    p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
+    p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="regnet calibrate",
@@ -710,17 +721,10 @@ def _parser() -> argparse.ArgumentParser:
         "a cascade, filtered over the sequence; no ground truth needed. Writes a new DIR/run-NNN folder "
         "(see docs/calibrate.md).",
     )
-    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/offline.yaml")
-    p.add_argument(
-        "--data",
-        required=True,
-        type=Path,
-        help="KITTI raw drive folder, KITTI odometry sequence folder or own-rig folder",
-    )
-    p.add_argument(
-        "--init",
-        type=Path,
-        help="initial calibration: calib_velo_to_cam.txt, odometry calib.txt, calib.yaml, "
+    add_recording_arguments(
+        p,
+        cascade_example="conf/cascade/offline.yaml",
+        init_help="initial calibration: calib_velo_to_cam.txt, odometry calib.txt, calib.yaml, "
         "calibration.yaml, or a 4x4 in .txt/.npy/.yaml/.json (default: the folder's own)",
     )
     p.add_argument(
@@ -743,9 +747,6 @@ def _parser() -> argparse.ArgumentParser:
         help="temporal filter over the sequence (default median, the paper's best)",
     )
     p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
-    p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
-    p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
     p.add_argument(
         "--min-points",
         type=int,

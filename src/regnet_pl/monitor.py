@@ -37,6 +37,7 @@ import torch
 
 from regnet_pl.calibrate import (
     AXES,
+    add_recording_arguments,
     load_frames,
     read_calibration,
     refusal,
@@ -287,17 +288,10 @@ def _parser() -> argparse.ArgumentParser:
         "a decalibration beyond the tolerance. Exit status 0: within tolerance throughout; 3: flagged; "
         "2: bad input (see docs/calibrate.md).",
     )
-    p.add_argument("--cascade", required=True, type=Path, help="cascade file, e.g. conf/cascade/online.yaml")
-    p.add_argument(
-        "--data",
-        required=True,
-        type=Path,
-        help="KITTI raw drive folder, KITTI odometry sequence folder or own-rig folder",
-    )
-    p.add_argument(
-        "--init",
-        type=Path,
-        help="initial calibration (formats as for regnet calibrate; default: the data folder's own)",
+    add_recording_arguments(
+        p,
+        cascade_example="conf/cascade/online.yaml",
+        init_help="initial calibration (formats as for regnet calibrate; default: the data folder's own)",
     )
     p.add_argument("--window", type=int, default=20, help="frames in the sliding window (default 20)")
     p.add_argument(
@@ -324,15 +318,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar=("FRAME", "ROLL", "PITCH", "YAW", "X", "Y", "Z"),
         help="demo/test: move the LiDAR by φ (degrees, metres) from frame FRAME on",
     )
-    p.add_argument("--max-frames", type=int, help="stop after N frames")
-    p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
     p.add_argument(
         "--batch-size",
         type=int,
         default=1,
         help="frames per cascade call when replaying a recording (default 1; results are the same)",
     )
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
     p.add_argument("--csv", type=Path, help="write every frame's state to this CSV file")
     p.add_argument("--quiet", action="store_true", help="print only flags and the summary")
     return p
