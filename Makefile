@@ -57,3 +57,12 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_model.py $(BENCH_ARGS)
 	$(BIN)/python bench/bench_cascade.py $(BENCH_ARGS)
 	$(BIN)/python bench/summary.py
+
+# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2 h on 2 CPU cores at BUDGET=1): trains the five
+# experts on synthetic drives, evaluates them (±20°/1.5 m and ±10°/0.25 m, synthetic and the KITTI sample)
+# beside the edge / MI baselines; bench/results/accuracy.json (accuracy_budget<B>.json for BUDGET != 1)
+BUDGET ?= 1
+BENCH_ACCURACY_ARGS ?=
+bench-accuracy: $(STAMP)
+	$(BIN)/python bench/bench_accuracy.py --budget $(BUDGET) $(BENCH_ACCURACY_ARGS)
+	$(BIN)/python bench/summary.py

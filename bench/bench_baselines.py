@@ -35,7 +35,7 @@ from pathlib import Path  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, use_one_core, write_result  # noqa: E402
+from common import kitti_sample_root, machine_info, use_one_core, write_result  # noqa: E402
 
 from regnet_pl import baselines  # noqa: E402
 from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations  # noqa: E402
@@ -50,15 +50,6 @@ RANGES = ("2deg_0.2m", "20deg_1.5m")
 AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
 SYNTHETIC_SEED = 11
-
-
-def kitti_root(arg: str | None) -> Path | None:
-    for c in ([Path(arg)] if arg else []) + ([Path(os.environ["REGNET_KITTI_SAMPLE"])]
-                                               if "REGNET_KITTI_SAMPLE" in os.environ else []) + [
-            REPO.parent / "shared" / "data" / "kitti_raw_sample"]:
-        if (c / "2011_09_26" / "calib_cam_to_cam.txt").is_file():
-            return c
-    return None
 
 
 def errors(T: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
@@ -133,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         folder = generate(tmp, drives=1, frames=args.synthetic_frames, seed=SYNTHETIC_SEED, progress=False)[0]
         source = open_source(folder)
         datasets = {"synthetic": [source[i] for i in range(len(source))]}
-    root = kitti_root(args.kitti_root)
+    root = kitti_sample_root(args.kitti_root)
     if root is None:
         print("bench_baselines: real KITTI sample not found; synthetic only", file=sys.stderr)
     else:

@@ -31,7 +31,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, summary, time_interleaved, write_result  # noqa: E402
+from common import kitti_sample_drive, machine_info, summary, time_interleaved, write_result  # noqa: E402
 
 from regnet_pl.cascade import Cascade, Expert, Preprocessing  # noqa: E402
 from regnet_pl.data.rig import open_source  # noqa: E402
@@ -43,18 +43,6 @@ CONFIGS = {
     "cpu_small_306x92": {"crop": (370, 1224), "scale": 0.25, "densify_kernel": 3, "width": 0.25,
                          "batches": (1, 8)},
 }
-
-
-def sample_drive(arg: str | None) -> Path:
-    candidates = [Path(arg)] if arg else []
-    if os.environ.get("REGNET_KITTI_SAMPLE"):
-        candidates.append(Path(os.environ["REGNET_KITTI_SAMPLE"]))
-    candidates.append(REPO.parent / "shared" / "data" / "kitti_raw_sample")
-    for c in candidates:
-        drives = sorted((c / "2011_09_26").glob("2011_09_26_drive_*_sync"))
-        if drives:
-            return drives[0]
-    sys.exit(f"bench_cascade: no KITTI raw sample in {[str(c) for c in candidates]}; pass --root")
 
 
 def build(config: dict, image_size: tuple[int, int]) -> Cascade:
@@ -119,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", help="KITTI raw sample root (default: ../shared/data/kitti_raw_sample)")
     parser.add_argument("--quick", action="store_true", help="few repeats (smoke run)")
     args = parser.parse_args(argv)
-    drive = sample_drive(args.root)
+    drive = kitti_sample_drive(args.root)
+    if drive is None:
+        sys.exit("bench_cascade: no KITTI raw sample (--root, $REGNET_KITTI_SAMPLE or ../shared/data); pass --root")
     repeats, warmup = (3, 1) if args.quick else (25, 3)
     torch.manual_seed(0)
     result = {"benchmark": "cascade", "quick": args.quick, "drive": str(drive), "machine": machine_info(),

@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, summary, time_interleaved, use_one_core, write_result  # noqa: E402
+from common import kitti_sample_root, machine_info, summary, time_interleaved, use_one_core, write_result  # noqa: E402, E501
 
 from regnet_pl import projection as proj  # noqa: E402
 from regnet_pl.data.kitti import KittiRawDrive  # noqa: E402
@@ -63,17 +63,6 @@ def naive_numpy_projection(points: np.ndarray, K: np.ndarray, T: np.ndarray,
     depth = np.zeros((h, w), dtype=np.float32)
     depth[uv[:, 1], uv[:, 0]] = 1.0 / z[mask]
     return depth
-
-
-def sample_root(arg: str | None) -> Path:
-    candidates = [Path(arg)] if arg else []
-    if os.environ.get("REGNET_KITTI_SAMPLE"):
-        candidates.append(Path(os.environ["REGNET_KITTI_SAMPLE"]))
-    candidates.append(REPO.parent / "shared" / "data" / "kitti_raw_sample")
-    for c in candidates:
-        if (c / "2011_09_26").is_dir():
-            return c
-    sys.exit(f"bench_projection: no KITTI raw sample in {[str(c) for c in candidates]}; pass --root")
 
 
 def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -224,7 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     cpu = use_one_core()
     allocator = warm_allocator()
 
-    drive = KittiRawDrive(sample_root(args.root), "2011_09_26", "unknown")
+    root = kitti_sample_root(args.root)
+    if root is None:
+        sys.exit("bench_projection: no KITTI raw sample (--root, $REGNET_KITTI_SAMPLE or ../shared/data); pass --root")
+    drive = KittiRawDrive(root, "2011_09_26", "unknown")
     frame = drive[0]
     points = np.ascontiguousarray(frame.points, dtype=np.float32)
     K, T, size = frame.K, frame.T_cam_velo, frame.image_size

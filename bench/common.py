@@ -13,6 +13,27 @@ from collections.abc import Callable
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def kitti_sample_root(arg: str | None = None) -> Path | None:
+    """The KITTI raw sample root (holding ``2011_09_26/``): ``arg``, else $REGNET_KITTI_SAMPLE, else
+    ../shared/data/kitti_raw_sample; None when none of them holds it."""
+    candidates = [Path(arg)] if arg else []
+    if os.environ.get("REGNET_KITTI_SAMPLE"):
+        candidates.append(Path(os.environ["REGNET_KITTI_SAMPLE"]))
+    candidates.append(REPO.parent / "shared" / "data" / "kitti_raw_sample")
+    for c in candidates:
+        if (c / "2011_09_26" / "calib_cam_to_cam.txt").is_file():
+            return c
+    return None
+
+
+def kitti_sample_drive(arg: str | None = None) -> Path | None:
+    """The sample's drive folder (``2011_09_26/2011_09_26_drive_*_sync``), or None (see :func:`kitti_sample_root`)."""
+    root = kitti_sample_root(arg)
+    drives = sorted((root / "2011_09_26").glob("2011_09_26_drive_*_sync")) if root else []
+    return drives[0] if drives else None
 
 
 def cpu_model() -> str:

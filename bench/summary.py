@@ -52,12 +52,33 @@ def datamodule(d: dict) -> list[str]:
             for r in d["rows"]]
 
 
+def accuracy(d: dict) -> list[str]:
+    b = d["budget"]
+    wall = b.get("wall_s_synthetic_training_and_paper_protocol")
+    out = [f"budget {b['fraction']:g} × conf/bench_accuracy.yaml: {b['total_steps']} steps "
+           f"({', '.join(f'{k} {v}' for k, v in b['steps'].items())})"
+           + (f", {wall / 60:.0f} min for data + training + the paper protocol" if wall else "")
+           + f"; paper {d['paper']['rotation_axis_mean_deg']}° / {d['paper']['translation_axis_mean_cm']} cm "
+           f"(means of the per-axis errors), met: {d['target_met']}"]
+    for key, e in d["evaluations"].items():
+        parts = []
+        for mode in ("single", "filtered"):
+            if mode in e:
+                i, f = e[mode]["initial"], e[mode]["final"]
+                parts.append(f"{mode} {f['rotation_axis_mean_deg']:.2f}° / {f['translation_axis_mean_cm']:.1f} cm "
+                             f"per axis (angle / norm {i['angle_deg_mean']:.2f}° / {i['translation_cm_mean']:.1f} cm → "
+                             f"{f['angle_deg_mean']:.2f}° / {f['translation_cm_mean']:.1f} cm)")
+        out.append(f"{key} ({e['passes']} passes × {e['frames']} frames): " + "; ".join(parts))
+    return out
+
+
 def generic(d: dict) -> list[str]:
     return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
 
 
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
+    "accuracy": accuracy,
 }
 
 
@@ -74,7 +95,7 @@ def main() -> int:
                   f"machine: {m.get('cpu_model', '?')}, torch {m.get('torch', '?')}, threads "
                   f"{m.get('torch_threads', '?')}, load {m.get('load_average', '?')}", ""]
         try:
-            rows = FORMATS.get(path.stem, generic)(data)
+            rows = FORMATS.get(path.stem.split("_budget")[0], generic)(data)
         except (KeyError, TypeError) as err:
             rows = [f"(unexpected layout: {err!r})", *generic(data)]
         lines += [f"- {r}" for r in rows] + [""]

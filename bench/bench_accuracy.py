@@ -1,0 +1,160 @@
+"""Accuracy under a fixed compute budget: train the five-expert cascade, evaluate it beside the baselines.
+
+    .venv/bin/python bench/bench_accuracy.py                 # full budget (~2 h on 2 CPU cores)
+    .venv/bin/python bench/bench_accuracy.py --budget 0.25   # a quarter of every expert's steps
+    make bench-accuracy BUDGET=0.25
+
+1. ``regnet demo``'s pipeline with ``conf/bench_accuracy.yaml``: synthetic drives (10 train, 1 validation,
+   1 test), the five experts under the step budget given there (times ``--budget``), and the paper's
+   protocol on the held-out test drive: ±20° / ±1.5 m (``synthetic_test_20deg_1.5m.csv``), 100 passes,
+   median filter.
+2. The same cascade under the ±10° / ±0.25 m protocol of later papers on the same drive, and both protocols
+   on the real KITTI sample (../shared/data/kitti_raw_sample, --kitti-root or REGNET_KITTI_SAMPLE; 10 frames,
+   trained on synthetic data only, so this measures the synthetic-to-real gap).
+3. The classical baselines (``regnet evaluate --method edge|mi``) on the same drives and CSVs, at
+   ±2° / ±0.2 m where they are meant to work and at ±20° / ±1.5 m where the paper says they fail; fewer
+   passes (they take 0.3 s (edge) to 6 s (MI) per estimate on one core).
+
+Every evaluation's full JSON goes to ``runs/bench_accuracy/eval/``; ``bench/results/accuracy.json`` keeps
+the budget (steps, the measured training time, seeds), and per evaluation the initial and final mean /
+median errors, single-shot and filtered, success rates and run times, beside the paper's 0.28° / 6 cm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import kitti_sample_drive, machine_info, write_result  # noqa: E402
+
+from regnet_pl.cascade import Cascade  # noqa: E402
+from regnet_pl.demo import load_settings, run_demo  # noqa: E402
+from regnet_pl.evaluation import evaluate, evaluate_baseline  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+PERTURBATIONS = REPO / "conf" / "perturbations"
+# the paper's 0.28° / 6 cm are means of the per-axis errors (roll, pitch, yaw 0.36°, 0.25°, 0.24°; x, y, z 7, 7,
+# 4 cm), not the geodesic angle or the translation norm
+PAPER = {"rotation_axis_mean_deg": 0.28, "translation_axis_mean_cm": 6.0,
+         "per_axis": {"roll_deg": 0.36, "pitch_deg": 0.25, "yaw_deg": 0.24, "x_cm": 7, "y_cm": 7, "z_cm": 4},
+         "source": "Schneider et al. 2017, KITTI 2011_09_30 drive 0028, ±20° / ±1.5 m, median filter"}
+# (method, data, range, passes): baselines beside the cascade; MI is ~20× slower than edge
+AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+BASELINES = (("edge", "synthetic", "2deg_0.2m", 5), ("edge", "synthetic", "20deg_1.5m", 3),
+             ("edge", "kitti", "2deg_0.2m", 10), ("edge", "kitti", "20deg_1.5m", 5),
+             ("mi", "kitti", "2deg_0.2m", 2), ("mi", "kitti", "20deg_1.5m", 2))
+
+
+def headline(results: dict[str, Any]) -> dict[str, Any]:
+    """Initial and final-stage errors of one evaluation (mean / median angle in degrees, translation in cm)."""
+    row: dict[str, Any] = {"passes": results["perturbations"]["passes"], "frames": results["data"]["frames"],
+                           "stages": [s["name"] for s in results["stages"]], "time": results["time"]}
+    for mode in ("single", "filtered"):
+        first, last = results["stages"][0][mode], results["stages"][-1][mode]
+        if last is None:
+            continue
+        row[mode] = {
+            "initial": {"angle_deg_mean": first["angle_deg_mean"],
+                        "translation_cm_mean": first["translation_m_mean"] * 100},
+            "final": {"angle_deg_mean": last["angle_deg_mean"], "angle_deg_median": last["angle_deg_median"],
+                      "translation_cm_mean": last["translation_m_mean"] * 100,
+                      "translation_cm_median": last["translation_m_median"] * 100,
+                      **paper_metrics(last),
+                      **{k: v for k, v in last.items() if k.endswith("_mean") and k[:-5] in AXES},
+                      **{k: v for k, v in last.items() if k.startswith("success")}},
+        }
+    return row
+
+
+def paper_metrics(stage: dict[str, float]) -> dict[str, float]:
+    """The paper's error measures from one stage's per-axis means: the mean of the roll/pitch/yaw errors (°)
+    and of the x/y/z errors (cm)."""
+    return {"rotation_axis_mean_deg": sum(stage[f"{a}_mean"] for a in AXES[:3]) / 3,
+            "translation_axis_mean_cm": sum(stage[f"{a}_mean"] for a in AXES[3:]) / 3 * 100}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", type=Path, default=REPO / "conf" / "bench_accuracy.yaml")
+    p.add_argument("--budget", type=float, default=1.0, help="fraction of every expert's steps (default 1)")
+    p.add_argument("--passes", type=int, help="cascade evaluation passes (default: the config's, 100)")
+    p.add_argument("--kitti-root", help="KITTI raw sample root (default ../shared/data/kitti_raw_sample)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the classical baselines")
+    p.add_argument("--baseline-passes", type=int, help="at most this many passes per baseline (smoke runs)")
+    p.add_argument("--out-dir", type=Path, help="experts and evaluations (default: the config's out_dir)")
+    p.add_argument("--skip-training", action="store_true",
+                   help="evaluate the cascade already in the config's out_dir (after an interrupted run)")
+    args = p.parse_args(argv)
+    if not args.budget > 0:
+        p.error("--budget must be > 0")
+    os.chdir(REPO)  # the configs' paths are relative to the repo root
+    settings = load_settings(args.config)
+    if args.out_dir:
+        settings["out_dir"] = str(args.out_dir)
+    out_dir = Path(settings["out_dir"])
+    eval_dir = out_dir / "eval"
+    uri, experiment = settings["tracking_uri"], settings["experiment"]
+    data_root = Path(settings["synthetic"]["out"])
+    test_drives = [str(data_root / d) for d in settings["evaluate"]["data"]]
+    passes = args.passes or settings["evaluate"].get("passes")
+    steps = {k: round(v["trainer.max_steps"] * args.budget) for k, v in settings["experts"].items()}
+
+    t0 = time.perf_counter()
+    if not args.skip_training:
+        run_demo(settings, steps_scale=args.budget, passes=passes)
+    training_wall_s = time.perf_counter() - t0
+    torch.set_num_threads(int(settings.get("torch_threads") or torch.get_num_threads()))
+
+    cascade_file = out_dir / "offline.yaml"
+    cascade = Cascade.from_yaml(cascade_file)
+    kitti = kitti_sample_drive(args.kitti_root)
+    data = {"synthetic": test_drives, **({"kitti": [str(kitti)]} if kitti else {})}
+    evaluations: dict[str, Any] = {}
+    common = {"tracking_uri": uri, "experiment": experiment, "progress": True}
+    for name, drives in data.items():
+        for rng in ("20deg_1.5m", "10deg_0.25m"):
+            key = f"cascade/{name}/{rng}"
+            print(f"\n== {key}", flush=True)
+            res = evaluate(cascade, cascade_file, drives, PERTURBATIONS / f"{name}_test_{rng}.csv", passes=passes,
+                           out=eval_dir / f"cascade_{name}_{rng}.json", run_name=key, **common)
+            evaluations[key] = headline(res)
+    if not args.no_baselines:
+        for method, name, rng, n in BASELINES:
+            if name not in data:
+                continue
+            n = min(n, args.baseline_passes or n)
+            key = f"{method}/{name}/{rng}"
+            print(f"\n== {key} ({n} passes)", flush=True)
+            res = evaluate_baseline(method, data[name], PERTURBATIONS / f"{name}_test_{rng}.csv", passes=n,
+                                    out=eval_dir / f"{method}_{name}_{rng}.json", run_name=key, **common)
+            evaluations[key] = headline(res)
+
+    paper_row = evaluations["cascade/synthetic/20deg_1.5m"]["filtered"]["final"]
+    result = {
+        "machine": machine_info(),
+        "config": str(args.config.relative_to(REPO) if args.config.is_absolute() else args.config),
+        "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
+                   "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
+                   "seeds": {"synthetic": settings["synthetic"]["seed"], "training": 0,
+                             "perturbations": "conf/perturbations/README.md"}},
+        "data": {k: v for k, v in data.items()},
+        "paper": PAPER,
+        "target_met": paper_row["rotation_axis_mean_deg"] <= PAPER["rotation_axis_mean_deg"]
+        and paper_row["translation_axis_mean_cm"] <= PAPER["translation_axis_mean_cm"],
+        "evaluations": evaluations,
+        "wall_s": time.perf_counter() - t0,
+    }
+    path = write_result("accuracy" if args.budget == 1.0 else f"accuracy_budget{args.budget:g}", result)
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

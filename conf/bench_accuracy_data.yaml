@@ -1,0 +1,8 @@
+# Drives of `make bench-accuracy` (conf/bench_accuracy.yaml): data/synthetic_bench, 12 drives of 40 frames.
+data:
+  root: data/synthetic_bench
+  train: ["2011_09_26/2011_09_26_drive_000[1-9]_sync", "2011_09_26/2011_09_26_drive_0010_sync"]
+  val: ["2011_09_26/2011_09_26_drive_0011_sync"]
+  test: ["2011_09_26/2011_09_26_drive_0012_sync"]
+trainer:
+  val_check_interval: 2000
