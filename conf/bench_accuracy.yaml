@@ -1,8 +1,8 @@
 # `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on
 # synthetic drives, then evaluated on held-out drives. Same keys as conf/demo.yaml; the budget is the step
-# counts below (BUDGET=0.25 scales them all). At the demo's measured ~14 steps/s on 2 idle CPU cores
-# (cpu_small, batch 8, one torch thread + one data worker) the full budget is ~85k steps ≈ 100 min of
-# training, ~2 h with data generation and evaluation. On a GPU run the same file at full size by adding a
+# counts below (BUDGET=0.5 scales them all). Measured at BUDGET=0.5: 42.5k steps in 43 min (16.4 steps/s on
+# the 2-core Xeon, cpu_small, batch 8, one torch thread + one data worker), 54 min in all; the full budget,
+# 85k steps, is ~1.5 h of training and ~1 h 45 min with data generation and evaluation. On a GPU run the same file at full size by adding a
 # preset without conf/cpu_small.yaml.
 synthetic:
   out: data/synthetic_bench
