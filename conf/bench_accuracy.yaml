@@ -2,8 +2,8 @@
 # synthetic drives, then evaluated on held-out drives. Same keys as conf/demo.yaml; the budget is the step
 # counts below (BUDGET=0.5 scales them all). Measured at BUDGET=0.5: 42.5k steps in 43 min (16.4 steps/s on
 # the 2-core Xeon, cpu_small, batch 8, one torch thread + one data worker), 54 min in all; the full budget,
-# 85k steps, is ~1.5 h of training and ~1 h 45 min with data generation and evaluation. On a GPU run the same file at full size by adding a
-# preset without conf/cpu_small.yaml.
+# 85k steps, is ~1.5 h of training and ~1 h 45 min with data generation and evaluation. On a GPU, run the
+# same drives and steps at full size with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
 synthetic:
   out: data/synthetic_bench
   drives: 12         # 0001-0010 train, 0011 validation, 0012 test (conf/bench_accuracy_data.yaml)
