@@ -117,13 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     kitti = kitti_sample_drive(args.kitti_root)
     data = {"synthetic": test_drives, **({"kitti": [str(kitti)]} if kitti else {})}
     evaluations: dict[str, Any] = {}
-    common = {"tracking_uri": uri, "experiment": experiment, "progress": True}
+    tracking = {"tracking_uri": uri, "experiment": experiment, "progress": True}
     for name, drives in data.items():
         for rng in ("20deg_1.5m", "10deg_0.25m"):
             key = f"cascade/{name}/{rng}"
             print(f"\n== {key}", flush=True)
             res = evaluate(cascade, cascade_file, drives, PERTURBATIONS / f"{name}_test_{rng}.csv", passes=passes,
-                           out=eval_dir / f"cascade_{name}_{rng}.json", run_name=key, **common)
+                           out=eval_dir / f"cascade_{name}_{rng}.json", run_name=key, **tracking)
             evaluations[key] = headline(res)
     if not args.no_baselines:
         for method, name, rng, n in BASELINES:
@@ -133,18 +133,18 @@ def main(argv: list[str] | None = None) -> int:
             key = f"{method}/{name}/{rng}"
             print(f"\n== {key} ({n} passes)", flush=True)
             res = evaluate_baseline(method, data[name], PERTURBATIONS / f"{name}_test_{rng}.csv", passes=n,
-                                    out=eval_dir / f"{method}_{name}_{rng}.json", run_name=key, **common)
+                                    out=eval_dir / f"{method}_{name}_{rng}.json", run_name=key, **tracking)
             evaluations[key] = headline(res)
 
     paper_row = evaluations["cascade/synthetic/20deg_1.5m"]["filtered"]["final"]
     result = {
         "machine": machine_info(),
-        "config": str(args.config.relative_to(REPO) if args.config.is_absolute() else args.config),
+        "config": str(args.config.resolve()),
         "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
                    "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
                    "seeds": {"synthetic": settings["synthetic"]["seed"], "training": 0,
                              "perturbations": "conf/perturbations/README.md"}},
-        "data": {k: v for k, v in data.items()},
+        "data": data,
         "paper": PAPER,
         "target_met": paper_row["rotation_axis_mean_deg"] <= PAPER["rotation_axis_mean_deg"]
         and paper_row["translation_axis_mean_cm"] <= PAPER["translation_axis_mean_cm"],
