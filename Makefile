@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install test test-all lint demo bench bench-accuracy sweep ui experts clean
+.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy sweep ui experts clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -57,6 +57,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_model.py $(BENCH_ARGS)
 	$(BIN)/python bench/bench_cascade.py $(BENCH_ARGS)
 	$(BIN)/python bench/summary.py
+
+# One CUDA device, at most 8 min, installs nothing: needs a CUDA torch in $(BIN)/python or PYTHON=... (bench/gpu.sh)
+bench-gpu:
+	bench/gpu.sh $(BENCH_ARGS)
 
 # Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2 h on 2 CPU cores at BUDGET=1): trains the five
 # experts on synthetic drives, evaluates them (±20°/1.5 m and ±10°/0.25 m, synthetic and the KITTI sample)

@@ -4,10 +4,10 @@
     .venv/bin/python bench/bench_accuracy.py --budget 0.25   # a quarter of every expert's steps
     make bench-accuracy BUDGET=0.25
 
-1. ``regnet demo``'s pipeline with ``conf/bench_accuracy.yaml``: synthetic drives (10 train, 1 validation,
-   1 test), the five experts under the step budget given there (times ``--budget``), and the paper's
-   protocol on the held-out test drive: ±20° / ±1.5 m (``synthetic_test_20deg_1.5m.csv``), 100 passes,
-   median filter.
+1. ``regnet demo``'s pipeline with ``conf/bench_accuracy.yaml``: synthetic drives (400 short ones and 10
+   long ones to train on, 1 validation, 1 test), the five experts under the step budget given there
+   (times ``--budget``), and the paper's protocol on the held-out test drive: ±20° / ±1.5 m
+   (``synthetic_test_20deg_1.5m.csv``), 100 passes, median filter.
 2. The same cascade under the ±10° / ±0.25 m protocol of later papers on the same drive, and both protocols
    on the real KITTI sample (../shared/data/kitti_raw_sample, --kitti-root or REGNET_KITTI_SAMPLE; 10 frames,
    trained on synthetic data only, so this measures the synthetic-to-real gap).
@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import kitti_sample_drive, machine_info, write_result  # noqa: E402
 
 from regnet_pl.cascade import Cascade  # noqa: E402
-from regnet_pl.demo import load_settings, run_demo  # noqa: E402
+from regnet_pl.demo import load_settings, run_demo, synthetic_sets  # noqa: E402
 from regnet_pl.evaluation import evaluate, evaluate_baseline  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": str(args.config.resolve()),
         "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
                    "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
-                   "seeds": {"synthetic": settings["synthetic"]["seed"], "training": 0,
+                   "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])], "training": 0,
                              "perturbations": "conf/perturbations/README.md"}},
         "data": data,
         "paper": PAPER,

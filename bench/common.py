@@ -138,10 +138,10 @@ def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
     return times
 
 
-def write_result(name: str, result: dict) -> Path:
-    """Write ``bench/results/<name>.json`` atomically (temp file + rename); returns its path."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
+def write_result(name: str, result: dict, path: Path | None = None) -> Path:
+    """Write ``bench/results/<name>.json`` (or ``path``) atomically (temp file + rename); returns its path."""
+    path = path or RESULTS / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(result, indent=2, sort_keys=False, default=str) + "\n")
     os.replace(tmp, path)

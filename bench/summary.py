@@ -72,13 +72,27 @@ def accuracy(d: dict) -> list[str]:
     return out
 
 
+def gpu(d: dict) -> list[str]:
+    fwd = ", ".join(f"{m} {r['median_ms']:.3f} ms" if "median_ms" in r else f"{m} skipped"
+                    for m, r in d["forward_batch1"].items())
+    t, c, g = d["throughput"], d["cascade"], d["goals"]
+    train = ", ".join(f"{k} {r['steps_per_s']:.1f} steps/s" for k, r in d["training"].items()
+                      if isinstance(r, dict) and "steps_per_s" in r)
+    return [f"{d['size']} {d['input_size_hw'][1]}×{d['input_size_hw'][0]} on {d['device']}, batch 1: {fwd} "
+            f"(paper: {d['paper_ms_per_network']} ms on a TITAN X; best {g['best_forward_mode']}, "
+            f"< 1 ms: {g['forward_under_1ms']})",
+            f"batch {t['batch']} ({t['mode']}): {t['frames_per_s']:.0f} frames/s; training: {train}",
+            f"cascade (5 experts + re-projection): {c['cascade']['median_ms']:.2f} ms per frame "
+            f"(< 5 ms: {g['cascade_under_5ms']}), re-projection {100 * c['reprojection_overhead']:.0f} %"]
+
+
 def generic(d: dict) -> list[str]:
     return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
 
 
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
-    "accuracy": accuracy,
+    "accuracy": accuracy, "gpu": gpu,
 }
 
 
@@ -91,8 +105,9 @@ def main() -> int:
             continue
         data = json.loads(path.read_text())
         m = data.get("machine", {})
+        gpu_name = f", GPU {m['cuda']}" if m.get("cuda") else ""
         lines += [f"## {path.stem}", "",
-                  f"machine: {m.get('cpu_model', '?')}, torch {m.get('torch', '?')}, threads "
+                  f"machine: {m.get('cpu_model', '?')}{gpu_name}, torch {m.get('torch', '?')}, threads "
                   f"{m.get('torch_threads', '?')}, load {m.get('load_average', '?')}", ""]
         try:
             rows = FORMATS.get(path.stem.split("_budget")[0], generic)(data)

@@ -6,10 +6,16 @@
 # same drives and steps at full size with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
 synthetic:
   out: data/synthetic_bench
-  drives: 12         # 0001-0010 train, 0011 validation, 0012 test (conf/bench_accuracy_data.yaml)
-  frames: 40
-  seed: 7
   workers: 2
+  sets:
+    # 2011_09_26: 12 drives of 40 frames, 0001-0010 train, 0011 validation, 0012 test
+    - {drives: 12, frames: 40, seed: 7}
+    # 2011_09_28: 400 drives of 4 frames, all train (~8 min, 4.3 GB). Distinct scenes are what the x/y
+    # translation needs: trained on the 10 long drives alone (400 frames, ~10 streets) every expert's x/y
+    # stayed at the zero-prediction error, because the network memorises the streets instead; on a
+    # y-only ±0.5 m decalibration the held-out error after 3.5k steps is 0.20 m with those 400 frames and
+    # 0.05 m with 800 frames from 200 such drives (0.25 m = no information)
+    - {drives: 400, frames: 4, seed: 8, date: "2011_09_28"}
 
 fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml]
 

@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from regnet_pl.demo import load_settings, main
+from regnet_pl.demo import load_settings, main, synthetic_sets
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = "synthetic: {}\nfit_configs: []\nexperts: {}\nout_dir: x\n"
+SETS = "synthetic: {{out: d, sets: {}}}\nfit_configs: []\nexperts: {{}}\nout_dir: x\nevaluate: {{}}\n"
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
@@ -23,11 +24,25 @@ def test_shipped_demo_settings_load():
     assert (REPO / settings["evaluate"]["perturbations"]).is_file()
 
 
+def test_synthetic_sets_share_out_and_workers():
+    flat = {"out": "d", "drives": 4, "frames": 40, "seed": 0, "workers": 2}
+    assert synthetic_sets(flat) == [{"drives": 4, "frames": 40, "seed": 0, "workers": 2}]
+    sets = {"out": "d", "workers": 2, "sets": [{"drives": 2, "frames": 40, "seed": 7},
+                                                {"drives": 9, "frames": 4, "seed": 8, "date": "2011_09_28"}]}
+    assert synthetic_sets(sets) == [{"workers": 2, "drives": 2, "frames": 40, "seed": 7},
+                                    {"workers": 2, "drives": 9, "frames": 4, "seed": 8, "date": "2011_09_28"}]
+
+
 @pytest.mark.parametrize(("text", "message"), [
     ("synthetic: {}\n", "missing key\\(s\\) fit_configs, experts, out_dir, evaluate"),
     (BASE + "evaluate: {passes: 2}\nextra: 1\n", "unknown key\\(s\\) extra"),
     (BASE + "evaluate: {passes: 2, filtr: mean}\n", "unknown key\\(s\\) evaluate.filtr"),
     ("[1, 2\n", "not valid YAML"),
+    ("synthetic: {drives: 2}\nfit_configs: []\nexperts: {}\nout_dir: x\nevaluate: {}\n", "synthetic must be"),
+    (SETS.format("[{drives: 2, seed: 0}, {drives: 9, seed: 1}]"), "synthetic.sets: each set needs its own date"),
+    (SETS.format("[{drives: 2, seeds: 0}]"), "synthetic.sets: unknown key\\(s\\) seeds"),
+    (SETS.format("[]"), "synthetic.sets must be a non-empty list"),
+    (SETS.format("[{drives: 2, date: 2011_09_28}]"), "synthetic.sets: date 20110928 is a number"),
 ])
 def test_bad_settings_name_the_file_and_key(tmp_path, text, message):
     path = tmp_path / "demo.yaml"

@@ -29,6 +29,7 @@ DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "out_dir", "evaluate", "tracking_uri",
          "experiment", "torch_threads"}
 _EVAL_KEYS = {"data", "perturbations", "passes", "filter", "batch_size"}
+_SET_KEYS = {"drives", "frames", "seed", "date", "rig"}
 
 
 def load_settings(path: Path) -> dict[str, Any]:
@@ -49,9 +50,43 @@ def load_settings(path: Path) -> dict[str, Any]:
     missing = [k for k in ("synthetic", "fit_configs", "experts", "out_dir", "evaluate") if k not in data]
     if missing:
         raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
+    if not isinstance(data["synthetic"], dict) or "out" not in data["synthetic"]:
+        raise ValueError(f"{path}: synthetic must be a mapping with out (the data folder) and generate arguments")
+    try:
+        synthetic_sets(data["synthetic"])
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     if not isinstance(data["experts"], dict):
         raise ValueError(f"{path}: experts must map expert names (e1 … e5) to their fit overrides")
     return data
+
+
+def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``synthetic`` section → one :func:`~regnet_pl.data.synthetic.generate` argument dict per drive set.
+
+    ``out`` and ``workers`` are shared; ``sets`` (optional) lists sets that differ in ``drives``, ``frames``,
+    ``seed`` and ``date``, e.g. long drives for validation and testing beside many short ones for training
+    (see conf/bench_accuracy.yaml). Without ``sets`` the section itself is the one set.
+    """
+    shared = {k: v for k, v in synthetic.items() if k not in ("out", "sets")}
+    sets = synthetic.get("sets")
+    if sets is None:
+        return [shared]
+    if not isinstance(sets, list) or not sets or not all(isinstance(x, dict) for x in sets):
+        raise ValueError("synthetic.sets must be a non-empty list of mappings (drives, frames, seed, date)")
+    for x in sets:
+        unknown = set(x) - _SET_KEYS
+        if unknown:
+            raise ValueError(f"synthetic.sets: unknown key(s) {', '.join(sorted(unknown))}; a set has "
+                             f"{', '.join(sorted(_SET_KEYS))}")
+        if isinstance(x.get("date"), int):
+            raise ValueError(f"synthetic.sets: date {x['date']} is a number (YAML reads an unquoted "
+                             f"2011_09_28 as the integer 20110928); quote it: date: \"2011_09_28\"")
+    dates = [x.get("date", "2011_09_26") for x in sets]
+    if len(set(dates)) != len(dates):
+        # drives are numbered per date folder, so two sets in one date would overwrite each other's drives
+        raise ValueError(f"synthetic.sets: each set needs its own date folder, got dates {dates}")
+    return [{**shared, **x} for x in sets]
 
 
 def _overrides(values: dict[str, Any] | None) -> list[str]:
@@ -79,10 +114,10 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
     exp_name = experiment or settings.get("experiment", "regnet-demo")
     out_dir = Path(settings["out_dir"])
 
-    synth = dict(settings["synthetic"])
-    data_dir = Path(synth.pop("out"))
-    print(f"[1/3] synthetic drives → {data_dir} ({synth})", flush=True)
-    generate(data_dir, progress=True, **synth)
+    data_dir = Path(settings["synthetic"]["out"])
+    for args in synthetic_sets(settings["synthetic"]):
+        print(f"[1/3] synthetic drives → {data_dir} ({args})", flush=True)
+        generate(data_dir, progress=True, **args)
     timings["synthetic_s"] = time.perf_counter() - t0
 
     client = MlflowClient(uri)
