@@ -16,9 +16,11 @@ SETS = "synthetic: {{out: d, sets: {}}}\nfit_configs: []\nexperts: {{}}\nout_dir
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
-def test_shipped_demo_settings_load():
-    settings = load_settings(REPO / "conf" / "demo.yaml")
+@pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml"])
+def test_shipped_demo_settings_load(name):
+    settings = load_settings(REPO / "conf" / name)
     assert list(settings["experts"]) == ["e1", "e2", "e3", "e4", "e5"]
+    assert all(isinstance(s.get("date", ""), str) for s in synthetic_sets(settings["synthetic"]))
     for config in settings["fit_configs"]:
         assert (REPO / config).is_file(), config
     assert (REPO / settings["evaluate"]["perturbations"]).is_file()
