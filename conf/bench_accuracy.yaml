@@ -1,7 +1,7 @@
 # `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on
 # synthetic drives, then evaluated on held-out drives. Same keys as conf/demo.yaml; the budget is the step
 # counts below (BUDGET=0.5 scales them all). Measured at BUDGET=0.5 on the 2-core Xeon (cpu_small, batch 8,
-# one torch thread + one data worker): ~12 min to generate the drives, 42.5k steps in 58 min (12-19 steps/s,
+# one torch thread + one data worker): 8-12 min to generate the drives, 42.5k steps in 58 min (12-19 steps/s,
 # the machine shared with other runs), 82 min in all; the full budget, 85k steps, is ~1.5-2 h of training
 # and ~2-2.5 h with data generation and evaluation. On a GPU, run the same drives and steps at full size
 # with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
@@ -11,7 +11,7 @@ synthetic:
   sets:
     # 2011_09_26: 12 drives of 40 frames, 0001-0010 train, 0011 validation, 0012 test
     - {drives: 12, frames: 40, seed: 7}
-    # 2011_09_28: 400 drives of 4 frames, all train (~8 min, 4.3 GB). Distinct scenes are what the x/y
+    # 2011_09_28: 400 drives of 4 frames, all train (8-12 min, 4.3 GB). Distinct scenes are what the x/y
     # translation needs: trained on the 10 long drives alone (400 frames, ~10 streets) every expert's x/y
     # stayed at the zero-prediction error, because the network memorises the streets instead; on a
     # y-only ±0.5 m decalibration the held-out error after 3.5k steps is 0.20 m with those 400 frames and
