@@ -34,18 +34,24 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_cascade import CONFIGS, build  # noqa: E402
 from common import RESULTS, kitti_sample_drive, machine_info, write_result  # noqa: E402
 
-from regnet_pl.cascade import Cascade, Expert, Preprocessing  # noqa: E402
+from regnet_pl.cascade import Preprocessing  # noqa: E402
 from regnet_pl.models.regnet import RegNet, euclidean_loss  # noqa: E402
 
 MODES = ("fp32", "tf32", "bf16", "channels_last", "compile", "cuda_graphs")
-SIZES = {  # (height, width) of the network input, channel multiplier, cascade crop / scale / densify kernel
-    "paper": {"input_size": (375, 1242), "width": 1.0, "crop": None, "scale": 1.0, "densify_kernel": 5},
-    "cpu_small": {"input_size": (92, 306), "width": 0.25, "crop": (370, 1224), "scale": 0.25,
-                  "densify_kernel": 3},
-}
-RANGES = ((20.0, 1.5), (10.0, 1.0), (5.0, 0.5), (2.0, 0.2), (1.0, 0.1))
+KITTI_IMAGE_HW = (375, 1242)
+
+
+def _with_input_size(config: dict) -> dict:
+    """A bench_cascade configuration (crop, scale, densify kernel, width) plus the network input it gives."""
+    prep = Preprocessing(config["crop"], config["scale"], config["densify_kernel"], min_depth=1.0)
+    return {**config, "input_size": prep.network_size(config["crop"] or KITTI_IMAGE_HW)}
+
+
+SIZES = {"paper": _with_input_size(CONFIGS["paper_1242x375"]),
+         "cpu_small": _with_input_size(CONFIGS["cpu_small_306x92"])}
 PAPER_MS_PER_NETWORK = 7.3
 
 
@@ -116,9 +122,8 @@ def skip_reason(mode: str, device: torch.device) -> str | None:
     return None
 
 
-def _model(size: dict, device: torch.device, rot: float = 20.0, trans: float = 1.5) -> RegNet:
-    return RegNet(max_rotation_deg=rot, max_translation_m=trans, input_size=size["input_size"],
-                  width=size["width"]).to(device).eval()
+def _model(size: dict, device: torch.device) -> RegNet:
+    return RegNet(input_size=size["input_size"], width=size["width"]).to(device).eval()
 
 
 def bench_forward(size: dict, device: torch.device, modes: list[str], warmup: int, runs: int) -> dict:
@@ -191,13 +196,12 @@ def _frame(size: dict, scratch: Path, synthetic: bool):
 def bench_cascade(size: dict, device: torch.device, warmup: int, runs: int, synthetic: bool) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         frame, source = _frame(size, Path(scratch), synthetic)
-    prep = Preprocessing(size["crop"], size["scale"], size["densify_kernel"], min_depth=1.0)
-    experts = [Expert.from_model(_model(size, device, r, t), prep) for r, t in RANGES]
-    cascade = Cascade(experts, device=device)
+    # sized from the frame's own image, which need not be KITTI_IMAGE_HW
+    cascade = build(size, frame.image_size).to(device)
     set_tf32(True)
     prepared = cascade.prepare_frames([frame])
     T_init = torch.from_numpy(frame.T_cam_velo[None])
-    h, w = size["input_size"]
+    h, w = cascade.experts[0].input_size
     image, depth = torch.rand(1, 3, h, w, device=device), torch.rand(1, 1, h, w, device=device)
 
     @torch.inference_mode()

@@ -44,6 +44,8 @@ def test_synthetic_sets_share_out_and_workers():
     (SETS.format("[{drives: 2, seed: 0}, {drives: 9, seed: 1}]"), "synthetic.sets: each set needs its own date"),
     (SETS.format("[{drives: 2, seeds: 0}]"), "synthetic.sets: unknown key\\(s\\) seeds"),
     (SETS.format("[]"), "synthetic.sets must be a non-empty list"),
+    ("synthetic: {out: d, drive: 2}\nfit_configs: []\nexperts: {}\nout_dir: x\nevaluate: {}\n",
+     "synthetic: unknown key\\(s\\) drive"),
     (SETS.format("[{drives: 2, date: 2011_09_28}]"), "synthetic.sets: date 20110928 is a number"),
 ])
 def test_bad_settings_name_the_file_and_key(tmp_path, text, message):

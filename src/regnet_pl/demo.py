@@ -69,6 +69,10 @@ def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:
     (see conf/bench_accuracy.yaml). Without ``sets`` the section itself is the one set.
     """
     shared = {k: v for k, v in synthetic.items() if k not in ("out", "sets")}
+    unknown = set(shared) - _SET_KEYS - {"workers"}
+    if unknown:
+        raise ValueError(f"synthetic: unknown key(s) {', '.join(sorted(unknown))}; it takes out, workers, sets "
+                         f"and {', '.join(sorted(_SET_KEYS))}")
     sets = synthetic.get("sets")
     if sets is None:
         return [shared]
