@@ -8,6 +8,9 @@
    long ones to train on, 1 validation, 1 test), the five experts under the step budget given there
    (times ``--budget``), and the paper's protocol on the held-out test drive: ±20° / ±1.5 m
    (``synthetic_test_20deg_1.5m.csv``), 100 passes, median filter.
+   Every cascade evaluation runs a second time with each frame's camera image swapped for another frame's
+   (``regnet evaluate --swap-images``, :mod:`regnet_pl.ablation`): ``camera_dependence`` says per axis
+   whether the error comes from matching the camera at all.
 2. The same cascade under the ±10° / ±0.25 m protocol of later papers on the same drive, and both protocols
    on the real KITTI sample (../shared/data/kitti_raw_sample, --kitti-root or REGNET_KITTI_SAMPLE; 10 frames,
    trained on synthetic data only, so this measures the synthetic-to-real gap).
@@ -23,6 +26,7 @@ median errors, single-shot and filtered, success rates and run times, beside the
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -32,7 +36,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import kitti_sample_drive, machine_info, write_result  # noqa: E402
+from common import RESULTS, kitti_sample_drive, machine_info, write_result  # noqa: E402
 
 from regnet_pl.cascade import Cascade  # noqa: E402
 from regnet_pl.demo import load_settings, run_demo, synthetic_sets  # noqa: E402
@@ -70,6 +74,11 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
                       **{k: v for k, v in last.items() if k.endswith("_mean") and k[:-5] in AXES},
                       **{k: v for k, v in last.items() if k.startswith("success")}},
         }
+    if results.get("image_swap"):
+        # per-axis means with another frame's image / with the own image at the final stage; 1.0 = camera unused
+        row["camera_dependence"] = {
+            mode: {c: v["ratio"] for c, v in dep.items()}
+            for mode, dep in results["image_swap"]["camera_dependence"].items() if dep is not None}
     return row
 
 
@@ -78,6 +87,17 @@ def paper_metrics(stage: dict[str, float]) -> dict[str, float]:
     and of the x/y/z errors (cm)."""
     return {"rotation_axis_mean_deg": sum(stage[f"{a}_mean"] for a in AXES[:3]) / 3,
             "translation_axis_mean_cm": sum(stage[f"{a}_mean"] for a in AXES[3:]) / 3 * 100}
+
+
+def _previous_training_time(path: Path, result: dict[str, Any]) -> float | None:
+    """The training time in the earlier result at ``path`` when it is of the same config and steps (the run
+    that trained the experts an ``--skip-training`` run evaluates again); None otherwise."""
+    try:
+        previous = json.loads(path.read_text())
+        same = previous["config"] == result["config"] and previous["budget"]["steps"] == result["budget"]["steps"]
+        return previous["budget"]["wall_s_synthetic_training_and_paper_protocol"] if same else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline-passes", type=int, help="at most this many passes per baseline (smoke runs)")
     p.add_argument("--out-dir", type=Path, help="experts and evaluations (default: the config's out_dir)")
     p.add_argument("--skip-training", action="store_true",
-                   help="evaluate the cascade already in the config's out_dir (after an interrupted run)")
+                   help="evaluate the cascade already in the config's out_dir (after an interrupted run); the "
+                   "training time is kept from the earlier result of the same config and budget, if any")
     args = p.parse_args(argv)
     if not args.budget > 0:
         p.error("--budget must be > 0")
@@ -123,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
             key = f"cascade/{name}/{rng}"
             print(f"\n== {key}", flush=True)
             res = evaluate(cascade, cascade_file, drives, PERTURBATIONS / f"{name}_test_{rng}.csv", passes=passes,
-                           out=eval_dir / f"cascade_{name}_{rng}.json", run_name=key, **tracking)
+                           out=eval_dir / f"cascade_{name}_{rng}.json", run_name=key, swap_images=True,
+                           **tracking)
             evaluations[key] = headline(res)
     if not args.no_baselines:
         for method, name, rng, n in BASELINES:
@@ -142,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": str(args.config.resolve()),
         "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
                    "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
+                   "evaluated_again_without_training": args.skip_training,
                    "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])], "training": 0,
                              "perturbations": "conf/perturbations/README.md"}},
         "data": data,
@@ -151,7 +174,11 @@ def main(argv: list[str] | None = None) -> int:
         "evaluations": evaluations,
         "wall_s": time.perf_counter() - t0,
     }
-    path = write_result("accuracy" if args.budget == 1.0 else f"accuracy_budget{args.budget:g}", result)
+    name = "accuracy" if args.budget == 1.0 else f"accuracy_budget{args.budget:g}"
+    if args.skip_training:
+        result["budget"]["wall_s_synthetic_training_and_paper_protocol"] = _previous_training_time(
+            RESULTS / f"{name}.json", result)
+    path = write_result(name, result)
     print(f"\nwrote {path}")
     return 0
 

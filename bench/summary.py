@@ -68,6 +68,11 @@ def accuracy(d: dict) -> list[str]:
                 parts.append(f"{mode} {f['rotation_axis_mean_deg']:.2f}° / {f['translation_axis_mean_cm']:.1f} cm "
                              f"per axis (angle / norm {i['angle_deg_mean']:.2f}° / {i['translation_cm_mean']:.1f} cm → "
                              f"{f['angle_deg_mean']:.2f}° / {f['translation_cm_mean']:.1f} cm)")
+        dep = (e.get("camera_dependence") or {}).get("filtered")
+        if dep:
+            parts.append("another frame's image / own, per axis: " + ", ".join(
+                f"{c.rsplit('_', 1)[0]} {r:.3f}" for c, r in dep.items() if r is not None
+                and c in ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")))
         out.append(f"{key} ({e['passes']} passes × {e['frames']} frames): " + "; ".join(parts))
     return out
 

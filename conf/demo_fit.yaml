@@ -13,6 +13,9 @@ data:
   # would be written once with the first expert's ±20°/1.5 m and then reused by every expert
   val_perturbations: null
   test_perturbations: null
+  # validation also runs with every frame's camera image swapped for another frame's and logs
+  # val/camera_ratio_rotation and val/camera_ratio_translation (swapped / own MAE): 1.0 = the camera is unused
+  val_swap_images: true
 trainer:
   max_epochs: -1
   max_steps: 500

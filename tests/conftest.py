@@ -1,9 +1,14 @@
-"""Shared fixtures: the real KITTI raw sample in ../shared/data and a deterministic torch."""
+"""Shared fixtures: the real KITTI raw sample in ../shared/data, a deterministic torch, tiny synthetic drives
+and a smoke expert, and the bench/ scripts as modules."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 import torch
@@ -56,3 +61,21 @@ def smoke_expert_ckpt(tmp_path_factory, tiny_synthetic_root) -> Path:
     run_lightning_cli(["fit", "--config", str(REPO_ROOT / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
                        f"--checkpoint.dirpath={ckpt_dir}", "--trainer.logger=false"])
     return ckpt_dir / "last.ckpt"
+
+
+@pytest.fixture(scope="session")
+def load_bench() -> Callable[[str], ModuleType]:
+    """Import ``bench/<name>.py`` (which imports its neighbours, e.g. ``common``) as a module."""
+    bench = REPO_ROOT / "bench"
+
+    def load(name: str) -> ModuleType:
+        sys.path.insert(0, str(bench))
+        try:
+            spec = importlib.util.spec_from_file_location(name, bench / f"{name}.py")
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            return module
+        finally:
+            sys.path.remove(str(bench))
+
+    return load

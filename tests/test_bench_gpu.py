@@ -2,29 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
 
-
-def _load(name: str):
-    sys.path.insert(0, str(BENCH))
-    try:
-        spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCH))
-
-
-def test_cpu_smoke_run_writes_every_section_and_prints_the_table_last(tmp_path, capsys):
-    bench_gpu = _load("bench_gpu")
+def test_cpu_smoke_run_writes_every_section_and_prints_the_table_last(tmp_path, capsys, load_bench):
+    bench_gpu = load_bench("bench_gpu")
     out = tmp_path / "gpu.json"
     assert bench_gpu.main(["--device", "cpu", "--size", "cpu_small", "--quick", "--synthetic-frame",
                            "--modes", "fp32,tf32,channels_last,cuda_graphs", "--out", str(out)]) == 0
@@ -40,21 +24,21 @@ def test_cpu_smoke_run_writes_every_section_and_prints_the_table_last(tmp_path, 
     assert result["goals"]["best_forward_mode"] in ("fp32", "channels_last")
     printed = capsys.readouterr().out.rstrip().splitlines()
     assert printed[-1].startswith("cascade, 5 experts + re-projection")
-    summary = _load("summary")
+    summary = load_bench("summary")
     assert "cuda_graphs skipped" in summary.gpu(result)[0]
 
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--modes", "fp32,fp8"], "--modes: unknown fp8"),
 ])
-def test_bad_arguments_are_one_line(argv, message, capsys):
+def test_bad_arguments_are_one_line(argv, message, capsys, load_bench):
     with pytest.raises(SystemExit):
-        _load("bench_gpu").main(["--device", "cpu", *argv])
+        load_bench("bench_gpu").main(["--device", "cpu", *argv])
     assert message in capsys.readouterr().err
 
 
-def test_cuda_without_a_cuda_torch_says_so():
-    bench_gpu = _load("bench_gpu")
+def test_cuda_without_a_cuda_torch_says_so(load_bench):
+    bench_gpu = load_bench("bench_gpu")
     if bench_gpu.torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     with pytest.raises(SystemExit, match="sees no CUDA device"):

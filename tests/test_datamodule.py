@@ -143,6 +143,32 @@ def test_synthetic_drives_load_through_the_same_path(tiny_synthetic_root):
     torch.testing.assert_close(se3_inverse(sample["T_gt"]) @ sample["T_init"], sample["phi"], atol=1e-6, rtol=0)
 
 
+@pytest.mark.parametrize("cache", [False, True])
+def test_validation_samples_carry_another_frames_image_when_asked(tiny_synthetic_root, cache):
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=["2011_09_26/2011_09_26_drive_0001_sync"],
+                               val=["2011_09_26/*_sync"], crop=(370, 1224), scale=0.25, normalization_samples=2,
+                               cache_frames=cache, val_swap_images=True)
+    dm.setup("fit")
+    val = dm.datasets["val"]
+    assert "image_swapped" not in dm.datasets["train"][0]
+    # two drives of 3 frames: each frame gets the image of the frame half its own drive away
+    for i, partner in enumerate([1, 2, 0, 4, 5, 3]):
+        sample = val[i]
+        assert torch.equal(sample["image_swapped"], val[partner]["image"])
+        assert not torch.equal(sample["image_swapped"], sample["image"])
+
+
+def test_swapped_images_need_two_frames_per_validation_drive(tmp_path, tiny_synthetic_root):
+    from regnet_pl.data.synthetic import generate
+
+    generate(tmp_path, drives=1, frames=1, seed=0, progress=False)
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=["2011_09_26/2011_09_26_drive_0001_sync"],
+                               val=[str(tmp_path / "2011_09_26/2011_09_26_drive_0001_sync")], crop=(370, 1224),
+                               scale=0.25, normalization_samples=2, val_swap_images=True)
+    with pytest.raises(DataError, match="2011_09_26_drive_0001.*data.val_swap_images.*at least 2 frames"):
+        dm.setup("fit")
+
+
 def test_perturbation_path_names_the_range_and_wrong_range_is_refused(kitti_sample_root, tmp_path):
     pattern = str(tmp_path / "val_{max_rotation_deg}deg_{max_translation_m}m.csv")
     dm = make_dm(kitti_sample_root, val_perturbations=pattern)  # 10° / 0.5 m

@@ -237,3 +237,39 @@ def test_load_expert_errors(tmp_path):
     torch.save({"weights": torch.zeros(1)}, tmp_path / "other.ckpt")
     with pytest.raises(ValueError, match="other.ckpt: not a RegNet checkpoint"):
         RegNet.load_expert(tmp_path / "other.ckpt")
+
+
+class _WithSwappedImage(Dataset):
+    """FakeCalibration items with ``image_swapped`` = the image of item ``(i + shift) mod n``."""
+
+    def __init__(self, data: FakeCalibration, shift: int) -> None:
+        self.data, self.shift = data, shift
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, i: int) -> dict:
+        return {**self.data[i], "image_swapped": self.data.image[(i + self.shift) % len(self.data)]}
+
+
+def test_validation_with_swapped_images_logs_the_camera_ratio(tmp_path):
+    torch.manual_seed(0)
+    data = FakeCalibration(4, "dual_quaternion")
+    model = RegNet(representation="dual_quaternion", **SMALL)
+    results = {}
+    for shift in (0, 2):
+        loader = DataLoader(_WithSwappedImage(data, shift), batch_size=2)
+        results[shift] = _trainer(tmp_path).validate(model, dataloaders=loader, verbose=False)[0]
+    same, other = results[0], results[2]
+    assert {f"val_swapped/{name}" for name in METRIC_NAMES} <= set(same)
+    # its own image as the "swapped" one: the same estimates, ratio exactly 1
+    for name in METRIC_NAMES:
+        assert same[f"val_swapped/{name}"] == pytest.approx(same[f"val/{name}"], rel=1e-6)
+    assert same["val/camera_ratio_rotation"] == pytest.approx(1.0) == same["val/camera_ratio_translation"]
+    # another item's image changes the output of a network that sees the image
+    assert other["val/camera_ratio_rotation"] != pytest.approx(1.0, abs=1e-6)
+    assert other["val/camera_ratio_translation"] == pytest.approx(
+        other["val_swapped/translation_mae_m"] / other["val/translation_mae_m"], rel=1e-5)
+    # without the key nothing is logged for it
+    plain = _trainer(tmp_path).validate(model, dataloaders=DataLoader(data, batch_size=2), verbose=False)[0]
+    assert not any(k.startswith("val_swapped/") or "camera_ratio" in k for k in plain)

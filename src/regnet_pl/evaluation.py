@@ -36,6 +36,11 @@ passes; that preparation's time is ``time.baseline_prepare_ms_per_frame``, the j
 * ``filtered``: each window refined jointly from its sequence's filtered cascade estimate, the windows of
   a sequence then combined by ``--filter`` (one window: its estimate), so the row keeps one estimate per
   (pass, sequence) like the cascade's filtered rows.
+
+``--swap-images`` runs the cascade's stages again with every frame's camera image replaced by another
+frame's (:mod:`regnet_pl.ablation`) and adds ``image_swap``: those stages' results (MLflow
+``eval/swapped_images/...``) and ``camera_dependence``, the final cascade stage's per-axis mean errors
+with the own and the swapped image. A refine stage is not re-run.
 """
 
 from __future__ import annotations
@@ -62,6 +67,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from regnet_pl import baselines, plots
+from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.datamodule import resolve_drives
@@ -83,7 +89,7 @@ METHODS_EVALUATED = ("cascade", *baselines.METHODS)
 REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
-FORMAT_VERSION = 2  # 2: method, baseline, refine; cascade None for a baseline
+FORMAT_VERSION = 3  # 2: method, baseline, refine; cascade None for a baseline. 3: image_swap
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -194,9 +200,12 @@ def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor,
                     single_init.append(T_init)
                     single_gt.append(T_gt)
                 offset += len(frames)
+    def cat(items: list[Tensor]) -> Tensor:  # fig5_items=0 keeps none
+        return torch.cat(items) if items else torch.empty(0, 4, 4, dtype=torch.float64)
+
     return ProtocolRun(T_all, T_gt_all, sequence, seconds, phis,
                        [(e.name, e.max_rotation_deg, e.max_translation_m) for e in cascade.experts],
-                       {k: torch.cat(v) for k, v in single.items()}, torch.cat(single_init), torch.cat(single_gt),
+                       {k: cat(v) for k, v in single.items()}, cat(single_init), cat(single_gt),
                        kept, time.perf_counter() - t_start)
 
 
@@ -365,6 +374,25 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
                 f"{ms:.2f}" if st["index"] else "",
             )
         console.print(table)
+    if results.get("image_swap"):
+        print_camera_dependence(results, console)
+
+
+def print_camera_dependence(results: dict[str, Any], console: Console) -> None:
+    """The final cascade stage's mean errors with each frame's own image and with another frame's."""
+    dependence = results["image_swap"]["camera_dependence"]
+    mode = "filtered" if dependence["filtered"] is not None else "single"
+    table = Table(title=f"{_label(results)}: camera dependence, {mode} final-stage mean errors with each "
+                        f"frame's own image and with another frame's (swapped / own = 1: camera unused)")
+    for col in ("error", "own image", "swapped image", "swapped / own"):
+        table.add_column(col, justify="left" if col == "error" else "right")
+    for component, row in dependence[mode].items():
+        cm = component.endswith("_m")
+        fmt = (lambda v: f"{100 * v:.2f} cm") if cm else (lambda v: f"{v:.3f}°")  # noqa: E731
+        name = component.removesuffix("_m").removesuffix("_deg")
+        table.add_row(name, fmt(row["own"]), fmt(row["swapped"]),
+                      "" if row["ratio"] is None else f"{row['ratio']:.3f}")
+    console.print(table)
 
 
 def _label(results: dict[str, Any]) -> str:
@@ -459,6 +487,11 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
                 for key, value in (st[mode] or {}).items():
                     if key != "count":
                         metrics.append(Metric(f"eval/{mode}/{key}", value, now, st["index"]))
+        for st in (results.get("image_swap") or {}).get("stages", []):
+            for mode in ("single", "filtered"):
+                for key, value in (st[mode] or {}).items():
+                    if key != "count":
+                        metrics.append(Metric(f"eval/swapped_images/{mode}/{key}", value, now, st["index"]))
         for i in range(0, len(metrics), 1000):
             client.log_batch(run_id, metrics=metrics[i:i + 1000])
         for path in inputs:
@@ -558,11 +591,14 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
              tracking_uri: str | None = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
              run_name: str | None = None, parent_run_id: str | None = None, progress: bool = True,
              console: Console | None = None, refine: str | None = None, window: int = DEFAULT_WINDOW,
-             refine_search: baselines.SearchConfig = baselines.REFINE_SEARCH) -> dict[str, Any]:
+             refine_search: baselines.SearchConfig = baselines.REFINE_SEARCH,
+             swap_images: bool = False) -> dict[str, Any]:
     """The whole evaluation: protocol, summary, table, JSON (if ``out``), plots, MLflow (unless no URI).
 
     refine: a baseline method (``"edge"``) run as a last stage over windows of ``window`` frames, with
     ``refine_search`` (see the module docstring).
+    swap_images: run the cascade's stages a second time with :class:`~regnet_pl.ablation.SwappedImages`
+    (another frame's camera image) and report ``image_swap`` (see :mod:`regnet_pl.ablation`).
     """
     if filter_method is not None and filter_method not in METHODS:
         raise ValueError(f"--filter must be one of {(*METHODS, 'none')}, got {filter_method!r}")
@@ -570,10 +606,18 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     _check_window(window)
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, cascade.crop)
+    swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
     run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
     P, F = run.T.shape[:2]
     cascade_ms = float(run.seconds.sum() * 1e3 / (P * F))
     filtered = filtered_estimates(run, filter_method) if filter_method else None
+    image_swap = None
+    if swapped_sources is not None:
+        swapped = run_protocol(cascade, swapped_sources, phis, batch_size=batch_size, progress=progress,
+                               fig5_items=0, overlay_frames=0)
+        swapped_stages = summarize(swapped, filtered_estimates(swapped, filter_method) if filter_method else None)
+        image_swap = {"swap": SWAP, "stages": swapped_stages,
+                      "camera_dependence": camera_dependence(summarize(run, filtered), swapped_stages)}
     windows = None
     if refine is not None:
         run, filtered, windows = refine_cascade(run, filtered, sources, refine, window, filter_method,
@@ -586,7 +630,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
         baseline=None, refine=refine_entry, filter=filter_method, device=str(cascade.device),
         batch_size=batch_size,
         time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": cascade_ms, **baseline_times},
-        stages=summarize(run, filtered))
+        stages=summarize(run, filtered), image_swap=image_swap)
     return _report(results, run, filtered, cascade.experts[0].preprocessing.min_depth,
                    [cascade_file, perturbations], out, plots_dir, tracking_uri, experiment, run_name,
                    parent_run_id, console)
@@ -615,7 +659,7 @@ def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, pas
         method, sources, run, perturbations, rows, None, cascade=None, baseline=entry, refine=None,
         filter="joint", device=str(device), batch_size=None,
         time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": None, **baseline_times},
-        stages=summarize(run, filtered))
+        stages=summarize(run, filtered), image_swap=None)
     return _report(results, run, filtered, baselines.METHODS[method].MIN_DEPTH_M, [perturbations], out,
                    plots_dir, tracking_uri, experiment, run_name, parent_run_id, console)
 
@@ -654,6 +698,10 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"frames per joint baseline estimate (--method edge|mi, --refine): each sequence "
                    f"split into balanced windows of at most this many consecutive frames (default "
                    f"{DEFAULT_WINDOW})")
+    p.add_argument("--swap-images", action="store_true",
+                   help="with --method cascade: run the protocol a second time with each frame's camera image "
+                   "swapped for another frame's of the same sequence, and report per axis how much worse the "
+                   "final estimate gets (no change: that error does not come from the camera); twice the time")
     p.add_argument("--out", type=Path, help="results JSON (plots go next to it, in <name>_plots/)")
     p.add_argument("--plots-dir", type=Path, help="folder for the plots (default: next to --out)")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
@@ -685,6 +733,7 @@ def _check_method_args(args: argparse.Namespace) -> None:
         for flag, value, why in (
                 ("--cascade", args.cascade, "names the cascade of --method cascade"),
                 ("--refine", args.refine, "refines a cascade's estimates"),
+                ("--swap-images", args.swap_images or None, "re-runs a cascade with swapped images"),
                 ("--filter", args.filter, "is the cascade's; a baseline's filtered row is its joint estimate "
                                           "over each --window")):
             if value is not None:
@@ -716,7 +765,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                _filter_method(args), args.batch_size,
                                args.out, args.plots_dir, tracking_uri, args.experiment, args.run_name,
                                args.parent_run_id, progress=not args.quiet, refine=args.refine,
-                               window=args.window)
+                               window=args.window, swap_images=args.swap_images)
         else:
             results = evaluate_baseline(args.method, args.data, args.perturbations, args.passes, args.window,
                                         device=resolve_device(args.device), out=args.out,

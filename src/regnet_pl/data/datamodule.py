@@ -26,7 +26,7 @@ from regnet_pl.data.decalibration import (
     sample_decalibration,
     write_perturbations,
 )
-from regnet_pl.data.frame import DataError, Frame, FrameSource
+from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
@@ -136,15 +136,31 @@ class TrainingSamples(_Frames):
 
 
 class FixedSamples(_Frames):
-    """Frame ``i`` is decalibrated by ``phis[i % len(phis)]`` — the same on every run."""
+    """Frame ``i`` is decalibrated by ``phis[i % len(phis)]`` — the same on every run.
+
+    swap_images: each sample also holds ``image_swapped``, the camera image (network size) of another frame
+    of its sequence (:func:`~regnet_pl.data.frame.swap_partner`), for the camera-dependence check.
+    """
 
     def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, phis: torch.Tensor,
-                 cache: bool = False) -> None:
+                 cache: bool = False, swap_images: bool = False) -> None:
         super().__init__(sources, inputs, cache)
         self.phis = phis
+        if swap_images:
+            short = [s.name for s in self.sources if len(s) < 2]
+            if short:
+                raise DataError(f"{', '.join(short)}: swapping camera images (data.val_swap_images) needs at "
+                                f"least 2 frames per sequence")
+        self.swap_images = swap_images
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.sample(index, self.phis[index % len(self.phis)])
+        sample = self.sample(index, self.phis[index % len(self.phis)])
+        if self.swap_images:
+            s = int(np.searchsorted(self.offsets, index, side="right") - 1)
+            start, n = int(self.offsets[s]), len(self.sources[s])
+            partner, image = self._frame_and_image(start + swap_partner(index - start, n))
+            sample["image_swapped"] = self.inputs.image_tensor(partner) if image is None else image
+        return sample
 
 
 def _worker_init(worker_id: int) -> None:
@@ -188,6 +204,9 @@ class CalibrationDataModule(L.LightningDataModule):
             all five experts.
         normalization_samples: training samples used for the input mean statistics.
         cache_frames: keep decoded frames in memory (small data sets; saves PNG decoding per sample).
+        val_swap_images: validation batches also carry ``image_swapped``, another frame's camera image, and
+            the model logs its errors with it (``val_swapped/*``, ``val/camera_ratio_*``: whether the
+            network uses the camera at all; one more forward pass per validation batch).
     """
 
     def __init__(
@@ -214,6 +233,7 @@ class CalibrationDataModule(L.LightningDataModule):
         test_perturbations: str | None = None,
         normalization_samples: int = 64,
         cache_frames: bool = False,
+        val_swap_images: bool = False,
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -246,6 +266,7 @@ class CalibrationDataModule(L.LightningDataModule):
         self.perturbation_files = {"val": val_perturbations, "test": test_perturbations}
         self.normalization_samples = normalization_samples
         self.cache_frames = cache_frames
+        self.val_swap_images = val_swap_images
         self.normalization: dict[str, list[float]] | None = None
         self.datasets: dict[str, Dataset] = {}
         self._sources: dict[str, list[FrameSource]] = {}
@@ -313,7 +334,8 @@ class CalibrationDataModule(L.LightningDataModule):
             if split not in self.datasets and self.entries[split]:
                 n = sum(len(s) for s in self.sources(split))
                 self.datasets[split] = FixedSamples(self.sources(split), self.inputs,
-                                                    self.perturbations(split, n), cache=self.cache_frames)
+                                                    self.perturbations(split, n), cache=self.cache_frames,
+                                                    swap_images=self.val_swap_images and split == "val")
 
     def compute_normalization(self) -> dict[str, list[float]]:
         """Mean RGB (per channel, [0, 1]) and mean densified inverse depth over training samples."""

@@ -54,3 +54,9 @@ class FrameSource(Protocol):
     def __len__(self) -> int: ...
 
     def __getitem__(self, index: int) -> Frame: ...
+
+
+def swap_partner(index: int, length: int) -> int:
+    """The frame whose camera image frame ``index`` of a ``length``-frame sequence gets in a camera-dependence
+    check: the one half a sequence away, ``(index + length // 2) mod length`` (another view, same rig)."""
+    return (index + length // 2) % length

@@ -10,6 +10,9 @@ Loss: Caffe's ``EuclideanLoss`` as in the paper, ``1/(2B) · Σ_b ‖ŷ_b − y_
 Logged names (stable: sweeps, checkpoint monitors and MLflow compare views use them):
 
 * ``train/loss`` (every step), ``val/loss``, ``test/loss`` (epoch means);
+* with ``data.val_swap_images``, ``val_swapped/<metric>`` (the metrics below with every frame's camera image
+  swapped for another frame's) and ``val/camera_ratio_rotation`` / ``val/camera_ratio_translation``
+  (swapped / own rotation and translation MAE; 1.0 = the network does not use the camera);
 * for ``val/`` and ``test/``, on decoded transforms ``Ĥ = T_init · φ̂⁻¹`` against ``T_gt`` (see
   :mod:`regnet_pl.metrics`), epoch means over all items: ``roll_deg``, ``pitch_deg``, ``yaw_deg``,
   ``x_m``, ``y_m``, ``z_m`` (per-axis absolute errors, i.e. MAE), ``angle_deg`` (geodesic angle),
@@ -119,6 +122,7 @@ class RegNet(L.LightningModule):
         self.register_buffer("rgb_mean", torch.zeros(3))
         self.register_buffer("depth_mean", torch.zeros(1))
         self.val_metrics = PoseErrorMetrics()
+        self.val_swapped_metrics = PoseErrorMetrics()
         self.test_metrics = PoseErrorMetrics()
 
     # ------------------------------------------------------------------------------------ inference
@@ -170,20 +174,30 @@ class RegNet(L.LightningModule):
         return self._shared_step(batch, "train", None)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        if "image_swapped" in batch:  # data.val_swap_images: the same depth image, another frame's camera image
+            output = self(batch["image_swapped"], batch["depth"])
+            self.val_swapped_metrics.update(self._corrected(output, batch["T_init"]), batch["T_gt"])
         return self._shared_step(batch, "val", self.val_metrics)
 
     def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
         return self._shared_step(batch, "test", self.test_metrics)
 
-    def _log_metrics(self, stage: str, metrics: PoseErrorMetrics) -> None:
+    def _log_metrics(self, stage: str, metrics: PoseErrorMetrics) -> dict[str, Tensor]:
         # compute() already reduced the states over DDP ranks, so every rank holds the same values and
         # sync_dist only averages equal numbers (and keeps Lightning's epoch-level DDP warning quiet)
-        values = {f"{stage}/{k}": v.float() for k, v in metrics.compute().items()}
-        self.log_dict(values, sync_dist=True)
+        values = metrics.compute()
+        self.log_dict({f"{stage}/{k}": v.float() for k, v in values.items()}, sync_dist=True)
         metrics.reset()
+        return values
 
     def on_validation_epoch_end(self) -> None:
-        self._log_metrics("val", self.val_metrics)
+        own = self._log_metrics("val", self.val_metrics)
+        if self.val_swapped_metrics.update_count:
+            swapped = self._log_metrics("val_swapped", self.val_swapped_metrics)
+            # 1.0: the estimate is as good with another frame's image, i.e. the camera is not used
+            ratios = {f"val/camera_ratio_{part}": (swapped[key] / own[key]).float()
+                      for part, key in (("rotation", "rotation_mae_deg"), ("translation", "translation_mae_m"))}
+            self.log_dict(ratios, sync_dist=True)
 
     def on_test_epoch_end(self) -> None:
         self._log_metrics("test", self.test_metrics)

@@ -1,0 +1,46 @@
+"""bench/bench_accuracy.py's bookkeeping (the run itself takes hours): the headline row of an evaluation with
+the camera-dependence check, its summary line, and the training time an ``--skip-training`` run keeps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from regnet_pl.cascade import Cascade
+from regnet_pl.evaluation import evaluate
+
+REPO = Path(__file__).resolve().parents[1]
+CSV = REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"
+
+
+def test_headline_keeps_the_camera_dependence_and_the_summary_prints_it(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, load_bench):
+    bench = load_bench("bench_accuracy")
+    cascade_file = tmp_path / "cascade.yaml"
+    cascade_file.write_text(f"name: smoke\nexperts: [{smoke_expert_ckpt}]\n")
+    res = evaluate(Cascade.from_yaml(cascade_file), cascade_file,
+                   [str(tiny_synthetic_root / "2011_09_26/2011_09_26_drive_0001_sync")], CSV, passes=2,
+                   batch_size=2, tracking_uri=None, progress=False, swap_images=True)
+    row = bench.headline(res)
+    dep = res["image_swap"]["camera_dependence"]
+    assert row["camera_dependence"]["filtered"] == {c: v["ratio"] for c, v in dep["filtered"].items()}
+    assert row["camera_dependence"]["single"]["y_m"] == dep["single"]["y_m"]["ratio"]
+
+    result = {"budget": {"fraction": 1, "total_steps": 8, "steps": {"e1": 8}}, "target_met": False,
+              "paper": bench.PAPER, "evaluations": {"cascade/synthetic/20deg_1.5m": row}}
+    line = load_bench("summary").accuracy(result)[1]
+    assert f"another frame's image / own, per axis: roll {dep['filtered']['roll_deg']['ratio']:.3f}" in line
+
+
+def test_skip_training_keeps_the_training_time_of_the_same_config_and_steps(tmp_path, load_bench):
+    bench = load_bench("bench_accuracy")
+    result = {"config": "/r/conf/bench_accuracy.yaml", "budget": {"steps": {"e1": 10, "e2": 5}}}
+    previous = tmp_path / "accuracy.json"
+    previous.write_text(json.dumps({"config": "/r/conf/bench_accuracy.yaml", "budget": {
+        "steps": {"e1": 10, "e2": 5}, "wall_s_synthetic_training_and_paper_protocol": 4082.9}}))
+    assert bench._previous_training_time(previous, result) == 4082.9
+    other_steps = {"config": result["config"], "budget": {"steps": {"e1": 20, "e2": 10}}}
+    assert bench._previous_training_time(previous, other_steps) is None
+    assert bench._previous_training_time(tmp_path / "missing.json", result) is None
+    previous.write_text("{truncated")
+    assert bench._previous_training_time(previous, result) is None
