@@ -22,6 +22,8 @@ TOOLS: dict[str, tuple[str, str]] = {
     "sweep": ("regnet_pl.sweep:main", "run an Optuna study (sweeps/*.yaml), tracked in MLflow"),
     "calibrate": ("regnet_pl.calibrate:main", "estimate T_cam_velo of a drive or own rig with a cascade"),
     "monitor": ("regnet_pl.monitor:main", "stream frames, filter online, flag a decalibration"),
+    "pretrain-rgb": ("regnet_pl.pretext:main",
+                     "pretrain the RGB stream on the rig's own data (predict LiDAR depth), for model.rgb_weights"),
     "export": ("regnet_pl.export:main", "export experts or a cascade as TorchScript / torch.export / ONNX"),
 }
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")

@@ -163,6 +163,14 @@ class FixedSamples(_Frames):
         return sample
 
 
+class CalibratedSamples(_Frames):
+    """Frame ``i`` with its true calibration (φ = identity): the camera image and the inverse-depth image
+    the LiDAR gives under ``T_cam_velo``, the target of :mod:`regnet_pl.pretext`."""
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.sample(index, torch.eye(4, dtype=torch.float64))
+
+
 def _worker_init(worker_id: int) -> None:
     # Each worker (and each epoch, for non-persistent workers) gets its own φ stream from torch's
     # per-worker seed, which Lightning's seed_everything makes reproducible.

@@ -95,7 +95,8 @@ class NiNBlock(nn.Module):
         return x
 
 
-def _nin_stream(in_ch: int, multiplier: float) -> nn.Sequential:
+def nin_stream(in_ch: int, multiplier: float) -> nn.Sequential:
+    """One stream: the three NiN ImageNet blocks (max pools between), ``multiplier`` × their channels."""
     layers: list[nn.Module] = []
     ch = in_ch
     for i, (out, k, s, p) in enumerate(_STREAM_BLOCKS):
@@ -129,6 +130,16 @@ def _spatial_out(n: int) -> int:
         if n < 1:
             return 0
     return n
+
+
+def rgb_convs(stream: nn.Sequential) -> dict[str, nn.Conv2d]:
+    """The convolutions of an RGB stream (:func:`nin_stream`) by Caffe NiN ImageNet layer name."""
+    blocks = [m for m in stream if isinstance(m, NiNBlock)]
+    return {
+        name: conv
+        for names, block in zip(CAFFE_RGB_LAYERS, blocks, strict=True)
+        for name, conv in zip(names, block.convs, strict=True)
+    }
 
 
 def min_input_size() -> int:
@@ -187,8 +198,8 @@ class RegNetNetwork(nn.Module):
             raise ValueError(f"depth_width must be > 0, got {depth_width}")
         self.input_size = (int(input_size[0]), int(input_size[1]))
 
-        self.rgb = _nin_stream(3, width)
-        self.depth = _nin_stream(1, width * depth_width)
+        self.rgb = nin_stream(3, width)
+        self.depth = nin_stream(1, width * depth_width)
         rgb_ch = _scaled(_STREAM_BLOCKS[-1][0], width)
         depth_ch = _scaled(_STREAM_BLOCKS[-1][0], width * depth_width)
         fusion_ch = _scaled(fusion_channels, width)
@@ -232,16 +243,7 @@ class RegNetNetwork(nn.Module):
         x = F.relu(self.fc1(torch.flatten(x, 1)), inplace=True)
         return self.fc2(x)
 
-    def _rgb_convs(self) -> dict[str, nn.Conv2d]:
-        """The RGB stream's convolutions by Caffe NiN ImageNet layer name."""
-        blocks = [m for m in self.rgb if isinstance(m, NiNBlock)]
-        return {
-            name: conv
-            for names, block in zip(CAFFE_RGB_LAYERS, blocks, strict=True)
-            for name, conv in zip(names, block.convs, strict=True)
-        }
-
-    def load_rgb_weights(self, path: str | os.PathLike[str], input_convention: str = "caffe_bgr_255") -> None:
+    def load_rgb_weights(self, path: str | os.PathLike[str], input_convention: str | None = None) -> None:
         """Load NiN ImageNet weights into the RGB stream from a local file (never downloads).
 
         The file is a ``torch.save``-d mapping (optionally under a ``"state_dict"`` key) with Caffe
@@ -253,11 +255,13 @@ class RegNetNetwork(nn.Module):
 
         input_convention: ``"caffe_bgr_255"`` (the released Caffe model: BGR channel order, pixel values
         0–255) reverses conv1's input channels and scales them by 255 so the filters act identically
-        on this model's RGB [0, 1] input; ``"rgb_01"`` copies the weights unchanged.
+        on this model's RGB [0, 1] input; ``"rgb_01"`` copies the weights unchanged. ``None``: the file's
+        own ``input_convention`` entry (files written by :mod:`regnet_pl.pretext` say ``"rgb_01"``), else
+        ``"caffe_bgr_255"``.
         Raises FileNotFoundError for a missing file and ValueError for a missing key or a shape that
         does not match (the RGB stream only matches at ``width=1``).
         """
-        if input_convention not in INPUT_CONVENTIONS:
+        if input_convention is not None and input_convention not in INPUT_CONVENTIONS:
             raise ValueError(f"input_convention must be one of {INPUT_CONVENTIONS}, got {input_convention!r}")
         path = os.fspath(path)
         if not os.path.isfile(path):
@@ -266,6 +270,11 @@ class RegNetNetwork(nn.Module):
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:  # torch raises several types for a non-torch file
             raise ValueError(f"{path}: not a torch state-dict file ({type(err).__name__}: {err})") from err
+        if input_convention is None:
+            own = state.get("input_convention") if isinstance(state, Mapping) else None
+            if own is not None and own not in INPUT_CONVENTIONS:
+                raise ValueError(f"{path}: input_convention must be one of {INPUT_CONVENTIONS}, got {own!r}")
+            input_convention = own or "caffe_bgr_255"
         if isinstance(state, Mapping) and isinstance(state.get("state_dict"), Mapping):
             state = state["state_dict"]
         if not isinstance(state, Mapping):
@@ -273,7 +282,7 @@ class RegNetNetwork(nn.Module):
                 f"{path}: expected a mapping of layer names to tensors, got {type(state).__name__}"
             )
 
-        convs = self._rgb_convs()
+        convs = rgb_convs(self.rgb)
         expected = {f"{n}.{p}": getattr(c, p) for n, c in convs.items() for p in ("weight", "bias")}
         missing = [k for k in expected if k not in state]
         if missing:

@@ -1,0 +1,86 @@
+"""`regnet pretrain-rgb`: the masked loss, that the stream learns, the weights file a RegNet loads, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.models import RegNet
+from regnet_pl.models.nin import RegNetNetwork
+from regnet_pl.pretext import DepthPretext, main, masked_l1
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_masked_l1_ignores_pixels_without_points():
+    target = torch.zeros(1, 1, 2, 2)
+    target[0, 0, 0, 0] = 0.5
+    pred = torch.full((1, 1, 2, 2), 9.0)
+    pred[0, 0, 0, 0] = 0.25
+    assert masked_l1(pred, target).item() == pytest.approx(0.25)
+    assert masked_l1(pred, torch.zeros_like(target)).item() == 0.0
+
+
+def _config(tmp_path: Path, root: Path) -> Path:
+    smoke = yaml.safe_load((REPO / "conf" / "smoke.yaml").read_text())
+    smoke["data"]["root"] = str(root)
+    path = tmp_path / "pretext.yaml"
+    path.write_text(yaml.safe_dump(smoke))
+    return path
+
+
+def test_the_stream_learns_the_depth_of_the_training_frames(tiny_synthetic_root):
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=["2011_09_26/*_sync"], crop=(370, 1224),
+                               scale=0.2, densify_kernel=3)
+    from regnet_pl.data.datamodule import CalibratedSamples
+
+    data = CalibratedSamples(dm.sources("train"), dm.inputs, cache=True)
+    batch = torch.utils.data.default_collate([data[i] for i in range(len(data))])
+    assert torch.equal(batch["phi"][0], torch.eye(4, dtype=torch.float64))
+    torch.manual_seed(0)
+    model = DepthPretext(dm.input_size, width=0.125, rgb_mean=batch["image"].mean(dim=(0, 2, 3)).tolist())
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    before = masked_l1(model(batch["image"]), batch["depth"]).item()
+    for _ in range(40):
+        loss = masked_l1(model(batch["image"]), batch["depth"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    # the mean inverse depth over the points is what a network that ignores the image can reach
+    depth = batch["depth"]
+    constant = masked_l1(torch.full_like(depth, depth[depth > 0].mean().item()), depth).item()
+    assert loss.item() < 0.5 * min(before, constant)
+
+
+def test_pretrain_writes_weights_a_regnet_loads_unchanged(tiny_synthetic_root, tmp_path, capsys):
+    out = tmp_path / "rgb.pt"
+    assert main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(out), "--steps", "3",
+                 "--val-every", "2", "--batch-size", "2", "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    saved = torch.load(out, weights_only=True)
+    assert saved["input_convention"] == "rgb_01" and saved["width"] == 0.125 and len(saved["rgb_mean"]) == 3
+    model = RegNet(input_size=(74, 245), width=0.125, rgb_weights=str(out))
+    # rgb_01: copied as they are, not flipped and scaled like the Caffe file
+    assert torch.equal(model.network.rgb[0].convs[0].weight, saved["state_dict"]["conv1.weight"])
+    assert torch.equal(model.network.rgb[4].convs[2].bias, saved["state_dict"]["cccp6.bias"])
+
+
+def test_a_weights_file_with_an_unknown_input_convention_is_refused(tmp_path):
+    net = RegNetNetwork(6, input_size=(74, 245), width=0.125)
+    path = tmp_path / "odd.pt"
+    torch.save({"state_dict": {}, "input_convention": "bgr"}, path)
+    with pytest.raises(ValueError, match="odd.pt: input_convention must be one of"):
+        net.load_rgb_weights(path)
+
+
+def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_synthetic_root):
+    with pytest.raises(FileNotFoundError, match="config not found: .*missing.yaml"):
+        main(["--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x.pt")])
+    with pytest.raises(ValueError, match="--steps must be >= 1, got 0"):
+        main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(tmp_path / "x.pt"),
+              "--steps", "0"])
+    assert not (tmp_path / "x.pt").exists()
