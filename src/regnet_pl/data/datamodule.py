@@ -214,7 +214,7 @@ class CalibrationDataModule(L.LightningDataModule):
         cache_frames: keep decoded frames in memory (small data sets; saves PNG decoding per sample).
         val_swap_images: validation batches also carry ``image_swapped``, another frame's camera image, and
             the model logs its errors with it (``val_swapped/*``, ``val/camera_ratio_*``: whether the
-            network uses the camera at all; one more forward pass per validation batch).
+            network uses the camera at all; one more image read and forward pass per validation sample).
     """
 
     def __init__(
