@@ -10,9 +10,11 @@ Configurations (dual quaternion head, depth_width 0.5):
 * ``cpu_small_306x92``: ``conf/cpu_small.yaml`` (width 0.25, data scale 0.25 of the 370×1224 crop,
   batch 8).
 
-Each configuration runs in its own subprocess so its peak RSS is its own. In that process, right before
-timing the model, a large fp32 ``torch.mm`` measures the matrix-multiply rate the same threads reach, and
-the model's achieved FLOP/s is reported as a fraction of it (side by side, same load on the machine).
+Each configuration runs in its own subprocess so its peak RSS is its own: inference (batch 1 and the
+config's batch) runs first and its peak is read before training starts. In that process, between timing
+the forward pass and the training step, a large fp32 ``torch.mm`` measures the matrix-multiply rate the
+same threads reach, and the model's achieved FLOP/s is reported as a fraction of it (side by side, same
+load on the machine).
 FLOPs come from ``torch.utils.flop_counter.FlopCounterMode`` (2 per multiply-add; convolutions and
 linear layers only, pooling/ReLU not counted). Training samples/s: forward + Euclidean loss + backward
 + Adam step on in-memory tensors (no data loading), median step time after warm-up.
@@ -23,24 +25,25 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, machine_info, summary, write_result  # noqa: E402
+
 CONFIGS: dict[str, dict] = {
     "paper_1242x375": {"input_size": (375, 1242), "width": 1.0, "batch": 1},
     "paper_crop_1224x370": {"input_size": (370, 1224), "width": 1.0, "batch": 1},
     "cpu_small_306x92": {"input_size": (92, 306), "width": 0.25, "batch": 8},
 }
-RESULT = Path(__file__).resolve().parent / "results" / "model.json"
+RESULT = RESULTS / "model.json"
 
 
 def _timed(fn, min_runs: int, min_seconds: float, warmup: int) -> list[float]:
@@ -54,17 +57,6 @@ def _timed(fn, min_runs: int, min_seconds: float, warmup: int) -> list[float]:
         fn()
         times.append(time.perf_counter() - t0)
     return times
-
-
-def _summary(times: list[float]) -> dict:
-    q = statistics.quantiles(times, n=10) if len(times) >= 2 else [times[0]] * 9
-    return {
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "p10_s": q[0],
-        "p90_s": q[-1],
-        "runs": len(times),
-    }
 
 
 def _matmul(n: int, quick: bool) -> dict:
@@ -88,13 +80,24 @@ def _worker(name: str, quick: bool) -> dict:
     one = (torch.rand(1, 3, h, w), torch.rand(1, 1, h, w))
     full = (torch.rand(batch, 3, h, w), torch.rand(batch, 1, h, w))
     target = torch.randn(batch, 8)
-    rss_built = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
+    def rss_mib() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    rss_built = rss_mib()
+    # inference first, so the process's peak RSS at its end is the inference peak (ru_maxrss only grows);
+    # the matmul's 48 MiB of operands come after it
     model.eval()
     with torch.inference_mode():
         with FlopCounterMode(display=False) as counter:
             model(*one)
     forward_flops = counter.get_total_flops()
+    runs, secs = (3, 0.5) if quick else (20, 5.0)
+    with torch.inference_mode():
+        fwd1 = summary(_timed(lambda: model(*one), runs, secs, warmup=3))
+        fwdb = summary(_timed(lambda: model(*full), runs, secs, warmup=2)) if batch > 1 else fwd1
+    rss_inference = rss_mib()
+    mm = _matmul(2048, quick)
 
     model.train()
     optimizer = model.configure_optimizers()
@@ -108,15 +111,10 @@ def _worker(name: str, quick: bool) -> dict:
         optimizer.zero_grad(set_to_none=True)
         euclidean_loss(model(*full), target).backward()
     train_flops = counter.get_total_flops()
+    train = summary(_timed(train_step, 3 if quick else 10, 1.0 if quick else 8.0, warmup=2))
 
-    mm = _matmul(2048, quick)
-    model.eval()
-    runs, secs = (3, 0.5) if quick else (20, 5.0)
-    with torch.inference_mode():
-        fwd1 = _summary(_timed(lambda: model(*one), runs, secs, warmup=3))
-        fwdb = _summary(_timed(lambda: model(*full), runs, secs, warmup=2)) if batch > 1 else fwd1
-    model.train()
-    train = _summary(_timed(train_step, 3 if quick else 10, 1.0 if quick else 8.0, warmup=2))
+    def rate(flops: float, ms: float) -> float:
+        return flops / (ms / 1e3)
 
     return {
         "input_size_hw": [h, w],
@@ -129,47 +127,23 @@ def _worker(name: str, quick: bool) -> dict:
         "matmul_2048_fp32_gflops": mm["median"] / 1e9,
         "matmul_2048_fp32_best_gflops": mm["best"] / 1e9,
         "forward_batch1": fwd1,
-        "forward_batch1_gflops": forward_flops / fwd1["median_s"] / 1e9,
+        "forward_batch1_gflops": rate(forward_flops, fwd1["median_ms"]) / 1e9,
         # median over median, and best over best (both least disturbed by the other processes)
-        "forward_batch1_fraction_of_matmul": forward_flops / fwd1["median_s"] / mm["median"],
-        "forward_batch1_best_fraction_of_matmul": forward_flops / fwd1["min_s"] / mm["best"],
+        "forward_batch1_fraction_of_matmul": rate(forward_flops, fwd1["median_ms"]) / mm["median"],
+        "forward_batch1_best_fraction_of_matmul": rate(forward_flops, fwd1["min_ms"]) / mm["best"],
         "forward_batch": fwdb,
-        "inference_samples_per_s": batch / fwdb["median_s"],
-        "forward_batch_best_fraction_of_matmul": batch * forward_flops / fwdb["min_s"] / mm["best"],
+        "inference_samples_per_s": batch / (fwdb["median_ms"] / 1e3),
+        "forward_batch_best_fraction_of_matmul": rate(batch * forward_flops, fwdb["min_ms"]) / mm["best"],
         "train_step": train,
-        "train_samples_per_s": batch / train["median_s"],
-        "train_fraction_of_matmul": train_flops / train["median_s"] / mm["median"],
-        "train_best_fraction_of_matmul": train_flops / train["min_s"] / mm["best"],
+        "train_samples_per_s": batch / (train["median_ms"] / 1e3),
+        "train_fraction_of_matmul": rate(train_flops, train["median_ms"]) / mm["median"],
+        "train_best_fraction_of_matmul": rate(train_flops, train["min_ms"]) / mm["best"],
+        # peak resident set of the process: model built; after inference at batch 1 and `batch`; after
+        # training steps at `batch` (forward, backward, Adam state)
         "rss_after_build_mib": rss_built,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_inference_mib": rss_inference,
+        "peak_rss_training_mib": rss_mib(),
     }
-
-
-def _machine() -> dict:
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "load_average_1min": os.getloadavg()[0],
-    }
-
-
-def _write_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,20 +170,21 @@ def main(argv: list[str] | None = None) -> int:
         fwd = r["forward_batch1"]
         print(
             f"{name:22s} {r['forward_flops_batch1'] / 1e9:7.2f} GFLOP/fwd  "
-            f"fwd {fwd['median_s'] * 1e3:7.1f} ms (best {fwd['min_s'] * 1e3:.1f})  "
+            f"fwd {fwd['median_ms']:7.1f} ms (best {fwd['min_ms']:.1f})  "
             f"{r['forward_batch1_best_fraction_of_matmul']:.2f} of mm "
             f"({r['matmul_2048_fp32_best_gflops']:.0f} GFLOP/s best)  "
-            f"train {r['train_samples_per_s']:6.1f} samples/s  peak {r['peak_rss_mib']:.0f} MiB"
+            f"train {r['train_samples_per_s']:6.1f} samples/s  peak inference {r['peak_rss_inference_mib']:.0f} / "
+            f"training {r['peak_rss_training_mib']:.0f} MiB"
         )
     payload = {
         "benchmark": "model",
         "load_average_1min_start": load_start,
         "quick": args.quick,
         "created_unix": time.time(),
-        "machine": _machine(),
+        "machine": machine_info(),
         "configs": results,
     }
-    _write_atomic(args.out, payload)
+    write_result("model", payload, args.out)
     print(f"wrote {args.out}")
     return 0
 

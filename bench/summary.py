@@ -32,10 +32,34 @@ def model(d: dict) -> list[str]:
     out = []
     for name, c in d["configs"].items():
         out.append(f"{name} {c['input_size_hw'][0]}×{c['input_size_hw'][1]} width {c['width']}: "
-                   f"{c['forward_flops_batch1'] / 1e9:.2f} GFLOP/forward, "
-                   f"{c['forward_batch1']['median_s'] * 1e3:.1f} ms "
+                   f"{c['forward_flops_batch1'] / 1e9:.2f} GFLOP/forward, {_ms(c['forward_batch1']['median_ms'])} "
                    f"(batch 1), {c['forward_batch1_best_fraction_of_matmul']:.0%} of the measured fp32 matmul rate "
-                   f"({c['matmul_2048_fp32_gflops']:.0f} GFLOP/s); training {c['train_samples_per_s']:.1f} samples/s")
+                   f"({c['matmul_2048_fp32_gflops']:.0f} GFLOP/s; goal ≥ 50 % at full size); training "
+                   f"{c['train_samples_per_s']:.1f} samples/s at batch {c['batch']}; peak RSS inference "
+                   f"{c['peak_rss_inference_mib']:.0f} MiB, training {c['peak_rss_training_mib']:.0f} MiB")
+    return out
+
+
+def cascade(d: dict) -> list[str]:
+    out = []
+    for name, c in d["configs"].items():
+        h, w = c["network_input_hw"]
+        for batch, b in c["batches"].items():
+            out.append(f"{name} ({h}×{w}, batch {batch}): 5-expert cascade {_ms(b['cascade_ms_per_frame'])} per "
+                       f"frame against 5 × {_ms(b['forward_ms_per_frame_per_expert'])} for the forwards alone: "
+                       f"re-projection overhead {b['reprojection_overhead']:.0%} (goal < 10 %)")
+    return out
+
+
+def baselines(d: dict) -> list[str]:
+    out = []
+    for c in d["cases"]:
+        s = c["summary"]
+        out.append(f"{c['method']} / {c['data']} / {c['range']} ({c['mode']}, {c['frames']} frames, "
+                   f"{len(c['passes'])} passes): {s['initial_angle_deg_mean']:.2f}° / "
+                   f"{100 * s['initial_translation_m_mean']:.1f} cm → {s['final_angle_deg_mean']:.2f}° / "
+                   f"{100 * s['final_translation_m_mean']:.1f} cm (angle / norm, mean); "
+                   f"{s['seconds_mean']:.1f} s per estimate on one core")
     return out
 
 
@@ -97,7 +121,7 @@ def generic(d: dict) -> list[str]:
 
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
-    "accuracy": accuracy, "gpu": gpu,
+    "accuracy": accuracy, "gpu": gpu, "cascade": cascade, "baselines": baselines,
 }
 
 

@@ -148,8 +148,12 @@ def test_torch_projection_equals_the_fast_projection(frames):
         ref = project_inverse_depth(points, K, T, size, min_depth=1.0)
         got = project_inverse_depth_torch(points, valid, K, T, size, 1.0)
         assert (ref > 0).sum() > 5000
-        # float32 pixel-boundary rounding may differ between the two matrix products; never more than a few
-        assert (ref != got).sum() <= 1e-4 * (ref > 0).sum(), (ref != got).sum()
+        # the same point in every pixel: its inverse depth may differ in the last float32 bit, because the
+        # two paths multiply different matrix shapes and the BLAS kernel's summation order depends on the
+        # shape and the CPU (73 of 19877 pixels by 1 ulp on an AVX2 Xeon, none on AVX-512); a pixel-boundary
+        # rounding that moves a point to another pixel (or out of the image) is rarer still
+        moved = (got - ref).abs() > 1e-6 * ref
+        assert moved.sum() <= 1e-4 * (ref > 0).sum(), moved.sum()
     # padding is ignored
     padded = torch.cat([points, torch.zeros(1, 100, 4)], dim=1)
     mask = torch.cat([valid, torch.zeros(1, 100, dtype=torch.bool)], dim=1)

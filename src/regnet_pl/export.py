@@ -138,8 +138,9 @@ def project_inverse_depth_torch(
     only and without compaction: every point goes through the z-buffer, rejected ones with index 0 and
     value 0, so no shape depends on the data. points B×N×C float32 (LiDAR, metres), valid B×N bool,
     K B×3×3, T_cam_velo B×4×4; ``grid``: :func:`pixel_map` of ``image_size`` (made here if not given).
-    Identical images for one frame; in batches a pixel-boundary rounding may differ in float32 (a few
-    pixels of ~50 000 at KITTI's full size, none seen at network sizes).
+    The same point lands in each pixel; its inverse depth may differ in the last float32 bit (the BLAS
+    kernels sum in an order that depends on the matrix shape and the CPU), and a pixel-boundary rounding
+    may differ in a few pixels of ~50 000 at KITTI's full size.
     """
     B, _, C = points.shape
     H, W = image_size

@@ -1,0 +1,29 @@
+"""bench/summary.py renders every committed result in bench/results/ with its own formatter."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = sorted(p for p in (REPO / "bench" / "results").glob("*.json") if not p.stem.endswith("_quick"))
+
+
+@pytest.mark.parametrize("path", RESULTS, ids=[p.stem for p in RESULTS])
+def test_each_committed_result_has_a_formatter_that_reads_it(load_bench, path):
+    summary = load_bench("summary")
+    kind = path.stem.split("_budget")[0]
+    assert kind in summary.FORMATS, f"{path.name}: no formatter in bench/summary.py (it would print raw keys)"
+    rows = summary.FORMATS[kind](json.loads(path.read_text()))  # a KeyError here: the layout changed
+    assert rows and all(isinstance(r, str) and r for r in rows)
+
+
+def test_a_result_of_an_unknown_layout_is_named_not_raised(load_bench, tmp_path, monkeypatch, capsys):
+    summary = load_bench("summary")
+    monkeypatch.setattr(summary, "RESULTS", tmp_path)
+    (tmp_path / "model.json").write_text(json.dumps({"configs": {"x": {}}, "machine": {"cpu_model": "c"}}))
+    assert summary.main() == 0
+    text = (tmp_path / "SUMMARY.md").read_text()
+    assert "## model" in text and "unexpected layout" in text and "machine: c" in text
