@@ -175,8 +175,8 @@ def test_quickly_trained_cascade_reduces_an_injected_decalibration(quick_cascade
     summary = yaml.safe_load((out / "run-001" / "calibration.yaml").read_text())
     before, after = summary["reference"]["error_before"], summary["reference"]["error_after"]
     # measured: 8.5° → 2.6° and 7.5° → 1.1-2.4°. This budget learns the rotation only: the translation's
-    # trajectory depends on the CPU's float rounding (0.27 → 0.24 m on an AVX-512 Xeon, 0.27 → 0.50 m on an
-    # AVX2 one, where z went 0.20 → 0.38 m), so it is only held inside the expert's ±0.4 m box
+    # trajectory depends on the CPU's float rounding (0.27 → 0.24 m on a Xeon, 0.27 → 0.50 m on an AMD EPYC,
+    # where z went 0.20 → 0.38 m), so it is only held inside the expert's ±0.4 m box
     assert after["angle_deg"] < 0.4 * before["angle_deg"]
     assert max(abs(after[f"{c}_m"]) for c in "xyz") < 0.4
     assert summary["frames"]["used"] == 16

@@ -150,8 +150,8 @@ def test_torch_projection_equals_the_fast_projection(frames):
         assert (ref > 0).sum() > 5000
         # the same point in every pixel: its inverse depth may differ in the last float32 bit, because the
         # two paths multiply different matrix shapes and the BLAS kernel's summation order depends on the
-        # shape and the CPU (73 of 19877 pixels by 1 ulp on an AVX2 Xeon, none on AVX-512); a pixel-boundary
-        # rounding that moves a point to another pixel (or out of the image) is rarer still
+        # shape and the CPU (73 of 19877 pixels by 1 ulp on an AMD EPYC, none on the Xeon it was written on);
+        # a pixel-boundary rounding that moves a point to another pixel (or out of the image) is rarer still
         moved = (got - ref).abs() > 1e-6 * ref
         assert moved.sum() <= 1e-4 * (ref > 0).sum(), moved.sum()
     # padding is ignored

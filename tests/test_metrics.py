@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from regnet_pl.geometry import params_to_se3
-from regnet_pl.metrics import METRIC_NAMES, PoseErrorMetrics
+from regnet_pl.metrics import METRIC_NAMES, LiveChannels, PoseErrorMetrics
 
 
 def _T(roll=0.0, pitch=0.0, yaw=0.0, x=0.0, y=0.0, z=0.0) -> torch.Tensor:
@@ -86,3 +86,29 @@ def test_reset_and_float32_input():
 def test_shape_mismatch_raises():
     with pytest.raises(ValueError, match="T_est and T_gt must both be B×4×4"):
         PoseErrorMetrics().update(torch.eye(4).expand(2, 4, 4), torch.eye(4).expand(3, 4, 4))
+
+
+def test_live_channels_counts_channels_positive_anywhere_and_merges_by_max():
+    a = torch.zeros(2, 4, 3, 5)
+    a[1, 0, 2, 4] = 0.5  # channel 0 fires once, in one pixel of one item
+    b = torch.zeros(1, 4, 3, 5)
+    b[0, 2] = 1.0
+    live = LiveChannels(4)
+    live.update(a)
+    assert live.compute() == pytest.approx(0.25)
+    live.update(b)
+    assert live.compute() == pytest.approx(0.5)  # channels 0 and 2; 1 and 3 never fired
+    live.reset()
+    assert live.compute() == 0
+    rank0, rank1 = LiveChannels(4), LiveChannels(4)
+    rank0.update(a)
+    rank1.update(torch.tensor([0, 0, 0, 2.0]).view(1, 4, 1, 1))
+    rank0.merge_state(rank1)  # what DDP's max reduction does
+    assert rank0.compute() == pytest.approx(0.5)  # channels 0 and 3
+
+
+def test_live_channels_rejects_features_of_another_layer():
+    with pytest.raises(ValueError, match=r"expected B×4×H×W, got \(2, 3, 5, 5\)"):
+        LiveChannels(4).update(torch.zeros(2, 3, 5, 5))
+    with pytest.raises(ValueError, match="channels must be >= 1"):
+        LiveChannels(0)

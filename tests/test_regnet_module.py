@@ -273,3 +273,22 @@ def test_validation_with_swapped_images_logs_the_camera_ratio(tmp_path):
     # without the key nothing is logged for it
     plain = _trainer(tmp_path).validate(model, dataloaders=DataLoader(data, batch_size=2), verbose=False)[0]
     assert not any(k.startswith("val_swapped/") or "camera_ratio" in k for k in plain)
+
+
+def test_validation_logs_live_stream_channels_and_warns_when_the_rgb_stream_is_dead(tmp_path, recwarn):
+    torch.manual_seed(0)
+    data = FakeCalibration(4, "dual_quaternion")
+    model = RegNet(representation="dual_quaternion", **SMALL)
+    fresh = _trainer(tmp_path).validate(model, dataloaders=DataLoader(data, batch_size=2), verbose=False)[0]
+    assert fresh["val/rgb_live_channels"] > 0.5 and fresh["val/depth_live_channels"] > 0.5
+    assert not [w for w in recwarn if "dead ReLUs" in str(w.message)]
+    # the bench's e1 after 3k steps at lr 1e-3: every channel of the RGB stream's last block is zero
+    last = [m for m in model.network.rgb.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+    with torch.no_grad():
+        last.bias.fill_(-1e3)
+    loader = DataLoader(_WithSwappedImage(data, 2), batch_size=2)
+    with pytest.warns(UserWarning, match=r"the rgb stream's last block is zero in all 96 channels.*model\.lr"):
+        dead = _trainer(tmp_path).validate(model, dataloaders=loader, verbose=False)[0]
+    assert dead["val/rgb_live_channels"] == 0 and dead["val/depth_live_channels"] > 0.5
+    # which is why another frame's image changes nothing
+    assert dead["val/camera_ratio_rotation"] == 1.0 == dead["val/camera_ratio_translation"]

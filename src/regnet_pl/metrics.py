@@ -11,6 +11,9 @@
 
 The residual is ``inverse(T_gt) @ T_est`` in the LiDAR frame (see :mod:`regnet_pl.geometry`). States are
 float64 sums and a count reduced with ``sum``, so DDP ranks combine exactly.
+
+:class:`LiveChannels` is a health check of a ReLU feature map rather than an error: the fraction of its
+channels that are positive somewhere in the data seen (0 = the layer is dead and passes no gradient).
 """
 
 from __future__ import annotations
@@ -56,3 +59,29 @@ class PoseErrorMetrics(Metric):
         means["rotation_mae_deg"] = (means["roll_deg"] + means["pitch_deg"] + means["yaw_deg"]) / 3.0
         means["translation_mae_m"] = (means["x_m"] + means["y_m"] + means["z_m"]) / 3.0
         return means
+
+
+class LiveChannels(Metric):
+    """Fraction of the C channels of B×C×H×W ReLU features that were > 0 at least once over all updates.
+
+    A channel that is zero on every input gets no gradient through its ReLU and stays dead; when all are,
+    nothing after the layer depends on that layer's input. The per-channel peaks reduce with ``max``.
+    """
+
+    is_differentiable = False
+    higher_is_better = True
+    full_state_update = False
+
+    def __init__(self, channels: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if channels < 1:
+            raise ValueError(f"channels must be >= 1, got {channels}")
+        self.add_state("peak", default=torch.zeros(channels), dist_reduce_fx="max")
+
+    def update(self, features: Tensor) -> None:
+        if features.ndim != 4 or features.shape[1] != self.peak.numel():
+            raise ValueError(f"features: expected B×{self.peak.numel()}×H×W, got {tuple(features.shape)}")
+        self.peak = torch.maximum(self.peak, features.detach().amax(dim=(0, 2, 3)).to(self.peak.dtype))
+
+    def compute(self) -> Tensor:
+        return (self.peak > 0).float().mean()

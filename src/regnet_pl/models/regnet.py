@@ -13,6 +13,9 @@ Logged names (stable: sweeps, checkpoint monitors and MLflow compare views use t
 * with ``data.val_swap_images``, ``val_swapped/<metric>`` (the metrics below with every frame's camera image
   swapped for another frame's) and ``val/camera_ratio_rotation`` / ``val/camera_ratio_translation``
   (swapped / own rotation and translation MAE; 1.0 = the network does not use the camera);
+* ``val/rgb_live_channels``, ``val/depth_live_channels``: the fraction of each stream's output channels that
+  are positive on some validation image (:class:`~regnet_pl.metrics.LiveChannels`). At 0 the stream's ReLUs
+  are dead: the estimate no longer depends on that input and no gradient can revive it, and a warning says so;
 * for ``val/`` and ``test/``, on decoded transforms ``Ĥ = T_init · φ̂⁻¹`` against ``T_gt`` (see
   :mod:`regnet_pl.metrics`), epoch means over all items: ``roll_deg``, ``pitch_deg``, ``yaw_deg``,
   ``x_m``, ``y_m``, ``z_m`` (per-axis absolute errors, i.e. MAE), ``angle_deg`` (geodesic angle),
@@ -33,16 +36,22 @@ from typing import Any
 
 import lightning as L
 import torch
-from torch import Tensor
+from lightning.pytorch.utilities import rank_zero_warn
+from torch import Tensor, nn
 
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
-from regnet_pl.metrics import PoseErrorMetrics
+from regnet_pl.metrics import LiveChannels, PoseErrorMetrics
 from regnet_pl.models.nin import RegNetNetwork, check_input_size
 
 
 def euclidean_loss(pred: Tensor, target: Tensor) -> Tensor:
     """Caffe ``EuclideanLoss``: ``Σ (pred − target)² / (2·B)`` for B×D tensors."""
     return 0.5 * (pred - target).pow(2).sum(dim=-1).mean()
+
+
+def _out_channels(stream: nn.Module) -> int:
+    """Channels of a NiN stream's output: those of its last convolution."""
+    return [m for m in stream.modules() if isinstance(m, nn.Conv2d)][-1].out_channels
 
 
 def _check_positive(name: str, value: float) -> None:
@@ -124,6 +133,9 @@ class RegNet(L.LightningModule):
         self.val_metrics = PoseErrorMetrics()
         self.val_swapped_metrics = PoseErrorMetrics()
         self.test_metrics = PoseErrorMetrics()
+        self.val_live = nn.ModuleDict({name: LiveChannels(_out_channels(getattr(self.network, name)))
+                                       for name in ("rgb", "depth")})
+        self._live_hooks: list[torch.utils.hooks.RemovableHandle] = []
 
     # ------------------------------------------------------------------------------------ inference
 
@@ -190,7 +202,28 @@ class RegNet(L.LightningModule):
         metrics.reset()
         return values
 
+    def on_validation_epoch_start(self) -> None:
+        for name, live in self.val_live.items():
+            hook = getattr(self.network, name).register_forward_hook(lambda _m, _i, out, live=live: live.update(out))
+            self._live_hooks.append(hook)
+
     def on_validation_epoch_end(self) -> None:
+        for hook in self._live_hooks:
+            hook.remove()
+        self._live_hooks.clear()
+        for name, live in self.val_live.items():
+            fraction = live.compute()
+            self.log(f"val/{name}_live_channels", fraction, sync_dist=True)
+            if fraction == 0:
+                rank_zero_warn(
+                    f"RegNet ({self.hparams.max_rotation_deg:g}°/{self.hparams.max_translation_m:g} m): the "
+                    f"{name} stream's last block is zero in all {live.peak.numel()} channels on every "
+                    f"validation image, so the estimate no longer depends on its input and no gradient reaches "
+                    f"the stream (dead ReLUs). The usual cause is a learning rate too high for a stream trained "
+                    f"from scratch (measured on the RGB stream: all 96 channels dead after 3k steps at lr 1e-3, "
+                    f"8 of 96 after 15k steps at 1e-4); lower model.lr or start from model.rgb_weights"
+                )
+            live.reset()
         own = self._log_metrics("val", self.val_metrics)
         if self.val_swapped_metrics.update_count:
             swapped = self._log_metrics("val_swapped", self.val_swapped_metrics)
