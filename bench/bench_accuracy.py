@@ -79,6 +79,9 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
         row["camera_dependence"] = {
             mode: {c: v["ratio"] for c, v in dep.items()}
             for mode, dep in results["image_swap"]["camera_dependence"].items() if dep is not None}
+    if results.get("live_channels"):
+        # per stage, the fraction of the RGB / depth stream's channels that fired on a frame; 0 = dead stream
+        row["live_channels"] = {e["name"]: {"rgb": e["rgb"], "depth": e["depth"]} for e in results["live_channels"]}
     return row
 
 

@@ -97,6 +97,9 @@ def accuracy(d: dict) -> list[str]:
             parts.append("another frame's image / own, per axis: " + ", ".join(
                 f"{c.rsplit('_', 1)[0]} {r:.3f}" for c, r in dep.items() if r is not None
                 and c in ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")))
+        if e.get("live_channels"):
+            parts.append("live RGB / depth channels per stage: " + ", ".join(
+                f"{name} {v['rgb']:.0%} / {v['depth']:.0%}" for name, v in e["live_channels"].items()))
         out.append(f"{key} ({e['passes']} passes × {e['frames']} frames): " + "; ".join(parts))
     return out
 

@@ -60,9 +60,9 @@ def test_camera_dependence_ratios():
     assert dep["single"]["z_m"]["ratio"] is None
 
 
-def _evaluate(cascade: Path, drive: Path, out: Path) -> dict:
+def _evaluate(cascade: Path, drive: Path, out: Path, *extra: str) -> dict:
     rc = main(["--cascade", str(cascade), "--data", str(drive), "--perturbations", str(CSV), "--passes", "2",
-               "--swap-images", "--out", str(out), "--no-mlflow", "--quiet", "--batch-size", "2"])
+               "--out", str(out), "--no-mlflow", "--quiet", "--batch-size", "2", *extra])
     assert rc == 0
     return json.loads(out.read_text())
 
@@ -79,7 +79,7 @@ def test_an_expert_blind_to_the_camera_shows_no_dependence_and_one_that_sees_it_
     for name, ckpt in (("sees", smoke_expert_ckpt), ("blind", blind)):
         cascade = tmp_path / f"{name}.yaml"
         cascade.write_text(f"name: {name}\nexperts: [{ckpt}]\n")
-        results[name] = _evaluate(cascade, drive, tmp_path / f"{name}.json")
+        results[name] = _evaluate(cascade, drive, tmp_path / f"{name}.json", "--swap-images")
 
     for res in results.values():
         swap = res["image_swap"]
@@ -102,3 +102,21 @@ def test_swap_images_is_a_cascade_option(tiny_synthetic_root, capsys):
                "--perturbations", str(CSV), "--no-mlflow"])
     assert rc == 2
     assert "--swap-images re-runs a cascade with swapped images: it needs --method cascade" in capsys.readouterr().err
+
+
+def test_evaluation_reports_the_live_channels_of_each_stream_and_names_a_dead_one(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, capsys):
+    checkpoint = torch.load(smoke_expert_ckpt, map_location="cpu", weights_only=True)
+    # what 3k steps at lr 1e-3 did to the bench's e1: no channel of the RGB stream's last block ever fires
+    checkpoint["state_dict"]["network.rgb.4.convs.2.bias"].fill_(-1e3)
+    dead = tmp_path / "dead.ckpt"
+    torch.save(checkpoint, dead)
+    cascade = tmp_path / "cascade.yaml"
+    cascade.write_text(f"name: two\nexperts:\n  - {smoke_expert_ckpt}\n  - {{name: dead, checkpoint: {dead}}}\n")
+    res = _evaluate(cascade, tiny_synthetic_root / DRIVE.format(2), tmp_path / "res.json")
+    first, second = res["live_channels"]
+    assert (first["stage"], second["stage"], second["name"]) == (1, 2, "dead")
+    assert 0 < first["rgb"] <= 1 and 0 < first["depth"] <= 1
+    assert second["rgb"] == 0 and second["depth"] > 0  # its depth input is the first stage's re-projection
+    out = " ".join(capsys.readouterr().out.split())
+    assert "dead stream stage 2 (dead): rgb" in out and out.count("dead stream") == 1

@@ -1,5 +1,6 @@
 """bench/bench_accuracy.py's bookkeeping (the run itself takes hours): the headline row of an evaluation with
-the camera-dependence check, its summary line, and the training time an ``--skip-training`` run keeps."""
+the camera-dependence check and the live stream channels, its summary line, and the training time an
+``--skip-training`` run keeps."""
 
 from __future__ import annotations
 
@@ -25,11 +26,14 @@ def test_headline_keeps_the_camera_dependence_and_the_summary_prints_it(
     dep = res["image_swap"]["camera_dependence"]
     assert row["camera_dependence"]["filtered"] == {c: v["ratio"] for c, v in dep["filtered"].items()}
     assert row["camera_dependence"]["single"]["y_m"] == dep["single"]["y_m"]["ratio"]
+    (live,) = res["live_channels"]
+    assert row["live_channels"] == {live["name"]: {"rgb": live["rgb"], "depth": live["depth"]}}
 
     result = {"budget": {"fraction": 1, "total_steps": 8, "steps": {"e1": 8}}, "target_met": False,
               "paper": bench.PAPER, "evaluations": {"cascade/synthetic/20deg_1.5m": row}}
     line = load_bench("summary").accuracy(result)[1]
     assert f"another frame's image / own, per axis: roll {dep['filtered']['roll_deg']['ratio']:.3f}" in line
+    assert f"live RGB / depth channels per stage: {live['name']} {live['rgb']:.0%} / {live['depth']:.0%}" in line
 
 
 def test_skip_training_keeps_the_training_time_of_the_same_config_and_steps(tmp_path, load_bench):

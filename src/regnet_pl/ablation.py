@@ -9,20 +9,29 @@ rig, not calibration, and errors that do not change under the swap are errors of
 
 :class:`SwappedImages` wraps a :class:`~regnet_pl.data.frame.FrameSource`; :func:`camera_dependence`
 compares the final-stage errors of the two runs per axis.
+
+:func:`stream_liveness` is the cheaper and more direct check: while the protocol runs, the fraction of each
+expert's RGB and depth stream channels that fire on some frame. A stream at 0 is dead (every ReLU of its
+last block is zero on every input), and the expert's estimates cannot depend on that input at all.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+from regnet_pl.cascade import Cascade
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
-from regnet_pl.metrics import COMPONENTS
+from regnet_pl.metrics import COMPONENTS, LiveChannels
+from regnet_pl.models.nin import stream_channels
 
-__all__ = ["SWAP", "SwappedImages", "camera_dependence"]
+__all__ = ["STREAMS", "SWAP", "SwappedImages", "camera_dependence", "dead_streams", "stream_liveness"]
+
+STREAMS = ("rgb", "depth")
 
 SWAP = "frame i of a sequence of n frames is given the camera image of frame (i + n // 2) mod n"
 
@@ -65,3 +74,33 @@ def camera_dependence(stages: Sequence[dict[str, Any]], swapped: Sequence[dict[s
                          "ratio": other[f"{c}_mean"] / own[f"{c}_mean"] if own[f"{c}_mean"] > 0 else None}
                      for c in COMPONENTS}
     return out
+
+
+@contextmanager
+def stream_liveness(cascade: Cascade) -> Iterator[list[dict[str, LiveChannels] | None]]:
+    """While the block runs, every forward pass of each RegNet expert's RGB and depth streams updates one
+    :class:`~regnet_pl.metrics.LiveChannels` per stream: a ``{"rgb": …, "depth": …}`` per stage, in stage
+    order; None for an expert whose model has no such streams."""
+    live: list[dict[str, LiveChannels] | None] = []
+    hooks = []
+    try:
+        for expert in cascade.experts:
+            network = getattr(expert.model, "network", None)
+            if not all(hasattr(network, s) for s in STREAMS):
+                live.append(None)
+                continue
+            live.append({})
+            for name in STREAMS:
+                stream = getattr(network, name)
+                metric = live[-1][name] = LiveChannels(stream_channels(stream))
+                hooks.append(stream.register_forward_hook(lambda _m, _i, out, metric=metric: metric.update(out)))
+        yield live
+    finally:
+        for hook in hooks:
+            hook.remove()
+
+
+def dead_streams(live: Sequence[dict[str, Any]]) -> list[str]:
+    """``"stage <i> (<name>): <stream>"`` for each stream in ``live`` (the ``live_channels`` entries of
+    :func:`regnet_pl.evaluation.evaluate`) of which no channel fired."""
+    return [f"stage {e['stage']} ({e['name']}): {s}" for e in live for s in STREAMS if e.get(s) == 0]

@@ -41,6 +41,10 @@ passes; that preparation's time is ``time.baseline_prepare_ms_per_frame``, the j
 frame's (:mod:`regnet_pl.ablation`) and adds ``image_swap``: those stages' results (MLflow
 ``eval/swapped_images/...``) and ``camera_dependence``, the final cascade stage's per-axis mean errors
 with the own and the swapped image. A refine stage is not re-run.
+
+Every cascade evaluation also reports ``live_channels``: per RegNet stage, the fraction of its RGB and depth
+stream channels that fired on some frame (:func:`regnet_pl.ablation.stream_liveness`; MLflow
+``eval/rgb_live_channels`` and ``eval/depth_live_channels`` by stage). A dead stream (0) is printed.
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from regnet_pl import baselines, plots
-from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence
+from regnet_pl.ablation import STREAMS, SWAP, SwappedImages, camera_dependence, dead_streams, stream_liveness
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.datamodule import resolve_drives
@@ -89,7 +93,8 @@ METHODS_EVALUATED = ("cascade", *baselines.METHODS)
 REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
-FORMAT_VERSION = 3  # 2: method, baseline, refine; cascade None for a baseline. 3: image_swap
+# 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels
+FORMAT_VERSION = 4
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -376,6 +381,9 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
         console.print(table)
     if results.get("image_swap"):
         print_camera_dependence(results, console)
+    for dead in dead_streams(results.get("live_channels") or []):
+        console.print(f"[bold red]dead stream[/] {dead}: no channel of its last block fires on any of these "
+                      f"frames, so this expert's estimates do not depend on that input (see `val/*_live_channels`)")
 
 
 def print_camera_dependence(results: dict[str, Any], console: Console) -> None:
@@ -487,6 +495,9 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
                 for key, value in (st[mode] or {}).items():
                     if key != "count":
                         metrics.append(Metric(f"eval/{mode}/{key}", value, now, st["index"]))
+        for e in results.get("live_channels") or []:
+            for stream in STREAMS:
+                metrics.append(Metric(f"eval/{stream}_live_channels", e[stream], now, e["stage"]))
         for st in (results.get("image_swap") or {}).get("stages", []):
             for mode in ("single", "filtered"):
                 for key, value in (st[mode] or {}).items():
@@ -607,7 +618,10 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, cascade.crop)
     swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
-    run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
+    with stream_liveness(cascade) as live:
+        run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
+    live_channels = [{"stage": i, "name": e.name, **{s: float(m.compute()) for s, m in streams.items()}}
+                     for i, (e, streams) in enumerate(zip(cascade.experts, live, strict=True), 1) if streams]
     P, F = run.T.shape[:2]
     cascade_ms = float(run.seconds.sum() * 1e3 / (P * F))
     filtered = filtered_estimates(run, filter_method) if filter_method else None
@@ -630,7 +644,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
         baseline=None, refine=refine_entry, filter=filter_method, device=str(cascade.device),
         batch_size=batch_size,
         time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": cascade_ms, **baseline_times},
-        stages=summarize(run, filtered), image_swap=image_swap)
+        stages=summarize(run, filtered), image_swap=image_swap, live_channels=live_channels)
     return _report(results, run, filtered, cascade.experts[0].preprocessing.min_depth,
                    [cascade_file, perturbations], out, plots_dir, tracking_uri, experiment, run_name,
                    parent_run_id, console)
@@ -659,7 +673,7 @@ def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, pas
         method, sources, run, perturbations, rows, None, cascade=None, baseline=entry, refine=None,
         filter="joint", device=str(device), batch_size=None,
         time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": None, **baseline_times},
-        stages=summarize(run, filtered), image_swap=None)
+        stages=summarize(run, filtered), image_swap=None, live_channels=None)
     return _report(results, run, filtered, baselines.METHODS[method].MIN_DEPTH_M, [perturbations], out,
                    plots_dir, tracking_uri, experiment, run_name, parent_run_id, console)
 

@@ -142,6 +142,11 @@ def rgb_convs(stream: nn.Sequential) -> dict[str, nn.Conv2d]:
     }
 
 
+def stream_channels(stream: nn.Module) -> int:
+    """Output channels of a :func:`nin_stream` (those of its last convolution)."""
+    return [m for m in stream.modules() if isinstance(m, nn.Conv2d)][-1].out_channels
+
+
 def min_input_size() -> int:
     """Smallest input side in pixels (height and width alike) the network accepts, for any width."""
     n = 1

@@ -41,17 +41,12 @@ from torch import Tensor, nn
 
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
 from regnet_pl.metrics import LiveChannels, PoseErrorMetrics
-from regnet_pl.models.nin import RegNetNetwork, check_input_size
+from regnet_pl.models.nin import RegNetNetwork, check_input_size, stream_channels
 
 
 def euclidean_loss(pred: Tensor, target: Tensor) -> Tensor:
     """Caffe ``EuclideanLoss``: ``Σ (pred − target)² / (2·B)`` for B×D tensors."""
     return 0.5 * (pred - target).pow(2).sum(dim=-1).mean()
-
-
-def _out_channels(stream: nn.Module) -> int:
-    """Channels of a NiN stream's output: those of its last convolution."""
-    return [m for m in stream.modules() if isinstance(m, nn.Conv2d)][-1].out_channels
 
 
 def _check_positive(name: str, value: float) -> None:
@@ -133,7 +128,7 @@ class RegNet(L.LightningModule):
         self.val_metrics = PoseErrorMetrics()
         self.val_swapped_metrics = PoseErrorMetrics()
         self.test_metrics = PoseErrorMetrics()
-        self.val_live = nn.ModuleDict({name: LiveChannels(_out_channels(getattr(self.network, name)))
+        self.val_live = nn.ModuleDict({name: LiveChannels(stream_channels(getattr(self.network, name)))
                                        for name in ("rgb", "depth")})
         self._live_hooks: list[torch.utils.hooks.RemovableHandle] = []
 
