@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import lightning as L
 import pytest
 import torch
@@ -292,3 +294,34 @@ def test_validation_logs_live_stream_channels_and_warns_when_the_rgb_stream_is_d
     assert dead["val/rgb_live_channels"] == 0 and dead["val/depth_live_channels"] > 0.5
     # which is why another frame's image changes nothing
     assert dead["val/camera_ratio_rotation"] == 1.0 == dead["val/camera_ratio_translation"]
+
+
+def _rgb_weights_file(model: RegNet, path) -> str:
+    """The model's own RGB stream saved under the Caffe names, as `regnet pretrain-rgb` writes it."""
+    blocks = [m for m in model.network.rgb if isinstance(m, NiNBlock)]
+    state = {f"{name}.{p}": getattr(conv, p).detach().clone()
+             for names, block in zip(CAFFE_RGB_LAYERS, blocks, strict=True)
+             for name, conv in zip(names, block.convs, strict=True) for p in ("weight", "bias")}
+    torch.save({"state_dict": state, "input_convention": "rgb_01"}, path)
+    return str(path)
+
+
+def test_freeze_rgb_trains_everything_but_the_rgb_stream(tmp_path):
+    with pytest.raises(ValueError, match="freeze_rgb needs rgb_weights"):
+        RegNet(freeze_rgb=True, **SMALL)
+    torch.manual_seed(0)
+    weights = _rgb_weights_file(RegNet(**SMALL), tmp_path / "rgb.pt")
+    model = RegNet(rgb_weights=weights, freeze_rgb=True, lr=1e-3, **SMALL)
+    start = {k: v.clone() for k, v in model.network.state_dict().items()}
+    ckpt = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    _trainer(tmp_path, max_steps=3, limit_val_batches=0, enable_checkpointing=True, callbacks=[ckpt]).fit(
+        model, datamodule=FakeDataModule("dual_quaternion", batch_size=2))
+    after = model.network.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in start.items() if k.startswith("rgb."))
+    assert not torch.equal(after["depth.0.convs.0.weight"], start["depth.0.convs.0.weight"])
+    assert not torch.equal(after["fc1.weight"], start["fc1.weight"])
+    # loading the trained expert needs neither the weights file nor the freezing
+    Path(weights).unlink()
+    restored = RegNet.load_expert(tmp_path / "last.ckpt")
+    assert restored.hparams.freeze_rgb is True and restored.hparams.rgb_weights == weights
+    torch.testing.assert_close(restored.network.state_dict()["rgb.4.convs.2.weight"], after["rgb.4.convs.2.weight"])

@@ -67,6 +67,8 @@ class RegNet(L.LightningModule):
     rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
         :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = ``init`` only.
         Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
+    freeze_rgb: train everything but the RGB stream, which keeps the weights it starts with (``rgb_weights``,
+        or a warm start's); needs ``rgb_weights``, since a frozen random stream would never learn.
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class RegNet(L.LightningModule):
         eps: float = 1e-8,
         rgb_weights: str | None = None,
         init: str = "kaiming",
+        freeze_rgb: bool = False,
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -102,6 +105,8 @@ class RegNet(L.LightningModule):
         if len(betas) != 2 or not all(isinstance(b, int | float) and 0.0 <= b < 1.0 for b in betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {betas!r}")
         betas = (float(betas[0]), float(betas[1]))
+        if freeze_rgb and rgb_weights is None:
+            raise ValueError("freeze_rgb needs rgb_weights: a frozen randomly initialised RGB stream never learns")
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
@@ -123,6 +128,7 @@ class RegNet(L.LightningModule):
                 ) from None
             except ValueError as err:
                 raise ValueError(f"rgb_weights: {err}") from None
+        self.network.rgb.requires_grad_(not freeze_rgb)
         self.register_buffer("rgb_mean", torch.zeros(3))
         self.register_buffer("depth_mean", torch.zeros(1))
         self.val_metrics = PoseErrorMetrics()
@@ -243,7 +249,8 @@ class RegNet(L.LightningModule):
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         hp = self.hparams
-        return torch.optim.Adam(self.parameters(), lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
+        trained = [p for p in self.parameters() if p.requires_grad]  # freeze_rgb leaves the RGB stream out
+        return torch.optim.Adam(trained, lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
 
     def on_fit_start(self) -> None:
         """Adopt the DataModule's training statistics (``normalization``) when it provides them."""
@@ -279,7 +286,10 @@ class RegNet(L.LightningModule):
         saved = dict(checkpoint["hyper_parameters"])
         # keep only constructor arguments (LightningCLI adds e.g. '_instantiator')
         names = inspect.signature(cls.__init__).parameters
-        model = cls(**{k: v for k, v in saved.items() if k in names and k != "rgb_weights"})
+        # the weights come from the checkpoint: neither the rgb_weights file nor freezing applies to loading
+        provenance = ("rgb_weights", "freeze_rgb")
+        model = cls(**{k: v for k, v in saved.items() if k in names and k not in provenance})
         model.load_state_dict(checkpoint["state_dict"])
-        model.hparams.rgb_weights = saved.get("rgb_weights")
+        for key in provenance:
+            model.hparams[key] = saved.get(key, model.hparams[key])
         return model.eval()
