@@ -10,14 +10,15 @@ decalibrations. Its header is ``id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m``, one
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from regnet_pl.data.files import atomic_write_text
 from regnet_pl.data.frame import DataError
 from regnet_pl.geometry import check_ranges, params_to_se3, se3_to_params
 
@@ -50,21 +51,13 @@ def fixed_decalibrations(n: int, max_rotation_deg: float, max_translation_m: flo
 
 def write_perturbations(path: str | os.PathLike, phis: Tensor) -> Path:
     """Write ``n×4×4`` decalibrations as a perturbation CSV (atomically: temp file, then rename)."""
-    path = Path(path)
     params = se3_to_params(phis.to(torch.float64)).tolist()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(CSV_COLUMNS)
-            for i, p in enumerate(params):
-                writer.writerow([i, *(f"{math.degrees(v):.12g}" for v in p[:3]), *(f"{v:.12g}" for v in p[3:])])
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(CSV_COLUMNS)
+    for i, p in enumerate(params):
+        writer.writerow([i, *(f"{math.degrees(v):.12g}" for v in p[:3]), *(f"{v:.12g}" for v in p[3:])])
+    return atomic_write_text(Path(path), text.getvalue())
 
 
 def read_perturbations(path: str | os.PathLike) -> Tensor:

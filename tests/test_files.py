@@ -1,0 +1,35 @@
+"""data/files.py's atomic writes: whole files only, with the permissions of a plainly created file."""
+
+from __future__ import annotations
+
+import os
+import stat
+
+import torch
+
+from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations, write_perturbations
+from regnet_pl.data.files import atomic_write_bytes, atomic_write_text
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_atomic_writes_are_not_private_to_the_owner_regression(tmp_path):
+    """mkstemp creates 0600 files: results, cascade files and rgb_weights were unreadable to everyone else."""
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")  # what the process's umask gives a new file (0644 under the usual 022)
+    assert _mode(plain) != 0o600 or os.umask(os.umask(0)) == 0o177
+    for path in (atomic_write_text(tmp_path / "a.json", "{}"), atomic_write_bytes(tmp_path / "b.pt", b"\0"),
+                 write_perturbations(tmp_path / "p.csv", fixed_decalibrations(2, 1.0, 0.1, seed=0))):
+        assert _mode(path) == _mode(plain), path
+
+
+def test_an_atomic_write_replaces_the_file_and_leaves_no_temporary_behind(tmp_path):
+    target = tmp_path / "sub" / "out.txt"
+    atomic_write_text(target, "first")
+    atomic_write_text(target, "second")
+    assert target.read_text() == "second"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["out.txt"]
+    phis = fixed_decalibrations(3, 5.0, 0.5, seed=1)
+    torch.testing.assert_close(read_perturbations(write_perturbations(tmp_path / "p.csv", phis)), phis)
