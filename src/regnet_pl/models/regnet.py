@@ -221,8 +221,9 @@ class RegNet(L.LightningModule):
                     f"{name} stream's last block is zero in all {live.peak.numel()} channels on every "
                     f"validation image, so the estimate no longer depends on its input and no gradient reaches "
                     f"the stream (dead ReLUs). The usual cause is a learning rate too high for a stream trained "
-                    f"from scratch (measured on the RGB stream: all 96 channels dead after 3k steps at lr 1e-3, "
-                    f"8 of 96 after 15k steps at 1e-4); lower model.lr or start from model.rgb_weights"
+                    f"from scratch (the accuracy bench's e1 at lr 1e-3: all 96 RGB channels dead by step 2000; "
+                    f"at 3e-4, 25-47 % alive at 4000); lower model.lr"
+                    + (" or start from model.rgb_weights" if name == "rgb" else "")
                 )
             live.reset()
         own = self._log_metrics("val", self.val_metrics)
