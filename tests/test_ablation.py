@@ -119,4 +119,5 @@ def test_evaluation_reports_the_live_channels_of_each_stream_and_names_a_dead_on
     assert 0 < first["rgb"] <= 1 and 0 < first["depth"] <= 1
     assert second["rgb"] == 0 and second["depth"] > 0  # its depth input is the first stage's re-projection
     out = " ".join(capsys.readouterr().out.split())
-    assert "dead stream stage 2 (dead): rgb" in out and out.count("dead stream") == 1
+    assert "dead rgb stream in stage 2 (dead): no channel" in out and "do not depend on the camera image" in out
+    assert out.count("dead rgb stream") == 1 and "dead depth stream" not in out

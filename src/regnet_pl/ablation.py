@@ -100,7 +100,8 @@ def stream_liveness(cascade: Cascade) -> Iterator[list[dict[str, LiveChannels] |
             hook.remove()
 
 
-def dead_streams(live: Sequence[dict[str, Any]]) -> list[str]:
-    """``"stage <i> (<name>): <stream>"`` for each stream in ``live`` (the ``live_channels`` entries of
-    :func:`regnet_pl.evaluation.evaluate`) of which no channel fired."""
-    return [f"stage {e['stage']} ({e['name']}): {s}" for e in live for s in STREAMS if e.get(s) == 0]
+def dead_streams(live: Sequence[dict[str, Any]]) -> dict[str, list[str]]:
+    """Stream → ``"<stage> (<name>)"`` of every stage in ``live`` (the ``live_channels`` entries of
+    :func:`regnet_pl.evaluation.evaluate`) where no channel of that stream fired; streams with none left out."""
+    dead = {s: [f"{e['stage']} ({e['name']})" for e in live if e.get(s) == 0] for s in STREAMS}
+    return {s: stages for s, stages in dead.items() if stages}

@@ -381,9 +381,11 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
         console.print(table)
     if results.get("image_swap"):
         print_camera_dependence(results, console)
-    for dead in dead_streams(results.get("live_channels") or []):
-        console.print(f"[bold red]dead stream[/] {dead}: no channel of its last block fires on any of these "
-                      f"frames, so this expert's estimates do not depend on that input (see `val/*_live_channels`)")
+    for stream, stages in dead_streams(results.get("live_channels") or []).items():
+        what = "camera image" if stream == "rgb" else "depth image"
+        console.print(f"[bold red]dead {stream} stream[/] in stage {', '.join(stages)}: no channel of its last "
+                      f"block fires on any of these frames, so the estimates there do not depend on the {what} "
+                      f"(see `val/{stream}_live_channels`)")
 
 
 def print_camera_dependence(results: dict[str, Any], console: Console) -> None:
