@@ -15,8 +15,9 @@ from regnet_pl.baselines import REFINE_SEARCH, SearchConfig
 from regnet_pl.baselines.protocol import run_windows, split_windows
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.rig import open_source
-from regnet_pl.evaluation import error_stats, evaluate_baseline, main
+from regnet_pl.evaluation import evaluate_baseline, main
 from regnet_pl.geometry import params_to_se3
+from regnet_pl.protocol import error_stats
 
 REPO = Path(__file__).resolve().parents[1]
 PERTURBATIONS = REPO / "conf" / "perturbations"

@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations
-from regnet_pl.evaluation import SUCCESS, error_stats, falls_stage_by_stage, main
+from regnet_pl.evaluation import main
 from regnet_pl.geometry import params_to_se3
 from regnet_pl.metrics import COMPONENTS
+from regnet_pl.protocol import SUCCESS, error_stats, falls_stage_by_stage
 
 REPO = Path(__file__).resolve().parents[1]
 DRIVE = "2011_09_26/2011_09_26_drive_{:04d}_sync"

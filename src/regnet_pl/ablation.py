@@ -61,7 +61,7 @@ class SwappedImages:
 
 
 def camera_dependence(stages: Sequence[dict[str, Any]], swapped: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Final-stage mean errors per component (as in :func:`regnet_pl.evaluation.summarize`) with each frame's
+    """Final-stage mean errors per component (as in :func:`regnet_pl.protocol.summarize`) with each frame's
     own image (``own``) and with :class:`SwappedImages` (``swapped``), per mode (``single``, ``filtered``;
     None where the run has no filter), and ``ratio`` = swapped / own (1.0: the camera is not used)."""
     out: dict[str, Any] = {}

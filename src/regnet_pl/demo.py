@@ -104,8 +104,9 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
     from mlflow import MlflowClient
 
     from regnet_pl.data.synthetic import generate
-    from regnet_pl.evaluation import evaluate, falls_stage_by_stage
+    from regnet_pl.evaluation import evaluate
     from regnet_pl.experts import expert_configs, train_experts
+    from regnet_pl.protocol import falls_stage_by_stage
 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}

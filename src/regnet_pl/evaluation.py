@@ -56,162 +56,36 @@ import json
 import math
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from rich.console import Console
-from rich.table import Table
 from torch import Tensor
-from tqdm import tqdm
 
-from regnet_pl import baselines, plots
-from regnet_pl.ablation import STREAMS, SWAP, SwappedImages, camera_dependence, dead_streams, stream_liveness
+from regnet_pl import baselines
+from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence, stream_liveness
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
-from regnet_pl.data.datamodule import resolve_drives
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text
 from regnet_pl.data.frame import DataError, Frame, FrameSource
-from regnet_pl.data.rig import open_source
-from regnet_pl.data.splits import load_split_folders
-from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
-from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
-from regnet_pl.metrics import COMPONENTS
+from regnet_pl.filtering import METHODS, filter_estimates
+from regnet_pl.geometry import se3_to_params
+from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
+from regnet_pl.report import log_to_mlflow, make_plots, print_tables
 
-__all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "SUCCESS", "ProtocolRun", "error_stats",
-           "evaluate", "evaluate_baseline", "falls_stage_by_stage", "main", "open_sequences", "print_tables",
-           "refine_cascade", "run_protocol"]
+__all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
+           "refine_cascade", "resolve_device", "run_baseline"]
 
 DEFAULT_EXPERIMENT = "regnet-evaluate"
 METHODS_EVALUATED = ("cascade", *baselines.METHODS)
 REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
-# (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
-SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
 # 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels
 FORMAT_VERSION = 4
-
-
-# ------------------------------------------------------------------------------------------ the data
-
-
-def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[FrameSource]:
-    """Test sequences from drive / sequence / own-rig folders (glob patterns allowed) or one data config.
-
-    A data config is a LightningCLI YAML file (e.g. ``conf/synthetic.yaml``) whose ``data.root`` with
-    ``data.test`` (or the test part of ``data.split``) names the test drives. Frames are cropped to ``crop``.
-    """
-    if len(data) == 1 and data[0].endswith((".yaml", ".yml")):
-        path = Path(data[0])
-        if not path.is_file():
-            raise DataError(f"{path}: data config not found")
-        try:
-            config = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as err:
-            raise DataError(f"{path}: not valid YAML ({err})") from None
-        section = config.get("data") if isinstance(config, dict) else None
-        if not isinstance(section, dict):
-            raise DataError(f"{path}: a data config needs a 'data' mapping (root, test or split)")
-        entries = section.get("test") or []
-        if not entries and section.get("split"):
-            entries = load_split_folders(section["split"]).get("test", [])
-        if not entries:
-            raise DataError(f"{path}: data.test (or data.split's test part) names no drives")
-        folders = resolve_drives(section.get("root", "."), entries)
-    else:
-        folders = resolve_drives(".", data)
-    return [open_source(folder, crop=crop) for folder in folders]
-
-
-# -------------------------------------------------------------------------------------- the protocol
-
-
-@dataclass
-class ProtocolRun:
-    """Raw results of :func:`run_protocol` (CPU, float64).
-
-    T: P×F×(S+1)×4×4 estimates (pass, frame, stage; stage 0 = H_init). T_gt: F×4×4.
-    sequence: F indices of each frame's source.
-    seconds: S summed wall-clock seconds per stage over all P·F frames. phis: P×4×4 decalibrations.
-    stages: (name, max rotation in degrees, max translation in metres; None where there is no range) of
-    stages 1…S.
-    single_expert: expert name → P'·B' estimates of that expert alone on H_init (for Fig. 5), with
-    ``single_expert_init``, the matching H_init, and ``single_expert_gt``.
-    overlay_frames: a few (frame index, Frame) pairs kept for the overlay plots.
-    """
-
-    T: Tensor
-    T_gt: Tensor
-    sequence: Tensor
-    seconds: np.ndarray
-    phis: Tensor
-    stages: list[tuple[str, float | None, float | None]]
-    single_expert: dict[str, Tensor]
-    single_expert_init: Tensor
-    single_expert_gt: Tensor
-    overlay_frames: list
-    wall_seconds: float
-
-
-def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor, batch_size: int = 16,
-                 progress: bool = True, fig5_items: int = 256, overlay_frames: int = 3) -> ProtocolRun:
-    """Every decalibration in ``phis`` (P×4×4) for one pass over all frames of ``sources``, batched.
-
-    Each batch of frames is loaded and prepared once and then serves all P passes.
-    """
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
-    P, S = len(phis), len(cascade)
-    F = sum(len(s) for s in sources)
-    if F == 0:
-        raise DataError("the test sequences hold no frames")
-    T_all = torch.empty(P, F, S + 1, 4, 4, dtype=torch.float64)
-    T_gt_all = torch.empty(F, 4, 4, dtype=torch.float64)
-    sequence = torch.empty(F, dtype=torch.long)
-    seconds = np.zeros(S)
-    single: dict[str, list[Tensor]] = {e.name: [] for e in cascade.experts}
-    single_init: list[Tensor] = []
-    single_gt: list[Tensor] = []
-    kept = []
-    t_start = time.perf_counter()
-    offset = 0
-    with tqdm(total=P * F, desc="regnet evaluate", unit="frame", disable=not progress) as bar:
-        for s_index, source in enumerate(sources):
-            for start in range(0, len(source), batch_size):
-                frames = [source[i] for i in range(start, min(start + batch_size, len(source)))]
-                idx = slice(offset, offset + len(frames))
-                if len(kept) < overlay_frames:
-                    kept += [(offset + i, f) for i, f in enumerate(frames[: overlay_frames - len(kept)])]
-                prepared = cascade.prepare_frames(frames)
-                T_gt = torch.from_numpy(np.stack([f.T_cam_velo for f in frames])).double()
-                T_gt_all[idx] = T_gt
-                sequence[idx] = s_index
-                for p in range(P):
-                    result = cascade.run_prepared(prepared, T_gt @ phis[p])
-                    T_all[p, idx] = result.T.transpose(0, 1)
-                    seconds += result.seconds
-                    bar.update(len(frames))
-                # Fig. 5: each expert alone on H_init, on the first batches, for as many passes as fit
-                room = fig5_items - sum(len(t) for t in single_init)
-                for p in range(min(P, max(0, room) // len(frames))):
-                    T_init = T_gt @ phis[p]
-                    for k, e in enumerate(cascade.experts):
-                        single[e.name].append(cascade.subset([k]).run_prepared(prepared, T_init).final)
-                    single_init.append(T_init)
-                    single_gt.append(T_gt)
-                offset += len(frames)
-    def cat(items: list[Tensor]) -> Tensor:  # fig5_items=0 keeps none
-        return torch.cat(items) if items else torch.empty(0, 4, 4, dtype=torch.float64)
-
-    return ProtocolRun(T_all, T_gt_all, sequence, seconds, phis,
-                       [(e.name, e.max_rotation_deg, e.max_translation_m) for e in cascade.experts],
-                       {k: cat(v) for k, v in single.items()}, cat(single_init), cat(single_gt),
-                       kept, time.perf_counter() - t_start)
 
 
 def refine_cascade(run: ProtocolRun, filtered: tuple[Tensor, Tensor], sources: Sequence[FrameSource],
@@ -271,251 +145,11 @@ def run_baseline(method: str, sources: Sequence[FrameSource], phis: Tensor, wind
     return run, (torch.stack([H_init, windows.joint_per_frame()], dim=2), windows.T_gt), windows
 
 
-def filtered_estimates(run: ProtocolRun, method: str) -> tuple[Tensor, Tensor]:
-    """(P×Q×(S+1)×4×4 filtered estimates, Q×4×4 ground truth) for Q sequences, per pass and stage."""
-    out, gts = [], []
-    for q in run.sequence.unique(sorted=True).tolist():
-        idx = (run.sequence == q).nonzero().squeeze(1)
-        T_hat = run.T[:, idx].transpose(1, 2)  # P×(S+1)×F_q×4×4
-        T_ref = run.T[:, idx[0], 0].unsqueeze(1).expand(-1, T_hat.shape[1], 4, 4)  # this pass's H_init
-        out.append(filter_estimates(T_hat, T_ref, method))
-        gts.append(run.T_gt[idx[0]])
-    return torch.stack(out, dim=1), torch.stack(gts)
-
-
-def error_stats(T_est: Tensor, T_gt: Tensor) -> dict[str, float]:
-    """Mean and median of every pose-error component and the success rates over N estimates (N×4×4)."""
-    errors = pose_error(T_est.double(), T_gt.double())
-    stats: dict[str, float] = {}
-    for name in COMPONENTS:
-        stats[f"{name}_mean"] = float(errors[name].mean())
-        stats[f"{name}_median"] = float(torch.quantile(errors[name].double(), 0.5))
-    for name, angle, translation in SUCCESS:
-        ok = (errors["angle_deg"] < angle) & (errors["translation_m"] < translation)
-        stats[name] = float(ok.double().mean())
-    stats["count"] = int(errors["angle_deg"].numel())
-    return stats
-
-
-def _signed_errors(T_est: Tensor, T_gt: Tensor) -> np.ndarray:
-    """N×6 signed residual parameters (roll, pitch, yaw in degrees; x, y, z in metres)."""
-    p = se3_to_params(se3_inverse(T_gt.double()) @ T_est.double())
-    return torch.cat([torch.rad2deg(p[..., :3]), p[..., 3:]], dim=-1).numpy()
-
-
-def summarize(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None) -> list[dict[str, Any]]:
-    """Per-stage results (single-shot, filtered, timing); ``filtered``: (P×Q×(S+1)×4×4 estimates, Q×4×4
-    ground truth) as :func:`filtered_estimates` returns them, or None without a filter."""
-    P, F, S1 = run.T.shape[:3]
-    gt = run.T_gt.unsqueeze(0).expand(P, F, 4, 4).reshape(-1, 4, 4)
-    stages = []
-    for k in range(S1):
-        name, max_rotation, max_translation = run.stages[k - 1] if k else ("initial", None, None)
-        stage: dict[str, Any] = {
-            "index": k,
-            "name": name,
-            "max_rotation_deg": max_rotation,
-            "max_translation_m": max_translation,
-            "time_ms_per_frame": float(run.seconds[k - 1] * 1e3 / (P * F)) if k else 0.0,
-            "single": error_stats(run.T[:, :, k].reshape(-1, 4, 4), gt),
-            "filtered": None,
-        }
-        if filtered is not None:
-            T_f, gt_f = filtered
-            Q = T_f.shape[1]
-            stage["filtered"] = error_stats(T_f[:, :, k].reshape(-1, 4, 4),
-                                            gt_f.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
-        stages.append(stage)
-    return stages
-
-
-def falls_stage_by_stage(stages: Sequence[dict[str, Any]], mode: str = "single",
-                         keys: Sequence[str] = ("angle_deg_mean", "translation_m_mean")) -> list[str]:
-    """The stages at which an error in ``keys`` did not fall (empty: it fell at every stage)."""
-    bad = []
-    for prev, cur in zip(stages[:-1], stages[1:], strict=True):
-        if prev[mode] is None:
-            return []
-        for key in keys:
-            if not cur[mode][key] < prev[mode][key]:
-                bad.append(f"stage {cur['index']} ({cur['name']}): {key} {prev[mode][key]:.4g} -> "
-                           f"{cur[mode][key]:.4g}")
-    return bad
-
-
-# ------------------------------------------------------------------------------------------- output
-
-
-def print_tables(results: dict[str, Any], console: Console | None = None) -> None:
-    """The per-stage tables (single-shot, and filtered when there is a filter) with rich."""
-    console = console or Console()
-    if not console.is_terminal:
-        console = Console(width=150)  # logs and pipes: no terminal width to fit, keep the columns readable
-    modes = [("single", "single-shot")]
-    if results["filter"] == "joint":
-        modes.append(("filtered", f"joint estimate over windows of <= {results['baseline']['window']} frames"))
-    elif results["filter"]:
-        modes.append(("filtered", f"temporally filtered ({results['filter']} over each sequence)"))
-    for mode, title in modes:
-        n = results["stages"][0][mode]["count"]
-        table = Table(title=f"{_label(results)}: {title}, {n} estimates, "
-                            f"{results['perturbations']['passes']} passes")
-        for col in ("stage", "name", "angle° mean", "median", "trans cm mean", "median",
-                    "roll/pitch/yaw° mean", "x/y/z cm mean", "<1°&2.5cm", "<2°&5cm", "ms/frame"):
-            table.add_column(col, justify="left" if col in ("stage", "name") else "right")
-        last = results["stages"][-1]["index"]
-        joint_ms = results["time"]["baseline_joint_ms_per_frame"]
-        for st in results["stages"]:
-            m = st[mode]
-            # a baseline's (or refinement's) filtered row is its joint estimate, which has its own cost
-            ms = joint_ms if mode == "filtered" and joint_ms is not None and st["index"] == last else (
-                st["time_ms_per_frame"])
-            table.add_row(
-                str(st["index"]), st["name"], f"{m['angle_deg_mean']:.3f}", f"{m['angle_deg_median']:.3f}",
-                f"{100 * m['translation_m_mean']:.2f}", f"{100 * m['translation_m_median']:.2f}",
-                "/".join(f"{m[f'{a}_deg_mean']:.2f}" for a in ("roll", "pitch", "yaw")),
-                "/".join(f"{100 * m[f'{a}_m_mean']:.1f}" for a in "xyz"),
-                f"{100 * m['success_1deg_2.5cm']:.1f}%", f"{100 * m['success_2deg_5cm']:.1f}%",
-                f"{ms:.2f}" if st["index"] else "",
-            )
-        console.print(table)
-    if results.get("image_swap"):
-        print_camera_dependence(results, console)
-    for stream, stages in dead_streams(results.get("live_channels") or []).items():
-        what = "camera image" if stream == "rgb" else "depth image"
-        console.print(f"[bold red]dead {stream} stream[/] in stage {', '.join(stages)}: no channel of its last "
-                      f"block fires on any of these frames, so the estimates there do not depend on the {what} "
-                      f"(see `val/{stream}_live_channels`)")
-
-
-def print_camera_dependence(results: dict[str, Any], console: Console) -> None:
-    """The final cascade stage's mean errors with each frame's own image and with another frame's."""
-    dependence = results["image_swap"]["camera_dependence"]
-    mode = "filtered" if dependence["filtered"] is not None else "single"
-    table = Table(title=f"{_label(results)}: camera dependence, {mode} final-stage mean errors with each "
-                        f"frame's own image and with another frame's (swapped / own = 1: camera unused)")
-    for col in ("error", "own image", "swapped image", "swapped / own"):
-        table.add_column(col, justify="left" if col == "error" else "right")
-    for component, row in dependence[mode].items():
-        cm = component.endswith("_m")
-        fmt = (lambda v: f"{100 * v:.2f} cm") if cm else (lambda v: f"{v:.3f}°")  # noqa: E731
-        name = component.removesuffix("_m").removesuffix("_deg")
-        table.add_row(name, fmt(row["own"]), fmt(row["swapped"]),
-                      "" if row["ratio"] is None else f"{row['ratio']:.3f}")
-    console.print(table)
-
-
-def _label(results: dict[str, Any]) -> str:
-    """What was evaluated, for titles: the cascade's name (+ refine stage) or the baseline method."""
-    if results["cascade"] is None:
-        return results["method"]
-    refine = results["refine"]
-    return results["cascade"]["name"] + (f" + refine {refine['method']}" if refine else "")
-
-
-def make_plots(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None, out_dir: Path,
-               min_depth: float) -> list[Path]:
-    """The evaluation's figures (see :mod:`regnet_pl.plots`) into ``out_dir``; ``filtered`` as for
-    :func:`summarize`; overlays leave out points closer than ``min_depth`` metres."""
-    files = []
-    init = pose_error(run.single_expert_init, run.single_expert_gt)
-    errors = {name: {k: v.numpy() for k, v in pose_error(T, run.single_expert_gt).items()}
-              for name, T in run.single_expert.items()}
-    files.append(plots.plot_error_vs_magnitude({k: v.numpy() for k, v in init.items()}, errors,
-                                               out_dir / "fig5_error_vs_initial_decalibration.png"))
-    if filtered is not None:
-        filtered, gts = filtered
-        P, Q = filtered.shape[:2]
-        signed = _signed_errors(filtered[:, :, -1].reshape(-1, 4, 4),
-                                gts.unsqueeze(0).expand(P, Q, 4, 4).reshape(-1, 4, 4))
-        files.append(plots.plot_filtered_boxplots(
-            signed, out_dir / "fig7_filtered_errors.png",
-            f"Filtered errors after {len(run.stages)} stage(s), {P} passes × {Q} estimates"))
-        idx = (run.sequence == 0).nonzero().squeeze(1)
-        H_init = run.T[0, idx[0], 0]
-        phi_hat = estimated_decalibrations(run.T[0, idx, -1], H_init)
-        as_deg = lambda p: torch.cat([torch.rad2deg(p[..., :3]), p[..., 3:]], -1).numpy()  # noqa: E731
-        files.append(plots.plot_sequence_distribution(
-            as_deg(se3_to_params(phi_hat)), as_deg(se3_to_params(run.phis[0])),
-            as_deg(se3_to_params(se3_inverse(filtered[0, 0, -1]) @ H_init)),
-            out_dir / "fig7_pass0_estimates.png", f"Pass 0: estimated decalibrations over {len(idx)} frames"))
-    for i, frame in run.overlay_frames:
-        stages = [run.T[0, i, k].numpy() for k in range(run.T.shape[2])] + [run.T_gt[i].numpy()]
-        err = pose_error(run.T[0, i], run.T_gt[i].expand(run.T.shape[2], 4, 4))
-        labels = [f"{'initial' if k == 0 else f'stage {k} ' + run.stages[k - 1][0]}: "
-                  f"{err['angle_deg'][k]:.2f} deg, {100 * err['translation_m'][k]:.1f} cm"
-                  for k in range(run.T.shape[2])] + ["ground truth"]
-        safe = frame.frame_id.replace("/", "_")
-        files.append(plots.draw_overlays(frame.image, frame.points, frame.K, stages, labels,
-                                         out_dir / f"overlay_{safe}.png", min_depth=min_depth))
-    return files
-
 
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequence[Path], tracking_uri: str,
-                  experiment: str, run_name: str | None = None, parent_run_id: str | None = None) -> str:
-    """One MLflow run holding the metrics (step = stage index), params, inputs and plots; → its run id."""
-    from mlflow import MlflowClient
-    from mlflow.entities import Metric, Param
-
-    client = MlflowClient(tracking_uri)
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
-    tags = {"regnet.kind": "evaluation"}
-    if parent_run_id:
-        tags["mlflow.parentRunId"] = parent_run_id
-    run = client.create_run(exp_id, run_name=run_name or f"evaluate {_label(results)}", tags=tags)
-    run_id = run.info.run_id
-    try:
-        params: dict[str, Any] = {"method": results["method"]}
-        if results["cascade"] is not None:
-            params |= {
-                "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
-                "cascade.experts": ", ".join(e["source"] for e in results["cascade"]["experts"]),
-                "cascade.sha256": results["cascade"].get("sha256")}
-        for key in ("baseline", "refine"):
-            if results[key] is not None:
-                params |= {f"{key}.method": results[key]["method"], f"{key}.window": results[key]["window"],
-                           f"{key}.search": json.dumps(results[key]["search"])}
-        params |= {
-            "perturbations.file": results["perturbations"]["file"],
-            "perturbations.sha256": results["perturbations"]["sha256"],
-            "perturbations.passes": results["perturbations"]["passes"], "filter": results["filter"] or "none",
-            "device": results["device"], "batch_size": results["batch_size"],
-            "data.sequences": ", ".join(s["name"] for s in results["data"]["sequences"]),
-            "data.frames": results["data"]["frames"],
-        }
-        client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
-        now = int(time.time() * 1000)
-        metrics = []
-        for st in results["stages"]:
-            metrics.append(Metric("eval/time_ms_per_frame", st["time_ms_per_frame"], now, st["index"]))
-            for mode in ("single", "filtered"):
-                for key, value in (st[mode] or {}).items():
-                    if key != "count":
-                        metrics.append(Metric(f"eval/{mode}/{key}", value, now, st["index"]))
-        for e in results.get("live_channels") or []:
-            for stream in STREAMS:
-                metrics.append(Metric(f"eval/{stream}_live_channels", e[stream], now, e["stage"]))
-        for st in (results.get("image_swap") or {}).get("stages", []):
-            for mode in ("single", "filtered"):
-                for key, value in (st[mode] or {}).items():
-                    if key != "count":
-                        metrics.append(Metric(f"eval/swapped_images/{mode}/{key}", value, now, st["index"]))
-        for i in range(0, len(metrics), 1000):
-            client.log_batch(run_id, metrics=metrics[i:i + 1000])
-        for path in inputs:
-            client.log_artifact(run_id, str(path), "inputs")
-        for path in files:
-            client.log_artifact(run_id, str(path), "plots" if path.suffix == ".png" else None)
-    except BaseException:
-        client.set_terminated(run_id, "FAILED")
-        raise
-    client.set_terminated(run_id)
-    return run_id
 
 
 def _check_window(window: int) -> None:
