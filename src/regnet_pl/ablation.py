@@ -27,11 +27,9 @@ import numpy as np
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.metrics import COMPONENTS, LiveChannels
-from regnet_pl.models.nin import stream_channels
+from regnet_pl.models.nin import STREAMS, stream_channels
 
-__all__ = ["STREAMS", "SWAP", "SwappedImages", "camera_dependence", "dead_streams", "stream_liveness"]
-
-STREAMS = ("rgb", "depth")
+__all__ = ["SWAP", "SwappedImages", "camera_dependence", "dead_streams", "stream_liveness"]
 
 SWAP = "frame i of a sequence of n frames is given the camera image of frame (i + n // 2) mod n"
 
@@ -89,11 +87,8 @@ def stream_liveness(cascade: Cascade) -> Iterator[list[dict[str, LiveChannels] |
             if not all(hasattr(network, s) for s in STREAMS):
                 live.append(None)
                 continue
-            live.append({})
-            for name in STREAMS:
-                stream = getattr(network, name)
-                metric = live[-1][name] = LiveChannels(stream_channels(stream))
-                hooks.append(stream.register_forward_hook(lambda _m, _i, out, metric=metric: metric.update(out)))
+            live.append({name: LiveChannels(stream_channels(getattr(network, name))) for name in STREAMS})
+            hooks += [metric.watch(getattr(network, name)) for name, metric in live[-1].items()]
         yield live
     finally:
         for hook in hooks:

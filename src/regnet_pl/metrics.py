@@ -19,7 +19,8 @@ channels that are positive somewhere in the data seen (0 = the layer is dead and
 from __future__ import annotations
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+from torch.utils.hooks import RemovableHandle
 from torchmetrics import Metric
 
 from regnet_pl.geometry import pose_error
@@ -85,3 +86,7 @@ class LiveChannels(Metric):
 
     def compute(self) -> Tensor:
         return (self.peak > 0).float().mean()
+
+    def watch(self, layer: nn.Module) -> RemovableHandle:
+        """Update with ``layer``'s output on each of its forward passes, until the returned handle's ``remove()``."""
+        return layer.register_forward_hook(lambda _module, _inputs, output: self.update(output))

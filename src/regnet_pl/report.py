@@ -14,9 +14,10 @@ from rich.table import Table
 from torch import Tensor
 
 from regnet_pl import plots
-from regnet_pl.ablation import STREAMS, dead_streams
+from regnet_pl.ablation import dead_streams
 from regnet_pl.filtering import estimated_decalibrations
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
+from regnet_pl.models.nin import STREAMS
 from regnet_pl.protocol import ProtocolRun, signed_errors
 
 __all__ = ["label", "log_to_mlflow", "make_plots", "print_camera_dependence", "print_tables"]

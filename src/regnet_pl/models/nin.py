@@ -142,6 +142,9 @@ def rgb_convs(stream: nn.Sequential) -> dict[str, nn.Conv2d]:
     }
 
 
+STREAMS: tuple[str, ...] = ("rgb", "depth")  # RegNetNetwork's two stream attributes
+
+
 def stream_channels(stream: nn.Module) -> int:
     """Output channels of a :func:`nin_stream` (those of its last convolution)."""
     return [m for m in stream.modules() if isinstance(m, nn.Conv2d)][-1].out_channels

@@ -41,7 +41,7 @@ from torch import Tensor, nn
 
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
 from regnet_pl.metrics import LiveChannels, PoseErrorMetrics
-from regnet_pl.models.nin import RegNetNetwork, check_input_size, stream_channels
+from regnet_pl.models.nin import STREAMS, RegNetNetwork, check_input_size, stream_channels
 
 
 def euclidean_loss(pred: Tensor, target: Tensor) -> Tensor:
@@ -135,7 +135,7 @@ class RegNet(L.LightningModule):
         self.val_swapped_metrics = PoseErrorMetrics()
         self.test_metrics = PoseErrorMetrics()
         self.val_live = nn.ModuleDict({name: LiveChannels(stream_channels(getattr(self.network, name)))
-                                       for name in ("rgb", "depth")})
+                                       for name in STREAMS})
         self._live_hooks: list[torch.utils.hooks.RemovableHandle] = []
 
     # ------------------------------------------------------------------------------------ inference
@@ -204,9 +204,7 @@ class RegNet(L.LightningModule):
         return values
 
     def on_validation_epoch_start(self) -> None:
-        for name, live in self.val_live.items():
-            hook = getattr(self.network, name).register_forward_hook(lambda _m, _i, out, live=live: live.update(out))
-            self._live_hooks.append(hook)
+        self._live_hooks = [live.watch(getattr(self.network, name)) for name, live in self.val_live.items()]
 
     def on_validation_epoch_end(self) -> None:
         for hook in self._live_hooks:
