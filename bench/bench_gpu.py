@@ -17,7 +17,9 @@ experts with re-projection, TF32, on a real KITTI sample frame, or one synthetic
 is missing, as on a machine that got the repository without ../shared). Latency: the median of 200
 synchronised calls after 20 warm-up calls.
 The paper's anchor: 7.3 ms per network on a TITAN X; goals: < 1 ms per network, cascade < 5 ms per frame.
-Modes a device cannot run (TF32 and CUDA graphs need CUDA) are recorded as skipped with the reason.
+Modes a device cannot run (TF32 and CUDA graphs need CUDA) are recorded as skipped with the reason; a mode
+that raises (a ``torch.compile`` toolchain missing, a capture error) as failed with the error, and the others
+still run: the exit status is then 1.
 """
 
 from __future__ import annotations
@@ -137,9 +139,17 @@ def bench_forward(size: dict, device: torch.device, modes: list[str], warmup: in
         torch.manual_seed(0)
         model = _model(size, device)
         image, depth = torch.rand(1, 3, h, w, device=device), torch.rand(1, 1, h, w, device=device)
-        out[mode] = timed(forward_callable(mode, model, image, depth, device), device, warmup, runs)
+        try:
+            out[mode] = timed(forward_callable(mode, model, image, depth, device), device, warmup, runs)
+        except Exception as err:  # noqa: BLE001
+            # one device session may be all a user gets: a compiler or graph-capture failure in one mode
+            # must not cost the other modes' numbers; main() exits non-zero and the table says "failed"
+            out[mode] = {"failed": f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]}
+            print(f"forward {mode}: FAILED, {out[mode]['failed']}", file=sys.stderr, flush=True)
+            continue
+        finally:
+            set_tf32(False)
         print(f"forward {mode}: {out[mode]['median_ms']:.3f} ms", flush=True)
-    set_tf32(False)
     return out
 
 
@@ -219,8 +229,8 @@ def bench_cascade(size: dict, device: torch.device, warmup: int, runs: int, synt
 def table(result: dict) -> str:
     rows = [("what", "ms", "note")]
     for mode, r in result["forward_batch1"].items():
-        if "skipped" in r:
-            rows.append((f"forward {mode}", "—", r["skipped"]))
+        if "skipped" in r or "failed" in r:
+            rows.append((f"forward {mode}", "—", r.get("skipped") or f"FAILED: {r['failed']}"))
         else:
             rows.append((f"forward {mode}", f"{r['median_ms']:.3f}", f"p10 {r['p10_ms']:.3f} / p90 {r['p90_ms']:.3f}"))
     tp = result["throughput"]
@@ -286,7 +296,11 @@ def main(argv: list[str] | None = None) -> int:
     write_result("gpu", result, args.out)
     print(f"\nwrote {args.out} ({result['wall_s']:.0f} s)\n")
     print(table(result))
-    return 0
+    failed = [m for m, r in result["forward_batch1"].items() if "failed" in r]
+    if failed:
+        print(f"\nbench_gpu: forward mode(s) failed: {', '.join(failed)} (errors in the table and the JSON)",
+              file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -105,8 +105,8 @@ def accuracy(d: dict) -> list[str]:
 
 
 def gpu(d: dict) -> list[str]:
-    fwd = ", ".join(f"{m} {r['median_ms']:.3f} ms" if "median_ms" in r else f"{m} skipped"
-                    for m, r in d["forward_batch1"].items())
+    fwd = ", ".join(f"{m} {r['median_ms']:.3f} ms" if "median_ms" in r
+                    else f"{m} {'failed' if 'failed' in r else 'skipped'}" for m, r in d["forward_batch1"].items())
     t, c, g = d["throughput"], d["cascade"], d["goals"]
     train = ", ".join(f"{k} {r['steps_per_s']:.1f} steps/s" for k, r in d["training"].items()
                       if isinstance(r, dict) and "steps_per_s" in r)

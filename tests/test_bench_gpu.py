@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_cpu_smoke_run_writes_every_section_and_prints_the_table_last(tmp_path, capsys, load_bench):
@@ -43,3 +49,38 @@ def test_cuda_without_a_cuda_torch_says_so(load_bench):
         pytest.skip("this machine has CUDA")
     with pytest.raises(SystemExit, match="sees no CUDA device"):
         bench_gpu.main(["--device", "cuda"])
+
+
+def test_a_failing_mode_is_recorded_and_the_others_still_run(tmp_path, capsys, load_bench, monkeypatch):
+    bench_gpu = load_bench("bench_gpu")
+    real = bench_gpu.forward_callable
+
+    def forward_callable(mode, *args):
+        if mode == "compile":
+            raise RuntimeError("Compiler: cc is not found\nlong backend traceback")
+        return real(mode, *args)
+
+    monkeypatch.setattr(bench_gpu, "forward_callable", forward_callable)
+    out = tmp_path / "gpu.json"
+    assert bench_gpu.main(["--device", "cpu", "--size", "cpu_small", "--quick", "--synthetic-frame",
+                           "--modes", "fp32,compile", "--out", str(out)]) == 1
+    fwd = json.loads(out.read_text())["forward_batch1"]
+    assert fwd["compile"] == {"failed": "RuntimeError: Compiler: cc is not found"}
+    assert fwd["fp32"]["median_ms"] > 0
+    captured = capsys.readouterr()
+    row = next(line for line in captured.out.splitlines() if line.startswith("forward compile"))
+    assert row.split()[2:] == ["—", "FAILED:", "RuntimeError:", "Compiler:", "cc", "is", "not", "found"]
+    assert "forward mode(s) failed: compile" in captured.err
+    assert "compile failed" in load_bench("summary").gpu(json.loads(out.read_text()))[0]
+
+
+def test_gpu_sh_names_the_missing_packages_before_loading_torch(tmp_path):
+    # a Python without site-packages stands for an image whose CUDA torch lacks roma, pykitti, ...
+    bare = tmp_path / "python"
+    bare.write_text(f"#!/bin/sh\nexec {sys.executable} -S \"$@\"\n")
+    bare.chmod(0o755)
+    done = subprocess.run(["bash", str(REPO / "bench" / "gpu.sh")], env={**os.environ, "PYTHON": str(bare)},
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1
+    assert "cannot import torch, lightning, torchmetrics, roma, pykitti" in done.stderr
+    assert "Traceback" not in done.stderr
