@@ -29,12 +29,13 @@ DEMO_ARGS ?=
 demo: $(STAMP)
 	$(BIN)/regnet demo $(DEMO_ARGS)
 
-# The five experts (paper ranges) on any data config; writes runs/experts/{offline,online}.yaml
+# The five experts (paper ranges) on any data config; writes runs/experts/{offline,online}.yaml.
+# PRESET= (empty) trains at the data config's own size, e.g. full size for conf/kitti_paper.yaml
 DATA_CONFIG ?= conf/synthetic.yaml
 PRESET ?= conf/cpu_small.yaml
 EXPERTS_ARGS ?=
 experts: $(STAMP)
-	$(BIN)/regnet experts --data-config $(DATA_CONFIG) $(if $(PRESET),--preset $(PRESET)) $(EXPERTS_ARGS)
+	$(BIN)/regnet experts --data-config $(DATA_CONFIG) --preset $(or $(PRESET),none) $(EXPERTS_ARGS)
 
 SWEEP ?= sweeps/representations.yaml
 SWEEP_ARGS ?=
@@ -62,7 +63,7 @@ bench: $(STAMP)
 bench-gpu:
 	bench/gpu.sh $(BENCH_ARGS)
 
-# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2 h on 2 CPU cores at BUDGET=1): trains the five
+# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2-2.5 h on 2 CPU cores at BUDGET=1): trains the five
 # experts on synthetic drives, evaluates them (±20°/1.5 m and ±10°/0.25 m, synthetic and the KITTI sample)
 # beside the edge / MI baselines; bench/results/accuracy.json (accuracy_budget<B>.json for BUDGET != 1)
 BUDGET ?= 1

@@ -9,8 +9,8 @@ model:
 data:
   num_workers: 1    # data loading (the larger part of a step) in a 1-thread worker, the model in the main process
   persistent_workers: true
-  # each expert draws its validation decalibrations from the seed *in its own range*; a shared CSV file
-  # would be written once with the first expert's ±20°/1.5 m and then reused by every expert
+  # each expert draws its validation decalibrations from the seed in its own range, in memory: no CSV
+  # files beside the demo's data
   val_perturbations: null
   test_perturbations: null
   # validation also runs with every frame's camera image swapped for another frame's and logs

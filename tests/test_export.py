@@ -220,7 +220,7 @@ def test_onnx_without_the_extra_says_what_to_install(expert_ckpt, tmp_path, caps
     )
     assert main(["export", "--checkpoint", str(expert_ckpt), "--format", "onnx", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "--format onnx needs" in err and "onnxscript" in err and "pip install 'regnet-pl[onnx]'" in err
+    assert "--format onnx needs" in err and "onnxscript" in err and "pip install -e '.[onnx]'" in err
     assert not list(tmp_path.iterdir())
 
 

@@ -255,7 +255,7 @@ def _check_onnx() -> None:
     if missing:
         raise ValueError(
             f"--format onnx needs {' and '.join(missing)} (torch's ONNX exporter uses both): "
-            f"pip install 'regnet-pl[onnx]'"
+            f"pip install -e '.[onnx]' in the regnet-pl checkout"
         )
 
 

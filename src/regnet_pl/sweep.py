@@ -426,7 +426,7 @@ def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
             return optuna.storages.RDBStorage(spec, heartbeat_interval=60, grace_period=180)
     except ImportError as err:
         raise ValueError(f"--storage {redact(spec)}: no database driver ({err}); for PostgreSQL: "
-                         f"pip install 'regnet-pl[postgres]'") from None
+                         f"pip install -e '.[postgres]' in the regnet-pl checkout") from None
     except sqlalchemy.exc.SQLAlchemyError as err:
         reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
         raise ValueError(f"--storage {redact(spec)}: cannot open the database ({reason})") from None
