@@ -295,6 +295,13 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         ("bad_image", "unreadable image"),
         ("out_is_input", "is the input folder; calibrate never writes next to its input"),
         ("no_usable_frame", "no usable frame among 6 (6 too_few_points; --min-points is 1000000000)"),
+        # regressions: a NaN or negative sigma silently turned outlier rejection off, and an --out below a
+        # file failed only after the whole run
+        ("nan_sigma", "--outlier-sigma must be a number >= 0 (0 = off), got nan"),
+        ("negative_sigma", "--outlier-sigma must be a number >= 0 (0 = off), got -1.0"),
+        ("negative_min_points", "--min-points must be >= 0, got -5"),
+        ("negative_overlays", "--overlays must be >= 0, got -1"),
+        ("out_below_a_file", "is a file, not a folder"),
     ],
 )
 def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_path, capsys, kind, message):
@@ -308,7 +315,15 @@ def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_p
         (rig / "images" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
     elif kind == "no_usable_frame":
         extra = ["--min-points", "1000000000"]
+    elif kind in ("nan_sigma", "negative_sigma", "negative_min_points", "negative_overlays"):
+        option, value = {"nan_sigma": ("--outlier-sigma", "nan"), "negative_sigma": ("--outlier-sigma", "-1"),
+                         "negative_min_points": ("--min-points", "-5"),
+                         "negative_overlays": ("--overlays", "-1")}[kind]
+        extra = [option, value]
     out = rig if kind == "out_is_input" else tmp_path / "out"
+    if kind == "out_below_a_file":
+        (tmp_path / "a_file").write_text("")
+        out = tmp_path / "a_file" / "out"
     rc = main(
         [
             "calibrate",

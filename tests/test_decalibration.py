@@ -66,6 +66,22 @@ def test_bad_csv_names_file_and_fault(tmp_path, text, msg):
         read_perturbations(path)
 
 
+def test_spreadsheet_csv_with_a_byte_order_mark_is_read(tmp_path):
+    phis = fixed_decalibrations(3, 5.0, 0.5, seed=1)
+    plain = write_perturbations(tmp_path / "p.csv", phis)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())  # Excel's "CSV UTF-8"
+    torch.testing.assert_close(read_perturbations(bom), read_perturbations(plain), atol=0, rtol=0)
+
+
+def test_utf16_csv_names_the_file_regression(tmp_path):
+    """A UTF-16 file (Excel's "Unicode text") gave the bare codec error, without the file's name."""
+    path = tmp_path / "p16.csv"
+    path.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,0.1,0.2,0.3\n", encoding="utf-16")
+    with pytest.raises(DataError, match=r"p16.csv: not a UTF-8 text file .*save the CSV as UTF-8"):
+        read_perturbations(path)
+
+
 def test_missing_csv(tmp_path):
     with pytest.raises(DataError, match="perturbation file not found"):
         read_perturbations(tmp_path / "nope.csv")

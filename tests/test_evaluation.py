@@ -101,6 +101,26 @@ def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):
     assert "bad.csv:2: expected 7 columns, got 6" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option", ["--out", "--plots-dir"])
+def test_unwritable_outputs_are_refused_before_the_protocol_regression(trained, tmp_path, capsys, option):
+    """A folder as --out (or a file as --plots-dir) failed with a traceback after the whole evaluation, leaving
+    an empty <out>_plots/ folder behind."""
+    folder, file = tmp_path / "results", tmp_path / "plots"
+    folder.mkdir()
+    file.write_text("")
+    outs = (["--out", str(folder)] if option == "--out"
+            else ["--out", str(tmp_path / "r.json"), "--plots-dir", str(file)])
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv"), "--passes", "1",
+               "--no-mlflow", "--quiet", *outs])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("regnet evaluate: error: ") and err.count("\n") == 1
+    assert (f"--out {folder}: exists and is a folder" if option == "--out"
+            else f"--plots-dir {file}: exists and is not a folder") in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plots", "results"]
+
+
 def test_missing_checkpoint_named_with_the_cascade_file(tmp_path, capsys):
     cascade = tmp_path / "c.yaml"
     cascade.write_text("experts: [runs/nothing/best.ckpt]\n")

@@ -213,6 +213,15 @@ def test_whole_cascade_needs_a_cascade_file(expert_ckpt, tmp_path, capsys):
     assert "--whole-cascade needs --cascade" in capsys.readouterr().err
 
 
+def test_out_that_is_a_file_is_refused_before_exporting_regression(expert_ckpt, tmp_path, capsys):
+    """--out read as a file name: FileExistsError from mkdir, as a traceback."""
+    target = tmp_path / "model.pt"
+    target.write_text("keep me")
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(target)]) == 2
+    assert f"--out {target}: exists and is not a folder" in capsys.readouterr().err
+    assert target.read_text() == "keep me"
+
+
 def test_onnx_without_the_extra_says_what_to_install(expert_ckpt, tmp_path, capsys, monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(

@@ -1,14 +1,16 @@
-"""data/files.py's atomic writes: whole files only, with the permissions of a plainly created file."""
+"""data/files.py's atomic writes (whole files only, with the permissions of a plainly created file) and its
+check of output paths before any work."""
 
 from __future__ import annotations
 
 import os
 import stat
 
+import pytest
 import torch
 
 from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations, write_perturbations
-from regnet_pl.data.files import atomic_write_bytes, atomic_write_text
+from regnet_pl.data.files import atomic_write_bytes, atomic_write_text, check_output_path
 
 
 def _mode(path) -> int:
@@ -33,3 +35,30 @@ def test_an_atomic_write_replaces_the_file_and_leaves_no_temporary_behind(tmp_pa
     assert sorted(p.name for p in target.parent.iterdir()) == ["out.txt"]
     phis = fixed_decalibrations(3, 5.0, 0.5, seed=1)
     torch.testing.assert_close(read_perturbations(write_perturbations(tmp_path / "p.csv", phis)), phis)
+
+
+def test_check_output_path_refuses_what_cannot_be_written(tmp_path):
+    folder, file = tmp_path / "folder", tmp_path / "file"
+    folder.mkdir()
+    file.write_text("")
+    assert check_output_path(tmp_path / "new" / "deeper" / "r.json", "--out", folder=False) == (
+        tmp_path / "new" / "deeper" / "r.json")
+    assert check_output_path(file, "--out", folder=False) == file  # replaced whole later
+    assert check_output_path(folder, "--out", folder=True) == folder
+    for path, is_folder, message in [(folder, False, "exists and is a folder"),
+                                     (file, True, "exists and is not a folder"),
+                                     (file / "r.json", False, f"{file} is a file, not a folder"),
+                                     (file / "a" / "b", True, f"{file} is a file, not a folder")]:
+        with pytest.raises(ValueError, match=f"--out {path}: {message}"):
+            check_output_path(path, "--out", folder=is_folder)
+
+
+def test_check_output_path_refuses_a_read_only_folder(tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o555)
+    # root may write anywhere: stand in for the permission check an ordinary user gets
+    monkeypatch.setattr(os, "access", lambda path, mode: os.fspath(path) != os.fspath(locked))
+    with pytest.raises(ValueError, match=f"--csv {locked / 'x.csv'}: {locked} is not writable"):
+        check_output_path(locked / "x.csv", "--csv", folder=False)
+    with pytest.raises(ValueError, match=f"--out {locked}: {locked} is not writable"):
+        check_output_path(locked, "--out", folder=True)

@@ -147,6 +147,11 @@ def test_missing_calib_file(kitti_sample_root: Path, tmp_path: Path) -> None:
         ("S_rect_02", None, r"calib_cam_to_cam.txt: missing key 'S_rect_02'"),
         ("R_rect_00", "R_rect_00: 1 0 0 0 2 0 0 0 1", r"calib_cam_to_cam.txt: R_rect_00: rotation part"),
         ("R_rect_00", "R_rect_00: nan 0 0 0 1 0 0 0 1", r"key 'R_rect_00' has NaN/inf"),
+        # regressions: both were accepted and calibrated to a confident wrong answer (45° off)
+        ("P_rect_02", "P_rect_02: -721.5 0 609.6 44.86 0 721.5 172.9 0.2164 0 0 1 0.002746",
+         r"calib_cam_to_cam.txt: P_rect_02\[:, :3\]: K's focal lengths must be positive, got fx=-721.5"),
+        ("P_rect_02", "P_rect_02: 1443 0 1219 89.7 0 1443 345.7 0.4328 0 0 2 0.005492",
+         r"calib_cam_to_cam.txt: P_rect_02\[:, :3\]: K must be \[\[fx, s, cx\], \[0, fy, cy\], \[0, 0, 1\]\]"),
     ],
 )
 def test_bad_cam_to_cam(
@@ -185,7 +190,7 @@ def test_mismatched_counts_name_both_folders(kitti_sample_root: Path, tmp_path: 
         KittiRawDrive(tmp_path, DATE, DRIVE)
     message = str(err.value)
     assert str(folder / "image_02/data") in message and str(folder / "velodyne_points/data") in message
-    assert "has 3 files" in message and "has 2" in message and "only in data/: 0000000001" in message
+    assert "has 3 files" in message and "has 2" in message and "only in image_02/data/: 0000000001" in message
 
 
 def test_bin_size_not_multiple_of_16(kitti_sample_root: Path, tmp_path: Path) -> None:
@@ -252,6 +257,35 @@ def test_unreadable_image(kitti_sample_root: Path, tmp_path: Path) -> None:
     replace_file(truncated, truncated.read_bytes()[:5000])
     with pytest.raises(DataError, match=rf"{truncated}: unreadable image"):
         KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+
+
+def test_16_bit_grey_image_is_not_read_as_white_regression(kitti_sample_root: Path, tmp_path: Path) -> None:
+    """convert("RGB") clipped every 16-bit value above 255: a grey 16-bit PNG became an all-white frame."""
+    folder = make_drive(kitti_sample_root, tmp_path)
+    image = folder / "image_02/data/0000000000.png"
+    grey = np.asarray(Image.open(image).convert("L"))
+    image.unlink()
+    Image.fromarray(grey.astype(np.uint16) * 257).save(image)
+    assert Image.open(image).mode == "I;16"
+    loaded = KittiRawDrive(tmp_path, DATE, DRIVE)[0].image
+    assert loaded.dtype == np.uint8 and loaded.shape == (*grey.shape, 3)
+    np.testing.assert_array_equal(loaded, np.repeat(grey[..., None], 3, axis=2))
+
+
+def test_dot_files_are_not_frames(kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    for sub, suffix in (("image_02", ".png"), ("velodyne_points", ".bin")):
+        (folder / sub / "data" / f"._0000000000{suffix}").write_bytes(b"\0\5\26\7 AppleDouble")
+    assert len(KittiRawDrive(tmp_path, DATE, DRIVE)) == 2
+
+
+def test_unreadable_scan_is_a_data_error(kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    scan = folder / "velodyne_points/data/0000000001.bin"
+    scan.unlink()
+    scan.mkdir()  # a folder where the scan should be: IsADirectoryError from numpy before
+    with pytest.raises(DataError, match=rf"{scan}: cannot read point file"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)[1]
 
 
 def test_crop_larger_than_image(kitti_sample_root: Path) -> None:
@@ -367,6 +401,11 @@ def test_odometry_bad_input(kitti_sample_root: Path, tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"calib.txt: missing key 'Tr'"):
         KittiOdometrySequence(tmp_path, 0)
     edit_calib(seq / "calib.txt", "Tr", "Tr: 1 0 0 0 0 1 0 0 0 0 1 0")
+    good_p2 = next(line for line in (seq / "calib.txt").read_text().splitlines() if line.startswith("P2:"))
+    edit_calib(seq / "calib.txt", "P2", "P2: 721.5 0 609.6 44.86 0 -721.5 172.9 0.2164 0 0 1 0.002746")
+    with pytest.raises(DataError, match=r"calib.txt: P2\[:, :3\]: K's focal lengths must be positive"):
+        KittiOdometrySequence(tmp_path, 0)
+    edit_calib(seq / "calib.txt", "P2", good_p2)
     # No size in calib.txt: every image must match the first one.
     image = seq / "image_2/000002.png"
     image.unlink()

@@ -220,6 +220,8 @@ def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsy
         ),
         (["--window", "0"], "--window must be >= 1 frame"),
         (["--init", "missing.yaml"], "missing.yaml: calibration file not found"),
+        # regression: a folder as --csv failed with a traceback after the whole stream
+        (["--csv", "."], "--csv .: exists and is a folder"),
     ],
 )
 def test_monitor_bad_options(cascade_file, drive, capsys, extra, message):

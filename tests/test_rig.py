@@ -146,7 +146,7 @@ def test_rig_unpaired_stems_name_both_folders(rig: Path) -> None:
     with pytest.raises(DataError) as err:
         OwnRigFolder(rig)
     assert f"{rig / 'images'} has 3 files, {rig / 'points'} has 2" in str(err.value)
-    assert "only in images/: 000001" in str(err.value)
+    assert f"only in {rig.name}/images/: 000001" in str(err.value)
 
 
 def test_rig_duplicate_stem(rig: Path) -> None:

@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from regnet_pl import plots
 from regnet_pl.cascade import Cascade
-from regnet_pl.data.files import atomic_write_text, check_rigid
+from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
 from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, open_source
@@ -342,6 +342,12 @@ def estimate(
         raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
     if batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    if min_points < 0:
+        raise ValueError(f"--min-points must be >= 0, got {min_points}")
+    if not (math.isfinite(outlier_sigma) and outlier_sigma >= 0):
+        raise ValueError(f"--outlier-sigma must be a number >= 0 (0 = off), got {outlier_sigma}")
+    if overlays < 0:
+        raise ValueError(f"--overlays must be >= 0, got {overlays}")
     if not indices:
         raise DataError(f"{source.name}: no frames selected")
     T_init = check_rigid(T_init, "initial calibration")
@@ -655,8 +661,7 @@ def _same_path(a: Path, b: Path) -> bool:
 
 def check_out_dir(out: Path, data: Path, source: Any) -> None:
     """Refuse an output folder that is the input folder or the folder of the input calibration."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+    check_output_path(out, "--out", folder=True)
     forbidden = [(data, "the input folder")]
     forbidden += [
         (p.parent, f"the folder of the input calibration {p.name}") for p in input_calibration_files(source)

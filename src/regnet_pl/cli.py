@@ -55,8 +55,9 @@ def main(argv: list[str] | None = None) -> int:
 
         run_lightning_cli(argv)
         return 0
-    except (ValueError, FileNotFoundError, NotADirectoryError) as err:
-        # bad input (DataError is a ValueError): one clear line naming the file or key, not a traceback
+    except (ValueError, OSError) as err:
+        # bad input (DataError is a ValueError) or an unwritable output (OSError names the path): one clear
+        # line, not a traceback
         if os.environ.get("REGNET_DEBUG"):
             raise
         print(f"regnet {command}: error: {err}", file=sys.stderr)

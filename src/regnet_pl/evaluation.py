@@ -71,7 +71,7 @@ from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence, stream_li
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.decalibration import read_perturbations
-from regnet_pl.data.files import atomic_write_text
+from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
@@ -409,6 +409,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     tracking_uri = None if args.no_mlflow else args.tracking_uri
     try:
         _check_method_args(args)
+        # before the protocol runs: a bad --out found after an hour of evaluation loses the hour
+        if args.out is not None:
+            check_output_path(args.out, "--out", folder=False)
+        plots_dir = args.plots_dir or (args.out.with_name(args.out.stem + "_plots") if args.out else None)
+        if plots_dir is not None:
+            check_output_path(plots_dir, "--plots-dir" if args.plots_dir else "--out's plots folder", folder=True)
         if args.method == "cascade":
             cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device), tracking_uri=tracking_uri)
             results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,
@@ -422,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                         plots_dir=args.plots_dir, tracking_uri=tracking_uri,
                                         experiment=args.experiment, run_name=args.run_name,
                                         parent_run_id=args.parent_run_id, progress=not args.quiet)
-    except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
+    except (CascadeError, DataError, ValueError, OSError) as err:
         print(f"regnet evaluate: error: {err}", file=sys.stderr)
         return 2
     final = results["stages"][-1]["filtered" if results["filter"] else "single"]

@@ -48,7 +48,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
-from regnet_pl.data.files import atomic_write_text
+from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.geometry import decode, se3_inverse
 
 __all__ = [
@@ -541,6 +541,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from regnet_pl.evaluation import resolve_device
 
     args = _parser().parse_args(argv)
+    check_output_path(args.out, "--out", folder=True)
     device = resolve_device(args.device)
     if "onnx" in args.format:
         _check_onnx()

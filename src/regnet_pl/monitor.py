@@ -45,7 +45,7 @@ from regnet_pl.calibrate import (
     transform_from_params,
 )
 from regnet_pl.cascade import Cascade
-from regnet_pl.data.files import atomic_write_text, check_rigid
+from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import open_source
 from regnet_pl.filtering import METHODS, OnlineFilter
@@ -336,6 +336,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.window < 1:
         raise ValueError(f"--window must be >= 1 frame, got {args.window}")
+    if args.csv is not None:
+        check_output_path(args.csv, "--csv", folder=False)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
     try:
         source = open_source(args.data, crop=cascade.crop)

@@ -33,7 +33,7 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes
+from regnet_pl.data.files import atomic_write_bytes, check_output_path
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, nin_stream, rgb_convs
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
@@ -155,6 +155,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    check_output_path(args.out, "--out", folder=False)  # before the training, not after it
     for name in ("steps", "batch_size", "val_every"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

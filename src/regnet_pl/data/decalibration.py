@@ -65,8 +65,13 @@ def read_perturbations(path: str | os.PathLike) -> Tensor:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: perturbation file not found")
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        # utf-8-sig: spreadsheets save "CSV UTF-8" with a byte-order mark before the header
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not a UTF-8 text file ({err.reason} at byte {err.start}); save the CSV as "
+                        "UTF-8") from None
     if not rows or tuple(c.strip() for c in rows[0]) != CSV_COLUMNS:
         got = ",".join(rows[0]) if rows else "<empty file>"
         raise DataError(f"{path}: header must be {','.join(CSV_COLUMNS)!r}, got {got!r}")

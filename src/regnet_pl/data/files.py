@@ -33,6 +33,14 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
                     f"{path}: image is {height}x{width} (height x width) but {size_source} says "
                     f"{expected_size[0]}x{expected_size[1]}"
                 )
+            if im.mode.startswith("I"):
+                # 16-bit grey ("I;16", or "I" in older Pillow): convert("RGB") clips every value above 255 to
+                # white; keep the top 8 bits, as PIL already does for 16-bit colour PNGs
+                grey = np.asarray(im)
+                if grey.min() < 0 or grey.max() > 65535:
+                    raise DataError(f"{path}: integer image with values outside 0..65535 (mode {im.mode!r})")
+                grey = (grey.astype(np.uint16) >> 8).astype(np.uint8)
+                return np.repeat(grey[..., None], 3, axis=2)
             # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
             # (not asarray) so the frame is writable, which torch.from_numpy wants.
             return np.array(im if im.mode == "RGB" else im.convert("RGB"))
@@ -82,7 +90,10 @@ def _load_bin(path: Path) -> np.ndarray:
             f"{path}: size {size} bytes is not a multiple of {_BYTES_PER_POINT} "
             "(expected float32 x, y, z, reflectance per point); the file is truncated or not a KITTI scan"
         )
-    return pykitti.utils.load_velo_scan(str(path))
+    try:
+        return pykitti.utils.load_velo_scan(str(path))
+    except OSError as err:
+        raise DataError(f"{path}: cannot read point file ({err})") from err
 
 
 def _load_npy(path: Path) -> np.ndarray:
@@ -113,9 +124,9 @@ def pair_by_stem(
 
         parts = [f"{first_dir} has {len(first)} files, {second_dir} has {len(second)}"]
         if only_first:
-            parts.append(f"only in {first_dir.name}/: {_some(only_first)}")
+            parts.append(f"only in {first_dir.parent.name}/{first_dir.name}/: {_some(only_first)}")
         if only_second:
-            parts.append(f"only in {second_dir.name}/: {_some(only_second)}")
+            parts.append(f"only in {second_dir.parent.name}/{second_dir.name}/: {_some(only_second)}")
         raise DataError("images and scans do not pair up: " + "; ".join(parts))
     if not first:
         raise DataError(f"{first_dir} and {second_dir} hold no frames")
@@ -128,7 +139,8 @@ def list_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
         raise DataError(f"{folder}: missing folder")
     files: dict[str, Path] = {}
     for path in folder.iterdir():
-        if path.suffix.lower() not in suffixes:
+        # dot files are not frames: macOS writes "._<name>" beside every file it copies to a foreign disk
+        if path.suffix.lower() not in suffixes or path.name.startswith("."):
             continue
         if path.stem in files:
             raise DataError(
@@ -171,6 +183,37 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
+    """``path`` as a Path, refused (ValueError naming ``option``) before any work when it cannot be written:
+    a folder where a file goes, a file where a folder goes, a parent that is a file or a read-only folder."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        raise ValueError(f"{option} {path}: exists and is {'not ' if folder else ''}a folder")
+    parent = next(p for p in path.parents if p.exists())  # the filesystem root always exists
+    if not parent.is_dir():
+        raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
+    # files are written beside their final name and renamed, so it is the folder that must be writable
+    where = path if folder and path.exists() else parent
+    if not os.access(where, os.W_OK):
+        raise ValueError(f"{option} {path}: {where} is not writable")
+    return path
+
+
+def check_intrinsics(K: object, where: str) -> np.ndarray:
+    """``K`` as a 3×3 float64 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels, fx, fy > 0."""
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise DataError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DataError(f"{where}: K's focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    return K
 
 
 def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:

@@ -31,6 +31,7 @@ import pykitti.utils
 from regnet_pl.data.files import (
     IMAGE_SUFFIXES,
     atomic_write_text,
+    check_intrinsics,
     check_rigid,
     image_header_size,
     list_by_stem,
@@ -154,6 +155,8 @@ class KittiRawDrive(PairedFrames):
         cam = read_calib(self.cam_to_cam_file, {f"P_rect_0{i}": 12, "R_rect_00": 9, f"S_rect_0{i}": 2})
         velo = read_calib(self.velo_to_cam_file, {"R": 9, "T": 3})
         self.P_rect = cam[f"P_rect_0{i}"].reshape(3, 4)
+        # a wrong sign or scale here projects every point wrongly and calibrates to a confident wrong answer
+        check_intrinsics(self.P_rect[:, :3], f"{self.cam_to_cam_file}: P_rect_0{i}[:, :3]")
         self.R_rect_00 = np.eye(4)
         self.R_rect_00[:3, :3] = cam["R_rect_00"].reshape(3, 3)
         check_rigid(self.R_rect_00, f"{self.cam_to_cam_file}: R_rect_00")
@@ -231,6 +234,7 @@ class KittiOdometrySequence(PairedFrames):
         data = read_calib(self.calib_file, {f"P{i}": 12, "Tr": 12})
         self.projections = {k: data[k].reshape(3, 4) for k in ("P0", "P1", "P2", "P3") if k in data}
         P = self.projections[f"P{i}"]
+        check_intrinsics(P[:, :3], f"{self.calib_file}: P{i}[:, :3]")
         self.Tr = check_rigid(_rigid_from_rows(data["Tr"]), f"{self.calib_file}: Tr")
         self._offset = camera_offset(P, f"{self.calib_file}: P{i}")
 

@@ -29,6 +29,7 @@ from regnet_pl.data.files import (
     IMAGE_SUFFIXES,
     POINT_SUFFIXES,
     atomic_write_text,
+    check_intrinsics,
     check_rigid,
     list_by_stem,
     pair_by_stem,
@@ -45,20 +46,6 @@ from regnet_pl.data.paired import PairedFrames
 
 RIG_CALIB = "calib.yaml"
 KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
-
-
-def _check_K(K: object, where: str) -> np.ndarray:
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
-    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise DataError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise DataError(f"{where}: K's focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    return K
 
 
 def _check_image_size(size: object, where: str) -> tuple[int, int]:
@@ -85,7 +72,7 @@ def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int,
     for key in ("K", "T_cam_velo", "image_size"):
         if key not in data:
             raise DataError(f"{path}: missing key {key!r}")
-    K = _check_K(data["K"], str(path))
+    K = check_intrinsics(data["K"], str(path))
     try:
         T = np.asarray(data["T_cam_velo"], dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -99,7 +86,7 @@ def write_rig_calib(
 ) -> Path:
     """Write an own-rig calib.yaml atomically (values round-trip exactly: Python's shortest float repr)."""
     path = Path(path)
-    K = _check_K(K, f"{path}: K")
+    K = check_intrinsics(K, f"{path}: K")
     T = check_rigid(T_cam_velo, f"{path}: T_cam_velo")
     height, width = _check_image_size([int(v) for v in image_size], f"{path}: image_size")
 
