@@ -176,6 +176,10 @@ def test_rig_npy_nan_and_garbage(rig: Path) -> None:
     with pytest.warns(UserWarning, match=rf"000001.npy: dropped 4 of {len(points)} points"):
         assert len(OwnRigFolder(rig)[1].points) == len(points) - 4
     (rig / "points" / "000001.npy").write_bytes(b"garbage")
+    # regression: numpy's own message said to load the file with allow_pickle
+    with pytest.raises(DataError, match=r"000001.npy: not a .npy file \(no NumPy header\); save points with np.save"):
+        OwnRigFolder(rig)[1]
+    np.save(rig / "points" / "000001.npy", np.array([{"x": 1.0}], dtype=object))
     with pytest.raises(DataError, match="000001.npy: unreadable .npy point file"):
         OwnRigFolder(rig)[1]
 
