@@ -13,11 +13,20 @@ from regnet_pl.demo import load_settings, main, synthetic_sets
 REPO = Path(__file__).resolve().parents[1]
 BASE = "synthetic: {}\nfit_configs: []\nexperts: {}\nout_dir: x\n"
 SETS = "synthetic: {{out: d, sets: {}}}\nfit_configs: []\nexperts: {{}}\nout_dir: x\nevaluate: {{}}\n"
+
+def valid(**changes: str) -> str:
+    """Settings that load (run from the repository root), with top-level entries replaced by ``changes``."""
+    entries = {"synthetic": "{out: d}", "fit_configs": "[conf/demo_fit.yaml]", "experts": "{e1: {}}",
+               "out_dir": "x",
+               "evaluate": "{data: [a], perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv}",
+               **changes}
+    return "".join(f"{k}: {v}\n" for k, v in entries.items())
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
 @pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml"])
-def test_shipped_demo_settings_load(name):
+def test_shipped_demo_settings_load(name, monkeypatch):
+    monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)
     assert list(settings["experts"]) == ["e1", "e2", "e3", "e4", "e5"]
     assert all(isinstance(s.get("date", ""), str) for s in synthetic_sets(settings["synthetic"]))
@@ -47,12 +56,29 @@ def test_synthetic_sets_share_out_and_workers():
     ("synthetic: {out: d, drive: 2}\nfit_configs: []\nexperts: {}\nout_dir: x\nevaluate: {}\n",
      "synthetic: unknown key\\(s\\) drive"),
     (SETS.format("[{drives: 2, date: 2011_09_28}]"), "synthetic.sets: date 20110928 is a number"),
+    # regressions: each was found only after the data generation and the five trainings, or not at all
+    (valid(fit_configs="conf/synthetic.yaml"), "fit_configs must be a non-empty list of config files, got 'conf"),
+    (valid(fit_configs="[conf/nope.yaml]"), "fit_configs: conf/nope.yaml not found"),
+    (valid(warm_start='"false"'), "warm_start must be true or false \\(unquoted\\), got 'false'"),
+    (valid(torch_threads="two"), "torch_threads must be an integer >= 1 or null, got 'two'"),
+    (valid(evaluate="{data: [a], perturbations: nope.csv}"), "evaluate.perturbations: nope.csv not found"),
+    (valid(evaluate="{data: a, perturbations: x.csv}"), "evaluate.data must be a non-empty list of drives"),
+    (valid(evaluate="{data: [a], perturbations: x.csv, filter: medain}"), "evaluate.filter must be one of median"),
+    (valid(evaluate="{data: [a], perturbations: x.csv, passes: 0}"), "evaluate.passes must be an integer >= 1"),
+    (valid(evaluate="{data: [a], perturbations: x.csv, batch_size: 0}"), "evaluate.batch_size must be an integer"),
 ])
-def test_bad_settings_name_the_file_and_key(tmp_path, text, message):
+def test_bad_settings_name_the_file_and_key(tmp_path, text, message, monkeypatch):
+    monkeypatch.chdir(REPO)
+    assert load_settings(_write(tmp_path / "ok.yaml", valid()))  # the base of the cases above loads
     path = tmp_path / "demo.yaml"
     path.write_text(text)
     with pytest.raises(ValueError, match=f"demo.yaml: {message}"):
         load_settings(path)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 @pytest.mark.slow

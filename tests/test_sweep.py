@@ -11,6 +11,7 @@ import pytest
 import yaml
 from optuna.trial import TrialState
 
+from regnet_pl.data.decalibration import fixed_decalibrations, write_perturbations
 from regnet_pl.data.synthetic.cli import main as synth_main
 from regnet_pl.sweep import CoverGridSampler, load_sweep, main, open_storage, redact
 
@@ -141,17 +142,52 @@ def test_pruned_trial_is_recorded_as_pruned(work):
     assert parent.data.metrics["trials_pruned"] == 1
 
 
+def _wide_perturbations(work: Path) -> str:
+    """Validation draws beyond the smoke expert's ±20°: refused when the fit sets up its data, after preflight."""
+    path = work / "wide_30deg.csv"
+    write_perturbations(path, fixed_decalibrations(100, 30.0, 1.5, seed=0))
+    return str(path)
+
+
 def test_failed_trial_is_recorded_as_failed(work):
-    # the grid runs width 0.125 (also the preflight's point), then -1, which RegNet rejects
+    # the grid runs the seed's own draws (also the preflight's point), then draws beyond the expert's range
     sweep = smoke_sweep(work / "fail.yaml", work / "data", n_trials=2, sampler={"type": "grid"},
-                        pruner={"type": "none"}, space={"model.width": {"choice": [0.125, -1.0]}})
+                        pruner={"type": "none"},
+                        space={"data.val_perturbations": {"choice": [None, _wide_perturbations(work)]}})
     assert run_sweep(work, sweep, "fail") == 0
     study = load(work, "fail")
     assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL]
     _, children = runs(work, "fail")
     failed = [c for c in children if c.data.tags["optuna.state"] == "FAIL"]
     assert len(failed) == 1 and failed[0].info.status == "FAILED"
-    assert "width" in failed[0].data.tags["error"]
+    assert "exceed the expert's range" in failed[0].data.tags["error"]
+
+
+def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys):
+    """It exited 0, with "0 complete, 1 failed" on stderr."""
+    sweep = smoke_sweep(work / "allfail.yaml", work / "data", n_trials=1, pruner={"type": "none"},
+                        space={"data.val_perturbations": {"choice": [_wide_perturbations(work)]}})
+    assert run_sweep(work, sweep, "allfail") == 1
+    assert "0 complete, 0 pruned, 1 failed" in capsys.readouterr().err
+    parent, _ = runs(work, "allfail")
+    assert parent.info.status == "FAILED"
+
+
+def test_preflight_tries_every_choice_and_range_end_regression(work, capsys):
+    """Only the first point was checked: a typo in a later choice failed its trials one by one."""
+    for space, message in [({"model.width": {"choice": [0.125, -1.0]}}, "space.model.width: the fit config with -1.0"),
+                           ({"model.lr": {"log_uniform": [1e-4, 2.0]}}, None),
+                           ({"model.representation": {"choice": ["euler", "quaternoin"]}},
+                            "space.model.representation: the fit config with 'quaternoin' is rejected")]:
+        sweep = smoke_sweep(work / "pre.yaml", work / "data", space=space)
+        if message is None:  # a wide but valid range passes; nothing runs here
+            from regnet_pl.sweep import preflight
+            preflight(load_sweep(sweep))
+            continue
+        assert run_sweep(work, sweep, "pre") == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(KeyError):
+        load(work, "pre")  # refused before the study was created
 
 
 def test_grid_reruns_a_point_whose_trial_failed():
@@ -171,9 +207,22 @@ def test_grid_reruns_a_point_whose_trial_failed():
     assert seen == ["a", "b", "b", "c"]
 
 
-def test_storage_spec():
-    assert isinstance(open_storage("x.journal"), optuna.storages.JournalStorage)
+def test_storage_spec(tmp_path):
+    assert isinstance(open_storage(str(tmp_path / "x.journal")), optuna.storages.JournalStorage)
+    for url in ("sqlite:x.db", "postgresql:/user@host/db"):  # regression: became journal files of that name
+        with pytest.raises(ValueError, match="looks like a database URL without '://'"):
+            open_storage(url)
     assert redact("postgresql://user:secret@127.0.0.1:5432/db") == "postgresql://user:***@127.0.0.1:5432/db"
+
+
+def test_malformed_tracking_uri_is_refused_before_the_study_regression(work, capsys):
+    """SQLAlchemy's ArgumentError came as a traceback, after the study was created in its storage."""
+    sweep = smoke_sweep(work / "uri.yaml", work / "data")
+    assert main(["--config", str(sweep), "--storage", str(work / "uri.journal"), "--study-name", "uri",
+                 "--tracking-uri", "sqlite:/nowhere/mlflow.db"]) == 2
+    assert "--tracking-uri sqlite:/nowhere/mlflow.db: cannot open the MLflow store" in capsys.readouterr().err
+    with pytest.raises(KeyError):
+        load(work, "uri")
 
 
 def test_sqlite_is_refused_for_several_workers(work, capsys):

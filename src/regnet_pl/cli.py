@@ -37,6 +37,13 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _is_bad_input(err: Exception) -> bool:
+    # Lightning is imported only by the commands that train; if it is not loaded, it raised nothing
+    lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
+    return isinstance(err, ValueError | OSError) or (
+        lightning is not None and isinstance(err, lightning.MisconfigurationException))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -55,10 +62,10 @@ def main(argv: list[str] | None = None) -> int:
 
         run_lightning_cli(argv)
         return 0
-    except (ValueError, OSError) as err:
-        # bad input (DataError is a ValueError) or an unwritable output (OSError names the path): one clear
-        # line, not a traceback
-        if os.environ.get("REGNET_DEBUG"):
+    except Exception as err:
+        # bad input (DataError is a ValueError), an unwritable output (OSError names the path) or a trainer
+        # setting Lightning refuses: one clear line, not a traceback
+        if not _is_bad_input(err) or os.environ.get("REGNET_DEBUG"):
             raise
         print(f"regnet {command}: error: {err}", file=sys.stderr)
         return 2

@@ -24,6 +24,7 @@ import yaml
 
 from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.frame import DataError
+from regnet_pl.filtering import METHODS
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "out_dir", "evaluate", "tracking_uri",
@@ -56,9 +57,48 @@ def load_settings(path: Path) -> dict[str, Any]:
         synthetic_sets(data["synthetic"])
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
-    if not isinstance(data["experts"], dict):
+    if not isinstance(data["experts"], dict) or not all(isinstance(v, dict) for v in data["experts"].values()):
         raise ValueError(f"{path}: experts must map expert names (e1 … e5) to their fit overrides")
+    _check_types(path, data)
     return data
+
+
+def _is_int(value: Any, low: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _check_types(path: Path, data: dict[str, Any]) -> None:
+    """Types and ranges of the settings, so that a wrong one fails here and not after the training."""
+    ev = data["evaluate"]
+    checks = [
+        ("fit_configs", isinstance(data["fit_configs"], list) and data["fit_configs"]
+         and all(isinstance(c, str) for c in data["fit_configs"]), "a non-empty list of config files"),
+        ("warm_start", isinstance(data.get("warm_start", False), bool), "true or false (unquoted)"),
+        ("torch_threads", data.get("torch_threads") is None or _is_int(data["torch_threads"], 1),
+         "an integer >= 1 or null"),
+        ("out_dir", isinstance(data["out_dir"], str), "a folder"),
+        ("evaluate", isinstance(ev, dict), "a mapping"),
+    ]
+    if isinstance(ev, dict):
+        checks += [
+            ("evaluate.data", isinstance(ev.get("data"), list) and ev["data"]
+             and all(isinstance(d, str) for d in ev["data"]), "a non-empty list of drives (relative to "
+             "synthetic.out)"),
+            ("evaluate.perturbations", isinstance(ev.get("perturbations"), str), "a perturbation CSV file"),
+            ("evaluate.passes", ev.get("passes") is None or _is_int(ev["passes"], 1), "an integer >= 1 or null"),
+            ("evaluate.filter", ev.get("filter", "median") in (*METHODS, "none"),
+             f"one of {', '.join((*METHODS, 'none'))}"),
+            ("evaluate.batch_size", _is_int(ev.get("batch_size", 16), 1), "an integer >= 1"),
+        ]
+    for key, ok, what in checks:
+        if not ok:
+            value = data.get(key) if "." not in key else ev.get(key.split(".", 1)[1])
+            raise ValueError(f"{path}: {key} must be {what}, got {value!r}")
+    for c in data["fit_configs"]:
+        if not Path(c).is_file():
+            raise ValueError(f"{path}: fit_configs: {c} not found")
+    if not Path(ev["perturbations"]).is_file():
+        raise ValueError(f"{path}: evaluate.perturbations: {ev['perturbations']} not found")
 
 
 def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:

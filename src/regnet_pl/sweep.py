@@ -160,9 +160,13 @@ class Param:
         return {self.name: value}
 
     def first(self) -> Any:
+        return self.extremes()[0]
+
+    def extremes(self) -> tuple[Any, ...]:
+        """Every choice, or both ends of a numeric range: the values a config check must try."""
         if self.kind == "choice":
-            return self.choices[0]
-        return int(self.low) if self.kind == "int" else self.low
+            return tuple(self.choices)
+        return (int(self.low), int(self.high)) if self.kind == "int" else (self.low, self.high)
 
 
 def _param(path: str, name: str, spec: Any) -> Param:
@@ -411,6 +415,11 @@ class CoverGridSampler(optuna.samplers.BaseSampler):
 def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
     """``spec``: an RDB URL (``postgresql://…``, ``sqlite:///…``) or a journal file path (one machine)."""
     if "://" not in spec:
+        if re.match(r"[A-Za-z][A-Za-z0-9+.-]+:", spec):  # two letters or more: not a Windows drive
+            # "sqlite:x.db" or "postgresql:/host/db" would otherwise become a journal file of that name
+            raise ValueError(f"--storage {redact(spec)}: looks like a database URL without '://' (e.g. "
+                             f"sqlite:///study.db, postgresql://user:password@host:5432/db); a journal file "
+                             f"path has no 'scheme:' prefix")
         return optuna.storages.JournalStorage(JournalFileBackend(spec))
     if spec.startswith("sqlite") and workers > 1:
         raise ValueError(
@@ -505,20 +514,27 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
 
 
 def preflight(sweep: Sweep) -> None:
-    """Build the first point's fit (model, data, trainer) and open its drives: config errors surface once,
-    before any trial."""
-    values: dict[str, Any] = {}
+    """Build the first point's fit (model, data, trainer) and open its drives, then the fit of every other
+    choice and range end, one dimension at a time: config errors surface once, before any trial."""
+    first: dict[str, Any] = {}
     for p in sweep.space.values():
-        values.update(p.fit_values(p.first()))
+        first.update(p.fit_values(p.first()))
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            cli = _fit_cli(fit_args(sweep, values, Path(tmp), False))
+            cli = _fit_cli(fit_args(sweep, first, Path(tmp), False))
             for split in ("train", "val"):
                 if cli.datamodule.entries[split]:
                     cli.datamodule.sources(split)
         except Exception as err:  # whatever stops this fit would fail every trial
             raise ValueError(f"{sweep.path}: the fit config of the first trial is rejected: "
                              f"{type(err).__name__}: {err}") from None
+        for name, p in sweep.space.items():
+            for value in p.extremes()[1:]:
+                try:
+                    _fit_cli(fit_args(sweep, {**first, **p.fit_values(value)}, Path(tmp), False))
+                except Exception as err:  # a trial that draws this value would fail
+                    raise ValueError(f"{sweep.path}: space.{name}: the fit config with {value!r} is rejected: "
+                                     f"{type(err).__name__}: {err}") from None
 
 
 class Objective:
@@ -694,8 +710,9 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
     return notes
 
 
-def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> None:
-    """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr."""
+def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> int:
+    """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr. → the number
+    of complete trials."""
     trials = study.get_trials(deepcopy=False)
     counts = Counter(t.state.name.lower() for t in trials)
     for state in ("complete", "pruned", "fail"):
@@ -715,6 +732,7 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
         client.set_tag(parent_id, "best_checkpoint", best.user_attrs.get("checkpoint", ""))
         print(f"regnet sweep: best trial {best.number}: {sweep.metric} = {best.value:.4g} with {best.params}"
               f"\n  checkpoint {best.user_attrs.get('checkpoint', '-')}", file=sys.stderr)
+    return counts.get("complete", 0)
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -789,8 +807,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
-    client = mlflow.MlflowClient(args.tracking_uri)
-
     if args.parent_run_id is not None:  # a worker spawned by --workers
         signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated worker records its trial as failed
         try:
@@ -800,6 +816,15 @@ def main(argv: list[str] | None = None) -> int:
             return 130
         return 0
 
+    try:
+        # before the study is created in its storage: a bad URI found later leaves a study without a run
+        client = mlflow.MlflowClient(args.tracking_uri)
+        client.search_experiments(max_results=1)
+    except Exception as err:  # noqa: BLE001 - whatever the store raises, the URI is what the user can fix
+        reason = (str(err).strip().splitlines() or [""])[0]
+        print(f"regnet sweep: --tracking-uri {args.tracking_uri}: cannot open the MLflow store "
+              f"({type(err).__name__}: {reason})", file=sys.stderr)
+        return 2
     try:
         preflight(sweep)
     except ValueError as err:
@@ -846,7 +871,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     finally:
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
-        summarize(study, sweep, client, parent_id)
+        if not summarize(study, sweep, client, parent_id) and code == 0:
+            # every trial failed (their tracebacks are above): a study without a result is not a success
+            status, code = "FAILED", 1
         client.set_terminated(parent_id, status)
     print(f"regnet sweep: compare the trials with `mlflow ui --backend-store-uri {args.tracking_uri}` "
           f"(experiment {study_name!r})", file=sys.stderr)

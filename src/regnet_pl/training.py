@@ -17,7 +17,7 @@ from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.models.regnet import RegNet
+from regnet_pl.models.regnet import RegNet, fit_metrics
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
@@ -83,6 +83,14 @@ class RegNetCLI(LightningCLI):
             "checkpoint.save_last": True,
         })
         parser.add_lightning_class_args(RichProgressBar, "progress_bar")
+
+    def before_fit(self) -> None:
+        # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training
+        logged = fit_metrics(getattr(self.datamodule, "val_swap_images", False))
+        for cb in self.trainer.checkpoint_callbacks:
+            if cb.monitor is not None and cb.monitor not in logged:
+                raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
+                                 f"{', '.join(logged)}")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -192,6 +193,21 @@ def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path
     return out
 
 
+PERTURBATION_PLACEHOLDERS = ("max_rotation_deg", "max_translation_m")
+
+
+def _check_placeholders(key: str, path: str | None) -> None:
+    """A perturbation path may name the expert's range only by :data:`PERTURBATION_PLACEHOLDERS`."""
+    if not path:
+        return
+    try:
+        path.format(**dict.fromkeys(PERTURBATION_PLACEHOLDERS, "0"))
+    except (KeyError, IndexError, ValueError) as err:
+        allowed = ", ".join(f"{{{p}}}" for p in PERTURBATION_PLACEHOLDERS)
+        raise ValueError(f"{key}: {path!r} has a placeholder other than {allowed} ({type(err).__name__}: "
+                         f"{err}); double a brace, {{{{ or }}}}, for a literal one") from None
+
+
 class CalibrationDataModule(L.LightningDataModule):
     """RegNet training data from any frame source (synthetic and KITTI raw by default, odometry, own rig).
 
@@ -258,6 +274,10 @@ class CalibrationDataModule(L.LightningDataModule):
             raise ValueError(f"data.min_depth must be > 0, got {min_depth!r}")
         if crop is not None and (len(crop) != 2 or min(crop) < 1):
             raise ValueError(f"data.crop must be [height, width] of positive ints, got {crop!r}")
+        if normalization_samples < 1:
+            raise ValueError(f"data.normalization_samples must be >= 1, got {normalization_samples!r}")
+        _check_placeholders("data.val_perturbations", val_perturbations)
+        _check_placeholders("data.test_perturbations", test_perturbations)
         self.save_hyperparameters()
         self.root = root
         self.entries = {"train": train or [], "val": val or [], "test": test or []}
@@ -331,8 +351,19 @@ class CalibrationDataModule(L.LightningDataModule):
         return phis
 
     # -- Lightning hooks --------------------------------------------------------------------------------
+    def _warn_on_shared_drives(self) -> None:
+        train = {p.resolve() for p in resolve_drives(self.root, self.entries["train"])}
+        for split in ("val", "test"):
+            shared = sorted(str(p) for p in resolve_drives(self.root, self.entries[split]) if p.resolve() in train)
+            if shared:
+                # an error in split files (a leak); here it may be meant, e.g. to check that a model can overfit
+                warnings.warn(f"data.{split} shares {len(shared)} drive(s) with data.train ({', '.join(shared[:3])}"
+                              f"{', ...' if len(shared) > 3 else ''}): its errors measure memorisation, not "
+                              "calibration of unseen data", stacklevel=2)
+
     def setup(self, stage: str | None = None) -> None:
         if stage in ("fit", None) and "train" not in self.datasets:
+            self._warn_on_shared_drives()
             self.datasets["train"] = TrainingSamples(self.sources("train"), self.inputs, *self.range,
                                                      seed=self.seed, cache=self.cache_frames)
             self.normalization = self.compute_normalization()

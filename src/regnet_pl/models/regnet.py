@@ -40,7 +40,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
-from regnet_pl.metrics import LiveChannels, PoseErrorMetrics
+from regnet_pl.metrics import METRIC_NAMES, LiveChannels, PoseErrorMetrics
 from regnet_pl.models.nin import STREAMS, RegNetNetwork, check_input_size, stream_channels
 
 
@@ -52,6 +52,17 @@ def euclidean_loss(pred: Tensor, target: Tensor) -> Tensor:
 def _check_positive(name: str, value: float) -> None:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def fit_metrics(swap_images: bool = False) -> tuple[str, ...]:
+    """The metric names :class:`RegNet` logs in ``fit`` (``val_swapped/*`` and the camera ratios only with
+    ``data.val_swap_images``)."""
+    names = ["train/loss", "val/loss", *(f"val/{m}" for m in METRIC_NAMES),
+             *(f"val/{s}_live_channels" for s in STREAMS)]
+    if swap_images:
+        names += [*(f"val_swapped/{m}" for m in METRIC_NAMES), "val/camera_ratio_rotation",
+                  "val/camera_ratio_translation"]
+    return tuple(names)
 
 
 class RegNet(L.LightningModule):
