@@ -64,13 +64,39 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     (["--model.f", "0"], "f must be"),
     (["--data.scale", "0.01"], "input_size"),
     (["--model.init", "orthogonal"], "init must be one of kaiming, xavier"),
+    # regressions: a traceback after the first epoch, a traceback before it, a KeyError traceback in setup,
+    # numpy's "negative dimensions" error
+    (["--checkpoint.monitor", "val/los"], "checkpoint.monitor: RegNet logs no metric 'val/los'; one of train/loss"),
+    (["--checkpoint.mode", "minimize"], "`mode` can be min, max but got minimize"),
+    (["--data.val_perturbations", "p_{max_rotation}.csv"],
+     "data.val_perturbations: 'p_{max_rotation}.csv' has a placeholder other than {max_rotation_deg}"),
+    (["--data.normalization_samples", "-3"], "data.normalization_samples must be >= 1, got -3"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
                                                          override, message):
     monkeypatch.chdir(tmp_path)
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *override)]) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
     assert not (tmp_path / "ckpt").exists()
+
+
+def test_camera_ratio_is_a_monitor_only_with_swapped_images(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monitor = ["--checkpoint.monitor", "val/camera_ratio_translation", "--checkpoint.mode", "max"]
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *monitor)]) == 2
+    assert "RegNet logs no metric 'val/camera_ratio_translation'" in capsys.readouterr().err
+    cli = run_lightning_cli(smoke_args(tiny_synthetic_root, tmp_path, *monitor, "--data.val_swap_images", "true"),
+                            run=False)
+    cli.before_fit()  # accepted
+
+
+def test_validating_on_a_training_drive_warns(tiny_synthetic_root, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    train = "2011_09_26/2011_09_26_drive_0001_sync"
+    cli = run_lightning_cli(smoke_args(tiny_synthetic_root, tmp_path, f"--data.val=[{train}]"), run=False)
+    with pytest.warns(UserWarning, match=r"data.val shares 1 drive\(s\) with data.train .*memorisation"):
+        cli.datamodule.setup("fit")
 
 
 def test_regression_disabling_the_progress_bar_drops_the_rich_bar(tiny_synthetic_root, tmp_path, monkeypatch):
