@@ -236,6 +236,15 @@ def test_from_yaml_resolves_an_mlflow_runs_uri(tmp_path, monkeypatch):
     ("checkpoints: [e1.ckpt]\n", r"c.yaml: a cascade file is a mapping with an 'experts' list"),
     ("experts: [e1.ckpt]\nrepresentaton: euler\n", r"c.yaml: unknown key\(s\) \['representaton'\]"),
     ("experts: [bad.ckpt]\n", r"c.yaml: expert bad.ckpt: .*bad.ckpt: cannot read as a checkpoint"),
+    # regressions: an unknown key was ignored, a fractional kernel cut to an integer, and a file's
+    # preprocessing other than the checkpoint's used without a word
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 3, "
+     "min_depth: 1.0, dense: 5}}]\n", r"experts\[0\] preprocessing: unknown key\(s\) \['dense'\]"),
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 3.7, "
+     "min_depth: 1.0}}]\n", r"densify_kernel must be an odd integer, got 3.7"),
+    ("experts: [{checkpoint: e1.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 5, "
+     "min_depth: 1.0}}]\n", r"e1.ckpt: the cascade file's preprocessing .*densify_kernel=5.* differs from the one "
+                            r"the checkpoint was trained with, .*densify_kernel=3"),
 ])
 def test_bad_cascade_files_fail_with_a_clear_message(tmp_path, monkeypatch, text, message):
     monkeypatch.chdir(tmp_path)

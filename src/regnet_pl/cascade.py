@@ -18,7 +18,8 @@ A cascade file (``conf/cascade/*.yaml``) names its experts in stage order::
 
 Preprocessing (crop, scale, densify kernel, minimum depth) comes from each expert's checkpoint (the
 DataModule's hyperparameters Lightning stores in it), so an expert trained at scale 0.25 sees a 0.25-scale
-projection. A ``preprocessing`` mapping in the cascade file is only needed for checkpoints that lack them.
+projection. A ``preprocessing`` mapping in the cascade file is only needed for checkpoints that lack them;
+for one that has them it must agree (a checkpoint knows only the inputs it was trained on).
 
 One input for the whole cascade: all experts must share the crop (frames are cropped once, by the
 source: ``open_source(path, crop=cascade.crop)``); scale, densify kernel and minimum depth may differ per
@@ -57,6 +58,7 @@ DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 _MLFLOW_SCHEMES = ("runs:/", "models:/", "mlflow-artifacts:/")
 _FILE_KEYS = {"name", "representation", "tracking_uri", "experts"}
 _EXPERT_KEYS = {"name", "checkpoint", "preprocessing"}
+_PREPROCESSING_KEYS = ("crop", "scale", "densify_kernel", "min_depth")
 
 
 class CascadeError(ValueError):
@@ -86,12 +88,19 @@ class Preprocessing:
     min_depth: float
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str) -> Preprocessing:
-        """From the DataModule's hyperparameters (or a cascade file's ``preprocessing``); errors name
-        ``where``."""
+    def from_mapping(cls, values: Mapping[str, Any], where: str, strict: bool = False) -> Preprocessing:
+        """From the DataModule's hyperparameters (or, ``strict``: nothing else in it, a cascade file's
+        ``preprocessing``); errors name ``where``."""
         missing = [k for k in ("scale", "densify_kernel", "min_depth") if k not in values]
         if missing:
             raise CascadeError(f"{where}: preprocessing lacks {', '.join(missing)}")
+        unknown = sorted(set(values) - set(_PREPROCESSING_KEYS)) if strict else []
+        if unknown:
+            raise CascadeError(f"{where}: unknown key(s) {unknown}; expected {', '.join(_PREPROCESSING_KEYS)}")
+        kernel = values["densify_kernel"]
+        if isinstance(kernel, bool) or not isinstance(kernel, int | float) or kernel != int(kernel):
+            # int(3.7) would quietly run with 3
+            raise CascadeError(f"{where}: densify_kernel must be an odd integer, got {kernel!r}")
         crop = values.get("crop")
         try:
             crop = None if crop is None else (int(crop[0]), int(crop[1]))
@@ -153,17 +162,24 @@ class Expert:
         path = os.fspath(path)
         source = source or path
         model = RegNet.load_expert(path)
+        # mmap: reading the DataModule's few values does not load the weights a second time
+        dm = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("datamodule_hyper_parameters")
+        stored = None
+        if isinstance(dm, Mapping) and all(k in dm for k in ("scale", "densify_kernel", "min_depth")):
+            stored = Preprocessing.from_mapping(dm, f"{source} (datamodule_hyper_parameters)")
         if preprocessing is None:
-            # mmap: reading the DataModule's few values does not load the weights a second time
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            dm = checkpoint.get("datamodule_hyper_parameters")
-            if not isinstance(dm, Mapping):
+            if stored is None:
                 raise CascadeError(
                     f"{source}: the checkpoint stores no DataModule hyperparameters (crop, scale, "
                     f"densify_kernel, min_depth); give them as 'preprocessing' for this expert in the "
                     f"cascade file"
                 )
-            preprocessing = Preprocessing.from_mapping(dm, f"{source} (datamodule_hyper_parameters)")
+            preprocessing = stored
+        elif stored is not None and stored != preprocessing:
+            # the expert only knows the inputs it was trained on: another densify kernel or min_depth would
+            # run without a word and give worse estimates
+            raise CascadeError(f"{source}: the cascade file's preprocessing {preprocessing} differs from the one "
+                               f"the checkpoint was trained with, {stored}; leave 'preprocessing' out")
         expert = cls.from_model(model, preprocessing, name, source)
         if expert.input_size is not None and preprocessing.crop is not None:
             expected = preprocessing.network_size(preprocessing.crop)
@@ -325,7 +341,7 @@ class Cascade:
             if prep is not None:
                 if not isinstance(prep, Mapping):
                     raise CascadeError(f"{spot}: 'preprocessing' must be a mapping")
-                prep = Preprocessing.from_mapping(prep, f"{spot} preprocessing")
+                prep = Preprocessing.from_mapping(prep, f"{spot} preprocessing", strict=True)
             ref = str(entry["checkpoint"])
             with resolve_checkpoint(ref, uri, where) as local:
                 try:
