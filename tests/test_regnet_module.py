@@ -94,7 +94,7 @@ def _trainer(tmp_path, **kwargs) -> L.Trainer:
         ({"max_translation_m": float("nan")}, "max_translation_m"),
         ({"f": 0.0}, "^f must"),
         ({"f": -100.0}, "^f must"),
-        ({"input_size": (16, 192)}, r"input_size \(height, width\) = \(16, 192\) is smaller"),
+        ({"input_size": (16, 192)}, r"input_size \(data.crop × data.scale .*\) .* = \(16, 192\) is smaller"),
         ({"input_size": (64,)}, "input_size must be"),
         ({"input_size": (64.5, 192)}, "input_size must be"),
         ({"width": 0.0}, "^width"),

@@ -108,7 +108,7 @@ class RegNet(L.LightningModule):
         ):
             raise ValueError(f"input_size must be (height, width) in pixels, got {input_size!r}")
         input_size = (int(input_size[0]), int(input_size[1]))
-        check_input_size(*input_size, key="input_size")
+        check_input_size(*input_size, key="input_size (data.crop × data.scale when trained by regnet fit)")
         _check_positive("width", width)
         _check_positive("depth_width", depth_width)
         _check_positive("lr", lr)
