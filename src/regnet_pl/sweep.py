@@ -710,9 +710,9 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
     return notes
 
 
-def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> int:
-    """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr. → the number
-    of complete trials."""
+def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> Counter:
+    """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr. → the trial
+    counts by state (``complete``, ``pruned``, ``fail``, ...)."""
     trials = study.get_trials(deepcopy=False)
     counts = Counter(t.state.name.lower() for t in trials)
     for state in ("complete", "pruned", "fail"):
@@ -732,7 +732,7 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
         client.set_tag(parent_id, "best_checkpoint", best.user_attrs.get("checkpoint", ""))
         print(f"regnet sweep: best trial {best.number}: {sweep.metric} = {best.value:.4g} with {best.params}"
               f"\n  checkpoint {best.user_attrs.get('checkpoint', '-')}", file=sys.stderr)
-    return counts.get("complete", 0)
+    return counts
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -871,8 +871,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     finally:
         study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
-        if not summarize(study, sweep, client, parent_id) and code == 0:
-            # every trial failed (their tracebacks are above): a study without a result is not a success
+        counts = summarize(study, sweep, client, parent_id)
+        if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
+            # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
             status, code = "FAILED", 1
         client.set_terminated(parent_id, status)
     print(f"regnet sweep: compare the trials with `mlflow ui --backend-store-uri {args.tracking_uri}` "

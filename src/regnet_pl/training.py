@@ -88,9 +88,9 @@ class RegNetCLI(LightningCLI):
         # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training
         logged = fit_metrics(getattr(self.datamodule, "val_swap_images", False))
         for cb in self.trainer.checkpoint_callbacks:
-            if cb.monitor is not None and cb.monitor not in logged:
+            if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
-                                 f"{', '.join(logged)}")
+                                 f"{', '.join(logged)} (or Lightning's epoch, step)")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
