@@ -100,14 +100,12 @@ def _load_npy(path: Path) -> np.ndarray:
     try:
         with path.open("rb") as fh:
             is_npy = fh.read(6) == b"\x93NUMPY"
-        if not is_npy:
-            # np.load takes any other bytes for a pickle and says to allow_pickle: wrong advice for a scan
-            raise DataError(f"{path}: not a .npy file (no NumPy header); save points with np.save")
-        array = np.load(path, allow_pickle=False)
+        # np.load takes any other bytes for a pickle and says to allow_pickle: wrong advice for a scan
+        array = np.load(path, allow_pickle=False) if is_npy else None
     except (OSError, ValueError) as err:
-        if isinstance(err, DataError):
-            raise
         raise DataError(f"{path}: unreadable .npy point file ({err})") from err
+    if array is None:
+        raise DataError(f"{path}: not a .npy file (no NumPy header); save points with np.save")
     if array.ndim != 2 or array.shape[1] not in (3, 4):
         raise DataError(f"{path}: points have shape {array.shape}, expected N×3 (x,y,z) or N×4 (x,y,z,r)")
     if not np.issubdtype(array.dtype, np.floating):
