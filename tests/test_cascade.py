@@ -242,6 +242,8 @@ def test_from_yaml_resolves_an_mlflow_runs_uri(tmp_path, monkeypatch):
      "min_depth: 1.0, dense: 5}}]\n", r"experts\[0\] preprocessing: unknown key\(s\) \['dense'\]"),
     ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 3.7, "
      "min_depth: 1.0}}]\n", r"densify_kernel must be an odd integer, got 3.7"),
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: .inf, "
+     "min_depth: 1.0}}]\n", r"densify_kernel must be an odd integer, got inf"),
     ("experts: [{checkpoint: e1.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 5, "
      "min_depth: 1.0}}]\n", r"e1.ckpt: the cascade file's preprocessing .*densify_kernel=5.* differs from the one "
                             r"the checkpoint was trained with, .*densify_kernel=3"),

@@ -14,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 BASE = "synthetic: {}\nfit_configs: []\nexperts: {}\nout_dir: x\n"
 SETS = "synthetic: {{out: d, sets: {}}}\nfit_configs: []\nexperts: {{}}\nout_dir: x\nevaluate: {{}}\n"
 
+
 def valid(**changes: str) -> str:
     """Settings that load (run from the repository root), with top-level entries replaced by ``changes``."""
     entries = {"synthetic": "{out: d}", "fit_configs": "[conf/demo_fit.yaml]", "experts": "{e1: {}}",
@@ -21,6 +22,13 @@ def valid(**changes: str) -> str:
                "evaluate": "{data: [a], perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv}",
                **changes}
     return "".join(f"{k}: {v}\n" for k, v in entries.items())
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
@@ -33,6 +41,13 @@ def test_shipped_demo_settings_load(name, monkeypatch):
     for config in settings["fit_configs"]:
         assert (REPO / config).is_file(), config
     assert (REPO / settings["evaluate"]["perturbations"]).is_file()
+
+
+def test_null_overrides_and_a_null_filter_load(tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    text = valid(experts="{e1: {}, e3: null}",
+                 evaluate="{data: [a], perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv, filter: null}")
+    assert load_settings(_write(tmp_path / "demo.yaml", text))["experts"]["e3"] is None
 
 
 def test_synthetic_sets_share_out_and_workers():
@@ -66,6 +81,7 @@ def test_synthetic_sets_share_out_and_workers():
     (valid(evaluate="{data: [a], perturbations: x.csv, filter: medain}"), "evaluate.filter must be one of median"),
     (valid(evaluate="{data: [a], perturbations: x.csv, passes: 0}"), "evaluate.passes must be an integer >= 1"),
     (valid(evaluate="{data: [a], perturbations: x.csv, batch_size: 0}"), "evaluate.batch_size must be an integer"),
+    (valid(experts="{e1: {}, e2: 3}"), "experts must map expert names"),
 ])
 def test_bad_settings_name_the_file_and_key(tmp_path, text, message, monkeypatch):
     monkeypatch.chdir(REPO)
@@ -74,11 +90,6 @@ def test_bad_settings_name_the_file_and_key(tmp_path, text, message, monkeypatch
     path.write_text(text)
     with pytest.raises(ValueError, match=f"demo.yaml: {message}"):
         load_settings(path)
-
-
-def _write(path: Path, text: str) -> Path:
-    path.write_text(text)
-    return path
 
 
 @pytest.mark.slow

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import stat
 
+import numpy as np
 import pytest
 import torch
 
@@ -62,3 +63,13 @@ def test_check_output_path_refuses_a_read_only_folder(tmp_path, monkeypatch):
         check_output_path(locked / "x.csv", "--csv", folder=False)
     with pytest.raises(ValueError, match=f"--out {locked}: {locked} is not writable"):
         check_output_path(locked, "--out", folder=True)
+
+
+def test_intrinsics_allow_rounding_noise_but_not_a_projective_row():
+    from regnet_pl.data.files import check_intrinsics
+
+    K = np.array([[700.0, 0.1, 600.0], [1e-13, 700.0, 170.0], [0.0, 0.0, 0.9999999999999999]])
+    assert check_intrinsics(K, "calib").shape == (3, 3)  # skew and rounding noise, as calibration tools write
+    K[2, 2] = 2.0
+    with pytest.raises(ValueError, match=r"calib: K must be \[\[fx, s, cx\]"):
+        check_intrinsics(K, "calib")

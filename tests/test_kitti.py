@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from regnet_pl.data.files import _grey_to_rgb8
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.kitti import (
     KittiOdometrySequence,
@@ -270,6 +271,21 @@ def test_16_bit_grey_image_is_not_read_as_white_regression(kitti_sample_root: Pa
     loaded = KittiRawDrive(tmp_path, DATE, DRIVE)[0].image
     assert loaded.dtype == np.uint8 and loaded.shape == (*grey.shape, 3)
     np.testing.assert_array_equal(loaded, np.repeat(grey[..., None], 3, axis=2))
+
+
+def test_12_bit_data_in_a_16_bit_image_warns_and_8_bit_values_in_mode_i_are_kept(
+        kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    image = folder / "image_02/data/0000000000.png"
+    grey = np.asarray(Image.open(image).convert("L"))
+    image.unlink()
+    Image.fromarray(grey.astype(np.uint16) * 16).save(image)  # 12-bit values
+    with pytest.warns(UserWarning, match=rf"{image}: 16-bit image whose values stay below 4096"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+    # older Pillow reads 16-bit PNGs as 32-bit "I"; one holding 8-bit values keeps them (this Pillow cannot
+    # write such a PNG, so the conversion is called directly)
+    np.testing.assert_array_equal(_grey_to_rgb8(grey.astype(np.int32), "I", image)[..., 2], grey)
+    np.testing.assert_array_equal(_grey_to_rgb8(grey.astype(np.int32) * 257, "I", image)[..., 0], grey)
 
 
 def test_dot_files_are_not_frames(kitti_sample_root: Path, tmp_path: Path) -> None:

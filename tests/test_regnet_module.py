@@ -15,6 +15,7 @@ from regnet_pl.geometry import check_rigid, encode, params_to_se3
 from regnet_pl.metrics import METRIC_NAMES
 from regnet_pl.models import RegNet, euclidean_loss
 from regnet_pl.models.nin import CAFFE_RGB_LAYERS, NiNBlock
+from regnet_pl.models.regnet import fit_metrics
 
 SIZE = (64, 192)
 SMALL = {"input_size": SIZE, "width": 0.25}
@@ -275,6 +276,9 @@ def test_validation_with_swapped_images_logs_the_camera_ratio(tmp_path):
     # without the key nothing is logged for it
     plain = _trainer(tmp_path).validate(model, dataloaders=DataLoader(data, batch_size=2), verbose=False)[0]
     assert not any(k.startswith("val_swapped/") or "camera_ratio" in k for k in plain)
+    # fit_metrics (what checkpoint.monitor and a sweep's objective may name) is what validation logs
+    assert set(same) == set(fit_metrics(swap_images=True)) - {"train/loss"}
+    assert set(plain) == set(fit_metrics()) - {"train/loss"}
 
 
 def test_validation_logs_live_stream_channels_and_warns_when_the_rgb_stream_is_dead(tmp_path, recwarn):

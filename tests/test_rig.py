@@ -180,7 +180,7 @@ def test_rig_npy_nan_and_garbage(rig: Path) -> None:
     with pytest.raises(DataError, match=r"000001.npy: not a .npy file \(no NumPy header\); save points with np.save"):
         OwnRigFolder(rig)[1]
     np.save(rig / "points" / "000001.npy", np.array([{"x": 1.0}], dtype=object))
-    with pytest.raises(DataError, match="000001.npy: unreadable .npy point file"):
+    with pytest.raises(DataError, match="000001.npy: holds Python objects, not a float array of points$"):
         OwnRigFolder(rig)[1]
 
 

@@ -212,6 +212,7 @@ def test_storage_spec(tmp_path):
     for url in ("sqlite:x.db", "postgresql:/user@host/db"):  # regression: became journal files of that name
         with pytest.raises(ValueError, match="looks like a database URL without '://'"):
             open_storage(url)
+    assert isinstance(open_storage(str(tmp_path / "study:v2.journal")), optuna.storages.JournalStorage)
     assert redact("postgresql://user:secret@127.0.0.1:5432/db") == "postgresql://user:***@127.0.0.1:5432/db"
 
 

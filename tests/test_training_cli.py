@@ -119,6 +119,15 @@ def test_regression_last_ckpt_is_the_final_step_when_the_monitored_value_did_not
     assert load("best.ckpt")["global_step"] == 2 and load("last.ckpt")["global_step"] == 4
 
 
+def test_only_errors_about_the_users_input_become_one_line():
+    from regnet_pl.cli import _is_bad_input
+
+    assert _is_bad_input(ValueError("data.crop must be ..."))
+    assert _is_bad_input(IsADirectoryError(21, "Is a directory", "results"))  # names the path
+    assert not _is_bad_input(OSError(28, "No space left on device"))  # keeps its traceback
+    assert not _is_bad_input(KeyError("a bug"))
+
+
 def test_python_dash_m_and_help():
     out = subprocess.run([sys.executable, "-m", "regnet_pl", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0

@@ -98,7 +98,7 @@ class Preprocessing:
         if unknown:
             raise CascadeError(f"{where}: unknown key(s) {unknown}; expected {', '.join(_PREPROCESSING_KEYS)}")
         kernel = values["densify_kernel"]
-        if isinstance(kernel, bool) or not isinstance(kernel, int | float) or kernel != int(kernel):
+        if isinstance(kernel, bool) or not isinstance(kernel, int | float) or not float(kernel).is_integer():
             # int(3.7) would quietly run with 3
             raise CascadeError(f"{where}: densify_kernel must be an odd integer, got {kernel!r}")
         crop = values.get("crop")
@@ -165,7 +165,7 @@ class Expert:
         # mmap: reading the DataModule's few values does not load the weights a second time
         dm = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("datamodule_hyper_parameters")
         stored = None
-        if isinstance(dm, Mapping) and all(k in dm for k in ("scale", "densify_kernel", "min_depth")):
+        if isinstance(dm, Mapping) and (preprocessing is None or all(k in dm for k in _PREPROCESSING_KEYS[1:])):
             stored = Preprocessing.from_mapping(dm, f"{source} (datamodule_hyper_parameters)")
         if preprocessing is None:
             if stored is None:

@@ -38,10 +38,13 @@ def _usage() -> str:
 
 
 def _is_bad_input(err: Exception) -> bool:
+    # an OSError about a path the user gave; a dropped connection or a full disk keeps its traceback
+    if isinstance(err, ValueError | FileNotFoundError | NotADirectoryError) or (
+            isinstance(err, OSError) and err.filename is not None):
+        return True
     # Lightning is imported only by the commands that train; if it is not loaded, it raised nothing
     lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
-    return isinstance(err, ValueError | OSError) or (
-        lightning is not None and isinstance(err, lightning.MisconfigurationException))
+    return lightning is not None and isinstance(err, lightning.MisconfigurationException)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -57,7 +57,8 @@ def load_settings(path: Path) -> dict[str, Any]:
         synthetic_sets(data["synthetic"])
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
-    if not isinstance(data["experts"], dict) or not all(isinstance(v, dict) for v in data["experts"].values()):
+    if not isinstance(data["experts"], dict) or not all(v is None or isinstance(v, dict)
+                                                        for v in data["experts"].values()):
         raise ValueError(f"{path}: experts must map expert names (e1 … e5) to their fit overrides")
     _check_types(path, data)
     return data
@@ -86,8 +87,8 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
              "synthetic.out)"),
             ("evaluate.perturbations", isinstance(ev.get("perturbations"), str), "a perturbation CSV file"),
             ("evaluate.passes", ev.get("passes") is None or _is_int(ev["passes"], 1), "an integer >= 1 or null"),
-            ("evaluate.filter", ev.get("filter", "median") in (*METHODS, "none"),
-             f"one of {', '.join((*METHODS, 'none'))}"),
+            ("evaluate.filter", ev.get("filter", "median") in (*METHODS, "none", None),
+             f"one of {', '.join((*METHODS, 'none'))} (or null)"),
             ("evaluate.batch_size", _is_int(ev.get("batch_size", 16), 1), "an integer >= 1"),
         ]
     for key, ok, what in checks:

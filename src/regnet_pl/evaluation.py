@@ -88,6 +88,11 @@ REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~
 FORMAT_VERSION = 4
 
 
+def default_plots_dir(out: Path) -> Path:
+    """Where the plots go without --plots-dir: ``<results stem>_plots/`` beside the results JSON."""
+    return out.with_name(out.stem + "_plots")
+
+
 def refine_cascade(run: ProtocolRun, filtered: tuple[Tensor, Tensor], sources: Sequence[FrameSource],
                    method: str, window: int, filter_method: str, search: baselines.SearchConfig,
                    device: torch.device | str = "cpu", progress: bool = True) -> tuple[ProtocolRun,
@@ -217,7 +222,7 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
     """Table, plots, MLflow run (unless no URI) and JSON (if ``out``) of finished ``results``."""
     print_tables(results, console)
     with tempfile.TemporaryDirectory(prefix="regnet-eval-") as tmp:
-        plot_dir = plots_dir or (out.with_name(out.stem + "_plots") if out else Path(tmp))
+        plot_dir = plots_dir or (default_plots_dir(out) if out else Path(tmp))
         files = make_plots(run, filtered, plot_dir, min_depth)
         results["plots"] = [str(f) for f in files] if (plots_dir or out) else [f.name for f in files]
         if tracking_uri:
@@ -412,7 +417,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # before the protocol runs: a bad --out found after an hour of evaluation loses the hour
         if args.out is not None:
             check_output_path(args.out, "--out", folder=False)
-        plots_dir = args.plots_dir or (args.out.with_name(args.out.stem + "_plots") if args.out else None)
+        plots_dir = args.plots_dir or (default_plots_dir(args.out) if args.out else None)
         if plots_dir is not None:
             check_output_path(plots_dir, "--plots-dir" if args.plots_dir else "--out's plots folder", folder=True)
         if args.method == "cascade":

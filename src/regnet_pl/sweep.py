@@ -54,8 +54,7 @@ from optuna_integration import PyTorchLightningPruningCallback
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
-from regnet_pl.metrics import METRIC_NAMES
-from regnet_pl.models.regnet import RegNet
+from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.training import DEFAULT_TRACKING_URI, RegNetCLI, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
@@ -81,7 +80,7 @@ PRUNERS = {
     "hyperband": optuna.pruners.HyperbandPruner,
     "threshold": optuna.pruners.ThresholdPruner,
 }
-OBJECTIVE_METRICS = ("train/loss", "val/loss", *(f"val/{m}" for m in METRIC_NAMES))
+OBJECTIVE_METRICS = fit_metrics()
 
 
 # --------------------------------------------------------------------------------------- sweep file
@@ -415,7 +414,7 @@ class CoverGridSampler(optuna.samplers.BaseSampler):
 def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
     """``spec``: an RDB URL (``postgresql://…``, ``sqlite:///…``) or a journal file path (one machine)."""
     if "://" not in spec:
-        if re.match(r"[A-Za-z][A-Za-z0-9+.-]+:", spec):  # two letters or more: not a Windows drive
+        if re.match(r"(sqlite|postgres(ql)?|mysql|mariadb|oracle|mssql)(\+\w+)?:", spec):
             # "sqlite:x.db" or "postgresql:/host/db" would otherwise become a journal file of that name
             raise ValueError(f"--storage {redact(spec)}: looks like a database URL without '://' (e.g. "
                              f"sqlite:///study.db, postgresql://user:password@host:5432/db); a journal file "
@@ -522,6 +521,7 @@ def preflight(sweep: Sweep) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         try:
             cli = _fit_cli(fit_args(sweep, first, Path(tmp), False))
+            cli.before_fit()  # what `regnet fit` checks before training (checkpoint.monitor)
             for split in ("train", "val"):
                 if cli.datamodule.entries[split]:
                     cli.datamodule.sources(split)

@@ -34,18 +34,26 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
                     f"{expected_size[0]}x{expected_size[1]}"
                 )
             if im.mode.startswith("I"):
-                # 16-bit grey ("I;16", or "I" in older Pillow): convert("RGB") clips every value above 255 to
-                # white; keep the top 8 bits, as PIL already does for 16-bit colour PNGs
-                grey = np.asarray(im)
-                if grey.min() < 0 or grey.max() > 65535:
-                    raise DataError(f"{path}: integer image with values outside 0..65535 (mode {im.mode!r})")
-                grey = (grey.astype(np.uint16) >> 8).astype(np.uint8)
-                return np.repeat(grey[..., None], 3, axis=2)
+                return _grey_to_rgb8(np.asarray(im), im.mode, path)
             # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
             # (not asarray) so the frame is writable, which torch.from_numpy wants.
             return np.array(im if im.mode == "RGB" else im.convert("RGB"))
     except (UnidentifiedImageError, OSError, SyntaxError) as err:
         raise DataError(f"{path}: unreadable image ({err})") from err
+
+
+def _grey_to_rgb8(grey: np.ndarray, mode: str, path: Path) -> np.ndarray:
+    """H×W×3 uint8 from an integer grey image: 16-bit ("I;16", or "I" in older Pillow) by its top 8 bits, as
+    PIL reads 16-bit colour PNGs; convert("RGB") would clip every value above 255 to white."""
+    top = int(grey.max()) if grey.size else 0
+    if grey.min() < 0 or top > 65535:
+        raise DataError(f"{path}: integer image with values outside 0..65535 (mode {mode!r})")
+    if mode.startswith("I;16") or top > 255:
+        if top < 4096:
+            warnings.warn(f"{path}: 16-bit image whose values stay below 4096 (12-bit data?) reads almost black "
+                          "by its top 8 bits; save it scaled to the full 16 bits or as 8-bit", stacklevel=4)
+        grey = grey.astype(np.uint16) >> 8
+    return np.repeat(grey.astype(np.uint8)[..., None], 3, axis=2)
 
 
 def image_header_size(path: Path) -> tuple[int, int]:
@@ -103,6 +111,8 @@ def _load_npy(path: Path) -> np.ndarray:
         # np.load takes any other bytes for a pickle and says to allow_pickle: wrong advice for a scan
         array = np.load(path, allow_pickle=False) if is_npy else None
     except (OSError, ValueError) as err:
+        if "Object arrays" in str(err):
+            raise DataError(f"{path}: holds Python objects, not a float array of points") from None
         raise DataError(f"{path}: unreadable .npy point file ({err})") from err
     if array is None:
         raise DataError(f"{path}: not a .npy file (no NumPy header); save points with np.save")
@@ -214,7 +224,8 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
         raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
     if K.shape != (3, 3) or not np.isfinite(K).all():
         raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
-    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+    # a tolerance: calibration tools write 1e-13 for a zero and 0.9999999999999999 for a one
+    if max(abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1])) > 1e-9 * max(1.0, abs(K[0, 0])) or abs(K[2, 2] - 1) > 1e-9:
         raise DataError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DataError(f"{where}: K's focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
