@@ -63,7 +63,7 @@ bench: $(STAMP)
 bench-gpu:
 	bench/gpu.sh $(BENCH_ARGS)
 
-# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2-2.5 h on 2 CPU cores at BUDGET=1): trains the five
+# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2.5 h on 2 CPU cores at BUDGET=1): trains the five
 # experts on synthetic drives, evaluates them (±20°/1.5 m and ±10°/0.25 m, synthetic and the KITTI sample)
 # beside the edge / MI baselines; bench/results/accuracy.json (accuracy_budget<B>.json for BUDGET != 1)
 BUDGET ?= 1

@@ -1,9 +1,9 @@
 # `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on
 # synthetic drives, then evaluated on held-out drives. Same keys as conf/demo.yaml; the budget is the step
-# counts below (BUDGET=0.5 scales them all). Measured at BUDGET=0.5 on the 2-core Xeon (cpu_small, batch 8,
-# one torch thread + one data worker): 8-12 min to generate the drives, 42.5k steps in 58 min (12-19 steps/s,
-# the machine shared with other runs), 82 min in all; the full budget, 85k steps, is ~1.5-2 h of training
-# and ~2-2.5 h with data generation and evaluation. On a GPU, run the same drives and steps at full size
+# counts below (BUDGET=0.5 scales them all). Measured (cpu_small, batch 8, one torch thread + one data worker):
+# the full budget, 85k steps, in 2 h 12 min of training and the paper's protocol on the 2-core AMD EPYC
+# (12.5 steps/s; 2 h 22 min in all without the baselines); BUDGET=0.5 in 58 min of training on the 2-core
+# Xeon, 82 min in all; 8-12 min more to generate the drives. On a GPU, run the same drives and steps at full size
 # with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
 synthetic:
   out: data/synthetic_bench
