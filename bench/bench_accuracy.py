@@ -103,6 +103,15 @@ def _previous_training_time(path: Path, result: dict[str, Any]) -> float | None:
         return None
 
 
+def result_name(config: Path, budget: float) -> str:
+    """The stem of the result file: ``accuracy[_<variant>][_budget<b>]``, where a config other than
+    ``conf/bench_accuracy.yaml`` (``bench_accuracy_<variant>.yaml``) names the variant, so that a variant's run
+    never overwrites the reference run's record."""
+    variant = config.stem.removeprefix("bench_accuracy").strip("_")
+    name = f"accuracy_{variant}" if variant else "accuracy"
+    return name if budget == 1.0 else f"{name}_budget{budget:g}"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--config", type=Path, default=REPO / "conf" / "bench_accuracy.yaml")
@@ -177,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         "evaluations": evaluations,
         "wall_s": time.perf_counter() - t0,
     }
-    name = "accuracy" if args.budget == 1.0 else f"accuracy_budget{args.budget:g}"
+    name = result_name(args.config, args.budget)
     if args.skip_training:
         result["budget"]["wall_s_synthetic_training_and_paper_protocol"] = _previous_training_time(
             RESULTS / f"{name}.json", result)

@@ -79,7 +79,8 @@ def datamodule(d: dict) -> list[str]:
 def accuracy(d: dict) -> list[str]:
     b = d["budget"]
     wall = b.get("wall_s_synthetic_training_and_paper_protocol")
-    out = [f"budget {b['fraction']:g} × conf/bench_accuracy.yaml: {b['total_steps']} steps "
+    config = f"conf/{Path(d['config']).name}" if d.get("config") else "conf/bench_accuracy.yaml"
+    out = [f"budget {b['fraction']:g} × {config}: {b['total_steps']} steps "
            f"({', '.join(f'{k} {v}' for k, v in b['steps'].items())})"
            + (f", {wall / 60:.0f} min for data + training + the paper protocol" if wall else "")
            + f"; paper {d['paper']['rotation_axis_mean_deg']}° / {d['paper']['translation_axis_mean_cm']} cm "
@@ -142,7 +143,7 @@ def main() -> int:
                   f"machine: {m.get('cpu_model', '?')}{gpu_name}, torch {m.get('torch', '?')}, threads "
                   f"{m.get('torch_threads', '?')}, load {m.get('load_average', '?')}", ""]
         try:
-            rows = FORMATS.get(path.stem.split("_budget")[0], generic)(data)
+            rows = FORMATS.get(path.stem.split("_")[0], generic)(data)
         except (KeyError, TypeError) as err:
             rows = [f"(unexpected layout: {err!r})", *generic(data)]
         lines += [f"- {r}" for r in rows] + [""]

@@ -48,3 +48,16 @@ def test_skip_training_keeps_the_training_time_of_the_same_config_and_steps(tmp_
     assert bench._previous_training_time(tmp_path / "missing.json", result) is None
     previous.write_text("{truncated")
     assert bench._previous_training_time(previous, result) is None
+
+
+def test_a_variant_config_records_under_its_own_name_and_never_overwrites_the_reference(load_bench):
+    bench = load_bench("bench_accuracy")
+    conf = REPO / "conf"
+    assert bench.result_name(conf / "bench_accuracy.yaml", 1.0) == "accuracy"
+    assert bench.result_name(conf / "bench_accuracy.yaml", 0.5) == "accuracy_budget0.5"
+    assert bench.result_name(conf / "bench_accuracy_fscaled.yaml", 1.0) == "accuracy_fscaled"
+    assert bench.result_name(conf / "bench_accuracy_fscaled.yaml", 0.25) == "accuracy_fscaled_budget0.25"
+    summary = load_bench("summary")
+    result = {"config": "/elsewhere/conf/bench_accuracy_fscaled.yaml", "target_met": False, "paper": bench.PAPER,
+              "budget": {"fraction": 0.5, "total_steps": 8, "steps": {"e1": 8}}, "evaluations": {}}
+    assert summary.accuracy(result)[0].startswith("budget 0.5 × conf/bench_accuracy_fscaled.yaml: 8 steps")

@@ -596,6 +596,13 @@ def test_rerun_skips_complete_drives_and_refuses_other_ones(kitti_out):
         generate(kitti_out, drives=1, frames=FRAMES + 1, seed=0, progress=False)
 
 
+def test_rerun_over_complete_drives_says_so_in_one_line_not_one_per_drive(kitti_out, capsys):
+    generate(kitti_out, drives=2, frames=FRAMES, seed=0, progress=True)
+    printed = "".join(capsys.readouterr())
+    assert f"2 of 2 drives ({DATE}) already complete, skipped" in printed
+    assert "drive_0001_sync" not in printed
+
+
 def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
     foreign = tmp_path / "a" / DATE / f"{DATE}_drive_0001_sync" / "image_02"
     foreign.mkdir(parents=True)

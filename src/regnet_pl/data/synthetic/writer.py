@@ -259,10 +259,14 @@ def generate(
     total = drives * frames
     with tqdm(total=total, desc="regnet synth", unit="frame", disable=not progress) as bar:
         bar.update(sum(frames - len(todo) for *_, todo, _ in plan))
-        for _, _, folder, todo, complete in plan:
-            if progress and (complete or len(todo) < frames):
-                state = "complete, skipped" if complete else f"resumed ({frames - len(todo)} frames kept)"
-                bar.write(f"regnet synth: {folder}: {state}")
+        if progress:
+            # one line for all complete drives: a rerun over 400 written drives would otherwise print 400
+            skipped = sum(complete for *_, complete in plan)
+            if skipped:
+                bar.write(f"regnet synth: {out_dir}: {skipped} of {drives} drives ({date}) already complete, skipped")
+            for _, _, folder, todo, complete in plan:
+                if not complete and len(todo) < frames:
+                    bar.write(f"regnet synth: {folder}: resumed ({frames - len(todo)} frames kept)")
 
         def done(n: int) -> None:
             bar.update(n)
