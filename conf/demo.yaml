@@ -1,5 +1,7 @@
 # `regnet demo` / `make demo`: synthetic data → five experts trained briefly on the CPU → the offline cascade
 # evaluated with the paper's protocol on the held-out drive → MLflow. Paths are relative to the repo root.
+# A variant can start with `extends: <settings file>` and give only what differs: mappings merge key by key
+# (an expert's overrides add to the base file's), anything else replaces (conf/bench_accuracy_fscaled.yaml).
 
 # regnet_pl.data.synthetic.generate arguments: the drives conf/synthetic.yaml trains on
 # (0001-0002 train, 0003 validation, 0004 test); drives already generated are kept. Several sets of drives

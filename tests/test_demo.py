@@ -32,7 +32,7 @@ def _write(path: Path, text: str) -> Path:
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
-@pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml"])
+@pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml", "bench_accuracy_fscaled.yaml"])
 def test_shipped_demo_settings_load(name, monkeypatch):
     monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)
@@ -48,6 +48,23 @@ def test_null_overrides_and_a_null_filter_load(tmp_path, monkeypatch):
     text = valid(experts="{e1: {}, e3: null}",
                  evaluate="{data: [a], perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv, filter: null}")
     assert load_settings(_write(tmp_path / "demo.yaml", text))["experts"]["e3"] is None
+
+
+def test_extends_merges_the_base_file_key_by_key(tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    base = load_settings(REPO / "conf" / "bench_accuracy.yaml")
+    variant = load_settings(REPO / "conf" / "bench_accuracy_fscaled.yaml")
+    assert variant["experts"]["e3"] == {**base["experts"]["e3"], "model.f": 40.0}  # overrides add up
+    assert variant["out_dir"] == "runs/bench_fscaled"
+    assert {k: v for k, v in variant.items() if k not in ("experts", "out_dir")} == \
+        {k: v for k, v in base.items() if k not in ("experts", "out_dir")}
+    loop = _write(tmp_path / "loop.yaml", f"extends: {tmp_path / 'loop.yaml'}\n")
+    with pytest.raises(ValueError, match="loop.yaml: extends itself"):
+        load_settings(loop)
+    with pytest.raises(ValueError, match="nope.yaml: demo settings not found \\(extended by .*v.yaml\\)"):
+        load_settings(_write(tmp_path / "v.yaml", "extends: nope.yaml\n"))
+    with pytest.raises(ValueError, match="v.yaml: extends must be one settings file"):
+        load_settings(_write(tmp_path / "v.yaml", "extends: [a.yaml, b.yaml]\n"))
 
 
 def test_synthetic_sets_share_out_and_workers():

@@ -33,16 +33,39 @@ _EVAL_KEYS = {"data", "perturbations", "passes", "filter", "batch_size"}
 _SET_KEYS = {"drives", "frames", "seed", "date", "rig"}
 
 
-def load_settings(path: Path) -> dict[str, Any]:
-    """``conf/demo.yaml``-style settings; a ValueError names the file and the key that is wrong."""
+def _read_settings(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """One settings file as a mapping, with the file named in its ``extends`` (a path relative to the working
+    directory, as ``fit_configs`` are) underneath: mappings merge key by key at every level (so an expert's
+    overrides add to the base file's), anything else replaces the base's value."""
     if not path.is_file():
-        raise ValueError(f"{path}: demo settings not found")
+        raise ValueError(f"{path}: demo settings not found" + (f" (extended by {chain[-1]})" if chain else ""))
+    if path.resolve() in chain:
+        raise ValueError(f"{path}: extends itself through {' → '.join(str(p) for p in chain)}")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as err:
         raise ValueError(f"{path}: not valid YAML ({err})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of settings")
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ValueError(f"{path}: extends must be one settings file, got {base!r}")
+    return _merge(_read_settings(Path(base), (*chain, path.resolve())), data)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        both = isinstance(value, dict) and isinstance(base.get(key), dict)
+        out[key] = _merge(base[key], value) if both else value
+    return out
+
+
+def load_settings(path: Path) -> dict[str, Any]:
+    """``conf/demo.yaml``-style settings; a ValueError names the file and the key that is wrong."""
+    data = _read_settings(path)
     for key, allowed in (("", _KEYS), ("evaluate.", _EVAL_KEYS)):
         section = data if not key else data.get("evaluate") or {}
         unknown = set(section) - allowed
