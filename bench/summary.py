@@ -129,6 +129,11 @@ FORMATS: dict[str, Callable[[dict], list[str]]] = {
 }
 
 
+def kind(stem: str) -> str:
+    """The formatter's key of a result file: ``accuracy_fscaled_budget0.5`` → ``accuracy``."""
+    return stem.split("_")[0]
+
+
 def main() -> int:
     lines = ["# Benchmark results", "",
              "Written by `bench/summary.py` from `bench/results/*.json` (`make bench`). Absolute times depend on",
@@ -143,7 +148,7 @@ def main() -> int:
                   f"machine: {m.get('cpu_model', '?')}{gpu_name}, torch {m.get('torch', '?')}, threads "
                   f"{m.get('torch_threads', '?')}, load {m.get('load_average', '?')}", ""]
         try:
-            rows = FORMATS.get(path.stem.split("_")[0], generic)(data)
+            rows = FORMATS.get(kind(path.stem), generic)(data)
         except (KeyError, TypeError) as err:
             rows = [f"(unexpected layout: {err!r})", *generic(data)]
         lines += [f"- {r}" for r in rows] + [""]

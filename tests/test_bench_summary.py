@@ -14,7 +14,7 @@ RESULTS = sorted(p for p in (REPO / "bench" / "results").glob("*.json") if not p
 @pytest.mark.parametrize("path", RESULTS, ids=[p.stem for p in RESULTS])
 def test_each_committed_result_has_a_formatter_that_reads_it(load_bench, path):
     summary = load_bench("summary")
-    kind = path.stem.split("_budget")[0]
+    kind = summary.kind(path.stem)
     assert kind in summary.FORMATS, f"{path.name}: no formatter in bench/summary.py (it would print raw keys)"
     rows = summary.FORMATS[kind](json.loads(path.read_text()))  # a KeyError here: the layout changed
     assert rows and all(isinstance(r, str) and r for r in rows)
