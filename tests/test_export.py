@@ -260,3 +260,28 @@ def test_whole_cascade_as_torch_export_and_onnx(cascade_file, frames, tmp_path, 
     with torch.no_grad():
         got = program(*inputs)
     torch.testing.assert_close(got[0] if isinstance(got, tuple) else got, expected, atol=1e-5, rtol=0)
+
+
+def test_batch_norm_expert_trained_by_regnet_fit_exports_to_torchscript_and_onnx(tiny_synthetic_root, tmp_path):
+    """`--model.norm batch` end to end: regnet fit, then every export format gives the checkpoint's outputs
+    (eval-mode BatchNorm: the running statistics, whatever the batch)."""
+    from regnet_pl.training import run_lightning_cli
+
+    ckpt_dir = tmp_path / "ckpt"
+    run_lightning_cli(["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
+                       f"--checkpoint.dirpath={ckpt_dir}", "--trainer.logger=false", "--model.norm=batch"])
+    ckpt = ckpt_dir / "last.ckpt"
+    model = RegNet.load_expert(ckpt)
+    assert model.hparams.norm == "batch"
+    formats = ["torchscript", "export"] + (["onnx"] if HAS_ONNX and HAS_ORT else [])
+    assert main(["export", "--checkpoint", str(ckpt), "--format", *formats, "--out", str(tmp_path / "out")]) == 0
+    h, w = model.hparams.input_size
+    g = torch.Generator().manual_seed(4)
+    image = torch.rand(3, 3, h, w, generator=g)
+    depth = torch.rand(3, 1, h, w, generator=g) * (torch.rand(3, 1, h, w, generator=g) < 0.1)
+    with torch.no_grad():
+        raw = model(image, depth)
+    for fmt, suffix in (("torchscript", ".pt"), ("export", ".pt2"), ("onnx", ".onnx")):
+        if fmt in formats:
+            got_raw, _ = load_program(tmp_path / "out" / f"20deg_1.5m{suffix}", fmt)(image, depth)
+            torch.testing.assert_close(got_raw, raw, atol=1e-5, rtol=0, msg=fmt)

@@ -1,4 +1,5 @@
-"""RegNet's network: shapes, minimum input size, ReLU placement, Kaiming/Xavier init, NiN ImageNet weight loading."""
+"""RegNet's network: shapes, minimum input size, ReLU placement, Kaiming/Xavier init, BatchNorm, NiN ImageNet weight
+loading."""
 
 from __future__ import annotations
 
@@ -170,9 +171,86 @@ def test_unknown_init_is_refused():
         RegNetNetwork(8, input_size=SMALL, init="orthogonal")
 
 
-def test_load_rgb_weights_round_trip(tmp_path):
+def _stream_outputs(net: RegNetNetwork, batch: int) -> dict[str, torch.Tensor]:
+    image, depth = _inputs(batch, SMALL)
+    with torch.no_grad():
+        return {"rgb": net.rgb(image), "depth": net.depth(depth)}
+
+
+def test_batch_norm_sits_between_every_convolution_and_its_relu():
+    torch.manual_seed(0)
+    net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm="batch")
+    convs = [m for m in net.modules() if isinstance(m, nn.Conv2d)]
+    norms = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
+    assert len(norms) == len(convs) == 27
+    assert [n.num_features for n in norms] == [c.out_channels for c in convs]
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in RegNetNetwork(8, input_size=SMALL, width=0.25).modules())
+    block = net.rgb[0]
+    seen = {}
+    # a copy: the in-place ReLU after it overwrites the output
+    block.norms[0].register_forward_hook(lambda _m, _a, out: seen.update(x=out.detach().clone()))
+    net.train()
+    net(*_inputs(8, SMALL))
+    # in training every channel before its ReLU has zero mean and unit variance over the batch
+    x = seen["x"].double()
+    torch.testing.assert_close(x.mean((0, 2, 3)), torch.zeros(x.shape[1], dtype=torch.float64), atol=1e-5, rtol=0)
+    torch.testing.assert_close(x.var((0, 2, 3), unbiased=False), torch.ones(x.shape[1], dtype=torch.float64),
+                               atol=1e-3, rtol=0)
+
+
+def test_regression_batch_norm_keeps_every_stream_channel_live_in_training():
+    # the CPU benches' RGB stream ended with every channel zero on every image (dead ReLUs); a bias pushed far
+    # negative kills a plain stream, while BatchNorm re-centres each channel on the batch
+    for norm, live in (("none", False), ("batch", True)):
+        torch.manual_seed(0)
+        net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm=norm).train()
+        with torch.no_grad():
+            net.rgb[-1].convs[-1].bias.fill_(-1e3)
+        out = _stream_outputs(net, 8)["rgb"]
+        assert bool((out.amax((0, 2, 3)) > 0).all()) is live, norm
+
+
+def test_batch_norm_in_eval_mode_treats_each_item_alone():
+    torch.manual_seed(0)
+    net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm="batch")
+    image, depth = _inputs(4, SMALL)
+    net.train()
+    with torch.no_grad():
+        net(image, depth)  # moves the running statistics
+    net.eval()
+    with torch.no_grad():
+        together = net(image, depth)
+        alone = torch.cat([net(image[i : i + 1], depth[i : i + 1]) for i in range(4)])
+    torch.testing.assert_close(alone, together, rtol=1e-5, atol=1e-5)
+
+
+def test_batch_norm_block_gradient_float64():
+    torch.manual_seed(0)
+    block = NiNBlock(2, 3, 3, padding=1, norm="batch").double().train()
+    x = torch.randn(4, 2, 5, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(block, (x,), eps=1e-6, atol=1e-6)
+
+
+def test_batch_norm_network_trains_every_parameter():
+    torch.manual_seed(0)
+    net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm="batch").train()
+    net(*_inputs(4, SMALL)).pow(2).sum().backward()
+    grads = {name: p.grad.abs().max().item() for name, p in net.named_parameters()}
+    # a bias just before BatchNorm is cancelled by its mean subtraction: no gradient but rounding
+    cancelled = {name for name in grads if ".convs." in name and name.endswith("bias")}
+    assert all(grads[name] < 1e-3 for name in cancelled)
+    assert all(grads[name] > 1e-1 for name in set(grads) - cancelled), grads
+
+
+def test_unknown_norm_is_refused():
+    with pytest.raises(ValueError, match="norm must be one of none, batch, got 'layer'"):
+        RegNetNetwork(8, input_size=SMALL, norm="layer")
+
+
+@pytest.mark.parametrize("norm", ["none", "batch"])
+def test_load_rgb_weights_round_trip(tmp_path, norm):
     source = RegNetNetwork(8, input_size=SMALL)
-    target = RegNetNetwork(8, input_size=SMALL)
+    target = RegNetNetwork(8, input_size=SMALL, norm=norm)
     depth_before = {k: v.clone() for k, v in target.depth.state_dict().items()}
     state = _caffe_state(source)
     state["conv4-1024.weight"] = torch.zeros(1024, 384, 3, 3)  # last NiN block: present but unused
@@ -181,6 +259,7 @@ def test_load_rgb_weights_round_trip(tmp_path):
     target.load_rgb_weights(path, input_convention="rgb_01")
     for key, value in source.rgb.state_dict().items():
         torch.testing.assert_close(target.rgb.state_dict()[key], value, rtol=0, atol=0)
+    assert all(n.weight.eq(1).all() for n in target.rgb.modules() if isinstance(n, nn.BatchNorm2d))
     for key, value in target.depth.state_dict().items():
         torch.testing.assert_close(value, depth_before[key], rtol=0, atol=0)
 

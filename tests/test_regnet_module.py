@@ -103,6 +103,7 @@ def _trainer(tmp_path, **kwargs) -> L.Trainer:
         ({"lr": 0.0}, "^lr"),
         ({"eps": -1e-8}, "^eps"),
         ({"betas": (1.0, 0.999)}, "^betas"),
+        ({"norm": "group"}, "^norm must be one of none, batch"),
     ],
 )
 def test_bad_hparams_raise_naming_the_key(kwargs, error):
@@ -315,6 +316,8 @@ def test_freeze_rgb_trains_everything_but_the_rgb_stream(tmp_path):
         RegNet(freeze_rgb=True, **SMALL)
     torch.manual_seed(0)
     weights = _rgb_weights_file(RegNet(**SMALL), tmp_path / "rgb.pt")
+    with pytest.raises(ValueError, match="freeze_rgb needs norm='none'.*BatchNorm statistics"):
+        RegNet(rgb_weights=weights, freeze_rgb=True, norm="batch", **SMALL)
     model = RegNet(rgb_weights=weights, freeze_rgb=True, lr=1e-3, **SMALL)
     start = {k: v.clone() for k, v in model.network.state_dict().items()}
     ckpt = ModelCheckpoint(dirpath=tmp_path, save_last=True)
@@ -329,3 +332,29 @@ def test_freeze_rgb_trains_everything_but_the_rgb_stream(tmp_path):
     restored = RegNet.load_expert(tmp_path / "last.ckpt")
     assert restored.hparams.freeze_rgb is True and restored.hparams.rgb_weights == weights
     torch.testing.assert_close(restored.network.state_dict()["rgb.4.convs.2.weight"], after["rgb.4.convs.2.weight"])
+
+
+def test_batch_norm_expert_round_trips_with_its_running_statistics_and_the_ema(tmp_path):
+    """norm='batch' with the demo's EMA callback: the checkpoint holds the averaged running statistics, and
+    the restored eval-mode expert gives the trained one's outputs."""
+    from lightning.pytorch.callbacks import EMAWeightAveraging
+
+    torch.manual_seed(0)
+    dm = FakeDataModule("dual_quaternion", n=4, batch_size=2)
+    model = RegNet(norm="batch", lr=1e-3, **SMALL)
+    fresh = model.network.rgb[0].norms[0].running_var.clone()
+    ckpt = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    trainer = _trainer(tmp_path, max_steps=4, limit_val_batches=1, enable_checkpointing=True,
+                       callbacks=[ckpt, EMAWeightAveraging(decay=0.5)])
+    trainer.fit(model, datamodule=dm)
+    restored = RegNet.load_expert(tmp_path / "last.ckpt")
+    assert restored.hparams.norm == "batch" and not restored.training
+    stats = restored.network.rgb[0].norms[0]
+    assert not torch.equal(stats.running_var, fresh) and stats.num_batches_tracked > 0
+    saved = torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    torch.testing.assert_close(stats.running_mean, saved["network.rgb.0.norms.0.running_mean"])
+    with torch.no_grad():
+        out = restored(dm.data.image, dm.data.depth)
+        alone = restored(dm.data.image[:1], dm.data.depth[:1])
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(alone, out[:1], rtol=1e-5, atol=1e-5)  # eval mode: no batch statistics

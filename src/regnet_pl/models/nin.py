@@ -21,6 +21,10 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   126 M at stride 32), in the spirit of the paper's "low-memory network"; flattening rather than
   global pooling keeps where in the image features matched, which the regression needs.
 * ReLU follows every layer except the final FC layer, whose output is the raw representation.
+* Normalisation (``norm``): ``"none"`` (default) is the paper's NiN, which has none. ``"batch"`` puts a
+  BatchNorm2d between every convolution and its ReLU, a departure from
+  the paper for short from-scratch schedules: it keeps every ReLU's input centred, so a stream's channels
+  cannot all go negative on every image (the dead RGB stream of the CPU benchmarks).
 * Initialisation (``init``): ``"kaiming"`` (default) draws every weight followed by a ReLU from
   He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), biases zero, so activations
   keep their scale through the 14 layers; ``"xavier"`` (Glorot uniform, Caffe's ``xavier``) shrinks
@@ -49,6 +53,7 @@ CAFFE_RGB_LAYERS: tuple[tuple[str, str, str], ...] = (
 )
 INPUT_CONVENTIONS: tuple[str, ...] = ("caffe_bgr_255", "rgb_01")
 INITS: tuple[str, ...] = ("kaiming", "xavier")
+NORMS: tuple[str, ...] = ("none", "batch")
 
 # (out_channels, kernel, stride, padding) of the three NiN ImageNet blocks kept per stream.
 _STREAM_BLOCKS: tuple[tuple[int, int, int, int], ...] = ((96, 11, 4, 0), (256, 5, 1, 2), (384, 3, 1, 1))
@@ -65,6 +70,7 @@ class NiNBlock(nn.Module):
     """One k×k convolution followed by ``n_1x1`` 1×1 convolutions, ReLU after each.
 
     ``final_relu=False`` leaves the last convolution linear (for a block that ends a network).
+    ``norm="batch"``: BatchNorm2d between each convolution and its ReLU (module docstring).
     """
 
     def __init__(
@@ -76,26 +82,37 @@ class NiNBlock(nn.Module):
         padding: int = 0,
         n_1x1: int = 2,
         final_relu: bool = True,
+        norm: str = "none",
     ) -> None:
         super().__init__()
         if n_1x1 < 0:
             raise ValueError(f"n_1x1 must be >= 0, got {n_1x1}")
+        _check_norm(norm)
+        # convolutions keep their bias under BatchNorm (which cancels it) so NiN ImageNet files still load
         convs = [nn.Conv2d(in_ch, out_ch, kernel, stride=stride, padding=padding)]
         convs += [nn.Conv2d(out_ch, out_ch, 1) for _ in range(n_1x1)]
         self.convs = nn.ModuleList(convs)
+        self.norms = nn.ModuleList(nn.BatchNorm2d(out_ch) for _ in convs) if norm == "batch" else None
         self.final_relu = final_relu
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.convs) - 1
         for i, conv in enumerate(self.convs):
             x = conv(x)
+            if self.norms is not None:
+                x = self.norms[i](x)
             if i < last or self.final_relu:
                 # in place is safe: a convolution's backward needs its input, not its output
                 x = F.relu(x, inplace=True)
         return x
 
 
-def nin_stream(in_ch: int, multiplier: float) -> nn.Sequential:
+def _check_norm(norm: str) -> None:
+    if norm not in NORMS:
+        raise ValueError(f"norm must be one of {', '.join(NORMS)}, got {norm!r}")
+
+
+def nin_stream(in_ch: int, multiplier: float, norm: str = "none") -> nn.Sequential:
     """One stream: the three NiN ImageNet blocks (max pools between), ``multiplier`` × their channels."""
     layers: list[nn.Module] = []
     ch = in_ch
@@ -103,7 +120,7 @@ def nin_stream(in_ch: int, multiplier: float) -> nn.Sequential:
         if i > 0:
             layers.append(nn.MaxPool2d(3, stride=2, ceil_mode=True))
         out = _scaled(out, multiplier)
-        layers.append(NiNBlock(ch, out, k, s, p))
+        layers.append(NiNBlock(ch, out, k, s, p, norm=norm))
         ch = out
     return nn.Sequential(*layers)
 
@@ -183,6 +200,7 @@ class RegNetNetwork(nn.Module):
     depth_width: depth-stream channels relative to the RGB stream's.
     fusion_channels, fc_hidden: feature-matching channels and hidden FC size at ``width=1``.
     init: weight initialisation, one of :data:`INITS` (module docstring).
+    norm: normalisation after each convolution, one of :data:`NORMS` (module docstring).
     """
 
     def __init__(
@@ -194,8 +212,10 @@ class RegNetNetwork(nn.Module):
         fusion_channels: int = 512,
         fc_hidden: int = 512,
         init: str = "kaiming",
+        norm: str = "none",
     ) -> None:
         super().__init__()
+        _check_norm(norm)
         if init not in INITS:
             raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
         if representation_dim < 1:
@@ -206,15 +226,15 @@ class RegNetNetwork(nn.Module):
             raise ValueError(f"depth_width must be > 0, got {depth_width}")
         self.input_size = (int(input_size[0]), int(input_size[1]))
 
-        self.rgb = nin_stream(3, width)
-        self.depth = nin_stream(1, width * depth_width)
+        self.rgb = nin_stream(3, width, norm)
+        self.depth = nin_stream(1, width * depth_width, norm)
         rgb_ch = _scaled(_STREAM_BLOCKS[-1][0], width)
         depth_ch = _scaled(_STREAM_BLOCKS[-1][0], width * depth_width)
         fusion_ch = _scaled(fusion_channels, width)
         blocks: list[nn.Module] = []
         ch = rgb_ch + depth_ch
         for _ in range(_FUSION_BLOCKS):
-            blocks.append(NiNBlock(ch, fusion_ch, *_FUSION_CONV))
+            blocks.append(NiNBlock(ch, fusion_ch, *_FUSION_CONV, norm=norm))
             ch = fusion_ch
         self.matching = nn.Sequential(*blocks)
 
@@ -227,8 +247,10 @@ class RegNetNetwork(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Weights by ``self.init`` (module docstring), zero biases."""
+        """Weights by ``self.init`` (module docstring), zero biases, BatchNorm at identity."""
         for m in self.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.reset_parameters()
             if isinstance(m, nn.Conv2d | nn.Linear):
                 if self.init == "xavier":
                     nn.init.xavier_uniform_(m.weight)

@@ -80,6 +80,9 @@ class RegNet(L.LightningModule):
         Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
     freeze_rgb: train everything but the RGB stream, which keeps the weights it starts with (``rgb_weights``,
         or a warm start's); needs ``rgb_weights``, since a frozen random stream would never learn.
+    norm: ``"none"`` (the paper's NiN) or ``"batch"`` (BatchNorm after every convolution; see
+        :mod:`regnet_pl.models.nin`). Not with ``freeze_rgb``: training would still move the frozen stream's
+        BatchNorm statistics.
     """
 
     def __init__(
@@ -97,6 +100,7 @@ class RegNet(L.LightningModule):
         rgb_weights: str | None = None,
         init: str = "kaiming",
         freeze_rgb: bool = False,
+        norm: str = "none",
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -118,10 +122,14 @@ class RegNet(L.LightningModule):
         betas = (float(betas[0]), float(betas[1]))
         if freeze_rgb and rgb_weights is None:
             raise ValueError("freeze_rgb needs rgb_weights: a frozen randomly initialised RGB stream never learns")
+        if freeze_rgb and norm != "none":
+            raise ValueError(f"freeze_rgb needs norm='none': with norm={norm!r} training would still move the "
+                             f"frozen RGB stream's BatchNorm statistics")
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
-            output_dim(representation), input_size=input_size, width=width, depth_width=depth_width, init=init
+            output_dim(representation), input_size=input_size, width=width, depth_width=depth_width, init=init,
+            norm=norm,
         )
         with torch.no_grad():
             # The targets are symmetric around "no decalibration", so start the regression there: with
