@@ -64,6 +64,7 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     (["--model.f", "0"], "f must be"),
     (["--data.scale", "0.01"], "input_size"),
     (["--model.init", "orthogonal"], "init must be one of kaiming, xavier"),
+    (["--model.norm", "group"], "norm must be one of none, batch, got 'group'"),
     # regressions: a traceback after the first epoch, a traceback before it, a KeyError traceback in setup,
     # numpy's "negative dimensions" error
     (["--checkpoint.monitor", "val/los"], "checkpoint.monitor: RegNet logs no metric 'val/los'; one of train/loss"),
