@@ -102,7 +102,7 @@ class NiNBlock(nn.Module):
             if self.norms is not None:
                 x = self.norms[i](x)
             if i < last or self.final_relu:
-                # in place is safe: a convolution's backward needs its input, not its output
+                # in place is safe: neither a convolution's nor BatchNorm's backward needs its output
                 x = F.relu(x, inplace=True)
         return x
 
