@@ -171,12 +171,6 @@ def test_unknown_init_is_refused():
         RegNetNetwork(8, input_size=SMALL, init="orthogonal")
 
 
-def _stream_outputs(net: RegNetNetwork, batch: int) -> dict[str, torch.Tensor]:
-    image, depth = _inputs(batch, SMALL)
-    with torch.no_grad():
-        return {"rgb": net.rgb(image), "depth": net.depth(depth)}
-
-
 def test_batch_norm_sits_between_every_convolution_and_its_relu():
     torch.manual_seed(0)
     net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm="batch")
@@ -206,7 +200,7 @@ def test_regression_batch_norm_keeps_every_stream_channel_live_in_training():
         net = RegNetNetwork(8, input_size=SMALL, width=0.25, norm=norm).train()
         with torch.no_grad():
             net.rgb[-1].convs[-1].bias.fill_(-1e3)
-        out = _stream_outputs(net, 8)["rgb"]
+            out = net.rgb(_inputs(8, SMALL)[0])
         assert bool((out.amax((0, 2, 3)) > 0).all()) is live, norm
 
 

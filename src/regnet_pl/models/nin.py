@@ -22,9 +22,9 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   global pooling keeps where in the image features matched, which the regression needs.
 * ReLU follows every layer except the final FC layer, whose output is the raw representation.
 * Normalisation (``norm``): ``"none"`` (default) is the paper's NiN, which has none. ``"batch"`` puts a
-  BatchNorm2d between every convolution and its ReLU, a departure from
-  the paper for short from-scratch schedules: it keeps every ReLU's input centred, so a stream's channels
-  cannot all go negative on every image (the dead RGB stream of the CPU benchmarks).
+  BatchNorm2d between every convolution and its ReLU, a departure from the paper: it keeps every ReLU's input
+  centred, so a stream's channels cannot all go negative on every image (the dead RGB stream of the CPU
+  benchmarks; with it the accuracy bench's cascade uses the camera, README).
 * Initialisation (``init``): ``"kaiming"`` (default) draws every weight followed by a ReLU from
   He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), biases zero, so activations
   keep their scale through the 14 layers; ``"xavier"`` (Glorot uniform, Caffe's ``xavier``) shrinks
@@ -215,7 +215,6 @@ class RegNetNetwork(nn.Module):
         norm: str = "none",
     ) -> None:
         super().__init__()
-        _check_norm(norm)
         if init not in INITS:
             raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
         if representation_dim < 1:
