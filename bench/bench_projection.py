@@ -120,10 +120,10 @@ def _median_ms(fn, setup, repeats: int, warmup: int) -> float:
 
 STAGES = (
     "matrices (NumPy, host): K·T, 5 affine rows",
-    "transform: bmm, 3 rows x N",
+    "transform: NumPy matmul (one BLAS thread), 3 rows x N",
     "z + field-of-view test (fused, loose), N",
     "compaction: nonzero, N",
-    "candidates: gather + u/v rows (mm), k",
+    "candidates: gather + u/v rows (matmul), k",
     "u/v rounding + exact bounds test, k",
     "z-buffer: zero image + scatter_reduce_ amax",
     f"dilation: densify {KERNEL}x{KERNEL} (cv2.dilate)",
@@ -134,22 +134,21 @@ def _staged_run(pts: torch.Tensor, K: torch.Tensor, T: torch.Tensor, size: tuple
                 md: float) -> list[float]:
     """project_inverse_depth + densify on the CPU path, stage by stage, with a clock between stages."""
     t = [time.perf_counter()]
-    B, N, C = pts.shape
-    A = torch.from_numpy(proj._weights(K, T, size, C)).to(pts.dtype)
+    p = pts.numpy()
+    A = proj._weights(K, T, size, p.shape[2]).astype(p.dtype)
     t.append(time.perf_counter())
-    rows = proj._transform(pts, A[:, :3])
+    r = proj._transform_numpy(p, A[:, :3])
     t.append(time.perf_counter())
-    r = rows.numpy()
     keep = proj._loose_test_numpy(r, md, None)
     t.append(time.perf_counter())
     idx = np.flatnonzero(keep)
     t.append(time.perf_counter())
     Z = np.take(r[:, 2].reshape(-1), idx)
-    xy = proj._candidate_xy(pts, A, torch.from_numpy(idx)).numpy()
+    xy = proj._candidate_xy_numpy(p, A, idx)
     t.append(time.perf_counter())
     flat, inv = proj._pixel_index_numpy(xy, Z, None, size)
     t.append(time.perf_counter())
-    depth = proj._zbuffer(torch.from_numpy(flat), torch.from_numpy(inv), (B, *size))
+    depth = proj._zbuffer(torch.from_numpy(flat), torch.from_numpy(inv), (p.shape[0], *size))
     t.append(time.perf_counter())
     proj.densify(depth[0], KERNEL)
     t.append(time.perf_counter())
@@ -162,8 +161,8 @@ def profile(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, i
 
     Stages run back to back as in the real call (so each pays the cache misses the previous ones cause:
     they touch ~8 MB, an L2 holds 2 MB), with a clock between them; median per stage. Also: the whole
-    loose test → pixel indices part on the CPU fast path and on the device-generic torch path (what runs
-    on a GPU), each timed alone on this CPU.
+    transform → pixel indices part on the CPU fast path and on the device-generic torch path (what runs
+    on a GPU), and the transform alone in NumPy and in torch, each timed alone on this CPU.
     """
     md = 0.1
     pts, K_t, T_t = torch.from_numpy(points)[None], torch.from_numpy(K), torch.from_numpy(T)
@@ -174,18 +173,27 @@ def profile(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, i
     stages["sum of stage medians"] = float(np.median(runs, axis=0).sum())
     stages["median of totals"] = float(np.median(runs.sum(axis=1)))
 
-    A = torch.from_numpy(proj._weights(K, T, size, pts.shape[-1])).float()
-    new_rows = lambda: proj._transform(pts, A[:, :3])  # noqa: E731
+    A = proj._weights(K, T, size, pts.shape[-1]).astype(np.float32)
+    A_t = torch.from_numpy(A)
+    p = pts.numpy()
+    none = lambda: None  # noqa: E731
     paths = {
-        "cpu_fast_path_numpy": _median_ms(lambda r: proj._indices_numpy(r, pts, A, size, md, None),
-                                          new_rows, repeats, warmup),
-        "generic_torch_path": _median_ms(lambda r: proj._indices_torch(r, pts, A, size, md, None),
-                                         new_rows, repeats, warmup),
+        "cpu_fast_path_numpy": _median_ms(lambda _: proj._indices_numpy(p, A, size, md, None), none, repeats,
+                                          warmup),
+        "generic_torch_path": _median_ms(
+            lambda _: proj._indices_torch(proj._transform(pts, A_t[:, :3]), pts, A_t, size, md, None), none,
+            repeats, warmup),
     }
-    keep = proj._loose_test_numpy(new_rows().numpy(), md, None)
+    transform = {
+        "numpy_matmul_one_blas_thread": _median_ms(lambda _: proj._transform_numpy(p, A[:, :3]), none, repeats,
+                                                   warmup),
+        "torch_bmm": _median_ms(lambda _: proj._transform(pts, A_t[:, :3]), none, repeats, warmup),
+    }
+    keep = proj._loose_test_numpy(proj._transform_numpy(p, A[:, :3]), md, None)
     depth = proj.project_inverse_depth(pts[0], K_t, T_t, size, md)
     return {"stages_ms": stages, "points": len(points), "candidates": int(keep.sum()),
-            "pixels_filled": int((depth > 0).sum()), "test_to_indices_ms": paths}
+            "pixels_filled": int((depth > 0).sum()), "transform_to_indices_ms": paths,
+            "transform_ms": transform}
 
 
 def warm_allocator() -> str:
@@ -265,9 +273,11 @@ def main(argv: list[str] | None = None) -> int:
     print("\nprofile of regnet_pl on the real frame (median ms per stage, CPU path):")
     for name, ms in result["profile"]["stages_ms"].items():
         print(f"  {name:<52}{ms:>8.3f}")
-    paths = result["profile"]["test_to_indices_ms"]
-    print(f"  loose test -> pixel indices: CPU fast path {paths['cpu_fast_path_numpy']:.3f} ms, "
+    paths, transform = result["profile"]["transform_to_indices_ms"], result["profile"]["transform_ms"]
+    print(f"  transform -> pixel indices: CPU fast path {paths['cpu_fast_path_numpy']:.3f} ms, "
           f"generic torch path {paths['generic_torch_path']:.3f} ms")
+    print(f"  transform alone: NumPy matmul {transform['numpy_matmul_one_blas_thread']:.3f} ms, "
+          f"torch bmm {transform['torch_bmm']:.3f} ms")
     print(f"\ntargets (real frame, regnet_pl): <= {TARGET_MS} ms "
           f"{'met' if result['meets_targets']['time'] else 'MISSED'}, >= {TARGET_SPEEDUP}x naive "
           f"{'met' if result['meets_targets']['speedup'] else 'MISSED'}; wrote {path}")

@@ -11,12 +11,12 @@ if [ -z "$py" ]; then
   if [ -x .venv/bin/python ]; then py=.venv/bin/python; else py=python3; fi
 fi
 export PYTHONPATH="src${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
-# fail in a second, not after torch has loaded: an image with a CUDA torch often lacks roma and pykitti
-# (pure-Python wheels: `pip install roma pykitti`)
+# fail in a second, not after torch has loaded: an image with a CUDA torch often lacks roma, pykitti and
+# threadpoolctl (pure-Python wheels: `pip install roma pykitti threadpoolctl`)
 "$py" -c 'import importlib.util as u, sys
 missing = [m for m in sys.argv[1:] if u.find_spec(m) is None]
 if missing:
     names = ", ".join(missing)
     sys.exit(f"bench/gpu.sh: {sys.executable} cannot import {names}; install them beside its CUDA torch")
-' torch lightning torchmetrics roma pykitti cv2 yaml rich tqdm
+' torch lightning torchmetrics roma pykitti threadpoolctl cv2 yaml rich tqdm
 exec timeout 480 "$py" bench/bench_gpu.py "$@"

@@ -175,13 +175,34 @@ def test_batched_with_padding_equals_per_item(kitti, path):
     assert torch.equal(same[0], project_inverse_depth(torch.from_numpy(scans[0]), K, T, size))
 
 
-def test_fast_path_and_generic_path_give_identical_images(kitti, monkeypatch):
+def test_fast_path_and_generic_path_agree_up_to_float32_rounding(kitti, monkeypatch):
+    # NumPy's BLAS and torch's bmm round the float32 products differently: of ~16k pixels, 0-2 points
+    # land one pixel over and a few inverse depths differ in the last bit; float64 is exact on both paths
+    # (test_float64_equals_brute_force_reference_on_every_real_frame).
     K, T, size, scans, _ = kitti
-    images = []
-    for fast in (True, False):
-        monkeypatch.setattr(projection, "_CPU_FAST_PATH", fast)
-        images.append(project_inverse_depth(torch.from_numpy(scans[4]), K, T, size))
-    assert torch.equal(*images)
+    for points in scans:
+        images = []
+        for fast in (True, False):
+            monkeypatch.setattr(projection, "_CPU_FAST_PATH", fast)
+            images.append(project_inverse_depth(torch.from_numpy(points), K, T, size).double().numpy())
+        fast_image, generic_image = images
+        assert ((fast_image > 0) != (generic_image > 0)).sum() <= 1e-3 * (generic_image > 0).sum()
+        both = (fast_image > 0) & (generic_image > 0)
+        np.testing.assert_allclose(fast_image[both], generic_image[both], rtol=3e-7, atol=0)
+
+
+def test_the_cpu_path_leaves_the_blas_thread_count_as_it_was(kitti):
+    # the fast path holds NumPy's BLAS to one thread for its matrix product, and only for that
+    from threadpoolctl import threadpool_info
+
+    def blas_threads() -> list[int]:
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    K, T, size, scans, _ = kitti
+    before = blas_threads()
+    assert before
+    project_inverse_depth(torch.from_numpy(scans[0]), K, T, size)
+    assert blas_threads() == before
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

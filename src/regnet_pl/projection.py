@@ -14,13 +14,14 @@ largest inverse depth) whatever their order, through one ``scatter_reduce_(reduc
 behind the camera, closer than ``min_depth`` or not finite are dropped. Inputs are torch tensors (CPU
 or GPU, float32 or float64: the dtype and device of ``points`` are the result's) or NumPy arrays.
 
-How it is fast. The passes over all N points dominate, so there are few of them: one bmm for three
-affine rows, a fused depth + field-of-view test that is loose by one pixel (no division; it works in
-place), one compaction, then the exact rounding and bounds test on the ~15 % of a KITTI scan that
-survive. On CPU the element-wise passes and the compaction run in NumPy on the same memory (torch's
-CPU comparisons and small ops cost 2-6× more); every other device runs the same steps in torch. Both
-paths give identical images (tests/test_projection.py runs each against a brute-force reference).
-The stages are the private functions below, which ``bench/bench_projection.py`` times one by one.
+How it is fast. The passes over all N points dominate, so there are few of them: one matrix product
+for three affine rows, a fused depth + field-of-view test that is loose by one pixel (no division; it
+works in place), one compaction, then the exact rounding and bounds test on the ~15 % of a KITTI scan
+that survive. On CPU every pass runs in NumPy on the same memory (torch's CPU comparisons and small ops
+cost 2-6× more, and its bmm of a 3×4 by the 4×N scan 2× more than NumPy's BLAS, held to one thread);
+every other device runs the same steps in torch. Both paths give the same images up to float32
+rounding (tests/test_projection.py runs each against a brute-force reference). The stages are the
+private functions below, which ``bench/bench_projection.py`` times one by one.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
 __all__ = ["camera_matrix", "densify", "project_inverse_depth", "project_points"]
@@ -146,6 +148,40 @@ def _candidate_xy(points: Tensor, A: Tensor, idx: Tensor) -> Tensor:
     return torch.baddbmm(Ak[:, :, C:], Ak[:, :, :C], sel[:, :, None]).squeeze(2).T
 
 
+_BLAS: ThreadpoolController | None = None
+
+
+def _one_blas_thread():  # noqa: ANN202 - threadpoolctl's context manager
+    """NumPy's BLAS held to one thread: a 3×4 by 4×N product is memory-bound, and a multi-threaded one
+    ran 2× slower on a loaded 2-core machine and would oversubscribe DataLoader workers."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
+def _transform_numpy(points: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """:func:`_transform` in NumPy: B×R×N rows for B×N×C points (a strided view is fine) and 1×R×(C+1) or
+    B×R×(C+1) maps of the points' dtype."""
+    C = points.shape[2]
+    with _one_blas_thread():
+        rows = np.matmul(A[:, :, :C], points.transpose(0, 2, 1))
+    rows += A[:, :, C:]
+    return rows
+
+
+def _candidate_xy_numpy(points: np.ndarray, A: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """:func:`_candidate_xy` in NumPy."""
+    B, N, C = points.shape
+    sel = np.take(points.reshape(B * N, C), idx, axis=0)
+    if A.shape[0] == 1:
+        xy = A[0, 3:, :C] @ sel.T
+        xy += A[0, 3:, C:]
+        return xy
+    Ak = A[idx // N, 3:]
+    return np.einsum("krc,kc->rk", Ak[:, :, :C], sel) + Ak[:, :, C].T
+
+
 def _loose_test_numpy(rows: np.ndarray, min_depth: float, valid: np.ndarray | None) -> np.ndarray:
     """B×N mask of the points in front of min_depth that pass the loose FoV test (rows: B×3×N X', Y',
     Z; rows 0-1 are overwritten)."""
@@ -170,20 +206,20 @@ def _pixel_index_numpy(xy: np.ndarray, Z: np.ndarray, batch: np.ndarray | None,
     return flat, 1 / Z[ok]
 
 
-def _indices_numpy(rows: Tensor, points: Tensor, A: Tensor, image_size: tuple[int, int],
-                   min_depth: float, valid: Tensor | None) -> tuple[Tensor, Tensor]:
+def _indices_numpy(points: np.ndarray, A: np.ndarray, image_size: tuple[int, int], min_depth: float,
+                   valid: np.ndarray | None) -> tuple[Tensor, Tensor]:
     """CPU fast path: flat pixel indices and inverse depths of the points that land in the image.
 
     torch's CPU comparisons, nonzero and small element-wise ops cost 2-6× NumPy's here (bool output
-    is not vectorised; ~5 µs per dispatch on 16k candidates), so those passes run in NumPy on views of
-    the same memory; the matrix products stay in torch (MKL).
+    is not vectorised; ~5 µs per dispatch on 16k candidates), so every pass runs in NumPy on views of
+    the same memory; only the z-buffer's scatter stays in torch.
     """
     N = points.shape[1]
-    r = rows.numpy()
-    keep = _loose_test_numpy(r, min_depth, None if valid is None else valid.numpy())
+    rows = _transform_numpy(points, A[:, :3])
+    keep = _loose_test_numpy(rows, min_depth, valid)
     idx = np.flatnonzero(keep)
-    Z = np.take(r[:, 2].reshape(-1), idx)
-    xy = _candidate_xy(points, A, torch.from_numpy(idx)).numpy()
+    Z = np.take(rows[:, 2].reshape(-1), idx)
+    xy = _candidate_xy_numpy(points, A, idx)
     flat, inv = _pixel_index_numpy(xy, Z, idx // N if points.shape[0] > 1 else None, image_size)
     return torch.from_numpy(flat), torch.from_numpy(inv)
 
@@ -248,10 +284,12 @@ def project_inverse_depth(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike
             raise ValueError(f"valid: expected a bool mask of shape {tuple(points.shape[:-1])}, "
                              f"got {valid.dtype} {tuple(valid.shape)}")
         valid = valid.view(B, N)
-    A_t = torch.from_numpy(A).to(pts.device, pts.dtype)
-    rows = _transform(pts, A_t[:, :3])
-    fast = _CPU_FAST_PATH and pts.device.type == "cpu"
-    flat, inv = (_indices_numpy if fast else _indices_torch)(rows, pts, A_t, size, min_depth, valid)
+    if _CPU_FAST_PATH and pts.device.type == "cpu":
+        flat, inv = _indices_numpy(pts.numpy(), A.astype(pts.numpy().dtype), size, min_depth,
+                                   None if valid is None else valid.numpy())
+    else:
+        A_t = torch.from_numpy(A).to(pts.device, pts.dtype)
+        flat, inv = _indices_torch(_transform(pts, A_t[:, :3]), pts, A_t, size, min_depth, valid)
     out = _zbuffer(flat, inv, (B, *size))
     return out if batched else out[0]
 
