@@ -285,8 +285,8 @@ def project_inverse_depth(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike
                              f"got {valid.dtype} {tuple(valid.shape)}")
         valid = valid.view(B, N)
     if _CPU_FAST_PATH and pts.device.type == "cpu":
-        flat, inv = _indices_numpy(pts.numpy(), A.astype(pts.numpy().dtype), size, min_depth,
-                                   None if valid is None else valid.numpy())
+        p = pts.numpy()
+        flat, inv = _indices_numpy(p, A.astype(p.dtype), size, min_depth, None if valid is None else valid.numpy())
     else:
         A_t = torch.from_numpy(A).to(pts.device, pts.dtype)
         flat, inv = _indices_torch(_transform(pts, A_t[:, :3]), pts, A_t, size, min_depth, valid)
