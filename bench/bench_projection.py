@@ -105,19 +105,6 @@ def compare(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, i
     return out
 
 
-def _median_ms(fn, setup, repeats: int, warmup: int) -> float:
-    """Median of ``fn(setup())`` over repeats; ``setup`` (fresh inputs for in-place stages) is not timed."""
-    for _ in range(warmup):
-        fn(setup())
-    times = []
-    for _ in range(repeats):
-        arg = setup()
-        t0 = time.perf_counter()
-        fn(arg)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
 STAGES = (
     "matrices (NumPy, host): K·T, 5 affine rows",
     "transform: NumPy matmul (one BLAS thread), 3 rows x N",
@@ -162,7 +149,7 @@ def profile(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, i
     Stages run back to back as in the real call (so each pays the cache misses the previous ones cause:
     they touch ~8 MB, an L2 holds 2 MB), with a clock between them; median per stage. Also: the whole
     transform → pixel indices part on the CPU fast path and on the device-generic torch path (what runs
-    on a GPU), and the transform alone in NumPy and in torch, each timed alone on this CPU.
+    on a GPU), and the transform alone in NumPy and in torch, interleaved on this CPU.
     """
     md = 0.1
     pts, K_t, T_t = torch.from_numpy(points)[None], torch.from_numpy(K), torch.from_numpy(T)
@@ -176,19 +163,15 @@ def profile(points: np.ndarray, K: np.ndarray, T: np.ndarray, size: tuple[int, i
     A = proj._weights(K, T, size, pts.shape[-1]).astype(np.float32)
     A_t = torch.from_numpy(A)
     p = pts.numpy()
-    none = lambda: None  # noqa: E731
-    paths = {
-        "cpu_fast_path_numpy": _median_ms(lambda _: proj._indices_numpy(p, A, size, md, None), none, repeats,
-                                          warmup),
-        "generic_torch_path": _median_ms(
-            lambda _: proj._indices_torch(proj._transform(pts, A_t[:, :3]), pts, A_t, size, md, None), none,
-            repeats, warmup),
+    fns = {
+        "cpu_fast_path_numpy": lambda: proj._indices_numpy(p, A, size, md, None),
+        "generic_torch_path": lambda: proj._indices_torch(proj._transform(pts, A_t[:, :3]), pts, A_t, size, md, None),
+        "numpy_matmul_one_blas_thread": lambda: proj._transform_numpy(p, A[:, :3]),
+        "torch_bmm": lambda: proj._transform(pts, A_t[:, :3]),
     }
-    transform = {
-        "numpy_matmul_one_blas_thread": _median_ms(lambda _: proj._transform_numpy(p, A[:, :3]), none, repeats,
-                                                   warmup),
-        "torch_bmm": _median_ms(lambda _: proj._transform(pts, A_t[:, :3]), none, repeats, warmup),
-    }
+    ms = {name: statistics.median(t) * 1e3 for name, t in time_interleaved(fns, repeats, warmup).items()}
+    paths = {k: ms[k] for k in ("cpu_fast_path_numpy", "generic_torch_path")}
+    transform = {k: ms[k] for k in ("numpy_matmul_one_blas_thread", "torch_bmm")}
     keep = proj._loose_test_numpy(proj._transform_numpy(p, A[:, :3]), md, None)
     depth = proj.project_inverse_depth(pts[0], K_t, T_t, size, md)
     return {"stages_ms": stages, "points": len(points), "candidates": int(keep.sum()),
