@@ -104,6 +104,9 @@ def _trainer(tmp_path, **kwargs) -> L.Trainer:
         ({"eps": -1e-8}, "^eps"),
         ({"betas": (1.0, 0.999)}, "^betas"),
         ({"norm": "group"}, "^norm must be one of none, batch"),
+        ({"norm": "batch", "norm_eval_fraction": 1.5}, r"^norm_eval_fraction must be a number in \[0, 1\]"),
+        ({"norm": "batch", "norm_eval_fraction": -0.1}, r"^norm_eval_fraction must be a number in \[0, 1\]"),
+        ({"norm_eval_fraction": 0.2}, "^norm_eval_fraction=0.2 needs norm='batch'"),
     ],
 )
 def test_bad_hparams_raise_naming_the_key(kwargs, error):
@@ -358,3 +361,33 @@ def test_batch_norm_expert_round_trips_with_its_running_statistics_and_the_ema(t
         alone = restored(dm.data.image[:1], dm.data.depth[:1])
     assert torch.isfinite(out).all()
     torch.testing.assert_close(alone, out[:1], rtol=1e-5, atol=1e-5)  # eval mode: no batch statistics
+
+
+def test_norm_eval_fraction_freezes_the_batch_norm_statistics_for_the_last_steps(tmp_path):
+    """norm_eval_fraction=0.5 of 6 steps: BatchNorm statistics move in steps 0-2 and not in 3-5, while the
+    weights (BatchNorm's affine ones included) still train; validation in between does not undo the freeze."""
+    torch.manual_seed(0)
+    dm = FakeDataModule("dual_quaternion", n=4, batch_size=2)
+    model = RegNet(norm="batch", norm_eval_fraction=0.5, lr=1e-3, **SMALL)
+    bn = model.network.rgb[0].norms[0]
+    seen: list[tuple[int, torch.Tensor, torch.Tensor, bool]] = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            seen.append((trainer.global_step, bn.running_mean.clone(), bn.weight.detach().clone(), bn.training))
+
+    trainer = _trainer(tmp_path, max_steps=6, val_check_interval=2, limit_val_batches=1, callbacks=[Record()])
+    trainer.fit(model, datamodule=dm)
+    assert [s[0] for s in seen] == [1, 2, 3, 4, 5, 6]
+    assert [s[3] for s in seen] == [True, True, True, False, False, False]
+    means = [s[1] for s in seen]
+    assert not torch.equal(means[1], means[2])  # step 2 (the third) still updates the statistics
+    assert all(torch.equal(means[2], m) for m in means[3:])
+    assert not torch.equal(seen[3][2], seen[5][2])  # BatchNorm's weight keeps training
+
+
+def test_norm_eval_fraction_needs_max_steps(tmp_path):
+    dm = FakeDataModule("dual_quaternion", n=4, batch_size=2)
+    model = RegNet(norm="batch", norm_eval_fraction=0.5, **SMALL)
+    with pytest.raises(ValueError, match="norm_eval_fraction is a fraction of trainer.max_steps"):
+        _trainer(tmp_path, max_epochs=1, limit_val_batches=0).fit(model, datamodule=dm)

@@ -83,6 +83,10 @@ class RegNet(L.LightningModule):
     norm: ``"none"`` (the paper's NiN) or ``"batch"`` (BatchNorm after every convolution; see
         :mod:`regnet_pl.models.nin`). Not with ``freeze_rgb``: training would still move the frozen stream's
         BatchNorm statistics.
+    norm_eval_fraction: with ``norm="batch"``, the last this fraction of ``trainer.max_steps`` runs every
+        BatchNorm in eval mode: it normalises with the running statistics inference uses, and those stop
+        moving. Batch statistics of 8 samples are not the running ones; an expert trained on them alone is
+        off at inference by a bias the cascade cannot remove (x +14 cm at ±0.5 m, README).
     """
 
     def __init__(
@@ -101,6 +105,7 @@ class RegNet(L.LightningModule):
         init: str = "kaiming",
         freeze_rgb: bool = False,
         norm: str = "none",
+        norm_eval_fraction: float = 0.0,
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -125,6 +130,11 @@ class RegNet(L.LightningModule):
         if freeze_rgb and norm != "none":
             raise ValueError(f"freeze_rgb needs norm='none': with norm={norm!r} training would still move the "
                              f"frozen RGB stream's BatchNorm statistics")
+        if not (isinstance(norm_eval_fraction, int | float) and 0.0 <= norm_eval_fraction <= 1.0):
+            raise ValueError(f"norm_eval_fraction must be a number in [0, 1], got {norm_eval_fraction!r}")
+        if norm_eval_fraction and norm != "batch":
+            raise ValueError(f"norm_eval_fraction={norm_eval_fraction!r} needs norm='batch' (it freezes BatchNorm "
+                             f"statistics), got norm={norm!r}")
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
@@ -269,6 +279,18 @@ class RegNet(L.LightningModule):
         hp = self.hparams
         trained = [p for p in self.parameters() if p.requires_grad]  # freeze_rgb leaves the RGB stream out
         return torch.optim.Adam(trained, lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
+
+    def on_train_start(self) -> None:
+        if self.hparams.get("norm_eval_fraction", 0.0) and self.trainer.max_steps < 1:
+            raise ValueError("model.norm_eval_fraction is a fraction of trainer.max_steps; set trainer.max_steps")
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        # Lightning puts the whole module back in train mode after every validation, so this runs per batch
+        fraction = self.hparams.get("norm_eval_fraction", 0.0)
+        if fraction and self.global_step >= round(self.trainer.max_steps * (1.0 - fraction)):
+            for m in self.network.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
 
     def on_fit_start(self) -> None:
         """Adopt the DataModule's training statistics (``normalization``) when it provides them."""

@@ -1,0 +1,8 @@
+# A variant of `make bench-accuracy`: conf/bench_accuracy_fhalf_bn.yaml (f = 100 / max_rotation_deg, BatchNorm)
+# with the last 20 % of each expert's steps in BatchNorm eval mode (conf/norm_eval.yaml); the same steps. Run:
+# .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_fhalf_bn_eval.yaml --budget 0.5 --no-baselines
+# (the result is bench/results/accuracy_fhalf_bn_eval_budget0.5.json).
+extends: conf/bench_accuracy_fhalf_bn.yaml
+fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml,
+              conf/norm_batch.yaml, conf/norm_eval.yaml]
+out_dir: runs/bench_fhalf_bn_eval
