@@ -72,6 +72,7 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
                       "translation_cm_median": last["translation_m_median"] * 100,
                       **paper_metrics(last),
                       **{k: v for k, v in last.items() if k.endswith("_mean") and k[:-5] in AXES},
+                      **{k: v for k, v in last.items() if k.endswith("_bias")},
                       **{k: v for k, v in last.items() if k.startswith("success")}},
         }
     if results.get("image_swap"):

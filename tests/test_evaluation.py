@@ -57,7 +57,7 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     stages = results["stages"]
     assert [s["name"] for s in stages] == ["initial", "20deg_1.5m", "again"]
     expected = {f"{c}_{s}" for c in COMPONENTS for s in ("mean", "median")}
-    expected |= {n for n, _, _ in SUCCESS} | {"count"}
+    expected |= {n for n, _, _ in SUCCESS} | {"count"} | {f"{c}_bias" for c in COMPONENTS[:6]}
     for s in stages:
         assert set(s["single"]) == expected and set(s["filtered"]) == expected
         assert s["single"]["count"] == 9 and s["filtered"]["count"] == 3
@@ -155,6 +155,23 @@ def test_success_rates_need_both_bounds():
     assert stats["success_2deg_5cm"] == pytest.approx(1.0)
     assert stats["yaw_deg_median"] == pytest.approx(0.5) and stats["x_m_mean"] == pytest.approx(0.05 / 3)
 
+
+
+def test_regression_a_constant_offset_shows_as_bias_not_only_as_error():
+    """An x error of −14 cm on every pass (the f-halved BatchNorm cascade) read as 14 cm of error, the same as
+    random ±14 cm would: the bias keys tell the two apart."""
+    offset = params_to_se3(torch.tensor([[0.0, 0.0, 0.0, -0.14, 0.0, 0.0]], dtype=torch.float64))
+    T_gt = params_to_se3(torch.tensor([[0.1, -0.2, 0.3, 1.0, 2.0, -0.5]], dtype=torch.float64)).expand(4, 4, 4)
+    signs = torch.tensor([1.0, -1.0, 1.0, -1.0], dtype=torch.float64)
+    spread = params_to_se3(torch.stack([torch.zeros(4), torch.zeros(4), torch.deg2rad(0.2 * signs).float(),
+                                        torch.zeros(4), 0.05 * signs.float(), torch.zeros(4)], 1).double())
+    constant = error_stats(T_gt @ offset, T_gt)
+    assert constant["x_m_mean"] == pytest.approx(0.14) and constant["x_m_bias"] == pytest.approx(-0.14)
+    random = error_stats(T_gt @ spread, T_gt)
+    assert random["y_m_mean"] == pytest.approx(0.05) and random["y_m_bias"] == pytest.approx(0.0, abs=1e-12)
+    assert random["yaw_deg_mean"] == pytest.approx(0.2) and random["yaw_deg_bias"] == pytest.approx(0.0, abs=1e-9)
+    assert {k for k in constant if k.endswith("_bias")} == {f"{a}_bias" for a in
+                                                           ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")}
 
 # the files documented in conf/perturbations/README.md: (name, max rotation °, max translation m, seed)
 SHIPPED = [("kitti_val_20deg_1.5m", 20, 1.5, 1001), ("kitti_test_20deg_1.5m", 20, 1.5, 1002),

@@ -349,7 +349,8 @@ def test_batch_norm_expert_round_trips_with_its_running_statistics_and_the_ema(t
     ckpt = ModelCheckpoint(dirpath=tmp_path, save_last=True)
     trainer = _trainer(tmp_path, max_steps=4, limit_val_batches=1, enable_checkpointing=True,
                        callbacks=[ckpt, EMAWeightAveraging(decay=0.5)])
-    trainer.fit(model, datamodule=dm)
+    with pytest.warns(UserWarning, match="norm_eval_fraction=0: the expert only ever sees batch statistics"):
+        trainer.fit(model, datamodule=dm)
     restored = RegNet.load_expert(tmp_path / "last.ckpt")
     assert restored.hparams.norm == "batch" and not restored.training
     stats = restored.network.rgb[0].norms[0]
@@ -363,7 +364,7 @@ def test_batch_norm_expert_round_trips_with_its_running_statistics_and_the_ema(t
     torch.testing.assert_close(alone, out[:1], rtol=1e-5, atol=1e-5)  # eval mode: no batch statistics
 
 
-def test_norm_eval_fraction_freezes_the_batch_norm_statistics_for_the_last_steps(tmp_path):
+def test_norm_eval_fraction_freezes_the_batch_norm_statistics_for_the_last_steps(tmp_path, recwarn):
     """norm_eval_fraction=0.5 of 6 steps: BatchNorm statistics move in steps 0-2 and not in 3-5, while the
     weights (BatchNorm's affine ones included) still train; validation in between does not undo the freeze."""
     torch.manual_seed(0)
@@ -384,6 +385,7 @@ def test_norm_eval_fraction_freezes_the_batch_norm_statistics_for_the_last_steps
     assert not torch.equal(means[1], means[2])  # step 2 (the third) still updates the statistics
     assert all(torch.equal(means[2], m) for m in means[3:])
     assert not torch.equal(seen[3][2], seen[5][2])  # BatchNorm's weight keeps training
+    assert not [w for w in recwarn if "norm_eval_fraction" in str(w.message)]
 
 
 def test_norm_eval_fraction_needs_max_steps(tmp_path):

@@ -12,8 +12,10 @@ Reported after each stage (stage 0 = before the cascade, i.e. H_init), on the re
   (median by default, the paper's best) over the sequence's frames;
 
 each as the mean and median of the per-axis absolute errors (``roll_deg`` … ``z_m``), of the geodesic
-angle (``angle_deg``) and translation norm (``translation_m``), success rates ``success_1deg_2.5cm`` and
-``success_2deg_5cm`` (both bounds met), and each stage's time per frame. Results go to a JSON file
+angle (``angle_deg``) and translation norm (``translation_m``), the per-axis bias (``roll_deg_bias`` …
+``z_m_bias``, the mean signed residual: a bias as large as the mean error is an offset that filtering cannot
+remove), success rates ``success_1deg_2.5cm`` and ``success_2deg_5cm`` (both bounds met), and each stage's
+time per frame. Results go to a JSON file
 (atomic), a printed table, and one MLflow run: metrics ``eval/single/<name>`` and ``eval/filtered/<name>``
 with step = stage index, ``eval/time_ms_per_frame``; the cascade and perturbation files as params and
 artifacts; the plots of :mod:`regnet_pl.plots`.
@@ -84,8 +86,8 @@ __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluat
 DEFAULT_EXPERIMENT = "regnet-evaluate"
 METHODS_EVALUATED = ("cascade", *baselines.METHODS)
 REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
-# 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels
-FORMAT_VERSION = 4
+# 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels. 5: the stages' *_bias
+FORMAT_VERSION = 5
 
 
 def default_plots_dir(out: Path) -> Path:

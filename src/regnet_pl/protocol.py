@@ -36,6 +36,8 @@ __all__ = ["SUCCESS", "ProtocolRun", "error_stats", "falls_stage_by_stage", "fil
 
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
+# the columns of signed_errors
+AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -168,12 +170,16 @@ def filtered_estimates(run: ProtocolRun, method: str) -> tuple[Tensor, Tensor]:
 
 
 def error_stats(T_est: Tensor, T_gt: Tensor) -> dict[str, float]:
-    """Mean and median of every pose-error component and the success rates over N estimates (N×4×4)."""
+    """Mean and median of every pose-error component, the per-axis bias (``roll_deg_bias`` … ``z_m_bias``: the
+    mean signed residual) and the success rates over N estimates (N×4×4)."""
     errors = pose_error(T_est.double(), T_gt.double())
     stats: dict[str, float] = {}
     for name in COMPONENTS:
         stats[f"{name}_mean"] = float(errors[name].mean())
         stats[f"{name}_median"] = float(torch.quantile(errors[name].double(), 0.5))
+    # a mean error that equals the bias is one the temporal filter cannot remove: the cascade itself is off
+    for name, bias in zip(AXES, signed_errors(T_est, T_gt).mean(axis=0), strict=True):
+        stats[f"{name}_bias"] = float(bias)
     for name, angle, translation in SUCCESS:
         ok = (errors["angle_deg"] < angle) & (errors["translation_m"] < translation)
         stats[name] = float(ok.double().mean())

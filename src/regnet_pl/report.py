@@ -56,6 +56,13 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
                 f"{ms:.2f}" if st["index"] else "",
             )
         console.print(table)
+    mode = modes[-1][0]
+    final = results["stages"][-1][mode]
+    if final is not None and "x_m_bias" in final:  # results files before format 5 have no bias
+        # a bias as large as the mean error is an offset of the whole cascade, which no filter removes
+        console.print(f"final stage, {mode}: bias (mean signed error) roll/pitch/yaw "
+                      + "/".join(f"{final[f'{a}_deg_bias']:+.3f}" for a in ("roll", "pitch", "yaw")) + "°, x/y/z "
+                      + "/".join(f"{100 * final[f'{a}_m_bias']:+.1f}" for a in "xyz") + " cm")
     if results.get("image_swap"):
         print_camera_dependence(results, console)
     for stream, stages in dead_streams(results.get("live_channels") or []).items():

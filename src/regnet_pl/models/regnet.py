@@ -281,8 +281,13 @@ class RegNet(L.LightningModule):
         return torch.optim.Adam(trained, lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
 
     def on_train_start(self) -> None:
-        if self.hparams.get("norm_eval_fraction", 0.0) and self.trainer.max_steps < 1:
+        fraction = self.hparams.get("norm_eval_fraction", 0.0)
+        if fraction and self.trainer.max_steps < 1:
             raise ValueError("model.norm_eval_fraction is a fraction of trainer.max_steps; set trainer.max_steps")
+        if self.hparams.norm == "batch" and not fraction:
+            rank_zero_warn("model.norm='batch' with model.norm_eval_fraction=0: the expert only ever sees batch "
+                           "statistics in training and the running ones at inference, which left the bench's "
+                           "experts biased (x +14 cm at ±0.5 m); conf/norm_eval.yaml sets 0.2")
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
         # Lightning puts the whole module back in train mode after every validation, so this runs per batch
