@@ -41,6 +41,7 @@ from common import RESULTS, kitti_sample_drive, machine_info, write_result  # no
 from regnet_pl.cascade import Cascade  # noqa: E402
 from regnet_pl.demo import load_settings, run_demo, synthetic_sets  # noqa: E402
 from regnet_pl.evaluation import evaluate, evaluate_baseline  # noqa: E402
+from regnet_pl.protocol import AXES  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 PERTURBATIONS = REPO / "conf" / "perturbations"
@@ -50,7 +51,6 @@ PAPER = {"rotation_axis_mean_deg": 0.28, "translation_axis_mean_cm": 6.0,
          "per_axis": {"roll_deg": 0.36, "pitch_deg": 0.25, "yaw_deg": 0.24, "x_cm": 7, "y_cm": 7, "z_cm": 4},
          "source": "Schneider et al. 2017, KITTI 2011_09_30 drive 0028, ±20° / ±1.5 m, median filter"}
 # (method, data, range, passes): baselines beside the cascade; MI is ~20× slower than edge
-AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
 BASELINES = (("edge", "synthetic", "2deg_0.2m", 5), ("edge", "synthetic", "20deg_1.5m", 3),
              ("edge", "kitti", "2deg_0.2m", 10), ("edge", "kitti", "20deg_1.5m", 5),
              ("mi", "kitti", "2deg_0.2m", 2), ("mi", "kitti", "20deg_1.5m", 2))

@@ -31,8 +31,8 @@ from regnet_pl.filtering import filter_estimates
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.metrics import COMPONENTS
 
-__all__ = ["SUCCESS", "ProtocolRun", "error_stats", "falls_stage_by_stage", "filtered_estimates", "open_sequences",
-           "run_protocol", "signed_errors", "summarize"]
+__all__ = ["AXES", "SUCCESS", "ProtocolRun", "error_stats", "falls_stage_by_stage", "filtered_estimates",
+           "open_sequences", "run_protocol", "signed_errors", "summarize"]
 
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
