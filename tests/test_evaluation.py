@@ -156,7 +156,6 @@ def test_success_rates_need_both_bounds():
     assert stats["yaw_deg_median"] == pytest.approx(0.5) and stats["x_m_mean"] == pytest.approx(0.05 / 3)
 
 
-
 def test_regression_a_constant_offset_shows_as_bias_not_only_as_error():
     """An x error of −14 cm on every pass (the f-halved BatchNorm cascade) read as 14 cm of error, the same as
     random ±14 cm would: the bias keys tell the two apart."""
@@ -172,6 +171,7 @@ def test_regression_a_constant_offset_shows_as_bias_not_only_as_error():
     assert random["yaw_deg_mean"] == pytest.approx(0.2) and random["yaw_deg_bias"] == pytest.approx(0.0, abs=1e-9)
     assert {k for k in constant if k.endswith("_bias")} == {f"{a}_bias" for a in
                                                            ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")}
+
 
 # the files documented in conf/perturbations/README.md: (name, max rotation °, max translation m, seed)
 SHIPPED = [("kitti_val_20deg_1.5m", 20, 1.5, 1001), ("kitti_test_20deg_1.5m", 20, 1.5, 1002),

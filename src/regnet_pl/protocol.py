@@ -36,8 +36,8 @@ __all__ = ["AXES", "SUCCESS", "ProtocolRun", "error_stats", "falls_stage_by_stag
 
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
-# the columns of signed_errors
-AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+# the per-axis error components, in the order of signed_errors' columns
+AXES = COMPONENTS[:6]
 
 
 # ------------------------------------------------------------------------------------------ the data
