@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, kitti_sample_drive, machine_info, write_result  # noqa: E402
@@ -102,6 +103,16 @@ def _previous_training_time(path: Path, result: dict[str, Any]) -> float | None:
         return previous["budget"]["wall_s_synthetic_training_and_paper_protocol"] if same else None
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def training_seeds(experts_dir: Path) -> dict[str, int | None]:
+    """Expert name → the ``seed_everything`` it trained with, from the ``config.yaml`` Lightning saved beside
+    its checkpoints (a per-expert override can change it, so the settings alone do not say)."""
+    seeds: dict[str, int | None] = {}
+    for cfg in sorted(experts_dir.glob("*/config.yaml")):
+        value = (yaml.safe_load(cfg.read_text()) or {}).get("seed_everything")
+        seeds[cfg.parent.name] = value if isinstance(value, int) and not isinstance(value, bool) else None
+    return seeds
 
 
 def result_name(config: Path, budget: float) -> str:
@@ -178,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
                    "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
                    "evaluated_again_without_training": args.skip_training,
-                   "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])], "training": 0,
+                   "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])],
+                             "training": training_seeds(out_dir / "experts"),
                              "perturbations": "conf/perturbations/README.md"}},
         "data": data,
         "paper": PAPER,

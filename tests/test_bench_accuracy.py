@@ -61,3 +61,13 @@ def test_a_variant_config_records_under_its_own_name_and_never_overwrites_the_re
     result = {"config": "/elsewhere/conf/bench_accuracy_fscaled.yaml", "target_met": False, "paper": bench.PAPER,
               "budget": {"fraction": 0.5, "total_steps": 8, "steps": {"e1": 8}}, "evaluations": {}}
     assert summary.accuracy(result)[0].startswith("budget 0.5 × conf/bench_accuracy_fscaled.yaml: 8 steps")
+
+
+def test_regression_the_training_seeds_are_read_from_the_experts_not_assumed_zero(tmp_path, load_bench):
+    bench = load_bench("bench_accuracy")
+    for name, text in {"e1_20deg_1.5m": "seed_everything: 3\nmodel: {}\n", "e2_10deg_1.0m": "seed_everything: true\n",
+                       "e3_5deg_0.5m": ""}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.yaml").write_text(text)
+    assert bench.training_seeds(tmp_path) == {"e1_20deg_1.5m": 3, "e2_10deg_1.0m": None, "e3_5deg_0.5m": None}
+    assert bench.training_seeds(tmp_path / "missing") == {}

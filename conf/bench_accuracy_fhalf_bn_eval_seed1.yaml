@@ -1,0 +1,13 @@
+# conf/bench_accuracy_fhalf_bn_eval.yaml again with training seed 1 instead of 0 (weight initialisation of e1,
+# the training decalibrations, the sample order); the same drives, steps, validation and test draws. Whether the
+# paper's 0.28° / 6 cm is met by that schedule or by one lucky run. Run:
+# .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_fhalf_bn_eval_seed1.yaml --budget 0.5 --no-baselines
+# (the result is bench/results/accuracy_fhalf_bn_eval_seed1_budget0.5.json).
+extends: conf/bench_accuracy_fhalf_bn_eval.yaml
+experts:
+  e1: {seed_everything: 1}
+  e2: {seed_everything: 1}
+  e3: {seed_everything: 1}
+  e4: {seed_everything: 1}
+  e5: {seed_everything: 1}
+out_dir: runs/bench_fhalf_bn_eval_seed1
