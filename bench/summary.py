@@ -76,12 +76,23 @@ def datamodule(d: dict) -> list[str]:
             for r in d["rows"]]
 
 
+def _training_seed(seeds: dict) -> str:
+    """``, training seed 1``; per expert where they differ. Older results hold one int (always 0)."""
+    value = seeds.get("training")
+    if value == {}:
+        return ""
+    if isinstance(value, dict):
+        distinct = set(value.values())
+        value = distinct.pop() if len(distinct) == 1 else ", ".join(f"{k} {v}" for k, v in value.items())
+    return "" if value is None else f", training seed {value}"
+
+
 def accuracy(d: dict) -> list[str]:
     b = d["budget"]
     wall = b.get("wall_s_synthetic_training_and_paper_protocol")
     config = f"conf/{Path(d['config']).name}" if d.get("config") else "conf/bench_accuracy.yaml"
     out = [f"budget {b['fraction']:g} × {config}: {b['total_steps']} steps "
-           f"({', '.join(f'{k} {v}' for k, v in b['steps'].items())})"
+           f"({', '.join(f'{k} {v}' for k, v in b['steps'].items())})" + _training_seed(b.get("seeds") or {})
            + (f", {wall / 60:.0f} min for data + training + the paper protocol" if wall else "")
            + f"; paper {d['paper']['rotation_axis_mean_deg']}° / {d['paper']['translation_axis_mean_cm']} cm "
            f"(means of the per-axis errors), met: {d['target_met']}"]

@@ -71,3 +71,8 @@ def test_regression_the_training_seeds_are_read_from_the_experts_not_assumed_zer
         (tmp_path / name / "config.yaml").write_text(text)
     assert bench.training_seeds(tmp_path) == {"e1_20deg_1.5m": 3, "e2_10deg_1.0m": None, "e3_5deg_0.5m": None}
     assert bench.training_seeds(tmp_path / "missing") == {}
+    summary = load_bench("summary")
+    assert summary._training_seed({"training": {"e1": 1, "e2": 1}}) == ", training seed 1"
+    assert summary._training_seed({"training": {"e1": 1, "e2": 2}}) == ", training seed e1 1, e2 2"
+    assert summary._training_seed({"training": 0}) == ", training seed 0"
+    assert summary._training_seed({"training": {}}) == summary._training_seed({}) == ""
