@@ -1,45 +1,23 @@
-# `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on
-# synthetic drives, then evaluated on held-out drives. Same keys as conf/demo.yaml; the budget is the step
-# counts below (BUDGET=0.5 scales them all). Measured (cpu_small, batch 8, one torch thread + one data worker):
-# the full budget, 85k steps, in 2 h 12 min of training and the paper's protocol on the 2-core AMD EPYC
-# (12.5 steps/s; 2 h 22 min in all without the baselines); BUDGET=0.5 in 58 min of training on the 2-core
-# Xeon, 82 min in all; 8-12 min more to generate the drives. On a GPU, run the same drives and steps at full size
-# with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
-synthetic:
-  out: data/synthetic_bench
-  workers: 2
-  sets:
-    # 2011_09_26: 12 drives of 40 frames, 0001-0010 train, 0011 validation, 0012 test
-    - {drives: 12, frames: 40, seed: 7}
-    # 2011_09_28: 400 drives of 4 frames, all train (8-12 min, 4.3 GB). Distinct scenes are what the x/y
-    # translation needs: trained on the 10 long drives alone (400 frames, ~10 streets) every expert's x/y
-    # stayed at the zero-prediction error, because the network memorises the streets instead; on a
-    # y-only ±0.5 m decalibration the held-out error after 3.5k steps is 0.20 m with those 400 frames and
-    # 0.05 m with 800 frames from 200 such drives (0.25 m = no information)
-    - {drives: 400, frames: 4, seed: 8, date: "2011_09_28"}
-
-fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml]
-
-# the demo's schedule (learning rates, warm start, EMA; see conf/demo.yaml) with ~16× its steps
+# `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on the
+# synthetic drives of conf/bench_accuracy_paper.yaml (the paper's recipe), with the three changes that the bench
+# variants found to meet the paper's 0.28° / 6 cm on held-out synthetic drives (README, "Accuracy under a fixed
+# budget"):
+# - f = 100 / max_rotation_deg per expert (5, 10, 20, 50, 100) instead of 100 in all five, so that the rotational
+#   and translational targets both span about ±1 (conf/bench_accuracy_fhalf_bn.yaml);
+# - BatchNorm between every convolution and its ReLU (conf/norm_batch.yaml; not in the paper), without which the
+#   RGB stream dies and the camera goes unused;
+# - the end of every expert's steps with BatchNorm in eval mode (conf/norm_eval.yaml: the last 20 %; e5, the finest
+#   range, the last 50 %), without which the experts are biased at inference (x +14 cm).
+# 42.5k steps, half the paper recipe's (--budget scales them): ~90 min on the 2-core AMD EPYC (8.5 steps/s with
+# BatchNorm), 8-12 min more to generate the drives. On a GPU, run the same drives and steps at full size with a
+# copy of this file whose fit_configs leave out conf/cpu_small.yaml.
+extends: conf/bench_accuracy_paper.yaml
+fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml,
+              conf/norm_batch.yaml, conf/norm_eval.yaml]
 experts:
-  e1: {trainer.max_steps: 30000}
-  e2: {trainer.max_steps: 20000}
-  e3: {trainer.max_steps: 12000, model.lr: 3.0e-4}
-  e4: {trainer.max_steps: 12000, model.lr: 1.0e-4}
-  e5: {trainer.max_steps: 11000, model.lr: 1.0e-4}
-warm_start: true
-
+  e1: {trainer.max_steps: 15000, model.f: 5.0}
+  e2: {trainer.max_steps: 10000, model.f: 10.0}
+  e3: {trainer.max_steps: 6000, model.f: 20.0}
+  e4: {trainer.max_steps: 6000, model.f: 50.0}
+  e5: {trainer.max_steps: 5500, model.f: 100.0, model.norm_eval_fraction: 0.5}
 out_dir: runs/bench_accuracy
-
-# the paper's protocol on the held-out drive; bench/bench_accuracy.py adds the ±10° / ±0.25 m protocol,
-# the real KITTI sample and the classical baselines
-evaluate:
-  data: ["2011_09_26/2011_09_26_drive_0012_sync"]
-  perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv
-  passes: 100
-  filter: median
-  batch_size: 16
-
-torch_threads: 1
-tracking_uri: sqlite:///mlflow.db
-experiment: regnet-bench-accuracy

@@ -1,4 +1,4 @@
-# A variant of `make bench-accuracy` (conf/bench_accuracy.yaml, everything else unchanged): the factor f on the
+# A variant of the paper-recipe bench (conf/bench_accuracy_paper.yaml, everything else unchanged): the factor f on the
 # rotational part scaled with each expert's range, f = 200 / max_rotation_deg (10, 20, 40, 100, 200), instead
 # of the paper's f = 100 for all five. Translation is normalised by each expert's range and rotation is not, so
 # one f weighs the rotation ~17× the translation at ±20° and less at ±1°; this keeps the balance the same in
@@ -6,7 +6,7 @@
 # (--budget 0.5 for half the steps); the result is bench/results/accuracy_fscaled[_budget0.5].json.
 # Measured at --budget 0.5 (EPYC, 80 min): ±20° / ±1.5 m on the held-out drive 0.11° / 21.5 cm (per-axis means,
 # median-filtered) against 0.25° / 46.3 cm with f = 100, y 66 → 14 cm; worse on the real KITTI sample's z (README).
-extends: conf/bench_accuracy.yaml
+extends: conf/bench_accuracy_paper.yaml
 experts:
   e1: {model.f: 10.0}
   e2: {model.f: 20.0}

@@ -32,7 +32,7 @@ def _write(path: Path, text: str) -> Path:
 EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5_1deg_0.1m"]
 
 
-@pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml", "bench_accuracy_fscaled.yaml"])
+@pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml", "bench_accuracy_paper.yaml", "bench_accuracy_fscaled.yaml"])
 def test_shipped_demo_settings_load(name, monkeypatch):
     monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)
@@ -52,7 +52,7 @@ def test_null_overrides_and_a_null_filter_load(tmp_path, monkeypatch):
 
 def test_extends_merges_the_base_file_key_by_key(tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)
-    base = load_settings(REPO / "conf" / "bench_accuracy.yaml")
+    base = load_settings(REPO / "conf" / "bench_accuracy_paper.yaml")
     variant = load_settings(REPO / "conf" / "bench_accuracy_fscaled.yaml")
     assert variant["experts"]["e3"] == {**base["experts"]["e3"], "model.f": 40.0}  # overrides add up
     assert variant["out_dir"] == "runs/bench_fscaled"
