@@ -63,10 +63,11 @@ bench: $(STAMP)
 bench-gpu:
 	bench/gpu.sh $(BENCH_ARGS)
 
-# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2.5 h on 2 CPU cores at BUDGET=1): trains the five
-# experts on synthetic drives, evaluates them (±20°/1.5 m and ±10°/0.25 m, synthetic and the KITTI sample)
-# beside the edge / MI baselines; bench/results/accuracy.json (accuracy_budget<B>.json for BUDGET != 1; a
-# variant, BENCH_ACCURACY_ARGS="--config conf/bench_accuracy_<v>.yaml", writes accuracy_<v>[_budget<B>].json)
+# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~1.5 h on 2 CPU cores at BUDGET=1, plus 8-12 min for
+# the drives the first time): trains the five experts on synthetic drives, evaluates them (±20°/1.5 m and
+# ±10°/0.25 m, synthetic and the KITTI sample) beside the edge / MI baselines; bench/results/accuracy.json
+# (accuracy_budget<B>.json for BUDGET != 1; a variant such as the paper's recipe,
+# BENCH_ACCURACY_ARGS="--config conf/bench_accuracy_<v>.yaml", writes accuracy_<v>[_budget<B>].json)
 BUDGET ?= 1
 BENCH_ACCURACY_ARGS ?=
 bench-accuracy: $(STAMP)

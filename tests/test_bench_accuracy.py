@@ -76,3 +76,23 @@ def test_regression_the_training_seeds_are_read_from_the_experts_not_assumed_zer
     assert summary._training_seed({"training": {"e1": 1, "e2": 2}}) == ", training seed e1 1, e2 2"
     assert summary._training_seed({"training": 0}) == ", training seed 0"
     assert summary._training_seed({"training": {}}) == summary._training_seed({}) == ""
+
+
+def test_the_default_bench_is_the_measured_recipe_at_its_budget_with_a_longer_eval_phase_for_e5(monkeypatch):
+    """`make bench-accuracy`'s config says it is the f-halved, BatchNorm, eval-mode-end bench at --budget 0.5
+    (the run that met the paper on synthetic data) with e5 half in eval mode; a change to either file that
+    breaks that claim must show here, not in a 90-minute run."""
+    from regnet_pl.demo import load_settings
+
+    monkeypatch.chdir(REPO)  # extends and fit_configs are relative to the repository root
+    default = load_settings(REPO / "conf" / "bench_accuracy.yaml")
+    measured = load_settings(REPO / "conf" / "bench_accuracy_fhalf_bn_eval.yaml")
+    assert {k: v for k, v in default.items() if k not in ("experts", "out_dir")} == \
+        {k: v for k, v in measured.items() if k not in ("experts", "out_dir")}
+    assert {"conf/norm_batch.yaml", "conf/norm_eval.yaml"} <= set(default["fit_configs"])
+    for name, over in measured["experts"].items():
+        expected = {**over, "trainer.max_steps": over["trainer.max_steps"] // 2}
+        if name == "e5":
+            expected["model.norm_eval_fraction"] = 0.5
+        assert default["experts"][name] == expected, name
+    assert default["out_dir"] != measured["out_dir"]

@@ -130,7 +130,7 @@ def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:
 
     ``out`` and ``workers`` are shared; ``sets`` (optional) lists sets that differ in ``drives``, ``frames``,
     ``seed`` and ``date``, e.g. long drives for validation and testing beside many short ones for training
-    (see conf/bench_accuracy.yaml). Without ``sets`` the section itself is the one set.
+    (see conf/bench_accuracy_paper.yaml). Without ``sets`` the section itself is the one set.
     """
     shared = {k: v for k, v in synthetic.items() if k not in ("out", "sets")}
     unknown = set(shared) - _SET_KEYS - {"workers"}
