@@ -5,7 +5,7 @@
 # .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_fhalf_bn.yaml --budget 0.5 --no-baselines
 # (the result is bench/results/accuracy_fhalf_bn_budget0.5.json).
 # Measured at --budget 0.5 (EPYC, 105 min): ±20° / ±1.5 m on the held-out drive 0.07° / 7.9 cm (per-axis means,
-# median-filtered) against 0.15° / 8.5 cm with f by range; worse on the real KITTI sample (README).
+# median-filtered) against 0.15° / 8.5 cm with f by range; worse on the real KITTI sample (docs/accuracy.md).
 extends: conf/bench_accuracy_fscaled_bn.yaml
 experts:
   e1: {model.f: 5.0}

@@ -148,3 +148,21 @@ def test_ddp_two_cpu_processes(tiny_synthetic_root, tmp_path):
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     assert (tmp_path / "ckpt" / "last.ckpt").is_file()
+
+
+def test_the_same_seed_trains_the_same_weights_with_a_data_worker_and_batchnorm(tiny_synthetic_root, tmp_path):
+    """Training is reproducible, as the accuracy bench needs (its e1 after 15k steps matched an earlier run's to
+    the bit): the decalibrations drawn in a DataLoader worker, the initialisation and BatchNorm's running
+    statistics all follow seed_everything, and another seed changes them."""
+    def weights(name: str, seed: int) -> dict[str, torch.Tensor]:
+        run_lightning_cli(["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
+                           f"--checkpoint.dirpath={tmp_path / name}", "--trainer.logger=false",
+                           "--model.norm=batch", "--model.norm_eval_fraction=0.5", "--data.num_workers=1",
+                           f"--seed_everything={seed}"])
+        return torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+
+    first, again, other = weights("a", 0), weights("b", 0), weights("c", 1)
+    assert first.keys() == again.keys()
+    assert [k for k in first if not torch.equal(first[k], again[k])] == []
+    assert any(k.endswith("running_mean") for k in first)
+    assert [k for k in first if not torch.equal(first[k], other[k])] != []

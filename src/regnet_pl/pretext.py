@@ -4,7 +4,8 @@ The paper starts the RGB stream from NiN ImageNet weights (``model.rgb_weights``
 cannot be downloaded here. A calibrated rig gives another start for free. Under the true ``T_cam_velo`` the
 LiDAR's inverse-depth image is a per-pixel target for the camera image. Predicting it teaches the stream what
 a matching network needs from the image: depth edges, the ground, objects. Trained from scratch with the
-rest of the network under a CPU budget, the stream is dead or ignored (README, benchmarks).
+rest of the paper's network (no normalisation) under a CPU budget, the stream dies or is ignored
+(docs/accuracy.md).
 
 The pretext network is the RGB stream (:func:`regnet_pl.models.nin.nin_stream`) with one 1×1 convolution per
 NiN block, each upsampled (bilinear) to the input size; their sum is the prediction. The loss is the mean
