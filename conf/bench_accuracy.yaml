@@ -1,16 +1,17 @@
 # `make bench-accuracy` (bench/bench_accuracy.py): the five experts trained under a fixed step budget on the
 # synthetic drives of conf/bench_accuracy_paper.yaml (the paper's recipe), with the three changes that the bench
-# variants found to meet the paper's 0.28° / 6 cm on held-out synthetic drives (README, "Accuracy under a fixed
-# budget"):
+# variants found to meet the paper's 0.28° / 6 cm on held-out synthetic drives (docs/accuracy.md):
 # - f = 100 / max_rotation_deg per expert (5, 10, 20, 50, 100) instead of 100 in all five, so that the rotational
 #   and translational targets both span about ±1 (conf/bench_accuracy_fhalf_bn.yaml);
 # - BatchNorm between every convolution and its ReLU (conf/norm_batch.yaml; not in the paper), without which the
 #   RGB stream dies and the camera goes unused;
 # - the end of every expert's steps with BatchNorm in eval mode (conf/norm_eval.yaml: the last 20 %; e5, the finest
 #   range, the last 50 %), without which the experts are biased at inference (x +14 cm).
-# 42.5k steps, half the paper recipe's (--budget scales them): ~90 min on the 2-core AMD EPYC (8.5 steps/s with
-# BatchNorm), 8-12 min more to generate the drives. On a GPU, run the same drives and steps at full size with a
-# copy of this file whose fit_configs leave out conf/cpu_small.yaml.
+# 42.5k steps, half the paper recipe's (--budget scales them). Measured on the 2-core AMD EPYC: 8.5 steps/s, 81 min
+# of training and the paper's protocol, 89 min in all without the baselines (8-12 min more to generate the drives);
+# ±20° / ±1.5 m on the held-out drive 0.13° / 1.8 cm median-filtered, 0.26° / 4.9 cm single-shot (README). On a
+# GPU, run the same drives and steps at full size with a copy of this file whose fit_configs leave out
+# conf/cpu_small.yaml.
 extends: conf/bench_accuracy_paper.yaml
 fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml,
               conf/norm_batch.yaml, conf/norm_eval.yaml]
