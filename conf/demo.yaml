@@ -5,7 +5,8 @@
 
 # regnet_pl.data.synthetic.generate arguments: the drives conf/synthetic.yaml trains on
 # (0001-0002 train, 0003 validation, 0004 test); drives already generated are kept. Several sets of drives
-# under one out: `sets: [{drives, frames, seed, date}, ...]`, each in its own date folder (conf/bench_accuracy_paper.yaml).
+# under one out: `sets: [{drives, frames, seed, date}, ...]`, each in its own date folder
+# (conf/bench_accuracy_paper.yaml).
 synthetic:
   out: data/synthetic
   drives: 4
