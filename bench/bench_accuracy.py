@@ -5,8 +5,8 @@
     make bench-accuracy BUDGET=0.25
 
 1. ``regnet demo``'s pipeline with ``conf/bench_accuracy.yaml`` (or ``--config``, e.g. the paper's recipe
-   ``conf/bench_accuracy_paper.yaml``): synthetic drives (400 short ones and 10
-   long ones to train on, 1 validation, 1 test), the five experts under the step budget given there
+   ``conf/bench_accuracy_paper.yaml``): synthetic drives (400 short ones and 10 long ones to train on,
+   1 validation, 1 test), the five experts under the step budget given there
    (times ``--budget``), and the paper's protocol on the held-out test drive: ±20° / ±1.5 m
    (``synthetic_test_20deg_1.5m.csv``), 100 passes, median filter.
    Every cascade evaluation runs a second time with each frame's camera image swapped for another frame's
