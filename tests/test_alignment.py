@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from regnet_pl.alignment import ALPHA, GAMMA, alignment_score, depth_edge_weights, image_edge_idt
+from regnet_pl.alignment import ALPHA, GAMMA, alignment_score, depth_edge_weights, frame_scores, image_edge_idt
 from regnet_pl.data.kitti import KittiRawDrive
 from regnet_pl.geometry import params_to_se3
 
@@ -51,6 +51,16 @@ def test_true_calibration_aligns_better_than_1deg_or_5cm(kitti_frames, axis, amo
                     for f, d in zip(frames, idts, strict=True)])
     assert true.mean() >= 1.01 * off.mean()
     assert (true > off).sum() >= 8
+
+
+def test_frame_scores_are_each_calibrations_score_of_each_frame(kitti_frames):
+    frames, _, true = kitti_frames
+    off = [f.T_cam_velo @ decalibration(2, math.radians(1)) for f in frames[:2]]
+    scores = frame_scores(frames[:2], [frames[0].T_cam_velo, off[0]])
+    assert scores.shape == (2, 2)
+    np.testing.assert_array_equal(scores[:, 0], true[:2])  # the drive has one calibration for all frames
+    assert scores[0, 1] == alignment_score(frames[0].image, frames[0].points, frames[0].K, off[0])
+    assert scores[1, 1] == alignment_score(frames[1].image, frames[1].points, frames[1].K, off[0])
 
 
 def test_score_is_a_mean_edge_proximity(kitti_frames):

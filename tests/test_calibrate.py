@@ -26,7 +26,13 @@ import yaml
 
 import regnet_pl.calibrate as calibrate_module
 import regnet_pl.cascade as cascade_module
-from regnet_pl.calibrate import calibrate, read_calibration, reject_outliers, transform_from_params
+from regnet_pl.calibrate import (
+    alignment_verdict,
+    calibrate,
+    read_calibration,
+    reject_outliers,
+    transform_from_params,
+)
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.frame import DataError
@@ -271,6 +277,11 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     assert "error against the data folder's calibration: before" in printed
     assert len((run1 / "estimates.csv").read_text().splitlines()) == 4
     assert "## Overlays" in (run1 / "report.md").read_text()
+    # the alignment check scored every used frame (3 < 20) under all three calibrations
+    assert summary["alignment"]["frames"] == 3 and len(summary["alignment"]["per_frame"]) == 3
+    assert {"initial", "estimate", "reference", "verdict"} <= set(summary["alignment"])
+    assert "edge alignment (no ground truth; higher = better): initial" in printed
+    assert "## Alignment check (no ground truth)" in (run1 / "report.md").read_text()
 
     # a second run gets its own folder; the first is byte for byte what it was
     first = _hashes(run1)
@@ -305,6 +316,7 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         ("negative_sigma", "--outlier-sigma must be a number >= 0 (0 = off), got -1.0"),
         ("negative_min_points", "--min-points must be >= 0, got -5"),
         ("negative_overlays", "--overlays must be >= 0, got -1"),
+        ("negative_check_frames", "--check-frames must be >= 0 (0 = off), got -2"),
         ("out_below_a_file", "is a file, not a folder"),
     ],
 )
@@ -319,10 +331,12 @@ def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_p
         (rig / "images" / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
     elif kind == "no_usable_frame":
         extra = ["--min-points", "1000000000"]
-    elif kind in ("nan_sigma", "negative_sigma", "negative_min_points", "negative_overlays"):
+    elif kind in ("nan_sigma", "negative_sigma", "negative_min_points", "negative_overlays",
+                  "negative_check_frames"):
         option, value = {"nan_sigma": ("--outlier-sigma", "nan"), "negative_sigma": ("--outlier-sigma", "-1"),
                          "negative_min_points": ("--min-points", "-5"),
-                         "negative_overlays": ("--overlays", "-1")}[kind]
+                         "negative_overlays": ("--overlays", "-1"),
+                         "negative_check_frames": ("--check-frames", "-2")}[kind]
         extra = [option, value]
     out = rig if kind == "out_is_input" else tmp_path / "out"
     if kind == "out_below_a_file":
@@ -534,3 +548,56 @@ def test_real_kitti_drive_writes_a_calib_velo_to_cam_that_kitti_reads(
     np.testing.assert_allclose(
         open_source(date / data.name).T_cam_velo, np.array(summary["T_cam_velo"]), atol=1e-9
     )
+
+
+# ------------------------------------------------------------------------------------- alignment check
+
+
+@pytest.mark.parametrize(
+    "initial, estimate, verdict",
+    [
+        ([0.2, 0.2, 0.2], [0.25, 0.24, 0.21], "better"),
+        ([0.3, 0.3, 0.3], [0.2, 0.25, 0.31], "worse"),
+        ([0.3, 0.3, 0.3], [0.301, 0.299, 0.302], "unchanged"),  # < 1 %: noise, not a verdict
+        ([0.3, 0.3, 0.3, 0.3], [0.6, 0.29, 0.29, 0.29], "mixed"),  # one frame carries the mean
+        ([0.0, 0.0], [0.0, 0.0], "no_edges"),
+        ([0.0, 0.0], [0.1, 0.0], "better"),
+    ],
+)
+def test_alignment_verdict(initial, estimate, verdict):
+    assert alignment_verdict(np.array(initial), np.array(estimate))[0] == verdict
+
+
+def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from_the_truth(
+    kitti_sample_root, tmp_path, monkeypatch, capsys
+):
+    # Regression: from the KITTI sample's own calibration, the synthetic-trained bench cascade moved x by
+    # 71 cm and yaw by 0.8°, and nothing in the output said so. Here an exact expert of a wrong calibration
+    # does the same; the real images' edges show it.
+    data = kitti_sample_root / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    truth = _truth(data)
+    cascade, _ = oracle_cascade(monkeypatch, truth @ transform_from_params([0, 0, 0.8, 0.7, 0, 0]))
+    monkeypatch.setattr(calibrate_module.Cascade, "from_yaml", classmethod(lambda cls, *a, **k: cascade))
+    out = tmp_path / "out"
+    args = ["calibrate", "--cascade", "any.yaml", "--data", str(data), "--out", str(out), "--quiet", "--overlays", "0"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "regnet calibrate: warning: the estimate aligns the LiDAR's depth edges with the image's edges worse" in err
+    a = yaml.safe_load((out / "latest" / "calibration.yaml").read_text())["alignment"]
+    assert a["verdict"] == "worse" and a["frames"] == 10 and a["estimate_higher_on"] <= 1
+    assert a["change"] < -0.1 and "reference" not in a
+    assert "> **Warning:** the estimate aligns" in (out / "latest" / "report.md").read_text()
+
+    # from a decalibrated start, an exact expert of the true calibration: better, and no warning
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    _, summary = calibrate(cascade, data, tmp_path / "out2", inject=PHI, overlays=0, check_frames=4, progress=False)
+    a = summary["alignment"]
+    assert a["verdict"] == "better" and a["warning"] is None and a["frames"] == 4
+    assert a["estimate"] == pytest.approx(a["reference"], abs=1e-6) and a["estimate"] > 1.1 * a["initial"]
+    assert [f["frame_id"][-2:] for f in a["per_frame"]] == ["00", "03", "06", "09"]  # spread over the drive
+
+    # the same estimate as the start: unchanged; and --check-frames 0 turns the check off
+    _, summary = calibrate(cascade, data, tmp_path / "out3", overlays=0, progress=False)
+    assert summary["alignment"]["verdict"] == "unchanged" and summary["alignment"]["change"] == pytest.approx(0)
+    _, summary = calibrate(cascade, data, tmp_path / "out4", overlays=0, check_frames=0, progress=False)
+    assert "alignment" not in summary

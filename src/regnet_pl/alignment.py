@@ -31,15 +31,17 @@ viewing direction moves points by ``u Δz / z`` ≲ 1-2 px and is not resolved b
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
 import torch
 
+from regnet_pl.data.frame import Frame
 from regnet_pl.projection import ArrayLike, project_inverse_depth
 
 __all__ = ["ALPHA", "GAMMA", "MIN_GAP_M", "POWER", "WINDOW", "alignment_score", "depth_edge_weights",
-           "image_edge_idt"]
+           "frame_scores", "image_edge_idt"]
 
 ALPHA = 1 / 3
 GAMMA = 0.9
@@ -116,3 +118,17 @@ def alignment_score(image: np.ndarray, points: ArrayLike, K: ArrayLike, T_cam_ve
     weights = depth_edge_weights(depth)
     total = float(weights.sum())
     return float((weights * idt).sum() / total) if total > 0 else 0.0
+
+
+def frame_scores(frames: Sequence[Frame], calibrations: Sequence[np.ndarray], min_depth: float = 0.1) -> np.ndarray:
+    """F×C scores: frame f under calibration c (each 4×4 ``T_cam_velo``, LiDAR → camera, metres).
+
+    Each frame's image edges are computed once for all its calibrations, so comparing C calibrations costs
+    little more than one (the IDT dominates).
+    """
+    scores = np.empty((len(frames), len(calibrations)))
+    for f, frame in enumerate(frames):
+        idt = image_edge_idt(frame.image)
+        for c, T in enumerate(calibrations):
+            scores[f, c] = alignment_score(frame.image, frame.points, frame.K, T, idt=idt, min_depth=min_depth)
+    return scores

@@ -32,6 +32,15 @@ to the newest run. A run folder holds:
 * ``estimates.csv``: every frame's φ̂_i, points in view and status;
 * ``overlays/*.png``: the points projected with H_init and with the estimate on a few frames;
 * ``report.md``: the same in words.
+
+Alignment check (no ground truth needed): on up to ``check_frames`` used frames, spread over the recording,
+the edge-alignment score of :mod:`regnet_pl.alignment` (how well the scan's depth edges meet the image's
+edges; higher = better) of H_init, of the estimate and, when there is one, of the folder's calibration.
+The verdict compares the estimate with H_init: ``better`` / ``worse`` when the mean score moved by at least
+``ALIGNMENT_TOLERANCE`` (relative) and the same way on more than half of the frames, ``unchanged`` when it
+moved less, ``mixed`` otherwise, ``no_edges`` when no depth edge falls into the images. ``worse`` comes with
+a warning: a cascade trained on other data (another rig, synthetic drives) can move a good calibration
+away from the truth with a confident, consistent estimate, and this is the check that sees it.
 """
 
 from __future__ import annotations
@@ -60,6 +69,7 @@ import yaml
 from tqdm import tqdm
 
 from regnet_pl import plots
+from regnet_pl.alignment import frame_scores
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
@@ -72,6 +82,8 @@ from regnet_pl.projection import project_points
 __all__ = [
     "AXES",
     "CalibrationRun",
+    "alignment_check",
+    "alignment_verdict",
     "calibrate",
     "estimate",
     "load_frames",
@@ -91,6 +103,10 @@ MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviati
 SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metres
 MIN_FRAMES_FOR_OUTLIERS = 4
 RUN_PATTERN = re.compile(r"^run-(\d+)$")
+CHECK_FRAMES = 20
+# Relative change of the mean edge-alignment score below which the verdict is "unchanged": on the real KITTI
+# sample 0.26° of yaw moves it by 3 %, 7 cm of height by 5 %, 30 cm along the viewing axis by 7 %.
+ALIGNMENT_TOLERANCE = 0.01
 
 
 # ------------------------------------------------------------------------------------ calibration files
@@ -415,6 +431,71 @@ def estimate(
     )
 
 
+def alignment_verdict(
+    initial: np.ndarray, estimate: np.ndarray, tolerance: float = ALIGNMENT_TOLERANCE
+) -> tuple[str, float | None]:
+    """(verdict, relative change of the mean score) of the estimate's per-frame edge-alignment scores against
+    H_init's (see the module docstring); the change is None when H_init scores 0."""
+    before, after = float(np.mean(initial)), float(np.mean(estimate))
+    if before <= 0:
+        return ("better" if after > 0 else "no_edges"), None
+    change = (after - before) / before
+    if abs(change) < tolerance:
+        return "unchanged", change
+    same_way = estimate > initial if change > 0 else estimate < initial
+    if np.sum(same_way) <= len(initial) / 2:
+        return "mixed", change
+    return ("better" if change > 0 else "worse"), change
+
+
+def alignment_check(
+    run: CalibrationRun,
+    source: Any,
+    T_reference: np.ndarray | None,
+    min_depth: float,
+    check_frames: int = CHECK_FRAMES,
+    data_hint: Path | str | None = None,
+) -> dict[str, Any] | None:
+    """Edge-alignment scores of H_init, the estimate (and T_reference) on up to ``check_frames`` used frames,
+    evenly spread, with the verdict and, when it is ``worse``, a warning; None when ``check_frames`` is 0."""
+    if check_frames < 0:
+        raise ValueError(f"--check-frames must be >= 0 (0 = off), got {check_frames}")
+    if check_frames == 0:
+        return None
+    used = np.flatnonzero(run.used)
+    picks = used[np.unique(np.linspace(0, len(used) - 1, min(check_frames, len(used))).round().astype(int))]
+    frames = load_frames(source, [run.indices[j] for j in picks], data_hint)
+    calibrations = {"initial": run.T_init, "estimate": run.T_final}
+    if T_reference is not None:
+        calibrations["reference"] = T_reference
+    scores = frame_scores(frames, list(calibrations.values()), min_depth)
+    initial, estimate = scores[:, 0], scores[:, 1]
+    verdict, change = alignment_verdict(initial, estimate)
+    result: dict[str, Any] = {
+        "what": "edge-alignment score (regnet_pl.alignment: how well the scan's depth edges meet the image's "
+        "edges, in [0, 1], higher = better), mean over the frames",
+        "frames": len(frames),
+        **{name: float(scores[:, c].mean()) for c, name in enumerate(calibrations)},
+        "change": change,
+        "estimate_higher_on": int(np.sum(estimate > initial)),
+        "verdict": verdict,
+        "warning": None,
+        "per_frame": [
+            {"frame_id": f.frame_id, **{name: float(scores[i, c]) for c, name in enumerate(calibrations)}}
+            for i, f in enumerate(frames)
+        ],
+    }
+    if verdict == "worse":
+        result["warning"] = (
+            f"the estimate aligns the LiDAR's depth edges with the image's edges worse than the initial "
+            f"calibration (score {result['initial']:.3f} -> {result['estimate']:.3f}, "
+            f"{100 * result['change']:+.1f} %, lower on {len(frames) - result['estimate_higher_on']} of "
+            f"{len(frames)} frames): look at the overlays before using it. A cascade trained on other data "
+            f"(another rig, synthetic drives) can move a good calibration away from the truth"
+        )
+    return result
+
+
 # ------------------------------------------------------------------------------------------- outputs
 
 
@@ -449,8 +530,9 @@ def summarize(
     source: Any,
     T_reference: np.ndarray | None,
     init_description: str,
+    alignment: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The contents of calibration.yaml / .json (plain values)."""
+    """The contents of calibration.yaml / .json (plain values); ``alignment``: :func:`alignment_check`."""
     used = run.used
     correction = se3_inverse(torch.from_numpy(run.T_final)) @ torch.from_numpy(run.T_init)
     result: dict[str, Any] = {
@@ -503,6 +585,8 @@ def summarize(
         }
         for stage, T in zip(result["stages"], run.filtered, strict=True):
             stage["error"] = _error(T, T_reference)
+    if alignment is not None:
+        result["alignment"] = alignment
     return result
 
 
@@ -536,6 +620,34 @@ def _fmt_pose(p: Mapping[str, float]) -> str:
         f"roll {p['roll_deg']:+.3f}°, pitch {p['pitch_deg']:+.3f}°, yaw {p['yaw_deg']:+.3f}°, "
         f"x {p['x_m']:+.4f} m, y {p['y_m']:+.4f} m, z {p['z_m']:+.4f} m"
     )
+
+
+_ALIGNMENT_ROWS = {"initial": "initial calibration", "estimate": "estimate",
+                   "reference": "data folder's calibration"}
+
+
+def _alignment_line(a: Mapping[str, Any]) -> str:
+    change = "" if a["change"] is None else f"{100 * a['change']:+.1f} %, "
+    return (f"initial {a['initial']:.3f} -> estimate {a['estimate']:.3f} ({change}higher on "
+            f"{a['estimate_higher_on']} of {a['frames']} frames)")
+
+
+def _alignment_md(a: Mapping[str, Any]) -> list[str]:
+    lines = [
+        "## Alignment check (no ground truth)",
+        "",
+        f"Edge-alignment score (how well the scan's depth edges meet the image's edges; higher = better), mean "
+        f"over {a['frames']} frames:",
+        "",
+        "| calibration | score |",
+        "| --- | --- |",
+        *(f"| {label} | {a[key]:.4f} |" for key, label in _ALIGNMENT_ROWS.items() if key in a),
+        "",
+        f"Verdict: **{a['verdict']}**: {_alignment_line(a)}.",
+    ]
+    if a["warning"]:
+        lines += ["", f"> **Warning:** {a['warning']}."]
+    return lines
 
 
 def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) -> str:
@@ -578,6 +690,8 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         lines.append(
             f"| {axis} | {s['std']:.4g} | {s['sigma_mad']:.4g} | {s['iqr']:.4g} | {s['standard_error']:.4g} |"
         )
+    if "alignment" in summary:
+        lines += ["", *_alignment_md(summary["alignment"])]
     if "reference" in summary:
         ref = summary["reference"]
         lines += [
@@ -767,6 +881,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--overlays", type=int, default=3, help="frames to draw before/after overlays of (default 3)"
     )
+    p.add_argument(
+        "--check-frames",
+        type=int,
+        default=CHECK_FRAMES,
+        help=f"frames to compare the edge alignment of the initial calibration and the estimate on "
+        f"(default {CHECK_FRAMES}; 0 = off)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -786,6 +907,7 @@ def calibrate(
     min_points: int = 500,
     outlier_sigma: float = 3.5,
     overlays: int = 3,
+    check_frames: int = CHECK_FRAMES,
     progress: bool = True,
 ) -> tuple[Path, dict[str, Any]]:
     """Calibrate the recording ``data`` with ``cascade`` and write a run folder; → (its path, the summary)."""
@@ -812,6 +934,8 @@ def calibrate(
             f"x {inject[3]} m, y {inject[4]} m, z {inject[5]} m (--inject-decalibration)"
         )
     T_reference = None if np.allclose(T_init, T_folder, rtol=0, atol=1e-9) else T_folder
+    if check_frames < 0:
+        raise ValueError(f"--check-frames must be >= 0 (0 = off), got {check_frames}")
     indices = select_frames(len(source), frames_step, max_frames)
     run = estimate(
         cascade,
@@ -826,6 +950,8 @@ def calibrate(
         progress=progress,
         data_hint=data,
     )
+    min_depth = cascade.experts[0].preprocessing.min_depth
+    alignment = alignment_check(run, source, T_reference, min_depth, check_frames, data)
     summary = summarize(
         run,
         cascade=cascade,
@@ -835,11 +961,12 @@ def calibrate(
         source=source,
         T_reference=T_reference,
         init_description=description,
+        alignment=alignment,
     )
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".run-", suffix=".tmp", dir=out))
     try:
-        write_run(run, summary, source, tmp, T_reference, cascade.experts[0].preprocessing.min_depth)
+        write_run(run, summary, source, tmp, T_reference, min_depth)
         final = publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -870,6 +997,9 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
             for a in AXES
         )
     )
+    if "alignment" in summary:
+        a = summary["alignment"]
+        print(f"edge alignment (no ground truth; higher = better): {_alignment_line(a)}: {a['verdict']}")
     if "reference" in summary:
         b, a = summary["reference"]["error_before"], summary["reference"]["error_after"]
         print(
@@ -899,7 +1029,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         min_points=args.min_points,
         outlier_sigma=args.outlier_sigma,
         overlays=args.overlays,
+        check_frames=args.check_frames,
         progress=not args.quiet,
     )
     print_summary(summary, folder)
+    warning = summary.get("alignment", {}).get("warning")
+    if warning:
+        print(f"regnet calibrate: warning: {warning}", file=sys.stderr)
     return 0
