@@ -153,7 +153,9 @@ def test_batched_with_padding_equals_per_item(kitti, path):
     K, T, size, scans, _ = kitti
     shift = np.eye(4)
     shift[:3, 3] = [0.3, -0.1, 0.2]
-    items = [(scans[0], T), (scans[1][:90_000], T @ shift), (scans[2][:50_000], shift @ T)]
+    # a frame with no point in view between two others: its candidates are an empty slice
+    nothing = np.zeros((1000, 4), np.float32)
+    items = [(scans[0], T), (nothing, T), (scans[1][:90_000], T @ shift), (scans[2][:50_000], shift @ T)]
     N = max(len(p) for p, _ in items)
     for dtype in (torch.float64, torch.float32):
         # padding that would land in the image (1 m in front of the camera) must be ignored
@@ -165,7 +167,7 @@ def test_batched_with_padding_equals_per_item(kitti, path):
             valid[b, : len(p)] = True
         Ts = torch.from_numpy(np.stack([t for _, t in items]))
         batched = project_inverse_depth(padded, K, Ts, size, valid=valid)
-        assert batched.shape == (3, *size) and batched.dtype == dtype
+        assert batched.shape == (4, *size) and batched.dtype == dtype and not batched[1].any()
         for b, (p, t) in enumerate(items):
             single = project_inverse_depth(torch.from_numpy(p).to(dtype), K, t, size)
             torch.testing.assert_close(batched[b], single, rtol=1e-6, atol=0)
@@ -247,6 +249,7 @@ def test_min_depth_is_inclusive_and_a_nearer_dropped_point_does_not_occlude(path
     assert image[2, 7] == 0  # just closer: dropped
 
 
+@pytest.mark.filterwarnings("error")  # regression: NumPy warned "invalid value encountered in matmul"
 def test_points_behind_the_camera_or_not_finite_are_dropped(path):
     behind = [[x * -2, y * -2, -2.0, 0] for x, y, _, _ in [at_pixel(5, 3, 1.0), at_pixel(1, 1, 1.0)]]
     bad = [[0, 0, 0, 0], [np.nan, 0, 5, 0], [0, np.inf, 5, 0], [0, 0, np.inf, 0], [np.nan] * 4]

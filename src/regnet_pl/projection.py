@@ -164,22 +164,30 @@ def _transform_numpy(points: np.ndarray, A: np.ndarray) -> np.ndarray:
     """:func:`_transform` in NumPy: B×R×N rows for B×N×C points (a strided view is fine) and 1×R×(C+1) or
     B×R×(C+1) maps of the points' dtype."""
     C = points.shape[2]
-    with _one_blas_thread():
+    # non-finite points give NaN rows, which the loose test drops: nothing to warn about
+    with _one_blas_thread(), np.errstate(invalid="ignore"):
         rows = np.matmul(A[:, :, :C], points.transpose(0, 2, 1))
     rows += A[:, :, C:]
     return rows
 
 
-def _candidate_xy_numpy(points: np.ndarray, A: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """:func:`_candidate_xy` in NumPy."""
+def _frame_bounds(idx: np.ndarray, B: int, N: int) -> np.ndarray:
+    """Where each frame's candidates start in the sorted flat indices ``idx`` (into B·N), and the end: B+1."""
+    return np.array([0, len(idx)]) if B == 1 else np.searchsorted(idx, np.arange(B + 1) * N)
+
+
+def _candidate_xy_numpy(points: np.ndarray, A: np.ndarray, idx: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """:func:`_candidate_xy` in NumPy; ``bounds``: :func:`_frame_bounds`. Each frame's candidates are one
+    slice and get one small matrix product with that frame's map (5× faster than an einsum over a
+    per-candidate gather of the maps)."""
     B, N, C = points.shape
     sel = np.take(points.reshape(B * N, C), idx, axis=0)
-    if A.shape[0] == 1:
-        xy = A[0, 3:, :C] @ sel.T
-        xy += A[0, 3:, C:]
-        return xy
-    Ak = A[idx // N, 3:]
-    return np.einsum("krc,kc->rk", Ak[:, :, :C], sel) + Ak[:, :, C].T
+    xy = np.empty((2, len(idx)), points.dtype)
+    for b, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        Ab = A[b if A.shape[0] > 1 else 0]
+        np.matmul(Ab[3:, :C], sel[lo:hi].T, out=xy[:, lo:hi])
+        xy[:, lo:hi] += Ab[3:, C:]
+    return xy
 
 
 def _loose_test_numpy(rows: np.ndarray, min_depth: float, valid: np.ndarray | None) -> np.ndarray:
@@ -191,18 +199,22 @@ def _loose_test_numpy(rows: np.ndarray, min_depth: float, valid: np.ndarray | No
     return keep if valid is None else keep & valid
 
 
-def _pixel_index_numpy(xy: np.ndarray, Z: np.ndarray, batch: np.ndarray | None,
+def _pixel_index_numpy(xy: np.ndarray, Z: np.ndarray, bounds: np.ndarray,
                        image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Exact pixel and bounds test of the candidates (xy: 2×k rows X + Z/2, Y + Z/2; Z: k depths).
+    """Exact pixel and bounds test of the candidates (xy: 2×k rows X + Z/2, Y + Z/2; Z: k depths;
+    bounds: :func:`_frame_bounds`).
 
     Returns the flat index into B·H·W (int64) and the inverse depth of those inside the image.
     """
     H, W = image_size
     cr = np.floor(np.divide(xy, Z, out=xy), out=xy)  # (col, row)
     ok = (cr[0] >= 0) & (cr[0] < W) & (cr[1] >= 0) & (cr[1] < H)
+    # masked before the cast: a non-finite point that passed the loose test is NaN here, and casting NaN warns
     flat = cr[1][ok].astype(np.int64) * W + cr[0][ok].astype(np.int64)
-    if batch is not None:
-        flat += batch[ok] * (H * W)
+    if len(bounds) > 2:
+        kept = np.cumsum([0] + [np.count_nonzero(ok[lo:hi]) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)])
+        for b in range(1, len(kept) - 1):
+            flat[kept[b]:kept[b + 1]] += b * H * W
     return flat, 1 / Z[ok]
 
 
@@ -214,13 +226,14 @@ def _indices_numpy(points: np.ndarray, A: np.ndarray, image_size: tuple[int, int
     is not vectorised; ~5 µs per dispatch on 16k candidates), so every pass runs in NumPy on views of
     the same memory; only the z-buffer's scatter stays in torch.
     """
-    N = points.shape[1]
+    B, N, _ = points.shape
     rows = _transform_numpy(points, A[:, :3])
     keep = _loose_test_numpy(rows, min_depth, valid)
     idx = np.flatnonzero(keep)
+    bounds = _frame_bounds(idx, B, N)
     Z = np.take(rows[:, 2].reshape(-1), idx)
-    xy = _candidate_xy_numpy(points, A, idx)
-    flat, inv = _pixel_index_numpy(xy, Z, idx // N if points.shape[0] > 1 else None, image_size)
+    xy = _candidate_xy_numpy(points, A, idx, bounds)
+    flat, inv = _pixel_index_numpy(xy, Z, bounds, image_size)
     return torch.from_numpy(flat), torch.from_numpy(inv)
 
 
