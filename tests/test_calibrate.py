@@ -558,8 +558,8 @@ def test_real_kitti_drive_writes_a_calib_velo_to_cam_that_kitti_reads(
     [
         ([0.2, 0.2, 0.2], [0.25, 0.24, 0.21], "better"),
         ([0.3, 0.3, 0.3], [0.2, 0.25, 0.31], "worse"),
-        ([0.3, 0.3, 0.3], [0.301, 0.299, 0.302], "unchanged"),  # < 1 %: noise, not a verdict
-        ([0.3, 0.3, 0.3, 0.3], [0.6, 0.29, 0.29, 0.29], "mixed"),  # one frame carries the mean
+        ([0.3, 0.3, 0.3], [0.31, 0.305, 0.31], "inconclusive"),  # < 5 %: within what the score resolves
+        ([0.3, 0.3, 0.3, 0.3], [0.6, 0.29, 0.29, 0.29], "inconclusive"),  # one frame carries the mean
         ([0.0, 0.0], [0.0, 0.0], "no_edges"),
         ([0.0, 0.0], [0.1, 0.0], "better"),
     ],
@@ -596,8 +596,8 @@ def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from
     assert a["estimate"] == pytest.approx(a["reference"], abs=1e-6) and a["estimate"] > 1.1 * a["initial"]
     assert [f["frame_id"][-2:] for f in a["per_frame"]] == ["00", "03", "06", "09"]  # spread over the drive
 
-    # the same estimate as the start: unchanged; and --check-frames 0 turns the check off
+    # the same estimate as the start: inconclusive; and --check-frames 0 turns the check off
     _, summary = calibrate(cascade, data, tmp_path / "out3", overlays=0, progress=False)
-    assert summary["alignment"]["verdict"] == "unchanged" and summary["alignment"]["change"] == pytest.approx(0)
+    assert summary["alignment"]["verdict"] == "inconclusive" and summary["alignment"]["change"] == pytest.approx(0)
     _, summary = calibrate(cascade, data, tmp_path / "out4", overlays=0, check_frames=0, progress=False)
     assert "alignment" not in summary

@@ -65,9 +65,11 @@ class Recording:
     def __len__(self) -> int:
         return len(self.source)
 
+    truth: np.ndarray | None = None  # set: every frame's true calibration, as the oracle is told
+
     def __getitem__(self, i):
         frame = self.source[i]
-        self.oracle.truths.append(frame.T_cam_velo)
+        self.oracle.truths.append(frame.T_cam_velo if self.truth is None else self.truth)
         return frame
 
 
@@ -102,15 +104,18 @@ def test_a_step_half_way_is_flagged_once_the_window_sees_it(drive, monkeypatch, 
     assert [s.exceeded for s in steps] == [False] * 5 + [True] * 3
     assert [s.warm for s in steps] == [False] * 3 + [True] * 5
     assert [s.translation_m for s in steps[4:]] == pytest.approx([0.03, 0.06, 0.09, 0.12], abs=1e-6)
-    assert events == [
+    assert events[0] == (
         "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.40° / 0.060 m exceeds "
         "tolerance 0.5° / 0.05 m"
-    ]
+    )
+    # the cross-check waits for 5 frames from the flag on; the recording ends after 3
+    assert len(events) == 2 and events[1].startswith("  edge alignment of frames 5-7 (after the flag): initial ")
+    assert "higher on" in events[1] and "of 3 frames)" in events[1]
     # once the window holds only frames past the step, the estimate is the step and the new true calibration
     assert steps[-1].decalibration == pytest.approx(STEP, abs=1e-5)
     np.testing.assert_allclose(steps[-1].T_filtered, steps[-1].T_true, atol=1e-6)
     out, err = capsys.readouterr()
-    assert err.strip() == events[0]
+    assert err.strip() == "\n".join(events)
     assert sum(line.startswith("frame ") for line in out.splitlines()) == 8
     assert "[warming up]" in out and "[EXCEEDS]" in out
 
@@ -138,6 +143,38 @@ def test_a_step_that_is_undone_comes_back_within_tolerance(drive, monkeypatch):
     assert events[0].startswith("DECALIBRATION frame 2 ") and events[1].startswith(
         "back within tolerance at frame 6 "
     )
+    assert events[2].startswith("  edge alignment of frames 2-6 (after the flag): ") and len(events) == 3
+
+
+def test_flags_are_cross_checked_with_the_edge_alignment_of_the_frames_after_them(kitti_sample_root, monkeypatch):
+    # Regression: the synthetic-trained bench cascade flagged the KITTI sample's own (good) calibration as
+    # 2.42° / 0.30 m off, and nothing said that the images did not agree. Real images: the score is
+    # reliable there (tests/test_alignment.py).
+    data = kitti_sample_root / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    plain = open_source(data, crop=CROP)
+
+    # a cascade that knows a wrong calibration (yaw 0.8°, x 70 cm): a false alarm, and the images say so
+    wrong = plain.T_cam_velo @ transform_from_params([0, 0, 0.8, 0.7, 0, 0])
+    cascade, recording = oracle_setup(monkeypatch, plain)
+    recording.truth = wrong  # every frame's "truth", as the oracle sees it
+    status, _, events = monitor(cascade, recording, plain.T_cam_velo, range(10), window=2, quiet=True)
+    assert status == EXIT_FLAGGED and events[0].startswith("DECALIBRATION frame 1 ")
+    assert events[1].startswith("  edge alignment of frames 1-5 (after the flag): ")
+    assert events[1].endswith("of 5 frames): worse; the images do not support the flag: suspect the cascade "
+                              "(trained on other data?) before the rig")
+
+    # a real knock of the LiDAR at frame 3 (1.5° roll, 15 cm sideways), exact expert: the images support it
+    source = StepDecalibration(plain, 3, transform_from_params([1.5, 0, 0, 0, 0.15, 0]))
+    cascade, recording = oracle_setup(monkeypatch, source)
+    status, steps, events = monitor(cascade, recording, source.T_cam_velo, range(10), window=2, quiet=True)
+    assert status == EXIT_FLAGGED and events[0].startswith("DECALIBRATION frame 3 ")
+    assert events[1].startswith("  edge alignment of frames 3-7 (after the flag): ")
+    assert events[1].endswith("of 5 frames): better; the images support the flag")
+
+    # --check-frames 0: no cross-check
+    cascade, recording = oracle_setup(monkeypatch, source)
+    _, _, events = monitor(cascade, recording, source.T_cam_velo, range(10), window=2, quiet=True, check_frames=0)
+    assert len(events) == 1
 
 
 def test_step_injection_moves_the_lidar_not_the_world(drive):
@@ -219,6 +256,7 @@ def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsy
             "--inject-step: FRAME must be a frame index",
         ),
         (["--window", "0"], "--window must be >= 1 frame"),
+        (["--check-frames", "-1"], "--check-frames must be >= 0 (0 = off), got -1"),
         (["--init", "missing.yaml"], "missing.yaml: calibration file not found"),
         # regression: a folder as --csv failed with a traceback after the whole stream
         (["--csv", "."], "--csv .: exists and is a folder"),

@@ -37,10 +37,12 @@ Alignment check (no ground truth needed): on up to ``check_frames`` used frames,
 the edge-alignment score of :mod:`regnet_pl.alignment` (how well the scan's depth edges meet the image's
 edges; higher = better) of H_init, of the estimate and, when there is one, of the folder's calibration.
 The verdict compares the estimate with H_init: ``better`` / ``worse`` when the mean score moved by at least
-``ALIGNMENT_TOLERANCE`` (relative) and the same way on more than half of the frames, ``unchanged`` when it
-moved less, ``mixed`` otherwise, ``no_edges`` when no depth edge falls into the images. ``worse`` comes with
-a warning: a cascade trained on other data (another rig, synthetic drives) can move a good calibration
-away from the truth with a confident, consistent estimate, and this is the check that sees it.
+``ALIGNMENT_TOLERANCE`` (5 %, relative) and the same way on more than half of the frames, ``inconclusive``
+otherwise, ``no_edges`` when no depth edge falls into the images. ``worse`` comes with a warning: a cascade
+trained on other data (another rig, synthetic drives) can move a good calibration away from the truth with
+a confident, consistent estimate, and this is the check that sees it. The score is evidence, not ground
+truth: below ~1° / 5 cm it moves by less than the tolerance, and on some scenes (the synthetic drives
+among them) a small rotation can even raise it.
 """
 
 from __future__ import annotations
@@ -83,8 +85,10 @@ __all__ = [
     "AXES",
     "CalibrationRun",
     "alignment_check",
+    "alignment_line",
     "alignment_verdict",
     "calibrate",
+    "compare_alignment",
     "estimate",
     "load_frames",
     "main",
@@ -104,9 +108,11 @@ SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metr
 MIN_FRAMES_FOR_OUTLIERS = 4
 RUN_PATTERN = re.compile(r"^run-(\d+)$")
 CHECK_FRAMES = 20
-# Relative change of the mean edge-alignment score below which the verdict is "unchanged": on the real KITTI
-# sample 0.26° of yaw moves it by 3 %, 7 cm of height by 5 %, 30 cm along the viewing axis by 7 %.
-ALIGNMENT_TOLERANCE = 0.01
+# Relative change of the mean edge-alignment score below which the verdict is "inconclusive". On the real KITTI
+# sample 0.26° of yaw moves it by 3 %, 7 cm of height by 5 %, 30 cm along the viewing axis by 7 %, 72 cm by
+# 18 %; on a synthetic drive 0.8° of roll *raises* it by 2.5 %: a smaller tolerance would give verdicts that
+# the score cannot back.
+ALIGNMENT_TOLERANCE = 0.05
 
 
 # ------------------------------------------------------------------------------------ calibration files
@@ -440,12 +446,44 @@ def alignment_verdict(
     if before <= 0:
         return ("better" if after > 0 else "no_edges"), None
     change = (after - before) / before
-    if abs(change) < tolerance:
-        return "unchanged", change
     same_way = estimate > initial if change > 0 else estimate < initial
-    if np.sum(same_way) <= len(initial) / 2:
-        return "mixed", change
+    if abs(change) < tolerance or np.sum(same_way) <= len(initial) / 2:
+        return "inconclusive", change
     return ("better" if change > 0 else "worse"), change
+
+
+def compare_alignment(
+    frames: Sequence[Frame], calibrations: Mapping[str, np.ndarray], min_depth: float
+) -> dict[str, Any]:
+    """Edge-alignment scores of ``frames`` under named calibrations (4×4 T_cam_velo; the first two are
+    ``initial`` and ``estimate``), their means, and the verdict of the estimate against the initial one."""
+    names = list(calibrations)
+    if names[:2] != ["initial", "estimate"]:
+        raise ValueError(f"calibrations: expected 'initial' and 'estimate' first, got {names}")
+    scores = frame_scores(frames, list(calibrations.values()), min_depth)
+    initial, estimate = scores[:, 0], scores[:, 1]
+    verdict, change = alignment_verdict(initial, estimate)
+    return {
+        "what": "edge-alignment score (regnet_pl.alignment: how well the scan's depth edges meet the image's "
+        "edges, in [0, 1], higher = better), mean over the frames",
+        "frames": len(frames),
+        **{name: float(scores[:, c].mean()) for c, name in enumerate(names)},
+        "change": change,
+        "estimate_higher_on": int(np.sum(estimate > initial)),
+        "verdict": verdict,
+        "per_frame": [
+            {"frame_id": f.frame_id, **{name: float(scores[i, c]) for c, name in enumerate(names)}}
+            for i, f in enumerate(frames)
+        ],
+    }
+
+
+def alignment_line(a: Mapping[str, Any]) -> str:
+    """One line of a :func:`compare_alignment` result, e.g. ``initial 0.283 -> estimate 0.215 (-23.9 %,
+    higher on 0 of 8 frames)``."""
+    change = "" if a["change"] is None else f"{100 * a['change']:+.1f} %, "
+    return (f"initial {a['initial']:.3f} -> estimate {a['estimate']:.3f} ({change}higher on "
+            f"{a['estimate_higher_on']} of {a['frames']} frames)")
 
 
 def alignment_check(
@@ -456,8 +494,8 @@ def alignment_check(
     check_frames: int = CHECK_FRAMES,
     data_hint: Path | str | None = None,
 ) -> dict[str, Any] | None:
-    """Edge-alignment scores of H_init, the estimate (and T_reference) on up to ``check_frames`` used frames,
-    evenly spread, with the verdict and, when it is ``worse``, a warning; None when ``check_frames`` is 0."""
+    """:func:`compare_alignment` of H_init, the estimate (and T_reference) on up to ``check_frames`` used
+    frames, evenly spread, with a warning when the verdict is ``worse``; None when ``check_frames`` is 0."""
     if check_frames < 0:
         raise ValueError(f"--check-frames must be >= 0 (0 = off), got {check_frames}")
     if check_frames == 0:
@@ -468,30 +506,14 @@ def alignment_check(
     calibrations = {"initial": run.T_init, "estimate": run.T_final}
     if T_reference is not None:
         calibrations["reference"] = T_reference
-    scores = frame_scores(frames, list(calibrations.values()), min_depth)
-    initial, estimate = scores[:, 0], scores[:, 1]
-    verdict, change = alignment_verdict(initial, estimate)
-    result: dict[str, Any] = {
-        "what": "edge-alignment score (regnet_pl.alignment: how well the scan's depth edges meet the image's "
-        "edges, in [0, 1], higher = better), mean over the frames",
-        "frames": len(frames),
-        **{name: float(scores[:, c].mean()) for c, name in enumerate(calibrations)},
-        "change": change,
-        "estimate_higher_on": int(np.sum(estimate > initial)),
-        "verdict": verdict,
-        "warning": None,
-        "per_frame": [
-            {"frame_id": f.frame_id, **{name: float(scores[i, c]) for c, name in enumerate(calibrations)}}
-            for i, f in enumerate(frames)
-        ],
-    }
-    if verdict == "worse":
+    result = compare_alignment(frames, calibrations, min_depth)
+    result["warning"] = None
+    if result["verdict"] == "worse":
         result["warning"] = (
             f"the estimate aligns the LiDAR's depth edges with the image's edges worse than the initial "
-            f"calibration (score {result['initial']:.3f} -> {result['estimate']:.3f}, "
-            f"{100 * result['change']:+.1f} %, lower on {len(frames) - result['estimate_higher_on']} of "
-            f"{len(frames)} frames): look at the overlays before using it. A cascade trained on other data "
-            f"(another rig, synthetic drives) can move a good calibration away from the truth"
+            f"calibration, {alignment_line(result)}; look at the overlays before using it. A cascade "
+            f"trained on other data (another rig, synthetic drives) can move a good calibration away from "
+            f"the truth"
         )
     return result
 
@@ -626,12 +648,6 @@ _ALIGNMENT_ROWS = {"initial": "initial calibration", "estimate": "estimate",
                    "reference": "data folder's calibration"}
 
 
-def _alignment_line(a: Mapping[str, Any]) -> str:
-    change = "" if a["change"] is None else f"{100 * a['change']:+.1f} %, "
-    return (f"initial {a['initial']:.3f} -> estimate {a['estimate']:.3f} ({change}higher on "
-            f"{a['estimate_higher_on']} of {a['frames']} frames)")
-
-
 def _alignment_md(a: Mapping[str, Any]) -> list[str]:
     lines = [
         "## Alignment check (no ground truth)",
@@ -643,7 +659,7 @@ def _alignment_md(a: Mapping[str, Any]) -> list[str]:
         "| --- | --- |",
         *(f"| {label} | {a[key]:.4f} |" for key, label in _ALIGNMENT_ROWS.items() if key in a),
         "",
-        f"Verdict: **{a['verdict']}**: {_alignment_line(a)}.",
+        f"Verdict: **{a['verdict']}**: {alignment_line(a)}.",
     ]
     if a["warning"]:
         lines += ["", f"> **Warning:** {a['warning']}."]
@@ -999,7 +1015,7 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
     )
     if "alignment" in summary:
         a = summary["alignment"]
-        print(f"edge alignment (no ground truth; higher = better): {_alignment_line(a)}: {a['verdict']}")
+        print(f"edge alignment (no ground truth; higher = better): {alignment_line(a)}: {a['verdict']}")
     if "reference" in summary:
         b, a = summary["reference"]["error_before"], summary["reference"]["error_after"]
         print(

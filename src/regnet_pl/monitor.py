@@ -14,10 +14,19 @@ above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
 throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
 
-``--inject-step FRAME ROLL PITCH YAW X Y Z`` (degrees, metres) is for demos and tests: from frame FRAME on
-the LiDAR is moved by φ (:class:`StepDecalibration`), i.e. its points become ``φ · p``, so that the true
-calibration becomes ``H · φ⁻¹`` while the monitor keeps projecting with H_init = H — a knock to the sensor
-half-way through a drive. A monitor that works reports φ̄ ≈ φ once the window has passed the step.
+Each flag is cross-checked without ground truth: the ``check_frames`` frames from the flagged one on (default
+5; fewer if the recording ends first) are scored with the edge alignment of
+:func:`regnet_pl.calibrate.compare_alignment` under H_init and under the estimate after the last of them,
+and a second line gives the verdict::
+
+      edge alignment of frames 4-8 (after the flag): initial 0.292 -> estimate 0.235 (-19.6 %, higher on 0
+      of 5 frames): worse; the images do not support the flag: suspect the cascade (trained on other
+      data?) before the rig
+
+Frames from the flag on, because a knock happened before the flag, so those frames all see the new
+calibration; the window before it mixes both. A cascade that does not know the rig (trained on another one,
+or on synthetic drives) flags a calibration that is fine; this line says so. It is evidence, not ground
+truth (see :mod:`regnet_pl.calibrate`: below ~1° / 5 cm it is ``inconclusive``), so the exit status stays 3.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import csv
 import io
 import sys
 import time
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +48,8 @@ import torch
 from regnet_pl.calibrate import (
     AXES,
     add_recording_arguments,
+    alignment_line,
+    compare_alignment,
     load_frames,
     read_calibration,
     refusal,
@@ -55,6 +67,11 @@ __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "StepDecalibration", "main"
 
 EXIT_OK = 0
 EXIT_FLAGGED = 3
+CHECK_FRAMES = 5
+_VERDICT_NOTE = {
+    "better": "the images support the flag",
+    "worse": "the images do not support the flag: suspect the cascade (trained on other data?) before the rig",
+}
 
 
 class StepDecalibration:
@@ -124,10 +141,12 @@ def stream(
     warmup: int | None = None,
     batch_size: int = 1,
     data_hint: Path | str | None = None,
+    recent: deque[Frame] | None = None,
 ) -> Iterator[MonitorStep]:
     """Run the cascade frame by frame (``indices`` in order, ``batch_size`` at a time) and yield the state.
 
-    ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read."""
+    ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read.
+    ``recent``: each frame is appended to it before its step is yielded (its maxlen bounds the memory)."""
     if method not in METHODS:
         raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
     if not (tolerance_deg >= 0 and tolerance_m >= 0):
@@ -151,6 +170,8 @@ def stream(
         angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
         norms = phi[:, :3, 3].norm(dim=-1).numpy()
         for k, (index, frame) in enumerate(zip(chunk, frames, strict=True)):
+            if recent is not None:
+                recent.append(frame)
             warm = position + 1 >= warmup
             exceeded = bool(angles[k] > tolerance_deg or norms[k] > tolerance_m)
             yield MonitorStep(
@@ -195,16 +216,34 @@ def monitor(
     quiet: bool = False,
     csv_path: Path | None = None,
     data_hint: Path | str | None = None,
+    check_frames: int = CHECK_FRAMES,
 ) -> tuple[int, list[MonitorStep], list[str]]:
-    """Stream, print the state every ``every`` frames and flag leaving the tolerance.
+    """Stream, print the state every ``every`` frames and flag leaving the tolerance; cross-check each flag
+    with the edge alignment of the ``check_frames`` frames from it on (0 = off; see the module docstring).
 
-    → (exit status: :data:`EXIT_OK` or :data:`EXIT_FLAGGED`, every step, the flag/unflag log lines).
+    → (exit status: :data:`EXIT_OK` or :data:`EXIT_FLAGGED`, every step, the log lines: flags, their
+    cross-checks, returns within tolerance).
     """
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
+    if check_frames < 0:
+        raise ValueError(f"--check-frames must be >= 0 (0 = off), got {check_frames}")
+    recent: deque[Frame] | None = deque(maxlen=check_frames) if check_frames else None
+    min_depth = cascade.experts[0].preprocessing.min_depth
     steps: list[MonitorStep] = []
     events: list[str] = []
     flagged = False
+    checking: int | None = None  # position of the flag whose cross-check waits for its frames
+
+    def cross_check(first: int, last: MonitorStep) -> None:
+        """Log the cross-check of the flag at position ``first`` over the frames up to ``last``."""
+        oldest = steps[-1].position - len(recent) + 1  # the position of recent[0]
+        frames = list(recent)[first - oldest : last.position - oldest + 1]
+        line = _cross_check(frames, steps[first].index, last, T_init, min_depth)
+        events.append(line)
+        sys.stdout.flush()
+        print(line, file=sys.stderr, flush=True)
+
     t0 = time.perf_counter()
     try:
         for step in stream(
@@ -219,6 +258,7 @@ def monitor(
             warmup=warmup,
             batch_size=batch_size,
             data_hint=data_hint,
+            recent=recent,
         ):
             steps.append(step)
             if not quiet and step.position % every == 0:
@@ -226,6 +266,9 @@ def monitor(
             if step.exceeded != flagged:
                 flagged = step.exceeded
                 if flagged:
+                    if checking is not None:  # flagged again before the last check had all its frames
+                        cross_check(checking, steps[-2])
+                    checking = step.position if recent is not None else None
                     line = (
                         f"DECALIBRATION frame {step.index} ({step.frame_id}): {step.angle_deg:.2f}° / "
                         f"{step.translation_m:.3f} m exceeds tolerance {tolerance_deg:g}° / {tolerance_m:g} m"
@@ -238,6 +281,11 @@ def monitor(
                 events.append(line)
                 sys.stdout.flush()
                 print(line, file=sys.stderr, flush=True)
+            if checking is not None and step.position - checking + 1 == check_frames:
+                cross_check(checking, step)
+                checking = None
+        if checking is not None:  # the recording ended first: check with the frames there are
+            cross_check(checking, steps[-1])
     finally:
         if csv_path is not None and steps:  # also after an interruption: the frames seen so far
             atomic_write_text(csv_path, _csv(steps))
@@ -256,6 +304,16 @@ def monitor(
             print("  " + "  ".join(f"{v: .9f}" for v in row))
     status = EXIT_FLAGGED if any(s.exceeded for s in steps) else EXIT_OK
     return status, steps, events
+
+
+def _cross_check(frames: Sequence[Frame], flag_index: int, last: MonitorStep, T_init: np.ndarray,
+                 min_depth: float) -> str:
+    """A flag's cross-check line: the edge alignment of ``frames`` (from the flagged frame ``flag_index`` to
+    ``last``) under H_init and under the estimate after ``last``."""
+    a = compare_alignment(frames, {"initial": T_init, "estimate": last.T_filtered}, min_depth)
+    note = _VERDICT_NOTE.get(a["verdict"])
+    return (f"  edge alignment of frames {flag_index}-{last.index} (after the flag): {alignment_line(a)}: "
+            f"{a['verdict']}" + (f"; {note}" if note else ""))
 
 
 def _csv(steps: Sequence[MonitorStep]) -> str:
@@ -324,6 +382,13 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         help="frames per cascade call when replaying a recording (default 1; results are the same)",
     )
+    p.add_argument(
+        "--check-frames",
+        type=int,
+        default=CHECK_FRAMES,
+        help=f"cross-check each flag with the edge alignment of the last N frames (default {CHECK_FRAMES}; "
+        f"0 = off)",
+    )
     p.add_argument("--csv", type=Path, help="write every frame's state to this CSV file")
     p.add_argument("--quiet", action="store_true", help="print only flags and the summary")
     return p
@@ -365,6 +430,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         quiet=args.quiet,
         csv_path=args.csv,
         data_hint=args.data,
+        check_frames=args.check_frames,
     )
     if args.inject_step is not None and steps:
         err = pose_error(torch.from_numpy(steps[-1].T_filtered), torch.from_numpy(steps[-1].T_true))
