@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy sweep ui experts clean
+.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment sweep ui experts clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -72,4 +72,11 @@ BUDGET ?= 1
 BENCH_ACCURACY_ARGS ?=
 bench-accuracy: $(STAMP)
 	$(BIN)/python bench/bench_accuracy.py --budget $(BUDGET) $(BENCH_ACCURACY_ARGS)
+	$(BIN)/python bench/summary.py
+
+# How far to trust regnet calibrate's alignment check: its verdicts against the truth on the KITTI sample, with
+# the cascade bench-accuracy trained (or CASCADE=...); ~35 s; bench/results/alignment.json
+CASCADE ?= runs/bench_accuracy/offline.yaml
+bench-alignment: $(STAMP)
+	$(BIN)/python bench/bench_alignment.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py

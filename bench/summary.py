@@ -130,13 +130,24 @@ def gpu(d: dict) -> list[str]:
             f"(< 5 ms: {g['cascade_under_5ms']}), re-projection {100 * c['reprojection_overhead']:.0f} %"]
 
 
+def alignment(d: dict) -> list[str]:
+    def tally(t: dict) -> str:
+        return "; ".join(f"{v}: " + ", ".join(f"{n} {what}" for what, n in outcomes.items())
+                         for v, outcomes in t.items())
+    out = [f"the alignment check of regnet calibrate on the KITTI sample ({d['frames']} frames), cascade "
+           f"{d['cascade']}: verdict → what happened to the error (rotation, translation)"]
+    out += [f"{name} ({len(r['cases'])} starts): {tally(r['tally'])}" for name, r in d["cascade_runs"].items()]
+    out += [f"{name}, no cascade ({len(r['cases'])}): {tally(r['tally'])}" for name, r in d["controls"].items()]
+    return out
+
+
 def generic(d: dict) -> list[str]:
     return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
 
 
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
-    "accuracy": accuracy, "gpu": gpu, "cascade": cascade, "baselines": baselines,
+    "accuracy": accuracy, "gpu": gpu, "cascade": cascade, "baselines": baselines, "alignment": alignment,
 }
 
 
