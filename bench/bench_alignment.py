@@ -9,10 +9,11 @@ calibration is the truth: for each range (the folder's own calibration, ±1° / 
 :func:`regnet_pl.calibrate.estimate` (the cascade on every frame, median-filtered) and
 :func:`regnet_pl.calibrate.alignment_check` — exactly what ``regnet calibrate`` reports. Each pass records the
 error before and after (geodesic angle, translation norm) and the verdict; the summary counts verdicts by
-what really happened to rotation and translation. Controls without the cascade: estimates within ±0.2° /
-±2 cm and ±0.5° / ±5 cm per axis of the truth, from ±10° / ±0.25 m starts, through the same check
-(:func:`regnet_pl.calibrate.compare_alignment`), so the check is also measured on estimates a good cascade
-would give. Writes ``bench/results/alignment.json``. About 2 minutes on one core with the default cascade.
+what really happened to rotation and translation. Controls without the cascade (:data:`CONTROLS`), through
+the same check (:func:`regnet_pl.calibrate.compare_alignment`): starts and estimates drawn around the truth,
+so the check is also measured on estimates a good cascade would give, and on small moves either way near it
+(from ±1° / ±0.1 m to ±0.2° / ±2 cm, and back). Writes ``bench/results/alignment.json``. About a minute on
+one core with the default cascade.
 """
 
 from __future__ import annotations
@@ -35,7 +36,14 @@ from regnet_pl.data.rig import open_source  # noqa: E402
 from regnet_pl.geometry import pose_error  # noqa: E402
 
 RANGES = ((0.0, 0.0), (1.0, 0.1), (5.0, 0.25), (10.0, 0.25), (20.0, 1.5))  # degrees, metres per axis
-CONTROLS = ((0.2, 0.02), (0.5, 0.05))
+# (name, start range, estimate range), per axis around the truth (degrees, metres): the check alone, on
+# estimates a good cascade would give, and on small moves either way near the truth
+CONTROLS = (
+    ("±10° / ±0.25 m to ±0.5° / ±5 cm", (10.0, 0.25), (0.5, 0.05)),
+    ("±1° / ±0.1 m to ±0.2° / ±2 cm", (1.0, 0.1), (0.2, 0.02)),
+    ("±0.2° / ±2 cm to ±1° / ±0.1 m", (0.2, 0.02), (1.0, 0.1)),
+    ("±0.2° / ±2 cm to ±0.5° / ±5 cm", (0.2, 0.02), (0.5, 0.05)),
+)
 
 
 def _error(T: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
@@ -57,6 +65,8 @@ def _case(name: str, T_init: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, ch
         "translation_improved": after["translation_m"] < before["translation_m"],
         "verdict": check["verdict"],
         "change": check["change"],
+        "frames": check["frames"],
+        "estimate_higher_on": check["estimate_higher_on"],
         "score": {k: check[k] for k in ("initial", "estimate", "reference") if k in check},
     }
 
@@ -110,14 +120,13 @@ def main(argv: list[str] | None = None) -> int:
                   f" -> {case['after']['angle_deg']:5.2f}° / {100 * case['after']['translation_m']:5.1f} cm: "
                   f"{case['verdict']} ({100 * (case['change'] or 0):+.1f} %)", flush=True)
     controls: dict[str, list[dict]] = {}
-    for rot, trans in CONTROLS:
-        name = f"truth ±{rot:g}° / ±{trans:g} m"
+    for name, start, end in CONTROLS:
         for _ in range(args.passes):
-            T_init = T_gt @ transform_from_params(_uniform(rng, 10.0, 0.25))
-            T_est = T_gt @ transform_from_params(_uniform(rng, rot, trans))
+            T_init = T_gt @ transform_from_params(_uniform(rng, *start))
+            T_est = T_gt @ transform_from_params(_uniform(rng, *end))
             check = compare_alignment(frames, {"initial": T_init, "estimate": T_est, "reference": T_gt}, min_depth)
             controls.setdefault(name, []).append(_case(name, T_init, T_est, T_gt, check))
-        print(f"{name:>16} (no cascade): {_tally(controls[name])}", flush=True)
+        print(f"{name} (no cascade): {_tally(controls[name])}", flush=True)
 
     result = {
         "benchmark": "alignment",

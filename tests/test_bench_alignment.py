@@ -7,8 +7,8 @@ import json
 
 def test_the_check_is_measured_against_the_truth_and_summarised(load_bench, kitti_sample_root, smoke_expert_ckpt,
                                                                  tmp_path):
-    # the 4-step smoke expert does not calibrate, so its verdicts are whatever they are; the controls (estimates
-    # near the truth, no cascade) are the check's own: on real frames it must call them better
+    # the 4-step smoke expert does not calibrate, so its verdicts are whatever they are; the controls (no cascade)
+    # are the check's own: on real frames it must call a good cascade's estimates from a far start better
     bench = load_bench("bench_alignment")
     cascade = tmp_path / "cascade.yaml"
     cascade.write_text(f"name: smoke\nexperts:\n  - {smoke_expert_ckpt}\n")
@@ -21,7 +21,8 @@ def test_the_check_is_measured_against_the_truth_and_summarised(load_bench, kitt
     assert [len(r["cases"]) for r in runs.values()] == [1, 2, 2, 2, 2]
     for r in [*runs.values(), *result["controls"].values()]:
         assert sum(n for outcomes in r["tally"].values() for n in outcomes.values()) == len(r["cases"])
-    for r in result["controls"].values():
-        assert r["tally"] == {"better": {"both improved": 2}}
+    assert list(result["controls"]) == [name for name, _, _ in bench.CONTROLS]
+    # a good cascade's estimates (within ±0.5° / ±5 cm per axis) from ±10° / ±0.25 m: always called better
+    assert result["controls"]["±10° / ±0.25 m to ±0.5° / ±5 cm"]["tally"] == {"better": {"both improved": 2}}
     rows = load_bench("summary").alignment(result)
-    assert len(rows) == 1 + 5 + 2 and "own calibration (1 starts)" in rows[1]
+    assert len(rows) == 1 + 5 + 4 and "own calibration (1 starts)" in rows[1]

@@ -560,12 +560,15 @@ def test_real_kitti_drive_writes_a_calib_velo_to_cam_that_kitti_reads(
         ([0.3, 0.3, 0.3], [0.2, 0.25, 0.31], "worse"),
         ([0.3, 0.3, 0.3], [0.31, 0.305, 0.31], "inconclusive"),  # < 5 %: within what the score resolves
         ([0.3, 0.3, 0.3, 0.3], [0.6, 0.29, 0.29, 0.29], "inconclusive"),  # one frame carries the mean
+        ([0.3, 0.3, 0.3, 0.3], [0.4, 0.4, 0.29, 0.29], "inconclusive"),  # half the frames is not most
         ([0.0, 0.0], [0.0, 0.0], "no_edges"),
-        ([0.0, 0.0], [0.1, 0.0], "better"),
+        ([0.0, 0.0, 0.0], [0.1, 0.1, 0.0], "better"),
+        ([0.0, 0.0, 0.0], [0.1, 0.0, 0.0], "inconclusive"),  # one edge on one frame is not a verdict
     ],
 )
 def test_alignment_verdict(initial, estimate, verdict):
     assert alignment_verdict(np.array(initial), np.array(estimate))[0] == verdict
+    assert alignment_verdict(initial, estimate)[0] == verdict  # plain lists: compared frame by frame too
 
 
 def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from_the_truth(

@@ -140,10 +140,31 @@ def test_a_step_that_is_undone_comes_back_within_tolerance(drive, monkeypatch):
     )
     assert status == EXIT_FLAGGED
     assert [s.exceeded for s in steps] == [False, False, True, True, True, True, False, False]
-    assert events[0].startswith("DECALIBRATION frame 2 ") and events[1].startswith(
-        "back within tolerance at frame 6 "
-    )
-    assert events[2].startswith("  edge alignment of frames 2-6 (after the flag): ") and len(events) == 3
+    # frame 6 completes the flag's cross-check (frames 2-6) and comes back within tolerance
+    assert [e[:50] for e in events] == [
+        "DECALIBRATION frame 2 (2011_09_26_drive_0001/00000",
+        "  edge alignment of frames 2-6 (after the flag): i",
+        "back within tolerance at frame 6 (2011_09_26_drive",
+    ]
+
+
+@pytest.mark.parametrize(
+    "check_frames, checked",
+    [(3, ["2-4", "4-6"]),  # the first check is complete on the frame the second flag lands on
+     (5, ["2-3", "4-7"])],  # flagged again first: the first check takes the frames up to it; the last, to the end
+)
+def test_a_second_flag_before_a_cross_check_is_complete(drive, monkeypatch, check_frames, checked):
+    # regression: with the second flag on the first check's last frame, that frame was left out of the check
+    phi = transform_from_params(STEP)
+    source = StepDecalibration(StepDecalibration(StepDecalibration(open_source(drive, crop=CROP), 2, phi), 3,
+                                                 np.linalg.inv(phi)), 4, phi)
+    cascade, recording = oracle_setup(monkeypatch, source)
+    _, steps, events = monitor(cascade, recording, source.T_cam_velo, range(8), window=1, warmup=1, quiet=True,
+                               check_frames=check_frames)
+    assert [s.exceeded for s in steps] == [False, False, True, False, True, True, True, True]
+    flags = [e.split(" (")[0] for e in events if not e.startswith("  ")]
+    assert flags == ["DECALIBRATION frame 2", "back within tolerance at frame 3", "DECALIBRATION frame 4"]
+    assert [e.split()[4] for e in events if e.startswith("  edge alignment")] == checked
 
 
 def test_flags_are_cross_checked_with_the_edge_alignment_of_the_frames_after_them(kitti_sample_root, monkeypatch):

@@ -442,9 +442,12 @@ def alignment_verdict(
 ) -> tuple[str, float | None]:
     """(verdict, relative change of the mean score) of the estimate's per-frame edge-alignment scores against
     H_init's (see the module docstring); the change is None when H_init scores 0."""
-    before, after = float(np.mean(initial)), float(np.mean(estimate))
-    if before <= 0:
-        return ("better" if after > 0 else "no_edges"), None
+    initial, estimate = np.asarray(initial, np.float64), np.asarray(estimate, np.float64)
+    before, after = float(initial.mean()), float(estimate.mean())
+    if before <= 0:  # H_init puts no depth edge into any image: the estimate must, on most frames
+        if after <= 0:
+            return "no_edges", None
+        return ("better" if np.sum(estimate > 0) > len(estimate) / 2 else "inconclusive"), None
     change = (after - before) / before
     same_way = estimate > initial if change > 0 else estimate < initial
     if abs(change) < tolerance or np.sum(same_way) <= len(initial) / 2:
@@ -501,7 +504,8 @@ def alignment_check(
     if check_frames == 0:
         return None
     used = np.flatnonzero(run.used)
-    picks = used[np.unique(np.linspace(0, len(used) - 1, min(check_frames, len(used))).round().astype(int))]
+    # n <= len(used) points at least 1 apart: distinct after rounding
+    picks = used[np.linspace(0, len(used) - 1, min(check_frames, len(used))).round().astype(int)]
     frames = load_frames(source, [run.indices[j] for j in picks], data_hint)
     calibrations = {"initial": run.T_init, "estimate": run.T_final}
     if T_reference is not None:

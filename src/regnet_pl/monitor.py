@@ -19,7 +19,7 @@ Each flag is cross-checked without ground truth: the ``check_frames`` frames fro
 :func:`regnet_pl.calibrate.compare_alignment` under H_init and under the estimate after the last of them,
 and a second line gives the verdict::
 
-      edge alignment of frames 4-8 (after the flag): initial 0.292 -> estimate 0.235 (-19.6 %, higher on 0
+      edge alignment of frames 4-8 (after the flag): initial 0.276 -> estimate 0.217 (-21.1 %, higher on 0
       of 5 frames): worse; the images do not support the flag: suspect the cascade (trained on other
       data?) before the rig
 
@@ -263,6 +263,9 @@ def monitor(
             steps.append(step)
             if not quiet and step.position % every == 0:
                 print(_fmt(step), flush=True)
+            if checking is not None and step.position - checking + 1 == check_frames:
+                cross_check(checking, step)
+                checking = None
             if step.exceeded != flagged:
                 flagged = step.exceeded
                 if flagged:
@@ -281,9 +284,6 @@ def monitor(
                 events.append(line)
                 sys.stdout.flush()
                 print(line, file=sys.stderr, flush=True)
-            if checking is not None and step.position - checking + 1 == check_frames:
-                cross_check(checking, step)
-                checking = None
         if checking is not None:  # the recording ended first: check with the frames there are
             cross_check(checking, steps[-1])
     finally:
@@ -386,7 +386,7 @@ def _parser() -> argparse.ArgumentParser:
         "--check-frames",
         type=int,
         default=CHECK_FRAMES,
-        help=f"cross-check each flag with the edge alignment of the last N frames (default {CHECK_FRAMES}; "
+        help=f"cross-check each flag with the edge alignment of the N frames from it on (default {CHECK_FRAMES}; "
         f"0 = off)",
     )
     p.add_argument("--csv", type=Path, help="write every frame's state to this CSV file")

@@ -212,9 +212,8 @@ def _pixel_index_numpy(xy: np.ndarray, Z: np.ndarray, bounds: np.ndarray,
     # masked before the cast: a non-finite point that passed the loose test is NaN here, and casting NaN warns
     flat = cr[1][ok].astype(np.int64) * W + cr[0][ok].astype(np.int64)
     if len(bounds) > 2:
-        kept = np.cumsum([0] + [np.count_nonzero(ok[lo:hi]) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)])
-        for b in range(1, len(kept) - 1):
-            flat[kept[b]:kept[b + 1]] += b * H * W
+        kept = [np.count_nonzero(ok[lo:hi]) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+        flat += np.repeat(np.arange(len(kept)) * (H * W), kept)
     return flat, 1 / Z[ok]
 
 
