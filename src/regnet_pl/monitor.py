@@ -27,6 +27,11 @@ Frames from the flag on, because a knock happened before the flag, so those fram
 calibration; the window before it mixes both. A cascade that does not know the rig (trained on another one,
 or on synthetic drives) flags a calibration that is fine; this line says so. It is evidence, not ground
 truth (see :mod:`regnet_pl.calibrate`: below ~1° / 5 cm it is ``inconclusive``), so the exit status stays 3.
+
+``--inject-step FRAME ROLL PITCH YAW X Y Z`` (degrees, metres) is for demos and tests: from frame FRAME on
+the LiDAR is moved by φ (:class:`StepDecalibration`), i.e. its points become ``φ · p``, so that the true
+calibration becomes ``H · φ⁻¹`` while the monitor keeps projecting with H_init = H — a knock to the sensor
+half-way through a drive. A monitor that works reports φ̄ ≈ φ once the window has passed the step.
 """
 
 from __future__ import annotations
