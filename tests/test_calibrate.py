@@ -586,6 +586,8 @@ def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from
     assert main(args) == 0
     err = capsys.readouterr().err
     assert "regnet calibrate: warning: the estimate aligns the LiDAR's depth edges with the image's edges worse" in err
+    assert main([*args, "--strict"]) == calibrate_module.EXIT_WARNED == 3  # and the run is written all the same
+    assert os.readlink(out / "latest") == "run-002"
     a = yaml.safe_load((out / "latest" / "calibration.yaml").read_text())["alignment"]
     assert a["verdict"] == "worse" and a["frames"] == 10 and a["estimate_higher_on"] <= 1
     assert a["change"] < -0.1 and "reference" not in a
@@ -593,6 +595,8 @@ def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from
 
     # from a decalibrated start, an exact expert of the true calibration: better, and no warning
     cascade, _ = oracle_cascade(monkeypatch, truth)
+    monkeypatch.setattr(calibrate_module.Cascade, "from_yaml", classmethod(lambda cls, *a, **k: cascade))
+    assert main([*args, "--strict", "--inject-decalibration", *map(str, PHI)]) == 0  # no warning: 0 even so
     _, summary = calibrate(cascade, data, tmp_path / "out2", inject=PHI, overlays=0, check_frames=4, progress=False)
     a = summary["alignment"]
     assert a["verdict"] == "better" and a["warning"] is None and a["frames"] == 4

@@ -108,6 +108,7 @@ SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metr
 MIN_FRAMES_FOR_OUTLIERS = 4
 RUN_PATTERN = re.compile(r"^run-(\d+)$")
 CHECK_FRAMES = 20
+EXIT_WARNED = 3  # with --strict: the alignment check warned (as regnet monitor's 3: look before you trust it)
 # Relative change of the mean edge-alignment score below which the verdict is "inconclusive". On the real KITTI
 # sample 0.26° of yaw moves it by 3 %, 7 cm of height by 5 %, 30 cm along the viewing axis by 7 %, 72 cm by
 # 18 %; on a synthetic drive 0.8° of roll *raises* it by 2.5 %: a smaller tolerance would give verdicts that
@@ -908,6 +909,12 @@ def _parser() -> argparse.ArgumentParser:
         help=f"frames to compare the edge alignment of the initial calibration and the estimate on "
         f"(default {CHECK_FRAMES}; 0 = off)",
     )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help=f"exit with status {EXIT_WARNED} when the alignment check warns (the run folder is written all the "
+        f"same), so that a script does not deploy the estimate unseen",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -1030,7 +1037,8 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
+    """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2); 0 when
+    done, or :data:`EXIT_WARNED` with ``--strict`` when the alignment check warned."""
     from regnet_pl.evaluation import resolve_device
 
     args = _parser().parse_args(argv)
@@ -1056,4 +1064,4 @@ def main(argv: Sequence[str] | None = None) -> int:
     warning = summary.get("alignment", {}).get("warning")
     if warning:
         print(f"regnet calibrate: warning: {warning}", file=sys.stderr)
-    return 0
+    return EXIT_WARNED if warning and args.strict else 0
