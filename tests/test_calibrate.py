@@ -603,6 +603,14 @@ def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from
     assert a["estimate"] == pytest.approx(a["reference"], abs=1e-6) and a["estimate"] > 1.1 * a["initial"]
     assert [f["frame_id"][-2:] for f in a["per_frame"]] == ["00", "03", "06", "09"]  # spread over the drive
 
+    # the overlays name each panel's score on that frame, to read beside the picture
+    labels = []
+    real_draw = calibrate_module.plots.draw_overlays
+    monkeypatch.setattr(calibrate_module.plots, "draw_overlays",
+                        lambda image, points, K, stages, names, *a, **k: labels.append(names) or real_draw(
+                            image, points, K, stages, names, *a, **k))
+    calibrate(cascade, data, tmp_path / "out5", inject=PHI, overlays=1, check_frames=1, progress=False)
+    assert len(labels) == 1 and [name.split(" | ")[1][:15] for name in labels[0]] == ["edge alignment "] * 3
     # the same estimate as the start: inconclusive; and --check-frames 0 turns the check off
     _, summary = calibrate(cascade, data, tmp_path / "out3", overlays=0, progress=False)
     assert summary["alignment"]["verdict"] == "inconclusive" and summary["alignment"]["change"] == pytest.approx(0)

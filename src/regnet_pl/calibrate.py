@@ -772,6 +772,9 @@ def write_run(
                 for label, e in zip(labels, (_error(T, T_reference) for T in stages), strict=True)
             ]
             stages, labels = [*stages, T_reference], [*labels, "data folder's calibration"]
+        if "alignment" in summary:  # the check's score of this very frame, to read beside the picture
+            scores = frame_scores([frame], stages, min_depth)[0]
+            labels = [f"{label} | edge alignment {v:.3f}" for label, v in zip(labels, scores, strict=True)]
         name = f"overlays/{frame.frame_id.replace('/', '_')}.png"
         plots.draw_overlays(
             frame.image, frame.points, frame.K, stages, labels, folder / name, min_depth=min_depth
