@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment sweep ui experts clean
+.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment bench-photometric sweep ui experts clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -79,4 +79,10 @@ bench-accuracy: $(STAMP)
 CASCADE ?= runs/bench_accuracy/offline.yaml
 bench-alignment: $(STAMP)
 	$(BIN)/python bench/bench_alignment.py --cascade $(CASCADE)
+	$(BIN)/python bench/summary.py
+
+# How far a cascade's estimate on the KITTI sample moves when only the images' look changes (contrast,
+# brightness, gamma, blur, grey); CASCADE as above; ~30 s per cascade; bench/results/photometric.json
+bench-photometric: $(STAMP)
+	$(BIN)/python bench/bench_photometric.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py

@@ -28,7 +28,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import kitti_sample_drive, machine_info, write_result  # noqa: E402
+from common import add_kitti_arguments, cascade_file_or_exit, kitti_drive_or_exit, machine_info, write_result  # noqa: E402
 
 from regnet_pl.calibrate import alignment_check, compare_alignment, estimate, transform_from_params  # noqa: E402
 from regnet_pl.cascade import Cascade  # noqa: E402
@@ -87,18 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cascade", default="runs/bench_accuracy/offline.yaml",
                         help="cascade file (default: the one `make bench-accuracy` trains; its expert paths are "
                         "relative to the repository root, so run from there)")
-    parser.add_argument("--root", help="KITTI raw sample root (default: ../shared/data/kitti_raw_sample)")
-    parser.add_argument("--passes", type=int, default=8, help="random starts per range (default 8)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, help="result file (default bench/results/alignment.json)")
+    add_kitti_arguments(parser, "alignment", 8, "random starts per range")
     args = parser.parse_args(argv)
-    if args.passes < 1:
-        sys.exit(f"bench_alignment: --passes must be >= 1, got {args.passes}")
-    drive = kitti_sample_drive(args.root)
-    if drive is None:
-        sys.exit("bench_alignment: no KITTI raw sample (--root, $REGNET_KITTI_SAMPLE or ../shared/data); pass --root")
-    if not Path(args.cascade).is_file():
-        sys.exit(f"bench_alignment: {args.cascade}: no such cascade file (run `make bench-accuracy` or pass --cascade)")
+    drive = kitti_drive_or_exit("bench_alignment", args.root)
+    cascade_file_or_exit("bench_alignment", args.cascade)
     torch.set_num_threads(1)
     cascade = Cascade.from_yaml(args.cascade)
     source = open_source(drive, crop=cascade.crop)

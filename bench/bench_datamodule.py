@@ -4,9 +4,10 @@
     .venv/bin/python bench/bench_datamodule.py --quick
 
 One core, the real KITTI sample (../shared/data) at the paper's size (crop 370×1224, scale 1, 5×5 densify)
-and at the cpu_small size (scale 0.25, 3×3), with PNG decoding per sample (no frame cache) and with the
-in-memory cache. A DataLoader with N workers delivers about N × this rate, so the number of workers a
-training step of 300 samples/s needs is ceil(300 / rate).
+and at the cpu_small size (scale 0.25, 3×3), with PNG decoding per sample (no frame cache), with the
+in-memory cache, and with the cache and the photometric jitter (``data.photometric`` 1). A DataLoader with N
+workers delivers about N × this rate, so the number of workers a training step of 300 samples/s needs is
+ceil(300 / rate).
 """
 
 from __future__ import annotations
@@ -33,9 +34,10 @@ DRIVE = "2011_09_26/2011_09_26_drive_unknown_sync"
 TARGET_SAMPLES_PER_S = 300.0
 
 
-def measure(scale: float, kernel: int, cache: bool, repeats: int) -> dict:
+def measure(scale: float, kernel: int, cache: bool, repeats: int, photometric: float = 0.0) -> dict:
     dm = CalibrationDataModule(root=str(SAMPLE), train=[DRIVE], crop=(370, 1224), scale=scale,
-                               densify_kernel=kernel, normalization_samples=1, cache_frames=cache)
+                               densify_kernel=kernel, normalization_samples=1, cache_frames=cache,
+                               photometric=photometric)
     dm.setup("fit")
     data = dm.datasets["train"]
     for i in range(len(data)):  # warm-up (and fill the cache when enabled)
@@ -47,7 +49,8 @@ def measure(scale: float, kernel: int, cache: bool, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     stats = summary(times)
     rate = 1000.0 / stats["median_ms"]
-    return {"scale": scale, "densify_kernel": kernel, "cache_frames": cache, "input_size": list(dm.input_size),
+    return {"scale": scale, "densify_kernel": kernel, "cache_frames": cache, "photometric": photometric,
+            "input_size": list(dm.input_size),
             **stats, "samples_per_s_per_worker": rate,
             "workers_for_300_per_s": math.ceil(TARGET_SAMPLES_PER_S / rate)}
 
@@ -58,12 +61,14 @@ def main() -> None:
     args = parser.parse_args()
     cpu = use_one_core()
     repeats = 20 if args.quick else 200
-    rows = [measure(s, k, c, repeats) for s, k in ((1.0, 5), (0.25, 3)) for c in (False, True)]
+    rows = [measure(s, k, c, repeats, ph) for s, k in ((1.0, 5), (0.25, 3))
+            for c, ph in ((False, 0.0), (True, 0.0), (True, 1.0))]
     result = {"machine": machine_info(), "pinned_cpu": cpu, "repeats": repeats, "rows": rows}
     path = write_result("datamodule_quick" if args.quick else "datamodule", result)
-    print(f"{'input':>10} {'cache':>6} {'median ms':>10} {'samples/s':>10} {'workers for 300/s':>18}")
+    print(f"{'input':>10} {'cache':>6} {'jitter':>6} {'median ms':>10} {'samples/s':>10} {'workers for 300/s':>18}")
     for r in rows:
-        print(f"{r['input_size'][0]}x{r['input_size'][1]:<5} {str(r['cache_frames']):>6} {r['median_ms']:>10.2f} "
+        print(f"{r['input_size'][0]}x{r['input_size'][1]:<5} {str(r['cache_frames']):>6} {r['photometric']:>6g} "
+              f"{r['median_ms']:>10.2f} "
               f"{r['samples_per_s_per_worker']:>10.1f} {r['workers_for_300_per_s']:>18}")
     print(f"wrote {path}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -34,6 +35,36 @@ def kitti_sample_drive(arg: str | None = None) -> Path | None:
     root = kitti_sample_root(arg)
     drives = sorted((root / "2011_09_26").glob("2011_09_26_drive_*_sync")) if root else []
     return drives[0] if drives else None
+
+
+def add_kitti_arguments(parser: argparse.ArgumentParser, result: str, passes: int, passes_help: str,
+                        min_passes: int = 1) -> None:
+    """--root, --passes (at least ``min_passes``), --seed and --out of a bench on the KITTI sample that writes
+    bench/results/<result>.json."""
+    def count(text: str) -> int:
+        n = int(text)
+        if n < min_passes:
+            raise argparse.ArgumentTypeError(f"must be >= {min_passes}, got {n}")
+        return n
+    parser.add_argument("--root", help="KITTI raw sample root (default: ../shared/data/kitti_raw_sample)")
+    parser.add_argument("--passes", type=count, default=passes, help=f"{passes_help} (default {passes})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, help=f"result file (default bench/results/{result}.json)")
+
+
+def kitti_drive_or_exit(bench: str, root: str | None) -> Path:
+    """:func:`kitti_sample_drive`, or exit naming where it was looked for."""
+    drive = kitti_sample_drive(root)
+    if drive is None:
+        sys.exit(f"{bench}: no KITTI raw sample (--root, $REGNET_KITTI_SAMPLE or ../shared/data); pass --root")
+    return drive
+
+
+def cascade_file_or_exit(bench: str, path: str) -> str:
+    """``path`` if it is a file, else exit naming the command that trains the default cascade."""
+    if not Path(path).is_file():
+        sys.exit(f"{bench}: {path}: no such cascade file (run `make bench-accuracy` or pass --cascade)")
+    return path
 
 
 def cpu_model() -> str:

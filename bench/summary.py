@@ -71,7 +71,8 @@ def synthetic(d: dict) -> list[str]:
 
 
 def datamodule(d: dict) -> list[str]:
-    return [f"DataModule, one worker, {r['input_size'][0]}×{r['input_size'][1]}, cache={r['cache_frames']}: "
+    return [f"DataModule, one worker, {r['input_size'][0]}×{r['input_size'][1]}, cache={r['cache_frames']}"
+            f"{', photometric jitter ' + format(r['photometric'], 'g') if r.get('photometric') else ''}: "
             f"{r['samples_per_s_per_worker']:.0f} samples/s → {r['workers_for_300_per_s']} workers for 300 samples/s"
             for r in d["rows"]]
 
@@ -141,6 +142,25 @@ def alignment(d: dict) -> list[str]:
     return out
 
 
+def photometric(d: dict) -> list[str]:
+    def cm(e: dict) -> str:
+        return f"{e['angle_deg']:.2f}° / {100 * e['translation_m']:.1f} cm"
+    rng = d["range"]
+    out = [f"{d['passes']} starts in ±{rng['rotation_deg']:g}° / ±{rng['translation_m']:g} m and the folder's own "
+           f"calibration, under photometric changes of the images: the estimate's error (angle / norm) and its shift "
+           f"from the estimate on the recorded images; floor: the shift under {d['floor']} (of 255), and with a "
+           f"{d['flat']} image instead of the camera's"]
+    for drive, entry in d["drives"].items():
+        for name, c in entry["cascades"].items():
+            v = c["variants"]
+            worst = max((x for x in d["variants"] if x not in (d["floor"], d["flat"])),
+                        key=lambda x: v[x]["shift_from_recorded"]["translation_m"])
+            out.append(f"{drive} ({entry['frames']} frames), {name}: recorded {cm(v['recorded']['error'])}; floor "
+                       f"{cm(c['floor'])}; mean shift under a change {cm(c['mean_shift'])}, largest {worst}: "
+                       f"{cm(v[worst]['shift_from_recorded'])}; {d['flat']} image {cm(c['flat'])}")
+    return out
+
+
 def generic(d: dict) -> list[str]:
     return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
 
@@ -148,6 +168,7 @@ def generic(d: dict) -> list[str]:
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
     "accuracy": accuracy, "gpu": gpu, "cascade": cascade, "baselines": baselines, "alignment": alignment,
+    "photometric": photometric,
 }
 
 

@@ -114,6 +114,8 @@ def test_split_file_fills_entries(tmp_path, kitti_sample_root):
     ({"densify_kernel": 4}, "data.densify_kernel"),
     ({"batch_size": 0}, "data.batch_size"),
     ({"crop": (10,)}, "data.crop"),
+    ({"photometric": -0.1}, "data.photometric"),
+    ({"photometric": 2.5}, "data.photometric"),
 ])
 def test_bad_values_name_the_key(tmp_path, kw, key):
     with pytest.raises(ValueError, match=key):
@@ -179,3 +181,34 @@ def test_perturbation_path_names_the_range_and_wrong_range_is_refused(kitti_samp
                     max_rotation_deg=2.0, max_translation_m=0.2)
     with pytest.raises(DataError, match="exceed the expert's range"):
         wrong.setup("validate")
+
+
+def test_photometric_jitter_changes_only_the_training_image(kitti_sample_root):
+    plain, jittered = make_dm(kitti_sample_root), make_dm(kitti_sample_root, photometric=1.0)
+    for dm in (plain, jittered):
+        dm.setup("fit")
+    # the jitter has its own generator: φ, the depth image and the mean adjustment stay those of the plain run
+    assert jittered.normalization == plain.normalization
+    for i in range(3):
+        a, b = plain.datasets["train"][i], jittered.datasets["train"][i]
+        torch.testing.assert_close(a["phi"], b["phi"], atol=0, rtol=0)
+        torch.testing.assert_close(a["depth"], b["depth"], atol=0, rtol=0)
+        assert a["image"].shape == b["image"].shape and not torch.equal(a["image"], b["image"])
+        assert 0.0 <= b["image"].min() and b["image"].max() <= 1.0
+    # validation images are never jittered
+    torch.testing.assert_close(jittered.datasets["val"][0]["image"], plain.datasets["val"][0]["image"],
+                               atol=0, rtol=0)
+
+
+def test_photometric_jitter_is_reproducible_and_spares_the_cache(kitti_sample_root):
+    runs = []
+    for _ in range(2):
+        dm = make_dm(kitti_sample_root, photometric=1.0, cache_frames=True)
+        dm.setup("fit")
+        data = dm.datasets["train"]
+        runs.append([data[0]["image"] for _ in range(3)])
+        # the cached image is the recorded one, not a jittered copy
+        torch.testing.assert_close(data.cache[0][1], data.draw(0, jitter=False)["image"], atol=0, rtol=0)
+    for a, b in zip(*runs, strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    assert not torch.equal(runs[0][0], runs[0][1])  # a new jitter on every access

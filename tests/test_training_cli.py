@@ -72,6 +72,7 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     (["--data.val_perturbations", "p_{max_rotation}.csv"],
      "data.val_perturbations: 'p_{max_rotation}.csv' has a placeholder other than {max_rotation_deg}"),
     (["--data.normalization_samples", "-3"], "data.normalization_samples must be >= 1, got -3"),
+    (["--data.photometric", "3"], "data.photometric must be in [0, 2], got 3.0"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
                                                          override, message):
@@ -152,13 +153,13 @@ def test_ddp_two_cpu_processes(tiny_synthetic_root, tmp_path):
 
 def test_the_same_seed_trains_the_same_weights_with_a_data_worker_and_batchnorm(tiny_synthetic_root, tmp_path):
     """Training is reproducible, as the accuracy bench needs (its e1 after 15k steps matched an earlier run's to
-    the bit): the decalibrations drawn in a DataLoader worker, the initialisation and BatchNorm's running
-    statistics all follow seed_everything, and another seed changes them."""
+    the bit): the decalibrations and photometric jitters drawn in a DataLoader worker, the initialisation and
+    BatchNorm's running statistics all follow seed_everything, and another seed changes them."""
     def weights(name: str, seed: int) -> dict[str, torch.Tensor]:
         run_lightning_cli(["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
                            f"--checkpoint.dirpath={tmp_path / name}", "--trainer.logger=false",
                            "--model.norm=batch", "--model.norm_eval_fraction=0.5", "--data.num_workers=1",
-                           f"--seed_everything={seed}"])
+                           "--data.photometric=1.0", f"--seed_everything={seed}"])
         return torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
 
     first, again, other = weights("a", 0), weights("b", 0), weights("c", 1)

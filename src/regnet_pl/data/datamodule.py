@@ -28,6 +28,7 @@ from regnet_pl.data.decalibration import (
     write_perturbations,
 )
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
+from regnet_pl.data.photometric import PhotometricJitter
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
@@ -120,20 +121,41 @@ class _Frames(Dataset):
         return self.inputs(frame, phi, image)
 
 
+# offset of the jitter's seed from φ's, so the two streams differ
+_JITTER_STREAM = 0x9E3779B97F4A7C15
+
+
 class TrainingSamples(_Frames):
-    """Every access draws a new φ (uniform in the expert's range) for the frame."""
+    """Every access draws a new φ (uniform in the expert's range) for the frame, and with ``photometric``
+    a new photometric jitter of its camera image (:class:`~regnet_pl.data.photometric.PhotometricJitter`).
+
+    The jitter has a generator of its own, so φ's stream is the same whatever the jitter's strength: runs
+    that differ only in ``photometric`` see the same decalibrations.
+    """
 
     def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, max_rotation_deg: float,
-                 max_translation_m: float, seed: int, cache: bool = False) -> None:
+                 max_translation_m: float, seed: int, cache: bool = False, photometric: float = 0.0) -> None:
         super().__init__(sources, inputs, cache)
         self.range = (max_rotation_deg, max_translation_m)
-        self.generator = torch.Generator().manual_seed(seed)
+        self.jitter = PhotometricJitter(photometric)
+        self.generator = torch.Generator()
+        self.jitter_generator = torch.Generator()
+        self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
         self.generator.manual_seed(seed)
+        self.jitter_generator.manual_seed((seed + _JITTER_STREAM) % 2**63)
+
+    def draw(self, index: int, jitter: bool = True) -> dict[str, Any]:
+        """A sample of frame ``index`` with a new φ; ``jitter=False`` keeps the camera image as recorded."""
+        sample = self.sample(index, sample_decalibration(1, *self.range, generator=self.generator)[0])
+        if jitter and self.jitter:
+            sample["image"] = self.jitter(sample["image"], self.jitter_generator)
+        return sample
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.sample(index, sample_decalibration(1, *self.range, generator=self.generator)[0])
+        return self.draw(index)
+
 
 
 class FixedSamples(_Frames):
@@ -226,7 +248,11 @@ class CalibrationDataModule(L.LightningDataModule):
             from ``seed`` so later runs reuse exactly the same draws. ``{max_rotation_deg}`` and
             ``{max_translation_m}`` in the path are replaced by the expert's range, so one config serves
             all five experts.
-        normalization_samples: training samples used for the input mean statistics.
+        normalization_samples: training samples used for the input mean statistics (camera images as
+            recorded, without the photometric jitter: at inference they are not jittered either).
+        photometric: strength of the photometric jitter of training images (0 = off, 1 = contrast
+            ×[1/2.5, 2.5], brightness ±0.15, gamma, saturation, white balance, blur and noise; at most 2;
+            :mod:`regnet_pl.data.photometric`). Validation and test images are never jittered.
         cache_frames: keep decoded frames in memory (small data sets; saves PNG decoding per sample).
         val_swap_images: validation batches also carry ``image_swapped``, another frame's camera image, and
             the model logs its errors with it (``val_swapped/*``, ``val/camera_ratio_*``: whether the
@@ -258,6 +284,7 @@ class CalibrationDataModule(L.LightningDataModule):
         normalization_samples: int = 64,
         cache_frames: bool = False,
         val_swap_images: bool = False,
+        photometric: float = 0.0,
     ) -> None:
         super().__init__()
         check_representation(representation)
@@ -276,6 +303,7 @@ class CalibrationDataModule(L.LightningDataModule):
             raise ValueError(f"data.crop must be [height, width] of positive ints, got {crop!r}")
         if normalization_samples < 1:
             raise ValueError(f"data.normalization_samples must be >= 1, got {normalization_samples!r}")
+        PhotometricJitter(photometric)  # refuses a strength out of range before anything is loaded
         _check_placeholders("data.val_perturbations", val_perturbations)
         _check_placeholders("data.test_perturbations", test_perturbations)
         self.save_hyperparameters()
@@ -295,6 +323,7 @@ class CalibrationDataModule(L.LightningDataModule):
         self.normalization_samples = normalization_samples
         self.cache_frames = cache_frames
         self.val_swap_images = val_swap_images
+        self.photometric = photometric
         self.normalization: dict[str, list[float]] | None = None
         self.datasets: dict[str, Dataset] = {}
         self._sources: dict[str, list[FrameSource]] = {}
@@ -365,7 +394,8 @@ class CalibrationDataModule(L.LightningDataModule):
         if stage in ("fit", None) and "train" not in self.datasets:
             self._warn_on_shared_drives()
             self.datasets["train"] = TrainingSamples(self.sources("train"), self.inputs, *self.range,
-                                                     seed=self.seed, cache=self.cache_frames)
+                                                     seed=self.seed, cache=self.cache_frames,
+                                                     photometric=self.photometric)
             self.normalization = self.compute_normalization()
         splits = {"fit": ["val"], "validate": ["val"], "test": ["test"], "predict": ["test"],
                   None: ["val", "test"]}[stage]
@@ -383,10 +413,10 @@ class CalibrationDataModule(L.LightningDataModule):
         n = min(self.normalization_samples, len(data))
         if n == 0:
             raise DataError(f"{self.root}: the training split has no frames")
-        saved = self.datasets["train"].generator.get_state()
+        saved = data.generator.get_state()
         rgb, depth = torch.zeros(3, dtype=torch.float64), 0.0
         for i in rng.choice(len(data), size=n, replace=False):
-            sample = data[int(i)]
+            sample = data.draw(int(i), jitter=False)
             rgb += sample["image"].double().mean(dim=(1, 2))
             depth += sample["depth"].double().mean().item()
         data.generator.set_state(saved)

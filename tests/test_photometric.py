@@ -1,0 +1,85 @@
+"""Photometric jitter: unchanged at strength 0, bounded, reproducible, never in place, and wide enough to cover
+the KITTI sample's contrast."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from regnet_pl.data import photometric
+from regnet_pl.data.photometric import PhotometricJitter
+
+
+def _image(seed: int = 0, size: tuple[int, int] = (24, 40)) -> torch.Tensor:
+    return torch.rand((3, *size), generator=torch.Generator().manual_seed(seed))
+
+
+def test_strength_zero_is_off():
+    assert not PhotometricJitter(0.0)
+    assert PhotometricJitter(0.5)
+
+
+@pytest.mark.parametrize("strength", [-1e-3, 2.01, math.nan])
+def test_strength_out_of_range_names_the_key(strength):
+    with pytest.raises(ValueError, match=r"data\.photometric must be in \[0, 2\]"):
+        PhotometricJitter(strength)
+
+
+def test_shape_is_checked():
+    with pytest.raises(ValueError, match=r"expected a \(3, H, W\) image"):
+        PhotometricJitter(1.0)(torch.rand(1, 3, 4, 4), torch.Generator())
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), strength=st.floats(0.05, 2.0))
+def test_output_is_a_bounded_new_image_of_the_same_shape(seed, strength):
+    image = _image(seed)
+    before = image.clone()
+    out = PhotometricJitter(strength)(image, torch.Generator().manual_seed(seed))
+    assert out.shape == image.shape and out.dtype == image.dtype and out.is_contiguous()
+    assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+    torch.testing.assert_close(image, before, atol=0, rtol=0)  # never in place: cached images are shared
+
+
+def test_same_generator_state_same_jitter():
+    image, jitter = _image(), PhotometricJitter(1.0)
+    a = jitter(image, torch.Generator().manual_seed(3))
+    b = jitter(image, torch.Generator().manual_seed(3))
+    c = jitter(image, torch.Generator().manual_seed(4))
+    torch.testing.assert_close(a, b, atol=0, rtol=0)
+    assert not torch.equal(a, c)
+
+
+def test_contrast_alone_against_a_float64_oracle(monkeypatch):
+    """With every other change switched off, the jitter is c·(x − mean grey) + mean grey, clipped."""
+    for name in ("BRIGHTNESS", "GAMMA", "SATURATION", "WHITE_BALANCE", "NOISE", "BLUR_P"):
+        monkeypatch.setattr(photometric, name, 0.0)
+    image = _image(1).double() * 0.5 + 0.25
+    gen = torch.Generator().manual_seed(5)
+    u = torch.rand(10, generator=torch.Generator().manual_seed(5), dtype=torch.float64) * 2 - 1
+    c = math.exp(u[4].item() * photometric.CONTRAST)
+    grey = (image * torch.tensor([0.299, 0.587, 0.114], dtype=torch.float64).view(3, 1, 1)).sum(0).mean()
+    expected = (grey + (image - grey) * c).clamp(0, 1)
+    torch.testing.assert_close(PhotometricJitter(1.0)(image, gen), expected, atol=1e-12, rtol=0)
+
+
+def test_contrast_range_covers_the_kitti_sample(kitti_sample_root):
+    """Regression test for the synthetic-to-real gap in contrast: KITTI's images have ~2.2× the synthetic
+    drives' standard deviation, inside the jitter's ×[1/2.5, 2.5]."""
+    path = next((kitti_sample_root / "2011_09_26").glob("*/image_02/data/*.png"))
+    kitti_std = cv2.imread(str(path)).reshape(-1, 3).std(axis=0).mean() / 255
+    synthetic_std = 39.0 / 255  # per-channel σ of the synthetic drives (docs/accuracy.md)
+    assert synthetic_std * math.exp(photometric.CONTRAST) > kitti_std > synthetic_std
+
+
+def test_jittered_contrast_spreads_both_ways():
+    image = _image(2, (48, 64)) * 0.4 + 0.3
+    jitter, gen = PhotometricJitter(1.0), torch.Generator().manual_seed(0)
+    ratios = np.array([jitter(image, gen).std().item() / image.std().item() for _ in range(200)])
+    assert (ratios < 0.7).mean() > 0.15 and (ratios > 1.4).mean() > 0.15
