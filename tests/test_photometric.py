@@ -69,6 +69,27 @@ def test_contrast_alone_against_a_float64_oracle(monkeypatch):
     torch.testing.assert_close(PhotometricJitter(1.0)(image, gen), expected, atol=1e-12, rtol=0)
 
 
+def test_fused_colour_map_against_a_step_by_step_float64_oracle(monkeypatch):
+    """The one affine colour map equals white balance, then saturation about each pixel's grey, then contrast
+    about the image's mean grey, brightness, clipping and gamma, one after the other (blur and noise off)."""
+    monkeypatch.setattr(photometric, "NOISE", 0.0)
+    monkeypatch.setattr(photometric, "BLUR_P", 0.0)
+    luma = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float64).view(3, 1, 1)
+    for seed in range(20):
+        image = _image(seed).double()
+        u = torch.rand(10, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 2 - 1
+        s = 1.5
+        x = image * torch.exp(u[:3] * s * photometric.WHITE_BALANCE).view(3, 1, 1)
+        grey = (x * luma).sum(0, keepdim=True)
+        x = grey + (x - grey) * math.exp(u[3].item() * s * photometric.SATURATION)
+        mean = grey.mean()
+        contrast = math.exp(u[4].item() * s * photometric.CONTRAST)
+        x = mean + (x - mean) * contrast + u[5].item() * s * photometric.BRIGHTNESS
+        expected = x.clamp(0, 1) ** math.exp(u[6].item() * s * photometric.GAMMA)
+        out = PhotometricJitter(s)(image, torch.Generator().manual_seed(seed))
+        torch.testing.assert_close(out, expected, atol=1e-9, rtol=0)
+
+
 def test_contrast_range_covers_the_kitti_sample(kitti_sample_root):
     """Regression test for the synthetic-to-real gap in contrast: KITTI's images have ~2.2× the synthetic
     drives' standard deviation, inside the jitter's ×[1/2.5, 2.5]."""

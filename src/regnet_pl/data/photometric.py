@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 
 import cv2
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -51,22 +50,32 @@ class PhotometricJitter:
         return self.strength > 0
 
     def __call__(self, image: Tensor, generator: torch.Generator) -> Tensor:
-        if image.ndim != 3 or image.shape[0] != 3:
-            raise ValueError(f"PhotometricJitter: expected a (3, H, W) image, got shape {tuple(image.shape)}")
+        if image.ndim != 3 or image.shape[0] != 3 or image.device.type != "cpu":
+            raise ValueError(f"PhotometricJitter: expected a (3, H, W) image on the CPU, got shape "
+                             f"{tuple(image.shape)} on {image.device}")
         s = self.strength
-        u = torch.rand(10, generator=generator, dtype=torch.float64) * 2 - 1  # uniform in [-1, 1]
-        gains = torch.exp(u[:3] * (s * WHITE_BALANCE)).to(image.dtype).view(3, 1, 1)
-        out = image * gains
-        grey = (out * torch.tensor(_LUMA, dtype=image.dtype).view(3, 1, 1)).sum(dim=0, keepdim=True)
-        out = grey + (out - grey) * math.exp(u[3].item() * s * SATURATION)
-        mean = grey.mean()
-        out = mean + (out - mean) * math.exp(u[4].item() * s * CONTRAST) + u[5].item() * s * BRIGHTNESS
-        out = out.clamp_(0.0, 1.0).pow_(math.exp(u[6].item() * s * GAMMA))
-        if (u[7].item() + 1) / 2 < BLUR_P * min(s, 1.0):
-            sigma = BLUR_SIGMA[0] + (u[8].item() + 1) / 2 * (BLUR_SIGMA[1] - BLUR_SIGMA[0])
-            hwc = np.ascontiguousarray(out.permute(1, 2, 0).numpy())
-            out = torch.from_numpy(cv2.GaussianBlur(hwc, (0, 0), sigma)).permute(2, 0, 1)
-        sigma_noise = (u[9].item() + 1) / 2 * s * NOISE
+        u = (torch.rand(10, generator=generator, dtype=torch.float64) * 2 - 1).tolist()  # uniform in [-1, 1]
+        gains = torch.exp(torch.tensor(u[:3], dtype=torch.float64) * (s * WHITE_BALANCE))
+        saturation = math.exp(u[3] * s * SATURATION)
+        contrast = math.exp(u[4] * s * CONTRAST)
+        luma = torch.tensor(_LUMA, dtype=torch.float64)
+        # White balance, saturation about each pixel's grey, contrast about the image's mean grey and brightness
+        # are one affine colour map, applied in one product instead of a pass over the image for each.
+        # Saturation keeps a pixel's grey (the luma weights sum to 1), so the mean grey is that after the gains.
+        colour = contrast * (saturation * torch.eye(3, dtype=torch.float64)
+                             + (1 - saturation) * luma.expand(3, 3)) * gains
+        mean_grey = float(luma @ (gains * image.mean(dim=(1, 2), dtype=torch.float64)))
+        offset = (1 - contrast) * mean_grey + u[5] * s * BRIGHTNESS
+        h, w = image.shape[1:]
+        out = (colour.to(image.dtype) @ image.reshape(3, h * w)).add_(offset).clamp_(0.0, 1.0)
+        # cv2's pow takes a quarter of torch's time on one core
+        planes = cv2.pow(out.numpy().reshape(3 * h, w), math.exp(u[6] * s * GAMMA)).reshape(3, h, w)
+        if (u[7] + 1) / 2 < BLUR_P * min(s, 1.0):
+            sigma = BLUR_SIGMA[0] + (u[8] + 1) / 2 * (BLUR_SIGMA[1] - BLUR_SIGMA[0])
+            for plane in planes:
+                plane[...] = cv2.GaussianBlur(plane, (0, 0), sigma)
+        out = torch.from_numpy(planes)
+        sigma_noise = (u[9] + 1) / 2 * s * NOISE
         if sigma_noise > 0:
-            out = out + torch.randn(out.shape, generator=generator, dtype=out.dtype) * sigma_noise
-        return out.clamp_(0.0, 1.0).contiguous()
+            out.add_(torch.randn(out.shape, generator=generator, dtype=out.dtype), alpha=sigma_noise)
+        return out.clamp_(0.0, 1.0)
