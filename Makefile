@@ -81,8 +81,9 @@ bench-alignment: $(STAMP)
 	$(BIN)/python bench/bench_alignment.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py
 
-# How far a cascade's estimate on the KITTI sample moves when only the images' look changes (contrast,
-# brightness, gamma, blur, grey); CASCADE as above; ~30 s per cascade; bench/results/photometric.json
+# How far a cascade's estimate moves when only the images' look changes (contrast, brightness, gamma, blur, grey),
+# on the KITTI sample and the bench's held-out synthetic drive; CASCADE as above; ~1 min per cascade and drive;
+# bench/results/photometric.json
 bench-photometric: $(STAMP)
 	$(BIN)/python bench/bench_photometric.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py

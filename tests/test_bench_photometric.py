@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 
 def test_estimates_under_photometric_changes_are_written_and_summarised(load_bench, kitti_sample_root,
@@ -32,9 +31,8 @@ def test_estimates_under_photometric_changes_are_written_and_summarised(load_ben
     assert len(lines) == 2 and ", smoke: recorded" in lines[1]
 
 
-@pytest.mark.parametrize("name", ["brightness +2", "flat grey", "contrast ×0.45", "contrast ×1.5", "brightness −40",
-                                  "gamma 1.5", "grey"])
-def test_variants_keep_the_image_format(load_bench, name):
+def test_variants_keep_the_image_format(load_bench):
     image = np.random.default_rng(0).integers(0, 256, (8, 10, 3), dtype=np.uint8)
-    out = load_bench("bench_photometric").VARIANTS[name](image)
-    assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image)
+    for name, change in load_bench("bench_photometric").VARIANTS.items():
+        out = change(image)
+        assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image), name

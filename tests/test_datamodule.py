@@ -207,8 +207,24 @@ def test_photometric_jitter_is_reproducible_and_spares_the_cache(kitti_sample_ro
         dm.setup("fit")
         data = dm.datasets["train"]
         runs.append([data[0]["image"] for _ in range(3)])
-        # the cached image is the recorded one, not a jittered copy
-        torch.testing.assert_close(data.cache[0][1], data.draw(0, jitter=False)["image"], atol=0, rtol=0)
+        # the cached image is still the recorded one after the jittered draws
+        torch.testing.assert_close(data.cache[0][1], dm.inputs.image_tensor(data.frame(0)), atol=0, rtol=0)
     for a, b in zip(*runs, strict=True):
         torch.testing.assert_close(a, b, atol=0, rtol=0)
     assert not torch.equal(runs[0][0], runs[0][1])  # a new jitter on every access
+
+
+def test_each_worker_reseeds_the_jitter_stream_too(kitti_sample_root):
+    """_worker_init reseeds both generators: two workers draw different jitters (and φ), and the φ stream does not
+    depend on the jitter's."""
+    dm = make_dm(kitti_sample_root, photometric=1.0, cache_frames=True)
+    dm.setup("fit")
+    data = dm.datasets["train"]
+    draws = []
+    for seed in (11, 12, 11):
+        data.reseed(seed)
+        sample = data[0]
+        draws.append((sample["phi"], sample["image"]))
+    assert not torch.equal(draws[0][0], draws[1][0]) and not torch.equal(draws[0][1], draws[1][1])
+    torch.testing.assert_close(draws[0][1], draws[2][1], atol=0, rtol=0)
+    torch.testing.assert_close(draws[0][0], draws[2][0], atol=0, rtol=0)

@@ -31,9 +31,11 @@ def test_strength_out_of_range_names_the_key(strength):
         PhotometricJitter(strength)
 
 
-def test_shape_is_checked():
-    with pytest.raises(ValueError, match=r"expected a \(3, H, W\) image"):
-        PhotometricJitter(1.0)(torch.rand(1, 3, 4, 4), torch.Generator())
+@pytest.mark.parametrize("image", [torch.rand(1, 3, 4, 4), torch.rand(4, 4, 3), torch.zeros(3, 4, 4, dtype=torch.uint8),
+                                   torch.rand(3, 4, 4).half()])
+def test_shape_and_dtype_are_checked(image):
+    with pytest.raises(ValueError, match=r"expected a \(3, H, W\) float32 or float64 image on the CPU"):
+        PhotometricJitter(1.0)(image, torch.Generator())
 
 
 @settings(max_examples=40, deadline=None)
@@ -90,13 +92,37 @@ def test_fused_colour_map_against_a_step_by_step_float64_oracle(monkeypatch):
         torch.testing.assert_close(out, expected, atol=1e-9, rtol=0)
 
 
-def test_contrast_range_covers_the_kitti_sample(kitti_sample_root):
-    """Regression test for the synthetic-to-real gap in contrast: KITTI's images have ~2.2× the synthetic
-    drives' standard deviation, inside the jitter's ×[1/2.5, 2.5]."""
+def test_blur_against_opencv_on_each_channel(monkeypatch):
+    """With the blur always drawn and every other change off, the jitter is a Gaussian blur of each channel."""
+    for name in ("CONTRAST", "BRIGHTNESS", "GAMMA", "SATURATION", "WHITE_BALANCE", "NOISE"):
+        monkeypatch.setattr(photometric, name, 0.0)
+    monkeypatch.setattr(photometric, "BLUR_P", 1.0)
+    image = _image(3, (30, 50))
+    u = torch.rand(10, generator=torch.Generator().manual_seed(8), dtype=torch.float64) * 2 - 1
+    sigma = photometric.BLUR_SIGMA[0] + (u[8].item() + 1) / 2 * (photometric.BLUR_SIGMA[1] - photometric.BLUR_SIGMA[0])
+    hwc = cv2.GaussianBlur(np.ascontiguousarray(image.permute(1, 2, 0).numpy()), (0, 0), sigma)
+    out = PhotometricJitter(1.0)(image, torch.Generator().manual_seed(8))
+    torch.testing.assert_close(out, torch.from_numpy(hwc).permute(2, 0, 1), atol=1e-6, rtol=0)
+    assert not torch.allclose(out, image, atol=1e-3)
+
+
+def test_regression_the_contrast_range_covers_the_kitti_sample(kitti_sample_root):
+    """Regression test for the synthetic-to-real gap in contrast: a KITTI image brought to the synthetic drives'
+    contrast (per-channel σ 39 of 255, ×0.45) comes within 10 % of its own, σ 87, on the top 5 % of jitters at
+    strength 1 (clipping keeps the rest lower; measured 95th percentile 80) and exceeds it on a tenth of them at
+    strength 2, while many jitters lower the contrast instead."""
     path = next((kitti_sample_root / "2011_09_26").glob("*/image_02/data/*.png"))
-    kitti_std = cv2.imread(str(path)).reshape(-1, 3).std(axis=0).mean() / 255
-    synthetic_std = 39.0 / 255  # per-channel σ of the synthetic drives (docs/accuracy.md)
-    assert synthetic_std * math.exp(photometric.CONTRAST) > kitti_std > synthetic_std
+    rgb = torch.from_numpy(cv2.imread(str(path))[..., ::-1].copy()).permute(2, 0, 1).float().div(255)
+    kitti_std = rgb.reshape(3, -1).std(dim=1).mean().item()
+    grey = rgb.mean()
+    synthetic_like = grey + (rgb - grey) * (39.0 / 255 / kitti_std)
+    synthetic_like = torch.nn.functional.interpolate(synthetic_like[None], scale_factor=0.25, mode="area")[0]
+    def stds(strength: float) -> np.ndarray:
+        jitter, gen = PhotometricJitter(strength), torch.Generator().manual_seed(0)
+        return np.array([jitter(synthetic_like, gen).reshape(3, -1).std(dim=1).mean().item() for _ in range(300)])
+    at_1, at_2 = stds(1.0), stds(2.0)
+    assert np.percentile(at_1, 95) > 0.9 * kitti_std and (at_1 < 39.0 / 255).mean() > 0.2
+    assert (at_2 >= kitti_std).mean() > 0.1
 
 
 def test_jittered_contrast_spreads_both_ways():

@@ -22,6 +22,7 @@ import argparse
 import io
 import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -164,6 +165,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")
     config = read_configs(args.config)
     data_cfg, model_cfg = config.get("data") or {}, config.get("model") or {}
+    if data_cfg.get("photometric"):
+        print("regnet pretrain-rgb: data.photometric is ignored; the pretext trains on the images as recorded",
+              file=sys.stderr)
     dm = CalibrationDataModule(**{k: data_cfg[k] for k in DATA_KEYS if k in data_cfg})
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=bool(data_cfg.get("cache_frames")))

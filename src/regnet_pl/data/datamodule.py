@@ -121,7 +121,9 @@ class _Frames(Dataset):
         return self.inputs(frame, phi, image)
 
 
-# offset of the jitter's seed from φ's, so the two streams differ
+# Offset of the jitter's seed from φ's, so that the two streams differ. torch's CPU generator keeps a seed's low
+# 32 bits, so the jitter stream of seed s is the φ stream of seed s + 0x7F4A7C15: distinct, not independent in
+# any stronger sense (nothing needs more).
 _JITTER_STREAM = 0x9E3779B97F4A7C15
 
 
@@ -155,7 +157,6 @@ class TrainingSamples(_Frames):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         return self.draw(index)
-
 
 
 class FixedSamples(_Frames):

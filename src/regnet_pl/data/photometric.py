@@ -3,7 +3,7 @@
 A network trained on one camera (or on the synthetic renderer) sees one exposure, contrast, white balance
 and sharpness. The KITTI sample's images have 2.2× the contrast of the synthetic drives' (per-channel
 standard deviation 87 against 39 of 255), and a contrast change alone moves the bench cascade's estimate on
-them by 0.5 m (docs/accuracy.md). The jitter draws, per training sample, changes of that size, so what the
+them by 48 cm (docs/accuracy.md). The jitter draws, per training sample, changes of that size, so what the
 RGB stream learns has to survive them. Only the image changes: the points, φ and the target do not, so the
 sample stays exactly right.
 """
@@ -21,7 +21,9 @@ __all__ = ["MAX_STRENGTH", "PhotometricJitter"]
 MAX_STRENGTH = 2.0
 
 # The ranges at strength 1; a strength s scales every log-factor and offset by s.
-CONTRAST = math.log(2.5)       # contrast ×[1/2.5, 2.5] about the image's grey mean: covers KITTI's 2.2×
+# contrast ×[1/2.5, 2.5] about the image's grey mean: takes a synthetic image's σ to within 10 % of KITTI's on
+# the top 5 % of draws (clipping keeps the rest lower; strength 2 exceeds it on a tenth)
+CONTRAST = math.log(2.5)
 BRIGHTNESS = 0.15              # added to every channel, image in [0, 1]
 GAMMA = math.log(1.5)          # exponent ×[1/1.5, 1.5]
 SATURATION = math.log(2.0)     # distance from grey ×[1/2, 2]
@@ -50,9 +52,10 @@ class PhotometricJitter:
         return self.strength > 0
 
     def __call__(self, image: Tensor, generator: torch.Generator) -> Tensor:
-        if image.ndim != 3 or image.shape[0] != 3 or image.device.type != "cpu":
-            raise ValueError(f"PhotometricJitter: expected a (3, H, W) image on the CPU, got shape "
-                             f"{tuple(image.shape)} on {image.device}")
+        if (image.ndim != 3 or image.shape[0] != 3 or image.device.type != "cpu"
+                or image.dtype not in (torch.float32, torch.float64)):
+            raise ValueError(f"PhotometricJitter: expected a (3, H, W) float32 or float64 image on the CPU, got "
+                             f"shape {tuple(image.shape)}, {image.dtype} on {image.device}")
         s = self.strength
         u = (torch.rand(10, generator=generator, dtype=torch.float64) * 2 - 1).tolist()  # uniform in [-1, 1]
         gains = torch.exp(torch.tensor(u[:3], dtype=torch.float64) * (s * WHITE_BALANCE))
