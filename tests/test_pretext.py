@@ -25,9 +25,9 @@ def test_masked_l1_ignores_pixels_without_points():
     assert masked_l1(pred, torch.zeros_like(target)).item() == 0.0
 
 
-def _config(tmp_path: Path, root: Path) -> Path:
+def _config(tmp_path: Path, root: Path, **data) -> Path:
     smoke = yaml.safe_load((REPO / "conf" / "smoke.yaml").read_text())
-    smoke["data"]["root"] = str(root)
+    smoke["data"] |= {"root": str(root), **data}
     path = tmp_path / "pretext.yaml"
     path.write_text(yaml.safe_dump(smoke))
     return path
@@ -67,6 +67,13 @@ def test_pretrain_writes_weights_a_regnet_loads_unchanged(tiny_synthetic_root, t
     # rgb_01: copied as they are, not flipped and scaled like the Caffe file
     assert torch.equal(model.network.rgb[0].convs[0].weight, saved["state_dict"]["conv1.weight"])
     assert torch.equal(model.network.rgb[4].convs[2].bias, saved["state_dict"]["cccp6.bias"])
+
+
+def test_photometric_jitter_is_said_to_be_ignored_not_dropped_silently(tiny_synthetic_root, tmp_path, capsys):
+    out = tmp_path / "rgb.pt"
+    assert main(["--config", str(_config(tmp_path, tiny_synthetic_root, photometric=1.0)), "--out", str(out),
+                 "--steps", "1", "--batch-size", "2", "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
+    assert "data.photometric is ignored" in capsys.readouterr().err
 
 
 def test_a_weights_file_with_an_unknown_input_convention_is_refused(tmp_path):
