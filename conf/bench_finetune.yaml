@@ -6,15 +6,17 @@
 #   .venv/bin/python bench/bench_accuracy.py --config conf/bench_finetune.yaml --no-baselines
 extends: conf/bench_accuracy.yaml
 warm_start: false
+# every expert starts from its own best checkpoint of the reference run
+fine_tune_from: runs/bench_accuracy/experts
 # validation (and so best.ckpt) every 500 steps: the base file's 2000 would leave e1's last 1000 steps, with
 # BatchNorm in eval mode, out of its best checkpoint and e3-e5 without any validation
 fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/bench_accuracy_data.yaml,
               conf/norm_batch.yaml, conf/norm_eval.yaml, conf/bench_finetune_fit.yaml]
 experts:
-  e1: {trainer.max_steps: 3000, "trainer.callbacks+": '{"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": "runs/bench_accuracy/experts/e1_20deg_1.5m/checkpoints/best.ckpt"}}'}
-  e2: {trainer.max_steps: 2000, "trainer.callbacks+": '{"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": "runs/bench_accuracy/experts/e2_10deg_1.0m/checkpoints/best.ckpt"}}'}
-  e3: {trainer.max_steps: 1200, "trainer.callbacks+": '{"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": "runs/bench_accuracy/experts/e3_5deg_0.5m/checkpoints/best.ckpt"}}'}
-  e4: {trainer.max_steps: 1200, "trainer.callbacks+": '{"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": "runs/bench_accuracy/experts/e4_2deg_0.2m/checkpoints/best.ckpt"}}'}
-  e5: {trainer.max_steps: 1100, "trainer.callbacks+": '{"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": "runs/bench_accuracy/experts/e5_1deg_0.1m/checkpoints/best.ckpt"}}'}
+  e1: {trainer.max_steps: 3000}
+  e2: {trainer.max_steps: 2000}
+  e3: {trainer.max_steps: 1200}
+  e4: {trainer.max_steps: 1200}
+  e5: {trainer.max_steps: 1100}
 out_dir: runs/bench_finetune
 tracking_uri: sqlite:///runs/bench_finetune/mlflow.db

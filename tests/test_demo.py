@@ -33,7 +33,8 @@ EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5
 
 
 @pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml", "bench_accuracy_paper.yaml",
-                                  "bench_accuracy_fscaled.yaml", "demo_bn.yaml"])
+                                  "bench_accuracy_fscaled.yaml", "demo_bn.yaml", "bench_accuracy_photometric.yaml",
+                                  "bench_finetune.yaml", "bench_finetune_photometric.yaml"])
 def test_shipped_demo_settings_load(name, monkeypatch):
     monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)
@@ -93,6 +94,7 @@ def test_synthetic_sets_share_out_and_workers():
     (valid(fit_configs="conf/synthetic.yaml"), "fit_configs must be a non-empty list of config files, got 'conf"),
     (valid(fit_configs="[conf/nope.yaml]"), "fit_configs: conf/nope.yaml not found"),
     (valid(warm_start='"false"'), "warm_start must be true or false \\(unquoted\\), got 'false'"),
+    (valid(fine_tune_from="[runs/x]"), "fine_tune_from must be a folder of experts"),
     (valid(torch_threads="two"), "torch_threads must be an integer >= 1 or null, got 'two'"),
     (valid(evaluate="{data: [a], perturbations: nope.csv}"), "evaluate.perturbations: nope.csv not found"),
     (valid(evaluate="{data: a, perturbations: x.csv}"), "evaluate.data must be a non-empty list of drives"),
@@ -166,6 +168,32 @@ def test_select_experts_by_short_or_full_name():
     assert list(select_experts(configs, "e5_1deg_0.1m")) == ["e5_1deg_0.1m"]
     with pytest.raises(ValueError, match="--only: no expert 'e9'"):
         select_experts(configs, "e9")
+
+
+def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monkeypatch):
+    from regnet_pl import experts
+
+    earlier = tmp_path / "earlier"
+    starts: dict[str, object] = {}
+
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init):
+        starts[name] = init
+        return out_dir / name / "checkpoints" / "best.ckpt"
+
+    monkeypatch.setattr(experts, "train_expert", fake_train)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    config = REPO / "conf" / "smoke.yaml"
+    with pytest.raises(FileNotFoundError, match="missing: .*e1_20deg_1.5m/checkpoints/best.ckpt"):
+        experts.train_experts([config], tmp_path / "new", only="e1,e3", tracking_uri=uri, fine_tune_from=earlier)
+    assert starts == {}  # refused before any training
+    for name in ("e1_20deg_1.5m", "e3_5deg_0.5m"):
+        (earlier / name / "checkpoints").mkdir(parents=True)
+        (earlier / name / "checkpoints" / "best.ckpt").write_bytes(b"")
+    with pytest.raises(ValueError, match="give one of them"):
+        experts.train_experts([config], tmp_path / "new", only="e1,e3", tracking_uri=uri, fine_tune_from=earlier,
+                              warm_start=True)
+    experts.train_experts([config], tmp_path / "new", only="e1,e3", tracking_uri=uri, fine_tune_from=earlier)
+    assert starts == {n: earlier / n / "checkpoints" / "best.ckpt" for n in ("e1_20deg_1.5m", "e3_5deg_0.5m")}
 
 
 def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):

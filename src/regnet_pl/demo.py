@@ -27,8 +27,8 @@ from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
-_KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "out_dir", "evaluate", "tracking_uri",
-         "experiment", "torch_threads"}
+_KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "fine_tune_from", "out_dir", "evaluate",
+         "tracking_uri", "experiment", "torch_threads"}
 _EVAL_KEYS = {"data", "perturbations", "passes", "filter", "batch_size"}
 _SET_KEYS = {"drives", "frames", "seed", "date", "rig"}
 
@@ -98,6 +98,8 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
         ("fit_configs", isinstance(data["fit_configs"], list) and data["fit_configs"]
          and all(isinstance(c, str) for c in data["fit_configs"]), "a non-empty list of config files"),
         ("warm_start", isinstance(data.get("warm_start", False), bool), "true or false (unquoted)"),
+        ("fine_tune_from", data.get("fine_tune_from") is None or isinstance(data["fine_tune_from"], str),
+         "a folder of experts (an earlier run's out_dir/experts) or null"),
         ("torch_threads", data.get("torch_threads") is None or _is_int(data["torch_threads"], 1),
          "an integer >= 1 or null"),
         ("out_dir", isinstance(data["out_dir"], str), "a folder"),
@@ -211,7 +213,8 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
         t1 = time.perf_counter()
         train_experts([Path(c) for c in settings["fit_configs"]], out_dir / "experts", only=only,
                       cascade_dir=out_dir, tracking_uri=uri, experiment=exp_name, parent_run_id=parent,
-                      per_expert_overrides=per_expert, warm_start=bool(settings.get("warm_start", False)))
+                      per_expert_overrides=per_expert, warm_start=bool(settings.get("warm_start", False)),
+                      fine_tune_from=settings.get("fine_tune_from"))
         timings["training_s"] = time.perf_counter() - t1
 
         ev = settings["evaluate"]

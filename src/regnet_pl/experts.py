@@ -152,13 +152,14 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
                   tracking_uri: str = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
                   expert_dir: Path = EXPERT_DIR, parent_run_id: str | None = None,
                   per_expert_overrides: dict[str, Sequence[str]] | None = None,
-                  warm_start: bool = False) -> dict[str, Path]:
+                  warm_start: bool = False, fine_tune_from: Path | None = None) -> dict[str, Path]:
     """Train the selected experts in stage order and write ``offline.yaml`` / ``online.yaml``.
 
     ``warm_start``: every expert after the first starts from the previous expert's best checkpoint
-    (trained now, or before under ``out_dir``). Returns expert name → best checkpoint. The cascade files
-    name all experts' checkpoint paths under ``out_dir`` (trained now or before), so training a subset
-    (``only``) keeps the others.
+    (trained now, or before under ``out_dir``). ``fine_tune_from``: the ``out_dir`` of an earlier run; every
+    expert starts from its own best checkpoint there (all are checked before any training). Returns expert
+    name → best checkpoint. The cascade files name all experts' checkpoint paths under ``out_dir`` (trained
+    now or before), so training a subset (``only``) keeps the others.
     """
     from mlflow import MlflowClient
 
@@ -167,6 +168,14 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             raise FileNotFoundError(f"config not found: {c}")
     all_experts = expert_configs(expert_dir)
     chosen = select_experts(all_experts, only)
+    if fine_tune_from is not None:
+        if warm_start:
+            raise ValueError("warm start and fine-tuning both choose each expert's start: give one of them")
+        missing = [str(p) for p in (Path(fine_tune_from) / n / "checkpoints" / "best.ckpt" for n in chosen)
+                   if not p.is_file()]
+        if missing:
+            raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "
+                                    f"{', '.join(missing)}")
     client = MlflowClient(tracking_uri)
     own_parent = parent_run_id is None
     if own_parent:
@@ -183,7 +192,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
         for name, cfg in chosen.items():
             extra = [*overrides, *((per_expert_overrides or {}).get(name, ()))]
             before = names[names.index(name) - 1] if names.index(name) > 0 else None
-            init = None
+            init = Path(fine_tune_from) / name / "checkpoints" / "best.ckpt" if fine_tune_from else None
             if warm_start and before is not None:
                 init = trained.get(before, out_dir / before / "checkpoints" / "best.ckpt")
             print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
@@ -228,6 +237,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", type=Path, default=Path("runs/experts"), help="default runs/experts")
     p.add_argument("--warm-start", action="store_true",
                    help="start every expert after the first from the previous expert's weights")
+    p.add_argument("--fine-tune-from", type=Path, metavar="DIR",
+                   help="start every expert from its own best checkpoint under DIR, the --out-dir of an earlier "
+                   "run (e.g. fine-tune a synthetic-trained cascade on your rig's drives)")
     p.add_argument("--cascade-dir", type=Path, help="where offline.yaml / online.yaml go (default --out-dir)")
     p.add_argument("--expert-dir", type=Path, default=EXPERT_DIR,
                    help=f"expert configs (default {EXPERT_DIR})")
@@ -260,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         trained = train_experts(configs, args.out_dir, args.only, overrides, args.cascade_dir,
                                 args.tracking_uri, args.experiment, args.expert_dir,
-                                warm_start=args.warm_start)
+                                warm_start=args.warm_start, fine_tune_from=args.fine_tune_from)
     except (FileNotFoundError, ValueError) as err:
         print(f"regnet experts: error: {err}", file=sys.stderr)
         return 2
