@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment bench-photometric sweep ui experts clean
+.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment bench-photometric bench-lidar sweep ui experts clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -86,4 +86,11 @@ bench-alignment: $(STAMP)
 # bench/results/photometric.json
 bench-photometric: $(STAMP)
 	$(BIN)/python bench/bench_photometric.py --cascade $(CASCADE)
+	$(BIN)/python bench/summary.py
+
+# How far a cascade's estimate moves when only the LiDAR's beam layout changes (the data sheet's HDL-64E, KITTI's,
+# random ones), on held-out synthetic drives with the same streets and images, and on the KITTI sample; CASCADE as
+# above; ~1 min per cascade; bench/results/lidar.json
+bench-lidar: $(STAMP)
+	$(BIN)/python bench/bench_lidar.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py

@@ -28,12 +28,18 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_kitti_arguments, cascade_file_or_exit, kitti_drive_or_exit, machine_info, write_result  # noqa: E402
+from common import (  # noqa: E402
+    add_kitti_arguments,
+    cascade_file_or_exit,
+    kitti_drive_or_exit,
+    machine_info,
+    pose_error_of,
+    write_result,
+)
 
 from regnet_pl.calibrate import alignment_check, compare_alignment, estimate, transform_from_params  # noqa: E402
 from regnet_pl.cascade import Cascade  # noqa: E402
 from regnet_pl.data.rig import open_source  # noqa: E402
-from regnet_pl.geometry import pose_error  # noqa: E402
 
 RANGES = ((0.0, 0.0), (1.0, 0.1), (5.0, 0.25), (10.0, 0.25), (20.0, 1.5))  # degrees, metres per axis
 # (name, start range, estimate range), per axis around the truth (degrees, metres): the check alone, on
@@ -46,9 +52,6 @@ CONTROLS = (
 )
 
 
-def _error(T: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
-    e = pose_error(torch.from_numpy(T), torch.from_numpy(T_gt))
-    return {"angle_deg": float(e["angle_deg"]), "translation_m": float(e["translation_m"])}
 
 
 def _uniform(rng: np.random.Generator, rot: float, trans: float) -> np.ndarray:
@@ -56,7 +59,7 @@ def _uniform(rng: np.random.Generator, rot: float, trans: float) -> np.ndarray:
 
 
 def _case(name: str, T_init: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, check: dict) -> dict:
-    before, after = _error(T_init, T_gt), _error(T_est, T_gt)
+    before, after = pose_error_of(T_init, T_gt), pose_error_of(T_est, T_gt)
     return {
         "case": name,
         "before": before,

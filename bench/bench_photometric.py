@@ -34,13 +34,22 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_kitti_arguments, cascade_file_or_exit, kitti_drive_or_exit, machine_info, write_result  # noqa: E402
+from common import (  # noqa: E402
+    add_cascades_argument,
+    add_kitti_arguments,
+    kitti_drive_or_exit,
+    machine_info,
+    mean_of,
+    named_cascades,
+    pose_error_of,
+    uniform_starts,
+    write_result,
+)
 
 from regnet_pl.calibrate import estimate, transform_from_params  # noqa: E402
 from regnet_pl.cascade import Cascade  # noqa: E402
 from regnet_pl.data.frame import Frame  # noqa: E402
 from regnet_pl.data.rig import open_source  # noqa: E402
-from regnet_pl.geometry import pose_error  # noqa: E402
 
 RANGE = (10.0, 0.25)  # degrees, metres per axis
 SYNTHETIC_TEST = REPO / "data" / "synthetic_bench" / "2011_09_26" / "2011_09_26_drive_0012_sync"
@@ -98,18 +107,10 @@ class _Frames:
         return self.frames[index]
 
 
-def _error(T: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
-    e = pose_error(torch.from_numpy(T), torch.from_numpy(T_ref))
-    return {"angle_deg": float(e["angle_deg"]), "translation_m": float(e["translation_m"])}
 
 
-def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def _named(spec: str) -> tuple[str, str]:
-    name, sep, path = spec.partition("=")
-    return (name, path) if sep else (Path(spec).parent.name, spec)
 
 
 def _variant_rows(cascade: Cascade, source, indices: list[int], starts: list[np.ndarray],
@@ -126,9 +127,9 @@ def _variant_rows(cascade: Cascade, source, indices: list[int], starts: list[np.
         Ts = [estimate(cascade, held, T, list(range(len(held))), overlays=0, progress=False).T_final for T in T_inits]
         if v == "recorded":
             reference = Ts
-        rows[v] = {"error": _mean([_error(T, T_gt) for T in Ts]),
-                   "error_from_own_calibration": _error(Ts[0], T_gt),
-                   "shift_from_recorded": _mean([_error(T, R) for T, R in zip(Ts, reference, strict=True)])}
+        rows[v] = {"error": mean_of([pose_error_of(T, T_gt) for T in Ts]),
+                   "error_from_own_calibration": pose_error_of(Ts[0], T_gt),
+                   "shift_from_recorded": mean_of([pose_error_of(T, R) for T, R in zip(Ts, reference, strict=True)])}
         e, sh = rows[v]["error"], rows[v]["shift_from_recorded"]
         print(f"{label} {v:>15}: error {e['angle_deg']:5.2f}° / {100 * e['translation_m']:5.1f} cm, shift "
               f"{sh['angle_deg']:5.2f}° / {100 * sh['translation_m']:5.1f} cm", flush=True)
@@ -137,9 +138,7 @@ def _variant_rows(cascade: Cascade, source, indices: list[int], starts: list[np.
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cascade", action="append",
-                        help="[NAME=]cascade file, repeatable (default: runs/bench_accuracy/offline.yaml, which "
-                        "`make bench-accuracy` trains; expert paths are relative to the repository root)")
+    add_cascades_argument(parser)
     parser.add_argument("--data", action="append", type=Path,
                         help="drive, sequence or own-rig folder whose calibration is the truth, repeatable (default: "
                         "the KITTI sample and data/synthetic_bench's held-out drive 0012 when it exists)")
@@ -148,14 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error(f"--frames must be >= 1, got {args.frames}")
-    cascades = [(name, cascade_file_or_exit("bench_photometric", path))
-                for name, path in map(_named, args.cascade or ["runs/bench_accuracy/offline.yaml"])]
+    cascades = named_cascades("bench_photometric", args.cascade)
     drives = args.data or [kitti_drive_or_exit("bench_photometric", args.root),
                            *([SYNTHETIC_TEST] if SYNTHETIC_TEST.is_dir() else [])]
     torch.set_num_threads(1)
-    rng = np.random.default_rng(args.seed)
-    starts = [np.zeros(6)] + [np.concatenate([rng.uniform(-RANGE[0], RANGE[0], 3), rng.uniform(-RANGE[1], RANGE[1], 3)])
-                              for _ in range(args.passes)]
+    starts = uniform_starts(args.seed, args.passes, *RANGE)
 
     results: dict[str, dict] = {}
     for drive in drives:
@@ -168,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             changes = [rows[v]["shift_from_recorded"] for v in VARIANTS if v not in (FLOOR, FLAT)]
             entry = results.setdefault(source.name, {"drive": str(drive), "frames": n, "cascades": {}})
             entry["cascades"][name] = {"cascade": path, "variants": rows, "floor": rows[FLOOR]["shift_from_recorded"],
-                                       "flat": rows[FLAT]["shift_from_recorded"], "mean_shift": _mean(changes)}
+                                       "flat": rows[FLAT]["shift_from_recorded"], "mean_shift": mean_of(changes)}
 
     result = {
         "benchmark": "photometric",

@@ -177,3 +177,49 @@ def write_result(name: str, result: dict, path: Path | None = None) -> Path:
     tmp.write_text(json.dumps(result, indent=2, sort_keys=False, default=str) + "\n")
     os.replace(tmp, path)
     return path
+
+
+DEFAULT_CASCADE = "runs/bench_accuracy/offline.yaml"  # what `make bench-accuracy` trains
+
+
+def add_cascades_argument(parser: argparse.ArgumentParser) -> None:
+    """--cascade [NAME=]FILE, repeatable; read back with :func:`named_cascades`."""
+    parser.add_argument("--cascade", action="append",
+                        help=f"[NAME=]cascade file, repeatable (default: {DEFAULT_CASCADE}, which `make "
+                        "bench-accuracy` trains; expert paths are relative to the repository root)")
+
+
+def named_cascades(bench: str, specs: list[str] | None) -> list[tuple[str, str]]:
+    """(name, existing cascade file) per --cascade [NAME=]FILE; a bare FILE is named after its folder."""
+    out = []
+    for spec in specs or [DEFAULT_CASCADE]:
+        name, sep, path = spec.partition("=")
+        name, path = (name, path) if sep else (Path(spec).parent.name, spec)
+        out.append((name, cascade_file_or_exit(bench, path)))
+    return out
+
+
+def uniform_starts(seed: int, passes: int, rotation_deg: float, translation_m: float) -> list:
+    """The zero decalibration, then ``passes`` φ drawn uniformly in ±rotation_deg / ±translation_m per axis."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return [np.zeros(6)] + [np.concatenate([rng.uniform(-rotation_deg, rotation_deg, 3),
+                                            rng.uniform(-translation_m, translation_m, 3)]) for _ in range(passes)]
+
+
+def pose_error_of(T, T_ref) -> dict[str, float]:
+    """Geodesic angle (degrees) and translation norm (metres) between two 4×4 float64 NumPy transforms."""
+    import torch
+
+    from regnet_pl.geometry import pose_error
+
+    e = pose_error(torch.from_numpy(T), torch.from_numpy(T_ref))
+    return {"angle_deg": float(e["angle_deg"]), "translation_m": float(e["translation_m"])}
+
+
+def mean_of(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Key by key mean of dicts of numbers."""
+    import numpy as np
+
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}

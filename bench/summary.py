@@ -161,6 +161,23 @@ def photometric(d: dict) -> list[str]:
     return out
 
 
+def lidar(d: dict) -> list[str]:
+    def cm(e: dict) -> str:
+        return f"{e['angle_deg']:.2f}° / {100 * e['translation_m']:.1f} cm"
+    rng, drives = d["range"], d["drives"]
+    out = [f"{d['passes']} starts in ±{rng['rotation_deg']:g}° / ±{rng['translation_m']:g} m and the drives' own "
+           f"calibration, on {drives['count']} held-out drives of {drives['frames']} frames per condition (LiDAR "
+           f"layout, traffic): the estimate's error (angle / norm), the signed error of the camera's position along "
+           f"the LiDAR's x (forward), and the shift from the estimate under the data sheet's layout on the same "
+           f"streets and images"]
+    for name, c in d["cascades"].items():
+        parts = [f"{condition} {cm(row['error'])}, x {100 * row['camera_position_error_m']['x']:+.1f} cm"
+                 + (f", shift {cm(row['shift'])}" if row.get("shift") else "")
+                 for condition, row in c["conditions"].items()]
+        out.append(f"{name}: " + "; ".join(parts))
+    return out
+
+
 def generic(d: dict) -> list[str]:
     return [f"{k}: {v}" for k, v in d.items() if isinstance(v, int | float | str | bool) and k != "machine"][:12]
 
@@ -168,7 +185,7 @@ def generic(d: dict) -> list[str]:
 FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "projection": projection, "model": model, "synthetic": synthetic, "datamodule": datamodule,
     "accuracy": accuracy, "gpu": gpu, "cascade": cascade, "baselines": baselines, "alignment": alignment,
-    "photometric": photometric,
+    "photometric": photometric, "lidar": lidar,
 }
 
 

@@ -34,7 +34,9 @@ EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5
 
 @pytest.mark.parametrize("name", ["demo.yaml", "bench_accuracy.yaml", "bench_accuracy_paper.yaml",
                                   "bench_accuracy_fscaled.yaml", "demo_bn.yaml", "bench_accuracy_photometric.yaml",
-                                  "bench_finetune.yaml", "bench_finetune_photometric.yaml"])
+                                  "bench_finetune.yaml", "bench_finetune_photometric.yaml",
+                                  "bench_finetune_lidar.yaml", "bench_finetune_traffic.yaml",
+                                  "bench_finetune_kitti_lidar.yaml"])
 def test_shipped_demo_settings_load(name, monkeypatch):
     monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)

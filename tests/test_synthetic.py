@@ -15,6 +15,14 @@ from hypothesis import strategies as st
 
 from regnet_pl.data.synthetic import BEAM_ELEVATIONS_DEG, MAX_RANGE_M, Drive, DriveSpec, generate, kitti_rig
 from regnet_pl.data.synthetic.cli import main as synth_main
+from regnet_pl.data.synthetic.lidar import (
+    HDL64E,
+    HDL64E_KITTI,
+    RANDOM_BOTTOM_DEG,
+    RANDOM_GAP_DEG,
+    RANDOM_SPLIT_DEG,
+    RANDOM_TOP_DEG,
+)
 from regnet_pl.data.synthetic.raycast import (
     BOX,
     CYLINDER,
@@ -25,7 +33,7 @@ from regnet_pl.data.synthetic.raycast import (
     spherical_bounds,
 )
 from regnet_pl.data.synthetic.rig import KITTI_CAM_TO_CAM, KITTI_VELO_TO_CAM, random_rig
-from regnet_pl.data.synthetic.scene import Mat, Primitives
+from regnet_pl.data.synthetic.scene import Mat, Primitives, build_scene
 from regnet_pl.data.synthetic.writer import MANIFEST
 
 DATE = "2011_09_26"
@@ -212,6 +220,160 @@ def test_scans_have_64_rings_at_the_claimed_elevations(kitti_out):
     for b in range(40, 64):
         assert len(np.unique(np.floor(az[ring == b] / 10))) == 36
     assert np.all(np.diff(ring) >= 0)  # stored ring by ring, top beam first, like KITTI's files
+
+
+def _ring_elevations(points: np.ndarray) -> np.ndarray:
+    """Each ring's elevation (degrees, bottom ring first) as its ground returns ahead show it: the median over
+    the returns within ±25° of straight ahead on the road (z −1.95 .. −1.45 m), NaN where a ring has none.
+    Rings are cut where the azimuth wraps, as KITTI's files are stored ring by ring."""
+    az = np.arctan2(points[:, 1], points[:, 0])
+    cuts = np.flatnonzero(np.abs(np.diff(az)) > np.pi) + 1
+    out = []
+    for ring in [r for r in np.split(points, cuts) if len(r) > 200][::-1]:
+        m = (np.abs(np.degrees(np.arctan2(ring[:, 1], ring[:, 0]))) < 25) & (ring[:, 2] < -1.45) & (ring[:, 2] > -1.95)
+        el = np.degrees(np.arctan2(ring[m, 2], np.hypot(ring[m, 0], ring[m, 1])))
+        out.append(np.median(el) if m.sum() > 5 else np.nan)
+    return np.array(out)
+
+
+def test_kitti_sample_lidar_is_hdl64e_kitti_not_the_data_sheet(kitti_sample_root):
+    """The regression behind ``hdl64e-kitti``: KITTI's HDL-64E has its lower block at −8.9° .. −23.6°, 1.2°
+    shallower at the bottom than the data sheet's −24.8°, which moves the rings on the road by ~25 cm."""
+    drive = kitti_sample_root / DATE / f"{DATE}_drive_unknown_sync" / "velodyne_points" / "data"
+    measured = np.nanmedian([_ring_elevations(np.fromfile(f, np.float32).reshape(-1, 4)[:, :3])[:32]
+                             for f in sorted(drive.glob("*.bin"))[:5]], axis=0)
+    assert np.isfinite(measured).all()
+    lower = lambda model: np.asarray(model.elevations_deg)[::-1][:32]  # noqa: E731
+    ours, sheet = measured - lower(HDL64E_KITTI), measured - lower(HDL64E)
+    assert abs(ours[0]) < 0.1 and abs(ours[-1]) < 0.1  # both ends of the lower block
+    assert np.sqrt(np.mean(ours**2)) < 0.25  # the lasers between: each has its own offset of ~0.2°
+    assert sheet[0] > 1.0 and np.sqrt(np.mean(sheet**2)) > 0.6
+
+
+@pytest.mark.parametrize("model", [HDL64E, HDL64E_KITTI], ids=lambda m: m.name)
+def test_other_lidar_same_street_and_images_rings_on_its_cones(kitti_out, tmp_path, model):
+    generate(tmp_path, drives=1, frames=FRAMES, seed=0, lidar=model.name, progress=False)
+    rel = f"{DATE}/{DATE}_drive_0001_sync"
+    png = "image_02/data/0000000000.png"
+    assert (tmp_path / rel / png).read_bytes() == (kitti_out / rel / png).read_bytes()
+    points = pykitti.raw(str(tmp_path), DATE, "0001").get_velo(0)
+    el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    nearest = np.abs(el[:, None] - np.asarray(model.elevations_deg)[None, :])
+    assert nearest.min(1).max() < 0.01
+    assert np.bincount(nearest.argmin(1), minlength=64).min() > 0
+    manifest = json.loads((tmp_path / rel / MANIFEST).read_text())
+    assert manifest["lidar"] == model.record()
+    # the measurement of the KITTI sample's test, on a drive whose layout is known
+    np.testing.assert_allclose(_ring_elevations(points[:, :3])[:24], np.asarray(model.elevations_deg)[::-1][:24],
+                               atol=0.01)
+
+
+def test_random_lidar_one_layout_per_drive_reproducible_and_in_range(tmp_path):
+    layouts = [Drive(DriveSpec(3, i, 1, "kitti", "random")).lidar for i in range(20)]
+    assert layouts[0] == Drive(DriveSpec(3, 0, 1, "kitti", "random")).lidar
+    assert len({m.elevations_deg for m in layouts}) == 20
+    for m in layouts:
+        el = np.asarray(m.elevations_deg)
+        assert m.beams == 64 and (np.diff(el) < 0).all()
+        assert RANDOM_TOP_DEG[0] - 0.2 < el[0] < RANDOM_TOP_DEG[1] + 0.2
+        assert RANDOM_BOTTOM_DEG[0] - 0.2 < el[-1] < RANDOM_BOTTOM_DEG[1] + 0.2
+    # the named sensors lie inside the random family, so it covers them
+    for m in (HDL64E, HDL64E_KITTI):
+        el = np.asarray(m.elevations_deg)
+        assert RANDOM_TOP_DEG[0] <= el[0] <= RANDOM_TOP_DEG[1]
+        assert RANDOM_BOTTOM_DEG[0] <= el[-1] <= RANDOM_BOTTOM_DEG[1]
+        gap = el[31] - el[32]
+        assert RANDOM_SPLIT_DEG[0] <= el[31] <= RANDOM_SPLIT_DEG[1] and RANDOM_GAP_DEG[0] <= gap <= RANDOM_GAP_DEG[1]
+    # the LiDAR has its own random stream: the street, the rig and the camera do not change with it
+    a, b = Drive(DriveSpec(3, 0, 1, "random", "random")), Drive(DriveSpec(3, 0, 1, "random", "hdl64e"))
+    np.testing.assert_array_equal(a.rig.T_cam_velo, b.rig.T_cam_velo)
+    np.testing.assert_array_equal(a.scene.boxes.center, b.scene.boxes.center)
+
+
+def test_a_layout_of_ones_own_from_yaml(tmp_path):
+    layout = tmp_path / "vlp16.yaml"
+    layout.write_text("elevations_deg: [15, 13, 11, 9, 7, 5, 3, 1, -1, -3, -5, -7, -9, -11, -13, -15]\n"
+                      "azimuth_steps: 1792\n")
+    generate(tmp_path / "o", drives=1, frames=1, seed=0, lidar=str(layout), progress=False)
+    points = pykitti.raw(str(tmp_path / "o"), DATE, "0001").get_velo(0)
+    el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    ring = np.abs(el[:, None] - np.arange(15, -16, -2)[None, :])
+    assert ring.min(1).max() < 0.01 and len(points) < 16 * 1792
+    # asking for another layout under the same name over a complete drive is refused
+    layout.write_text("elevations_deg: [15, 13, 11, 9, 7, 5, 3, 1, -1, -3, -5, -7, -9, -11, -13, -16]\n"
+                      "azimuth_steps: 1792\n")
+    with pytest.raises(ValueError, match="with other elevations"):
+        generate(tmp_path / "o", drives=1, frames=1, seed=0, lidar=str(layout), progress=False)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        (None, "cannot read"),
+        ("- 1\n- 2\n", "a mapping with elevations_deg"),
+        ("elevations_deg: [1, -1]\nbeams: 2\n", "unknown key"),
+        ("elevations_deg: [1, 2, -1]\n", "strictly descending"),
+        ("elevations_deg: [1, nope]\n", "list of numbers"),
+        ("elevations_deg: [1]\n", "2..256"),
+        ("elevations_deg: [90, 1]\n", "within"),
+        ("elevations_deg: [1, -1]\nazimuth_steps: 1000\n", "multiple of 32"),
+    ],
+)
+def test_bad_lidar_layout_files_name_the_file_and_the_problem(tmp_path, text, message):
+    layout = tmp_path / "mine.yaml"
+    if text is not None:
+        layout.write_text(text)
+    with pytest.raises(ValueError, match=message) as err:
+        generate(tmp_path / "o", drives=1, frames=1, seed=0, lidar=str(layout), progress=False)
+    assert "mine.yaml" in str(err.value)
+    assert not (tmp_path / "o").exists()
+
+
+def test_manifests_from_before_the_lidar_option_are_hdl64e(kitti_out, tmp_path):
+    old = tmp_path / "old"
+    generate(old, drives=1, frames=1, seed=0, progress=False)
+    manifest = old / DATE / f"{DATE}_drive_0001_sync" / MANIFEST
+    record = json.loads(manifest.read_text())
+    del record["lidar"]
+    manifest.write_text(json.dumps(record))
+    assert generate(old, drives=1, frames=1, seed=0, progress=False)  # skipped as complete, not refused
+    assert "lidar" not in json.loads(manifest.read_text())
+    with pytest.raises(ValueError, match=r"lidar='hdl64e' \(asked 'random'\)"):
+        generate(old, drives=1, frames=1, seed=0, lidar="random", progress=False)
+
+
+def _vehicle_bodies(boxes: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centres, half extents, tops) of the vehicles' lowest body boxes: one per car, lorry or bus."""
+    body = (boxes.mat == Mat.CAR_BODY) & (boxes.center[:, 2] - boxes.size[:, 2] < 0.5)
+    return boxes.center[body], boxes.size[body], None
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_heavy_traffic_has_lorries_close_by_and_a_vehicle_ahead_without_overlaps(seed):
+    heavy = build_scene(np.random.default_rng(seed), 4.0, "heavy")
+    light = build_scene(np.random.default_rng(seed), 4.0)
+    top = lambda b: (b.center[:, 2] + b.size[:, 2])[np.isin(b.mat, [Mat.CAR_BODY, Mat.CAR_CABIN])]  # noqa: E731
+    assert top(light.boxes).max() < 2.1 and top(heavy.boxes).max() > 2.85  # lorries and buses only when heavy
+    centre, half, _ = _vehicle_bodies(heavy.boxes)
+    lane = np.abs(centre[:, 1] - heavy.trajectory.lane_y) < 0.2
+    ahead = lane & (centre[:, 0] - half[:, 0] > 5.5) & (centre[:, 0] - half[:, 0] < 20.0)
+    assert ahead.any()
+    # no two vehicles overlap, parked or moving, at the start and the end of the drive
+    for t in (0.0, 4.0):
+        c, h, _ = _vehicle_bodies(heavy.boxes.at(t))
+        dx = np.abs(c[:, None, 0] - c[None, :, 0]) < h[:, None, 0] + h[None, :, 0] + 0.3
+        dy = np.abs(c[:, None, 1] - c[None, :, 1]) < h[:, None, 1] + h[None, :, 1] - 0.05
+        assert (dx & dy).sum() == len(c), "overlapping vehicles"
+
+
+def test_traffic_is_recorded_and_light_is_the_default(kitti_out, tmp_path):
+    manifest = kitti_out / DATE / f"{DATE}_drive_0001_sync" / MANIFEST
+    assert json.loads(manifest.read_text())["traffic"] == "light"
+    generate(tmp_path, drives=1, frames=1, seed=0, traffic="heavy", progress=False)
+    folder = tmp_path / DATE / f"{DATE}_drive_0001_sync"
+    assert json.loads((folder / MANIFEST).read_text())["traffic"] == "heavy"
+    with pytest.raises(ValueError, match=r"traffic='heavy' \(asked 'light'\)"):
+        generate(tmp_path, drives=1, frames=1, seed=0, progress=False)
 
 
 def _check_lidar_matches_camera(data: pykitti.raw, drive: Drive, k: int) -> None:
@@ -632,6 +794,8 @@ def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
         ({"date": "2011-09-26"}, "date"),
         ({"rig": "velodyne"}, "rig"),
         ({"workers": 0}, "workers"),
+        ({"lidar": "vlp16"}, "lidar"),
+        ({"traffic": "jam"}, "traffic"),
     ],
 )
 def test_bad_arguments_name_the_key(tmp_path, kwargs, key):
@@ -658,6 +822,15 @@ def test_cli(tmp_path, capsys):
     bad.write_text("drives: 1\nframez: 3\n")
     assert synth_main(["--out", str(tmp_path / "p"), "--preset", str(bad), "--quiet"]) == 2
     assert "framez" in capsys.readouterr().err
+    assert synth_main(["--out", str(tmp_path / "q"), "--preset", "tiny", "--drives", "1", "--frames", "1",
+                       "--lidar", "hdl64e-kitti", "--quiet"]) == 0
+    manifest = tmp_path / "q" / DATE / f"{DATE}_drive_0001_sync" / MANIFEST
+    assert json.loads(manifest.read_text())["lidar"]["name"] == "hdl64e-kitti"
+    assert synth_main(["--out", str(tmp_path / "r"), "--lidar", "vlp16", "--quiet"]) == 2
+    assert "hdl64e-kitti" in capsys.readouterr().err
+    bad.write_text("traffic: 3\n")
+    assert synth_main(["--out", str(tmp_path / "p"), "--preset", str(bad), "--quiet"]) == 2
+    assert "traffic" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -14,10 +14,14 @@ from pathlib import Path
 import yaml
 
 from regnet_pl.data.synthetic.drive import RIGS
+from regnet_pl.data.synthetic.lidar import LIDARS
+from regnet_pl.data.synthetic.scene import TRAFFIC
 from regnet_pl.data.synthetic.writer import generate
 
-DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1}
-_TYPES = {"drives": int, "frames": int, "seed": int, "date": str, "rig": str, "workers": int}
+DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1,
+            "lidar": "hdl64e", "traffic": "light"}
+_TYPES = {"drives": int, "frames": int, "seed": int, "date": str, "rig": str, "workers": int, "lidar": str,
+          "traffic": str}
 PRESET_DIRS = (Path("conf") / "synthetic", Path(__file__).resolve().parents[4] / "conf" / "synthetic")
 
 
@@ -44,6 +48,20 @@ def _parser() -> argparse.ArgumentParser:
         choices=RIGS,
         help="kitti: KITTI's 2011_09_26 camera 2 + LiDAR for all drives; "
         "random: a different plausible mounting and camera per drive (default kitti)",
+    )
+    p.add_argument(
+        "--lidar",
+        metavar="{" + ",".join(LIDARS) + "} or FILE.yaml",
+        help="the LiDAR's beam layout: hdl64e, the data sheet's HDL-64E (default); hdl64e-kitti, the one in "
+        "KITTI's car (its lower block 1.2° shallower); random, another HDL-64E-like layout per drive, so that "
+        "a network cannot learn one sensor's rings by heart; or a YAML file with elevations_deg (degrees, "
+        "top beam first) and optionally azimuth_steps. Changes the scans only, not the streets or images",
+    )
+    p.add_argument(
+        "--traffic",
+        choices=TRAFFIC,
+        help="light: cars only, 18-90 m apart (default); heavy: denser, a third of the vehicles lorries and buses "
+        "(parked ones too) and always one 7-20 m ahead, so that the LiDAR's rings meet tall sides close by",
     )
     p.add_argument("--preset", help="YAML preset: a name in conf/synthetic/ (e.g. tiny, demo) or a path")
     p.add_argument("--workers", type=int, help="parallel processes (default 1); does not change the output")

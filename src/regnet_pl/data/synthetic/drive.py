@@ -1,8 +1,9 @@
 """One synthetic drive: a street, a rig and a trajectory, rendered frame by frame.
 
-Everything is a function of (seed, drive index, number of frames, rig kind): the street, the rig,
-and every frame's sensor noise come from their own NumPy ``SeedSequence`` streams, so frames can be
-rendered in any order or in parallel with identical results.
+Everything is a function of (seed, drive index, number of frames, rig kind, LiDAR, traffic): the street, the rig,
+the LiDAR's layout and every frame's sensor noise come from their own NumPy ``SeedSequence`` streams, so
+frames can be rendered in any order or in parallel with identical results, and two drives that differ only in
+the LiDAR have the same street, rig and camera images.
 """
 
 from __future__ import annotations
@@ -13,23 +14,28 @@ from functools import cached_property
 import numpy as np
 
 from regnet_pl.data.synthetic import camera, lidar
+from regnet_pl.data.synthetic.lidar import LidarModel, lidar_model
 from regnet_pl.data.synthetic.oxts import frame_time
 from regnet_pl.data.synthetic.raycast import BOX, CYLINDER, SPHEROID
 from regnet_pl.data.synthetic.rig import Rig, kitti_rig, random_rig
 from regnet_pl.data.synthetic.scene import Primitives, Scene, build_scene
 
 RIGS = ("kitti", "random")
-_SCENE, _RIG, _FRAME = 0, 1, 2  # SeedSequence stream tags
+_SCENE, _RIG, _FRAME, _LIDAR = 0, 1, 2, 3  # SeedSequence stream tags
 
 
 @dataclass(frozen=True)
 class DriveSpec:
-    """What determines a drive: the seed, its 0-based index, its length in frames, the rig kind."""
+    """What determines a drive: the seed, its 0-based index, its length in frames, the rig kind, the LiDAR
+    (a name of :data:`~regnet_pl.data.synthetic.lidar.LIDARS` or a layout's YAML file) and the traffic
+    (:data:`~regnet_pl.data.synthetic.scene.TRAFFIC`)."""
 
     seed: int
     index: int
     frames: int
     rig: str
+    lidar: str = "hdl64e"
+    traffic: str = "light"
 
     def rng(self, *stream: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, self.index, *stream]))
@@ -45,7 +51,11 @@ class Drive:
 
     @cached_property
     def scene(self) -> Scene:
-        return build_scene(self.spec.rng(_SCENE), frame_time(self.spec.frames))
+        return build_scene(self.spec.rng(_SCENE), frame_time(self.spec.frames), self.spec.traffic)
+
+    @cached_property
+    def lidar(self) -> LidarModel:
+        return lidar_model(self.spec.lidar, self.spec.rng(_LIDAR))
 
     @cached_property
     def rig(self) -> Rig:
@@ -85,5 +95,5 @@ class Drive:
             T_street_cam,
             rng_cam,
         )
-        points = lidar.scan(prims, self.scene.street, T_street_velo, rng_lidar)
+        points = lidar.scan(prims, self.scene.street, T_street_velo, rng_lidar, self.lidar)
         return image, points

@@ -348,8 +348,68 @@ def _add_car(
             )
 
 
-def build_scene(rng: np.random.Generator, duration_s: float) -> Scene:
-    """A random street long enough for ``duration_s`` seconds of driving, with its objects and light."""
+TRAFFIC = ("light", "heavy")
+HEAVY_SHARE = 0.3  # of the vehicles in heavy traffic that are lorries or buses
+TRUCK_COLORS = np.array([srgb(*c) for c in [(235, 235, 232), (200, 40, 35), (40, 70, 140), (225, 185, 40),
+                                            (90, 95, 100), (30, 100, 60)]])
+
+
+def _add_truck(
+    boxes: _Builder,
+    rng: np.random.Generator,
+    x: float,
+    y: float,
+    heading: float,
+    velocity: tuple[float, float],
+) -> float:
+    """A lorry (cab + cargo box) or a bus (one long glazed body) as boxes turned by ``heading``; → its length.
+
+    Both stand 3-4 m tall beside the ego car, where the LiDAR's rings meet their sides instead of the road."""
+    bus = rng.random() < 0.35
+    length = rng.uniform(10.5, 12.5) if bus else rng.uniform(6.5, 10.0)
+    width = rng.uniform(2.4, 2.55)
+    top = rng.uniform(2.9, 3.2) if bus else rng.uniform(3.2, 4.0)
+    color = TRUCK_COLORS[rng.integers(len(TRUCK_COLORS))] * rng.uniform(0.85, 1.1)
+    c, s = np.cos(heading), np.sin(heading)
+
+    def part(dx: float, z0: float, z1: float, hx: float, hy: float, mat: Mat, col, style, dy: float = 0.0) -> None:
+        boxes.add((x + c * dx - s * dy, y + s * dx + c * dy, (z0 + z1) / 2), (hx, hy, (z1 - z0) / 2), mat, col,
+                  style, yaw=heading, velocity=velocity)
+
+    body_top = 1.15
+    part(0.0, 0.45, body_top, length / 2, width / 2, Mat.CAR_BODY, color, (body_top - 0.45, 0, 0, 0))
+    if bus:
+        part(0.0, body_top, top, length / 2, width / 2, Mat.CAR_CABIN, color, (top - body_top, 0, 0, 0))
+    else:
+        cab = rng.uniform(1.9, 2.3)
+        part(length / 2 - cab / 2, body_top, rng.uniform(2.7, 3.0), cab / 2, width / 2 - 0.05, Mat.CAR_CABIN, color,
+             (1.6, 0, 0, 0))
+        cargo = TRUCK_COLORS[rng.integers(len(TRUCK_COLORS))] * rng.uniform(0.85, 1.1)
+        part(-cab / 2 - 0.1, body_top, top, (length - cab - 0.2) / 2, width / 2, Mat.CAR_BODY, cargo, (0, 0, 0, 0))
+    for dx in (length / 2 - 1.6, -length / 2 + 2.0):
+        for sy in (-1, 1):
+            part(dx, 0.0, 1.0, 0.5, 0.14, Mat.WHEEL, srgb(20, 20, 22), (0, 0, 0, 0), dy=sy * (width / 2 - 0.16))
+    return length
+
+
+def _add_vehicle(boxes: _Builder, rng: np.random.Generator, heavy: bool, x: float, y: float, heading: float,
+                 velocity: tuple[float, float]) -> float:
+    """A car, or in heavy traffic a lorry or bus with probability HEAVY_SHARE; → its length (cars: 5 m)."""
+    if heavy and rng.random() < HEAVY_SHARE:
+        return _add_truck(boxes, rng, x, y, heading, velocity)
+    _add_car(boxes, rng, x, y, heading, velocity)
+    return 5.0
+
+
+def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "light") -> Scene:
+    """A random street long enough for ``duration_s`` seconds of driving, with its objects and light.
+
+    ``traffic``: "light", cars only, spaced 18-90 m in each lane, half the streets with a car 16-40 m ahead;
+    "heavy", a third of the vehicles lorries or buses (parked ones too), spaced 8-40 m, and always one 7-20 m
+    ahead. "light" draws exactly what it drew before "heavy" existed, so its drives stay byte for byte the same."""
+    if traffic not in TRAFFIC:
+        raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
+    heavy = traffic == "heavy"
     urban = rng.random() < 0.6
     lanes = int(rng.choice([1, 1, 2]))
     lane_w = rng.uniform(3.0, 3.5)
@@ -526,19 +586,28 @@ def build_scene(rng: np.random.Generator, duration_s: float) -> Scene:
             y = side * (half - 1.1)
             while x < x_hi:
                 length = 5.0
+                # a parked lorry or bus needs up to 12.5 m; heavy traffic asks for its slot before the car's
+                long = heavy and rng.random() < HEAVY_SHARE
+                slot = 13.0 if long else length
                 if (
                     rng.random() < 0.65
-                    and not _in_any(x - 2, x + length + 2, cross_arr)
-                    and not _in_any(x - 2, x + length + 2, crosswalks)
+                    and not _in_any(x - 2, x + slot + 2, cross_arr)
+                    and not _in_any(x - 2, x + slot + 2, crosswalks)
                 ):
-                    _add_car(
-                        boxes,
-                        rng,
-                        x + length / 2,
-                        y + rng.uniform(-0.15, 0.15),
-                        np.radians(rng.uniform(-2, 2)) + (0 if side < 0 else np.pi * (rng.random() < 0.5)),
-                        (0.0, 0.0),
-                    )
+                    if long:
+                        heading = np.radians(rng.uniform(-2, 2)) + (0 if side < 0 else np.pi * (rng.random() < 0.5))
+                        # as wide as a lane leaves: its kerb-side wheels touch the kerb
+                        length = _add_truck(boxes, rng, x + 6.5, side * (half - 1.1), heading, (0.0, 0.0))
+                        x += 6.5 - length / 2
+                    else:
+                        _add_car(
+                            boxes,
+                            rng,
+                            x + length / 2,
+                            y + rng.uniform(-0.15, 0.15),
+                            np.radians(rng.uniform(-2, 2)) + (0 if side < 0 else np.pi * (rng.random() < 0.5)),
+                            (0.0, 0.0),
+                        )
                 x += length + rng.uniform(0.6, 3.0)
 
     # Moving cars: oncoming lanes, the other lanes of the ego direction, a car ahead in the ego lane.
@@ -551,9 +620,16 @@ def build_scene(rng: np.random.Generator, duration_s: float) -> Scene:
             speed = -rng.uniform(7, 14) if oncoming else traj.v0 + rng.uniform(-3, 3)
             x = x_lo - (14.0 * duration_s if not oncoming else 0.0) + rng.uniform(0, 40)
             while x < x_lo + span:
-                _add_car(boxes, rng, x, y, np.pi if oncoming else 0.0, (speed, 0.0))
-                x += rng.uniform(18, 90)
-    if rng.random() < 0.5:
+                length = _add_vehicle(boxes, rng, heavy, x, y, np.pi if oncoming else 0.0, (speed, 0.0))
+                # centre to centre: at least half this one, half the longest (12.5 m), 2 m between
+                x += rng.uniform(length / 2 + 8.25, 40) if heavy else rng.uniform(18, 90)
+    if heavy:
+        ahead = rng.uniform(7, 20)
+        if rng.random() < HEAVY_SHARE:
+            _add_truck(boxes, rng, ahead + 5.0, traj.lane_y, 0.0, (traj.v0, 0.0))
+        else:
+            _add_car(boxes, rng, ahead + 2.5, traj.lane_y, 0.0, (traj.v0, 0.0))
+    elif rng.random() < 0.5:
         _add_car(boxes, rng, rng.uniform(16, 40), traj.lane_y, 0.0, (traj.v0, 0.0))
 
     # Pedestrians on the sidewalks: body box + head spheroid, walking along x or standing.

@@ -43,6 +43,8 @@ from tqdm import tqdm
 
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import RIGS, Drive, DriveSpec
+from regnet_pl.data.synthetic.lidar import HDL64E
+from regnet_pl.data.synthetic.scene import TRAFFIC
 
 FORMAT_VERSION = 1
 MANIFEST = "synthetic.json"
@@ -139,9 +141,20 @@ def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
         "drive_index": spec.index,
         "frames": spec.frames,
         "rig": spec.rig,
+        "lidar": Drive(spec).lidar.record(),
+        "traffic": spec.traffic,
         "date": date,
         "complete": complete,
     }
+
+
+def _difference(key: str, have, want) -> str:
+    if key == "lidar":  # a name, not 64 angles; the same name with other angles is an edited layout file
+        have_name = have.get("name") if isinstance(have, dict) else have
+        if have_name == want["name"]:
+            return f"lidar {want['name']!r} with other elevations"
+        return f"lidar={have_name!r} (asked {want['name']!r})"
+    return f"{key}={have!r} (asked {want!r})"
 
 
 def _calibration_files(spec: DriveSpec) -> dict[str, str]:
@@ -166,11 +179,10 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
                 f"{manifest}: unreadable manifest ({err}); delete the drive folder to regenerate it"
             ) from err
         want = _manifest(spec, date, complete=False)
-        diff = [
-            f"{k}={have.get(k)!r} (asked {v!r})"
-            for k, v in want.items()
-            if k != "complete" and have.get(k) != v
-        ]
+        # manifests from before the LiDAR and the traffic could be chosen
+        have.setdefault("lidar", HDL64E.record())
+        have.setdefault("traffic", "light")
+        diff = [_difference(k, have.get(k), v) for k, v in want.items() if k != "complete" and have.get(k) != v]
         if diff:
             raise ValueError(
                 f"{folder}: already holds another synthetic drive: {', '.join(diff)}; "
@@ -233,19 +245,28 @@ def generate(
     rig: str = "kitti",
     workers: int = 1,
     progress: bool = True,
+    lidar: str = "hdl64e",
+    traffic: str = "light",
     on_frame: Callable[[], None] | None = None,
 ) -> list[Path]:
     """Write ``drives`` synthetic drives of ``frames`` frames each under ``out_dir``; → their drive folders.
 
     Same arguments → byte-identical files (``workers`` does not change them). ``rig``: "kitti" (KITTI's
     2011_09_26 rig for all drives) or "random" (a plausible other rig per drive, see :mod:`.rig`).
+    ``lidar``: the LiDAR's beam layout, a name of :data:`~regnet_pl.data.synthetic.lidar.LIDARS` ("hdl64e", the
+    data sheet's HDL-64E; "hdl64e-kitti", the one in KITTI's car; "random", one per drive) or a YAML file
+    (:func:`~regnet_pl.data.synthetic.lidar.load_lidar`); it changes the scans only, not the streets or images.
+    ``traffic``: "light" (cars) or "heavy" (denser, a third lorries and buses, always a vehicle close ahead).
     ``on_frame`` is called after each frame is written (for tests and progress hooks).
     """
     _check(drives, frames, seed, date, rig, workers)
+    if traffic not in TRAFFIC:
+        raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
+    _ = Drive(DriveSpec(int(seed), 0, frames, rig, lidar)).lidar  # a bad lidar is refused before anything is written
     out_dir = Path(out_dir)
     plan = []
     for i in range(drives):  # check every drive before writing anything
-        spec = DriveSpec(int(seed), i, frames, rig)
+        spec = DriveSpec(int(seed), i, frames, rig, lidar, traffic)
         d, number = drive_location(date, i, rig)
         plan.append((spec, d, *_inspect(out_dir, spec, d, number)))
     for spec, d, folder, complete in plan:
