@@ -90,7 +90,7 @@ bench-photometric: $(STAMP)
 
 # How far a cascade's estimate moves when only the LiDAR's beam layout changes (the data sheet's HDL-64E, KITTI's,
 # random ones), on held-out synthetic drives with the same streets and images, and on the KITTI sample; CASCADE as
-# above; ~1 min per cascade; bench/results/lidar.json
+# above; ~2 min per cascade; bench/results/lidar.json
 bench-lidar: $(STAMP)
 	$(BIN)/python bench/bench_lidar.py --cascade $(CASCADE)
 	$(BIN)/python bench/summary.py

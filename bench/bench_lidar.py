@@ -18,7 +18,7 @@ starts everywhere. Recorded per condition: the error (geodesic angle, translatio
 camera's position in the LiDAR frame (x forward, y left, z up; a layout learnt by heart shows as a bias in x), and
 the shift from the estimate of the same start and drive under the data sheet's layout. The KITTI raw sample
 (--root / REGNET_KITTI_SAMPLE / ../shared/data), KITTI's own layout, gets the same record without a shift.
-Writes ``bench/results/lidar.json``; about 1.5 min per cascade on one core, plus ~1 min to write the drives the
+Writes ``bench/results/lidar.json``; about 2 min per cascade on one core, plus ~1 min to write the drives the
 first time.
 """
 

@@ -1,8 +1,9 @@
 # The heavy-traffic arm (docs/accuracy.md, "The LiDAR's beam layout"): conf/bench_finetune_lidar.yaml with the 400
 # short training drives in heavy traffic as well (`regnet synth --traffic heavy`: a third of the vehicles lorries
-# and buses, parked ones too, always one 7-20 m ahead), so that the rings often meet tall sides close by, as beside
-# the truck in the KITTI sample. Decalibrations and steps are the other arms'; the streets differ where the traffic
-# does. Needs runs/bench_accuracy (`make bench-accuracy`). Run:
+# and buses, parked lorries too, always one close ahead), so that the rings often meet tall sides close by, as
+# beside the truck in the KITTI sample. Decalibrations and steps are the other arms'; the streets differ where the
+# traffic does. The results in docs/accuracy.md come from the heavy traffic of commit 2c50343, before lorries
+# were kept from overlapping; this file now writes the fixed one. Needs runs/bench_accuracy (`make bench-accuracy`). Run:
 #   .venv/bin/python bench/bench_accuracy.py --config conf/bench_finetune_traffic.yaml --no-baselines
 extends: conf/bench_finetune_lidar.yaml
 synthetic:

@@ -290,7 +290,7 @@ def test_random_lidar_one_layout_per_drive_reproducible_and_in_range(tmp_path):
     np.testing.assert_array_equal(a.scene.boxes.center, b.scene.boxes.center)
 
 
-def test_a_layout_of_ones_own_from_yaml(tmp_path):
+def test_a_layout_of_ones_own_from_yaml(tmp_path, monkeypatch):
     layout = tmp_path / "vlp16.yaml"
     layout.write_text("elevations_deg: [15, 13, 11, 9, 7, 5, 3, 1, -1, -3, -5, -7, -9, -11, -13, -15]\n"
                       "azimuth_steps: 1792\n")
@@ -299,7 +299,9 @@ def test_a_layout_of_ones_own_from_yaml(tmp_path):
     el = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
     ring = np.abs(el[:, None] - np.arange(15, -16, -2)[None, :])
     assert ring.min(1).max() < 0.01 and len(points) < 16 * 1792
-    # asking for another layout under the same name over a complete drive is refused
+    # the same layout by another path is the same drive; another layout under the same name is refused
+    monkeypatch.chdir(tmp_path)
+    assert generate(tmp_path / "o", drives=1, frames=1, seed=0, lidar="vlp16.yaml", progress=False)
     layout.write_text("elevations_deg: [15, 13, 11, 9, 7, 5, 3, 1, -1, -3, -5, -7, -9, -11, -13, -16]\n"
                       "azimuth_steps: 1792\n")
     with pytest.raises(ValueError, match="with other elevations"):
@@ -334,36 +336,75 @@ def test_manifests_from_before_the_lidar_option_are_hdl64e(kitti_out, tmp_path):
     generate(old, drives=1, frames=1, seed=0, progress=False)
     manifest = old / DATE / f"{DATE}_drive_0001_sync" / MANIFEST
     record = json.loads(manifest.read_text())
-    del record["lidar"]
+    del record["lidar"], record["traffic"]
     manifest.write_text(json.dumps(record))
     assert generate(old, drives=1, frames=1, seed=0, progress=False)  # skipped as complete, not refused
     assert "lidar" not in json.loads(manifest.read_text())
+    with pytest.raises(ValueError, match=r"traffic='light' \(asked 'heavy'\)"):
+        generate(old, drives=1, frames=1, seed=0, traffic="heavy", progress=False)
     with pytest.raises(ValueError, match=r"lidar='hdl64e' \(asked 'random'\)"):
         generate(old, drives=1, frames=1, seed=0, lidar="random", progress=False)
 
 
 def _vehicle_bodies(boxes: Primitives) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(centres, half extents, tops) of the vehicles' lowest body boxes: one per car, lorry or bus."""
+    """(N×3 centres, N×3 half extents, N yaws) of the vehicles' lowest body boxes: one per car, lorry or bus."""
     body = (boxes.mat == Mat.CAR_BODY) & (boxes.center[:, 2] - boxes.size[:, 2] < 0.5)
-    return boxes.center[body], boxes.size[body], None
+    return boxes.center[body], boxes.size[body], boxes.yaw[body]
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_heavy_traffic_has_lorries_close_by_and_a_vehicle_ahead_without_overlaps(seed):
-    heavy = build_scene(np.random.default_rng(seed), 4.0, "heavy")
-    light = build_scene(np.random.default_rng(seed), 4.0)
+def _footprints_overlap(c: np.ndarray, h: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """N×N: do the turned rectangles (centre x, y; half extents; yaw) overlap? Separating-axis test, float64."""
+    axes = np.stack([np.stack([np.cos(yaw), np.sin(yaw)], 1), np.stack([-np.sin(yaw), np.cos(yaw)], 1)], 1)  # N×2×2
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], float)
+    pts = c[:, None, :2] + np.einsum("kj,nj,nja->nka", corners, h[:, :2], axes)  # N×4×2
+    separated = np.zeros((len(c), len(c)), bool)
+    for owner in range(2):  # the axes of either rectangle of a pair
+        for a in range(2):
+            ax = axes[:, a]  # N×2
+            proj = np.einsum("mka,na->nmk", pts, ax)  # projections of every rectangle m on the axis of n
+            lo, hi = proj.min(2), proj.max(2)
+            gap = (lo > np.diagonal(hi)[:, None]) | (hi < np.diagonal(lo)[:, None])
+            separated |= gap if owner == 0 else gap.T
+    return ~separated
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_heavy_traffic_has_lorries_close_by_a_vehicle_ahead_and_no_overlaps(seed):
+    duration = 4.0
+    heavy = build_scene(np.random.default_rng(seed), duration, "heavy")
+    light = build_scene(np.random.default_rng(seed), duration)
     top = lambda b: (b.center[:, 2] + b.size[:, 2])[np.isin(b.mat, [Mat.CAR_BODY, Mat.CAR_CABIN])]  # noqa: E731
     assert top(light.boxes).max() < 2.1 and top(heavy.boxes).max() > 2.85  # lorries and buses only when heavy
-    centre, half, _ = _vehicle_bodies(heavy.boxes)
-    lane = np.abs(centre[:, 1] - heavy.trajectory.lane_y) < 0.2
-    ahead = lane & (centre[:, 0] - half[:, 0] > 5.5) & (centre[:, 0] - half[:, 0] < 20.0)
-    assert ahead.any()
-    # no two vehicles overlap, parked or moving, at the start and the end of the drive
-    for t in (0.0, 4.0):
-        c, h, _ = _vehicle_bodies(heavy.boxes.at(t))
-        dx = np.abs(c[:, None, 0] - c[None, :, 0]) < h[:, None, 0] + h[None, :, 0] + 0.3
-        dy = np.abs(c[:, None, 1] - c[None, :, 1]) < h[:, None, 1] + h[None, :, 1] - 0.05
-        assert (dx & dy).sum() == len(c), "overlapping vehicles"
+    for t in np.arange(0.0, duration + 1e-9, 0.1):
+        c, h, yaw = _vehicle_bodies(heavy.boxes.at(t))
+        overlap = _footprints_overlap(c, h, yaw)
+        np.fill_diagonal(overlap, False)
+        assert not overlap.any(), f"t={t:.1f} s: vehicles at {c[np.nonzero(overlap)[0], :2].round(1).tolist()} overlap"
+        # the vehicle ahead in the ego lane: its rear 7-23 m ahead of the IMU at every time
+        ego = heavy.trajectory.position(np.array([t]))[0]
+        lane = (np.abs(c[:, 1] - heavy.trajectory.lane_y) < 0.2) & (c[:, 0] > ego[0])
+        rear = (c[lane, 0] - h[lane, 0]).min() - ego[0]
+        assert 7.0 - 1e-6 <= rear <= 23.0 + 4 * heavy.trajectory.speed_amp / heavy.trajectory.speed_w
+    # parked lorries stand clear of the tree crowns (which start at 2.3 m)
+    lorry = (heavy.boxes.mat == Mat.CAR_BODY) & (heavy.boxes.center[:, 2] - heavy.boxes.size[:, 2] > 1.0)
+    parked = lorry & (np.abs(heavy.boxes.velocity).sum(1) == 0)
+    crowns = heavy.spheroids.mat == Mat.CROWN
+    for i in np.flatnonzero(parked):
+        cx, cy = heavy.boxes.center[i, :2]
+        hx, hy = heavy.boxes.size[i, :2]
+        near = crowns & (np.abs(heavy.spheroids.center[:, 0] - cx) < hx + heavy.spheroids.size[:, 0])
+        near &= np.abs(heavy.spheroids.center[:, 1] - cy) < hy + heavy.spheroids.size[:, 1]
+        assert not near.any()
+
+
+def test_footprint_overlap_oracle():
+    c = np.array([[0.0, 0, 0], [4.1, 0, 0], [0, 2.1, 0], [3.0, 3.0, 0]])
+    h = np.array([[2.0, 1.0, 1], [2.0, 1.0, 1], [2.0, 1.0, 1], [2.0, 0.2, 1]])
+    yaw = np.array([0.0, 0.0, 0.0, np.pi / 4])
+    got = _footprints_overlap(c, h, yaw)
+    assert not got[0, 1] and not got[0, 2] and got[0, 0]
+    # turned 45°, the thin box at (3, 3) reaches (1.7, 1.7)..: it misses box 0 (x ≤ 2, y ≤ 1) but cuts box 2
+    assert not got[0, 3] and got[2, 3] and got[3, 2]
 
 
 def test_traffic_is_recorded_and_light_is_the_default(kitti_out, tmp_path):
@@ -796,6 +837,7 @@ def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
         ({"workers": 0}, "workers"),
         ({"lidar": "vlp16"}, "lidar"),
         ({"traffic": "jam"}, "traffic"),
+        ({"lidar": 5}, "lidar"),
     ],
 )
 def test_bad_arguments_name_the_key(tmp_path, kwargs, key):

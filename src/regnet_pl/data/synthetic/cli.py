@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
         "--lidar",
         metavar="{" + ",".join(LIDARS) + "} or FILE.yaml",
         help="the LiDAR's beam layout: hdl64e, the data sheet's HDL-64E (default); hdl64e-kitti, the one in "
-        "KITTI's car (its lower block 1.2° shallower); random, another HDL-64E-like layout per drive, so that "
+        "KITTI's car (its lowest beam at -23.6°, not -24.8°); random, another HDL-64E-like layout per drive, so that "
         "a network cannot learn one sensor's rings by heart; or a YAML file with elevations_deg (degrees, "
         "top beam first) and optionally azimuth_steps. Changes the scans only, not the streets or images",
     )
@@ -61,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
         "--traffic",
         choices=TRAFFIC,
         help="light: cars only, 18-90 m apart (default); heavy: denser, a third of the vehicles lorries and buses "
-        "(parked ones too) and always one 7-20 m ahead, so that the LiDAR's rings meet tall sides close by",
+        "(parked lorries too) and always one 7-23 m ahead, so that the LiDAR's rings meet tall sides close by",
     )
     p.add_argument("--preset", help="YAML preset: a name in conf/synthetic/ (e.g. tiny, demo) or a path")
     p.add_argument("--workers", type=int, help="parallel processes (default 1); does not change the output")

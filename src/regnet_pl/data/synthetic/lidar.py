@@ -8,7 +8,7 @@ motion distortion); the range noise is along the ray, so every point keeps its b
 Which cones: a :class:`LidarModel`, by name (:data:`LIDARS`) or from a YAML file of one's own sensor. The
 beam layout is a property of the sensor that a network can learn by heart: with every drive scanned by the same
 64 cones on the same flat ground, where each ring meets the road says where the LiDAR is, without the camera.
-The HDL-64E in KITTI's car has its lower block 1.2° shallower than the data sheet's (``hdl64e-kitti``), and
+The HDL-64E in KITTI's car has its lowest beam 1.2° above the data sheet's (``hdl64e-kitti``), and
 that alone moves a cascade trained on ``hdl64e`` drives by a third of a metre (docs/accuracy.md, "The LiDAR's
 beam layout"). Scan the training drives with the target sensor's layout, or with ``random``, another one per
 drive.
@@ -75,8 +75,8 @@ class LidarModel:
 
 HDL64E = LidarModel("hdl64e", tuple(BEAM_ELEVATIONS_DEG.tolist()))
 # KITTI's HDL-64E as its scans show it: the ground returns of the KITTI raw sample (../shared/data), ring by
-# ring from the bottom, put the lower block at −8.9° .. −23.6° (tests/test_synthetic.py measures it); the upper
-# block matches the data sheet.
+# ring from the bottom, put the lower block at −8.9° .. −23.6° (tests/test_synthetic.py measures it), its lowest
+# beam 1.2° above the data sheet's; the upper block, +2° .. −8.39°, is within 0.06° of the data sheet's.
 HDL64E_KITTI = LidarModel(
     "hdl64e-kitti", tuple(np.concatenate([np.linspace(2.0, -8.39, 32), np.linspace(-8.9, -23.6, 32)]).tolist())
 )
@@ -123,6 +123,8 @@ def load_lidar(path: Path | str) -> LidarModel:
 
 def lidar_model(kind: str, rng: np.random.Generator) -> LidarModel:
     """The LiDAR of a drive: a name of :data:`LIDARS` (``random`` draws from ``rng``) or a YAML file's path."""
+    if not isinstance(kind, str):
+        raise ValueError(f"lidar: expected one of {', '.join(LIDARS)} or a .yaml file, got {kind!r}")
     if kind == "random":
         return random_lidar(rng)
     named = {m.name: m for m in (HDL64E, HDL64E_KITTI)}

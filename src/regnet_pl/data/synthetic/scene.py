@@ -350,6 +350,7 @@ def _add_car(
 
 TRAFFIC = ("light", "heavy")
 HEAVY_SHARE = 0.3  # of the vehicles in heavy traffic that are lorries or buses
+MAX_CAR_M, MAX_LORRY_M, MAX_VEHICLE_M = 5.2, 10.0, 12.5  # the longest van, lorry and bus
 TRUCK_COLORS = np.array([srgb(*c) for c in [(235, 235, 232), (200, 40, 35), (40, 70, 140), (225, 185, 40),
                                             (90, 95, 100), (30, 100, 60)]])
 
@@ -361,13 +362,18 @@ def _add_truck(
     y: float,
     heading: float,
     velocity: tuple[float, float],
+    parked_half: float | None = None,
 ) -> float:
     """A lorry (cab + cargo box) or a bus (one long glazed body) as boxes turned by ``heading``; → its length.
 
-    Both stand 3-4 m tall beside the ego car, where the LiDAR's rings meet their sides instead of the road."""
-    bus = rng.random() < 0.35
-    length = rng.uniform(10.5, 12.5) if bus else rng.uniform(6.5, 10.0)
-    width = rng.uniform(2.4, 2.55)
+    Both stand 3-4 m tall beside the ego car, where the LiDAR's rings meet their sides instead of the road.
+    ``parked_half``: parked at the kerb of the road half-width given, ``y`` then being the side (±1): a
+    delivery lorry (no bus), narrow enough to leave a lorry in the next lane 10 cm."""
+    bus = parked_half is None and rng.random() < 0.35
+    length = rng.uniform(10.5, MAX_VEHICLE_M) if bus else rng.uniform(6.5, MAX_LORRY_M)
+    width = rng.uniform(2.2, 2.3) if parked_half is not None else rng.uniform(2.4, 2.55)
+    if parked_half is not None:
+        y = y * (parked_half - width / 2 - 0.02)
     top = rng.uniform(2.9, 3.2) if bus else rng.uniform(3.2, 4.0)
     color = TRUCK_COLORS[rng.integers(len(TRUCK_COLORS))] * rng.uniform(0.85, 1.1)
     c, s = np.cos(heading), np.sin(heading)
@@ -394,19 +400,20 @@ def _add_truck(
 
 def _add_vehicle(boxes: _Builder, rng: np.random.Generator, heavy: bool, x: float, y: float, heading: float,
                  velocity: tuple[float, float]) -> float:
-    """A car, or in heavy traffic a lorry or bus with probability HEAVY_SHARE; → its length (cars: 5 m)."""
+    """A car, or in heavy traffic a lorry or bus with probability HEAVY_SHARE; → its length (cars: the longest)."""
     if heavy and rng.random() < HEAVY_SHARE:
         return _add_truck(boxes, rng, x, y, heading, velocity)
     _add_car(boxes, rng, x, y, heading, velocity)
-    return 5.0
+    return MAX_CAR_M
 
 
 def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "light") -> Scene:
     """A random street long enough for ``duration_s`` seconds of driving, with its objects and light.
 
-    ``traffic``: "light", cars only, spaced 18-90 m in each lane, half the streets with a car 16-40 m ahead;
-    "heavy", a third of the vehicles lorries or buses (parked ones too), spaced 8-40 m, and always one 7-20 m
-    ahead. "light" draws exactly what it drew before "heavy" existed, so its drives stay byte for byte the same."""
+    ``traffic``: "light", cars only, 18-90 m apart (centre to centre) in each lane, half the streets with a car
+    16-40 m ahead; "heavy", a third of the vehicles lorries or buses (parked lorries too, not under trees),
+    at least 2 m apart, and always one whose rear stays 7-23 m ahead. "light" draws exactly what it drew before
+    "heavy" existed, so its drives stay byte for byte the same."""
     if traffic not in TRAFFIC:
         raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
     heavy = traffic == "heavy"
@@ -519,6 +526,7 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
 
     # Street furniture on the kerb side of the sidewalks: trees, lamp posts, signs.
     tree_spacing = rng.uniform(8, 16) if rng.random() < 0.75 else np.inf
+    crowns: dict[int, list[tuple[float, float]]] = {-1: [], 1: []}  # x spans of the tree crowns per side
     lamp_spacing = rng.uniform(24, 36)
     for side in (-1, 1):
         taken: list[tuple[float, float]] = [tuple(c) for c in cross_arr]
@@ -558,6 +566,7 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
                     (rng.uniform(0, 100), 0, 0, 0),
                 )
                 taken.append((x - rh, x + rh))
+                crowns[side].append((x - rh, x + rh))
             x += tree_spacing * rng.uniform(0.8, 1.2)
         x = x_lo + rng.uniform(5, 40)
         while x < x_hi:
@@ -586,19 +595,20 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
             y = side * (half - 1.1)
             while x < x_hi:
                 length = 5.0
-                # a parked lorry or bus needs up to 12.5 m; heavy traffic asks for its slot before the car's
-                long = heavy and rng.random() < HEAVY_SHARE
-                slot = 13.0 if long else length
+                # a parked lorry needs up to 10 m; heavy traffic asks for its slot before the car's, and not
+                # under a tree, whose crown starts at 2.3 m
+                long = (heavy and rng.random() < HEAVY_SHARE
+                        and not _in_any(x - 0.5, x + 10.5, np.array(crowns[side]).reshape(-1, 2)))
+                slot = 10.0 if long else length
                 if (
                     rng.random() < 0.65
                     and not _in_any(x - 2, x + slot + 2, cross_arr)
                     and not _in_any(x - 2, x + slot + 2, crosswalks)
                 ):
                     if long:
-                        heading = np.radians(rng.uniform(-2, 2)) + (0 if side < 0 else np.pi * (rng.random() < 0.5))
-                        # as wide as a lane leaves: its kerb-side wheels touch the kerb
-                        length = _add_truck(boxes, rng, x + 6.5, side * (half - 1.1), heading, (0.0, 0.0))
-                        x += 6.5 - length / 2
+                        length = _add_truck(boxes, rng, x + 5.0, side, 0.0 if side < 0 else np.pi, (0.0, 0.0),
+                                            parked_half=half)
+                        x += 5.0 - length / 2
                     else:
                         _add_car(
                             boxes,
@@ -621,14 +631,15 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
             x = x_lo - (14.0 * duration_s if not oncoming else 0.0) + rng.uniform(0, 40)
             while x < x_lo + span:
                 length = _add_vehicle(boxes, rng, heavy, x, y, np.pi if oncoming else 0.0, (speed, 0.0))
-                # centre to centre: at least half this one, half the longest (12.5 m), 2 m between
-                x += rng.uniform(length / 2 + 8.25, 40) if heavy else rng.uniform(18, 90)
+                # centre to centre: at least half this one, half the longest, 2 m between
+                x += rng.uniform(length / 2 + MAX_VEHICLE_M / 2 + 2.0, 40) if heavy else rng.uniform(18, 90)
     if heavy:
-        ahead = rng.uniform(7, 20)
+        # its rear at least `ahead` from the IMU at every time: the ego car's speed swings close up to 2a/ω
+        ahead = rng.uniform(7, 20) + 2 * traj.speed_amp / traj.speed_w
         if rng.random() < HEAVY_SHARE:
-            _add_truck(boxes, rng, ahead + 5.0, traj.lane_y, 0.0, (traj.v0, 0.0))
+            _add_truck(boxes, rng, ahead + MAX_VEHICLE_M / 2, traj.lane_y, 0.0, (traj.v0, 0.0))
         else:
-            _add_car(boxes, rng, ahead + 2.5, traj.lane_y, 0.0, (traj.v0, 0.0))
+            _add_car(boxes, rng, ahead + MAX_CAR_M / 2, traj.lane_y, 0.0, (traj.v0, 0.0))
     elif rng.random() < 0.5:
         _add_car(boxes, rng, rng.uniform(16, 40), traj.lane_y, 0.0, (traj.v0, 0.0))
 

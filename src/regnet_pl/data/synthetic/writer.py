@@ -148,11 +148,15 @@ def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
     }
 
 
+def _layout(record: dict) -> tuple:
+    return record.get("elevations_deg"), record.get("azimuth_steps")
+
+
 def _difference(key: str, have, want) -> str:
     if key == "lidar":  # a name, not 64 angles; the same name with other angles is an edited layout file
         have_name = have.get("name") if isinstance(have, dict) else have
         if have_name == want["name"]:
-            return f"lidar {want['name']!r} with other elevations"
+            return f"lidar {want['name']!r} with other elevations or azimuth steps"
         return f"lidar={have_name!r} (asked {want['name']!r})"
     return f"{key}={have!r} (asked {want!r})"
 
@@ -182,6 +186,8 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
         # manifests from before the LiDAR and the traffic could be chosen
         have.setdefault("lidar", HDL64E.record())
         have.setdefault("traffic", "light")
+        if isinstance(have["lidar"], dict) and _layout(have["lidar"]) == _layout(want["lidar"]):
+            have["lidar"] = want["lidar"]  # the same layout under another name (a path given another way)
         diff = [_difference(k, have.get(k), v) for k, v in want.items() if k != "complete" and have.get(k) != v]
         if diff:
             raise ValueError(
