@@ -52,8 +52,6 @@ CONTROLS = (
 )
 
 
-
-
 def _uniform(rng: np.random.Generator, rot: float, trans: float) -> np.ndarray:
     return np.concatenate([rng.uniform(-rot, rot, 3), rng.uniform(-trans, trans, 3)])
 

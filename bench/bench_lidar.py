@@ -68,12 +68,6 @@ def camera_in_lidar(T_cam_velo: np.ndarray) -> np.ndarray:
     return -T_cam_velo[:3, :3].T @ T_cam_velo[:3, 3]
 
 
-
-
-
-
-
-
 def estimates(cascade: Cascade, drive: Path, starts: list[np.ndarray], frames: int) -> tuple[np.ndarray, list]:
     """(the drive's own T_cam_velo, the filtered estimate from each start H_gt · φ)."""
     source = open_source(drive, crop=cascade.crop)

@@ -107,12 +107,6 @@ class _Frames:
         return self.frames[index]
 
 
-
-
-
-
-
-
 def _variant_rows(cascade: Cascade, source, indices: list[int], starts: list[np.ndarray],
                   label: str) -> dict[str, dict]:
     """variant → error and shift from the recorded images' estimate, means over ``starts``."""
