@@ -76,7 +76,8 @@ class LidarModel:
 HDL64E = LidarModel("hdl64e", tuple(BEAM_ELEVATIONS_DEG.tolist()))
 # KITTI's HDL-64E as its scans show it: the ground returns of the KITTI raw sample (../shared/data), ring by
 # ring from the bottom, put the lower block at −8.9° .. −23.6° (tests/test_synthetic.py measures it), its lowest
-# beam 1.2° above the data sheet's; the upper block, +2° .. −8.39°, is within 0.06° of the data sheet's.
+# beam 1.2° above the data sheet's. The upper block meets the road within 25 m only down to −3.1°, where it is
+# within 0.06° of the data sheet's; its top, +2°, is the data sheet's.
 HDL64E_KITTI = LidarModel(
     "hdl64e-kitti", tuple(np.concatenate([np.linspace(2.0, -8.39, 32), np.linspace(-8.9, -23.6, 32)]).tolist())
 )

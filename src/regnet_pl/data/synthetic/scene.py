@@ -362,18 +362,18 @@ def _add_truck(
     y: float,
     heading: float,
     velocity: tuple[float, float],
-    parked_half: float | None = None,
+    parked: bool = False,
 ) -> float:
     """A lorry (cab + cargo box) or a bus (one long glazed body) as boxes turned by ``heading``; → its length.
 
     Both stand 3-4 m tall beside the ego car, where the LiDAR's rings meet their sides instead of the road.
-    ``parked_half``: parked at the kerb of the road half-width given, ``y`` then being the side (±1): a
-    delivery lorry (no bus), narrow enough to leave a lorry in the next lane 10 cm."""
-    bus = parked_half is None and rng.random() < 0.35
+    ``y``: the vehicle's centre line; ``parked``: the kerb it stands against instead (a delivery lorry, no
+    bus, narrow enough to leave 10 cm to a lorry in the next lane)."""
+    bus = not parked and rng.random() < 0.35
     length = rng.uniform(10.5, MAX_VEHICLE_M) if bus else rng.uniform(6.5, MAX_LORRY_M)
-    width = rng.uniform(2.2, 2.3) if parked_half is not None else rng.uniform(2.4, 2.55)
-    if parked_half is not None:
-        y = y * (parked_half - width / 2 - 0.02)
+    width = rng.uniform(2.2, 2.3) if parked else rng.uniform(2.4, 2.55)
+    if parked:
+        y = np.sign(y) * (abs(y) - width / 2 - 0.02)
     top = rng.uniform(2.9, 3.2) if bus else rng.uniform(3.2, 4.0)
     color = TRUCK_COLORS[rng.integers(len(TRUCK_COLORS))] * rng.uniform(0.85, 1.1)
     c, s = np.cos(heading), np.sin(heading)
@@ -606,8 +606,8 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
                     and not _in_any(x - 2, x + slot + 2, crosswalks)
                 ):
                     if long:
-                        length = _add_truck(boxes, rng, x + 5.0, side, 0.0 if side < 0 else np.pi, (0.0, 0.0),
-                                            parked_half=half)
+                        length = _add_truck(boxes, rng, x + 5.0, side * half, 0.0 if side < 0 else np.pi, (0.0, 0.0),
+                                            parked=True)
                         x += 5.0 - length / 2
                     else:
                         _add_car(

@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import RIGS, Drive, DriveSpec
-from regnet_pl.data.synthetic.lidar import HDL64E
+from regnet_pl.data.synthetic.lidar import HDL64E, lidar_model
 from regnet_pl.data.synthetic.scene import TRAFFIC
 
 FORMAT_VERSION = 1
@@ -73,7 +73,7 @@ def drive_location(date: str, index: int, rig: str) -> tuple[str, str]:
     return date, f"{index + 1:04d}"
 
 
-def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int) -> None:
+def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int, lidar: str, traffic: str) -> None:
     for key, value in (("drives", drives), ("frames", frames), ("workers", workers)):
         if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{key}: expected a positive integer, got {value!r}")
@@ -81,6 +81,9 @@ def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: in
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     if rig not in RIGS:
         raise ValueError(f"rig: expected one of {RIGS}, got {rig!r}")
+    if traffic not in TRAFFIC:
+        raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
+    lidar_model(lidar, np.random.default_rng(0))  # a bad name or layout file is refused before anything is written
     try:
         ok = bool(_DATE.match(date)) and dt.datetime.strptime(date, "%Y_%m_%d") is not None
     except (TypeError, ValueError):
@@ -265,10 +268,7 @@ def generate(
     ``traffic``: "light" (cars) or "heavy" (denser, a third lorries and buses, always a vehicle close ahead).
     ``on_frame`` is called after each frame is written (for tests and progress hooks).
     """
-    _check(drives, frames, seed, date, rig, workers)
-    if traffic not in TRAFFIC:
-        raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
-    _ = Drive(DriveSpec(int(seed), 0, frames, rig, lidar)).lidar  # a bad lidar is refused before anything is written
+    _check(drives, frames, seed, date, rig, workers, lidar, traffic)
     out_dir = Path(out_dir)
     plan = []
     for i in range(drives):  # check every drive before writing anything
