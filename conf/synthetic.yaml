@@ -1,4 +1,4 @@
-# The embedded default: synthetic drives in the KITTI raw layout, written by
+# The project's default data config (give it with --config): synthetic drives in the KITTI raw layout, written by
 #   regnet synth --out data/synthetic --drives 4 --frames 40 --seed 0
 # Point data.root (and the drive lists) at a real KITTI raw folder to train on KITTI instead.
 seed_everything: 0

@@ -5,7 +5,7 @@ name: smoke
 fit:
   configs: [conf/smoke.yaml]
   overrides:
-    trainer.max_steps: -1          # conf/smoke.yaml stops after 3 steps, before any validation
+    trainer.max_steps: -1          # conf/smoke.yaml stops after 4 steps, before any validation
     trainer.max_epochs: 2
     trainer.limit_train_batches: 2
     trainer.limit_val_batches: 1

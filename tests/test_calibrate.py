@@ -16,6 +16,7 @@ import math
 import os
 import re
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -521,6 +522,36 @@ def test_bad_calibration_files(layouts, tmp_path, content, source, message):
         read_calibration(path, src)
     with pytest.raises(DataError, match="calibration file not found"):
         read_calibration(tmp_path / "missing.yaml", src)
+
+
+def test_an_init_file_of_another_camera_warns_that_only_its_extrinsics_are_read_regression(layouts, tmp_path):
+    # its K and image_size were ignored without a word
+    rig = open_source(layouts["own_rig"])
+    K = rig.calib_K.copy()
+    K[0, 0] *= 1.5
+    path = write_rig_calib(tmp_path / "calib.yaml", K, rig.T_cam_velo, rig.calib_image_size)
+    with pytest.warns(UserWarning, match=rf"{path}: its K / image_size differ from those of the data"):
+        np.testing.assert_allclose(read_calibration(path, rig), rig.T_cam_velo)
+    path = write_rig_calib(tmp_path / "same.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_calibration(path, rig)
+
+
+def test_a_non_finite_injected_decalibration_names_the_option(cascade_file, layouts, tmp_path, capsys):
+    rc = main(["calibrate", "--cascade", str(cascade_file), "--data", str(layouts["own_rig"]),
+               "--out", str(tmp_path / "out"),
+               "--inject-decalibration", "nan", "0", "0", "0", "0", "0"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--inject-decalibration: a transform needs finite values" in err and err.count("\n") == 1
+
+
+def test_a_nan_npy_init_is_named_once(layouts, tmp_path):
+    path = tmp_path / "T.npy"
+    np.save(path, np.full((4, 4), np.nan))
+    with pytest.raises(DataError, match=rf"^{path}: transform has NaN/inf entries$"):
+        read_calibration(path, open_source(layouts["own_rig"]))
 
 
 def test_real_kitti_drive_writes_a_calib_velo_to_cam_that_kitti_reads(

@@ -121,6 +121,56 @@ def test_unwritable_outputs_are_refused_before_the_protocol_regression(trained, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plots", "results"]
 
 
+def test_outputs_never_replace_an_input_regression(trained, tmp_path, capsys):
+    """--out on the perturbation CSV replaced it with the results, and plots in images/ broke the folder."""
+    csv = tmp_path / "p.csv"
+    csv.write_bytes((REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv").read_bytes())
+    drive = trained["data"] / DRIVE.format(2)
+    base = ["--cascade", str(trained["cascade"]), "--data", str(drive), "--perturbations", str(csv), "--passes", "1",
+            "--no-mlflow", "--quiet"]
+    for outs, message in (
+        (["--out", str(csv)], f"--out {csv}: is the input file {csv}"),
+        (["--out", str(trained["cascade"])], f"--out {trained['cascade']}: is the input file"),
+        (["--out", str(trained["ckpt"])], f"--out {trained['ckpt']}: is the input file"),
+        (["--out", str(drive.parent / "calib_cam_to_cam.txt")], "calib_cam_to_cam.txt: is the input file"),
+        (["--plots-dir", str(drive / "image_02" / "data")], f"lies in the input folder {drive}"),
+        (["--out", str(drive / "results.json")], f"--out {drive / 'results.json'}: lies in the input folder"),
+    ):
+        assert main([*base, *outs]) == 2
+        assert message in capsys.readouterr().err
+    assert csv.read_bytes() == (REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv").read_bytes()
+    assert not list((drive / "image_02" / "data").glob("fig*")) and not (drive / "results.json").exists()
+
+
+def test_an_unusable_tracking_uri_is_refused_before_the_protocol_regression(trained, tmp_path, capsys):
+    """It was found after the whole evaluation, which left a plots folder without a JSON."""
+    out = tmp_path / "r.json"
+    (tmp_path / "a_file").write_text("")
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv"), "--passes", "1",
+               "--quiet", "--out", str(out), "--tracking-uri", f"sqlite:///{tmp_path / 'a_file' / 'x.db'}"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--tracking-uri sqlite:///" in err and "cannot open the MLflow tracking store" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_a_rerun_into_the_same_out_leaves_no_plots_of_the_earlier_drive_regression(trained, tmp_path):
+    out = tmp_path / "r.json"
+    base = ["--cascade", str(trained["cascade"]), "--perturbations",
+            str(REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv"), "--passes", "1", "--no-mlflow", "--quiet",
+            "--out", str(out)]
+    keep = tmp_path / "r_plots" / "notes.txt"
+    for drive in (1, 2):
+        assert main([*base, "--data", str(trained["data"] / DRIVE.format(drive))]) == 0
+        keep.write_text("a file of the user's")
+    listed = {Path(p).name for p in json.loads(out.read_text())["plots"]}
+    on_disk = {p.name for p in (tmp_path / "r_plots").iterdir()}
+    assert on_disk == listed | {"notes.txt"}
+    assert all("drive_0002" in n for n in listed if n.startswith("overlay_"))
+    assert not list(tmp_path.glob(".regnet-eval-*"))
+
+
 def test_missing_checkpoint_named_with_the_cascade_file(tmp_path, capsys):
     cascade = tmp_path / "c.yaml"
     cascade.write_text("experts: [runs/nothing/best.ckpt]\n")
@@ -185,3 +235,20 @@ def test_shipped_perturbations_are_their_seeds_draws(name, rot, trans, seed):
     phis = read_perturbations(REPO / "conf" / "perturbations" / f"{name}.csv")
     assert phis.shape == (100, 4, 4)
     torch.testing.assert_close(phis, fixed_decalibrations(100, rot, trans, seed), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"root": ".", "test": 5}, "data.test must be a list of folders, got 5"),
+    ({"root": ".", "test": "2011_09_26/2011_09_26_drive_0001_sync"}, "data.test must be a list of folders"),
+    ({"root": ["a"], "test": ["x"]}, r"data.root must be one folder, got \['a'\]"),
+    ({"root": ".", "split": 3}, "data.split must be a split file, got 3"),
+])
+def test_a_data_config_of_the_wrong_types_is_named_not_a_traceback_regression(tmp_path, data, message):
+    # test: 5 gave "TypeError: 'int' object is not iterable", and a string was read one character at a time
+    from regnet_pl.data.frame import DataError
+    from regnet_pl.protocol import open_sequences
+
+    config = tmp_path / "data.yaml"
+    config.write_text(json.dumps({"data": data}))
+    with pytest.raises(DataError, match=rf"{config}: {message}"):
+        open_sequences([str(config)], None)

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import warnings
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from regnet_pl.data.files import _grey_to_rgb8
+from regnet_pl.data.files import _grey_to_rgb8, image_header_size
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.kitti import (
     KittiOdometrySequence,
@@ -442,3 +444,81 @@ def test_source_pickles_for_dataloader_workers(drive: KittiRawDrive) -> None:
     copy = pickle.loads(blob)
     np.testing.assert_array_equal(copy.T_cam_velo, drive.T_cam_velo)
     np.testing.assert_array_equal(copy[3].points, drive[3].points)
+
+
+@pytest.mark.parametrize(
+    ("layout", "message"),
+    [
+        ("float64", r"% of the points lie beyond 10000 m; expected float32 metres"),
+        ("xyz", r"% of the points have a negative reflectance; a KITTI .bin holds float32 x, y, z"),
+        ("millimetres", r"% of the points lie beyond 10000 m"),
+    ],
+)
+def test_bin_in_another_layout_is_refused_not_calibrated_on_regression(
+    kitti_sample_root: Path, tmp_path: Path, layout: str, message: str
+) -> None:
+    # all three pass the 16-byte size check; they were read as ~100k points of nonsense and calibrated on
+    folder = make_drive(kitti_sample_root, tmp_path)
+    scan = folder / "velodyne_points/data/0000000000.bin"
+    points = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)
+    data = {"float64": points.astype(np.float64),
+            "xyz": points[: len(points) // 4 * 4, :3],
+            "millimetres": points * np.float32([1000, 1000, 1000, 1])}[layout]
+    replace_file(scan, data.tobytes())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(DataError, match=rf"{scan}: \d+ {message}"):
+            KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+
+
+def test_a_few_stray_values_do_not_refuse_a_real_scan(kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    scan = folder / "velodyne_points/data/0000000000.bin"
+    points = np.fromfile(scan, dtype=np.float32).reshape(-1, 4).copy()
+    points[:10, 3] = -1.0
+    points[10:20, 0] = 1e6
+    replace_file(scan, points.tobytes())
+    assert len(KittiRawDrive(tmp_path, DATE, DRIVE)[0].points) == len(points)
+
+
+def test_a_repeated_calibration_key_is_refused_not_last_one_wins_regression(
+    kitti_sample_root: Path, tmp_path: Path
+) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    velo = folder.parent / "calib_velo_to_cam.txt"
+    velo.write_text(velo.read_text() + "T: 10 10 10\n")
+    with pytest.raises(DataError, match=rf"{velo}: key\(s\) 'T' appear more than once"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)
+
+
+def test_principal_point_outside_the_image_is_refused(kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    edit_calib(folder.parent / "calib_cam_to_cam.txt", "P_rect_02",
+               "P_rect_02: 721.5 0 50000 44.86 0 721.5 172.9 0.2164 0 0 1 0.002746")
+    with pytest.raises(DataError, match=r"principal point \(cx, cy\) = \(50000, 172.9\) lies outside the 375x1242"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)
+
+
+def test_an_interrupted_synthetic_drive_is_refused_regression(tiny_synthetic_root: Path, tmp_path: Path) -> None:
+    # `regnet synth` killed after 3 of 40 frames: `regnet check` said ok and training read the 3 frames
+    shutil.copytree(tiny_synthetic_root / DATE, tmp_path / DATE)
+    folder = sorted((tmp_path / DATE).glob("*_sync"))[0]
+    KittiRawDrive.from_folder(folder)
+    manifest = folder / "synthetic.json"
+    data = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({**data, "complete": False}))
+    with pytest.raises(DataError, match=rf"{folder}: `regnet synth` did not finish this drive \(synthetic.json "
+                                        r"says complete: false\); run the same regnet synth command again"):
+        KittiRawDrive.from_folder(folder)
+
+
+def test_an_image_header_over_pillows_pixel_limit_is_a_data_error(kitti_sample_root: Path, tmp_path: Path) -> None:
+    folder = make_drive(kitti_sample_root, tmp_path)
+    image = folder / "image_02/data/0000000000.png"
+    # a valid PNG header claiming 30000×30000 pixels: PIL raises DecompressionBombError, not an OSError
+    png = bytearray(image.read_bytes())
+    png[16:24] = (30000).to_bytes(4, "big") * 2
+    png[29:33] = zlib.crc32(bytes(png[12:29])).to_bytes(4, "big")  # the IHDR chunk's CRC
+    replace_file(image, bytes(png))
+    with pytest.raises(DataError, match=rf"{image}: unreadable image"):
+        image_header_size(image)

@@ -7,6 +7,7 @@ The exact expert (:class:`TruthOracle`) knows each frame's true calibration, so 
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -271,7 +272,15 @@ def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsy
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--inject-step", "9", "1", "0", "0", "0", "0", "0"], "--inject-step frame must be in 0..7"),
+        (["--inject-step", "-1", "1", "0", "0", "0", "0", "0"], "--inject-step frame must be in 0..7"),
+        # regression: "injected step at frame 9" was printed for a step that never entered the stream
+        (["--inject-step", "9", "1", "0", "0", "0", "0", "0"],
+         "--inject-step: frame 9 comes after the last selected frame, 7"),
+        (["--max-frames", "4", "--inject-step", "5", "1", "0", "0", "0", "0", "0"],
+         "--inject-step: frame 5 comes after the last selected frame, 3"),
+        # regression: 8 frames and the default window of 20 could never flag, and exited 0
+        (["--window", "20"], "8 frame(s) selected, fewer than the warm-up of 20 (--warmup, default --window)"),
+        (["--warmup", "9"], "fewer than the warm-up of 9"),
         (
             ["--inject-step", "1.5", "1", "0", "0", "0", "0", "0"],
             "--inject-step: FRAME must be a frame index",
@@ -284,6 +293,40 @@ def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsy
     ],
 )
 def test_monitor_bad_options(cascade_file, drive, capsys, extra, message):
-    assert main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), *extra]) == 2
+    assert main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--window", "2", *extra]) == 2
     err = capsys.readouterr().err
     assert message in err and err.strip().count("\n") == 0
+
+
+def test_monitor_never_writes_its_csv_over_an_input_regression(cascade_file, drive, capsys):
+    # --csv calib.yaml replaced the rig's calibration with the CSV, and exited 0
+    base = ["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--window", "2", "--max-frames", "2"]
+    calib = drive.parent / "calib_velo_to_cam.txt"
+    before = calib.read_bytes()
+    for csv, message in ((calib, f"--csv {calib}: is the input file"),
+                         (cascade_file, f"--csv {cascade_file}: is the input file"),
+                         (drive / "image_02" / "data" / "log.csv", f"lies in the input folder {drive}")):
+        assert main([*base, "--csv", str(csv)]) == 2
+        assert message in capsys.readouterr().err
+    assert calib.read_bytes() == before and not (drive / "image_02" / "data" / "log.csv").exists()
+
+
+def test_a_monitor_stopped_by_a_bad_frame_keeps_its_frames_apart_regression(cascade_file, drive, tmp_path, capsys):
+    # a bad frame half-way left a CSV of the frames before it under the --csv name, over any complete one
+    data = tmp_path / drive.parent.name
+    shutil.copytree(drive.parent, data)
+    scan = data / drive.name / "velodyne_points" / "data" / "0000000003.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])
+    csv = tmp_path / "mon.csv"
+    csv.write_text("an earlier, complete record\n")
+    args = ["monitor", "--cascade", str(cascade_file), "--data", str(data / drive.name), "--window", "1",
+            "--tolerance-deg", "90", "--tolerance-m", "10", "--quiet", "--csv", str(csv)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    partial = tmp_path / "mon.partial.csv"
+    assert f"wrote the 3 frames seen before the stop to {partial}" in err and "is not a multiple of 16" in err
+    assert csv.read_text() == "an earlier, complete record\n"
+    assert len(partial.read_text().splitlines()) == 4
+    scan.write_bytes((drive / "velodyne_points" / "data" / "0000000003.bin").read_bytes())
+    assert main(args) == 0
+    assert len(csv.read_text().splitlines()) == 9 and not partial.exists()

@@ -116,6 +116,13 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ),
         ({"image_size": [1242.0, 375]}, r"image_size must be \[height, width\]"),
         ({"image_size": [375]}, r"image_size must be \[height, width\]"),
+        # regressions: read as numbers (True -> 1.0, "0.05" -> 0.05) or ignored without a word
+        ({"K": [[700, 0, 600], [0, 700, 180], [0, 0, True]]}, "K: expected numbers, got True"),
+        ({"T_cam_velo": [[1, 0, 0, "0.05"], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+         "T_cam_velo: expected numbers, got '0.05'"),
+        ({"distortion": [0.1, -0.2, 0, 0, 0]}, "unknown key\\(s\\) 'distortion'; a calib.yaml holds only K, "
+         "T_cam_velo, image_size. regnet-pl models a pinhole camera: undistort"),
+        ({"T_cam_lidar": np.eye(4).tolist()}, "unknown key\\(s\\) 'T_cam_lidar'"),
     ],
 )
 def test_bad_calib_yaml(rig: Path, changes: dict, message: str) -> None:
@@ -335,3 +342,16 @@ def test_rig_grey_jpeg_becomes_rgb(rig: Path, drive: KittiRawDrive) -> None:
     image = OwnRigFolder(rig)[1].image
     assert image.shape == (375, 1242, 3) and image.dtype == np.uint8 and image.flags.writeable
     assert (image[..., 0] == image[..., 1]).all() and (image[..., 1] == image[..., 2]).all()
+
+
+def test_check_refuses_max_frames_below_one_regression(rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # --max-frames 0 loaded no frame and said "ok: no problems found"
+    with pytest.raises(SystemExit) as err:
+        main([str(rig), "--max-frames", "0"])
+    assert err.value.code == 2
+    assert "--max-frames must be >= 1" in capsys.readouterr().err
+
+
+def test_a_file_given_as_the_data_folder_is_named_a_file(rig: Path) -> None:
+    with pytest.raises(DataError, match=rf"{rig / 'calib.yaml'}: a file; pass the folder of a recording"):
+        detect_layout(rig / "calib.yaml")

@@ -130,6 +130,34 @@ def test_only_errors_about_the_users_input_become_one_line():
     assert not _is_bad_input(KeyError("a bug"))
 
 
+def test_a_bad_frame_in_a_dataloader_worker_is_one_line_not_the_workers_traceback_regression():
+    # with data.num_workers >= 1 torch re-raised the DataError with the worker's traceback in its message
+    from torch._utils import ExceptionWrapper
+
+    from regnet_pl.cli import _message
+    from regnet_pl.data.frame import DataError
+
+    try:
+        raise DataError("drive/velodyne_points/data/0000000001.bin: size 1066 bytes is not a multiple of 16")
+    except DataError:
+        wrapped = ExceptionWrapper(where="in DataLoader worker process 0")
+    with pytest.raises(DataError) as err:
+        wrapped.reraise()
+    assert "Original Traceback" in str(err.value)
+    assert _message(err.value) == "drive/velodyne_points/data/0000000001.bin: size 1066 bytes is not a multiple of 16"
+    assert _message(ValueError("data.crop: two lines\nof text")) == "data.crop: two lines\nof text"
+
+
+def test_our_warnings_print_as_one_line_others_keep_their_place():
+    from regnet_pl.cli import _formatwarning
+
+    ours = _formatwarning(UserWarning("scan.bin: dropped 5 of 9 points with NaN/inf values"), UserWarning,
+                          str(Path("src", "regnet_pl", "data", "files.py").resolve()), 89, "warnings.warn(...)")
+    assert ours == "warning: scan.bin: dropped 5 of 9 points with NaN/inf values\n"
+    theirs = _formatwarning(DeprecationWarning("old"), DeprecationWarning, "/x/lightning/a.py", 3, "")
+    assert "/x/lightning/a.py:3" in theirs
+
+
 def test_python_dash_m_and_help():
     out = subprocess.run([sys.executable, "-m", "regnet_pl", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0

@@ -59,6 +59,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,10 +74,10 @@ from tqdm import tqdm
 from regnet_pl import plots
 from regnet_pl.alignment import frame_scores
 from regnet_pl.cascade import Cascade
-from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
+from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
-from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, open_source
+from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, input_calibration_files, open_source
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import project_points
@@ -148,9 +149,10 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:
-            return _matrix(np.load(path, allow_pickle=False), where)
+            values = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as err:
             raise DataError(f"{where}: unreadable .npy file ({err})") from None
+        return _matrix(values, where)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
@@ -163,7 +165,9 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
         if isinstance(data, Mapping):
             if "T_cam_velo" not in data:
                 raise DataError(f"{where}: expected a key 'T_cam_velo' (a 4x4 matrix, LiDAR -> camera)")
+            _warn_other_camera(data, where, source)
             data = data["T_cam_velo"]
+        check_numbers(data, f"{where}: T_cam_velo")
         return _matrix(data, f"{where}: T_cam_velo")
     if ":" not in text:
         try:
@@ -196,6 +200,20 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
     )
 
 
+def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
+    """Warn when a calibration file for T_cam_velo also states a K or image size other than the data's: only its
+    T_cam_velo is read, and an extrinsic calibration of another camera (or resolution) is no start for this one."""
+    try:
+        K = np.asarray(data.get("K", source.calib_K), np.float64)
+        size = tuple(data.get("image_size", source.calib_image_size))
+        other = K.shape != (3, 3) or not np.allclose(K, source.calib_K, rtol=1e-6, atol=1e-6)
+    except (TypeError, ValueError):
+        other = True
+    if other or size != tuple(source.calib_image_size):
+        warnings.warn(f"{where}: its K / image_size differ from those of the data ({source.name}); only its "
+                      "T_cam_velo is used, with the data's K. Is it the calibration of another camera?", stacklevel=3)
+
+
 def native_calibration_name(source: Any) -> str:
     """File name of the source's own calibration format (what ``source.write_calibration`` writes)."""
     if isinstance(source, KittiRawDrive):
@@ -205,13 +223,6 @@ def native_calibration_name(source: Any) -> str:
     if isinstance(source, OwnRigFolder):
         return RIG_CALIB
     raise TypeError(f"no native calibration format for {type(source).__name__}")
-
-
-def input_calibration_files(source: Any) -> list[Path]:
-    """The calibration files the source was opened from (never to be written)."""
-    if isinstance(source, KittiRawDrive):
-        return [source.cam_to_cam_file, source.velo_to_cam_file]
-    return [source.calib_file]
 
 
 # --------------------------------------------------------------------------------------- estimation
@@ -315,6 +326,8 @@ def transform_from_params(values: Sequence[float]) -> np.ndarray:
     """4×4 from (roll, pitch, yaw in degrees, x, y, z in metres), R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
     if len(values) != 6:
         raise ValueError(f"a transform needs 6 values (roll, pitch, yaw °, x, y, z m), got {len(values)}")
+    if not np.isfinite(np.asarray(values, dtype=np.float64)).all():
+        raise ValueError(f"a transform needs finite values (roll, pitch, yaw °, x, y, z m), got {list(values)}")
     p = torch.tensor([*np.radians(values[:3]), *values[3:]], dtype=torch.float64)
     return params_to_se3(p).numpy()
 
@@ -958,7 +971,10 @@ def calibrate(
             f"the data folder's own ({input_calibration_files(source)[-1]})",
         )
     if inject is not None:
-        T_init = T_init @ transform_from_params(inject)
+        try:
+            T_init = T_init @ transform_from_params(inject)
+        except ValueError as err:
+            raise ValueError(f"--inject-decalibration: {err}") from None
         description += (
             f", decalibrated by φ = roll {inject[0]}°, pitch {inject[1]}°, yaw {inject[2]}°, "
             f"x {inject[3]} m, y {inject[4]} m, z {inject[5]} m (--inject-decalibration)"

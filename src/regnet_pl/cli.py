@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -47,8 +48,38 @@ def _is_bad_input(err: Exception) -> bool:
     return lightning is not None and isinstance(err, lightning.MisconfigurationException)
 
 
+def _message(err: Exception) -> str:
+    """The error's own line; torch's DataLoader re-raises a worker's error with the worker's traceback in
+    its message, whose last line is ``module.Type: message``."""
+    text = str(err)
+    if "\nOriginal Traceback" not in text:
+        return text
+    last = text.rstrip().splitlines()[-1]
+    kind, sep, message = last.partition(": ")
+    return message if sep and kind.rsplit(".", 1)[-1] == type(err).__name__ else last
+
+
+_python_formatwarning = warnings.formatwarning
+
+
+def _formatwarning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                   line: str | None = None) -> str:
+    """Our warnings as one line: their text names the file and the fault, and Python's default format would
+    add the warning's place in regnet_pl's source, which tells a user nothing."""
+    if issubclass(category, UserWarning) and f"{os.sep}regnet_pl{os.sep}" in filename:
+        return f"warning: {message}\n"
+    return _python_formatwarning(message, category, filename, lineno, line)
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    previous, warnings.formatwarning = warnings.formatwarning, _formatwarning
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    finally:
+        warnings.formatwarning = previous
+
+
+def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
@@ -70,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         # setting Lightning refuses: one clear line, not a traceback
         if not _is_bad_input(err) or os.environ.get("REGNET_DEBUG"):
             raise
-        print(f"regnet {command}: error: {err}", file=sys.stderr)
+        print(f"regnet {command}: error: {_message(err)}", file=sys.stderr)
         return 2
 
 

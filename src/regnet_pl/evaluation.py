@@ -55,6 +55,7 @@ import datetime as dt
 import hashlib
 import json
 import math
+import os
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -74,10 +75,11 @@ from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.data.frame import DataError, Frame, FrameSource
+from regnet_pl.data.rig import check_not_source
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
-from regnet_pl.report import log_to_mlflow, make_plots, print_tables
+from regnet_pl.report import check_tracking_uri, log_to_mlflow, make_plots, print_tables
 
 __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
            "refine_cascade", "resolve_device", "run_baseline"]
@@ -222,10 +224,14 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
             console: Console | None) -> dict[str, Any]:
     """Table, plots, MLflow run (unless no URI) and JSON (if ``out``) of finished ``results``."""
     print_tables(results, console)
-    with tempfile.TemporaryDirectory(prefix="regnet-eval-") as tmp:
-        plot_dir = plots_dir or (default_plots_dir(out) if out else Path(tmp))
-        files = make_plots(run, filtered, plot_dir, min_depth)
-        results["plots"] = [str(f) for f in files] if (plots_dir or out) else [f.name for f in files]
+    plot_dir = plots_dir or (default_plots_dir(out) if out else None)
+    # the plots are drawn aside and moved in only once the MLflow run is logged: a failure leaves the earlier
+    # results as they were, not new plots beside an old JSON
+    if plot_dir is not None:
+        plot_dir.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".regnet-eval-", dir=None if plot_dir is None else plot_dir.parent) as tmp:
+        files = make_plots(run, filtered, Path(tmp), min_depth)
+        results["plots"] = [f.name if plot_dir is None else str(plot_dir / f.name) for f in files]
         if tracking_uri:
             results["mlflow"] = {"tracking_uri": tracking_uri, "experiment": experiment, "run_id": None}
             json_tmp = Path(tmp) / "results.json"
@@ -233,9 +239,35 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
             run_id = log_to_mlflow(results, [*files, json_tmp], [p for p in inputs if p.is_file()],
                                    tracking_uri, experiment, run_name, parent_run_id)
             results["mlflow"]["run_id"] = run_id
+        if plot_dir is not None:
+            _publish_plots(files, plot_dir)
         if out:
             atomic_write_text(out, json.dumps(results, indent=2) + "\n")
     return results
+
+
+_PLOT_PATTERNS = ("fig5_*.png", "fig7_*.png", "overlay_*.png")  # what make_plots writes
+
+
+def _publish_plots(files: Sequence[Path], plot_dir: Path) -> None:
+    """Move finished plots into ``plot_dir``, removing the plots of an earlier evaluation there that this one
+    does not replace (overlays of other frames would otherwise pass for this run's)."""
+    plot_dir.mkdir(exist_ok=True)
+    names = {f.name for f in files}
+    for pattern in _PLOT_PATTERNS:
+        for old in plot_dir.glob(pattern):
+            if old.name not in names:
+                old.unlink()
+    for f in files:
+        os.replace(f, plot_dir / f.name)
+
+
+def _check_outputs(out: Path | None, plots_dir: Path | None, sources: Sequence[Any], files: Sequence[Path]) -> None:
+    """Refuse outputs that would replace an input (data, calibration, cascade, checkpoint, perturbations) or
+    land in a data folder, before the protocol runs."""
+    for path, option in ((out, "--out"), (plots_dir or (default_plots_dir(out) if out else None), "--plots-dir")):
+        if path is not None:
+            check_not_source(path, option, sources, files)
 
 
 def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturbations: Path,
@@ -259,6 +291,8 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     _check_window(window)
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, cascade.crop)
+    checkpoints = [Path(e.source) for e in cascade.experts if Path(e.source).is_file()]
+    _check_outputs(out, plots_dir, sources, [Path(cascade_file), perturbations, *checkpoints])
     swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
     with stream_liveness(cascade) as live:
         run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
@@ -309,6 +343,7 @@ def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, pas
     search = baselines.METHODS[method].SEARCH if search is None else search
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, None)
+    _check_outputs(out, plots_dir, sources, [perturbations])
     run, filtered, windows = run_baseline(method, sources, phis, window, search, device, progress, **options)
     entry, baseline_times = _baseline_fields(method, window, search, windows, options)
     results = _results(
@@ -421,6 +456,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         plots_dir = args.plots_dir or (default_plots_dir(args.out) if args.out else None)
         if plots_dir is not None:
             check_output_path(plots_dir, "--plots-dir" if args.plots_dir else "--out's plots folder", folder=True)
+        if tracking_uri:
+            check_tracking_uri(tracking_uri)
         if args.method == "cascade":
             cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device), tracking_uri=tracking_uri)
             results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,

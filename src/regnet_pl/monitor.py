@@ -64,7 +64,7 @@ from regnet_pl.calibrate import (
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.rig import open_source
+from regnet_pl.data.rig import check_not_source, open_source
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
 
@@ -291,9 +291,16 @@ def monitor(
                 print(line, file=sys.stderr, flush=True)
         if checking is not None:  # the recording ended first: check with the frames there are
             cross_check(checking, steps[-1])
-    finally:
-        if csv_path is not None and steps:  # also after an interruption: the frames seen so far
-            atomic_write_text(csv_path, _csv(steps))
+    except BaseException:
+        # the frames seen so far are worth keeping, but never under the name of a complete record
+        if csv_path is not None and steps:
+            partial = partial_csv_path(csv_path)
+            atomic_write_text(partial, _csv(steps))
+            print(f"wrote the {len(steps)} frames seen before the stop to {partial}", file=sys.stderr, flush=True)
+        raise
+    if csv_path is not None and steps:
+        atomic_write_text(csv_path, _csv(steps))
+        partial_csv_path(csv_path).unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
     if steps:
         print(
@@ -309,6 +316,12 @@ def monitor(
             print("  " + "  ".join(f"{v: .9f}" for v in row))
     status = EXIT_FLAGGED if any(s.exceeded for s in steps) else EXIT_OK
     return status, steps, events
+
+
+def partial_csv_path(csv_path: Path) -> Path:
+    """Where an interrupted monitor leaves its frames: ``<name>.partial<suffix>`` beside ``--csv``."""
+    csv_path = Path(csv_path)
+    return csv_path.with_name(f"{csv_path.stem}.partial{csv_path.suffix}")
 
 
 def _cross_check(frames: Sequence[Frame], flag_index: int, last: MonitorStep, T_init: np.ndarray,
@@ -413,13 +426,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         source = open_source(args.data, crop=cascade.crop)
     except DataError as err:
         raise refusal(err, args.data) from None
+    if args.csv is not None:
+        inputs = [Path(args.cascade), *(Path(e.source) for e in cascade.experts), *([args.init] if args.init else [])]
+        check_not_source(args.csv, "--csv", [source], [p for p in inputs if p.is_file()])
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
+    indices = select_frames(len(source), args.frames_step, args.max_frames)
+    warmup = args.window if args.warmup is None else args.warmup
+    if len(indices) < warmup:
+        raise ValueError(f"{args.data}: {len(indices)} frame(s) selected, fewer than the warm-up of {warmup} "
+                         "(--warmup, default --window): nothing could ever be flagged; lower --window or --warmup")
     if args.inject_step is not None:
         frame = args.inject_step[0]
         if frame != int(frame):
             raise ValueError(f"--inject-step: FRAME must be a frame index, got {frame}")
-        source = StepDecalibration(source, int(frame), transform_from_params(args.inject_step[1:]))
-    indices = select_frames(len(source), args.frames_step, args.max_frames)
+        if int(frame) > indices[-1]:
+            raise ValueError(f"--inject-step: frame {int(frame)} comes after the last selected frame, "
+                             f"{indices[-1]} (--max-frames / --frames-step): the step would never be seen")
+        try:
+            step = transform_from_params(args.inject_step[1:])
+        except ValueError as err:
+            raise ValueError(f"--inject-step: {err}") from None
+        source = StepDecalibration(source, int(frame), step)
     status, steps, _ = monitor(
         cascade,
         source,

@@ -60,12 +60,19 @@ def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[Fr
         section = config.get("data") if isinstance(config, dict) else None
         if not isinstance(section, dict):
             raise DataError(f"{path}: a data config needs a 'data' mapping (root, test or split)")
-        entries = section.get("test") or []
-        if not entries and section.get("split"):
-            entries = load_split_folders(section["split"]).get("test", [])
+        # LightningCLI type-checks these when it trains; read here as plain YAML, they are checked by hand
+        root, entries, split = section.get("root", "."), section.get("test") or [], section.get("split")
+        if not isinstance(root, str):
+            raise DataError(f"{path}: data.root must be one folder, got {root!r}")
+        if not isinstance(entries, list) or not all(isinstance(e, str) for e in entries):
+            raise DataError(f"{path}: data.test must be a list of folders, got {entries!r}")
+        if split is not None and not isinstance(split, str):
+            raise DataError(f"{path}: data.split must be a split file, got {split!r}")
+        if not entries and split:
+            entries = load_split_folders(split).get("test", [])
         if not entries:
             raise DataError(f"{path}: data.test (or data.split's test part) names no drives")
-        folders = resolve_drives(section.get("root", "."), entries)
+        folders = resolve_drives(root, entries)
     else:
         folders = resolve_drives(".", data)
     return [open_source(folder, crop=crop) for folder in folders]

@@ -135,6 +135,19 @@ def make_plots(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None, out_dir
     return files
 
 
+def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
+    """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
+    refused before an evaluation, not after it (ValueError naming ``option``)."""
+    from mlflow import MlflowClient
+
+    try:
+        MlflowClient(tracking_uri).search_experiments(max_results=1)
+    except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
+        message = str(err).strip().splitlines()
+        raise ValueError(f"{option} {tracking_uri}: cannot open the MLflow tracking store "
+                         f"({message[-1] if message else type(err).__name__})") from None
+
+
 def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequence[Path], tracking_uri: str,
                   experiment: str, run_name: str | None = None, parent_run_id: str | None = None) -> str:
     """One MLflow run holding the metrics (step = stage index), params, inputs and plots; → its run id."""

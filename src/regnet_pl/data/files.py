@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
             # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
             # (not asarray) so the frame is writable, which torch.from_numpy wants.
             return np.array(im if im.mode == "RGB" else im.convert("RGB"))
-    except (UnidentifiedImageError, OSError, SyntaxError) as err:
+    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as err:
         raise DataError(f"{path}: unreadable image ({err})") from err
 
 
@@ -61,7 +62,7 @@ def image_header_size(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as im:
             return im.size[1], im.size[0]
-    except (UnidentifiedImageError, OSError) as err:
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as err:
         raise DataError(f"{path}: unreadable image ({err})") from err
 
 
@@ -85,7 +86,28 @@ def load_points(path: Path) -> np.ndarray:
         points = points[finite]
     if len(points) == 0:
         raise DataError(f"{path}: empty scan (no finite points)")
+    _check_layout(points, path, reflectance=suffix == ".bin")
     return points
+
+
+# No LiDAR returns from 10 km; a scan with such points is another layout read as float32 x, y, z, reflectance.
+_MAX_RANGE_M = 1e4
+# A few stray values are a sensor's glitches; more than this share is the wrong layout.
+_LAYOUT_FRACTION = 0.01
+
+
+def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
+    """Refuse a scan whose numbers cannot be x, y, z (metres) and, in a .bin, a reflectance >= 0: float64 values,
+    N×3 floats or millimetres pass the size checks and would calibrate to nonsense."""
+    # every scan is read for every training sample: two whole-array reductions decide for nearly all of them
+    if points.min() < -_MAX_RANGE_M or points.max() > _MAX_RANGE_M:
+        far = float(np.mean(np.abs(points[:, :3]).max(axis=1) > _MAX_RANGE_M))
+        if far > _LAYOUT_FRACTION:
+            raise DataError(f"{path}: {100 * far:.0f} % of the points lie beyond {_MAX_RANGE_M:g} m; expected "
+                            "float32 metres (is it float64, or millimetres?)")
+    if reflectance and points[:, 3].min() < 0 and (negative := float(np.mean(points[:, 3] < 0))) > _LAYOUT_FRACTION:
+        raise DataError(f"{path}: {100 * negative:.0f} % of the points have a negative reflectance; a KITTI .bin "
+                        "holds float32 x, y, z, reflectance >= 0 per point (is it N×3, or float64?)")
 
 
 def _load_bin(path: Path) -> np.ndarray:
@@ -216,8 +238,34 @@ def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
     return path
 
 
+def check_not_input(path: Path | str, option: str, *, files: Sequence[Path | str] = (),
+                    folders: Sequence[Path | str] = ()) -> None:
+    """Refuse (ValueError naming ``option``, before any work) an output ``path`` that is one of the input
+    ``files`` or lies in one of the input ``folders``: results never replace what they were computed from, and
+    never land among a recording's frames (an extra file in ``images/`` breaks the pairing)."""
+    real = Path(os.path.realpath(path))
+    for f in files:
+        if real == Path(os.path.realpath(f)):
+            raise ValueError(f"{option} {path}: is the input file {f}; choose another path")
+    for d in folders:
+        d_real = Path(os.path.realpath(d))
+        if real == d_real or d_real in real.parents:
+            raise ValueError(f"{option} {path}: lies in the input folder {d}; write results outside the recording")
+
+
+def check_numbers(value: object, where: str) -> None:
+    """Refuse YAML/JSON values that NumPy would turn into numbers but a person did not mean as one: ``true``,
+    ``"0.05"`` or ``null`` inside a matrix (nested lists; arrays pass)."""
+    if isinstance(value, list | tuple):
+        for v in value:
+            check_numbers(v, where)
+    elif isinstance(value, bool) or not isinstance(value, int | float | np.ndarray | np.number):
+        raise DataError(f"{where}: expected numbers, got {value!r} ({type(value).__name__})")
+
+
 def check_intrinsics(K: object, where: str) -> np.ndarray:
     """``K`` as a 3×3 float64 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels, fx, fy > 0."""
+    check_numbers(K, f"{where}: K")
     try:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError) as err:

@@ -20,6 +20,7 @@ folders plus the two camera/LiDAR calibration files.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Sequence
@@ -56,10 +57,15 @@ def read_calib(path: Path, sizes: dict[str, int]) -> dict[str, np.ndarray]:
         raise DataError(f"{path}: missing calibration file")
     try:
         data = pykitti.utils.read_calib_file(str(path))
-    except (ValueError, OSError) as err:
+        keys = [line.split(":", 1)[0].strip() for line in path.read_text().splitlines() if ":" in line]
+    except (ValueError, OSError, UnicodeDecodeError) as err:
         raise DataError(
             f"{path}: malformed calibration file, every line must be 'key: values' ({err})"
         ) from err
+    # pykitti keeps the last of two lines with one key: an appended line would silently replace the calibration
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise DataError(f"{path}: key(s) {', '.join(map(repr, repeated))} appear more than once")
     for key, count in sizes.items():
         if key not in data:
             raise DataError(f"{path}: missing key {key!r} (or its values are not numbers)")
@@ -124,6 +130,24 @@ def _check_camera(camera: int) -> int:
     return int(camera)
 
 
+# what `regnet synth` writes into each drive folder (regnet_pl.data.synthetic.writer.MANIFEST)
+SYNTHETIC_MANIFEST = "synthetic.json"
+
+
+def _check_synthetic_complete(folder: Path) -> None:
+    """Refuse a drive that `regnet synth` was interrupted writing: its frames on disk are only a part."""
+    manifest = folder / SYNTHETIC_MANIFEST
+    if not manifest.is_file():
+        return
+    try:
+        complete = json.loads(manifest.read_text()).get("complete")
+    except (OSError, ValueError, AttributeError) as err:
+        raise DataError(f"{manifest}: unreadable `regnet synth` manifest ({err})") from None
+    if complete is not True:
+        raise DataError(f"{folder}: `regnet synth` did not finish this drive ({SYNTHETIC_MANIFEST} says complete: "
+                        f"{json.dumps(complete)}); run the same regnet synth command again to complete it")
+
+
 class KittiRawDrive(PairedFrames):
     """One KITTI raw drive, ``<root>/<date>/<date>_drive_<drive>_sync/``, camera ``camera`` + Velodyne.
 
@@ -148,6 +172,7 @@ class KittiRawDrive(PairedFrames):
         self.folder = date_dir / f"{self.date}_drive_{self.drive}_sync"
         if not self.folder.is_dir():
             raise DataError(f"{self.folder}: missing folder (KITTI raw drive {self.date} {self.drive})")
+        _check_synthetic_complete(self.folder)
         self.cam_to_cam_file = date_dir / CAM_TO_CAM
         self.velo_to_cam_file = date_dir / VELO_TO_CAM
 

@@ -44,6 +44,11 @@ class PairedFrames:
         self.point_files = list(point_files)
         self.calib_K = np.asarray(K, dtype=np.float64)
         self.calib_image_size = (int(image_size[0]), int(image_size[1]))
+        (cx, cy), (height, width) = self.calib_K[:2, 2], self.calib_image_size
+        # outside the image, every point projects far from where the camera saw it: a K for another image size
+        if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+            raise DataError(f"{name}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
+                            f"{height}x{width} image that {size_source} states")
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
         crop_size = parse_crop_size(crop)

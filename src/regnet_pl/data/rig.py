@@ -30,6 +30,8 @@ from regnet_pl.data.files import (
     POINT_SUFFIXES,
     atomic_write_text,
     check_intrinsics,
+    check_not_input,
+    check_numbers,
     check_rigid,
     list_by_stem,
     pair_by_stem,
@@ -45,6 +47,7 @@ from regnet_pl.data.kitti import (
 from regnet_pl.data.paired import PairedFrames
 
 RIG_CALIB = "calib.yaml"
+RIG_CALIB_KEYS = ("K", "T_cam_velo", "image_size")
 KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
 
 
@@ -69,10 +72,18 @@ def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int,
         raise DataError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
-    for key in ("K", "T_cam_velo", "image_size"):
+    for key in RIG_CALIB_KEYS:
         if key not in data:
             raise DataError(f"{path}: missing key {key!r}")
+    unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS)
+    if unknown:
+        # a key read by nothing is a typo or a promise the reader does not keep (distortion above all)
+        hint = (" regnet-pl models a pinhole camera: undistort (rectify) the images and give the K of the result"
+                if any("dist" in k.lower() or k in ("D", "k1") for k in unknown) else "")
+        raise DataError(f"{path}: unknown key(s) {', '.join(map(repr, unknown))}; a calib.yaml holds only "
+                        f"{', '.join(RIG_CALIB_KEYS)}.{hint}")
     K = check_intrinsics(data["K"], str(path))
+    check_numbers(data["T_cam_velo"], f"{path}: T_cam_velo")
     try:
         T = np.asarray(data["T_cam_velo"], dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -137,6 +148,8 @@ class OwnRigFolder(PairedFrames):
 def detect_layout(path: Path | str) -> str:
     """Which of :data:`KINDS` the folder ``path`` is; a DataError says what it looks like otherwise."""
     path = Path(os.path.abspath(path))
+    if path.is_file():
+        raise DataError(f"{path}: a file; pass the folder of a recording (a drive, sequence or own-rig folder)")
     if not path.is_dir():
         raise DataError(f"{path}: missing folder")
     if RAW_DRIVE_PATTERN.match(path.name):
@@ -159,6 +172,21 @@ def detect_layout(path: Path | str) -> str:
         f"odometry sequence folder (calib.txt, image_2/, velodyne/) or an own-rig folder "
         f"({RIG_CALIB}, images/, points/; see docs/own_rig.md)"
     )
+
+
+def input_calibration_files(source: PairedFrames) -> list[Path]:
+    """The calibration files the source was opened from (never to be written)."""
+    if isinstance(source, KittiRawDrive):
+        return [source.cam_to_cam_file, source.velo_to_cam_file]
+    return [source.calib_file]
+
+
+def check_not_source(path: Path | str, option: str, sources: Sequence[PairedFrames],
+                     files: Sequence[Path | str] = ()) -> None:
+    """:func:`~regnet_pl.data.files.check_not_input` against the sources' folders and calibration files, and
+    ``files`` (other inputs: a cascade, its checkpoints, a perturbation CSV)."""
+    calib = [f for s in sources for f in input_calibration_files(s)]
+    check_not_input(path, option, files=[*calib, *files], folders=[s.folder for s in sources])
 
 
 def open_source(
@@ -196,6 +224,8 @@ def inspect_folder(
     progress: bool = False,
 ) -> CheckReport:
     """Open ``path`` and load every frame (or the first ``max_frames``), collecting each problem found."""
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1 (leave it out to check every frame), got {max_frames}")
     report = CheckReport(Path(path))
     try:
         report.kind = detect_layout(path)

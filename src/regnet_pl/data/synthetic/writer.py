@@ -41,13 +41,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from regnet_pl.data.kitti import SYNTHETIC_MANIFEST
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import RIGS, Drive, DriveSpec
 from regnet_pl.data.synthetic.lidar import HDL64E, lidar_model
 from regnet_pl.data.synthetic.scene import TRAFFIC
 
 FORMAT_VERSION = 1
-MANIFEST = "synthetic.json"
+MANIFEST = SYNTHETIC_MANIFEST  # the KITTI raw reader refuses a drive whose manifest is not complete
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _DAY_START_S = 8 * 3600  # drives start at 08:00 plus 10 minutes per drive index
 _CHUNK_FRAMES = 8  # frames per parallel task
