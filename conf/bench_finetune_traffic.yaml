@@ -3,7 +3,8 @@
 # and buses, parked lorries too, always one close ahead), so that the rings often meet tall sides close by, as
 # beside the truck in the KITTI sample. Decalibrations and steps are the other arms'; the streets differ where the
 # traffic does. The results in docs/accuracy.md come from the heavy traffic of commit 2c50343, before lorries
-# were kept from overlapping; this file now writes the fixed one. Needs runs/bench_accuracy (`make bench-accuracy`). Run:
+# were kept from overlapping; this file now writes the fixed one into an empty data folder (drives already written there
+# are kept; conf/bench_finetune_traffic_seed1.yaml uses a folder of its own). Needs runs/bench_accuracy. Run:
 #   .venv/bin/python bench/bench_accuracy.py --config conf/bench_finetune_traffic.yaml --no-baselines
 extends: conf/bench_finetune_lidar.yaml
 synthetic:

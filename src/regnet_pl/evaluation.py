@@ -394,7 +394,8 @@ def _parser() -> argparse.ArgumentParser:
                    "swapped for another frame's of the same sequence, and report per axis how much worse the "
                    "final estimate gets (no change: that error does not come from the camera); twice the time")
     p.add_argument("--out", type=Path, help="results JSON (plots go next to it, in <name>_plots/)")
-    p.add_argument("--plots-dir", type=Path, help="folder for the plots (default: next to --out)")
+    p.add_argument("--plots-dir", type=Path, help="folder for the plots (default: next to --out); the fig*_ and "
+                   "overlay_ plots of an earlier evaluation there are replaced, other files are kept")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
                    help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
     p.add_argument("--experiment", default=DEFAULT_EXPERIMENT,
