@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -125,6 +126,17 @@ def test_bad_values_name_the_key(tmp_path, kw, key):
 def test_missing_drive_folder(tmp_path):
     dm = CalibrationDataModule(root=str(tmp_path), train=["2011_09_26/nothing_*"])
     with pytest.raises(DataError, match="no folder matches"):
+        dm.setup("fit")
+
+
+def test_a_truncated_scan_stops_training_before_the_first_step_regression(tmp_path, tiny_synthetic_root):
+    # it was met only when a DataLoader worker read it, after the first batches
+    shutil.copytree(tiny_synthetic_root / "2011_09_26", tmp_path / "2011_09_26")
+    scan = tmp_path / "2011_09_26/2011_09_26_drive_0002_sync/velodyne_points/data/0000000002.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])
+    dm = CalibrationDataModule(root=str(tmp_path), train=["2011_09_26/2011_09_26_drive_0001_sync"],
+                               val=["2011_09_26/2011_09_26_drive_0002_sync"], crop=(370, 1224), scale=0.25)
+    with pytest.raises(DataError, match=rf"{scan}: size \d+ bytes is not a multiple of 16"):
         dm.setup("fit")
 
 

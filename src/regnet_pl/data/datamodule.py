@@ -27,6 +27,7 @@ from regnet_pl.data.decalibration import (
     sample_decalibration,
     write_perturbations,
 )
+from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
 from regnet_pl.data.rig import open_source
@@ -337,6 +338,8 @@ class CalibrationDataModule(L.LightningDataModule):
                 raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
             self._sources[split] = [open_source(p, crop=self.crop) for p in resolve_drives(self.root,
                                                                                            self.entries[split])]
+            for source in self._sources[split]:
+                check_point_file_sizes(getattr(source, "point_files", ()))
         return self._sources[split]
 
     @property

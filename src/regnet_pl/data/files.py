@@ -110,7 +110,7 @@ def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
                         "holds float32 x, y, z, reflectance >= 0 per point (is it N×3, or float64?)")
 
 
-def _load_bin(path: Path) -> np.ndarray:
+def _check_bin_size(path: Path) -> None:
     try:
         size = path.stat().st_size
     except OSError as err:
@@ -120,6 +120,18 @@ def _load_bin(path: Path) -> np.ndarray:
             f"{path}: size {size} bytes is not a multiple of {_BYTES_PER_POINT} "
             "(expected float32 x, y, z, reflectance per point); the file is truncated or not a KITTI scan"
         )
+
+
+def check_point_file_sizes(paths: Sequence[Path]) -> None:
+    """Refuse the first truncated KITTI ``.bin`` among ``paths`` by its size alone (a stat per file): training
+    checks its drives so before the first step instead of meeting the file in a DataLoader worker hours later."""
+    for path in paths:
+        if path.suffix.lower() == ".bin":
+            _check_bin_size(path)
+
+
+def _load_bin(path: Path) -> np.ndarray:
+    _check_bin_size(path)
     try:
         return pykitti.utils.load_velo_scan(str(path))
     except OSError as err:
