@@ -224,6 +224,15 @@ def test_from_yaml_resolves_an_mlflow_runs_uri(tmp_path, monkeypatch):
     assert cascade.experts[0].source == f"runs:/{run.info.run_id}/checkpoints/best.ckpt"
 
 
+def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, monkeypatch):
+    # resolving it against the default sqlite:///mlflow.db left an empty mlflow.db in the working directory
+    monkeypatch.chdir(tmp_path)
+    path = _write(tmp_path / "c.yaml", "experts:\n  - runs:/0123456789abcdef/checkpoints/best.ckpt\n")
+    with pytest.raises(CascadeError, match=r"there is no MLflow store at sqlite:///mlflow.db"):
+        Cascade.from_yaml(path)
+    assert not (tmp_path / "mlflow.db").exists()
+
+
 @pytest.mark.parametrize(("text", "message"), [
     ("experts: [missing.ckpt]\n", r"c.yaml: expert checkpoint not found: missing.ckpt"),
     ("experts: [e1.ckpt]\nrepresentation: euler\n", r"c.yaml: expert e1.ckpt was trained for representation "

@@ -508,6 +508,11 @@ class resolve_checkpoint:
         import mlflow.artifacts
         from mlflow.exceptions import MlflowException
 
+        store = self.tracking_uri.removeprefix("sqlite:///") if self.tracking_uri.startswith("sqlite:///") else None
+        if store is not None and not Path(store).is_file():
+            # MLflow would create an empty store there just to find the run missing from it
+            raise CascadeError(f"{self.where}: cannot fetch expert {self.ref}: there is no MLflow store at "
+                               f"{self.tracking_uri} (give the tracking URI that holds the run)")
         self._tmp = tempfile.TemporaryDirectory(prefix="regnet-cascade-")
         try:
             local = Path(mlflow.artifacts.download_artifacts(artifact_uri=self.ref, dst_path=self._tmp.name,
