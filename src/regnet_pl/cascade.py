@@ -378,6 +378,11 @@ class Cascade:
     def __len__(self) -> int:
         return len(self.experts)
 
+    def input_files(self) -> list[Path]:
+        """The local files this cascade was read from (its YAML and checkpoints), which outputs must not replace."""
+        refs = [self.source, *(e.source for e in self.experts)]
+        return [Path(r) for r in refs if r and Path(r).is_file()]
+
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "file": self.source, "crop": list(self.crop) if self.crop else None,
                 "experts": [e.describe() for e in self.experts]}

@@ -291,8 +291,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     _check_window(window)
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, cascade.crop)
-    checkpoints = [Path(e.source) for e in cascade.experts if Path(e.source).is_file()]
-    _check_outputs(out, plots_dir, sources, [Path(cascade_file), perturbations, *checkpoints])
+    _check_outputs(out, plots_dir, sources, [Path(cascade_file), perturbations, *cascade.input_files()])
     swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
     with stream_liveness(cascade) as live:
         run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)

@@ -427,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DataError as err:
         raise refusal(err, args.data) from None
     if args.csv is not None:
-        inputs = [Path(args.cascade), *(Path(e.source) for e in cascade.experts), *([args.init] if args.init else [])]
+        inputs = [Path(args.cascade), *cascade.input_files(), *([Path(args.init)] if args.init else [])]
         check_not_source(args.csv, "--csv", [source], [p for p in inputs if p.is_file()])
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
     indices = select_frames(len(source), args.frames_step, args.max_frames)
