@@ -31,6 +31,9 @@ def test_lightning_fit_config_in_subprocess(tiny_synthetic_root, tmp_path):
     cmd = [str(BIN / "lightning"), "fit", *smoke_args(tiny_synthetic_root, tmp_path)]
     out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
+    # regression: Lightning's litlogger advert and its own pytree FutureWarning were printed at every fit
+    assert "litlogger" not in out.stdout + out.stderr and "LeafSpec" not in out.stderr
+    assert "GPU available" in out.stdout + out.stderr  # Lightning's other start-up lines stay
     assert (tmp_path / "ckpt" / "best.ckpt").is_file() and (tmp_path / "ckpt" / "last.ckpt").is_file()
     assert (tmp_path / "config.yaml").is_file()  # beside the checkpoints folder
     client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")

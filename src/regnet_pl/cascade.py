@@ -456,7 +456,8 @@ class Cascade:
             size = p.network_size(batch.image_size)
             sparse = project_inverse_depth(batch.points, batch.K[p.scale], T, size, min_depth=p.min_depth,
                                            valid=batch.valid)
-            depth = densify(sparse, p.densify_kernel).unsqueeze(1)
+            # in place: the sparse image is not needed again, and an image-sized allocation is saved
+            depth = densify(sparse, p.densify_kernel, out=sparse).unsqueeze(1)
             phi = e.model.predict_phi(batch.images[p.scale], depth).to(self.device, torch.float64)
             if phi.shape != (B, 4, 4):
                 raise ValueError(f"expert {e.name!r} ({e.source}) returned φ̂ of shape {tuple(phi.shape)}, "

@@ -6,6 +6,7 @@ the network input size flows the other way, from the data (crop × scale) into t
 
 from __future__ import annotations
 
+import logging
 import warnings
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,17 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.models.regnet import RegNet, fit_metrics
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+
+class _DropLitLoggerTip(logging.Filter):
+    """Lightning 2.6 advertises its cloud logger at the start of every fit (five times in `make demo`); regnet
+    logs to MLflow, so the tip is only noise between the lines a user reads."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "litlogger" not in record.getMessage()
+
+
+_LITLOGGER_TIP = _DropLitLoggerTip()
 
 
 class LogConfigToMLflow(SaveConfigCallback):
@@ -121,6 +133,10 @@ def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
     with warnings.catch_warnings():
         # LightningCLI warns when `args` differ from sys.argv; callers such as `regnet sweep` mean it
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        # Lightning 2.6's own pytree helper on torch 2.13, once per fit; nothing a user can change
+        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                                category=FutureWarning)
+        logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_LITLOGGER_TIP)
         return RegNetCLI(
             RegNet,
             CalibrationDataModule,
