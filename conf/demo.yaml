@@ -7,6 +7,12 @@
 # (0001-0002 train, 0003 validation, 0004 test); drives already generated are kept. Several sets of drives
 # under one out: `sets: [{drives, frames, seed, date}, ...]`, each in its own date folder
 # (conf/bench_accuracy_paper.yaml).
+# More streets alone do not teach the demo x/y. Measured with 120 short drives of 4 frames (the first 120 of
+# conf/bench_accuracy_paper.yaml's 2011_09_28 set, 1.3 GB) added to the training drives, both demos at once on
+# the 2-core AMD EPYC, one seed each: every expert's val x/y stayed at its range's zero-prediction error
+# (half the range) in the 5300 steps, with this file (13.7 min) and with conf/demo_bn.yaml (15.4 min).
+# Rotation and z did improve (filtered, drive 0004, per axis: 0.91° / 57 cm against 1.19° / 63 cm here; 1.03° /
+# 37 cm, z 1.9 cm, against 1.70° / 40 cm, z 8.7 cm, with BatchNorm). x/y need the accuracy bench's 42.5k steps.
 synthetic:
   out: data/synthetic
   drives: 4
