@@ -50,11 +50,11 @@ from regnet_pl.data.datamodule import scale_intrinsics
 from regnet_pl.data.frame import Frame
 from regnet_pl.geometry import check_representation, se3_inverse
 from regnet_pl.projection import densify, project_inverse_depth
+from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 __all__ = ["Cascade", "CascadeError", "CascadeResult", "Expert", "PhiPredictor", "PreparedBatch",
            "Preprocessing", "resolve_checkpoint"]
 
-DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 _MLFLOW_SCHEMES = ("runs:/", "models:/", "mlflow-artifacts:/")
 _FILE_KEYS = {"name", "representation", "tracking_uri", "experts"}
 _EXPERT_KEYS = {"name", "checkpoint", "preprocessing"}

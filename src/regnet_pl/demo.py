@@ -22,9 +22,10 @@ from typing import Any
 import torch
 import yaml
 
-from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
+from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "fine_tune_from", "out_dir", "evaluate",
@@ -253,7 +254,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
             print(f"{label}: the mean angle and translation errors fall at every stage "
                   f"({len(results['stages']) - 1} stages)")
     print(f"results: {out_dir / 'results.json'} (plots in {out_dir / 'results_plots'})")
-    print(f"MLflow: experiment {exp_name!r} in {uri}; open it with `make ui` (http://127.0.0.1:5000)")
+    print(f"MLflow: experiment {exp_name!r} in {redact(uri)}; {ui_hint(uri)}")
     return 1 if strict and not ok else 0
 
 

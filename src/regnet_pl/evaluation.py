@@ -71,7 +71,7 @@ from torch import Tensor
 from regnet_pl import baselines
 from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence, stream_liveness
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
-from regnet_pl.cascade import DEFAULT_TRACKING_URI, Cascade, CascadeError
+from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.data.frame import DataError, Frame, FrameSource
@@ -80,6 +80,7 @@ from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
 from regnet_pl.report import check_tracking_uri, log_to_mlflow, make_plots, print_tables
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
 
 __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
            "refine_cascade", "resolve_device", "run_baseline"]
@@ -480,8 +481,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out:
         print(f"results: {args.out}")
     if "mlflow" in results:
-        print(f"MLflow run {results['mlflow']['run_id']} in {results['mlflow']['tracking_uri']} "
-              f"(experiment {results['mlflow']['experiment']}); open it with `make ui`")
+        uri = results["mlflow"]["tracking_uri"]
+        print(f"MLflow run {results['mlflow']['run_id']} in {redact(uri)} "
+              f"(experiment {results['mlflow']['experiment']}); {ui_hint(uri)}")
     if not all(math.isfinite(v) for v in (final["angle_deg_mean"], final["translation_m_mean"])):
         return 1
     return 0

@@ -25,8 +25,8 @@ import torch
 import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 
-from regnet_pl.cascade import DEFAULT_TRACKING_URI
 from regnet_pl.data.files import atomic_write_text
+from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 __all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
            "train_expert", "train_experts", "write_cascade_file"]

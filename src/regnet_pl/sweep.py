@@ -55,7 +55,8 @@ from optuna_integration import PyTorchLightningPruningCallback
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
-from regnet_pl.training import DEFAULT_TRACKING_URI, RegNetCLI, run_lightning_cli
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+from regnet_pl.training import RegNetCLI, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
 FIG4_METRIC = "val/rotation_mae_deg"
@@ -438,11 +439,6 @@ def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
     except sqlalchemy.exc.SQLAlchemyError as err:
         reason = str(getattr(err, "orig", None) or err).strip().splitlines()[0]
         raise ValueError(f"--storage {redact(spec)}: cannot open the database ({reason})") from None
-
-
-def redact(url: str) -> str:
-    """A storage URL without its password, for logs and tags."""
-    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
 
 
 # ------------------------------------------------------------------------------------------- MLflow
@@ -876,8 +872,8 @@ def main(argv: list[str] | None = None) -> int:
             # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
             status, code = "FAILED", 1
         client.set_terminated(parent_id, status)
-    print(f"regnet sweep: compare the trials with `mlflow ui --backend-store-uri {args.tracking_uri}` "
-          f"(experiment {study_name!r})", file=sys.stderr)
+    print(f"regnet sweep: compare the trials of experiment {study_name!r}: {ui_hint(args.tracking_uri)}",
+          file=sys.stderr)
     return code
 
 

@@ -19,8 +19,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.models.regnet import RegNet, fit_metrics
-
-DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 
 class _DropLitLoggerTip(logging.Filter):

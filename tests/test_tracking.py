@@ -1,0 +1,24 @@
+"""MLflow tracking defaults and the hint that says how to open a store."""
+
+from __future__ import annotations
+
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+
+
+def test_make_ui_is_offered_for_the_default_store_only_regression():
+    # regression: `regnet demo` / `evaluate` with another tracking URI said "open it with `make ui`",
+    # which serves sqlite:///mlflow.db and showed none of that run
+    assert "make ui" in ui_hint(DEFAULT_TRACKING_URI)
+    hint = ui_hint("sqlite:///runs/demo_trial.db")
+    assert "make ui" not in hint and "mlflow ui --backend-store-uri sqlite:///runs/demo_trial.db" in hint
+
+
+def test_a_tracking_server_is_opened_in_a_browser_without_its_password():
+    hint = ui_hint("https://user:secret@mlflow.example.org")
+    assert hint == "open https://user:***@mlflow.example.org in a browser"
+    assert "secret" not in ui_hint("postgresql://user:secret@db:5432/mlflow")
+
+
+def test_redact_keeps_urls_without_a_password():
+    for url in ("sqlite:///mlflow.db", "http://127.0.0.1:5000", "postgresql://user@host/db"):
+        assert redact(url) == url
