@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
 from regnet_pl.data.files import atomic_write_bytes, check_output_path
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, nin_stream, rgb_convs
+from regnet_pl.training import quiet_lightning
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
 
@@ -182,10 +183,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     # validation by steps, not epochs: a short-drive set has fewer frames per epoch than val_every steps
     schedule = ({"val_check_interval": args.val_every, "check_val_every_n_epoch": None} if val
                 else {"limit_val_batches": 0})
-    trainer = L.Trainer(max_steps=args.steps, max_epochs=-1, accelerator=args.accelerator, devices=1, logger=False,
-                        enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=not args.quiet,
-                        num_sanity_val_steps=0, **schedule)
-    trainer.fit(model, DataLoader(train, shuffle=True, **loader_args), val)
+    with quiet_lightning():
+        trainer = L.Trainer(max_steps=args.steps, max_epochs=-1, accelerator=args.accelerator, devices=1,
+                            logger=False, enable_checkpointing=False, enable_model_summary=False,
+                            enable_progress_bar=not args.quiet, num_sanity_val_steps=0, **schedule)
+        trainer.fit(model, DataLoader(train, shuffle=True, **loader_args), val)
     buffer = io.BytesIO()
     torch.save(model.rgb_weights(), buffer)
     atomic_write_bytes(args.out, buffer.getvalue())

@@ -56,7 +56,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
-from regnet_pl.training import RegNetCLI, run_lightning_cli
+from regnet_pl.training import RegNetCLI, quiet_lightning, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
 FIG4_METRIC = "val/rotation_mae_deg"
@@ -579,7 +579,8 @@ class Objective:
             cli = _fit_cli(fit_args(self.sweep, values, trial_dir, logger))
             cli.trainer.callbacks.insert(0, PyTorchLightningPruningCallback(trial, monitor=self.sweep.metric))
             try:
-                cli.trainer.fit(cli.model, datamodule=cli.datamodule)
+                with quiet_lightning():
+                    cli.trainer.fit(cli.model, datamodule=cli.datamodule)
             except SystemExit as exit_:
                 # Lightning turns Ctrl-C into sys.exit(1) and ignores further SIGINTs: hand Optuna the
                 # interrupt back so the trial is recorded as failed and the study stops, resumable

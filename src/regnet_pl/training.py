@@ -6,8 +6,10 @@ the network input size flows the other way, from the data (crop × scale) into t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,14 +25,27 @@ from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 
 class _DropLitLoggerTip(logging.Filter):
-    """Lightning 2.6 advertises its cloud logger at the start of every fit (five times in `make demo`); regnet
-    logs to MLflow, so the tip is only noise between the lines a user reads."""
-
     def filter(self, record: logging.LogRecord) -> bool:
         return "litlogger" not in record.getMessage()
 
 
 _LITLOGGER_TIP = _DropLitLoggerTip()
+
+
+@contextlib.contextmanager
+def quiet_lightning() -> Iterator[None]:
+    """Lightning 2.6 without two messages it prints for every trainer (five times in `make demo`) that a
+    regnet user can do nothing about: the advert for its cloud logger (regnet logs to MLflow), printed when
+    a Trainer is built, and a FutureWarning of its own pytree helper on torch 2.13, during fit."""
+    log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    log.addFilter(_LITLOGGER_TIP)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+                                    category=FutureWarning)
+            yield
+    finally:
+        log.removeFilter(_LITLOGGER_TIP)
 
 
 class LogConfigToMLflow(SaveConfigCallback):
@@ -129,13 +144,9 @@ def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
 
     ``kwargs`` go to LightningCLI (e.g. ``run=False`` to build model, data and trainer without running).
     """
-    with warnings.catch_warnings():
+    with quiet_lightning():
         # LightningCLI warns when `args` differ from sys.argv; callers such as `regnet sweep` mean it
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
-        # Lightning 2.6's own pytree helper on torch 2.13, once per fit; nothing a user can change
-        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
-                                category=FutureWarning)
-        logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_LITLOGGER_TIP)
         return RegNetCLI(
             RegNet,
             CalibrationDataModule,
