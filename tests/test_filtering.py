@@ -136,6 +136,22 @@ def test_online_filter_window():
     torch.testing.assert_close(f.update(T_hat[0]), T_hat[0], atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("method", ["mean", "median"])
+def test_a_non_finite_estimate_is_left_out_of_the_window_regression(method):
+    # regression: one NaN estimate made the next `window` outputs NaN, which `regnet monitor` read as "ok"
+    phis = torch.stack([_T(0, 0, 1, 0.1, 0, 0)] * 5)
+    T_hat = _estimates(phis)
+    T_hat[1] = float("nan")
+    f = OnlineFilter(T_REF, window=3, method=method)
+    out = f.update(T_hat)
+    assert torch.isfinite(out).all() and len(f) == 3
+    torch.testing.assert_close(out, T_hat[[0, 0, 2, 3, 4]], atol=1e-12, rtol=0)
+    # before any finite estimate there is nothing to filter: NaN, not the reference
+    g = OnlineFilter(T_REF, window=3, method=method)
+    assert torch.isnan(g.update(T_hat[1])).all() and len(g) == 0
+    assert g.update(T_hat[:0]).shape == (0, 4, 4)
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="filter method must be one of"):
         filter_estimates(T_REF[None], T_REF, "mode")

@@ -121,6 +121,58 @@ def test_a_step_half_way_is_flagged_once_the_window_sees_it(drive, monkeypatch, 
     assert "[warming up]" in out and "[EXCEEDS]" in out
 
 
+class BrokenOracle(TruthOracle):
+    """The exact expert, but NaN on the frames at the given positions (a network with NaN weights)."""
+
+    def __init__(self, broken: set[int]) -> None:
+        super().__init__()
+        self.broken, self.seen = broken, 0
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        phi = super().predict_phi(image, depth)
+        for k in range(len(phi)):
+            if self.seen + k in self.broken:
+                phi[k] = float("nan")
+        self.seen += len(phi)
+        return phi
+
+
+def _broken_setup(monkeypatch, source, broken: set[int]) -> tuple[Cascade, Recording]:
+    cascade, recording = oracle_setup(monkeypatch, source)
+    oracle = BrokenOracle(broken)
+    oracle.projected, oracle.truths = recording.oracle.projected, recording.oracle.truths
+    recording.oracle = oracle
+    cascade.experts[0].model = oracle
+    return cascade, recording
+
+
+def test_a_non_finite_estimate_does_not_hide_a_step_regression(drive, monkeypatch, capsys, tmp_path):
+    # regression: a NaN estimate made the next `window` filtered values NaN, and NaN > tolerance is False,
+    # so those frames read "ok" and a decalibration in them was never flagged
+    source = StepDecalibration(open_source(drive, crop=CROP), 2, transform_from_params(STEP))
+    cascade, recording = _broken_setup(monkeypatch, source, {3})
+    status, steps, events = monitor(cascade, recording, source.T_cam_velo, range(8), window=2, batch_size=3,
+                                    csv_path=tmp_path / "log.csv")
+    assert status == EXIT_FLAGGED
+    assert [s.estimate_finite for s in steps] == [True] * 3 + [False] + [True] * 4
+    assert all(np.isfinite(s.T_filtered).all() for s in steps)
+    # flagged at frame 2 and still at frames 3-4, whose window held the NaN (which said "back within
+    # tolerance" at frame 3 and flagged a second time at frame 5)
+    assert [s.exceeded for s in steps] == [False] * 2 + [True] * 6
+    assert [e.split(" (")[0] for e in events if not e.startswith("  ")] == ["DECALIBRATION frame 2"]
+    out, err = capsys.readouterr()
+    assert "frame 3 " in out and "this frame's estimate is not finite, left out" in out
+    assert "warning: the cascade's estimate was not finite on 1 of 8 frames" in err
+    assert (tmp_path / "log.csv").read_text().splitlines()[4].endswith(",0")  # estimate_finite column
+
+
+def test_a_cascade_that_never_gives_a_finite_estimate_is_an_error_not_ok(drive, monkeypatch):
+    source = open_source(drive, crop=CROP)
+    cascade, recording = _broken_setup(monkeypatch, source, set(range(8)))
+    with pytest.raises(ValueError, match="not finite on any of the 8 frames, so nothing was monitored"):
+        monitor(cascade, recording, source.T_cam_velo, range(8), window=3, quiet=True)
+
+
 def test_within_tolerance_throughout_exits_0(drive, monkeypatch, capsys):
     source = open_source(drive, crop=CROP)
     cascade, recording = oracle_setup(monkeypatch, source)

@@ -17,7 +17,9 @@ relative to one common reference ``T_ref`` — the initial calibration H_init of
 3. the filtered calibration is ``T_ref · φ̄⁻¹`` (a single estimate comes back unchanged).
 
 Online (the paper's moving average / sliding window): :func:`sliding_filter` over a whole sequence, or
-:class:`OnlineFilter` frame by frame, combine the last ``window`` estimates with either reduction.
+:class:`OnlineFilter` frame by frame, combine the last ``window`` finite estimates with either reduction. A
+non-finite estimate (a broken network) is left out of the window, so that one bad frame does not turn the next
+``window`` outputs into NaN; before any finite estimate the output is NaN.
 """
 
 from __future__ import annotations
@@ -97,15 +99,27 @@ class OnlineFilter:
         """Forget the frames seen so far (e.g. after the calibration was corrected)."""
         self._phis.clear()
 
+    def __len__(self) -> int:
+        """The number of estimates in the window now (finite ones only)."""
+        return len(self._phis)
+
     def update(self, T_hat: Tensor) -> Tensor:
-        """Add estimates (4×4 or B×4×4, in stream order) → filtered calibrations after each, same shape."""
+        """Add estimates (4×4 or B×4×4, in stream order) → filtered calibrations after each, same shape.
+
+        A non-finite estimate is left out; its output is the filter of the window without it (NaN while the
+        window is empty)."""
         single = T_hat.ndim == 2
         out = []
         reduce = {"median": median_se3, "mean": mean_se3}[self.method]
+        current = torch.full((4, 4), float("nan"), dtype=torch.float64) if not self._phis else None
         for phi in estimated_decalibrations(T_hat.reshape(-1, 4, 4), self.T_ref):
-            self._phis.append(phi)
-            out.append(self.T_ref @ se3_inverse(reduce(torch.stack(tuple(self._phis)))))
-        result = torch.stack(out)
+            if bool(torch.isfinite(phi).all()):
+                self._phis.append(phi)
+                current = None
+            if current is None:
+                current = self.T_ref @ se3_inverse(reduce(torch.stack(tuple(self._phis))))
+            out.append(current)
+        result = torch.stack(out) if out else T_hat.new_empty((0, 4, 4), dtype=torch.float64)
         return result[0] if single else result
 
 

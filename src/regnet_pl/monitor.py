@@ -13,6 +13,9 @@ above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 
 and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
 throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
+A frame whose estimate is not finite (a network with NaN weights) is left out of the filter, said so on its
+line and in the CSV, and counted in a warning at the end; when no frame gives a finite estimate, nothing was
+monitored and the command fails (exit 2).
 
 Each flag is cross-checked without ground truth: the ``check_frames`` frames from the flagged one on (default
 5; fewer if the recording ends first) are scored with the edge alignment of
@@ -117,7 +120,9 @@ class MonitorStep:
 
     decalibration: φ̄ of H_init as (roll, pitch, yaw °, x, y, z m); angle_deg / translation_m: its geodesic
     angle and translation norm. warm: the window is full (only then can it be flagged). T_true: the frame's
-    own T_cam_velo (the truth where it is known, e.g. with :class:`StepDecalibration`).
+    own T_cam_velo (the truth where it is known, e.g. with :class:`StepDecalibration`). estimate_finite:
+    whether the cascade's estimate T_frame is finite; a non-finite one is left out of the filter and does
+    not count towards the warm-up.
     """
 
     position: int
@@ -131,6 +136,7 @@ class MonitorStep:
     translation_m: float
     warm: bool
     exceeded: bool
+    estimate_finite: bool = True
 
 
 def stream(
@@ -163,7 +169,7 @@ def stream(
         raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
     T0 = torch.from_numpy(check_rigid(T_init, "initial calibration"))
     online = OnlineFilter(T0, window, method)
-    position = 0
+    position = finite_seen = 0
     for start in range(0, len(indices), batch_size):
         chunk = indices[start : start + batch_size]
         frames = load_frames(source, chunk, data_hint)
@@ -174,10 +180,13 @@ def stream(
         params[:, :3] = np.degrees(params[:, :3])
         angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
         norms = phi[:, :3, 3].norm(dim=-1).numpy()
+        finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
         for k, (index, frame) in enumerate(zip(chunk, frames, strict=True)):
             if recent is not None:
                 recent.append(frame)
-            warm = position + 1 >= warmup
+            finite_seen += finite[k]
+            # a NaN comparison is False: without the count a broken network would read "ok" forever
+            warm = finite_seen >= warmup
             exceeded = bool(angles[k] > tolerance_deg or norms[k] > tolerance_m)
             yield MonitorStep(
                 position,
@@ -191,6 +200,7 @@ def stream(
                 float(norms[k]),
                 warm,
                 warm and exceeded,
+                finite[k],
             )
             position += 1
 
@@ -198,6 +208,8 @@ def stream(
 def _fmt(step: MonitorStep) -> str:
     d = step.decalibration
     state = "EXCEEDS" if step.exceeded else ("ok" if step.warm else "warming up")
+    if not step.estimate_finite:
+        state += "; this frame's estimate is not finite, left out"
     return (
         f"frame {step.index} {step.frame_id}: φ̄ roll {d[0]:+.3f}° pitch {d[1]:+.3f}° yaw {d[2]:+.3f}° "
         f"x {d[3]:+.4f} y {d[4]:+.4f} z {d[5]:+.4f} m | {step.angle_deg:.3f}° / {step.translation_m:.4f} m "
@@ -302,6 +314,13 @@ def monitor(
         atomic_write_text(csv_path, _csv(steps))
         partial_csv_path(csv_path).unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
+    broken = sum(not s.estimate_finite for s in steps)
+    if steps and broken == len(steps):
+        raise ValueError(f"cascade {cascade.name!r}: its estimate was not finite on any of the {len(steps)} "
+                         f"frames, so nothing was monitored; do its checkpoints hold NaN weights?")
+    if broken:
+        print(f"warning: the cascade's estimate was not finite on {broken} of {len(steps)} frames; they were "
+              f"left out of the filter", file=sys.stderr, flush=True)
     if steps:
         print(
             f"{len(steps)} frames, {1e3 * seconds / len(steps):.1f} ms/frame; "
@@ -338,7 +357,8 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(
-        ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded"]
+        ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded",
+         "estimate_finite"]
     )
     for s in steps:
         writer.writerow(
@@ -351,6 +371,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
                 f"{s.translation_m:.6g}",
                 int(s.warm),
                 int(s.exceeded),
+                int(s.estimate_finite),
             ]
         )
     return buf.getvalue()
