@@ -19,8 +19,10 @@ the expert's range to [-1, 1]; the rotational part is multiplied by the factor `
   for small rotations, the scale equals the quaternion's vector part times f and the three representations
   weigh rotation against translation alike for one f.
 * ``"quaternion"``     (7): ``[f·w, f·x, f·y, f·z, x/m_t, y/m_t, z/m_t]``.
-* ``"dual_quaternion"`` (8): ``[f·p, q / (m_t/2)]`` — ``|q| = |t|/2``, so the dual part lies in the same
-  [-1, 1] range as the normalised translation.
+* ``"dual_quaternion"`` (8): ``[f·p, q / (m_t/2)]`` — ``|q| = |t|/2``, so the normalised dual part has the
+  norm of the normalised translation ``t/m_t``: about ±1, though not within [-1, 1] per component as each
+  translation axis is (a component mixes the axes; up to ±√3 in principle, 1.28 measured over 200k draws
+  in ±20° / ±1.5 m).
 
 ``decode`` turns any network output into a valid rigid transform (normalised rotation, consistent dual part).
 """
