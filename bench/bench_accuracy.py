@@ -91,8 +91,8 @@ def headline(results: dict[str, Any]) -> dict[str, Any]:
 def paper_metrics(stage: dict[str, float]) -> dict[str, float]:
     """The paper's error measures from one stage's per-axis means: the mean of the roll/pitch/yaw errors (°)
     and of the x/y/z errors (cm)."""
-    return {"rotation_axis_mean_deg": sum(stage[f"{a}_mean"] for a in AXES[:3]) / 3,
-            "translation_axis_mean_cm": sum(stage[f"{a}_mean"] for a in AXES[3:]) / 3 * 100}
+    return {"rotation_axis_mean_deg": stage["rotation_axis_mean_deg"],
+            "translation_axis_mean_cm": 100 * stage["translation_axis_mean_m"]}
 
 
 def _previous_training_time(path: Path, result: dict[str, Any]) -> float | None:

@@ -40,7 +40,7 @@ def trained(tmp_path_factory) -> dict[str, Path]:
     return {"root": root, "data": data, "cascade": cascade, "ckpt": ckpt_dir / "last.ckpt"}
 
 
-def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkeypatch):
+def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkeypatch, capsys):
     from mlflow import MlflowClient
 
     monkeypatch.chdir(tmp_path)
@@ -58,10 +58,15 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     assert [s["name"] for s in stages] == ["initial", "20deg_1.5m", "again"]
     expected = {f"{c}_{s}" for c in COMPONENTS for s in ("mean", "median")}
     expected |= {n for n, _, _ in SUCCESS} | {"count"} | {f"{c}_bias" for c in COMPONENTS[:6]}
+    expected |= {"rotation_axis_mean_deg", "translation_axis_mean_m"}
     for s in stages:
         assert set(s["single"]) == expected and set(s["filtered"]) == expected
         assert s["single"]["count"] == 9 and s["filtered"]["count"] == 3
         assert s["time_ms_per_frame"] >= 0
+    final = stages[-1]["filtered"]
+    assert (f"final stage, filtered: the paper's measure (mean of the per-axis errors) "
+            f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm") \
+        in capsys.readouterr().out
     # stage 0 is H_init = H_gt·φ: its errors are those of the CSV's decalibrations
     phis = read_perturbations(csv)[:3]
     eye = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)
@@ -204,6 +209,17 @@ def test_success_rates_need_both_bounds():
     assert stats["success_1deg_2.5cm"] == pytest.approx(1 / 3)
     assert stats["success_2deg_5cm"] == pytest.approx(1.0)
     assert stats["yaw_deg_median"] == pytest.approx(0.5) and stats["x_m_mean"] == pytest.approx(0.05 / 3)
+
+
+def test_the_papers_measure_is_the_mean_of_the_per_axis_errors():
+    """The paper's 0.28° / 6 cm: the means of its yaw, pitch, roll errors 0.24°, 0.25°, 0.36° and of its x, y, z
+    errors 7, 7, 4 cm — not the geodesic angle or the norm, which the table's first columns give."""
+    params = torch.tensor([[np.radians(0.36), np.radians(0.25), np.radians(0.24), 0.07, 0.07, 0.04]],
+                          dtype=torch.float64)
+    stats = error_stats(params_to_se3(params), torch.eye(4, dtype=torch.float64)[None])
+    assert stats["rotation_axis_mean_deg"] == pytest.approx(0.85 / 3, rel=1e-9)
+    assert stats["translation_axis_mean_m"] == pytest.approx(0.06, rel=1e-9)
+    assert stats["angle_deg_mean"] > 0.49 and stats["translation_m_mean"] == pytest.approx(0.1068, abs=1e-4)
 
 
 def test_regression_a_constant_offset_shows_as_bias_not_only_as_error():

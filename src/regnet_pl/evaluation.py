@@ -88,8 +88,9 @@ __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluat
 DEFAULT_EXPERIMENT = "regnet-evaluate"
 METHODS_EVALUATED = ("cascade", *baselines.METHODS)
 REFINE_METHODS = ("edge",)  # REFINE_SEARCH is tuned for the edge score; MI is ~10x slower per estimate
-# 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels. 5: the stages' *_bias
-FORMAT_VERSION = 5
+# 2: method, baseline, refine; cascade None for a baseline. 3: image_swap. 4: live_channels. 5: the stages' *_bias.
+# 6: rotation_axis_mean_deg, translation_axis_mean_m (the paper's measure)
+FORMAT_VERSION = 6
 
 
 def default_plots_dir(out: Path) -> Path:

@@ -177,13 +177,17 @@ def filtered_estimates(run: ProtocolRun, method: str) -> tuple[Tensor, Tensor]:
 
 
 def error_stats(T_est: Tensor, T_gt: Tensor) -> dict[str, float]:
-    """Mean and median of every pose-error component, the per-axis bias (``roll_deg_bias`` … ``z_m_bias``: the
-    mean signed residual) and the success rates over N estimates (N×4×4)."""
+    """Mean and median of every pose-error component, the paper's measure (``rotation_axis_mean_deg``,
+    ``translation_axis_mean_m``: the means of the roll/pitch/yaw and of the x/y/z mean errors, as its 0.28° /
+    6 cm), the per-axis bias (``roll_deg_bias`` … ``z_m_bias``: the mean signed residual) and the success
+    rates over N estimates (N×4×4)."""
     errors = pose_error(T_est.double(), T_gt.double())
     stats: dict[str, float] = {}
     for name in COMPONENTS:
         stats[f"{name}_mean"] = float(errors[name].mean())
         stats[f"{name}_median"] = float(torch.quantile(errors[name].double(), 0.5))
+    stats["rotation_axis_mean_deg"] = sum(stats[f"{a}_mean"] for a in AXES[:3]) / 3
+    stats["translation_axis_mean_m"] = sum(stats[f"{a}_mean"] for a in AXES[3:]) / 3
     # a mean error that equals the bias is one the temporal filter cannot remove: the cascade itself is off
     for name, bias in zip(AXES, signed_errors(T_est, T_gt).mean(axis=0), strict=True):
         stats[f"{name}_bias"] = float(bias)
