@@ -1,4 +1,6 @@
-# The paper's recipe under a fixed step budget (f = 100 for every expert, no normalisation), the root of the
+# The paper's recipe under a fixed step budget (its network and targets: f = 100 for every expert, no normalisation;
+# not its schedule: cpu_small, the demo's lr 1e-3 to 1e-4, batch 8, Xavier, warm starts, where the paper trains at
+# full size with lr 1e-5, batch 1, 3 M iterations, RGB from ImageNet weights), the root of the
 # bench variants (bench_accuracy_fscaled*.yaml, bench_accuracy_fhalf*.yaml; `make bench-accuracy` runs
 # conf/bench_accuracy.yaml, which meets the paper's numbers on synthetic data and this recipe does not). Same keys
 # as conf/demo.yaml; the budget is the step counts below (--budget 0.5 scales them all). Run:

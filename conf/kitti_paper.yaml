@@ -2,6 +2,10 @@
 # drives 0005/0070, validate on those, test on 2011_09_30 drive 0028; dual quaternions, f = 100,
 # Adam lr 1e-5 (betas 0.9/0.999, eps 1e-8), batch size 1, 3 M iterations, first expert 20° / 1.5 m.
 # Set data.root to your KITTI raw folder (the one holding 2011_09_26/, 2011_09_30/).
+# Two differences from the paper, both a flag away: it starts the RGB stream from NiN ImageNet weights, which
+# regnet-pl never downloads (`--model.rgb_weights FILE`, docs/pretrained.md), and initialises the rest with
+# Xavier (`--model.init xavier`); here both streams start from the project's Kaiming default, because with
+# Xavier from-scratch experts stayed at the zero-prediction loss for hundreds of steps (models/nin.py).
 seed_everything: 0
 model:
   representation: dual_quaternion

@@ -1,5 +1,6 @@
 # The paper's Fig. 4 study (Sec. IV-B): Euler angles + translation, quaternion + translation and dual
-# quaternions, each normalised as in Sec. III-A with f = 100, trained alike; two seeds each so the spread
+# quaternions, each normalised as in Sec. III-A (Euler: `euler_range`, in [-1, 1] without f; the quaternions'
+# p times f = 100), trained alike; two seeds each so the spread
 # between seeds shows which differences are real. Compare the runs in MLflow (`make ui`): experiment
 # "representations", tick the trial runs, Compare, val/rotation_mae_deg; the parent run holds
 # rotation_mae_vs_step.png (Fig. 4).
@@ -22,4 +23,4 @@ sampler: {type: grid}          # every point once; the last parameter varies fas
 pruner: {type: none}           # a comparison: every curve runs to the end
 space:
   seed_everything: {choice: [0, 1]}
-  model.representation: {choice: [euler, quaternion, dual_quaternion]}
+  model.representation: {choice: [euler_range, quaternion, dual_quaternion]}

@@ -101,6 +101,20 @@ def test_round_trip_at_range_edges_batched(rep, max_rot, max_t):
         assert y[..., 4:].norm(dim=-1).max() <= math.sqrt(3) + 1e-12
     else:  # translations are normalised into [-1, 1]
         assert y[..., -3:].abs().max() <= 1.0 + 1e-12
+    if rep == "euler_range":  # the paper's [-1, 1] for the angles too: the corners are exactly ±1
+        torch.testing.assert_close(y.reshape(-1, 6), corners, atol=1e-12, rtol=0)
+
+
+def test_euler_range_targets_are_the_papers_normalisation_and_ignore_f():
+    """Sec. III-A: "The decalibration values are normalized to the range [-1, 1]"; f multiplies p only."""
+    T = g.params_to_se3(torch.tensor([math.radians(5.0), 0.0, math.radians(-10.0), 0.75, 0.0, -1.5],
+                                     dtype=torch.float64))
+    for f in (1.0, 100.0):
+        torch.testing.assert_close(g.encode(T, "euler_range", 20.0, 1.5, f),
+                                   torch.tensor([0.25, 0.0, -0.5, 0.5, 0.0, -1.0], dtype=torch.float64),
+                                   atol=1e-12, rtol=0)
+    # the project's "euler" weighs the same rotation f/2 rad per unit: 17.45 at 20° with f = 100
+    assert g.encode(T, "euler", 20.0, 1.5, 100.0)[2] == pytest.approx(-50 * math.radians(10.0))
 
 
 @pytest.mark.parametrize("rep", REPS)

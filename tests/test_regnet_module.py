@@ -119,7 +119,8 @@ def test_missing_rgb_weights_file_names_the_key(tmp_path):
         RegNet(**SMALL, rgb_weights=str(tmp_path / "nin.pth"))
 
 
-@pytest.mark.parametrize("representation, dim", [("euler", 6), ("quaternion", 7), ("dual_quaternion", 8)])
+@pytest.mark.parametrize("representation, dim", [("euler", 6), ("euler_range", 6), ("quaternion", 7),
+                                                 ("dual_quaternion", 8)])
 def test_output_shapes_and_decoded_phi(representation, dim):
     model = RegNet(representation=representation, **SMALL).eval()
     batch = FakeCalibration(3, representation)

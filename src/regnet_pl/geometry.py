@@ -15,9 +15,12 @@ Conventions (used everywhere in regnet-pl):
 Regression targets (``encode``), following the paper (Sec. III-A, IV-B): translations are normalised by
 the expert's range to [-1, 1]; the rotational part is multiplied by the factor ``f`` (f = 100 in the paper):
 
-* ``"euler"``          (6): ``[f·roll/2, f·pitch/2, f·yaw/2, x/m_t, y/m_t, z/m_t]`` — half-angles so that,
-  for small rotations, the scale equals the quaternion's vector part times f and the three representations
-  weigh rotation against translation alike for one f.
+* ``"euler"``          (6): ``[f·roll/2, f·pitch/2, f·yaw/2, x/m_t, y/m_t, z/m_t]`` (radians) — half-angles so
+  that, for small rotations, the scale equals the quaternion's vector part times f and the three
+  representations weigh rotation against translation alike for one f. Not the paper's Euler targets.
+* ``"euler_range"``    (6): ``[roll/m_r, pitch/m_r, yaw/m_r, x/m_t, y/m_t, z/m_t]`` with ``m_r`` the expert's
+  ``max_rotation_deg``: the paper's "normalized to the range [-1, 1]" (Sec. III-A), without f, which the paper
+  applies to the quaternions' ``p`` only (its Fig. 4 compares these three normalisations).
 * ``"quaternion"``     (7): ``[f·w, f·x, f·y, f·z, x/m_t, y/m_t, z/m_t]``.
 * ``"dual_quaternion"`` (8): ``[f·p, q / (m_t/2)]`` — ``|q| = |t|/2``, so the normalised dual part has the
   norm of the normalised translation ``t/m_t``: about ±1, though not within [-1, 1] per component as each
@@ -35,7 +38,7 @@ import roma
 import torch
 from torch import Tensor
 
-REPRESENTATIONS: dict[str, int] = {"euler": 6, "quaternion": 7, "dual_quaternion": 8}
+REPRESENTATIONS: dict[str, int] = {"euler": 6, "euler_range": 6, "quaternion": 7, "dual_quaternion": 8}
 
 __all__ = [
     "REPRESENTATIONS",
@@ -88,7 +91,7 @@ def check_ranges(max_rotation_deg: float, max_translation_m: float, f: float = 1
 
 
 def output_dim(representation: str) -> int:
-    """Number of network outputs for a representation: euler 6, quaternion 7, dual_quaternion 8."""
+    """Number of network outputs for a representation: euler / euler_range 6, quaternion 7, dual_quaternion 8."""
     return REPRESENTATIONS[check_representation(representation)]
 
 
@@ -246,7 +249,8 @@ def encode(
     """Decalibration transforms ``...×4×4`` → regression targets ``...×D`` (see the module docstring).
 
     ``max_rotation_deg`` / ``max_translation_m`` are the expert's training range; the translational part
-    is divided by ``max_translation_m``, the rotational part multiplied by ``f``.
+    is divided by ``max_translation_m``, the rotational part multiplied by ``f`` (``euler_range``: divided by
+    ``max_rotation_deg``, f unused).
     """
     check_representation(representation)
     check_ranges(max_rotation_deg, max_translation_m, f)
@@ -254,6 +258,8 @@ def encode(
     t_norm = t / max_translation_m
     if representation == "euler":
         return torch.cat((0.5 * f * matrix_to_euler(R), t_norm), dim=-1)
+    if representation == "euler_range":
+        return torch.cat((matrix_to_euler(R) / math.radians(max_rotation_deg), t_norm), dim=-1)
     if representation == "quaternion":
         return torch.cat((f * matrix_to_quaternion(R), t_norm), dim=-1)
     p, q = dual_quaternion_from_se3(T)
@@ -271,6 +277,9 @@ def decode(
         raise ValueError(f"{representation} expects {dim} values in the last dimension, got {y.shape[-1]}")
     if representation == "euler":
         return params_to_se3(torch.cat((2.0 * y[..., :3] / f, y[..., 3:] * max_translation_m), dim=-1))
+    if representation == "euler_range":
+        return params_to_se3(torch.cat((y[..., :3] * math.radians(max_rotation_deg), y[..., 3:] * max_translation_m),
+                                       dim=-1))
     if representation == "quaternion":
         q = y[..., :4] / f
         q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -642,7 +642,7 @@ def plot_rotation_mae(client: mlflow.MlflowClient, trials: Sequence[FrozenTrial]
 
     fig = Figure(figsize=(8, 5), layout="constrained")
     ax = fig.add_subplot()
-    colours = dict(zip(REPRESENTATIONS, ("tab:blue", "tab:orange", "tab:green"), strict=True))
+    colours = dict(zip(REPRESENTATIONS, ("tab:blue", "tab:purple", "tab:orange", "tab:green"), strict=True))
     drawn = Counter()
     for t in sorted(trials, key=lambda t: t.number):
         run_id = t.user_attrs.get("mlflow_run_id")

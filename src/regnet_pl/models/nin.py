@@ -193,7 +193,7 @@ def check_input_size(height: int, width: int, key: str = "input_size") -> None:
 class RegNetNetwork(nn.Module):
     """RegNet's CNN: RGB + depth NiN streams, NiN feature matching, two FC layers (module docstring).
 
-    representation_dim: output size D (6 euler, 7 quaternion, 8 dual quaternion).
+    representation_dim: output size D (6 euler / euler_range, 7 quaternion, 8 dual quaternion).
     input_size: (height, width) in pixels the network is built for; each >= :func:`min_input_size`.
     width: multiplier on every channel count and the FC width (1.0 = the paper's NiN); smaller values
         give CPU-scale variants. NiN ImageNet weights only fit ``width=1``.

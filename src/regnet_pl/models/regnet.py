@@ -68,7 +68,8 @@ def fit_metrics(swap_images: bool = False) -> tuple[str, ...]:
 class RegNet(L.LightningModule):
     """RegNet (Schneider et al. 2017) expert: NiN two-stream network regressing a decalibration φ.
 
-    representation: ``"euler"`` | ``"quaternion"`` | ``"dual_quaternion"`` (output size 6, 7, 8).
+    representation: ``"euler"`` | ``"euler_range"`` | ``"quaternion"`` | ``"dual_quaternion"`` (output size 6, 6, 7,
+        8; see :mod:`regnet_pl.geometry`).
     f: rotational scale factor of the targets (paper: 100).
     max_rotation_deg, max_translation_m: the expert's decalibration range (degrees, metres).
     input_size: network input (height, width) in pixels.
