@@ -91,11 +91,33 @@ def test_normalization_statistics(kitti_sample_root):
 
 def test_scale_intrinsics_maps_pixel_centres():
     K = np.array([[700.0, 0, 600.0], [0, 700.0, 180.0], [0, 0, 1]])
-    Ks = scale_intrinsics(K, 0.5)
+    Ks = scale_intrinsics(K, 0.5, (370, 1224))
     # pixel centre 1 at full size (covering [0.5, 1.5]) lies at 0.25 in the half-size image
     p = np.array([1.0, 1.0, 1.0])
     full = np.linalg.inv(K) @ p
     assert np.allclose((Ks @ full)[:2], [0.25, 0.25])
+
+
+@pytest.mark.parametrize("scale", [0.25, 0.2, 0.5])
+def test_scale_intrinsics_follows_the_rounded_resize_regression(scale):
+    """cpu_small's 370 rows at 0.25 become 92 (0.2486 of them): K scaled by 0.25 put the bottom rows' depth half
+    a network pixel below the image content. A blob's centroid after cv2's INTER_AREA resize must lie where
+    the scaled K maps its full-size centroid."""
+    import cv2
+
+    H, W = 370, 1224
+    K = np.array([[707.0, 0, 601.9], [0, 707.0, 180.5], [0, 0, 1]])
+    Ks = scale_intrinsics(K, scale, (H, W))
+    h, w = round(H * scale), round(W * scale)
+    rows, cols = np.mgrid[:H, :W]
+    small_rows, small_cols = np.mgrid[:h, :w]
+    for v, u in ((340.3, 1190.7), (30.2, 25.5), (185.0, 600.4)):
+        # a smooth blob (σ 6 px, so that no resampling block holds it whole), centred at (u, v)
+        img = np.exp(-((cols - u) ** 2 + (rows - v) ** 2) / (2 * 6.0**2)).astype(np.float32)
+        small = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        measured = np.array([(small_cols * small).sum(), (small_rows * small).sum()]) / small.sum()
+        ray = np.linalg.inv(K) @ np.array([u, v, 1.0])
+        assert np.abs((Ks @ ray)[:2] - measured).max() < 0.01  # K scaled by 0.25: 0.45 px off at v = 340
 
 
 def test_split_file_fills_entries(tmp_path, kitti_sample_root):

@@ -143,7 +143,7 @@ def test_torch_projection_equals_the_fast_projection(frames):
     points = torch.from_numpy(f.points)[None]
     valid = torch.ones(points.shape[:2], dtype=torch.bool)
     for scale in (1.0, 0.2):
-        K = torch.from_numpy(scale_intrinsics(f.K, scale))[None]
+        K = torch.from_numpy(scale_intrinsics(f.K, scale, f.image_size))[None]
         size = (round(f.image_size[0] * scale), round(f.image_size[1] * scale))
         ref = project_inverse_depth(points, K, T, size, min_depth=1.0)
         got = project_inverse_depth_torch(points, valid, K, T, size, 1.0)

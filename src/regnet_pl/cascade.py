@@ -46,7 +46,7 @@ import torch
 import yaml
 from torch import Tensor
 
-from regnet_pl.data.datamodule import scale_intrinsics
+from regnet_pl.data.datamodule import network_size, scale_intrinsics
 from regnet_pl.data.frame import Frame
 from regnet_pl.geometry import check_representation, se3_inverse
 from regnet_pl.projection import densify, project_inverse_depth
@@ -116,7 +116,7 @@ class Preprocessing:
 
     def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
         """Network input (height, width) for a cropped image of ``image_size`` (as the DataModule rounds)."""
-        return round(image_size[0] * self.scale), round(image_size[1] * self.scale)
+        return network_size(image_size, self.scale)
 
 
 @dataclass
@@ -429,7 +429,7 @@ class Cascade:
             points=padded.to(self.device),
             valid=None if bool(valid.all()) else valid.to(self.device),
             images={s: self._image_tensor(images, s, size).to(self.device) for s in scales},
-            K={s: torch.from_numpy(np.stack([scale_intrinsics(k.numpy(), s) for k in K])).to(self.device)
+            K={s: torch.from_numpy(np.stack([scale_intrinsics(k.numpy(), s, size) for k in K])).to(self.device)
                for s in scales},
             image_size=size,
         )

@@ -184,11 +184,12 @@ class CascadeProgram(nn.Module):
         self.stages = nn.ModuleList(ExpertProgram(e.model) for e in cascade.experts)
         self.kernels = [e.preprocessing.densify_kernel for e in cascade.experts]
         self.min_depths = [e.preprocessing.min_depth for e in cascade.experts]
-        s = self.scale
-        # regnet_pl.data.datamodule.scale_intrinsics: K' = diag(s, s, 1)·K, centres shift by (s - 1)/2
-        self.register_buffer("k_scale", torch.diag(torch.tensor([s, s, 1.0], dtype=torch.float64)))
+        # regnet_pl.data.datamodule.scale_intrinsics: K' = diag(sx, sy, 1)·K with each axis's ratio of the
+        # rounded network size to the crop, centres shift by (s - 1)/2
+        sy, sx = (n / c for n, c in zip(self.image_size, self.crop, strict=True))
+        self.register_buffer("k_scale", torch.diag(torch.tensor([sx, sy, 1.0], dtype=torch.float64)))
         shift = torch.zeros(3, 3, dtype=torch.float64)
-        shift[0, 2] = shift[1, 2] = 0.5 * s - 0.5
+        shift[0, 2], shift[1, 2] = 0.5 * sx - 0.5, 0.5 * sy - 0.5
         self.register_buffer("k_shift", shift)
         self.register_buffer("grid", pixel_map(self.image_size))
         self.eval().requires_grad_(False)
@@ -368,8 +369,9 @@ def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
             "min_depth": p.min_depth,
             "image": "the crop (centred horizontally, bottom-aligned) resized by scale with cv2.resize "
             "INTER_AREA, RGB, /255",
-            "depth": "inverse depth 1/m of the LiDAR points projected at network size with K scaled by "
-            "scale (pixel centres at integer coordinates), nearest point per pixel, points nearer than "
+            "depth": "inverse depth 1/m of the LiDAR points projected at network size with K scaled per axis "
+            "by the network size over the crop size, sx = w/W and sy = h/H (pixel centres at integer "
+            "coordinates: c' = (c + 0.5)·s - 0.5), nearest point per pixel, points nearer than "
             "min_depth dropped, then a densify_kernel×densify_kernel max pool (stride 1)",
         },
         "normalisation": {

@@ -36,13 +36,26 @@ from regnet_pl.geometry import check_ranges, check_representation, encode, se3_t
 from regnet_pl.projection import densify, project_inverse_depth
 
 
-def scale_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
-    """Intrinsics after resizing the image by ``scale`` (pixel centres at integer coordinates)."""
-    S = np.diag([scale, scale, 1.0])
-    K = S @ K
+def network_size(image_size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """(height, width) in pixels of an image of ``image_size`` resized by ``scale``, each rounded."""
+    h, w = image_size
+    return round(h * scale), round(w * scale)
+
+
+def scale_intrinsics(K: np.ndarray, scale: float, image_size: tuple[int, int]) -> np.ndarray:
+    """Intrinsics of an ``image_size`` (height, width) image after its resize by ``scale`` to
+    :func:`network_size` (pixel centres at integer coordinates).
+
+    Each axis scales by its own ratio of the rounded size: 370 rows at 0.25 become 92, a factor of 0.2486,
+    which cv2.resize applies; K scaled by 0.25 put the depth image's bottom rows half a pixel off the image.
+    """
+    h, w = image_size
+    nh, nw = network_size(image_size, scale)
+    sx, sy = nw / w, nh / h
+    K = np.diag([sx, sy, 1.0]) @ K
     # a pixel centre c maps to (c + 0.5)·s − 0.5
-    K[0, 2] += 0.5 * scale - 0.5
-    K[1, 2] += 0.5 * scale - 0.5
+    K[0, 2] += 0.5 * sx - 0.5
+    K[1, 2] += 0.5 * sy - 0.5
     return K
 
 
@@ -57,8 +70,7 @@ class FrameInputs:
         self.encode_args = (representation, max_rotation_deg, max_translation_m, f)
 
     def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
-        h, w = image_size
-        return round(h * self.scale), round(w * self.scale)
+        return network_size(image_size, self.scale)
 
     def image_tensor(self, frame: Frame) -> torch.Tensor:
         img = frame.image
@@ -69,7 +81,7 @@ class FrameInputs:
 
     def __call__(self, frame: Frame, phi: torch.Tensor, image: torch.Tensor | None = None) -> dict[str, Any]:
         """One sample; ``image`` is :meth:`image_tensor` of the frame when the caller already has it."""
-        K = torch.from_numpy(scale_intrinsics(frame.K, self.scale))
+        K = torch.from_numpy(scale_intrinsics(frame.K, self.scale, frame.image_size))
         T_gt = torch.from_numpy(frame.T_cam_velo).to(torch.float64)
         T_init = T_gt @ phi
         size = self.network_size(frame.image_size)
