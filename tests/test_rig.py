@@ -148,6 +148,26 @@ def test_rig_image_size_differs_from_calib(rig: Path) -> None:
         OwnRigFolder(rig)[0]
 
 
+def test_a_jpeg_with_an_exif_orientation_is_refused_regression(rig: Path) -> None:
+    # regression: PIL read the stored pixels of a JPEG whose tag says "rotated 180°", which cv2.imread and
+    # calibration tools turn upright: the image was silently upside down against the K such a tool gave
+    from PIL import Image
+
+    image = rig / "images" / "000000.png"
+    with Image.open(image) as im:
+        exif = Image.Exif()
+        exif[0x0112] = 3
+        im.convert("RGB").save(rig / "images" / "000000.jpg", exif=exif)
+        exif[0x0112] = 1  # upright: read as before
+        im.convert("RGB").save(rig / "images" / "000001.jpg", exif=exif)
+    image.unlink()
+    (rig / "images" / "000001.png").unlink()
+    source = OwnRigFolder(rig)
+    assert source[1].image.shape == (375, 1242, 3)
+    with pytest.raises(DataError, match=r"000000.jpg: the image's EXIF orientation tag says rotated 180°"):
+        source[0]
+
+
 def test_rig_unpaired_stems_name_both_folders(rig: Path) -> None:
     (rig / "points" / "000001.npy").unlink()
     with pytest.raises(DataError) as err:

@@ -34,6 +34,7 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
                     f"{path}: image is {height}x{width} (height x width) but {size_source} says "
                     f"{expected_size[0]}x{expected_size[1]}"
                 )
+            _check_upright(im, path)
             if im.mode.startswith("I"):
                 return _grey_to_rgb8(np.asarray(im), im.mode, path)
             # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
@@ -41,6 +42,23 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
             return np.array(im if im.mode == "RGB" else im.convert("RGB"))
     except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as err:
         raise DataError(f"{path}: unreadable image ({err})") from err
+
+
+_EXIF_ORIENTATION = 0x0112
+_ORIENTATIONS = {2: "mirrored", 3: "rotated 180°", 4: "flipped", 5: "transposed", 6: "rotated 90°",
+                 7: "transversed", 8: "rotated 270°"}
+
+
+def _check_upright(im: Image.Image, path: Path) -> None:
+    """Refuse an EXIF orientation tag: PIL reads the stored pixels, while cv2.imread and most viewers and
+    calibration tools show them turned, so K from such a tool would not fit the image read here."""
+    orientation = im.getexif().get(_EXIF_ORIENTATION, 1)
+    if orientation != 1:
+        raise DataError(
+            f"{path}: the image's EXIF orientation tag says {_ORIENTATIONS.get(orientation, orientation)}: "
+            f"viewers and cv2.imread show it turned, regnet reads the stored pixels, and K must fit one of "
+            f"them; save the images upright without the tag (e.g. PIL.ImageOps.exif_transpose, then save)"
+        )
 
 
 def _grey_to_rgb8(grey: np.ndarray, mode: str, path: Path) -> np.ndarray:
