@@ -28,6 +28,7 @@ import yaml
 import regnet_pl.calibrate as calibrate_module
 import regnet_pl.cascade as cascade_module
 from regnet_pl.calibrate import (
+    AXES,
     alignment_verdict,
     calibrate,
     read_calibration,
@@ -275,6 +276,11 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         float(pose_error(phi, torch.eye(4, dtype=torch.float64))["angle_deg"]), rel=1e-6
     )
     assert before["translation_m"] == pytest.approx(math.dist(PHI[3:], [0, 0, 0]), rel=1e-6)
+    # regression: the per-axis errors were absolute, and report.md printed them with a "+" sign: pitch +3° for
+    # an injected −3°. They are the signed residual inverse(T_reference)·T, here the injected φ itself
+    assert [before[a] for a in AXES] == pytest.approx(PHI, abs=1e-6)
+    report = (run1 / "report.md").read_text()
+    assert "Before: roll +4.000°, pitch -3.000°, yaw +2.000°, x +0.3000 m, y -0.2000 m" in report
     assert "error against the data folder's calibration: before" in printed
     assert len((run1 / "estimates.csv").read_text().splitlines()) == 4
     assert "## Overlays" in (run1 / "report.md").read_text()

@@ -81,6 +81,7 @@ from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, input_cal
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import project_points
+from regnet_pl.protocol import signed_errors
 
 __all__ = [
     "AXES",
@@ -103,7 +104,8 @@ __all__ = [
 ]
 
 AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
-FORMAT_VERSION = 1
+# 2: reference.error_* and stages[].error hold signed per-axis residuals (they were absolute)
+FORMAT_VERSION = 2
 MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
 SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metres
 MIN_FRAMES_FOR_OUTLIERS = 4
@@ -553,7 +555,14 @@ def _magnitude(phi: np.ndarray) -> dict[str, float]:
 
 
 def _error(T: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
-    return {k: float(v) for k, v in pose_error(torch.from_numpy(T), torch.from_numpy(T_ref)).items()}
+    """T's error against T_ref: per axis the signed residual ``inverse(T_ref) · T`` (LiDAR frame; roll, pitch,
+    yaw in degrees, x, y, z in metres, the convention of ``correction``), its geodesic angle (°) and its
+    translation norm (m)."""
+    T_t, ref = torch.from_numpy(T), torch.from_numpy(T_ref)
+    error = {k: float(v) for k, v in pose_error(T_t, ref).items()}
+    # pose_error's per-axis values are absolute; a residual to correct by hand needs its direction
+    error.update(zip(AXES, map(float, signed_errors(T_t[None], ref[None])[0]), strict=True))
+    return error
 
 
 def _matrix_list(T: np.ndarray) -> list[list[float]]:
