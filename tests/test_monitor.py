@@ -106,7 +106,7 @@ def test_a_step_half_way_is_flagged_once_the_window_sees_it(drive, monkeypatch, 
     assert [s.warm for s in steps] == [False] * 3 + [True] * 5
     assert [s.translation_m for s in steps[4:]] == pytest.approx([0.03, 0.06, 0.09, 0.12], abs=1e-6)
     assert events[0] == (
-        "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.40° / 0.060 m exceeds "
+        "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.400° / 0.060 m exceeds "
         "tolerance 0.5° / 0.05 m"
     )
     # the cross-check waits for 5 frames from the flag on; the recording ends after 3

@@ -9,7 +9,7 @@ last ``window`` per-frame estimates into the current calibration Ĥ. Its estimat
 (``warmup`` frames, default ``window``), a geodesic angle above ``tolerance_deg`` or a translation norm
 above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 
-    DECALIBRATION frame 57 (drive/0000000057): 1.30° / 0.120 m exceeds tolerance 0.50° / 0.050 m
+    DECALIBRATION frame 57 (drive/0000000057): 1.300° / 0.120 m exceeds tolerance 0.5° / 0.05 m
 
 and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
 throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
@@ -289,14 +289,15 @@ def monitor(
                     if checking is not None:  # flagged again before the last check had all its frames
                         cross_check(checking, steps[-2])
                     checking = step.position if recent is not None else None
+                    # three decimals: at two, 0.499° "back within" a 0.5° tolerance read 0.50°
                     line = (
-                        f"DECALIBRATION frame {step.index} ({step.frame_id}): {step.angle_deg:.2f}° / "
+                        f"DECALIBRATION frame {step.index} ({step.frame_id}): {step.angle_deg:.3f}° / "
                         f"{step.translation_m:.3f} m exceeds tolerance {tolerance_deg:g}° / {tolerance_m:g} m"
                     )
                 else:
                     line = (
                         f"back within tolerance at frame {step.index} ({step.frame_id}): "
-                        f"{step.angle_deg:.2f}° / {step.translation_m:.3f} m"
+                        f"{step.angle_deg:.3f}° / {step.translation_m:.3f} m"
                     )
                 events.append(line)
                 sys.stdout.flush()
