@@ -12,7 +12,8 @@
 # the 2-core AMD EPYC, one seed each: every expert's val x/y stayed at its range's zero-prediction error
 # (half the range) in the 5300 steps, with this file (13.7 min) and with conf/demo_bn.yaml (15.4 min).
 # Rotation and z did improve (filtered, drive 0004, per axis: 0.91° / 57 cm against 1.19° / 63 cm here; 1.03° /
-# 37 cm, z 1.9 cm, against 1.70° / 40 cm, z 8.7 cm, with BatchNorm). x/y need the accuracy bench's 42.5k steps.
+# 37 cm, z 1.9 cm, against 1.70° / 40 cm, z 8.7 cm, with BatchNorm; all before K followed the rounded resize,
+# after which this file ends at 1.47° / 61 cm). x/y need the accuracy bench's 42.5k steps.
 synthetic:
   out: data/synthetic
   drives: 4
@@ -28,8 +29,9 @@ fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml]
 # validation drive (0003) and the test drive (0004): with 1e-3 throughout, e4/e5 fit their own range better
 # (val/loss 0.91 / 0.59 against 1.24 / 0.82) but push the cascade's yaw up at the last stage, because the
 # x/y translation residual they get (~0.7 m, never learned by e1/e2 in this budget) lies far outside their
-# ±0.2 / ±0.1 m and looks like yaw to them; with 3e-4 / 1e-4 / 1e-4 the mean errors fall at every stage on
-# both drives.
+# ±0.2 / ±0.1 m and looks like yaw to them; with 3e-4 / 1e-4 / 1e-4 the mean errors fell at every stage on
+# both drives. That was before K followed the rounded resize; since, the filtered yaw on the test drive rises
+# again at e4 and e5 (2.8° → 3.3°; README).
 experts:
   e1: {trainer.max_steps: 2000}
   e2: {trainer.max_steps: 900}
