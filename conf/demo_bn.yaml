@@ -1,8 +1,8 @@
 # `regnet demo --config conf/demo_bn.yaml`: the demo with `make bench-accuracy`'s recipe (f = 100 / max_rotation_deg,
 # BatchNorm, the last 20 % of every expert's steps in BatchNorm eval mode, e5 50 %; conf/bench_accuracy.yaml).
-# Measured on the 2-core AMD EPYC beside the plain demo (both at once, 12-14 min each; test drive 0004, ±20° /
-# ±1.5 m, 100 passes, filtered, means per axis): the RGB stream stays alive in every stage (dead in all five
-# with conf/demo.yaml), translation 63 → 40 cm (z 43 → 8.7 cm), rotation 1.19° → 1.70° (yaw 2.5° → 3.7°). At the
+# Measured before K followed the rounded resize, on the 2-core AMD EPYC beside the plain demo (both at once,
+# 12-14 min each; test drive 0004, ±20° / ±1.5 m, 100 passes, filtered, means per axis): the RGB stream stays
+# alive in every stage (dead in all five with conf/demo.yaml), translation 63 → 40 cm (z 43 → 8.7 cm), rotation 1.19° → 1.70° (yaw 2.5° → 3.7°). At the
 # demo's 5300 steps it trades rotation for translation, so `make demo` keeps conf/demo.yaml.
 extends: conf/demo.yaml
 fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml, conf/norm_batch.yaml, conf/norm_eval.yaml]
