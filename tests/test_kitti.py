@@ -220,6 +220,15 @@ def test_nan_and_inf_points_dropped_with_warning(kitti_sample_root: Path, tmp_pa
     np.testing.assert_array_equal(frame.points, np.delete(points, [3, 9, 11, 50, 700], axis=0))
 
 
+def assert_scan_refused(root: Path, scan: Path, data: bytes, message: str) -> None:
+    """Frame 0 of the drive under ``root``, its scan replaced by ``data``, is a DataError naming the scan."""
+    replace_file(scan, data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(DataError, match=rf"{scan}: {message}"):
+            KittiRawDrive(root, DATE, DRIVE)[0]
+
+
 @pytest.mark.parametrize(
     ("points", "message"),
     [
@@ -230,12 +239,7 @@ def test_nan_and_inf_points_dropped_with_warning(kitti_sample_root: Path, tmp_pa
 )
 def test_unusable_scan(kitti_sample_root: Path, tmp_path: Path, points: np.ndarray, message: str) -> None:
     folder = make_drive(kitti_sample_root, tmp_path)
-    scan = folder / "velodyne_points/data/0000000000.bin"
-    replace_file(scan, points.tobytes())
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        with pytest.raises(DataError, match=rf"{scan}: {message}"):
-            KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+    assert_scan_refused(tmp_path, folder / "velodyne_points/data/0000000000.bin", points.tobytes(), message)
 
 
 def test_image_size_differs_from_calib(kitti_sample_root: Path, tmp_path: Path) -> None:
@@ -464,11 +468,7 @@ def test_bin_in_another_layout_is_refused_not_calibrated_on_regression(
     data = {"float64": points.astype(np.float64),
             "xyz": points[: len(points) // 4 * 4, :3],
             "millimetres": points * np.float32([1000, 1000, 1000, 1])}[layout]
-    replace_file(scan, data.tobytes())
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        with pytest.raises(DataError, match=rf"{scan}: \d+ {message}"):
-            KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+    assert_scan_refused(tmp_path, scan, data.tobytes(), rf"\d+ {message}")
 
 
 def test_a_few_stray_values_do_not_refuse_a_real_scan(kitti_sample_root: Path, tmp_path: Path) -> None:
