@@ -82,6 +82,7 @@ from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estima
 from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import project_points
 from regnet_pl.protocol import signed_errors
+from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
 
 __all__ = [
     "AXES",
@@ -876,6 +877,7 @@ def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, in
     p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
     p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+    add_threads_argument(p)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -1067,9 +1069,8 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2); 0 when
     done, or :data:`EXIT_WARNED` with ``--strict`` when the alignment check warned."""
-    from regnet_pl.evaluation import resolve_device
-
     args = _parser().parse_args(argv)
+    set_threads(args.threads)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
     folder, summary = calibrate(
         cascade,

@@ -50,7 +50,7 @@ from regnet_pl.data.datamodule import network_size, scale_intrinsics
 from regnet_pl.data.frame import Frame
 from regnet_pl.geometry import check_representation, se3_inverse
 from regnet_pl.projection import densify, project_inverse_depth
-from regnet_pl.tracking import DEFAULT_TRACKING_URI
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
 
 __all__ = ["Cascade", "CascadeError", "CascadeResult", "Expert", "PhiPredictor", "PreparedBatch",
            "Preprocessing", "resolve_checkpoint"]
@@ -518,7 +518,7 @@ class resolve_checkpoint:
         if store is not None and not Path(store).is_file():
             # MLflow would create an empty store there just to find the run missing from it
             raise CascadeError(f"{self.where}: cannot fetch expert {self.ref}: there is no MLflow store at "
-                               f"{self.tracking_uri} (give the tracking URI that holds the run)")
+                               f"{redact(self.tracking_uri)} (give the tracking URI that holds the run)")
         self._tmp = tempfile.TemporaryDirectory(prefix="regnet-cascade-")
         try:
             local = Path(mlflow.artifacts.download_artifacts(artifact_uri=self.ref, dst_path=self._tmp.name,
@@ -526,7 +526,7 @@ class resolve_checkpoint:
         except (MlflowException, OSError) as err:
             self.__exit__()
             raise CascadeError(f"{self.where}: cannot fetch expert {self.ref} from MLflow at "
-                               f"{self.tracking_uri} ({err})") from None
+                               f"{redact(self.tracking_uri)} ({err})") from None
         if local.is_dir():
             found = sorted(local.rglob("*.ckpt"))
             if len(found) != 1:

@@ -80,10 +80,11 @@ from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
 from regnet_pl.report import check_tracking_uri, log_to_mlflow, make_plots, print_tables
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, TrackingError, redact, ui_hint
 
 __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
-           "refine_cascade", "resolve_device", "run_baseline"]
+           "refine_cascade", "run_baseline"]
 
 DEFAULT_EXPERIMENT = "regnet-evaluate"
 METHODS_EVALUATED = ("cascade", *baselines.METHODS)
@@ -234,17 +235,25 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
     with tempfile.TemporaryDirectory(prefix=".regnet-eval-", dir=None if plot_dir is None else plot_dir.parent) as tmp:
         files = make_plots(run, filtered, Path(tmp), min_depth)
         results["plots"] = [f.name if plot_dir is None else str(plot_dir / f.name) for f in files]
+        failed = None
         if tracking_uri:
-            results["mlflow"] = {"tracking_uri": tracking_uri, "experiment": experiment, "run_id": None}
+            results["mlflow"] = {"tracking_uri": redact(tracking_uri), "experiment": experiment, "run_id": None}
             json_tmp = Path(tmp) / "results.json"
             atomic_write_text(json_tmp, json.dumps(results, indent=2) + "\n")
-            run_id = log_to_mlflow(results, [*files, json_tmp], [p for p in inputs if p.is_file()],
-                                   tracking_uri, experiment, run_name, parent_run_id)
-            results["mlflow"]["run_id"] = run_id
+            try:
+                run_id = log_to_mlflow(results, [*files, json_tmp], [p for p in inputs if p.is_file()],
+                                       tracking_uri, experiment, run_name, parent_run_id)
+                results["mlflow"]["run_id"] = run_id
+            except Exception as err:  # noqa: BLE001 - a lost server must not lose an hour of evaluation
+                failed = f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]}"
+                results["mlflow"]["error"] = failed
         if plot_dir is not None:
             _publish_plots(files, plot_dir)
         if out:
             atomic_write_text(out, json.dumps(results, indent=2) + "\n")
+    if failed:
+        kept = f"the results are in {out}" if out else "give --out to keep the results"
+        raise TrackingError(f"logging to MLflow at {redact(tracking_uri or '')} failed ({failed}); {kept}")
     return results
 
 
@@ -407,6 +416,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu",
                    help="cpu, cuda, cuda:1, … or auto (default cpu); the baselines score candidates there")
     p.add_argument("--batch-size", type=int, default=16, help="frames per cascade batch (default 16)")
+    add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -434,24 +444,12 @@ def _check_method_args(args: argparse.Namespace) -> None:
     _check_window(args.window)
 
 
-def resolve_device(name: str) -> torch.device:
-    """``auto`` → cuda if available else cpu; anything else must be a torch device that exists."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as err:
-        raise ValueError(f"--device: {err}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: CUDA is not available on this machine")
-    return device
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     tracking_uri = None if args.no_mlflow else args.tracking_uri
     try:
         _check_method_args(args)
+        set_threads(args.threads)
         # before the protocol runs: a bad --out found after an hour of evaluation loses the hour
         if args.out is not None:
             check_output_path(args.out, "--out", folder=False)
@@ -476,6 +474,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CascadeError, DataError, ValueError, OSError) as err:
         print(f"regnet evaluate: error: {err}", file=sys.stderr)
         return 2
+    except TrackingError as err:
+        print(f"regnet evaluate: error: {err}", file=sys.stderr)
+        return 1
     final = results["stages"][-1]["filtered" if results["filter"] else "single"]
     print(f"final: {final['angle_deg_mean']:.3f}° / {100 * final['translation_m_mean']:.2f} cm mean "
           f"({'filtered' if results['filter'] else 'single-shot'})")

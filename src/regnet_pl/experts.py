@@ -26,6 +26,7 @@ import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 
 from regnet_pl.data.files import atomic_write_text
+from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 __all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
@@ -243,9 +244,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cascade-dir", type=Path, help="where offline.yaml / online.yaml go (default --out-dir)")
     p.add_argument("--expert-dir", type=Path, default=EXPERT_DIR,
                    help=f"expert configs (default {EXPERT_DIR})")
-    p.add_argument("--threads", type=int,
-                   help="torch intra-op threads of the training process (e.g. 1 when data.num_workers=1 on "
-                   "2 cores: small ops stall on oversubscribed threads)")
+    add_threads_argument(p, "of the training process (e.g. 1 when data.num_workers=1 on 2 cores: small ops "
+                            "stall on oversubscribed threads)")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
                    help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
     p.add_argument("--experiment", default=DEFAULT_EXPERIMENT,
@@ -257,11 +257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     passthrough = argv[argv.index("--") + 1:] if "--" in argv else []
     args = _parser().parse_args(argv[: argv.index("--")] if "--" in argv else argv)
-    if args.threads is not None:
-        if args.threads < 1:
-            print("regnet experts: error: --threads must be >= 1", file=sys.stderr)
-            return 2
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     presets = args.preset or [Path("conf/cpu_small.yaml")]
     configs = [args.data_config, *(p for p in presets if str(p) != "none")]
     overrides = list(passthrough)

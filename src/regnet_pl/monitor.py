@@ -70,6 +70,7 @@ from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import check_not_source, open_source
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
+from regnet_pl.runtime import resolve_device, set_threads
 
 __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "StepDecalibration", "main", "monitor", "stream"]
 
@@ -436,9 +437,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet monitor``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
-    from regnet_pl.evaluation import resolve_device
-
     args = _parser().parse_args(argv)
+    set_threads(args.threads)
     if args.window < 1:
         raise ValueError(f"--window must be >= 1 frame, got {args.window}")
     if args.csv is not None:

@@ -19,6 +19,7 @@ from regnet_pl.filtering import estimated_decalibrations
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.nin import STREAMS
 from regnet_pl.protocol import ProtocolRun, signed_errors
+from regnet_pl.tracking import redact
 
 __all__ = ["label", "log_to_mlflow", "make_plots", "print_camera_dependence", "print_tables"]
 
@@ -149,7 +150,7 @@ def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> Non
         MlflowClient(tracking_uri).search_experiments(max_results=1)
     except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
         message = str(err).strip().splitlines()
-        raise ValueError(f"{option} {tracking_uri}: cannot open the MLflow tracking store "
+        raise ValueError(f"{option} {redact(tracking_uri)}: cannot open the MLflow tracking store "
                          f"({message[-1] if message else type(err).__name__})") from None
 
 

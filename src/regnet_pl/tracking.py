@@ -7,6 +7,10 @@ import re
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
 
+class TrackingError(RuntimeError):
+    """Logging to MLflow failed after the work was done (its results are kept elsewhere)."""
+
+
 def redact(url: str) -> str:
     """A tracking or storage URL without its password, for logs, hints and tags."""
     return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)

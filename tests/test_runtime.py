@@ -1,0 +1,45 @@
+"""``--device`` and ``--threads``: the commands that run torch on the CPU take both, and refuse bad values."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from regnet_pl.cli import main
+from regnet_pl.runtime import resolve_device, set_threads
+
+
+@pytest.fixture
+def keep_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_set_threads_sets_torch_threads_and_none_keeps_them(keep_threads):
+    set_threads(1)
+    assert torch.get_num_threads() == 1
+    set_threads(None)
+    assert torch.get_num_threads() == 1
+
+
+@pytest.mark.parametrize("command", ["evaluate", "calibrate", "monitor", "experts"])
+def test_threads_below_one_is_refused_in_one_line(command, keep_threads, tmp_path, capsys):
+    """evaluate, calibrate and monitor had no --threads: the baselines ran on torch's default thread count,
+    several times slower on a machine busy with other work than the single-threaded times docs/baselines.md
+    gives."""
+    args = {"evaluate": ["--cascade", "c.yaml", "--data", "d", "--perturbations", "p.csv", "--no-mlflow"],
+            "calibrate": ["--cascade", "c.yaml", "--data", str(tmp_path)],
+            "monitor": ["--cascade", "c.yaml", "--data", str(tmp_path)],
+            "experts": []}[command]
+    assert main([command, *args, "--threads", "0"]) == 2
+    assert f"regnet {command}: error: --threads must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_resolve_device_refuses_cuda_without_cuda():
+    assert resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")
+    with pytest.raises(ValueError, match="--device"):
+        resolve_device("no-such-device")
