@@ -3,21 +3,31 @@ outputs, load with nothing but torch, and carry their metadata; the torch projec
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
+import logging
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from regnet_pl import export as export_module
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.datamodule import scale_intrinsics
 from regnet_pl.data.rig import open_source
-from regnet_pl.export import CascadeProgram, export_cascade, load_program, project_inverse_depth_torch
+from regnet_pl.export import (
+    CascadeProgram,
+    export_cascade,
+    export_expert,
+    load_program,
+    project_inverse_depth_torch,
+)
 from regnet_pl.geometry import params_to_se3
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.projection import project_inverse_depth
@@ -191,6 +201,9 @@ def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, fram
             got = program(*inputs)
         assert got.shape == expected.shape == (3, len(batch), 4, 4)
         torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
+        with torch.no_grad():  # an N×3 cloud: the program was traced with N×4
+            got3 = program(inputs[0], inputs[1][..., :3].contiguous(), *inputs[2:])
+        torch.testing.assert_close(got3, expected, atol=1e-5, rtol=0)
     meta = json.loads((tmp_path / "cascade.pt.json").read_text())
     assert meta["kind"] == "cascade" and [s["stage"] for s in meta["stages"]] == [1, 2]
     assert [i["name"] for i in meta["inputs"]] == ["image", "points", "valid", "K", "T_init"]
@@ -257,9 +270,10 @@ def test_whole_cascade_as_torch_export_and_onnx(cascade_file, frames, tmp_path, 
     phi = params_to_se3(torch.tensor([[0.05, -0.03, 0.02, 0.3, -0.2, 0.1]] * 2, dtype=torch.float64))
     prepared, inputs = _cascade_inputs(cascade, frames, phi)
     expected = cascade.run_prepared(prepared, inputs[-1]).T
-    with torch.no_grad():
-        got = program(*inputs)
-    torch.testing.assert_close(got[0] if isinstance(got, tuple) else got, expected, atol=1e-5, rtol=0)
+    for points in (inputs[1], inputs[1][..., :3].contiguous()):  # N×4 as traced, and N×3
+        with torch.no_grad():
+            got = program(inputs[0], points, *inputs[2:])
+        torch.testing.assert_close(got[0] if isinstance(got, tuple) else got, expected, atol=1e-5, rtol=0)
 
 
 def test_batch_norm_expert_trained_by_regnet_fit_exports_to_torchscript_and_onnx(tiny_synthetic_root, tmp_path):
@@ -285,3 +299,53 @@ def test_batch_norm_expert_trained_by_regnet_fit_exports_to_torchscript_and_onnx
         if fmt in formats:
             got_raw, _ = load_program(tmp_path / "out" / f"20deg_1.5m{suffix}", fmt)(image, depth)
             torch.testing.assert_close(got_raw, raw, atol=1e-5, rtol=0, msg=fmt)
+
+
+@pytest.mark.parametrize("representation", ["euler", "euler_range", "quaternion", "dual_quaternion"])
+def test_every_representation_exports_with_torch_export_regression(representation, tmp_path):
+    """roma split Euler angles by len(), which under torch.export is the batch: a bare AssertionError."""
+    prep = Preprocessing((96, 200), 0.5, 3, 1.0)
+    model = RegNet(representation=representation, input_size=prep.network_size((96, 200)), width=0.125).eval()
+    with torch.no_grad():
+        model.network.fc2.weight.mul_(5)  # a φ̂ away from the identity
+    path = export_expert(Expert.from_model(model, prep), tmp_path, "e", "export")
+    image, depth = torch.rand(3, 3, 48, 100), torch.rand(3, 1, 48, 100) * 0.3
+    with torch.no_grad():
+        _, phi = load_program(path, "export")(image, depth)
+        expected = model.predict_phi(image, depth)
+    assert (expected - torch.eye(4, dtype=expected.dtype)).abs().max() > 1e-3
+    torch.testing.assert_close(phi, expected, atol=1e-6, rtol=0)
+    assert json.loads(path.with_name(path.name + ".json").read_text())["verified_max_abs_diff"] <= 1e-6
+
+
+def test_a_program_that_fails_its_check_is_not_left_under_its_name_regression(tmp_path, monkeypatch):
+    """The program was renamed into place before its check, so a failed check left the unchecked program
+    beside the .json of the earlier export, which described another file."""
+    prep = Preprocessing((96, 200), 0.5, 3, 1.0)
+    earlier = Expert.from_model(RegNet(input_size=prep.network_size((96, 200)), width=0.125).eval(), prep)
+    path = export_expert(earlier, tmp_path, "e", "torchscript")
+    before = path.read_bytes()
+    monkeypatch.setattr(export_module, "VERIFY_ATOL", -1.0)
+    other = Expert.from_model(RegNet(input_size=prep.network_size((96, 200)), width=0.125).eval(), prep)
+    with pytest.raises(RuntimeError, match="differs from the model.*not written"):
+        export_expert(other, tmp_path, "e", "torchscript")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e.pt", "e.pt.json"]
+    assert path.read_bytes() == before
+    meta = json.loads(path.with_name("e.pt.json").read_text())
+    assert meta["sha256"] == hashlib.sha256(before).hexdigest()
+
+
+def test_export_prints_nothing_of_the_exporters_own_regression(tmp_path, caplog):
+    """`regnet export` printed the tracer's notes on shape checks, torch's LeafSpec deprecation and, for ONNX,
+    the list of torchvision ops the exporter skips: dozens of lines around the two the user asked for."""
+    prep = Preprocessing((96, 200), 0.5, 3, 1.0)
+    expert = Expert.from_model(RegNet(input_size=prep.network_size((96, 200)), width=0.125).eval(), prep)
+    formats = ["torchscript", "export", *(["onnx"] if HAS_ONNX else [])]
+    with warnings.catch_warnings(record=True) as caught, caplog.at_level(logging.WARNING):
+        warnings.simplefilter("always")
+        for fmt in formats:
+            export_expert(expert, tmp_path, "e", fmt)
+    # what Python shows by default: not the DeprecationWarnings of torch's own modules
+    shown = [w for w in caught if not issubclass(w.category, DeprecationWarning | PendingDeprecationWarning)]
+    assert [f"{w.category.__name__}: {str(w.message)[:120]}" for w in shown] == []
+    assert [r.getMessage()[:120] for r in caplog.records] == []

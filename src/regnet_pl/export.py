@@ -33,13 +33,16 @@ renamed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import hashlib
 import importlib.util
 import json
+import logging
 import math
 import os
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +53,7 @@ from torch import Tensor, nn
 from regnet_pl.cascade import Cascade, Expert
 from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.geometry import decode, se3_inverse
+from regnet_pl.runtime import resolve_device
 
 __all__ = [
     "FORMATS",
@@ -192,9 +196,13 @@ class CascadeProgram(nn.Module):
         shift[0, 2], shift[1, 2] = 0.5 * sx - 0.5, 0.5 * sy - 0.5
         self.register_buffer("k_shift", shift)
         self.register_buffer("grid", pixel_map(self.image_size))
+        self.register_buffer("xyz", torch.arange(3))
         self.eval().requires_grad_(False)
 
     def forward(self, image: Tensor, points: Tensor, valid: Tensor, K: Tensor, T_init: Tensor) -> Tensor:
+        # x, y, z of an N×3 or N×4 cloud (the reflectance does not enter the depth image); index_select, as
+        # a slice would make torch.export fix the column count
+        points = points.index_select(2, self.xyz)
         K = self.k_scale @ K.double() + self.k_shift
         T = T_init.double()
         estimates = [T]
@@ -261,10 +269,33 @@ def _check_onnx() -> None:
 
 
 def _dynamic(names: Sequence[str], per_point: Sequence[str]) -> dict[str, Any]:
-    """Dynamic batch for every input; also a dynamic number of points for ``per_point``."""
+    """Dynamic batch for every input; also a dynamic number of points for ``per_point``, and of columns
+    (3 or 4) for ``points``."""
     batch = torch.export.Dim("batch", min=1, max=4096)
     n = torch.export.Dim("points", min=1, max=2**24)
-    return {name: {0: batch, 1: n} if name in per_point else {0: batch} for name in names}
+    columns = torch.export.Dim("columns", min=3, max=4)
+    dims = {name: {0: batch, 1: n} if name in per_point else {0: batch} for name in names}
+    if "points" in dims:
+        dims["points"][2] = columns
+    return dims
+
+
+@contextlib.contextmanager
+def _quiet_exporters() -> Iterator[None]:
+    """Hide what the exporters print about themselves, not about the program: the tracer's note on shape
+    checks (constant for a trace; the check on another batch size would catch a wrong one), torch's own
+    LeafSpec deprecation, the ONNX exporter's list of torchvision ops it skips and its note on axis names."""
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
+            warnings.filterwarnings("ignore", message=r"# The axis name: .* will not be used", category=UserWarning)
+            yield
+    finally:
+        registration.setLevel(level)
 
 
 def save_program(
@@ -275,11 +306,16 @@ def save_program(
     fmt: str,
     path: Path,
     per_point: Sequence[str] = (),
-) -> None:
-    """Write ``module`` traced/exported on ``inputs`` as ``fmt`` to ``path`` (atomically)."""
+    check: Callable[[Path], float] | None = None,
+) -> float:
+    """Write ``module`` traced/exported on ``inputs`` as ``fmt`` to ``path`` (atomically).
+
+    ``check`` runs on the written file before it takes the name ``path``, so a failed check leaves an earlier
+    program there and its ``.json`` as they were; → what ``check`` returned, NaN without one."""
     tmp = _tmp_name(path)
+    verified = float("nan")
     try:
-        with torch.no_grad():
+        with torch.no_grad(), _quiet_exporters():
             if fmt == "torchscript":
                 torch.jit.save(torch.jit.trace(module, inputs, check_trace=False), str(tmp))
             else:
@@ -298,9 +334,13 @@ def save_program(
                         verbose=False,
                     )
                     program.save(str(tmp))
+        if check is not None:
+            verified = check(tmp)
+        path.with_name(path.name + ".json").unlink(missing_ok=True)  # it describes the program replaced now
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    return verified
 
 
 def load_program(path: Path | str, fmt: str, device: str | torch.device = "cpu") -> Any:
@@ -331,18 +371,19 @@ def _max_diff(a: Tensor | Sequence[Tensor], b: Tensor | Sequence[Tensor]) -> flo
 
 
 def _verify(
-    module: nn.Module, path: Path, fmt: str, inputs: tuple[Tensor, ...], device: torch.device
+    module: nn.Module, path: Path, written: Path, fmt: str, inputs: tuple[Tensor, ...], device: torch.device
 ) -> float:
-    """Largest difference between ``module`` and the file loaded back on ``inputs`` (another batch size)."""
+    """Largest difference between ``module`` and the file ``written`` (for ``path``) loaded back on
+    ``inputs`` (another batch size than the traced one)."""
     if fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
         return float("nan")  # nothing to run an ONNX file with here; onnx.checker ran in the exporter
-    loaded = load_program(path, fmt, device)
+    loaded = load_program(written, fmt, device)
     with torch.no_grad():
         diff = _max_diff(module(*inputs), loaded(*inputs))
     if not diff <= VERIFY_ATOL:
         raise RuntimeError(
             f"{path}: the exported program differs from the model by {diff:.3g} "
-            f"(> {VERIFY_ATOL}) on the check inputs"
+            f"(> {VERIFY_ATOL}) on the check inputs; not written"
         )
     return diff
 
@@ -428,16 +469,15 @@ def export_expert(expert: Expert, out: Path, name: str, fmt: str, device: str | 
     program = ExpertProgram(expert.model).to(device)
     path = Path(out) / f"{name}{FORMATS[fmt]}"
     path.parent.mkdir(parents=True, exist_ok=True)
-    save_program(
+    check_inputs = expert_inputs(program.input_size, 3, seed=1, device=device)
+    verified = save_program(
         program,
         expert_inputs(program.input_size, 2, device=device),
         ("image", "depth"),
         ("output", "phi"),
         fmt,
         path,
-    )
-    verified = _verify(
-        program, path, fmt, expert_inputs(program.input_size, 3, seed=1, device=device), device
+        check=lambda tmp: _verify(program, path, tmp, fmt, check_inputs, device),
     )
     _write_meta(path, fmt, "expert", _expert_meta(expert, program), verified)
     return path
@@ -452,7 +492,8 @@ def export_cascade(
     path = Path(out) / f"{name}{FORMATS[fmt]}"
     path.parent.mkdir(parents=True, exist_ok=True)
     names = ("image", "points", "valid", "K", "T_init")
-    save_program(
+    check_inputs = cascade_inputs(program, 3, 3000, seed=1, device=device)
+    verified = save_program(
         program,
         cascade_inputs(program, 2, device=device),
         names,
@@ -460,8 +501,8 @@ def export_cascade(
         fmt,
         path,
         per_point=("points", "valid"),
+        check=lambda tmp: _verify(program, path, tmp, fmt, check_inputs, device),
     )
-    verified = _verify(program, path, fmt, cascade_inputs(program, 3, 3000, seed=1, device=device), device)
     h, w = program.image_size
     body = {
         "name": cascade.name,
@@ -540,8 +581,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet export``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
-    from regnet_pl.evaluation import resolve_device
-
     args = _parser().parse_args(argv)
     check_output_path(args.out, "--out", folder=True)
     device = resolve_device(args.device)

@@ -157,8 +157,10 @@ def se3_compose(*Ts: Tensor) -> Tensor:
 
 def euler_to_matrix(rpy: Tensor) -> Tensor:
     """``...×3`` (roll, pitch, yaw) in radians → ``...×3×3``, R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
-    # roma's lower-case convention is extrinsic: 'xyz' applies x first about fixed axes = Rz·Ry·Rx.
-    return roma.euler_to_rotmat("xyz", rpy)
+    # roma's lower-case convention is extrinsic: 'xyz' applies x first about fixed axes = Rz·Ry·Rx. roma
+    # splits only a plain Tensor into the three angles; under torch.export (a Tensor subclass) it would take
+    # the batch as the angle count, so the angles go in as a list.
+    return roma.euler_to_rotmat("xyz", list(rpy.unbind(-1)))
 
 
 def matrix_to_euler(R: Tensor) -> Tensor:
