@@ -3,6 +3,10 @@ pruned and failed trials, the grid sampler, and strict sweep-file validation."""
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import mlflow
@@ -11,9 +15,10 @@ import pytest
 import yaml
 from optuna.trial import TrialState
 
+from regnet_pl import sweep as sweep_module
 from regnet_pl.data.decalibration import fixed_decalibrations, write_perturbations
 from regnet_pl.data.synthetic.cli import main as synth_main
-from regnet_pl.sweep import CoverGridSampler, load_sweep, main, open_storage, redact
+from regnet_pl.sweep import CoverGridSampler, fail_dead_trials, load_sweep, main, open_storage, redact, summarize
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "sweeps" / "smoke.yaml"
@@ -102,7 +107,9 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
         # the metric names `regnet fit` logs, with one value per validation epoch
         history = client.get_metric_history(child.info.run_id, "val/rotation_mae_deg")
         assert len(history) == 2
-        assert child.data.metrics["val/rotation_mae_deg"] == pytest.approx(trial.value)
+        # the trial's value is that of its checkpoint, the best validation; the last one is kept beside it
+        assert trial.value == pytest.approx(min(m.value for m in history))
+        assert trial.user_attrs["last_value"] == pytest.approx(child.data.metrics["val/rotation_mae_deg"])
         assert client.get_metric_history(child.info.run_id, "train/loss")
         assert "val/translation_mae_m" in child.data.metrics
 
@@ -118,6 +125,79 @@ def test_second_invocation_resumes_the_study(work):
     parent, children = runs(work, "resume")
     assert len(children) == 2
     assert parent.data.tags["sweep.n_trials"] == "2"
+
+
+def _exited_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_a_trial_left_running_by_a_killed_worker_does_not_block_the_resumed_study_regression(work):
+    """A worker killed mid-trial (SIGKILL, out of memory) left its trial RUNNING in the journal file for good: it
+    held the budget's place, so every resume started one surplus trial that failed at once, and its MLflow run
+    stayed RUNNING."""
+    sweep = smoke_sweep(work / "killed.yaml", work / "data", n_trials=1)
+    client = mlflow.MlflowClient(tracking(work))
+    study = optuna.create_study(study_name="killed", storage=open_storage(str(work / "killed.journal")))
+    stale = study.ask()
+    stale.set_user_attr("worker", f"{socket.gethostname()}:{_exited_pid()}")
+    experiment = client.create_experiment("killed-trials")
+    run_id = client.create_run(experiment).info.run_id
+    stale.set_user_attr("mlflow_run_id", run_id)
+
+    assert run_sweep(work, sweep, "killed") == 0
+    assert [t.state for t in load(work, "killed").trials] == [TrialState.FAIL, TrialState.COMPLETE]
+    run = client.get_run(run_id)
+    assert run.info.status == "FAILED" and run.data.tags["optuna.state"] == "FAIL"
+    assert "exited during the trial" in run.data.tags["error"]
+
+
+def test_only_the_trials_of_exited_workers_of_this_machine_are_failed(tmp_path):
+    study = optuna.create_study()
+    workers = [f"{socket.gethostname()}:{_exited_pid()}", f"{socket.gethostname()}:{os.getpid()}",
+               f"another-host:{_exited_pid()}", "", "not a worker"]
+    for worker in workers:
+        study.ask().set_user_attr("worker", worker)
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert fail_dead_trials(study, study._storage, client) == [0]
+    assert [t.state for t in study.trials] == [TrialState.FAIL] + [TrialState.RUNNING] * 4
+
+
+@pytest.mark.parametrize("where", ["run_worker", "summarize"])
+def test_the_parent_run_is_failed_when_the_sweep_raises_regression(work, monkeypatch, where):
+    """Any error but Ctrl-C left the parent run FINISHED; one in the summary left it RUNNING."""
+    sweep = smoke_sweep(work / f"raises_{where}.yaml", work / "data", n_trials=1)
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("storage went away")
+
+    monkeypatch.setattr(sweep_module, where, fail)
+    with pytest.raises(RuntimeError, match="storage went away"):
+        run_sweep(work, sweep, f"raises_{where}")
+    parent, _ = runs(work, f"raises_{where}")
+    assert parent.info.status == "FAILED"
+
+
+def test_summary_counts_no_surplus_trial_as_failed_and_logs_the_sweep_file_as_read_regression(work, capsys):
+    """A worker that found the budget full recorded a failed trial, counted in "failed"; the sweep file was
+    read again at the end, so an edited or moved file failed the summary or logged other settings."""
+    path = smoke_sweep(work / "surplus.yaml", work / "data", n_trials=1)
+    sweep = load_sweep(path)
+    path.unlink()
+    study = optuna.create_study()
+    study.tell(study.ask(), 1.0)
+    surplus = study.ask()
+    surplus.set_user_attr("surplus", True)
+    study.tell(surplus, state=TrialState.FAIL)
+    client = mlflow.MlflowClient(tracking(work))
+    parent = client.create_run(client.create_experiment("surplus")).info.run_id
+    counts = summarize(study, sweep, client, parent)
+    assert (counts["complete"], counts["fail"], counts["surplus"]) == (1, 0, 1)
+    assert "1 complete, 0 pruned, 0 failed" in capsys.readouterr().err
+    logged = mlflow.artifacts.download_artifacts(run_id=parent, artifact_path="sweep.yaml",
+                                                 tracking_uri=tracking(work), dst_path=str(work / "dl"))
+    assert Path(logged).read_text() == sweep.text and "n_trials: 1" in sweep.text
 
 
 def test_resuming_with_a_different_sweep_is_refused(work, smoke, capsys):

@@ -81,7 +81,9 @@ PRUNERS = {
     "hyperband": optuna.pruners.HyperbandPruner,
     "threshold": optuna.pruners.ThresholdPruner,
 }
-OBJECTIVE_METRICS = fit_metrics()
+# the swapped-image metrics need data.val_swap_images in the fit; a trial without them says so
+OBJECTIVE_METRICS = fit_metrics(swap_images=True)
+SWAP_METRICS = tuple(m for m in OBJECTIVE_METRICS if m not in fit_metrics())
 
 
 # --------------------------------------------------------------------------------------- sweep file
@@ -238,6 +240,7 @@ class Sweep:
     pruner_args: Mapping[str, Any] = field(default_factory=dict)
     storage: str = DEFAULT_STORAGE
     runs_dir: str = "runs/sweeps"
+    text: str = ""  # the file as read, logged with the study (it may be edited while the study runs)
 
     def make_sampler(self, seed: int | None = None) -> optuna.samplers.BaseSampler:
         """The sampler; ``seed`` replaces the file's seed (several workers need different ones)."""
@@ -269,7 +272,8 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
     path = os.fspath(path)
     try:
         with open(path, encoding="utf-8") as fh:
-            raw = yaml.safe_load(fh)
+            text = fh.read()
+        raw = yaml.safe_load(text)
     except FileNotFoundError:
         raise FileNotFoundError(f"sweep file not found: {path}") from None
     except yaml.YAMLError as err:
@@ -360,10 +364,10 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
     for key, value in (("storage", storage), ("runs_dir", runs_dir)):
         if not isinstance(value, str) or not value:
             _fail(path, key, f"must be a non-empty string, got {value!r}")
-    return Sweep(path=path, name=name, configs=tuple(configs), overrides=dict(overrides), space=space,
-                 metric=metric, direction=direction, n_trials=n_trials, timeout_s=timeout_s, sampler=sampler,
-                 sampler_args=sampler_args, pruner=pruner, pruner_args=pruner_args, storage=storage,
-                 runs_dir=runs_dir)
+    return Sweep(path=path, text=text, name=name, configs=tuple(configs), overrides=dict(overrides),
+                 space=space, metric=metric, direction=direction, n_trials=n_trials, timeout_s=timeout_s,
+                 sampler=sampler, sampler_args=sampler_args, pruner=pruner, pruner_args=pruner_args,
+                 storage=storage, runs_dir=runs_dir)
 
 
 def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None:
@@ -551,6 +555,7 @@ class Objective:
         if len(earlier) >= self.n_trials:
             # another worker took the budget's last place between our check and this trial's start
             trial.study.stop()
+            trial.set_user_attr("surplus", True)  # not a failure of the sweep: summarize leaves it out
             raise RuntimeError(f"surplus trial: the study already has {self.n_trials} trials")
         chosen = {name: p.suggest(trial) for name, p in self.sweep.space.items()}
         values: dict[str, Any] = {}
@@ -565,17 +570,16 @@ class Objective:
                   "optuna.worker": trial.user_attrs["worker"]},
         )
         run_id = run.info.run_id
-        trial.set_user_attr("mlflow_run_id", run_id)
-        # model.* and data.* reach MLflow as the fit's hyperparameters; log the rest under the sweep's names
-        for name, value in chosen.items():
-            if not name.startswith(("model.", "data.")):
-                self.client.log_param(run_id, name, value)
-
         trial_dir = Path(self.sweep.runs_dir) / self.study_name / f"trial-{trial.number:03d}"
         logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
                   "init_args": {"tracking_uri": self.tracking_uri, "run_id": run_id, "log_model": False}}
         state, status = "FAIL", "FAILED"
         try:
+            trial.set_user_attr("mlflow_run_id", run_id)
+            # model.* and data.* reach MLflow as the fit's hyperparameters; log the rest under the sweep's names
+            for name, value in chosen.items():
+                if not name.startswith(("model.", "data.")):
+                    self.client.log_param(run_id, name, value)
             cli = _fit_cli(fit_args(self.sweep, values, trial_dir, logger))
             cli.trainer.callbacks.insert(0, PyTorchLightningPruningCallback(trial, monitor=self.sweep.metric))
             try:
@@ -588,11 +592,17 @@ class Objective:
                 raise KeyboardInterrupt from exit_
             value = cli.trainer.callback_metrics.get(self.sweep.metric)
             if value is None:
-                raise ValueError(f"trial {trial.number}: the fit logged no {self.sweep.metric}: does it "
-                                 f"validate (data.val, trainer.limit_val_batches, trainer.max_epochs)?")
+                hint = ("set data.val_swap_images: true in fit.overrides" if self.sweep.metric in SWAP_METRICS
+                        else "does it validate (data.val, trainer.limit_val_batches, trainer.max_epochs)?")
+                raise ValueError(f"trial {trial.number}: the fit logged no {self.sweep.metric}: {hint}")
+            ckpt = cli.trainer.checkpoint_callback
+            if ckpt is not None and ckpt.monitor == self.sweep.metric and ckpt.best_model_score is not None:
+                # the trial's value is that of the checkpoint it names, not of its last validation
+                trial.set_user_attr("last_value", float(value))
+                value = ckpt.best_model_score
             if not math.isfinite(float(value)):
                 raise ValueError(f"trial {trial.number}: {self.sweep.metric} is {float(value)} (diverged?)")
-            best = cli.trainer.checkpoint_callback.best_model_path if cli.trainer.checkpoint_callback else ""
+            best = ckpt.best_model_path if ckpt is not None else ""
             if best:
                 trial.set_user_attr("checkpoint", best)
                 self.client.set_tag(run_id, "checkpoint", best)
@@ -610,6 +620,47 @@ class Objective:
         finally:
             self.client.set_tag(run_id, "optuna.state", state)
             self.client.set_terminated(run_id, status)
+
+
+def _worker_exited(worker: str) -> bool:
+    """Whether ``worker`` (``host:pid``, a trial's user attribute) was a process of this machine that is gone;
+    False for another machine's, which cannot be told from here."""
+    host, _, pid = worker.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
+
+
+def fail_dead_trials(study: optuna.Study, storage: optuna.storages.BaseStorage,
+                     client: mlflow.MlflowClient) -> list[int]:
+    """Mark failed the RUNNING trials whose worker on this machine has exited without recording their end
+    (SIGKILL, out of memory), and end their MLflow runs; → their numbers.
+
+    Such a trial holds a place in the budget and, with the grid sampler, its grid point: a journal file has
+    no heartbeat to fail it, and an RDB's fails it only after the grace period."""
+    dead = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        worker = str(t.user_attrs.get("worker", ""))
+        if not _worker_exited(worker):
+            continue
+        try:
+            storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)  # as optuna's fail_stale_trials
+        except optuna.exceptions.UpdateFinishedTrialError:
+            continue  # it ended meanwhile
+        dead.append(t.number)
+        print(f"regnet sweep: trial {t.number} was left running by worker {worker}, which has exited: "
+              f"recorded as failed", file=sys.stderr)
+        if run_id := t.user_attrs.get("mlflow_run_id"):
+            client.set_tag(run_id, "optuna.state", "FAIL")
+            client.set_tag(run_id, "error", f"worker {worker} exited during the trial")
+            client.set_terminated(run_id, "FAILED")
+    return dead
 
 
 def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, tracking_uri: str, parent_id: str,
@@ -701,7 +752,7 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
             plt.close(ax.figure)
     plot_rotation_mae(client, trials, sweep.space).savefig(out / "rotation_mae_vs_step.png", dpi=120)
     study.trials_dataframe().to_csv(out / "trials.csv", index=False)
-    Path(out / "sweep.yaml").write_text(Path(sweep.path).read_text(encoding="utf-8"), encoding="utf-8")
+    Path(out / "sweep.yaml").write_text(sweep.text, encoding="utf-8")
     for path in sorted(out.iterdir()):
         client.log_artifact(parent_id, str(path))
     return notes
@@ -711,7 +762,7 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
     """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr. → the trial
     counts by state (``complete``, ``pruned``, ``fail``, ...)."""
     trials = study.get_trials(deepcopy=False)
-    counts = Counter(t.state.name.lower() for t in trials)
+    counts = Counter("surplus" if t.user_attrs.get("surplus") else t.state.name.lower() for t in trials)
     for state in ("complete", "pruned", "fail"):
         client.log_metric(parent_id, f"trials_{state}", counts.get(state, 0))
     with tempfile.TemporaryDirectory() as tmp:
@@ -804,8 +855,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated sweep records its trial as failed
     if args.parent_run_id is not None:  # a worker spawned by --workers
-        signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated worker records its trial as failed
         try:
             run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, args.parent_run_id,
                        _worker_seed(sweep, args.seed, args.worker_index))
@@ -819,7 +870,7 @@ def main(argv: list[str] | None = None) -> int:
         client.search_experiments(max_results=1)
     except Exception as err:  # noqa: BLE001 - whatever the store raises, the URI is what the user can fix
         reason = (str(err).strip().splitlines() or [""])[0]
-        print(f"regnet sweep: --tracking-uri {args.tracking_uri}: cannot open the MLflow store "
+        print(f"regnet sweep: --tracking-uri {redact(args.tracking_uri)}: cannot open the MLflow store "
               f"({type(err).__name__}: {reason})", file=sys.stderr)
         return 2
     try:
@@ -827,8 +878,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
-    study = optuna.create_study(study_name=study_name, storage=open_storage(storage, args.workers),
-                                direction=sweep.direction, load_if_exists=True)
+    store = open_storage(storage, args.workers)
+    study = optuna.create_study(study_name=study_name, storage=store, direction=sweep.direction,
+                                load_if_exists=True)
     stored = study.user_attrs.get("regnet.sweep")
     if stored is None:
         study.set_user_attr("regnet.sweep", sweep.identity())
@@ -842,13 +894,14 @@ def main(argv: list[str] | None = None) -> int:
               f"direction {study.direction.name.lower()}", file=sys.stderr)
         return 2
 
+    fail_dead_trials(study, store, client)
     parent_id = parent_run(client, experiment_id(client, study_name), study_name)
     client.update_run(parent_id, status="RUNNING")
     tags = {**sweep.describe(), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
     for key, value in tags.items():
         client.set_tag(parent_id, key, value)
-    print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {args.tracking_uri} experiment "
-          f"{study_name!r} (parent run {parent_id})", file=sys.stderr)
+    print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "
+          f"experiment {study_name!r} (parent run {parent_id})", file=sys.stderr)
 
     status, code = "FINISHED", 0
     try:
@@ -866,13 +919,21 @@ def main(argv: list[str] | None = None) -> int:
         status, code = "KILLED", 130
         print(f"regnet sweep: interrupted; run the same command again to resume study {study_name!r}",
               file=sys.stderr)
+    except BaseException:
+        status = "FAILED"
+        raise
     finally:
-        study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
-        counts = summarize(study, sweep, client, parent_id)
-        if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
-            # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
-            status, code = "FAILED", 1
-        client.set_terminated(parent_id, status)
+        try:
+            study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
+            counts = summarize(study, sweep, client, parent_id)
+            if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
+                # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
+                status, code = "FAILED", 1
+        except BaseException:
+            status = "FAILED"
+            raise
+        finally:
+            client.set_terminated(parent_id, status)
     print(f"regnet sweep: compare the trials of experiment {study_name!r}: {ui_hint(args.tracking_uri)}",
           file=sys.stderr)
     return code
