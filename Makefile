@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment bench-photometric bench-lidar sweep ui experts clean
+.PHONY: install test test-all lint demo bench bench-gpu bench-accuracy bench-alignment bench-photometric bench-lidar sweep ui experts help
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,6 +23,19 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench
+
+help:
+	@echo "make demo               the main job: synthetic drives, five experts, the paper's protocol, MLflow"
+	@echo "make test | test-all    the fast tests | also the slow ones"
+	@echo "make lint               ruff"
+	@echo "make experts            the five experts on DATA_CONFIG (default conf/synthetic.yaml), PRESET"
+	@echo "make sweep              the Optuna study SWEEP (default sweeps/representations.yaml), tracked in MLflow"
+	@echo "make ui                 the MLflow UI of sqlite:///mlflow.db on http://127.0.0.1:5000"
+	@echo "make bench              speed benchmarks (CPU, ~10 min) -> bench/results/"
+	@echo "make bench-gpu          the GPU benchmark (bench/gpu.sh, one CUDA device, <= 8 min)"
+	@echo "make bench-accuracy     accuracy under a fixed compute budget (~1.5 h on 2 CPU cores)"
+	@echo "make bench-alignment | bench-photometric | bench-lidar   how far to trust a CASCADE (README)"
+	@echo "make install            the virtual environment $(VENV) with the test, postgres and onnx extras"
 
 # The main job on the embedded synthetic default (settings in conf/demo.yaml): synth → 5 experts → evaluate
 DEMO_ARGS ?=
@@ -75,7 +88,7 @@ bench-accuracy: $(STAMP)
 	$(BIN)/python bench/summary.py
 
 # How far to trust regnet calibrate's alignment check: its verdicts against the truth on the KITTI sample, with
-# the cascade bench-accuracy trained (or CASCADE=...); ~35 s; bench/results/alignment.json
+# the cascade bench-accuracy trained (or CASCADE=...); ~40 s; bench/results/alignment.json
 CASCADE ?= runs/bench_accuracy/offline.yaml
 bench-alignment: $(STAMP)
 	$(BIN)/python bench/bench_alignment.py --cascade $(CASCADE)

@@ -182,8 +182,13 @@ def _training_step_ms(size: dict, device: torch.device, bf16: bool, batch: int, 
     return {**t, "batch": batch, "steps_per_s": 1e3 / t["median_ms"], "samples_per_s": batch * 1e3 / t["median_ms"]}
 
 
+def _matmul_mode(device: torch.device) -> str:
+    """What the TF32 switch gives on ``device``: TF32 on CUDA, plain fp32 anywhere else."""
+    return "tf32" if device.type == "cuda" else "fp32"
+
+
 def bench_training(size: dict, device: torch.device, batch: int, warmup: int, runs: int) -> dict:
-    out: dict = {"tf32": _training_step_ms(size, device, False, batch, warmup, runs)}
+    out: dict = {_matmul_mode(device): _training_step_ms(size, device, False, batch, warmup, runs)}
     reason = skip_reason("bf16", device)
     out["bf16"] = {"skipped": reason} if reason else _training_step_ms(size, device, True, batch, warmup, runs)
     if device.type == "cuda":
@@ -222,7 +227,7 @@ def bench_cascade(size: dict, device: torch.device, warmup: int, runs: int, synt
     t = timed(lambda: cascade.run_prepared(prepared, T_init), device, warmup, runs)
     f = timed(forwards, device, warmup, runs)
     set_tf32(False)
-    return {"frame": source, "mode": "tf32", "cascade": t, "five_forwards": f,
+    return {"frame": source, "mode": _matmul_mode(device), "cascade": t, "five_forwards": f,
             "reprojection_overhead": t["median_ms"] / f["median_ms"] - 1.0}
 
 

@@ -8,6 +8,7 @@ where each came from. Missing results are listed as not run.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Callable
@@ -194,7 +195,10 @@ def kind(stem: str) -> str:
     return stem.split("_")[0]
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    argparse.ArgumentParser(
+        description="Collect bench/results/*.json into bench/results/SUMMARY.md and print it."
+    ).parse_args(argv)
     lines = ["# Benchmark results", "",
              "Written by `bench/summary.py` from `bench/results/*.json` (`make bench`). Absolute times depend on",
              "the machine named with each result; ratios were measured side by side in one run.", ""]

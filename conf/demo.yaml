@@ -31,7 +31,12 @@ fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml]
 # x/y translation residual they get (~0.7 m, never learned by e1/e2 in this budget) lies far outside their
 # ±0.2 / ±0.1 m and looks like yaw to them; with 3e-4 / 1e-4 / 1e-4 the mean errors fell at every stage on
 # both drives. That was before K followed the rounded resize; since, the filtered yaw on the test drive rises
-# again at e4 and e5 (2.8° → 3.3°; README).
+# again at e4 and e5 (2.8° → 3.3°; README), but not on the validation drive, where the errors fall at every
+# stage (filtered, per-axis means 4.18° … 1.03°, 60 cm; 40 passes). It is not the schedule: retrained from e3
+# with e4/e5 at 3e-5 for 800 steps, or at 1e-4 for 300, the test drive ends at 1.456° / 1.455° (against
+# 1.466°) and the validation drive at 1.008° / 0.995°. Every expert adds about -0.3° of yaw on the test drive
+# (filtered yaw bias -1.56° initial, then -1.81, -2.35, -2.59, -2.97, -3.24°): a bias of that street, which the
+# later stages' smaller random errors no longer outweigh.
 experts:
   e1: {trainer.max_steps: 2000}
   e2: {trainer.max_steps: 900}

@@ -24,7 +24,9 @@ def test_cpu_smoke_run_writes_every_section_and_prints_the_table_last(tmp_path, 
     assert fwd["cuda_graphs"] == {"skipped": "cuda_graphs needs a CUDA device"}
     assert fwd["fp32"]["median_ms"] > 0 and fwd["channels_last"]["runs"] == 5
     assert result["throughput"]["frames_per_s"] > 0
-    assert result["training"]["tf32"]["steps_per_s"] > 0
+    # on the CPU the TF32 switch does nothing: the row says fp32 (it said tf32)
+    assert "tf32" not in result["training"] and result["training"]["fp32"]["steps_per_s"] > 0
+    assert result["cascade"]["mode"] == "fp32"
     assert result["cascade"]["frame"].endswith("2011_09_26_drive_0001_sync")  # the synthetic frame
     assert result["cascade"]["cascade"]["median_ms"] > result["cascade"]["five_forwards"]["median_ms"] * 0.5
     assert result["goals"]["best_forward_mode"] in ("fp32", "channels_last")

@@ -24,6 +24,17 @@ def test_a_result_of_an_unknown_layout_is_named_not_raised(load_bench, tmp_path,
     summary = load_bench("summary")
     monkeypatch.setattr(summary, "RESULTS", tmp_path)
     (tmp_path / "model.json").write_text(json.dumps({"configs": {"x": {}}, "machine": {"cpu_model": "c"}}))
-    assert summary.main() == 0
+    assert summary.main([]) == 0
     text = (tmp_path / "SUMMARY.md").read_text()
     assert "## model" in text and "unexpected layout" in text and "machine: c" in text
+
+
+def test_help_does_not_rewrite_the_summary_regression(load_bench, tmp_path, monkeypatch, capsys):
+    """bench/summary.py read no arguments: `--help` rewrote the committed SUMMARY.md."""
+    summary = load_bench("summary")
+    monkeypatch.setattr(summary, "RESULTS", tmp_path)
+    (tmp_path / "SUMMARY.md").write_text("kept")
+    with pytest.raises(SystemExit) as exit_:
+        summary.main(["--help"])
+    assert exit_.value.code == 0 and "SUMMARY.md" in capsys.readouterr().out
+    assert (tmp_path / "SUMMARY.md").read_text() == "kept"

@@ -34,7 +34,8 @@ def _usage() -> str:
     lines = ["usage: regnet <command> [options]", "", "training (LightningCLI, see `regnet fit --help`):"]
     lines += [f"  {c}" for c in LIGHTNING_SUBCOMMANDS]
     lines += ["", "tools:"]
-    lines += [f"  {name:<10} {help_}" for name, (_, help_) in TOOLS.items()]
+    width = max(map(len, TOOLS))
+    lines += [f"  {name:<{width}} {help_}" for name, (_, help_) in TOOLS.items()]
     return "\n".join(lines)
 
 
