@@ -97,6 +97,35 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     assert "results.json" in {a.path for a in client.list_artifacts(run.info.run_id)}
 
 
+def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(trained, tmp_path, monkeypatch,
+                                                                             capsys):
+    """MLflow was logged before --out was written: a tracking server lost during an hour of evaluation lost the
+    results too, with a traceback."""
+    from mlflow.exceptions import MlflowException
+
+    import regnet_pl.evaluation as evaluation
+
+    def lost(*args, **kwargs):
+        raise MlflowException("API request to http://user:secret@mlflow:5000 failed\nmore")
+
+    monkeypatch.setattr(evaluation, "check_tracking_uri", lambda uri: None)  # the server answered at the start
+    monkeypatch.setattr(evaluation, "log_to_mlflow", lost)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "results.json"
+    rc = main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+               "--perturbations", str(REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"),
+               "--passes", "1", "--out", str(out), "--tracking-uri", "http://user:secret@mlflow:5000",
+               "--batch-size", "2", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "regnet evaluate: error: logging to MLflow at http://user:***@mlflow:5000 failed" in err
+    assert f"the results are in {out}" in err and "secret" not in err
+    results = json.loads(out.read_text())
+    assert results["mlflow"]["run_id"] is None and "MlflowException" in results["mlflow"]["error"]
+    assert results["mlflow"]["tracking_uri"] == "http://user:***@mlflow:5000"
+    assert all(Path(p).is_file() for p in results["plots"])
+
+
 def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,0.1,0.2\n")

@@ -245,7 +245,7 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
                                        tracking_uri, experiment, run_name, parent_run_id)
                 results["mlflow"]["run_id"] = run_id
             except Exception as err:  # noqa: BLE001 - a lost server must not lose an hour of evaluation
-                failed = f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]}"
+                failed = redact(f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]}")
                 results["mlflow"]["error"] = failed
         if plot_dir is not None:
             _publish_plots(files, plot_dir)
