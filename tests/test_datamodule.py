@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import shutil
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -262,3 +263,71 @@ def test_each_worker_reseeds_the_jitter_stream_too(kitti_sample_root):
     assert not torch.equal(draws[0][0], draws[1][0]) and not torch.equal(draws[0][1], draws[1][1])
     torch.testing.assert_close(draws[0][1], draws[2][1], atol=0, rtol=0)
     torch.testing.assert_close(draws[0][0], draws[2][0], atol=0, rtol=0)
+
+
+def _phis(loader) -> dict[int, torch.Tensor]:
+    """Frame index → the φ it was drawn with, over one epoch of ``loader`` (batch size 1)."""
+    drawn = {}
+    for (index, _), batch in zip(loader.sampler, loader, strict=True):
+        drawn[index] = batch["phi"][0]
+    return drawn
+
+
+def test_ranks_draw_different_decalibrations_and_together_those_of_one_process_regression(kitti_sample_root):
+    """Every DDP rank drew the same φ stream (seeded from data.seed alone), so a global batch of N ranks held only
+    B distinct decalibrations."""
+    one = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    one.setup("fit")
+    alone = _phis(one.train_dataloader())
+    shares = []
+    for rank in (0, 1):
+        dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+        dm.trainer = SimpleNamespace(world_size=2, global_rank=rank)
+        dm.setup("fit")
+        shares.append(_phis(dm.train_dataloader()))
+    assert set(shares[0]).isdisjoint(shares[1]) and set(shares[0]) | set(shares[1]) == set(alone)
+    for share in shares:
+        for index, phi in share.items():
+            torch.testing.assert_close(phi, alone[index], atol=0, rtol=0)
+    assert len({tuple(p.flatten().tolist()) for p in alone.values()}) == len(alone)
+
+
+def test_a_resumed_epoch_draws_what_the_uninterrupted_run_drew_regression(kitti_sample_root):
+    """The φ stream restarted from data.seed at every setup, so a run resumed from a checkpoint replayed the first
+    epoch's decalibrations instead of drawing new ones."""
+    run = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    run.setup("fit")
+    loader = run.train_dataloader()
+    epochs = []
+    for epoch in (0, 1):
+        loader.sampler.set_epoch(epoch)
+        epochs.append(_phis(loader))
+    assert all(not torch.equal(epochs[0][i], epochs[1][i]) for i in epochs[0])
+    resumed = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    resumed.setup("fit")
+    loader = resumed.train_dataloader()
+    loader.sampler.set_epoch(1)  # as Lightning does with the epoch restored from the checkpoint
+    for index, phi in _phis(loader).items():
+        torch.testing.assert_close(phi, epochs[1][index], atol=0, rtol=0)
+
+
+def test_workers_draw_what_one_process_draws(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    dm.setup("fit")
+    alone = _phis(dm.train_dataloader())
+    workers = make_dm(kitti_sample_root, batch_size=1, num_workers=2)
+    workers.setup("fit")
+    for index, phi in _phis(workers.train_dataloader()).items():
+        torch.testing.assert_close(phi, alone[index], atol=0, rtol=0)
+
+
+def test_validation_under_ddp_loads_every_frame_once_regression(kitti_sample_root):
+    """Lightning's padding DistributedSampler gave a rank a frame twice when the frames did not divide by the
+    ranks: the validation metrics, and the checkpoint chosen by them, counted it twice."""
+    frames = []
+    for rank in (0, 1, 2):
+        dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+        dm.trainer = SimpleNamespace(world_size=3, global_rank=rank)
+        dm.setup("validate")
+        frames += [f for batch in dm.val_dataloader() for f in batch["frame_id"]]
+    assert len(frames) == 10 and len(set(frames)) == 10

@@ -198,6 +198,32 @@ def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monke
     assert starts == {n: earlier / n / "checkpoints" / "best.ckpt" for n in ("e1_20deg_1.5m", "e3_5deg_0.5m")}
 
 
+@pytest.mark.parametrize("rank", [0, 1])
+def test_under_ddp_only_rank_0_keeps_the_parent_run_and_the_cascade_files_regression(tmp_path, monkeypatch, rank):
+    """Lightning runs `regnet experts` again in every other rank's process: each created an orphan MLflow parent
+    run and wrote the cascade files again."""
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts
+
+    parents = []
+
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init):
+        parents.append(parent)
+        return out_dir / name / "checkpoints" / "best.ckpt"
+
+    monkeypatch.setattr(experts, "train_expert", fake_train)
+    monkeypatch.setattr(experts.rank_zero_only, "rank", rank)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1", tracking_uri=uri,
+                          experiment="ddp")
+    found = MlflowClient(uri).get_experiment_by_name("ddp")
+    runs = MlflowClient(uri).search_runs([found.experiment_id]) if found else []
+    assert len(runs) == (1 if rank == 0 else 0)
+    assert parents == [runs[0].info.run_id if rank == 0 else None]
+    assert (tmp_path / "out" / "offline.yaml").is_file() == (rank == 0)
+
+
 def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
     import torch
 

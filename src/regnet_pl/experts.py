@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.files import atomic_write_text
 from regnet_pl.runtime import add_threads_argument, set_threads
@@ -177,8 +178,11 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
         if missing:
             raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "
                                     f"{', '.join(missing)}")
+    # Under DDP (-- --trainer.strategy=ddp) Lightning runs this whole command again in every other rank's
+    # process: only rank 0 keeps the MLflow parent run, the cascade files and the messages.
+    leader = rank_zero_only.rank == 0
     client = MlflowClient(tracking_uri)
-    own_parent = parent_run_id is None
+    own_parent = parent_run_id is None and leader
     if own_parent:
         exp = client.get_experiment_by_name(experiment)
         exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
@@ -196,14 +200,17 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             init = Path(fine_tune_from) / name / "checkpoints" / "best.ckpt" if fine_tune_from else None
             if warm_start and before is not None:
                 init = trained.get(before, out_dir / before / "checkpoints" / "best.ckpt")
-            print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
-                  + (f", starting from {init}" if init else ""), flush=True)
+            if leader:
+                print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
+                      + (f", starting from {init}" if init else ""), flush=True)
             trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
                                          parent_run_id, init)
         status = "FINISHED"
     finally:
         if own_parent:
             client.set_terminated(parent_run_id, status)
+    if not leader:
+        return trained
     checkpoints = {n: trained.get(n, out_dir / n / "checkpoints" / "best.ckpt") for n in all_experts}
     representation = _representation(configs)
     cascade_dir = cascade_dir or out_dir
@@ -272,6 +279,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"regnet experts: error: {err}", file=sys.stderr)
         return 2
+    if rank_zero_only.rank != 0:
+        return 0
     cascade_dir = args.cascade_dir or args.out_dir
     for name, path in trained.items():
         print(f"  {name}: {path}")

@@ -19,7 +19,8 @@ import cv2
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from regnet_pl.data.decalibration import (
     fixed_decalibrations,
@@ -144,8 +145,10 @@ class TrainingSamples(_Frames):
     """Every access draws a new φ (uniform in the expert's range) for the frame, and with ``photometric``
     a new photometric jitter of its camera image (:class:`~regnet_pl.data.photometric.PhotometricJitter`).
 
-    The jitter has a generator of its own, so φ's stream is the same whatever the jitter's strength: runs
-    that differ only in ``photometric`` see the same decalibrations.
+    ``dataset[i]`` draws from the running generators; ``dataset[(i, seed)]`` (what :class:`DrawSampler`
+    yields) reseeds them first, so that draw depends on the seed alone, not on the process or worker. The
+    jitter has a generator of its own, so φ's stream is the same whatever the jitter's strength: runs that
+    differ only in ``photometric`` see the same decalibrations.
     """
 
     def __init__(self, sources: Sequence[FrameSource], inputs: FrameInputs, max_rotation_deg: float,
@@ -168,8 +171,34 @@ class TrainingSamples(_Frames):
             sample["image"] = self.jitter(sample["image"], self.jitter_generator)
         return sample
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.draw(index)
+    def __getitem__(self, item: int | tuple[int, int]) -> dict[str, Any]:
+        if isinstance(item, tuple):
+            item, seed = item
+            self.reseed(seed)
+        return self.draw(item)
+
+
+def draw_seed(seed: int, epoch: int, index: int) -> int:
+    """The seed of frame ``index``'s draw (φ and jitter) in ``epoch`` of a run seeded with ``seed``."""
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0]) % 2**63
+
+
+class DrawSampler(DistributedSampler):
+    """The training order, each frame index paired with the seed of its draw: ``(index, draw_seed)``.
+
+    This rank's share of one permutation of the frames per epoch (``DistributedSampler``, shuffled with
+    ``seed + epoch``; one rank: all of it). The draw's seed is a function of (seed, epoch, index), so every
+    frame of an epoch gets its own φ on whichever rank and worker loads it, a run draws the same whatever the
+    number of ranks and workers, and a resumed run (Lightning restores the epoch and calls ``set_epoch``)
+    draws what the uninterrupted one would have, from the start of the epoch it resumes in.
+    """
+
+    def __init__(self, dataset: Dataset, seed: int, num_replicas: int = 1, rank: int = 0) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
+
+    def __iter__(self):
+        for index in super().__iter__():
+            yield index, draw_seed(self.seed, self.epoch, index)
 
 
 class FixedSamples(_Frames):
@@ -206,14 +235,6 @@ class CalibratedSamples(_Frames):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         return self.sample(index, torch.eye(4, dtype=torch.float64))
-
-
-def _worker_init(worker_id: int) -> None:
-    # Each worker (and each epoch, for non-persistent workers) gets its own φ stream from torch's
-    # per-worker seed, which Lightning's seed_everything makes reproducible.
-    info = torch.utils.data.get_worker_info()
-    if info is not None and isinstance(info.dataset, TrainingSamples):
-        info.dataset.reseed(info.seed % 2**63)
 
 
 def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path]:
@@ -438,19 +459,29 @@ class CalibrationDataModule(L.LightningDataModule):
         data.generator.set_state(saved)
         return {"rgb_mean": (rgb / n).tolist(), "depth_mean": [depth / n]}
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+    def _loader(self, split: str) -> DataLoader:
         if split not in self.datasets:
             raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
-        return DataLoader(self.datasets[split], shuffle=shuffle, worker_init_fn=_worker_init, **self.loader_args)
+        data = self.datasets[split]
+        trainer = self.trainer
+        ranks = {"num_replicas": trainer.world_size, "rank": trainer.global_rank} if trainer else {}
+        if split == "train":
+            sampler = DrawSampler(data, self.seed, **ranks)
+        elif ranks and ranks["num_replicas"] > 1:
+            # every frame once: DistributedSampler's padding would count frames twice in the metrics
+            sampler = UnrepeatedDistributedSampler(data, shuffle=False, **ranks)
+        else:
+            sampler = None
+        return DataLoader(data, sampler=sampler, **self.loader_args)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+        return self._loader("train")
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+        return self._loader("val")
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._loader("test")
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._loader("test")

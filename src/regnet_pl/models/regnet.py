@@ -38,6 +38,7 @@ import lightning as L
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
+from torchmetrics import MeanMetric
 
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
 from regnet_pl.metrics import METRIC_NAMES, LiveChannels, PoseErrorMetrics
@@ -164,6 +165,8 @@ class RegNet(L.LightningModule):
         self.val_metrics = PoseErrorMetrics()
         self.val_swapped_metrics = PoseErrorMetrics()
         self.test_metrics = PoseErrorMetrics()
+        # sample-weighted means over every rank's samples (self.log's sync_dist would average rank means)
+        self.losses = nn.ModuleDict({stage: MeanMetric() for stage in ("val", "test")})
         self.val_live = nn.ModuleDict({name: LiveChannels(stream_channels(getattr(self.network, name)))
                                        for name in STREAMS})
         self._live_hooks: list[torch.utils.hooks.RemovableHandle] = []
@@ -206,9 +209,12 @@ class RegNet(L.LightningModule):
         loss = euclidean_loss(output, batch["target"].to(output.dtype))
         n = output.shape[0]
         if stage == "train":
-            self.log("train/loss", loss, on_step=True, on_epoch=False, prog_bar=True, batch_size=n)
+            # sync_dist: the loss of the global batch under DDP, not rank 0's share
+            self.log("train/loss", loss, on_step=True, on_epoch=False, prog_bar=True, sync_dist=True,
+                     batch_size=n)
         else:
-            self.log(f"{stage}/loss", loss, on_epoch=True, prog_bar=True, sync_dist=True, batch_size=n)
+            self.losses[stage].update(loss.detach(), weight=n)
+            self.log(f"{stage}/loss", self.losses[stage], on_epoch=True, prog_bar=True, batch_size=n)
         if metrics is not None:
             metrics.update(self._corrected(output.detach(), batch["T_init"]), batch["T_gt"])
         return loss
