@@ -13,7 +13,8 @@
 # (half the range) in the 5300 steps, with this file (13.7 min) and with conf/demo_bn.yaml (15.4 min).
 # Rotation and z did improve (filtered, drive 0004, per axis: 0.91° / 57 cm against 1.19° / 63 cm here; 1.03° /
 # 37 cm, z 1.9 cm, against 1.70° / 40 cm, z 8.7 cm, with BatchNorm; all before K followed the rounded resize,
-# after which this file ends at 1.47° / 61 cm). x/y need the accuracy bench's 42.5k steps.
+# after which this file ended at 1.47° / 61 cm; with each draw seeded by (seed, epoch, frame) it ends at
+# 1.10° / 59 cm). x/y need the accuracy bench's 42.5k steps.
 synthetic:
   out: data/synthetic
   drives: 4
@@ -30,13 +31,15 @@ fit_configs: [conf/synthetic.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml]
 # (val/loss 0.91 / 0.59 against 1.24 / 0.82) but push the cascade's yaw up at the last stage, because the
 # x/y translation residual they get (~0.7 m, never learned by e1/e2 in this budget) lies far outside their
 # ±0.2 / ±0.1 m and looks like yaw to them; with 3e-4 / 1e-4 / 1e-4 the mean errors fell at every stage on
-# both drives. That was before K followed the rounded resize; since, the filtered yaw on the test drive rises
-# again at e4 and e5 (2.8° → 3.3°; README), but not on the validation drive, where the errors fall at every
+# both drives. That was before K followed the rounded resize; after it, with the draws before they were seeded
+# by (seed, epoch, frame), the filtered yaw on the test drive rose again at e4 and e5 (2.8° → 3.3°), but not on
+# the validation drive, where the errors fall at every
 # stage (filtered, per-axis means 4.18° … 1.03°, 60 cm; 40 passes). It is not the schedule: retrained from e3
 # with e4/e5 at 3e-5 for 800 steps, or at 1e-4 for 300, the test drive ends at 1.456° / 1.455° (against
 # 1.466°) and the validation drive at 1.008° / 0.995°. Every expert adds about -0.3° of yaw on the test drive
 # (filtered yaw bias -1.56° initial, then -1.81, -2.35, -2.59, -2.97, -3.24°): a bias of that street, which the
-# later stages' smaller random errors no longer outweigh.
+# later stages' smaller random errors no longer outweigh. With today's draws the errors fall at every stage on
+# the test drive too (filtered, per-axis means 1.10° / 59 cm, yaw bias -1.39°).
 experts:
   e1: {trainer.max_steps: 2000}
   e2: {trainer.max_steps: 900}
