@@ -53,7 +53,7 @@ from torch import Tensor, nn
 from regnet_pl.cascade import Cascade, Expert
 from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.geometry import decode, se3_inverse
-from regnet_pl.runtime import resolve_device
+from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
 
 __all__ = [
     "FORMATS",
@@ -291,7 +291,7 @@ def _quiet_exporters() -> Iterator[None]:
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
+            warnings.filterwarnings("ignore", message=LEAFSPEC_WARNING, category=FutureWarning)
             warnings.filterwarnings("ignore", message=r"# The axis name: .* will not be used", category=UserWarning)
             yield
     finally:

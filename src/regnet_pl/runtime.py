@@ -6,6 +6,10 @@ import argparse
 
 import torch
 
+# torch 2.13 deprecates a pytree check that Lightning and torch's own exporters still make: the warning says
+# nothing a regnet user can act on (filtered by training.quiet_lightning and export)
+LEAFSPEC_WARNING = r"`isinstance\(treespec, LeafSpec\)` is deprecated"
+
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` → cuda if available else cpu; anything else must be a torch device that exists."""

@@ -21,6 +21,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.models.regnet import RegNet, fit_metrics
+from regnet_pl.runtime import LEAFSPEC_WARNING
 from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
 
@@ -41,8 +42,7 @@ def quiet_lightning() -> Iterator[None]:
     log.addFilter(_LITLOGGER_TIP)
     try:
         with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated",
-                                    category=FutureWarning)
+            warnings.filterwarnings("ignore", message=LEAFSPEC_WARNING, category=FutureWarning)
             yield
     finally:
         log.removeFilter(_LITLOGGER_TIP)
