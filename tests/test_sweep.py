@@ -18,7 +18,16 @@ from optuna.trial import TrialState
 from regnet_pl import sweep as sweep_module
 from regnet_pl.data.decalibration import fixed_decalibrations, write_perturbations
 from regnet_pl.data.synthetic.cli import main as synth_main
-from regnet_pl.sweep import CoverGridSampler, fail_dead_trials, load_sweep, main, open_storage, redact, summarize
+from regnet_pl.sweep import (
+    CoverGridSampler,
+    fail_dead_trials,
+    gpu_shares,
+    load_sweep,
+    main,
+    open_storage,
+    redact,
+    summarize,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "sweeps" / "smoke.yaml"
@@ -262,7 +271,7 @@ def test_preflight_tries_every_choice_and_range_end_regression(work, capsys):
         sweep = smoke_sweep(work / "pre.yaml", work / "data", space=space)
         if message is None:  # a wide but valid range passes; nothing runs here
             from regnet_pl.sweep import preflight
-            preflight(load_sweep(sweep))
+            preflight(load_sweep(sweep), str(work / "pre.journal"))
             continue
         assert run_sweep(work, sweep, "pre") == 2
         assert message in capsys.readouterr().err
@@ -311,6 +320,81 @@ def test_sqlite_is_refused_for_several_workers(work, capsys):
     assert main(["--config", str(sweep), "--storage", "sqlite:///optuna.db", "--workers", "2"]) == 2
     err = capsys.readouterr().err
     assert "SQLite is not safe" in err and "postgresql://" in err
+
+
+def ddp_sweep(path: Path, data_root: Path, strategy: str, **changes) -> Path:
+    """The smoke sweep with every trial on two CPU processes under ``strategy``."""
+    smoke_sweep(path, data_root, **changes)
+    sweep = yaml.safe_load(path.read_text())
+    sweep["fit"]["overrides"].update({"trainer.accelerator": "cpu", "trainer.devices": 2,
+                                      "trainer.strategy": strategy})
+    path.write_text(yaml.safe_dump(sweep, sort_keys=False))
+    return path
+
+
+def test_ddp_trials_that_would_run_the_sweep_again_are_refused_regression(work, capsys):
+    """strategy ddp (Lightning's choice for devices=auto on a multi-GPU machine) started `regnet sweep` again
+    for rank 1, which ran trials of its own: 4 failed trials for n_trials 2, with tracebacks."""
+    sweep = ddp_sweep(work / "ddp.yaml", work / "data", "ddp")
+    assert run_sweep(work, sweep, "ddp") == 2
+    err = capsys.readouterr().err
+    assert "trials on 2 device(s) × 1 node(s): strategy DDPStrategy starts the command again" in err
+    assert "trainer.devices: 1" in err and "ddp_spawn" in err
+    with pytest.raises(KeyError):
+        load(work, "ddp")  # refused before the study was created
+
+
+def test_ddp_spawn_trials_need_an_rdb_storage(work, capsys):
+    sweep = ddp_sweep(work / "spawn_journal.yaml", work / "data", "ddp_spawn")
+    assert run_sweep(work, sweep, "spawn_journal") == 2
+    assert "only through an RDB storage, not the journal file" in capsys.readouterr().err
+
+
+def test_ddp_spawn_trials_take_the_value_of_their_checkpoint_regression(work):
+    """Under ddp_spawn Lightning hands back the best checkpoint's path but not its score, so the trial's
+    value was its last validation's while it named the best checkpoint."""
+    sweep = ddp_sweep(work / "spawn.yaml", work / "data", "ddp_spawn", n_trials=1, pruner={"type": "none"})
+    storage = f"sqlite:///{work / 'spawn.db'}"
+    assert main(["--config", str(sweep), "--storage", storage, "--study-name", "spawn",
+                 "--tracking-uri", tracking(work)]) == 0
+    (trial,) = optuna.load_study(study_name="spawn", storage=storage).trials
+    assert trial.state == TrialState.COMPLETE
+    assert len(trial.intermediate_values) == 2  # the pruning callback reported both validations
+    assert trial.value == min(trial.intermediate_values.values())
+    assert trial.user_attrs["last_value"] == trial.intermediate_values[1]
+    assert Path(trial.user_attrs["checkpoint"]).is_file()
+    _, (child,) = runs(work, "spawn")
+    assert child.info.status == "FINISHED" and "val/rotation_mae_deg" in child.data.metrics
+
+
+def test_gpu_shares():
+    assert gpu_shares([], 3) == [None, None, None]
+    assert gpu_shares(["0", "1", "2", "3"], 2) == ["0,1", "2,3"]
+    assert gpu_shares(["0", "1", "2"], 2) == ["0", "1"]  # equal shares: the third GPU stays idle
+    assert gpu_shares(["4", "6"], 3) == ["4", "6", "4"]
+    assert gpu_shares(["GPU-a"], 1) == ["GPU-a"]
+
+
+def test_workers_get_their_share_of_the_gpus(monkeypatch, capsys):
+    started = []
+
+    class Popen:
+        def __init__(self, cmd, env):
+            started.append((cmd[cmd.index("--worker-index") + 1], env.get("CUDA_VISIBLE_DEVICES")))
+
+        def wait(self):
+            return 0
+
+    monkeypatch.setattr(sweep_module.subprocess, "Popen", Popen)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,3,5,7")
+    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent") == 0
+    assert started == [("0", "2,3"), ("1", "5,7")]
+    assert "worker 1 on GPU 5,7" in capsys.readouterr().err
+    started.clear()
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
+    monkeypatch.setattr(sweep_module.torch.cuda, "device_count", lambda: 0)
+    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent") == 0
+    assert started == [("0", None), ("1", None)]  # no GPU: the workers inherit the environment
 
 
 def _malformed(raw: dict, key: str, value) -> dict:

@@ -43,9 +43,11 @@ from typing import Any, NoReturn
 import mlflow
 import optuna
 import sqlalchemy.exc
+import torch
 import yaml
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher
 from mlflow.exceptions import MlflowException
 from optuna.distributions import CategoricalDistribution
 from optuna.storages.journal import JournalFileBackend
@@ -512,7 +514,34 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
     return args
 
 
-def preflight(sweep: Sweep) -> None:
+def check_distributed(sweep: Sweep, trainer: Trainer, storage: str) -> None:
+    """Refuse trials on several devices that cannot run inside this process (the sweep's own).
+
+    Lightning's ``ddp`` (and ``auto`` on a multi-GPU machine) starts the whole command again for every
+    rank, so each rank ran a sweep of its own with trials of other values; a cluster launcher
+    (``num_nodes`` > 1) does the same. ``ddp_spawn`` runs only the fit in its processes, and Optuna's
+    pruning callback follows such a trial only through an RDB storage.
+    """
+    if trainer.world_size <= 1:
+        return
+    where = f"{sweep.path}: trials on {trainer.num_devices} device(s) × {trainer.num_nodes} node(s)"
+    one_device = ("set trainer.devices: 1 in fit.overrides and run trials side by side with --workers N "
+                  "(each worker gets its share of the GPUs)")
+    if trainer.num_nodes > 1:
+        raise ValueError(f"{where}: a sweep runs its trials in its own process; for several machines run one "
+                         f"`regnet sweep` per machine on one PostgreSQL study instead, or {one_device}")
+    if not isinstance(trainer.strategy.launcher, _MultiProcessingLauncher):
+        raise ValueError(f"{where}: strategy {type(trainer.strategy).__name__} starts the command again on "
+                         f"every rank, and each rank would run a sweep of its own; {one_device}, or set "
+                         f"trainer.strategy: ddp_spawn with an RDB storage (--storage sqlite:///optuna.db, "
+                         f"postgresql://…)")
+    if "://" not in storage:
+        raise ValueError(f"{where}: Optuna's pruning callback follows a DDP trial only through an RDB storage, "
+                         f"not the journal file {storage}: --storage sqlite:///optuna.db (one worker) or "
+                         f"postgresql://…")
+
+
+def preflight(sweep: Sweep, storage: str) -> None:
     """Build the first point's fit (model, data, trainer) and open its drives, then the fit of every other
     choice and range end, one dimension at a time: config errors surface once, before any trial."""
     first: dict[str, Any] = {}
@@ -528,6 +557,7 @@ def preflight(sweep: Sweep) -> None:
         except Exception as err:  # whatever stops this fit would fail every trial
             raise ValueError(f"{sweep.path}: the fit config of the first trial is rejected: "
                              f"{type(err).__name__}: {err}") from None
+        check_distributed(sweep, cli.trainer, storage)
         for name, p in sweep.space.items():
             for value in p.extremes()[1:]:
                 try:
@@ -596,10 +626,11 @@ class Objective:
                         else "does it validate (data.val, trainer.limit_val_batches, trainer.max_epochs)?")
                 raise ValueError(f"trial {trial.number}: the fit logged no {self.sweep.metric}: {hint}")
             ckpt = cli.trainer.checkpoint_callback
-            if ckpt is not None and ckpt.monitor == self.sweep.metric and ckpt.best_model_score is not None:
+            best_score = None if ckpt is None or ckpt.monitor != self.sweep.metric else _best_score(ckpt)
+            if best_score is not None:
                 # the trial's value is that of the checkpoint it names, not of its last validation
                 trial.set_user_attr("last_value", float(value))
-                value = ckpt.best_model_score
+                value = best_score
             if not math.isfinite(float(value)):
                 raise ValueError(f"trial {trial.number}: {self.sweep.metric} is {float(value)} (diverged?)")
             best = ckpt.best_model_path if ckpt is not None else ""
@@ -620,6 +651,21 @@ class Objective:
         finally:
             self.client.set_tag(run_id, "optuna.state", state)
             self.client.set_terminated(run_id, status)
+
+
+def _best_score(ckpt: ModelCheckpoint) -> float | None:
+    """The monitored value of the checkpoint's best model, None if it kept none."""
+    if ckpt.best_model_score is not None:
+        return float(ckpt.best_model_score)
+    if not ckpt.best_model_path or not Path(ckpt.best_model_path).is_file():
+        return None
+    # ddp_spawn hands the path of rank 0's best checkpoint back to this process, not its score: that
+    # checkpoint holds the score in its ModelCheckpoint state
+    state = torch.load(ckpt.best_model_path, map_location="cpu", weights_only=True, mmap=True)
+    for callback in state.get("callbacks", {}).values():
+        if callback.get("best_model_path") == ckpt.best_model_path and callback.get("best_model_score") is not None:
+            return float(callback["best_model_score"])
+    return None
 
 
 def _worker_exited(worker: str) -> bool:
@@ -813,13 +859,37 @@ def _worker_seed(sweep: Sweep, seed: int | None, index: int) -> int | None:
     return None if base is None else base + index
 
 
+def gpu_shares(visible: Sequence[str], workers: int) -> list[str | None]:
+    """Each worker's ``CUDA_VISIBLE_DEVICES`` among the GPU ids ``visible``: equal blocks when there are at
+    least as many GPUs as workers (a remainder stays idle, so every trial trains on as many), else one GPU
+    each, round robin; None (inherit) without GPUs."""
+    if not visible:
+        return [None] * workers
+    if len(visible) < workers:
+        return [visible[i % len(visible)] for i in range(workers)]
+    k = len(visible) // workers
+    return [",".join(visible[i * k:(i + 1) * k]) for i in range(workers)]
+
+
+def _visible_gpus() -> list[str]:
+    if "CUDA_VISIBLE_DEVICES" in os.environ:
+        return [d.strip() for d in os.environ["CUDA_VISIBLE_DEVICES"].split(",") if d.strip()]
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
 def _spawn(argv: list[str], workers: int, parent_id: str) -> int:
-    env = dict(os.environ)
+    base = dict(os.environ)
     # N workers share the cores instead of each starting one thread per core
-    env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
-    procs = [subprocess.Popen([sys.executable, "-m", "regnet_pl", "sweep", *argv, "--workers", "1",
-                               "--parent-run-id", parent_id, "--worker-index", str(i)], env=env)
-             for i in range(workers)]
+    base.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
+    procs = []
+    for i, gpus in enumerate(gpu_shares(_visible_gpus(), workers)):
+        env = dict(base)
+        if gpus is not None:
+            # with Lightning's devices=auto every worker would take every GPU
+            env["CUDA_VISIBLE_DEVICES"] = gpus
+            print(f"regnet sweep: worker {i} on GPU {gpus}", file=sys.stderr)
+        procs.append(subprocess.Popen([sys.executable, "-m", "regnet_pl", "sweep", *argv, "--workers", "1",
+                                       "--parent-run-id", parent_id, "--worker-index", str(i)], env=env))
     try:
         codes = [p.wait() for p in procs]
     except KeyboardInterrupt:
@@ -874,7 +944,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({type(err).__name__}: {reason})", file=sys.stderr)
         return 2
     try:
-        preflight(sweep)
+        preflight(sweep, storage)
     except ValueError as err:
         print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
