@@ -517,7 +517,7 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
 def check_distributed(sweep: Sweep, trainer: Trainer, storage: str) -> None:
     """Refuse trials on several devices that cannot run inside this process (the sweep's own).
 
-    Lightning's ``ddp`` (and ``auto`` on a multi-GPU machine) starts the whole command again for every
+    Lightning's ``ddp`` (also its choice for ``devices: auto`` on a multi-GPU machine) starts the whole command again for every
     rank, so each rank ran a sweep of its own with trials of other values; a cluster launcher
     (``num_nodes`` > 1) does the same. ``ddp_spawn`` runs only the fit in its processes, and Optuna's
     pruning callback follows such a trial only through an RDB storage.
@@ -885,7 +885,7 @@ def _spawn(argv: list[str], workers: int, parent_id: str) -> int:
     for i, gpus in enumerate(gpu_shares(_visible_gpus(), workers)):
         env = dict(base)
         if gpus is not None:
-            # with Lightning's devices=auto every worker would take every GPU
+            # the inherited set made every worker's first device (trainer.devices: 1) GPU 0
             env["CUDA_VISIBLE_DEVICES"] = gpus
             print(f"regnet sweep: worker {i} on GPU {gpus}", file=sys.stderr)
         procs.append(subprocess.Popen([sys.executable, "-m", "regnet_pl", "sweep", *argv, "--workers", "1",
