@@ -350,6 +350,7 @@ def test_ddp_spawn_trials_need_an_rdb_storage(work, capsys):
     assert "only through an RDB storage, not the journal file" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two gloo processes per trial, like test_training_cli's DDP fit
 def test_ddp_spawn_trials_take_the_value_of_their_checkpoint_regression(work):
     """Under ddp_spawn Lightning hands back the best checkpoint's path but not its score, so the trial's
     value was its last validation's while it named the best checkpoint."""
