@@ -49,7 +49,8 @@ experts:
 
 # every expert after e1 starts from the weights of the one before (regnet experts --warm-start): trained
 # from scratch for 800 steps, e4 and e5 collapse to a constant output (val/loss flat at the zero-prediction
-# level), because the network's Xavier init attenuates the signal ~600x by fc1
+# level), because the network's Xavier init (PyTorch's Glorot, conf/demo_fit.yaml) attenuates the signal: at init
+# fc1's input has 3.6e-4x the network input's RMS (models/nin.py)
 warm_start: true
 
 out_dir: runs/demo   # experts in runs/demo/experts/<expert>/, cascades and results.json in runs/demo/

@@ -4,8 +4,9 @@
 # Set data.root to your KITTI raw folder (the one holding 2011_09_26/, 2011_09_30/).
 # Two differences from the paper, both a flag away: it starts the RGB stream from NiN ImageNet weights, which
 # regnet-pl never downloads (`--model.rgb_weights FILE`, docs/pretrained.md), and initialises the rest with
-# Xavier (`--model.init xavier`); here both streams start from the project's Kaiming default, because with
-# Xavier from-scratch experts stayed at the zero-prediction loss for hundreds of steps (models/nin.py).
+# Caffe's Xavier (`--model.init caffe_xavier`); here both streams start from the project's Kaiming default,
+# because with PyTorch's Xavier (`xavier`) from-scratch experts stayed at the zero-prediction loss for hundreds
+# of steps, and Caffe's shrinks the signal at every layer too (models/nin.py).
 seed_everything: 0
 model:
   representation: dual_quaternion

@@ -138,6 +138,19 @@ def test_xavier_initialisation():
         assert (layer.bias == 0).all()
 
 
+def test_caffe_xavier_initialisation_is_caffes_xavierfiller():
+    """The paper's Xavier (Caffe's XavierFiller, variance_norm FAN_IN): U(±√(3/fan_in)); `xavier` is Glorot's."""
+    net = RegNetNetwork(8, input_size=SMALL, width=0.5, init="caffe_xavier")
+    for layer in (m for m in net.modules() if isinstance(m, nn.Conv2d | nn.Linear)):
+        fan_in, _ = nn.init._calculate_fan_in_and_fan_out(layer.weight)
+        bound = math.sqrt(3.0 / fan_in)
+        w = layer.weight.detach().double()
+        assert w.abs().max() <= bound
+        if w.numel() >= 2000:  # uniform(-b, b) has std b/√3 = 1/√fan_in
+            assert abs(w.std().item() * math.sqrt(fan_in) - 1) < 0.1, layer
+        assert (layer.bias == 0).all()
+
+
 def test_kaiming_initialisation():
     net = RegNetNetwork(8, input_size=SMALL, width=0.5)
     for layer in (m for m in net.modules() if isinstance(m, nn.Conv2d | nn.Linear)):
@@ -163,11 +176,12 @@ def _fc1_input_rms(init: str) -> float:
 def test_regression_xavier_init_attenuates_signal_before_fc1():
     # Xavier shrank the signal ~600× by fc1, so from-scratch experts learned nothing for hundreds of steps
     assert _fc1_input_rms("xavier") < 0.05
+    assert _fc1_input_rms("caffe_xavier") < 0.05
     assert 0.1 < _fc1_input_rms("kaiming") < 10
 
 
 def test_unknown_init_is_refused():
-    with pytest.raises(ValueError, match="init must be one of kaiming, xavier"):
+    with pytest.raises(ValueError, match="init must be one of kaiming, xavier, caffe_xavier"):
         RegNetNetwork(8, input_size=SMALL, init="orthogonal")
 
 

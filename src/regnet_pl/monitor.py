@@ -1,6 +1,7 @@
 """``regnet monitor``: watch a rig's calibration online and flag when it drifts out of tolerance.
 
-The paper's "monitor and correct calibration errors online" (Sec. IV-C): frames are streamed in order
+The paper's "monitor and correct calibration errors online" (Sec. I; the two-network online scenario of
+Sec. IV-C, the moving average or sliding window filter of Sec. V): frames are streamed in order
 through the online cascade (``conf/cascade/online.yaml``, the two smallest experts) from one initial
 calibration H_init (``--init``; default: the data folder's own), and a sliding-window filter
 (:class:`regnet_pl.filtering.OnlineFilter`: a moving average by default, or a sliding median) combines the

@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
 from regnet_pl.data.files import atomic_write_bytes, check_output_path
-from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, nin_stream, rgb_convs
+from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.training import quiet_lightning
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
@@ -76,11 +76,7 @@ class DepthPretext(L.LightningModule):
                                    if isinstance(m, NiNBlock))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
-                if init == "xavier":
-                    nn.init.xavier_uniform_(m.weight)
-                else:
-                    is_head = any(m is h for h in self.heads)
-                    nn.init.kaiming_normal_(m.weight, nonlinearity="linear" if is_head else "relu")
+                init_weight(m.weight, init, relu_follows=not any(m is h for h in self.heads))
                 nn.init.zeros_(m.bias)
         self.register_buffer("rgb_mean", torch.as_tensor(rgb_mean, dtype=torch.float32).reshape(1, 3, 1, 1))
 

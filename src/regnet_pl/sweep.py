@@ -517,8 +517,8 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
 def check_distributed(sweep: Sweep, trainer: Trainer, storage: str) -> None:
     """Refuse trials on several devices that cannot run inside this process (the sweep's own).
 
-    Lightning's ``ddp`` (also its choice for ``devices: auto`` on a multi-GPU machine) starts the whole command again for every
-    rank, so each rank ran a sweep of its own with trials of other values; a cluster launcher
+    Lightning's ``ddp`` (also its choice for ``devices: auto`` on a multi-GPU machine) starts the whole
+    command again for every rank, so each rank ran a sweep of its own with trials of other values; a cluster launcher
     (``num_nodes`` > 1) does the same. ``ddp_spawn`` runs only the fit in its processes, and Optuna's
     pruning callback follows such a trial only through an RDB storage.
     """

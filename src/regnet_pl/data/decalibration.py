@@ -1,7 +1,8 @@
 """Random decalibrations φ (the paper's training strategy, Sec. III-A) and perturbation CSV files.
 
 φ acts in the LiDAR frame: ``H_init = H_gt @ φ``. Each of the six parameters (roll, pitch, yaw about the
-LiDAR x, y, z axes; x, y, z translation in metres) is drawn uniformly in ``[-max, max]``, as in the paper.
+LiDAR x, y, z axes; x, y, z translation in metres) is drawn uniformly in ``[-max, max]``: the paper gives
+the ranges ("random decalibrations in the range of [-1.5 m, 1.5 m] and [-20°, 20°]") but not the distribution.
 
 A perturbation CSV fixes the draws so two runs — or two projects — evaluate on exactly the same
 decalibrations. Its header is ``id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m``, one decalibration per row.

@@ -25,12 +25,18 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   BatchNorm2d between every convolution and its ReLU, a departure from the paper: it keeps every ReLU's input
   centred, so a stream's channels cannot all go negative on every image (the dead RGB stream of the CPU
   benchmarks; with it the accuracy bench's cascade uses the camera, README).
-* Initialisation (``init``): ``"kaiming"`` (default) draws every weight followed by a ReLU from
-  He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), biases zero, so activations
-  keep their scale through the 14 layers; ``"xavier"`` (Glorot uniform, Caffe's ``xavier``) shrinks
-  them by ~600× at fc1 at init, and from-scratch experts then stay at the zero-prediction loss for
-  hundreds of steps. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the RGB stream with NiN
-  ImageNet weights.
+* ReLU placement: the paper adds one "after each convolutional layer but the last"; we read "the last"
+  as the network's last layer (fc2), so the last fusion convolution has a ReLU too.
+* Initialisation (``init``), biases zero: ``"kaiming"`` (default) draws every weight followed by a ReLU
+  from He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), so activations keep their
+  scale through the 18 convolutions and 2 FC layers of a path; ``"caffe_xavier"`` is the paper's (Caffe's
+  XavierFiller with its default fan-in norm: U(±√(3/fan_in)), variance 1/fan_in, no ReLU gain);
+  ``"xavier"`` is PyTorch's (Glorot uniform, variance 2/(fan_in + fan_out)). Without the ReLU gain both
+  shrink the signal at every layer: at init, fc1's input has 0.99× the network input's RMS with
+  ``"kaiming"``, 1.1e-3× with ``"caffe_xavier"`` and 3.6e-4× with ``"xavier"`` (``cpu_small``; 1.8×,
+  3.5e-3×, 5.8e-4× at full size), and from-scratch experts with ``"xavier"`` stayed at the
+  zero-prediction loss for hundreds of steps. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the
+  RGB stream with NiN ImageNet weights.
 
 Tensors: image B×3×H×W (RGB), depth B×1×H×W (inverse depth, 1/m), both already mean-adjusted; output
 B×D float. The FC input size depends on the input size, so a network is built for one (H, W).
@@ -52,8 +58,19 @@ CAFFE_RGB_LAYERS: tuple[tuple[str, str, str], ...] = (
     ("conv3", "cccp5", "cccp6"),
 )
 INPUT_CONVENTIONS: tuple[str, ...] = ("caffe_bgr_255", "rgb_01")
-INITS: tuple[str, ...] = ("kaiming", "xavier")
+INITS: tuple[str, ...] = ("kaiming", "xavier", "caffe_xavier")
 NORMS: tuple[str, ...] = ("none", "batch")
+
+
+def init_weight(weight: torch.Tensor, init: str, relu_follows: bool = True) -> None:
+    """Draw a convolution's or FC layer's weight in place by ``init`` (one of :data:`INITS`)."""
+    if init == "xavier":
+        nn.init.xavier_uniform_(weight)
+    elif init == "caffe_xavier":
+        # kaiming_uniform_ without gain is U(±√(3/fan_in)), Caffe's XavierFiller (variance_norm FAN_IN)
+        nn.init.kaiming_uniform_(weight, mode="fan_in", nonlinearity="linear")
+    else:
+        nn.init.kaiming_normal_(weight, mode="fan_in", nonlinearity="relu" if relu_follows else "linear")
 
 # (out_channels, kernel, stride, padding) of the three NiN ImageNet blocks kept per stream.
 _STREAM_BLOCKS: tuple[tuple[int, int, int, int], ...] = ((96, 11, 4, 0), (256, 5, 1, 2), (384, 3, 1, 1))
@@ -251,12 +268,7 @@ class RegNetNetwork(nn.Module):
             if isinstance(m, nn.BatchNorm2d):
                 m.reset_parameters()
             if isinstance(m, nn.Conv2d | nn.Linear):
-                if self.init == "xavier":
-                    nn.init.xavier_uniform_(m.weight)
-                else:
-                    # fc2 is the only layer without a ReLU after it
-                    gain = "linear" if m is self.fc2 else "relu"
-                    nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity=gain)
+                init_weight(m.weight, self.init, relu_follows=m is not self.fc2)  # fc2: the one without
                 nn.init.zeros_(m.bias)
 
     def forward(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:

@@ -75,7 +75,7 @@ class RegNet(L.LightningModule):
     max_rotation_deg, max_translation_m: the expert's decalibration range (degrees, metres).
     input_size: network input (height, width) in pixels.
     width, depth_width: channel multipliers (1.0 / 0.5 = the paper's network; smaller for CPU runs).
-    init: weight initialisation, ``"kaiming"`` or ``"xavier"`` (see :mod:`regnet_pl.models.nin`).
+    init: weight initialisation, ``"kaiming"``, ``"xavier"`` or ``"caffe_xavier"`` (see :mod:`regnet_pl.models.nin`).
     lr, betas, eps: Adam settings (paper: 1e-5, (0.9, 0.999), 1e-8, fixed learning rate).
     rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
         :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = ``init`` only.
