@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from scipy import stats
+from scipy.spatial.transform import Rotation
 
 from regnet_pl.data.decalibration import (
     fixed_decalibrations,
@@ -30,12 +32,25 @@ def test_sampler_bounds_and_uniformity(max_rot, max_t):
     assert torch.corrcoef(u.T).sub(torch.eye(6, dtype=torch.float64)).abs().max() < 0.05
 
 
-def test_sampled_transforms_carry_the_sampled_parameters():
-    g = torch.Generator().manual_seed(3)
-    phis = sample_decalibration(500, 20.0, 1.5, g)
-    params = se3_to_params(phis)
-    assert params[:, :3].abs().max() <= math.radians(20.0) + 1e-12
-    assert params[:, 3:].abs().max() <= 1.5
+def _oracle_T(params: np.ndarray) -> np.ndarray:
+    """φ from [roll, pitch, yaw, x, y, z], built by scipy: R = Rz(yaw)·Ry(pitch)·Rx(roll) (extrinsic xyz)."""
+    T = np.tile(np.eye(4), (len(params), 1, 1))
+    T[:, :3, :3] = Rotation.from_euler("xyz", params[:, :3]).as_matrix()
+    T[:, :3, 3] = params[:, 3:]
+    return T
+
+
+@pytest.mark.parametrize("max_rot,max_t", [(20.0, 1.5), (1.0, 0.1)])
+def test_sampled_transforms_carry_the_sampled_parameters(max_rot, max_t):
+    phis = sample_decalibration(500, max_rot, max_t, torch.Generator().manual_seed(3))
+    params = sample_params(500, max_rot, max_t, torch.Generator().manual_seed(3))  # the same draws
+    assert phis.shape == (500, 4, 4) and phis.dtype == torch.float64
+    np.testing.assert_allclose(phis.numpy(), _oracle_T(params.numpy()), atol=1e-12, rtol=0)
+    torch.testing.assert_close(se3_to_params(phis), params, atol=1e-12, rtol=0)  # the parameters round-trip
+    assert params[:, :3].abs().max() <= math.radians(max_rot)
+    assert params[:, 3:].abs().max() <= max_t
+    # the perturbations of a seed are the sampler's draws from a generator with that seed
+    torch.testing.assert_close(fixed_decalibrations(500, max_rot, max_t, seed=3), phis, atol=0, rtol=0)
 
 
 def test_same_seed_same_perturbations_other_seed_other():

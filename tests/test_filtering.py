@@ -101,12 +101,27 @@ def test_filters_work_relative_to_the_reference_not_on_raw_euler_angles():
     assert pose_error(naive, T_REF)["angle_deg"] > 1.0
 
 
-def test_batched_leading_dimensions():
-    phis = torch.stack([_T(1, 2, 3, 0.1, 0.2, 0.3), _T(2, 3, 4, 0.2, 0.3, 0.4), _T(3, 4, 5, 0.3, 0.4, 0.5)])
-    T_hat = _estimates(phis).expand(2, 4, 3, 4, 4)
-    out = filter_estimates(T_hat, T_REF.expand(2, 4, 4, 4), "median")
-    assert out.shape == (2, 4, 4, 4)
-    torch.testing.assert_close(out[1, 2], filter_estimates(_estimates(phis), T_REF, "median"))
+@pytest.mark.parametrize("method", ["median", "mean"])
+def test_batched_leading_dimensions(method):
+    """P×S batches as the evaluation protocol filters them: each item its own φ̂_i and its own T_ref, and every
+    output is the filter of that item alone (an item paired with another's T_ref or frames would show)."""
+    g = torch.Generator().manual_seed(0)
+    P, S, F = 2, 4, 5
+    scale = torch.tensor([0.2, 0.2, 0.2, 0.5, 0.5, 0.5], dtype=torch.float64)
+    T_ref = T_REF @ params_to_se3((torch.rand(P, S, 6, generator=g, dtype=torch.float64) * 2 - 1) * scale)
+    phis = params_to_se3((torch.rand(P, S, F, 6, generator=g, dtype=torch.float64) * 2 - 1) * scale)
+    T_hat = T_ref.unsqueeze(-3) @ se3_inverse(phis)
+    out = filter_estimates(T_hat, T_ref, method)
+    assert out.shape == (P, S, 4, 4) and out.dtype == torch.float64
+    reduce = {"median": median_se3, "mean": mean_se3}[method]
+    for i in range(P):
+        for j in range(S):
+            alone = filter_estimates(T_hat[i, j], T_ref[i, j], method)
+            torch.testing.assert_close(out[i, j], alone, atol=1e-12, rtol=0)
+            torch.testing.assert_close(out[i, j], T_ref[i, j] @ se3_inverse(reduce(phis[i, j])), atol=1e-12, rtol=0)
+    # the items differ, so a mix-up could not pass unseen
+    flat = out.reshape(-1, 16)
+    assert torch.cdist(flat, flat).add(torch.eye(P * S, dtype=torch.float64)).min() > 1e-2
 
 
 def test_estimated_decalibrations_invert_the_correction():

@@ -64,13 +64,60 @@ def test_compose_and_inverse_identities(a, b):
     np.testing.assert_allclose(g.se3_compose(A, B).numpy(), oracle_T(a) @ oracle_T(b), atol=1e-12)
 
 
+def unit_quaternion_strategy():
+    """Unit quaternions (w, x, y, z) from four floats, kept away from the zero vector."""
+    return st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda v: np.linalg.norm(v) > 0.1).map(
+        lambda v: np.asarray(v) / np.linalg.norm(v))
+
+
+def oracle_R(q) -> np.ndarray:
+    w, x, y, z = q
+    return Rotation.from_quat([x, y, z, w]).as_matrix()  # scipy is scalar last
+
+
+@settings(max_examples=60, deadline=None)
+@given(unit_quaternion_strategy(), unit_quaternion_strategy())
+def test_quaternion_multiply_is_rotation_composition(a, b):
+    """The Hamilton product composes rotations: R(a ⊗ b) = R(a) · R(b) (the reverse order gives R(b) · R(a))."""
+    ab = g.quaternion_multiply(torch.from_numpy(a), torch.from_numpy(b))
+    np.testing.assert_allclose(ab.norm().item(), 1.0, atol=1e-12)
+    np.testing.assert_allclose(oracle_R(ab.numpy()), oracle_R(a) @ oracle_R(b), atol=1e-12)
+    np.testing.assert_allclose(g.quaternion_to_matrix(ab).numpy(), oracle_R(a) @ oracle_R(b), atol=1e-12)
+    # the conjugate inverts: a ⊗ a* = 1
+    np.testing.assert_allclose(g.quaternion_multiply(torch.from_numpy(a), g.quaternion_conjugate(torch.from_numpy(a)))
+                               .numpy(), [1.0, 0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_quaternion_multiply_hand_computed():
+    one, i, j, k = torch.eye(4, dtype=torch.float64)
+    qm = g.quaternion_multiply
+    for x, y, expected in [(i, j, k), (j, k, i), (k, i, j), (j, i, -k), (k, j, -i), (i, k, -j),
+                           (i, i, -one), (j, j, -one), (k, k, -one), (one, k, k), (k, one, k)]:
+        torch.testing.assert_close(qm(x, y), expected, atol=0, rtol=0)
+    # (1 + 2i + 3j + 4k)(5 + 6i + 7j + 8k) = -60 + 12i + 30j + 24k, written out by hand
+    a = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    b = torch.tensor([5.0, 6.0, 7.0, 8.0], dtype=torch.float64)
+    torch.testing.assert_close(qm(a, b), torch.tensor([-60.0, 12.0, 30.0, 24.0], dtype=torch.float64), atol=0, rtol=0)
+    torch.testing.assert_close(qm(b, a), torch.tensor([-60.0, 20.0, 14.0, 32.0], dtype=torch.float64), atol=0, rtol=0)
+    # leading dimensions broadcast
+    assert qm(torch.stack([a, b])[:, None], torch.stack([a, b, a])).shape == (2, 3, 4)
+
+
 @settings(max_examples=60, deadline=None)
 @given(params_strategy(180.0, 10.0))
 def test_dual_quaternion_matches_definition(params):
     T = as_T(params)
     p, q = g.dual_quaternion_from_se3(T)
-    # oracle: q = ½ t ⊗ p with the quaternion product written out by scipy's composition
+    # oracle: p is scipy's quaternion up to sign (ours has w >= 0); q = ½ (0, t) ⊗ p written out for p = (w, v):
+    # ½ (0, t) ⊗ (w, v) = ½ (-t·v, w t + t × v)
     t = np.asarray(params[3:])
+    x, y, z, w = Rotation.from_euler("xyz", params[:3]).as_quat()
+    oracle_p = np.array([w, x, y, z])
+    assert p[0] >= 0
+    assert min(np.abs(p.numpy() - oracle_p).max(), np.abs(p.numpy() + oracle_p).max()) < 1e-12
+    w, v = p[0].item(), p[1:].numpy()
+    oracle_q = 0.5 * np.concatenate([[-t @ v], w * t + np.cross(t, v)])
+    np.testing.assert_allclose(q.numpy(), oracle_q, atol=1e-12)
     assert abs(float((p * q).sum())) < 1e-12  # unit dual quaternion: p ⟂ q
     np.testing.assert_allclose(2 * q.norm().item(), np.linalg.norm(t), atol=1e-12)
     torch.testing.assert_close(g.dual_quaternion_to_se3(p, q), T, atol=1e-12, rtol=0)

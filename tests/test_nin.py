@@ -3,6 +3,7 @@ loading."""
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import pytest
@@ -162,14 +163,17 @@ def test_kaiming_initialisation():
         assert (layer.bias == 0).all()
 
 
-def _fc1_input_rms(init: str) -> float:
+def _fc1_input_rms(init: str | None = None, net: nn.Module | None = None) -> float:
+    """fc1's input RMS over the network input's; ``init=None`` builds the default network (no ``init`` passed)."""
     torch.manual_seed(0)
-    net = RegNetNetwork(8, input_size=SMALL, width=0.5, init=init)
+    if net is None:
+        net = RegNetNetwork(8, input_size=SMALL, width=0.5, **({} if init is None else {"init": init}))
     seen = {}
-    net.fc1.register_forward_pre_hook(lambda _m, args: seen.update(x=args[0]))
+    handle = net.fc1.register_forward_pre_hook(lambda _m, args: seen.update(x=args[0]))
     image, depth = _inputs(4, SMALL)
     with torch.no_grad():
         net(image, depth)
+    handle.remove()
     return seen["x"].pow(2).mean().sqrt().item() / torch.cat([image, depth], 1).pow(2).mean().sqrt().item()
 
 
@@ -178,6 +182,17 @@ def test_regression_xavier_init_attenuates_signal_before_fc1():
     assert _fc1_input_rms("xavier") < 0.05
     assert _fc1_input_rms("caffe_xavier") < 0.05
     assert 0.1 < _fc1_input_rms("kaiming") < 10
+    # the fix: Kaiming is the default, of the network and of the LightningModule that builds it
+    from regnet_pl.models.regnet import RegNet
+
+    assert inspect.signature(RegNetNetwork.__init__).parameters["init"].default == "kaiming"
+    assert inspect.signature(RegNet.__init__).parameters["init"].default == "kaiming"
+    assert RegNetNetwork(8, input_size=SMALL, width=0.25).init == "kaiming"
+    assert 0.1 < _fc1_input_rms() < 10
+    torch.manual_seed(0)
+    module = RegNet(input_size=SMALL, width=0.5)
+    assert module.hparams.init == "kaiming" and module.network.init == "kaiming"
+    assert 0.1 < _fc1_input_rms(net=module.network) < 10
 
 
 def test_unknown_init_is_refused():
