@@ -174,7 +174,8 @@ def quick_cascade(tmp_path_factory) -> tuple[Path, Path]:
 
 
 @pytest.mark.parametrize("phi", [[6.0, -5.0, 3.0, 0.1, -0.1, 0.25], [-5.0, 4.0, -4.0, -0.15, 0.1, -0.2]])
-def test_quickly_trained_cascade_reduces_an_injected_decalibration(quick_cascade, tmp_path, capsys, phi):
+def test_quickly_trained_cascade_reduces_the_rotation_of_an_injected_decalibration(quick_cascade, tmp_path, capsys,
+                                                                                   phi):
     cascade, drive = quick_cascade
     out = tmp_path / "out"
     args = ["calibrate", "--cascade", str(cascade), "--data", str(drive), "--out", str(out), "--quiet",
@@ -184,7 +185,8 @@ def test_quickly_trained_cascade_reduces_an_injected_decalibration(quick_cascade
     before, after = summary["reference"]["error_before"], summary["reference"]["error_after"]
     # measured: 8.5° → 2.6° and 7.5° → 1.1-2.4°. This budget learns the rotation only: the translation's
     # trajectory depends on the CPU's float rounding (0.27 → 0.24 m on a Xeon, 0.27 → 0.50 m on an AMD EPYC,
-    # where z went 0.20 → 0.38 m), so it is only held inside the expert's ±0.4 m box
+    # where z went 0.20 → 0.38 m), so it is only held inside the expert's ±0.4 m box, a bound, not a reduction
+    # (the injected translation is at most 0.25 m per axis: a cascade that makes it worse can pass)
     assert after["angle_deg"] < 0.4 * before["angle_deg"]
     assert max(abs(after[f"{c}_m"]) for c in "xyz") < 0.4
     # every frame is read and estimated; the outlier gate may drop one of a weak expert's 16 estimates (it did

@@ -6,15 +6,17 @@ import math
 import shutil
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from regnet_pl.data.datamodule import CalibrationDataModule, scale_intrinsics
-from regnet_pl.data.decalibration import read_perturbations
+from regnet_pl.data.decalibration import read_perturbations, sample_decalibration
 from regnet_pl.data.frame import DataError
+from regnet_pl.data.rig import open_source
 from regnet_pl.geometry import decode, se3_inverse, se3_to_params
-from regnet_pl.projection import project_points
+from regnet_pl.projection import project_inverse_depth, project_points
 
 DRIVE = "2011_09_26/2011_09_26_drive_unknown_sync"
 
@@ -83,11 +85,33 @@ def test_validation_perturbations_fixed_and_written(kitti_sample_root, tmp_path)
 
 
 def test_normalization_statistics(kitti_sample_root):
-    dm = make_dm(kitti_sample_root)
+    """The means over the 4 training samples the seed picks, as training draws them: each frame's camera image
+    as recorded (no photometric jitter, though training jitters), RGB order, at network size; its inverse
+    depth under the decalibration the training generator draws first, densified. Computed here from the
+    frames."""
+    dm = make_dm(kitti_sample_root, photometric=1.0)
     dm.setup("fit")
     norm = dm.normalization
-    assert len(norm["rgb_mean"]) == 3 and all(0.05 < v < 0.95 for v in norm["rgb_mean"])
-    assert 0.0 < norm["depth_mean"][0] < 1.0
+    source = open_source(kitti_sample_root / DRIVE, crop=(370, 1224))
+    picks = np.random.default_rng(0).choice(len(source), size=4, replace=False)  # seed 0, 4 samples
+    generator = torch.Generator().manual_seed(0)  # the training φ stream of seed 0, from its start
+    rgb, depth = [], []
+    for i in picks:
+        frame = source[int(i)]
+        phi = sample_decalibration(1, 10.0, 0.5, generator=generator)[0]
+        image = cv2.resize(frame.image, (306, 92), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+        rgb.append(image.reshape(-1, 3).mean(axis=0))
+        K = torch.from_numpy(scale_intrinsics(frame.K, 0.25, frame.image_size))
+        sparse = project_inverse_depth(torch.from_numpy(frame.points[:, :3]), K,
+                                       torch.from_numpy(frame.T_cam_velo) @ phi, (92, 306), min_depth=1.0)
+        dense = torch.nn.functional.max_pool2d(sparse.double()[None, None], 3, stride=1, padding=1)
+        depth.append(float(dense.mean()))
+    np.testing.assert_allclose(norm["rgb_mean"], np.mean(rgb, axis=0), atol=1e-6, rtol=0)
+    assert norm["depth_mean"] == pytest.approx([np.mean(depth)], abs=1e-6)
+    # the statistics leave the training draws as they were: the first sample gets the first φ
+    torch.testing.assert_close(dm.datasets["train"].draw(0)["phi"],
+                               sample_decalibration(1, 10.0, 0.5, generator=torch.Generator().manual_seed(0))[0],
+                               atol=0, rtol=0)
 
 
 def test_scale_intrinsics_maps_pixel_centres():

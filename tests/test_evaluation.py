@@ -97,6 +97,135 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     assert "results.json" in {a.path for a in client.list_artifacts(run.info.run_id)}
 
 
+CROP = (370, 1224)
+
+
+def _rotation(rpy_deg: np.ndarray) -> np.ndarray:
+    """Rz(yaw)·Ry(pitch)·Rx(roll), written out here (float64), independent of regnet_pl.geometry."""
+    r, p, y = np.radians(rpy_deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _transform(params: np.ndarray) -> np.ndarray:
+    """4×4 from (roll, pitch, yaw °, x, y, z m)."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = _rotation(params[:3]), params[3:]
+    return T
+
+
+def _params(T: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw °, x, y, z m) of a 4×4, the inverse of :func:`_transform` (|pitch| < 90°)."""
+    R = T[:3, :3]
+    rpy = [np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])), np.arctan2(R[1, 0], R[0, 0])]
+    return np.concatenate([np.degrees(rpy), T[:3, 3]])
+
+
+def _expected_stats(residuals: np.ndarray) -> dict[str, float]:
+    """The statistics of N×4×4 residuals inverse(H_gt)·Ĥ, computed here from their definitions."""
+    signed = np.stack([_params(E) for E in residuals])
+    cos = (np.trace(residuals[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    errors = dict(zip(COMPONENTS[:6], np.abs(signed).T, strict=True))
+    errors["angle_deg"] = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    errors["translation_m"] = np.linalg.norm(residuals[:, :3, 3], axis=1)
+    stats = {f"{c}_{f.__name__}": float(f(errors[c])) for c in COMPONENTS for f in (np.mean, np.median)}
+    stats |= {f"{c}_bias": float(b) for c, b in zip(COMPONENTS[:6], signed.mean(axis=0), strict=True)}
+    stats["rotation_axis_mean_deg"] = float(np.mean([errors[c].mean() for c in COMPONENTS[:3]]))
+    stats["translation_axis_mean_m"] = float(np.mean([errors[c].mean() for c in COMPONENTS[3:6]]))
+    for name, angle, translation in SUCCESS:
+        stats[name] = float(np.mean((errors["angle_deg"] < angle) & (errors["translation_m"] < translation)))
+    return stats | {"count": len(residuals)}
+
+
+class ResidualOracle:
+    """An expert that knows the true calibration H and leaves the residual inverse(H)·Ĥ = ``residuals[i]``
+    (4×4) on the i-th frame it is given: φ̂ = inverse(residual) · inverse(H) · T for the projection T."""
+
+    def __init__(self, truth: np.ndarray, residuals: list[np.ndarray], projected: list[torch.Tensor]) -> None:
+        from regnet_pl.cascade import Preprocessing
+
+        self.truth = torch.from_numpy(truth)
+        self.residuals = torch.from_numpy(np.stack(residuals))
+        self.projected, self.seen = projected, 0
+        self.hparams = {"input_size": Preprocessing(CROP, 0.2, 3, 1.0).network_size(CROP)}
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        T = self.projected[-1]
+        E = self.residuals[self.seen : self.seen + len(T)]
+        self.seen += len(T)
+        return torch.linalg.inv(E) @ torch.linalg.inv(self.truth) @ T
+
+
+def test_protocol_stores_and_summarizes_every_stage_pass_and_frame(tiny_synthetic_root, monkeypatch):
+    """Two oracle stages with known, different residuals on every (pass, frame): 4 passes × 2 sequences × 3
+    frames, so that a stage read for another, or a pass/frame or frame/sequence mix-up, changes the numbers;
+    the single-shot statistics and the median filter's estimates are computed here from the residuals."""
+    import regnet_pl.cascade as cascade_module
+    from regnet_pl.cascade import Cascade, Expert, Preprocessing
+    from regnet_pl.data.rig import open_source
+    from regnet_pl.protocol import filtered_estimates, run_protocol, summarize
+
+    sources = [open_source(tiny_synthetic_root / DRIVE.format(d), crop=CROP) for d in (1, 2)]
+    H = sources[0].T_cam_velo
+    assert np.array_equal(sources[1].T_cam_velo, H)  # one rig: one truth for the oracle
+    P, F, sequence = 4, 6, np.array([0, 0, 0, 1, 1, 1])
+    phis = fixed_decalibrations(P, 20, 1.5, seed=5)
+    rng = np.random.default_rng(3)
+    # E[k][p, f]: the residual after stage k (stage 0: H_init = H·φ_p); stage 2 nearer the truth
+    E = [np.broadcast_to(phis.numpy()[:, None], (P, F, 4, 4))]
+    for scale in ([1.0] * 3 + [0.03] * 3, [0.3] * 3 + [0.01] * 3):
+        E.append(np.stack([[_transform(rng.normal(0, scale)) for _ in range(F)] for _ in range(P)]))
+    projected: list[torch.Tensor] = []
+    real = cascade_module.project_inverse_depth
+
+    def spy(points, K, T, *args, **kwargs):
+        projected.append(T.detach().clone().cpu())
+        return real(points, K, T, *args, **kwargs)
+
+    monkeypatch.setattr(cascade_module, "project_inverse_depth", spy)
+    # the protocol prepares each sequence's frames once and runs every pass on them, stage after stage: the
+    # k-th oracle sees sequence 0's frames of pass 0, 1, …, then sequence 1's
+    order = [(p, f) for q in (0, 1) for p in range(P) for f in np.flatnonzero(sequence == q)]
+    oracles = [ResidualOracle(H, [E[k][p, f] for p, f in order], projected) for k in (1, 2)]
+    cascade = Cascade([Expert.from_model(o, Preprocessing(CROP, 0.2, 3, 1.0), name=f"oracle{k}")
+                       for k, o in enumerate(oracles, 1)])
+    run = run_protocol(cascade, sources, phis, batch_size=8, progress=False, fig5_items=0)
+    assert [o.seen for o in oracles] == [P * F, P * F]
+    assert run.T.shape == (P, F, 3, 4, 4) and run.sequence.tolist() == sequence.tolist()
+    # not to 1e-12: the rig's rotation (KITTI's R_rect_00) is orthonormal only to ~5e-8, and the protocol inverts
+    # transforms as rigid ones
+    np.testing.assert_allclose(run.T.numpy(), H @ np.stack(E, axis=2), atol=1e-6, rtol=0)
+
+    T_filtered, gts = filtered_estimates(run, "median")
+    assert T_filtered.shape == (P, 2, 3, 4, 4)
+    np.testing.assert_allclose(gts.numpy(), np.stack([H, H]), atol=0, rtol=0)
+    # the median filter: φ̂_i = inverse(Ĥ_i)·H_init = inverse(E_i)·φ_p, per-parameter median over the
+    # sequence's frames, Ĥ = H_init·inverse(φ̄): residual φ_p·inverse(φ̄)
+    filtered = np.empty((3, P, 2, 4, 4))
+    for k in range(3):
+        for p in range(P):
+            phi_p = phis[p].numpy()
+            for q in (0, 1):
+                estimates = [_params(np.linalg.inv(E[k][p, f]) @ phi_p) for f in np.flatnonzero(sequence == q)]
+                filtered[k, p, q] = phi_p @ np.linalg.inv(_transform(np.median(estimates, axis=0)))
+    np.testing.assert_allclose(T_filtered.numpy(), H @ filtered.transpose(1, 2, 0, 3, 4), atol=1e-6, rtol=0)
+
+    stages = summarize(run, (T_filtered, gts))
+    assert [s["name"] for s in stages] == ["initial", "oracle1", "oracle2"]
+    for k, stage in enumerate(stages):
+        for mode, residuals in (("single", E[k].reshape(-1, 4, 4)), ("filtered", filtered[k].reshape(-1, 4, 4))):
+            expected = _expected_stats(residuals)
+            assert set(stage[mode]) == set(expected)
+            for key, value in expected.items():
+                assert stage[mode][key] == pytest.approx(value, rel=1e-6, abs=1e-6), (k, mode, key)
+    # the residuals are such that every stage differs, so a stage read for another cannot pass
+    assert len({s["single"]["angle_deg_mean"] for s in stages}) == 3
+    assert 0 < stages[1]["single"]["success_2deg_5cm"] < stages[2]["single"]["success_2deg_5cm"]
+    assert stages[1]["filtered"]["angle_deg_mean"] < stages[1]["single"]["angle_deg_mean"]
+
+
 def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(trained, tmp_path, monkeypatch,
                                                                              capsys):
     """MLflow was logged before --out was written: a tracking server lost during an hour of evaluation lost the

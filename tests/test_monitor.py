@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 import regnet_pl.cascade as cascade_module
-from regnet_pl.calibrate import transform_from_params
+from regnet_pl.calibrate import AXES, transform_from_params
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.rig import open_source
@@ -319,6 +320,48 @@ def test_monitor_command_exit_codes_and_log(cascade_file, drive, tmp_path, capsy
     assert rc == 3
     assert err.startswith("DECALIBRATION frame 1 (2011_09_26_drive_0001/0000000001): ")
     assert "injected step at frame 2" in out
+
+
+def test_monitor_command_injects_its_step_from_the_frame_on(drive, tmp_path, monkeypatch, capsys):
+    """--inject-step 2 …: frames 0-1 keep the calibration T, frames 2 on carry T·inverse(φ). The exact expert
+    (given each frame's true calibration as the command reads it) makes the logged φ̄ that of the truth: 0,
+    then half the step while the window of 2 straddles it, then φ; a huge tolerance, so nothing flags."""
+    import csv
+
+    import regnet_pl.monitor as monitor_module
+
+    step = [1.0, 0.0, 0.0, 0.1, 0.0, 0.0]
+    cascade, recording = oracle_setup(monkeypatch, open_source(drive, crop=CROP))
+    oracle = recording.oracle
+    real_load = monitor_module.load_frames
+
+    def load_frames(source, indices, data=None):
+        frames = real_load(source, indices, data)
+        oracle.truths += [f.T_cam_velo for f in frames]
+        return frames
+
+    monkeypatch.setattr(monitor_module, "load_frames", load_frames)
+    monkeypatch.setattr(monitor_module, "Cascade", SimpleNamespace(from_yaml=lambda *args, **kwargs: cascade))
+    log = tmp_path / "log.csv"
+    rc = main(["monitor", "--cascade", str(tmp_path / "oracle.yaml"), "--data", str(drive), "--max-frames", "5",
+               "--window", "2", "--tolerance-deg", "90", "--tolerance-m", "10", "--csv", str(log), "--quiet",
+               "--inject-step", "2", *map(str, step)])
+    out, err = capsys.readouterr()
+    assert rc == EXIT_OK and "DECALIBRATION" not in err
+    T = open_source(drive, crop=CROP).T_cam_velo
+    moved = T @ np.linalg.inv(transform_from_params(step))
+    assert len(oracle.truths) == 5
+    for index, truth in enumerate(oracle.truths):
+        np.testing.assert_allclose(truth, T if index < 2 else moved, atol=1e-12, rtol=0, err_msg=f"frame {index}")
+    rows = list(csv.DictReader(log.read_text().splitlines()))
+    assert [int(r["index"]) for r in rows] == [0, 1, 2, 3, 4]
+    logged = np.array([[float(r[a]) for a in AXES] for r in rows])
+    half = [0.5, 0, 0, 0.05, 0, 0]  # the mean of φ̂ = I (frame 1) and φ (frame 2): Rx(0.5°), x 5 cm
+    np.testing.assert_allclose(logged, [[0] * 6, [0] * 6, half, step, step], atol=1e-5, rtol=0)
+    assert [float(r["translation_m"]) for r in rows] == pytest.approx([0, 0, 0.05, 0.1, 0.1], abs=1e-6)
+    assert [r["warm"] for r in rows] == ["0", "1", "1", "1", "1"] and {r["exceeded"] for r in rows} == {"0"}
+    assert ("injected step at frame 2; the last estimate is 0.000° / 0.0000 m from the true calibration"
+            in out)
 
 
 @pytest.mark.parametrize(
