@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 import regnet_pl.cascade as cascade_module
 from regnet_pl.cascade import Cascade, CascadeError, Expert, Preprocessing
+from regnet_pl.data.datamodule import CalibrationDataModule, network_size, scale_intrinsics
 from regnet_pl.geometry import params_to_se3, pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.regnet import RegNet
+from regnet_pl.projection import densify, project_inverse_depth
 
 H, W = 64, 200
 K = np.array([[150.0, 0.0, 99.5], [0.0, 150.0, 31.5], [0.0, 0.0, 1.0]])
@@ -34,6 +37,19 @@ def _image(seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8)
 
 
+def _origin_pixel(T: torch.Tensor, K: np.ndarray, scale: float, image_size: tuple[int, int],
+                  min_depth: float) -> tuple[float, int, int] | None:
+    """Camera depth and (row, col) of the LiDAR origin — where ``Cascade.prepare`` puts its zero padding — at
+    network size under ``T`` (LiDAR → camera), or None when it is not in view, i.e. dropped anyway."""
+    size = network_size(image_size, scale)
+    x, y, z = (float(v) for v in T[:3, 3])
+    if z < min_depth:
+        return None
+    u, v, _ = scale_intrinsics(K, scale, image_size) @ np.array([x / z, y / z, 1.0])
+    row, col = math.floor(v + 0.5), math.floor(u + 0.5)
+    return (z, row, col) if 0 <= row < size[0] and 0 <= col < size[1] else None
+
+
 class ProjectionSpy:
     """Wraps the cascade's projection and records the calibration every stage projected with."""
 
@@ -50,28 +66,52 @@ class ProjectionSpy:
 
 class OracleExpert:
     """Knows H_gt: returns ``gain`` × the true decalibration of the projection it was given, each parameter
-    clipped to its range — exact on its range when gain = 1."""
+    clipped to its range — exact on its range when gain = 1. With ``depth_gain``, the x translation also gets
+    ``depth_gain`` × the mean of the depth image it is given, so its estimate depends on that image."""
 
     def __init__(self, spy: ProjectionSpy, T_gt: torch.Tensor, rot_deg: float, trans_m: float, gain: float,
-                 input_size: tuple[int, int]) -> None:
-        self.spy, self.T_gt, self.gain = spy, T_gt, gain
+                 input_size: tuple[int, int], depth_gain: float = 0.0) -> None:
+        self.spy, self.T_gt, self.gain, self.depth_gain = spy, T_gt, gain, depth_gain
         self.limit = torch.tensor([math.radians(rot_deg)] * 3 + [trans_m] * 3, dtype=torch.float64)
         self.hparams = {"max_rotation_deg": rot_deg, "max_translation_m": trans_m,
                         "representation": "dual_quaternion", "input_size": input_size}
         self.seen_shapes: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+        self.seen_depths: list[torch.Tensor] = []
 
     def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         self.seen_shapes.append((tuple(image.shape), tuple(depth.shape)))
+        self.seen_depths.append(depth.detach().clone().cpu())
         T_current = self.spy.calls[-1]
         phi_true = se3_inverse(self.T_gt) @ T_current  # T_current = T_gt · φ_remaining
         params = torch.maximum(torch.minimum(se3_to_params(phi_true), self.limit), -self.limit)
-        return params_to_se3(self.gain * params)
+        params = self.gain * params
+        if self.depth_gain:
+            params[:, 3] += self.depth_gain * depth.double().mean(dim=(1, 2, 3))
+        return params_to_se3(params)
 
 
-def _oracle_cascade(spy, gain, ranges=RANGES, scale=0.5) -> tuple[Cascade, list[OracleExpert]]:
+class InputSpy:
+    """A :class:`~regnet_pl.cascade.PhiPredictor` that records the image and depth of every call; φ̂ from
+    ``model`` when given, else the identity (the estimate stays T_init)."""
+
+    def __init__(self, model: RegNet | None = None) -> None:
+        self.model = model
+        self.hparams = dict(model.hparams) if model is not None else {}
+        self.images: list[torch.Tensor] = []
+        self.depths: list[torch.Tensor] = []
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        self.images.append(image.detach().clone().cpu())
+        self.depths.append(depth.detach().clone().cpu())
+        if self.model is not None:
+            return self.model.predict_phi(image, depth)
+        return torch.eye(4, dtype=torch.float64).expand(image.shape[0], 4, 4)
+
+
+def _oracle_cascade(spy, gain, ranges=RANGES, scale=0.5, depth_gain=0.0) -> tuple[Cascade, list[OracleExpert]]:
     prep = Preprocessing(crop=(H, W), scale=scale, densify_kernel=3, min_depth=1.0)
     size = prep.network_size((H, W))
-    models = [OracleExpert(spy, T_GT, r, t, gain, size) for r, t in ranges]
+    models = [OracleExpert(spy, T_GT, r, t, gain, size, depth_gain) for r, t in ranges]
     return Cascade([Expert.from_model(m, prep) for m in models]), models
 
 
@@ -114,30 +154,42 @@ def test_stages_compose_in_order_and_strictly_improve(monkeypatch):
 
 
 def test_batched_run_equals_one_frame_at_a_time(monkeypatch):
-    """Frames with different point counts are padded; each frame's result must not depend on its batch."""
+    """Frames with different point counts are padded; each frame's depth images and estimates must not depend
+    on its batch. The padding (zero points at the LiDAR origin) must be in view, or a projection that ignored
+    the valid mask would drop it anyway: φ puts the origin 1.1 m in front of the camera, inside the image."""
     spy = ProjectionSpy(monkeypatch)
-    cascade, _ = _oracle_cascade(spy, gain=0.5)
-    phis = params_to_se3(torch.tensor([[0.1, -0.2, 0.05, 0.3, -0.4, 0.2], [-0.3, 0.1, 0.2, -1.0, 0.5, 0.1],
-                                       [0.0, 0.0, 0.3, 0.2, 0.2, -0.3]], dtype=torch.float64))
+    cascade, models = _oracle_cascade(spy, gain=0.5, depth_gain=1.0)  # φ̂ depends on the depth image
+    phis = params_to_se3(torch.tensor([[0.1, -0.2, 0.05, 1.4, -0.3, 0.05], [-0.3, 0.1, 0.2, -1.0, 0.5, 0.1],
+                                       [0.0, 0.0, 0.3, 1.35, 0.2, -0.1]], dtype=torch.float64))
     images = [_image(i) for i in range(3)]
     points = [_points(n, i) for i, n in enumerate((400, 700, 550))]
+    for i in (0, 2):  # the padded frames
+        assert _origin_pixel(T_GT @ phis[i], K, 0.5, (H, W), min_depth=1.0) is not None
     batched = cascade.run(images, points, K, T_GT @ phis)
+    alone = [cascade.run(images[i:i + 1], points[i:i + 1], K, T_GT @ phis[i]) for i in range(3)]
     for i in range(3):
-        alone = cascade.run(images[i:i + 1], points[i:i + 1], K, T_GT @ phis[i])
-        torch.testing.assert_close(batched.T[:, i], alone.T[:, 0], atol=1e-12, rtol=0)
+        for model in models:  # calls: the batch, then frame 0, 1, 2 alone
+            torch.testing.assert_close(model.seen_depths[0][i], model.seen_depths[1 + i][0], atol=0, rtol=0)
+        torch.testing.assert_close(batched.T[:, i], alone[i].T[:, 0], atol=1e-12, rtol=0)
 
 
 def test_padded_batch_gives_the_same_network_inputs():
-    """A real (untrained) RegNet: padding points must not change the projection the network sees."""
+    """A real (untrained) RegNet: padding points must not change the inputs the network sees, nor its estimates.
+    T_init puts the LiDAR origin, where the padding lies, in view (1.1 m in front, inside the image)."""
     prep = Preprocessing(crop=(H, W), scale=0.5, densify_kernel=3, min_depth=1.0)
     model = RegNet(input_size=prep.network_size((H, W)), width=0.125).eval()
-    cascade = Cascade([Expert.from_model(model, prep), Expert.from_model(model, prep)])
+    spies = [InputSpy(model), InputSpy(model)]
+    cascade = Cascade([Expert.from_model(s, prep) for s in spies])
     images = [_image(i) for i in range(2)]
     points = [_points(n, i) for i, n in enumerate((300, 900))]
-    T_init = T_GT @ params_to_se3(torch.tensor([0.05, -0.03, 0.02, 0.1, 0.05, -0.1], dtype=torch.float64))
+    T_init = T_GT @ params_to_se3(torch.tensor([0.05, -0.03, 0.02, 1.4, 0.05, -0.1], dtype=torch.float64))
+    assert _origin_pixel(T_init, K, prep.scale, (H, W), prep.min_depth) is not None
     batched = cascade.run(images, points, K, T_init)
     for i in range(2):
         alone = cascade.run(images[i:i + 1], points[i:i + 1], K, T_init)
+        for spy in spies:  # calls: the batch, then frame 0, then frame 1
+            torch.testing.assert_close(spy.images[1 + i][0], spy.images[0][i], atol=0, rtol=0)
+            torch.testing.assert_close(spy.depths[1 + i][0], spy.depths[0][i], atol=0, rtol=0)
         torch.testing.assert_close(batched.T[:, i], alone.T[:, 0], atol=1e-5, rtol=1e-5)
 
 
@@ -152,6 +204,73 @@ def test_each_expert_gets_its_own_network_size(monkeypatch):
     _run(Cascade(experts), PHI, batch=2)
     assert models[0].seen_shapes == [((2, 3, 32, 100), (2, 1, 32, 100))]
     assert models[1].seen_shapes == [((2, 3, 16, 50), (2, 1, 16, 50))]
+
+
+def test_each_stage_projects_and_densifies_with_its_own_experts_preprocessing():
+    """Stage k's depth image is densify(project_inverse_depth(points, K scaled to its size, T, its size, its
+    min_depth), its kernel) and its image the crop resized to its size, whatever the other experts use.
+    Consecutive experts differ in one setting each (densify kernel, min_depth, scale), and the expected
+    inputs differ with it, so a stage that used another expert's setting would fail."""
+    preps = [Preprocessing((H, W), 0.5, 1, 1.0), Preprocessing((H, W), 0.5, 5, 1.0),
+             Preprocessing((H, W), 0.5, 5, 12.0), Preprocessing((H, W), 0.25, 5, 12.0)]
+    spies = [InputSpy() for _ in preps]  # identity φ̂: every stage projects with T_init
+    cascade = Cascade([Expert.from_model(s, p) for s, p in zip(spies, preps, strict=True)])
+    images = [_image(i) for i in range(2)]
+    points = [_points(n, i) for i, n in enumerate((400, 700))]
+    T_init = T_GT @ params_to_se3(torch.tensor([[0.1, -0.05, 0.08, 0.3, -0.2, 0.1],
+                                                [-0.05, 0.1, -0.1, -0.4, 0.3, -0.1]], dtype=torch.float64))
+    cascade.run(images, points, K, T_init)
+    previous = None
+    for spy, p in zip(spies, preps, strict=True):
+        size = network_size((H, W), p.scale)
+        K_net = torch.from_numpy(scale_intrinsics(K, p.scale, (H, W)))
+        assert len(spy.depths) == 1 and spy.depths[0].shape == (2, 1, *size)
+        expected = []
+        for i in range(2):
+            sparse = project_inverse_depth(torch.from_numpy(points[i]), K_net, T_init[i], size,
+                                           min_depth=p.min_depth)
+            expected.append(densify(sparse, p.densify_kernel))
+            torch.testing.assert_close(spy.depths[0][i, 0], expected[i], atol=0, rtol=0)
+            image = cv2.resize(images[i], size[::-1], interpolation=cv2.INTER_AREA)
+            torch.testing.assert_close(spy.images[0][i], torch.from_numpy(image).permute(2, 0, 1) / 255.0,
+                                       atol=0, rtol=0)
+        expected = torch.stack(expected)
+        assert (expected > 0).float().mean() > 0.05  # a depth image with something in it
+        if previous is not None and previous.shape == expected.shape:
+            assert not torch.equal(previous, expected)  # the setting that changed shows
+        previous = expected
+
+
+def test_stages_get_the_inputs_the_datamodule_trains_on(tiny_synthetic_root):
+    """Train/serve consistency: for the same frame and T_init, each stage gets the image and depth image that
+    CalibrationDataModule with that expert's settings gives in training (the preprocessing as a checkpoint
+    stores it: the DataModule's hyperparameters)."""
+    settings = [{"scale": 0.2, "densify_kernel": 1, "min_depth": 1.0},
+                {"scale": 0.2, "densify_kernel": 5, "min_depth": 1.0},
+                {"scale": 0.2, "densify_kernel": 5, "min_depth": 8.0},
+                {"scale": 0.1, "densify_kernel": 3, "min_depth": 2.0}]
+    modules = [CalibrationDataModule(root=str(tiny_synthetic_root), val=["2011_09_26/2011_09_26_drive_0001_sync"],
+                                     crop=(370, 1224), max_rotation_deg=10.0, max_translation_m=1.0, **s)
+               for s in settings]
+    for dm in modules:
+        dm.setup("validate")
+    samples = [[dm.datasets["val"][i] for i in range(2)] for dm in modules]
+    T_init = torch.stack([s["T_init"] for s in samples[0]])
+    for other in samples[1:]:  # one seed: the same φ for every setting
+        torch.testing.assert_close(torch.stack([s["T_init"] for s in other]), T_init, atol=0, rtol=0)
+    spies = [InputSpy() for _ in modules]
+    cascade = Cascade([Expert.from_model(spy, Preprocessing.from_mapping(dm.hparams, "datamodule"))
+                       for spy, dm in zip(spies, modules, strict=True)])
+    frames = [modules[0].datasets["val"].frame(i) for i in range(2)]
+    assert len(frames[0].points) != len(frames[1].points)  # a padded batch
+    cascade.run_frames(frames, T_init)
+    for k, (spy, sample) in enumerate(zip(spies, samples, strict=True)):
+        for i in range(2):
+            torch.testing.assert_close(spy.images[0][i], sample[i]["image"], atol=0, rtol=0, msg=f"stage {k}")
+            torch.testing.assert_close(spy.depths[0][i], sample[i]["depth"], atol=0, rtol=0, msg=f"stage {k}")
+        if k:  # the setting that changed shows
+            previous = samples[k - 1][0]["depth"]
+            assert previous.shape != sample[0]["depth"].shape or not torch.equal(previous, sample[0]["depth"])
 
 
 def test_experts_must_share_the_crop(monkeypatch):

@@ -7,6 +7,7 @@ import hashlib
 import importlib.util
 import json
 import logging
+import math
 import subprocess
 import sys
 import warnings
@@ -19,7 +20,7 @@ import torch
 from regnet_pl import export as export_module
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
-from regnet_pl.data.datamodule import scale_intrinsics
+from regnet_pl.data.datamodule import network_size, scale_intrinsics
 from regnet_pl.data.rig import open_source
 from regnet_pl.export import (
     CascadeProgram,
@@ -79,6 +80,17 @@ load = {'.pt': torch.jit.load, '.pt2': lambda f: torch.export.load(f).module()}
 outputs = {f: load[f[f.rindex('.'):]](f)(*inputs) for f in files}
 torch.save(outputs, out_path)
 """
+
+
+def _origin_in_view(T, K, scale, image_size, min_depth) -> bool:
+    """Whether the LiDAR origin, where padded points lie, lands in the image at network size under T (LiDAR →
+    camera): if not, a projection that ignored the valid mask would drop the padding anyway."""
+    h, w = network_size(image_size, scale)
+    x, y, z = (float(v) for v in T[:3, 3])
+    if z < min_depth:
+        return False
+    u, v, _ = scale_intrinsics(np.asarray(K), scale, image_size) @ np.array([x / z, y / z, 1.0])
+    return 0 <= math.floor(v + 0.5) < h and 0 <= math.floor(u + 0.5) < w
 
 
 def _run_with_torch_only(files, inputs, tmp_path):
@@ -146,9 +158,10 @@ def test_exported_expert_gives_the_checkpoints_outputs_with_torch_only(expert_ck
 
 
 def test_torch_projection_equals_the_fast_projection(frames):
-    """The export's projection (torch only, no compaction) against regnet_pl.projection on a real frame."""
+    """The export's projection (torch only, no compaction) against regnet_pl.projection on a real frame.
+    φ's x translation puts the LiDAR origin, where padded points lie, 1.1 m in front of the camera."""
     f = frames[0]
-    phi = params_to_se3(torch.tensor([0.02, -0.01, 0.03, 0.1, -0.05, 0.2], dtype=torch.float64))
+    phi = params_to_se3(torch.tensor([0.02, -0.01, 0.03, 1.4, -0.05, 0.2], dtype=torch.float64))
     T = (torch.from_numpy(f.T_cam_velo) @ phi)[None]
     points = torch.from_numpy(f.points)[None]
     valid = torch.ones(points.shape[:2], dtype=torch.bool)
@@ -164,11 +177,16 @@ def test_torch_projection_equals_the_fast_projection(frames):
         # a pixel-boundary rounding that moves a point to another pixel (or out of the image) is rarer still
         moved = (got - ref).abs() > 1e-6 * ref
         assert moved.sum() <= 1e-4 * (ref > 0).sum(), moved.sum()
-    # padding is ignored
+    # padding is ignored, by both projections; it is in view, so it would show if it were not
+    assert _origin_in_view(T[0], f.K, scale, f.image_size, 1.0)
     padded = torch.cat([points, torch.zeros(1, 100, 4)], dim=1)
     mask = torch.cat([valid, torch.zeros(1, 100, dtype=torch.bool)], dim=1)
+    assert not torch.equal(project_inverse_depth_torch(padded, torch.ones_like(mask), K, T, size, 1.0), got)
     torch.testing.assert_close(
         project_inverse_depth_torch(padded, mask, K, T, size, 1.0), got, atol=0, rtol=0
+    )
+    torch.testing.assert_close(
+        project_inverse_depth(padded, K, T, size, min_depth=1.0, valid=mask), ref, atol=0, rtol=0
     )
 
 
@@ -189,21 +207,32 @@ def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, fram
     cascade = Cascade.from_yaml(cascade_file)
     path = export_cascade(cascade, tmp_path, "torchscript")
     program = load_program(path, "torchscript")
+    # x translations that put the LiDAR origin, where the padding lies, 1.1 m in front of the camera
     phi = params_to_se3(
         torch.tensor(
-            [[0.05, -0.03, 0.02, 0.3, -0.2, 0.1], [-0.1, 0.02, 0.04, -0.5, 0.1, 0.2]], dtype=torch.float64
+            [[0.05, -0.03, 0.02, 1.4, -0.2, 0.1], [-0.1, 0.02, 0.04, 1.35, 0.1, 0.2]], dtype=torch.float64
         )
     )
-    for batch in (frames[:1], frames):  # one frame; two frames of different point counts (padded)
-        prepared, inputs = _cascade_inputs(cascade, batch, phi[: len(batch)])
+    prep = cascade.experts[0].preprocessing
+    alone = []
+    for idx in ([0], [1], [0, 1]):  # one frame each; two frames of different point counts (padded)
+        prepared, inputs = _cascade_inputs(cascade, [frames[i] for i in idx], phi[idx])
         expected = cascade.run_prepared(prepared, inputs[-1]).T
         with torch.no_grad():
             got = program(*inputs)
-        assert got.shape == expected.shape == (3, len(batch), 4, 4)
+        assert got.shape == expected.shape == (3, len(idx), 4, 4)
         torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)
         with torch.no_grad():  # an N×3 cloud: the program was traced with N×4
             got3 = program(inputs[0], inputs[1][..., :3].contiguous(), *inputs[2:])
         torch.testing.assert_close(got3, expected, atol=1e-5, rtol=0)
+        if len(idx) == 1:
+            alone.append(got[:, 0])
+    # padded, each frame gives what it gives alone (the padding is in view: ignoring valid would show)
+    assert prepared.valid is not None and not bool(prepared.valid.all())
+    for i, frame in enumerate(frames):
+        if not bool(prepared.valid[i].all()):
+            assert _origin_in_view(inputs[-1][i], frame.K, prep.scale, frame.image_size, prep.min_depth)
+        torch.testing.assert_close(got[:, i], alone[i], atol=1e-5, rtol=0)
     meta = json.loads((tmp_path / "cascade.pt.json").read_text())
     assert meta["kind"] == "cascade" and [s["stage"] for s in meta["stages"]] == [1, 2]
     assert [i["name"] for i in meta["inputs"]] == ["image", "points", "valid", "K", "T_init"]
