@@ -2,7 +2,8 @@
 # a short CPU schedule by steps (not epochs) with validation every `val_check_interval` steps.
 model:
   lr: 1.0e-3        # measured on e1 (1000 steps, batch 8): 1e-3 learns z and the rotation a little faster than 3e-4
-  # the demo's warm-started schedule and learning rates (conf/demo.yaml) were tuned with Xavier; with the
+  # the demo's warm-started schedule and learning rates (conf/demo.yaml) were tuned with Xavier (PyTorch's Glorot;
+  # the paper's Caffe Xavier is caffe_xavier, models/nin.py); with the
   # default Kaiming init the same schedule ends at 3.18° / 125 cm (median-filtered, drive 0004) and the
   # angle rises at e4 and e5, against 2.21° / 123 cm falling at every stage with Xavier
   init: xavier
