@@ -50,7 +50,8 @@ experts:
 # every expert after e1 starts from the weights of the one before (regnet experts --warm-start): trained
 # from scratch for 800 steps, e4 and e5 collapse to a constant output (val/loss flat at the zero-prediction
 # level), because the network's Xavier init (PyTorch's Glorot, conf/demo_fit.yaml) attenuates the signal: at init
-# fc1's input has 3.6e-4x the network input's RMS (models/nin.py)
+# fc1's input has 3.6e-4x the network input's RMS (models/nin.py). Measured with earlier draws; with this version an
+# e4 from scratch (800 steps at lr 1e-4) stayed at that level until step 400, then learned the rotation
 warm_start: true
 
 out_dir: runs/demo   # experts in runs/demo/experts/<expert>/, cascades and results.json in runs/demo/

@@ -5,8 +5,9 @@
 # Two differences from the paper, both a flag away: it starts the RGB stream from NiN ImageNet weights, which
 # regnet-pl never downloads (`--model.rgb_weights FILE`, docs/pretrained.md), and initialises the rest with
 # Caffe's Xavier (`--model.init caffe_xavier`); here both streams start from the project's Kaiming default,
-# because with PyTorch's Xavier (`xavier`) from-scratch experts stayed at the zero-prediction loss for hundreds
-# of steps, and Caffe's shrinks the signal at every layer too (models/nin.py).
+# because with PyTorch's Xavier (`xavier`) from-scratch experts stayed at the constant prediction's loss for
+# hundreds of steps; Caffe's shrinks the signal at init too, though an 800-step e4 learned as fast with it as with
+# Kaiming (models/nin.py).
 seed_everything: 0
 model:
   representation: dual_quaternion

@@ -34,8 +34,10 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   ``"xavier"`` is PyTorch's (Glorot uniform, variance 2/(fan_in + fan_out)). Without the ReLU gain both
   shrink the signal at every layer: at init, fc1's input has 0.99× the network input's RMS with
   ``"kaiming"``, 1.1e-3× with ``"caffe_xavier"`` and 3.6e-4× with ``"xavier"`` (``cpu_small``; 1.8×,
-  3.5e-3×, 5.8e-4× at full size), and from-scratch experts with ``"xavier"`` stayed at the
-  zero-prediction loss for hundreds of steps. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the
+  3.5e-3×, 5.8e-4× at full size). Trained from scratch at e4's range (800 steps, ``cpu_small``, lr 1e-4,
+  one run each), ``"xavier"`` stayed at the constant prediction's val/loss (1.9) until step 400, while
+  ``"caffe_xavier"`` and ``"kaiming"`` had left it by then (1.48, 1.45); all three then learned the
+  rotation (MAE 0.96° → 0.57-0.64°), none the translation. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the
   RGB stream with NiN ImageNet weights.
 
 Tensors: image B×3×H×W (RGB), depth B×1×H×W (inverse depth, 1/m), both already mean-adjusted; output
