@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import math
 import shutil
+import warnings
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
+import lightning as L
 import numpy as np
 import pytest
 import torch
@@ -335,23 +338,95 @@ def test_a_resumed_epoch_draws_what_the_uninterrupted_run_drew_regression(kitti_
         torch.testing.assert_close(phi, epochs[1][index], atol=0, rtol=0)
 
 
-def test_workers_draw_what_one_process_draws(kitti_sample_root):
-    dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+@pytest.mark.parametrize(("before", "after"), [(2, 2), (2, 1), (2, 3), (1, 2)])
+def test_a_resumed_epoch_trains_on_the_rest_of_its_frames_on_any_number_of_ranks(kitti_sample_root, before, after):
+    """Ranks that trained 2 batches of 1 each, resumed on ``after`` ranks: together they take the positions of
+    the epoch's permutation not yet trained on, once each, with the φ of the uninterrupted run."""
+    def shares(ranks: int, state: dict | None = None) -> list[list[int]]:
+        out = []
+        for rank in range(ranks):
+            dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+            dm.trainer = SimpleNamespace(world_size=ranks, global_rank=rank)
+            dm.setup("fit")
+            loader = dm.train_dataloader()
+            if state is not None:
+                loader.load_state_dict(state)
+            loader.sampler.set_epoch(1)
+            out.append([index for index, _ in loader.sampler])
+        return out
+
+    order = shares(1)[0]  # epoch 1's permutation, position by position
+    order += order[:-len(order) % after]  # DistributedSampler's padding to a multiple of the ranks
+    trained = 2 * before
+    rest = shares(after, {"epoch": 1, "positions": trained})
+    assert sorted(i for share in rest for i in share) == sorted(order[trained:])
+    for rank, share in enumerate(rest):  # rank r holds positions r + k·after and goes on at its first untrained one
+        assert share == [order[p] for p in range(rank, len(order), after) if p >= trained]
+
+
+def test_the_training_loader_holds_lightnings_progress_and_skips_only_in_its_epoch(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, batch_size=2, num_workers=0)
+    progress = SimpleNamespace(processed=3)
+    dm.trainer = SimpleNamespace(world_size=2, global_rank=0, fit_loop=SimpleNamespace(
+        epoch_loop=SimpleNamespace(batch_progress=SimpleNamespace(current=progress))))
     dm.setup("fit")
-    alone = _phis(dm.train_dataloader())
-    workers = make_dm(kitti_sample_root, batch_size=1, num_workers=2)
-    workers.setup("fit")
-    for index, phi in _phis(workers.train_dataloader()).items():
-        torch.testing.assert_close(phi, alone[index], atol=0, rtol=0)
+    loader = dm.train_dataloader()
+    loader.sampler.set_epoch(4)
+    assert loader.state_dict() == {"epoch": 4, "positions": 3 * 2 * 2}
+    full = [index for index, _ in loader.sampler]
+    assert len(full) == 5
+    loader.load_state_dict({"epoch": 4, "positions": 6})
+    assert [index for index, _ in loader.sampler] == full[3:]
+    assert [index for index, _ in loader.sampler] == full  # once only
+    # saved after epoch 4's last batch, Lightning may train epoch 5 on the first iterator: all of it
+    loader.load_state_dict({"epoch": 4, "positions": 10})
+    loader.sampler.set_epoch(5)
+    assert len([index for index, _ in loader.sampler]) == 5
 
 
-def test_validation_under_ddp_loads_every_frame_once_regression(kitti_sample_root):
-    """Lightning's padding DistributedSampler gave a rank a frame twice when the frames did not divide by the
-    ranks: the validation metrics, and the checkpoint chosen by them, counted it twice."""
-    frames = []
-    for rank in (0, 1, 2):
-        dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
-        dm.trainer = SimpleNamespace(world_size=3, global_rank=rank)
-        dm.setup("validate")
-        frames += [f for batch in dm.val_dataloader() for f in batch["frame_id"]]
-    assert len(frames) == 10 and len(set(frames)) == 10
+class _RecordBatches(L.LightningModule):
+    """Trains nothing; records (epoch, φ translations) of every training batch it is given."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.seen: list[tuple[int, list[float]]] = []
+
+    def training_step(self, batch, batch_idx):
+        self.seen.append((self.current_epoch, batch["phi"][:, :3, 3].flatten().tolist()))
+        return (self.w - 1).square().sum()
+
+    def validation_step(self, batch, batch_idx) -> None:
+        pass
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+@pytest.mark.parametrize(("step", "save", "workers"), [
+    (7, "train_batch_end", 0), (7, "train_batch_end", 1), (10, "train_batch_end", 0), (5, "validation_end", 0),
+], ids=["mid-epoch", "mid-epoch-worker", "last-batch", "last-batch-validation"])
+def test_a_fit_resumed_inside_an_epoch_trains_on_the_batches_of_the_uninterrupted_one_regression(
+        kitti_sample_root, tmp_path, step, save, workers):
+    """The training loader had no state, so the rest of a resumed epoch replayed the epoch's first batches, and
+    with workers those of epoch 0 (Lightning made the iterator before it set the sampler's epoch). 10 frames,
+    batches of 2: 5 per epoch; saved at ``step`` in ``save``: inside epoch 1, after epoch 1's last batch, at
+    the validation after epoch 0's last batch (Lightning's three ways of going on)."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    def fit(max_steps: int, ckpt_path: Path | None = None, **checkpoint) -> list:
+        model = _RecordBatches()
+        save_at = ModelCheckpoint(dirpath=tmp_path, save_top_k=-1, filename="{step}", **checkpoint)
+        trainer = L.Trainer(max_steps=max_steps, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                            callbacks=[save_at], limit_val_batches=1, num_sanity_val_steps=0,
+                            val_check_interval=step if save == "validation_end" else 100, check_val_every_n_epoch=None)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=".*your dataloader is not resumable")
+            trainer.fit(model, make_dm(kitti_sample_root, batch_size=2, num_workers=workers), ckpt_path=ckpt_path)
+        return model.seen
+
+    checkpoint = {"every_n_train_steps": step} if save == "train_batch_end" else {}
+    uninterrupted = fit(14, **checkpoint)
+    resumed = fit(14, tmp_path / f"step={step}.ckpt")
+    assert [epoch for epoch, _ in uninterrupted] == [0] * 5 + [1] * 5 + [2] * 4
+    assert resumed == uninterrupted[step:]

@@ -198,3 +198,33 @@ def test_the_same_seed_trains_the_same_weights_with_a_data_worker_and_batchnorm(
     assert [k for k in first if not torch.equal(first[k], again[k])] == []
     assert any(k.endswith("running_mean") for k in first)
     assert [k for k in first if not torch.equal(first[k], other[k])] != []
+
+
+@pytest.mark.parametrize("ranks", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_one_regression(tmp_path, ranks):
+    """`--ckpt_path last` mid-epoch (last.ckpt is written at every validation) replayed the epoch's first batches,
+    with a data worker those of epoch 0, so the resumed expert's weights differed from the uninterrupted one's
+    (by 5e-4 after 7 smoke steps). 8 frames (per rank), batches of 2, validation every 3 steps: inside epoch 1."""
+    from regnet_pl.data.synthetic import generate
+
+    generate(tmp_path / "data", drives=2, frames=8 * ranks, seed=0, progress=False)
+    ddp = ["--trainer.strategy=ddp", "--trainer.accelerator=cpu", f"--trainer.devices={ranks}"] if ranks > 1 else []
+
+    def fit(name: str, steps: int, *extra: str) -> None:
+        args = ["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tmp_path / 'data'}",
+                f"--checkpoint.dirpath={tmp_path / name}", "--trainer.logger=false", f"--trainer.max_steps={steps}",
+                "--trainer.val_check_interval=3", "--trainer.check_val_every_n_epoch=null", "--data.num_workers=1",
+                "--trainer.enable_progress_bar=false", *ddp, *extra]
+        if ranks == 1:
+            run_lightning_cli(args)
+            return
+        out = subprocess.run([str(BIN / "regnet"), *args], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+
+    fit("uninterrupted", 7)
+    fit("resumed", 3)
+    fit("resumed", 7, f"--ckpt_path={tmp_path / 'resumed' / 'last.ckpt'}")
+    a, b = (torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=False)
+            for name in ("uninterrupted", "resumed"))
+    assert a["global_step"] == b["global_step"] == 7
+    assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []

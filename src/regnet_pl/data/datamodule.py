@@ -8,10 +8,11 @@ on exactly the same decalibrations. Frame ``i`` of the validation set uses row `
 from __future__ import annotations
 
 import glob
+import itertools
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -188,17 +189,67 @@ class DrawSampler(DistributedSampler):
 
     This rank's share of one permutation of the frames per epoch (``DistributedSampler``, shuffled with
     ``seed + epoch``; one rank: all of it). The draw's seed is a function of (seed, epoch, index), so every
-    frame of an epoch gets its own φ on whichever rank and worker loads it, a run draws the same whatever the
-    number of ranks and workers, and a resumed run (Lightning restores the epoch and calls ``set_epoch``)
-    draws what the uninterrupted one would have, from the start of the epoch it resumes in.
+    frame of an epoch gets its own φ on whichever rank and worker loads it, and a run draws the same whatever
+    the number of ranks and workers.
+
+    ``resume``: (epoch, positions of its permutation trained on over all ranks) from a checkpoint; when the
+    next iteration is of that epoch, it starts after those positions, on any number of ranks.
     """
 
     def __init__(self, dataset: Dataset, seed: int, num_replicas: int = 1, rank: int = 0) -> None:
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
+        self.resume: tuple[int, int] | None = None
 
     def __iter__(self):
-        for index in super().__iter__():
+        (epoch, trained), self.resume = self.resume or (None, 0), None
+        # rank r holds positions r, r + R, r + 2R, ...: skip those trained on, whatever R was then
+        skip = max(0, -(-(trained - self.rank) // self.num_replicas)) if epoch == self.epoch else 0
+        for index in itertools.islice(super().__iter__(), skip, None):
             yield index, draw_seed(self.seed, self.epoch, index)
+
+
+class _Deferred:
+    """An iterator made by ``make`` at its first ``next``."""
+
+    def __init__(self, make: Callable[[], Iterator]) -> None:
+        self.make, self.iterator = make, None
+
+    def __iter__(self) -> _Deferred:
+        return self
+
+    def __next__(self) -> Any:
+        if self.iterator is None:
+            self.iterator = self.make()
+        return next(self.iterator)
+
+
+class TrainingLoader(DataLoader):
+    """The training DataLoader, resumable mid-epoch through Lightning's ``state_dict`` / ``load_state_dict``.
+
+    Training is by steps and ``last.ckpt`` is written at every validation, so a resume nearly always starts
+    inside an epoch; without a loader state it replayed the epoch's first batches. The checkpoint holds the
+    epoch and how many positions of its permutation were trained on (``trained_batches()``, Lightning's batch
+    progress, × batch size × ranks), and the resumed run trains on the rest, each frame with the φ the
+    uninterrupted run drew. Lightning makes the resumed epoch's iterator before it sets the sampler's epoch
+    (for the epoch it then trains, which is the next one when the checkpoint followed an epoch's last batch);
+    workers would take their first indices at once, from the wrong epoch, so the iterator starts at the first
+    batch.
+    """
+
+    def __init__(self, dataset: Dataset, sampler: DrawSampler, trained_batches: Callable[[], int],
+                 **kwargs: Any) -> None:
+        super().__init__(dataset, sampler=sampler, **kwargs)
+        self.trained_batches = trained_batches
+
+    def __iter__(self) -> Iterator:
+        return _Deferred(super().__iter__)
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.sampler.epoch,
+                "positions": self.trained_batches() * self.batch_size * self.sampler.num_replicas}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.sampler.resume = (int(state["epoch"]), int(state["positions"]))
 
 
 class FixedSamples(_Frames):
@@ -466,13 +517,18 @@ class CalibrationDataModule(L.LightningDataModule):
         trainer = self.trainer
         ranks = {"num_replicas": trainer.world_size, "rank": trainer.global_rank} if trainer else {}
         if split == "train":
-            sampler = DrawSampler(data, self.seed, **ranks)
-        elif ranks and ranks["num_replicas"] > 1:
+            return TrainingLoader(data, DrawSampler(data, self.seed, **ranks), self._trained_batches,
+                                  **self.loader_args)
+        if ranks and ranks["num_replicas"] > 1:
             # every frame once: DistributedSampler's padding would count frames twice in the metrics
             sampler = UnrepeatedDistributedSampler(data, shuffle=False, **ranks)
         else:
             sampler = None
         return DataLoader(data, sampler=sampler, **self.loader_args)
+
+    def _trained_batches(self) -> int:
+        """Batches of the running epoch this rank has trained on (Lightning's progress; 0 outside a fit)."""
+        return self.trainer.fit_loop.epoch_loop.batch_progress.current.processed if self.trainer else 0
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train")
