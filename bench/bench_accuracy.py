@@ -137,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-training", action="store_true",
                    help="evaluate the cascade already in the config's out_dir (after an interrupted run); the "
                    "training time is kept from the earlier result of the same config and budget, if any")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with an interrupted run of the same config and budget: finished experts are not "
+                   "trained again, the interrupted one goes on from its last.ckpt (the training time is then "
+                   "not recorded)")
     args = p.parse_args(argv)
     if not args.budget > 0:
         p.error("--budget must be > 0")
@@ -154,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     if not args.skip_training:
-        run_demo(settings, steps_scale=args.budget, passes=passes)
+        run_demo(settings, steps_scale=args.budget, passes=passes, resume=args.resume)
     training_wall_s = time.perf_counter() - t0
     torch.set_num_threads(int(settings.get("torch_threads") or torch.get_num_threads()))
 
@@ -188,8 +192,10 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "config": str(args.config.resolve()),
         "budget": {"fraction": args.budget, "steps": steps, "total_steps": sum(steps.values()),
-                   "wall_s_synthetic_training_and_paper_protocol": None if args.skip_training else training_wall_s,
+                   "wall_s_synthetic_training_and_paper_protocol":
+                       None if args.skip_training or args.resume else training_wall_s,
                    "evaluated_again_without_training": args.skip_training,
+                   "resumed": args.resume,
                    "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])],
                              "training": training_seeds(out_dir / "experts"),
                              "perturbations": "conf/perturbations/README.md"}},

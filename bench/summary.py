@@ -96,6 +96,7 @@ def accuracy(d: dict) -> list[str]:
     out = [f"budget {b['fraction']:g} × {config}: {b['total_steps']} steps "
            f"({', '.join(f'{k} {v}' for k, v in b['steps'].items())})" + _training_seed(b.get("seeds") or {})
            + (f", {wall / 60:.0f} min for data + training + the paper protocol" if wall else "")
+           + (", resumed after an interruption (its training time is not recorded)" if b.get("resumed") else "")
            + f"; paper {d['paper']['rotation_axis_mean_deg']}° / {d['paper']['translation_axis_mean_cm']} cm "
            f"(means of the per-axis errors), met: {d['target_met']}"]
     for key, e in d["evaluations"].items():

@@ -178,7 +178,7 @@ def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monke
     earlier = tmp_path / "earlier"
     starts: dict[str, object] = {}
 
-    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init):
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, resume=False):
         starts[name] = init
         return out_dir / name / "checkpoints" / "best.ckpt"
 
@@ -208,7 +208,7 @@ def test_under_ddp_only_rank_0_keeps_the_parent_run_and_the_cascade_files_regres
 
     parents = []
 
-    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init):
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, resume=False):
         parents.append(parent)
         return out_dir / name / "checkpoints" / "best.ckpt"
 
@@ -248,3 +248,83 @@ def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
     torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
     with pytest.raises(ValueError, match="foreign.ckpt lacks .* network weights"):
         InitFromCheckpoint(str(tmp_path / "foreign.ckpt")).on_fit_start(None, target)
+
+
+def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_one(tiny_synthetic_root, tmp_path,
+                                                                                   monkeypatch):
+    """An interrupted `regnet experts` run, resumed, ends with the weights of an uninterrupted one: e1 is not
+    trained again, e2 (warm-started from e1) goes on from its last.ckpt in its own MLflow run, without the warm
+    start undoing the restored weights; changed settings are refused."""
+    import torch
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts, training
+    from regnet_pl.models.regnet import RegNet
+
+    crash = {"expert": None, "fit": None}
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        if crash["fit"] == crash["expert"] and self.global_step == 5:
+            raise RuntimeError("interrupted")
+
+    fits: list[str] = []
+    real = training.run_lightning_cli
+
+    def run_lightning_cli(argv, **kwargs):
+        name = next(a for a in argv if a.startswith("--checkpoint.dirpath=")).split("/")[-2]
+        fits.append(name + (" resumed" if any(a.startswith("--ckpt_path=") for a in argv) else ""))
+        crash["fit"] = name
+        return real(argv, **kwargs)
+
+    monkeypatch.setattr(RegNet, "on_train_batch_end", on_train_batch_end)
+    monkeypatch.setattr(training, "run_lightning_cli", run_lightning_cli)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    overrides = [f"--data.root={tiny_synthetic_root}", "--trainer.max_steps=5", "--trainer.val_check_interval=2",
+                 "--trainer.check_val_every_n_epoch=null", "--trainer.enable_progress_bar=false"]
+
+    def train(out: str, resume: bool = False, extra: tuple[str, ...] = ()) -> dict:
+        return experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / out, only="e1,e2",
+                                     overrides=[*overrides, *extra], tracking_uri=uri, experiment="resume",
+                                     warm_start=True, resume=resume)
+
+    def last(out: str, name: str) -> dict:
+        return torch.load(tmp_path / out / name / "checkpoints" / "last.ckpt", weights_only=False)
+
+    train("uninterrupted")
+    crash["expert"] = "e2_10deg_1.0m"
+    with pytest.raises(RuntimeError, match="interrupted"):
+        train("interrupted")  # e1 finishes, e2 stops after step 5: its last.ckpt is from step 4
+    crash["expert"] = None
+    assert last("interrupted", "e2_10deg_1.0m")["global_step"] == 4
+    e1 = (tmp_path / "interrupted" / "e1_20deg_1.5m" / "checkpoints" / "best.ckpt").read_bytes()
+    with pytest.raises(ValueError, match="e1_20deg_1.5m .* other settings .*argument --trainer.max_steps=6"):
+        train("interrupted", resume=True, extra=("--trainer.max_steps=6",))
+    fits.clear()
+    train("interrupted", resume=True)
+    assert fits == ["e2_10deg_1.0m resumed"]
+    assert (tmp_path / "interrupted" / "e1_20deg_1.5m" / "checkpoints" / "best.ckpt").read_bytes() == e1
+    a, b = last("uninterrupted", "e2_10deg_1.0m"), last("interrupted", "e2_10deg_1.0m")
+    assert a["global_step"] == b["global_step"] == 5
+    assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []
+
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("resume").experiment_id])
+    parents = sorted((r for r in runs if r.info.run_name == "experts"), key=lambda r: r.info.start_time)
+    children = {r.info.run_name: r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[-1].info.run_id}
+    assert sorted(children) == ["e1_20deg_1.5m", "e2_10deg_1.0m"]  # the resumed invocation's parent holds both
+    e2 = children["e2_10deg_1.0m"]
+    assert e2.info.status == "FINISHED"
+    steps = [m.step for m in client.get_metric_history(e2.info.run_id, "train/loss")]
+    assert max(steps) >= 4 and len([r for r in runs if r.info.run_name == "e2_10deg_1.0m"]) == 2
+
+
+@pytest.mark.parametrize("text", ["{", '{"key": [], "finished": false}', '{"finished": true}'])
+def test_experts_resume_names_a_broken_fit_record(tmp_path, text):
+    from regnet_pl import experts
+
+    record = tmp_path / "out" / "e1_20deg_1.5m" / "fit.json"
+    record.parent.mkdir(parents=True)
+    record.write_text(text)
+    with pytest.raises(ValueError, match=r"--resume: .*e1_20deg_1.5m/fit.json is not a fit record .*delete it"):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1",
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", resume=True)

@@ -166,8 +166,12 @@ def _overrides(values: dict[str, Any] | None) -> list[str]:
 
 
 def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | None = None,
-             tracking_uri: str | None = None, experiment: str | None = None, strict: bool = False) -> int:
-    """Run the demo; → 0, or 1 with ``strict`` when the mean error did not fall at every stage."""
+             tracking_uri: str | None = None, experiment: str | None = None, strict: bool = False,
+             resume: bool = False) -> int:
+    """Run the demo; → 0, or 1 with ``strict`` when the mean error did not fall at every stage.
+
+    ``resume``: go on with an interrupted demo of the same settings (:func:`regnet_pl.experts.train_experts`).
+    """
     from mlflow import MlflowClient
 
     from regnet_pl.data.synthetic import generate
@@ -215,7 +219,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
         train_experts([Path(c) for c in settings["fit_configs"]], out_dir / "experts", only=only,
                       cascade_dir=out_dir, tracking_uri=uri, experiment=exp_name, parent_run_id=parent,
                       per_expert_overrides=per_expert, warm_start=bool(settings.get("warm_start", False)),
-                      fine_tune_from=settings.get("fine_tune_from"))
+                      fine_tune_from=settings.get("fine_tune_from"), resume=resume)
         timings["training_s"] = time.perf_counter() - t1
 
         ev = settings["evaluate"]
@@ -270,6 +274,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--passes", type=int, help="evaluation passes (default from the settings)")
     p.add_argument("--tracking-uri", help="MLflow tracking URI (default from the settings)")
     p.add_argument("--experiment", help="MLflow experiment (default from the settings)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with an interrupted demo of the same settings: experts that finished are not "
+                   "trained again, the interrupted one goes on from its last.ckpt")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when the mean angle or translation error does not fall at every stage")
     return p
@@ -282,7 +289,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return run_demo(load_settings(args.config), args.steps_scale, args.passes, args.tracking_uri,
-                        args.experiment, args.strict)
+                        args.experiment, args.strict, args.resume)
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
         print(f"regnet demo: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("regnet demo: interrupted; the same command with --resume (make demo DEMO_ARGS=--resume) goes on "
+              "where it stopped", file=sys.stderr)
+        return 130

@@ -9,12 +9,14 @@ weights of the one before it (:class:`InitFromCheckpoint`; its own range, data, 
 a training-schedule choice for short budgets, where small-range experts trained from scratch can collapse
 to a constant output. Afterwards ``<cascade-dir>/offline.yaml`` (all five,
 20°/1.5 m → 1°/0.1 m) and ``online.yaml`` (2°/0.2 m → 1°/0.1 m, paper Sec. IV-C) name the checkpoints,
-ready for ``regnet evaluate --cascade``.
+ready for ``regnet evaluate --cascade``. ``<out-dir>/<expert>/fit.json`` records each fit, so that
+``--resume`` goes on with an interrupted run of the same command (see :func:`train_expert`).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -92,41 +94,115 @@ def _relative(path: Path) -> str:
         return str(Path(os.path.abspath(path)))
 
 
+FIT_RECORD = "fit.json"
+
+
+def _fit_key(argv: Sequence[str], configs: Sequence[Path]) -> dict:
+    """What a resumed fit must share with the interrupted one: its arguments and its config files' contents."""
+    return {"argv": list(argv), "configs": {str(c): hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in configs}}
+
+
+def _read_record(path: Path) -> dict:
+    try:
+        record = json.loads(path.read_text())
+        if not (isinstance(record["key"], dict) and isinstance(record["finished"], bool)):
+            raise TypeError("its key or finished entry has the wrong type")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"--resume: {path} is not a fit record ({type(err).__name__}: {err}); delete it to train "
+                         f"the expert again") from None
+    return record
+
+
+def _differences(old: dict, new: dict) -> str:
+    changed = [f"config {c}" for c in sorted(set(old["configs"]) | set(new["configs"]))
+               if old["configs"].get(c) != new["configs"].get(c)]
+    changed += [f"argument {a}" for a in new["argv"] if a not in old["argv"]]
+    changed += [f"no argument {a}" for a in old["argv"] if a not in new["argv"]]
+    return "; ".join(changed) or "the order of the arguments"
+
+
 def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_dir: Path,
                  overrides: Sequence[str] = (), tracking_uri: str = DEFAULT_TRACKING_URI,
                  experiment: str = DEFAULT_EXPERIMENT, parent_run_id: str | None = None,
-                 init_from: Path | None = None) -> Path:
+                 init_from: Path | None = None, resume: bool = False) -> Path:
     """One LightningCLI fit of expert ``name``; → its best checkpoint (``last.ckpt`` if none was ranked).
 
     ``init_from``: a checkpoint whose network weights the fit starts from (:class:`InitFromCheckpoint`).
+    ``<out_dir>/<name>/fit.json`` records the fit's arguments, config contents and MLflow run, and whether
+    it finished. ``resume``: a fit that finished with the same arguments and configs is not repeated, an
+    interrupted one goes on from its ``last.ckpt`` in its own MLflow run (moved under ``parent_run_id``), and
+    one started otherwise is refused (ValueError naming what differs).
     """
+    from mlflow import MlflowClient
+
     from regnet_pl.training import run_lightning_cli
 
     ckpt_dir = out_dir / name / "checkpoints"
-    tags = {"regnet.expert": name}
-    if parent_run_id:
-        tags["mlflow.parentRunId"] = parent_run_id
-    if init_from is not None:
-        tags["regnet.init_from"] = str(init_from)
-    logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
-              "init_args": {"experiment_name": experiment, "tracking_uri": tracking_uri, "run_name": name,
-                            "tags": tags, "log_model": False}}
+    record_path = out_dir / name / FIT_RECORD
+    leader = rank_zero_only.rank == 0
     argv = ["fit"]
     for c in (*configs, expert_config):
         argv += ["--config", str(c)]
     argv += [f"--checkpoint.dirpath={ckpt_dir}", "--checkpoint.filename=best",
              # re-training replaces best.ckpt instead of writing best-v1.ckpt beside a stale one
-             "--checkpoint.enable_version_counter=false", f"--trainer.logger={json.dumps(logger)}",
-             *overrides]
+             "--checkpoint.enable_version_counter=false", *overrides]
+    init = []
     if init_from is not None:
-        callback = {"class_path": "regnet_pl.experts.InitFromCheckpoint",
-                    "init_args": {"path": str(init_from)}}
-        argv.append(f"--trainer.callbacks+={json.dumps(callback)}")
+        callback = {"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": str(init_from)}}
+        init = [f"--trainer.callbacks+={json.dumps(callback)}"]
+    key = _fit_key(argv + init, (*configs, expert_config))
+    record = _read_record(record_path) if resume and record_path.is_file() else None
+    if record is not None and record["key"] != key:
+        raise ValueError(f"--resume: expert {name} in {out_dir} was trained with other settings "
+                         f"({_differences(record['key'], key)}); train it again without --resume")
+    client = MlflowClient(tracking_uri)
+    if record is not None and record["finished"]:
+        best = Path(record["best"])
+        if not best.is_file():
+            raise FileNotFoundError(f"--resume: expert {name} finished, but its checkpoint {best} is missing")
+        if leader and parent_run_id and record.get("run_id"):
+            client.set_tag(record["run_id"], "mlflow.parentRunId", parent_run_id)
+        if leader:
+            print(f"regnet experts: {name} finished before with these settings, not trained again: {best}",
+                  flush=True)
+        return best
+    last = ckpt_dir / "last.ckpt"
+    resume_from = last if record is not None and last.is_file() else None
+    if resume and resume_from is None and leader:
+        last.unlink(missing_ok=True)  # so that no rank takes an older fit's last.ckpt for this one's
+    run_id = None
+    if leader:
+        tags = {"regnet.expert": name, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {}),
+                **({"regnet.init_from": str(init_from)} if init_from is not None else {})}
+        if resume_from is not None and record.get("run_id"):
+            run_id = record["run_id"]
+            for tag, value in tags.items():
+                client.set_tag(run_id, tag, value)
+            client.update_run(run_id, status="RUNNING")
+        else:
+            exp = client.get_experiment_by_name(experiment)
+            exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+            run_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": False}, indent=1))
+    logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
+              "init_args": {"experiment_name": experiment, "tracking_uri": tracking_uri, "run_name": name,
+                            "run_id": run_id, "log_model": False}}
+    argv.append(f"--trainer.logger={json.dumps(logger)}")
+    if resume_from is not None:
+        # the checkpoint holds the weights; InitFromCheckpoint (at fit start, after the restore) would undo them
+        if leader:
+            print(f"regnet experts: {name} goes on from {resume_from}", flush=True)
+        argv.append(f"--ckpt_path={resume_from}")
+    else:
+        argv += init
     cli = run_lightning_cli(argv)
     callback = cli.trainer.checkpoint_callback
     best = Path(callback.best_model_path) if callback and callback.best_model_path else ckpt_dir / "last.ckpt"
     if not best.is_file():
         raise FileNotFoundError(f"expert {name}: training wrote no checkpoint in {ckpt_dir}")
+    if leader:
+        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": True,
+                                                   "best": str(best)}, indent=1))
     return best
 
 
@@ -154,14 +230,16 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
                   tracking_uri: str = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
                   expert_dir: Path = EXPERT_DIR, parent_run_id: str | None = None,
                   per_expert_overrides: dict[str, Sequence[str]] | None = None,
-                  warm_start: bool = False, fine_tune_from: Path | None = None) -> dict[str, Path]:
+                  warm_start: bool = False, fine_tune_from: Path | None = None,
+                  resume: bool = False) -> dict[str, Path]:
     """Train the selected experts in stage order and write ``offline.yaml`` / ``online.yaml``.
 
     ``warm_start``: every expert after the first starts from the previous expert's best checkpoint
     (trained now, or before under ``out_dir``). ``fine_tune_from``: the ``out_dir`` of an earlier run; every
     expert starts from its own best checkpoint there (all are checked before any training). Returns expert
     name → best checkpoint. The cascade files name all experts' checkpoint paths under ``out_dir`` (trained
-    now or before), so training a subset (``only``) keeps the others.
+    now or before), so training a subset (``only``) keeps the others. ``resume``: see :func:`train_expert`;
+    every expert's MLflow run ends up under this invocation's parent run.
     """
     from mlflow import MlflowClient
 
@@ -203,8 +281,16 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             if leader:
                 print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
                       + (f", starting from {init}" if init else ""), flush=True)
-            trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
-                                         parent_run_id, init)
+            try:
+                trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
+                                             parent_run_id, init, resume=resume)
+            except (ValueError, FileNotFoundError):  # settings, data or files: the error says what to mend
+                raise
+            except BaseException:  # Lightning ends a fit stopped by Ctrl-C with SystemExit
+                if leader:
+                    print(f"regnet experts: {name} did not finish; the same command with --resume goes on with "
+                          f"it (from its last.ckpt, if it wrote one)", file=sys.stderr, flush=True)
+                raise
         status = "FINISHED"
     finally:
         if own_parent:
@@ -248,6 +334,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fine-tune-from", type=Path, metavar="DIR",
                    help="start every expert from its own best checkpoint under DIR, the --out-dir of an earlier "
                    "run (e.g. fine-tune a synthetic-trained cascade on your rig's drives)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with an interrupted run of the same command: experts that finished are not trained "
+                   "again, the interrupted one goes on from its last.ckpt (refused if the configs or arguments "
+                   "changed)")
     p.add_argument("--cascade-dir", type=Path, help="where offline.yaml / online.yaml go (default --out-dir)")
     p.add_argument("--expert-dir", type=Path, default=EXPERT_DIR,
                    help=f"expert configs (default {EXPERT_DIR})")
@@ -275,10 +365,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         trained = train_experts(configs, args.out_dir, args.only, overrides, args.cascade_dir,
                                 args.tracking_uri, args.experiment, args.expert_dir,
-                                warm_start=args.warm_start, fine_tune_from=args.fine_tune_from)
+                                warm_start=args.warm_start, fine_tune_from=args.fine_tune_from,
+                                resume=args.resume)
     except (FileNotFoundError, ValueError) as err:
         print(f"regnet experts: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
     if rank_zero_only.rank != 0:
         return 0
     cascade_dir = args.cascade_dir or args.out_dir
