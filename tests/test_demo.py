@@ -178,7 +178,7 @@ def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monke
     earlier = tmp_path / "earlier"
     starts: dict[str, object] = {}
 
-    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, resume=False):
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, **kwargs):
         starts[name] = init
         return out_dir / name / "checkpoints" / "best.ckpt"
 
@@ -208,7 +208,7 @@ def test_under_ddp_only_rank_0_keeps_the_parent_run_and_the_cascade_files_regres
 
     parents = []
 
-    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, resume=False):
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, **kwargs):
         parents.append(parent)
         return out_dir / name / "checkpoints" / "best.ckpt"
 

@@ -124,14 +124,14 @@ def _differences(old: dict, new: dict) -> str:
 def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_dir: Path,
                  overrides: Sequence[str] = (), tracking_uri: str = DEFAULT_TRACKING_URI,
                  experiment: str = DEFAULT_EXPERIMENT, parent_run_id: str | None = None,
-                 init_from: Path | None = None, resume: bool = False) -> Path:
+                 init_from: Path | None = None, resume: bool = False, label: str = "") -> Path:
     """One LightningCLI fit of expert ``name``; → its best checkpoint (``last.ckpt`` if none was ranked).
 
     ``init_from``: a checkpoint whose network weights the fit starts from (:class:`InitFromCheckpoint`).
     ``<out_dir>/<name>/fit.json`` records the fit's arguments, config contents and MLflow run, and whether
     it finished. ``resume``: a fit that finished with the same arguments and configs is not repeated, an
     interrupted one goes on from its ``last.ckpt`` in its own MLflow run (moved under ``parent_run_id``), and
-    one started otherwise is refused (ValueError naming what differs).
+    one started otherwise is refused (ValueError naming what differs). ``label``: e.g. "(2/5)", for messages.
     """
     from mlflow import MlflowClient
 
@@ -163,8 +163,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         if leader and parent_run_id and record.get("run_id"):
             client.set_tag(record["run_id"], "mlflow.parentRunId", parent_run_id)
         if leader:
-            print(f"regnet experts: {name} finished before with these settings, not trained again: {best}",
-                  flush=True)
+            print(f"regnet experts: {name} {label} finished before with these settings: {best}", flush=True)
         return best
     last = ckpt_dir / "last.ckpt"
     resume_from = last if record is not None and last.is_file() else None
@@ -191,9 +190,12 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     if resume_from is not None:
         # the checkpoint holds the weights; InitFromCheckpoint (at fit start, after the restore) would undo them
         if leader:
-            print(f"regnet experts: {name} goes on from {resume_from}", flush=True)
+            print(f"regnet experts: {name} {label} goes on from {resume_from}", flush=True)
         argv.append(f"--ckpt_path={resume_from}")
     else:
+        if leader:
+            print(f"regnet experts: training {name} {label}" + (f", starting from {init_from}" if init else ""),
+                  flush=True)
         argv += init
     cli = run_lightning_cli(argv)
     callback = cli.trainer.checkpoint_callback
@@ -278,12 +280,10 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             init = Path(fine_tune_from) / name / "checkpoints" / "best.ckpt" if fine_tune_from else None
             if warm_start and before is not None:
                 init = trained.get(before, out_dir / before / "checkpoints" / "best.ckpt")
-            if leader:
-                print(f"regnet experts: training {name} ({len(trained) + 1}/{len(chosen)})"
-                      + (f", starting from {init}" if init else ""), flush=True)
             try:
                 trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
-                                             parent_run_id, init, resume=resume)
+                                             parent_run_id, init, resume=resume,
+                                             label=f"({len(trained) + 1}/{len(chosen)})")
             except (ValueError, FileNotFoundError):  # settings, data or files: the error says what to mend
                 raise
             except BaseException:  # Lightning ends a fit stopped by Ctrl-C with SystemExit
