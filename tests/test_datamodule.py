@@ -309,7 +309,7 @@ def test_ranks_draw_different_decalibrations_and_together_those_of_one_process_r
     shares = []
     for rank in (0, 1):
         dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
-        dm.trainer = SimpleNamespace(world_size=2, global_rank=rank)
+        dm.trainer = _fake_trainer(2, rank, batches=0)
         dm.setup("fit")
         shares.append(_phis(dm.train_dataloader()))
     assert set(shares[0]).isdisjoint(shares[1]) and set(shares[0]) | set(shares[1]) == set(alone)
@@ -338,48 +338,57 @@ def test_a_resumed_epoch_draws_what_the_uninterrupted_run_drew_regression(kitti_
         torch.testing.assert_close(phi, epochs[1][index], atol=0, rtol=0)
 
 
-@pytest.mark.parametrize(("before", "after"), [(2, 2), (2, 1), (2, 3), (1, 2)])
-def test_a_resumed_epoch_trains_on_the_rest_of_its_frames_on_any_number_of_ranks(kitti_sample_root, before, after):
-    """Ranks that trained 2 batches of 1 each, resumed on ``after`` ranks: together they take the positions of
-    the epoch's permutation not yet trained on, once each, with the φ of the uninterrupted run."""
-    def shares(ranks: int, state: dict | None = None) -> list[list[int]]:
-        out = []
-        for rank in range(ranks):
-            dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
-            dm.trainer = SimpleNamespace(world_size=ranks, global_rank=rank)
-            dm.setup("fit")
-            loader = dm.train_dataloader()
-            if state is not None:
-                loader.load_state_dict(state)
-            loader.sampler.set_epoch(1)
-            out.append([index for index, _ in loader.sampler])
-        return out
+def _fake_trainer(ranks: int, rank: int, batches: int) -> SimpleNamespace:
+    progress = SimpleNamespace(current=SimpleNamespace(processed=batches))
+    return SimpleNamespace(world_size=ranks, global_rank=rank,
+                           fit_loop=SimpleNamespace(epoch_loop=SimpleNamespace(batch_progress=progress)))
 
-    order = shares(1)[0]  # epoch 1's permutation, position by position
-    order += order[:-len(order) % after]  # DistributedSampler's padding to a multiple of the ranks
-    trained = 2 * before
-    rest = shares(after, {"epoch": 1, "positions": trained})
-    assert sorted(i for share in rest for i in share) == sorted(order[trained:])
-    for rank, share in enumerate(rest):  # rank r holds positions r + k·after and goes on at its first untrained one
-        assert share == [order[p] for p in range(rank, len(order), after) if p >= trained]
+
+def test_each_rank_goes_on_with_the_rest_of_its_share(kitti_sample_root):
+    for rank in (0, 1, 2):
+        dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+        dm.trainer = _fake_trainer(3, rank, batches=2)
+        dm.setup("fit")
+        loader = dm.train_dataloader()
+        loader.sampler.set_epoch(1)
+        share = [index for index, _ in loader.sampler]
+        state = loader.state_dict()
+        assert state == {"epoch": 1, "batches": 2, "batch_size": 1, "ranks": 3}
+        loader.load_state_dict(state)
+        assert [index for index, _ in loader.sampler] == share[2:]
+
+
+@pytest.mark.parametrize("change", [{"ranks": 2}, {"batch_size": 2}, None])
+def test_a_resume_on_other_ranks_or_batches_or_without_loader_state_repeats_the_epoch_with_a_warning(
+        kitti_sample_root, change):
+    """Lightning's restored batch count stands for other frames then: skipping by it lost frames, and unequal
+    shares on the ranks hung DDP (found by a review: 3 ranks resumed on 2)."""
+    dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    dm.trainer = _fake_trainer(1, 0, batches=3)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    full = [tuple(p.flatten().tolist()) for p in _phis(loader).values()]
+    if change is not None:
+        loader.load_state_dict({"epoch": 0, "batches": 3, "batch_size": 1, "ranks": 1} | change)
+    with pytest.warns(UserWarning, match="resumed inside epoch 0 after 3 batches, from a checkpoint without"):
+        again = [tuple(b["phi"][0].flatten().tolist()) for b in loader]
+    assert sorted(again) == sorted(full)  # the whole epoch
 
 
 def test_the_training_loader_holds_lightnings_progress_and_skips_only_in_its_epoch(kitti_sample_root):
     dm = make_dm(kitti_sample_root, batch_size=2, num_workers=0)
-    progress = SimpleNamespace(processed=3)
-    dm.trainer = SimpleNamespace(world_size=2, global_rank=0, fit_loop=SimpleNamespace(
-        epoch_loop=SimpleNamespace(batch_progress=SimpleNamespace(current=progress))))
+    dm.trainer = _fake_trainer(2, 0, batches=3)
     dm.setup("fit")
     loader = dm.train_dataloader()
     loader.sampler.set_epoch(4)
-    assert loader.state_dict() == {"epoch": 4, "positions": 3 * 2 * 2}
+    assert loader.state_dict() == {"epoch": 4, "batches": 3, "batch_size": 2, "ranks": 2}
     full = [index for index, _ in loader.sampler]
     assert len(full) == 5
-    loader.load_state_dict({"epoch": 4, "positions": 6})
-    assert [index for index, _ in loader.sampler] == full[3:]
+    loader.load_state_dict({"epoch": 4, "batches": 1, "batch_size": 2, "ranks": 2})
+    assert [index for index, _ in loader.sampler] == full[2:]
     assert [index for index, _ in loader.sampler] == full  # once only
     # saved after epoch 4's last batch, Lightning may train epoch 5 on the first iterator: all of it
-    loader.load_state_dict({"epoch": 4, "positions": 10})
+    loader.load_state_dict({"epoch": 4, "batches": 3, "batch_size": 2, "ranks": 2})
     loader.sampler.set_epoch(5)
     assert len([index for index, _ in loader.sampler]) == 5
 

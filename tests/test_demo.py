@@ -328,3 +328,52 @@ def test_experts_resume_names_a_broken_fit_record(tmp_path, text):
     with pytest.raises(ValueError, match=r"--resume: .*e1_20deg_1.5m/fit.json is not a fit record .*delete it"):
         experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1",
                               tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", resume=True)
+
+
+def test_experts_resume_without_a_fit_record_keeps_the_old_last_ckpt_aside_and_ends_a_failed_runs_mlflow_run(
+        tmp_path, monkeypatch, capsys):
+    """A fit that fails before Lightning's logger exists (a bad argument) left its pre-made MLflow run RUNNING
+    (found by a review)."""
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts, training
+
+    seen = []
+
+    def bad_argument(argv, **kwargs):
+        seen.append(argv)
+        raise SystemExit(2)  # what jsonargparse does
+
+    monkeypatch.setattr(training, "run_lightning_cli", bad_argument)
+    ckpt = tmp_path / "out" / "e1_20deg_1.5m" / "checkpoints"
+    ckpt.mkdir(parents=True)
+    (ckpt / "last.ckpt").write_bytes(b"older")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with pytest.raises(SystemExit):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1", tracking_uri=uri,
+                              experiment="x", resume=True)
+    assert not any(a.startswith("--ckpt_path") for a in seen[0])
+    assert (ckpt / "last-untracked.ckpt").read_bytes() == b"older" and not (ckpt / "last.ckpt").exists()
+    out = capsys.readouterr()
+    assert "has no fit record" in out.out and "did not finish" in out.err
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("x").experiment_id])
+    assert {r.info.run_name: r.info.status for r in runs} == {"experts": "FAILED", "e1_20deg_1.5m": "FAILED"}
+
+
+def test_a_resumed_experts_mlflow_run_is_the_interrupted_ones_if_the_store_has_it(tmp_path):
+    """A resume with another tracking store (or after the run was deleted) crashed in set_tag (found by a review)."""
+    from mlflow import MlflowClient
+
+    from regnet_pl.experts import _expert_run
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    first = _expert_run(client, "x", "e1", {"regnet.expert": "e1"}, None)
+    client.set_terminated(first, "FAILED")
+    assert _expert_run(client, "x", "e1", {"mlflow.parentRunId": "p"}, first) == first
+    run = client.get_run(first)
+    assert run.info.status == "RUNNING" and run.data.tags["mlflow.parentRunId"] == "p"
+    other = MlflowClient(f"sqlite:///{tmp_path / 'other.db'}")
+    assert _expert_run(other, "x", "e1", {}, first) != first
+    client.delete_run(first)
+    assert _expert_run(client, "x", "e1", {}, first) != first

@@ -22,6 +22,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 import yaml
@@ -113,6 +114,28 @@ def _read_record(path: Path) -> dict:
     return record
 
 
+def _active_run(client: Any, run_id: str | None) -> bool:
+    """Whether the MLflow store holds run ``run_id`` (a resume may use another store, or the run was deleted)."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return run_id is not None and client.get_run(run_id).info.lifecycle_stage == "active"
+    except MlflowException:
+        return False
+
+
+def _expert_run(client: Any, experiment: str, name: str, tags: dict[str, str], resumed: str | None) -> str:
+    """The MLflow run of an expert's fit: ``resumed`` (the interrupted fit's) if the store has it, else a new one."""
+    if _active_run(client, resumed):
+        for tag, value in tags.items():
+            client.set_tag(resumed, tag, value)
+        client.update_run(resumed, status="RUNNING")
+        return resumed
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+    return client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+
+
 def _differences(old: dict, new: dict) -> str:
     changed = [f"config {c}" for c in sorted(set(old["configs"]) | set(new["configs"]))
                if old["configs"].get(c) != new["configs"].get(c)]
@@ -160,28 +183,23 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         best = Path(record["best"])
         if not best.is_file():
             raise FileNotFoundError(f"--resume: expert {name} finished, but its checkpoint {best} is missing")
-        if leader and parent_run_id and record.get("run_id"):
+        if leader and parent_run_id and _active_run(client, record.get("run_id")):
             client.set_tag(record["run_id"], "mlflow.parentRunId", parent_run_id)
         if leader:
             print(f"regnet experts: {name} {label} finished before with these settings: {best}", flush=True)
         return best
     last = ckpt_dir / "last.ckpt"
     resume_from = last if record is not None and last.is_file() else None
-    if resume and resume_from is None and leader:
-        last.unlink(missing_ok=True)  # so that no rank takes an older fit's last.ckpt for this one's
+    if resume and resume_from is None and leader and last.is_file():
+        # no rank may take an older fit's last.ckpt for this one's: keep it aside
+        last.replace(last.with_name("last-untracked.ckpt"))
+        print(f"regnet experts: {name} {label} has no fit record in {record_path.parent} (trained before regnet-pl "
+              f"kept one?): training it from scratch; its last.ckpt is now last-untracked.ckpt", flush=True)
     run_id = None
     if leader:
         tags = {"regnet.expert": name, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {}),
                 **({"regnet.init_from": str(init_from)} if init_from is not None else {})}
-        if resume_from is not None and record.get("run_id"):
-            run_id = record["run_id"]
-            for tag, value in tags.items():
-                client.set_tag(run_id, tag, value)
-            client.update_run(run_id, status="RUNNING")
-        else:
-            exp = client.get_experiment_by_name(experiment)
-            exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
-            run_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+        run_id = _expert_run(client, experiment, name, tags, record.get("run_id") if resume_from else None)
         atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": False}, indent=1))
     logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
               "init_args": {"experiment_name": experiment, "tracking_uri": tracking_uri, "run_name": name,
@@ -197,7 +215,13 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
             print(f"regnet experts: training {name} {label}" + (f", starting from {init_from}" if init else ""),
                   flush=True)
         argv += init
-    cli = run_lightning_cli(argv)
+    try:
+        cli = run_lightning_cli(argv)
+    except BaseException:
+        # e.g. a bad argument: the run was made before the fit, and no logger will end it
+        if run_id is not None and client.get_run(run_id).info.status == "RUNNING":
+            client.set_terminated(run_id, "FAILED")
+        raise
     callback = cli.trainer.checkpoint_callback
     best = Path(callback.best_model_path) if callback and callback.best_model_path else ckpt_dir / "last.ckpt"
     if not best.is_file():

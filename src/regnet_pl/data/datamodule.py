@@ -192,8 +192,8 @@ class DrawSampler(DistributedSampler):
     frame of an epoch gets its own φ on whichever rank and worker loads it, and a run draws the same whatever
     the number of ranks and workers.
 
-    ``resume``: (epoch, positions of its permutation trained on over all ranks) from a checkpoint; when the
-    next iteration is of that epoch, it starts after those positions, on any number of ranks.
+    ``resume``: (epoch, samples of this rank's share trained on) from a checkpoint; when the next iteration is
+    of that epoch, it starts after them.
     """
 
     def __init__(self, dataset: Dataset, seed: int, num_replicas: int = 1, rank: int = 0) -> None:
@@ -202,9 +202,7 @@ class DrawSampler(DistributedSampler):
 
     def __iter__(self):
         (epoch, trained), self.resume = self.resume or (None, 0), None
-        # rank r holds positions r, r + R, r + 2R, ...: skip those trained on, whatever R was then
-        skip = max(0, -(-(trained - self.rank) // self.num_replicas)) if epoch == self.epoch else 0
-        for index in itertools.islice(super().__iter__(), skip, None):
+        for index in itertools.islice(super().__iter__(), trained if epoch == self.epoch else 0, None):
             yield index, draw_seed(self.seed, self.epoch, index)
 
 
@@ -228,28 +226,44 @@ class TrainingLoader(DataLoader):
 
     Training is by steps and ``last.ckpt`` is written at every validation, so a resume nearly always starts
     inside an epoch; without a loader state it replayed the epoch's first batches. The checkpoint holds the
-    epoch and how many positions of its permutation were trained on (``trained_batches()``, Lightning's batch
-    progress, × batch size × ranks), and the resumed run trains on the rest, each frame with the φ the
-    uninterrupted run drew. Lightning makes the resumed epoch's iterator before it sets the sampler's epoch
-    (for the epoch it then trains, which is the next one when the checkpoint followed an epoch's last batch);
-    workers would take their first indices at once, from the wrong epoch, so the iterator starts at the first
-    batch.
+    epoch and how many of its batches this rank trained on (``trained_batches()``, Lightning's batch
+    progress), and the resumed run trains on the rest, each frame with the φ the uninterrupted run drew.
+    Lightning makes the resumed epoch's iterator before it sets the sampler's epoch (for the epoch it then
+    trains, which is the next one when the checkpoint followed an epoch's last batch); workers would take
+    their first indices at once, from the wrong epoch, so the iterator starts at the first batch.
+
+    On another number of ranks or batch size Lightning's restored batch count means other frames (skipping by
+    it lost some, and unequal shares hung DDP), so the rest of the resumed epoch repeats its first batches, with
+    a warning, as it does from a checkpoint without this state.
     """
 
     def __init__(self, dataset: Dataset, sampler: DrawSampler, trained_batches: Callable[[], int],
                  **kwargs: Any) -> None:
         super().__init__(dataset, sampler=sampler, **kwargs)
         self.trained_batches = trained_batches
+        self.restored = False
 
     def __iter__(self) -> Iterator:
-        return _Deferred(super().__iter__)
+        return _Deferred(self._start)
+
+    def _start(self) -> Iterator:
+        done = self.trained_batches()  # at an epoch's first batch: 0 unless Lightning resumed inside it
+        if done and not self.restored:
+            warnings.warn(f"resumed inside epoch {self.sampler.epoch} after {done} batches, from a checkpoint without "
+                          "the training loader's state (written before regnet-pl saved it, or on another number "
+                          "of ranks or batch size): the rest of this epoch repeats its first batches", stacklevel=2)
+        self.restored = False
+        return DataLoader.__iter__(self)
 
     def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.sampler.epoch,
-                "positions": self.trained_batches() * self.batch_size * self.sampler.num_replicas}
+        return {"epoch": self.sampler.epoch, "batches": self.trained_batches(), "batch_size": self.batch_size,
+                "ranks": self.sampler.num_replicas}
 
     def load_state_dict(self, state: dict[str, int]) -> None:
-        self.sampler.resume = (int(state["epoch"]), int(state["positions"]))
+        if (state.get("batch_size"), state.get("ranks")) != (self.batch_size, self.sampler.num_replicas):
+            return
+        self.sampler.resume = (int(state["epoch"]), int(state["batches"]) * self.batch_size)
+        self.restored = True
 
 
 class FixedSamples(_Frames):
