@@ -8,6 +8,7 @@ The exact expert (:class:`TruthOracle`) knows each frame's true calibration, so 
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -164,7 +165,54 @@ def test_a_non_finite_estimate_does_not_hide_a_step_regression(drive, monkeypatc
     out, err = capsys.readouterr()
     assert "frame 3 " in out and "this frame's estimate is not finite, left out" in out
     assert "warning: the cascade's estimate was not finite on 1 of 8 frames" in err
-    assert (tmp_path / "log.csv").read_text().splitlines()[4].endswith(",0")  # estimate_finite column
+    header, *rows = (line.split(",") for line in (tmp_path / "log.csv").read_text().splitlines())
+    assert [row[header.index("estimate_finite")] for row in rows] == ["1"] * 3 + ["0"] + ["1"] * 4
+
+
+class FewPoints:
+    """``source`` with only 10 LiDAR points on the frames ``sparse``."""
+
+    def __init__(self, source, sparse: set[int]) -> None:
+        self.source, self.sparse = source, sparse
+        self.name, self.K, self.T_cam_velo, self.image_size = (
+            source.name, source.K, source.T_cam_velo, source.image_size)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int):
+        frame = self.source[index]
+        return replace(frame, points=frame.points[:10]) if index in self.sparse else frame
+
+
+def test_frames_without_points_in_view_are_left_out_not_read_as_a_drift_regression(drive, monkeypatch, capsys,
+                                                                                     tmp_path):
+    """A frame with no LiDAR point in the image (a T in the wrong frame or units, an empty scan) gave the
+    network nothing to match, and its estimate was flagged as a decalibration (found by an own-rig walkthrough:
+    exit 3 on a T in mm, where regnet calibrate refused the same folder)."""
+    source = open_source(drive, crop=CROP)
+    cascade, recording = oracle_setup(monkeypatch, FewPoints(source, {2, 3}))
+    status, steps, events = monitor(cascade, recording, source.T_cam_velo, range(8), window=2,
+                                    csv_path=tmp_path / "log.csv")
+    assert status == EXIT_OK and events == []
+    assert [s.used for s in steps] == [True] * 2 + [False] * 2 + [True] * 4
+    assert all(s.points_in_view <= 10 for s in steps[2:4]) and all(s.points_in_view > 500 for s in steps[4:])
+    assert [s.warm for s in steps] == [False, True, True, True, True, True, True, True]
+    out, err = capsys.readouterr()
+    assert "frame 2 " in out and "LiDAR points in the image under H_init, left out" in out
+    assert "warning: 2 of 8 frames had fewer than 500 LiDAR points in the image" in err
+    header, *rows = (line.split(",") for line in (tmp_path / "log.csv").read_text().splitlines())
+    assert [row[header.index("used")] for row in rows] == ["1", "1", "0", "0", "1", "1", "1", "1"]
+
+
+def test_no_frame_with_points_in_view_is_an_error_naming_the_calibration(drive, monkeypatch):
+    source = open_source(drive, crop=CROP)
+    cascade, recording = oracle_setup(monkeypatch, source)
+    T_mm = source.T_cam_velo.copy()
+    T_mm[:3, 3] *= 1000
+    with pytest.raises(ValueError, match="none of the 8 frames has 500 LiDAR points in the image under the initial "
+                                         "calibration .* in metres"):
+        monitor(cascade, recording, T_mm, range(8), window=3, quiet=True)
 
 
 def test_a_cascade_that_never_gives_a_finite_estimate_is_an_error_not_ok(drive, monkeypatch):

@@ -876,6 +876,9 @@ def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, in
     p.add_argument("--init", type=Path, help=init_help)
     p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
     p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
+    p.add_argument("--min-points", type=int, default=500,
+                   help="leave out frames with fewer LiDAR points in the image under the initial calibration "
+                   "(default 500)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
     add_threads_argument(p)
 
@@ -914,12 +917,6 @@ def _parser() -> argparse.ArgumentParser:
         help="temporal filter over the sequence (default median, the paper's best)",
     )
     p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
-    p.add_argument(
-        "--min-points",
-        type=int,
-        default=500,
-        help="reject frames with fewer LiDAR points in the image under the initial calibration (default 500)",
-    )
     p.add_argument(
         "--outlier-sigma",
         type=float,

@@ -14,9 +14,10 @@ above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 
 and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
 throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
-A frame whose estimate is not finite (a network with NaN weights) is left out of the filter, said so on its
-line and in the CSV, and counted in a warning at the end; when no frame gives a finite estimate, nothing was
-monitored and the command fails (exit 2).
+A frame with fewer than ``min_points`` LiDAR points in the image under H_init (as in ``regnet calibrate``),
+or whose estimate is not finite (a network with NaN weights), is left out of the filter and of the warm-up,
+said so on its line and in the CSV, and counted in a warning at the end; when every frame is left out, nothing
+was monitored and the command fails (exit 2): a frame without points would otherwise be read as a drift.
 
 Each flag is cross-checked without ground truth: the ``check_frames`` frames from the flagged one on (default
 5; fewer if the recording ends first) are scored with the edge alignment of
@@ -60,6 +61,7 @@ from regnet_pl.calibrate import (
     alignment_line,
     compare_alignment,
     load_frames,
+    points_in_view,
     read_calibration,
     refusal,
     select_frames,
@@ -123,8 +125,9 @@ class MonitorStep:
     decalibration: φ̄ of H_init as (roll, pitch, yaw °, x, y, z m); angle_deg / translation_m: its geodesic
     angle and translation norm. warm: the window is full (only then can it be flagged). T_true: the frame's
     own T_cam_velo (the truth where it is known, e.g. with :class:`StepDecalibration`). estimate_finite:
-    whether the cascade's estimate T_frame is finite; a non-finite one is left out of the filter and does
-    not count towards the warm-up.
+    whether the cascade's estimate T_frame is finite. points_in_view: LiDAR points in the image under H_init.
+    used: finite, with at least ``min_points`` points in view; a frame not used is left out of the filter and
+    does not count towards the warm-up.
     """
 
     position: int
@@ -139,6 +142,8 @@ class MonitorStep:
     warm: bool
     exceeded: bool
     estimate_finite: bool = True
+    points_in_view: int = -1
+    used: bool = True
 
 
 def stream(
@@ -153,6 +158,7 @@ def stream(
     method: str = "mean",
     warmup: int | None = None,
     batch_size: int = 1,
+    min_points: int = 500,
     data_hint: Path | str | None = None,
     recent: deque[Frame] | None = None,
 ) -> Iterator[MonitorStep]:
@@ -166,29 +172,35 @@ def stream(
         raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
     if batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    if min_points < 0:
+        raise ValueError(f"--min-points must be >= 0, got {min_points}")
     warmup = window if warmup is None else warmup
     if warmup < 1:
         raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
     T0 = torch.from_numpy(check_rigid(T_init, "initial calibration"))
     online = OnlineFilter(T0, window, method)
-    position = finite_seen = 0
+    min_depth = cascade.experts[0].preprocessing.min_depth
+    position = used_seen = 0
     for start in range(0, len(indices), batch_size):
         chunk = indices[start : start + batch_size]
         frames = load_frames(source, chunk, data_hint)
         T_frame = cascade.run_frames(frames, T0).final
-        T_filtered = online.update(T_frame)
+        in_view = [points_in_view(f.points, f.K, T_init, f.image_size, min_depth) for f in frames]
+        finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
+        used = [ok and n >= min_points for ok, n in zip(finite, in_view, strict=True)]
+        # the filter leaves out a non-finite estimate: so is one from a frame with nothing to match
+        T_filtered = online.update(torch.where(torch.tensor(used)[:, None, None], T_frame, torch.nan))
         phi = se3_inverse(T_filtered) @ T0
         params = se3_to_params(phi).numpy().copy()
         params[:, :3] = np.degrees(params[:, :3])
         angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
         norms = phi[:, :3, 3].norm(dim=-1).numpy()
-        finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
         for k, (index, frame) in enumerate(zip(chunk, frames, strict=True)):
             if recent is not None:
                 recent.append(frame)
-            finite_seen += finite[k]
+            used_seen += used[k]
             # a NaN comparison is False: without the count a broken network would read "ok" forever
-            warm = finite_seen >= warmup
+            warm = used_seen >= warmup
             exceeded = bool(angles[k] > tolerance_deg or norms[k] > tolerance_m)
             yield MonitorStep(
                 position,
@@ -203,6 +215,8 @@ def stream(
                 warm,
                 warm and exceeded,
                 finite[k],
+                in_view[k],
+                used[k],
             )
             position += 1
 
@@ -212,6 +226,8 @@ def _fmt(step: MonitorStep) -> str:
     state = "EXCEEDS" if step.exceeded else ("ok" if step.warm else "warming up")
     if not step.estimate_finite:
         state += "; this frame's estimate is not finite, left out"
+    elif not step.used:
+        state += f"; only {step.points_in_view} LiDAR points in the image under H_init, left out"
     return (
         f"frame {step.index} {step.frame_id}: φ̄ roll {d[0]:+.3f}° pitch {d[1]:+.3f}° yaw {d[2]:+.3f}° "
         f"x {d[3]:+.4f} y {d[4]:+.4f} z {d[5]:+.4f} m | {step.angle_deg:.3f}° / {step.translation_m:.4f} m "
@@ -231,6 +247,7 @@ def monitor(
     method: str = "mean",
     warmup: int | None = None,
     batch_size: int = 1,
+    min_points: int = 500,
     every: int = 1,
     quiet: bool = False,
     csv_path: Path | None = None,
@@ -276,6 +293,7 @@ def monitor(
             method=method,
             warmup=warmup,
             batch_size=batch_size,
+            min_points=min_points,
             data_hint=data_hint,
             recent=recent,
         ):
@@ -324,6 +342,16 @@ def monitor(
     if broken:
         print(f"warning: the cascade's estimate was not finite on {broken} of {len(steps)} frames; they were "
               f"left out of the filter", file=sys.stderr, flush=True)
+    sparse = sum(s.estimate_finite and not s.used for s in steps)
+    if steps and sparse + broken == len(steps):
+        raise DataError(f"{getattr(source, 'name', 'the recording')}: none of the {len(steps)} frames has "
+                        f"{min_points} LiDAR points in the image under the initial calibration (at most "
+                        f"{max(s.points_in_view for s in steps)}; --min-points), so nothing was monitored: is "
+                        "T_cam_velo LiDAR → camera, in metres, into the camera's optical frame (z forward)?")
+    if sparse:
+        print(f"warning: {sparse} of {len(steps)} frames had fewer than {min_points} LiDAR points in the image "
+              f"under the initial calibration (--min-points); they were left out of the filter", file=sys.stderr,
+              flush=True)
     if steps:
         print(
             f"{len(steps)} frames, {1e3 * seconds / len(steps):.1f} ms/frame; "
@@ -361,7 +389,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(
         ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded",
-         "estimate_finite"]
+         "estimate_finite", "points_in_view", "used"]
     )
     for s in steps:
         writer.writerow(
@@ -375,6 +403,8 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
                 int(s.warm),
                 int(s.exceeded),
                 int(s.estimate_finite),
+                s.points_in_view,
+                int(s.used),
             ]
         )
     return buf.getvalue()
@@ -481,6 +511,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         method=args.filter,
         warmup=args.warmup,
         batch_size=args.batch_size,
+        min_points=args.min_points,
         every=args.every,
         quiet=args.quiet,
         csv_path=args.csv,
