@@ -18,6 +18,7 @@ import re
 import shutil
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -655,3 +656,34 @@ def test_alignment_check_warns_when_a_cascade_moves_a_good_calibration_away_from
     assert summary["alignment"]["verdict"] == "inconclusive" and summary["alignment"]["change"] == pytest.approx(0)
     _, summary = calibrate(cascade, data, tmp_path / "out4", overlays=0, check_frames=0, progress=False)
     assert "alignment" not in summary
+
+
+def test_a_correction_beyond_the_cascades_range_and_a_small_crop_are_warned_about_regression(
+    layouts, tmp_path, monkeypatch, capsys
+):
+    """An inverted T_cam_velo (T_velo_cam) got a 25.7° correction, a "better" verdict and exit 0, and a 1920x1080
+    camera was silently cut to a 22 % crop (found by an own-rig walkthrough)."""
+    from dataclasses import replace as dc_replace
+
+    data = layouts["own_rig"]
+    truth = _truth(data)
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    ranged = Cascade([dc_replace(cascade.experts[0], max_rotation_deg=20.0, max_translation_m=1.5)])
+    _, summary = calibrate(ranged, data, tmp_path / "in", inject=PHI, overlays=0, check_frames=0, progress=False)
+    assert summary["warnings"] == []
+    _, summary = calibrate(ranged, data, tmp_path / "out", inject=[0, 0, 25, 0, 0, 0], overlays=0, check_frames=0,
+                           progress=False)
+    assert len(summary["warnings"]) == 1 and "lies beyond the range the cascade is made for (its first expert: " \
+        "±20° / ±1.5 m per axis)" in summary["warnings"][0]
+    assert "> **Warning:** the correction" in (tmp_path / "out" / "latest" / "report.md").read_text()
+    monkeypatch.setattr(calibrate_module.Cascade, "from_yaml", classmethod(lambda cls, *a, **k: ranged))
+    args = ["calibrate", "--cascade", "any.yaml", "--data", str(data), "--out", str(tmp_path / "cli"), "--quiet",
+            "--overlays", "0", "--check-frames", "0", "--inject-decalibration", "0", "0", "25", "0", "0", "0"]
+    assert main(args) == 0 and main([*args, "--strict"]) == calibrate_module.EXIT_WARNED
+    assert "regnet calibrate: warning: the correction" in capsys.readouterr().err
+
+    big = SimpleNamespace(crop=SimpleNamespace(height=370, width=1224), calib_image_size=(1080, 1920))
+    (crop,) = calibrate_module.input_warnings(np.eye(4), ranged, big)
+    assert crop.startswith("the cascade's experts take a 370x1224 crop (bottom-centred) of the 1080x1920 images, 22%")
+    kitti = SimpleNamespace(crop=SimpleNamespace(height=370, width=1224), calib_image_size=(375, 1242))
+    assert calibrate_module.input_warnings(np.eye(4), ranged, kitti) == []

@@ -546,6 +546,29 @@ def _pose(T: np.ndarray) -> dict[str, float]:
     return {k: float(v) for k, v in zip(AXES, _params(torch.from_numpy(T)), strict=True)}
 
 
+def input_warnings(correction: np.ndarray, cascade: Cascade, source: Any) -> list[str]:
+    """What makes an estimate doubtful whatever the alignment check says: a correction beyond the range the
+    cascade is made for (its first expert's, per axis), or a crop that shows the experts little of the image."""
+    warned = []
+    first = cascade.experts[0]
+    params = _params(torch.from_numpy(correction))
+    if first.max_rotation_deg is not None and (
+            np.abs(params[:3]).max() > first.max_rotation_deg or np.abs(params[3:]).max() > first.max_translation_m):
+        warned.append(
+            f"the correction ({_fmt_pose(dict(zip(AXES, params, strict=True)))}) lies beyond the range the cascade "
+            f"is made for (its first expert: ±{first.max_rotation_deg:g}° / ±{first.max_translation_m:g} m per "
+            "axis): either the initial calibration is more than a decalibration off (is it T_cam_velo, LiDAR → "
+            "camera and not its inverse, in metres, into the camera's optical frame?) or the cascade does not "
+            "know this rig; look at the overlays")
+    crop, full = getattr(source, "crop", None), getattr(source, "calib_image_size", None)
+    if crop is not None and full is not None and crop.height * crop.width < 0.5 * full[0] * full[1]:
+        warned.append(
+            f"the cascade's experts take a {crop.height}x{crop.width} crop (bottom-centred) of the "
+            f"{full[0]}x{full[1]} images, {crop.height * crop.width / (full[0] * full[1]):.0%} of each: not the "
+            "view they were trained on; train or fine-tune experts at this rig's size (docs/own_rig.md)")
+    return warned
+
+
 def _magnitude(phi: np.ndarray) -> dict[str, float]:
     """Geodesic angle (deg) and translation norm (m) of a 4×4 transform."""
     t = torch.from_numpy(phi)
@@ -637,6 +660,7 @@ def summarize(
             stage["error"] = _error(T, T_reference)
     if alignment is not None:
         result["alignment"] = alignment
+    result["warnings"] = input_warnings(correction.numpy(), cascade, source)
     return result
 
 
@@ -734,6 +758,7 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         lines.append(
             f"| {axis} | {s['std']:.4g} | {s['sigma_mad']:.4g} | {s['iqr']:.4g} | {s['standard_error']:.4g} |"
         )
+    lines += [line for w in summary.get("warnings", ()) for line in ("", f"> **Warning:** {w}.")]
     if "alignment" in summary:
         lines += ["", *_alignment_md(summary["alignment"])]
     if "reference" in summary:
@@ -936,8 +961,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strict",
         action="store_true",
-        help=f"exit with status {EXIT_WARNED} when the alignment check warns (the run folder is written all the "
-        f"same), so that a script does not deploy the estimate unseen",
+        help=f"exit with status {EXIT_WARNED} when a warning is given (the alignment check's, a correction beyond "
+        f"the cascade's range, a small crop; the run folder is written all the same), so that a script does not "
+        f"deploy the estimate unseen",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -1065,7 +1091,8 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2); 0 when
-    done, or :data:`EXIT_WARNED` with ``--strict`` when the alignment check warned."""
+    done, or :data:`EXIT_WARNED` with ``--strict`` when a warning was given (:func:`input_warnings`, the
+    alignment check's)."""
     args = _parser().parse_args(argv)
     set_threads(args.threads)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
@@ -1087,7 +1114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         progress=not args.quiet,
     )
     print_summary(summary, folder)
-    warning = summary.get("alignment", {}).get("warning")
-    if warning:
+    warned = [*summary["warnings"], *filter(None, [summary.get("alignment", {}).get("warning")])]
+    for warning in warned:
         print(f"regnet calibrate: warning: {warning}", file=sys.stderr)
-    return EXIT_WARNED if warning and args.strict else 0
+    return EXIT_WARNED if warned and args.strict else 0
