@@ -16,6 +16,7 @@ from regnet_pl.data.rig import (
     OwnRigFolder,
     check_folder,
     detect_layout,
+    inspect_folder,
     main,
     open_source,
     read_rig_calib,
@@ -375,3 +376,20 @@ def test_check_refuses_max_frames_below_one_regression(rig: Path, capsys: pytest
 def test_a_file_given_as_the_data_folder_is_named_a_file(rig: Path) -> None:
     with pytest.raises(DataError, match=rf"{rig / 'calib.yaml'}: a file; pass the folder of a recording"):
         detect_layout(rig / "calib.yaml")
+
+
+def test_check_names_a_calibration_that_puts_no_points_in_the_image_regression(rig: Path, drive: KittiRawDrive) -> None:
+    """A T_cam_velo in cm, or in the ROS body frame, passed `regnet check` and was refused by `regnet calibrate`
+    (no usable frame, too_few_points) without naming the calibration (found by an own-rig walkthrough)."""
+    T = drive.T_cam_velo.copy()
+    T[:3, 3] *= 100  # cm
+    write_rig_calib(rig / "calib.yaml", drive.K, T, drive.image_size)
+    (problem,) = check_folder(rig)
+    assert problem.startswith("my_rig: 3 of 3 frames (my_rig/000000, my_rig/000001, my_rig/000002) have fewer than "
+                              "500 LiDAR points in the image under T_cam_velo")
+    assert "is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame" in problem
+    write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
+    np.save(rig / "points" / "000001.npy", drive[1].points[:100])  # one sparse scan: a warning
+    report = inspect_folder(rig)
+    assert report.problems == [] and len(report.warnings) == 1
+    assert report.warnings[0].startswith("my_rig: 1 of 3 frames (my_rig/000001) have fewer than 500 LiDAR points")

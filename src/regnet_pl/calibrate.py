@@ -80,7 +80,7 @@ from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySeque
 from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, input_calibration_files, open_source
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
-from regnet_pl.projection import project_points
+from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
 
@@ -95,7 +95,6 @@ __all__ = [
     "estimate",
     "load_frames",
     "main",
-    "points_in_view",
     "read_calibration",
     "reject_outliers",
     "select_frames",
@@ -231,17 +230,6 @@ def native_calibration_name(source: Any) -> str:
 # --------------------------------------------------------------------------------------- estimation
 
 
-def points_in_view(
-    points: np.ndarray, K: np.ndarray, T_cam_velo: np.ndarray, image_size: tuple[int, int], min_depth: float
-) -> int:
-    """How many points land in the image (height, width) under ``T_cam_velo``, ``min_depth`` m or further."""
-    uv, z = project_points(points, K, T_cam_velo)
-    col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # projection's pixel convention
-    H, W = image_size
-    ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    return int(ok.sum())
-
-
 def _params(T: torch.Tensor) -> np.ndarray:
     """``...×4×4`` → ``...×6`` (roll, pitch, yaw in degrees, x, y, z in metres)."""
     p = se3_to_params(T.double()).numpy().copy()
@@ -367,7 +355,7 @@ def estimate(
     *,
     batch_size: int = 8,
     method: str = "median",
-    min_points: int = 500,
+    min_points: int = MIN_POINTS_IN_VIEW,
     outlier_sigma: float = 3.5,
     overlays: int = 3,
     progress: bool = True,
@@ -901,9 +889,9 @@ def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, in
     p.add_argument("--init", type=Path, help=init_help)
     p.add_argument("--max-frames", type=int, help="use at most N frames (after --frames-step)")
     p.add_argument("--frames-step", type=int, default=1, help="use every K-th frame (default 1)")
-    p.add_argument("--min-points", type=int, default=500,
+    p.add_argument("--min-points", type=int, default=MIN_POINTS_IN_VIEW,
                    help="leave out frames with fewer LiDAR points in the image under the initial calibration "
-                   "(default 500)")
+                   f"(default {MIN_POINTS_IN_VIEW})")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
     add_threads_argument(p)
 
@@ -981,7 +969,7 @@ def calibrate(
     batch_size: int = 8,
     max_frames: int | None = None,
     frames_step: int = 1,
-    min_points: int = 500,
+    min_points: int = MIN_POINTS_IN_VIEW,
     outlier_sigma: float = 3.5,
     overlays: int = 3,
     check_frames: int = CHECK_FRAMES,

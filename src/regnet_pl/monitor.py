@@ -61,7 +61,6 @@ from regnet_pl.calibrate import (
     alignment_line,
     compare_alignment,
     load_frames,
-    points_in_view,
     read_calibration,
     refusal,
     select_frames,
@@ -73,6 +72,7 @@ from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import check_not_source, open_source
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
+from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 from regnet_pl.runtime import resolve_device, set_threads
 
 __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "StepDecalibration", "main", "monitor", "stream"]
@@ -158,7 +158,7 @@ def stream(
     method: str = "mean",
     warmup: int | None = None,
     batch_size: int = 1,
-    min_points: int = 500,
+    min_points: int = MIN_POINTS_IN_VIEW,
     data_hint: Path | str | None = None,
     recent: deque[Frame] | None = None,
 ) -> Iterator[MonitorStep]:
@@ -247,7 +247,7 @@ def monitor(
     method: str = "mean",
     warmup: int | None = None,
     batch_size: int = 1,
-    min_points: int = 500,
+    min_points: int = MIN_POINTS_IN_VIEW,
     every: int = 1,
     quiet: bool = False,
     csv_path: Path | None = None,

@@ -35,7 +35,12 @@ import torch.nn.functional as F
 from threadpoolctl import ThreadpoolController
 from torch import Tensor
 
-__all__ = ["camera_matrix", "densify", "project_inverse_depth", "project_points"]
+__all__ = ["MIN_POINTS_IN_VIEW", "camera_matrix", "densify", "points_in_view", "project_inverse_depth",
+           "project_points"]
+
+# Fewer LiDAR points than this in the image leave a network nothing to match (regnet calibrate and monitor
+# leave such frames out; regnet check says so): a KITTI frame has ~15k, a T_cam_velo in mm or cm ~100.
+MIN_POINTS_IN_VIEW = 500
 
 ArrayLike = Tensor | np.ndarray
 
@@ -87,6 +92,16 @@ def project_points(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike) -> tu
     xyz = points[..., :3] @ M[..., :3].mT + M[..., None, :, 3]
     z = xyz[..., 2]
     return xyz[..., :2] / z[..., None], z
+
+
+def points_in_view(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike, image_size: Sequence[int],
+                   min_depth: float) -> int:
+    """How many points land in the image (height, width) under ``T_cam_velo``, ``min_depth`` m or further."""
+    uv, z = project_points(points, K, T_cam_velo)
+    col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # the pixel convention above
+    H, W = image_size
+    ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    return int(ok.sum())
 
 
 # ---------------------------------------------------------------------------------- projection stages

@@ -74,7 +74,9 @@ class PairedFrames:
         # (float32 is plenty for a sign test and avoids copying the scan.)
         z_cam = points[:, :3] @ self.T_cam_velo[2, :3].astype(np.float32) + np.float32(self.T_cam_velo[2, 3])
         if not (z_cam > 0).any():
-            raise DataError(f"{point_path}: no point lies in front of the camera ({len(points)} points)")
+            raise DataError(f"{point_path}: no point lies in front of the camera under the folder's T_cam_velo "
+                            f"({len(points)} points): an empty scan, or a T_cam_velo that is not LiDAR → camera "
+                            "in metres")
         return Frame(
             image=image,
             points=points,

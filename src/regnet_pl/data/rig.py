@@ -45,6 +45,7 @@ from regnet_pl.data.kitti import (
     KittiRawDrive,
 )
 from regnet_pl.data.paired import PairedFrames
+from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 
 RIG_CALIB = "calib.yaml"
 RIG_CALIB_KEYS = ("K", "T_cam_velo", "image_size")
@@ -216,6 +217,9 @@ class CheckReport:
     warnings: list[str] = field(default_factory=list)
 
 
+CHECK_MIN_DEPTH = 1.0  # metres: the DataModule's and the shipped experts' min_depth
+
+
 def inspect_folder(
     path: Path | str,
     camera: int = 2,
@@ -235,15 +239,30 @@ def inspect_folder(
         return report
     report.source = source
     n = len(source) if max_frames is None else min(len(source), max_frames)
+    in_view = {}
     for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
-                source[i]
+                frame = source[i]
+                in_view[frame.frame_id] = points_in_view(frame.points, frame.K, frame.T_cam_velo, frame.image_size,
+                                                         CHECK_MIN_DEPTH)
             except DataError as err:
                 report.problems.append(str(err))
         report.warnings.extend(str(w.message) for w in caught)
     report.frames_checked = n
+    sparse = [f for f, count in in_view.items() if count < MIN_POINTS_IN_VIEW]
+    if sparse:
+        # regnet calibrate and monitor leave these frames out: a T off in units or frame puts ~100 points in view
+        what = (f"{len(sparse)} of {len(in_view)} frames ({', '.join(sparse[:3])}{', ...' if len(sparse) > 3 else ''})"
+                f" have fewer than {MIN_POINTS_IN_VIEW} LiDAR points in the image under T_cam_velo (at most "
+                f"{max(in_view[f] for f in sparse)}, {CHECK_MIN_DEPTH:g} m or further); regnet calibrate and "
+                "monitor leave them out")
+        if len(sparse) == len(in_view):
+            report.problems.append(f"{source.name}: {what}: is T_cam_velo LiDAR → camera, in metres, into the "
+                                   "camera's optical frame (z forward, x right, y down)?")
+        else:
+            report.warnings.append(f"{source.name}: {what}")
     return report
 
 
