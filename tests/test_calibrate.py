@@ -393,6 +393,11 @@ def test_out_may_not_be_the_folder_of_the_input_calibration(cascade_file, tiny_s
     )
     assert rc == 2
     assert "is the folder of the input calibration calib_cam_to_cam.txt" in capsys.readouterr().err
+    drive = date / "2011_09_26_drive_0001_sync"
+    assert main(["calibrate", "--cascade", str(cascade_file), "--data", str(drive), "--out", str(drive / "out"),
+                 "--quiet"]) == 2  # inside the recording, as regnet monitor's --csv
+    assert f"--out {drive / 'out'}: lies in the input folder {drive}" in capsys.readouterr().err
+    assert not (drive / "out").exists()
 
 
 # ------------------------------------------------------------------------------------------- oracle

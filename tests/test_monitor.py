@@ -458,8 +458,8 @@ def test_a_monitor_stopped_by_a_bad_frame_keeps_its_frames_apart_regression(casc
     # a bad frame half-way left a CSV of the frames before it under the --csv name, over any complete one
     data = tmp_path / drive.parent.name
     shutil.copytree(drive.parent, data)
-    scan = data / drive.name / "velodyne_points" / "data" / "0000000003.bin"
-    scan.write_bytes(scan.read_bytes()[:-6])
+    image = data / drive.name / "image_02" / "data" / "0000000003.png"
+    image.write_bytes(b"broken")
     csv = tmp_path / "mon.csv"
     csv.write_text("an earlier, complete record\n")
     args = ["monitor", "--cascade", str(cascade_file), "--data", str(data / drive.name), "--window", "1",
@@ -467,9 +467,17 @@ def test_a_monitor_stopped_by_a_bad_frame_keeps_its_frames_apart_regression(casc
     assert main(args) == 2
     err = capsys.readouterr().err
     partial = tmp_path / "mon.partial.csv"
-    assert f"wrote the 3 frames seen before the stop to {partial}" in err and "is not a multiple of 16" in err
+    assert f"wrote the 3 frames seen before the stop to {partial}" in err and "unreadable image" in err
     assert csv.read_text() == "an earlier, complete record\n"
     assert len(partial.read_text().splitlines()) == 4
-    scan.write_bytes((drive / "velodyne_points" / "data" / "0000000003.bin").read_bytes())
+    image.write_bytes((drive / "image_02" / "data" / "0000000003.png").read_bytes())
     assert main(args) == 0
     assert len(csv.read_text().splitlines()) == 9 and not partial.exists()
+    # a truncated scan is refused before the stream starts, as regnet calibrate refuses it before any output
+    scan = data / drive.name / "velodyne_points" / "data" / "0000000005.bin"
+    scan.write_bytes(scan.read_bytes()[:-6])
+    partial_before = csv.read_text()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "0000000005.bin: size" in err and "is not a multiple of 16" in err and "wrote the" not in err
+    assert csv.read_text() == partial_before and not partial.exists()

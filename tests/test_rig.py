@@ -124,6 +124,9 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"distortion": [0.1, -0.2, 0, 0, 0]}, "unknown key\\(s\\) 'distortion'; a calib.yaml holds only K, "
          "T_cam_velo, image_size. regnet-pl models a pinhole camera: undistort"),
         ({"T_cam_lidar": np.eye(4).tolist()}, "unknown key\\(s\\) 'T_cam_lidar'"),
+        # a misspelt key is named with the one missing
+        ({"T_cam_velo": None, "T_cam_lidar": np.eye(4).tolist()},
+         "missing key 'T_cam_velo' \\(it has 'T_cam_lidar', which nothing reads\\)"),
     ],
 )
 def test_bad_calib_yaml(rig: Path, changes: dict, message: str) -> None:
@@ -138,6 +141,13 @@ def test_calib_not_yaml_or_missing(rig: Path) -> None:
         OwnRigFolder(rig)
     (rig / "calib.yaml").unlink()
     with pytest.raises(DataError, match="calib.yaml: missing calibration file"):
+        OwnRigFolder(rig)
+
+
+def test_an_image_size_given_as_width_x_height_is_named(rig: Path) -> None:
+    rewrite_calib(rig, image_size=[1242, 375])
+    with pytest.raises(DataError, match=r"lies outside the 1242x375 \(height x width\) image that .*calib.yaml "
+                                        r"\(image_size\) states: is the size given as width x height\?"):
         OwnRigFolder(rig)
 
 

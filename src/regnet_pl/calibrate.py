@@ -77,7 +77,14 @@ from regnet_pl.cascade import Cascade
 from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
-from regnet_pl.data.rig import RIG_CALIB, OwnRigFolder, detect_layout, input_calibration_files, open_source
+from regnet_pl.data.rig import (
+    RIG_CALIB,
+    OwnRigFolder,
+    check_not_source,
+    detect_layout,
+    input_calibration_files,
+    open_source,
+)
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
@@ -845,6 +852,7 @@ def check_out_dir(out: Path, data: Path, source: Any) -> None:
             raise ValueError(
                 f"--out {out}: is {what}; calibrate never writes next to its input, choose another folder"
             )
+    check_not_source(out, "--out", [source])  # as regnet monitor's --csv: results stay outside the recording
 
 
 def _next_run_number(out: Path) -> int:

@@ -67,7 +67,7 @@ from regnet_pl.calibrate import (
     transform_from_params,
 )
 from regnet_pl.cascade import Cascade
-from regnet_pl.data.files import atomic_write_text, check_output_path, check_rigid
+from regnet_pl.data.files import atomic_write_text, check_output_path, check_point_file_sizes, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import check_not_source, open_source
 from regnet_pl.filtering import METHODS, OnlineFilter
@@ -477,6 +477,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
     try:
         source = open_source(args.data, crop=cascade.crop)
+        # a truncated scan, found before the stream starts rather than when it reaches that frame
+        check_point_file_sizes(getattr(source, "point_files", ()))
     except DataError as err:
         raise refusal(err, args.data) from None
     if args.csv is not None:

@@ -48,7 +48,9 @@ class PairedFrames:
         # outside the image, every point projects far from where the camera saw it: a K for another image size
         if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
             raise DataError(f"{name}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
-                            f"{height}x{width} image that {size_source} states")
+                            f"{height}x{width} (height x width) image that {size_source} states"
+                            + (": is the size given as width x height?" if 0 <= cx < height and 0 <= cy < width
+                               else ""))
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
         crop_size = parse_crop_size(crop)

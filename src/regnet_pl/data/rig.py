@@ -73,10 +73,11 @@ def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int,
         raise DataError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
+    unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS)
     for key in RIG_CALIB_KEYS:
         if key not in data:
-            raise DataError(f"{path}: missing key {key!r}")
-    unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS)
+            also = f" (it has {', '.join(map(repr, unknown))}, which nothing reads)" if unknown else ""
+            raise DataError(f"{path}: missing key {key!r}{also}")
     if unknown:
         # a key read by nothing is a typo or a promise the reader does not keep (distortion above all)
         hint = (" regnet-pl models a pinhole camera: undistort (rectify) the images and give the K of the result"
