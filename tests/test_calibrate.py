@@ -692,3 +692,21 @@ def test_a_correction_beyond_the_cascades_range_and_a_small_crop_are_warned_abou
     assert crop.startswith("the cascade's experts take a 370x1224 crop (bottom-centred) of the 1080x1920 images, 22%")
     kitti = SimpleNamespace(crop=SimpleNamespace(height=370, width=1224), calib_image_size=(375, 1242))
     assert calibrate_module.input_warnings(np.eye(4), ranged, kitti) == []
+
+
+def test_images_smaller_than_the_cascades_crop_say_what_to_do_regression(layouts, tmp_path, monkeypatch):
+    """A 640x480 camera got "choose a crop no larger than the smallest image", but the crop is the cascade's and
+    calibrate has no crop option (found by an own-rig walkthrough)."""
+    small = tmp_path / "small_rig"
+    (small / "images").mkdir(parents=True)
+    shutil.copytree(layouts["own_rig"] / "points", small / "points")
+    source = open_source(layouts["own_rig"])
+    for f in source.image_files:
+        cv2.imwrite(str(small / "images" / f.name), cv2.imread(str(f))[:300, :640])
+    K = source.K.copy()
+    K[0, 2], K[1, 2] = 320.0, 150.0
+    write_rig_calib(small / "calib.yaml", K, source.T_cam_velo, (300, 640))
+    cascade, _ = oracle_cascade(monkeypatch, source.T_cam_velo)
+    with pytest.raises(DataError, match=r"small_rig: its 300x640 images do not hold the 370x1224 crop the cascade's "
+                                        r"experts were trained on .* train or fine-tune experts on this rig"):
+        calibrate(cascade, small, tmp_path / "out", overlays=0, progress=False)

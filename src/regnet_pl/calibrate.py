@@ -346,6 +346,24 @@ def refusal(err: DataError, data: Path | str | None) -> DataError:
     return DataError(f"{err} (refusing {data}; `regnet check {data}` lists every problem)")
 
 
+def open_recording(data: Path, cascade: Cascade) -> Any:
+    """The source at ``data`` cropped to the cascade's crop; a DataError (with :func:`refusal`'s hint) if not,
+    saying what to do when the rig's images are smaller than the crop the experts were trained on."""
+    try:
+        return open_source(data, crop=cascade.crop)
+    except DataError as err:
+        try:
+            H, W = open_source(data).calib_image_size
+        except DataError:
+            raise refusal(err, data) from None
+        h, w = cascade.crop
+        if h > H or w > W:
+            raise DataError(f"{data}: its {H}x{W} images do not hold the {h}x{w} crop the cascade's experts "
+                            "were trained on (height x width); train or fine-tune experts on this rig at its own "
+                            "size (docs/own_rig.md)") from None
+        raise refusal(err, data) from None
+
+
 def load_frames(source: Any, indices: Sequence[int], data: Path | str | None = None) -> list[Frame]:
     """``source[i]`` for each index; a bad frame is a DataError naming the file (and ``regnet check``)."""
     try:
@@ -987,9 +1005,9 @@ def calibrate(
     data = Path(data)
     try:
         kind = detect_layout(data)
-        source = open_source(data, crop=cascade.crop)
     except DataError as err:
         raise refusal(err, data) from None
+    source = open_recording(data, cascade)
     out = Path(out) if out is not None else Path("runs") / "calibrate" / source.name
     check_out_dir(out, data, source)
     T_folder = np.asarray(source.T_cam_velo, dtype=np.float64)

@@ -61,6 +61,7 @@ from regnet_pl.calibrate import (
     alignment_line,
     compare_alignment,
     load_frames,
+    open_recording,
     read_calibration,
     refusal,
     select_frames,
@@ -69,7 +70,7 @@ from regnet_pl.calibrate import (
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.files import atomic_write_text, check_output_path, check_point_file_sizes, check_rigid
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.rig import check_not_source, open_source
+from regnet_pl.data.rig import check_not_source
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
@@ -475,8 +476,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.csv is not None:
         check_output_path(args.csv, "--csv", folder=False)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
+    source = open_recording(args.data, cascade)
     try:
-        source = open_source(args.data, crop=cascade.crop)
         # a truncated scan, found before the stream starts rather than when it reaches that frame
         check_point_file_sizes(getattr(source, "point_files", ()))
     except DataError as err:
