@@ -710,3 +710,22 @@ def test_images_smaller_than_the_cascades_crop_say_what_to_do_regression(layouts
     with pytest.raises(DataError, match=r"small_rig: its 300x640 images do not hold the 370x1224 crop the cascade's "
                                         r"experts were trained on .* train or fine-tune experts on this rig"):
         calibrate(cascade, small, tmp_path / "out", overlays=0, progress=False)
+
+
+def test_the_default_out_inside_the_recording_says_it_is_the_default(layouts, tmp_path, monkeypatch):
+    data = tmp_path / "rig"
+    shutil.copytree(layouts["own_rig"], data)
+    cascade, _ = oracle_cascade(monkeypatch, _truth(data))
+    monkeypatch.chdir(data)
+    with pytest.raises(ValueError, match=r"lies in the input folder .* \(the default, runs/calibrate/<name> under the "
+                                         r"working directory; give --out\)"):
+        calibrate(cascade, Path("."), overlays=0, progress=False)
+    assert not (data / "runs").exists()
+
+
+def test_input_warnings_need_both_ranges_of_the_first_expert():
+    from dataclasses import replace as dc_replace
+
+    expert = Expert.from_model(SimpleNamespace(hparams={}), Preprocessing(CROP, 0.2, 3, 1.0), name="x")
+    half = Cascade([dc_replace(expert, max_rotation_deg=20.0)])  # no translation range: no range warning
+    assert calibrate_module.input_warnings(transform_from_params([30, 0, 0, 0, 0, 0]), half, SimpleNamespace()) == []

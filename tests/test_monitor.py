@@ -170,7 +170,8 @@ def test_a_non_finite_estimate_does_not_hide_a_step_regression(drive, monkeypatc
 
 
 class FewPoints:
-    """``source`` with only 10 LiDAR points on the frames ``sparse``."""
+    """``source`` with only 10 LiDAR points on the frames ``sparse``, whose calibration (what the exact expert
+    estimates there) is off by :data:`STEP`: should they enter the filter, they would be flagged."""
 
     def __init__(self, source, sparse: set[int]) -> None:
         self.source, self.sparse = source, sparse
@@ -182,7 +183,9 @@ class FewPoints:
 
     def __getitem__(self, index: int):
         frame = self.source[index]
-        return replace(frame, points=frame.points[:10]) if index in self.sparse else frame
+        if index not in self.sparse:
+            return frame
+        return replace(frame, points=frame.points[:10], T_cam_velo=frame.T_cam_velo @ transform_from_params(STEP))
 
 
 def test_frames_without_points_in_view_are_left_out_not_read_as_a_drift_regression(drive, monkeypatch, capsys,
@@ -210,9 +213,23 @@ def test_no_frame_with_points_in_view_is_an_error_naming_the_calibration(drive, 
     cascade, recording = oracle_setup(monkeypatch, source)
     T_mm = source.T_cam_velo.copy()
     T_mm[:3, 3] *= 1000
-    with pytest.raises(ValueError, match="none of the 8 frames has 500 LiDAR points in the image under the initial "
-                                         "calibration .* in metres"):
+    with pytest.raises(ValueError, match="all 8 frames have fewer than 500 LiDAR points in the image under the "
+                                         "initial calibration .* in metres"):
         monitor(cascade, recording, T_mm, range(8), window=3, quiet=True)
+
+
+def test_a_recording_whose_used_frames_never_fill_the_warm_up_is_an_error_not_ok_regression(drive, monkeypatch):
+    """With frames left out, a monitor that could never flag anything exited 0 (found by a review)."""
+    source = open_source(drive, crop=CROP)
+    cascade, recording = oracle_setup(monkeypatch, FewPoints(source, set(range(6))))
+    with pytest.raises(ValueError, match=r"only 2 of 8 frames could be used \(0 with a non-finite estimate, 6 with "
+                                         r"fewer than 500 LiDAR points .*\), fewer than the warm-up of 3"):
+        monitor(cascade, recording, source.T_cam_velo, range(8), window=3, quiet=True)
+    cascade, recording = _broken_setup(monkeypatch, FewPoints(source, {0, 1, 2, 3}), {4, 5, 6, 7})
+    with pytest.raises(ValueError, match=r"only 0 of 8 frames could be used \(4 with a non-finite estimate, 4 with "
+                                         r"fewer than 500 LiDAR points in the image under the initial calibration "
+                                         r"\(at most \d\d?;"):
+        monitor(cascade, recording, source.T_cam_velo, range(8), window=3, quiet=True)
 
 
 def test_a_cascade_that_never_gives_a_finite_estimate_is_an_error_not_ok(drive, monkeypatch):

@@ -565,7 +565,7 @@ def input_warnings(correction: np.ndarray, cascade: Cascade, source: Any) -> lis
     warned = []
     first = cascade.experts[0]
     params = _params(torch.from_numpy(correction))
-    if first.max_rotation_deg is not None and (
+    if first.max_rotation_deg is not None and first.max_translation_m is not None and (
             np.abs(params[:3]).max() > first.max_rotation_deg or np.abs(params[3:]).max() > first.max_translation_m):
         warned.append(
             f"the correction ({_fmt_pose(dict(zip(AXES, params, strict=True)))}) lies beyond the range the cascade "
@@ -1008,8 +1008,14 @@ def calibrate(
     except DataError as err:
         raise refusal(err, data) from None
     source = open_recording(data, cascade)
-    out = Path(out) if out is not None else Path("runs") / "calibrate" / source.name
-    check_out_dir(out, data, source)
+    given, out = out, Path(out) if out is not None else Path("runs") / "calibrate" / source.name
+    try:
+        check_out_dir(out, data, source)
+    except ValueError as err:
+        if given is None:  # run from inside the recording: the default lands there
+            raise ValueError(f"{err} (the default, runs/calibrate/<name> under the working directory; give "
+                             "--out)") from None
+        raise
     T_folder = np.asarray(source.T_cam_velo, dtype=np.float64)
     if init is not None:
         T_init, description = read_calibration(init, source), f"{init}"

@@ -337,22 +337,27 @@ def monitor(
         partial_csv_path(csv_path).unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
     broken = sum(not s.estimate_finite for s in steps)
+    sparse = [s for s in steps if s.estimate_finite and not s.used]
     if steps and broken == len(steps):
         raise ValueError(f"cascade {cascade.name!r}: its estimate was not finite on any of the {len(steps)} "
                          f"frames, so nothing was monitored; do its checkpoints hold NaN weights?")
+    few = (f"fewer than {min_points} LiDAR points in the image under the initial calibration (at most "
+           f"{max(s.points_in_view for s in sparse)}; --min-points)" if sparse else "")
+    if steps and len(sparse) == len(steps):
+        raise DataError(f"{getattr(source, 'name', 'the recording')}: all {len(steps)} frames have {few}, so nothing "
+                        "was monitored: is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame "
+                        "(z forward)?")
+    if steps and not any(s.warm for s in steps):
+        used = sum(s.used for s in steps)
+        raise DataError(f"{getattr(source, 'name', 'the recording')}: only {used} of {len(steps)} frames could be "
+                        f"used ({broken} with a non-finite estimate, {len(sparse)} with {few or 'enough points'}), "
+                        f"fewer than the warm-up of {warmup or window}: nothing could ever be flagged")
     if broken:
         print(f"warning: the cascade's estimate was not finite on {broken} of {len(steps)} frames; they were "
               f"left out of the filter", file=sys.stderr, flush=True)
-    sparse = sum(s.estimate_finite and not s.used for s in steps)
-    if steps and sparse + broken == len(steps):
-        raise DataError(f"{getattr(source, 'name', 'the recording')}: none of the {len(steps)} frames has "
-                        f"{min_points} LiDAR points in the image under the initial calibration (at most "
-                        f"{max(s.points_in_view for s in steps)}; --min-points), so nothing was monitored: is "
-                        "T_cam_velo LiDAR → camera, in metres, into the camera's optical frame (z forward)?")
     if sparse:
-        print(f"warning: {sparse} of {len(steps)} frames had fewer than {min_points} LiDAR points in the image "
-              f"under the initial calibration (--min-points); they were left out of the filter", file=sys.stderr,
-              flush=True)
+        print(f"warning: {len(sparse)} of {len(steps)} frames had {few}; they were left out of the filter",
+              file=sys.stderr, flush=True)
     if steps:
         print(
             f"{len(steps)} frames, {1e3 * seconds / len(steps):.1f} ms/frame; "
