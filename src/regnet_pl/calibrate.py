@@ -352,6 +352,8 @@ def open_recording(data: Path, cascade: Cascade) -> Any:
     try:
         return open_source(data, crop=cascade.crop)
     except DataError as err:
+        if cascade.crop is None:  # the same open again would fail the same way
+            raise refusal(err, data) from None
         try:
             H, W = open_source(data).calib_image_size
         except DataError:
