@@ -4,6 +4,8 @@ preprocessing, padded batches, and cascade files (paths, MLflow URIs, clear erro
 from __future__ import annotations
 
 import math
+import warnings
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -353,7 +355,8 @@ def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, mo
 
 
 @pytest.mark.parametrize(("text", "message"), [
-    ("experts: [missing.ckpt]\n", r"c.yaml: expert checkpoint not found: missing.ckpt"),
+    ("experts: [missing.ckpt]\n", r"c.yaml: expert checkpoint not found: missing.ckpt \(relative paths are "
+                                  r"taken from the cascade file's folder, \.\)"),
     ("experts: [e1.ckpt]\nrepresentation: euler\n", r"c.yaml: expert e1.ckpt was trained for representation "
                                                      r"'dual_quaternion', but the cascade file says 'euler'"),
     ("experts: [e1.ckpt, crop.ckpt]\n", r"c.yaml: expert '10deg_1m' \(crop.ckpt\) was trained on crop "
@@ -383,7 +386,57 @@ def test_bad_cascade_files_fail_with_a_clear_message(tmp_path, monkeypatch, text
     _save_expert(tmp_path / "nodm.ckpt", datamodule=False)
     (tmp_path / "bad.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(CascadeError, match=message):
-        Cascade.from_yaml(_write(tmp_path / "c.yaml", text))
+        Cascade.from_yaml(_write(Path("c.yaml"), text))  # relative: the messages name the entries as written
+
+
+def test_checkpoints_are_found_beside_the_cascade_file_from_any_working_directory_regression(tmp_path,
+                                                                                           monkeypatch):
+    # relative paths were taken from the working directory: a cascade folder copied to a vehicle and used
+    # from a service whose working directory is elsewhere found none of its experts
+    bundle = tmp_path / "deploy" / "cascade"
+    (bundle / "experts").mkdir(parents=True)
+    _save_expert(bundle / "experts" / "e1.ckpt", 20, 1.5)
+    _save_expert(tmp_path / "deploy" / "e2.ckpt", 10, 1.0)
+    _write(bundle / "c.yaml", "experts: [experts/e1.ckpt, ../e2.ckpt]\n")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    for path in (bundle / "c.yaml", Path("../deploy/cascade/c.yaml")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            cascade = Cascade.from_yaml(path)
+        assert [Path(e.source).resolve() for e in cascade.experts] == \
+            [bundle / "experts" / "e1.ckpt", tmp_path / "deploy" / "e2.ckpt"]
+        assert set(cascade.input_files()) >= {Path(e.source) for e in cascade.experts}
+    assert cascade.experts[1].source == "../deploy/e2.ckpt"  # short, for reports
+
+
+def test_a_path_from_the_working_directory_of_an_older_file_is_used_with_a_warning(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "experts").mkdir(parents=True)
+    _save_expert(tmp_path / "runs" / "experts" / "e1.ckpt")
+    path = Path("runs/experts/offline.yaml")
+    _write(path, "experts: [runs/experts/e1.ckpt, e1.ckpt, runs/experts/e1.ckpt]\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cascade = Cascade.from_yaml(path)
+    assert [str(w.message) for w in caught] == [  # one for the file, not one per expert
+        "runs/experts/offline.yaml: 2 of 3 expert checkpoints were found from the working directory, not beside "
+        "the cascade file, as earlier versions wrote them; relative paths are taken from the file's folder, "
+        "runs/experts, so write them from there: e1.ckpt, e1.ckpt"]
+    assert [e.source for e in cascade.experts] == ["runs/experts/e1.ckpt", "runs/experts/e1.ckpt",
+                                                   "runs/experts/e1.ckpt"]
+
+
+def test_a_missing_checkpoint_names_where_it_was_looked_for(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    _save_expert(tmp_path / "e1.ckpt")  # from the working directory: not where the file says
+    path = _write(tmp_path / "sub" / "c.yaml", "experts: [e2.ckpt]\n")
+    with pytest.raises(CascadeError, match=r"c.yaml: expert checkpoint not found: .*sub/e2.ckpt \(relative paths "
+                                           r"are taken from the cascade file's folder, .*sub\)"):
+        Cascade.from_yaml(path)
+    with pytest.raises(CascadeError, match=r"c.yaml: expert checkpoint not found: /nowhere/e1.ckpt$"):
+        Cascade.from_yaml(_write(tmp_path / "c.yaml", "experts: [/nowhere/e1.ckpt]\n"))
 
 
 def test_missing_cascade_file(tmp_path):

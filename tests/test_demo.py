@@ -147,7 +147,7 @@ def test_demo_end_to_end_on_a_tiny_set(tmp_path, monkeypatch):
     results = json.loads((tmp_path / "runs" / "demo" / "results.json").read_text())
     assert len(results["stages"]) == 6
     cascade = yaml.safe_load((tmp_path / "runs" / "demo" / "offline.yaml").read_text())
-    assert cascade["experts"] == [f"runs/demo/experts/{n}/checkpoints/best.ckpt" for n in EXPERTS]
+    assert cascade["experts"] == [f"experts/{n}/checkpoints/best.ckpt" for n in EXPERTS]  # beside the file
     online = yaml.safe_load((tmp_path / "runs" / "demo" / "online.yaml").read_text())
     assert online["experts"] == cascade["experts"][3:]
     client = MlflowClient(settings["tracking_uri"])
@@ -170,6 +170,23 @@ def test_select_experts_by_short_or_full_name():
     assert list(select_experts(configs, "e5_1deg_0.1m")) == ["e5_1deg_0.1m"]
     with pytest.raises(ValueError, match="--only: no expert 'e9'"):
         select_experts(configs, "e9")
+
+
+def test_cascade_files_name_checkpoints_from_their_own_folder(tmp_path, monkeypatch):
+    from regnet_pl.experts import write_cascade_file
+
+    project, outside = tmp_path / "project", tmp_path / "outside"
+    ckpt = project / "runs" / "e1" / "best.ckpt"
+    project.mkdir()
+    monkeypatch.chdir(project)
+    cases = [(project / "runs" / "offline.yaml", "e1/best.ckpt"),         # a bundle: below the file
+             (project / "conf" / "offline.yaml", "../runs/e1/best.ckpt"),  # one project tree
+             (outside / "offline.yaml", str(ckpt))]                       # elsewhere: absolute
+    for path, expected in cases:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_cascade_file(path, "offline", [ckpt], "dual_quaternion", "a comment")
+        assert yaml.safe_load(path.read_text())["experts"] == [expected]
+        assert (path.parent / expected).resolve() == ckpt
 
 
 def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monkeypatch):

@@ -11,10 +11,15 @@ A cascade file (``conf/cascade/*.yaml``) names its experts in stage order::
     representation: dual_quaternion      # optional: every expert must have been trained for it
     tracking_uri: sqlite:///mlflow.db    # optional: resolves runs:/ and models:/ URIs (else the caller's)
     experts:
-      - runs/experts/e1_20deg_1.5m/checkpoints/best.ckpt      # path, relative to the working directory
+      - experts/e1_20deg_1.5m/checkpoints/best.ckpt           # path, relative to this file's folder
       - name: e2                                               # or a mapping
         checkpoint: runs:/<run_id>/checkpoints/best.ckpt       # MLflow artifact / model URIs work too
         preprocessing: {crop: [370, 1224], scale: 0.25, densify_kernel: 3, min_depth: 1.0}
+
+Relative checkpoint paths are taken from the cascade file's folder, so a folder holding the file and its
+experts (what ``regnet experts`` writes) can be copied to another machine and used from any working
+directory. Files written before this rule named paths from the working directory: such a path, missing
+beside the file but present from the working directory, is still used, with a warning.
 
 Preprocessing (crop, scale, densify kernel, minimum depth) comes from each expert's checkpoint (the
 DataModule's hyperparameters Lightning stores in it), so an expert trained at scale 0.25 sees a 0.25-scale
@@ -326,7 +331,7 @@ class Cascade:
             except ValueError as err:
                 raise CascadeError(f"{where}: representation: {err}") from None
         uri = data.get("tracking_uri") or tracking_uri or DEFAULT_TRACKING_URI
-        experts = []
+        experts, from_cwd = [], []
         for i, entry in enumerate(entries):
             spot = f"{where}: experts[{i}]"
             if isinstance(entry, str):
@@ -343,19 +348,28 @@ class Cascade:
                     raise CascadeError(f"{spot}: 'preprocessing' must be a mapping")
                 prep = Preprocessing.from_mapping(prep, f"{spot} preprocessing", strict=True)
             ref = str(entry["checkpoint"])
-            with resolve_checkpoint(ref, uri, where) as local:
+            with (resolver := resolve_checkpoint(ref, uri, where, base=path.parent)) as local:
+                source = ref if ref.startswith(_MLFLOW_SCHEMES) else str(local)
+                if resolver.from_cwd:
+                    from_cwd.append(ref)
                 try:
-                    expert = Expert.from_checkpoint(local, entry.get("name"), prep, source=ref)
+                    expert = Expert.from_checkpoint(local, entry.get("name"), prep, source=source)
                 except (FileNotFoundError, ValueError) as err:
                     if isinstance(err, CascadeError):
                         raise CascadeError(f"{where}: {err}") from None
-                    raise CascadeError(f"{where}: expert {ref}: {err}") from None
+                    raise CascadeError(f"{where}: expert {source}: {err}") from None
             if representation is not None and expert.representation != representation:
                 raise CascadeError(
-                    f"{where}: expert {ref} was trained for representation {expert.representation!r}, "
+                    f"{where}: expert {source} was trained for representation {expert.representation!r}, "
                     f"but the cascade file says {representation!r}"
                 )
             experts.append(expert)
+        if from_cwd:
+            fixed = [os.path.relpath(Path(r).absolute(), path.parent.absolute()) for r in from_cwd]
+            warnings.warn(f"{where}: {len(from_cwd)} of {len(entries)} expert checkpoints were found from the "
+                          f"working directory, not beside the cascade file, as earlier versions wrote them; "
+                          f"relative paths are taken from the file's folder, {path.parent}, so write them "
+                          f"from there: {', '.join(fixed)}", UserWarning, stacklevel=2)
         return cls(experts, name=str(data.get("name") or path.stem), device=device, source=where)
 
     def to(self, device: str | torch.device) -> Cascade:
@@ -495,22 +509,38 @@ class Cascade:
 class resolve_checkpoint:
     """Context manager: a local checkpoint file for a path or an MLflow URI (downloaded to a temp folder).
 
-    Paths are relative to the working directory. URIs (``runs:/<run>/<path>``, ``models:/<name>/<ver>``,
-    ``mlflow-artifacts:/…``) are downloaded with ``mlflow.artifacts.download_artifacts`` from
-    ``tracking_uri``; a download that is a folder (an MLflow model) must hold exactly one ``*.ckpt``.
+    Relative paths are taken from ``base`` (the cascade file's folder; None: the working directory), or
+    from the working directory when only that holds them (files of earlier versions; ``from_cwd`` says so).
+    URIs (``runs:/<run>/<path>``, ``models:/<name>/<ver>``, ``mlflow-artifacts:/…``) are downloaded with
+    ``mlflow.artifacts.download_artifacts`` from ``tracking_uri``; a download that is a folder (an MLflow
+    model) must hold exactly one ``*.ckpt``.
     """
 
-    def __init__(self, ref: str, tracking_uri: str, where: str) -> None:
-        self.ref, self.tracking_uri, self.where = ref, tracking_uri, where
+    def __init__(self, ref: str, tracking_uri: str, where: str, base: Path | None = None) -> None:
+        self.ref, self.tracking_uri, self.where, self.base = ref, tracking_uri, where, base
+        self.from_cwd = False  # found from the working directory only (a file of an earlier version)
         self._tmp: tempfile.TemporaryDirectory | None = None
+
+    def _local(self) -> Path:
+        path = Path(self.ref).expanduser()
+        if path.is_absolute() or self.base is None:
+            if not path.is_file():
+                raise CascadeError(f"{self.where}: expert checkpoint not found: {path}")
+            return path
+        beside = self.base / path
+        if beside.is_file():
+            # the short form for reports, unless a symlinked folder before a '..' makes it another file
+            short = Path(os.path.normpath(beside))
+            return short if short.is_file() and os.path.samefile(short, beside) else beside
+        if path.is_file():
+            self.from_cwd = True
+            return path
+        raise CascadeError(f"{self.where}: expert checkpoint not found: {beside} (relative paths are taken from "
+                           f"the cascade file's folder, {self.base})")
 
     def __enter__(self) -> Path:
         if not self.ref.startswith(_MLFLOW_SCHEMES):
-            path = Path(self.ref).expanduser()
-            if not path.is_file():
-                raise CascadeError(f"{self.where}: expert checkpoint not found: {self.ref} "
-                                   f"(relative paths are taken from the working directory {Path.cwd()})")
-            return path
+            return self._local()
         import mlflow.artifacts
         from mlflow.exceptions import MlflowException
 

@@ -87,12 +87,13 @@ def select_experts(configs: dict[str, Path], only: str | None) -> dict[str, Path
     return {n: configs[n] for n in configs if n in chosen}
 
 
-def _relative(path: Path) -> str:
-    """``path`` relative to the working directory when it lies below it (keeps cascade files portable)."""
-    try:
-        return str(Path(os.path.abspath(path)).relative_to(Path.cwd()))
-    except ValueError:
-        return str(Path(os.path.abspath(path)))
+def _relative(path: Path, folder: Path) -> str:
+    """``path`` as a cascade file in ``folder`` names it: relative to that folder when both lie below the
+    working directory (a project tree, moved or copied as a whole), else absolute."""
+    path, folder, cwd = Path(os.path.abspath(path)), Path(os.path.abspath(folder)), Path.cwd()
+    if path.is_relative_to(cwd) and folder.is_relative_to(cwd):
+        return os.path.relpath(path, folder)
+    return str(path)
 
 
 FIT_RECORD = "fit.json"
@@ -235,7 +236,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
 def write_cascade_file(path: Path, name: str, checkpoints: Sequence[Path], representation: str | None,
                        comment: str) -> Path:
     """A cascade file (see :mod:`regnet_pl.cascade`) naming ``checkpoints`` in stage order, atomically."""
-    body = {"name": name, "experts": [_relative(c) for c in checkpoints]}
+    body = {"name": name, "experts": [_relative(c, path.parent) for c in checkpoints]}
     if representation:
         body["representation"] = representation
     text = "".join(f"# {line}\n" for line in comment.splitlines()) + yaml.safe_dump(body, sort_keys=False)
