@@ -21,7 +21,7 @@ from regnet_pl.calibrate import AXES, transform_from_params
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.rig import open_source
-from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, StepDecalibration, monitor
+from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, monitor, stream
 
 REPO = Path(__file__).resolve().parents[1]
 CROP = (370, 1224)
@@ -498,3 +498,61 @@ def test_a_monitor_stopped_by_a_bad_frame_keeps_its_frames_apart_regression(casc
     err = capsys.readouterr().err
     assert "0000000005.bin: size" in err and "is not a multiple of 16" in err and "wrote the" not in err
     assert csv.read_text() == partial_before and not partial.exists()
+
+
+# ---------------------------------------------------------------------------------- live frames
+
+
+def test_pushing_live_frames_gives_the_steps_of_the_recording(cascade_file, drive):
+    # a live rig hands over the camera's full image and a scan (N×3, with the NaN of missing returns)
+    cascade = Cascade.from_yaml(cascade_file)
+    full = open_source(drive)
+    T = full.T_cam_velo @ transform_from_params([0.3, 0.0, 0.0, 0.04, 0.0, 0.0])  # a calibration a little off
+    recorded = list(stream(cascade, open_source(drive, crop=cascade.crop), T, range(6), window=3, batch_size=2))
+    live = OnlineMonitor(cascade, T, K=full.K, window=3)
+    pushed = []
+    for i in range(6):
+        frame = full[i]
+        assert frame.image.shape[:2] != cascade.crop
+        points = np.concatenate([frame.points[:, :3], np.full((50, 3), np.nan, np.float32)])
+        pushed.append(live.push(frame.image, points, f"cam/{i}"))
+    assert [s.frame_id for s in pushed] == [f"cam/{i}" for i in range(6)]
+    assert [s.index for s in pushed] == [s.index for s in recorded] == list(range(6))
+    for a, b in zip(recorded, pushed, strict=True):
+        assert (b.warm, b.exceeded, b.used, b.points_in_view) == (a.warm, a.exceeded, a.used, a.points_in_view)
+        np.testing.assert_allclose(b.T_frame, a.T_frame, atol=1e-5)
+        np.testing.assert_allclose(b.T_filtered, a.T_filtered, atol=1e-5)
+        np.testing.assert_allclose(b.decalibration, a.decalibration, atol=1e-4)
+        np.testing.assert_array_equal(b.T_true, T)
+    assert recorded[-1].warm and live.position == 6
+
+
+IMAGE, XYZ = np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3))
+
+
+@pytest.mark.parametrize(("image", "points", "message"), [
+    (IMAGE.astype(np.float32), XYZ, r"cam/0: the image must be H×W×3 uint8 RGB, got float32"),
+    (IMAGE[..., 0], XYZ, r"cam/0: the image must be H×W×3 uint8 RGB, got uint8 \(375, 1242\)"),
+    (IMAGE[:300], XYZ, r"cam/0: crop 370x1224 .* is larger than the image, 300x1242"),
+    (IMAGE, np.zeros((10, 5)), r"cam/0: the points must be N×3 or N×4 floats"),
+    (IMAGE, XYZ.astype(np.int32), r"cam/0: the points must be N×3 or N×4 floats"),
+])
+def test_a_bad_live_frame_is_refused_naming_it(cascade_file, image, points, message):
+    from regnet_pl.data.frame import DataError
+
+    live = OnlineMonitor(Cascade.from_yaml(cascade_file), np.eye(4), K=np.diag([700.0, 700.0, 1.0]))
+    with pytest.raises(DataError, match=message):
+        live.push(image, points, "cam/0")
+    assert live.position == 0
+
+
+def test_live_monitor_bad_arguments(cascade_file):
+    cascade = Cascade.from_yaml(cascade_file)
+    with pytest.raises(ValueError, match=r"push: give the camera's intrinsics K"):
+        OnlineMonitor(cascade, np.eye(4)).push(np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3)))
+    with pytest.raises(ValueError, match=r"K: expected 3×3 finite intrinsics"):
+        OnlineMonitor(cascade, np.eye(4), K=np.eye(3)[:2])
+    with pytest.raises(ValueError, match=r"--warmup must be >= 1"):
+        OnlineMonitor(cascade, np.eye(4), warmup=0)
+    with pytest.raises(ValueError, match=r"initial calibration"):
+        OnlineMonitor(cascade, np.zeros((4, 4)))

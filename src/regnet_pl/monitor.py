@@ -68,6 +68,7 @@ from regnet_pl.calibrate import (
     transform_from_params,
 )
 from regnet_pl.cascade import Cascade
+from regnet_pl.data.crop import CropWindow
 from regnet_pl.data.files import atomic_write_text, check_output_path, check_point_file_sizes, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import check_not_source
@@ -76,7 +77,8 @@ from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_p
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 from regnet_pl.runtime import resolve_device, set_threads
 
-__all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "StepDecalibration", "main", "monitor", "stream"]
+__all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "OnlineMonitor", "StepDecalibration", "main", "monitor",
+           "stream"]
 
 EXIT_OK = 0
 EXIT_FLAGGED = 3
@@ -147,6 +149,101 @@ class MonitorStep:
     used: bool = True
 
 
+class OnlineMonitor:
+    """The filter of ``regnet monitor``, fed frames as they arrive: for a live rig (a ROS callback, a driver
+    loop) as for a recording.
+
+    :meth:`update` takes :class:`~regnet_pl.data.frame.Frame` s already cropped to ``cascade.crop`` (as the
+    data sources give them, ``open_source(path, crop=cascade.crop)``); :meth:`push` takes the camera's full
+    image and the scan as they come, crops the image as the sources do (centred, bottom-aligned) and shifts
+    ``K`` to match. Both return one :class:`MonitorStep` per frame: ``exceeded`` is the flag (once ``warm``).
+    The flag's edge-alignment cross-check (:func:`regnet_pl.calibrate.compare_alignment`) and the log lines
+    are :func:`monitor`'s; a live caller runs the check on frames it keeps, if it wants one.
+
+    T_init: the calibration being watched, 4×4 LiDAR → camera (metres). K: 3×3 intrinsics of the full image
+    (pixels), needed by :meth:`push` only. The other arguments as for ``regnet monitor``.
+    """
+
+    def __init__(self, cascade: Cascade, T_init: np.ndarray, *, K: np.ndarray | None = None, window: int = 20,
+                 tolerance_deg: float = 0.5, tolerance_m: float = 0.05, method: str = "mean",
+                 warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW) -> None:
+        if method not in METHODS:
+            raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
+        if not (tolerance_deg >= 0 and tolerance_m >= 0):
+            raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
+        if min_points < 0:
+            raise ValueError(f"--min-points must be >= 0, got {min_points}")
+        warmup = window if warmup is None else warmup
+        if warmup < 1:
+            raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
+        if K is not None:
+            K = np.asarray(K, dtype=np.float64)
+            if K.shape != (3, 3) or not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0):
+                raise ValueError(f"K: expected 3×3 finite intrinsics with fx, fy > 0 (pixels), got {K.tolist()}")
+        self.cascade, self.K = cascade, K
+        self.T_init = check_rigid(T_init, "initial calibration")
+        self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m
+        self.warmup, self.min_points = warmup, min_points
+        self._T0 = torch.from_numpy(self.T_init)
+        self._filter = OnlineFilter(self._T0, window, method)
+        self._min_depth = cascade.experts[0].preprocessing.min_depth
+        self.position = 0  # frames seen
+        self._used = 0  # of them, frames used by the filter (finite estimate, enough points in view)
+
+    def update(self, frames: Sequence[Frame], indices: Sequence[int] | None = None) -> list[MonitorStep]:
+        """One step per frame, in order, run as one batch; ``indices``: their numbers in a recording (default:
+        their positions in the stream)."""
+        if not frames:
+            return []
+        indices = range(self.position, self.position + len(frames)) if indices is None else indices
+        T_frame = self.cascade.run_frames(frames, self._T0).final
+        in_view = [points_in_view(f.points, f.K, self.T_init, f.image_size, self._min_depth) for f in frames]
+        finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
+        used = [ok and n >= self.min_points for ok, n in zip(finite, in_view, strict=True)]
+        # the filter leaves out a non-finite estimate: so is one from a frame with nothing to match
+        T_filtered = self._filter.update(torch.where(torch.tensor(used)[:, None, None], T_frame, torch.nan))
+        phi = se3_inverse(T_filtered) @ self._T0
+        params = se3_to_params(phi).numpy().copy()
+        params[:, :3] = np.degrees(params[:, :3])
+        angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
+        norms = phi[:, :3, 3].norm(dim=-1).numpy()
+        steps = []
+        for k, (index, frame) in enumerate(zip(indices, frames, strict=True)):
+            self._used += used[k]
+            # a NaN comparison is False: without the count a broken network would read "ok" forever
+            warm = self._used >= self.warmup
+            exceeded = bool(angles[k] > self.tolerance_deg or norms[k] > self.tolerance_m)
+            steps.append(MonitorStep(self.position, int(index), frame.frame_id, T_frame[k].numpy(),
+                                     T_filtered[k].numpy(), frame.T_cam_velo, params[k], float(angles[k]),
+                                     float(norms[k]), warm, warm and exceeded, finite[k], in_view[k], used[k]))
+            self.position += 1
+        return steps
+
+    def push(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> MonitorStep:
+        """One live frame: ``image`` H×W×3 uint8 RGB (the camera's full image; OpenCV and cv_bridge give BGR:
+        convert it), ``points`` N×3 or N×4 float (x, y, z[, reflectance]) in the LiDAR frame, metres; points
+        that are not finite (no return, as in organised clouds) are ignored, as the projection ignores them.
+        Its ``T_true`` is T_init."""
+        if self.K is None:
+            raise ValueError("push: give the camera's intrinsics K (of the full image) to OnlineMonitor")
+        name = frame_id or f"live/{self.position:06d}"
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise DataError(f"{name}: the image must be H×W×3 uint8 RGB, got {image.dtype} {image.shape}")
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.floating):
+            raise DataError(f"{name}: the points must be N×3 or N×4 floats (x, y, z[, reflectance], metres), got "
+                            f"{points.dtype} {points.shape}")
+        points = points.astype(np.float32, copy=False)
+        if points.shape[1] == 3:  # the Frame contract: N×4 (the reflectance is not used by the experts)
+            points = np.concatenate([points, np.zeros((len(points), 1), np.float32)], axis=1)
+        K = self.K
+        if self.cascade.crop is not None:
+            window = CropWindow.fit(image.shape[:2], self.cascade.crop, name)
+            image, K = window.image(image, name), window.intrinsics(K)
+        return self.update([Frame(image, points, K, self.T_init, name)])[0]
+
+
 def stream(
     cascade: Cascade,
     source: Any,
@@ -163,63 +260,21 @@ def stream(
     data_hint: Path | str | None = None,
     recent: deque[Frame] | None = None,
 ) -> Iterator[MonitorStep]:
-    """Run the cascade frame by frame (``indices`` in order, ``batch_size`` at a time) and yield the state.
+    """An :class:`OnlineMonitor` on the frames ``indices`` of ``source``, in order, ``batch_size`` at a time.
 
     ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read.
     ``recent``: each frame is appended to it before its step is yielded (its maxlen bounds the memory)."""
-    if method not in METHODS:
-        raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
-    if not (tolerance_deg >= 0 and tolerance_m >= 0):
-        raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
     if batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
-    if min_points < 0:
-        raise ValueError(f"--min-points must be >= 0, got {min_points}")
-    warmup = window if warmup is None else warmup
-    if warmup < 1:
-        raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
-    T0 = torch.from_numpy(check_rigid(T_init, "initial calibration"))
-    online = OnlineFilter(T0, window, method)
-    min_depth = cascade.experts[0].preprocessing.min_depth
-    position = used_seen = 0
+    online = OnlineMonitor(cascade, T_init, window=window, tolerance_deg=tolerance_deg, tolerance_m=tolerance_m,
+                           method=method, warmup=warmup, min_points=min_points)
     for start in range(0, len(indices), batch_size):
         chunk = indices[start : start + batch_size]
         frames = load_frames(source, chunk, data_hint)
-        T_frame = cascade.run_frames(frames, T0).final
-        in_view = [points_in_view(f.points, f.K, T_init, f.image_size, min_depth) for f in frames]
-        finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
-        used = [ok and n >= min_points for ok, n in zip(finite, in_view, strict=True)]
-        # the filter leaves out a non-finite estimate: so is one from a frame with nothing to match
-        T_filtered = online.update(torch.where(torch.tensor(used)[:, None, None], T_frame, torch.nan))
-        phi = se3_inverse(T_filtered) @ T0
-        params = se3_to_params(phi).numpy().copy()
-        params[:, :3] = np.degrees(params[:, :3])
-        angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
-        norms = phi[:, :3, 3].norm(dim=-1).numpy()
-        for k, (index, frame) in enumerate(zip(chunk, frames, strict=True)):
+        for frame, step in zip(frames, online.update(frames, chunk), strict=True):
             if recent is not None:
                 recent.append(frame)
-            used_seen += used[k]
-            # a NaN comparison is False: without the count a broken network would read "ok" forever
-            warm = used_seen >= warmup
-            exceeded = bool(angles[k] > tolerance_deg or norms[k] > tolerance_m)
-            yield MonitorStep(
-                position,
-                int(index),
-                frame.frame_id,
-                T_frame[k].numpy(),
-                T_filtered[k].numpy(),
-                frame.T_cam_velo,
-                params[k],
-                float(angles[k]),
-                float(norms[k]),
-                warm,
-                warm and exceeded,
-                finite[k],
-                in_view[k],
-                used[k],
-            )
-            position += 1
+            yield step
 
 
 def _fmt(step: MonitorStep) -> str:
