@@ -113,7 +113,7 @@ def _run_with_torch_only(files, inputs, tmp_path):
     return torch.load(tmp_path / "outputs.pt")
 
 
-def test_exported_expert_gives_the_checkpoints_outputs_with_torch_only(expert_ckpt, tmp_path):
+def test_exported_expert_gives_the_checkpoints_outputs_with_torch_only(expert_ckpt, tmp_path, capsys):
     out = tmp_path / "exported"
     assert (
         main(
@@ -130,6 +130,8 @@ def test_exported_expert_gives_the_checkpoints_outputs_with_torch_only(expert_ck
         )
         == 0
     )
+    # torch's DeprecationWarning for torch.jit is hidden from a command's user: the command says it
+    assert "note: torch deprecates TorchScript" in capsys.readouterr().err
     model = RegNet.load_expert(expert_ckpt)
     h, w = model.hparams.input_size
     files = [out / "20deg_1.5m.pt", out / "20deg_1.5m.pt2"]
@@ -378,3 +380,9 @@ def test_export_prints_nothing_of_the_exporters_own_regression(tmp_path, caplog)
     shown = [w for w in caught if not issubclass(w.category, DeprecationWarning | PendingDeprecationWarning)]
     assert [f"{w.category.__name__}: {str(w.message)[:120]}" for w in shown] == []
     assert [r.getMessage()[:120] for r in caplog.records] == []
+
+
+def test_the_default_format_is_torch_export_not_the_deprecated_torchscript(expert_ckpt, tmp_path, capsys):
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["20deg_1.5m.pt2", "20deg_1.5m.pt2.json"]
+    assert "TorchScript" not in capsys.readouterr().err

@@ -1,8 +1,9 @@
 """``regnet export``: trained experts, or a whole cascade, as programs that need nothing but torch.
 
-Formats: ``torchscript`` (``torch.jit.trace``, a ``.pt`` file: ``torch.jit.load(path)``), ``export``
-(``torch.export``, a ``.pt2`` file: ``torch.export.load(path).module()``) and, with the ``onnx`` extra
-(onnx + onnxscript, used by torch's ONNX exporter), ``onnx`` (``.onnx``, opset 18, for any ONNX runtime).
+Formats: ``export`` (the default: ``torch.export``, a ``.pt2`` file: ``torch.export.load(path).module()``),
+``torchscript`` (``torch.jit.trace``, a ``.pt`` file: ``torch.jit.load(path)``; torch deprecates torch.jit,
+kept for libtorch C++ programs) and, with the ``onnx`` extra (onnx + onnxscript, used by torch's ONNX
+exporter), ``onnx`` (``.onnx``, opset 18, for any ONNX runtime).
 The batch size (and for the cascade the number of points) is dynamic; everything else is fixed. A program
 runs on the device it was exported on (``--device``): tracing records where tensors are created.
 
@@ -41,6 +42,7 @@ import json
 import logging
 import math
 import os
+import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -564,10 +566,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--format",
         nargs="+",
-        default=["torchscript"],
+        default=["export"],
         choices=tuple(FORMATS),
-        help="torchscript (.pt), export (torch.export, .pt2), onnx (needs the onnx extra); "
-        "default torchscript",
+        help="export (torch.export, .pt2; the default), onnx (needs the onnx extra), torchscript (.pt, "
+        "torch.jit.trace: deprecated by torch, kept for libtorch C++ programs)",
     )
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument(
@@ -586,6 +588,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     device = resolve_device(args.device)
     if "onnx" in args.format:
         _check_onnx()
+    if "torchscript" in args.format:
+        # torch warns with a DeprecationWarning, which Python hides from a command's user
+        print("note: torch deprecates TorchScript (torch.jit) in favour of torch.export (--format export); "
+              "a .pt file serves libtorch (C++) programs for as long as torch keeps it", file=sys.stderr)
     if args.whole_cascade and args.cascade is None:
         raise ValueError("--whole-cascade needs --cascade")
     if args.cascade is not None:
