@@ -86,8 +86,7 @@ def _tally(cases: list[dict]) -> dict[str, dict[str, int]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cascade", default="runs/bench_accuracy/offline.yaml",
-                        help="cascade file (default: the one `make bench-accuracy` trains; its expert paths are "
-                        "relative to the repository root, so run from there)")
+                        help="cascade file (default: the one `make bench-accuracy` trains)")
     add_kitti_arguments(parser, "alignment", 8, "random starts per range")
     args = parser.parse_args(argv)
     drive = kitti_drive_or_exit("bench_alignment", args.root)

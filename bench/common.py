@@ -186,7 +186,7 @@ def add_cascades_argument(parser: argparse.ArgumentParser) -> None:
     """--cascade [NAME=]FILE, repeatable; read back with :func:`named_cascades`."""
     parser.add_argument("--cascade", action="append",
                         help=f"[NAME=]cascade file, repeatable (default: {DEFAULT_CASCADE}, which `make "
-                        "bench-accuracy` trains; expert paths are relative to the repository root)")
+                        "bench-accuracy` trains)")
 
 
 def named_cascades(bench: str, specs: list[str] | None) -> list[tuple[str, str]]:

@@ -356,7 +356,7 @@ def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, mo
 
 @pytest.mark.parametrize(("text", "message"), [
     ("experts: [missing.ckpt]\n", r"c.yaml: expert checkpoint not found: missing.ckpt \(relative paths are "
-                                  r"taken from the cascade file's folder, \.\)"),
+                                  r"taken from the cascade file's folder: not at /.*/missing.ckpt\)$"),
     ("experts: [e1.ckpt]\nrepresentation: euler\n", r"c.yaml: expert e1.ckpt was trained for representation "
                                                      r"'dual_quaternion', but the cascade file says 'euler'"),
     ("experts: [e1.ckpt, crop.ckpt]\n", r"c.yaml: expert '10deg_1m' \(crop.ckpt\) was trained on crop "
@@ -432,11 +432,25 @@ def test_a_missing_checkpoint_names_where_it_was_looked_for(tmp_path, monkeypatc
     (tmp_path / "sub").mkdir()
     _save_expert(tmp_path / "e1.ckpt")  # from the working directory: not where the file says
     path = _write(tmp_path / "sub" / "c.yaml", "experts: [e2.ckpt]\n")
-    with pytest.raises(CascadeError, match=r"c.yaml: expert checkpoint not found: .*sub/e2.ckpt \(relative paths "
-                                           r"are taken from the cascade file's folder, .*sub\)"):
+    with pytest.raises(CascadeError) as err:
         Cascade.from_yaml(path)
+    assert str(err.value) == (f"{path}: expert checkpoint not found: e2.ckpt (relative paths are taken from the "
+                              f"cascade file's folder: not at {tmp_path / 'sub' / 'e2.ckpt'}, nor from the working "
+                              f"directory {tmp_path}, as earlier versions took them)")
     with pytest.raises(CascadeError, match=r"c.yaml: expert checkpoint not found: /nowhere/e1.ckpt$"):
         Cascade.from_yaml(_write(tmp_path / "c.yaml", "experts: [/nowhere/e1.ckpt]\n"))
+
+
+def test_a_symlinked_cascade_file_names_checkpoints_from_its_target(tmp_path, monkeypatch):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    _save_expert(bundle / "e1.ckpt")
+    _write(bundle / "offline.yaml", "experts: [e1.ckpt]\n")
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "current.yaml").symlink_to(bundle / "offline.yaml")
+    monkeypatch.chdir(tmp_path / "work")
+    cascade = Cascade.from_yaml("current.yaml")
+    assert Path(cascade.experts[0].source).resolve() == bundle / "e1.ckpt"
 
 
 def test_missing_cascade_file(tmp_path):

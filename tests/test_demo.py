@@ -177,16 +177,22 @@ def test_cascade_files_name_checkpoints_from_their_own_folder(tmp_path, monkeypa
 
     project, outside = tmp_path / "project", tmp_path / "outside"
     ckpt = project / "runs" / "e1" / "best.ckpt"
+    (tmp_path / "elsewhere" / "conf").mkdir(parents=True)
     project.mkdir()
+    (project / "linked").symlink_to(tmp_path / "elsewhere" / "conf")  # a '..' from it leaves the project
+    bundle = outside / "bundle"
     monkeypatch.chdir(project)
-    cases = [(project / "runs" / "offline.yaml", "e1/best.ckpt"),         # a bundle: below the file
-             (project / "conf" / "offline.yaml", "../runs/e1/best.ckpt"),  # one project tree
-             (outside / "offline.yaml", str(ckpt))]                       # elsewhere: absolute
-    for path, expected in cases:
+    cases = [(project / "runs" / "offline.yaml", [ckpt], "e1/best.ckpt"),         # a bundle: below the file
+             (project / "conf" / "offline.yaml", [ckpt], "../runs/e1/best.ckpt"),  # one project tree
+             (project / "linked" / "offline.yaml", [ckpt], None),                  # through the symlink
+             (bundle / "offline.yaml", [bundle / "e1.ckpt"], "e1.ckpt"),           # a bundle elsewhere
+             (outside / "offline.yaml", [ckpt], str(ckpt.resolve()))]              # elsewhere: absolute
+    for path, checkpoints, expected in cases:
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_cascade_file(path, "offline", [ckpt], "dual_quaternion", "a comment")
-        assert yaml.safe_load(path.read_text())["experts"] == [expected]
-        assert (path.parent / expected).resolve() == ckpt
+        write_cascade_file(path, "offline", checkpoints, "dual_quaternion", "a comment")
+        (written,) = yaml.safe_load(path.read_text())["experts"]
+        assert expected is None or written == expected
+        assert (path.parent / written).resolve() == checkpoints[0].resolve()
 
 
 def test_fine_tuning_starts_every_expert_from_its_own_checkpoint(tmp_path, monkeypatch):

@@ -340,7 +340,8 @@ def test_missing_checkpoint_named_with_the_cascade_file(tmp_path, capsys):
     rc = main(["--cascade", str(cascade), "--data", str(tmp_path), "--perturbations", "x.csv", "--no-mlflow"])
     assert rc == 2
     err = capsys.readouterr().err
-    assert f"c.yaml: expert checkpoint not found: {tmp_path / 'runs/nothing/best.ckpt'}" in err
+    assert ("c.yaml: expert checkpoint not found: runs/nothing/best.ckpt (relative paths are taken from the cascade "
+            f"file's folder: not at {tmp_path / 'runs/nothing/best.ckpt'}") in err
 
 
 def test_too_many_passes(trained, capsys):

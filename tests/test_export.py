@@ -205,10 +205,11 @@ def _cascade_inputs(cascade, frames, phi):
     return prepared, (prepared.images[scale], prepared.points, valid, K, T_init)
 
 
-def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, frames, tmp_path):
+@pytest.mark.parametrize("fmt", ["torchscript", "export"])
+def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, frames, tmp_path, fmt):
     cascade = Cascade.from_yaml(cascade_file)
-    path = export_cascade(cascade, tmp_path, "torchscript")
-    program = load_program(path, "torchscript")
+    path = export_cascade(cascade, tmp_path, fmt)
+    program = load_program(path, fmt)
     # x translations that put the LiDAR origin, where the padding lies, 1.1 m in front of the camera
     phi = params_to_se3(
         torch.tensor(
@@ -235,7 +236,7 @@ def test_exported_cascade_gives_the_python_cascades_estimates(cascade_file, fram
         if not bool(prepared.valid[i].all()):
             assert _origin_in_view(inputs[-1][i], frame.K, prep.scale, frame.image_size, prep.min_depth)
         torch.testing.assert_close(got[:, i], alone[i], atol=1e-5, rtol=0)
-    meta = json.loads((tmp_path / "cascade.pt.json").read_text())
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
     assert meta["kind"] == "cascade" and [s["stage"] for s in meta["stages"]] == [1, 2]
     assert [i["name"] for i in meta["inputs"]] == ["image", "points", "valid", "K", "T_init"]
 

@@ -8,6 +8,7 @@ The exact expert (:class:`TruthOracle`) knows each frame's true calibration, so 
 from __future__ import annotations
 
 import shutil
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -20,6 +21,7 @@ import regnet_pl.cascade as cascade_module
 from regnet_pl.calibrate import AXES, transform_from_params
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
+from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import open_source
 from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, monitor, stream
 
@@ -538,8 +540,6 @@ IMAGE, XYZ = np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3))
     (IMAGE, XYZ.astype(np.int32), r"cam/0: the points must be N×3 or N×4 floats"),
 ])
 def test_a_bad_live_frame_is_refused_naming_it(cascade_file, image, points, message):
-    from regnet_pl.data.frame import DataError
-
     live = OnlineMonitor(Cascade.from_yaml(cascade_file), np.eye(4), K=np.diag([700.0, 700.0, 1.0]))
     with pytest.raises(DataError, match=message):
         live.push(image, points, "cam/0")
@@ -548,11 +548,55 @@ def test_a_bad_live_frame_is_refused_naming_it(cascade_file, image, points, mess
 
 def test_live_monitor_bad_arguments(cascade_file):
     cascade = Cascade.from_yaml(cascade_file)
-    with pytest.raises(ValueError, match=r"push: give the camera's intrinsics K"):
-        OnlineMonitor(cascade, np.eye(4)).push(np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3)))
-    with pytest.raises(ValueError, match=r"K: expected 3×3 finite intrinsics"):
+    with pytest.raises(ValueError, match=r"OnlineMonitor.frame: give the camera's intrinsics K"):
+        OnlineMonitor(cascade, np.eye(4)).push(IMAGE, XYZ)
+    with pytest.raises(ValueError, match=r"OnlineMonitor: K must be a finite 3x3 matrix"):
         OnlineMonitor(cascade, np.eye(4), K=np.eye(3)[:2])
+    with pytest.raises(ValueError, match=r"OnlineMonitor: image_size: K's principal point .* lies outside the "
+                                         r"375x1242 .* K is for another image size"):
+        OnlineMonitor(cascade, np.eye(4), K=[[700, 0, 1500], [0, 700, 180], [0, 0, 1]], image_size=(375, 1242))
     with pytest.raises(ValueError, match=r"--warmup must be >= 1"):
         OnlineMonitor(cascade, np.eye(4), warmup=0)
     with pytest.raises(ValueError, match=r"initial calibration"):
         OnlineMonitor(cascade, np.zeros((4, 4)))
+
+
+def test_a_live_frame_is_the_frame_the_folder_source_gives(cascade_file, drive):
+    cascade = Cascade.from_yaml(cascade_file)
+    full, cropped = open_source(drive), open_source(drive, crop=cascade.crop)
+    live = OnlineMonitor(cascade, full.T_cam_velo, K=full.K)
+    frame, expected = live.frame(full[2].image, full[2].points, "cam/2"), cropped[2]
+    np.testing.assert_array_equal(frame.image, expected.image)
+    np.testing.assert_array_equal(frame.points, expected.points)
+    np.testing.assert_allclose(frame.K, expected.K, atol=0)
+    assert frame.points.dtype == np.float32 and frame.image_size == cascade.crop
+    with warnings.catch_warnings():  # the missing returns of an organised cloud: dropped, nothing to warn of
+        warnings.simplefilter("error")
+        points = np.concatenate([full[2].points, [[np.inf, 0, 0, 0], [np.nan] * 4]]).astype(np.float32)
+        np.testing.assert_array_equal(live.frame(full[2].image, points).points, expected.points)
+    assert live.position == 0  # making a frame is not a step
+
+
+def test_a_frame_that_cannot_be_used_leaves_the_live_monitor_as_it_was_regression(cascade_file, drive):
+    # the filter took the estimates before a bad index raised, and the counters were half-advanced
+    cascade = Cascade.from_yaml(cascade_file)
+    full = open_source(drive)
+    frames = [OnlineMonitor(cascade, full.T_cam_velo, K=full.K).frame(full[i].image, full[i].points)
+              for i in range(3)]
+    live, fresh = (OnlineMonitor(cascade, full.T_cam_velo, K=full.K, window=3) for _ in range(2))
+    with pytest.raises(ValueError, match=r"indices: expected 2 integers, one per frame"):
+        live.update(frames[:2], [0])
+    with pytest.raises(ValueError, match=r"indices: expected 2 integers"):
+        live.update(frames[:2], [0, "x"])
+    got = [live.push(full[0].image, full[0].points)]
+    with pytest.raises(DataError, match=r"live/000001: the image is 300x1242 \(height x width\), but K is for "
+                                        r"375x1242"):
+        live.push(full[1].image[:300], full[1].points)
+    with pytest.raises(DataError, match=r"live/000001: empty scan \(no finite points\)"):
+        live.push(full[1].image, np.full((5, 3), np.nan, np.float32))
+    got += [live.push(full[i].image, full[i].points) for i in (1, 2)]
+    want = fresh.update(frames)
+    assert [s.position for s in got] == [s.position for s in want] == [0, 1, 2]
+    assert [s.warm for s in got] == [s.warm for s in want]
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a.T_filtered, b.T_filtered, atol=1e-5)

@@ -16,10 +16,10 @@ A cascade file (``conf/cascade/*.yaml``) names its experts in stage order::
         checkpoint: runs:/<run_id>/checkpoints/best.ckpt       # MLflow artifact / model URIs work too
         preprocessing: {crop: [370, 1224], scale: 0.25, densify_kernel: 3, min_depth: 1.0}
 
-Relative checkpoint paths are taken from the cascade file's folder, so a folder holding the file and its
-experts (what ``regnet experts`` writes) can be copied to another machine and used from any working
-directory. Files written before this rule named paths from the working directory: such a path, missing
-beside the file but present from the working directory, is still used, with a warning.
+Relative checkpoint paths are taken from the cascade file's folder (a symlinked file's: the target's), so a
+folder holding the file and its experts (what ``regnet experts`` writes) can be copied to another machine and
+used from any working directory. Files written before this rule named paths from the working directory: such
+a path, missing beside the file but present from the working directory, is still used, with a warning.
 
 Preprocessing (crop, scale, densify kernel, minimum depth) comes from each expert's checkpoint (the
 DataModule's hyperparameters Lightning stores in it), so an expert trained at scale 0.25 sees a 0.25-scale
@@ -331,6 +331,8 @@ class Cascade:
             except ValueError as err:
                 raise CascadeError(f"{where}: representation: {err}") from None
         uri = data.get("tracking_uri") or tracking_uri or DEFAULT_TRACKING_URI
+        # a symlinked cascade file names its checkpoints from where the file really is
+        folder = Path(os.path.realpath(path)).parent if path.is_symlink() else path.parent
         experts, from_cwd = [], []
         for i, entry in enumerate(entries):
             spot = f"{where}: experts[{i}]"
@@ -348,7 +350,7 @@ class Cascade:
                     raise CascadeError(f"{spot}: 'preprocessing' must be a mapping")
                 prep = Preprocessing.from_mapping(prep, f"{spot} preprocessing", strict=True)
             ref = str(entry["checkpoint"])
-            with (resolver := resolve_checkpoint(ref, uri, where, base=path.parent)) as local:
+            with (resolver := resolve_checkpoint(ref, uri, where, base=folder)) as local:
                 source = ref if ref.startswith(_MLFLOW_SCHEMES) else str(local)
                 if resolver.from_cwd:
                     from_cwd.append(ref)
@@ -365,10 +367,10 @@ class Cascade:
                 )
             experts.append(expert)
         if from_cwd:
-            fixed = [os.path.relpath(Path(r).absolute(), path.parent.absolute()) for r in from_cwd]
+            fixed = [os.path.relpath(os.path.realpath(r), os.path.realpath(folder)) for r in from_cwd]
             warnings.warn(f"{where}: {len(from_cwd)} of {len(entries)} expert checkpoints were found from the "
                           f"working directory, not beside the cascade file, as earlier versions wrote them; "
-                          f"relative paths are taken from the file's folder, {path.parent}, so write them "
+                          f"relative paths are taken from the file's folder, {folder}, so write them "
                           f"from there: {', '.join(fixed)}", UserWarning, stacklevel=2)
         return cls(experts, name=str(data.get("name") or path.stem), device=device, source=where)
 
@@ -535,8 +537,11 @@ class resolve_checkpoint:
         if path.is_file():
             self.from_cwd = True
             return path
-        raise CascadeError(f"{self.where}: expert checkpoint not found: {beside} (relative paths are taken from "
-                           f"the cascade file's folder, {self.base})")
+        tried = os.path.abspath(beside)
+        also = "" if os.path.abspath(path) == tried else \
+            f", nor from the working directory {Path.cwd()}, as earlier versions took them"
+        raise CascadeError(f"{self.where}: expert checkpoint not found: {self.ref} (relative paths are taken from "
+                           f"the cascade file's folder: not at {tried}{also})")
 
     def __enter__(self) -> Path:
         if not self.ref.startswith(_MLFLOW_SCHEMES):

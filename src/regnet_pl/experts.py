@@ -88,10 +88,11 @@ def select_experts(configs: dict[str, Path], only: str | None) -> dict[str, Path
 
 
 def _relative(path: Path, folder: Path) -> str:
-    """``path`` as a cascade file in ``folder`` names it: relative to that folder when both lie below the
-    working directory (a project tree, moved or copied as a whole), else absolute."""
-    path, folder, cwd = Path(os.path.abspath(path)), Path(os.path.abspath(folder)), Path.cwd()
-    if path.is_relative_to(cwd) and folder.is_relative_to(cwd):
+    """``path`` as a cascade file in ``folder`` names it: relative to that folder when it lies below it (a
+    bundle, copied as a whole) or when both lie below the working directory (a project tree), else absolute.
+    Symlinks are resolved first: a ``..`` is followed from the folder's real place."""
+    path, folder, cwd = (Path(os.path.realpath(p)) for p in (path, folder, Path.cwd()))
+    if path.is_relative_to(folder) or (path.is_relative_to(cwd) and folder.is_relative_to(cwd)):
         return os.path.relpath(path, folder)
     return str(path)
 

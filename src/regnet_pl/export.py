@@ -588,10 +588,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     device = resolve_device(args.device)
     if "onnx" in args.format:
         _check_onnx()
-    if "torchscript" in args.format:
-        # torch warns with a DeprecationWarning, which Python hides from a command's user
-        print("note: torch deprecates TorchScript (torch.jit) in favour of torch.export (--format export); "
-              "a .pt file serves libtorch (C++) programs for as long as torch keeps it", file=sys.stderr)
     if args.whole_cascade and args.cascade is None:
         raise ValueError("--whole-cascade needs --cascade")
     if args.cascade is not None:
@@ -607,6 +603,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         ]
     if cascade is not None and args.whole_cascade:
         CascadeProgram(cascade)  # refuse before writing anything
+    if "torchscript" in args.format:
+        # torch warns with a DeprecationWarning, which Python hides from a command's user
+        print("note: torch deprecates TorchScript (torch.jit) in favour of torch.export (--format export); "
+              "a .pt file serves libtorch (C++) programs for as long as torch keeps it", file=sys.stderr)
     for fmt in args.format:
         for name, expert in named:
             print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")

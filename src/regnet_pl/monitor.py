@@ -69,7 +69,13 @@ from regnet_pl.calibrate import (
 )
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.crop import CropWindow
-from regnet_pl.data.files import atomic_write_text, check_output_path, check_point_file_sizes, check_rigid
+from regnet_pl.data.files import (
+    atomic_write_text,
+    check_intrinsics,
+    check_output_path,
+    check_point_file_sizes,
+    check_rigid,
+)
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import check_not_source
 from regnet_pl.filtering import METHODS, OnlineFilter
@@ -155,18 +161,21 @@ class OnlineMonitor:
 
     :meth:`update` takes :class:`~regnet_pl.data.frame.Frame` s already cropped to ``cascade.crop`` (as the
     data sources give them, ``open_source(path, crop=cascade.crop)``); :meth:`push` takes the camera's full
-    image and the scan as they come, crops the image as the sources do (centred, bottom-aligned) and shifts
-    ``K`` to match. Both return one :class:`MonitorStep` per frame: ``exceeded`` is the flag (once ``warm``).
-    The flag's edge-alignment cross-check (:func:`regnet_pl.calibrate.compare_alignment`) and the log lines
-    are :func:`monitor`'s; a live caller runs the check on frames it keeps, if it wants one.
+    image and the scan as they come and makes such a frame with :meth:`frame`. Both return one
+    :class:`MonitorStep` per frame: ``exceeded`` is the flag (once ``warm``). A frame that cannot be used
+    raises a DataError naming it and leaves the monitor as it was. The flag's edge-alignment cross-check
+    (:func:`regnet_pl.calibrate.compare_alignment` on the frames after it) and the log lines are
+    :func:`monitor`'s; a live caller keeps the frames of :meth:`frame` if it wants the check.
 
-    T_init: the calibration being watched, 4×4 LiDAR → camera (metres). K: 3×3 intrinsics of the full image
-    (pixels), needed by :meth:`push` only. The other arguments as for ``regnet monitor``.
+    T_init: the calibration being watched, 4×4 LiDAR → camera (metres). K: 3×3 intrinsics of the camera's
+    full image (pixels) and image_size its (height, width), for :meth:`frame` only (image_size: default the
+    first frame's). The other arguments as for ``regnet monitor``.
     """
 
-    def __init__(self, cascade: Cascade, T_init: np.ndarray, *, K: np.ndarray | None = None, window: int = 20,
-                 tolerance_deg: float = 0.5, tolerance_m: float = 0.05, method: str = "mean",
-                 warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW) -> None:
+    def __init__(self, cascade: Cascade, T_init: np.ndarray, *, K: np.ndarray | None = None,
+                 image_size: tuple[int, int] | None = None, window: int = 20, tolerance_deg: float = 0.5,
+                 tolerance_m: float = 0.05, method: str = "mean", warmup: int | None = None,
+                 min_points: int = MIN_POINTS_IN_VIEW) -> None:
         if method not in METHODS:
             raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
         if not (tolerance_deg >= 0 and tolerance_m >= 0):
@@ -176,11 +185,11 @@ class OnlineMonitor:
         warmup = window if warmup is None else warmup
         if warmup < 1:
             raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
-        if K is not None:
-            K = np.asarray(K, dtype=np.float64)
-            if K.shape != (3, 3) or not np.isfinite(K).all() or not (K[0, 0] > 0 and K[1, 1] > 0):
-                raise ValueError(f"K: expected 3×3 finite intrinsics with fx, fy > 0 (pixels), got {K.tolist()}")
-        self.cascade, self.K = cascade, K
+        self.cascade = cascade
+        self.K = None if K is None else check_intrinsics(K, "OnlineMonitor")
+        self.image_size: tuple[int, int] | None = None
+        if image_size is not None:
+            self._fix_image_size(tuple(int(v) for v in image_size), "OnlineMonitor: image_size")
         self.T_init = check_rigid(T_init, "initial calibration")
         self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m
         self.warmup, self.min_points = warmup, min_points
@@ -190,12 +199,24 @@ class OnlineMonitor:
         self.position = 0  # frames seen
         self._used = 0  # of them, frames used by the filter (finite estimate, enough points in view)
 
+    def _fix_image_size(self, size: tuple[int, int], where: str) -> None:
+        """Take ``size`` as the camera's full image size, K's principal point inside it (as the sources check)."""
+        if self.K is not None:
+            (cx, cy), (height, width) = self.K[:2, 2], size
+            if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+                raise DataError(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
+                                f"{height}x{width} (height x width) image: K is for another image size")
+        self.image_size = size
+
     def update(self, frames: Sequence[Frame], indices: Sequence[int] | None = None) -> list[MonitorStep]:
         """One step per frame, in order, run as one batch; ``indices``: their numbers in a recording (default:
         their positions in the stream)."""
         if not frames:
             return []
-        indices = range(self.position, self.position + len(frames)) if indices is None else indices
+        indices = list(range(self.position, self.position + len(frames)) if indices is None else indices)
+        if len(indices) != len(frames) or not all(isinstance(i, (int, np.integer)) for i in indices):
+            raise ValueError(f"indices: expected {len(frames)} integers, one per frame, got {indices!r}")
+        # everything that can fail comes before the filter and the counters change
         T_frame = self.cascade.run_frames(frames, self._T0).final
         in_view = [points_in_view(f.points, f.K, self.T_init, f.image_size, self._min_depth) for f in frames]
         finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
@@ -219,29 +240,42 @@ class OnlineMonitor:
             self.position += 1
         return steps
 
-    def push(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> MonitorStep:
-        """One live frame: ``image`` H×W×3 uint8 RGB (the camera's full image; OpenCV and cv_bridge give BGR:
-        convert it), ``points`` N×3 or N×4 float (x, y, z[, reflectance]) in the LiDAR frame, metres; points
-        that are not finite (no return, as in organised clouds) are ignored, as the projection ignores them.
-        Its ``T_true`` is T_init."""
+    def frame(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> Frame:
+        """A live frame as the data sources make it: ``image`` H×W×3 uint8 RGB, the camera's full image
+        (OpenCV and cv_bridge give BGR: convert it), cropped to the cascade's crop (centred, bottom-aligned)
+        with K shifted to match; ``points`` N×3 or N×4 float (x, y, z[, reflectance]) in the LiDAR frame,
+        metres, of which the non-finite ones (the missing returns of an organised cloud) are dropped. Its
+        ``T_cam_velo`` is T_init. A DataError names the frame if it cannot be used."""
         if self.K is None:
-            raise ValueError("push: give the camera's intrinsics K (of the full image) to OnlineMonitor")
+            raise ValueError("OnlineMonitor.frame: give the camera's intrinsics K (of the full image)")
         name = frame_id or f"live/{self.position:06d}"
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise DataError(f"{name}: the image must be H×W×3 uint8 RGB, got {image.dtype} {image.shape}")
+        size = (int(image.shape[0]), int(image.shape[1]))
+        if self.image_size is None:
+            self._fix_image_size(size, name)
+        elif size != self.image_size:
+            raise DataError(f"{name}: the image is {size[0]}x{size[1]} (height x width), but K is for "
+                            f"{self.image_size[0]}x{self.image_size[1]}")
         points = np.asarray(points)
         if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.floating):
             raise DataError(f"{name}: the points must be N×3 or N×4 floats (x, y, z[, reflectance], metres), got "
                             f"{points.dtype} {points.shape}")
-        points = points.astype(np.float32, copy=False)
-        if points.shape[1] == 3:  # the Frame contract: N×4 (the reflectance is not used by the experts)
+        points = points[np.isfinite(points).all(axis=1)].astype(np.float32)  # the Frame contract: finite
+        if len(points) == 0:
+            raise DataError(f"{name}: empty scan (no finite points)")
+        if points.shape[1] == 3:  # the Frame contract: N×4 (the experts do not use the reflectance)
             points = np.concatenate([points, np.zeros((len(points), 1), np.float32)], axis=1)
         K = self.K
         if self.cascade.crop is not None:
-            window = CropWindow.fit(image.shape[:2], self.cascade.crop, name)
+            window = CropWindow.fit(size, self.cascade.crop, name)
             image, K = window.image(image, name), window.intrinsics(K)
-        return self.update([Frame(image, points, K, self.T_init, name)])[0]
+        return Frame(image, points, K, self.T_init.copy(), name)
+
+    def push(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> MonitorStep:
+        """:meth:`update` on one live frame (:meth:`frame`)."""
+        return self.update([self.frame(image, points, frame_id)])[0]
 
 
 def stream(
