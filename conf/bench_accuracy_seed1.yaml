@@ -2,7 +2,9 @@
 # initialisation, the training decalibrations and the sample order change; the drives, steps, validation and
 # test draws do not. Whether that schedule meets the paper's 0.28° / 6 cm, or one lucky run did. Run:
 # .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_seed1.yaml --no-baselines
-# (the result is bench/results/accuracy_seed1.json).
+# (the result is bench/results/accuracy_seed1.json). Measured (EPYC, 88 min): ±20° / ±1.5 m on the held-out drive
+# 0.14° / 1.3 cm median-filtered (0.23° / 4.4 cm single-shot) against 0.15° / 2.8 cm with seed 0; the real KITTI
+# sample 1.73° / 46.2 cm (seed 0: 1.80° / 34.8 cm).
 extends: conf/bench_accuracy.yaml
 experts:
   e1: {seed_everything: 1}
