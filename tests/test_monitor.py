@@ -584,6 +584,9 @@ def test_a_frame_that_cannot_be_used_leaves_the_live_monitor_as_it_was_regressio
     frames = [OnlineMonitor(cascade, full.T_cam_velo, K=full.K).frame(full[i].image, full[i].points)
               for i in range(3)]
     live, fresh = (OnlineMonitor(cascade, full.T_cam_velo, K=full.K, window=3) for _ in range(2))
+    with pytest.raises(DataError, match=r"live/000000: empty scan"):  # a first frame refused fixes no size
+        live.push(full[0].image[:300], np.zeros((0, 3), np.float32))
+    assert live.image_size is None
     with pytest.raises(ValueError, match=r"indices: expected 2 integers, one per frame"):
         live.update(frames[:2], [0])
     with pytest.raises(ValueError, match=r"indices: expected 2 integers"):
