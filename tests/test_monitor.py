@@ -552,8 +552,8 @@ def test_live_monitor_bad_arguments(cascade_file):
         OnlineMonitor(cascade, np.eye(4)).push(IMAGE, XYZ)
     with pytest.raises(ValueError, match=r"OnlineMonitor: K must be a finite 3x3 matrix"):
         OnlineMonitor(cascade, np.eye(4), K=np.eye(3)[:2])
-    with pytest.raises(ValueError, match=r"OnlineMonitor: image_size: K's principal point .* lies outside the "
-                                         r"375x1242 .* K is for another image size"):
+    with pytest.raises(ValueError, match=r"OnlineMonitor: K's principal point .* lies outside the "
+                                         r"375x1242 \(height x width\) image that image_size states"):
         OnlineMonitor(cascade, np.eye(4), K=[[700, 0, 1500], [0, 700, 180], [0, 0, 1]], image_size=(375, 1242))
     with pytest.raises(ValueError, match=r"--warmup must be >= 1"):
         OnlineMonitor(cascade, np.eye(4), warmup=0)

@@ -74,6 +74,7 @@ from regnet_pl.data.files import (
     check_intrinsics,
     check_output_path,
     check_point_file_sizes,
+    check_principal_point,
     check_rigid,
 )
 from regnet_pl.data.frame import DataError, Frame
@@ -189,7 +190,9 @@ class OnlineMonitor:
         self.K = None if K is None else check_intrinsics(K, "OnlineMonitor")
         self.image_size: tuple[int, int] | None = None
         if image_size is not None:
-            self.image_size = self._check_image_size(tuple(int(v) for v in image_size), "OnlineMonitor: image_size")
+            self.image_size = (int(image_size[0]), int(image_size[1]))
+            if self.K is not None:
+                check_principal_point(self.K, self.image_size, "OnlineMonitor", "image_size")
         self.T_init = check_rigid(T_init, "initial calibration")
         self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m
         self.warmup, self.min_points = warmup, min_points
@@ -198,15 +201,6 @@ class OnlineMonitor:
         self._min_depth = cascade.experts[0].preprocessing.min_depth
         self.position = 0  # frames seen
         self._used = 0  # of them, frames used by the filter (finite estimate, enough points in view)
-
-    def _check_image_size(self, size: tuple[int, int], where: str) -> tuple[int, int]:
-        """``size`` as the camera's full image size: K's principal point inside it (as the sources check)."""
-        if self.K is not None:
-            (cx, cy), (height, width) = self.K[:2, 2], size
-            if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
-                raise DataError(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
-                                f"{height}x{width} (height x width) image: K is for another image size")
-        return size
 
     def update(self, frames: Sequence[Frame], indices: Sequence[int] | None = None) -> list[MonitorStep]:
         """One step per frame, in order, run as one batch; ``indices``: their numbers in a recording (default:
@@ -254,7 +248,7 @@ class OnlineMonitor:
             raise DataError(f"{name}: the image must be H×W×3 uint8 RGB, got {image.dtype} {image.shape}")
         size = (int(image.shape[0]), int(image.shape[1]))
         if self.image_size is None:
-            self._check_image_size(size, name)
+            check_principal_point(self.K, size, name, "the first frame")
         elif size != self.image_size:
             raise DataError(f"{name}: the image is {size[0]}x{size[1]} (height x width), but K is for "
                             f"{self.image_size[0]}x{self.image_size[1]}")

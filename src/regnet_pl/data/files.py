@@ -310,6 +310,17 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
     return K
 
 
+def check_principal_point(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
+    """A DataError unless K's principal point lies in the (height, width) image that ``size_source`` states:
+    outside it, every point projects far from where the camera saw it (a K for another image size)."""
+    (cx, cy), (height, width) = K[:2, 2], image_size
+    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+        raise DataError(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
+                        f"{height}x{width} (height x width) image that {size_source} states"
+                        + (": is the size given as width x height?" if 0 <= cx < height and 0 <= cy < width
+                           else ""))
+
+
 def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:
     """``T`` as a 4×4 float64 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)."""
     T = np.asarray(T, dtype=np.float64)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from regnet_pl.data.crop import CropWindow, parse_crop_size
-from regnet_pl.data.files import load_points, load_rgb
+from regnet_pl.data.files import check_principal_point, load_points, load_rgb
 from regnet_pl.data.frame import DataError, Frame
 
 
@@ -44,13 +44,7 @@ class PairedFrames:
         self.point_files = list(point_files)
         self.calib_K = np.asarray(K, dtype=np.float64)
         self.calib_image_size = (int(image_size[0]), int(image_size[1]))
-        (cx, cy), (height, width) = self.calib_K[:2, 2], self.calib_image_size
-        # outside the image, every point projects far from where the camera saw it: a K for another image size
-        if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
-            raise DataError(f"{name}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
-                            f"{height}x{width} (height x width) image that {size_source} states"
-                            + (": is the size given as width x height?" if 0 <= cx < height and 0 <= cy < width
-                               else ""))
+        check_principal_point(self.calib_K, self.calib_image_size, name, size_source)
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
         crop_size = parse_crop_size(crop)
