@@ -256,7 +256,9 @@ class OnlineMonitor:
         if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.floating):
             raise DataError(f"{name}: the points must be N×3 or N×4 floats (x, y, z[, reflectance], metres), got "
                             f"{points.dtype} {points.shape}")
-        points = points[np.isfinite(points).all(axis=1)].astype(np.float32)  # the Frame contract: finite
+        if not np.isfinite(points).all():  # the Frame contract: finite (a per-point mask only when needed)
+            points = points[np.isfinite(points).all(axis=1)]
+        points = points.astype(np.float32)
         if len(points) == 0:
             raise DataError(f"{name}: empty scan (no finite points)")
         if points.shape[1] == 3:  # the Frame contract: N×4 (the experts do not use the reflectance)
