@@ -17,9 +17,10 @@ import pykitti.utils
 from PIL import Image, UnidentifiedImageError
 
 from regnet_pl.data.frame import DataError
+from regnet_pl.data.pcd import check_pcd_size, load_pcd
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-POINT_SUFFIXES = (".bin", ".npy")
+POINT_SUFFIXES = (".bin", ".npy", ".pcd")
 _BYTES_PER_POINT = 16  # KITTI .bin: float32 x, y, z, reflectance
 
 
@@ -85,16 +86,22 @@ def image_header_size(path: Path) -> tuple[int, int]:
 
 
 def load_points(path: Path) -> np.ndarray:
-    """N×4 float32 (x, y, z, reflectance) in the LiDAR frame, metres, from a KITTI ``.bin`` or a ``.npy``.
+    """N×4 float32 (x, y, z, reflectance) in the LiDAR frame, metres, from a KITTI ``.bin``, a ``.npy`` or a
+    PCL ``.pcd`` (:mod:`regnet_pl.data.pcd`).
 
     ``.npy`` may be N×3 (reflectance set to 0) or N×4. Non-finite points are dropped with a warning
-    naming the file and the count; an empty scan (before or after dropping) is a DataError.
+    naming the file and the count (an organized ``.pcd``'s pixels without a return silently); an empty
+    scan (before or after dropping) is a DataError.
     """
     suffix = path.suffix.lower()
     if suffix == ".bin":
         points = _load_bin(path)
     elif suffix == ".npy":
         points = _load_npy(path)
+    elif suffix == ".pcd":
+        points, returns = load_pcd(path)
+        if not returns.all():
+            points = points[returns]
     else:
         raise DataError(f"{path}: unknown point file type {path.suffix!r} (expected one of {POINT_SUFFIXES})")
     if not np.isfinite(points).all():  # the per-point mask costs 25x more: only build it when needed
@@ -141,11 +148,21 @@ def _check_bin_size(path: Path) -> None:
 
 
 def check_point_file_sizes(paths: Sequence[Path]) -> None:
-    """Refuse the first truncated KITTI ``.bin`` among ``paths`` by its size alone (a stat per file): training
-    checks its drives so before the first step instead of meeting the file in a DataLoader worker hours later."""
+    """Refuse the first truncated KITTI ``.bin`` or binary ``.pcd`` among ``paths`` by its size (and a PCD's header)
+    alone: training checks its drives so before the first step instead of meeting the file in a DataLoader worker
+    hours later. Warns once when scans are LZF-compressed PCDs, which unpack in Python at ~0.2 s a scan."""
+    compressed = []
     for path in paths:
-        if path.suffix.lower() == ".bin":
+        suffix = path.suffix.lower()
+        if suffix == ".bin":
             _check_bin_size(path)
+        elif suffix == ".pcd" and check_pcd_size(path) == "binary_compressed":
+            compressed.append(path)
+    if compressed:
+        warnings.warn(f"{len(compressed)} of {len(paths)} scans (e.g. {compressed[0]}) are binary_compressed PCD "
+                      "files, which regnet-pl unpacks in Python, about 0.2 s per 100k points: write them as binary "
+                      "PCD (pcl_convert_pcd_ascii_binary IN OUT 1) for fast reading",
+                      stacklevel=2)
 
 
 def _load_bin(path: Path) -> np.ndarray:

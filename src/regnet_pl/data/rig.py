@@ -5,7 +5,7 @@ Own-rig layout (documented in docs/own_rig.md)::
     my_rig/
       calib.yaml     K: 3×3 (pixels), T_cam_velo: 4×4 (LiDAR → camera, metres), image_size: [height, width]
       images/        <stem>.png | .jpg | .jpeg   (RGB or grey, all image_size)
-      points/        <stem>.bin (float32 x,y,z,r like KITTI) | <stem>.npy (N×3 or N×4 float, metres)
+      points/        <stem>.bin (float32 x,y,z,r like KITTI) | <stem>.npy (N×3 or N×4 float, metres) | <stem>.pcd
 
 Frames pair by file stem. :func:`open_source` opens this layout or a KITTI raw drive or KITTI odometry
 sequence folder, whichever ``path`` is.
