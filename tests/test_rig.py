@@ -70,7 +70,8 @@ def test_rig_frames_match_the_kitti_frames(rig: Path, drive: KittiRawDrive) -> N
 
 def test_calib_yaml_round_trips_exactly(tmp_path: Path, drive: KittiRawDrive) -> None:
     path = write_rig_calib(tmp_path / "calib.yaml", drive.K, drive.T_cam_velo, (375, 1242))
-    K, T, size = read_rig_calib(path)
+    K, T, size, distortion = read_rig_calib(path)
+    assert distortion is None
     np.testing.assert_array_equal(K, drive.K)
     np.testing.assert_array_equal(T, drive.T_cam_velo)
     assert size == (375, 1242)
@@ -85,7 +86,7 @@ def test_rig_write_calibration_keeps_uncropped_K(rig: Path, drive: KittiRawDrive
     T_new = drive.T_cam_velo.copy()
     T_new[:3, 3] += [0.01, -0.02, 0.03]
     out = source.write_calibration(T_new, tmp_path / "out" / "calib.yaml")
-    K, T, size = read_rig_calib(out)
+    K, T, size, _ = read_rig_calib(out)
     np.testing.assert_array_equal(K, drive.K)
     np.testing.assert_array_equal(T, T_new)
     assert size == (375, 1242)
@@ -121,16 +122,31 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"K": [[700, 0, 600], [0, 700, 180], [0, 0, True]]}, "K: expected numbers, got True"),
         ({"T_cam_velo": [[1, 0, 0, "0.05"], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
          "T_cam_velo: expected numbers, got '0.05'"),
-        ({"distortion": [0.1, -0.2, 0, 0, 0]}, "unknown key\\(s\\) 'distortion'; a calib.yaml holds only K, "
-         "T_cam_velo, image_size. regnet-pl models a pinhole camera: undistort"),
+        ({"D": [0.1, -0.2, 0, 0, 0]}, "unknown key\\(s\\) 'D'; a calib.yaml holds only K, T_cam_velo, "
+         "image_size, distortion, distortion_model. Write the lens distortion as distortion: \\[k1, k2, p1, p2, k3\\]"),
+        ({"distortion": [0.1, -0.2, 0, 0]}, None),
+        ({"distortion": [0.1, -0.2, 0, 0, 0, 0]}, "the plumb_bob model takes 4 or 5 distortion coefficients, got 6"),
+        ({"distortion": [0.1, -0.2, 0, 0], "distortion_model": "equidistant"}, None),
+        ({"distortion": [0.1, -0.2, 0, 0, 0], "distortion_model": "equidistant"},
+         "the equidistant model takes 4 distortion coefficients, got 5"),
+        ({"distortion": [0.1] * 8, "distortion_model": "rational_polynomial"}, None),
+        ({"distortion": [0.1, -0.2, 0, 0], "distortion_model": "fisheye"},
+         "distortion_model must be one of plumb_bob, rational_polynomial, equidistant, got 'fisheye'"),
+        ({"distortion": [0.1, "-0.2", 0, 0]}, "distortion must be a list of finite numbers"),
+        ({"distortion": [0.1, float("nan"), 0, 0]}, "distortion must be a list of finite numbers"),
+        ({"distortion": 0.1}, "distortion must be a list of finite numbers"),
+        ({"distortion_model": "plumb_bob"}, "distortion_model without distortion coefficients"),
         ({"T_cam_lidar": np.eye(4).tolist()}, "unknown key\\(s\\) 'T_cam_lidar'"),
         # a misspelt key is named with the one missing
         ({"T_cam_velo": None, "T_cam_lidar": np.eye(4).tolist()},
          "missing key 'T_cam_velo' \\(it has 'T_cam_lidar', which nothing reads\\)"),
     ],
 )
-def test_bad_calib_yaml(rig: Path, changes: dict, message: str) -> None:
+def test_bad_calib_yaml(rig: Path, changes: dict, message: str | None) -> None:
     rewrite_calib(rig, **changes)
+    if message is None:  # the good neighbours of the bad values
+        assert OwnRigFolder(rig).distortion.coefficients == tuple(changes["distortion"])
+        return
     with pytest.raises(DataError, match=rf"{rig / 'calib.yaml'}: {message}"):
         OwnRigFolder(rig)
 

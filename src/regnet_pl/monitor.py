@@ -69,6 +69,7 @@ from regnet_pl.calibrate import (
 )
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.crop import CropWindow
+from regnet_pl.data.distortion import Distortion, Undistorter
 from regnet_pl.data.files import (
     atomic_write_text,
     check_intrinsics,
@@ -169,14 +170,15 @@ class OnlineMonitor:
     :func:`monitor`'s; a live caller keeps the frames of :meth:`frame` if it wants the check.
 
     T_init: the calibration being watched, 4×4 LiDAR → camera (metres). K: 3×3 intrinsics of the camera's
-    full image (pixels) and image_size its (height, width), for :meth:`frame` only (image_size: default the
-    first frame's). The other arguments as for ``regnet monitor``.
+    full image (pixels), image_size its (height, width) and distortion its lens distortion (None: pinhole
+    images), for :meth:`frame` only (image_size: default the first frame's). The other arguments as for
+    ``regnet monitor``.
     """
 
     def __init__(self, cascade: Cascade, T_init: np.ndarray, *, K: np.ndarray | None = None,
-                 image_size: tuple[int, int] | None = None, window: int = 20, tolerance_deg: float = 0.5,
-                 tolerance_m: float = 0.05, method: str = "mean", warmup: int | None = None,
-                 min_points: int = MIN_POINTS_IN_VIEW) -> None:
+                 image_size: tuple[int, int] | None = None, distortion: Distortion | None = None,
+                 window: int = 20, tolerance_deg: float = 0.5, tolerance_m: float = 0.05, method: str = "mean",
+                 warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW) -> None:
         if method not in METHODS:
             raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
         if not (tolerance_deg >= 0 and tolerance_m >= 0):
@@ -193,6 +195,8 @@ class OnlineMonitor:
             self.image_size = (int(image_size[0]), int(image_size[1]))
             if self.K is not None:
                 check_principal_point(self.K, self.image_size, "OnlineMonitor", "image_size")
+        self.distortion = distortion
+        self._undistort: Undistorter | None = None  # made for the image size, with the first frame
         self.T_init = check_rigid(T_init, "initial calibration")
         self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m
         self.warmup, self.min_points = warmup, min_points
@@ -236,10 +240,11 @@ class OnlineMonitor:
 
     def frame(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> Frame:
         """A live frame as the data sources make it: ``image`` H×W×3 uint8 RGB, the camera's full image
-        (OpenCV and cv_bridge give BGR: convert it), cropped to the cascade's crop (centred, bottom-aligned)
-        with K shifted to match; ``points`` N×3 or N×4 float (x, y, z[, reflectance]) in the LiDAR frame,
-        metres, of which the non-finite ones (the missing returns of an organised cloud) are dropped. Its
-        ``T_cam_velo`` is T_init. A DataError names the frame if it cannot be used."""
+        (OpenCV and cv_bridge give BGR: convert it), undistorted if the monitor has a distortion, cropped to
+        the cascade's crop (centred, bottom-aligned) with K shifted to match; ``points`` N×3 or N×4 float
+        (x, y, z[, reflectance]) in the LiDAR frame, metres, of which the non-finite ones (the missing returns of
+        an organised cloud) are dropped. Its ``T_cam_velo`` is T_init. A DataError names the frame if it cannot
+        be used."""
         if self.K is None:
             raise ValueError("OnlineMonitor.frame: give the camera's intrinsics K (of the full image)")
         name = frame_id or f"live/{self.position:06d}"
@@ -263,6 +268,10 @@ class OnlineMonitor:
             raise DataError(f"{name}: empty scan (no finite points)")
         if points.shape[1] == 3:  # the Frame contract: N×4 (the experts do not use the reflectance)
             points = np.concatenate([points, np.zeros((len(points), 1), np.float32)], axis=1)
+        if self.distortion is not None:
+            if self._undistort is None or self._undistort.image_size != size:  # a refused first frame's size
+                self._undistort = Undistorter(self.K, self.distortion, size, "OnlineMonitor")
+            image = self._undistort(image)
         K = self.K
         if self.cascade.crop is not None:
             window = CropWindow.fit(size, self.cascade.crop, name)

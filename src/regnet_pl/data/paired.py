@@ -6,7 +6,7 @@ live; they parse the calibration and list the files once, then hand them to this
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,8 @@ class PairedFrames:
 
     ``calib_K`` / ``calib_image_size`` are the calibration as stated by its file (before any crop);
     ``K`` / ``image_size`` are what every frame has after the crop. ``size_source`` names the file that
-    states the image size, for error messages.
+    states the image size, for error messages. ``undistort`` maps each image as read to the pinhole image of
+    ``K`` (:class:`~regnet_pl.data.distortion.Undistorter`), before the crop.
     """
 
     def __init__(
@@ -35,6 +36,7 @@ class PairedFrames:
         image_size: tuple[int, int],
         size_source: str,
         crop: Sequence[int] | None = None,
+        undistort: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         if not (len(frame_ids) == len(image_files) == len(point_files)):
             raise ValueError("frame_ids, image_files and point_files must have the same length")
@@ -47,6 +49,7 @@ class PairedFrames:
         check_principal_point(self.calib_K, self.calib_image_size, name, size_source)
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
+        self.undistort = undistort
         crop_size = parse_crop_size(crop)
         self.crop = (
             None if crop_size is None else CropWindow.fit(self.calib_image_size, crop_size, size_source)
@@ -63,6 +66,8 @@ class PairedFrames:
             raise IndexError(f"{self.name}: frame index {index} out of range for {n} frames")
         image_path, point_path = self.image_files[index], self.point_files[index]
         image = load_rgb(image_path, self.calib_image_size, self._size_source)
+        if self.undistort is not None:
+            image = self.undistort(image)
         if self.crop is not None:
             image = self.crop.image(image, image_path)
         points = load_points(point_path)

@@ -3,7 +3,8 @@
 Own-rig layout (documented in docs/own_rig.md)::
 
     my_rig/
-      calib.yaml     K: 3×3 (pixels), T_cam_velo: 4×4 (LiDAR → camera, metres), image_size: [height, width]
+      calib.yaml     K: 3×3 (pixels), T_cam_velo: 4×4 (LiDAR → camera, metres), image_size: [height, width];
+                     optionally distortion: [k1, k2, p1, p2, k3] and distortion_model (:mod:`.distortion`)
       images/        <stem>.png | .jpg | .jpeg   (RGB or grey, all image_size)
       points/        <stem>.bin (float32 x,y,z,r like KITTI) | <stem>.npy (N×3 or N×4 float, metres) | <stem>.pcd
 
@@ -20,11 +21,13 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
 from tqdm import tqdm
 
+from regnet_pl.data.distortion import MODELS, Distortion, Undistorter
 from regnet_pl.data.files import (
     IMAGE_SUFFIXES,
     POINT_SUFFIXES,
@@ -49,6 +52,7 @@ from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 
 RIG_CALIB = "calib.yaml"
 RIG_CALIB_KEYS = ("K", "T_cam_velo", "image_size")
+RIG_DISTORTION_KEYS = ("distortion", "distortion_model")
 KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
 
 
@@ -62,8 +66,18 @@ def _check_image_size(size: object, where: str) -> tuple[int, int]:
     return int(size[0]), int(size[1])
 
 
-def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
-    """(K 3×3 pixels, T_cam_velo 4×4 LiDAR → camera metres, image_size (height, width)) from calib.yaml."""
+class RigCalibration(NamedTuple):
+    """An own rig's calib.yaml: K 3×3 (pixels), T_cam_velo 4×4 (LiDAR → camera, metres), image_size (height,
+    width) and the lens distortion (None: the images are pinhole ones)."""
+
+    K: np.ndarray
+    T_cam_velo: np.ndarray
+    image_size: tuple[int, int]
+    distortion: Distortion | None = None
+
+
+def read_rig_calib(path: Path | str) -> RigCalibration:
+    """The calibration in an own rig's calib.yaml."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: missing calibration file")
@@ -73,17 +87,18 @@ def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int,
         raise DataError(f"{path}: not valid YAML ({err})") from err
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
-    unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS)
+    unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS + RIG_DISTORTION_KEYS)
     for key in RIG_CALIB_KEYS:
         if key not in data:
             also = f" (it has {', '.join(map(repr, unknown))}, which nothing reads)" if unknown else ""
             raise DataError(f"{path}: missing key {key!r}{also}")
     if unknown:
         # a key read by nothing is a typo or a promise the reader does not keep (distortion above all)
-        hint = (" regnet-pl models a pinhole camera: undistort (rectify) the images and give the K of the result"
+        hint = (" Write the lens distortion as distortion: [k1, k2, p1, p2, k3] (OpenCV's order) and, for another "
+                f"model, distortion_model: one of {', '.join(MODELS)} (docs/own_rig.md)"
                 if any("dist" in k.lower() or k in ("D", "k1") for k in unknown) else "")
         raise DataError(f"{path}: unknown key(s) {', '.join(map(repr, unknown))}; a calib.yaml holds only "
-                        f"{', '.join(RIG_CALIB_KEYS)}.{hint}")
+                        f"{', '.join(RIG_CALIB_KEYS + RIG_DISTORTION_KEYS)}.{hint}")
     K = check_intrinsics(data["K"], str(path))
     check_numbers(data["T_cam_velo"], f"{path}: T_cam_velo")
     try:
@@ -91,11 +106,17 @@ def read_rig_calib(path: Path | str) -> tuple[np.ndarray, np.ndarray, tuple[int,
     except (TypeError, ValueError) as err:
         raise DataError(f"{path}: T_cam_velo must be a 4x4 matrix of numbers ({err})") from err
     T = check_rigid(T, f"{path}: T_cam_velo")
-    return K, T, _check_image_size(data["image_size"], str(path))
+    distortion = None
+    if "distortion" in data:
+        distortion = Distortion.parse(data.get("distortion_model", "plumb_bob"), data["distortion"], str(path))
+    elif "distortion_model" in data:
+        raise DataError(f"{path}: distortion_model without distortion coefficients; give distortion: [...]")
+    return RigCalibration(K, T, _check_image_size(data["image_size"], str(path)), distortion)
 
 
 def write_rig_calib(
-    path: Path | str, K: np.ndarray, T_cam_velo: np.ndarray, image_size: tuple[int, int]
+    path: Path | str, K: np.ndarray, T_cam_velo: np.ndarray, image_size: tuple[int, int],
+    distortion: Distortion | None = None,
 ) -> Path:
     """Write an own-rig calib.yaml atomically (values round-trip exactly: Python's shortest float repr)."""
     path = Path(path)
@@ -111,6 +132,10 @@ def write_rig_calib(
         "# K: camera intrinsics, pixels. T_cam_velo: LiDAR -> camera, metres. image_size: [height, width].\n"
         f"K:\n{rows(K)}T_cam_velo:\n{rows(T)}image_size: [{height}, {width}]\n"
     )
+    if distortion is not None:
+        distortion = Distortion.parse(distortion.model, list(distortion.coefficients), f"{path}: distortion")
+        text += (f"distortion_model: {distortion.model}\n"
+                 f"distortion: [{', '.join(repr(v) for v in distortion.coefficients)}]\n")
     return atomic_write_text(path, text)
 
 
@@ -125,7 +150,7 @@ class OwnRigFolder(PairedFrames):
         if not self.folder.is_dir():
             raise DataError(f"{self.folder}: missing folder")
         self.calib_file = self.folder / RIG_CALIB
-        K, T, image_size = read_rig_calib(self.calib_file)
+        K, T, image_size, self.distortion = read_rig_calib(self.calib_file)
         image_dir, point_dir = self.folder / "images", self.folder / "points"
         images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(point_dir, POINT_SUFFIXES)
         stems = pair_by_stem(images, scans, image_dir, point_dir)
@@ -140,11 +165,14 @@ class OwnRigFolder(PairedFrames):
             image_size=image_size,
             size_source=f"{self.calib_file} (image_size)",
             crop=crop,
+            undistort=None if self.distortion is None else Undistorter(K, self.distortion, image_size,
+                                                                       str(self.calib_file)),
         )
 
     def write_calibration(self, T_cam_velo: np.ndarray, path: Path | str) -> Path:
-        """Write ``T_cam_velo`` as a calib.yaml at ``path``, with this rig's K and image size (uncropped)."""
-        return write_rig_calib(path, self.calib_K, T_cam_velo, self.calib_image_size)
+        """Write ``T_cam_velo`` as a calib.yaml at ``path``, with this rig's K, image size (uncropped) and
+        distortion."""
+        return write_rig_calib(path, self.calib_K, T_cam_velo, self.calib_image_size, self.distortion)
 
 
 def detect_layout(path: Path | str) -> str:
@@ -232,12 +260,16 @@ def inspect_folder(
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1 (leave it out to check every frame), got {max_frames}")
     report = CheckReport(Path(path))
-    try:
-        report.kind = detect_layout(path)
-        source = open_source(path, camera=camera, crop=crop)
-    except DataError as err:
-        report.problems.append(str(err))
-        return report
+    with warnings.catch_warnings(record=True) as caught:  # the distortion's, made when the folder opens
+        warnings.simplefilter("always")
+        try:
+            report.kind = detect_layout(path)
+            source = open_source(path, camera=camera, crop=crop)
+        except DataError as err:
+            report.problems.append(str(err))
+            return report
+        finally:
+            report.warnings.extend(str(w.message) for w in caught)
     report.source = source
     n = len(source) if max_frames is None else min(len(source), max_frames)
     in_view = {}
@@ -317,6 +349,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("K (pixels):\n" + "\n".join("  " + line for line in str(source.K).splitlines()))
             print("T_cam_velo (LiDAR -> camera, metres):")
             print("\n".join("  " + line for line in str(source.T_cam_velo).splitlines()))
+        distortion = getattr(source, "distortion", None)
+        if distortion is not None:
+            print(f"distortion: {distortion.model} {list(distortion.coefficients)} (images undistorted to K, "
+                  f"{100 * source.undistort.valid_fraction:.0f} % of them with camera pixels)")
     if report.warnings:
         _print_some("warnings", report.warnings)
     if report.problems:

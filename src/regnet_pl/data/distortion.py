@@ -1,0 +1,80 @@
+"""A camera's lens distortion, undone on every image before the pinhole projection sees it (own rigs).
+
+Models, by the names of ROS's ``CameraInfo`` and with OpenCV's conventions and coefficient order:
+
+==========================  ==============================  ======================================
+``distortion_model``        ``distortion``                  OpenCV
+==========================  ==============================  ======================================
+``plumb_bob`` (default)     k1, k2, p1, p2[, k3]            ``cv2.undistort``'s radial-tangential
+``rational_polynomial``     k1, k2, p1, p2, k3, k4, k5, k6  the same with ``CALIB_RATIONAL_MODEL``
+``equidistant``             k1, k2, k3, k4                  ``cv2.fisheye``
+==========================  ==============================  ======================================
+
+An image is resampled onto the pinhole camera with the same K and size, as ``cv2.undistort`` does (bilinear,
+black where no source pixel falls), so K, the projection and a written calibration are unchanged.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from regnet_pl.data.frame import DataError
+
+MODELS: dict[str, tuple[int, ...]] = {"plumb_bob": (4, 5), "rational_polynomial": (8,), "equidistant": (4,)}
+# below this share of the undistorted image holding camera pixels the coefficients are not this camera's
+MIN_VALID_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Distortion:
+    """``model`` (a key of :data:`MODELS`) and its ``coefficients`` (OpenCV's order, unitless)."""
+
+    model: str
+    coefficients: tuple[float, ...]
+
+    @classmethod
+    def parse(cls, model: object, coefficients: object, where: str) -> Distortion:
+        """From a calibration file's values; a DataError naming ``where`` when they are not a model's."""
+        if model not in MODELS:
+            raise DataError(f"{where}: distortion_model must be one of {', '.join(MODELS)}, got {model!r}")
+        ok = isinstance(coefficients, list | tuple) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in coefficients)
+        if not ok or not np.isfinite(np.asarray(coefficients, dtype=np.float64)).all():
+            raise DataError(f"{where}: distortion must be a list of finite numbers, got {coefficients!r}")
+        if len(coefficients) not in MODELS[model]:
+            counts = " or ".join(map(str, MODELS[model]))
+            raise DataError(f"{where}: the {model} model takes {counts} distortion coefficients, got "
+                            f"{len(coefficients)}")
+        return cls(str(model), tuple(float(v) for v in coefficients))
+
+
+class Undistorter:
+    """Resamples H×W×3 images taken through ``distortion`` with intrinsics ``K`` (3×3, pixels) onto the pinhole
+    camera with the same K and ``image_size`` (height, width); the maps are made once, here."""
+
+    def __init__(self, K: np.ndarray, distortion: Distortion, image_size: tuple[int, int], where: str) -> None:
+        self.distortion = distortion = Distortion.parse(distortion.model, list(distortion.coefficients), where)
+        self.image_size = height, width = int(image_size[0]), int(image_size[1])
+        D = np.asarray(distortion.coefficients, dtype=np.float64)
+        K = np.asarray(K, dtype=np.float64)
+        # fixed-point maps with the interpolation table, as cv2.undistort makes them: about 2x faster to remap
+        if distortion.model == "equidistant":
+            self._maps = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), K, (width, height), cv2.CV_16SC2)
+        else:
+            self._maps = cv2.initUndistortRectifyMap(K, D, None, K, (width, height), cv2.CV_16SC2)
+        inside = self(np.full((height, width, 1), 255, np.uint8))
+        self.valid_fraction = float(np.count_nonzero(inside) / inside.size)
+        if self.valid_fraction < MIN_VALID_FRACTION:
+            warnings.warn(f"{where}: the {distortion.model} distortion {list(distortion.coefficients)} leaves "
+                          f"{100 * self.valid_fraction:.0f} % of the undistorted {height}x{width} image with camera "
+                          "pixels: are the coefficients this camera's, for this image size and in OpenCV's order?",
+                          stacklevel=2)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """The undistorted image (same shape and dtype)."""
+        out = cv2.remap(image, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return out.reshape(image.shape)
