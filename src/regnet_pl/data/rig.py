@@ -8,7 +8,8 @@ Own-rig layout (documented in docs/own_rig.md)::
       images/        <stem>.png | .jpg | .jpeg   (RGB or grey, all image_size)
       points/        <stem>.bin (float32 x,y,z,r like KITTI) | <stem>.npy (N×3 or N×4 float, metres) | <stem>.pcd
 
-Frames pair by file stem. :func:`open_source` opens this layout or a KITTI raw drive or KITTI odometry
+Frames pair by file stem, or are the rows of a ``frames.csv`` (:mod:`.pairing`, ``regnet pair``).
+:func:`open_source` opens this layout or a KITTI raw drive or KITTI odometry
 sequence folder, whichever ``path`` is.
 """
 
@@ -48,6 +49,7 @@ from regnet_pl.data.kitti import (
     KittiRawDrive,
 )
 from regnet_pl.data.paired import PairedFrames
+from regnet_pl.data.pairing import FRAMES_CSV, read_frames_csv
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 
 RIG_CALIB = "calib.yaml"
@@ -152,14 +154,18 @@ class OwnRigFolder(PairedFrames):
         self.calib_file = self.folder / RIG_CALIB
         K, T, image_size, self.distortion = read_rig_calib(self.calib_file)
         image_dir, point_dir = self.folder / "images", self.folder / "points"
-        images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(point_dir, POINT_SUFFIXES)
-        stems = pair_by_stem(images, scans, image_dir, point_dir)
+        self.frames_file = self.folder / FRAMES_CSV if (self.folder / FRAMES_CSV).is_file() else None
+        if self.frames_file is not None:  # paired by time stamps (regnet pair)
+            pairs = read_frames_csv(self.frames_file, image_dir, point_dir)
+        else:
+            images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(point_dir, POINT_SUFFIXES)
+            pairs = [(images[s], scans[s]) for s in pair_by_stem(images, scans, image_dir, point_dir)]
         name = Path(os.path.abspath(self.folder)).name
         super().__init__(
             name=name,
-            frame_ids=[f"{name}/{s}" for s in stems],
-            image_files=[images[s] for s in stems],
-            point_files=[scans[s] for s in stems],
+            frame_ids=[f"{name}/{image.stem}" for image, _ in pairs],
+            image_files=[image for image, _ in pairs],
+            point_files=[scan for _, scan in pairs],
             K=K,
             T_cam_velo=T,
             image_size=image_size,
@@ -340,7 +346,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     source = report.source
     if source is not None:
         print(f"name:       {source.name}")
-        print(f"frames:     {len(source)} ({report.frames_checked} loaded)")
+        listed = f", listed in {source.frames_file.name}" if getattr(source, "frames_file", None) else ""
+        print(f"frames:     {len(source)} ({report.frames_checked} loaded{listed})")
         print(f"image size: {source.image_size[0]}x{source.image_size[1]} (height x width)", end="")
         print(
             f", cropped from {source.calib_image_size[0]}x{source.calib_image_size[1]}" if source.crop else ""

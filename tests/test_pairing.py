@@ -1,0 +1,142 @@
+"""`regnet pair`: own-rig images and scans named by time stamps, paired by time into frames.csv, which the folder
+then reads; stamp formats; refusals."""
+
+from __future__ import annotations
+
+import shutil
+from decimal import Decimal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from regnet_pl.cli import main as regnet_main
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.kitti import KittiRawDrive
+from regnet_pl.data.pairing import pair_by_time, read_frames_csv, stamp_of
+from regnet_pl.data.rig import OwnRigFolder, write_rig_calib
+from regnet_pl.data.rig import main as check_main
+
+T0 = 1317384506
+
+
+def _rig(root: Path, images: list[str], scans: list[str]) -> Path:
+    (root / "images").mkdir(parents=True)
+    (root / "points").mkdir()
+    for name in images:
+        (root / "images" / name).write_bytes(b"")
+    for name in scans:
+        (root / "points" / name).write_bytes(b"")
+    return root
+
+
+def _names(stamps: np.ndarray, suffix: str) -> list[str]:
+    return [f"{T0 + s:.6f}{suffix}" for s in stamps]
+
+
+def test_each_scan_gets_the_image_nearest_in_time(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    camera = np.arange(90) / 30 + rng.uniform(-0.002, 0.002, 90)  # 30 Hz, jittered
+    lidar = np.arange(30) / 10 + 0.004  # 10 Hz, 4 ms after the camera's clock
+    rig = _rig(tmp_path / "rig", _names(camera, ".png"), _names(lidar, ".bin"))
+    frames = pair_by_time(rig, 0.05)
+    assert [scan.name for _, scan, _ in frames] == _names(lidar, ".bin")  # every scan, in time order
+    stamps = np.array([float(Decimal(n[:-4]) - T0) for n in _names(camera, ".png")])  # as named, to the µs
+    for image, scan, offset in frames:
+        assert offset == float(Decimal(image.stem) - Decimal(scan.stem))
+        assert abs(offset) == pytest.approx(np.abs(stamps - float(Decimal(scan.stem) - T0)).min(), abs=1e-9)
+
+
+def test_an_image_nearest_to_two_scans_goes_with_the_nearer_and_far_scans_are_left_out(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", _names(np.array([0.0, 1.0]), ".png"),
+               _names(np.array([0.05, 0.02, 0.5, 1.04]), ".npy"))
+    frames = pair_by_time(rig, 0.2)
+    assert [(i.stem, s.stem) for i, s, _ in frames] == [(f"{T0:.6f}", f"{T0 + 0.02:.6f}"),
+                                                      (f"{T0 + 1:.6f}", f"{T0 + 1.04:.6f}")]
+    with pytest.raises(DataError, match=r"no scan has an image within 0.001 s \(the nearest pair is 0.020 s apart\)"):
+        pair_by_time(rig, 0.001)
+
+
+@pytest.mark.parametrize(("stem", "fmt", "seconds"), [
+    ("1317384506.123456789", "seconds", "1317384506.123456789"),
+    ("frame_1317384506.5", "seconds", "1317384506.5"),
+    ("cam0-1317384506123456789", "nanoseconds", "1317384506.123456789"),
+    ("1317384506.5", "sec.nsec", "1317384506.000000005"),  # ROS 2's pointcloud_to_pcd: nanoseconds unpadded
+    ("000123", "seconds", "123"),
+])
+def test_time_stamps_in_file_names(stem: str, fmt: str, seconds: str) -> None:
+    assert stamp_of(stem, fmt, Path("x")) == Decimal(seconds)
+
+
+@pytest.mark.parametrize(("stem", "fmt", "message"), [
+    ("left", "seconds", "ends in no time stamp"),
+    ("1317384506.5", "nanoseconds", "is not a time stamp in nanoseconds"),
+    ("1317384506", "sec.nsec", "is not a time stamp in sec.nsec"),
+    ("1317384506.1234567890", "sec.nsec", "is not a time stamp in sec.nsec"),
+])
+def test_names_that_are_not_stamps_are_refused(stem: str, fmt: str, message: str) -> None:
+    with pytest.raises(DataError, match=rf"images/{stem}.png: the file name '{stem}' {message}"):
+        stamp_of(stem, fmt, Path(f"images/{stem}.png"))
+
+
+@pytest.fixture(scope="module")
+def drive(kitti_sample_root: Path) -> KittiRawDrive:
+    return KittiRawDrive(kitti_sample_root, "2011_09_26", "unknown")
+
+
+def test_pair_then_read_the_folder_as_the_drive(drive: KittiRawDrive, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    rig = tmp_path / "rig"
+    (rig / "images").mkdir(parents=True)
+    (rig / "points").mkdir()
+    for i in range(3):  # a camera at 30 Hz beside a LiDAR at 10 Hz: images 0.1 s apart are the frames
+        t = T0 + 0.1 * i
+        shutil.copy(drive.point_files[i], rig / "points" / f"{t:.6f}.bin")
+        for k, dt in enumerate((-0.031, 0.003, 0.036)):
+            shutil.copy(drive.image_files[i if k == 1 else (i + 1) % 3], rig / "images" / f"{t + dt:.6f}.png")
+    write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
+    with pytest.raises(DataError, match="images and scans do not pair up"):
+        OwnRigFolder(rig)
+    assert regnet_main(["pair", str(rig)]) == 0
+    assert "wrote" in (out := capsys.readouterr().out) and "3 frames of 3 scans and 9 images" in out
+    assert "median 3.0 ms, max 3.0 ms" in out
+    source = OwnRigFolder(rig)
+    assert len(source) == 3 and source.frame_ids[0] == f"rig/{T0 + 0.003:.6f}"
+    for i in range(3):
+        np.testing.assert_array_equal(source[i].image, drive[i].image)
+        np.testing.assert_array_equal(source[i].points, drive[i].points)
+    assert check_main([str(rig)]) == 0
+    assert "frames:     3 (3 loaded, listed in frames.csv)" in capsys.readouterr().out
+    assert regnet_main(["pair", str(rig)]) == 2
+    assert "frames.csv: exists; pass --force to pair again" in capsys.readouterr().err
+    assert regnet_main(["pair", str(rig), "--force", "--max-offset", "0.04"]) == 0
+
+
+def test_bad_frames_files_are_refused_naming_the_line(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", ["a.png", "b.png"], ["a.bin"])
+    csv = rig / "frames.csv"
+    for text, message in [
+        ("img,pts\na.png,a.bin\n", "the first line must be the header image,points"),
+        ("image,points\na.png\n", r"line 2: expected an image and a points file name, got \['a.png'\]"),
+        ("image,points\nc.png,a.bin\n", r"line 2: .*images/c.png is not a file of .png, .jpg, .jpeg"),
+        ("image,points\na.png,a.txt\n", r"line 2: .*points/a.txt is not a file of .bin, .npy, .pcd"),
+        ("image,points,offset_s\na.png,a.bin,0\n\na.png,a.bin,0\n", "line 4: a.png is listed twice"),
+        ("image,points\n", "lists no frames"),
+    ]:
+        csv.write_text(text)
+        with pytest.raises(DataError, match=rf"frames.csv: {message}"):
+            read_frames_csv(csv, rig / "images", rig / "points")
+    csv.write_text("image,points\nb.png,a.bin\n")
+    assert read_frames_csv(csv, rig / "images", rig / "points") == [(rig / "images" / "b.png",
+                                                                     rig / "points" / "a.bin")]
+
+
+def test_bad_options_are_refused(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", ["1.png"], ["1.bin"])
+    with pytest.raises(ValueError, match="--max-offset must be a positive number of seconds, got 0"):
+        pair_by_time(rig, 0)
+    with pytest.raises(ValueError, match="--stamps must be one of seconds, nanoseconds, sec.nsec"):
+        pair_by_time(rig, 0.05, "ms")
+    empty = _rig(tmp_path / "empty", ["1.png"], [])
+    with pytest.raises(DataError, match="1 images and 0 scans: nothing to pair"):
+        pair_by_time(empty, 0.05)
