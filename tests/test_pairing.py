@@ -95,7 +95,8 @@ def test_pair_then_read_the_folder_as_the_drive(drive: KittiRawDrive, tmp_path: 
         for k, dt in enumerate((-0.031, 0.003, 0.036)):
             shutil.copy(drive.image_files[i if k == 1 else (i + 1) % 3], rig / "images" / f"{t + dt:.6f}.png")
     write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
-    with pytest.raises(DataError, match="images and scans do not pair up"):
+    with pytest.raises(DataError, match=r"images and scans do not pair up: .*; files named by their time stamps "
+                                        rf"pair with `regnet pair {rig}`"):
         OwnRigFolder(rig)
     assert regnet_main(["pair", str(rig)]) == 0
     assert "wrote" in (out := capsys.readouterr().out) and "3 frames of 3 scans and 9 images" in out

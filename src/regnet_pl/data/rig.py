@@ -159,7 +159,13 @@ class OwnRigFolder(PairedFrames):
             pairs = read_frames_csv(self.frames_file, image_dir, point_dir)
         else:
             images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(point_dir, POINT_SUFFIXES)
-            pairs = [(images[s], scans[s]) for s in pair_by_stem(images, scans, image_dir, point_dir)]
+            try:
+                pairs = [(images[s], scans[s]) for s in pair_by_stem(images, scans, image_dir, point_dir)]
+            except DataError as err:
+                if images and scans and not set(images) & set(scans):  # no stem in common: named by their times?
+                    raise DataError(f"{err}; files named by their time stamps pair with `regnet pair "
+                                    f"{self.folder}` (docs/own_rig.md)") from None
+                raise
         name = Path(os.path.abspath(self.folder)).name
         super().__init__(
             name=name,
