@@ -159,7 +159,8 @@ def test_check_names_the_distortion_and_warns_about_coefficients_that_are_not_th
     rig = _distorted_rig(drive, tmp_path / "rig", Distortion("plumb_bob", (-0.25, 0.07, 0.0, 0.0)), frames=1)
     assert main([str(rig)]) == 0
     out = capsys.readouterr().out
-    assert "distortion: plumb_bob [-0.25, 0.07, 0.0, 0.0] (images undistorted to K, 100 % of them" in out
+    assert ("distortion: plumb_bob [-0.25, 0.07, 0.0, 0.0] (images undistorted to the pinhole camera of "
+            "calib.yaml's K, 100 %") in out
     assert "warnings" not in out
     # coefficients for normalised coordinates given as if for pixels, say: little of the image is left
     write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size,
@@ -180,6 +181,11 @@ def test_online_monitor_undistorts_live_frames_as_the_folder_does(drive: KittiRa
     _distorted_rig(drive, tmp_path / "rig", lens, frames=1)
     (tmp_path / "cascade.yaml").write_text(f"name: tiny\nexperts:\n  - {smoke_expert_ckpt}\n")
     cascade = Cascade.from_yaml(tmp_path / "cascade.yaml")
+    # a bad distortion is refused at once, not by every frame as if each frame were bad
+    with pytest.raises(DataError, match="OnlineMonitor: distortion: the plumb_bob model takes 4 or 5"):
+        OnlineMonitor(cascade, drive.T_cam_velo, K=drive.K, distortion=Distortion("plumb_bob", (0.1,)))
+    with pytest.raises(TypeError, match=r"distortion: expected a regnet_pl.data.distortion.Distortion"):
+        OnlineMonitor(cascade, drive.T_cam_velo, K=drive.K, distortion=[0.1, 0.0, 0.0, 0.0])
     monitor = OnlineMonitor(cascade, drive.T_cam_velo, K=drive.K, distortion=lens)
     raw = np.asarray(Image.open(tmp_path / "rig" / "images" / "000000.png"))
     live = monitor.frame(raw, drive[0].points[:, :3])
@@ -189,8 +195,30 @@ def test_online_monitor_undistorts_live_frames_as_the_folder_does(drive: KittiRa
     np.testing.assert_array_equal(live.K, folder.K)
 
 
+def test_written_coefficients_read_back_as_numbers_regression(drive: KittiRawDrive, tmp_path: Path) -> None:
+    # repr(1e-05) is "1e-05", which YAML 1.1 (PyYAML) reads as text: a calibration regnet wrote was unreadable
+    lens = Distortion("plumb_bob", (-0.2, 0.05, 1e-05, 0.0005, -3e-07))
+    T = drive.T_cam_velo.copy()
+    T[1, 3] = 2e-05
+    path = write_rig_calib(tmp_path / "calib.yaml", drive.K, T, drive.image_size, lens)
+    calib = read_rig_calib(path)
+    assert calib.distortion == lens and calib.T_cam_velo[1, 3] == 2e-05
+    path.write_text(path.read_text().replace("1.0e-05", "1e-5"))  # as a person types it
+    with pytest.raises(DataError, match=r"distortion must be a list of finite numbers, got .*'1e-5'"):
+        read_rig_calib(path)
+    path.write_text(path.read_text().replace("2.0e-05", "2e-5"))
+    with pytest.raises(DataError, match=r"T_cam_velo: expected numbers, got '2e-5' \(str\); YAML reads 2e-5 as text: "
+                                        r"write it as 2.0e-05"):
+        read_rig_calib(path)
+
+
 def test_a_distortion_made_in_code_is_checked_as_one_read_from_a_file() -> None:
     with pytest.raises(DataError, match="OnlineMonitor: the plumb_bob model takes 4 or 5 distortion coefficients"):
         Undistorter(K, Distortion("plumb_bob", (0.1, 0.0, 0.0)), SIZE, "OnlineMonitor")
     with pytest.raises(DataError, match="calib.yaml: distortion: distortion must be a list of finite numbers"):
         write_rig_calib("calib.yaml", K, np.eye(4), SIZE, Distortion("plumb_bob", (np.inf, 0.0, 0.0, 0.0)))
+    with pytest.raises(DataError, match=r"x: the plumb_bob model takes 4 or 5 distortion coefficients, got 8 \(the "
+                                        r"rational_polynomial model takes 8: give distortion_model\)"):
+        Distortion.parse("plumb_bob", [0.0] * 8, "x")
+    with pytest.raises(DataError, match="x: distortion_model must be one of .*, got \\['plumb_bob'\\]"):
+        Distortion.parse(["plumb_bob"], [0.0] * 4, "x")

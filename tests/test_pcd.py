@@ -259,6 +259,24 @@ def test_the_viewpoint_is_not_applied_as_in_pcl(tmp_path: Path) -> None:
     np.testing.assert_array_equal(ours, np.c_[c["x"], c["y"], c["z"], c["intensity"]].astype(np.float32))
 
 
+def test_version_0_5_headers_read_as_pcl_reads_them(tmp_path: Path) -> None:
+    """COLUMNS for FIELDS, and no SIZE, TYPE, COUNT, WIDTH or HEIGHT: float32 fields in one row of POINTS
+    (what pcl_convert_pcd_ascii_binary 1.13 reads from such a file)."""
+    path = tmp_path / "old.pcd"
+    path.write_text("# .PCD v.5 - Point Cloud Data file format\nVERSION .5\nCOLUMNS x y z i\nPOINTS 2\n"
+                    "DATA ascii\n1.5 2 3 7\n4 5 6.25 8\n")
+    np.testing.assert_array_equal(load_points(path), np.array([[1.5, 2, 3, 7], [4, 5, 6.25, 8]], np.float32))
+
+
+def test_a_long_header_whose_comment_says_data_passes_the_size_check_regression(tmp_path: Path) -> None:
+    # the size check read 4 KiB and, finding "DATA" in a comment there, refused a file the loader reads
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), "binary")
+    data = path.read_bytes()
+    path.write_bytes(b"# DATA from the left LiDAR " + b"x" * 5000 + b"\n" + data)
+    check_point_file_sizes([path])
+    assert len(load_points(path)) == 200
+
+
 def test_integer_coordinates_are_refused_as_units_unknown(tmp_path: Path) -> None:
     c = _columns()
     path = write_pcd(tmp_path / "scan.pcd", {"x": (c["x"] * 1000).astype(np.int32), "y": c["y"], "z": c["z"]},
@@ -271,8 +289,14 @@ def test_bad_ascii_data_and_files_that_are_not_pcd_are_refused(tmp_path: Path) -
     path = write_pcd(tmp_path / "scan.pcd", _columns(), "ascii")
     text = path.read_text()
     path.write_text(text.rsplit("\n", 2)[0] + "\n")
-    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD data hold 995 values, the header says 200 points"):
+    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD data hold 199 lines, the header says 200 points"):
         load_points(path)
+    lines = text.splitlines()
+    path.write_text("\n".join([*lines[:-1], lines[-1] + " 7"]) + "\n")
+    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD data hold 1001 values in 200 lines, the header says 5"):
+        load_points(path)
+    path.write_text(text + "1 2 3 4 5\n")  # PCL reads the first POINTS lines and so do we
+    np.testing.assert_array_equal(load_points(path), load_points(write_pcd(tmp_path / "same.pcd", _columns(), "ascii")))
     lines = text.splitlines()
     path.write_text("\n".join([*lines[:-1], "abc " + lines[-1].split(" ", 1)[1]]) + "\n")
     with pytest.raises(DataError, match=r"scan.pcd: ascii PCD data hold a value that is not a number"):

@@ -195,7 +195,12 @@ class OnlineMonitor:
             self.image_size = (int(image_size[0]), int(image_size[1]))
             if self.K is not None:
                 check_principal_point(self.K, self.image_size, "OnlineMonitor", "image_size")
-        self.distortion = distortion
+        if distortion is not None and not isinstance(distortion, Distortion):
+            raise TypeError(f"distortion: expected a regnet_pl.data.distortion.Distortion(model, coefficients), got "
+                            f"{distortion!r}")
+        # checked now: a bad one found by frame() would refuse every frame as if each frame were bad
+        self.distortion = None if distortion is None else Distortion.parse(
+            distortion.model, list(distortion.coefficients), "OnlineMonitor: distortion")
         self._undistort: Undistorter | None = None  # made for the image size, with the first frame
         self.T_init = check_rigid(T_init, "initial calibration")
         self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m

@@ -39,7 +39,7 @@ class Distortion:
     @classmethod
     def parse(cls, model: object, coefficients: object, where: str) -> Distortion:
         """From a calibration file's values; a DataError naming ``where`` when they are not a model's."""
-        if model not in MODELS:
+        if not isinstance(model, str) or model not in MODELS:
             raise DataError(f"{where}: distortion_model must be one of {', '.join(MODELS)}, got {model!r}")
         ok = isinstance(coefficients, list | tuple) and all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in coefficients)
@@ -47,8 +47,11 @@ class Distortion:
             raise DataError(f"{where}: distortion must be a list of finite numbers, got {coefficients!r}")
         if len(coefficients) not in MODELS[model]:
             counts = " or ".join(map(str, MODELS[model]))
+            others = [m for m, n in MODELS.items() if len(coefficients) in n]
+            hint = (f" (the {' or '.join(others)} model takes {len(coefficients)}: give distortion_model)"
+                    if others else "")
             raise DataError(f"{where}: the {model} model takes {counts} distortion coefficients, got "
-                            f"{len(coefficients)}")
+                            f"{len(coefficients)}{hint}")
         return cls(str(model), tuple(float(v) for v in coefficients))
 
 

@@ -7,6 +7,7 @@ file never surfaces as a numpy or PIL traceback.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -307,7 +308,24 @@ def check_numbers(value: object, where: str) -> None:
         for v in value:
             check_numbers(v, where)
     elif isinstance(value, bool) or not isinstance(value, int | float | np.ndarray | np.number):
-        raise DataError(f"{where}: expected numbers, got {value!r} ({type(value).__name__})")
+        hint = ""
+        if isinstance(value, str) and _SCIENTIFIC.fullmatch(value.strip()):
+            # YAML 1.1 (PyYAML) takes a float only with a dot and a signed exponent
+            hint = f"; YAML reads {value} as text: write it as {yaml_float(float(value))}"
+        raise DataError(f"{where}: expected numbers, got {value!r} ({type(value).__name__}){hint}")
+
+
+_SCIENTIFIC = re.compile(r"[-+]?\d*\.?\d+[eE][-+]?\d+")
+
+
+def yaml_float(value: float) -> str:
+    """``value`` as Python's shortest round-tripping text, in a form YAML 1.1 (PyYAML) reads as a float:
+    ``1e-05`` → ``1.0e-05``."""
+    text = repr(float(value))
+    mantissa, e, exponent = text.partition("e")
+    if e and "." not in mantissa:
+        text = f"{mantissa}.0e{exponent}"
+    return text
 
 
 def check_intrinsics(K: object, where: str) -> np.ndarray:

@@ -1,12 +1,12 @@
 """PCL's ``.pcd`` point files (what ``pcl_ros``' ``bag_to_pcd`` and most LiDAR tools write), read with NumPy.
 
-All three encodings of the PCD v0.5–v0.7 format are read: ``ascii``, ``binary`` (packed records, one per
-point) and ``binary_compressed`` (LZF-compressed, one block per field). ``x``, ``y``, ``z`` must be float
-fields (metres, the LiDAR frame); the reflectance is the first of ``intensity``, ``reflectance``, ``i``
-that the file has, as stored (0 when none). Other fields (``ring``, ``time``, PCL's ``_`` padding) are
-skipped. In an organized cloud (``HEIGHT`` > 1) a NaN or all-zero point is a pixel without a return and is
-left out without a warning. The points are taken as stored, which must be the LiDAR's frame; ``VIEWPOINT`` is
-not applied.
+All three encodings of the PCD v0.5–v0.7 format are read as PCL 1.13 reads them: ``ascii``, ``binary``
+(packed records, one per point) and ``binary_compressed`` (LZF-compressed, one block per field). ``x``, ``y``,
+``z`` must be float fields (metres, the LiDAR frame); the reflectance is the first of ``intensity``,
+``reflectance``, ``i`` that the file has, as stored (0 when none). Other fields (``ring``, ``time``, PCL's ``_``
+padding) are skipped. In an organized cloud (``HEIGHT`` > 1) a NaN or all-zero point is a pixel without a
+return and is left out without a warning. The points are taken as stored, which must be the LiDAR's frame;
+``VIEWPOINT`` is not applied.
 """
 
 from __future__ import annotations
@@ -69,11 +69,19 @@ def read_header(path: Path, head: bytes) -> PcdHeader:
         values[key.upper()] = rest
         if key.upper() == "DATA":
             break
+    # v0.5 files (PCL reads them) name the fields COLUMNS and may lack SIZE, TYPE (float32 then), COUNT, WIDTH and
+    # HEIGHT (one row of POINTS)
+    if "FIELDS" not in values and "COLUMNS" in values:
+        values["FIELDS"] = values["COLUMNS"]
+    n = len(values.get("FIELDS", []))
+    values.setdefault("SIZE", ["4"] * n)
+    values.setdefault("TYPE", ["F"] * n)
+    if "WIDTH" not in values and "HEIGHT" not in values and "POINTS" in values:
+        values["WIDTH"], values["HEIGHT"] = values["POINTS"], ["1"]
     missing = [k for k in _REQUIRED if k not in values]
     if missing:
         raise DataError(f"{path}: PCD header lacks {', '.join(missing)}")
     fields = tuple(values["FIELDS"])
-    n = len(fields)
     counts = values.get("COUNT", ["1"] * n)
     for key, items in (("SIZE", values["SIZE"]), ("TYPE", values["TYPE"]), ("COUNT", counts)):
         if len(items) != n:
@@ -113,13 +121,18 @@ def _integer(path: Path, key: str, items: list[str], positive: bool = False) -> 
     return int(items[0])
 
 
-def _read_head(path: Path) -> bytes:
+def _read_header(path: Path) -> PcdHeader:
+    """The header of the file ``path``, from its first 4 KiB (a header is a few hundred bytes, and training
+    reads every scan's before it starts), else its first 64 KiB."""
     try:
         with path.open("rb") as fh:
-            head = fh.read(4096)  # a header is a few hundred bytes, and training reads every scan's before it starts
-            if b"DATA" not in head and len(head) == 4096:
-                head += fh.read(_MAX_HEADER_BYTES - len(head))
-            return head
+            head = fh.read(4096)
+            try:
+                return read_header(path, head)
+            except DataError:
+                if len(head) < 4096:
+                    raise
+                return read_header(path, head + fh.read(_MAX_HEADER_BYTES - len(head)))
     except OSError as err:
         raise DataError(f"{path}: cannot read point file ({err})") from err
 
@@ -127,7 +140,7 @@ def _read_head(path: Path) -> bytes:
 def check_pcd_size(path: Path) -> str:
     """Refuse a ``.pcd`` whose binary data are shorter than its header says, from the header and a stat (what
     training runs on every scan before its first step); its DATA encoding."""
-    header = read_header(path, _read_head(path))
+    header = _read_header(path)
     if header.encoding == "ascii":
         return header.encoding
     try:
@@ -184,11 +197,15 @@ def load_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def _ascii_columns(path: Path, data: bytes, header: PcdHeader, wanted: list[str]) -> list[np.ndarray]:
     per_point = sum(header.counts)
-    tokens = data[header.data_offset:].split()
+    # one point per line, as PCL reads them: its first POINTS lines (what follows is not points)
+    lines = [line for line in data[header.data_offset:].splitlines() if line.strip()]
+    if len(lines) < header.points:
+        raise DataError(f"{path}: ascii PCD data hold {len(lines)} lines, the header says {header.points} points; "
+                        "the file is truncated or its header wrong")
+    tokens = b" ".join(lines[:header.points]).split()
     if len(tokens) != header.points * per_point:
-        raise DataError(f"{path}: ascii PCD data hold {len(tokens)} values, the header says {header.points} "
-                        f"points of {per_point} values ({header.points * per_point}); the file is truncated or its "
-                        "header wrong")
+        raise DataError(f"{path}: ascii PCD data hold {len(tokens)} values in {header.points} lines, the header "
+                        f"says {per_point} per point ({header.points * per_point})")
     try:
         table = np.array(tokens, dtype=np.float64).reshape(header.points, per_point)
     except ValueError as err:

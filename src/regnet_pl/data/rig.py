@@ -39,6 +39,7 @@ from regnet_pl.data.files import (
     check_rigid,
     list_by_stem,
     pair_by_stem,
+    yaml_float,
 )
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.kitti import (
@@ -127,7 +128,7 @@ def write_rig_calib(
     height, width = _check_image_size([int(v) for v in image_size], f"{path}: image_size")
 
     def rows(M: np.ndarray) -> str:
-        return "".join("  - [" + ", ".join(repr(float(v)) for v in row) + "]\n" for row in M)
+        return "".join("  - [" + ", ".join(yaml_float(v) for v in row) + "]\n" for row in M)
 
     text = (
         "# regnet-pl own-rig calibration (docs/own_rig.md)\n"
@@ -137,7 +138,7 @@ def write_rig_calib(
     if distortion is not None:
         distortion = Distortion.parse(distortion.model, list(distortion.coefficients), f"{path}: distortion")
         text += (f"distortion_model: {distortion.model}\n"
-                 f"distortion: [{', '.join(repr(v) for v in distortion.coefficients)}]\n")
+                 f"distortion: [{', '.join(yaml_float(v) for v in distortion.coefficients)}]\n")
     return atomic_write_text(path, text)
 
 
@@ -364,8 +365,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("\n".join("  " + line for line in str(source.T_cam_velo).splitlines()))
         distortion = getattr(source, "distortion", None)
         if distortion is not None:
-            print(f"distortion: {distortion.model} {list(distortion.coefficients)} (images undistorted to K, "
-                  f"{100 * source.undistort.valid_fraction:.0f} % of them with camera pixels)")
+            print(f"distortion: {distortion.model} {list(distortion.coefficients)} (images undistorted to the "
+                  f"pinhole camera of {RIG_CALIB}'s K, {100 * source.undistort.valid_fraction:.0f} % of them with "
+                  "camera pixels)")
     if report.warnings:
         _print_some("warnings", report.warnings)
     if report.problems:
