@@ -222,3 +222,26 @@ def test_a_distortion_made_in_code_is_checked_as_one_read_from_a_file() -> None:
         Distortion.parse("plumb_bob", [0.0] * 8, "x")
     with pytest.raises(DataError, match="x: distortion_model must be one of .*, got \\['plumb_bob'\\]"):
         Distortion.parse(["plumb_bob"], [0.0] * 4, "x")
+
+
+def test_the_docs_ros_calibration_snippet_writes_the_rigs_calib(drive: KittiRawDrive, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/own_rig.md "From a ROS bag", step 4, run on a camera_calibration ost.yaml."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "own_rig.md").read_text()
+    snippet = text.split("### From a ROS bag", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    lens = LENSES["plumb_bob"]
+    (tmp_path / "ost.yaml").write_text(yaml.safe_dump({
+        "image_width": 1242, "image_height": 375, "camera_name": "narrow_stereo",
+        "camera_matrix": {"rows": 3, "cols": 3, "data": drive.K.ravel().tolist()},
+        "distortion_model": "plumb_bob",
+        "distortion_coefficients": {"rows": 1, "cols": 5, "data": list(lens.coefficients)},
+        "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()},
+        "projection_matrix": {"rows": 3, "cols": 4, "data": np.c_[drive.K, np.zeros(3)].ravel().tolist()}}))
+    np.savetxt(tmp_path / "T_cam_velo.txt", drive.T_cam_velo)
+    (tmp_path / "my_rig").mkdir()
+    monkeypatch.chdir(tmp_path)
+    exec(compile(snippet, "docs/own_rig.md", "exec"), {})
+    calib = read_rig_calib(tmp_path / "my_rig" / "calib.yaml")
+    np.testing.assert_array_equal(calib.K, drive.K)
+    np.testing.assert_allclose(calib.T_cam_velo, drive.T_cam_velo, atol=1e-15)
+    assert calib.image_size == (375, 1242) and calib.distortion == lens
