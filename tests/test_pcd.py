@@ -202,7 +202,13 @@ def test_an_own_rig_folder_of_pcd_scans_gives_the_kitti_frames(kitti_sample_root
         np.testing.assert_array_equal(source[i].points, drive[i].points)
         np.testing.assert_array_equal(source[i].image, drive[i].image)
     report = inspect_folder(rig)
-    assert report.kind == "own_rig" and report.problems == []
+    assert report.kind == "own_rig" and report.problems == [] and report.warnings == []
+    p = drive[0].points
+    write_pcd(rig / "points" / "000000.pcd", {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2]}, "binary_compressed")
+    report = inspect_folder(rig)  # regnet check says what training will say
+    assert report.problems == [] and report.warnings[0].startswith("1 of 2 scans (e.g. ")
+    assert "are binary_compressed PCD files" in report.warnings[0]
+    np.testing.assert_array_equal(OwnRigFolder(rig)[0].points[:, :3], p[:, :3])
 
 
 def test_training_warns_once_about_compressed_scans(tmp_path: Path) -> None:

@@ -36,6 +36,7 @@ from regnet_pl.data.files import (
     check_intrinsics,
     check_not_input,
     check_numbers,
+    check_point_file_sizes,
     check_rigid,
     list_by_stem,
     pair_by_stem,
@@ -273,16 +274,23 @@ def inspect_folder(
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1 (leave it out to check every frame), got {max_frames}")
     report = CheckReport(Path(path))
-    with warnings.catch_warnings(record=True) as caught:  # the distortion's, made when the folder opens
+    source = None
+    # the warnings of opening: the distortion's, and the point files' (compressed PCDs) that training gives
+    with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             report.kind = detect_layout(path)
             source = open_source(path, camera=camera, crop=crop)
+            try:
+                check_point_file_sizes(source.point_files)
+            except DataError:
+                pass  # a truncated file: the frame that holds it is a problem below
         except DataError as err:
             report.problems.append(str(err))
-            return report
         finally:
             report.warnings.extend(str(w.message) for w in caught)
+    if source is None:
+        return report
     report.source = source
     n = len(source) if max_frames is None else min(len(source), max_frames)
     in_view = {}
