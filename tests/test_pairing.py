@@ -107,7 +107,9 @@ def test_pair_then_read_the_folder_as_the_drive(drive: KittiRawDrive, tmp_path: 
         np.testing.assert_array_equal(source[i].image, drive[i].image)
         np.testing.assert_array_equal(source[i].points, drive[i].points)
     assert check_main([str(rig)]) == 0
-    assert "frames:     3 (3 loaded, listed in frames.csv)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "frames:     3 (3 loaded, listed in frames.csv)" in out
+    assert "note:       6 files in images/ and points/ are not in frames.csv" in out  # the camera's other images
     assert regnet_main(["pair", str(rig)]) == 2
     assert "frames.csv: exists; pass --force to pair again" in capsys.readouterr().err
     assert regnet_main(["pair", str(rig), "--force", "--max-offset", "0.04"]) == 0
@@ -119,8 +121,7 @@ def test_bad_frames_files_are_refused_naming_the_line(tmp_path: Path) -> None:
     for text, message in [
         ("img,pts\na.png,a.bin\n", "the first line must be the header image,points"),
         ("image,points\na.png\n", r"line 2: expected an image and a points file name, got \['a.png'\]"),
-        ("image,points\nc.png,a.bin\n", r"line 2: .*images/c.png is not a file of .png, .jpg, .jpeg"),
-        ("image,points\na.png,a.txt\n", r"line 2: .*points/a.txt is not a file of .bin, .npy, .pcd"),
+        ("image,points\na.png,a.txt\n", r"line 2: a.txt is not a .bin, .npy, .pcd file"),
         ("image,points,offset_s\na.png,a.bin,0\n\na.png,a.bin,0\n", "line 4: a.png is listed twice"),
         ("image,points\n", "lists no frames"),
     ]:
@@ -141,3 +142,65 @@ def test_bad_options_are_refused(tmp_path: Path) -> None:
     empty = _rig(tmp_path / "empty", ["1.png"], [])
     with pytest.raises(DataError, match="1 images and 0 scans: nothing to pair"):
         pair_by_time(empty, 0.05)
+
+
+def test_a_scan_whose_nearest_image_is_taken_gets_its_next_nearest_free_one(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", _names(np.array([99.955, 100.01]), ".png"), _names(np.array([100.0, 100.012]), ".bin"))
+    pairs = [(i.stem, s.stem) for i, s, _ in pair_by_time(rig, 0.05)]
+    assert pairs == [(f"{T0 + 99.955:.6f}", f"{T0 + 100:.6f}"), (f"{T0 + 100.01:.6f}", f"{T0 + 100.012:.6f}")]
+
+
+def test_ros2_names_and_a_second_format_for_the_scans(tmp_path: Path) -> None:
+    # ROS 2's pointcloud_to_pcd: sec.nanosec, the nanoseconds not padded (13.7 ms is "13700000")
+    ns = [137_000_00, 113_700_000, 213_700_000, 313_700_000, 413_700_000]
+    scans = [f"{T0}.{n}.pcd" for n in ns]
+    images = [f"{T0 * 10**9 + n + 3_000_000}.png" for n in ns]  # nanosecond names from another exporter
+    rig = _rig(tmp_path / "rig", images, scans)
+    frames = pair_by_time(rig, 0.01, "nanoseconds", "sec.nsec")
+    assert [s.name for _, s, _ in frames] == scans and all(abs(o - 0.003) < 1e-9 for _, _, o in frames)
+    seconds = _rig(tmp_path / "seconds", [f"{T0}.{n:09d}.png" for n in ns], scans)
+    with pytest.warns(UserWarning, match="different lengths; if these are ROS 2's sec.nanosec names"):
+        pair_by_time(seconds, 0.01)
+
+
+@pytest.mark.parametrize(("names", "fmt", "message"), [
+    (["1700000002_002000000.bin"], "nanoseconds", "ends in two numbers: if they are seconds and nanoseconds, pass "
+                                                  "--stamps sec.nsec"),
+    (["left_1700000000.5.bin", "right_1700000000.5.bin"], "seconds", "left_1700000000.5.bin and "
+                                                                     "right_1700000000.5.bin name the same time"),
+])
+def test_ambiguous_scan_names_are_refused(tmp_path: Path, names: list[str], fmt: str, message: str) -> None:
+    rig = _rig(tmp_path / "rig", ["1700000002.png"], names)
+    with pytest.raises(DataError, match=message):
+        pair_by_time(rig, 0.05, fmt)
+    if fmt == "nanoseconds":
+        assert stamp_of("1700000002_002000000", "sec.nsec", Path("x")) == Decimal("1700000002.002")
+
+
+def test_frames_files_from_spreadsheets_and_stale_ones(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", ["a.png", "b.png"], ["a.bin", "b.bin"])
+    csv = rig / "frames.csv"
+    csv.write_text("\ufeffimage,points\na.png,a.bin\n", encoding="utf-8")  # a spreadsheet's byte-order mark
+    assert len(read_frames_csv(csv, rig / "images", rig / "points")) == 1
+    for text, message in [
+        ("image;points\na.png;a.bin\n", r"the first line must be the header image,points\[,offset_s\] "
+                                         r"\(separated by commas, not semicolons\)"),
+        ("image,points\n../b.png,a.bin\n", "line 2: '../b.png' must be a file name in images/, not a path"),
+        ("image,points\na.png,a.bin\nb.png,a.bin\n", "line 3: a.bin is listed twice"),
+        ("image,points\nc.png,a.bin\n", r"line 2: .*images/c.png is missing; if files changed since frames.csv was "
+                                         "written, pair again with `regnet pair"),
+    ]:
+        csv.write_text(text)
+        with pytest.raises(DataError, match=rf"frames.csv: {message}"):
+            read_frames_csv(csv, rig / "images", rig / "points")
+
+
+def test_pair_refuses_what_it_cannot_write_or_read(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rig = _rig(tmp_path / "rig", ["1.png"], ["1.bin"])
+    (rig / "frames.csv").mkdir()
+    assert regnet_main(["pair", str(rig), "--force"]) == 2
+    assert "frames.csv: exists and is not a file" in capsys.readouterr().err
+    assert regnet_main(["pair", str(rig / "images" / "1.png")]) == 2
+    assert "1.png: not a folder" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--max-offset must be a positive number of seconds, got inf"):
+        pair_by_time(rig, float("inf"))

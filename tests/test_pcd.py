@@ -313,3 +313,28 @@ def test_bad_ascii_data_and_files_that_are_not_pcd_are_refused(tmp_path: Path) -
     empty = write_pcd(tmp_path / "empty.pcd", {k: v[:0] for k, v in _columns().items()}, "binary")
     with pytest.raises(DataError, match=r"empty.pcd: empty scan"):
         load_points(empty)
+
+
+def test_check_names_a_truncated_scan_past_max_frames_and_still_warns_about_compressed_ones(tmp_path: Path) -> None:
+    # regressions: the pre-start size check stopped at the first truncated file, losing the compressed-PCD warning,
+    # and `regnet check --max-frames` said ok about a scan that training refuses
+    paths = [write_pcd(tmp_path / f"{i}.pcd", _columns(50, i), enc)
+             for i, enc in enumerate(("binary", "binary_compressed"))]
+    paths[0].write_bytes(paths[0].read_bytes()[:-10])
+    with pytest.warns(UserWarning, match="1 of 2 scans"), pytest.raises(DataError, match="0.pcd: truncated"):
+        check_point_file_sizes(paths)
+
+
+def test_check_with_max_frames_names_a_truncated_scan_after_them(kitti_sample_root: Path, tmp_path: Path) -> None:
+    drive = KittiRawDrive(kitti_sample_root, "2011_09_26", "unknown")
+    rig = tmp_path / "rig"
+    (rig / "images").mkdir(parents=True)
+    (rig / "points").mkdir()
+    for i in range(3):
+        shutil.copy(drive.image_files[i], rig / "images" / f"{i:06d}.png")
+        shutil.copy(drive.point_files[i], rig / "points" / f"{i:06d}.bin")
+    (rig / "points" / "000002.bin").write_bytes((rig / "points" / "000002.bin").read_bytes()[:-6])
+    write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
+    report = inspect_folder(rig, max_frames=2)
+    assert len(report.problems) == 1 and "000002.bin: size" in report.problems[0]
+    assert len(inspect_folder(rig).problems) == 1  # named once when its frame is checked too

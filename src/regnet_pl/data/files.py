@@ -152,18 +152,23 @@ def check_point_file_sizes(paths: Sequence[Path]) -> None:
     """Refuse the first truncated KITTI ``.bin`` or binary ``.pcd`` among ``paths`` by its size (and a PCD's header)
     alone: training checks its drives so before the first step instead of meeting the file in a DataLoader worker
     hours later. Warns once when scans are LZF-compressed PCDs, which unpack in Python at ~0.2 s a scan."""
-    compressed = []
+    compressed, error = [], None
     for path in paths:
-        suffix = path.suffix.lower()
-        if suffix == ".bin":
-            _check_bin_size(path)
-        elif suffix == ".pcd" and check_pcd_size(path) == "binary_compressed":
-            compressed.append(path)
+        try:
+            suffix = path.suffix.lower()
+            if suffix == ".bin":
+                _check_bin_size(path)
+            elif suffix == ".pcd" and check_pcd_size(path) == "binary_compressed":
+                compressed.append(path)
+        except DataError as err:  # the first one is raised, after the warning about the others
+            error = error or err
     if compressed:
         warnings.warn(f"{len(compressed)} of {len(paths)} scans (e.g. {compressed[0]}) are binary_compressed PCD "
                       "files, which regnet-pl unpacks in Python, about 0.2 s per 100k points: write them as binary "
                       "PCD (pcl_convert_pcd_ascii_binary IN OUT 1) for fast reading",
                       stacklevel=2)
+    if error is not None:
+        raise error
 
 
 def _load_bin(path: Path) -> np.ndarray:

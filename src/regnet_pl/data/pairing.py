@@ -10,12 +10,14 @@ frames (a 30 Hz camera beside a 10 Hz LiDAR leaves two images of three out).
 from __future__ import annotations
 
 import argparse
+import bisect
 import csv
 import io
 import re
 import sys
+import warnings
 from collections.abc import Sequence
-from decimal import Decimal, InvalidOperation
+from decimal import Decimal
 from pathlib import Path
 
 from regnet_pl.data.files import IMAGE_SUFFIXES, POINT_SUFFIXES, atomic_write_text, list_by_stem
@@ -25,60 +27,89 @@ FRAMES_CSV = "frames.csv"
 STAMP_FORMATS = ("seconds", "nanoseconds", "sec.nsec")
 # the stamp is the stem's last number: "1317384506.123456789", "frame_000123", "cam0-1629212345123456789"
 _STAMP = re.compile(r"(\d+(?:\.\d+)?)$")
+_SEC_NSEC = re.compile(r"(\d+)[._-](\d{1,9})$")
+# a long number and a separator before the stamp: "1700000002_002000000" is seconds and nanoseconds
+_TWO_NUMBERS = re.compile(r"\d{6,}[_-]$")
 
 
 def stamp_of(stem: str, stamp_format: str, where: Path) -> Decimal:
     """The time (seconds, exact) a file's stem names. ``seconds``: a decimal number of seconds
     (``1317384506.123456``; ROS 1's ``bag_to_pcd`` names); ``nanoseconds``: an integer of nanoseconds;
-    ``sec.nsec``: seconds, a dot and the nanoseconds, not zero-padded (ROS 2's ``pointcloud_to_pcd``)."""
+    ``sec.nsec``: seconds, a dot (or ``_``, ``-``) and the nanoseconds, not zero-padded (ROS 2's
+    ``pointcloud_to_pcd``)."""
+    if stamp_format == "sec.nsec":
+        match = _SEC_NSEC.search(stem)
+        if match is None:
+            raise DataError(f"{where}: the file name {stem!r} is not a time stamp in sec.nsec (seconds, a dot and "
+                            "up to 9 digits of nanoseconds)")
+        return Decimal(match.group(1)) + Decimal(match.group(2)) / Decimal(10**9)
     match = _STAMP.search(stem)
     if match is None:
         raise DataError(f"{where}: the file name {stem!r} ends in no time stamp (a number of {stamp_format})")
+    if _TWO_NUMBERS.search(stem[:match.start()]):
+        raise DataError(f"{where}: the file name {stem!r} ends in two numbers: if they are seconds and "
+                        "nanoseconds, pass --stamps sec.nsec")
     text = match.group(1)
-    try:
-        if stamp_format == "seconds":
-            return Decimal(text)
-        if stamp_format == "nanoseconds":
-            if "." in text:
-                raise InvalidOperation
-            return Decimal(text) / Decimal(10**9)
-        sec, _, nsec = text.partition(".")
-        if not nsec or len(nsec) > 9:
-            raise InvalidOperation
-        return Decimal(sec) + Decimal(nsec) / Decimal(10**9)
-    except InvalidOperation:
-        raise DataError(f"{where}: the file name {stem!r} is not a time stamp in {stamp_format}") from None
+    if stamp_format == "nanoseconds":
+        if "." in text:
+            raise DataError(f"{where}: the file name {stem!r} is not a time stamp in nanoseconds (an integer)")
+        return Decimal(text) / Decimal(10**9)
+    return Decimal(text)
 
 
-def pair_by_time(folder: Path, max_offset_s: float, stamp_format: str = "seconds") -> list[tuple[Path, Path, float]]:
-    """(image, scan, image time − scan time in s) per frame, in scan order: each scan with the image nearest in
-    time if within ``max_offset_s``; an image nearest to two scans goes with the nearer one."""
-    if stamp_format not in STAMP_FORMATS:
-        raise ValueError(f"--stamps must be one of {', '.join(STAMP_FORMATS)}, got {stamp_format!r}")
-    if not max_offset_s > 0:
+def _stamps(folder: Path, suffixes: tuple[str, ...], stamp_format: str) -> list[tuple[Decimal, Path]]:
+    """(time, file) of the files in ``folder``, by time; two files of one time are a DataError."""
+    stamped = sorted((stamp_of(stem, stamp_format, p), p) for stem, p in list_by_stem(folder, suffixes).items())
+    for (t0, a), (t1, b) in zip(stamped, stamped[1:], strict=False):
+        if t0 == t1:
+            raise DataError(f"{folder}: {a.name} and {b.name} name the same time {t0} s")
+    # ROS 2 writes sec.nanosec without padding: mostly 9 digits, a tenth of the time fewer (a float's text never
+    # holds 9 digits of a stamp's fraction, so this does not fire on names written from floats)
+    digits = {len(p.stem.rpartition(".")[2]) for _, p in stamped if "." in p.stem}
+    if stamp_format == "seconds" and max(digits, default=0) == 9 and min(digits) < 9:
+        warnings.warn(f"{folder}: the fractions of the file names' seconds have different lengths; if these are "
+                      "ROS 2's sec.nanosec names (nanoseconds not zero-padded), pass --stamps sec.nsec, or "
+                      "the pairs are wrong", stacklevel=3)
+    return stamped
+
+
+def pair_by_time(folder: Path, max_offset_s: float, stamp_format: str = "seconds",
+                 point_stamps: str | None = None) -> list[tuple[Path, Path, float]]:
+    """(image, scan, image time − scan time in s) per frame, in scan order. Pairs are taken nearest first
+    among those within ``max_offset_s``, each image and scan in one pair at most: an image nearest to two
+    scans goes with the nearer, and the other takes its next-nearest free image. ``stamp_format`` reads the
+    image names and ``point_stamps`` (default: the same) the scans'."""
+    point_stamps = stamp_format if point_stamps is None else point_stamps
+    for option, value in (("--stamps", stamp_format), ("--point-stamps", point_stamps)):
+        if value not in STAMP_FORMATS:
+            raise ValueError(f"{option} must be one of {', '.join(STAMP_FORMATS)}, got {value!r}")
+    if not 0 < max_offset_s < float("inf"):
         raise ValueError(f"--max-offset must be a positive number of seconds, got {max_offset_s}")
-    image_dir, point_dir = folder / "images", folder / "points"
-    images = sorted((stamp_of(s, stamp_format, p), p) for s, p in list_by_stem(image_dir, IMAGE_SUFFIXES).items())
-    scans = sorted((stamp_of(s, stamp_format, p), p) for s, p in list_by_stem(point_dir, POINT_SUFFIXES).items())
+    if not folder.is_dir():
+        raise DataError(f"{folder}: not a folder; pass an own-rig folder (images/, points/)")
+    images = _stamps(folder / "images", IMAGE_SUFFIXES, stamp_format)
+    scans = _stamps(folder / "points", POINT_SUFFIXES, point_stamps)
     if not images or not scans:
         raise DataError(f"{folder}: {len(images)} images and {len(scans)} scans: nothing to pair")
     times = [t for t, _ in images]
-    best: dict[Path, tuple[Decimal, int, Path, Decimal]] = {}  # image -> (|offset|, scan's place, scan, offset)
-    limit, closest = Decimal(repr(max_offset_s)), None
-    j = 0
-    for place, (t, scan) in enumerate(scans):
-        while j + 1 < len(times) and times[j + 1] <= t:
-            j += 1
-        k = min((c for c in (j, j + 1) if c < len(times)), key=lambda c: abs(times[c] - t))
-        offset = times[k] - t
-        closest = abs(offset) if closest is None else min(closest, abs(offset))
-        image = images[k][1]
-        if abs(offset) <= limit and (image not in best or abs(offset) < best[image][0]):
-            best[image] = (abs(offset), place, scan, offset)
-    if not best:
+    limit = Decimal(repr(max_offset_s))
+    candidates, closest = [], None
+    for place, (t, _) in enumerate(scans):
+        lo, hi = bisect.bisect_left(times, t - limit), bisect.bisect_right(times, t + limit)
+        candidates += [(abs(times[k] - t), place, k) for k in range(lo, hi)]
+        j = bisect.bisect_left(times, t)
+        gap = min(abs(times[k] - t) for k in (j - 1, j) if 0 <= k < len(times))
+        closest = gap if closest is None else min(closest, gap)
+    if not candidates:
         raise DataError(f"{folder}: no scan has an image within {max_offset_s:g} s (the nearest pair is "
                         f"{float(closest):.3f} s apart): is --stamps right, or do the two clocks differ?")
-    return [(image, scan, float(offset)) for image, (_, _, scan, offset) in sorted(best.items(), key=lambda b: b[1][1])]
+    pairs: dict[int, int] = {}  # scan's place -> image's
+    taken: set[int] = set()
+    for _, place, k in sorted(candidates):
+        if place not in pairs and k not in taken:
+            pairs[place] = k
+            taken.add(k)
+    return [(images[k][1], scans[place][1], float(times[k] - scans[place][0])) for place, k in sorted(pairs.items())]
 
 
 def write_frames_csv(path: Path, frames: Sequence[tuple[Path, Path, float]]) -> Path:
@@ -94,25 +125,32 @@ def write_frames_csv(path: Path, frames: Sequence[tuple[Path, Path, float]]) -> 
 def read_frames_csv(path: Path, image_dir: Path, point_dir: Path) -> list[tuple[Path, Path]]:
     """The (image, scan) files of the frames ``path`` lists; a DataError names the row of a missing file."""
     try:
-        rows = list(csv.reader(io.StringIO(path.read_text())))
+        # utf-8-sig: a spreadsheet's save begins with a byte-order mark
+        rows = list(csv.reader(io.StringIO(path.read_text(encoding="utf-8-sig"))))
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise DataError(f"{path}: unreadable frames file ({err})") from err
     if not rows or [c.strip() for c in rows[0][:2]] != ["image", "points"]:
-        raise DataError(f"{path}: the first line must be the header image,points[,offset_s]")
+        hint = " (separated by commas, not semicolons)" if rows and ";" in ",".join(rows[0]) else ""
+        raise DataError(f"{path}: the first line must be the header image,points[,offset_s]{hint}")
     frames, seen = [], set()
     for n, row in enumerate(rows[1:], start=2):
         if not row:
             continue
         if len(row) < 2:
             raise DataError(f"{path}: line {n}: expected an image and a points file name, got {row!r}")
-        image, scan = image_dir / row[0].strip(), point_dir / row[1].strip()
-        for file, suffixes in ((image, IMAGE_SUFFIXES), (scan, POINT_SUFFIXES)):
-            if file.suffix.lower() not in suffixes or not file.is_file():
-                raise DataError(f"{path}: line {n}: {file} is not a file of {', '.join(suffixes)}")
-        if image in seen:
-            raise DataError(f"{path}: line {n}: {image.name} is listed twice")
-        seen.add(image)
-        frames.append((image, scan))
+        for name, folder, suffixes in ((row[0].strip(), image_dir, IMAGE_SUFFIXES),
+                                       (row[1].strip(), point_dir, POINT_SUFFIXES)):
+            if Path(name).name != name or name in ("", ".", ".."):
+                raise DataError(f"{path}: line {n}: {name!r} must be a file name in {folder.name}/, not a path")
+            if Path(name).suffix.lower() not in suffixes:
+                raise DataError(f"{path}: line {n}: {name} is not a {', '.join(suffixes)} file")
+            if not (folder / name).is_file():
+                raise DataError(f"{path}: line {n}: {folder / name} is missing; if files changed since "
+                                f"{path.name} was written, pair again with `regnet pair {path.parent} --force`")
+            if (folder, name) in seen:
+                raise DataError(f"{path}: line {n}: {name} is listed twice")
+            seen.add((folder, name))
+        frames.append((image_dir / row[0].strip(), point_dir / row[1].strip()))
     if not frames:
         raise DataError(f"{path}: lists no frames")
     return frames
@@ -130,12 +168,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--stamps", choices=STAMP_FORMATS, default="seconds",
                         help="how file names give the time: seconds (1317384506.123456, ROS 1's bag_to_pcd), "
                              "nanoseconds (1317384506123456789) or sec.nsec (ROS 2's pointcloud_to_pcd)")
+    parser.add_argument("--point-stamps", choices=STAMP_FORMATS,
+                        help="the scans' names, when they differ from the images' (default: --stamps)")
     parser.add_argument("--force", action="store_true", help=f"replace an existing {FRAMES_CSV}")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     out = args.path / FRAMES_CSV
+    if out.exists() and not out.is_file():
+        raise DataError(f"{out}: exists and is not a file")
     if out.exists() and not args.force:
         raise DataError(f"{out}: exists; pass --force to pair again")
-    frames = pair_by_time(args.path, args.max_offset, args.stamps)
+    frames = pair_by_time(args.path, args.max_offset, args.stamps, args.point_stamps)
     write_frames_csv(out, frames)
     offsets = sorted(abs(o) for _, _, o in frames)
     scans = len(list_by_stem(args.path / "points", POINT_SUFFIXES))

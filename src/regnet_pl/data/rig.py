@@ -258,6 +258,7 @@ class CheckReport:
     frames_checked: int = 0
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
 
 CHECK_MIN_DEPTH = 1.0  # metres: the DataModule's and the shipped experts' min_depth
@@ -274,7 +275,7 @@ def inspect_folder(
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1 (leave it out to check every frame), got {max_frames}")
     report = CheckReport(Path(path))
-    source = None
+    source, size_error = None, None
     # the warnings of opening: the distortion's, and the point files' (compressed PCDs) that training gives
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -283,8 +284,8 @@ def inspect_folder(
             source = open_source(path, camera=camera, crop=crop)
             try:
                 check_point_file_sizes(source.point_files)
-            except DataError:
-                pass  # a truncated file: the frame that holds it is a problem below
+            except DataError as err:  # a truncated file: a problem, named once (its frame would name it too)
+                size_error = str(err)
         except DataError as err:
             report.problems.append(str(err))
         finally:
@@ -305,6 +306,17 @@ def inspect_folder(
                 report.problems.append(str(err))
         report.warnings.extend(str(w.message) for w in caught)
     report.frames_checked = n
+    if size_error is not None and size_error not in report.problems:  # in a frame past --max-frames
+        report.problems.append(size_error)
+    frames_file = getattr(source, "frames_file", None)
+    if frames_file is not None:
+        listed = {p.name for p in source.image_files} | {p.name for p in source.point_files}
+        unlisted = [p.name for d, suffixes in (("images", IMAGE_SUFFIXES), ("points", POINT_SUFFIXES))
+                    for p in sorted((source.folder / d).iterdir())
+                    if p.suffix.lower() in suffixes and not p.name.startswith(".") and p.name not in listed]
+        if unlisted:  # a fast camera leaves images out; a file added after regnet pair is left out too
+            report.notes.append(f"{len(unlisted)} files in images/ and points/ are not in {frames_file.name} "
+                                f"(e.g. {unlisted[0]}); `regnet pair {source.folder} --force` pairs again")
     sparse = [f for f, count in in_view.items() if count < MIN_POINTS_IN_VIEW]
     if sparse:
         # regnet calibrate and monitor leave these frames out: a T off in units or frame puts ~100 points in view
@@ -376,6 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"distortion: {distortion.model} {list(distortion.coefficients)} (images undistorted to the "
                   f"pinhole camera of {RIG_CALIB}'s K, {100 * source.undistort.valid_fraction:.0f} % of them with "
                   "camera pixels)")
+    for note in report.notes:
+        print(f"note:       {note}")
     if report.warnings:
         _print_some("warnings", report.warnings)
     if report.problems:
