@@ -178,7 +178,7 @@ def load_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
         i = header.fields.index(name)
         if header.counts[i] != 1:
             raise DataError(f"{path}: field {name!r} has COUNT {header.counts[i]}, expected 1")
-        if name in "xyz" and header.dtypes[i].kind != "f":
+        if name in ("x", "y", "z") and header.dtypes[i].kind != "f":
             # integer coordinates are in unknown units (mm? cm?): refuse rather than guess, as for .npy
             raise DataError(f"{path}: field {name!r} is {header.dtypes[i].name}, expected float metres (TYPE F)")
     if header.points == 0:
