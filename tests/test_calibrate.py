@@ -34,6 +34,7 @@ from regnet_pl.calibrate import (
     calibrate,
     read_calibration,
     reject_outliers,
+    ros_transform,
     transform_from_params,
 )
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
@@ -174,6 +175,25 @@ def quick_cascade(tmp_path_factory) -> tuple[Path, Path]:
     return cascade, root / held_out
 
 
+def test_the_estimate_as_a_ros_tf_maps_lidar_points_as_t_cam_velo_does() -> None:
+    """float64 oracle: the tf's quaternion and translation move LiDAR points into the camera frame as T does
+    (ROS's x, y, z, w order; parent = camera), and both commands carry exactly those seven numbers."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        T = transform_from_params(np.r_[rng.uniform(-180, 180, 3), rng.uniform(-2, 2, 3)])
+        tf = ros_transform(T)
+        q, t = np.array(tf["quaternion_xyzw"]), np.array(tf["translation_m"])
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        p = rng.normal(size=(50, 3))
+        np.testing.assert_allclose(Rotation.from_quat(q).apply(p) + t, p @ T[:3, :3].T + T[:3, 3], atol=1e-12)
+        ros2 = tf["ros2"].split()
+        assert [float(ros2[ros2.index(f"--{k}") + 1]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")] == [*t, *q]
+        assert ros2[-4:] == ["--frame-id", "CAMERA_OPTICAL_FRAME", "--child-frame-id", "LIDAR_FRAME"]
+        assert [float(v) for v in tf["ros1"].split()[3:10]] == [*t, *q]
+
+
 @pytest.mark.parametrize("phi", [[6.0, -5.0, 3.0, 0.1, -0.1, 0.25], [-5.0, 4.0, -4.0, -0.15, 0.1, -0.2]])
 def test_quickly_trained_cascade_reduces_the_rotation_of_an_injected_decalibration(quick_cascade, tmp_path, capsys,
                                                                                    phi):
@@ -286,6 +306,7 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     assert [before[a] for a in AXES] == pytest.approx(PHI, abs=1e-6)
     report = (run1 / "report.md").read_text()
     assert "Before: roll +4.000°, pitch -3.000°, yaw +2.000°, x +0.3000 m, y -0.2000 m" in report
+    assert summary["ros_tf"] == ros_transform(T) and summary["ros_tf"]["ros2"] in report
     assert "error against the data folder's calibration: before" in printed
     assert len((run1 / "estimates.csv").read_text().splitlines()) == 4
     assert "## Overlays" in (run1 / "report.md").read_text()

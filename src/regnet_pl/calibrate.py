@@ -86,7 +86,14 @@ from regnet_pl.data.rig import (
     open_source,
 )
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
-from regnet_pl.geometry import params_to_se3, pose_error, rotation_angle, se3_inverse, se3_to_params
+from regnet_pl.geometry import (
+    matrix_to_quaternion,
+    params_to_se3,
+    pose_error,
+    rotation_angle,
+    se3_inverse,
+    se3_to_params,
+)
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
@@ -608,6 +615,25 @@ def _matrix_list(T: np.ndarray) -> list[list[float]]:
     return [[float(v) for v in row] for row in T]
 
 
+def ros_transform(T_cam_velo: np.ndarray) -> dict[str, Any]:
+    """``T_cam_velo`` as a ROS tf: the LiDAR frame's pose in the camera's optical frame (parent: camera, child:
+    LiDAR), translation in metres and unit quaternion in ROS's x, y, z, w order (w >= 0), with the
+    ``static_transform_publisher`` commands of ROS 2 and ROS 1 (replace the two frame names by the rig's)."""
+    t = [float(v) for v in T_cam_velo[:3, 3]]
+    w, x, y, z = (float(v) for v in matrix_to_quaternion(torch.from_numpy(np.asarray(T_cam_velo[:3, :3]))))
+    q = [x, y, z, w]
+    parent, child = "CAMERA_OPTICAL_FRAME", "LIDAR_FRAME"
+    ros2 = " ".join(f"--{k} {v!r}" for k, v in zip(("x", "y", "z", "qx", "qy", "qz", "qw"), t + q, strict=True))
+    return {
+        "parent_frame": "the camera's optical frame (x right, y down, z forward)",
+        "child_frame": "the LiDAR's frame",
+        "translation_m": t,
+        "quaternion_xyzw": q,
+        "ros2": f"ros2 run tf2_ros static_transform_publisher {ros2} --frame-id {parent} --child-frame-id {child}",
+        "ros1": f"rosrun tf2_ros static_transform_publisher {' '.join(map(repr, t + q))} {parent} {child}",
+    }
+
+
 def summarize(
     run: CalibrationRun,
     *,
@@ -629,6 +655,7 @@ def summarize(
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),
+        "ros_tf": ros_transform(run.T_final),
         "T_init": _matrix_list(run.T_init),
         "initial_calibration": init_description,
         "correction": {**_pose(correction.numpy()), **_magnitude(correction.numpy())},
@@ -757,6 +784,13 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         "",
         "```",
         *("  ".join(f"{v: .9f}" for v in row) for row in summary["T_cam_velo"]),
+        "```",
+        "",
+        "As a ROS tf (the LiDAR frame in the camera's optical frame; put in your rig's frame names):",
+        "",
+        "```",
+        summary["ros_tf"]["ros2"],
+        summary["ros_tf"]["ros1"],
         "```",
         "",
         f"Correction of the initial calibration (its estimated decalibration φ̄, LiDAR frame; "
