@@ -192,6 +192,10 @@ def test_the_estimate_as_a_ros_tf_maps_lidar_points_as_t_cam_velo_does() -> None
         assert [float(ros2[ros2.index(f"--{k}") + 1]) for k in ("x", "y", "z", "qx", "qy", "qz", "qw")] == [*t, *q]
         assert ros2[-4:] == ["--frame-id", "CAMERA_OPTICAL_FRAME", "--child-frame-id", "LIDAR_FRAME"]
         assert [float(v) for v in tf["ros1"].split()[3:10]] == [*t, *q]
+    named = ros_transform(T, ("cam0_optical", "velodyne"))
+    assert named["ros1"].endswith(" cam0_optical velodyne") and named["parent_frame"] == "cam0_optical"
+    with pytest.raises(ValueError, match="--ros-frames: 'my lidar' is not a ROS frame name"):
+        ros_transform(T, ("cam0_optical", "my lidar"))
 
 
 @pytest.mark.parametrize("phi", [[6.0, -5.0, 3.0, 0.1, -0.1, 0.25], [-5.0, 4.0, -4.0, -0.15, 0.1, -0.2]])
@@ -253,6 +257,9 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         "--quiet",
         "--inject-decalibration",
         *map(str, PHI),
+        "--ros-frames",
+        "cam2_optical",
+        "velodyne",
     ]
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -306,7 +313,7 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     assert [before[a] for a in AXES] == pytest.approx(PHI, abs=1e-6)
     report = (run1 / "report.md").read_text()
     assert "Before: roll +4.000°, pitch -3.000°, yaw +2.000°, x +0.3000 m, y -0.2000 m" in report
-    assert summary["ros_tf"] == ros_transform(T) and summary["ros_tf"]["ros2"] in report
+    assert summary["ros_tf"] == ros_transform(T, ("cam2_optical", "velodyne")) and summary["ros_tf"]["ros2"] in report
     assert "error against the data folder's calibration: before" in printed
     assert len((run1 / "estimates.csv").read_text().splitlines()) == 4
     assert "## Overlays" in (run1 / "report.md").read_text()

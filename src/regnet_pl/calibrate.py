@@ -615,18 +615,32 @@ def _matrix_list(T: np.ndarray) -> list[list[float]]:
     return [[float(v) for v in row] for row in T]
 
 
-def ros_transform(T_cam_velo: np.ndarray) -> dict[str, Any]:
+ROS_FRAMES = ("CAMERA_OPTICAL_FRAME", "LIDAR_FRAME")  # placeholders: the rig's names come from --ros-frames
+
+
+def check_ros_frames(frames: Sequence[str]) -> tuple[str, str]:
+    """(camera optical frame, LiDAR frame) names, refused unless two tf frame names."""
+    if len(frames) != 2:
+        raise ValueError(f"--ros-frames: expected the camera's optical frame and the LiDAR's frame, got {frames!r}")
+    for name in frames:
+        if not re.fullmatch(r"[A-Za-z_/][A-Za-z0-9_/]*", name):
+            raise ValueError(f"--ros-frames: {name!r} is not a ROS frame name (letters, digits, _ and /)")
+    return frames[0], frames[1]
+
+
+def ros_transform(T_cam_velo: np.ndarray, frames: Sequence[str] = ROS_FRAMES) -> dict[str, Any]:
     """``T_cam_velo`` as a ROS tf: the LiDAR frame's pose in the camera's optical frame (parent: camera, child:
     LiDAR), translation in metres and unit quaternion in ROS's x, y, z, w order (w >= 0), with the
-    ``static_transform_publisher`` commands of ROS 2 and ROS 1 (replace the two frame names by the rig's)."""
+    ``static_transform_publisher`` commands of ROS 2 and ROS 1; ``frames``: (camera optical frame, LiDAR
+    frame) names."""
+    parent, child = check_ros_frames(frames)
     t = [float(v) for v in T_cam_velo[:3, 3]]
     w, x, y, z = (float(v) for v in matrix_to_quaternion(torch.from_numpy(np.asarray(T_cam_velo[:3, :3]))))
     q = [x, y, z, w]
-    parent, child = "CAMERA_OPTICAL_FRAME", "LIDAR_FRAME"
     ros2 = " ".join(f"--{k} {v!r}" for k, v in zip(("x", "y", "z", "qx", "qy", "qz", "qw"), t + q, strict=True))
     return {
-        "parent_frame": "the camera's optical frame (x right, y down, z forward)",
-        "child_frame": "the LiDAR's frame",
+        "parent_frame": parent,  # the camera's optical frame (x right, y down, z forward)
+        "child_frame": child,  # the LiDAR's
         "translation_m": t,
         "quaternion_xyzw": q,
         "ros2": f"ros2 run tf2_ros static_transform_publisher {ros2} --frame-id {parent} --child-frame-id {child}",
@@ -645,8 +659,10 @@ def summarize(
     T_reference: np.ndarray | None,
     init_description: str,
     alignment: dict[str, Any] | None = None,
+    ros_frames: Sequence[str] = ROS_FRAMES,
 ) -> dict[str, Any]:
-    """The contents of calibration.yaml / .json (plain values); ``alignment``: :func:`alignment_check`."""
+    """The contents of calibration.yaml / .json (plain values); ``alignment``: :func:`alignment_check`;
+    ``ros_frames``: (camera optical frame, LiDAR frame) names of the ``ros_tf`` record."""
     used = run.used
     correction = se3_inverse(torch.from_numpy(run.T_final)) @ torch.from_numpy(run.T_init)
     result: dict[str, Any] = {
@@ -655,7 +671,7 @@ def summarize(
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),
-        "ros_tf": ros_transform(run.T_final),
+        "ros_tf": ros_transform(run.T_final, ros_frames),
         "T_init": _matrix_list(run.T_init),
         "initial_calibration": init_description,
         "correction": {**_pose(correction.numpy()), **_magnitude(correction.numpy())},
@@ -786,7 +802,7 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         *("  ".join(f"{v: .9f}" for v in row) for row in summary["T_cam_velo"]),
         "```",
         "",
-        "As a ROS tf (the LiDAR frame in the camera's optical frame; put in your rig's frame names):",
+        "As a ROS tf (the LiDAR frame in the camera's optical frame; `--ros-frames` names them):",
         "",
         "```",
         summary["ros_tf"]["ros2"],
@@ -1015,6 +1031,9 @@ def _parser() -> argparse.ArgumentParser:
         f"the cascade's range, a small crop; the run folder is written all the same), so that a script does not "
         f"deploy the estimate unseen",
     )
+    p.add_argument("--ros-frames", nargs=2, metavar=("CAMERA_FRAME", "LIDAR_FRAME"), default=list(ROS_FRAMES),
+                   help="the rig's tf frame names (the camera's optical frame, the LiDAR's) for the "
+                        "static_transform_publisher commands in calibration.yaml and report.md")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -1035,9 +1054,11 @@ def calibrate(
     outlier_sigma: float = 3.5,
     overlays: int = 3,
     check_frames: int = CHECK_FRAMES,
+    ros_frames: Sequence[str] = ROS_FRAMES,
     progress: bool = True,
 ) -> tuple[Path, dict[str, Any]]:
     """Calibrate the recording ``data`` with ``cascade`` and write a run folder; → (its path, the summary)."""
+    check_ros_frames(ros_frames)  # before the run, not after it
     data = Path(data)
     try:
         kind = detect_layout(data)
@@ -1098,6 +1119,7 @@ def calibrate(
         T_reference=T_reference,
         init_description=description,
         alignment=alignment,
+        ros_frames=ros_frames,
     )
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".run-", suffix=".tmp", dir=out))
@@ -1167,6 +1189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         outlier_sigma=args.outlier_sigma,
         overlays=args.overlays,
         check_frames=args.check_frames,
+        ros_frames=args.ros_frames,
         progress=not args.quiet,
     )
     print_summary(summary, folder)
