@@ -223,15 +223,18 @@ def pair_by_stem(
     return sorted(first)
 
 
-def list_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
-    """stem -> file for the files in ``folder`` with one of ``suffixes``; the folder must exist."""
+def frame_files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
+    """The files in ``folder`` with one of ``suffixes`` that can be frames, sorted; the folder must exist."""
     if not folder.is_dir():
         raise DataError(f"{folder}: missing folder")
+    # dot files are not frames: macOS writes "._<name>" beside every file it copies to a foreign disk
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in suffixes and not p.name.startswith("."))
+
+
+def list_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
+    """stem -> file for the files in ``folder`` with one of ``suffixes``; the folder must exist."""
     files: dict[str, Path] = {}
-    for path in folder.iterdir():
-        # dot files are not frames: macOS writes "._<name>" beside every file it copies to a foreign disk
-        if path.suffix.lower() not in suffixes or path.name.startswith("."):
-            continue
+    for path in frame_files(folder, suffixes):
         if path.stem in files:
             raise DataError(
                 f"{folder}: two files for frame {path.stem!r}: {files[path.stem].name}, {path.name}"

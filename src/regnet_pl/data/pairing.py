@@ -93,14 +93,13 @@ def pair_by_time(folder: Path, max_offset_s: float, stamp_format: str = "seconds
         raise DataError(f"{folder}: {len(images)} images and {len(scans)} scans: nothing to pair")
     times = [t for t, _ in images]
     limit = Decimal(repr(max_offset_s))
-    candidates, closest = [], None
+    candidates = []
     for place, (t, _) in enumerate(scans):
         lo, hi = bisect.bisect_left(times, t - limit), bisect.bisect_right(times, t + limit)
         candidates += [(abs(times[k] - t), place, k) for k in range(lo, hi)]
-        j = bisect.bisect_left(times, t)
-        gap = min(abs(times[k] - t) for k in (j - 1, j) if 0 <= k < len(times))
-        closest = gap if closest is None else min(closest, gap)
     if not candidates:
+        closest = min(abs(times[k] - t) for t, _ in scans
+                      for j in [bisect.bisect_left(times, t)] for k in (j - 1, j) if 0 <= k < len(times))
         raise DataError(f"{folder}: no scan has an image within {max_offset_s:g} s (the nearest pair is "
                         f"{float(closest):.3f} s apart): is --stamps right, or do the two clocks differ?")
     pairs: dict[int, int] = {}  # scan's place -> image's

@@ -38,6 +38,7 @@ from regnet_pl.data.files import (
     check_numbers,
     check_point_file_sizes,
     check_rigid,
+    frame_files,
     list_by_stem,
     pair_by_stem,
     yaml_float,
@@ -312,8 +313,7 @@ def inspect_folder(
     if frames_file is not None:
         listed = {p.name for p in source.image_files} | {p.name for p in source.point_files}
         unlisted = [p.name for d, suffixes in (("images", IMAGE_SUFFIXES), ("points", POINT_SUFFIXES))
-                    for p in sorted((source.folder / d).iterdir())
-                    if p.suffix.lower() in suffixes and not p.name.startswith(".") and p.name not in listed]
+                    for p in frame_files(source.folder / d, suffixes) if p.name not in listed]
         if unlisted:  # a fast camera leaves images out; a file added after regnet pair is left out too
             report.notes.append(f"{len(unlisted)} files in images/ and points/ are not in {frames_file.name} "
                                 f"(e.g. {unlisted[0]}); `regnet pair {source.folder} --force` pairs again")
