@@ -419,3 +419,59 @@ def test_check_names_a_calibration_that_puts_no_points_in_the_image_regression(r
     report = inspect_folder(rig)
     assert report.problems == [] and len(report.warnings) == 1
     assert report.warnings[0].startswith("my_rig: 1 of 3 frames (my_rig/000001) have fewer than 500 LiDAR points")
+
+
+# --- regnet check --overlays -------------------------------------------------------------------------
+
+
+def _drawn_pixels(png: Path, image: np.ndarray) -> int:
+    """Pixels of the overlay PNG that differ from the halved camera image (points and the label)."""
+    import cv2
+
+    overlay = cv2.cvtColor(cv2.imread(str(png)), cv2.COLOR_BGR2RGB)
+    plain = cv2.resize(image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    assert overlay.shape == plain.shape
+    return int((np.abs(overlay.astype(int) - plain).max(axis=2) > 40).sum())
+
+
+def test_check_overlays_draw_the_folders_calibration(rig: Path, drive: KittiRawDrive, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "overlays"
+    assert main([str(rig), "--overlays", str(out), "--overlay-frames", "2"]) == 0
+    text = capsys.readouterr().out
+    assert f"overlays:   {out}: my_rig_000000.png, my_rig_000002.png" in text  # first and last
+    assert "in view:    median 16280 LiDAR points per frame in the image under T_cam_velo (min 16105, max 16313" in text
+    assert sorted(p.name for p in out.iterdir()) == ["my_rig_000000.png", "my_rig_000002.png"]
+    good = _drawn_pixels(out / "my_rig_000000.png", drive[0].image)
+    # a T_cam_velo in cm leaves the image bare but for the label; the overlay is still drawn, for a look at why
+    T = drive.T_cam_velo.copy()
+    T[:3, 3] *= 100
+    write_rig_calib(rig / "calib.yaml", drive.K, T, drive.image_size)
+    assert main([str(rig), "--overlays", str(out), "--overlay-frames", "1"]) == 1
+    bare = _drawn_pixels(out / "my_rig_000000.png", drive[0].image)
+    assert bare < 8000 < good, (bare, good)  # the label box alone is ~6k pixels
+
+
+def test_check_overlay_frames_spread_over_the_loaded_frames() -> None:
+    from regnet_pl.data.rig import CheckReport, overlay_frames
+
+    report = CheckReport(Path("x"), in_view={i: (f"x/{i}", 1000) for i in (0, 1, 2, 5, 9)})
+    assert overlay_frames(report, 3) == [0, 2, 9]
+    assert overlay_frames(report, 1) == [0]
+    assert overlay_frames(report, 10) == [0, 1, 2, 5, 9]
+    assert overlay_frames(CheckReport(Path("x")), 3) == []
+
+
+def test_check_overlays_refuse_the_data_folder_and_a_file(rig: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    for args, message in (
+        (["--overlays", str(rig / "overlays")], "lies in the input folder"),
+        (["--overlays", str(rig / "calib.yaml")], "lies in the input folder"),
+        (["--overlays", str(tmp_path / "file")], "is a file, not a folder"),
+        (["--overlays", str(tmp_path / "o"), "--overlay-frames", "0"], "--overlay-frames must be >= 1"),
+    ):
+        (tmp_path / "file").write_text("x")
+        with pytest.raises(SystemExit) as exit_:
+            main([str(rig), *args])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not (rig / "overlays").exists() and not (tmp_path / "o").exists()

@@ -257,6 +257,8 @@ class CheckReport:
     kind: str | None = None
     source: PairedFrames | None = None
     frames_checked: int = 0
+    # frame index → (frame id, LiDAR points in the image at CHECK_MIN_DEPTH or further), frames that loaded
+    in_view: dict[int, tuple[str, int]] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
@@ -295,14 +297,13 @@ def inspect_folder(
         return report
     report.source = source
     n = len(source) if max_frames is None else min(len(source), max_frames)
-    in_view = {}
     for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
                 frame = source[i]
-                in_view[frame.frame_id] = points_in_view(frame.points, frame.K, frame.T_cam_velo, frame.image_size,
-                                                         CHECK_MIN_DEPTH)
+                count = points_in_view(frame.points, frame.K, frame.T_cam_velo, frame.image_size, CHECK_MIN_DEPTH)
+                report.in_view[i] = (frame.frame_id, count)
             except DataError as err:
                 report.problems.append(str(err))
         report.warnings.extend(str(w.message) for w in caught)
@@ -317,6 +318,7 @@ def inspect_folder(
         if unlisted:  # a fast camera leaves images out; a file added after regnet pair is left out too
             report.notes.append(f"{len(unlisted)} files in images/ and points/ are not in {frames_file.name} "
                                 f"(e.g. {unlisted[0]}); `regnet pair {source.folder} --force` pairs again")
+    in_view = dict(report.in_view.values())
     sparse = [f for f, count in in_view.items() if count < MIN_POINTS_IN_VIEW]
     if sparse:
         # regnet calibrate and monitor leave these frames out: a T off in units or frame puts ~100 points in view
@@ -330,6 +332,37 @@ def inspect_folder(
         else:
             report.warnings.append(f"{source.name}: {what}")
     return report
+
+
+def overlay_frames(report: CheckReport, count: int) -> list[int]:
+    """Indices of up to ``count`` frames that loaded, spread evenly over the checked ones (first and last
+    included), for :func:`write_check_overlays`."""
+    loaded = sorted(report.in_view)
+    if not loaded or count < 1:
+        return []
+    picks = np.linspace(0, len(loaded) - 1, min(count, len(loaded))).round().astype(int)
+    return [loaded[i] for i in dict.fromkeys(picks.tolist())]
+
+
+def write_check_overlays(report: CheckReport, out: Path, count: int) -> list[Path]:
+    """The LiDAR points drawn on ``count`` frames' images under the folder's own T_cam_velo, one PNG per frame
+    in ``out``, named by frame id: the look that tells a wrong axis, sign or unit at once (paper Fig. 1)."""
+    from regnet_pl import plots  # matplotlib's import costs ~0.5 s; only --overlays needs it
+
+    source = report.source
+    if source is None:
+        return []
+    calib = input_calibration_files(source)[-1].name
+    undistorted = " (undistorted)" if getattr(source, "distortion", None) is not None else ""
+    written = []
+    for i in overlay_frames(report, count):
+        frame = source[i]
+        frame_id, points = report.in_view[i]
+        label = f"{calib}: {points} points in view{undistorted}"  # the frame id names the file
+        name = frame_id.replace("/", "_") + ".png"
+        written.append(plots.draw_overlays(frame.image, frame.points, frame.K, [frame.T_cam_velo], [label],
+                                           out / name, min_depth=CHECK_MIN_DEPTH))
+    return written
 
 
 def check_folder(path: Path | str) -> list[str]:
@@ -357,7 +390,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--crop", type=int, nargs=2, metavar=("HEIGHT", "WIDTH"), help="crop to check, pixels"
     )
     parser.add_argument("--max-frames", type=int, help="load only the first N frames (default: all)")
+    parser.add_argument("--overlays", type=Path, metavar="DIR",
+                        help="also draw the LiDAR points on a few frames' images under the folder's calibration, "
+                             "one PNG per frame in DIR (outside the folder checked)")
+    parser.add_argument("--overlay-frames", type=int, default=3, metavar="N",
+                        help="frames to draw with --overlays, spread over the sequence (default 3)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.overlay_frames < 1:
+        parser.error(f"--overlay-frames must be >= 1, got {args.overlay_frames}")
+    if args.overlays is not None:
+        try:
+            check_not_input(args.overlays, "--overlays", folders=[args.path])
+        except ValueError as err:
+            parser.error(str(err))
+        if args.overlays.exists() and not args.overlays.is_dir():
+            parser.error(f"--overlays {args.overlays}: is a file, not a folder")
     try:
         report = inspect_folder(
             args.path,
@@ -388,6 +435,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"distortion: {distortion.model} {list(distortion.coefficients)} (images undistorted to the "
                   f"pinhole camera of {RIG_CALIB}'s K, {100 * source.undistort.valid_fraction:.0f} % of them with "
                   "camera pixels)")
+    if report.in_view:
+        counts = np.array([count for _, count in report.in_view.values()])
+        print(f"in view:    median {int(np.median(counts))} LiDAR points per frame in the image under T_cam_velo "
+              f"(min {counts.min()}, max {counts.max()}; {CHECK_MIN_DEPTH:g} m or further)")
+    if args.overlays is not None:
+        written = write_check_overlays(report, args.overlays, args.overlay_frames)
+        print(f"overlays:   {args.overlays}: " + (", ".join(p.name for p in written) or "none (no frame loaded)"))
     for note in report.notes:
         print(f"note:       {note}")
     if report.warnings:
