@@ -33,7 +33,7 @@ help:
 	@echo "make ui                 the MLflow UI of sqlite:///mlflow.db on http://127.0.0.1:5000"
 	@echo "make bench              speed benchmarks (CPU, ~10 min) -> bench/results/"
 	@echo "make bench-gpu          the GPU benchmark (bench/gpu.sh, one CUDA device, <= 8 min)"
-	@echo "make bench-accuracy     accuracy under a fixed compute budget (~1.5 h on 2 CPU cores)"
+	@echo "make bench-accuracy     accuracy under a fixed compute budget (~2 h on 2 CPU cores)"
 	@echo "make bench-alignment | bench-photometric | bench-lidar   how far to trust a CASCADE (README)"
 	@echo "make install            the virtual environment $(VENV) with the test, postgres and onnx extras"
 
@@ -76,7 +76,7 @@ bench: $(STAMP)
 bench-gpu:
 	bench/gpu.sh $(BENCH_ARGS)
 
-# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~1.5 h on 2 CPU cores at BUDGET=1, plus 8-12 min for
+# Accuracy under a fixed budget (conf/bench_accuracy.yaml: ~2 h on 2 CPU cores at BUDGET=1, plus 8-12 min for
 # the drives the first time): trains the five experts on synthetic drives, evaluates them (±20°/1.5 m and
 # ±10°/0.25 m, synthetic and the KITTI sample) beside the edge / MI baselines; bench/results/accuracy.json
 # (accuracy_budget<B>.json for BUDGET != 1; a variant such as the paper's recipe,

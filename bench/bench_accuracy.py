@@ -106,12 +106,15 @@ def _previous_training_time(path: Path, result: dict[str, Any]) -> float | None:
         return None
 
 
-def training_seeds(experts_dir: Path) -> dict[str, int | None]:
-    """Expert name → the ``seed_everything`` it trained with, from the ``config.yaml`` Lightning saved beside
-    its checkpoints (a per-expert override can change it, so the settings alone do not say)."""
+def training_seeds(experts_dir: Path, key: str = "seed_everything") -> dict[str, int | None]:
+    """Expert name → the seed it trained with, from the ``config.yaml`` Lightning saved beside its checkpoints
+    (a per-expert override can change it, so the settings alone do not say). ``key``: ``seed_everything`` (the
+    weights' initialisation) or ``data.seed`` (the training decalibrations and sample order)."""
     seeds: dict[str, int | None] = {}
     for cfg in sorted(experts_dir.glob("*/config.yaml")):
-        value = (yaml.safe_load(cfg.read_text()) or {}).get("seed_everything")
+        value = yaml.safe_load(cfg.read_text()) or {}
+        for part in key.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
         seeds[cfg.parent.name] = value if isinstance(value, int) and not isinstance(value, bool) else None
     return seeds
 
@@ -198,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                    "resumed": args.resume,
                    "seeds": {"synthetic": [x["seed"] for x in synthetic_sets(settings["synthetic"])],
                              "training": training_seeds(out_dir / "experts"),
+                             "draws": training_seeds(out_dir / "experts", "data.seed"),
                              "perturbations": "conf/perturbations/README.md"}},
         "data": data,
         "paper": PAPER,

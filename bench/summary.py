@@ -79,14 +79,18 @@ def datamodule(d: dict) -> list[str]:
 
 
 def _training_seed(seeds: dict) -> str:
-    """``, training seed 1``; per expert where they differ. Older results hold one int (always 0)."""
-    value = seeds.get("training")
-    if value == {}:
-        return ""
-    if isinstance(value, dict):
-        distinct = set(value.values())
-        value = distinct.pop() if len(distinct) == 1 else ", ".join(f"{k} {v}" for k, v in value.items())
-    return "" if value is None else f", training seed {value}"
+    """``, training seed 1, draw seed 0``; per expert where they differ. Older results hold one int (always 0)
+    and no draw seeds."""
+    out = ""
+    for key, what in (("training", "training seed"), ("draws", "draw seed")):
+        value = seeds.get(key)
+        if value == {}:
+            continue
+        if isinstance(value, dict):
+            distinct = set(value.values())
+            value = distinct.pop() if len(distinct) == 1 else ", ".join(f"{k} {v}" for k, v in value.items())
+        out += "" if value is None else f", {what} {value}"
+    return out
 
 
 def accuracy(d: dict) -> list[str]:

@@ -1,6 +1,7 @@
 # conf/bench_accuracy.yaml (`make bench-accuracy`) again with training seed 1 instead of 0: e1's weight
-# initialisation, the training decalibrations and the sample order change; the drives, steps, validation and
-# test draws do not. Whether that schedule meets the paper's 0.28° / 6 cm, or one lucky run did. Run:
+# initialisation changes (and with it every warm-started expert's start); the training decalibrations and the
+# sample order do not, since they follow data.seed (0 here, as measured), nor do the drives, steps, validation and
+# test draws. Whether that schedule meets the paper's 0.28° / 6 cm, or one lucky initialisation did. Run:
 # .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_seed1.yaml --no-baselines
 # (the result is bench/results/accuracy_seed1.json). Measured (EPYC, 88 min): ±20° / ±1.5 m on the held-out drive
 # 0.14° / 1.3 cm median-filtered (0.23° / 4.4 cm single-shot) against 0.15° / 2.8 cm with seed 0; the real KITTI

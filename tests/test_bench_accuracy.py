@@ -65,17 +65,20 @@ def test_a_variant_config_records_under_its_own_name_and_never_overwrites_the_re
 
 def test_regression_the_training_seeds_are_read_from_the_experts_not_assumed_zero(tmp_path, load_bench):
     bench = load_bench("bench_accuracy")
-    for name, text in {"e1_20deg_1.5m": "seed_everything: 3\nmodel: {}\n", "e2_10deg_1.0m": "seed_everything: true\n",
-                       "e3_5deg_0.5m": ""}.items():
+    for name, text in {"e1_20deg_1.5m": "seed_everything: 3\nmodel: {}\ndata: {seed: 1}\n",
+                       "e2_10deg_1.0m": "seed_everything: true\ndata: 4\n", "e3_5deg_0.5m": ""}.items():
         (tmp_path / name).mkdir()
         (tmp_path / name / "config.yaml").write_text(text)
     assert bench.training_seeds(tmp_path) == {"e1_20deg_1.5m": 3, "e2_10deg_1.0m": None, "e3_5deg_0.5m": None}
+    assert bench.training_seeds(tmp_path, "data.seed") == {"e1_20deg_1.5m": 1, "e2_10deg_1.0m": None,
+                                                          "e3_5deg_0.5m": None}
     assert bench.training_seeds(tmp_path / "missing") == {}
     summary = load_bench("summary")
     assert summary._training_seed({"training": {"e1": 1, "e2": 1}}) == ", training seed 1"
     assert summary._training_seed({"training": {"e1": 1, "e2": 2}}) == ", training seed e1 1, e2 2"
     assert summary._training_seed({"training": 0}) == ", training seed 0"
     assert summary._training_seed({"training": {}}) == summary._training_seed({}) == ""
+    assert summary._training_seed({"training": {"e1": 1}, "draws": {"e1": 0}}) == ", training seed 1, draw seed 0"
 
 
 def test_the_default_bench_is_the_measured_recipe_at_its_budget_with_a_longer_eval_phase_for_e5(monkeypatch):

@@ -879,3 +879,85 @@ def test_cli(tmp_path, capsys):
 def test_workers_do_not_change_the_output(kitti_out, tmp_path):
     generate(tmp_path, drives=2, frames=FRAMES, seed=0, workers=2, progress=False)
     assert _tree_digest(tmp_path) == _tree_digest(kitti_out)
+
+
+# ------------------------------------------------------------------------------- a user's rig (calib.yaml)
+
+
+def _euler_T(yaw_deg: float, pitch_deg: float, t: tuple[float, float, float]) -> np.ndarray:
+    """T_cam_velo of a camera looking along the LiDAR's x, turned by yaw (about LiDAR z) and pitch (about y)."""
+    from regnet_pl.data.synthetic.rig import _rotation
+
+    base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # LiDAR (x fwd, z up) → optical
+    T = np.eye(4)
+    T[:3, :3] = base @ _rotation(np.radians([0.0, pitch_deg, yaw_deg])).T
+    T[:3, 3] = t
+    return T
+
+
+def _write_calib(path: Path, T: np.ndarray, K: np.ndarray | None = None, size: tuple[int, int] = (720, 1280)) -> str:
+    from regnet_pl.data.rig import write_rig_calib
+
+    K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]]) if K is None else K
+    write_rig_calib(path, K, T, size)
+    return str(path)
+
+
+def test_a_calib_yaml_rig_renders_its_camera_and_mounting(tmp_path):
+    """The drives take the file's K, image size and T_cam_velo; the scans still land on what the images show."""
+    from regnet_pl.data.kitti import KittiRawDrive
+    from regnet_pl.data.rig import read_rig_calib
+
+    # the camera 0.1 m below the LiDAR: more, and the car points that one sees and the other does not (parallax)
+    # exceed _check_lidar_matches_camera's 10 % (0.45 m: 15-17 %, seeds 3 and 4)
+    T = _euler_T(yaw_deg=12.0, pitch_deg=0.0, t=(0.2, -0.1, -0.3))
+    calib = _write_calib(tmp_path / "calib.yaml", T)
+    generate(tmp_path / "out", drives=1, frames=1, seed=3, rig=calib, progress=False)
+    drive = KittiRawDrive(tmp_path / "out", DATE, "0001")
+    wanted = read_rig_calib(calib)
+    np.testing.assert_allclose(drive.K, wanted.K, rtol=1e-6)
+    np.testing.assert_allclose(drive.T_cam_velo, wanted.T_cam_velo, atol=2e-6)
+    assert drive.image_size == (720, 1280) and drive[0].image.shape == (720, 1280, 3)
+    spec = DriveSpec(3, 0, 1, calib)
+    rig = Drive(spec).rig
+    lidar_height = 0.93 + np.linalg.inv(rig.T_velo_imu)[2, 3]
+    np.testing.assert_allclose(lidar_height, 0.93 + np.linalg.inv(kitti_rig().T_velo_imu)[2, 3])  # KITTI's
+    # KITTI's LiDAR leans 0.85° on the car: the camera 0.36 m ahead of it is a few mm off its 0.1 m below
+    assert 0.93 + rig.T_imu_cam[2, 3] == pytest.approx(lidar_height - 0.1, abs=0.01)
+    _check_lidar_matches_camera(pykitti.raw(str(tmp_path / "out"), DATE, "0001"), Drive(spec), 0)
+    manifest = json.loads((tmp_path / "out" / DATE / f"{DATE}_drive_0001_sync" / MANIFEST).read_text())
+    assert manifest["rig"]["file"] == calib and manifest["rig"]["image_size"] == [720, 1280]
+
+
+def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "out"
+    cases = (
+        (str(tmp_path / "missing.yaml"), "missing.yaml: missing calibration file"),
+        (_write_calib(tmp_path / "cm.yaml", _euler_T(0, 0, (0.0, -45.0, -30.0))),
+         r"cm\.yaml: T_cam_velo puts the camera at a height of -43\.32 m over the road, with the LiDAR at 1\.73 m"),
+        (_write_calib(tmp_path / "sky.yaml", _euler_T(0, -75, (0.0, 0.0, 0.0))), "points the camera 75° up"),
+        (_write_calib(tmp_path / "road.yaml", _euler_T(0, 80, (0.0, 0.0, 0.0))), "points the camera 80° down"),
+        ("kitty", "rig: expected one of kitti, random or an own rig's calib.yaml, got 'kitty'"),
+    )
+    for rig, message in cases:
+        with pytest.raises(ValueError, match=message):
+            generate(out, drives=1, frames=1, seed=0, rig=rig, progress=False)
+    assert not out.exists()
+
+
+def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(tmp_path):
+    first = _write_calib(tmp_path / "a.yaml", _euler_T(0, 0, (0.0, -0.3, -0.3)), size=(376, 1240))
+    out = tmp_path / "out"
+    generate(out, drives=1, frames=1, seed=0, rig=first, progress=False)
+    copy = tmp_path / "b.yaml"
+    copy.write_text(Path(first).read_text())
+    generate(out, drives=1, frames=1, seed=0, rig=str(copy), progress=False)  # the same rig: skipped
+    _write_calib(Path(first), _euler_T(1, 0, (0.0, -0.3, -0.3)), size=(376, 1240))
+    with pytest.raises(ValueError, match=r"rig '.*a\.yaml' with another camera or mounting"):
+        generate(out, drives=1, frames=1, seed=0, rig=first, progress=False)
+    with pytest.raises(ValueError, match=r"rig='kitti' \(asked '.*a\.yaml'\)"):
+        generate(tmp_path / "kitti", drives=1, frames=1, seed=0, progress=False)
+        generate(tmp_path / "kitti", drives=1, frames=1, seed=0, rig=first, progress=False)
+    assert synth_main(["--out", str(tmp_path / "cli"), "--rig", str(copy), "--drives", "1", "--frames", "1",
+                       "--quiet"]) == 0
+    assert synth_main(["--out", str(tmp_path / "cli2"), "--rig", str(tmp_path / "nope.yaml"), "--quiet"]) == 2

@@ -165,8 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-offset", type=float, default=0.05,
                         help="seconds between an image and its scan at most (default: 0.05, half a 10 Hz sweep)")
     parser.add_argument("--stamps", choices=STAMP_FORMATS, default="seconds",
-                        help="how file names give the time: seconds (1317384506.123456, ROS 1's bag_to_pcd), "
-                             "nanoseconds (1317384506123456789) or sec.nsec (ROS 2's pointcloud_to_pcd)")
+                        help="how file names give the time: seconds (1317384506.123456, ROS 1's bag_to_pcd; the "
+                             "default), nanoseconds (1317384506123456789) or sec.nsec (ROS 2's pointcloud_to_pcd)")
     parser.add_argument("--point-stamps", choices=STAMP_FORMATS,
                         help="the scans' names, when they differ from the images' (default: --stamps)")
     parser.add_argument("--force", action="store_true", help=f"replace an existing {FRAMES_CSV}")

@@ -45,9 +45,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--rig",
-        choices=RIGS,
-        help="kitti: KITTI's 2011_09_26 camera 2 + LiDAR for all drives; "
-        "random: a different plausible mounting and camera per drive (default kitti)",
+        metavar="{" + ",".join(RIGS) + "} or calib.yaml",
+        help="kitti: KITTI's 2011_09_26 camera 2 + LiDAR for all drives (default); "
+        "random: a different plausible mounting and camera per drive; or an own rig's calib.yaml: its camera "
+        "(K, image size) and T_cam_velo for all drives, the LiDAR upright where KITTI's is on the car",
     )
     p.add_argument(
         "--lidar",

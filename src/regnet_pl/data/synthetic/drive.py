@@ -17,16 +17,27 @@ from regnet_pl.data.synthetic import camera, lidar
 from regnet_pl.data.synthetic.lidar import LidarModel, lidar_model
 from regnet_pl.data.synthetic.oxts import frame_time
 from regnet_pl.data.synthetic.raycast import BOX, CYLINDER, SPHEROID
-from regnet_pl.data.synthetic.rig import Rig, kitti_rig, random_rig
+from regnet_pl.data.synthetic.rig import Rig, file_rig, kitti_rig, random_rig
 from regnet_pl.data.synthetic.scene import Primitives, Scene, build_scene
 
-RIGS = ("kitti", "random")
+RIGS = ("kitti", "random")  # or a calib.yaml file (rig.file_rig)
 _SCENE, _RIG, _FRAME, _LIDAR = 0, 1, 2, 3  # SeedSequence stream tags
+
+
+def is_rig_file(rig: str) -> bool:
+    return rig not in RIGS and rig.endswith((".yaml", ".yml"))
+
+
+def check_rig(rig: str) -> None:
+    """Refuse (ValueError) a rig that is neither a name of :data:`RIGS` nor a ``.yaml`` file name."""
+    if not isinstance(rig, str) or not (rig in RIGS or is_rig_file(rig)):
+        raise ValueError(f"rig: expected one of {', '.join(RIGS)} or an own rig's calib.yaml, got {rig!r}")
 
 
 @dataclass(frozen=True)
 class DriveSpec:
-    """What determines a drive: the seed, its 0-based index, its length in frames, the rig kind, the LiDAR
+    """What determines a drive: the seed, its 0-based index, its length in frames, the rig (a name of
+    :data:`RIGS` or an own rig's calib.yaml), the LiDAR
     (a name of :data:`~regnet_pl.data.synthetic.lidar.LIDARS` or a layout's YAML file) and the traffic
     (:data:`~regnet_pl.data.synthetic.scene.TRAFFIC`)."""
 
@@ -45,8 +56,7 @@ class Drive:
     """Renders the frames of a ``DriveSpec``: camera-2 image and HDL-64E scan at 10 Hz."""
 
     def __init__(self, spec: DriveSpec) -> None:
-        if spec.rig not in RIGS:
-            raise ValueError(f"rig: expected one of {RIGS}, got {spec.rig!r}")
+        check_rig(spec.rig)
         self.spec = spec
 
     @cached_property
@@ -59,7 +69,11 @@ class Drive:
 
     @cached_property
     def rig(self) -> Rig:
-        return kitti_rig() if self.spec.rig == "kitti" else random_rig(self.spec.rng(_RIG))
+        if self.spec.rig == "kitti":
+            return kitti_rig()
+        if self.spec.rig == "random":
+            return random_rig(self.spec.rng(_RIG))
+        return file_rig(self.spec.rig)
 
     def poses(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(T_street_velo, T_street_cam) 4×4 sensor → street poses at frame ``k``."""

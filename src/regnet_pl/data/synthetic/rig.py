@@ -1,5 +1,6 @@
 # ruff: noqa: E501  (the official calibration text below keeps its own long lines)
-"""Sensor rigs of the synthetic drives: KITTI's 2011_09_26 rig, or a random plausible one per drive.
+"""Sensor rigs of the synthetic drives: KITTI's 2011_09_26 rig, a random plausible one per drive, or the
+camera and mounting of a user's rig, read from its ``calib.yaml`` (:func:`file_rig`).
 
 A rig is defined by the text of its three KITTI calibration files; every matrix used to render is
 parsed back from that text, so the files written are exactly the geometry the images and scans were
@@ -14,8 +15,13 @@ camera-2 frame (x right, y down, z forward), metres, with the convention of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.rig import read_rig_calib
+from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M
 
 # The official 2011_09_26 calibration, byte for byte (calib_time, key order and %e formatting included).
 KITTI_CAM_TO_CAM = """\
@@ -174,8 +180,7 @@ def random_rig(rng: np.random.Generator) -> Rig:
 
     The LiDAR moves by up to ±RANDOM_LIDAR_TRANSLATION_M / ±RANDOM_LIDAR_ROTATION_DEG per axis relative
     to the camera; the camera moves slightly on the vehicle; focal length and image size are drawn
-    from KITTI-like ranges. The rectified projections have no y/z offsets, so pykitti's
-    ``T_cam2_velo`` and :class:`~regnet_pl.data.kitti.KittiRawDrive` agree exactly.
+    from KITTI-like ranges.
     """
     kitti = kitti_rig()
     height = int(rng.integers(RANDOM_HEIGHT_PX[0], RANDOM_HEIGHT_PX[1] + 1))
@@ -187,7 +192,18 @@ def random_rig(rng: np.random.Generator) -> Rig:
     T_imu_cam = kitti.T_imu_cam @ _perturbation(rng, RANDOM_CAMERA_ROTATION_DEG, RANDOM_CAMERA_TRANSLATION_M)
     T_cam_velo = kitti.T_cam_velo @ _perturbation(rng, RANDOM_LIDAR_ROTATION_DEG, RANDOM_LIDAR_TRANSLATION_M)
     T_velo_imu = np.linalg.inv(T_cam_velo) @ np.linalg.inv(T_imu_cam)
+    return rig_from_matrices(K, (height, width), T_cam_velo, T_velo_imu)
 
+
+def rig_from_matrices(K: np.ndarray, image_size: tuple[int, int], T_cam_velo: np.ndarray,
+                      T_velo_imu: np.ndarray) -> Rig:
+    """The rig of a rectified camera 2 with intrinsics K (3×3, pixels) and image_size (height, width), the LiDAR
+    at T_cam_velo (LiDAR → camera, metres) and the IMU at T_velo_imu (IMU → LiDAR, metres), as KITTI texts.
+
+    Cameras 0..3 share K and size at KITTI's baselines. The rectified projections have no y/z offsets, so
+    pykitti's ``T_cam2_velo`` and :class:`~regnet_pl.data.kitti.KittiRawDrive` agree exactly.
+    """
+    height, width = image_size
     cam = parse_calib_text(KITTI_CAM_TO_CAM, "KITTI calib_cam_to_cam.txt")
     R_rect = _rigid(cam["R_rect_00"], np.zeros(3))
     offset2 = _rigid(np.eye(3), [_BASELINES_M[2], 0.0, 0.0])
@@ -215,3 +231,33 @@ def random_rig(rng: np.random.Generator) -> Rig:
     ]
     imu = ["calib_time: 01-Jan-2012 00:00:00", _row("R", T_velo_imu[:3, :3]), _row("T", T_velo_imu[:3, 3])]
     return Rig.from_texts("\n".join(lines) + "\n", "\n".join(velo) + "\n", "\n".join(imu) + "\n")
+
+
+# Where a user's camera may be for the synthetic streets to show it something: above the road, and looking
+# no steeper than this up or down (a camera facing the sky or the asphalt sees no street).
+FILE_RIG_CAMERA_HEIGHT_M = (0.3, 4.0)
+FILE_RIG_MAX_TILT_DEG = 60.0
+
+
+def file_rig(path: Path | str) -> Rig:
+    """The camera (K, image size) and mounting (T_cam_velo) of an own rig's ``calib.yaml``, with the LiDAR where
+    KITTI's is on the car: 1.73 m above the road, upright, x forward. The camera sits where T_cam_velo puts it,
+    facing wherever it faces (a rear camera sees the street behind). A lens distortion in the file is not
+    rendered: the images are those of the pinhole camera K that undistortion gives.
+    """
+    calibration = read_rig_calib(path)
+    rig = rig_from_matrices(calibration.K, calibration.image_size, calibration.T_cam_velo, kitti_rig().T_velo_imu)
+    T_imu_cam = rig.T_imu_cam
+    height = IMU_HEIGHT_M + T_imu_cam[2, 3]
+    low, high = FILE_RIG_CAMERA_HEIGHT_M
+    if not low <= height <= high:
+        lidar_height = IMU_HEIGHT_M + np.linalg.inv(rig.T_velo_imu)[2, 3]
+        raise DataError(f"{path}: T_cam_velo puts the camera at a height of {height:.2f} m over the road, with the "
+                        f"LiDAR at {lidar_height:.2f} m (KITTI's mounting); expected "
+                        f"{low:g}-{high:g} m. Is T_cam_velo LiDAR → camera, in metres?")
+    tilt = np.degrees(np.arcsin(np.clip(T_imu_cam[2, 2], -1.0, 1.0)))  # the optical axis's height per metre
+    if abs(tilt) > FILE_RIG_MAX_TILT_DEG:
+        raise DataError(f"{path}: T_cam_velo points the camera {abs(tilt):.0f}° {'up' if tilt > 0 else 'down'} "
+                        f"with the LiDAR upright (at most {FILE_RIG_MAX_TILT_DEG:g}° for a street to be in view); "
+                        "is it LiDAR → camera, into the camera's optical frame (z forward, x right, y down)?")
+    return rig

@@ -9,7 +9,7 @@ Layout (what ``pykitti.raw(out_dir, date, drive)`` and :class:`~regnet_pl.data.k
         oxts/data/0000000000.txt              oxts/timestamps.txt, oxts/dataformat.txt
         synthetic.json                        (what made the drive; "complete" once all is written)
 
-KITTI keeps one calibration per date, so with ``rig="kitti"`` all drives share ``date``, numbered
+KITTI keeps one calibration per date, so with ``rig="kitti"`` (or a calib.yaml) all drives share ``date``, numbered
 0001..N; with ``rig="random"`` drive i gets its own rig and therefore its own date folder, ``date``
 plus i days (2011_09_26, 2011_09_27, ...), still numbered 0001..N.
 
@@ -43,8 +43,9 @@ from tqdm import tqdm
 
 from regnet_pl.data.kitti import SYNTHETIC_MANIFEST
 from regnet_pl.data.synthetic import oxts
-from regnet_pl.data.synthetic.drive import RIGS, Drive, DriveSpec
+from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_file
 from regnet_pl.data.synthetic.lidar import HDL64E, lidar_model
+from regnet_pl.data.synthetic.rig import file_rig
 from regnet_pl.data.synthetic.scene import TRAFFIC
 
 FORMAT_VERSION = 1
@@ -80,8 +81,9 @@ def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: in
             raise ValueError(f"{key}: expected a positive integer, got {value!r}")
     if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
-    if rig not in RIGS:
-        raise ValueError(f"rig: expected one of {RIGS}, got {rig!r}")
+    check_rig(rig)
+    if is_rig_file(rig):
+        file_rig(rig)  # a missing or bad calib.yaml is refused before anything is written
     if traffic not in TRAFFIC:
         raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
     lidar_model(lidar, np.random.default_rng(0))  # a bad name or layout file is refused before anything is written
@@ -144,12 +146,28 @@ def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
         "seed": int(spec.seed),
         "drive_index": spec.index,
         "frames": spec.frames,
-        "rig": spec.rig,
+        "rig": _rig_record(spec),
         "lidar": Drive(spec).lidar.record(),
         "traffic": spec.traffic,
         "date": date,
         "complete": complete,
     }
+
+
+def _rig_record(spec: DriveSpec) -> str | dict:
+    """The rig's name, or for a calib.yaml its file and what was read from it (the file may change later)."""
+    if not is_rig_file(spec.rig):
+        return spec.rig
+    rig = Drive(spec).rig
+    return {"file": spec.rig, "K": rig.K.tolist(), "image_size": list(rig.image_size),
+            "T_cam_velo": rig.T_cam_velo.tolist()}
+
+
+def _same_rig_file(have: object, want: object) -> bool:
+    """The same camera and mounting from a calib.yaml named another way (a relative path, a copy)."""
+    if not (isinstance(have, dict) and isinstance(want, dict)):
+        return False
+    return {k: v for k, v in have.items() if k != "file"} == {k: v for k, v in want.items() if k != "file"}
 
 
 def _layout(record: dict) -> tuple:
@@ -162,6 +180,11 @@ def _difference(key: str, have, want) -> str:
         if have_name == want["name"]:
             return f"lidar {want['name']!r} with other elevations or azimuth steps"
         return f"lidar={have_name!r} (asked {want['name']!r})"
+    if key == "rig" and isinstance(want, dict):  # a calib.yaml, not its matrices
+        have_name = have.get("file") if isinstance(have, dict) else have
+        if have_name == want["file"]:
+            return f"rig {want['file']!r} with another camera or mounting"
+        return f"rig={have_name!r} (asked {want['file']!r})"
     return f"{key}={have!r} (asked {want!r})"
 
 
@@ -192,6 +215,8 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
         have.setdefault("traffic", "light")
         if isinstance(have["lidar"], dict) and _layout(have["lidar"]) == _layout(want["lidar"]):
             have["lidar"] = want["lidar"]  # the same layout under another name (a path given another way)
+        if _same_rig_file(have.get("rig"), want["rig"]):
+            have["rig"] = want["rig"]
         diff = [_difference(k, have.get(k), v) for k, v in want.items() if k != "complete" and have.get(k) != v]
         if diff:
             raise ValueError(
@@ -262,7 +287,8 @@ def generate(
     """Write ``drives`` synthetic drives of ``frames`` frames each under ``out_dir``; → their drive folders.
 
     Same arguments → byte-identical files (``workers`` does not change them). ``rig``: "kitti" (KITTI's
-    2011_09_26 rig for all drives) or "random" (a plausible other rig per drive, see :mod:`.rig`).
+    2011_09_26 rig for all drives), "random" (a plausible other rig per drive, see :mod:`.rig`) or an own rig's
+    calib.yaml (its camera and mounting for all drives, :func:`~regnet_pl.data.synthetic.rig.file_rig`).
     ``lidar``: the LiDAR's beam layout, a name of :data:`~regnet_pl.data.synthetic.lidar.LIDARS` ("hdl64e", the
     data sheet's HDL-64E; "hdl64e-kitti", the one in KITTI's car; "random", one per drive) or a YAML file
     (:func:`~regnet_pl.data.synthetic.lidar.load_lidar`); it changes the scans only, not the streets or images.
