@@ -582,6 +582,36 @@ def test_an_init_file_of_another_camera_warns_that_only_its_extrinsics_are_read_
         read_calibration(path, rig)
 
 
+def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path):
+    """The folder undistorts its images with its own distortion; an init file whose camera has another (or none)
+    is a calibration of another camera, or of this one before its lens was calibrated."""
+    from regnet_pl.data.distortion import Distortion
+
+    src = layouts["own_rig"]
+    rig = open_source(src)
+    lens = Distortion("plumb_bob", (-0.05, 0.01, 0.0, 0.0, 0.0))
+    other = write_rig_calib(tmp_path / "lens.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
+    with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob \[-0.05, 0.01, 0.0, 0.0, 0.0\]\) "
+                                         r"differs from the data's \(none, rig\)"):
+        read_calibration(other, rig)
+    zeros = write_rig_calib(tmp_path / "zeros.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
+                            Distortion("plumb_bob", (0.0,) * 5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_calibration(zeros, rig)  # all-zero coefficients: the same pinhole camera
+    lensed = tmp_path / "lensed"
+    shutil.copytree(src, lensed, symlinks=True)
+    write_rig_calib(lensed / "calib.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_calibration(other, open_source(lensed))  # the same lens
+        # this command's calibration.yaml states no camera: nothing to compare
+        (tmp_path / "calibration.yaml").write_text(yaml.safe_dump({"T_cam_velo": rig.T_cam_velo.tolist()}))
+        read_calibration(tmp_path / "calibration.yaml", open_source(lensed))
+    with pytest.warns(UserWarning, match=r"its lens distortion \(none\) differs from the data's \(plumb_bob"):
+        read_calibration(tmp_path / "zeros.yaml", open_source(lensed))
+
+
 def test_a_non_finite_injected_decalibration_names_the_option(cascade_file, layouts, tmp_path, capsys):
     rc = main(["calibrate", "--cascade", str(cascade_file), "--data", str(layouts["own_rig"]),
                "--out", str(tmp_path / "out"),

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from regnet_pl.data.synthetic.rig import file_rig
 from regnet_pl.demo import load_settings, main, synthetic_sets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,12 +37,15 @@ EXPERTS = ["e1_20deg_1.5m", "e2_10deg_1.0m", "e3_5deg_0.5m", "e4_2deg_0.2m", "e5
                                   "bench_accuracy_fscaled.yaml", "demo_bn.yaml", "bench_accuracy_photometric.yaml",
                                   "bench_finetune.yaml", "bench_finetune_photometric.yaml",
                                   "bench_finetune_lidar.yaml", "bench_finetune_traffic.yaml",
-                                  "bench_finetune_kitti_lidar.yaml"])
+                                  "bench_finetune_kitti_lidar.yaml", "demo_example_720p.yaml"])
 def test_shipped_demo_settings_load(name, monkeypatch):
     monkeypatch.chdir(REPO)  # their paths are relative to the repository root
     settings = load_settings(REPO / "conf" / name)
     assert list(settings["experts"]) == ["e1", "e2", "e3", "e4", "e5"]
     assert all(isinstance(s.get("date", ""), str) for s in synthetic_sets(settings["synthetic"]))
+    for s in synthetic_sets(settings["synthetic"]):
+        if str(s.get("rig", "kitti")).endswith(".yaml"):
+            file_rig(REPO / s["rig"])  # an own rig's calib.yaml that regnet synth takes
     for config in settings["fit_configs"]:
         assert (REPO / config).is_file(), config
     assert (REPO / settings["evaluate"]["perturbations"]).is_file()

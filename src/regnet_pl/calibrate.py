@@ -74,6 +74,7 @@ from tqdm import tqdm
 from regnet_pl import plots
 from regnet_pl.alignment import frame_scores
 from regnet_pl.cascade import Cascade
+from regnet_pl.data.distortion import Distortion
 from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_path, check_rigid
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
@@ -216,9 +217,17 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
     )
 
 
+def _lens(distortion: Distortion | None) -> tuple[str, np.ndarray] | None:
+    """A distortion as (model, coefficients), None for none or all-zero coefficients (the same pinhole)."""
+    if distortion is None or not np.any(distortion.coefficients):
+        return None
+    return distortion.model, np.asarray(distortion.coefficients)
+
+
 def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
-    """Warn when a calibration file for T_cam_velo also states a K or image size other than the data's: only its
-    T_cam_velo is read, and an extrinsic calibration of another camera (or resolution) is no start for this one."""
+    """Warn when a calibration file for T_cam_velo also states a K, image size or (with a K) lens distortion other
+    than the data's: only its T_cam_velo is read, and an extrinsic calibration of another camera (or resolution,
+    or one calibrated again with its lens) is no start for this one."""
     try:
         K = np.asarray(data.get("K", source.calib_K), np.float64)
         size = tuple(data.get("image_size", source.calib_image_size))
@@ -228,6 +237,24 @@ def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
     if other or size != tuple(source.calib_image_size):
         warnings.warn(f"{where}: its K / image_size differ from those of the data ({source.name}); only its "
                       "T_cam_velo is used, with the data's K. Is it the calibration of another camera?", stacklevel=3)
+        return
+    if "K" not in data:  # this command's calibration.yaml states no camera, and so no lens either
+        return
+    try:
+        have = _lens(Distortion.parse(data.get("distortion_model", "plumb_bob"), data["distortion"], where)
+                     if "distortion" in data else None)
+    except DataError:
+        have = ("unreadable", np.zeros(0))
+    want = _lens(getattr(source, "distortion", None))
+    same = (have is None and want is None) or (
+        have is not None and want is not None and have[0] == want[0] and have[1].shape == want[1].shape
+        and np.allclose(have[1], want[1], rtol=1e-6, atol=1e-9))
+    if not same:
+        def say(lens: tuple[str, np.ndarray] | None) -> str:
+            return "none" if lens is None else f"{lens[0]} {[float(v) for v in lens[1]]}"
+        warnings.warn(f"{where}: its lens distortion ({say(have)}) differs from the data's ({say(want)}, "
+                      f"{source.name}); only its T_cam_velo is used, with the data's undistortion. Is it the "
+                      "calibration of another camera, or one before the lens was calibrated?", stacklevel=3)
 
 
 def native_calibration_name(source: Any) -> str:
