@@ -6,5 +6,6 @@ extends: conf/demo.yaml
 synthetic:
   out: data/synthetic_example_720p
   rig: conf/rigs/example_720p.yaml
+fit_configs: [conf/synthetic.yaml, conf/demo_example_720p_data.yaml, conf/cpu_small.yaml, conf/demo_fit.yaml]
 out_dir: runs/demo_example_720p
 experiment: regnet-demo-example-720p

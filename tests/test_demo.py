@@ -18,7 +18,7 @@ SETS = "synthetic: {{out: d, sets: {}}}\nfit_configs: []\nexperts: {{}}\nout_dir
 
 def valid(**changes: str) -> str:
     """Settings that load (run from the repository root), with top-level entries replaced by ``changes``."""
-    entries = {"synthetic": "{out: d}", "fit_configs": "[conf/demo_fit.yaml]", "experts": "{e1: {}}",
+    entries = {"synthetic": "{out: data/synthetic}", "fit_configs": "[conf/demo_fit.yaml]", "experts": "{e1: {}}",
                "out_dir": "x",
                "evaluate": "{data: [a], perturbations: conf/perturbations/synthetic_test_20deg_1.5m.csv}",
                **changes}
@@ -404,3 +404,20 @@ def test_a_resumed_experts_mlflow_run_is_the_interrupted_ones_if_the_store_has_i
     assert _expert_run(other, "x", "e1", {}, first) != first
     client.delete_run(first)
     assert _expert_run(client, "x", "e1", {}, first) != first
+
+
+def test_a_synthetic_out_the_experts_do_not_train_on_is_refused_regression(tmp_path, monkeypatch):
+    """conf/demo_example_720p.yaml changed synthetic.out alone: the demo generated the new drives, trained on
+    conf/synthetic.yaml's data/synthetic (weights equal to make demo's, to the bit) and evaluated on the new ones."""
+    monkeypatch.chdir(REPO)
+    text = valid(synthetic="{out: data/other}", fit_configs="[conf/synthetic.yaml, conf/demo_fit.yaml]")
+    with pytest.raises(ValueError, match=r"demo\.yaml: the experts would train on data\.root data/synthetic "
+                                         r"\(conf/synthetic\.yaml\), not on the drives synthetic\.out writes "
+                                         r"\(data/other\); add a config with data: \{root: data/other\}"):
+        load_settings(_write(tmp_path / "demo.yaml", text))
+    text = valid(synthetic="{out: ./data/synthetic/}", experts="{e2: {data.root: data/other}}")
+    with pytest.raises(ValueError, match=r"data\.root data/other \(experts: e2\)"):
+        load_settings(_write(tmp_path / "demo.yaml", text))
+    data = _write(tmp_path / "data.yaml", "data: {root: data/other}\n")
+    text = valid(synthetic="{out: data/other}", fit_configs=f"[conf/synthetic.yaml, {data}]")
+    assert load_settings(_write(tmp_path / "demo.yaml", text))["synthetic"]["out"] == "data/other"

@@ -13,6 +13,7 @@ Settings come from ``conf/demo.yaml`` (keys documented there); a few can be over
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -124,8 +125,36 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
     for c in data["fit_configs"]:
         if not Path(c).is_file():
             raise ValueError(f"{path}: fit_configs: {c} not found")
+    _check_training_root(path, data)
     if not Path(ev["perturbations"]).is_file():
         raise ValueError(f"{path}: evaluate.perturbations: {ev['perturbations']} not found")
+
+
+DEFAULT_DATA_ROOT = "data/synthetic"  # RegNetDataModule's root
+
+
+def _check_training_root(path: Path, data: dict[str, Any]) -> None:
+    """Refuse settings whose experts would train on another folder than the drives ``synthetic.out`` generates:
+    ``data.root`` comes from the fit configs, so changing ``out`` alone trained on the old drives and evaluated
+    on the new ones (conf/demo_example_720p.yaml, before it had its data config)."""
+    root, where = DEFAULT_DATA_ROOT, "RegNetDataModule's default"
+    for c in data["fit_configs"]:
+        try:
+            config = yaml.safe_load(Path(c).read_text()) or {}
+        except yaml.YAMLError as err:
+            raise ValueError(f"{path}: fit_configs: {c}: not valid YAML ({err})") from None
+        section = config.get("data") if isinstance(config, dict) else None
+        if isinstance(section, dict) and "root" in section:
+            root, where = section["root"], c
+    roots = [(root, where)] + [(values["data.root"], f"experts: {name}") for name, values in data["experts"].items()
+                               if isinstance(values, dict) and "data.root" in values]
+    out = os.path.normpath(str(data["synthetic"]["out"]))
+    for value, source in roots:
+        if os.path.normpath(str(value)) != out:
+            raise ValueError(f"{path}: the experts would train on data.root {value} ({source}), not on the drives "
+                             f"synthetic.out writes ({data['synthetic']['out']}); add a config with "
+                             f"data: {{root: {data['synthetic']['out']}}} to fit_configs (like "
+                             "conf/bench_finetune_traffic_data.yaml)")
 
 
 def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:
