@@ -955,9 +955,11 @@ def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(
     _write_calib(Path(first), _euler_T(1, 0, (0.0, -0.3, -0.3)), size=(376, 1240))
     with pytest.raises(ValueError, match=r"rig '.*a\.yaml' with another camera or mounting"):
         generate(out, drives=1, frames=1, seed=0, rig=first, progress=False)
+    generate(tmp_path / "kitti", drives=1, frames=1, seed=0, progress=False)
     with pytest.raises(ValueError, match=r"rig='kitti' \(asked '.*a\.yaml'\)"):
-        generate(tmp_path / "kitti", drives=1, frames=1, seed=0, progress=False)
         generate(tmp_path / "kitti", drives=1, frames=1, seed=0, rig=first, progress=False)
     assert synth_main(["--out", str(tmp_path / "cli"), "--rig", str(copy), "--drives", "1", "--frames", "1",
                        "--quiet"]) == 0
     assert synth_main(["--out", str(tmp_path / "cli2"), "--rig", str(tmp_path / "nope.yaml"), "--quiet"]) == 2
+    with pytest.raises(ValueError, match=r"rig='.*b\.yaml' \(asked 'kitti'\)"):
+        generate(tmp_path / "cli", drives=1, frames=1, seed=0, progress=False)

@@ -180,11 +180,11 @@ def _difference(key: str, have, want) -> str:
         if have_name == want["name"]:
             return f"lidar {want['name']!r} with other elevations or azimuth steps"
         return f"lidar={have_name!r} (asked {want['name']!r})"
-    if key == "rig" and isinstance(want, dict):  # a calib.yaml, not its matrices
-        have_name = have.get("file") if isinstance(have, dict) else have
-        if have_name == want["file"]:
-            return f"rig {want['file']!r} with another camera or mounting"
-        return f"rig={have_name!r} (asked {want['file']!r})"
+    if key == "rig" and (isinstance(want, dict) or isinstance(have, dict)):  # a calib.yaml, not its matrices
+        have_name, want_name = (r.get("file") if isinstance(r, dict) else r for r in (have, want))
+        if have_name == want_name:
+            return f"rig {want_name!r} with another camera or mounting"
+        return f"rig={have_name!r} (asked {want_name!r})"
     return f"{key}={have!r} (asked {want!r})"
 
 
