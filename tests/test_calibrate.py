@@ -591,8 +591,9 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
     rig = open_source(src)
     lens = Distortion("plumb_bob", (-0.05, 0.01, 0.0, 0.0, 0.0))
     other = write_rig_calib(tmp_path / "lens.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
-    with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob \[-0.05, 0.01, 0.0, 0.0, 0.0\]\) "
-                                         r"differs from the data's \(none, rig\)"):
+    with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob / rational_polynomial "
+                                         r"\[-0.05, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0\]\) differs from the data's "
+                                         r"\(none, rig\); only its T_cam_velo is used, with the data's images as they are"):
         read_calibration(other, rig)
     zeros = write_rig_calib(tmp_path / "zeros.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
                             Distortion("plumb_bob", (0.0,) * 5))
@@ -602,14 +603,24 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
     lensed = tmp_path / "lensed"
     shutil.copytree(src, lensed, symlinks=True)
     write_rig_calib(lensed / "calib.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
+    four = write_rig_calib(tmp_path / "four.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
+                           Distortion("plumb_bob", (-0.05, 0.01, 0.0, 0.0)))
+    rational = write_rig_calib(tmp_path / "rational.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
+                               Distortion("rational_polynomial", (-0.05, 0.01) + (0.0,) * 6))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        read_calibration(other, open_source(lensed))  # the same lens
+        for same in (other, four, rational):  # the same lens, written three ways
+            read_calibration(same, open_source(lensed))
         # this command's calibration.yaml states no camera: nothing to compare
         (tmp_path / "calibration.yaml").write_text(yaml.safe_dump({"T_cam_velo": rig.T_cam_velo.tolist()}))
         read_calibration(tmp_path / "calibration.yaml", open_source(lensed))
-    with pytest.warns(UserWarning, match=r"its lens distortion \(none\) differs from the data's \(plumb_bob"):
+    with pytest.warns(UserWarning, match=r"its lens distortion \(none\) differs from the data's \(plumb_bob.*"
+                                         r"with the data's undistortion"):
         read_calibration(tmp_path / "zeros.yaml", open_source(lensed))
+    fisheye = write_rig_calib(tmp_path / "fisheye.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
+                              Distortion("equidistant", (-0.05, 0.01, 0.0, 0.0)))
+    with pytest.warns(UserWarning, match=r"its lens distortion \(equidistant"):
+        read_calibration(fisheye, open_source(lensed))
 
 
 def test_a_non_finite_injected_decalibration_names_the_option(cascade_file, layouts, tmp_path, capsys):

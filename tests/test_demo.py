@@ -411,13 +411,20 @@ def test_a_synthetic_out_the_experts_do_not_train_on_is_refused_regression(tmp_p
     conf/synthetic.yaml's data/synthetic (weights equal to make demo's, to the bit) and evaluated on the new ones."""
     monkeypatch.chdir(REPO)
     text = valid(synthetic="{out: data/other}", fit_configs="[conf/synthetic.yaml, conf/demo_fit.yaml]")
-    with pytest.raises(ValueError, match=r"demo\.yaml: the experts would train on data\.root data/synthetic "
+    with pytest.raises(ValueError, match=r"demo\.yaml: expert e1 would train on data\.root data/synthetic "
                                          r"\(conf/synthetic\.yaml\), not on the drives synthetic\.out writes "
                                          r"\(data/other\); add a config with data: \{root: data/other\}"):
         load_settings(_write(tmp_path / "demo.yaml", text))
-    text = valid(synthetic="{out: ./data/synthetic/}", experts="{e2: {data.root: data/other}}")
-    with pytest.raises(ValueError, match=r"data\.root data/other \(experts: e2\)"):
-        load_settings(_write(tmp_path / "demo.yaml", text))
+    for experts in ("{e1: {}, e2: {data.root: data/other}}", "{e1: null, e2: {data: {root: data/other}}}"):
+        text = valid(synthetic="{out: ./data/synthetic/}", experts=experts)
+        with pytest.raises(ValueError, match=r"expert e2 would train on data\.root data/other \(experts: e2\), .*; "
+                                             r"set experts: e2: data\.root to \./data/synthetic/, or leave it out"):
+            load_settings(_write(tmp_path / "demo.yaml", text))
+    # the same folder written another way, and experts that all train on out whatever the fit configs say
+    text = valid(synthetic=f"{{out: {REPO / 'data' / 'synthetic'}}}")
+    load_settings(_write(tmp_path / "demo.yaml", text))
+    text = valid(synthetic="{out: data/other}", experts="{e1: {data.root: data/other}, e3: {data.root: data/other}}")
+    load_settings(_write(tmp_path / "demo.yaml", text))
     data = _write(tmp_path / "data.yaml", "data: {root: data/other}\n")
     text = valid(synthetic="{out: data/other}", fit_configs=f"[conf/synthetic.yaml, {data}]")
     assert load_settings(_write(tmp_path / "demo.yaml", text))["synthetic"]["out"] == "data/other"

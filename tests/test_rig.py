@@ -468,7 +468,9 @@ def test_check_overlays_refuse_the_data_folder_and_a_file(rig: Path, tmp_path: P
         (["--overlays", str(rig / "overlays")], "lies in the input folder"),
         (["--overlays", str(rig / "calib.yaml")], "lies in the input folder"),
         (["--overlays", str(tmp_path / "file")], "is a file, not a folder"),
+        (["--overlays", str(tmp_path / "file" / "sub")], f"{tmp_path / 'file'} is a file, not a folder"),
         (["--overlays", str(tmp_path / "o"), "--overlay-frames", "0"], "--overlay-frames must be >= 1"),
+        (["--overlay-frames", "2"], "--overlay-frames needs --overlays DIR"),
     ):
         (tmp_path / "file").write_text("x")
         with pytest.raises(SystemExit) as exit_:

@@ -921,7 +921,7 @@ def test_a_calib_yaml_rig_renders_its_camera_and_mounting(tmp_path):
     spec = DriveSpec(3, 0, 1, calib)
     rig = Drive(spec).rig
     lidar_height = 0.93 + np.linalg.inv(rig.T_velo_imu)[2, 3]
-    np.testing.assert_allclose(lidar_height, 0.93 + np.linalg.inv(kitti_rig().T_velo_imu)[2, 3])  # KITTI's
+    assert lidar_height == pytest.approx(1.73, abs=0.005)  # KITTI's, as its car documents it (scene.IMU_HEIGHT_M)
     # KITTI's LiDAR leans 0.85° on the car: the camera 0.36 m ahead of it is a few mm off its 0.1 m below
     assert 0.93 + rig.T_imu_cam[2, 3] == pytest.approx(lidar_height - 0.1, abs=0.01)
     _check_lidar_matches_camera(pykitti.raw(str(tmp_path / "out"), DATE, "0001"), Drive(spec), 0)
@@ -933,16 +933,29 @@ def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
     out = tmp_path / "out"
     cases = (
         (str(tmp_path / "missing.yaml"), "missing.yaml: missing calibration file"),
-        (_write_calib(tmp_path / "cm.yaml", _euler_T(0, 0, (0.0, -45.0, -30.0))),
-         r"cm\.yaml: T_cam_velo puts the camera at a height of -43\.32 m over the road, with the LiDAR at 1\.73 m"),
+        (_write_calib(tmp_path / "cm.yaml", _euler_T(0, 0, (10.0, 0.5, -30.0))),  # level with the LiDAR, in cm
+         r"cm\.yaml: T_cam_velo puts the camera 31\.63 m from the LiDAR, expected at most 5 m\. Is T_cam_velo LiDAR → "
+         r"camera \(not its inverse\), in metres"),
+        (_write_calib(tmp_path / "low.yaml", _euler_T(0, 0, (0.0, -1.6, 0.0))),
+         r"low\.yaml: T_cam_velo puts the camera at a height of 0\.13 m over the road, with the LiDAR at 1\.73 m"),
+        # camera → LiDAR: level and 1.4 m up, but on its side (the review's case)
+        (_write_calib(tmp_path / "inverse.yaml", np.linalg.inv(_euler_T(12, 0, (0.2, -0.1, -0.3)))),
+         r"inverse\.yaml: T_cam_velo rolls the camera 10[0-9]° about its optical axis"),
+        (_write_calib(tmp_path / "upside.yaml", np.diag([-1.0, -1.0, 1.0, 1.0]) @ _euler_T(0, 0, (0.0, -0.1, -0.3))),
+         r"rolls the camera 179° about its optical axis .*180° is upside down"),
         (_write_calib(tmp_path / "sky.yaml", _euler_T(0, -75, (0.0, 0.0, 0.0))), "points the camera 75° up"),
         (_write_calib(tmp_path / "road.yaml", _euler_T(0, 80, (0.0, 0.0, 0.0))), "points the camera 80° down"),
         ("kitty", "rig: expected one of kitti, random or an own rig's calib.yaml, got 'kitty'"),
+        (str(tmp_path), r"got '.*' \(the own-rig folder\? pass .*calib\.yaml\)"),
     )
+    _write_calib(tmp_path / "calib.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)))
     for rig, message in cases:
         with pytest.raises(ValueError, match=message):
             generate(out, drives=1, frames=1, seed=0, rig=rig, progress=False)
     assert not out.exists()
+    upper = tmp_path / "CALIB.YAML"
+    upper.write_text((tmp_path / "calib.yaml").read_text())
+    Drive(DriveSpec(0, 0, 1, str(upper))).rig  # noqa: B018 - the suffix in capitals is a calib.yaml too
 
 
 def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(tmp_path):
@@ -953,8 +966,11 @@ def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(
     copy.write_text(Path(first).read_text())
     generate(out, drives=1, frames=1, seed=0, rig=str(copy), progress=False)  # the same rig: skipped
     _write_calib(Path(first), _euler_T(1, 0, (0.0, -0.3, -0.3)), size=(376, 1240))
-    with pytest.raises(ValueError, match=r"rig '.*a\.yaml' with another camera or mounting"):
+    with pytest.raises(ValueError, match=r"rig '.*a\.yaml' with another T_cam_velo; delete it"):
         generate(out, drives=1, frames=1, seed=0, rig=first, progress=False)
+    copy.write_text(Path(first).read_text())  # the edited file under the other name: it says which file it was
+    with pytest.raises(ValueError, match=r"rig '.*b\.yaml' with another T_cam_velo than '.*a\.yaml' had"):
+        generate(out, drives=1, frames=1, seed=0, rig=str(copy), progress=False)
     generate(tmp_path / "kitti", drives=1, frames=1, seed=0, progress=False)
     with pytest.raises(ValueError, match=r"rig='kitti' \(asked '.*a\.yaml'\)"):
         generate(tmp_path / "kitti", drives=1, frames=1, seed=0, rig=first, progress=False)

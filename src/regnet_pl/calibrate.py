@@ -218,10 +218,13 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
 
 
 def _lens(distortion: Distortion | None) -> tuple[str, np.ndarray] | None:
-    """A distortion as (model, coefficients), None for none or all-zero coefficients (the same pinhole)."""
+    """A distortion as (family, coefficients), None for none or all-zero coefficients (the same pinhole).
+    plumb_bob is rational_polynomial with k4-k6 zero (and k3 zero when 4 are given): one family, padded to 8."""
     if distortion is None or not np.any(distortion.coefficients):
         return None
-    return distortion.model, np.asarray(distortion.coefficients)
+    if distortion.model == "equidistant":
+        return "equidistant", np.asarray(distortion.coefficients)
+    return "plumb_bob / rational_polynomial", np.pad(np.asarray(distortion.coefficients), (0, 8 - len(distortion.coefficients)))
 
 
 def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
@@ -252,9 +255,10 @@ def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
     if not same:
         def say(lens: tuple[str, np.ndarray] | None) -> str:
             return "none" if lens is None else f"{lens[0]} {[float(v) for v in lens[1]]}"
+        used = "the data's undistortion" if want is not None else "the data's images as they are (no distortion)"
         warnings.warn(f"{where}: its lens distortion ({say(have)}) differs from the data's ({say(want)}, "
-                      f"{source.name}); only its T_cam_velo is used, with the data's undistortion. Is it the "
-                      "calibration of another camera, or one before the lens was calibrated?", stacklevel=3)
+                      f"{source.name}); only its T_cam_velo is used, with {used}. Is it the calibration of another "
+                      "camera, or one before the lens was calibrated?", stacklevel=3)
 
 
 def native_calibration_name(source: Any) -> str:

@@ -135,8 +135,8 @@ DEFAULT_DATA_ROOT = "data/synthetic"  # RegNetDataModule's root
 
 def _check_training_root(path: Path, data: dict[str, Any]) -> None:
     """Refuse settings whose experts would train on another folder than the drives ``synthetic.out`` generates:
-    ``data.root`` comes from the fit configs, so changing ``out`` alone trained on the old drives and evaluated
-    on the new ones (conf/demo_example_720p.yaml, before it had its data config)."""
+    ``data.root`` comes from the fit configs (or an expert's override), so changing ``out`` alone trained on the
+    old drives and evaluated on the new ones (conf/demo_example_720p.yaml, before it had its data config)."""
     root, where = DEFAULT_DATA_ROOT, "RegNetDataModule's default"
     for c in data["fit_configs"]:
         try:
@@ -146,15 +146,21 @@ def _check_training_root(path: Path, data: dict[str, Any]) -> None:
         section = config.get("data") if isinstance(config, dict) else None
         if isinstance(section, dict) and "root" in section:
             root, where = section["root"], c
-    roots = [(root, where)] + [(values["data.root"], f"experts: {name}") for name, values in data["experts"].items()
-                               if isinstance(values, dict) and "data.root" in values]
-    out = os.path.normpath(str(data["synthetic"]["out"]))
-    for value, source in roots:
-        if os.path.normpath(str(value)) != out:
-            raise ValueError(f"{path}: the experts would train on data.root {value} ({source}), not on the drives "
-                             f"synthetic.out writes ({data['synthetic']['out']}); add a config with "
-                             f"data: {{root: {data['synthetic']['out']}}} to fit_configs (like "
-                             "conf/bench_finetune_traffic_data.yaml)")
+    out = data["synthetic"]["out"]
+    for name, values in data["experts"].items():
+        values = values if isinstance(values, dict) else {}
+        nested = values.get("data") if isinstance(values.get("data"), dict) else {}
+        override = values.get("data.root", nested.get("root"))
+        value = root if override is None else override
+        if os.path.abspath(str(value)) == os.path.abspath(str(out)):  # both resolve against the working directory
+            continue
+        if override is None:
+            fix = f"add a config with data: {{root: {out}}} to fit_configs (like conf/bench_finetune_traffic_data.yaml)"
+            source = where
+        else:
+            fix, source = f"set experts: {name}: data.root to {out}, or leave it out", f"experts: {name}"
+        raise ValueError(f"{path}: expert {name} would train on data.root {value} ({source}), not on the drives "
+                         f"synthetic.out writes ({out}); {fix}")
 
 
 def synthetic_sets(synthetic: dict[str, Any]) -> list[dict[str, Any]]:

@@ -393,18 +393,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--overlays", type=Path, metavar="DIR",
                         help="also draw the LiDAR points on a few frames' images under the folder's calibration, "
                              "one PNG per frame in DIR (outside the folder checked)")
-    parser.add_argument("--overlay-frames", type=int, default=3, metavar="N",
+    parser.add_argument("--overlay-frames", type=int, metavar="N",
                         help="frames to draw with --overlays, spread over the sequence (default 3)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    if args.overlay_frames < 1:
+    if args.overlay_frames is not None and args.overlays is None:
+        parser.error("--overlay-frames needs --overlays DIR")
+    if args.overlay_frames is not None and args.overlay_frames < 1:
         parser.error(f"--overlay-frames must be >= 1, got {args.overlay_frames}")
     if args.overlays is not None:
         try:
             check_not_input(args.overlays, "--overlays", folders=[args.path])
         except ValueError as err:
             parser.error(str(err))
-        if args.overlays.exists() and not args.overlays.is_dir():
-            parser.error(f"--overlays {args.overlays}: is a file, not a folder")
+        # found before the check runs, not after it (the first existing folder on the way must be a folder)
+        existing = next(p for p in (args.overlays, *args.overlays.parents) if p.exists() or p == Path(p.anchor))
+        if not existing.is_dir():
+            parser.error(f"--overlays {args.overlays}: {existing} is a file, not a folder")
     try:
         report = inspect_folder(
             args.path,
@@ -440,7 +444,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"in view:    median {int(np.median(counts))} LiDAR points per frame in the image under T_cam_velo "
               f"(min {counts.min()}, max {counts.max()}; {CHECK_MIN_DEPTH:g} m or further)")
     if args.overlays is not None:
-        written = write_check_overlays(report, args.overlays, args.overlay_frames)
+        written = write_check_overlays(report, args.overlays, args.overlay_frames or 3)
         print(f"overlays:   {args.overlays}: " + (", ".join(p.name for p in written) or "none (no frame loaded)"))
     for note in report.notes:
         print(f"note:       {note}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
@@ -25,13 +26,15 @@ _SCENE, _RIG, _FRAME, _LIDAR = 0, 1, 2, 3  # SeedSequence stream tags
 
 
 def is_rig_file(rig: str) -> bool:
-    return rig not in RIGS and rig.endswith((".yaml", ".yml"))
+    return rig not in RIGS and rig.lower().endswith((".yaml", ".yml"))
 
 
 def check_rig(rig: str) -> None:
     """Refuse (ValueError) a rig that is neither a name of :data:`RIGS` nor a ``.yaml`` file name."""
     if not isinstance(rig, str) or not (rig in RIGS or is_rig_file(rig)):
-        raise ValueError(f"rig: expected one of {', '.join(RIGS)} or an own rig's calib.yaml, got {rig!r}")
+        hint = (f" (the own-rig folder? pass {Path(rig) / 'calib.yaml'})"
+                if isinstance(rig, str) and (Path(rig) / "calib.yaml").is_file() else "")
+        raise ValueError(f"rig: expected one of {', '.join(RIGS)} or an own rig's calib.yaml, got {rig!r}{hint}")
 
 
 @dataclass(frozen=True)

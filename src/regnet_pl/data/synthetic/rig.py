@@ -233,10 +233,13 @@ def rig_from_matrices(K: np.ndarray, image_size: tuple[int, int], T_cam_velo: np
     return Rig.from_texts("\n".join(lines) + "\n", "\n".join(velo) + "\n", "\n".join(imu) + "\n")
 
 
-# Where a user's camera may be for the synthetic streets to show it something: above the road, and looking
-# no steeper than this up or down (a camera facing the sky or the asphalt sees no street).
+# Where a user's camera may be for the synthetic streets to show it something: above the road, near the LiDAR,
+# looking no steeper than this up or down (a camera facing the sky or the asphalt sees no street) and upright
+# within this roll. A T in cm puts the camera metres away, an inverted T (camera → LiDAR) rolls it on its side.
 FILE_RIG_CAMERA_HEIGHT_M = (0.3, 4.0)
+FILE_RIG_MAX_DISTANCE_M = 5.0
 FILE_RIG_MAX_TILT_DEG = 60.0
+FILE_RIG_MAX_ROLL_DEG = 45.0
 
 
 def file_rig(path: Path | str) -> Rig:
@@ -247,17 +250,28 @@ def file_rig(path: Path | str) -> Rig:
     """
     calibration = read_rig_calib(path)
     rig = rig_from_matrices(calibration.K, calibration.image_size, calibration.T_cam_velo, kitti_rig().T_velo_imu)
-    T_imu_cam = rig.T_imu_cam
+    hint = "Is T_cam_velo LiDAR → camera (not its inverse), in metres, into the camera's optical frame (z forward, " \
+           "x right, y down)?"
+    distance = float(np.linalg.norm(calibration.T_cam_velo[:3, 3]))
+    if distance > FILE_RIG_MAX_DISTANCE_M:
+        raise DataError(f"{path}: T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected at most "
+                        f"{FILE_RIG_MAX_DISTANCE_M:g} m. {hint}")
+    T_imu_cam = rig.T_imu_cam  # the camera's axes in the car's frame (z up) are its columns
     height = IMU_HEIGHT_M + T_imu_cam[2, 3]
     low, high = FILE_RIG_CAMERA_HEIGHT_M
     if not low <= height <= high:
         lidar_height = IMU_HEIGHT_M + np.linalg.inv(rig.T_velo_imu)[2, 3]
         raise DataError(f"{path}: T_cam_velo puts the camera at a height of {height:.2f} m over the road, with the "
                         f"LiDAR at {lidar_height:.2f} m (KITTI's mounting); expected "
-                        f"{low:g}-{high:g} m. Is T_cam_velo LiDAR → camera, in metres?")
+                        f"{low:g}-{high:g} m. {hint}")
     tilt = np.degrees(np.arcsin(np.clip(T_imu_cam[2, 2], -1.0, 1.0)))  # the optical axis's height per metre
     if abs(tilt) > FILE_RIG_MAX_TILT_DEG:
         raise DataError(f"{path}: T_cam_velo points the camera {abs(tilt):.0f}° {'up' if tilt > 0 else 'down'} "
-                        f"with the LiDAR upright (at most {FILE_RIG_MAX_TILT_DEG:g}° for a street to be in view); "
-                        "is it LiDAR → camera, into the camera's optical frame (z forward, x right, y down)?")
+                        f"with the LiDAR upright (at most {FILE_RIG_MAX_TILT_DEG:g}° for a street to be in view). "
+                        f"{hint}")
+    # roll: the angle of the image's x axis from the horizontal; its y axis must point down, not up
+    roll = np.degrees(np.arctan2(-T_imu_cam[2, 0], -T_imu_cam[2, 1]))
+    if abs(roll) > FILE_RIG_MAX_ROLL_DEG:
+        raise DataError(f"{path}: T_cam_velo rolls the camera {abs(roll):.0f}° about its optical axis with the LiDAR "
+                        f"upright (at most {FILE_RIG_MAX_ROLL_DEG:g}°; 180° is upside down). {hint}")
     return rig

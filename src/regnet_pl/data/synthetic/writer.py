@@ -154,20 +154,32 @@ def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
     }
 
 
+_RIG_KEYS = ("K", "image_size", "T_cam_velo")
+
+
 def _rig_record(spec: DriveSpec) -> str | dict:
     """The rig's name, or for a calib.yaml its file and what was read from it (the file may change later)."""
     if not is_rig_file(spec.rig):
         return spec.rig
     rig = Drive(spec).rig
-    return {"file": spec.rig, "K": rig.K.tolist(), "image_size": list(rig.image_size),
+    return {"file": os.path.abspath(spec.rig), "K": rig.K.tolist(), "image_size": list(rig.image_size),
             "T_cam_velo": rig.T_cam_velo.tolist()}
 
 
+def _rig_changes(have: dict, want: dict) -> list[str]:
+    """Which of K, image_size, T_cam_velo differ between two calib.yaml records (to 1e-9: the matrices are
+    products, which another BLAS may round in the last bit)."""
+    def same(a: object, b: object) -> bool:
+        try:
+            return np.shape(a) == np.shape(b) and np.allclose(a, b, rtol=1e-9, atol=1e-9)
+        except (TypeError, ValueError):
+            return False
+    return [k for k in _RIG_KEYS if not same(have.get(k), want.get(k))]
+
+
 def _same_rig_file(have: object, want: object) -> bool:
-    """The same camera and mounting from a calib.yaml named another way (a relative path, a copy)."""
-    if not (isinstance(have, dict) and isinstance(want, dict)):
-        return False
-    return {k: v for k, v in have.items() if k != "file"} == {k: v for k, v in want.items() if k != "file"}
+    """The same camera and mounting from a calib.yaml named another way (another path, a copy)."""
+    return isinstance(have, dict) and isinstance(want, dict) and not _rig_changes(have, want)
 
 
 def _layout(record: dict) -> tuple:
@@ -182,8 +194,9 @@ def _difference(key: str, have, want) -> str:
         return f"lidar={have_name!r} (asked {want['name']!r})"
     if key == "rig" and (isinstance(want, dict) or isinstance(have, dict)):  # a calib.yaml, not its matrices
         have_name, want_name = (r.get("file") if isinstance(r, dict) else r for r in (have, want))
-        if have_name == want_name:
-            return f"rig {want_name!r} with another camera or mounting"
+        if isinstance(have, dict) and isinstance(want, dict):
+            other = "" if have_name == want_name else f" than {have_name!r} had"
+            return f"rig {want_name!r} with another {', '.join(_rig_changes(have, want))}{other}"
         return f"rig={have_name!r} (asked {want_name!r})"
     return f"{key}={have!r} (asked {want!r})"
 
