@@ -593,7 +593,8 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
     other = write_rig_calib(tmp_path / "lens.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
     with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob / rational_polynomial "
                                          r"\[-0.05, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0\]\) differs from the data's "
-                                         r"\(none, rig\); only its T_cam_velo is used, with the data's images as they are"):
+                                         r"\(none, rig\); only its T_cam_velo is used, with the data's images as "
+                                         r"they are"):
         read_calibration(other, rig)
     zeros = write_rig_calib(tmp_path / "zeros.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,
                             Distortion("plumb_bob", (0.0,) * 5))

@@ -224,7 +224,8 @@ def _lens(distortion: Distortion | None) -> tuple[str, np.ndarray] | None:
         return None
     if distortion.model == "equidistant":
         return "equidistant", np.asarray(distortion.coefficients)
-    return "plumb_bob / rational_polynomial", np.pad(np.asarray(distortion.coefficients), (0, 8 - len(distortion.coefficients)))
+    coefficients = np.asarray(distortion.coefficients)
+    return "plumb_bob / rational_polynomial", np.pad(coefficients, (0, 8 - len(coefficients)))
 
 
 def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
