@@ -979,3 +979,38 @@ def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(
     assert synth_main(["--out", str(tmp_path / "cli2"), "--rig", str(tmp_path / "nope.yaml"), "--quiet"]) == 2
     with pytest.raises(ValueError, match=r"rig='.*b\.yaml' \(asked 'kitti'\)"):
         generate(tmp_path / "cli", drives=1, frames=1, seed=0, progress=False)
+
+
+def test_a_calib_yaml_rig_at_another_lidar_height_puts_the_rings_on_the_road_nearer(tmp_path):
+    """--lidar-height 1.0 (a low robot): the lowest beam (-24.8°) meets the road 1.0/1.73 as far out as at KITTI's
+    height, and the scans still land on what the images show. (Lower, its returns fall inside the scan model's
+    2 m minimum range, lidar.MIN_RANGE_M.)"""
+    calib = _write_calib(tmp_path / "calib.yaml", _euler_T(0.0, 0.0, (0.0, -0.1, -0.3)))
+    nearest = {}
+    for height in (None, 1.0):
+        out = tmp_path / f"h{height}"
+        generate(out, drives=1, frames=1, seed=2, rig=calib, lidar_height_m=height, progress=False)
+        data = pykitti.raw(str(out), DATE, "0001")
+        spec = DriveSpec(2, 0, 1, calib, lidar_height_m=height)
+        _check_lidar_matches_camera(data, Drive(spec), 0)
+        manifest = json.loads((out / DATE / f"{DATE}_drive_0001_sync" / MANIFEST).read_text())
+        lidar_height = manifest["rig"]["lidar_height_m"]
+        assert lidar_height == pytest.approx(1.733 if height is None else height, abs=1e-3)
+        points = data.get_velo(0)
+        road = points[points[:, 2] < -(lidar_height - 0.05)]  # the LiDAR frame's z is up
+        nearest[height] = np.percentile(np.hypot(road[:, 0], road[:, 1]), 0.5)
+        expected = lidar_height / np.tan(np.radians(24.8))
+        assert nearest[height] == pytest.approx(expected, rel=0.12), (height, nearest[height], expected)
+    assert nearest[1.0] / nearest[None] == pytest.approx(1.0 / 1.733, rel=0.05)
+    with pytest.raises(ValueError, match=r"lidar_height_m \(--lidar-height\): only with a calib\.yaml rig"):
+        generate(tmp_path / "k", drives=1, frames=1, seed=0, lidar_height_m=1.0, progress=False)
+    for bad in (0.1, 6.0, True, "1"):
+        with pytest.raises(ValueError, match=r"lidar_height_m \(--lidar-height\): expected the LiDAR's height"):
+            generate(tmp_path / "k", drives=1, frames=1, seed=0, rig=calib, lidar_height_m=bad, progress=False)
+    with pytest.raises(ValueError, match=r"camera at a height of 0\.20 m over the road, with the LiDAR at 0\.30 m"):
+        generate(tmp_path / "k", drives=1, frames=1, seed=0, rig=calib, lidar_height_m=0.3, progress=False)
+    with pytest.raises(ValueError, match=r"rig '.*calib\.yaml' with another lidar_height_m"):
+        generate(tmp_path / "h1.0", drives=1, frames=1, seed=2, rig=calib, lidar_height_m=1.2, progress=False)
+    assert not (tmp_path / "k").exists()
+    assert synth_main(["--out", str(tmp_path / "h1.0"), "--rig", calib, "--lidar-height", "1.0", "--drives", "1",
+                       "--frames", "1", "--seed", "2", "--quiet"]) == 0  # the same drive: complete, skipped

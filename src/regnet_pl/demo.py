@@ -32,7 +32,7 @@ DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "fine_tune_from", "out_dir", "evaluate",
          "tracking_uri", "experiment", "torch_threads"}
 _EVAL_KEYS = {"data", "perturbations", "passes", "filter", "batch_size"}
-_SET_KEYS = {"drives", "frames", "seed", "date", "rig", "lidar", "traffic"}
+_SET_KEYS = {"drives", "frames", "seed", "date", "rig", "lidar", "traffic", "lidar_height_m"}
 
 
 def _read_settings(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:

@@ -19,9 +19,9 @@ from regnet_pl.data.synthetic.scene import TRAFFIC
 from regnet_pl.data.synthetic.writer import generate
 
 DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1,
-            "lidar": "hdl64e", "traffic": "light"}
+            "lidar": "hdl64e", "traffic": "light", "lidar_height_m": None}
 _TYPES = {"drives": int, "frames": int, "seed": int, "date": str, "rig": str, "workers": int, "lidar": str,
-          "traffic": str}
+          "traffic": str, "lidar_height_m": (int, float)}
 PRESET_DIRS = (Path("conf") / "synthetic", Path(__file__).resolve().parents[4] / "conf" / "synthetic")
 
 
@@ -64,6 +64,14 @@ def _parser() -> argparse.ArgumentParser:
         help="light: cars only, 18-90 m apart (default); heavy: denser, a third of the vehicles lorries and buses "
         "(parked lorries too) and always one 7-23 m ahead, so that the LiDAR's rings meet tall sides close by",
     )
+    p.add_argument(
+        "--lidar-height",
+        dest="lidar_height_m",
+        type=float,
+        metavar="METRES",
+        help="with --rig calib.yaml: the LiDAR's height above the road (default KITTI's 1.73 m); the camera keeps "
+        "its place relative to the LiDAR",
+    )
     p.add_argument("--preset", help="YAML preset: a name in conf/synthetic/ (e.g. tiny, demo) or a path")
     p.add_argument("--workers", type=int, help="parallel processes (default 1); does not change the output")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -93,8 +101,9 @@ def load_preset(name: str) -> dict:
     for key, value in data.items():
         if key not in _TYPES:
             raise ValueError(f"{path}: unknown key {key!r}; expected some of {sorted(_TYPES)}")
-        if not isinstance(value, _TYPES[key]) or isinstance(value, bool):
-            raise ValueError(f"{path}: key {key!r} must be {_TYPES[key].__name__}, got {value!r}")
+        types = _TYPES[key] if isinstance(_TYPES[key], tuple) else (_TYPES[key],)
+        if not isinstance(value, types) or isinstance(value, bool):
+            raise ValueError(f"{path}: key {key!r} must be {' or '.join(t.__name__ for t in types)}, got {value!r}")
     return data
 
 

@@ -50,6 +50,7 @@ class DriveSpec:
     rig: str
     lidar: str = "hdl64e"
     traffic: str = "light"
+    lidar_height_m: float | None = None  # with a calib.yaml rig: the LiDAR's height above the road (None: KITTI's)
 
     def rng(self, *stream: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, self.index, *stream]))
@@ -76,7 +77,7 @@ class Drive:
             return kitti_rig()
         if self.spec.rig == "random":
             return random_rig(self.spec.rng(_RIG))
-        return file_rig(self.spec.rig)
+        return file_rig(self.spec.rig, self.spec.lidar_height_m)
 
     def poses(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(T_street_velo, T_street_cam) 4×4 sensor → street poses at frame ``k``."""

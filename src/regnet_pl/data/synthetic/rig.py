@@ -240,16 +240,30 @@ FILE_RIG_CAMERA_HEIGHT_M = (0.3, 4.0)
 FILE_RIG_MAX_DISTANCE_M = 5.0
 FILE_RIG_MAX_TILT_DEG = 60.0
 FILE_RIG_MAX_ROLL_DEG = 45.0
+LIDAR_HEIGHT_M = (0.2, 5.0)  # where --lidar-height may put the LiDAR: a ground robot's to a lorry's
 
 
-def file_rig(path: Path | str) -> Rig:
+def check_lidar_height(lidar_height_m: object) -> None:
+    """Refuse (ValueError) a LiDAR height that is not a number of metres in :data:`LIDAR_HEIGHT_M`."""
+    low, high = LIDAR_HEIGHT_M
+    if isinstance(lidar_height_m, bool) or not isinstance(lidar_height_m, int | float) \
+            or not low <= lidar_height_m <= high:
+        raise ValueError(f"lidar_height_m (--lidar-height): expected the LiDAR's height above the road in metres, "
+                         f"{low:g}-{high:g}, got {lidar_height_m!r}")
+
+
+def file_rig(path: Path | str, lidar_height_m: float | None = None) -> Rig:
     """The camera (K, image size) and mounting (T_cam_velo) of an own rig's ``calib.yaml``, with the LiDAR where
-    KITTI's is on the car: 1.73 m above the road, upright, x forward. The camera sits where T_cam_velo puts it,
-    facing wherever it faces (a rear camera sees the street behind). A lens distortion in the file is not
-    rendered: the images are those of the pinhole camera K that undistortion gives.
+    KITTI's is on the car: upright, x forward, 1.73 m above the road or ``lidar_height_m``. The camera sits where
+    T_cam_velo puts it, facing wherever it faces (a rear camera sees the street behind). A lens distortion in the
+    file is not rendered: the images are those of the pinhole camera K that undistortion gives.
     """
     calibration = read_rig_calib(path)
-    rig = rig_from_matrices(calibration.K, calibration.image_size, calibration.T_cam_velo, kitti_rig().T_velo_imu)
+    T_imu_velo = np.linalg.inv(kitti_rig().T_velo_imu)
+    if lidar_height_m is not None:
+        check_lidar_height(lidar_height_m)
+        T_imu_velo[2, 3] = lidar_height_m - IMU_HEIGHT_M  # the car's IMU stays where it is; the LiDAR moves
+    rig = rig_from_matrices(calibration.K, calibration.image_size, calibration.T_cam_velo, np.linalg.inv(T_imu_velo))
     hint = "Is T_cam_velo LiDAR → camera (not its inverse), in metres, into the camera's optical frame (z forward, " \
            "x right, y down)?"
     distance = float(np.linalg.norm(calibration.T_cam_velo[:3, 3]))
@@ -262,7 +276,7 @@ def file_rig(path: Path | str) -> Rig:
     if not low <= height <= high:
         lidar_height = IMU_HEIGHT_M + np.linalg.inv(rig.T_velo_imu)[2, 3]
         raise DataError(f"{path}: T_cam_velo puts the camera at a height of {height:.2f} m over the road, with the "
-                        f"LiDAR at {lidar_height:.2f} m (KITTI's mounting); expected "
+                        f"LiDAR at {lidar_height:.2f} m; expected "
                         f"{low:g}-{high:g} m. {hint}")
     tilt = np.degrees(np.arcsin(np.clip(T_imu_cam[2, 2], -1.0, 1.0)))  # the optical axis's height per metre
     if abs(tilt) > FILE_RIG_MAX_TILT_DEG:

@@ -46,7 +46,7 @@ from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_file
 from regnet_pl.data.synthetic.lidar import HDL64E, lidar_model
 from regnet_pl.data.synthetic.rig import file_rig
-from regnet_pl.data.synthetic.scene import TRAFFIC
+from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M, TRAFFIC
 
 FORMAT_VERSION = 1
 MANIFEST = SYNTHETIC_MANIFEST  # the KITTI raw reader refuses a drive whose manifest is not complete
@@ -75,15 +75,19 @@ def drive_location(date: str, index: int, rig: str) -> tuple[str, str]:
     return date, f"{index + 1:04d}"
 
 
-def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int, lidar: str, traffic: str) -> None:
+def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int, lidar: str, traffic: str,
+           lidar_height_m: float | None) -> None:
     for key, value in (("drives", drives), ("frames", frames), ("workers", workers)):
         if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{key}: expected a positive integer, got {value!r}")
     if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
     check_rig(rig)
+    if lidar_height_m is not None and not is_rig_file(rig):
+        raise ValueError(f"lidar_height_m (--lidar-height): only with a calib.yaml rig (--rig my_rig/calib.yaml), "
+                         f"not rig={rig!r}")
     if is_rig_file(rig):
-        file_rig(rig)  # a missing or bad calib.yaml is refused before anything is written
+        file_rig(rig, lidar_height_m)  # a missing or bad calib.yaml (or height) is refused before anything is written
     if traffic not in TRAFFIC:
         raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
     lidar_model(lidar, np.random.default_rng(0))  # a bad name or layout file is refused before anything is written
@@ -154,7 +158,7 @@ def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
     }
 
 
-_RIG_KEYS = ("K", "image_size", "T_cam_velo")
+_RIG_KEYS = ("K", "image_size", "T_cam_velo", "lidar_height_m")
 
 
 def _rig_record(spec: DriveSpec) -> str | dict:
@@ -163,7 +167,8 @@ def _rig_record(spec: DriveSpec) -> str | dict:
         return spec.rig
     rig = Drive(spec).rig
     return {"file": os.path.abspath(spec.rig), "K": rig.K.tolist(), "image_size": list(rig.image_size),
-            "T_cam_velo": rig.T_cam_velo.tolist()}
+            "T_cam_velo": rig.T_cam_velo.tolist(),
+            "lidar_height_m": IMU_HEIGHT_M + float(np.linalg.inv(rig.T_velo_imu)[2, 3])}
 
 
 def _rig_changes(have: dict, want: dict) -> list[str]:
@@ -295,6 +300,7 @@ def generate(
     progress: bool = True,
     lidar: str = "hdl64e",
     traffic: str = "light",
+    lidar_height_m: float | None = None,
     on_frame: Callable[[], None] | None = None,
 ) -> list[Path]:
     """Write ``drives`` synthetic drives of ``frames`` frames each under ``out_dir``; → their drive folders.
@@ -306,13 +312,15 @@ def generate(
     data sheet's HDL-64E; "hdl64e-kitti", the one in KITTI's car; "random", one per drive) or a YAML file
     (:func:`~regnet_pl.data.synthetic.lidar.load_lidar`); it changes the scans only, not the streets or images.
     ``traffic``: "light" (cars) or "heavy" (denser, a third lorries and buses, always a vehicle close ahead).
+    ``lidar_height_m``: with a calib.yaml rig, the LiDAR's height above the road (default: KITTI's 1.73 m).
     ``on_frame`` is called after each frame is written (for tests and progress hooks).
     """
-    _check(drives, frames, seed, date, rig, workers, lidar, traffic)
+    _check(drives, frames, seed, date, rig, workers, lidar, traffic, lidar_height_m)
     out_dir = Path(out_dir)
     plan = []
     for i in range(drives):  # check every drive before writing anything
-        spec = DriveSpec(int(seed), i, frames, rig, lidar, traffic)
+        spec = DriveSpec(int(seed), i, frames, rig, lidar, traffic,
+                         None if lidar_height_m is None else float(lidar_height_m))
         d, number = drive_location(date, i, rig)
         plan.append((spec, d, *_inspect(out_dir, spec, d, number)))
     for spec, d, folder, complete in plan:
