@@ -1014,3 +1014,20 @@ def test_a_calib_yaml_rig_at_another_lidar_height_puts_the_rings_on_the_road_nea
     assert not (tmp_path / "k").exists()
     assert synth_main(["--out", str(tmp_path / "h1.0"), "--rig", calib, "--lidar-height", "1.0", "--drives", "1",
                        "--frames", "1", "--seed", "2", "--quiet"]) == 0  # the same drive: complete, skipped
+
+
+def test_a_calib_yaml_rig_with_a_lens_distortion_says_it_is_not_rendered(tmp_path, capsys):
+    from regnet_pl.data.distortion import Distortion
+    from regnet_pl.data.rig import write_rig_calib
+
+    K = np.array([[700.0, 0.0, 619.5], [0.0, 700.0, 187.5], [0.0, 0.0, 1.0]])
+    calib = tmp_path / "calib.yaml"
+    lens = Distortion("plumb_bob", (-0.2, 0.05, 0, 0))
+    write_rig_calib(calib, K, _euler_T(0, 0, (0.0, -0.1, -0.3)), (376, 1240), lens)
+    assert synth_main(["--out", str(tmp_path / "out"), "--rig", str(calib), "--drives", "1", "--frames", "1",
+                       "--quiet"]) == 0
+    assert f"note: the lens distortion in {calib} is not rendered; the images are those of its pinhole K" in \
+        capsys.readouterr().out
+    folder = tmp_path / "out" / DATE / f"{DATE}_drive_0001_sync"
+    image = cv2.imread(str(folder / "image_02" / "data" / "0000000000.png"))
+    assert image.shape == (376, 1240, 3)

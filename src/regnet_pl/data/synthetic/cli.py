@@ -13,7 +13,8 @@ from pathlib import Path
 
 import yaml
 
-from regnet_pl.data.synthetic.drive import RIGS
+from regnet_pl.data.rig import read_rig_calib
+from regnet_pl.data.synthetic.drive import RIGS, is_rig_file
 from regnet_pl.data.synthetic.lidar import LIDARS
 from regnet_pl.data.synthetic.scene import TRAFFIC
 from regnet_pl.data.synthetic.writer import generate
@@ -121,6 +122,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"regnet synth: {len(folders)} drive(s) of {options['frames']} frames in {args.out}")
     for folder in folders:
         print(f"  {folder}")
+    if is_rig_file(options["rig"]) and read_rig_calib(options["rig"]).distortion is not None:
+        print(f"regnet synth: note: the lens distortion in {options['rig']} is not rendered; the images are those of "
+              "its pinhole K, as the rig's recordings are after undistortion")
     return 0
 
 
