@@ -357,8 +357,8 @@ def write_check_overlays(report: CheckReport, out: Path, count: int) -> list[Pat
     written = []
     for i in overlay_frames(report, count):
         frame = source[i]
-        frame_id, points = report.in_view[i]
-        label = f"{calib}: {points} points in view{undistorted}"  # the frame id names the file
+        frame_id, count = report.in_view[i]
+        label = f"{calib}: {count} points in view{undistorted}"  # the frame id names the file
         name = frame_id.replace("/", "_") + ".png"
         written.append(plots.draw_overlays(frame.image, frame.points, frame.K, [frame.T_cam_velo], [label],
                                            out / name, min_depth=CHECK_MIN_DEPTH))
