@@ -1031,3 +1031,29 @@ def test_a_calib_yaml_rig_with_a_lens_distortion_says_it_is_not_rendered(tmp_pat
     folder = tmp_path / "out" / DATE / f"{DATE}_drive_0001_sync"
     image = cv2.imread(str(folder / "image_02" / "data" / "0000000000.png"))
     assert image.shape == (376, 1240, 3)
+
+
+def test_a_layout_files_min_range_keeps_the_nearest_ring_of_a_low_lidar(tmp_path):
+    """At 0.6 m the lowest beam meets the road 1.4 m away (slant): inside the default 2 m minimum range, so that
+    ring is lost, unless the layout file gives the sensor's own min_range_m."""
+    calib = _write_calib(tmp_path / "calib.yaml", _euler_T(0.0, 0.0, (0.0, -0.1, -0.3)))
+    elevations = [float(e) for e in BEAM_ELEVATIONS_DEG]
+    nearest = {}
+    for min_range in (None, 0.5):
+        layout = {"elevations_deg": elevations} | ({} if min_range is None else {"min_range_m": min_range})
+        lidar = tmp_path / f"lidar_{min_range}.yaml"
+        lidar.write_text(json.dumps(layout))
+        out = tmp_path / f"out_{min_range}"
+        generate(out, drives=1, frames=1, seed=2, rig=calib, lidar=str(lidar), lidar_height_m=0.6, progress=False)
+        manifest = json.loads((out / DATE / f"{DATE}_drive_0001_sync" / MANIFEST).read_text())
+        assert manifest["lidar"].get("min_range_m") == min_range  # absent at the default: older manifests match
+        points = pykitti.raw(str(out), DATE, "0001").get_velo(0)
+        assert np.linalg.norm(points[:, :3], axis=1).min() >= (min_range or 2.0) - 0.1  # range noise: 2 cm
+        road = points[points[:, 2] < -0.55]
+        nearest[min_range] = np.percentile(np.hypot(road[:, 0], road[:, 1]), 0.5)
+    assert nearest[0.5] == pytest.approx(0.6 / np.tan(np.radians(24.8)), rel=0.12)
+    assert nearest[None] > np.sqrt(2.0**2 - 0.6**2) - 0.05  # the slant range of 2 m, on the road
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(json.dumps({"elevations_deg": elevations, "min_range_m": 0.0}))
+    with pytest.raises(ValueError, match=r"bad\.yaml: LiDAR .*: min_range_m must be a number of metres in 0\.1\.\.10"):
+        generate(tmp_path / "x", drives=1, frames=1, seed=0, lidar=str(bad), progress=False)

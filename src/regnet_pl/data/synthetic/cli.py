@@ -57,7 +57,8 @@ def _parser() -> argparse.ArgumentParser:
         help="the LiDAR's beam layout: hdl64e, the data sheet's HDL-64E (default); hdl64e-kitti, the one in "
         "KITTI's car (its lowest beam at -23.6°, not -24.8°); random, another HDL-64E-like layout per drive, so that "
         "a network cannot learn one sensor's rings by heart; or a YAML file with elevations_deg (degrees, "
-        "top beam first) and optionally azimuth_steps. Changes the scans only, not the streets or images",
+        "top beam first) and optionally azimuth_steps and min_range_m. Changes the scans only, not the streets or "
+        "images",
     )
     p.add_argument(
         "--traffic",

@@ -33,7 +33,8 @@ from regnet_pl.data.synthetic.textures import features, reflectance
 BEAM_ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
 N_AZIMUTH = 2240  # 0.161° steps
 MAX_RANGE_M = 120.0
-MIN_RANGE_M = 2.0
+MIN_RANGE_M = 2.0  # no return closer (default; a layout file's min_range_m, e.g. for a LiDAR low on a robot)
+MIN_RANGE_LIMITS_M = (0.1, 10.0)
 RANGE_NOISE_M = 0.02
 DROPOUT = 0.03
 _TILE = (8, 32)
@@ -43,12 +44,13 @@ _MAX_BEAMS = 256
 
 @dataclass(frozen=True)
 class LidarModel:
-    """A spinning LiDAR's beam layout: each laser's elevation (degrees, top beam first, strictly descending)
-    and the azimuth steps of one sweep (a multiple of 32)."""
+    """A spinning LiDAR's beam layout: each laser's elevation (degrees, top beam first, strictly descending),
+    the azimuth steps of one sweep (a multiple of 32) and the range below which it returns nothing (metres)."""
 
     name: str
     elevations_deg: tuple[float, ...]
     azimuth_steps: int = N_AZIMUTH
+    min_range_m: float = MIN_RANGE_M
 
     def __post_init__(self) -> None:
         el = np.asarray(self.elevations_deg, dtype=np.float64)
@@ -62,6 +64,10 @@ class LidarModel:
         steps = self.azimuth_steps
         if not isinstance(steps, int) or isinstance(steps, bool) or steps % _TILE[1] or not 320 <= steps <= 8192:
             raise ValueError(f"{where}: azimuth_steps must be a multiple of {_TILE[1]} in 320..8192, got {steps!r}")
+        low, high = MIN_RANGE_LIMITS_M
+        m = self.min_range_m
+        if isinstance(m, bool) or not isinstance(m, int | float) or not low <= m <= high:
+            raise ValueError(f"{where}: min_range_m must be a number of metres in {low:g}..{high:g}, got {m!r}")
 
     @property
     def beams(self) -> int:
@@ -69,8 +75,11 @@ class LidarModel:
 
     def record(self) -> dict:
         """What a drive's manifest says of its LiDAR (JSON)."""
-        return {"name": self.name, "elevations_deg": [float(e) for e in self.elevations_deg],
-                "azimuth_steps": self.azimuth_steps}
+        record = {"name": self.name, "elevations_deg": [float(e) for e in self.elevations_deg],
+                  "azimuth_steps": self.azimuth_steps}
+        if self.min_range_m != MIN_RANGE_M:  # the manifests of drives written before it could be chosen stay equal
+            record["min_range_m"] = float(self.min_range_m)
+        return record
 
 
 HDL64E = LidarModel("hdl64e", tuple(BEAM_ELEVATIONS_DEG.tolist()))
@@ -101,7 +110,7 @@ def random_lidar(rng: np.random.Generator) -> LidarModel:
 
 def load_lidar(path: Path | str) -> LidarModel:
     """A LiDAR from a YAML file: ``elevations_deg`` (list, degrees, top beam first) and, optionally,
-    ``azimuth_steps`` (default 2240); a ValueError naming the file otherwise."""
+    ``azimuth_steps`` (default 2240) and ``min_range_m`` (default 2.0); a ValueError naming the file otherwise."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -109,15 +118,16 @@ def load_lidar(path: Path | str) -> LidarModel:
         raise ValueError(f"{path}: cannot read a LiDAR layout ({err})") from err
     if not isinstance(data, dict) or "elevations_deg" not in data:
         raise ValueError(f"{path}: a LiDAR layout is a mapping with elevations_deg (and optionally azimuth_steps)")
-    unknown = set(data) - {"elevations_deg", "azimuth_steps"}
+    unknown = set(data) - {"elevations_deg", "azimuth_steps", "min_range_m"}
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {', '.join(sorted(map(str, unknown)))}; expected elevations_deg, "
-                         "azimuth_steps")
+                         "azimuth_steps, min_range_m")
     el = data["elevations_deg"]
     if not isinstance(el, list) or not all(isinstance(e, int | float) and not isinstance(e, bool) for e in el):
         raise ValueError(f"{path}: elevations_deg must be a list of numbers (degrees)")
     try:
-        return LidarModel(str(path), tuple(float(e) for e in el), data.get("azimuth_steps", N_AZIMUTH))
+        return LidarModel(str(path), tuple(float(e) for e in el), data.get("azimuth_steps", N_AZIMUTH),
+                          data.get("min_range_m", MIN_RANGE_M))
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from err
 
@@ -176,7 +186,7 @@ def scan(
     kind = grid.untile(hits.kind)[::-1].ravel()
     index = grid.untile(hits.index)[::-1].ravel()
     d_velo = d_velo[::-1].reshape(-1, 3)
-    sel = np.flatnonzero((kind != MISS) & (t <= MAX_RANGE_M) & (t >= MIN_RANGE_M))
+    sel = np.flatnonzero((kind != MISS) & (t <= MAX_RANGE_M) & (t >= model.min_range_m))
     d_street = (d_velo[sel] @ R.T).T.astype(np.float32)
 
     surf = surfaces(t[sel], kind[sel], index[sel], d_street, origin, prims, street)

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from regnet_pl.data.kitti import SYNTHETIC_MANIFEST
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_file
-from regnet_pl.data.synthetic.lidar import HDL64E, lidar_model
+from regnet_pl.data.synthetic.lidar import HDL64E, MIN_RANGE_M, lidar_model
 from regnet_pl.data.synthetic.rig import file_rig
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M, TRAFFIC
 
@@ -188,14 +188,14 @@ def _same_rig_file(have: object, want: object) -> bool:
 
 
 def _layout(record: dict) -> tuple:
-    return record.get("elevations_deg"), record.get("azimuth_steps")
+    return record.get("elevations_deg"), record.get("azimuth_steps"), record.get("min_range_m", MIN_RANGE_M)
 
 
 def _difference(key: str, have, want) -> str:
     if key == "lidar":  # a name, not 64 angles; the same name with other angles is an edited layout file
         have_name = have.get("name") if isinstance(have, dict) else have
         if have_name == want["name"]:
-            return f"lidar {want['name']!r} with other elevations or azimuth steps"
+            return f"lidar {want['name']!r} with other elevations, azimuth steps or minimum range"
         return f"lidar={have_name!r} (asked {want['name']!r})"
     if key == "rig" and (isinstance(want, dict) or isinstance(have, dict)):  # a calib.yaml, not its matrices
         have_name, want_name = (r.get("file") if isinstance(r, dict) else r for r in (have, want))
