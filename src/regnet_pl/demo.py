@@ -13,6 +13,7 @@ Settings come from ``conf/demo.yaml`` (keys documented there); a few can be over
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 import time
@@ -24,6 +25,7 @@ import torch
 import yaml
 
 from regnet_pl.cascade import Cascade, CascadeError
+from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
@@ -130,14 +132,12 @@ def _check_types(path: Path, data: dict[str, Any]) -> None:
         raise ValueError(f"{path}: evaluate.perturbations: {ev['perturbations']} not found")
 
 
-DEFAULT_DATA_ROOT = "data/synthetic"  # RegNetDataModule's root
-
-
 def _check_training_root(path: Path, data: dict[str, Any]) -> None:
     """Refuse settings whose experts would train on another folder than the drives ``synthetic.out`` generates:
     ``data.root`` comes from the fit configs (or an expert's override), so changing ``out`` alone trained on the
     old drives and evaluated on the new ones (conf/demo_example_720p.yaml, before it had its data config)."""
-    root, where = DEFAULT_DATA_ROOT, "RegNetDataModule's default"
+    root = inspect.signature(CalibrationDataModule).parameters["root"].default
+    where = "CalibrationDataModule's default"
     for c in data["fit_configs"]:
         try:
             config = yaml.safe_load(Path(c).read_text()) or {}
