@@ -87,6 +87,8 @@ def _training_seed(seeds: dict) -> str:
         if value == {}:
             continue
         if isinstance(value, dict):
+            # None: the expert's config.yaml sets no integer seed (unset, or `true` for a random one)
+            value = {k: "unset" if v is None else v for k, v in value.items()}
             distinct = set(value.values())
             value = distinct.pop() if len(distinct) == 1 else ", ".join(f"{k} {v}" for k, v in value.items())
         out += "" if value is None else f", {what} {value}"
@@ -111,11 +113,12 @@ def accuracy(d: dict) -> list[str]:
                 parts.append(f"{mode} {f['rotation_axis_mean_deg']:.2f}° / {f['translation_axis_mean_cm']:.1f} cm "
                              f"per axis (angle / norm {i['angle_deg_mean']:.2f}° / {i['translation_cm_mean']:.1f} cm → "
                              f"{f['angle_deg_mean']:.2f}° / {f['translation_cm_mean']:.1f} cm)")
-        dep = (e.get("camera_dependence") or {}).get("filtered")
-        if dep:
-            parts.append("another frame's image / own, per axis: " + ", ".join(
-                f"{c.rsplit('_', 1)[0]} {r:.3f}" for c, r in dep.items() if r is not None
-                and c in ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")))
+        for mode, label in (("single", "single-shot"), ("filtered", "filtered")):
+            dep = (e.get("camera_dependence") or {}).get(mode)
+            if dep:
+                parts.append(f"another frame's image / own, per axis, {label}: " + ", ".join(
+                    f"{c.rsplit('_', 1)[0]} {r:.3f}" for c, r in dep.items() if r is not None
+                    and c in ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")))
         if e.get("live_channels"):
             parts.append("live RGB / depth channels per stage: " + ", ".join(
                 f"{name} {v['rgb']:.0%} / {v['depth']:.0%}" for name, v in e["live_channels"].items()))

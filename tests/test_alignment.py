@@ -71,6 +71,19 @@ def test_score_is_a_mean_edge_proximity(kitti_frames):
     assert 0.1 < score < 1  # the true calibration: LiDAR depth edges sit close to image edges
 
 
+def test_score_is_the_gap_weighted_mean_of_the_edge_map_at_the_near_side_of_each_depth_edge():
+    """The definition, by hand: Σ w·D / Σ w with w = gap^0.5 on the near point of each depth edge. Two edges of
+    different gaps (4 m and 16 m: weights 2 and 4) over known edge-map values; an unweighted mean gives 0.6."""
+    K = np.array([[10.0, 0, 9.5], [0, 10.0, 9.5], [0, 0, 1]])
+    pixels = {(5, 5): 4.0, (5, 6): 8.0, (14, 14): 2.0, (14, 15): 18.0}  # (row, col): depth, metres
+    # camera frame = LiDAR frame (T = I): a point at depth z that lands on the centre of pixel (row, col)
+    points = np.array([[(c - 9.5) * z / 10, (r - 9.5) * z / 10, z] for (r, c), z in pixels.items()])
+    idt = np.random.default_rng(0).uniform(0, 1, (20, 20))
+    idt[5, 5], idt[14, 14] = 0.3, 0.9
+    score = alignment_score(np.zeros((20, 20, 3), np.uint8), points, K, np.eye(4), idt=idt)
+    assert score == pytest.approx((2 * 0.3 + 4 * 0.9) / (2 + 4), rel=1e-12)
+
+
 # ------------------------------------------------------------------------------------ synthetic scene
 
 # LiDAR (x forward, y left, z up) → camera (x right, y down, z forward); f = 300 px, 320×240 image.

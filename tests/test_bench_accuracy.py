@@ -32,7 +32,9 @@ def test_headline_keeps_the_camera_dependence_and_the_summary_prints_it(
     result = {"budget": {"fraction": 1, "total_steps": 8, "steps": {"e1": 8}}, "target_met": False,
               "paper": bench.PAPER, "evaluations": {"cascade/synthetic/20deg_1.5m": row}}
     line = load_bench("summary").accuracy(result)[1]
-    assert f"another frame's image / own, per axis: roll {dep['filtered']['roll_deg']['ratio']:.3f}" in line
+    # regression: the filtered ratios alone were printed, and read as single-shot in the README
+    for mode, label in (("single", "single-shot"), ("filtered", "filtered")):
+        assert f"another frame's image / own, per axis, {label}: roll {dep[mode]['roll_deg']['ratio']:.3f}" in line
     assert f"live RGB / depth channels per stage: {live['name']} {live['rgb']:.0%} / {live['depth']:.0%}" in line
 
 
@@ -79,6 +81,9 @@ def test_regression_the_training_seeds_are_read_from_the_experts_not_assumed_zer
     assert summary._training_seed({"training": 0}) == ", training seed 0"
     assert summary._training_seed({"training": {}}) == summary._training_seed({}) == ""
     assert summary._training_seed({"training": {"e1": 1}, "draws": {"e1": 0}}) == ", training seed 1, draw seed 0"
+    # regression: an expert without an integer seed printed as "e2 None"
+    assert summary._training_seed({"training": {"e1": 1, "e2": None}}) == ", training seed e1 1, e2 unset"
+    assert summary._training_seed({"training": {"e1": None}}) == ", training seed unset"
 
 
 def test_the_default_bench_is_the_measured_recipe_at_its_budget_with_a_longer_eval_phase_for_e5(monkeypatch):

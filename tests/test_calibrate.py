@@ -10,6 +10,7 @@ held-out synthetic drive for real.
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import math
@@ -30,11 +31,13 @@ import regnet_pl.calibrate as calibrate_module
 import regnet_pl.cascade as cascade_module
 from regnet_pl.calibrate import (
     AXES,
+    SIGMA_FLOOR,
     alignment_verdict,
     calibrate,
     read_calibration,
     reject_outliers,
     ros_transform,
+    spread,
     transform_from_params,
 )
 from regnet_pl.cascade import Cascade, Expert, Preprocessing
@@ -294,6 +297,13 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     }
     assert set(summary["spread"]) == {"roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m"}
     assert set(summary["spread"]["yaw_deg"]) == {"std", "sigma_mad", "iqr", "standard_error"}
+    # the spread is that of the used frames' estimates in estimates.csv (written to 6 digits)
+    with open(run1 / "estimates.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["status"] == "used"]
+    expected = spread(np.array([[float(r[a]) for a in AXES] for r in rows]), "median")
+    assert expected["yaw_deg"]["std"] > 0  # untrained experts: the frames' estimates differ
+    for axis, values in expected.items():
+        assert summary["spread"][axis] == pytest.approx(values, rel=1e-4, abs=1e-9), axis
     assert summary["filter"] == "median" and summary["data"]["kind"] == "kitti_raw"
     assert summary["cascade"]["file"] == str(cascade_file) and len(summary["cascade"]["experts"]) == 2
     assert [s["name"] for s in summary["stages"]] == ["initial", "20deg_1.5m", "again"]
@@ -523,6 +533,37 @@ def test_reject_outliers_floors_the_robust_sigma():
     assert not reject_outliers(params, 0).any()
 
 
+@pytest.mark.parametrize("method", ["median", "mean"])
+def test_spread_against_scipy(method):
+    from scipy import stats
+
+    params = np.random.default_rng(3).standard_t(3, (25, 6)) * [0.2, 0.3, 0.1, 0.01, 0.02, 0.03]
+    got = spread(params, method)
+    for i, axis in enumerate(AXES):
+        x = params[:, i]
+        sigma = stats.median_abs_deviation(x, scale="normal")
+        std = float(np.sqrt(np.sum((x - x.mean()) ** 2) / (len(x) - 1)))
+        # the standard error of the median of a normal sample: sqrt(pi / 2) σ / sqrt(n)
+        stderr = (math.sqrt(math.pi / 2) * sigma if method == "median" else std) / math.sqrt(len(x))
+        assert got[axis] == pytest.approx({"std": std, "sigma_mad": sigma, "iqr": stats.iqr(x),
+                                           "standard_error": stderr}, rel=1e-4), axis
+
+
+def test_reject_outliers_scales_with_the_median_absolute_deviation_above_the_floor():
+    """A cluster wide enough that 1.4826 · MAD, not the floor, is the robust σ: per axis, rows more than
+    ``sigma`` of it from the median are rejected, and the other axes' spread does not count."""
+    robust = 1.4826 * 0.4  # 0.593°, far above the 0.05° floor
+    # roll, degrees: median 0 and median absolute deviation 0.4 with the two far rows included
+    roll = np.array([-0.6, -0.4, -0.2, -0.1, 0.1, 0.2, 0.4, 0.6, -3.4 * robust, 3.6 * robust])
+    assert np.median(roll) == 0 and np.median(np.abs(roll)) == pytest.approx(0.4)
+    params = np.zeros((len(roll), 6))
+    params[:, 0] = roll
+    params[:, 3] = np.linspace(-0.01, 0.01, len(roll))  # x in metres: a spread of its own on another axis
+    assert reject_outliers(params, 3.5).tolist() == [False] * 9 + [True]  # 3.4 σ kept, 3.6 σ rejected
+    # the floor alone (0.05°) would have rejected every row beyond 0.175°: 8 of them
+    assert np.count_nonzero(np.abs(roll) > 3.5 * SIGMA_FLOOR[0]) == 8
+
+
 # ------------------------------------------------------------------------------ calibration files
 
 
@@ -556,6 +597,11 @@ def test_read_calibration_formats(layouts, tmp_path):
             "a KITTI raw calib_velo_to_cam.txt (R, T) needs a KITTI raw drive",
         ),
         ("P2: 1 2 3\n", "raw", "needs R and T (calib_velo_to_cam.txt) or Tr"),
+        # regression: numpy's "cannot reshape array of size 8 into shape (3,3)", naming neither file nor key
+        ("R: 1 0 0 0 1 0 0 0\nT: 0 0 0\n", "raw", "init.txt: key 'R' has 8 values, expected 9"),
+        ("R: 1 0 0 0 1 0 0 0 1\nT: 0 0\n", "raw", "init.txt: key 'T' has 2 values, expected 3"),
+        # regression: pykitti kept the last T, so an appended line replaced the start without a word
+        ("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\nT: 1 2 3\n", "raw", "init.txt: key(s) 'T' appear more than once"),
     ],
 )
 def test_bad_calibration_files(layouts, tmp_path, content, source, message):
@@ -566,6 +612,15 @@ def test_bad_calibration_files(layouts, tmp_path, content, source, message):
         read_calibration(path, src)
     with pytest.raises(DataError, match="calibration file not found"):
         read_calibration(tmp_path / "missing.yaml", src)
+
+
+def test_regression_an_init_json_or_yaml_with_a_key_twice_used_the_last(layouts, tmp_path):
+    rig = open_source(layouts["own_rig"])
+    T = rig.T_cam_velo.tolist()
+    path = tmp_path / "init.json"
+    path.write_text(f'{{"T_cam_velo": {json.dumps(T)}, "T_cam_velo": {json.dumps(np.eye(4).tolist())}}}')
+    with pytest.raises(DataError, match=r"init.json: key 'T_cam_velo' appears more than once in one mapping"):
+        read_calibration(path, rig)
 
 
 def test_an_init_file_of_another_camera_warns_that_only_its_extrinsics_are_read_regression(layouts, tmp_path):

@@ -375,6 +375,14 @@ def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, mo
      "min_depth: 1.0}}]\n", r"densify_kernel must be an odd integer, got 3.7"),
     ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: .inf, "
      "min_depth: 1.0}}]\n", r"densify_kernel must be an odd integer, got inf"),
+    # regressions: a crop of 64.6 rows ran as 64, min_depth inf dropped every point ("too few points"), and a
+    # second experts: list replaced the first
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64.6, 200], scale: 0.5, densify_kernel: 3, "
+     "min_depth: 1.0}}]\n", r"preprocessing crop must be \[height, width\] in whole pixels, got \[64.6, 200\]"),
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 3, "
+     "min_depth: .inf}}]\n", r"needs a finite scale > 0, a finite min_depth > 0"),
+    ("experts: [e1.ckpt]\nexperts: [nodm.ckpt]\n", r"c.yaml: key 'experts' appears more than once in one mapping "
+                                                   r"\(lines 1 and 2\)$"),
     ("experts: [{checkpoint: e1.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 5, "
      "min_depth: 1.0}}]\n", r"e1.ckpt: the cascade file's preprocessing .*densify_kernel=5.* differs from the one "
                             r"the checkpoint was trained with, .*densify_kernel=3"),

@@ -167,6 +167,7 @@ def test_split_file_fills_entries(tmp_path, kitti_sample_root):
     ({"crop": (10,)}, "data.crop"),
     ({"photometric": -0.1}, "data.photometric"),
     ({"photometric": 2.5}, "data.photometric"),
+    ({"seed": -1}, r"data.seed must be in \[0, 2\*\*63\), got -1"),  # regression: numpy's message, after loading
 ])
 def test_bad_values_name_the_key(tmp_path, kw, key):
     with pytest.raises(ValueError, match=key):

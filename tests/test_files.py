@@ -1,9 +1,10 @@
-"""data/files.py's atomic writes (whole files only, with the permissions of a plainly created file) and its
-check of output paths before any work."""
+"""data/files.py's atomic writes (whole files only, with the permissions of a plainly created file), its
+check of output paths before any work, and its YAML reader."""
 
 from __future__ import annotations
 
 import os
+import re
 import stat
 
 import numpy as np
@@ -11,7 +12,8 @@ import pytest
 import torch
 
 from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations, write_perturbations
-from regnet_pl.data.files import atomic_write_bytes, atomic_write_text, check_output_path
+from regnet_pl.data.files import atomic_write_bytes, atomic_write_text, check_output_path, load_yaml
+from regnet_pl.data.frame import DataError
 
 
 def _mode(path) -> int:
@@ -73,3 +75,36 @@ def test_intrinsics_allow_rounding_noise_but_not_a_projective_row():
     K[2, 2] = 2.0
     with pytest.raises(ValueError, match=r"calib: K must be \[\[fx, s, cx\]"):
         check_intrinsics(K, "calib")
+
+
+@pytest.mark.parametrize("text, where", [
+    ("a: 1\nb: 2\na: 3\n", "key 'a' appears more than once in one mapping (lines 1 and 3)"),
+    ("outer:\n  x: [1, 2]\n  x: [3]\n", "key 'x' appears more than once in one mapping (lines 2 and 3)"),
+    ("- {k: 1, k: 2}\n", "key 'k' appears more than once in one mapping (line 1)"),
+    ('{"T_cam_velo": 1, "T_cam_velo": 2}', "key 'T_cam_velo' appears more than once in one mapping (line 1)"),
+])
+def test_regression_a_repeated_yaml_key_silently_kept_the_last(tmp_path, text, where):
+    """PyYAML keeps the last of two equal keys: a T_cam_velo block appended to a rig's calib.yaml replaced the
+    calibration, a second experts: list in a cascade file replaced the first, without a word."""
+    path = tmp_path / "f.yaml"
+    path.write_text(text)
+    with pytest.raises(DataError, match=rf"^{path}: {re.escape(where)}$"):
+        load_yaml(path)
+
+
+def test_load_yaml_reads_merges_json_and_empty_files_and_names_the_file_otherwise(tmp_path):
+    path = tmp_path / "f.yaml"
+    path.write_text("base: &b {x: 1, y: 2}\nc:\n  <<: *b\n  x: 3\n")  # a merge's keys may be overridden
+    assert load_yaml(path) == {"base": {"x": 1, "y": 2}, "c": {"x": 3, "y": 2}}
+    path.write_text('{"a": [1, 2.5], "b": {"c": null}}')
+    assert load_yaml(path) == {"a": [1, 2.5], "b": {"c": None}}
+    path.write_text("")
+    assert load_yaml(path) is None
+    path.write_bytes("K: [1, 2]  # café\n".encode("latin-1"))
+    with pytest.raises(DataError, match=rf"^{path}: not UTF-8 text \(byte 0xe9 at offset 16\); save it as UTF-8$"):
+        load_yaml(path)
+    path.write_text("a: [1\n")
+    with pytest.raises(DataError, match=rf"^{path}: not valid YAML \(while parsing a flow sequence"):
+        load_yaml(path)
+    with pytest.raises(DataError, match=rf"^{tmp_path}: cannot read \(Is a directory\)$"):
+        load_yaml(tmp_path)

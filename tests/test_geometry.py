@@ -219,10 +219,12 @@ def test_unknown_representation():
 
 
 @pytest.mark.parametrize("kwargs,key", [
-    ({"max_rotation_deg": 0.0}, "max_rotation_deg"),
-    ({"max_translation_m": -1.0}, "max_translation_m"),
-    ({"f": 0.0}, "f"),
-    ({"max_rotation_deg": float("nan")}, "max_rotation_deg"),
+    ({"max_rotation_deg": 0.0}, "^max_rotation_deg must be a finite number > 0, got 0.0$"),
+    ({"max_translation_m": -1.0}, "^max_translation_m must be a finite number > 0, got -1.0$"),
+    ({"f": 0.0}, "^f must be a finite number > 0, got 0.0$"),  # anchored: "f" alone matches "finite"
+    ({"max_rotation_deg": float("nan")}, "^max_rotation_deg must be a finite number > 0, got nan$"),
+    # Euler angles beyond ±90° do not round-trip (pitch wraps)
+    ({"max_rotation_deg": 91.0}, "^max_rotation_deg must be <= 90, got 91.0$"),
 ])
 def test_non_positive_range(kwargs, key):
     args = {"max_rotation_deg": 20.0, "max_translation_m": 1.5, "f": 100.0} | kwargs

@@ -132,6 +132,19 @@ def test_drive_number_and_from_folder(kitti_sample_root: Path, drive: KittiRawDr
     assert same.frame_ids == drive.frame_ids
 
 
+def test_regression_a_drive_folder_outside_its_date_folder_read_another_drive(kitti_sample_root: Path,
+                                                                               tmp_path: Path) -> None:
+    """from_folder rebuilt <root>/<date>/<drive> from the name: a copy of the drive in scratch/ beside the date
+    folder was checked and calibrated with the frames of the date folder's drive, without a word."""
+    folder = make_drive(kitti_sample_root, tmp_path)
+    stray = tmp_path / "scratch" / folder.name
+    shutil.copytree(folder, stray)
+    with pytest.raises(DataError, match=rf"{stray}: a KITTI raw drive folder must sit in its date folder {DATE}/, "
+                                        rf"beside calib_cam_to_cam.txt and calib_velo_to_cam.txt; it sits in "
+                                        rf"{stray.parent}"):
+        KittiRawDrive.from_folder(stray)
+
+
 # --- bad input ------------------------------------------------------------------------------------
 
 
@@ -456,6 +469,7 @@ def test_source_pickles_for_dataloader_workers(drive: KittiRawDrive) -> None:
         ("float64", r"% of the points lie beyond 10000 m; expected float32 metres"),
         ("xyz", r"% of the points have a negative reflectance; a KITTI .bin holds float32 x, y, z"),
         ("millimetres", r"% of the points lie beyond 10000 m"),
+        ("centimetres", r"m from the LiDAR; expected metres \(is the scan in centimetres\?\)"),
     ],
 )
 def test_bin_in_another_layout_is_refused_not_calibrated_on_regression(
@@ -467,8 +481,10 @@ def test_bin_in_another_layout_is_refused_not_calibrated_on_regression(
     points = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)
     data = {"float64": points.astype(np.float64),
             "xyz": points[: len(points) // 4 * 4, :3],
-            "millimetres": points * np.float32([1000, 1000, 1000, 1])}[layout]
-    assert_scan_refused(tmp_path, scan, data.tobytes(), rf"\d+ {message}")
+            "millimetres": points * np.float32([1000, 1000, 1000, 1]),
+            "centimetres": points * np.float32([100, 100, 100, 1])}[layout]
+    prefix = "the median point lies " if layout == "centimetres" else ""
+    assert_scan_refused(tmp_path, scan, data.tobytes(), rf"{prefix}\d+ {message}")
 
 
 def test_a_few_stray_values_do_not_refuse_a_real_scan(kitti_sample_root: Path, tmp_path: Path) -> None:

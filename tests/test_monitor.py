@@ -447,6 +447,9 @@ def test_monitor_command_injects_its_step_from_the_frame_on(drive, tmp_path, mon
             ["--inject-step", "1.5", "1", "0", "0", "0", "0", "0"],
             "--inject-step: FRAME must be a frame index",
         ),
+        # regressions: an OverflowError traceback, and "cannot convert float NaN to integer"
+        (["--inject-step", "inf", "1", "0", "0", "0", "0", "0"], "--inject-step: FRAME must be a frame index, got inf"),
+        (["--inject-step", "nan", "1", "0", "0", "0", "0", "0"], "--inject-step: FRAME must be a frame index, got nan"),
         (["--window", "0"], "--window must be >= 1 frame"),
         (["--check-frames", "-1"], "--check-frames must be >= 0 (0 = off), got -1"),
         (["--init", "missing.yaml"], "missing.yaml: calibration file not found"),

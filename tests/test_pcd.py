@@ -299,7 +299,15 @@ def test_bad_ascii_data_and_files_that_are_not_pcd_are_refused(tmp_path: Path) -
         load_points(path)
     lines = text.splitlines()
     path.write_text("\n".join([*lines[:-1], lines[-1] + " 7"]) + "\n")
-    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD data hold 1001 values in 200 lines, the header says 5"):
+    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD point 199 \(data line 200\) holds 6 values, the "
+                                        r"header says 5 per point"):
+        load_points(path)
+    # regression: one value short on the first line and one too many on the last still made 1000 values, and
+    # every point between them was read a column off
+    header_end = next(i for i, line in enumerate(lines) if line.startswith("DATA")) + 1
+    first = lines[header_end].rsplit(" ", 1)[0]
+    path.write_text("\n".join([*lines[:header_end], first, *lines[header_end + 1:-1], lines[-1] + " 7"]) + "\n")
+    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD point 0 \(data line 1\) holds 4 values"):
         load_points(path)
     path.write_text(text + "1 2 3 4 5\n")  # PCL reads the first POINTS lines and so do we
     np.testing.assert_array_equal(load_points(path), load_points(write_pcd(tmp_path / "same.pcd", _columns(), "ascii")))

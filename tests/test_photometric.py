@@ -92,6 +92,27 @@ def test_fused_colour_map_against_a_step_by_step_float64_oracle(monkeypatch):
         torch.testing.assert_close(out, expected, atol=1e-9, rtol=0)
 
 
+def test_noise_alone_is_gaussian_of_the_drawn_sigma(monkeypatch):
+    """With every other change off, the jitter adds i.i.d. Gaussian noise of σ = (u₉ + 1) / 2 · s · NOISE per
+    pixel and channel: on a mid-grey image (nothing clipped) the residual has that σ, no mean and no
+    correlation between neighbours, and it is the generator's next normal draws after the ten uniforms."""
+    for name in ("CONTRAST", "BRIGHTNESS", "GAMMA", "SATURATION", "WHITE_BALANCE", "BLUR_P"):
+        monkeypatch.setattr(photometric, name, 0.0)
+    image = torch.full((3, 120, 160), 0.5, dtype=torch.float64)
+    s = 1.5
+    for seed in range(3):
+        gen = torch.Generator().manual_seed(seed)
+        u = torch.rand(10, generator=gen, dtype=torch.float64) * 2 - 1
+        sigma = (u[9].item() + 1) / 2 * s * photometric.NOISE
+        expected = (image + sigma * torch.randn(image.shape, generator=gen, dtype=torch.float64)).clamp(0, 1)
+        residual = PhotometricJitter(s)(image, torch.Generator().manual_seed(seed)) - image
+        torch.testing.assert_close(residual + image, expected, atol=1e-12, rtol=0)
+        assert sigma > 0.01 and float(residual.std()) == pytest.approx(sigma, rel=0.02)  # 57.6k draws: ±0.3 %
+        assert abs(float(residual.mean())) < 4 * sigma / math.sqrt(residual.numel())
+        lag = float((residual[..., 1:] * residual[..., :-1]).mean()) / sigma**2
+        assert abs(lag) < 0.02  # neighbours independent: not a blurred or shared noise field
+
+
 def test_blur_against_opencv_on_each_channel(monkeypatch):
     """With the blur always drawn and every other change off, the jitter is a Gaussian blur of each channel."""
     for name in ("CONTRAST", "BRIGHTNESS", "GAMMA", "SATURATION", "WHITE_BALANCE", "NOISE"):

@@ -321,8 +321,8 @@ def test_project_points_matches_the_pinhole_model(kitti):
     ({"points": np.zeros((5, 2))}, "points"),
     ({"points": np.zeros((5, 4), np.int32)}, "points"),
     ({"points": np.zeros((2, 3, 5, 4))}, "points"),
-    ({"K": np.eye(4)}, "K"),
-    ({"T_cam_velo": np.eye(3)}, "T_cam_velo"),
+    ({"K": np.eye(4)}, "^K: "),  # anchored: "K / T_cam_velo: batch" would match "K" too
+    ({"T_cam_velo": np.eye(3)}, "^T_cam_velo: "),
     ({"image_size": (0, 10)}, "image_size"),
     ({"image_size": (8, 10, 3)}, "image_size"),
     ({"min_depth": 0.0}, "min_depth"),

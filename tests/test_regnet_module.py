@@ -246,6 +246,22 @@ def test_load_expert_errors(tmp_path):
     with pytest.raises(ValueError, match="other.ckpt: not a RegNet checkpoint"):
         RegNet.load_expert(tmp_path / "other.ckpt")
 
+    # regressions: torch's state-dict RuntimeError and the constructor's bare message named no file
+    model = RegNet(**SMALL)
+    hp, state = dict(model.hparams), model.state_dict()
+    cases = {
+        "missing.ckpt": ({**hp}, {k: v for k, v in state.items() if k != "rgb_mean"},
+                         r'missing.ckpt: its weights do not fit the network its hyperparameters describe '
+                         r'\(Missing key\(s\) in state_dict: "rgb_mean"'),
+        "width.ckpt": ({**hp, "width": 0.5}, state, r"width.ckpt: its weights do not fit .*size mismatch"),
+        "range.ckpt": ({**hp, "max_rotation_deg": -1.0}, state,
+                       r"range.ckpt: bad hyperparameters in the checkpoint \(max_rotation_deg must be"),
+    }
+    for name, (hparams, weights, message) in cases.items():
+        torch.save({"hyper_parameters": hparams, "state_dict": weights}, tmp_path / name)
+        with pytest.raises(ValueError, match=message):
+            RegNet.load_expert(tmp_path / name)
+
 
 class _WithSwappedImage(Dataset):
     """FakeCalibration items with ``image_swapped`` = the image of item ``(i + shift) mod n``."""
@@ -336,6 +352,24 @@ def test_freeze_rgb_trains_everything_but_the_rgb_stream(tmp_path):
     restored = RegNet.load_expert(tmp_path / "last.ckpt")
     assert restored.hparams.freeze_rgb is True and restored.hparams.rgb_weights == weights
     torch.testing.assert_close(restored.network.state_dict()["rgb.4.convs.2.weight"], after["rgb.4.convs.2.weight"])
+
+
+def test_rgb_lr_scale_steps_the_rgb_stream_by_its_own_learning_rate(tmp_path):
+    """Adam's first step moves every weight by about its group's lr (the update is lr · m̂ / √v̂ = ±lr), so
+    after one step the RGB stream's largest change is lr × rgb_lr_scale and the rest's is lr."""
+    with pytest.raises(ValueError, match="rgb_lr_scale must be a finite number > 0"):
+        RegNet(rgb_lr_scale=0.0, **SMALL)
+    torch.manual_seed(0)
+    model = RegNet(lr=1e-3, rgb_lr_scale=0.01, **SMALL)
+    start = {k: v.clone() for k, v in model.network.state_dict().items()}
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0).fit(model, datamodule=FakeDataModule("dual_quaternion"))
+    moved = {k: (v - start[k]).abs().max().item() for k, v in model.network.state_dict().items()}
+    rgb = max(v for k, v in moved.items() if k.startswith("rgb."))
+    rest = max(v for k, v in moved.items() if not k.startswith("rgb."))
+    # float32 weights of ~0.1 resolve a 1e-5 step to ~1e-8
+    assert rgb == pytest.approx(1e-5, rel=1e-2) and rest == pytest.approx(1e-3, rel=1e-2)
+    # the default keeps the single parameter group of the checkpoints written before the option
+    assert len(RegNet(**SMALL).configure_optimizers().param_groups) == 1
 
 
 def test_batch_norm_expert_round_trips_with_its_running_statistics_and_the_ema(tmp_path):

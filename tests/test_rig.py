@@ -135,6 +135,10 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"distortion": [0.1, "-0.2", 0, 0]}, "distortion must be a list of finite numbers"),
         ({"distortion": [0.1, float("nan"), 0, 0]}, "distortion must be a list of finite numbers"),
         ({"distortion": 0.1}, "distortion must be a list of finite numbers"),
+        # regressions: a 400-digit integer ended in NumPy's OverflowError traceback
+        ({"K": [[700, 0, 10**400], [0, 700, 180], [0, 0, 1]]}, "K: the integer 100000000000… \\(401 digits\\) is "
+                                                              "too large for a number"),
+        ({"distortion": [10**400, 0, 0, 0]}, "distortion must be a list of finite numbers"),
         ({"distortion_model": "plumb_bob"}, "distortion_model without distortion coefficients"),
         ({"T_cam_lidar": np.eye(4).tolist()}, "unknown key\\(s\\) 'T_cam_lidar'"),
         # a misspelt key is named with the one missing
@@ -148,6 +152,13 @@ def test_bad_calib_yaml(rig: Path, changes: dict, message: str | None) -> None:
         assert OwnRigFolder(rig).distortion.coefficients == tuple(changes["distortion"])
         return
     with pytest.raises(DataError, match=rf"{rig / 'calib.yaml'}: {message}"):
+        OwnRigFolder(rig)
+
+
+def test_regression_a_t_cam_velo_appended_to_calib_yaml_replaced_the_first(rig: Path) -> None:
+    calib = rig / "calib.yaml"
+    calib.write_text(calib.read_text() + "T_cam_velo: [[1, 0, 0, 0.1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
+    with pytest.raises(DataError, match=rf"{calib}: key 'T_cam_velo' appears more than once in one mapping"):
         OwnRigFolder(rig)
 
 

@@ -17,10 +17,12 @@ def keep_threads():
 
 
 def test_set_threads_sets_torch_threads_and_none_keeps_them(keep_threads):
-    set_threads(1)
-    assert torch.get_num_threads() == 1
-    set_threads(None)
-    assert torch.get_num_threads() == 1
+    # 3 is not torch's default on a 1- or 2-core runner: a None that reset the count to the default (or 1) shows
+    for threads in (3, 1):
+        set_threads(threads)
+        assert torch.get_num_threads() == threads
+        set_threads(None)
+        assert torch.get_num_threads() == threads
 
 
 @pytest.mark.parametrize("command", ["evaluate", "calibrate", "monitor", "experts"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -329,6 +330,20 @@ def test_bad_lidar_layout_files_name_the_file_and_the_problem(tmp_path, text, me
         generate(tmp_path / "o", drives=1, frames=1, seed=0, lidar=str(layout), progress=False)
     assert "mine.yaml" in str(err.value)
     assert not (tmp_path / "o").exists()
+
+
+def test_regression_a_manifest_that_is_not_a_mapping_or_says_complete_yes(kitti_out, tmp_path):
+    """`[]` as the manifest ended in AttributeError; `"complete": "yes"` was skipped as complete here while the
+    loader refused the drive and told the user to run this same command again."""
+    out = tmp_path / "o"
+    shutil.copytree(kitti_out, out)
+    manifest = out / DATE / f"{DATE}_drive_0001_sync" / MANIFEST
+    record = json.loads(manifest.read_text())
+    for text in ("[]", json.dumps({**record, "complete": "yes"})):
+        manifest.write_text(text)
+        with pytest.raises(ValueError, match=rf"{manifest}: not a manifest of `regnet synth` \(a mapping with "
+                                             r"complete: true or false\); delete the drive folder"):
+            generate(out, drives=2, frames=FRAMES, seed=0, progress=False)
 
 
 def test_manifests_from_before_the_lidar_option_are_hdl64e(kitti_out, tmp_path):
@@ -945,6 +960,11 @@ def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
          r"rolls the camera 179° about its optical axis .*180° is upside down"),
         (_write_calib(tmp_path / "sky.yaml", _euler_T(0, -75, (0.0, 0.0, 0.0))), "points the camera 75° up"),
         (_write_calib(tmp_path / "road.yaml", _euler_T(0, 80, (0.0, 0.0, 0.0))), "points the camera 80° down"),
+        # regression: written, then refused by regnet check and every loader
+        (_write_calib(tmp_path / "swapped.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)), size=(1800, 600),
+                      K=np.array([[1000.0, 0.0, 899.5], [0.0, 1000.0, 299.5], [0.0, 0.0, 1.0]])),
+         r"swapped\.yaml: K's principal point \(cx, cy\) = \(899.5, 299.5\) lies outside the 1800x600 \(height x "
+         r"width\) image that its image_size states: is the size given as width x height\?"),
         ("kitty", "rig: expected one of kitti, random or an own rig's calib.yaml, got 'kitty'"),
         (str(tmp_path), r"got '.*' \(the own-rig folder\? pass .*calib\.yaml\)"),
     )

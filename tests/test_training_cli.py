@@ -43,8 +43,23 @@ def test_lightning_fit_config_in_subprocess(tiny_synthetic_root, tmp_path):
     assert "config.yaml" in [a.path for a in client.list_artifacts(run.info.run_id)]
 
 
+def _record_start_steps(monkeypatch) -> list[int]:
+    """The global step every fit starts at: a resume that ignored --ckpt_path would start at 0, and a fresh
+    start can reach the same final step (and, seeded, the same weights)."""
+    starts: list[int] = []
+    original = RegNet.on_train_start
+
+    def on_train_start(self: RegNet) -> None:
+        starts.append(self.global_step)
+        original(self)
+
+    monkeypatch.setattr(RegNet, "on_train_start", on_train_start)
+    return starts
+
+
 def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_synthetic_root, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    starts = _record_start_steps(monkeypatch)
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path)]) == 0
     last = tmp_path / "ckpt" / "last.ckpt"
     model = RegNet.load_expert(last)
@@ -59,6 +74,7 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
                                     "--trainer.max_steps", "6")]) == 0
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
+    assert starts == [0, 4]
 
 
 @pytest.mark.parametrize("override,message", [
@@ -84,6 +100,18 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "ckpt").exists()
+
+
+def test_regression_a_fit_config_with_a_key_twice_trained_with_the_last(tiny_synthetic_root, tmp_path, monkeypatch,
+                                                                        capsys):
+    """jsonargparse keeps the last of two `model:` sections: a pasted block replaced the lr above it."""
+    monkeypatch.chdir(tmp_path)
+    extra = tmp_path / "extra.yaml"
+    extra.write_text("model:\n  lr: 1.0e-4\ntrainer:\n  max_steps: 2\nmodel:\n  lr: 1.0\n")
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, f"--config={extra}")]) == 2
+    err = capsys.readouterr().err
+    assert f"{extra}: key 'model' appears more than once in one mapping (lines 1 and 5)" in err
+    assert "Traceback" not in err and not (tmp_path / "ckpt").exists()
 
 
 def test_camera_ratio_is_a_monitor_only_with_swapped_images(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
@@ -201,13 +229,15 @@ def test_the_same_seed_trains_the_same_weights_with_a_data_worker_and_batchnorm(
 
 
 @pytest.mark.parametrize("ranks", [1, pytest.param(2, marks=pytest.mark.slow)])
-def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_one_regression(tmp_path, ranks):
+def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_one_regression(tmp_path, ranks,
+                                                                                             monkeypatch):
     """`--ckpt_path last` mid-epoch (last.ckpt is written at every validation) replayed the epoch's first batches,
     with a data worker those of epoch 0, so the resumed expert's weights differed from the uninterrupted one's
     (by 5e-4 after 7 smoke steps). 8 frames (per rank), batches of 2, validation every 3 steps: inside epoch 1."""
     from regnet_pl.data.synthetic import generate
 
     generate(tmp_path / "data", drives=2, frames=8 * ranks, seed=0, progress=False)
+    starts = _record_start_steps(monkeypatch)  # in-process fits only (ranks 1)
     ddp = ["--trainer.strategy=ddp", "--trainer.accelerator=cpu", f"--trainer.devices={ranks}"] if ranks > 1 else []
 
     def fit(name: str, steps: int, *extra: str) -> None:
@@ -227,4 +257,5 @@ def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_on
     a, b = (torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=False)
             for name in ("uninterrupted", "resumed"))
     assert a["global_step"] == b["global_step"] == 7
+    assert starts == ([0, 0, 3] if ranks == 1 else [])
     assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []

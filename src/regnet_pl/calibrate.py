@@ -66,7 +66,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pykitti.utils
 import torch
 import yaml
 from tqdm import tqdm
@@ -75,9 +74,9 @@ from regnet_pl import plots
 from regnet_pl.alignment import frame_scores
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.distortion import Distortion
-from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_path, check_rigid
+from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_path, check_rigid, load_yaml
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive
+from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive, read_calib
 from regnet_pl.data.rig import (
     RIG_CALIB,
     OwnRigFolder,
@@ -175,10 +174,7 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
     except (OSError, UnicodeDecodeError) as err:
         raise DataError(f"{where}: unreadable calibration file ({err})") from None
     if suffix in (".yaml", ".yml", ".json"):
-        try:
-            data = yaml.safe_load(text)  # YAML is a superset of JSON
-        except yaml.YAMLError as err:
-            raise DataError(f"{where}: not valid YAML/JSON ({err})") from None
+        data = load_yaml(path)  # YAML is a superset of JSON
         if isinstance(data, Mapping):
             if "T_cam_velo" not in data:
                 raise DataError(f"{where}: expected a key 'T_cam_velo' (a 4x4 matrix, LiDAR -> camera)")
@@ -192,11 +188,9 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
         except ValueError as err:
             raise DataError(f"{where}: expected 16 (or 12) numbers of a 4x4 matrix ({err})") from None
         return _matrix(values, where)
-    try:
-        keys = pykitti.utils.read_calib_file(str(path))
-    except (ValueError, OSError) as err:
-        raise DataError(f"{where}: malformed KITTI calibration file ({err})") from None
+    keys = read_calib(path, {})  # refuses a key given twice, as the data folder's own calibration does
     if "R" in keys and "T" in keys:
+        read_calib(path, {"R": 9, "T": 3})  # the sizes, with the file and the key named
         if not isinstance(source, KittiRawDrive):
             raise DataError(
                 f"{where}: a KITTI raw {VELO_TO_CAM} (R, T) needs a KITTI raw drive as --data "

@@ -36,6 +36,7 @@ Batched: a batch of B frames is padded once (points + valid mask) and moved to t
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import time
@@ -48,11 +49,11 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 import torch
-import yaml
 from torch import Tensor
 
 from regnet_pl.data.datamodule import network_size, scale_intrinsics
-from regnet_pl.data.frame import Frame
+from regnet_pl.data.files import load_yaml
+from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.geometry import check_representation, se3_inverse
 from regnet_pl.projection import densify, project_inverse_depth
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
@@ -107,6 +108,10 @@ class Preprocessing:
             # int(3.7) would quietly run with 3
             raise CascadeError(f"{where}: densify_kernel must be an odd integer, got {kernel!r}")
         crop = values.get("crop")
+        if crop is not None and (not isinstance(crop, Sequence) or isinstance(crop, str) or any(
+                isinstance(v, bool) or not isinstance(v, int | float) or not float(v).is_integer() for v in crop)):
+            # int(370.6) would quietly crop to 370
+            raise CascadeError(f"{where}: preprocessing crop must be [height, width] in whole pixels, got {crop!r}")
         try:
             crop = None if crop is None else (int(crop[0]), int(crop[1]))
             out = cls(crop, float(values["scale"]), int(values["densify_kernel"]), float(values["min_depth"]))
@@ -114,9 +119,10 @@ class Preprocessing:
             raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} ({err})") from None
         if crop is not None and (len(values["crop"]) != 2 or min(crop) < 1):
             raise CascadeError(f"{where}: preprocessing crop must be [height, width], got {values['crop']!r}")
-        if not (out.scale > 0 and out.min_depth > 0 and out.densify_kernel >= 1 and out.densify_kernel % 2):
-            raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} (needs scale > 0, min_depth > 0 "
-                               f"and an odd densify_kernel)")
+        if not (0 < out.scale < math.inf and 0 < out.min_depth < math.inf and out.densify_kernel >= 1
+                and out.densify_kernel % 2):
+            raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} (needs a finite scale > 0, a finite "
+                               f"min_depth > 0 and an odd densify_kernel)")
         return out
 
     def network_size(self, image_size: tuple[int, int]) -> tuple[int, int]:
@@ -312,9 +318,9 @@ class Cascade:
         if not path.is_file():
             raise CascadeError(f"{where}: cascade file not found")
         try:
-            data = yaml.safe_load(path.read_text())
-        except (yaml.YAMLError, UnicodeDecodeError) as err:
-            raise CascadeError(f"{where}: not valid YAML ({err})") from None
+            data = load_yaml(path)
+        except DataError as err:
+            raise CascadeError(str(err)) from None
         if not isinstance(data, Mapping) or "experts" not in data:
             raise CascadeError(f"{where}: a cascade file is a mapping with an 'experts' list")
         unknown = set(data) - _FILE_KEYS

@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
@@ -45,10 +45,7 @@ def _read_settings(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
         raise ValueError(f"{path}: demo settings not found" + (f" (extended by {chain[-1]})" if chain else ""))
     if path.resolve() in chain:
         raise ValueError(f"{path}: extends itself through {' → '.join(str(p) for p in chain)}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ValueError(f"{path}: not valid YAML ({err})") from None
+    data = load_yaml(path) or {}
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping of settings")
     base = data.pop("extends", None)
@@ -140,9 +137,9 @@ def _check_training_root(path: Path, data: dict[str, Any]) -> None:
     where = "CalibrationDataModule's default"
     for c in data["fit_configs"]:
         try:
-            config = yaml.safe_load(Path(c).read_text()) or {}
-        except yaml.YAMLError as err:
-            raise ValueError(f"{path}: fit_configs: {c}: not valid YAML ({err})") from None
+            config = load_yaml(c) or {}
+        except DataError as err:
+            raise ValueError(f"{path}: fit_configs: {err}") from None
         section = config.get("data") if isinstance(config, dict) else None
         if isinstance(section, dict) and "root" in section:
             root, where = section["root"], c

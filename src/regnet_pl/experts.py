@@ -29,7 +29,7 @@ import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_only
 
-from regnet_pl.data.files import atomic_write_text
+from regnet_pl.data.files import atomic_write_text, load_yaml
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import DEFAULT_TRACKING_URI
 
@@ -248,8 +248,9 @@ def _representation(configs: Sequence[Path]) -> str | None:
     """The model.representation the configs set (the last one wins, as in LightningCLI)."""
     value = None
     for c in configs:
-        data = yaml.safe_load(Path(c).read_text()) or {}
-        value = (data.get("model") or {}).get("representation", value)
+        data = load_yaml(c) or {}
+        model = data.get("model") if isinstance(data, dict) else None
+        value = model.get("representation", value) if isinstance(model, dict) else value
     return value
 
 

@@ -25,10 +25,10 @@ experts (one image input). Inputs ``image`` B×3×h×w float32 [0, 1] (as above)
 (intrinsics of the crop, pixels; scaled inside), ``T_init`` B×4×4 float64 → ``T`` (S+1)×B×4×4 float64:
 ``T[0] = T_init``, ``T[k]`` after stage k (as :class:`regnet_pl.cascade.CascadeResult.T`).
 
-Beside every program a ``<name>.json`` states its inputs, outputs, representation, range, f, input size,
-preprocessing, normalisation, the torch version, its SHA-256, and the largest difference between the file,
-loaded back, and the model it came from on random inputs. Files are written under a temporary name and
-renamed.
+Beside every program a ``<file>.json`` (e.g. ``stage5_1deg_0.1m.onnx.json``) states its inputs, outputs,
+representation, range, f, input size, preprocessing, normalisation, the torch version, its SHA-256, and the
+largest difference between the file, loaded back, and the model it came from on random inputs. Files are
+written under a temporary name and renamed.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import sys
 import time
 from collections import deque
@@ -598,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "(--warmup, default --window): nothing could ever be flagged; lower --window or --warmup")
     if args.inject_step is not None:
         frame = args.inject_step[0]
-        if frame != int(frame):
+        if not math.isfinite(frame) or frame != int(frame):  # int() of inf is an OverflowError, of NaN a bare one
             raise ValueError(f"--inject-step: FRAME must be a frame index, got {frame}")
         if int(frame) > indices[-1]:
             raise ValueError(f"--inject-step: frame {int(frame)} comes after the last selected frame, "

@@ -29,13 +29,12 @@ from typing import Any
 
 import lightning as L
 import torch
-import yaml
 from torch import Tensor, nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes, check_output_path
+from regnet_pl.data.files import atomic_write_bytes, check_output_path, load_yaml
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.training import quiet_lightning
 
@@ -126,7 +125,7 @@ def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
     for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"config not found: {path}")
-        content = yaml.safe_load(path.read_text()) or {}
+        content = load_yaml(path) or {}
         if not isinstance(content, Mapping):
             raise ValueError(f"{path}: expected a mapping of sections (model:, data:, …)")
         merged = _merge(merged, content)

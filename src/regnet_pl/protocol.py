@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from torch import Tensor
 from tqdm import tqdm
 
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.datamodule import resolve_drives
+from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError, FrameSource
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
@@ -53,10 +53,7 @@ def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[Fr
         path = Path(data[0])
         if not path.is_file():
             raise DataError(f"{path}: data config not found")
-        try:
-            config = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as err:
-            raise DataError(f"{path}: not valid YAML ({err})") from None
+        config = load_yaml(path) or {}
         section = config.get("data") if isinstance(config, dict) else None
         if not isinstance(section, dict):
             raise DataError(f"{path}: a data config needs a 'data' mapping (root, test or split)")

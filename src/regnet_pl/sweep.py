@@ -44,7 +44,6 @@ import mlflow
 import optuna
 import sqlalchemy.exc
 import torch
-import yaml
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
 from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher
@@ -55,6 +54,7 @@ from optuna.trial import FrozenTrial, TrialState
 from optuna_integration import PyTorchLightningPruningCallback
 
 from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.data.files import load_yaml
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
@@ -272,14 +272,10 @@ class Sweep:
 def load_sweep(path: str | os.PathLike[str]) -> Sweep:
     """Read and validate a sweep file; every problem is a ``ValueError`` naming the file and key."""
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-        raw = yaml.safe_load(text)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"sweep file not found: {path}") from None
-    except yaml.YAMLError as err:
-        raise ValueError(f"{path}: not valid YAML ({err})") from None
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"sweep file not found: {path}")
+    raw = load_yaml(path)  # a DataError (ValueError) naming the file
+    text = Path(path).read_text(encoding="utf-8")
     if not isinstance(raw, Mapping):
         raise ValueError(f"{path}: a sweep file is a mapping with keys {', '.join(TOP_KEYS)}")
     for key in raw:

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 
 from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.data.files import load_yaml
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
 from regnet_pl.tracking import DEFAULT_TRACKING_URI
@@ -139,11 +141,27 @@ def trainer_defaults() -> dict[str, Any]:
     }
 
 
+def _config_files(argv: Sequence[str]) -> list[str]:
+    """The existing files given to ``--config`` / ``-c`` in ``argv`` (jsonargparse reports the others)."""
+    found = []
+    for i, arg in enumerate(argv):
+        value = arg.split("=", 1)[1] if arg.startswith("--config=") else None
+        if arg in ("--config", "-c") and i + 1 < len(argv):
+            value = argv[i + 1]
+        if value is not None and os.path.isfile(value):
+            found.append(value)
+    return found
+
+
 def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
     """Run LightningCLI on ``argv`` (e.g. ``["fit", "--config", "conf/synthetic.yaml"]``).
 
     ``kwargs`` go to LightningCLI (e.g. ``run=False`` to build model, data and trainer without running).
+    A ``--config`` file that is not UTF-8 or repeats a key is a DataError naming it: jsonargparse would keep
+    the last of two ``lr:`` lines without a word.
     """
+    for path in _config_files(argv):
+        load_yaml(path)
     with quiet_lightning():
         # LightningCLI warns when `args` differ from sys.argv; callers such as `regnet sweep` mean it
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")

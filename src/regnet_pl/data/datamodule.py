@@ -403,6 +403,9 @@ class CalibrationDataModule(L.LightningDataModule):
             raise ValueError(f"data.crop must be [height, width] of positive ints, got {crop!r}")
         if normalization_samples < 1:
             raise ValueError(f"data.normalization_samples must be >= 1, got {normalization_samples!r}")
+        if not 0 <= seed < 2**63:
+            # numpy's SeedSequence refuses a negative seed only after the frames are loaded, naming no key
+            raise ValueError(f"data.seed must be in [0, 2**63), got {seed!r}")
         PhotometricJitter(photometric)  # refuses a strength out of range before anything is loaded
         _check_placeholders("data.val_perturbations", val_perturbations)
         _check_placeholders("data.test_perturbations", test_perturbations)

@@ -16,6 +16,7 @@ black where no source pixel falls), so K, the projection and a written calibrati
 
 from __future__ import annotations
 
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -42,7 +43,8 @@ class Distortion:
         if not isinstance(model, str) or model not in MODELS:
             raise DataError(f"{where}: distortion_model must be one of {', '.join(MODELS)}, got {model!r}")
         ok = isinstance(coefficients, list | tuple) and all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in coefficients)
+            isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= sys.float_info.max  # no OverflowError
+            for v in coefficients)
         if not ok or not np.isfinite(np.asarray(coefficients, dtype=np.float64)).all():
             raise DataError(f"{where}: distortion must be a list of finite numbers, got {coefficients!r}")
         if len(coefficients) not in MODELS[model]:

@@ -1,4 +1,4 @@
-"""Reading and writing the files every source shares: RGB images, LiDAR point files, atomic text writes.
+"""Reading and writing the files every source shares: RGB images, LiDAR point files, YAML, atomic text writes.
 
 Every reader raises :class:`~regnet_pl.data.frame.DataError` naming the file and the fault, so a bad
 file never surfaces as a numpy or PIL traceback.
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pykitti.utils
+import yaml
 from PIL import Image, UnidentifiedImageError
 
 from regnet_pl.data.frame import DataError
@@ -120,17 +121,26 @@ def load_points(path: Path) -> np.ndarray:
 _MAX_RANGE_M = 1e4
 # A few stray values are a sensor's glitches; more than this share is the wrong layout.
 _LAYOUT_FRACTION = 0.01
+# No LiDAR's typical return is this far: the KITTI sample's median point is 4.8 m away, in centimetres 481 m.
+_MAX_MEDIAN_RANGE_M = 200.0
+_MEDIAN_STRIDE = 97  # ~1.2k of a 120k-point scan: a median within a few % at ~30 µs per load
 
 
 def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
     """Refuse a scan whose numbers cannot be x, y, z (metres) and, in a .bin, a reflectance >= 0: float64 values,
-    N×3 floats or millimetres pass the size checks and would calibrate to nonsense."""
+    N×3 floats, millimetres or centimetres pass the size checks and would calibrate to nonsense."""
     # every scan is read for every training sample: two whole-array reductions decide for nearly all of them
     if points.min() < -_MAX_RANGE_M or points.max() > _MAX_RANGE_M:
         far = float(np.mean(np.abs(points[:, :3]).max(axis=1) > _MAX_RANGE_M))
         if far > _LAYOUT_FRACTION:
             raise DataError(f"{path}: {100 * far:.0f} % of the points lie beyond {_MAX_RANGE_M:g} m; expected "
                             "float32 metres (is it float64, or millimetres?)")
+    sample = points[::_MEDIAN_STRIDE, :3]
+    median = float(np.nanmedian(np.linalg.norm(sample, axis=1))) if np.isfinite(sample).any() else 0.0
+    if median > _MAX_MEDIAN_RANGE_M:
+        # passes the 10 km test above, and the translation would come out 100× too large
+        raise DataError(f"{path}: the median point lies {median:.0f} m from the LiDAR; expected metres (is the scan in "
+                        f"centimetres?)")
     if reflectance and points[:, 3].min() < 0 and (negative := float(np.mean(points[:, 3] < 0))) > _LAYOUT_FRACTION:
         raise DataError(f"{path}: {100 * negative:.0f} % of the points have a negative reflectance; a KITTI .bin "
                         "holds float32 x, y, z, reflectance >= 0 per point (is it N×3, or float64?)")
@@ -243,6 +253,53 @@ def list_by_stem(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
     return files
 
 
+class _RepeatedKey(Exception):
+    pass
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key that a mapping repeats (PyYAML keeps the last one: an appended
+    ``T_cam_velo`` block would silently replace the calibration above it)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[object, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # `<<: *base` keys may be overridden: that is what merging is for
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.get(key)
+            except TypeError:
+                continue  # an unhashable key: the base class says so
+            line = key_node.start_mark.line + 1
+            if first is not None:
+                where = f"line {line}" if first == line else f"lines {first} and {line}"
+                raise _RepeatedKey(f"key {key!r} appears more than once in one mapping ({where})")
+            seen[key] = line
+        return super().construct_mapping(node, deep)
+
+
+def load_yaml(path: Path | str) -> object:
+    """The YAML (or JSON) document in ``path``; a DataError naming the file when it cannot be read, is not
+    UTF-8, is not valid YAML or repeats a key in a mapping. An empty file is ``None``."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise DataError(f"{path}: cannot read ({err.strerror or err})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); "
+                        f"save it as UTF-8") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except _RepeatedKey as err:
+        raise DataError(f"{path}: {err}") from None
+    except yaml.YAMLError as err:
+        raise DataError(f"{path}: not valid YAML ({err})") from None
+
+
 def atomic_write_text(path: Path, text: str) -> Path:
     """Write ``text`` to ``path`` via a temporary file in the same folder and a rename: never half-written."""
     return atomic_write_bytes(path, text.encode())
@@ -321,6 +378,12 @@ def check_numbers(value: object, where: str) -> None:
             # YAML 1.1 (PyYAML) takes a float only with a dot and a signed exponent
             hint = f"; YAML reads {value} as text: write it as {yaml_float(float(value))}"
         raise DataError(f"{where}: expected numbers, got {value!r} ({type(value).__name__}){hint}")
+    elif isinstance(value, int) and not -_LARGEST_FLOAT <= value <= _LARGEST_FLOAT:
+        # NumPy's float conversion would raise a bare OverflowError
+        raise DataError(f"{where}: the integer {str(value)[:12]}… ({len(str(value))} digits) is too large for a number")
+
+
+_LARGEST_FLOAT = int(np.finfo(np.float64).max)
 
 
 _SCIENTIFIC = re.compile(r"[-+]?\d*\.?\d+[eE][-+]?\d+")

@@ -219,6 +219,10 @@ class KittiRawDrive(PairedFrames):
         match = RAW_DRIVE_PATTERN.match(folder.name)
         if match is None:
             raise DataError(f"{folder}: not a KITTI raw drive folder (<date>_drive_<drive>_sync)")
+        if folder.parent.name != match.group(1):
+            # the constructor rebuilds the path from root, date and drive: it would read another folder's frames
+            raise DataError(f"{folder}: a KITTI raw drive folder must sit in its date folder {match.group(1)}/, "
+                            f"beside calib_cam_to_cam.txt and calib_velo_to_cam.txt; it sits in {folder.parent}")
         return cls(folder.parent.parent, match.group(1), match.group(2), **kwargs)
 
     def velo_to_cam_from_rectified(self, T_cam_velo: np.ndarray) -> np.ndarray:

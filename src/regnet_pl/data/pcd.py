@@ -202,10 +202,14 @@ def _ascii_columns(path: Path, data: bytes, header: PcdHeader, wanted: list[str]
     if len(lines) < header.points:
         raise DataError(f"{path}: ascii PCD data hold {len(lines)} lines, the header says {header.points} points; "
                         "the file is truncated or its header wrong")
-    tokens = b" ".join(lines[:header.points]).split()
-    if len(tokens) != header.points * per_point:
-        raise DataError(f"{path}: ascii PCD data hold {len(tokens)} values in {header.points} lines, the header "
-                        f"says {per_point} per point ({header.points * per_point})")
+    lines = lines[:header.points]
+    # per line, not in total: a line short of a value and another with one too many would shift every point
+    # between them by a column
+    bad = next((i for i, line in enumerate(lines) if len(line.split()) != per_point), None)
+    if bad is not None:
+        raise DataError(f"{path}: ascii PCD point {bad} (data line {bad + 1}) holds {len(lines[bad].split())} values, "
+                        f"the header says {per_point} per point")
+    tokens = b" ".join(lines).split()
     try:
         table = np.array(tokens, dtype=np.float64).reshape(header.points, per_point)
     except ValueError as err:

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import yaml
 from tqdm import tqdm
 
 from regnet_pl.data.distortion import MODELS, Distortion, Undistorter
@@ -40,6 +39,7 @@ from regnet_pl.data.files import (
     check_rigid,
     frame_files,
     list_by_stem,
+    load_yaml,
     pair_by_stem,
     yaml_float,
 )
@@ -86,10 +86,7 @@ def read_rig_calib(path: Path | str) -> RigCalibration:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: missing calibration file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: not valid YAML ({err})") from err
+    data = load_yaml(path)
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
     unknown = sorted(str(k) for k in data if k not in RIG_CALIB_KEYS + RIG_DISTORTION_KEYS)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import yaml
+from regnet_pl.data.files import load_yaml
 
 SPLITS = ("train", "val", "test")
 _DATE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
@@ -25,10 +25,7 @@ _DRIVE = re.compile(r"^\w+$")
 
 def _read(path: Path | str) -> dict:
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ValueError(f"{path}: cannot read split file ({err})") from err
+    data = load_yaml(path)
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a mapping with keys root, {', '.join(SPLITS)}")
     unknown = set(data) - {"root", *SPLITS}

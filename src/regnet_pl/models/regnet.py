@@ -77,6 +77,9 @@ class RegNet(L.LightningModule):
     width, depth_width: channel multipliers (1.0 / 0.5 = the paper's network; smaller for CPU runs).
     init: weight initialisation, ``"kaiming"``, ``"xavier"`` or ``"caffe_xavier"`` (see :mod:`regnet_pl.models.nin`).
     lr, betas, eps: Adam settings (paper: 1e-5, (0.9, 0.999), 1e-8, fixed learning rate).
+    rgb_lr_scale: the RGB stream trains at ``lr × rgb_lr_scale``, everything else at ``lr`` (1 = the paper, one
+        optimizer group): a smaller step for a stream started from ``rgb_weights``. From scratch at the demo's
+        lr 1e-3, 0.1 slows the death of the stream's ReLUs but does not stop it (conf/rgb_lr.yaml).
     rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
         :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = ``init`` only.
         Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
@@ -101,6 +104,7 @@ class RegNet(L.LightningModule):
         width: float = 1.0,
         depth_width: float = 0.5,
         lr: float = 1e-5,
+        rgb_lr_scale: float = 1.0,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
         rgb_weights: str | None = None,
@@ -123,6 +127,7 @@ class RegNet(L.LightningModule):
         _check_positive("width", width)
         _check_positive("depth_width", depth_width)
         _check_positive("lr", lr)
+        _check_positive("rgb_lr_scale", rgb_lr_scale)
         _check_positive("eps", eps)
         if len(betas) != 2 or not all(isinstance(b, int | float) and 0.0 <= b < 1.0 for b in betas):
             raise ValueError(f"betas must be two numbers in [0, 1), got {betas!r}")
@@ -285,6 +290,12 @@ class RegNet(L.LightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer:
         hp = self.hparams
         trained = [p for p in self.parameters() if p.requires_grad]  # freeze_rgb leaves the RGB stream out
+        scale = hp.get("rgb_lr_scale", 1.0)
+        if scale != 1.0 and not hp.freeze_rgb:
+            # one group otherwise: the optimizer state of a last.ckpt written before this option still loads
+            rgb = {id(p) for p in self.network.rgb.parameters()}
+            trained = [{"params": [p for p in trained if id(p) not in rgb]},
+                       {"params": list(self.network.rgb.parameters()), "lr": hp.lr * scale}]
         return torch.optim.Adam(trained, lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
 
     def on_train_start(self) -> None:
@@ -340,8 +351,17 @@ class RegNet(L.LightningModule):
         names = inspect.signature(cls.__init__).parameters
         # the weights come from the checkpoint: neither the rgb_weights file nor freezing applies to loading
         provenance = ("rgb_weights", "freeze_rgb")
-        model = cls(**{k: v for k, v in saved.items() if k in names and k not in provenance})
-        model.load_state_dict(checkpoint["state_dict"])
+        try:
+            model = cls(**{k: v for k, v in saved.items() if k in names and k not in provenance})
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path}: bad hyperparameters in the checkpoint ({err})") from None
+        try:
+            model.load_state_dict(checkpoint["state_dict"])
+        except RuntimeError as err:
+            # torch lists every missing or mis-shaped tensor: the first lines say enough
+            detail = " ".join(str(err).split("\n", 3)[1:3]).strip()
+            raise ValueError(f"{path}: its weights do not fit the network its hyperparameters describe ({detail})"
+                             ) from None
         for key in provenance:
             model.hparams[key] = saved.get(key, model.hparams[key])
         return model.eval()

@@ -11,8 +11,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import yaml
-
+from regnet_pl.data.files import load_yaml
 from regnet_pl.data.rig import read_rig_calib
 from regnet_pl.data.synthetic.drive import RIGS, is_rig_file
 from regnet_pl.data.synthetic.lidar import LIDARS
@@ -63,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--traffic",
         choices=TRAFFIC,
-        help="light: cars only, 18-90 m apart (default); heavy: denser, a third of the vehicles lorries and buses "
+        help="light: cars only, 18-90 m apart (default); heavy: denser, 30 %% of the vehicles lorries and buses "
         "(parked lorries too) and always one 7-23 m ahead, so that the LiDAR's rings meet tall sides close by",
     )
     p.add_argument(
@@ -94,10 +93,7 @@ def load_preset(name: str) -> dict:
             f"preset {name!r} not found (looked at {', '.join(map(str, candidates))}); "
             f"known presets: {', '.join(known) or 'none'}"
         )
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ValueError(f"{path}: not valid YAML ({err})") from err
+    data = load_yaml(path) or {}
     if not isinstance(data, dict):
         raise ValueError(f"{path}: a preset must be a mapping of options, got {type(data).__name__}")
     for key, value in data.items():

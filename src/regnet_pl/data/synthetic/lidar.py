@@ -21,8 +21,8 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from regnet_pl.data.files import load_yaml
 from regnet_pl.data.synthetic.raycast import MISS, RayGrid, cast, spherical_bounds
 from regnet_pl.data.synthetic.scene import Mat, Primitives, Street
 from regnet_pl.data.synthetic.surface import surfaces
@@ -112,10 +112,7 @@ def load_lidar(path: Path | str) -> LidarModel:
     """A LiDAR from a YAML file: ``elevations_deg`` (list, degrees, top beam first) and, optionally,
     ``azimuth_steps`` (default 2240) and ``min_range_m`` (default 2.0); a ValueError naming the file otherwise."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ValueError(f"{path}: cannot read a LiDAR layout ({err})") from err
+    data = load_yaml(path)
     if not isinstance(data, dict) or "elevations_deg" not in data:
         raise ValueError(f"{path}: a LiDAR layout is a mapping with elevations_deg (and optionally azimuth_steps)")
     unknown = set(data) - {"elevations_deg", "azimuth_steps", "min_range_m"}

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from regnet_pl.data.files import check_principal_point
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import read_rig_calib
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M
@@ -259,6 +260,8 @@ def file_rig(path: Path | str, lidar_height_m: float | None = None) -> Rig:
     file is not rendered: the images are those of the pinhole camera K that undistortion gives.
     """
     calibration = read_rig_calib(path)
+    # what regnet check and the loaders refuse in the drive afterwards (a size given as width x height)
+    check_principal_point(calibration.K, calibration.image_size, str(path), "its image_size")
     T_imu_velo = np.linalg.inv(kitti_rig().T_velo_imu)
     if lidar_height_m is not None:
         check_lidar_height(lidar_height_m)

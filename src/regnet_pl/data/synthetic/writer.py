@@ -227,6 +227,10 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
             raise ValueError(
                 f"{manifest}: unreadable manifest ({err}); delete the drive folder to regenerate it"
             ) from err
+        if not isinstance(have, dict) or have.get("complete") not in (True, False):
+            # the loader reads only `complete: true`; any other value would be skipped here and refused there
+            raise ValueError(f"{manifest}: not a manifest of `regnet synth` (a mapping with complete: true or "
+                             f"false); delete the drive folder to regenerate it")
         want = _manifest(spec, date, complete=False)
         # manifests from before the LiDAR and the traffic could be chosen
         have.setdefault("lidar", HDL64E.record())
@@ -241,7 +245,7 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
                 f"{folder}: already holds another synthetic drive: {', '.join(diff)}; "
                 "delete it or choose another --out"
             )
-        if have.get("complete"):
+        if have["complete"]:
             return folder, True
     elif folder.exists() and any(folder.iterdir()):
         raise ValueError(
@@ -250,7 +254,7 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
         )
     for name, text in _calibration_files(spec).items():
         path = date_dir / name
-        if path.is_file() and path.read_text() != text:
+        if path.is_file() and path.read_bytes() != text.encode():  # bytes: a non-UTF-8 file differs too
             raise ValueError(
                 f"{path}: exists with a different calibration than this drive's rig ({spec.rig}); "
                 "choose another --out (or --date)"
