@@ -152,6 +152,28 @@ def test_round_trip_at_range_edges_batched(rep, max_rot, max_t):
         torch.testing.assert_close(y.reshape(-1, 6), corners, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("pitch", [math.pi / 2, -math.pi / 2])
+def test_regression_matrix_to_euler_at_gimbal_lock_reproduces_the_rotation(pitch):
+    """At exactly ±90° pitch roll and yaw were read from rounding noise: R came back off by 0.26 (ranges up to
+    90° are allowed). Only roll ∓ yaw is defined there; the angles must give back R, and scipy's R."""
+    e = torch.tensor([[0.4, pitch, -0.7], [-2.5, pitch, 3.0]], dtype=torch.float64)
+    R = g.euler_to_matrix(e)
+    back = g.matrix_to_euler(R)
+    torch.testing.assert_close(g.euler_to_matrix(back), R, atol=1e-12, rtol=0)
+    torch.testing.assert_close(back[:, 1], e[:, 1], atol=1e-12, rtol=0)
+    oracle = Rotation.from_euler("xyz", back.numpy()).as_matrix()
+    np.testing.assert_allclose(oracle, R.numpy(), atol=1e-12)
+
+
+@given(st.lists(st.floats(-math.pi, math.pi), min_size=3, max_size=3), st.floats(-1e-6, 1e-6))
+@settings(max_examples=200, deadline=None)
+def test_matrix_to_euler_near_gimbal_lock_stays_a_round_trip(angles, offset):
+    roll, _, yaw = angles
+    e = torch.tensor([roll, math.copysign(math.pi / 2, offset or 1.0) - offset, yaw], dtype=torch.float64)
+    R = g.euler_to_matrix(e)
+    torch.testing.assert_close(g.euler_to_matrix(g.matrix_to_euler(R)), R, atol=1e-9, rtol=0)
+
+
 def test_euler_range_targets_are_the_papers_normalisation_and_ignore_f():
     """Sec. III-A: "The decalibration values are normalized to the range [-1, 1]"; f multiplies p only."""
     T = g.params_to_se3(torch.tensor([math.radians(5.0), 0.0, math.radians(-10.0), 0.75, 0.0, -1.5],

@@ -164,10 +164,19 @@ def euler_to_matrix(rpy: Tensor) -> Tensor:
 
 
 def matrix_to_euler(R: Tensor) -> Tensor:
-    """Inverse of :func:`euler_to_matrix`; pitch in [-π/2, π/2]."""
-    roll = torch.atan2(R[..., 2, 1], R[..., 2, 2])
-    pitch = torch.asin((-R[..., 2, 0]).clamp(-1.0, 1.0))
-    yaw = torch.atan2(R[..., 1, 0], R[..., 0, 0])
+    """Inverse of :func:`euler_to_matrix`; pitch in [-π/2, π/2].
+
+    Roll comes from ``Rz(yaw)ᵀ·R = Ry(pitch)·Rx(roll)``, not from R's last row: near ±90° pitch (gimbal lock)
+    yaw is ill-defined, and roll then takes up whatever yaw missed, so the angles always give R back (reading
+    both from entries that are rounding noise left R off by 0.26 at exactly 90°). At the lock yaw is 0.
+    """
+    cos_pitch = torch.hypot(R[..., 0, 0], R[..., 1, 0])
+    pitch = torch.atan2(-R[..., 2, 0], cos_pitch)  # better conditioned than asin near ±90°
+    locked = cos_pitch < 16 * torch.finfo(R.dtype).eps
+    yaw = torch.where(locked, torch.zeros_like(pitch), torch.atan2(R[..., 1, 0], R[..., 0, 0]))
+    cy, sy = torch.cos(yaw), torch.sin(yaw)
+    # row 1 of Rz(yaw)ᵀ·R is (0, cos roll, -sin roll)
+    roll = torch.atan2(sy * R[..., 0, 2] - cy * R[..., 1, 2], cy * R[..., 1, 1] - sy * R[..., 0, 1])
     return torch.stack((roll, pitch, yaw), dim=-1)
 
 

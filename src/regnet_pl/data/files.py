@@ -6,6 +6,7 @@ file never surfaces as a numpy or PIL traceback.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tempfile
@@ -136,7 +137,11 @@ def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
             raise DataError(f"{path}: {100 * far:.0f} % of the points lie beyond {_MAX_RANGE_M:g} m; expected "
                             "float32 metres (is it float64, or millimetres?)")
     sample = points[::_MEDIAN_STRIDE, :3]
-    median = float(np.nanmedian(np.linalg.norm(sample, axis=1))) if np.isfinite(sample).any() else 0.0
+    squared = np.einsum("ij,ij->i", sample, sample)
+    median = np.median(squared)
+    if median != median and np.isfinite(squared).any():  # NaN points: nanmedian only then (3× slower)
+        median = np.nanmedian(squared)
+    median = math.sqrt(median) if median == median else 0.0
     if median > _MAX_MEDIAN_RANGE_M:
         # passes the 10 km test above, and the translation would come out 100× too large
         raise DataError(f"{path}: the median point lies {median:.0f} m from the LiDAR; expected metres (is the scan in "

@@ -9,9 +9,10 @@ Calibration convention (both layouts). ``P`` is the 3×4 rectified projection of
   ``x = P_rect_0i · R_rect_00 · [R|T] · X_velo``;
 * odometry: ``X = Tr`` (calib.txt), i.e. ``x = P_i · Tr · X_velo``.
 
-pykitti's ``T_cam2_velo`` keeps only the x component of ``t`` (``P[0, 3] / P[0, 0]``); KITTI's colour
-cameras also have small y/z offsets in P (2011_09_26, camera 2: −0.4 mm and +2.7 mm), which this
-module keeps, so projecting with (K, T_cam_velo) reproduces the devkit pixel for pixel.
+pykitti's ``T_cam2_velo`` takes ``t = (P[0, 3] / P[0, 0], 0, 0)``: it drops the y and z offsets of KITTI's
+colour cameras (2011_09_26, camera 2: −0.4 mm and +2.7 mm) and the ``−c_x t_z / f_x`` part of x (−2.3 mm).
+This module uses the whole ``K⁻¹ P[:, 3]``, so projecting with (K, T_cam_velo) reproduces the devkit pixel for
+pixel.
 
 pykitti.raw's constructor needs ``oxts/`` and ``calib_imu_to_velo.txt``, which many real recordings
 lack, so this module calls pykitti's file readers directly and needs only the camera and LiDAR
