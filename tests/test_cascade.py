@@ -381,6 +381,11 @@ def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, mo
      "min_depth: 1.0}}]\n", r"preprocessing crop must be \[height, width\] in whole pixels, got \[64.6, 200\]"),
     ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 3, "
      "min_depth: .inf}}]\n", r"needs a finite scale > 0, a finite min_depth > 0"),
+    # regressions: a bad date and a 400-digit crop raised bare ValueError / OverflowError naming no file
+    ("experts: [e1.ckpt]\ncreated: 2024-02-30\n", r"^c.yaml: not valid YAML \(day is out of range for month\)$"),
+    ("experts: [{checkpoint: nodm.ckpt, preprocessing: {crop: [64, 200], scale: 1%s, densify_kernel: 3, "
+     "min_depth: 1.0}}]\n" % ("0" * 400), r"experts\[0\] preprocessing: bad preprocessing .*\(int too large to convert "
+                                          r"to float\)$"),
     ("experts: [e1.ckpt]\nexperts: [nodm.ckpt]\n", r"c.yaml: key 'experts' appears more than once in one mapping "
                                                    r"\(lines 1 and 2\)$"),
     ("experts: [{checkpoint: e1.ckpt, preprocessing: {crop: [64, 200], scale: 0.5, densify_kernel: 5, "

@@ -359,6 +359,8 @@ def test_rgb_lr_scale_steps_the_rgb_stream_by_its_own_learning_rate(tmp_path):
     after one step the RGB stream's largest change is lr × rgb_lr_scale and the rest's is lr."""
     with pytest.raises(ValueError, match="rgb_lr_scale must be a finite number > 0"):
         RegNet(rgb_lr_scale=0.0, **SMALL)
+    with pytest.raises(ValueError, match="rgb_lr_scale=0.1 with freeze_rgb: a frozen RGB stream has no learning"):
+        RegNet(rgb_lr_scale=0.1, freeze_rgb=True, rgb_weights=tmp_path / "rgb.pt", **SMALL)
     torch.manual_seed(0)
     model = RegNet(lr=1e-3, rgb_lr_scale=0.01, **SMALL)
     start = {k: v.clone() for k, v in model.network.state_dict().items()}

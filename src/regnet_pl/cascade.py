@@ -79,6 +79,14 @@ class PhiPredictor(Protocol):
         ...
 
 
+def _whole(value: object) -> bool:
+    """An int, or a float with no fraction (3.0 from a JSON writer); not a bool. float() of a 400-digit int
+    would overflow."""
+    if isinstance(value, float):
+        return value.is_integer()
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 @dataclass(frozen=True)
 class Preprocessing:
     """How an expert's inputs were made in training (the DataModule's settings).
@@ -104,18 +112,18 @@ class Preprocessing:
         if unknown:
             raise CascadeError(f"{where}: unknown key(s) {unknown}; expected {', '.join(_PREPROCESSING_KEYS)}")
         kernel = values["densify_kernel"]
-        if isinstance(kernel, bool) or not isinstance(kernel, int | float) or not float(kernel).is_integer():
+        if not _whole(kernel):
             # int(3.7) would quietly run with 3
             raise CascadeError(f"{where}: densify_kernel must be an odd integer, got {kernel!r}")
         crop = values.get("crop")
-        if crop is not None and (not isinstance(crop, Sequence) or isinstance(crop, str) or any(
-                isinstance(v, bool) or not isinstance(v, int | float) or not float(v).is_integer() for v in crop)):
+        if crop is not None and (not isinstance(crop, Sequence) or isinstance(crop, str)
+                                 or not all(_whole(v) for v in crop)):
             # int(370.6) would quietly crop to 370
             raise CascadeError(f"{where}: preprocessing crop must be [height, width] in whole pixels, got {crop!r}")
         try:
             crop = None if crop is None else (int(crop[0]), int(crop[1]))
             out = cls(crop, float(values["scale"]), int(values["densify_kernel"]), float(values["min_depth"]))
-        except (TypeError, ValueError, IndexError) as err:
+        except (TypeError, ValueError, OverflowError, IndexError) as err:
             raise CascadeError(f"{where}: bad preprocessing {dict(values)!r} ({err})") from None
         if crop is not None and (len(values["crop"]) != 2 or min(crop) < 1):
             raise CascadeError(f"{where}: preprocessing crop must be [height, width], got {values['crop']!r}")

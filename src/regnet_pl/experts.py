@@ -153,8 +153,8 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     """One LightningCLI fit of expert ``name``; → its best checkpoint (``last.ckpt`` if none was ranked).
 
     ``init_from``: a checkpoint whose network weights the fit starts from (:class:`InitFromCheckpoint`).
-    ``<out_dir>/<name>/fit.json`` records the fit's arguments, config contents and MLflow run, and whether
-    it finished. ``resume``: a fit that finished with the same arguments and configs is not repeated, an
+    ``<out_dir>/<name>/fit.json`` records the fit's arguments, the SHA-256 of its configs, its MLflow run and
+    whether it finished. ``resume``: a fit that finished with the same arguments and configs is not repeated, an
     interrupted one goes on from its ``last.ckpt`` in its own MLflow run (moved under ``parent_run_id``), and
     one started otherwise is refused (ValueError naming what differs). ``label``: e.g. "(2/5)", for messages.
     """

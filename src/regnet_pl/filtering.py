@@ -48,8 +48,8 @@ def median_se3(T: Tensor) -> Tensor:
     """Per-parameter median of ``...×F×4×4`` transforms (Euler angles + translation) → ``...×4×4``.
 
     Valid for transforms within ±90° of pitch and away from ±180° of roll or yaw, where an angle wraps (use
-    it on decalibrations, not on raw T_cam_velo: yaw 179.5° ± 1° gives a median 0.9° off). For an even F the
-    two middle values are averaged.
+    it on decalibrations, not on raw T_cam_velo: yaws 178.5°, 179.5°, 180.5° give a median 1° off). For an even
+    F the two middle values are averaged, which across the wrap is meaningless (178.5° and 180.5° give −0.5°).
     """
     params = se3_to_params(T.double())
     return params_to_se3(torch.quantile(params, 0.5, dim=-2))

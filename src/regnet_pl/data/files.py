@@ -124,24 +124,22 @@ _MAX_RANGE_M = 1e4
 _LAYOUT_FRACTION = 0.01
 # No LiDAR's typical return is this far: the KITTI sample's median point is 4.8 m away, in centimetres 481 m.
 _MAX_MEDIAN_RANGE_M = 200.0
-_MEDIAN_STRIDE = 97  # ~1.2k of a 120k-point scan: a median within a few % at ~30 µs per load
+_MEDIAN_SAMPLE = 1000  # points the median is taken over: within a few % at ~40 µs per load
 
 
 def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
     """Refuse a scan whose numbers cannot be x, y, z (metres) and, in a .bin, a reflectance >= 0: float64 values,
-    N×3 floats, millimetres or centimetres pass the size checks and would calibrate to nonsense."""
+    N×3 floats, millimetres or centimetres pass the size checks and would calibrate to nonsense. ``points``
+    are finite (load_points drops the others first)."""
     # every scan is read for every training sample: two whole-array reductions decide for nearly all of them
     if points.min() < -_MAX_RANGE_M or points.max() > _MAX_RANGE_M:
         far = float(np.mean(np.abs(points[:, :3]).max(axis=1) > _MAX_RANGE_M))
         if far > _LAYOUT_FRACTION:
             raise DataError(f"{path}: {100 * far:.0f} % of the points lie beyond {_MAX_RANGE_M:g} m; expected "
                             "float32 metres (is it float64, or millimetres?)")
-    sample = points[::_MEDIAN_STRIDE, :3]
+    sample = points[::max(1, len(points) // _MEDIAN_SAMPLE), :3]
     squared = np.einsum("ij,ij->i", sample, sample)
-    median = np.median(squared)
-    if median != median and np.isfinite(squared).any():  # NaN points: nanmedian only then (3× slower)
-        median = np.nanmedian(squared)
-    median = math.sqrt(median) if median == median else 0.0
+    median = math.sqrt(float(np.partition(squared, len(squared) // 2)[len(squared) // 2]))
     if median > _MAX_MEDIAN_RANGE_M:
         # passes the 10 km test above, and the translation would come out 100× too large
         raise DataError(f"{path}: the median point lies {median:.0f} m from the LiDAR; expected metres (is the scan in "
@@ -301,7 +299,8 @@ def load_yaml(path: Path | str) -> object:
         return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except _RepeatedKey as err:
         raise DataError(f"{path}: {err}") from None
-    except yaml.YAMLError as err:
+    except (yaml.YAMLError, ValueError, OverflowError) as err:
+        # PyYAML's constructors raise a bare ValueError for a date like 2024-02-30
         raise DataError(f"{path}: not valid YAML ({err})") from None
 
 

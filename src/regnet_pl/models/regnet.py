@@ -79,7 +79,8 @@ class RegNet(L.LightningModule):
     lr, betas, eps: Adam settings (paper: 1e-5, (0.9, 0.999), 1e-8, fixed learning rate).
     rgb_lr_scale: the RGB stream trains at ``lr × rgb_lr_scale``, everything else at ``lr`` (1 = the paper, one
         optimizer group): a smaller step for a stream started from ``rgb_weights``. From scratch at the demo's
-        lr 1e-3, 0.1 slows the death of the stream's ReLUs but does not stop it (conf/rgb_lr.yaml).
+        lr 1e-3, 0.1 slows the death of the stream's ReLUs but does not stop it (conf/rgb_lr.yaml). Not with
+        ``freeze_rgb``.
     rgb_weights: local NiN ImageNet state-dict file for the RGB stream (format in
         :meth:`RegNetNetwork.load_rgb_weights`), loaded at construction; ``None`` = ``init`` only.
         Trained checkpoints hold the weights: :meth:`load_expert` does not need this file.
@@ -134,6 +135,9 @@ class RegNet(L.LightningModule):
         betas = (float(betas[0]), float(betas[1]))
         if freeze_rgb and rgb_weights is None:
             raise ValueError("freeze_rgb needs rgb_weights: a frozen randomly initialised RGB stream never learns")
+        if freeze_rgb and rgb_lr_scale != 1.0:
+            raise ValueError(f"rgb_lr_scale={rgb_lr_scale:g} with freeze_rgb: a frozen RGB stream has no learning "
+                             f"rate; set one of them")
         if freeze_rgb and norm != "none":
             raise ValueError(f"freeze_rgb needs norm='none': with norm={norm!r} training would still move the "
                              f"frozen RGB stream's BatchNorm statistics")
@@ -291,7 +295,7 @@ class RegNet(L.LightningModule):
         hp = self.hparams
         trained = [p for p in self.parameters() if p.requires_grad]  # freeze_rgb leaves the RGB stream out
         scale = hp.get("rgb_lr_scale", 1.0)
-        if scale != 1.0 and not hp.freeze_rgb:
+        if scale != 1.0:
             # one group otherwise: the optimizer state of a last.ckpt written before this option still loads
             rgb = {id(p) for p in self.network.rgb.parameters()}
             trained = [{"params": [p for p in trained if id(p) not in rgb]},

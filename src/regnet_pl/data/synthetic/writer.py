@@ -315,7 +315,7 @@ def generate(
     ``lidar``: the LiDAR's beam layout, a name of :data:`~regnet_pl.data.synthetic.lidar.LIDARS` ("hdl64e", the
     data sheet's HDL-64E; "hdl64e-kitti", the one in KITTI's car; "random", one per drive) or a YAML file
     (:func:`~regnet_pl.data.synthetic.lidar.load_lidar`); it changes the scans only, not the streets or images.
-    ``traffic``: "light" (cars) or "heavy" (denser, a third lorries and buses, always a vehicle close ahead).
+    ``traffic``: "light" (cars) or "heavy" (denser, 30 % lorries and buses, always a vehicle close ahead).
     ``lidar_height_m``: with a calib.yaml rig, the LiDAR's height above the road (default: KITTI's 1.73 m).
     ``on_frame`` is called after each frame is written (for tests and progress hooks).
     """
