@@ -196,6 +196,16 @@ def test_python_dash_m_and_help():
         assert command in out.stdout
 
 
+def test_version_names_regnet_pl_and_the_libraries_results_depend_on(capsys):
+    # `regnet --version` was "unrecognized arguments" after LightningCLI's usage
+    from regnet_pl import __version__
+
+    assert main(["--version"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"regnet-pl {__version__} (Python ")
+    assert f"torch {torch.__version__}," in out and "opencv-python-headless " in out
+
+
 def test_unknown_command():
     assert main(["frobnicate"]) == 2
 

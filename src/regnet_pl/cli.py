@@ -8,6 +8,7 @@ Bad input ends with one line naming the file or key and exit code 2 (``REGNET_DE
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import os
 import sys
 import warnings
@@ -32,12 +33,29 @@ LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
 
 def _usage() -> str:
-    lines = ["usage: regnet <command> [options]", "", "training (LightningCLI, see `regnet fit --help`):"]
+    lines = ["usage: regnet <command> [options]    (regnet --version: versions for a bug report)", "",
+             "training (LightningCLI, see `regnet fit --help`):"]
     lines += [f"  {c}" for c in LIGHTNING_SUBCOMMANDS]
     lines += ["", "tools:"]
     width = max(map(len, TOOLS))
     lines += [f"  {name:<{width}} {help_}" for name, (_, help_) in TOOLS.items()]
     return "\n".join(lines)
+
+
+def _versions() -> str:
+    """regnet-pl's version and those of the libraries its results depend on, read from the installed
+    metadata: nothing is imported, so it answers at once."""
+    from regnet_pl import __version__
+
+    def installed(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    libraries = ("torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow")
+    return f"regnet-pl {__version__} (Python {sys.version.split()[0]}; " + ", ".join(
+        f"{name} {installed(name)}" for name in libraries) + ")"
 
 
 def _is_bad_input(err: Exception) -> bool:
@@ -84,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        print(_versions())
         return 0
     command = argv[0]
     if command not in TOOLS and command not in LIGHTNING_SUBCOMMANDS and not command.startswith("-"):
