@@ -7,6 +7,8 @@ import os
 import socket
 import subprocess
 import sys
+import time
+import warnings
 from pathlib import Path
 
 import mlflow
@@ -131,9 +133,23 @@ def test_second_invocation_resumes_the_study(work):
     assert run_sweep(work, sweep, "resume", "--n-trials", "2") == 0
     study = load(work, "resume")
     assert [(t.number, t.state) for t in study.trials] == [(0, TrialState.COMPLETE), (1, TrialState.COMPLETE)]
+    # regression: the resumed run's sampler started over from the seed and trained trial 0's values again
+    assert study.trials[1].params != study.trials[0].params
     parent, children = runs(work, "resume")
     assert len(children) == 2
     assert parent.data.tags["sweep.n_trials"] == "2"
+
+
+def test_workers_and_resumed_runs_draw_seeds_of_their_own(monkeypatch):
+    monkeypatch.chdir(REPO)  # the sweeps' fit configs are relative to it
+    sweep = load_sweep(SMOKE)  # sampler seed 2
+    assert sweep_module.worker_seed(sweep, None, 0, 0) == 2  # a new study draws what its file says
+    assert sweep_module.worker_seed(sweep, 7, 0, 0) == 7
+    seeds = {sweep_module.worker_seed(sweep, s, i, n) for s in (0, 1) for i in (0, 1) for n in (0, 3)}
+    assert len(seeds) == 8  # seed + index gave worker 1 of --seed 0 the seed of worker 0 of --seed 1
+    assert sweep_module.worker_seed(sweep, 0, 1, 3) == sweep_module.worker_seed(sweep, 0, 1, 3)
+    unseeded = load_sweep(REPO / "sweeps" / "representations.yaml")
+    assert unseeded.sampler_args.get("seed") is None and sweep_module.worker_seed(unseeded, None, 1, 5) is None
 
 
 def _exited_pid() -> int:
@@ -160,6 +176,44 @@ def test_a_trial_left_running_by_a_killed_worker_does_not_block_the_resumed_stud
     run = client.get_run(run_id)
     assert run.info.status == "FAILED" and run.data.tags["optuna.state"] == "FAIL"
     assert "exited during the trial" in run.data.tags["error"]
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_trial_failed_by_the_heartbeat_ends_its_mlflow_run_regression(tmp_path):
+    """A worker on another machine that died left its trial to the RDB's heartbeat, which failed it, but its MLflow
+    run stayed RUNNING for good."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = mlflow.MlflowClient(uri)
+    run_id = client.create_run(client.create_experiment("stale")).info.run_id
+    storage = open_storage(f"sqlite:///{tmp_path / 'optuna.db'}", on_stale=sweep_module._on_stale(uri))
+    storage.grace_period = 1  # 180 s in use
+    study = optuna.create_study(study_name="stale", storage=storage)
+    trial = study.ask()
+    trial.set_user_attr("mlflow_run_id", run_id)
+    trial.set_user_attr("worker", "elsewhere:123")
+    storage.record_heartbeat(trial._trial_id)
+    time.sleep(2.5)  # SQLite's clock has whole seconds
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)  # what study.optimize does before each trial
+    assert study.trials[0].state == TrialState.FAIL
+    run = client.get_run(run_id)
+    assert run.info.status == "FAILED" and run.data.tags["optuna.state"] == "FAIL"
+    assert run.data.tags["error"] == "worker elsewhere:123 stopped sending heartbeats"
+
+
+def test_a_new_study_of_an_old_name_gets_its_own_parent_run_regression(tmp_path):
+    """The parent run was found by the study's name: a study started afresh (its journal file deleted, or in
+    another storage) went on in the old one's parent run, overwriting its metrics and artifacts."""
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = sweep_module.experiment_id(client, "twin")
+    keys = []
+    for journal in ("a.journal", "b.journal"):
+        study, key = sweep_module.open_study(open_storage(str(tmp_path / journal)), "twin", "minimize")
+        assert sweep_module.open_study(open_storage(str(tmp_path / journal)), "twin", "minimize")[1] == key
+        keys.append(key)
+    first, second = (sweep_module.parent_run(client, exp, "twin", k) for k in keys)
+    assert first != second and sweep_module.parent_run(client, exp, "twin", keys[0]) == first
 
 
 def test_only_the_trials_of_exited_workers_of_this_machine_are_failed(tmp_path):
@@ -296,6 +350,21 @@ def test_grid_reruns_a_point_whose_trial_failed():
     assert seen == ["a", "b", "b", "c"]
 
 
+def test_grid_gives_trials_started_together_different_points_regression():
+    """Two workers released together both asked for a trial before either had written its point, and both
+    took the first point (17 of 20 tries on one journal file), leaving another unvisited."""
+    grid = {"x": ["a", "b", "c"], "y": [0, 1]}
+    study = optuna.create_study(sampler=CoverGridSampler(grid))
+    first, second = study.ask(), study.ask()  # neither has suggested yet
+    points = [(t.suggest_categorical("x", grid["x"]), t.suggest_categorical("y", grid["y"]))
+              for t in (second, first)]  # the later trial asks first
+    assert points == [("a", 1), ("a", 0)]
+    study.tell(first, 0.0)
+    study.tell(second, 0.0)
+    third = study.ask()
+    assert (third.suggest_categorical("x", grid["x"]), third.suggest_categorical("y", grid["y"])) == ("b", 0)
+
+
 def test_storage_spec(tmp_path):
     assert isinstance(open_storage(str(tmp_path / "x.journal")), optuna.storages.JournalStorage)
     for url in ("sqlite:x.db", "postgresql:/user@host/db"):  # regression: became journal files of that name
@@ -368,6 +437,21 @@ def test_ddp_spawn_trials_take_the_value_of_their_checkpoint_regression(work):
     assert child.info.status == "FINISHED" and "val/rotation_mae_deg" in child.data.metrics
 
 
+@pytest.mark.slow  # two gloo processes per trial
+def test_a_pruned_ddp_spawn_trial_is_recorded_as_pruned_regression(work):
+    """Under ddp_spawn the pruning callback only stops the ranks: the trial was recorded as complete with the
+    value of the epoch it was stopped at, and could become the study's best."""
+    sweep = ddp_sweep(work / "spawn_prune.yaml", work / "data", "ddp_spawn", n_trials=1,
+                      pruner={"type": "threshold", "upper": 0.0})
+    storage = f"sqlite:///{work / 'spawn_prune.db'}"
+    assert main(["--config", str(sweep), "--storage", storage, "--study-name", "spawn_prune",
+                 "--tracking-uri", tracking(work)]) == 0
+    (trial,) = optuna.load_study(study_name="spawn_prune", storage=storage).trials
+    assert trial.state == TrialState.PRUNED and list(trial.intermediate_values) == [0]
+    _, (child,) = runs(work, "spawn_prune")
+    assert child.info.status == "KILLED" and child.data.tags["optuna.state"] == "PRUNED"
+
+
 def test_gpu_shares():
     assert gpu_shares([], 3) == [None, None, None]
     assert gpu_shares(["0", "1", "2", "3"], 2) == ["0,1", "2,3"]
@@ -379,22 +463,28 @@ def test_gpu_shares():
 def test_workers_get_their_share_of_the_gpus(monkeypatch, capsys):
     started = []
 
+    urls = {"storage": "postgresql://u:pw@db/optuna", "tracking_uri": "http://u:pw@mlflow:5000"}
+
     class Popen:
         def __init__(self, cmd, env):
             started.append((cmd[cmd.index("--worker-index") + 1], env.get("CUDA_VISIBLE_DEVICES")))
+            # regression: the URLs were on the workers' command lines, which `ps` shows every user
+            assert not any("pw" in a for a in cmd)
+            assert env["REGNET_SWEEP_STORAGE"] == urls["storage"]
+            assert env["REGNET_SWEEP_TRACKING_URI"] == urls["tracking_uri"]
 
         def wait(self):
             return 0
 
     monkeypatch.setattr(sweep_module.subprocess, "Popen", Popen)
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "2,3,5,7")
-    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent") == 0
+    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent", urls) == 0
     assert started == [("0", "2,3"), ("1", "5,7")]
     assert "worker 1 on GPU 5,7" in capsys.readouterr().err
     started.clear()
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
     monkeypatch.setattr(sweep_module.torch.cuda, "device_count", lambda: 0)
-    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent") == 0
+    assert sweep_module._spawn(["--config", "x.yaml"], 2, "parent", urls) == 0
     assert started == [("0", None), ("1", None)]  # no GPU: the workers inherit the environment
 
 
@@ -431,6 +521,9 @@ def _malformed(raw: dict, key: str, value) -> dict:
         (("fit", "overrides", "model.max_rotation_deg"), 5, "space.range: sets model.max_rotation_deg"),
         (("fit", "configs"), ["conf/missing.yaml"], "fit.configs[0]: conf/missing.yaml not found"),
         (("name",), None, "name: missing"),
+        # regression: the trial's value was its worst validation's
+        (("fit", "overrides", "checkpoint.mode"), "max", "fit.overrides.checkpoint.mode: 'max' ranks "
+                                                         "val/rotation_mae_deg against the objective's direction"),
     ],
 )
 def test_malformed_sweep_file_names_file_and_key(tmp_path, key, value, message):
@@ -441,6 +534,16 @@ def test_malformed_sweep_file_names_file_and_key(tmp_path, key, value, message):
         load_sweep(bad)
     assert str(err.value).startswith(f"{bad}: ")
     assert message in str(err.value)
+
+
+def test_a_checkpoint_monitor_override_is_ranked_in_the_objectives_direction_regression(tmp_path):
+    # it kept checkpoint.mode's default min, so under maximize the trial's value was its worst validation's
+    path = smoke_sweep(tmp_path / "max.yaml", tmp_path, objective={"metric": "val/loss", "direction": "maximize"})
+    raw = yaml.safe_load(path.read_text())
+    raw["fit"]["overrides"]["checkpoint.monitor"] = "val/loss"
+    path.write_text(yaml.safe_dump(raw))
+    args = sweep_module.fit_args(load_sweep(path), {}, tmp_path, False)
+    assert "--checkpoint.mode=max" in args and args.count("--checkpoint.monitor=val/loss") == 1
 
 
 def test_malformed_sweep_file_fails_the_command(tmp_path, capsys):

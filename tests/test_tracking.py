@@ -22,3 +22,12 @@ def test_a_tracking_server_is_opened_in_a_browser_without_its_password():
 def test_redact_keeps_urls_without_a_password():
     for url in ("sqlite:///mlflow.db", "http://127.0.0.1:5000", "postgresql://user@host/db"):
         assert redact(url) == url
+
+
+def test_redact_finds_every_password_form_also_inside_a_text_regression():
+    # an empty user name and a password query parameter kept their password; a dumped config is redacted too
+    assert redact("postgresql://:secret@db/optuna") == "postgresql://:***@db/optuna"
+    assert redact("postgresql://db/optuna?user=me&password=secret&sslmode=require") == (
+        "postgresql://db/optuna?user=me&password=***&sslmode=require")
+    text = "logger:\n  tracking_uri: http://alice:s3cret@127.0.0.1:9\nemail: a@b.org\nurl: http://h:5000/x@y\n"
+    assert redact(text) == text.replace("s3cret", "***")

@@ -22,6 +22,7 @@ parent run per study (found again on resume by its ``regnet.study`` tag) and one
 from __future__ import annotations
 
 import argparse
+import functools
 import inspect
 import itertools
 import json
@@ -33,14 +34,17 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
+import uuid
 import warnings
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
 
 import mlflow
+import numpy as np
 import optuna
 import sqlalchemy.exc
 import torch
@@ -337,6 +341,11 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
     direction = objective.get("direction", "minimize")
     if direction not in ("minimize", "maximize"):
         _fail(path, "objective.direction", f"must be minimize or maximize, got {direction!r}")
+    mode = overrides.get("checkpoint.mode", _mode(direction))
+    if overrides.get("checkpoint.monitor", metric) == metric and mode != _mode(direction):
+        # the trial's value would be its worst validation's
+        _fail(path, "fit.overrides.checkpoint.mode", f"{mode!r} ranks {metric} against the objective's "
+                                                     f"direction {direction}: use {_mode(direction)!r} or drop it")
 
     n_trials = raw["n_trials"]
     if isinstance(n_trials, bool) or not isinstance(n_trials, int) or n_trials < 1:
@@ -401,10 +410,13 @@ class CoverGridSampler(optuna.samplers.BaseSampler):
     def sample_relative(self, study: optuna.Study, trial: FrozenTrial, search_space: dict[str, Any]) -> dict:
         if not search_space:
             return {}
-        taken = Counter(tuple(t.params.get(k) for k in self._names)
-                        for t in study.get_trials(deepcopy=False, states=LIVE) if t.number != trial.number)
-        point = min(self._points, key=lambda p: taken[p])
-        return dict(zip(self._names, point, strict=True))
+        others = [t for t in study.get_trials(deepcopy=False, states=LIVE) if t.number != trial.number]
+        taken = Counter(tuple(t.params.get(k) for k in self._names) for t in others if t.params)
+        # a trial started a moment before this one has not written its point yet: it takes the first of the
+        # least-taken points, so this one the next (two workers released together both took the first)
+        ahead = sum(1 for t in others if not t.params and t.number < trial.number)
+        ordered = sorted(self._points, key=lambda p: taken[p])  # stable: grid order within a count
+        return dict(zip(self._names, ordered[ahead % len(ordered)], strict=True))
 
     def sample_independent(self, study: optuna.Study, trial: FrozenTrial, param_name: str,
                            param_distribution: Any) -> Any:
@@ -414,8 +426,12 @@ class CoverGridSampler(optuna.samplers.BaseSampler):
 # ------------------------------------------------------------------------------------------ storage
 
 
-def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
-    """``spec``: an RDB URL (``postgresql://…``, ``sqlite:///…``) or a journal file path (one machine)."""
+def open_storage(spec: str, workers: int = 1,
+                 on_stale: Callable[[optuna.Study, FrozenTrial], None] | None = None) -> optuna.storages.BaseStorage:
+    """``spec``: an RDB URL (``postgresql://…``, ``sqlite:///…``) or a journal file path (one machine).
+
+    ``on_stale``: called for each trial of an RDB whose heartbeat stopped (its worker died, on any machine)
+    once the storage has failed it."""
     if "://" not in spec:
         if re.match(r"(sqlite|postgres(ql)?|mysql|mariadb|oracle|mssql)(\+\w+)?:", spec):
             # "sqlite:x.db" or "postgresql:/host/db" would otherwise become a journal file of that name
@@ -434,7 +450,8 @@ def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             # heartbeats turn the trials of a killed worker (left RUNNING) into failed ones after the grace
             # period
-            return optuna.storages.RDBStorage(spec, heartbeat_interval=60, grace_period=180)
+            return optuna.storages.RDBStorage(spec, heartbeat_interval=60, grace_period=180,
+                                              heartbeat_stale_trial_callback=on_stale)
     except ImportError as err:
         raise ValueError(f"--storage {redact(spec)}: no database driver ({err}); for PostgreSQL: "
                          f"pip install -e '.[postgres]' in the regnet-pl checkout") from None
@@ -444,6 +461,29 @@ def open_storage(spec: str, workers: int = 1) -> optuna.storages.BaseStorage:
 
 
 # ------------------------------------------------------------------------------------------- MLflow
+
+
+STUDY_KEY = "regnet.study_key"
+
+
+def open_study(storage: optuna.storages.BaseStorage, name: str, direction: str,
+               wait_s: float = 30.0) -> tuple[optuna.Study, str]:
+    """The study ``name`` in ``storage``, created with ``direction`` if it is new, and its key: a random id
+    the creating process stores with it, which tells its MLflow parent run from that of an earlier study
+    of the same name. A process that finds the study just created waits up to ``wait_s`` for the key."""
+    try:
+        study = optuna.create_study(study_name=name, storage=storage, direction=direction)
+        study.set_user_attr(STUDY_KEY, uuid.uuid4().hex)
+    except optuna.exceptions.DuplicatedStudyError:
+        study = optuna.load_study(study_name=name, storage=storage)
+    deadline = time.monotonic() + wait_s
+    while (key := study.user_attrs.get(STUDY_KEY)) is None:
+        if study.get_trials(deepcopy=False) or time.monotonic() > deadline:
+            study.set_user_attr(STUDY_KEY, uuid.uuid4().hex)  # a study of an earlier regnet-pl gets its key now
+        else:
+            time.sleep(0.5)
+        study = optuna.load_study(study_name=name, storage=storage)
+    return study, key
 
 
 def experiment_id(client: mlflow.MlflowClient, name: str) -> str:
@@ -459,9 +499,13 @@ def experiment_id(client: mlflow.MlflowClient, name: str) -> str:
         return client.get_experiment_by_name(name).experiment_id
 
 
-def parent_run(client: mlflow.MlflowClient, exp_id: str, study_name: str) -> str:
-    """The study's parent run: found by its tags, else created (a twin created concurrently is removed)."""
-    query = f"tags.`regnet.study` = '{study_name}' AND tags.`regnet.role` = 'study'"
+def parent_run(client: mlflow.MlflowClient, exp_id: str, study_name: str, study_key: str) -> str:
+    """The study's parent run: found by its tags, else created (a twin created concurrently is removed).
+
+    ``study_key``: the study's own id (:func:`open_study`). By its name alone, a new study of an old name (its
+    journal file deleted, or in another storage) went on in the old study's parent run."""
+    query = (f"tags.`regnet.study` = '{study_name}' AND tags.`regnet.study_key` = '{study_key}' AND "
+             f"tags.`regnet.role` = 'study'")
 
     def oldest() -> str | None:
         runs = client.search_runs([exp_id], query, order_by=["attributes.start_time ASC"], max_results=1)
@@ -469,8 +513,8 @@ def parent_run(client: mlflow.MlflowClient, exp_id: str, study_name: str) -> str
 
     run_id = oldest()
     if run_id is None:
-        mine = client.create_run(exp_id, run_name=study_name,
-                                 tags={"regnet.study": study_name, "regnet.role": "study"}).info.run_id
+        mine = client.create_run(exp_id, run_name=study_name, tags={
+            "regnet.study": study_name, "regnet.study_key": study_key, "regnet.role": "study"}).info.run_id
         run_id = oldest()
         if run_id != mine:
             client.delete_run(mine)
@@ -504,10 +548,16 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
     args += [_arg(k, v) for k, v in values.items()]
     args += [_arg("trainer.logger", logger), _arg("trainer.default_root_dir", str(trial_dir)),
              _arg("checkpoint.dirpath", str(trial_dir / "checkpoints"))]
-    if "checkpoint.monitor" not in sweep.overrides:
-        args += [_arg("checkpoint.monitor", sweep.metric),
-                 _arg("checkpoint.mode", "min" if sweep.direction == "minimize" else "max")]
+    if sweep.overrides.get("checkpoint.monitor", sweep.metric) == sweep.metric:
+        # the trial's value is its best checkpoint's: ranked in the objective's direction (load_sweep refuses
+        # a checkpoint.mode against it)
+        args += [_arg(k, v) for k, v in (("checkpoint.monitor", sweep.metric),
+                                         ("checkpoint.mode", _mode(sweep.direction))) if k not in sweep.overrides]
     return args
+
+
+def _mode(direction: str) -> str:
+    return "min" if direction == "minimize" else "max"
 
 
 def check_distributed(sweep: Sweep, trainer: Trainer, storage: str) -> None:
@@ -607,7 +657,8 @@ class Objective:
                 if not name.startswith(("model.", "data.")):
                     self.client.log_param(run_id, name, value)
             cli = _fit_cli(fit_args(self.sweep, values, trial_dir, logger))
-            cli.trainer.callbacks.insert(0, PyTorchLightningPruningCallback(trial, monitor=self.sweep.metric))
+            pruning = PyTorchLightningPruningCallback(trial, monitor=self.sweep.metric)
+            cli.trainer.callbacks.insert(0, pruning)
             try:
                 with quiet_lightning():
                     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
@@ -616,6 +667,9 @@ class Objective:
                 # interrupt back so the trial is recorded as failed and the study stops, resumable
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 raise KeyboardInterrupt from exit_
+            # in ddp_spawn the callback only stops the ranks and leaves the verdict in the storage: without
+            # this, a pruned trial was recorded as complete with the value of the epoch it stopped at
+            pruning.check_pruned()
             value = cli.trainer.callback_metrics.get(self.sweep.metric)
             if value is None:
                 hint = ("set data.val_swap_images: true in fit.overrides" if self.sweep.metric in SWAP_METRICS
@@ -698,18 +752,44 @@ def fail_dead_trials(study: optuna.Study, storage: optuna.storages.BaseStorage,
         dead.append(t.number)
         print(f"regnet sweep: trial {t.number} was left running by worker {worker}, which has exited: "
               f"recorded as failed", file=sys.stderr)
-        if run_id := t.user_attrs.get("mlflow_run_id"):
-            client.set_tag(run_id, "optuna.state", "FAIL")
-            client.set_tag(run_id, "error", f"worker {worker} exited during the trial")
-            client.set_terminated(run_id, "FAILED")
+        _fail_run(client, t, f"worker {worker} exited during the trial")
     return dead
 
 
+def _fail_run(client: mlflow.MlflowClient, trial: FrozenTrial, error: str) -> None:
+    """End the MLflow run of a trial that its worker could not end; a run in another machine's MLflow store
+    (each may log to its own) is left to it."""
+    if not (run_id := trial.user_attrs.get("mlflow_run_id")):
+        return
+    try:
+        client.set_tag(run_id, "optuna.state", "FAIL")
+        client.set_tag(run_id, "error", error)
+        client.set_terminated(run_id, "FAILED")
+    except MlflowException:
+        pass
+
+
+def _end_stale_run(tracking_uri: str, study: optuna.Study, trial: FrozenTrial) -> None:
+    worker = trial.user_attrs.get("worker", "?")
+    print(f"regnet sweep: trial {trial.number} of worker {worker} sent no heartbeat for the grace period: "
+          f"recorded as failed", file=sys.stderr)
+    _fail_run(mlflow.MlflowClient(tracking_uri), trial, f"worker {worker} stopped sending heartbeats")
+
+
+def _on_stale(tracking_uri: str) -> Callable[[optuna.Study, FrozenTrial], None]:
+    """The storage's callback for a trial failed by its heartbeat: it ends the trial's MLflow run. A partial,
+    not a closure: ddp_spawn pickles the storage with the trial."""
+    return functools.partial(_end_stale_run, tracking_uri)
+
+
 def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, tracking_uri: str, parent_id: str,
-               seed: int | None) -> None:
-    """Run trials of the study until it has ``n_trials`` finished ones (this and any other worker's)."""
-    study = optuna.load_study(study_name=study_name, storage=open_storage(storage),
-                              sampler=sweep.make_sampler(seed), pruner=sweep.make_pruner())
+               seed: int | None, index: int = 0) -> None:
+    """Run trials of the study until it has ``n_trials`` finished ones (this and any other worker's).
+
+    ``seed``: the sampler's (None: the sweep file's); ``index``: this worker's among those of its command."""
+    study = optuna.load_study(study_name=study_name, storage=open_storage(storage, on_stale=_on_stale(tracking_uri)),
+                              pruner=sweep.make_pruner())
+    study.sampler = sweep.make_sampler(worker_seed(sweep, seed, index, len(study.get_trials(deepcopy=False))))
     finished = len(study.get_trials(deepcopy=False, states=FINISHED))
     remaining = n_trials - finished
     if remaining <= 0:
@@ -794,7 +874,7 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
             plt.close(ax.figure)
     plot_rotation_mae(client, trials, sweep.space).savefig(out / "rotation_mae_vs_step.png", dpi=120)
     study.trials_dataframe().to_csv(out / "trials.csv", index=False)
-    Path(out / "sweep.yaml").write_text(sweep.text, encoding="utf-8")
+    Path(out / "sweep.yaml").write_text(redact(sweep.text), encoding="utf-8")  # a storage URL may hold a password
     for path in sorted(out.iterdir()):
         client.log_artifact(parent_id, str(path))
     return notes
@@ -844,15 +924,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--study-name", help="Optuna study and MLflow experiment (default: the sweep's name)")
     p.add_argument("--tracking-uri", default=DEFAULT_TRACKING_URI,
                    help=f"MLflow tracking URI (default {DEFAULT_TRACKING_URI})")
-    p.add_argument("--seed", type=int, help="sampler seed (default: the sweep's); workers use seed + index")
+    p.add_argument("--seed", type=int, help="sampler seed >= 0 (default: the sweep's); other workers and resumed "
+                                            "runs draw theirs from it (give each machine its own)")
     p.add_argument("--parent-run-id", help=argparse.SUPPRESS)  # set for the workers --workers spawns
     p.add_argument("--worker-index", type=int, default=0, help=argparse.SUPPRESS)
     return p
 
 
-def _worker_seed(sweep: Sweep, seed: int | None, index: int) -> int | None:
+def worker_seed(sweep: Sweep, seed: int | None, index: int, earlier: int) -> int | None:
+    """The sampler seed of worker ``index`` joining a study that holds ``earlier`` trials: the seed itself
+    (``seed``, else the sweep file's) for the first worker of a new study, else one drawn from
+    ``SeedSequence([seed, index, earlier])``. A resumed study started its sampler over and repeated its first
+    trials, and ``seed + index`` gave worker 1 of ``--seed 0`` the draws of worker 0 of ``--seed 1``."""
     base = seed if seed is not None else sweep.sampler_args.get("seed")
-    return None if base is None else base + index
+    if base is None or (index == 0 and earlier == 0):
+        return base
+    return int(np.random.SeedSequence([base, index, earlier]).generate_state(1)[0])
 
 
 def gpu_shares(visible: Sequence[str], workers: int) -> list[str | None]:
@@ -873,8 +960,13 @@ def _visible_gpus() -> list[str]:
     return [str(i) for i in range(torch.cuda.device_count())]
 
 
-def _spawn(argv: list[str], workers: int, parent_id: str) -> int:
-    base = dict(os.environ)
+# what the spawned workers get through their environment, not their command line, which every user of the
+# machine can read (ps): both URLs may hold a password
+_WORKER_ENV = {"storage": "REGNET_SWEEP_STORAGE", "tracking_uri": "REGNET_SWEEP_TRACKING_URI"}
+
+
+def _spawn(argv: list[str], workers: int, parent_id: str, secrets: Mapping[str, str]) -> int:
+    base = dict(os.environ) | {_WORKER_ENV[k]: v for k, v in secrets.items()}
     # N workers share the cores instead of each starting one thread per core
     base.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
     procs = []
@@ -908,12 +1000,17 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.parent_run_id is not None:  # a worker spawned by --workers
+        args.storage = os.environ.get(_WORKER_ENV["storage"], args.storage)
+        args.tracking_uri = os.environ.get(_WORKER_ENV["tracking_uri"], args.tracking_uri)
     try:
         sweep = load_sweep(args.config)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
         if args.n_trials is not None and args.n_trials < 1:
             raise ValueError(f"--n-trials must be >= 1, got {args.n_trials}")
+        if args.seed is not None and not 0 <= args.seed < 2**32:
+            raise ValueError(f"--seed must be in [0, 2**32), got {args.seed}")
         storage = args.storage or sweep.storage
         study_name = args.study_name or sweep.name
         n_trials = args.n_trials or sweep.n_trials
@@ -924,8 +1021,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated sweep records its trial as failed
     if args.parent_run_id is not None:  # a worker spawned by --workers
         try:
-            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, args.parent_run_id,
-                       _worker_seed(sweep, args.seed, args.worker_index))
+            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, args.parent_run_id, args.seed,
+                       args.worker_index)
         except KeyboardInterrupt:
             return 130
         return 0
@@ -945,8 +1042,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
     store = open_storage(storage, args.workers)
-    study = optuna.create_study(study_name=study_name, storage=store, direction=sweep.direction,
-                                load_if_exists=True)
+    study, study_key = open_study(store, study_name, sweep.direction)
     stored = study.user_attrs.get("regnet.sweep")
     if stored is None:
         study.set_user_attr("regnet.sweep", sweep.identity())
@@ -961,7 +1057,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     fail_dead_trials(study, store, client)
-    parent_id = parent_run(client, experiment_id(client, study_name), study_name)
+    parent_id = parent_run(client, experiment_id(client, study_name), study_name, study_key)
     client.update_run(parent_id, status="RUNNING")
     tags = {**sweep.describe(), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
     for key, value in tags.items():
@@ -972,14 +1068,12 @@ def main(argv: list[str] | None = None) -> int:
     status, code = "FINISHED", 0
     try:
         if args.workers == 1:
-            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, parent_id,
-                       _worker_seed(sweep, args.seed, 0))
+            run_worker(sweep, storage, study_name, n_trials, args.tracking_uri, parent_id, args.seed)
         else:
-            argv_ = ["--config", args.config, "--storage", storage, "--study-name", study_name,
-                     "--n-trials", str(n_trials), "--tracking-uri", args.tracking_uri]
+            argv_ = ["--config", args.config, "--study-name", study_name, "--n-trials", str(n_trials)]
             if args.seed is not None:
                 argv_ += ["--seed", str(args.seed)]
-            code = _spawn(argv_, args.workers, parent_id)
+            code = _spawn(argv_, args.workers, parent_id, {"storage": storage, "tracking_uri": args.tracking_uri})
             status = "FAILED" if code else status
     except KeyboardInterrupt:
         status, code = "KILLED", 130

@@ -11,9 +11,16 @@ class TrackingError(RuntimeError):
     """Logging to MLflow failed after the work was done (its results are kept elsewhere)."""
 
 
-def redact(url: str) -> str:
-    """A tracking or storage URL without its password, for logs, hints and tags."""
-    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
+# userinfo's password (an empty user too) and a password query parameter; neither can hold an unescaped
+# '@', '/', '&' or white space, so the patterns also find URLs inside a longer text (a dumped config)
+_PASSWORD_IN_USERINFO = re.compile(r"(://[^:/@\s]*):[^@/\s]*@")
+_PASSWORD_IN_QUERY = re.compile(r"([?&](?:password|passwd|pwd)=)[^&\s'\"]*", re.IGNORECASE)
+
+
+def redact(text: str) -> str:
+    """``text`` (a tracking or storage URL, or a text holding some) without their passwords, for logs, hints,
+    tags and the configs saved with a run."""
+    return _PASSWORD_IN_QUERY.sub(r"\1***", _PASSWORD_IN_USERINFO.sub(r"\1:***@", text))
 
 
 def ui_hint(tracking_uri: str) -> str:

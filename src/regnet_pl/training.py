@@ -24,7 +24,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
-from regnet_pl.tracking import DEFAULT_TRACKING_URI
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
 
 
 class _DropLitLoggerTip(logging.Filter):
@@ -51,10 +51,12 @@ def quiet_lightning() -> Iterator[None]:
 
 
 class LogConfigToMLflow(SaveConfigCallback):
-    """Saves the resolved config next to the checkpoints and as an artifact of the MLflow run."""
+    """Saves the resolved config next to the checkpoints and as an artifact of the MLflow run, without the
+    passwords of its URLs (``tracking_uri: http://user:***@host``): both are shared with everyone who sees the
+    run. MLflow reads a server's credentials from MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD."""
 
     def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
-        text = self.parser.dump(self.config, skip_none=False)
+        text = redact(self.parser.dump(self.config, skip_none=False))
         ckpt = trainer.checkpoint_callback
         if trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
             # next to the checkpoints folder rather than in the working directory (MLflow has no log_dir);
