@@ -13,8 +13,8 @@ data:
   val: ["2011_09_26/2011_09_26_drive_0003_sync"]
   test: ["2011_09_26/2011_09_26_drive_0004_sync"]
   crop: [370, 1224]
-  val_perturbations: data/synthetic/val_{max_rotation_deg}deg_{max_translation_m}m.csv
-  test_perturbations: data/synthetic/test_{max_rotation_deg}deg_{max_translation_m}m.csv
+  val_perturbations: "{root}/val_{max_rotation_deg}deg_{max_translation_m}m.csv"   # beside the drives they are for
+  test_perturbations: "{root}/test_{max_rotation_deg}deg_{max_translation_m}m.csv"
 trainer:
   max_epochs: 10
   log_every_n_steps: 10

@@ -352,6 +352,24 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     assert _hashes(run1) == first
 
 
+def test_a_calibration_in_centimetres_is_named_before_the_run_regression(cascade_file, tiny_synthetic_root, tmp_path):
+    """A T_cam_velo whose translation was in cm put ~700 points into a 720p rig's images: calibrate ran, called
+    its estimate better by edge alignment and wrote a 36 m translation, without a word."""
+    rig = make_rig(tiny_synthetic_root, tmp_path / "rig")
+    drive = KittiRawDrive.from_folder(tiny_synthetic_root / DRIVE.format(1))
+    T = drive.T_cam_velo.copy()
+    T[:3, 3] *= 100
+    write_rig_calib(rig / "calib.yaml", drive.calib_K, T, drive.calib_image_size)
+    for command in (["calibrate"], ["monitor", "--window", "3"]):
+        with pytest.warns(UserWarning, match="T_cam_velo puts the camera") as caught:
+            main([*command, "--cascade", str(cascade_file), "--data", str(rig), "--quiet",
+                  *(["--out", str(tmp_path / "out")] if command == ["calibrate"] else [])])
+        warning = next(str(w.message) for w in caught if "puts the camera" in str(w.message))
+        assert warning.startswith("the ") and warning.endswith(
+            f"{rig / 'calib.yaml'}): T_cam_velo puts the camera {np.linalg.norm(T[:3, 3]):.2f} m from the LiDAR, "
+            "expected at most 5 m (KITTI's: 0.27 m): is its translation in cm or mm? A cascade corrects at most 1.5 m")
+
+
 @pytest.mark.parametrize(
     "kind, message",
     [
@@ -359,7 +377,9 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         ("unpaired", "images and scans do not pair up"),
         ("bad_image", "unreadable image"),
         ("out_is_input", "is the input folder; calibrate never writes next to its input"),
-        ("no_usable_frame", "no usable frame among 6 (6 too_few_points; --min-points is 1000000000)"),
+        # regression: without check's hint of what such a calibration usually is
+        ("no_usable_frame", "no usable frame among 6 (6 too_few_points; --min-points is 1000000000): is T_cam_velo "
+                            "LiDAR → camera, in metres, into the camera's optical frame"),
         # regressions: a NaN or negative sigma silently turned outlier rejection off, and an --out below a
         # file failed only after the whole run
         ("nan_sigma", "--outlier-sigma must be a number >= 0 (0 = off), got nan"),

@@ -15,7 +15,12 @@ import pytest
 import torch
 
 from regnet_pl.data.datamodule import CalibrationDataModule, scale_intrinsics
-from regnet_pl.data.decalibration import read_perturbations, sample_decalibration
+from regnet_pl.data.decalibration import (
+    fixed_decalibrations,
+    read_perturbations,
+    sample_decalibration,
+    write_perturbations,
+)
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import open_source
 from regnet_pl.geometry import decode, se3_inverse, se3_to_params
@@ -244,6 +249,21 @@ def test_perturbation_path_names_the_range_and_wrong_range_is_refused(kitti_samp
                     max_rotation_deg=2.0, max_translation_m=0.2)
     with pytest.raises(DataError, match="exceed the expert's range"):
         wrong.setup("validate")
+
+
+def test_perturbations_drawn_for_another_data_set_are_refused_and_root_keeps_them_apart_regression(
+        kitti_sample_root, tmp_path):
+    """conf/synthetic.yaml named data/synthetic/ for the draws whatever data.root was: experts on an own rig of 6
+    frames wrote 6 draws there, and a later fit on data/synthetic's 40 frames cycled them without a word."""
+    short = tmp_path / "val.csv"
+    write_perturbations(short, fixed_decalibrations(2, 10.0, 0.5, seed=0))
+    dm = make_dm(kitti_sample_root, val_perturbations=str(short))
+    n = len(dm.sources("val")[0])
+    with pytest.raises(DataError, match=rf"val.csv: 2 perturbations for the {n} val frames; it was drawn for "
+                                        r"another data set \(put \{root\} in data.val_perturbations\)"):
+        dm.setup("validate")
+    dm = make_dm(kitti_sample_root, val_perturbations="{root}/val_{max_rotation_deg}deg.csv")
+    assert dm.perturbation_file("val") == kitti_sample_root / "val_10deg.csv"
 
 
 def test_photometric_jitter_changes_only_the_training_image(kitti_sample_root):

@@ -104,7 +104,9 @@ def test_load_yaml_reads_merges_json_and_empty_files_and_names_the_file_otherwis
     with pytest.raises(DataError, match=rf"^{path}: not UTF-8 text \(byte 0xe9 at offset 16\); save it as UTF-8$"):
         load_yaml(path)
     path.write_text("a: [1\n")
-    with pytest.raises(DataError, match=rf"^{path}: not valid YAML \(while parsing a flow sequence"):
+    # one line, not PyYAML's several quoting the text
+    with pytest.raises(DataError, match=rf"^{path}: not valid YAML at line 2, column 1: expected ',' or '\]', but got "
+                                        r"'<stream end>'; while parsing a flow sequence$"):
         load_yaml(path)
     with pytest.raises(DataError, match=rf"^{tmp_path}: cannot read \(Is a directory\)$"):
         load_yaml(tmp_path)

@@ -57,6 +57,16 @@ def test_an_image_nearest_to_two_scans_goes_with_the_nearer_and_far_scans_are_le
         pair_by_time(rig, 0.001)
 
 
+def test_scans_named_in_nanoseconds_read_as_seconds_are_named_regression(tmp_path: Path) -> None:
+    # the message gave the pair as 1317384504682615552.000 s apart and asked about --stamps only
+    scans = [f"{int((T0 + s) * 10**9)}.bin" for s in (0.0, 0.1)]
+    rig = _rig(tmp_path / "rig", _names(np.array([0.0, 0.1]), ".png"), scans)
+    with pytest.raises(DataError, match=r"the scans' stamps are ~10⁹ times the images': are they nanoseconds "
+                                        r"\(--point-stamps nanoseconds\)\?$"):
+        pair_by_time(rig, 0.05)
+    assert len(pair_by_time(rig, 0.05, point_stamps="nanoseconds")) == 2
+
+
 @pytest.mark.parametrize(("stem", "fmt", "seconds"), [
     ("1317384506.123456789", "seconds", "1317384506.123456789"),
     ("frame_1317384506.5", "seconds", "1317384506.5"),

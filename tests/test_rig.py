@@ -131,7 +131,8 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
          "the equidistant model takes 4 distortion coefficients, got 5"),
         ({"distortion": [0.1] * 8, "distortion_model": "rational_polynomial"}, None),
         ({"distortion": [0.1, -0.2, 0, 0], "distortion_model": "fisheye"},
-         "distortion_model must be one of plumb_bob, rational_polynomial, equidistant, got 'fisheye'"),
+         r"distortion_model must be one of plumb_bob, rational_polynomial, equidistant, got 'fisheye' \(OpenCV's "
+         r"fisheye model is equidistant\)"),
         ({"distortion": [0.1, "-0.2", 0, 0]}, "distortion must be a list of finite numbers"),
         ({"distortion": [0.1, float("nan"), 0, 0]}, "distortion must be a list of finite numbers"),
         ({"distortion": 0.1}, "distortion must be a list of finite numbers"),
@@ -166,8 +167,12 @@ def test_calib_not_yaml_or_missing(rig: Path) -> None:
     (rig / "calib.yaml").write_text("K: [1, 2\n  oops: [")
     with pytest.raises(DataError, match="calib.yaml: not valid YAML"):
         OwnRigFolder(rig)
-    (rig / "calib.yaml").unlink()
-    with pytest.raises(DataError, match="calib.yaml: missing calibration file"):
+    (rig / "calib.yaml").rename(rig / "calib.yml")
+    with pytest.raises(DataError, match=r"calib.yaml: missing calibration file \(calib.yml is there: rename it "
+                                        r"calib.yaml\)$"):
+        OwnRigFolder(rig)
+    (rig / "calib.yml").unlink()
+    with pytest.raises(DataError, match="calib.yaml: missing calibration file$"):
         OwnRigFolder(rig)
 
 
@@ -421,7 +426,12 @@ def test_check_names_a_calibration_that_puts_no_points_in_the_image_regression(r
     T = drive.T_cam_velo.copy()
     T[:3, 3] *= 100  # cm
     write_rig_calib(rig / "calib.yaml", drive.K, T, drive.image_size)
-    (problem,) = check_folder(rig)
+    misplaced, problem = check_folder(rig)
+    # regression: with ~700 points in view (a 720p rig) a T in cm passed, and calibrate wrote a 36 m translation
+    distance = np.linalg.norm(T[:3, 3])
+    assert misplaced == (f"{rig / 'calib.yaml'}: T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected "
+                         "at most 5 m (KITTI's: 0.27 m): is its translation in cm or mm? A cascade corrects at most "
+                         "1.5 m")
     assert problem.startswith("my_rig: 3 of 3 frames (my_rig/000000, my_rig/000001, my_rig/000002) have fewer than "
                               "500 LiDAR points in the image under T_cam_velo")
     assert "is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame" in problem

@@ -89,7 +89,7 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     (["--checkpoint.monitor", "val/los"], "checkpoint.monitor: RegNet logs no metric 'val/los'; one of train/loss"),
     (["--checkpoint.mode", "minimize"], "`mode` can be min, max but got minimize"),
     (["--data.val_perturbations", "p_{max_rotation}.csv"],
-     "data.val_perturbations: 'p_{max_rotation}.csv' has a placeholder other than {max_rotation_deg}"),
+     "data.val_perturbations: 'p_{max_rotation}.csv' has a placeholder other than {root}, {max_rotation_deg}"),
     (["--data.normalization_samples", "-3"], "data.normalization_samples must be >= 1, got -3"),
     (["--data.photometric", "3"], "data.photometric must be in [0, 2], got 3.0"),
 ])

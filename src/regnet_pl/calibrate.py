@@ -79,10 +79,12 @@ from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive, read_calib
 from regnet_pl.data.rig import (
     RIG_CALIB,
+    T_CAM_VELO_HINT,
     OwnRigFolder,
     check_not_source,
     detect_layout,
     input_calibration_files,
+    mounting_problem,
     open_source,
 )
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
@@ -379,6 +381,13 @@ def refusal(err: DataError, data: Path | str | None) -> DataError:
     return DataError(f"{err} (refusing {data}; `regnet check {data}` lists every problem)")
 
 
+def warn_if_misplaced(T_cam_velo: np.ndarray, description: str) -> None:
+    """Warn (not refuse: a rig may be built so) when the calibration to start from puts the camera further from
+    the LiDAR than any vehicle's: a result from it would be far off, with no other sign."""
+    if problem := mounting_problem(T_cam_velo):
+        warnings.warn(f"{description}: {problem}", stacklevel=2)
+
+
 def open_recording(data: Path, cascade: Cascade) -> Any:
     """The source at ``data`` cropped to the cascade's crop; a DataError (with :func:`refusal`'s hint) if not,
     saying what to do when the rig's images are smaller than the crop the experts were trained on."""
@@ -479,9 +488,10 @@ def estimate(
     used = [j for j, s in enumerate(status) if s == "used"]
     if not used:
         counts = {s: status.count(s) for s in sorted(set(status))}
+        hint = f": {T_CAM_VELO_HINT}" if set(counts) == {"too_few_points"} else ""
         raise DataError(
             f"{source.name}: no usable frame among {len(indices)} "
-            f"({', '.join(f'{n} {s}' for s, n in counts.items())}; --min-points is {min_points})"
+            f"({', '.join(f'{n} {s}' for s, n in counts.items())}; --min-points is {min_points}){hint}"
         )
     # stage by stage: (S+1)×F×4×4 estimates of the used frames → (S+1)×4×4
     per_stage = torch.from_numpy(T_stages[used]).transpose(0, 1)
@@ -1107,6 +1117,7 @@ def calibrate(
             T_folder.copy(),
             f"the data folder's own ({input_calibration_files(source)[-1]})",
         )
+    warn_if_misplaced(T_init, f"the initial calibration, {description}")
     if inject is not None:
         try:
             T_init = T_init @ transform_from_params(inject)

@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.files import atomic_write_text, load_yaml
 from regnet_pl.runtime import add_threads_argument, set_threads
-from regnet_pl.tracking import DEFAULT_TRACKING_URI
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
 
 __all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
            "train_expert", "train_experts", "write_cascade_file"]
@@ -328,6 +328,8 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     representation = _representation(configs)
     cascade_dir = cascade_dir or out_dir
     origin = f"written by `regnet experts` from {', '.join(map(str, configs))}"
+    if overrides:  # what the configs alone do not say (data.root, data.crop, ...)
+        origin += f" with {redact(' '.join(overrides))}"
     write_cascade_file(cascade_dir / "offline.yaml", "offline", list(checkpoints.values()), representation,
                        f"Offline cascade (paper Sec. IV-C): all experts, largest range first.\n{origin}")
     online = [p for n, p in checkpoints.items() if n.split("_")[0] in ONLINE]

@@ -67,6 +67,7 @@ from regnet_pl.calibrate import (
     refusal,
     select_frames,
     transform_from_params,
+    warn_if_misplaced,
 )
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.crop import CropWindow
@@ -80,7 +81,7 @@ from regnet_pl.data.files import (
     check_rigid,
 )
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.rig import check_not_source
+from regnet_pl.data.rig import T_CAM_VELO_HINT, check_not_source, input_calibration_files
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
@@ -446,8 +447,7 @@ def monitor(
            f"{max(s.points_in_view for s in sparse)}; --min-points)" if sparse else "")
     if steps and len(sparse) == len(steps):
         raise DataError(f"{getattr(source, 'name', 'the recording')}: all {len(steps)} frames have {few}, so nothing "
-                        "was monitored: is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame "
-                        "(z forward)?")
+                        f"was monitored: {T_CAM_VELO_HINT}")
     if steps and not any(s.warm for s in steps):
         used = sum(s.used for s in steps)
         raise DataError(f"{getattr(source, 'name', 'the recording')}: only {used} of {len(steps)} frames could be "
@@ -592,6 +592,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         inputs = [Path(args.cascade), *cascade.input_files(), *([Path(args.init)] if args.init else [])]
         check_not_source(args.csv, "--csv", [source], [p for p in inputs if p.is_file()])
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
+    warn_if_misplaced(T_init, f"the calibration to monitor ({args.init or input_calibration_files(source)[-1]})")
     indices = select_frames(len(source), args.frames_step, args.max_frames)
     warmup = args.window if args.warmup is None else args.warmup
     if len(indices) < warmup:

@@ -315,7 +315,7 @@ def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path
     return out
 
 
-PERTURBATION_PLACEHOLDERS = ("max_rotation_deg", "max_translation_m")
+PERTURBATION_PLACEHOLDERS = ("root", "max_rotation_deg", "max_translation_m")
 
 
 def _check_placeholders(key: str, path: str | None) -> None:
@@ -347,7 +347,7 @@ class CalibrationDataModule(L.LightningDataModule):
         val_perturbations, test_perturbations: perturbation CSVs; when the file is missing it is written
             from ``seed`` so later runs reuse exactly the same draws. ``{max_rotation_deg}`` and
             ``{max_translation_m}`` in the path are replaced by the expert's range, so one config serves
-            all five experts.
+            all five experts, and ``{root}`` by ``root``, so the draws stay with their data set.
         normalization_samples: training samples used for the input mean statistics (camera images as
             recorded, without the photometric jitter: at inference they are not jittered either).
         photometric: strength of the photometric jitter of training images (0 = off, 1 = contrast
@@ -454,12 +454,12 @@ class CalibrationDataModule(L.LightningDataModule):
 
     # -- fixed perturbations ------------------------------------------------------------------------------
     def perturbation_file(self, split: str) -> Path | None:
-        """The split's CSV path, with ``{max_rotation_deg}`` / ``{max_translation_m}`` filled in."""
+        """The split's CSV path, with ``{root}``, ``{max_rotation_deg}`` and ``{max_translation_m}`` filled in."""
         path = self.perturbation_files.get(split)
         if not path:
             return None
         rot, trans = self.range
-        return Path(path.format(max_rotation_deg=f"{rot:g}", max_translation_m=f"{trans:g}"))
+        return Path(path.format(root=self.root, max_rotation_deg=f"{rot:g}", max_translation_m=f"{trans:g}"))
 
     def perturbations(self, split: str, n: int) -> torch.Tensor:
         """φ for the validation/test split: from its CSV, or drawn from the seed (and written to the CSV).
@@ -477,6 +477,13 @@ class CalibrationDataModule(L.LightningDataModule):
                     f"{path}: perturbations exceed the expert's range ±{rot:g}° / ±{trans:g} m; use a CSV "
                     f"drawn for this range (e.g. put {{max_rotation_deg}} and {{max_translation_m}} in "
                     f"data.{split}_perturbations)"
+                )
+            if len(phis) < n:
+                # frame i takes draw i: fewer draws were cycled, so another data set's file went unnoticed
+                raise DataError(
+                    f"{path}: {len(phis)} perturbations for the {n} {split} frames; it was drawn for another data "
+                    f"set (put {{root}} in data.{split}_perturbations) or fewer frames: delete it to draw "
+                    f"{n} from data.seed"
                 )
             return phis
         phis = fixed_decalibrations(n, *self.range, seed=self.seed + {"val": 1, "test": 2}[split])

@@ -41,7 +41,8 @@ class Distortion:
     def parse(cls, model: object, coefficients: object, where: str) -> Distortion:
         """From a calibration file's values; a DataError naming ``where`` when they are not a model's."""
         if not isinstance(model, str) or model not in MODELS:
-            raise DataError(f"{where}: distortion_model must be one of {', '.join(MODELS)}, got {model!r}")
+            alias = " (OpenCV's fisheye model is equidistant)" if model in ("fisheye", "kannala_brandt") else ""
+            raise DataError(f"{where}: distortion_model must be one of {', '.join(MODELS)}, got {model!r}{alias}")
         ok = isinstance(coefficients, list | tuple) and all(
             isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= sys.float_info.max  # no OverflowError
             for v in coefficients)

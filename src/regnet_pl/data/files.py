@@ -299,6 +299,12 @@ def load_yaml(path: Path | str) -> object:
         return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except _RepeatedKey as err:
         raise DataError(f"{path}: {err}") from None
+    except yaml.MarkedYAMLError as err:
+        # one line: PyYAML's own message quotes the text around the fault over several
+        mark = err.problem_mark or err.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise DataError(f"{path}: not valid YAML{where}: {'; '.join(filter(None, (err.problem, err.context)))}") \
+            from None
     except (yaml.YAMLError, ValueError, OverflowError) as err:
         # PyYAML's constructors raise a bare ValueError for a date like 2024-02-30
         raise DataError(f"{path}: not valid YAML ({err})") from None

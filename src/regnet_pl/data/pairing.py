@@ -100,8 +100,16 @@ def pair_by_time(folder: Path, max_offset_s: float, stamp_format: str = "seconds
     if not candidates:
         closest = min(abs(times[k] - t) for t, _ in scans
                       for j in [bisect.bisect_left(times, t)] for k in (j - 1, j) if 0 <= k < len(times))
+        ratio = float(scans[0][0]) / float(times[0]) if times[0] else 0.0
+        if 1e8 < ratio < 1e10:  # nanoseconds read as seconds
+            hint = "the scans' stamps are ~10⁹ times the images': are they nanoseconds (--point-stamps nanoseconds)?"
+        elif 1e-10 < ratio < 1e-8:
+            hint = ("the images' stamps are ~10⁹ times the scans': are they nanoseconds (--stamps nanoseconds, "
+                    "with --point-stamps for the scans' own)?")
+        else:
+            hint = "are --stamps and --point-stamps right, or do the two clocks differ?"
         raise DataError(f"{folder}: no scan has an image within {max_offset_s:g} s (the nearest pair is "
-                        f"{float(closest):.3f} s apart): is --stamps right, or do the two clocks differ?")
+                        f"{float(closest):.3f} s apart): {hint}")
     pairs: dict[int, int] = {}  # scan's place -> image's
     taken: set[int] = set()
     for _, place, k in sorted(candidates):

@@ -59,6 +59,12 @@ RIG_CALIB = "calib.yaml"
 RIG_CALIB_KEYS = ("K", "T_cam_velo", "image_size")
 RIG_DISTORTION_KEYS = ("distortion", "distortion_model")
 KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
+# No rig's camera sits this far from its LiDAR (KITTI's 0.27 m); a translation in cm or mm puts it tens of metres
+# away, where several hundred points still land in the image and the check of points in view passes
+MAX_CAMERA_DISTANCE_M = 5.0
+# what a calibration that puts (almost) no point into the image is most often
+T_CAM_VELO_HINT = ("is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame (z forward, x right, "
+                   "y down)?")
 
 
 def _check_image_size(size: object, where: str) -> tuple[int, int]:
@@ -85,7 +91,9 @@ def read_rig_calib(path: Path | str) -> RigCalibration:
     """The calibration in an own rig's calib.yaml."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(f"{path}: missing calibration file")
+        other = next((p for p in (path.with_suffix(".yml"), path.with_suffix(".json")) if p.is_file()), None)
+        found = f" ({other.name} is there: rename it {path.name})" if other is not None else ""
+        raise DataError(f"{path}: missing calibration file{found}")
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise DataError(f"{path}: expected a mapping with keys K, T_cam_velo, image_size")
@@ -264,6 +272,15 @@ class CheckReport:
 CHECK_MIN_DEPTH = 1.0  # metres: the DataModule's and the shipped experts' min_depth
 
 
+def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
+    """What is wrong with ``T_cam_velo`` (LiDAR → camera, metres) whatever the frames show, or None."""
+    distance = float(np.linalg.norm(np.asarray(T_cam_velo, dtype=np.float64)[:3, 3]))
+    if distance <= MAX_CAMERA_DISTANCE_M:
+        return None
+    return (f"T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected at most {MAX_CAMERA_DISTANCE_M:g} m "
+            f"(KITTI's: 0.27 m): is its translation in cm or mm? A cascade corrects at most 1.5 m")
+
+
 def inspect_folder(
     path: Path | str,
     camera: int = 2,
@@ -293,6 +310,8 @@ def inspect_folder(
     if source is None:
         return report
     report.source = source
+    if problem := mounting_problem(source.T_cam_velo):
+        report.problems.append(f"{input_calibration_files(source)[-1]}: {problem}")
     n = len(source) if max_frames is None else min(len(source), max_frames)
     for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
         with warnings.catch_warnings(record=True) as caught:
@@ -324,8 +343,7 @@ def inspect_folder(
                 f"{max(in_view[f] for f in sparse)}, {CHECK_MIN_DEPTH:g} m or further); regnet calibrate and "
                 "monitor leave them out")
         if len(sparse) == len(in_view):
-            report.problems.append(f"{source.name}: {what}: is T_cam_velo LiDAR → camera, in metres, into the "
-                                   "camera's optical frame (z forward, x right, y down)?")
+            report.problems.append(f"{source.name}: {what}: {T_CAM_VELO_HINT}")
         else:
             report.warnings.append(f"{source.name}: {what}")
     return report

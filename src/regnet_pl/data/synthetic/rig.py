@@ -21,7 +21,7 @@ import numpy as np
 
 from regnet_pl.data.files import check_principal_point
 from regnet_pl.data.frame import DataError
-from regnet_pl.data.rig import read_rig_calib
+from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, read_rig_calib
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M
 
 # The official 2011_09_26 calibration, byte for byte (calib_time, key order and %e formatting included).
@@ -238,7 +238,7 @@ def rig_from_matrices(K: np.ndarray, image_size: tuple[int, int], T_cam_velo: np
 # looking no steeper than this up or down (a camera facing the sky or the asphalt sees no street) and upright
 # within this roll. A T in cm puts the camera metres away, an inverted T (camera → LiDAR) rolls it on its side.
 FILE_RIG_CAMERA_HEIGHT_M = (0.3, 4.0)
-FILE_RIG_MAX_DISTANCE_M = 5.0
+FILE_RIG_MAX_DISTANCE_M = MAX_CAMERA_DISTANCE_M
 FILE_RIG_MAX_TILT_DEG = 60.0
 FILE_RIG_MAX_ROLL_DEG = 45.0
 LIDAR_HEIGHT_M = (0.2, 5.0)  # where --lidar-height may put the LiDAR: a ground robot's to a lorry's
