@@ -12,7 +12,8 @@ study, so a second invocation resumes it and any number of processes or machines
 ``n_trials`` counts the study's finished (complete + pruned) trials, whoever ran them.
 
 MLflow (``--tracking-uri``, default the project's ``sqlite:///mlflow.db``): experiment = study name, one
-parent run per study (found again on resume by its ``regnet.study`` tag) and one child run per trial
+parent run per study (found again on resume by its ``regnet.study`` and ``regnet.study_key`` tags, the key
+being the study's own random id) and one child run per trial
 (``mlflow.parentRunId``) holding the fit's own params and metrics (``train/loss``, ``val/…``, the names
 ``regnet fit`` logs), so MLflow's compare view lines trials up directly. After the study the parent gets
 ``optimization_history.png``, ``param_importances.png``, ``rotation_mae_vs_step.png`` (paper Fig. 4:
