@@ -278,7 +278,7 @@ def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
     if distance <= MAX_CAMERA_DISTANCE_M:
         return None
     return (f"T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected at most {MAX_CAMERA_DISTANCE_M:g} m "
-            f"(KITTI's: 0.27 m): is its translation in cm or mm? A cascade corrects at most 1.5 m")
+            f"(KITTI's: 0.27 m): is its translation in cm or mm? The paper's widest expert corrects 1.5 m")
 
 
 def inspect_folder(
