@@ -205,6 +205,7 @@ def _ascii_columns(path: Path, data: bytes, header: PcdHeader, wanted: list[str]
     lines = lines[:header.points]
     # loadtxt refuses a line whose value count differs from the first's (a short line and a long one would
     # otherwise shift every point between them by a column), in C: 1.5× faster than splitting in Python
+    reason: object = "its values do not split as the header's fields"  # loadtxt's white space is not bytes.split's
     try:
         table = np.loadtxt(lines, dtype=np.float64, ndmin=2, comments=None)
     except ValueError as err:
