@@ -348,9 +348,8 @@ def test_check_via_regnet_cli(
     assert "kind:       kitti_raw" in out and "frames:     10 (2 loaded)" in out
     assert regnet_main(["check", str(tmp_path)]) == 1
     assert "unknown layout" in capsys.readouterr().out
-    with pytest.raises(SystemExit) as exit_:
-        main([str(drive.folder), "--camera", "7"])
-    assert exit_.value.code == 2
+    assert regnet_main(["check", str(drive.folder), "--camera", "7"]) == 2
+    assert capsys.readouterr().err.startswith("regnet check: error: ")
 
 
 # --- the paper's split ----------------------------------------------------------------------------
@@ -409,10 +408,8 @@ def test_rig_grey_jpeg_becomes_rgb(rig: Path, drive: KittiRawDrive) -> None:
 
 def test_check_refuses_max_frames_below_one_regression(rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # --max-frames 0 loaded no frame and said "ok: no problems found"
-    with pytest.raises(SystemExit) as err:
+    with pytest.raises(ValueError, match="--max-frames must be >= 1"):
         main([str(rig), "--max-frames", "0"])
-    assert err.value.code == 2
-    assert "--max-frames must be >= 1" in capsys.readouterr().err
 
 
 def test_a_file_given_as_the_data_folder_is_named_a_file(rig: Path) -> None:
@@ -485,6 +482,8 @@ def test_check_overlay_frames_spread_over_the_loaded_frames() -> None:
 
 def test_check_overlays_refuse_the_data_folder_and_a_file(rig: Path, tmp_path: Path,
                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("x")
+    # one line each, without the usage block (regression: argparse's usage came first)
     for args, message in (
         (["--overlays", str(rig / "overlays")], "lies in the input folder"),
         (["--overlays", str(rig / "calib.yaml")], "lies in the input folder"),
@@ -493,8 +492,7 @@ def test_check_overlays_refuse_the_data_folder_and_a_file(rig: Path, tmp_path: P
         (["--overlays", str(tmp_path / "o"), "--overlay-frames", "0"], "--overlay-frames must be >= 1"),
         (["--overlay-frames", "2"], "--overlay-frames needs --overlays DIR"),
     ):
-        (tmp_path / "file").write_text("x")
-        with pytest.raises(SystemExit) as exit_:
-            main([str(rig), *args])
-        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        assert regnet_main(["check", str(rig), *args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("regnet check: error: --overlay") and message in err and err.count("\n") == 1
     assert not (rig / "overlays").exists() and not (tmp_path / "o").exists()

@@ -411,29 +411,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--overlay-frames", type=int, metavar="N",
                         help="frames to draw with --overlays, spread over the sequence (default 3)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    # bad values and places are one line, as in every other tool (regnet's ValueError handler), not the usage
     if args.overlay_frames is not None and args.overlays is None:
-        parser.error("--overlay-frames needs --overlays DIR")
+        raise ValueError("--overlay-frames needs --overlays DIR")
     if args.overlay_frames is not None and args.overlay_frames < 1:
-        parser.error(f"--overlay-frames must be >= 1, got {args.overlay_frames}")
+        raise ValueError(f"--overlay-frames must be >= 1, got {args.overlay_frames}")
     if args.overlays is not None:
-        try:
-            check_not_input(args.overlays, "--overlays", folders=[args.path])
-        except ValueError as err:
-            parser.error(str(err))
+        check_not_input(args.overlays, "--overlays", folders=[args.path])
         # found before the check runs, not after it (the first existing folder on the way must be a folder)
         existing = next(p for p in (args.overlays, *args.overlays.parents) if p.exists() or p == Path(p.anchor))
         if not existing.is_dir():
-            parser.error(f"--overlays {args.overlays}: {existing} is a file, not a folder")
-    try:
-        report = inspect_folder(
-            args.path,
-            camera=args.camera,
-            crop=args.crop,
-            max_frames=args.max_frames,
-            progress=sys.stderr.isatty(),
-        )
-    except ValueError as err:  # a bad option value (camera, crop), not bad data
-        parser.error(str(err))
+            raise ValueError(f"--overlays {args.overlays}: {existing} is a file, not a folder")
+    report = inspect_folder(  # a ValueError is a bad option value (camera, crop); bad data are problems
+        args.path,
+        camera=args.camera,
+        crop=args.crop,
+        max_frames=args.max_frames,
+        progress=sys.stderr.isatty(),
+    )
     print(f"path:       {report.path}")
     print(f"kind:       {report.kind or 'unknown'}")
     source = report.source
