@@ -701,13 +701,20 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
         read_calibration(fisheye, open_source(lensed))
 
 
-def test_a_non_finite_injected_decalibration_names_the_option(cascade_file, layouts, tmp_path, capsys):
+@pytest.mark.parametrize("roll, message", [
+    ("nan", "a transform needs finite values"),
+    # regression: 400 was taken as a 40° roll without a word
+    ("400", "a transform's roll, pitch and yaw are degrees in [-180, 180], got [400.0, 0.0, 0.0]"),
+])
+def test_a_non_finite_or_unwrapped_injected_decalibration_names_the_option(cascade_file, layouts, tmp_path, capsys,
+                                                                          roll, message):
     rc = main(["calibrate", "--cascade", str(cascade_file), "--data", str(layouts["own_rig"]),
                "--out", str(tmp_path / "out"),
-               "--inject-decalibration", "nan", "0", "0", "0", "0", "0"])
+               "--inject-decalibration", roll, "0", "0", "0", "0", "0"])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "--inject-decalibration: a transform needs finite values" in err and err.count("\n") == 1
+    assert f"--inject-decalibration: {message}" in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_nan_npy_init_is_named_once(layouts, tmp_path):
@@ -835,6 +842,19 @@ def test_a_correction_beyond_the_cascades_range_and_a_small_crop_are_warned_abou
             "--overlays", "0", "--check-frames", "0", "--inject-decalibration", "0", "0", "25", "0", "0", "0"]
     assert main(args) == 0 and main([*args, "--strict"]) == calibrate_module.EXIT_WARNED
     assert "regnet calibrate: warning: the correction" in capsys.readouterr().err
+
+    # regression: a camera 7 m from the LiDAR was only printed: not in calibration.yaml or report.md, and --strict
+    # exited 0; an injected 100 m was not even printed (found by a README walkthrough)
+    for inject, where in (([0, 0, 0, 0, 0, 7.0], "in7m"), ([0, 0, 0, 100.0, 0, 0], "in100m")):
+        with pytest.warns(UserWarning, match="T_cam_velo puts the camera"):
+            _, summary = calibrate(ranged, data, tmp_path / where, inject=inject, overlays=0, check_frames=0,
+                                   progress=False)
+        assert summary["warnings"][0].startswith("the initial calibration: T_cam_velo puts the camera ")
+        assert "> **Warning:** the initial calibration: T_cam_velo" in (tmp_path / where / "latest" / "report.md") \
+            .read_text()
+    far = [*args[:-6], "0", "0", "0", "0", "0", "7"]  # --inject-decalibration's six values replaced
+    with pytest.warns(UserWarning, match="T_cam_velo puts the camera"):
+        assert main([*far, "--strict"]) == calibrate_module.EXIT_WARNED
 
     big = SimpleNamespace(crop=SimpleNamespace(height=370, width=1224), calib_image_size=(1080, 1920))
     (crop,) = calibrate_module.input_warnings(np.eye(4), ranged, big)

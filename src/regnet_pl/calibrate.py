@@ -361,6 +361,9 @@ def transform_from_params(values: Sequence[float]) -> np.ndarray:
         raise ValueError(f"a transform needs 6 values (roll, pitch, yaw °, x, y, z m), got {len(values)}")
     if not np.isfinite(np.asarray(values, dtype=np.float64)).all():
         raise ValueError(f"a transform needs finite values (roll, pitch, yaw °, x, y, z m), got {list(values)}")
+    if np.abs(np.asarray(values[:3], dtype=np.float64)).max() > 180:
+        # 400° is a valid 40° rotation, but nobody means it so: a unit or a typo, not a decalibration
+        raise ValueError(f"a transform's roll, pitch and yaw are degrees in [-180, 180], got {list(values[:3])}")
     p = torch.tensor([*np.radians(values[:3]), *values[3:]], dtype=torch.float64)
     return params_to_se3(p).numpy()
 
@@ -604,10 +607,15 @@ def _pose(T: np.ndarray) -> dict[str, float]:
     return {k: float(v) for k, v in zip(AXES, _params(torch.from_numpy(T)), strict=True)}
 
 
-def input_warnings(correction: np.ndarray, cascade: Cascade, source: Any) -> list[str]:
-    """What makes an estimate doubtful whatever the alignment check says: a correction beyond the range the
-    cascade is made for (its first expert's, per axis), or a crop that shows the experts little of the image."""
+def input_warnings(correction: np.ndarray, cascade: Cascade, source: Any,
+                   T_init: np.ndarray | None = None) -> list[str]:
+    """What makes an estimate doubtful whatever the alignment check says: an initial calibration ``T_init``
+    (LiDAR → camera, metres; decalibration injected) that puts the camera further from the LiDAR than any vehicle
+    does, a correction beyond the range the cascade is made for (its first expert's, per axis), or a crop that
+    shows the experts little of the image."""
     warned = []
+    if T_init is not None and (problem := mounting_problem(T_init)):
+        warned.append(f"the initial calibration: {problem}")
     first = cascade.experts[0]
     params = _params(torch.from_numpy(correction))
     if first.max_rotation_deg is not None and first.max_translation_m is not None and (
@@ -754,7 +762,7 @@ def summarize(
             stage["error"] = _error(T, T_reference)
     if alignment is not None:
         result["alignment"] = alignment
-    result["warnings"] = input_warnings(correction.numpy(), cascade, source)
+    result["warnings"] = input_warnings(correction.numpy(), cascade, source, run.T_init)
     return result
 
 
@@ -1117,7 +1125,6 @@ def calibrate(
             T_folder.copy(),
             f"the data folder's own ({input_calibration_files(source)[-1]})",
         )
-    warn_if_misplaced(T_init, f"the initial calibration, {description}")
     if inject is not None:
         try:
             T_init = T_init @ transform_from_params(inject)
@@ -1127,6 +1134,8 @@ def calibrate(
             f", decalibrated by φ = roll {inject[0]}°, pitch {inject[1]}°, yaw {inject[2]}°, "
             f"x {inject[3]} m, y {inject[4]} m, z {inject[5]} m (--inject-decalibration)"
         )
+    # now, not only in the summary's warnings: a calibration in cm usually ends in "no usable frame" instead
+    warn_if_misplaced(T_init, f"the initial calibration, {description}")
     T_reference = None if np.allclose(T_init, T_folder, rtol=0, atol=1e-9) else T_folder
     if check_frames < 0:
         raise ValueError(f"--check-frames must be >= 0 (0 = off), got {check_frames}")
