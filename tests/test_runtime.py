@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -43,5 +45,28 @@ def test_resolve_device_refuses_cuda_without_cuda():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA is not available"):
             resolve_device("cuda")
-    with pytest.raises(ValueError, match="--device"):
+    with pytest.raises(ValueError, match="--device no-such-device: not a torch device; expected cpu, cuda"):
         resolve_device("no-such-device")
+
+
+@pytest.mark.parametrize("name, message", [
+    # regressions: each was a traceback from inside the first forward (found by a README walkthrough)
+    ("meta", "--device meta: regnet-pl cannot compute on 'meta'"),
+    ("mps", "--device mps: mps is not available on this machine"),
+    ("xpu", "--device xpu: xpu is not available on this machine"),
+    ("gpu", "--device gpu: not a torch device; expected cpu, cuda, cuda:N (a GPU's index) or auto"),
+])
+def test_resolve_device_names_a_device_this_machine_lacks(name, message):
+    backend = getattr(torch, name, None)
+    if backend is not None and backend.is_available():
+        pytest.skip(f"this machine has {name}")
+    with pytest.raises(ValueError, match=re.escape(message)):
+        resolve_device(name)
+
+
+def test_resolve_device_names_a_gpu_index_beyond_the_count(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert resolve_device("cuda:0") == torch.device("cuda:0")
+    with pytest.raises(ValueError, match=re.escape("--device cuda:1: this machine has 1 cuda device(s), indices 0..0")):
+        resolve_device("cuda:1")

@@ -1014,7 +1014,7 @@ def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, in
     p.add_argument("--min-points", type=int, default=MIN_POINTS_IN_VIEW,
                    help="leave out frames with fewer LiDAR points in the image under the initial calibration "
                    f"(default {MIN_POINTS_IN_VIEW})")
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, … or auto (default cpu)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     add_threads_argument(p)
 
 

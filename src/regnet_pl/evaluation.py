@@ -414,7 +414,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--parent-run-id", help="make the MLflow run a child of this run")
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     p.add_argument("--device", default="cpu",
-                   help="cpu, cuda, cuda:1, … or auto (default cpu); the baselines score candidates there")
+                   help="cpu, cuda, cuda:N or auto (default cpu); the baselines score candidates there")
     p.add_argument("--batch-size", type=int, default=16, help="frames per cascade batch (default 16)")
     add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -11,16 +11,32 @@ import torch
 LEAFSPEC_WARNING = r"`isinstance\(treespec, LeafSpec\)` is deprecated"
 
 
+_DEVICES = "cpu, cuda, cuda:N (a GPU's index) or auto"
+
+
 def resolve_device(name: str) -> torch.device:
-    """``auto`` → cuda if available else cpu; anything else must be a torch device that exists."""
+    """``auto`` → cuda if available else cpu; anything else must be a torch device this machine and this torch
+    build have (torch's own errors for a missing mps or xpu come as tracebacks from deep inside a forward)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(name)
-    except RuntimeError as err:
-        raise ValueError(f"--device: {err}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: CUDA is not available on this machine")
+    except RuntimeError:
+        raise ValueError(f"--device {name}: not a torch device; expected {_DEVICES}") from None
+    if device.type == "cpu":
+        return device
+    backend = getattr(torch, device.type, None)
+    available = getattr(backend, "is_available", None)
+    if device.type == "meta" or available is None:
+        raise ValueError(f"--device {name}: regnet-pl cannot compute on {device.type!r}; expected {_DEVICES}")
+    if not available():
+        what = "CUDA" if device.type == "cuda" else device.type
+        raise ValueError(f"--device {name}: {what} is not available on this machine (torch {torch.__version__}); "
+                         "use cpu or auto")
+    count = backend.device_count()
+    if device.index is not None and device.index >= count:
+        raise ValueError(f"--device {name}: this machine has {count} {device.type} device(s), "
+                         f"indices 0..{count - 1}")
     return device
 
 
