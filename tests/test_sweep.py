@@ -379,7 +379,7 @@ def test_malformed_tracking_uri_is_refused_before_the_study_regression(work, cap
     sweep = smoke_sweep(work / "uri.yaml", work / "data")
     assert main(["--config", str(sweep), "--storage", str(work / "uri.journal"), "--study-name", "uri",
                  "--tracking-uri", "sqlite:/nowhere/mlflow.db"]) == 2
-    assert "--tracking-uri sqlite:/nowhere/mlflow.db: cannot open the MLflow store" in capsys.readouterr().err
+    assert "--tracking-uri sqlite:/nowhere/mlflow.db: cannot open the MLflow tracking store" in capsys.readouterr().err
     with pytest.raises(KeyError):
         load(work, "uri")
 

@@ -1,8 +1,15 @@
-"""MLflow tracking defaults and the hint that says how to open a store."""
+"""MLflow tracking defaults, the check that a store opens, and the hint that says how to open a store."""
 
 from __future__ import annotations
 
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+import socket
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
 
 
 def test_make_ui_is_offered_for_the_default_store_only_regression():
@@ -31,3 +38,34 @@ def test_redact_finds_every_password_form_also_inside_a_text_regression():
         "postgresql://db/optuna?user=me&password=***&sslmode=require")
     text = "logger:\n  tracking_uri: http://alice:s3cret@127.0.0.1:9\nemail: a@b.org\nurl: http://h:5000/x@y\n"
     assert redact(text) == text.replace("s3cret", "***")
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens once it is closed
+
+
+def test_an_unreachable_tracking_server_is_refused_at_once_regression():
+    """`regnet evaluate --tracking-uri http://127.0.0.1:9/` printed nothing for minutes: MLflow's client retries
+    a refused connection with back-off (found by a README walkthrough)."""
+    uri = f"http://user:secret@127.0.0.1:{_closed_port()}/"
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"--tracking-uri http://user:\*\*\*@127\.0\.0\.1:\d+/: no MLflow tracking "
+                                         r"server answers there \(.*refused.*\); start one"):
+        check_tracking_uri(uri)
+    assert time.perf_counter() - t0 < 5
+
+
+def test_a_server_that_answers_with_an_http_error_is_left_to_mlflow(monkeypatch):
+    """A proxy's 401 means the server is there: MLflow's own request then says what it wants."""
+    calls = []
+
+    def answer(url, timeout):
+        calls.append(url)
+        raise urllib.error.HTTPError(url, 401, "Unauthorized", {}, None)
+
+    monkeypatch.setattr(urllib.request, "urlopen", answer)
+    monkeypatch.setattr("mlflow.MlflowClient.search_experiments", lambda self, **kw: [])
+    check_tracking_uri("https://mlflow.example.com/")
+    assert calls == ["https://mlflow.example.com/health"]

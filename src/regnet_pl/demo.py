@@ -28,7 +28,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "fine_tune_from", "out_dir", "evaluate",
@@ -220,6 +220,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
         torch.set_num_threads(int(settings["torch_threads"]))
     uri = tracking_uri or settings.get("tracking_uri", DEFAULT_TRACKING_URI)
     exp_name = experiment or settings.get("experiment", "regnet-demo")
+    check_tracking_uri(uri)  # before the drives are made, not after
     out_dir = Path(settings["out_dir"])
 
     data_dir = Path(settings["synthetic"]["out"])

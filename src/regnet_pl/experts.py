@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.files import atomic_write_text, load_yaml
 from regnet_pl.runtime import add_threads_argument, set_threads
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact
 
 __all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
            "train_expert", "train_experts", "write_cascade_file"]
@@ -288,6 +288,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     # Under DDP (-- --trainer.strategy=ddp) Lightning runs this whole command again in every other rank's
     # process: only rank 0 keeps the MLflow parent run, the cascade files and the messages.
     leader = rank_zero_only.rank == 0
+    check_tracking_uri(tracking_uri)
     client = MlflowClient(tracking_uri)
     own_parent = parent_run_id is None and leader
     if own_parent:

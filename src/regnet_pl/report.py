@@ -19,7 +19,6 @@ from regnet_pl.filtering import estimated_decalibrations
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.nin import STREAMS
 from regnet_pl.protocol import ProtocolRun, signed_errors
-from regnet_pl.tracking import redact
 
 __all__ = ["label", "log_to_mlflow", "make_plots", "print_camera_dependence", "print_tables"]
 
@@ -139,19 +138,6 @@ def make_plots(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None, out_dir
         files.append(plots.draw_overlays(frame.image, frame.points, frame.K, stages, labels,
                                          out_dir / f"overlay_{safe}.png", min_depth=min_depth))
     return files
-
-
-def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
-    """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
-    refused before an evaluation, not after it (ValueError naming ``option``)."""
-    from mlflow import MlflowClient
-
-    try:
-        MlflowClient(tracking_uri).search_experiments(max_results=1)
-    except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
-        message = str(err).strip().splitlines()
-        raise ValueError(f"{option} {redact(tracking_uri)}: cannot open the MLflow tracking store "
-                         f"({message[-1] if message else type(err).__name__})") from None
 
 
 def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequence[Path], tracking_uri: str,

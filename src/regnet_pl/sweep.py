@@ -62,7 +62,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
 from regnet_pl.training import RegNetCLI, quiet_lightning, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
@@ -1030,13 +1030,11 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         # before the study is created in its storage: a bad URI found later leaves a study without a run
-        client = mlflow.MlflowClient(args.tracking_uri)
-        client.search_experiments(max_results=1)
-    except Exception as err:  # noqa: BLE001 - whatever the store raises, the URI is what the user can fix
-        reason = (str(err).strip().splitlines() or [""])[0]
-        print(f"regnet sweep: --tracking-uri {redact(args.tracking_uri)}: cannot open the MLflow store "
-              f"({type(err).__name__}: {reason})", file=sys.stderr)
+        check_tracking_uri(args.tracking_uri)
+    except ValueError as err:
+        print(f"regnet sweep: {err}", file=sys.stderr)
         return 2
+    client = mlflow.MlflowClient(args.tracking_uri)
     try:
         preflight(sweep, storage)
     except ValueError as err:

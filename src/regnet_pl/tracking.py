@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import re
+import urllib.error
+import urllib.parse
+import urllib.request
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
@@ -30,3 +33,35 @@ def ui_hint(tracking_uri: str) -> str:
     if tracking_uri.startswith(("http://", "https://")):
         return f"open {redact(tracking_uri)} in a browser"
     return f"open it with `mlflow ui --backend-store-uri {redact(tracking_uri)}`"
+
+
+# MLflow's HTTP client retries a refused connection with back-off for minutes, silently
+_PROBE_TIMEOUT_S = 10.0
+
+
+def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
+    """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
+    refused before the work, not after it (ValueError naming ``option``). A tracking server must answer an
+    HTTP request within 10 s; any answer will do (a proxy's 401 too: MLflow's own request then says more)."""
+    if tracking_uri.startswith(("http://", "https://")):
+        url = urllib.parse.urlsplit(tracking_uri)
+        # urllib takes user:password@ for part of the host name; the probe needs no credentials
+        host = url.netloc.rpartition("@")[2]
+        probe = urllib.parse.urlunsplit((url.scheme, host, url.path.rstrip("/") + "/health", "", ""))
+        try:
+            urllib.request.urlopen(probe, timeout=_PROBE_TIMEOUT_S).close()  # noqa: S310 - http(s) only
+        except urllib.error.HTTPError:
+            pass
+        except (urllib.error.URLError, OSError) as err:
+            reason = getattr(err, "reason", err)
+            raise ValueError(f"{option} {redact(tracking_uri)}: no MLflow tracking server answers there ({reason}); "
+                             "start one (`mlflow server`) or leave the option out for the local "
+                             f"{DEFAULT_TRACKING_URI}") from None
+    from mlflow import MlflowClient  # mlflow's import takes seconds: only when a store is opened
+
+    try:
+        MlflowClient(tracking_uri).search_experiments(max_results=1)
+    except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
+        message = str(err).strip().splitlines()
+        raise ValueError(f"{option} {redact(tracking_uri)}: cannot open the MLflow tracking store "
+                         f"({message[-1] if message else type(err).__name__})") from None
