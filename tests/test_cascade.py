@@ -471,6 +471,20 @@ def test_missing_cascade_file(tmp_path):
         Cascade.from_yaml(tmp_path / "nope.yaml")
 
 
+def test_a_folder_or_a_checkpoint_given_as_the_cascade_file_is_named_regression(tmp_path):
+    """`--cascade runs/demo` said "cascade file not found" of a folder that exists, and `--cascade best.ckpt`
+    "not UTF-8 text (byte 0x80 at offset 64)" (found by a README walkthrough)."""
+    _save_expert(tmp_path / "e1.ckpt")
+    with pytest.raises(CascadeError, match=r"e1.ckpt: is a checkpoint, not a cascade file; .*`experts: \[e1.ckpt\]`"):
+        Cascade.from_yaml(tmp_path / "e1.ckpt")
+    with pytest.raises(CascadeError, match=r"is a folder, not a cascade file \(a YAML naming the experts\)$"):
+        Cascade.from_yaml(tmp_path)
+    _write(tmp_path / "offline.yaml", "experts: [e1.ckpt]\n")
+    _write(tmp_path / "online.yaml", "experts: [e1.ckpt]\n")
+    with pytest.raises(CascadeError, match="the cascade files in it: offline.yaml, online.yaml"):
+        Cascade.from_yaml(tmp_path)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_run_matches_cpu():
     prep = Preprocessing(crop=(H, W), scale=0.5, densify_kernel=3, min_depth=1.0)

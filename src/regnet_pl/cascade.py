@@ -323,8 +323,15 @@ class Cascade:
         """
         path = Path(path)
         where = str(path)
+        if path.is_dir():
+            inside = sorted(p.name for p in path.glob("*.yaml") if p.name in ("offline.yaml", "online.yaml"))
+            hint = f"; the cascade files in it: {', '.join(inside)}" if inside else ""
+            raise CascadeError(f"{where}: is a folder, not a cascade file (a YAML naming the experts){hint}")
         if not path.is_file():
             raise CascadeError(f"{where}: cascade file not found")
+        if path.suffix.lower() in (".ckpt", ".pt", ".pth"):
+            raise CascadeError(f"{where}: is a checkpoint, not a cascade file; a cascade file is a YAML naming the "
+                               f"experts in stage order (`experts: [{path.name}]` runs this one alone)")
         try:
             data = load_yaml(path)
         except DataError as err:
