@@ -214,3 +214,14 @@ def test_pair_refuses_what_it_cannot_write_or_read(tmp_path: Path, capsys: pytes
     assert "1.png: not a folder" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--max-offset must be a positive number of seconds, got inf"):
         pair_by_time(rig, float("inf"))
+
+
+def test_pair_on_a_folder_without_images_says_what_it_pairs_regression(tmp_path, capsys):
+    """`regnet pair` on a KITTI drive said only ".../images: missing folder" (found by a README walkthrough)."""
+    drive = tmp_path / "2011_09_26_drive_0001_sync"
+    (drive / "image_02" / "data").mkdir(parents=True)
+    assert regnet_main(["pair", str(drive)]) == 2
+    err = capsys.readouterr().err
+    assert "no images/ folder; regnet pair pairs an own-rig folder's time-stamped images/ and points/" in err
+    assert "a KITTI drive or sequence is paired by its frame numbers already" in err
+    assert not (drive / "frames.csv").exists()

@@ -298,6 +298,16 @@ def test_detect_layout_explains(tmp_path: Path, kitti_sample_root: Path) -> None
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match="empty: unknown layout; expected a KITTI raw drive folder"):
         detect_layout(tmp_path / "empty")
+    # regressions (a README walkthrough): a rig's parent said only "unknown layout", and an own rig with its scans
+    # in velodyne/ was taken for a KITTI odometry sequence outside a 'sequences' folder
+    (tmp_path / "parent" / "my_rig").mkdir(parents=True)
+    (tmp_path / "parent" / "my_rig" / "calib.yaml").write_text("x: 1\n")
+    with pytest.raises(DataError, match=r"parent: unknown layout; .*; it holds recording folders: pass one of my_rig$"):
+        detect_layout(tmp_path / "parent")
+    (tmp_path / "parent" / "my_rig" / "velodyne").mkdir()
+    with pytest.raises(DataError, match=r"my_rig: an own-rig folder \(calib.yaml or images/\) with its scans in "
+                                        r"velodyne/: an own rig keeps them in points/"):
+        detect_layout(tmp_path / "parent" / "my_rig")
 
 
 def test_check_folder(rig: Path, drive: KittiRawDrive) -> None:

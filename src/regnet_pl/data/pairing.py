@@ -179,6 +179,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="the scans' names, when they differ from the images' (default: --stamps)")
     parser.add_argument("--force", action="store_true", help=f"replace an existing {FRAMES_CSV}")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.path.is_dir() and not (args.path / "images").is_dir():
+        # a KITTI drive or sequence numbers its frames: nothing to pair
+        raise DataError(f"{args.path}: no images/ folder; regnet pair pairs an own-rig folder's time-stamped "
+                        "images/ and points/ (docs/own_rig.md), and a KITTI drive or sequence is paired by its "
+                        "frame numbers already")
     out = args.path / FRAMES_CSV
     if out.exists() and not out.is_file():
         raise DataError(f"{out}: exists and is not a file")

@@ -204,6 +204,10 @@ def detect_layout(path: Path | str) -> str:
         raise DataError(f"{path}: missing folder")
     if RAW_DRIVE_PATTERN.match(path.name):
         return "kitti_raw"
+    if (path / "velodyne").is_dir() and not (path / ODOMETRY_CALIB).is_file() and (
+            (path / RIG_CALIB).is_file() or (path / "images").is_dir()):
+        raise DataError(f"{path}: an own-rig folder ({RIG_CALIB} or images/) with its scans in velodyne/: an own "
+                        "rig keeps them in points/ (rename the folder; docs/own_rig.md)")
     if (path / ODOMETRY_CALIB).is_file() or (path / "velodyne").is_dir():
         return "kitti_odometry"
     if (path / RIG_CALIB).is_file() or (path / "images").is_dir() or (path / "points").is_dir():
@@ -217,10 +221,14 @@ def detect_layout(path: Path | str) -> str:
         raise DataError(
             f"{path}: a KITTI odometry root; pass one sequence folder, e.g. {path / 'sequences' / '00'}"
         )
+    inside = sorted(p.name for p in path.iterdir() if p.is_dir() and (
+        RAW_DRIVE_PATTERN.match(p.name) or (p / RIG_CALIB).is_file() or (p / ODOMETRY_CALIB).is_file()))
+    hint = f"; it holds recording folders: pass one of {', '.join(inside[:5])}{', …' * (len(inside) > 5)}" \
+        if inside else ""
     raise DataError(
         f"{path}: unknown layout; expected a KITTI raw drive folder (<date>_drive_<NNNN>_sync), a KITTI "
         f"odometry sequence folder (calib.txt, image_2/, velodyne/) or an own-rig folder "
-        f"({RIG_CALIB}, images/, points/; see docs/own_rig.md)"
+        f"({RIG_CALIB}, images/, points/; see docs/own_rig.md){hint}"
     )
 
 
