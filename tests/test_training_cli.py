@@ -269,3 +269,16 @@ def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_on
     assert a["global_step"] == b["global_step"] == 7
     assert starts == ([0, 0, 3] if ranks == 1 else [])
     assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []
+
+
+def test_the_progress_bar_of_a_run_bounded_by_steps_counts_steps_not_epoch_minus_two_regression():
+    """Lightning's rich bar showed "Epoch 199/-2" under max_epochs: -1 (every demo and expert run)."""
+    from types import SimpleNamespace
+
+    from regnet_pl.training import ProgressBar
+
+    bar = ProgressBar()
+    bar._trainer = SimpleNamespace(max_epochs=-1, max_steps=2000, global_step=1800)
+    assert bar._get_train_description(199).strip() == "Epoch 199 (step 1800 of 2000)"
+    bar._trainer = SimpleNamespace(max_epochs=10, max_steps=-1, global_step=0)
+    assert bar._get_train_description(3).strip() == "Epoch 3/9"

@@ -50,7 +50,7 @@ import optuna
 import sqlalchemy.exc
 import torch
 from lightning.pytorch import Trainer
-from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.strategies.launchers import _MultiProcessingLauncher
 from mlflow.exceptions import MlflowException
 from optuna.distributions import CategoricalDistribution
@@ -63,7 +63,7 @@ from regnet_pl.data.files import load_yaml
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
-from regnet_pl.training import RegNetCLI, quiet_lightning, run_lightning_cli
+from regnet_pl.training import ProgressBar, RegNetCLI, quiet_lightning, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
 FIG4_METRIC = "val/rotation_mae_deg"
@@ -113,7 +113,7 @@ def fit_keys() -> dict[str, set[str]]:
                                                    "max_translation_m"]),
         "trainer": _init_args(Trainer),
         "checkpoint": _init_args(ModelCheckpoint),
-        "progress_bar": _init_args(RichProgressBar),
+        "progress_bar": _init_args(ProgressBar),
     }
 
 

@@ -99,6 +99,20 @@ class ModelCheckpoint(_LightningModelCheckpoint):
         self._refresh_last(trainer)
 
 
+class ProgressBar(RichProgressBar):
+    """Lightning's rich bar without its "Epoch 199/-2" when training is bounded by steps (max_epochs: -1): then
+    it counts the steps instead."""
+
+    def _get_train_description(self, current_epoch: int) -> str:
+        max_epochs = self.trainer.max_epochs
+        if max_epochs is not None and max_epochs >= 1:
+            return super()._get_train_description(current_epoch)
+        max_steps = self.trainer.max_steps
+        of = f" of {max_steps}" if max_steps is not None and max_steps > 0 else ""
+        description = f"Epoch {current_epoch} (step {self.trainer.global_step}{of})"  # at the epoch's start
+        return f"{description:{len(self.validation_description)}}"
+
+
 class RegNetCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         for key in ("representation", "f", "max_rotation_deg", "max_translation_m"):
@@ -112,7 +126,7 @@ class RegNetCLI(LightningCLI):
             "checkpoint.mode": "min",
             "checkpoint.save_last": True,
         })
-        parser.add_lightning_class_args(RichProgressBar, "progress_bar")
+        parser.add_lightning_class_args(ProgressBar, "progress_bar")
 
     def before_fit(self) -> None:
         # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training

@@ -265,7 +265,8 @@ class RegNet(L.LightningModule):
                     f"validation image, so the estimate no longer depends on its input and no gradient reaches "
                     f"the stream (dead ReLUs). The usual cause is a learning rate too high for a stream trained "
                     f"from scratch (the accuracy bench's e1 at lr 1e-3: all 96 RGB channels dead by step 2000; "
-                    f"at 3e-4, 25-47 % alive at 4000); lower model.lr"
+                    f"at 3e-4, 25-47 % alive at 4000); lower model.lr. An expert warm-started from one whose "
+                    f"stream was dead inherits it: a dead ReLU gets no gradient to come back with"
                     + (" or start from model.rgb_weights" if name == "rgb" else "")
                 )
             live.reset()
