@@ -19,6 +19,8 @@ from regnet_pl.geometry import params_to_se3, pose_error, se3_inverse, se3_to_pa
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.projection import densify, project_inverse_depth
 
+REPO = Path(__file__).resolve().parents[1]
+
 H, W = 64, 200
 K = np.array([[150.0, 0.0, 99.5], [0.0, 150.0, 31.5], [0.0, 0.0, 1.0]])
 # camera looks along LiDAR +x (KITTI-like axes), slightly offset
@@ -469,6 +471,14 @@ def test_a_symlinked_cascade_file_names_checkpoints_from_its_target(tmp_path, mo
 def test_missing_cascade_file(tmp_path):
     with pytest.raises(CascadeError, match="nope.yaml: cascade file not found"):
         Cascade.from_yaml(tmp_path / "nope.yaml")
+
+
+def test_the_shipped_cascade_files_say_how_their_experts_are_made_regression():
+    """`--cascade conf/cascade/offline.yaml` (the help's example) on a fresh checkout only said "not found"."""
+    if (REPO / "runs" / "experts").exists():
+        pytest.skip("this checkout has trained experts")
+    with pytest.raises(CascadeError, match=r"\); `make experts` trains them \(after `make demo`: runs/demo/offline"):
+        Cascade.from_yaml(REPO / "conf" / "cascade" / "offline.yaml")
 
 
 def test_a_folder_or_a_checkpoint_given_as_the_cascade_file_is_named_regression(tmp_path):

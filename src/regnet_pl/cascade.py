@@ -561,8 +561,11 @@ class resolve_checkpoint:
         tried = os.path.abspath(beside)
         also = "" if os.path.abspath(path) == tried else \
             f", nor from the working directory {Path.cwd()}, as earlier versions took them"
+        # conf/cascade/*.yaml name what `make experts` writes: a fresh checkout has none of it yet
+        untrained = "; `make experts` trains them (after `make demo`: runs/demo/offline.yaml, online.yaml)" \
+            if "runs/experts/" in Path(tried).as_posix() else ""
         raise CascadeError(f"{self.where}: expert checkpoint not found: {self.ref} (relative paths are taken from "
-                           f"the cascade file's folder: not at {tried}{also})")
+                           f"the cascade file's folder: not at {tried}{also}){untrained}")
 
     def __enter__(self) -> Path:
         if not self.ref.startswith(_MLFLOW_SCHEMES):
