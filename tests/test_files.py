@@ -82,6 +82,9 @@ def test_intrinsics_allow_rounding_noise_but_not_a_projective_row():
     ("outer:\n  x: [1, 2]\n  x: [3]\n", "key 'x' appears more than once in one mapping (lines 2 and 3)"),
     ("- {k: 1, k: 2}\n", "key 'k' appears more than once in one mapping (line 1)"),
     ('{"T_cam_velo": 1, "T_cam_velo": 2}', "key 'T_cam_velo' appears more than once in one mapping (line 1)"),
+    # regression: an alias's node is its anchor's, so this said "lines 1 and 2", the line of no repeat
+    ("a: 1\nb: &k a\n*k : 3\n",
+     "key 'a' appears more than once in one mapping (line 1, and again through an alias of the anchor on line 2)"),
 ])
 def test_regression_a_repeated_yaml_key_silently_kept_the_last(tmp_path, text, where):
     """PyYAML keeps the last of two equal keys: a T_cam_velo block appended to a rig's calib.yaml replaced the

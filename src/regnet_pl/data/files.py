@@ -266,7 +266,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
         seen: dict[object, int] = {}
-        for key_node, _ in node.value:
+        end = -1  # where the previous entry's value ends: a key node that starts before it is an alias
+        for key_node, value_node in node.value:
+            alias, end = key_node.start_mark.index < end, max(end, value_node.end_mark.index)
             if key_node.tag == "tag:yaml.org,2002:merge":
                 continue  # `<<: *base` keys may be overridden: that is what merging is for
             key = self.construct_object(key_node, deep=True)
@@ -276,7 +278,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 continue  # an unhashable key: the base class says so
             line = key_node.start_mark.line + 1
             if first is not None:
-                where = f"line {line}" if first == line else f"lines {first} and {line}"
+                # an alias's node is its anchor's, and so is its line
+                where = (f"line {first}, and again through an alias of the anchor on line {line}" if alias
+                         else f"line {line}" if first == line else f"lines {first} and {line}")
                 raise _RepeatedKey(f"key {key!r} appears more than once in one mapping ({where})")
             seen[key] = line
         return super().construct_mapping(node, deep)
