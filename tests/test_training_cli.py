@@ -92,6 +92,9 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
      "data.val_perturbations: 'p_{max_rotation}.csv' has a placeholder other than {root}, {max_rotation_deg}"),
     (["--data.normalization_samples", "-3"], "data.normalization_samples must be >= 1, got -3"),
     (["--data.photometric", "3"], "data.photometric must be in [0, 2], got 3.0"),
+    # regression: MLflow's client retried an absent server silently for minutes
+    (["--trainer.logger.init_args.tracking_uri", "http://127.0.0.1:9/"],
+     "trainer.logger.init_args.tracking_uri http://127.0.0.1:9/: no MLflow tracking server answers there"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
                                                          override, message):

@@ -39,24 +39,31 @@ def ui_hint(tracking_uri: str) -> str:
 _PROBE_TIMEOUT_S = 10.0
 
 
+def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> None:
+    """A tracking server (an http(s) URI) must answer an HTTP request within 10 s, any answer (a proxy's 401
+    too: MLflow's own request then says more); a ValueError naming ``option`` if none does. Other URIs pass."""
+    if not tracking_uri.startswith(("http://", "https://")):
+        return
+    url = urllib.parse.urlsplit(tracking_uri)
+    # urllib takes user:password@ for part of the host name; the probe needs no credentials
+    host = url.netloc.rpartition("@")[2]
+    probe = urllib.parse.urlunsplit((url.scheme, host, url.path.rstrip("/") + "/health", "", ""))
+    try:
+        urllib.request.urlopen(probe, timeout=_PROBE_TIMEOUT_S).close()  # noqa: S310 - http(s) only
+    except urllib.error.HTTPError:
+        pass
+    except (urllib.error.URLError, OSError) as err:
+        reason = getattr(err, "reason", err)
+        raise ValueError(f"{option} {redact(tracking_uri)}: no MLflow tracking server answers there ({reason}); "
+                         "start one (`mlflow server`) or leave the option out for the local "
+                         f"{DEFAULT_TRACKING_URI}") from None
+
+
 def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
     """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
-    refused before the work, not after it (ValueError naming ``option``). A tracking server must answer an
-    HTTP request within 10 s; any answer will do (a proxy's 401 too: MLflow's own request then says more)."""
-    if tracking_uri.startswith(("http://", "https://")):
-        url = urllib.parse.urlsplit(tracking_uri)
-        # urllib takes user:password@ for part of the host name; the probe needs no credentials
-        host = url.netloc.rpartition("@")[2]
-        probe = urllib.parse.urlunsplit((url.scheme, host, url.path.rstrip("/") + "/health", "", ""))
-        try:
-            urllib.request.urlopen(probe, timeout=_PROBE_TIMEOUT_S).close()  # noqa: S310 - http(s) only
-        except urllib.error.HTTPError:
-            pass
-        except (urllib.error.URLError, OSError) as err:
-            reason = getattr(err, "reason", err)
-            raise ValueError(f"{option} {redact(tracking_uri)}: no MLflow tracking server answers there ({reason}); "
-                             "start one (`mlflow server`) or leave the option out for the local "
-                             f"{DEFAULT_TRACKING_URI}") from None
+    refused before the work, not after it (ValueError naming ``option``); a server as
+    :func:`check_tracking_server` says."""
+    check_tracking_server(tracking_uri, option)
     from mlflow import MlflowClient  # mlflow's import takes seconds: only when a store is opened
 
     try:

@@ -24,7 +24,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_server, redact
 
 
 class _DropLitLoggerTip(logging.Filter):
@@ -135,6 +135,9 @@ class RegNetCLI(LightningCLI):
             if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
+        for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
+            if isinstance(logger, MLFlowLogger):
+                check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
