@@ -270,7 +270,12 @@ def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
     assert float(target.depth_mean) == pytest.approx(0.07)
     assert target.hparams.max_rotation_deg == 2
     other = RegNet(input_size=(40, 160), width=0.125)
-    with pytest.raises(ValueError, match="e3.ckpt does not fit this model"):
+    with pytest.raises(ValueError, match=r"e3.ckpt does not fit this model \(Error\(s\) in loading"):
+        InitFromCheckpoint(str(tmp_path / "e3.ckpt")).on_fit_start(None, other)
+    # regression: a rig's other crop said only "size mismatch for network.fc1.weight" (a training walkthrough)
+    torch.save({"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}, tmp_path / "e3.ckpt")
+    with pytest.raises(ValueError, match=r"e3.ckpt does not fit this model: input_size \(40, 120\) there, \(40, 160\) "
+                                         r"here \(input_size is data.crop × data.scale\): start from experts"):
         InitFromCheckpoint(str(tmp_path / "e3.ckpt")).on_fit_start(None, other)
     torch.save({"state_dict": {"other.weight": torch.zeros(1)}}, tmp_path / "foreign.ckpt")
     with pytest.raises(ValueError, match="foreign.ckpt lacks .* network weights"):
@@ -428,3 +433,20 @@ def test_a_synthetic_out_the_experts_do_not_train_on_is_refused_regression(tmp_p
     data = _write(tmp_path / "data.yaml", "data: {root: data/other}\n")
     text = valid(synthetic="{out: data/other}", fit_configs=f"[conf/synthetic.yaml, {data}]")
     assert load_settings(_write(tmp_path / "demo.yaml", text))["synthetic"]["out"] == "data/other"
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--max-steps", "30"], ["--trainer.max_steps=30", "--trainer.max_epochs=-1"]),
+    (["--max-steps", "30", "--max-epochs", "4"], ["--trainer.max_steps=30", "--trainer.max_epochs=4"]),
+    (["--max-epochs", "4"], ["--trainer.max_epochs=4"]),
+    ([], []),
+])
+def test_max_steps_alone_bounds_every_expert_by_its_steps_regression(monkeypatch, args, expected):
+    """`regnet experts --max-steps 30` trained 20 steps: conf/synthetic.yaml's max_epochs: 10 came first."""
+    from regnet_pl import experts
+
+    seen = []
+    monkeypatch.setattr(experts, "train_experts",
+                        lambda configs, out, only, overrides, *a, **k: seen.append(overrides) or {})
+    assert experts.main(["--data-config", str(REPO / "conf" / "synthetic.yaml"), *args]) == 0
+    assert seen == [expected]

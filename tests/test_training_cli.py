@@ -75,6 +75,11 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                     "--trainer.max_steps", "6")]) == 0
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
     assert starts == [0, 4]
+    # bounded by epochs too, Lightning ends a resume an epoch early (a training walkthrough): said before it starts
+    with pytest.warns(UserWarning, match=r"resuming a fit bounded by both trainer.max_steps \(7\) and "
+                                         r"trainer.max_epochs \(50\): Lightning ends it an epoch early"):
+        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
+                                        "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
 
 
 @pytest.mark.parametrize("override,message", [

@@ -54,12 +54,21 @@ class InitFromCheckpoint(Callback):
     def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not Path(self.path).is_file():
             raise FileNotFoundError(f"InitFromCheckpoint: checkpoint not found: {self.path}")
-        state = torch.load(self.path, map_location=pl_module.device, weights_only=True)["state_dict"]
-        network = {k: v for k, v in state.items() if k.startswith("network.")}
+        checkpoint = torch.load(self.path, map_location=pl_module.device, weights_only=True)
+        network = {k: v for k, v in checkpoint["state_dict"].items() if k.startswith("network.")}
         try:
             result = pl_module.load_state_dict(network, strict=False)
         except RuntimeError as err:
-            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model ({err})") from None
+            def plain(value: Any) -> Any:  # input_size: a list in the checkpoint, a tuple in the model
+                return tuple(value) if isinstance(value, list | tuple) else value
+
+            theirs, ours = checkpoint.get("hyper_parameters", {}), pl_module.hparams
+            differ = [f"{k} {plain(theirs[k])} there, {plain(ours[k])} here"
+                      for k in ("input_size", "width", "depth_width", "representation")
+                      if k in theirs and k in ours and plain(theirs[k]) != plain(ours[k])]
+            why = (f": {'; '.join(differ)} (input_size is data.crop × data.scale): start from experts trained at "
+                   "this crop, scale and width") if differ else f" ({err})"
+            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model{why}") from None
         missing = [k for k in result.missing_keys if k.startswith("network.")]
         if missing:
             raise ValueError(f"InitFromCheckpoint: {self.path} lacks {len(missing)} network weights, e.g. "
@@ -355,7 +364,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", type=Path, action="append",
                    help="further config(s) composed after the data config (default conf/cpu_small.yaml; "
                    "repeatable; --preset none for none)")
-    p.add_argument("--max-steps", type=int, help="trainer.max_steps for every expert")
+    p.add_argument("--max-steps", type=int, help="trainer.max_steps for every expert; the steps alone then bound "
+                   "each fit (trainer.max_epochs -1), unless --max-epochs is given too")
     p.add_argument("--max-epochs", type=int, help="trainer.max_epochs for every expert")
     p.add_argument("--only", help="comma-separated experts to train, e.g. e1,e2 (default all)")
     p.add_argument("--out-dir", type=Path, default=Path("runs/experts"), help="default runs/experts")
@@ -392,6 +402,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         overrides.append(f"--trainer.max_steps={args.max_steps}")
     if args.max_epochs is not None:
         overrides.append(f"--trainer.max_epochs={args.max_epochs}")
+    elif args.max_steps is not None:
+        # conf/synthetic.yaml's max_epochs: 10 stopped `--max-steps 30` at 20 on its 16 training frames, and
+        # Lightning 2.6 ends a resumed fit bounded by both an epoch early
+        overrides.append("--trainer.max_epochs=-1")
     try:
         trained = train_experts(configs, args.out_dir, args.only, overrides, args.cascade_dir,
                                 args.tracking_uri, args.experiment, args.expert_dir,

@@ -135,6 +135,13 @@ class RegNetCLI(LightningCLI):
             if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
+        resuming = self.subcommand and self.config[self.subcommand].get("ckpt_path")
+        max_steps, max_epochs = self.trainer.max_steps, self.trainer.max_epochs
+        if resuming and max_steps > 0 and max_epochs is not None and max_epochs > 0:
+            # measured with Lightning 2.6.6 alone: 10 of 14 steps after a resume from an epoch-end checkpoint
+            warnings.warn(f"resuming a fit bounded by both trainer.max_steps ({max_steps}) and trainer.max_epochs "
+                          f"({max_epochs}): Lightning ends it an epoch early when the checkpoint was written at an "
+                          "epoch's end; give --trainer.max_epochs=-1 to bound it by its steps", stacklevel=2)
         for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
             if isinstance(logger, MLFlowLogger):
                 check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
