@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
 from regnet_pl.data.files import atomic_write_bytes, check_output_path, load_yaml
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
-from regnet_pl.training import quiet_lightning
+from regnet_pl.training import ProgressBar, quiet_lightning
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
 
@@ -181,7 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with quiet_lightning():
         trainer = L.Trainer(max_steps=args.steps, max_epochs=-1, accelerator=args.accelerator, devices=1,
                             logger=False, enable_checkpointing=False, enable_model_summary=False,
-                            enable_progress_bar=not args.quiet, num_sanity_val_steps=0, **schedule)
+                            enable_progress_bar=not args.quiet, num_sanity_val_steps=0,
+                            callbacks=[] if args.quiet else [ProgressBar()], **schedule)
         trainer.fit(model, DataLoader(train, shuffle=True, **loader_args), val)
     buffer = io.BytesIO()
     torch.save(model.rgb_weights(), buffer)
