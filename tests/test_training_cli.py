@@ -80,6 +80,11 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                          r"trainer.max_epochs \(50\): Lightning ends it an epoch early"):
         assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
                                         "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
+    # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    names = [r.info.run_name for r in client.search_runs([client.get_experiment_by_name("regnet").experiment_id])]
+    assert len(set(names)) == len(names) == 3
+    assert all(n.startswith("dual_quaternion 20deg 1.5m 20") for n in names)
 
 
 @pytest.mark.parametrize("override,message", [

@@ -7,8 +7,10 @@ the network input size flows the other way, from the data (crop × scale) into t
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import logging
 import os
+import secrets
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -145,6 +147,11 @@ class RegNetCLI(LightningCLI):
         for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
             if isinstance(logger, MLFlowLogger):
                 check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+                if logger._run_name is None and logger._run_id is None:
+                    # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
+                    hp = self.model.hparams
+                    logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
+                                        f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
