@@ -387,7 +387,8 @@ def test_experts_resume_without_a_fit_record_keeps_the_old_last_ckpt_aside_and_e
     assert not any(a.startswith("--ckpt_path") for a in seen[0])
     assert (ckpt / "last-untracked.ckpt").read_bytes() == b"older" and not (ckpt / "last.ckpt").exists()
     out = capsys.readouterr()
-    assert "has no fit record" in out.out and "did not finish" in out.err
+    # regression (a training walkthrough): a bad setting got "the same command with --resume goes on with it"
+    assert "has no fit record" in out.out and "did not finish" not in out.err
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("x").experiment_id])
     assert {r.info.run_name: r.info.status for r in runs} == {"experts": "FAILED", "e1_20deg_1.5m": "FAILED"}
@@ -450,3 +451,18 @@ def test_max_steps_alone_bounds_every_expert_by_its_steps_regression(monkeypatch
                         lambda configs, out, only, overrides, *a, **k: seen.append(overrides) or {})
     assert experts.main(["--data-config", str(REPO / "conf" / "synthetic.yaml"), *args]) == 0
     assert seen == [expected]
+
+
+@pytest.mark.parametrize("code, advised", [(1, True), (2, False)])
+def test_only_an_interrupted_expert_is_advised_to_resume(tmp_path, monkeypatch, capsys, code, advised):
+    """Lightning ends a fit stopped by Ctrl-C with SystemExit(1); jsonargparse a bad setting with SystemExit(2)."""
+    from regnet_pl import experts, training
+
+    def stopped(argv, **kwargs):
+        raise SystemExit(code)
+
+    monkeypatch.setattr(training, "run_lightning_cli", stopped)
+    with pytest.raises(SystemExit):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1",
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", experiment="x")
+    assert ("e1_20deg_1.5m did not finish; the same command with --resume" in capsys.readouterr().err) == advised

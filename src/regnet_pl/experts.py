@@ -263,6 +263,12 @@ def _representation(configs: Sequence[Path]) -> str | None:
     return value
 
 
+def _say_resume(name: str, leader: bool) -> None:
+    if leader:
+        print(f"regnet experts: {name} did not finish; the same command with --resume goes on with it (from its "
+              "last.ckpt, if it wrote one)", file=sys.stderr, flush=True)
+
+
 def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = None,
                   overrides: Sequence[str] = (), cascade_dir: Path | None = None,
                   tracking_uri: str = DEFAULT_TRACKING_URI, experiment: str = DEFAULT_EXPERIMENT,
@@ -323,10 +329,12 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
                                              label=f"({len(trained) + 1}/{len(chosen)})")
             except (ValueError, FileNotFoundError):  # settings, data or files: the error says what to mend
                 raise
-            except BaseException:  # Lightning ends a fit stopped by Ctrl-C with SystemExit
-                if leader:
-                    print(f"regnet experts: {name} did not finish; the same command with --resume goes on with "
-                          f"it (from its last.ckpt, if it wrote one)", file=sys.stderr, flush=True)
+            except SystemExit as err:
+                if err.code != 2:  # jsonargparse's 2: a bad setting, which a resume would meet again
+                    _say_resume(name, leader)
+                raise
+            except BaseException:  # Lightning ends a fit stopped by Ctrl-C with SystemExit(1)
+                _say_resume(name, leader)
                 raise
         status = "FINISHED"
     finally:
