@@ -67,6 +67,10 @@ def test_pretrain_writes_weights_a_regnet_loads_unchanged(tiny_synthetic_root, t
     # rgb_01: copied as they are, not flipped and scaled like the Caffe file
     assert torch.equal(model.network.rgb[0].convs[0].weight, saved["state_dict"]["conv1.weight"])
     assert torch.equal(model.network.rgb[4].convs[2].bias, saved["state_dict"]["cccp6.bias"])
+    # regression: another width was told "NiN ImageNet weights need width=1" of a file that says its own width
+    with pytest.raises(ValueError, match=r"rgb.pt: conv1.weight has shape .* \(the file was pretrained at width "
+                                         r"0.125 \(model.width must match\)\)"):
+        RegNet(input_size=(74, 245), width=0.25, rgb_weights=str(out))
 
 
 def test_photometric_jitter_is_said_to_be_ignored_not_dropped_silently(tiny_synthetic_root, tmp_path, capsys):

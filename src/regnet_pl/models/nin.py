@@ -313,6 +313,10 @@ class RegNetNetwork(nn.Module):
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:  # torch raises several types for a non-torch file
             raise ValueError(f"{path}: not a torch state-dict file ({type(err).__name__}: {err})") from err
+        # a pretrain-rgb file says its width; NiN ImageNet's is 1
+        width_hint = (f"the file was pretrained at width {state['width']:g} (model.width must match)"
+                      if isinstance(state, Mapping) and isinstance(state.get("width"), int | float)
+                      else "NiN ImageNet weights need width=1")
         if input_convention is None:
             own = state.get("input_convention") if isinstance(state, Mapping) else None
             if own is not None and own not in INPUT_CONVENTIONS:
@@ -340,8 +344,7 @@ class RegNetNetwork(nn.Module):
             if not isinstance(value, torch.Tensor) or tuple(value.shape) != tuple(param.shape):
                 got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
                 raise ValueError(
-                    f"{path}: {key} has shape {got}, the RGB stream expects {tuple(param.shape)} "
-                    f"(NiN ImageNet weights need width=1)"
+                    f"{path}: {key} has shape {got}, the RGB stream expects {tuple(param.shape)} ({width_hint})"
                 )
         with torch.no_grad():
             for key, param in expected.items():
