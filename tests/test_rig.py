@@ -304,6 +304,10 @@ def test_detect_layout_explains(tmp_path: Path, kitti_sample_root: Path) -> None
     (tmp_path / "parent" / "my_rig" / "calib.yaml").write_text("x: 1\n")
     with pytest.raises(DataError, match=r"parent: unknown layout; .*; it holds recording folders: pass one of my_rig$"):
         detect_layout(tmp_path / "parent")
+    # a KITTI raw root: its drives are one folder further down (the shared sample, regnet synth's --out)
+    with pytest.raises(DataError, match=r"unknown layout; .*; it holds recording folders: pass one of "
+                                        rf"{DATE}/{DATE}_drive_"):
+        detect_layout(kitti_sample_root)
     (tmp_path / "parent" / "my_rig" / "velodyne").mkdir()
     with pytest.raises(DataError, match=r"my_rig: an own-rig folder \(calib.yaml or images/\) with its scans in "
                                         r"velodyne/: an own rig keeps them in points/"):

@@ -223,6 +223,9 @@ def detect_layout(path: Path | str) -> str:
         )
     inside = sorted(p.name for p in path.iterdir() if p.is_dir() and (
         RAW_DRIVE_PATTERN.match(p.name) or (p / RIG_CALIB).is_file() or (p / ODOMETRY_CALIB).is_file()))
+    # a KITTI raw root (regnet synth's --out too) holds date folders, which hold the drives
+    inside += sorted(f"{d.name}/{p.name}" for d in path.iterdir() if (d / CAM_TO_CAM).is_file()
+                     for p in d.iterdir() if RAW_DRIVE_PATTERN.match(p.name))
     hint = f"; it holds recording folders: pass one of {', '.join(inside[:5])}{', …' * (len(inside) > 5)}" \
         if inside else ""
     raise DataError(
