@@ -248,6 +248,9 @@ def test_under_ddp_only_rank_0_keeps_the_parent_run_and_the_cascade_files_regres
     runs = MlflowClient(uri).search_runs([found.experiment_id]) if found else []
     assert len(runs) == (1 if rank == 0 else 0)
     assert parents == [runs[0].info.run_id if rank == 0 else None]
+    if rank == 0:  # regression: two parent runs of other data or steps looked the same (a training walkthrough)
+        params = runs[0].data.params
+        assert params["out_dir"] == str(tmp_path / "out") and params["start"] == "scratch"
     assert (tmp_path / "out" / "offline.yaml").is_file() == (rank == 0)
 
 

@@ -313,6 +313,12 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
         parent_run_id = run.info.run_id
         client.log_param(parent_run_id, "configs", ", ".join(map(str, configs)))
         client.log_param(parent_run_id, "experts", ", ".join(chosen))
+        # what tells two parent runs apart in the UI (an own rig's data.root, --max-steps, a fine-tune)
+        client.log_param(parent_run_id, "out_dir", str(out_dir))
+        client.log_param(parent_run_id, "start", f"fine-tune from {fine_tune_from}" if fine_tune_from else
+                         "warm start" if warm_start else "scratch")
+        if overrides:
+            client.log_param(parent_run_id, "overrides", redact(" ".join(overrides))[:6000])
     trained: dict[str, Path] = {}
     status = "FAILED"
     try:
