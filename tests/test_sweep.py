@@ -569,3 +569,17 @@ def test_two_workers_share_a_journal_study(work):
     assert len({t.user_attrs["worker"] for t in finished}) == 2
     _, children = runs(work, "journal")
     assert len(children) == 4
+
+
+def test_importances_leave_out_a_parameter_every_trial_shares_regression():
+    """`make sweep --n-trials 2` gave seed_everything 0.11 importance, though both trials had seed 0."""
+    from optuna.distributions import CategoricalDistribution, FloatDistribution
+    from optuna.trial import create_trial
+
+    from regnet_pl.sweep import varied_params
+
+    dists = {"seed": CategoricalDistribution([0, 1]), "lr": FloatDistribution(1e-5, 1e-3, log=True)}
+    trials = [create_trial(params={"seed": 0, "lr": lr}, distributions=dists, value=v)
+              for lr, v in ((1e-4, 1.0), (3e-4, 0.5))]
+    assert varied_params(trials) == ["lr"]
+    assert varied_params(trials[:1]) == []

@@ -843,6 +843,13 @@ def plot_rotation_mae(client: mlflow.MlflowClient, trials: Sequence[FrozenTrial]
     return fig
 
 
+def varied_params(trials: Sequence[FrozenTrial]) -> list[str]:
+    """The parameters that take more than one value among ``trials``: one they all share has no importance,
+    though Optuna's evaluator gives it some (a seed in a 2-trial grid got 0.11)."""
+    names = {k for t in trials for k in t.params}
+    return sorted(n for n in names if len({repr(t.params.get(n)) for t in trials}) > 1)
+
+
 def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str,
                     out: Path) -> list[str]:
     """Plots and the trial table into ``out``, logged on the parent run; returns notes on what was skipped."""
@@ -860,11 +867,13 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         target = sweep.metric
         plots = {"optimization_history.png": lambda: ovm.plot_optimization_history(study, target_name=target)}
-        if len(complete) >= 2:
-            plots["param_importances.png"] = lambda: ovm.plot_param_importances(study, target_name=target)
+        varied = varied_params(complete)
+        if len(complete) >= 2 and varied:
+            plots["param_importances.png"] = lambda: ovm.plot_param_importances(study, params=varied,
+                                                                                target_name=target)
         else:
-            notes.append(f"param_importances.png skipped: needs 2 complete trials, the study has "
-                         f"{len(complete)}")
+            notes.append(f"param_importances.png skipped: needs 2 complete trials that differ in a parameter, the "
+                         f"study has {len(complete)}" + (" that share every parameter" if len(complete) >= 2 else ""))
         for name, make in plots.items():
             try:
                 ax = make()
