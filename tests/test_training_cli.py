@@ -12,6 +12,7 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import RichProgressBar
 
+from regnet_pl import training
 from regnet_pl.cli import main
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import run_lightning_cli
@@ -75,10 +76,12 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                     "--trainer.max_steps", "6")]) == 0
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
     assert starts == [0, 4]
-    # bounded by epochs too, Lightning ends a resume an epoch early (a training walkthrough): said before it starts
-    with pytest.warns(UserWarning, match=r"resuming a fit bounded by both trainer.max_steps \(7\) and "
-                                         r"trainer.max_epochs \(50\): Lightning ends it an epoch early"):
-        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
+    # from a checkpoint of an epoch-end validation Lightning 2.6 counts that epoch twice (a training walkthrough):
+    # said before the resume starts
+    monkeypatch.setattr(training, "_written_at_epoch_end", lambda path: True)
+    with pytest.warns(UserWarning, match=r"last.ckpt was written at an epoch's end, which Lightning 2.6 counts twice "
+                                         r".*; bounded by trainer.max_epochs \(50\) too, it ends an epoch early"):
+        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",
                                         "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
     # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
@@ -295,3 +298,16 @@ def test_the_progress_bar_of_a_run_bounded_by_steps_counts_steps_not_epoch_minus
     assert bar._get_train_description(199).strip() == "Epoch 199 (step 1800 of 2000)"
     bar._trainer = SimpleNamespace(max_epochs=10, max_steps=-1, global_step=0)
     assert bar._get_train_description(3).strip() == "Epoch 3/9"
+
+
+@pytest.mark.parametrize("total, at_end", [
+    ({"ready": 1, "started": 1, "processed": 1, "completed": 0}, True),   # an epoch-end validation's checkpoint
+    ({"ready": 1, "started": 1, "processed": 0, "completed": 0}, False),  # inside an epoch
+    ({"ready": 2, "started": 2, "processed": 1, "completed": 1}, False),  # inside the next one
+])
+def test_a_checkpoint_of_an_epoch_end_is_told_apart(tmp_path, total, at_end):
+    path = tmp_path / "c.ckpt"
+    torch.save({"loops": {"fit_loop": {"epoch_progress": {"total": total, "current": total}}}}, path)
+    assert training._written_at_epoch_end(path) is at_end
+    (tmp_path / "other.ckpt").write_bytes(b"not a checkpoint")
+    assert training._written_at_epoch_end(tmp_path / "other.ckpt") is False

@@ -16,6 +16,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
 from lightning.pytorch.callbacks import RichProgressBar
@@ -101,6 +102,17 @@ class ModelCheckpoint(_LightningModelCheckpoint):
         self._refresh_last(trainer)
 
 
+def _written_at_epoch_end(path: Path) -> bool:
+    """Whether a Lightning checkpoint was written after an epoch's last batch and before the epoch was counted
+    complete (an epoch-end validation: processed, not completed)."""
+    try:  # mmap: the loop state, not the weights, is read
+        loops = torch.load(path, map_location="cpu", mmap=True, weights_only=False).get("loops", {})
+        total = loops["fit_loop"]["epoch_progress"]["total"]
+    except Exception:  # noqa: BLE001 - not such a checkpoint: Lightning's restore says what is wrong
+        return False
+    return total["started"] == total["processed"] and total["completed"] == total["processed"] - 1
+
+
 class ProgressBar(RichProgressBar):
     """Lightning's rich bar without its "Epoch 199/-2" when training is bounded by steps (max_epochs: -1): then
     it counts the steps instead."""
@@ -137,13 +149,16 @@ class RegNetCLI(LightningCLI):
             if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
-        resuming = self.subcommand and self.config[self.subcommand].get("ckpt_path")
-        max_steps, max_epochs = self.trainer.max_steps, self.trainer.max_epochs
-        if resuming and max_steps > 0 and max_epochs is not None and max_epochs > 0:
-            # measured with Lightning 2.6.6 alone: 10 of 14 steps after a resume from an epoch-end checkpoint
-            warnings.warn(f"resuming a fit bounded by both trainer.max_steps ({max_steps}) and trainer.max_epochs "
-                          f"({max_epochs}): Lightning ends it an epoch early when the checkpoint was written at an "
-                          "epoch's end; give --trainer.max_epochs=-1 to bound it by its steps", stacklevel=2)
+        resumed = self._resumed_checkpoint()
+        if resumed is not None and self.trainer.max_steps > 0 and _written_at_epoch_end(resumed):
+            max_epochs = self.trainer.max_epochs
+            early = (f"; bounded by trainer.max_epochs ({max_epochs}) too, it ends an epoch early"
+                     if max_epochs is not None and max_epochs > 0 else "")
+            warnings.warn(f"{resumed} was written at an epoch's end, which Lightning 2.6 counts twice when a fit "
+                          "bounded by trainer.max_steps resumes: the rest trains on the draws of the epoch after the "
+                          f"one an uninterrupted run would{early}. Checkpoints of a validation by steps "
+                          "(trainer.val_check_interval: N, check_val_every_n_epoch: null, as in conf/demo_fit.yaml) "
+                          "resume exactly", stacklevel=2)
         for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
             if isinstance(logger, MLFlowLogger):
                 check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
@@ -152,6 +167,13 @@ class RegNetCLI(LightningCLI):
                     hp = self.model.hparams
                     logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
                                         f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
+
+    def _resumed_checkpoint(self) -> Path | None:
+        """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt), if there is one."""
+        ref = self.config[self.subcommand].get("ckpt_path") if self.subcommand else None
+        if ref == "last" and self.trainer.checkpoint_callback is not None:
+            ref = Path(self.trainer.checkpoint_callback.dirpath or "") / "last.ckpt"
+        return Path(ref) if ref and Path(ref).is_file() else None
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
