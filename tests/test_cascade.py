@@ -487,6 +487,9 @@ def test_a_folder_or_a_checkpoint_given_as_the_cascade_file_is_named_regression(
     _save_expert(tmp_path / "e1.ckpt")
     with pytest.raises(CascadeError, match=r"e1.ckpt: is a checkpoint, not a cascade file; .*`experts: \[e1.ckpt\]`"):
         Cascade.from_yaml(tmp_path / "e1.ckpt")
+    (tmp_path / "stage1.pt2").write_bytes(b"PK")
+    with pytest.raises(CascadeError, match=r"stage1.pt2: is a torch or ONNX file, not a cascade file"):
+        Cascade.from_yaml(tmp_path / "stage1.pt2")
     with pytest.raises(CascadeError, match=r"is a folder, not a cascade file \(a YAML naming the experts\)$"):
         Cascade.from_yaml(tmp_path)
     _write(tmp_path / "offline.yaml", "experts: [e1.ckpt]\n")

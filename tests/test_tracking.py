@@ -69,3 +69,15 @@ def test_a_server_that_answers_with_an_http_error_is_left_to_mlflow(monkeypatch)
     monkeypatch.setattr("mlflow.MlflowClient.search_experiments", lambda self, **kw: [])
     check_tracking_uri("https://mlflow.example.com/")
     assert calls == ["https://mlflow.example.com/health"]
+
+
+def test_a_server_behind_a_certificate_urllib_refuses_is_left_to_mlflow(monkeypatch):
+    """A self-signed certificate is for MLflow's own TLS settings (MLFLOW_TRACKING_INSECURE_TLS), not a dead server."""
+    import ssl
+
+    def answer(url, timeout):
+        raise urllib.error.URLError(ssl.SSLCertVerificationError("self-signed certificate"))
+
+    monkeypatch.setattr(urllib.request, "urlopen", answer)
+    monkeypatch.setattr("mlflow.MlflowClient.search_experiments", lambda self, **kw: [])
+    check_tracking_uri("https://mlflow.internal/")

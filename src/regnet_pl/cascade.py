@@ -329,9 +329,12 @@ class Cascade:
             raise CascadeError(f"{where}: is a folder, not a cascade file (a YAML naming the experts){hint}")
         if not path.is_file():
             raise CascadeError(f"{where}: cascade file not found")
-        if path.suffix.lower() in (".ckpt", ".pt", ".pth"):
+        if path.suffix.lower() == ".ckpt":
             raise CascadeError(f"{where}: is a checkpoint, not a cascade file; a cascade file is a YAML naming the "
                                f"experts in stage order (`experts: [{path.name}]` runs this one alone)")
+        if path.suffix.lower() in (".pt", ".pt2", ".pth", ".onnx"):  # e.g. what regnet export wrote
+            raise CascadeError(f"{where}: is a torch or ONNX file, not a cascade file (a YAML naming the experts' "
+                               "Lightning .ckpt checkpoints in stage order)")
         try:
             data = load_yaml(path)
         except DataError as err:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import ssl
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -40,8 +41,9 @@ _PROBE_TIMEOUT_S = 10.0
 
 
 def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> None:
-    """A tracking server (an http(s) URI) must answer an HTTP request within 10 s, any answer (a proxy's 401
-    too: MLflow's own request then says more); a ValueError naming ``option`` if none does. Other URIs pass."""
+    """A tracking server (an http(s) URI) must answer an HTTP request within 10 s, any answer (a proxy's 401 or
+    a self-signed certificate too: MLflow's own request then says more); a ValueError naming ``option`` if none
+    does. Other URIs pass."""
     if not tracking_uri.startswith(("http://", "https://")):
         return
     url = urllib.parse.urlsplit(tracking_uri)
@@ -50,10 +52,12 @@ def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> 
     probe = urllib.parse.urlunsplit((url.scheme, host, url.path.rstrip("/") + "/health", "", ""))
     try:
         urllib.request.urlopen(probe, timeout=_PROBE_TIMEOUT_S).close()  # noqa: S310 - http(s) only
-    except urllib.error.HTTPError:
-        pass
+    except (urllib.error.HTTPError, ssl.SSLError):
+        pass  # it answered; MLflow's own request has the user's TLS settings (MLFLOW_TRACKING_INSECURE_TLS)
     except (urllib.error.URLError, OSError) as err:
         reason = getattr(err, "reason", err)
+        if isinstance(reason, ssl.SSLError):
+            return
         raise ValueError(f"{option} {redact(tracking_uri)}: no MLflow tracking server answers there ({reason}); "
                          "start one (`mlflow server`) or leave the option out for the local "
                          f"{DEFAULT_TRACKING_URI}") from None
