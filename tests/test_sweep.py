@@ -20,6 +20,7 @@ from optuna.trial import TrialState
 from regnet_pl import sweep as sweep_module
 from regnet_pl.data.decalibration import fixed_decalibrations, write_perturbations
 from regnet_pl.data.synthetic.cli import main as synth_main
+from regnet_pl.models.regnet import RegNet
 from regnet_pl.sweep import (
     CoverGridSampler,
     fail_dead_trials,
@@ -286,7 +287,7 @@ def test_pruned_trial_is_recorded_as_pruned(work):
 
 
 def _wide_perturbations(work: Path) -> str:
-    """Validation draws beyond the smoke expert's ±20°: refused when the fit sets up its data, after preflight."""
+    """Validation draws beyond the smoke expert's ±20°: refused when the fit sets up its data."""
     path = work / "wide_30deg.csv"
     write_perturbations(path, fixed_decalibrations(100, 30.0, 1.5, seed=0))
     return str(path)
@@ -306,14 +307,27 @@ def test_failed_trial_is_recorded_as_failed(work):
     assert "exceed the expert's range" in failed[0].data.tags["error"]
 
 
-def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys):
+def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys, monkeypatch):
     """It exited 0, with "0 complete, 1 failed" on stderr."""
-    sweep = smoke_sweep(work / "allfail.yaml", work / "data", n_trials=1, pruner={"type": "none"},
-                        space={"data.val_perturbations": {"choice": [_wide_perturbations(work)]}})
+    def training_step(self, batch, batch_idx):
+        raise RuntimeError("a trial that fails in training")
+
+    monkeypatch.setattr(RegNet, "training_step", training_step)
+    sweep = smoke_sweep(work / "allfail.yaml", work / "data", n_trials=1, pruner={"type": "none"})
     assert run_sweep(work, sweep, "allfail") == 1
     assert "0 complete, 0 pruned, 1 failed" in capsys.readouterr().err
     parent, _ = runs(work, "allfail")
     assert parent.info.status == "FAILED"
+
+
+def test_preflight_sets_up_the_first_trials_data(work, capsys):
+    """Its validation draws are read (and checked against the expert's range) before the study is created."""
+    sweep = smoke_sweep(work / "wide.yaml", work / "data", n_trials=1, pruner={"type": "none"},
+                        space={"data.val_perturbations": {"choice": [_wide_perturbations(work)]}})
+    assert run_sweep(work, sweep, "wide") == 2
+    assert "the fit config of the first trial is rejected: DataError: " in capsys.readouterr().err
+    with pytest.raises(KeyError):
+        load(work, "wide")
 
 
 def test_preflight_tries_every_choice_and_range_end_regression(work, capsys):

@@ -83,11 +83,28 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                          r".*; bounded by trainer.max_epochs \(50\) too, it ends an epoch early"):
         assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",
                                         "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
-    # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
+    # regression: every `--ckpt_path` resume opened a new MLflow run, so one training was split over three
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    names = [r.info.run_name for r in client.search_runs([client.get_experiment_by_name("regnet").experiment_id])]
-    assert len(set(names)) == len(names) == 3
-    assert all(n.startswith("dual_quaternion 20deg 1.5m 20") for n in names)
+    experiment = client.get_experiment_by_name("regnet").experiment_id
+    (run,) = client.search_runs([experiment])
+    assert run.info.status == "FINISHED"
+    steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")]
+    # all 7 steps, in order (from an epoch-end checkpoint Lightning 2.6 logs one step later: 0-3, 5, 6, 8)
+    assert len(steps) == 7 and steps == sorted(set(steps))
+    # a resume with other hyperparameters cannot log in that run (MLflow keeps a run's parameters): a new one
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "8",
+                                    "--model.lr", "1e-3")]) == 0
+    new = next(r for r in client.search_runs([experiment]) if r.info.run_id != run.info.run_id)
+    assert new.data.tags["regnet.resumed_from"] == run.info.run_id and new.data.params["lr"] == "0.001"
+    # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
+    names = {r.info.run_name for r in client.search_runs([experiment])}
+    assert len(names) == 2 and all(n.startswith("dual_quaternion 20deg 1.5m 20") for n in names)
+    # a checkpoint whose run this store does not hold (another tracking URI) resumes in a new run
+    other = f"sqlite:///{tmp_path / 'other.db'}"
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "9",
+                                    "--trainer.logger.init_args.tracking_uri", other)]) == 0
+    other_client = mlflow.MlflowClient(other)
+    assert len(other_client.search_runs([other_client.get_experiment_by_name("regnet").experiment_id])) == 1
 
 
 @pytest.mark.parametrize("override,message", [
@@ -108,6 +125,8 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     # regression: MLflow's client retried an absent server silently for minutes
     (["--trainer.logger.init_args.tracking_uri", "http://127.0.0.1:9/"],
      "trainer.logger.init_args.tracking_uri http://127.0.0.1:9/: no MLflow tracking server answers there"),
+    # regression: found when the data were set up, after Lightning had opened an MLflow run (left empty, FAILED)
+    (["--data.val", "[2011_09_26/nope]"], "2011_09_26/nope: missing folder"),
 ])
 def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
                                                          override, message):
@@ -116,6 +135,9 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "ckpt").exists()
+    if (tmp_path / "mlflow.db").exists():  # no run left behind for a fit that never started
+        client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+        assert not client.search_runs([e.experiment_id for e in client.search_experiments()])
 
 
 def test_regression_a_fit_config_with_a_key_twice_trained_with_the_last(tiny_synthetic_root, tmp_path, monkeypatch,

@@ -17,11 +17,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
 from lightning.pytorch import LightningModule, Trainer
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
 from lightning.pytorch.callbacks import RichProgressBar
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
@@ -102,13 +105,36 @@ class ModelCheckpoint(_LightningModelCheckpoint):
         self._refresh_last(trainer)
 
 
+# the key of a checkpoint that holds the MLflow run of the fit that wrote it
+MLFLOW_RUN_KEY = "regnet_mlflow_run"
+
+
+class RecordMLflowRun(Callback):
+    """Writes the fit's MLflow run id into its checkpoints, so that a ``--ckpt_path`` resume logs on in that run
+    rather than opening a second one for the same training."""
+
+    def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict[str, Any]) -> None:
+        for logger in trainer.loggers:
+            if isinstance(logger, MLFlowLogger) and logger._initialized:
+                checkpoint[MLFLOW_RUN_KEY] = {"run_id": logger.run_id, "experiment": logger._experiment_name}
+
+
+def _checkpoint_state(path: Path) -> dict[str, Any]:
+    """A Lightning checkpoint's top-level entries, read via mmap (the loop state, not the weights); {} for a file
+    that is not one (Lightning's restore says what is wrong with it)."""
+    try:
+        state = torch.load(path, map_location="cpu", mmap=True, weights_only=False)
+    except Exception:  # noqa: BLE001
+        return {}
+    return state if isinstance(state, dict) else {}
+
+
 def _written_at_epoch_end(path: Path) -> bool:
     """Whether a Lightning checkpoint was written after an epoch's last batch and before the epoch was counted
     complete (an epoch-end validation: processed, not completed)."""
-    try:  # mmap: the loop state, not the weights, is read
-        loops = torch.load(path, map_location="cpu", mmap=True, weights_only=False).get("loops", {})
-        total = loops["fit_loop"]["epoch_progress"]["total"]
-    except Exception:  # noqa: BLE001 - not such a checkpoint: Lightning's restore says what is wrong
+    try:
+        total = _checkpoint_state(path)["loops"]["fit_loop"]["epoch_progress"]["total"]
+    except (KeyError, TypeError):
         return False
     return total["started"] == total["processed"] and total["completed"] == total["processed"] - 1
 
@@ -149,6 +175,7 @@ class RegNetCLI(LightningCLI):
             if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
+        self._setup_data("fit")
         resumed = self._resumed_checkpoint()
         if resumed is not None and self.trainer.max_steps > 0 and _written_at_epoch_end(resumed):
             max_epochs = self.trainer.max_epochs
@@ -162,11 +189,65 @@ class RegNetCLI(LightningCLI):
         for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
             if isinstance(logger, MLFlowLogger):
                 check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+                if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
+                    self._continue_run(logger, resumed)
                 if logger._run_name is None and logger._run_id is None:
                     # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
                     hp = self.model.hparams
                     logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
                                         f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
+
+    def before_validate(self) -> None:
+        self._setup_data("validate")
+
+    def before_test(self) -> None:
+        self._setup_data("test")
+
+    def _setup_data(self, stage: str) -> None:
+        # Lightning opens the MLflow run before it sets the data up: a bad drive or perturbation file left an
+        # empty FAILED run behind. Setting up twice costs nothing (the datasets are kept).
+        if self.datamodule is not None:
+            self.datamodule.setup(stage)
+
+    def _logged_params(self) -> dict[str, str]:
+        """The hyperparameters Lightning's fit will log, as MLflow will hold them (flattened, strings of at most
+        250 characters)."""
+        params: dict[str, Any] = {}
+        for part in (self.model, self.datamodule):
+            if part is not None and part._log_hyperparams:
+                params.update(part.hparams_initial)
+        return {k: str(v)[:250] for k, v in _flatten_dict(_convert_params(params)).items()}
+
+    def _continue_run(self, logger: MLFlowLogger, checkpoint: Path) -> None:
+        """Log a resumed fit in the MLflow run of the fit that wrote ``checkpoint`` when this store holds it and
+        its hyperparameters are the same (MLflow refuses to change a run's parameters); else in a new run tagged
+        ``regnet.resumed_from``."""
+        recorded = _checkpoint_state(checkpoint).get(MLFLOW_RUN_KEY)
+        if not isinstance(recorded, dict) or recorded.get("experiment") != logger._experiment_name:
+            return
+        from mlflow import MlflowClient
+        from mlflow.exceptions import MlflowException
+
+        client = MlflowClient(logger._tracking_uri)
+        run_id = recorded["run_id"]
+        try:
+            run = client.get_run(run_id)
+        except MlflowException:
+            return  # another store, or the run was deleted for good
+        if run.info.lifecycle_stage != "active":
+            return
+        changed = sorted(k for k, v in self._logged_params().items() if k in run.data.params
+                         and run.data.params[k] != v)
+        if changed:
+            logger.tags = {**(logger.tags or {}), "regnet.resumed_from": run_id}
+            print(f"regnet fit: {checkpoint} resumes in a new MLflow run (tagged regnet.resumed_from {run_id}): "
+                  f"{', '.join(changed[:5])}{', ...' if len(changed) > 5 else ''} differ from run "
+                  f"{run.info.run_name!r}'s", flush=True)
+            return
+        logger._run_id = run_id
+        client.update_run(run_id, status="RUNNING")
+        print(f"regnet fit: logs on in MLflow run {run.info.run_name!r} ({run_id}), which wrote {checkpoint}",
+              flush=True)
 
     def _resumed_checkpoint(self) -> Path | None:
         """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt), if there is one."""
@@ -180,7 +261,7 @@ class RegNetCLI(LightningCLI):
         # false` must then drop it rather than make Lightning refuse the bar it was given
         if config.get("enable_progress_bar") is False:
             callbacks = [c for c in callbacks if not isinstance(c, RichProgressBar)]
-        return super()._instantiate_trainer(config, callbacks)
+        return super()._instantiate_trainer(config, [*callbacks, RecordMLflowRun()])
 
 
 def trainer_defaults() -> dict[str, Any]:
