@@ -140,6 +140,29 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
         assert not client.search_runs([e.experiment_id for e in client.search_experiments()])
 
 
+@pytest.mark.parametrize("where, option, message", [
+    ("argv", ["--model.lrr", "1e-3"], "unrecognized arguments: --model.lrr 1e-3 (did you mean --model.lr?)"),
+    ("argv", ["--trainer.max_stpes", "3"], "(did you mean --trainer.max_steps?)"),
+    ("argv", ["--zzz", "1"], "unrecognized arguments: --zzz 1\n"),
+    ("yaml", "model:\n  lrr: 0.1\n", "Subcommand 'fit' does not accept option 'model.lrr' (did you mean model.lr?)"),
+    ("argv", ["--model.f", "abc"], 'Parser key "model.f":\n  Expected a <class \'float\'>. Got value: abc\n'),
+])
+def test_a_misspelt_option_is_one_line_with_the_closest_not_a_usage_block_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch, capsys, where, option, message):
+    """jsonargparse printed LightningCLI's 111-line usage before its error."""
+    monkeypatch.chdir(tmp_path)
+    if where == "yaml":
+        (tmp_path / "typo.yaml").write_text(option)
+        option = ["--config", str(tmp_path / "typo.yaml")]
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *option)])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"regnet fit: error: {message}" in err or message in err.split("regnet fit: error: ", 1)[1]
+    assert err.endswith("(regnet fit --help lists the options)\n") and "usage:" not in err
+    assert not (tmp_path / "ckpt").exists()
+
+
 def test_regression_a_fit_config_with_a_key_twice_trained_with_the_last(tiny_synthetic_root, tmp_path, monkeypatch,
                                                                         capsys):
     """jsonargparse keeps the last of two `model:` sections: a pasted block replaced the lr above it."""

@@ -8,20 +8,24 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import difflib
 import logging
 import os
+import re
 import secrets
+import sys
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import torch
+from jsonargparse._common import debug_mode_active
 from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import Callback, RichProgressBar
 from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
-from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
 
@@ -150,6 +154,36 @@ class ProgressBar(RichProgressBar):
         of = f" of {max_steps}" if max_steps is not None and max_steps > 0 else ""
         description = f"Epoch {current_epoch} (step {self.trainer.global_step}{of})"  # at the epoch's start
         return f"{description:{len(self.validation_description)}}"
+
+
+# jsonargparse's messages for a key no class takes: on the command line, and in a config file
+_UNKNOWN_OPTION = re.compile(r"unrecognized arguments: --(?P<arg>[^\s=]+)|does not accept option '(?P<key>[^']+)'")
+
+
+def _closest_option(parser: LightningArgumentParser, message: str) -> str:
+    """" (did you mean --model.lr?)" for a message about an unknown option close to one ``parser`` takes."""
+    match = _UNKNOWN_OPTION.search(message)
+    if match is None:
+        return ""
+    known = [a.dest for a in parser._actions if a.dest and a.dest != "help" and not a.dest.startswith("==")]
+    near = difflib.get_close_matches(match["arg"] or match["key"], known, n=1, cutoff=0.6)
+    return f" (did you mean {'--' if match['arg'] else ''}{near[0]}?)" if near else ""
+
+
+class ArgumentParser(LightningArgumentParser):
+    """LightningCLI's parser whose errors end like those of every other regnet tool: one line (with the closest
+    option for a misspelt one) and exit code 2, not after a 111-line usage block."""
+
+    def error(self, message: str, ex: Exception | None = None) -> NoReturn:
+        parser = getattr(ex, "subcommand_parser", None) or self
+        message += _closest_option(parser, message)
+        if not self.exit_on_error or debug_mode_active():
+            super().error(message, ex)
+        command, _, sub = parser.prog.replace(" [options]", "").partition(" ")
+        # argparse names the program after sys.argv[0]: pytest's, or __main__.py for `python -m regnet_pl`
+        prog = f"{command if command == 'lightning' else 'regnet'} {sub}".strip()
+        sys.stderr.write(f"{prog}: error: {message}\n({prog} --help lists the options)\n")
+        parser.exit(2)
 
 
 class RegNetCLI(LightningCLI):
@@ -304,6 +338,7 @@ def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
             RegNet,
             CalibrationDataModule,
             args=argv,
+            parser_class=ArgumentParser,
             save_config_callback=LogConfigToMLflow,
             save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
             trainer_defaults=trainer_defaults(),
