@@ -185,6 +185,24 @@ def test_missing_drive_folder(tmp_path):
         dm.setup("fit")
 
 
+def test_every_missing_drive_is_named_with_what_the_root_holds_regression(tmp_path, tiny_synthetic_root):
+    """conf/kitti_paper.yaml on a folder with one drive named only the first of its 43 missing drives."""
+    shutil.copytree(tiny_synthetic_root, tmp_path / "raw")
+    drives = [f"2011_09_26/2011_09_26_drive_{n:04d}_sync" for n in range(1, 9)]
+    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=drives, val=drives[:1])
+    with pytest.raises(DataError) as err:
+        dm.setup("fit")
+    assert str(err.value) == (
+        f"{tmp_path / 'raw'}: 6 of the 8 data.train folders are missing: "
+        + ", ".join(drives[2:7]) + f" and 1 more; {tmp_path / 'raw'} holds " + ", ".join(drives[:2]))
+    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=drives[:1], val=drives[3:4])
+    with pytest.raises(DataError, match=rf"^{tmp_path / 'raw' / drives[3]}: missing folder \(data.val\); "):
+        dm.setup("fit")
+    dm = CalibrationDataModule(root=str(tmp_path / "nope"), train=drives[:1])
+    with pytest.raises(DataError, match=r"nope: missing folder \(the root of the data.train folders\)$"):
+        dm.setup("fit")
+
+
 def test_a_truncated_scan_stops_training_before_the_first_step_regression(tmp_path, tiny_synthetic_root):
     # it was met only when a DataLoader worker read it, after the first batches
     shutil.copytree(tiny_synthetic_root / "2011_09_26", tmp_path / "2011_09_26")

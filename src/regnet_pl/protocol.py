@@ -69,9 +69,9 @@ def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[Fr
             entries = load_split_folders(split).get("test", [])
         if not entries:
             raise DataError(f"{path}: data.test (or data.split's test part) names no drives")
-        folders = resolve_drives(root, entries)
+        folders = resolve_drives(root, entries, f"data.test of {path}")
     else:
-        folders = resolve_drives(".", data)
+        folders = resolve_drives(".", data, "--data")
     return [open_source(folder, crop=crop) for folder in folders]
 
 

@@ -32,7 +32,7 @@ from regnet_pl.data.decalibration import (
 from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
-from regnet_pl.data.rig import open_source
+from regnet_pl.data.rig import open_source, recordings_in
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
 from regnet_pl.projection import densify, project_inverse_depth
@@ -302,8 +302,9 @@ class CalibratedSamples(_Frames):
         return self.sample(index, torch.eye(4, dtype=torch.float64))
 
 
-def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path]:
-    """Entries are folders (drive, sequence or own-rig) relative to ``root``; glob patterns allowed."""
+def resolve_drives(root: str | os.PathLike, entries: Sequence[str], key: str = "data") -> list[Path]:
+    """Entries are folders (drive, sequence or own-rig) relative to ``root``; glob patterns allowed. Missing
+    folders are one DataError naming them all (``key``: the option that lists them) and what ``root`` holds."""
     root = Path(root)
     out: list[Path] = []
     for entry in entries:
@@ -312,7 +313,20 @@ def resolve_drives(root: str | os.PathLike, entries: Sequence[str]) -> list[Path
         if not matches:
             raise DataError(f"{pattern}: no folder matches this data entry")
         out += [Path(m) for m in matches]
-    return out
+    missing = [p for p in out if not p.exists()]
+    if not missing:
+        return out
+    if not root.is_dir():
+        raise DataError(f"{root}: missing folder (the root of the {key} folders)")
+    held = recordings_in(root)
+    holds = f"{root} holds {', '.join(held[:5])}{', …' * (len(held) > 5)}" if held else \
+        f"{root} holds no recording folders"
+    if len(missing) == 1:
+        raise DataError(f"{missing[0]}: missing folder ({key}); {holds}")
+    names = [os.path.relpath(p, root) for p in missing]
+    more = f" and {len(names) - 5} more" if len(names) > 5 else ""
+    count = f"all {len(out)}" if len(missing) == len(out) else f"{len(missing)} of the {len(out)}"
+    raise DataError(f"{root}: {count} {key} folders are missing: {', '.join(names[:5])}{more}; {holds}")
 
 
 PERTURBATION_PLACEHOLDERS = ("root", "max_rotation_deg", "max_translation_m")
@@ -437,8 +451,8 @@ class CalibrationDataModule(L.LightningDataModule):
         if split not in self._sources:
             if not self.entries[split]:
                 raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
-            self._sources[split] = [open_source(p, crop=self.crop) for p in resolve_drives(self.root,
-                                                                                           self.entries[split])]
+            self._sources[split] = [open_source(p, crop=self.crop)
+                                    for p in resolve_drives(self.root, self.entries[split], f"data.{split}")]
             for source in self._sources[split]:
                 check_point_file_sizes(getattr(source, "point_files", ()))
         return self._sources[split]
@@ -493,9 +507,10 @@ class CalibrationDataModule(L.LightningDataModule):
 
     # -- Lightning hooks --------------------------------------------------------------------------------
     def _warn_on_shared_drives(self) -> None:
-        train = {p.resolve() for p in resolve_drives(self.root, self.entries["train"])}
+        train = {p.resolve() for p in resolve_drives(self.root, self.entries["train"], "data.train")}
         for split in ("val", "test"):
-            shared = sorted(str(p) for p in resolve_drives(self.root, self.entries[split]) if p.resolve() in train)
+            shared = sorted(str(p) for p in resolve_drives(self.root, self.entries[split], f"data.{split}")
+                            if p.resolve() in train)
             if shared:
                 # an error in split files (a leak); here it may be meant, e.g. to check that a model can overfit
                 warnings.warn(f"data.{split} shares {len(shared)} drive(s) with data.train ({', '.join(shared[:3])}"

@@ -195,6 +195,15 @@ class OwnRigFolder(PairedFrames):
         return write_rig_calib(path, self.calib_K, T_cam_velo, self.calib_image_size, self.distortion)
 
 
+def recordings_in(folder: Path) -> list[str]:
+    """The recording folders in ``folder`` (drives, sequences, own rigs), and the drives of its KITTI raw date
+    folders (a KITTI raw root, regnet synth's --out), as names relative to ``folder``."""
+    inside = sorted(p.name for p in folder.iterdir() if p.is_dir() and (
+        RAW_DRIVE_PATTERN.match(p.name) or (p / RIG_CALIB).is_file() or (p / ODOMETRY_CALIB).is_file()))
+    return inside + sorted(f"{d.name}/{p.name}" for d in folder.iterdir() if (d / CAM_TO_CAM).is_file()
+                           for p in d.iterdir() if RAW_DRIVE_PATTERN.match(p.name))
+
+
 def detect_layout(path: Path | str) -> str:
     """Which of :data:`KINDS` the folder ``path`` is; a DataError says what it looks like otherwise."""
     path = Path(os.path.abspath(path))
@@ -221,11 +230,7 @@ def detect_layout(path: Path | str) -> str:
         raise DataError(
             f"{path}: a KITTI odometry root; pass one sequence folder, e.g. {path / 'sequences' / '00'}"
         )
-    inside = sorted(p.name for p in path.iterdir() if p.is_dir() and (
-        RAW_DRIVE_PATTERN.match(p.name) or (p / RIG_CALIB).is_file() or (p / ODOMETRY_CALIB).is_file()))
-    # a KITTI raw root (regnet synth's --out too) holds date folders, which hold the drives
-    inside += sorted(f"{d.name}/{p.name}" for d in path.iterdir() if (d / CAM_TO_CAM).is_file()
-                     for p in d.iterdir() if RAW_DRIVE_PATTERN.match(p.name))
+    inside = recordings_in(path)
     hint = f"; it holds recording folders: pass one of {', '.join(inside[:5])}{', …' * (len(inside) > 5)}" \
         if inside else ""
     raise DataError(
