@@ -12,7 +12,6 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import RichProgressBar
 
-from regnet_pl import training
 from regnet_pl.cli import main
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import run_lightning_cli
@@ -76,21 +75,15 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                     "--trainer.max_steps", "6")]) == 0
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
     assert starts == [0, 4]
-    # from a checkpoint of an epoch-end validation Lightning 2.6 counts that epoch twice (a training walkthrough):
-    # said before the resume starts
-    monkeypatch.setattr(training, "_written_at_epoch_end", lambda path: True)
-    with pytest.warns(UserWarning, match=r"last.ckpt was written at an epoch's end, which Lightning 2.6 counts twice "
-                                         r".*; bounded by trainer.max_epochs \(50\) too, it ends an epoch early"):
-        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",
-                                        "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",
+                                    "--trainer.max_steps", "7", "--trainer.max_epochs", "50")]) == 0
     # regression: every `--ckpt_path` resume opened a new MLflow run, so one training was split over three
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     experiment = client.get_experiment_by_name("regnet").experiment_id
     (run,) = client.search_runs([experiment])
     assert run.info.status == "FINISHED"
-    steps = [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")]
-    # all 7 steps, in order (from an epoch-end checkpoint Lightning 2.6 logs one step later: 0-3, 5, 6, 8)
-    assert len(steps) == 7 and steps == sorted(set(steps))
+    # regression: from an epoch-end checkpoint Lightning 2.6 logged the resumed steps one later (0-3, 5, 6, 8)
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")] == list(range(7))
     # a resume with other hyperparameters cannot log in that run (MLflow keeps a run's parameters): a new one
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "8",
                                     "--model.lr", "1e-3")]) == 0
@@ -299,12 +292,23 @@ def test_the_same_seed_trains_the_same_weights_with_a_data_worker_and_batchnorm(
     assert [k for k in first if not torch.equal(first[k], other[k])] != []
 
 
-@pytest.mark.parametrize("ranks", [1, pytest.param(2, marks=pytest.mark.slow)])
+# validation every 3 steps; at every epoch's end (bounded by max_epochs too); none, so checkpoints at epochs' ends
+SCHEDULES = {"steps": ["--trainer.val_check_interval=3", "--trainer.check_val_every_n_epoch=null"],
+             "epoch_end": ["--trainer.max_epochs=3"],
+             "no_validation": ["--trainer.limit_val_batches=0", "--checkpoint.monitor=null"]}
+
+
+@pytest.mark.parametrize("ranks, schedule, stop", [(1, "steps", 3), (1, "epoch_end", 4), (1, "no_validation", 4),
+                                                   pytest.param(2, "steps", 3, marks=pytest.mark.slow),
+                                                   pytest.param(2, "epoch_end", 4, marks=pytest.mark.slow)])
 def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_one_regression(tmp_path, ranks,
+                                                                                             schedule, stop,
                                                                                              monkeypatch):
     """`--ckpt_path last` mid-epoch (last.ckpt is written at every validation) replayed the epoch's first batches,
     with a data worker those of epoch 0, so the resumed expert's weights differed from the uninterrupted one's
-    (by 5e-4 after 7 smoke steps). 8 frames (per rank), batches of 2, validation every 3 steps: inside epoch 1."""
+    (by 5e-4 after 7 smoke steps). From a checkpoint of an epoch's end Lightning 2.6 counted that epoch twice:
+    the rest trained on the next epoch's draws, and bounded by max_epochs too it stopped an epoch early.
+    8 frames (per rank), batches of 2: 4 steps an epoch, 10 steps in all."""
     from regnet_pl.data.synthetic import generate
 
     generate(tmp_path / "data", drives=2, frames=8 * ranks, seed=0, progress=False)
@@ -314,21 +318,21 @@ def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_on
     def fit(name: str, steps: int, *extra: str) -> None:
         args = ["fit", "--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tmp_path / 'data'}",
                 f"--checkpoint.dirpath={tmp_path / name}", "--trainer.logger=false", f"--trainer.max_steps={steps}",
-                "--trainer.val_check_interval=3", "--trainer.check_val_every_n_epoch=null", "--data.num_workers=1",
-                "--trainer.enable_progress_bar=false", *ddp, *extra]
+                "--data.num_workers=1", "--trainer.enable_progress_bar=false", *SCHEDULES[schedule], *ddp, *extra]
         if ranks == 1:
             run_lightning_cli(args)
             return
         out = subprocess.run([str(BIN / "regnet"), *args], cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-3000:]
 
-    fit("uninterrupted", 7)
-    fit("resumed", 3)
-    fit("resumed", 7, f"--ckpt_path={tmp_path / 'resumed' / 'last.ckpt'}")
+    fit("uninterrupted", 10)
+    fit("resumed", stop)
+    fit("resumed", 10, f"--ckpt_path={tmp_path / 'resumed' / 'last.ckpt'}")
     a, b = (torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=False)
             for name in ("uninterrupted", "resumed"))
-    assert a["global_step"] == b["global_step"] == 7
-    assert starts == ([0, 0, 3] if ranks == 1 else [])
+    assert a["global_step"] == b["global_step"] == 10
+    assert starts == ([0, 0, stop] if ranks == 1 else [])
+    assert a["epoch"] == b["epoch"]
     assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []
 
 
@@ -343,16 +347,3 @@ def test_the_progress_bar_of_a_run_bounded_by_steps_counts_steps_not_epoch_minus
     assert bar._get_train_description(199).strip() == "Epoch 199 (step 1800 of 2000)"
     bar._trainer = SimpleNamespace(max_epochs=10, max_steps=-1, global_step=0)
     assert bar._get_train_description(3).strip() == "Epoch 3/9"
-
-
-@pytest.mark.parametrize("total, at_end", [
-    ({"ready": 1, "started": 1, "processed": 1, "completed": 0}, True),   # an epoch-end validation's checkpoint
-    ({"ready": 1, "started": 1, "processed": 0, "completed": 0}, False),  # inside an epoch
-    ({"ready": 2, "started": 2, "processed": 1, "completed": 1}, False),  # inside the next one
-])
-def test_a_checkpoint_of_an_epoch_end_is_told_apart(tmp_path, total, at_end):
-    path = tmp_path / "c.ckpt"
-    torch.save({"loops": {"fit_loop": {"epoch_progress": {"total": total, "current": total}}}}, path)
-    assert training._written_at_epoch_end(path) is at_end
-    (tmp_path / "other.ckpt").write_bytes(b"not a checkpoint")
-    assert training._written_at_epoch_end(tmp_path / "other.ckpt") is False

@@ -417,8 +417,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.max_epochs is not None:
         overrides.append(f"--trainer.max_epochs={args.max_epochs}")
     elif args.max_steps is not None:
-        # conf/synthetic.yaml's max_epochs: 10 stopped `--max-steps 30` at 20 on its 16 training frames, and
-        # Lightning 2.6 ends a resumed fit bounded by both an epoch early
+        # conf/synthetic.yaml's max_epochs: 10 stopped `--max-steps 30` at 20 on its 16 training frames
         overrides.append("--trainer.max_epochs=-1")
     try:
         trained = train_experts(configs, args.out_dir, args.only, overrides, args.cascade_dir,

@@ -132,14 +132,34 @@ def _checkpoint_state(path: Path) -> dict[str, Any]:
     return state if isinstance(state, dict) else {}
 
 
-def _written_at_epoch_end(path: Path) -> bool:
-    """Whether a Lightning checkpoint was written after an epoch's last batch and before the epoch was counted
-    complete (an epoch-end validation: processed, not completed)."""
-    try:
-        total = _checkpoint_state(path)["loops"]["fit_loop"]["epoch_progress"]["total"]
-    except (KeyError, TypeError):
-        return False
-    return total["started"] == total["processed"] and total["completed"] == total["processed"] - 1
+class ResumeAtEpochEnd(Callback):
+    """Lightning 2.6 counts an epoch twice when a fit bounded by ``max_steps`` resumes from a checkpoint written at
+    that epoch's end (``on_train_epoch_end``: processed, not completed): the rest trained on the next epoch's draws
+    and, bounded by ``max_epochs`` too, stopped an epoch early. The loop state is rewritten to one Lightning resumes
+    exactly: after an epoch-end validation, that validation's end (the checkpoint Lightning writes with
+    ``save_on_train_epoch_end=False``); without one, the next epoch's start."""
+
+    def on_load_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict[str, Any]) -> None:
+        loop = checkpoint.get("loops", {}).get("fit_loop")
+        if trainer.max_steps == -1 or not loop:  # bounded by epochs, Lightning resumes it exactly
+            return
+        epochs = loop["epoch_progress"]
+        total = epochs["total"]
+        if not (total["started"] == total["processed"] and total["completed"] == total["processed"] - 1):
+            return
+        validation = loop["epoch_loop.val_loop.batch_progress"]
+        if validation["total"]["completed"] > 0:
+            for part in ("total", "current"):
+                epochs[part]["processed"] = epochs[part]["completed"]
+            loop["epoch_loop.state_dict"]["_batches_that_stepped"] -= 1
+            return
+        for part in ("total", "current"):
+            epochs[part]["completed"] = epochs[part]["processed"]
+        optimizer = loop["epoch_loop.automatic_optimization.optim_progress"]["optimizer"]
+        for progress in (loop["epoch_loop.batch_progress"], loop["epoch_loop.scheduler_progress"],
+                         optimizer["step"], optimizer["zero_grad"], validation):
+            progress["current"] = dict.fromkeys(progress["current"], 0)
+        loop["epoch_loop.batch_progress"]["is_last_batch"] = validation["is_last_batch"] = False
 
 
 class ProgressBar(RichProgressBar):
@@ -210,15 +230,6 @@ class RegNetCLI(LightningCLI):
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
         self._setup_data("fit")
         resumed = self._resumed_checkpoint()
-        if resumed is not None and self.trainer.max_steps > 0 and _written_at_epoch_end(resumed):
-            max_epochs = self.trainer.max_epochs
-            early = (f"; bounded by trainer.max_epochs ({max_epochs}) too, it ends an epoch early"
-                     if max_epochs is not None and max_epochs > 0 else "")
-            warnings.warn(f"{resumed} was written at an epoch's end, which Lightning 2.6 counts twice when a fit "
-                          "bounded by trainer.max_steps resumes: the rest trains on the draws of the epoch after the "
-                          f"one an uninterrupted run would{early}. Checkpoints of a validation by steps "
-                          "(trainer.val_check_interval: N, check_val_every_n_epoch: null, as in conf/demo_fit.yaml) "
-                          "resume exactly", stacklevel=2)
         for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
             if isinstance(logger, MLFlowLogger):
                 check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
@@ -294,7 +305,7 @@ class RegNetCLI(LightningCLI):
         # false` must then drop it rather than make Lightning refuse the bar it was given
         if config.get("enable_progress_bar") is False:
             callbacks = [c for c in callbacks if not isinstance(c, RichProgressBar)]
-        return super()._instantiate_trainer(config, [*callbacks, RecordMLflowRun()])
+        return super()._instantiate_trainer(config, [*callbacks, RecordMLflowRun(), ResumeAtEpochEnd()])
 
 
 def trainer_defaults() -> dict[str, Any]:
