@@ -176,6 +176,19 @@ def test_select_experts_by_short_or_full_name():
         select_experts(configs, "e9")
 
 
+def test_a_fit_of_an_expert_config_by_hand_never_writes_where_the_cascade_files_look_regression():
+    """conf/experts/e*.yaml set `regnet experts`' own checkpoint folders, so a `regnet fit` of one by hand replaced
+    last.ckpt of the expert that conf/cascade/*.yaml name, and wrote best-v1.ckpt beside its best.ckpt."""
+    from regnet_pl.experts import expert_configs
+
+    cascade = {str((REPO / "conf" / "cascade" / e).resolve().parent)
+               for e in yaml.safe_load((REPO / "conf" / "cascade" / "offline.yaml").read_text())["experts"]}
+    assert len(cascade) == 5
+    for name, path in expert_configs(REPO / "conf" / "experts").items():
+        dirpath = yaml.safe_load(path.read_text())["checkpoint"]["dirpath"]
+        assert dirpath == f"runs/fit/{name}/checkpoints" and str((REPO / dirpath).resolve()) not in cascade
+
+
 def test_cascade_files_name_checkpoints_from_their_own_folder(tmp_path, monkeypatch):
     from regnet_pl.experts import write_cascade_file
 

@@ -2,5 +2,6 @@
 model:
   max_rotation_deg: 20
   max_translation_m: 1.5
+# a fit by hand writes here: `regnet experts` writes runs/experts/e1_20deg_1.5m, which the cascade files name
 checkpoint:
-  dirpath: runs/experts/e1_20deg_1.5m/checkpoints
+  dirpath: runs/fit/e1_20deg_1.5m/checkpoints

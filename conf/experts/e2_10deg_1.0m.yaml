@@ -2,5 +2,6 @@
 model:
   max_rotation_deg: 10
   max_translation_m: 1.0
+# a fit by hand writes here: `regnet experts` writes runs/experts/e2_10deg_1.0m, which the cascade files name
 checkpoint:
-  dirpath: runs/experts/e2_10deg_1.0m/checkpoints
+  dirpath: runs/fit/e2_10deg_1.0m/checkpoints

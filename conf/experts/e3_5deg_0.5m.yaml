@@ -2,5 +2,6 @@
 model:
   max_rotation_deg: 5
   max_translation_m: 0.5
+# a fit by hand writes here: `regnet experts` writes runs/experts/e3_5deg_0.5m, which the cascade files name
 checkpoint:
-  dirpath: runs/experts/e3_5deg_0.5m/checkpoints
+  dirpath: runs/fit/e3_5deg_0.5m/checkpoints

@@ -2,5 +2,6 @@
 model:
   max_rotation_deg: 2
   max_translation_m: 0.2
+# a fit by hand writes here: `regnet experts` writes runs/experts/e4_2deg_0.2m, which the cascade files name
 checkpoint:
-  dirpath: runs/experts/e4_2deg_0.2m/checkpoints
+  dirpath: runs/fit/e4_2deg_0.2m/checkpoints

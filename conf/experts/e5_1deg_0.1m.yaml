@@ -2,5 +2,6 @@
 model:
   max_rotation_deg: 1
   max_translation_m: 0.1
+# a fit by hand writes here: `regnet experts` writes runs/experts/e5_1deg_0.1m, which the cascade files name
 checkpoint:
-  dirpath: runs/experts/e5_1deg_0.1m/checkpoints
+  dirpath: runs/fit/e5_1deg_0.1m/checkpoints
