@@ -228,18 +228,19 @@ class RegNetCLI(LightningCLI):
             if cb.monitor is not None and cb.monitor not in (*logged, "epoch", "step"):  # those two: Lightning's
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
-        self._setup_data("fit")
+        mlflow_loggers = [logger for logger in self.trainer.loggers if isinstance(logger, MLFlowLogger)]
+        for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes
+            check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+        self._setup_data("fit")  # before a resumed run is marked RUNNING again
         resumed = self._resumed_checkpoint()
-        for logger in self.trainer.loggers:  # MLflow's client would retry an absent server for minutes
-            if isinstance(logger, MLFlowLogger):
-                check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
-                if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
-                    self._continue_run(logger, resumed)
-                if logger._run_name is None and logger._run_id is None:
-                    # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
-                    hp = self.model.hparams
-                    logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
-                                        f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
+        for logger in mlflow_loggers:
+            if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
+                self._continue_run(logger, resumed)
+            if logger._run_name is None and logger._run_id is None:
+                # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
+                hp = self.model.hparams
+                logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
+                                    f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
 
     def before_validate(self) -> None:
         self._setup_data("validate")
