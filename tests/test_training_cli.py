@@ -97,7 +97,14 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "9",
                                     "--trainer.logger.init_args.tracking_uri", other)]) == 0
     other_client = mlflow.MlflowClient(other)
-    assert len(other_client.search_runs([other_client.get_experiment_by_name("regnet").experiment_id])) == 1
+    (elsewhere,) = other_client.search_runs([other_client.get_experiment_by_name("regnet").experiment_id])
+    assert elsewhere.data.tags["regnet.resumed_from"] == new.info.run_id
+    # and one of another experiment in a run of that experiment
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "10",
+                                    "--trainer.logger.init_args.tracking_uri", other,
+                                    "--trainer.logger.init_args.experiment_name", "other")]) == 0
+    (moved,) = other_client.search_runs([other_client.get_experiment_by_name("other").experiment_id])
+    assert moved.data.tags["regnet.resumed_from"] == elsewhere.info.run_id
 
 
 @pytest.mark.parametrize("override,message", [

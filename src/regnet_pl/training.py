@@ -268,7 +268,7 @@ class RegNetCLI(LightningCLI):
         its hyperparameters are the same (MLflow refuses to change a run's parameters); else in a new run tagged
         ``regnet.resumed_from``."""
         recorded = _checkpoint_state(checkpoint).get(MLFLOW_RUN_KEY)
-        if not isinstance(recorded, dict) or recorded.get("experiment") != logger._experiment_name:
+        if not isinstance(recorded, dict):
             return
         from mlflow import MlflowClient
         from mlflow.exceptions import MlflowException
@@ -278,16 +278,16 @@ class RegNetCLI(LightningCLI):
         try:
             run = client.get_run(run_id)
         except MlflowException:
-            return  # another store, or the run was deleted for good
-        if run.info.lifecycle_stage != "active":
-            return
+            run = None  # another store, or the run was deleted for good
         changed = sorted(k for k, v in self._logged_params().items() if k in run.data.params
-                         and run.data.params[k] != v)
-        if changed:
+                         and run.data.params[k] != v) if run is not None else []
+        if (run is None or run.info.lifecycle_stage != "active" or changed
+                or client.get_experiment(run.info.experiment_id).name != logger._experiment_name):
             logger.tags = {**(logger.tags or {}), "regnet.resumed_from": run_id}
-            print(f"regnet fit: {checkpoint} resumes in a new MLflow run (tagged regnet.resumed_from {run_id}): "
-                  f"{', '.join(changed[:5])}{', ...' if len(changed) > 5 else ''} differ from run "
-                  f"{run.info.run_name!r}'s", flush=True)
+            if changed:
+                print(f"regnet fit: {checkpoint} resumes in a new MLflow run (tagged regnet.resumed_from {run_id}): "
+                      f"{', '.join(changed[:5])}{', ...' if len(changed) > 5 else ''} differ from run "
+                      f"{run.info.run_name!r}'s", flush=True)
             return
         logger._run_id = run_id
         client.update_run(run_id, status="RUNNING")
