@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from regnet_pl.data.datamodule import CalibrationDataModule, scale_intrinsics
+from regnet_pl.data.datamodule import CalibrationDataModule, resolve_drives, scale_intrinsics
 from regnet_pl.data.decalibration import (
     fixed_decalibrations,
     read_perturbations,
@@ -201,6 +201,9 @@ def test_every_missing_drive_is_named_with_what_the_root_holds_regression(tmp_pa
     dm = CalibrationDataModule(root=str(tmp_path / "nope"), train=drives[:1])
     with pytest.raises(DataError, match=r"nope: missing folder \(the root of the data.train folders\)$"):
         dm.setup("fit")
+    # folders given on the command line (`regnet evaluate --data`), from the working directory
+    with pytest.raises(DataError, match=r"^all 2 --data folders are missing: nope_a, nope_b$"):
+        resolve_drives(".", ["nope_a", "nope_b"], "--data")
 
 
 def test_a_truncated_scan_stops_training_before_the_first_step_regression(tmp_path, tiny_synthetic_root):

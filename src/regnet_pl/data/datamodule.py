@@ -319,14 +319,19 @@ def resolve_drives(root: str | os.PathLike, entries: Sequence[str], key: str = "
     if not root.is_dir():
         raise DataError(f"{root}: missing folder (the root of the {key} folders)")
     held = recordings_in(root)
-    holds = f"{root} holds {', '.join(held[:5])}{', …' * (len(held) > 5)}" if held else \
-        f"{root} holds no recording folders"
+    if root == Path("."):  # paths given on the command line
+        holds = ""
+    elif held:
+        holds = f"; {root} holds {', '.join(held[:5])}{', …' * (len(held) > 5)}"
+    else:
+        holds = f"; {root} holds no recording folders"
     if len(missing) == 1:
-        raise DataError(f"{missing[0]}: missing folder ({key}); {holds}")
+        raise DataError(f"{missing[0]}: missing folder ({key}){holds}")
     names = [os.path.relpath(p, root) for p in missing]
     more = f" and {len(names) - 5} more" if len(names) > 5 else ""
     count = f"all {len(out)}" if len(missing) == len(out) else f"{len(missing)} of the {len(out)}"
-    raise DataError(f"{root}: {count} {key} folders are missing: {', '.join(names[:5])}{more}; {holds}")
+    where = "" if root == Path(".") else f"{root}: "
+    raise DataError(f"{where}{count} {key} folders are missing: {', '.join(names[:5])}{more}{holds}")
 
 
 PERTURBATION_PLACEHOLDERS = ("root", "max_rotation_deg", "max_translation_m")
