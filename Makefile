@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,postgres,onnx]'
+	$(BIN)/python -m pip install -q -e '.[test,postgres,onnx,ros]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -35,7 +35,7 @@ help:
 	@echo "make bench-gpu          the GPU benchmark (bench/gpu.sh, one CUDA device, <= 8 min)"
 	@echo "make bench-accuracy     accuracy under a fixed compute budget (~2 h on 2 CPU cores)"
 	@echo "make bench-alignment | bench-photometric | bench-lidar   how far to trust a CASCADE (README)"
-	@echo "make install            the virtual environment $(VENV) with the test, postgres and onnx extras"
+	@echo "make install            the virtual environment $(VENV) with the test, postgres, onnx and ros extras"
 
 # The main job on the embedded synthetic default (settings in conf/demo.yaml): synth → 5 experts → evaluate
 DEMO_ARGS ?=

@@ -18,6 +18,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "synth": ("regnet_pl.data.synthetic.cli:main", "generate synthetic drives in the KITTI raw layout"),
     "check": ("regnet_pl.data.rig:main", "check an own-rig / KITTI folder and say what is wrong with it"),
     "pair": ("regnet_pl.data.pairing:main", "pair an own rig's time-stamped images and scans (frames.csv)"),
+    "bag": ("regnet_pl.data.rosbag:main", "convert a ROS 1 / ROS 2 bag into an own-rig folder (no ROS needed)"),
     "experts": ("regnet_pl.experts:main", "train the five experts and write the cascade files"),
     "evaluate": ("regnet_pl.evaluation:main",
                  "evaluate a cascade or a classical baseline (edge, mi) with the paper's protocol (MLflow)"),

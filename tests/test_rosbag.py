@@ -1,0 +1,552 @@
+"""`regnet bag`: ROS 1 and ROS 2 bags written with rosbags' own writers from a tiny hand-made drive (a 30 Hz camera,
+a 10 Hz LiDAR, a /tf_static chain velodyne → base_link → camera optical frame), converted into an own-rig folder
+that reads back exactly; the image encodings, the PointCloud2 layouts, the transform chain against a float64
+oracle, and one test per bad input."""
+
+from __future__ import annotations
+
+import csv
+import sqlite3
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+# the `ros` extra, which `make install` installs: without it these tests fail rather than skip
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from scipy.spatial.transform import Rotation
+
+from regnet_pl.cli import main as regnet_main
+from regnet_pl.data import rosbag
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.rig import check_folder, open_source
+
+T0 = 1_700_000_000  # seconds of the first stamp
+HEIGHT, WIDTH = 48, 64
+K = np.array([[40.5, 0.0, 31.25], [0.0, 41.0, 23.75], [0.0, 0.0, 1.0]])
+PLUMB_BOB = [-0.05, 0.01, 0.001, -0.0005, 0.002]
+RATIONAL = [-0.05, 0.01, 0.001, -0.0005, 0.002, 0.003, -0.001, 0.0004]
+# base_link ← velodyne and base_link ← camera optical frame (z forward), as (translation, quaternion x, y, z, w)
+BASE_VELO = ([0.31, -0.02, 1.73], Rotation.from_euler("xyz", [0.01, -0.02, 0.03]).as_quat())
+BASE_CAM = ([0.52, 0.11, 1.48], (Rotation.from_euler("xyz", [-np.pi / 2, 0, -np.pi / 2])
+                                 * Rotation.from_euler("xyz", [0.02, 0.01, -0.015])).as_quat())
+
+
+def _matrix(translation, quaternion) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quaternion).as_matrix()  # the float64 oracle: scipy's, not the module's
+    T[:3, 3] = translation
+    return T
+
+
+T_CAM_VELO = np.linalg.inv(_matrix(*BASE_CAM)) @ _matrix(*BASE_VELO)
+
+
+@dataclass
+class Drive:
+    """What a bag is written from: stamps (ns), RGB images, float64 x, y, z and reflectance per scan."""
+
+    image_stamps: list[int]
+    scan_stamps: list[int]
+    images: list[np.ndarray]
+    scans: list[np.ndarray]
+    D: list[float] = field(default_factory=lambda: list(PLUMB_BOB))
+    model: str = "plumb_bob"
+
+
+def _drive(images: int = 9, scans: int = 3, seed: int = 0) -> Drive:
+    rng = np.random.default_rng(seed)
+    image_stamps = [T0 * 10**9 + k * 33_333_333 + int(rng.integers(-2_000_000, 2_000_000)) for k in range(images)]
+    scan_stamps = [T0 * 10**9 + 12_345_678 + j * 100_000_000 for j in range(scans)]
+    frames = [rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8) for _ in range(images)]
+    clouds = []
+    for _ in range(scans):
+        # points in front of the camera (in the image, 2-20 m), a few elsewhere, into the LiDAR frame
+        n = 1500
+        uv1 = np.stack([rng.uniform(0, WIDTH - 1, n), rng.uniform(0, HEIGHT - 1, n), np.ones(n)])
+        cam = (np.linalg.inv(K) @ uv1) * rng.uniform(2, 20, n)
+        cam = np.concatenate([cam, rng.uniform(-10, 10, (3, 300))], axis=1)
+        velo = (np.linalg.inv(T_CAM_VELO) @ np.vstack([cam, np.ones(cam.shape[1])]))[:3].T
+        clouds.append(np.column_stack([velo, rng.uniform(0, 100, len(velo)).round()]))
+    return Drive(image_stamps, scan_stamps, frames, clouds)
+
+
+def _store(ros: int):
+    store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
+    if "tf2_msgs/msg/TFMessage" not in store.types:  # rosbags' ROS 1 store lacks tf2_msgs
+        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    return store
+
+
+def _header(ts, stamp: int, frame: str):
+    types = ts.types
+    time = types["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9)
+    Header = types["std_msgs/msg/Header"]
+    extra = {"seq": 0} if "seq" in Header.__dataclass_fields__ else {}
+    return Header(stamp=time, frame_id=frame, **extra)
+
+
+def _image(ts, stamp: int, rgb: np.ndarray, kind: str, frame: str):
+    types = ts.types
+    if kind in ("png", "jpeg"):
+        ok, data = cv2.imencode(f".{kind}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        assert ok
+        return types["sensor_msgs/msg/CompressedImage"](header=_header(ts, stamp, frame), format=kind,
+                                                        data=data.reshape(-1))
+    pixels = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "bgra8": np.dstack([rgb[..., ::-1], np.full(rgb.shape[:2], 7)]),
+              "yuv422": rgb[..., :2]}[kind].astype(np.uint8)
+    pad = 4  # bytes after each row: step honoured
+    rows = np.zeros((HEIGHT, WIDTH * pixels.shape[2] + pad), np.uint8)
+    rows[:, :-pad] = pixels.reshape(HEIGHT, -1)
+    return types["sensor_msgs/msg/Image"](header=_header(ts, stamp, frame), height=HEIGHT, width=WIDTH, encoding=kind,
+                                          is_bigendian=0, step=rows.shape[1], data=rows.reshape(-1))
+
+
+def _cloud(ts, stamp: int, scan: np.ndarray, layout: str, frame: str):
+    """``velodyne``: unorganized, float32 x y z intensity and a uint16 ring, 32-byte points; ``ouster`` / ``ouster-be``:
+    organized 2 rows, float64 x y z and a uint16 reflectance at unaligned 26-byte points, padded rows, NaN and zero
+    points, little / big endian. ``no-xyz``: a cloud of x and y only."""
+    types = ts.types
+    PointField = types["sensor_msgs/msg/PointField"]
+    if layout == "velodyne":
+        dtype = np.dtype({"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4"] * 4 + ["<u2"],
+                          "offsets": [0, 4, 8, 16, 20], "itemsize": 32})
+        fields = [PointField(name=n, offset=o, datatype=7, count=1) for n, o in zip("xyz", (0, 4, 8), strict=True)]
+        fields += [PointField(name="intensity", offset=16, datatype=7, count=1),
+                   PointField(name="ring", offset=20, datatype=4, count=1)]
+        record = np.zeros(len(scan), dtype)
+        for j, name in enumerate(["x", "y", "z", "intensity"]):
+            record[name] = scan[:, j]
+        height, width, data, big = 1, len(scan), record.tobytes(), False
+        row_step = width * 32
+    elif layout.startswith("ouster"):
+        big = layout.endswith("-be")
+        e = ">" if big else "<"
+        dtype = np.dtype({"names": ["x", "y", "z", "reflectance"], "formats": [e + "f8"] * 3 + [e + "u2"],
+                          "offsets": [0, 8, 16, 24], "itemsize": 26})
+        fields = [PointField(name=n, offset=o, datatype=8, count=1) for n, o in zip("xyz", (0, 8, 16), strict=True)]
+        fields.append(PointField(name="reflectance", offset=24, datatype=4, count=1))
+        height, width = 2, len(scan) // 2
+        record = np.zeros((height, width), dtype)
+        for j, name in enumerate(["x", "y", "z", "reflectance"]):
+            record[name] = scan[: height * width, j].reshape(height, width)
+        row_step = width * 26 + 6
+        rows = np.zeros((height, row_step), np.uint8)
+        rows[:, : width * 26] = record.view(np.uint8).reshape(height, -1)
+        data = rows.tobytes()
+    else:  # no-xyz
+        fields = [PointField(name=n, offset=o, datatype=7, count=1) for n, o in (("x", 0), ("y", 4))]
+        height, width, big, row_step = 1, len(scan), False, len(scan) * 8
+        data = scan[:, :2].astype("<f4").tobytes()
+    point_step = 32 if layout == "velodyne" else 26 if layout.startswith("ouster") else 8
+    return types["sensor_msgs/msg/PointCloud2"](
+        header=_header(ts, stamp, frame), height=height, width=width, fields=fields, is_bigendian=big,
+        point_step=point_step, row_step=row_step, data=np.frombuffer(data, np.uint8).copy(), is_dense=False)
+
+
+def _expected_points(scan: np.ndarray, layout: str) -> np.ndarray:
+    """The float64 oracle's points as float32, with what the converter leaves out."""
+    points = scan[: len(scan) // 2 * 2] if layout.startswith("ouster") else scan
+    expected = points.astype(np.float32)
+    keep = np.isfinite(points[:, :3]).all(axis=1)
+    if layout.startswith("ouster"):
+        keep &= (points[:, :3] != 0).any(axis=1)
+    return expected[keep]
+
+
+def _camera_info(ts, stamp: int, drive: Drive, frame: str, P: np.ndarray | None = None):
+    types = ts.types
+    Info = types["sensor_msgs/msg/CameraInfo"]
+    upper = "K" in Info.__dataclass_fields__  # ROS 1: D, K, R, P
+    P = np.hstack([K, np.zeros((3, 1))]) if P is None else P
+    values = {"d": np.array(drive.D, np.float64), "k": K.reshape(-1), "r": np.eye(3).reshape(-1), "p": P.reshape(-1)}
+    roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    return Info(header=_header(ts, stamp, frame), height=HEIGHT, width=WIDTH, distortion_model=drive.model,
+                binning_x=0, binning_y=0, roi=roi, **{(k.upper() if upper else k): v for k, v in values.items()})
+
+
+def _tf(ts, stamp: int, edges):
+    types = ts.types
+    transforms = []
+    for parent, child, (t, q) in edges:
+        transforms.append(types["geometry_msgs/msg/TransformStamped"](
+            header=_header(ts, stamp, parent), child_frame_id=child,
+            transform=types["geometry_msgs/msg/Transform"](
+                translation=types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))))
+    return types["tf2_msgs/msg/TFMessage"](transforms=transforms)
+
+
+CAM_FRAME, VELO_FRAME = "camera_optical_frame", "velodyne"
+
+
+def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", image: str = "rgb8",
+              cloud: str = "velodyne", tf_topic: str | None = "/tf_static", image_topic: str = "/camera/image_raw",
+              extra_image_topic: str | None = None, P: np.ndarray | None = None) -> Path:
+    """A bag of ``drive``: images (+ camera_info beside them), scans on /velodyne_points, the tf chain once."""
+    ts = _store(ros)
+    msgs = []  # (bag time, topic, message)
+    for stamp, rgb in zip(drive.image_stamps, drive.images, strict=True):
+        for topic in filter(None, (image_topic, extra_image_topic)):
+            msgs.append((stamp + 1_000_000, topic, _image(ts, stamp, rgb, image, CAM_FRAME)))
+        namespace = image_topic.removesuffix("/compressed").rsplit("/", 1)[0]
+        msgs.append((stamp + 1_000_000, f"{namespace}/camera_info", _camera_info(ts, stamp, drive, CAM_FRAME, P)))
+    for stamp, scan in zip(drive.scan_stamps, drive.scans, strict=True):
+        msgs.append((stamp + 2_000_000, "/velodyne_points", _cloud(ts, stamp, scan, cloud, VELO_FRAME)))
+    if tf_topic is not None:  # velodyne → base_link → camera: the walk must invert one of the two
+        edges = [("base_link", VELO_FRAME, BASE_VELO), ("/base_link", CAM_FRAME, BASE_CAM)]
+        msgs.append((drive.image_stamps[0], tf_topic, _tf(ts, drive.image_stamps[0], edges)))
+    msgs.sort(key=lambda m: m[0])
+    if ros == 1:
+        writer = Writer1(path)
+    else:
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer2(path, version=9, storage_plugin=plugin)
+    with writer:
+        connections = {}
+        for _, topic, msg in msgs:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=ts)
+        for t, topic, msg in msgs:
+            data = ts.serialize_ros1(msg, msg.__msgtype__) if ros == 1 else ts.serialize_cdr(msg, msg.__msgtype__)
+            writer.write(connections[topic], t, data)
+    return path
+
+
+def _nearest_pairs(drive: Drive) -> list[tuple[int, int]]:
+    """(image index, scan index): each scan's nearest image (the camera is 3× faster, so no image is nearest twice)."""
+    images = np.array(drive.image_stamps)
+    return [(int(np.abs(images - s).argmin()), j) for j, s in enumerate(drive.scan_stamps)]
+
+
+def _name(stamp: int) -> str:
+    return f"{stamp // 10**9}.{stamp % 10**9:09d}"
+
+
+def _check_rig(out: Path, drive: Drive, cloud: str, distortion: tuple[str, list[float]] | None) -> None:
+    pairs = _nearest_pairs(drive)
+    with (out / "frames.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["image"], r["points"]) for r in rows] == [
+        (f"{_name(drive.image_stamps[i])}.png", f"{_name(drive.scan_stamps[j])}.npy") for i, j in pairs]
+    # only the frames' messages are written
+    assert sorted(p.name for p in (out / "images").iterdir()) == sorted(r["image"] for r in rows)
+    assert sorted(p.name for p in (out / "points").iterdir()) == sorted(r["points"] for r in rows)
+    source = open_source(out)
+    assert len(source) == len(pairs)
+    np.testing.assert_array_equal(source.K, K)
+    assert source.image_size == (HEIGHT, WIDTH)
+    np.testing.assert_allclose(source.T_cam_velo, T_CAM_VELO, rtol=0, atol=1e-12)
+    if distortion is None:
+        assert source.distortion is None
+    else:
+        assert (source.distortion.model, list(source.distortion.coefficients)) == distortion
+    for k, (i, j) in enumerate(pairs):
+        frame = source[k]
+        np.testing.assert_array_equal(frame.points, _expected_points(drive.scans[j], cloud))
+        on_disk = cv2.imread(str(source.image_files[k]), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(on_disk[..., ::-1], drive.images[i])  # as recorded, before any undistortion
+        if distortion is None:
+            np.testing.assert_array_equal(frame.image, drive.images[i])
+    assert check_folder(out) == []
+
+
+def _no_leftovers(out: Path) -> None:
+    assert not out.exists()
+    assert not [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+
+
+def test_a_ros1_bag_converts_to_a_rig_folder_that_reads_back_exactly(tmp_path, capsys) -> None:
+    drive = _drive()
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    out = tmp_path / "my_rig"
+    assert regnet_main(["bag", str(bag), "--out", str(out)]) == 0  # the bag's only topic of each kind
+    stdout = capsys.readouterr().out
+    assert f"wrote {out}: 3 frames from 3 scans of /velodyne_points and 9 images of /camera/image_raw, 48x64" in stdout
+    assert "T_cam_velo from /tf_static (velodyne → base_link → camera_optical_frame)" in stdout
+    assert "dropped, no partner within 0.05 s: 6 of 9 images, 0 of 3 scans" in stdout
+    assert f"next: regnet check {out}" in stdout
+    _check_rig(out, drive, "velodyne", ("plumb_bob", PLUMB_BOB))
+
+
+@pytest.mark.parametrize(("storage", "image", "cloud", "D", "model"), [
+    ("sqlite3", "png", "ouster-be", RATIONAL, "rational_polynomial"),
+    ("mcap", "bgra8", "ouster", [0.0] * 5, "plumb_bob"),
+])
+def test_a_ros2_bag_converts_alike(tmp_path, storage, image, cloud, D, model) -> None:
+    drive = _drive(seed=1)
+    drive.D, drive.model = list(D), model
+    for scan in drive.scans:  # pixels of an organized cloud without a return
+        scan[5, :3] = np.nan
+        scan[7, :3] = 0.0
+    bag = write_bag(tmp_path / "rec2", drive, ros=2, storage=storage, image=image, cloud=cloud)
+    out = tmp_path / "my_rig"
+    given = bag / "metadata.yaml" if storage == "mcap" else next(bag.glob("*.db3"))  # a bag folder's files name it
+    rosbag.convert_bag([given], out, "/camera/image_raw", "/velodyne_points", "/camera/camera_info")
+    _check_rig(out, drive, cloud, (model, D) if any(D) else None)
+
+
+def test_a_ros2_bag_without_message_definitions_reads_with_humble_types_regression(tmp_path) -> None:
+    # Foxy / Galactic / Humble record no message definitions; rosbags needs a typestore for them
+    drive = _drive(seed=2)
+    bag = write_bag(tmp_path / "rec2", drive, ros=2, cloud="ouster")
+    with sqlite3.connect(next(bag.glob("*.db3"))) as db:
+        db.execute("DELETE FROM message_definitions")
+    rosbag.convert_bag([bag], tmp_path / "rig")
+    _check_rig(tmp_path / "rig", drive, "ouster", ("plumb_bob", PLUMB_BOB))
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "mono16-be"])
+def test_image_encodings_decode_to_the_recorded_pixels(encoding: str) -> None:
+    rng = np.random.default_rng(2)
+    name, big = encoding.removesuffix("-be"), encoding.endswith("-be")
+    channels, dtype = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"),
+                       "mono8": (1, "u1"), "mono16": (1, "u2")}[name]
+    pixels = rng.integers(0, np.iinfo(dtype).max, (5, 7, channels), dtype=dtype)
+    stored = pixels.astype((">" if big else "<") + dtype).view(np.uint8).reshape(5, -1)
+    step = stored.shape[1] + 3
+    data = np.zeros((5, step), np.uint8)
+    data[:, : stored.shape[1]] = stored
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2)), height=5, width=7,
+                          encoding=name, is_bigendian=int(big), step=step, data=data.reshape(-1))
+    decoded = rosbag.decode_image(msg, "sensor_msgs/msg/Image", "/cam")
+    bgr = {"rgb8": pixels[..., ::-1], "rgba8": pixels[..., 2::-1], "bgra8": pixels[..., :3]}.get(name, pixels)
+    np.testing.assert_array_equal(decoded, bgr[..., 0] if channels == 1 else bgr)
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_bayer_images_are_demosaiced_by_ros_pattern_names_regression(pattern: str) -> None:
+    # OpenCV names a Bayer pattern by its second row's colours: bayer_rggb8 is COLOR_BayerBG2BGR, not RG
+    colour = {"r": 200, "g": 120, "b": 30}
+    mosaic = np.zeros((8, 10), np.uint8)
+    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        mosaic[dy::2, dx::2] = colour[pattern[k]]
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=0)), height=8, width=10,
+                          encoding=f"bayer_{pattern}8", is_bigendian=0, step=10, data=mosaic.reshape(-1))
+    bgr = rosbag.decode_image(msg, "sensor_msgs/msg/Image", "/cam")
+    np.testing.assert_array_equal(bgr[2:-2, 2:-2], np.broadcast_to([30, 120, 200], (4, 6, 3)))
+
+
+def _cloud_msg(fields, data: np.ndarray, point_step: int, width: int, height: int = 1, row_step=None):
+    return SimpleNamespace(
+        header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=0)), height=height, width=width,
+        fields=[SimpleNamespace(name=n, offset=o, datatype=t, count=1) for n, o, t in fields], is_bigendian=False,
+        point_step=point_step, row_step=row_step or width * point_step, data=data.view(np.uint8).reshape(-1))
+
+
+def test_point_clouds_take_the_first_reflectance_field_and_refuse_what_is_not_metres() -> None:
+    values = np.arange(15, dtype="<f4").reshape(3, 5)  # x y z i intensity
+    fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("i", 12, 7), ("intensity", 16, 7)]
+    points = rosbag.cloud_points(_cloud_msg(fields, values, 20, 3), "/lidar")
+    np.testing.assert_array_equal(points, values[:, [0, 1, 2, 4]])  # intensity before i, as in a .pcd
+    points = rosbag.cloud_points(_cloud_msg(fields[:3], values, 20, 3), "/lidar")
+    np.testing.assert_array_equal(points, np.column_stack([values[:, :3], np.zeros(3)]))  # no reflectance: 0
+    with pytest.raises(DataError, match=r"^/lidar: the PointCloud2 has no z field \(its fields: x y i\)$"):
+        rosbag.cloud_points(_cloud_msg([fields[0], fields[1], fields[3]], values, 20, 3), "/lidar")
+    with pytest.raises(DataError, match=r"^/lidar: field 'x' is INT32, expected FLOAT32 or FLOAT64 metres"):
+        rosbag.cloud_points(_cloud_msg([("x", 0, 5), *fields[1:3]], values, 20, 3), "/lidar")
+    with pytest.raises(DataError, match=r"^/lidar at 1.000000000: a 1x4 cloud .* needs 80 bytes, the message holds "
+                                        r"60$"):
+        rosbag.cloud_points(_cloud_msg(fields, values, 20, 4), "/lidar")
+
+
+def test_the_transform_chain_matches_a_float64_oracle() -> None:
+    rng = np.random.default_rng(3)
+    quats = Rotation.random(4, random_state=4).as_quat()
+    for q in quats:
+        np.testing.assert_allclose(rosbag.quaternion_matrix(*(2.5 * q)), Rotation.from_quat(q).as_matrix(),
+                                   rtol=0, atol=1e-15)  # normalised first
+    T = [_matrix(rng.normal(size=3), q) for q in quats]
+    # a ← b, c ← b, c → d, and an unrelated e ← a: d to a goes up, across and down
+    edges = {("a", "b"): T[0], ("c", "b"): T[1], ("c", "d"): T[2], ("e", "a"): T[3]}
+    got, way = rosbag.resolve_transform(edges, "a", "d")
+    assert way == ["a", "b", "c", "d"]
+    np.testing.assert_allclose(got, T[0] @ np.linalg.inv(T[1]) @ T[2], rtol=0, atol=1e-12)
+    assert rosbag.resolve_transform(edges, "a", "nowhere") is None
+
+
+def test_a_rectified_image_topic_takes_p_and_no_distortion(tmp_path) -> None:
+    drive = _drive()
+    P = np.hstack([K * [[0.9], [0.9], [1]], np.zeros((3, 1))])
+    bag = write_bag(tmp_path / "rec.bag", drive, image_topic="/camera/image_rect_color", P=P)
+    out = tmp_path / "rig"
+    result = rosbag.convert_bag([bag], out)
+    assert result.calibration_from == "P (rectified images)" and result.distortion is None
+    np.testing.assert_array_equal(open_source(out).K, P[:, :3])
+
+
+def test_T_cam_velo_from_the_option_or_from_tf_when_the_bag_has_no_tf_static(tmp_path, capsys) -> None:
+    drive = _drive(scans=2)
+    bag = write_bag(tmp_path / "rec.bag", drive, tf_topic=None)
+    given = T_CAM_VELO.copy()
+    given[:3, 3] += [0.01, -0.02, 0.03]
+    out = tmp_path / "from_numbers"
+    numbers = [repr(float(v)) for v in given.reshape(-1)]
+    assert regnet_main(["bag", str(bag), "--out", str(out), "--T-cam-velo", *numbers]) == 0
+    assert "T_cam_velo from --T-cam-velo" in capsys.readouterr().out
+    np.testing.assert_array_equal(open_source(out).T_cam_velo, given)
+    np.savetxt(tmp_path / "T.txt", given)
+    out = tmp_path / "from_file"
+    assert regnet_main(["bag", str(bag), "--out", str(out), "--T-cam-velo", str(tmp_path / "T.txt")]) == 0
+    np.testing.assert_allclose(open_source(out).T_cam_velo, given, rtol=0, atol=1e-15)  # savetxt's 18 digits
+    bag = write_bag(tmp_path / "dynamic.bag", drive, tf_topic="/tf")
+    result = rosbag.convert_bag([bag], tmp_path / "from_tf")
+    assert result.T_from.startswith("/tf_static and /tf") or result.T_from.startswith("/tf (")
+    assert any("the first transforms on /tf" in n for n in result.notes)
+    np.testing.assert_allclose(open_source(tmp_path / "from_tf").T_cam_velo, T_CAM_VELO, rtol=0, atol=1e-12)
+    result = rosbag.convert_bag([bag], tmp_path / "option_over_tf", T_cam_velo=given)  # the option wins, and says so
+    assert result.notes == ["--T-cam-velo replaces the bag's T_cam_velo from /tf (velodyne → base_link → "
+                            "camera_optical_frame), 0.037 m and 0.00° away"]
+    np.testing.assert_array_equal(open_source(tmp_path / "option_over_tf").T_cam_velo, given)
+
+
+def test_every_and_max_frames_thin_the_paired_frames(tmp_path) -> None:
+    drive = _drive(images=15, scans=5)
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    result = rosbag.convert_bag([bag], tmp_path / "rig", every=2, max_frames=2)
+    pairs = _nearest_pairs(drive)
+    assert [p.name for _, p, _ in result.frames] == [f"{_name(drive.scan_stamps[j])}.npy" for _, j in pairs[::2][:2]]
+    assert result.thinned == 3
+    assert len(list((tmp_path / "rig" / "images").iterdir())) == 2
+    assert len(open_source(tmp_path / "rig")) == 2
+
+
+def test_an_interrupted_conversion_leaves_no_rig_folder_regression(tmp_path, monkeypatch) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive())
+    calls = []
+
+    def interrupt(*args) -> None:
+        calls.append(args)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(rosbag, "_write_points", interrupt)
+    out = tmp_path / "rig"
+    with pytest.raises(KeyboardInterrupt):
+        rosbag.convert_bag([bag], out)
+    _no_leftovers(out)
+
+
+def _bad(argv: list[str], capsys) -> str:
+    """The one line `regnet bag` says about bad input (exit code 2, no traceback)."""
+    assert regnet_main(["bag", *argv]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("regnet bag: error: "), captured.err
+    return lines[0].removeprefix("regnet bag: error: ")
+
+
+def test_a_missing_bag_is_one_line(tmp_path, capsys) -> None:
+    out = tmp_path / "rig"
+    assert _bad([str(tmp_path / "nope.bag"), "--out", str(out)], capsys) == f"{tmp_path / 'nope.bag'}: no such bag " \
+                                                                             "file or folder"
+    _no_leftovers(out)
+
+
+def test_what_is_not_a_bag_is_one_line(tmp_path, capsys) -> None:
+    (tmp_path / "notes.bag").write_text("not a bag\n")
+    assert _bad([str(tmp_path / "notes.bag"), "--out", str(tmp_path / "rig")], capsys).startswith(
+        f"{tmp_path / 'notes.bag'}: not a readable bag (")
+    (tmp_path / "folder").mkdir()
+    assert _bad([str(tmp_path / "folder"), "--out", str(tmp_path / "rig")], capsys) == \
+        f"{tmp_path / 'folder'}: not a ROS 2 bag folder (no metadata.yaml)"
+    _no_leftovers(tmp_path / "rig")
+
+
+@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
+@pytest.mark.parametrize("kept", [0.5, 0.99])  # sqlite opens a .db3 cut near its end and fails on reading it
+def test_a_truncated_bag_is_one_line(tmp_path, capsys, kind: str, kept: float) -> None:
+    drive = _drive()
+    if kind == "ros1":
+        bag = write_bag(tmp_path / "rec.bag", drive)
+        data_file = bag
+    else:
+        bag = write_bag(tmp_path / "rec2", drive, ros=2, storage=kind)
+        data_file = next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+    data = data_file.read_bytes()
+    data_file.write_bytes(data[: int(len(data) * kept)])
+    message = _bad([str(bag), "--out", str(tmp_path / "rig")], capsys)
+    assert message.startswith(f"{bag}: ") and ("truncated or corrupt" in message or "not a readable bag" in message)
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_a_topic_that_is_not_in_the_bag_lists_the_candidates(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive(), extra_image_topic="/camera/image_raw/compressed", image="rgb8")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig"), "--image-topic", "/camera/image_raw", "--points-topic",
+                 "/points"], capsys) == (
+        f"{bag}: no topic /points (--points-topic); its sensor_msgs/msg/PointCloud2 topics: /velodyne_points "
+        "(sensor_msgs/msg/PointCloud2, 3 messages)")
+    # two image topics and no --image-topic: both listed with their types and counts
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        f"{bag}: 2 sensor_msgs/msg/Image or sensor_msgs/msg/CompressedImage topics, pass --image-topic one of: "
+        "/camera/image_raw (sensor_msgs/msg/Image, 9 messages), /camera/image_raw/compressed (sensor_msgs/msg/Image, "
+        "9 messages)")
+    _no_leftovers(tmp_path / "rig")
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig"), "--image-topic", "/camera/image_raw"]) == 0
+
+
+def test_no_pair_within_max_offset_is_one_line(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive())
+    message = _bad([str(bag), "--out", str(tmp_path / "rig"), "--max-offset", "0.001"], capsys)
+    assert message.startswith(f"{bag}: no scan of /velodyne_points has an image of /camera/image_raw within 0.001 s "
+                              "(the nearest pair is 0.0")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_an_unsupported_encoding_names_the_topic_and_encoding(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive(), image="yuv422")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys).startswith(
+        "/camera/image_raw: unsupported image encoding 'yuv422' (supported: rgb8, bgr8, rgba8, bgra8, mono8, mono16, "
+        "bayer_rggb8")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_a_cloud_without_xyz_names_the_topic_and_its_fields(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive(), cloud="no-xyz")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == \
+        "/velodyne_points: the PointCloud2 has no z field (its fields: x y)"
+
+
+def test_no_transform_and_no_option_says_what_to_give(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive(), tf_topic=None)
+    message = _bad([str(bag), "--out", str(tmp_path / "rig")], capsys)
+    assert message.startswith(f"{bag}: no chain of transforms from the LiDAR's frame 'velodyne' (/velodyne_points) to "
+                              "the camera's 'camera_optical_frame' (/camera/image_raw) in /tf_static or /tf (the bag "
+                              "has no /tf_static or /tf transforms); give --T-cam-velo FILE")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_an_out_folder_that_is_not_empty_is_refused(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive())
+    out = tmp_path / "rig"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert _bad([str(bag), "--out", str(out)], capsys) == f"--out {out}: exists and is not empty; give a new folder"
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    (out / "keep.txt").unlink()  # an empty one is taken
+    assert regnet_main(["bag", str(bag), "--out", str(out)]) == 0
+
+
+def test_without_rosbags_it_says_what_to_install(tmp_path, capsys, monkeypatch) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive())
+    for name in [m for m in sys.modules if m == "rosbags" or m.startswith("rosbags.")]:
+        monkeypatch.setitem(sys.modules, name, None)  # import rosbags.* raises ImportError
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        "regnet bag reads bags with the rosbags package, which is not installed: pip install 'regnet-pl[ros]'")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_the_cli_lists_bag_and_its_usage(capsys) -> None:
+    assert regnet_main([]) == 0
+    assert "bag" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        regnet_main(["bag", "--help"])
+    usage = capsys.readouterr().out
+    assert "--image-topic" in usage and "--T-cam-velo" in usage
