@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -89,6 +90,9 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                     "--model.lr", "1e-3")]) == 0
     new = next(r for r in client.search_runs([experiment]) if r.info.run_id != run.info.run_id)
     assert new.data.tags["regnet.resumed_from"] == run.info.run_id and new.data.params["lr"] == "0.001"
+    # regression: the restored optimizer trained on at the checkpoint's lr, 1e-4, while MLflow said 1e-3
+    assert torch.load(last, map_location="cpu", weights_only=False)["optimizer_states"][0]["param_groups"][0]["lr"] \
+        == pytest.approx(1e-3)
     # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
     names = {r.info.run_name for r in client.search_runs([experiment])}
     assert len(names) == 2 and all(n.startswith("dual_quaternion 20deg 1.5m 20") for n in names)
@@ -138,6 +142,37 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
     if (tmp_path / "mlflow.db").exists():  # no run left behind for a fit that never started
         client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
         assert not client.search_runs([e.experiment_id for e in client.search_experiments()])
+
+
+@pytest.mark.parametrize("option, message", [
+    # regression: Lightning's ckpt hyperparameters replaced the configs', training a 20° expert as the e3 config's
+    (["--model.max_rotation_deg", "5", "--model.max_translation_m", "0.5"],
+     "it was trained with model.max_rotation_deg=20.0, model.max_translation_m=1.5, this fit sets 5.0, 0.5; a resume "
+     "keeps the model's settings (lr, rgb_lr_scale, betas, eps, norm_eval_fraction may change)"),
+    # regressions: a traceback from the state dict's size mismatch; a same-size encoding went on silently
+    (["--model.representation", "euler"], "model.representation='dual_quaternion', this fit sets 'euler'"),
+    (["--model.representation", "quaternion"], "model.representation='dual_quaternion', this fit sets 'quaternion'"),
+    (["--model.rgb_lr_scale", "0.1"], "model.rgb_lr_scale=1.0, this fit sets 0.1"),  # one optimizer group, not two
+    (["--ckpt_path", "{tmp}/notes.txt"], "notes.txt: not a checkpoint of a RegNet fit"),  # regression: a traceback
+    (["--ckpt_path", "{tmp}/nope.ckpt"], "nope.ckpt: no such checkpoint file"),  # regression: an empty FAILED run
+    # regression: it trained from scratch after a warning
+    (["--ckpt_path", "last", "--checkpoint.dirpath", "{tmp}/other"],
+     "--ckpt_path last: no last.ckpt in {tmp}/other (checkpoint.dirpath) to resume from"),
+])
+def test_a_resume_its_checkpoint_contradicts_is_one_line_before_any_run(smoke_expert_ckpt, tiny_synthetic_root,
+                                                                         tmp_path, monkeypatch, capsys, option,
+                                                                         message):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ckpt").mkdir()
+    shutil.copy(smoke_expert_ckpt, tmp_path / "ckpt" / "last.ckpt")
+    (tmp_path / "notes.txt").write_text("not a checkpoint\n")
+    option = [o.format(tmp=tmp_path) for o in option]
+    ckpt = [] if "--ckpt_path" in option else ["--ckpt_path", "last"]
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *ckpt, *option)]) == 2
+    err = capsys.readouterr().err
+    assert message.format(tmp=tmp_path) in err and "Traceback" not in err
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert not client.search_runs([e.experiment_id for e in client.search_experiments()])
 
 
 @pytest.mark.parametrize("where, option, message", [

@@ -206,6 +206,16 @@ class ArgumentParser(LightningArgumentParser):
         parser.exit(2)
 
 
+# model settings a resume may change: the optimizer's, which RegNet.on_train_start applies to the restored state,
+# and a schedule read as training goes
+RESUMABLE = ("lr", "rgb_lr_scale", "betas", "eps", "norm_eval_fraction")
+
+
+def _differs(a: Any, b: Any) -> bool:
+    # a checkpoint holds lists where the config gives tuples (input_size, betas)
+    return (list(a) != list(b)) if isinstance(a, list | tuple) and isinstance(b, list | tuple) else a != b
+
+
 class RegNetCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         for key in ("representation", "f", "max_rotation_deg", "max_translation_m"):
@@ -231,8 +241,8 @@ class RegNetCLI(LightningCLI):
         mlflow_loggers = [logger for logger in self.trainer.loggers if isinstance(logger, MLFlowLogger)]
         for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes
             check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
-        self._setup_data("fit")  # before a resumed run is marked RUNNING again
         resumed = self._resumed_checkpoint()
+        self._setup_data("fit")  # before a resumed run is marked RUNNING again
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
                 self._continue_run(logger, resumed)
@@ -286,20 +296,58 @@ class RegNetCLI(LightningCLI):
             logger.tags = {**(logger.tags or {}), "regnet.resumed_from": run_id}
             if changed:
                 print(f"regnet fit: {checkpoint} resumes in a new MLflow run (tagged regnet.resumed_from {run_id}): "
-                      f"{', '.join(changed[:5])}{', ...' if len(changed) > 5 else ''} differ from run "
-                      f"{run.info.run_name!r}'s", flush=True)
+                      f"run {run.info.run_name!r} has other hyperparameters ({', '.join(changed[:5])}"
+                      f"{', ...' if len(changed) > 5 else ''})", flush=True)
             return
         logger._run_id = run_id
         client.update_run(run_id, status="RUNNING")
         print(f"regnet fit: logs on in MLflow run {run.info.run_name!r} ({run_id}), which wrote {checkpoint}",
               flush=True)
 
+    def _parse_ckpt_path(self) -> None:
+        # Lightning lets a checkpoint's hyperparameters replace the configs' and the command line's: a fit resumed
+        # from an e1 checkpoint with the e3 config trained a 20° expert into e3's folder without a word. A fit keeps
+        # its configs and refuses a checkpoint they contradict (before_fit); validate/test/predict take its settings.
+        if self.config.get("subcommand") != "fit":
+            super()._parse_ckpt_path()
+
     def _resumed_checkpoint(self) -> Path | None:
-        """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt), if there is one."""
+        """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt); None without one, a
+        ValueError for a file that is not there or not a checkpoint of this model."""
         ref = self.config[self.subcommand].get("ckpt_path") if self.subcommand else None
-        if ref == "last" and self.trainer.checkpoint_callback is not None:
-            ref = Path(self.trainer.checkpoint_callback.dirpath or "") / "last.ckpt"
-        return Path(ref) if ref and Path(ref).is_file() else None
+        if ref is None or ref in ("best", "hpc", "registry") or str(ref).startswith("registry:"):
+            return None  # Lightning's other references; it resolves them
+        if ref == "last":
+            folder = Path(self.trainer.checkpoint_callback.dirpath or "") if self.trainer.checkpoint_callback else None
+            if folder is None or not (folder / "last.ckpt").is_file():
+                raise ValueError(f"--ckpt_path last: no last.ckpt in {folder or 'the checkpoint folder'} "
+                                 "(checkpoint.dirpath) to resume from; leave the option out to train from scratch")
+            ref = folder / "last.ckpt"
+        path = Path(ref)
+        if not path.is_file():
+            raise ValueError(f"--ckpt_path {path}: no such checkpoint file")
+        hparams = _checkpoint_state(path).get("hyper_parameters")
+        if not isinstance(hparams, dict) or "representation" not in hparams:
+            raise ValueError(f"--ckpt_path {path}: not a checkpoint of a RegNet fit (a Lightning .ckpt with the "
+                             "model's hyper_parameters)")
+        self._check_resumable(path, hparams)
+        return path
+
+    def _check_resumable(self, path: Path, saved: dict[str, Any]) -> None:
+        """A resume may change how the network is trained on (RESUMABLE: the model applies them to the restored
+        optimizer), never what it is: another representation, range, f, size or width is refused by name."""
+        now = self.model.hparams
+        changed = [k for k in saved if k in now and k not in RESUMABLE and _differs(saved[k], now[k])]
+        if ("rgb_lr_scale" in saved and now["rgb_lr_scale"] != saved["rgb_lr_scale"]
+                and 1.0 in (now["rgb_lr_scale"], saved["rgb_lr_scale"])):
+            changed.append("rgb_lr_scale")  # one optimizer group or two: the restored state would not fit
+        if changed:
+            was = ", ".join(f"model.{k}={saved[k]!r}" for k in changed)
+            asked = ", ".join(f"{now[k]!r}" for k in changed)
+            raise ValueError(f"--ckpt_path {path}: it was trained with {was}, this fit sets {asked}; a resume keeps "
+                             f"the model's settings ({', '.join(RESUMABLE)} may change): give the checkpoint's, or "
+                             "start a new fit from its weights with --trainer.callbacks+=regnet_pl.experts."
+                             f"InitFromCheckpoint --trainer.callbacks.path={path} instead of --ckpt_path")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:

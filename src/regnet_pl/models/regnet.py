@@ -304,6 +304,13 @@ class RegNet(L.LightningModule):
         return torch.optim.Adam(trained, lr=hp.lr, betas=tuple(hp.betas), eps=hp.eps)
 
     def on_train_start(self) -> None:
+        # a resume restores the optimizer of the checkpoint, lr included: a resume given another lr (or betas,
+        # eps, rgb_lr_scale) trained on at the old one while MLflow recorded the new
+        hp = self.hparams
+        optimizer = self.optimizers(use_pl_optimizer=False)
+        lrs = [hp.lr, hp.lr * hp.get("rgb_lr_scale", 1.0)]
+        for group, lr in zip(optimizer.param_groups, lrs, strict=False):
+            group.update(lr=lr, betas=tuple(hp.betas), eps=hp.eps)
         fraction = self.hparams.get("norm_eval_fraction", 0.0)
         if fraction and self.trainer.max_steps < 1:
             raise ValueError("model.norm_eval_fraction is a fraction of trainer.max_steps; set trainer.max_steps")
