@@ -226,6 +226,22 @@ def test_protocol_stores_and_summarizes_every_stage_pass_and_frame(tiny_syntheti
     assert stages[1]["filtered"]["angle_deg_mean"] < stages[1]["single"]["angle_deg_mean"]
 
 
+def test_a_cascade_of_one_range_twice_evaluates_with_a_stage_number_per_name_regression(trained, tmp_path,
+                                                                                        monkeypatch):
+    """Stages are keyed by name: two unnamed experts of one range crashed in the plots, after the tables."""
+    monkeypatch.chdir(tmp_path)
+    cascade = tmp_path / "twice.yaml"
+    cascade.write_text(f"name: twice\nexperts:\n  - {trained['ckpt']}\n  - {trained['ckpt']}\n")
+    out = tmp_path / "results.json"
+    csv = REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"
+    assert main(["--cascade", str(cascade), "--data", str(trained["data"] / DRIVE.format(2)), "--perturbations",
+                 str(csv), "--passes", "2", "--out", str(out), "--tracking-uri",
+                 f"sqlite:///{tmp_path / 'mlflow.db'}", "--quiet"]) == 0
+    stages = json.loads(out.read_text())["stages"]
+    assert [s["name"] for s in stages] == ["initial", "20deg_1.5m_stage1", "20deg_1.5m_stage2"]
+    assert (tmp_path / "results_plots" / "fig5_error_vs_initial_decalibration.png").is_file()
+
+
 def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(trained, tmp_path, monkeypatch,
                                                                              capsys):
     """MLflow was logged before --out was written: a tracking server lost during an hour of evaluation lost the

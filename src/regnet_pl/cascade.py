@@ -41,8 +41,9 @@ import os
 import tempfile
 import time
 import warnings
+from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -306,7 +307,11 @@ class Cascade:
                 warnings.warn(f"{source}: expert {experts[i].name!r} has a larger range {cur} than the "
                               f"stage before it {prev}; experts usually go from large to small ranges",
                               stacklevel=2)
-        self.experts = list(experts)
+        # stages are keyed by name (results, plots, MLflow): two experts of one range, or one expert twice, get
+        # their stage number
+        counts = Counter(e.name for e in experts)
+        self.experts = [replace(e, name=f"{e.name}_stage{k + 1}") if counts[e.name] > 1 else e
+                        for k, e in enumerate(experts)]
         self.name = name
         self.source = source
         self.device = torch.device("cpu")
