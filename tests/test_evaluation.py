@@ -86,6 +86,12 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     assert run.info.status == "FINISHED"
     assert run.data.params["perturbations.file"] == str(csv)
     assert run.data.params["cascade.file"] == str(trained["cascade"])
+    # regression: evaluations of other representations could not be told apart in one experiment
+    assert run.info.run_name == "evaluate tiny dual_quaternion"
+    assert {k: run.data.params[k] for k in ("cascade.representation", "cascade.f", "cascade.ranges",
+                                            "cascade.stages", "data.folders")} == {
+        "cascade.representation": "dual_quaternion", "cascade.f": "100", "cascade.ranges": "20deg_1.5m, 20deg_1.5m",
+        "cascade.stages": "2", "data.folders": str(trained["data"] / DRIVE.format(2))}
     history = client.get_metric_history(run.info.run_id, "eval/filtered/angle_deg_mean")
     assert sorted(m.step for m in history) == [0, 1, 2]
     assert {m.step: m.value for m in history}[2] == pytest.approx(stages[2]["filtered"]["angle_deg_mean"])

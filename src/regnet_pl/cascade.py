@@ -155,6 +155,7 @@ class Expert:
     max_translation_m: float | None = None
     representation: str | None = None
     input_size: tuple[int, int] | None = None
+    f: float | None = None  # the rotation's scale factor the expert was trained with
 
     @classmethod
     def from_model(cls, model: Any, preprocessing: Preprocessing, name: str | None = None,
@@ -166,9 +167,11 @@ class Expert:
         rot, trans = get("max_rotation_deg"), get("max_translation_m")
         if name is None:
             name = f"{rot:g}deg_{trans:g}m" if rot is not None and trans is not None else type(model).__name__
+        f = get("f")
         return cls(model, preprocessing, name, source,
                    None if rot is None else float(rot), None if trans is None else float(trans),
-                   get("representation"), None if size is None else (int(size[0]), int(size[1])))
+                   get("representation"), None if size is None else (int(size[0]), int(size[1])),
+                   None if f is None else float(f))
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, name: str | None = None,
@@ -213,7 +216,7 @@ class Expert:
     def describe(self) -> dict[str, Any]:
         """Plain values for reports (JSON, MLflow params)."""
         p = self.preprocessing
-        return {"name": self.name, "source": self.source, "representation": self.representation,
+        return {"name": self.name, "source": self.source, "representation": self.representation, "f": self.f,
                 "max_rotation_deg": self.max_rotation_deg, "max_translation_m": self.max_translation_m,
                 "input_size": list(self.input_size) if self.input_size else None,
                 "crop": list(p.crop) if p.crop else None, "scale": p.scale,

@@ -210,7 +210,8 @@ def _results(method: str, sources: Sequence[FrameSource], run: ProtocolRun, pert
         "format": FORMAT_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "method": method,
-        "data": {"sequences": [{"name": s.name, "frames": len(s)} for s in sources],
+        "data": {"sequences": [{"name": s.name, "folder": str(getattr(s, "folder", "")), "frames": len(s)}
+                               for s in sources],
                  "frames": int(run.T.shape[1]), "crop": list(crop) if crop else None},
         "perturbations": {"file": str(perturbations), "sha256": _sha256(perturbations), "rows": rows,
                           "passes": len(run.phis),

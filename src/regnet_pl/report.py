@@ -152,15 +152,25 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
     tags = {"regnet.kind": "evaluation"}
     if parent_run_id:
         tags["mlflow.parentRunId"] = parent_run_id
-    run = client.create_run(exp_id, run_name=run_name or f"evaluate {label(results)}", tags=tags)
+    experts = results["cascade"]["experts"] if results["cascade"] is not None else []
+    # the representations compared in one experiment: in the run's name and params (all `regnet experts`
+    # cascades are named "offline")
+    representations = list(dict.fromkeys(str(e.get("representation")) for e in experts))
+    name = f"evaluate {label(results)}" + (f" {'/'.join(representations)}" if representations else "")
+    run = client.create_run(exp_id, run_name=run_name or name, tags=tags)
     run_id = run.info.run_id
     try:
         params: dict[str, Any] = {"method": results["method"]}
         if results["cascade"] is not None:
             params |= {
                 "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
-                "cascade.experts": ", ".join(e["source"] for e in results["cascade"]["experts"]),
-                "cascade.sha256": results["cascade"].get("sha256")}
+                "cascade.experts": ", ".join(e["source"] for e in experts),
+                "cascade.sha256": results["cascade"].get("sha256"),
+                "cascade.representation": ", ".join(representations),
+                "cascade.f": ", ".join(sorted({f"{e['f']:g}" for e in experts if e.get("f") is not None})),
+                "cascade.ranges": ", ".join(f"{e['max_rotation_deg']:g}deg_{e['max_translation_m']:g}m"
+                                            for e in experts if e.get("max_rotation_deg") is not None),
+                "cascade.stages": len(experts)}
         for key in ("baseline", "refine"):
             if results[key] is not None:
                 params |= {f"{key}.method": results[key]["method"], f"{key}.window": results[key]["window"],
@@ -171,6 +181,7 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
             "perturbations.passes": results["perturbations"]["passes"], "filter": results["filter"] or "none",
             "device": results["device"], "batch_size": results["batch_size"],
             "data.sequences": ", ".join(s["name"] for s in results["data"]["sequences"]),
+            "data.folders": ", ".join(s.get("folder", "") for s in results["data"]["sequences"]),
             "data.frames": results["data"]["frames"],
         }
         client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
