@@ -122,8 +122,22 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
         # the trial's value is that of its checkpoint, the best validation; the last one is kept beside it
         assert trial.value == pytest.approx(min(m.value for m in history))
         assert trial.user_attrs["last_value"] == pytest.approx(child.data.metrics["val/rotation_mae_deg"])
+        # regressions: the table showed the last validation, not the trial's value; the names said only trial-NNN
+        assert child.data.metrics["optuna/value"] == pytest.approx(trial.value)
+        assert child.info.run_name.startswith(f"trial-{trial.number:03d} representation={params['representation']} "
+                                              f"f={trial.params['model.f']:.3g} ")
         assert client.get_metric_history(child.info.run_id, "train/loss")
         assert "val/translation_mae_m" in child.data.metrics
+
+
+def test_a_trials_run_name_says_what_it_drew_within_a_length():
+    from regnet_pl.sweep import trial_run_name
+
+    assert trial_run_name(3, {"model.representation": "quaternion", "model.lr": 0.000123456, "range": [20, 1.5],
+                              "seed_everything": 1}) == "trial-003 representation=quaternion lr=0.000123 range=20/1.5 " \
+                                                       "seed_everything=1"
+    long = trial_run_name(12, {f"model.p{i}": "x" * 20 for i in range(10)})
+    assert len(long) == 120 and long.startswith("trial-012 p0=") and long.endswith("…")
 
 
 def test_second_invocation_resumes_the_study(work):

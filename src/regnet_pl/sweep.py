@@ -641,7 +641,7 @@ class Objective:
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
 
         run = self.client.create_run(
-            self.experiment_id, run_name=f"trial-{trial.number:03d}",
+            self.experiment_id, run_name=trial_run_name(trial.number, chosen),
             tags={"mlflow.parentRunId": self.parent_id, "regnet.study": self.study_name,
                   "regnet.role": "trial", "optuna.trial_number": str(trial.number),
                   "optuna.worker": trial.user_attrs["worker"]},
@@ -684,6 +684,8 @@ class Objective:
                 value = best_score
             if not math.isfinite(float(value)):
                 raise ValueError(f"trial {trial.number}: {self.sweep.metric} is {float(value)} (diverged?)")
+            # the value Optuna ranks the trial by (its best checkpoint's), beside the last one MLflow's table shows
+            self.client.log_metric(run_id, "optuna/value", float(value))
             best = ckpt.best_model_path if ckpt is not None else ""
             if best:
                 trial.set_user_attr("checkpoint", best)
@@ -702,6 +704,20 @@ class Objective:
         finally:
             self.client.set_tag(run_id, "optuna.state", state)
             self.client.set_terminated(run_id, status)
+
+
+def trial_run_name(number: int, chosen: Mapping[str, Any], limit: int = 120) -> str:
+    """A trial's MLflow run name: its number and the values it drew (``trial-003 representation=quaternion
+    seed_everything=1``), so that runs compared in the UI say what they compare."""
+    def short(value: Any) -> str:
+        if isinstance(value, float):
+            return f"{value:.3g}"
+        if isinstance(value, list | tuple):
+            return "/".join(map(short, value))
+        return str(value)
+
+    name = " ".join([f"trial-{number:03d}", *(f"{k.rsplit('.', 1)[-1]}={short(v)}" for k, v in chosen.items())])
+    return name if len(name) <= limit else name[:limit - 1] + "…"
 
 
 def _best_score(ckpt: ModelCheckpoint) -> float | None:
