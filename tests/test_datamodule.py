@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import shutil
 import warnings
@@ -270,6 +271,21 @@ def test_perturbation_path_names_the_range_and_wrong_range_is_refused(kitti_samp
                     max_rotation_deg=2.0, max_translation_m=0.2)
     with pytest.raises(DataError, match="exceed the expert's range"):
         wrong.setup("validate")
+
+
+def test_a_new_perturbation_file_is_said_and_one_of_a_smaller_expert_warns_regression(kitti_sample_root, tmp_path,
+                                                                                     caplog):
+    """A misspelt data.val_perturbations validated on new draws without a word, and a ±2° file a 10° expert."""
+    path = tmp_path / "val_typo.csv"
+    with caplog.at_level(logging.INFO):
+        make_dm(kitti_sample_root, val_perturbations=str(path)).setup("validate")
+    n = len(read_perturbations(path))
+    assert f"{path}: written, {n} val perturbations drawn from data.seed + 1 for ±10° / ±0.5 m" in caplog.text
+    small = tmp_path / "val_2deg.csv"
+    write_perturbations(small, fixed_decalibrations(n, 2.0, 0.2, seed=0))
+    with pytest.warns(UserWarning, match=r"val_2deg.csv: its perturbations reach ±[0-9.]+° / ±[0-9.]+ m, under half "
+                                         r"the expert's range ±10° / ±0.5 m"):
+        make_dm(kitti_sample_root, val_perturbations=str(small)).setup("validate")
 
 
 def test_perturbations_drawn_for_another_data_set_are_refused_and_root_keeps_them_apart_regression(

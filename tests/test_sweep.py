@@ -133,9 +133,8 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
 def test_a_trials_run_name_says_what_it_drew_within_a_length():
     from regnet_pl.sweep import trial_run_name
 
-    assert trial_run_name(3, {"model.representation": "quaternion", "model.lr": 0.000123456, "range": [20, 1.5],
-                              "seed_everything": 1}) == "trial-003 representation=quaternion lr=0.000123 range=20/1.5 " \
-                                                       "seed_everything=1"
+    drawn = {"model.representation": "quaternion", "model.lr": 0.000123456, "range": [20, 1.5], "seed_everything": 1}
+    assert trial_run_name(3, drawn) == "trial-003 representation=quaternion lr=0.000123 range=20/1.5 seed_everything=1"
     long = trial_run_name(12, {f"model.p{i}": "x" * 20 for i in range(10)})
     assert len(long) == 120 and long.startswith("trial-012 p0=") and long.endswith("…")
 

@@ -21,6 +21,7 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+from lightning.pytorch.utilities import rank_zero_info
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from regnet_pl.data.decalibration import (
@@ -497,6 +498,12 @@ class CalibrationDataModule(L.LightningDataModule):
                     f"drawn for this range (e.g. put {{max_rotation_deg}} and {{max_translation_m}} in "
                     f"data.{split}_perturbations)"
                 )
+            widest = (math.degrees(float(params[:, :3].abs().max())), float(params[:, 3:].abs().max()))
+            if widest[0] < rot / 2 and widest[1] < trans / 2:
+                # a CSV drawn for a smaller expert: accepted, but its validation measures a smaller problem
+                warnings.warn(f"{path}: its perturbations reach ±{widest[0]:.3g}° / ±{widest[1]:.3g} m, under half "
+                              f"the expert's range ±{rot:g}° / ±{trans:g} m: data.{split}_perturbations was drawn for "
+                              "a smaller expert?", stacklevel=2)
             if len(phis) < n:
                 # frame i takes draw i: fewer draws were cycled, so another data set's file went unnoticed
                 raise DataError(
@@ -505,9 +512,13 @@ class CalibrationDataModule(L.LightningDataModule):
                     f"{n} from data.seed"
                 )
             return phis
-        phis = fixed_decalibrations(n, *self.range, seed=self.seed + {"val": 1, "test": 2}[split])
+        seed = self.seed + {"val": 1, "test": 2}[split]
+        phis = fixed_decalibrations(n, *self.range, seed=seed)
         if path:
             write_perturbations(path, phis)
+            # a misspelt path would otherwise validate on new draws without a word
+            rank_zero_info(f"{path}: written, {n} {split} perturbations drawn from data.seed + "
+                           f"{seed - self.seed} for ±{self.range[0]:g}° / ±{self.range[1]:g} m (later fits reuse it)")
         return phis
 
     # -- Lightning hooks --------------------------------------------------------------------------------
