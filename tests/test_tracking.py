@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import re
 import socket
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import pytest
 
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, check_uri_form, redact, ui_hint
 
 
 def test_make_ui_is_offered_for_the_default_store_only_regression():
@@ -81,3 +83,19 @@ def test_a_server_behind_a_certificate_urllib_refuses_is_left_to_mlflow(monkeypa
     monkeypatch.setattr(urllib.request, "urlopen", answer)
     monkeypatch.setattr("mlflow.MlflowClient.search_experiments", lambda self, **kw: [])
     check_tracking_uri("https://mlflow.internal/")
+
+
+@pytest.mark.parametrize("uri, suggested", [("/data/runs/mlflow.db", "sqlite:////data/runs/mlflow.db"),
+                                            ("mlruns", f"sqlite:///{Path('mlruns').absolute() / 'mlflow.db'}"),
+                                            ("file:///data/mlruns", "sqlite:////data/mlruns/mlflow.db")])
+def test_a_path_for_a_tracking_uri_is_named_with_its_sqlite_uri_regression(uri, suggested, monkeypatch):
+    """MLflow refuses its file store: `regnet fit` printed a dozen lines of jsonargparse's Union subtypes."""
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    with pytest.raises(ValueError, match=f"^--tracking-uri {re.escape(uri)}: a path, not a tracking URI .*; give "
+                                         f"{re.escape(suggested)} for a local store"):
+        check_uri_form(uri)
+    for fine in ("sqlite:///mlflow.db", "sqlite:/nowhere/mlflow.db", "postgresql://u@h/db", "https://h:5000",
+                 "databricks"):
+        check_uri_form(fine)  # the store says what is wrong with these
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
+    check_uri_form(uri)

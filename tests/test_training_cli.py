@@ -129,6 +129,9 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     # regression: MLflow's client retried an absent server silently for minutes
     (["--trainer.logger.init_args.tracking_uri", "http://127.0.0.1:9/"],
      "trainer.logger.init_args.tracking_uri http://127.0.0.1:9/: no MLflow tracking server answers there"),
+    # regression: MLflow refused its file store inside jsonargparse, a dozen lines about Union subtypes
+    (["--trainer.logger.init_args.tracking_uri", "runs/mlflow.db"],
+     "trainer.logger.init_args.tracking_uri runs/mlflow.db: a path, not a tracking URI"),
     # regression: found when the data were set up, after Lightning had opened an MLflow run (left empty, FAILED)
     (["--data.val", "[2011_09_26/nope]"], "2011_09_26/nope: missing folder"),
 ])

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
 import re
 import ssl
 import urllib.error
 import urllib.parse
 import urllib.request
+from pathlib import Path
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
@@ -63,10 +65,24 @@ def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> 
                          f"{DEFAULT_TRACKING_URI}") from None
 
 
+def check_uri_form(tracking_uri: str, option: str = "--tracking-uri") -> None:
+    """A folder or file path (MLflow's file store, which MLflow 3 refuses) is a ValueError naming ``option`` and the
+    sqlite URI of that file; other URIs pass (the store says what is wrong with them)."""
+    scheme = urllib.parse.urlsplit(tracking_uri).scheme
+    if (len(scheme) > 1 and scheme != "file") or tracking_uri == "databricks" \
+            or os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() == "true":
+        return  # a URI of a store (one letter: a Windows drive); the last, MLflow's own opt-in to its file store
+    path = Path(urllib.parse.urlsplit(tracking_uri).path if tracking_uri.startswith("file:") else tracking_uri)
+    db = path if path.suffix == ".db" else path / "mlflow.db"
+    raise ValueError(f"{option} {tracking_uri}: a path, not a tracking URI (MLflow no longer writes file stores); "
+                     f"give sqlite:///{db.absolute()} for a local store, or http://HOST:5000 for a server")
+
+
 def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
     """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
     refused before the work, not after it (ValueError naming ``option``); a server as
     :func:`check_tracking_server` says."""
+    check_uri_form(tracking_uri, option)
     check_tracking_server(tracking_uri, option)
     from mlflow import MlflowClient  # mlflow's import takes seconds: only when a store is opened
 

@@ -33,7 +33,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_server, redact
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_server, check_uri_form, redact
 
 
 class _DropLitLoggerTip(logging.Filter):
@@ -230,6 +230,16 @@ class RegNetCLI(LightningCLI):
             "checkpoint.save_last": True,
         })
         parser.add_lightning_class_args(ProgressBar, "progress_bar")
+
+    def before_instantiate_classes(self) -> None:
+        # MLflow refuses a path (its old file store) inside jsonargparse's instantiation, whose error is a
+        # dozen lines about Union subtypes
+        logger = self.config[self.subcommand].get("trainer", {}).get("logger") if self.subcommand else None
+        for entry in logger if isinstance(logger, list) else [logger]:
+            if str(getattr(entry, "class_path", "")).endswith("MLFlowLogger"):
+                uri = entry.init_args.get("tracking_uri")
+                if isinstance(uri, str):
+                    check_uri_form(uri, "trainer.logger.init_args.tracking_uri")
 
     def before_fit(self) -> None:
         # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training
