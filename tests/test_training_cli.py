@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import mlflow
@@ -72,8 +73,13 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     assert ckpt["datamodule_hyper_parameters"]["scale"] == 0.2
     assert ckpt["global_step"] == 4
     # resume: continues from step 4 instead of starting over
-    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
-                                    "--trainer.max_steps", "6")]) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(last),
+                                        "--trainer.max_steps", "6")]) == 0
+    # regression: Lightning warned that the folder resumed in was not empty and, resumed at an epoch's end, that
+    # val/loss was not logged ("did you call log?")
+    assert not [w for w in caught if "not empty" in str(w.message) or "could not find the monitored" in str(w.message)]
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] == 6
     assert starts == [0, 4]
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",

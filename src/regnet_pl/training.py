@@ -88,6 +88,20 @@ class ModelCheckpoint(_LightningModelCheckpoint):
     and ``last.ckpt`` was not the weights training ended with.
     """
 
+    resuming = False  # set by RegNetCLI for a fit given --ckpt_path
+
+    def _ModelCheckpoint__warn_if_dir_not_empty(self, dirpath: str) -> None:
+        # Lightning's "exists and is not empty" for the folder a resume goes on in, whose checkpoints it is
+        if not self.resuming:
+            super()._ModelCheckpoint__warn_if_dir_not_empty(dirpath)
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_train_start(trainer, pl_module)
+        if self.resuming:
+            # the checkpoint resumed from holds this step; resumed at an epoch's end, Lightning's epoch-end hook
+            # saved it again at once and warned that val/loss was missing ("did you call log?")
+            self._last_global_step_saved = trainer.global_step
+
     def _refresh_last(self, trainer: Trainer) -> None:
         if (self.save_last and trainer.state.fn == "fit" and not trainer.sanity_checking
                 and not trainer.fast_dev_run and self._last_global_step_saved != trainer.global_step):
@@ -252,6 +266,9 @@ class RegNetCLI(LightningCLI):
         for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes
             check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
         resumed = self._resumed_checkpoint()
+        for cb in self.trainer.checkpoint_callbacks:
+            if isinstance(cb, ModelCheckpoint):
+                cb.resuming = resumed is not None
         self._setup_data("fit")  # before a resumed run is marked RUNNING again
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
