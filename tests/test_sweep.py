@@ -534,6 +534,9 @@ def _malformed(raw: dict, key: str, value) -> dict:
         (("space", "model.bogus"), {"choice": [1]}, "space.model.bogus: unknown parameter"),
         (("space", "bogus"), {"choice": [1]}, "space.bogus: unknown parameter"),
         (("space", "model.representation"), {"choice": []}, "model.representation.choice: empty choice"),
+        # regression: a single value not in a list was called an empty choice list
+        (("space", "model.representation"), {"choice": "quaternion"},
+         "model.representation.choice: must be a list of values, got 'quaternion' (one value: ['quaternion'])"),
         (("space", "model.lr"), {"log_uniform": [1e-3, 1e-4]}, "model.lr.log_uniform: low must be < high"),
         (("space", "model.lr"), {"normal": [0, 1]}, "space.model.lr: must be a mapping with exactly one of"),
         (("space", "range"), {"choice": [[20, -1.5]]}, "space.range.choice[0]"),

@@ -10,6 +10,8 @@ loaded once, in batches, and every pass runs on the batch already in memory (:fu
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,7 +24,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from regnet_pl.cascade import Cascade
-from regnet_pl.data.datamodule import resolve_drives
+from regnet_pl.data.datamodule import CalibrationDataModule, resolve_drives
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError, FrameSource
 from regnet_pl.data.rig import open_source
@@ -58,6 +60,12 @@ def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[Fr
         if not isinstance(section, dict):
             raise DataError(f"{path}: a data config needs a 'data' mapping (root, test or split)")
         # LightningCLI type-checks these when it trains; read here as plain YAML, they are checked by hand
+        known = list(inspect.signature(CalibrationDataModule).parameters)
+        unknown = sorted(set(section) - set(known))
+        if unknown:
+            near = {k: difflib.get_close_matches(k, known, n=1) for k in unknown}
+            hints = ", ".join(f"{k!r}" + (f" (did you mean {near[k][0]!r}?)" if near[k] else "") for k in unknown)
+            raise DataError(f"{path}: data takes no {hints}")
         root, entries, split = section.get("root", "."), section.get("test") or [], section.get("split")
         if not isinstance(root, str):
             raise DataError(f"{path}: data.root must be one folder, got {root!r}")
@@ -69,7 +77,7 @@ def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[Fr
             entries = load_split_folders(split).get("test", [])
         if not entries:
             raise DataError(f"{path}: data.test (or data.split's test part) names no drives")
-        folders = resolve_drives(root, entries, f"data.test of {path}")
+        folders = resolve_drives(root, entries, f"{path} data.test")
     else:
         folders = resolve_drives(".", data, "--data")
     return [open_source(folder, crop=crop) for folder in folders]

@@ -185,8 +185,10 @@ def _param(path: str, name: str, spec: Any) -> Param:
     kind, value = next(iter(spec.items()))
     key = f"{key}.{kind}"
     if kind == "choice":
-        if not isinstance(value, list) or not value:
-            _fail(path, key, f"empty choice list (need at least one value), got {value!r}")
+        if not isinstance(value, list):
+            _fail(path, key, f"must be a list of values, got {value!r} (one value: [{value!r}])")
+        if not value:
+            _fail(path, key, "empty choice list (need at least one value)")
         if name == "range":
             ranges: dict[str, tuple[float, float]] = {}
             for i, pair in enumerate(value):
