@@ -601,6 +601,14 @@ def test_two_workers_share_a_journal_study(work):
     assert len(children) == 4
 
 
+def test_a_swept_seed_is_the_trials_seed_everything_param(work):
+    """The sweep logs seed_everything, and so does every fit: one value, or MLflow refuses the second."""
+    sweep = smoke_sweep(work / "seed.yaml", work / "data", n_trials=1, space={"seed_everything": {"choice": [3]}})
+    assert run_sweep(work, sweep, "seed") == 0
+    _, (child,) = runs(work, "seed")
+    assert child.info.status == "FINISHED" and child.data.params["seed_everything"] == "3"
+
+
 def test_importances_leave_out_a_parameter_every_trial_shares_regression():
     """`make sweep --n-trials 2` gave seed_everything 0.11 importance, though both trials had seed 0."""
     from optuna.distributions import CategoricalDistribution, FloatDistribution

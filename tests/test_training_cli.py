@@ -42,6 +42,7 @@ def test_lightning_fit_config_in_subprocess(tiny_synthetic_root, tmp_path):
     (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
     assert {"train/loss", "val/loss", "val/rotation_mae_deg", "val/translation_mae_m"} <= set(run.data.metrics)
     assert run.data.params["representation"] == "dual_quaternion"
+    assert run.data.params["seed_everything"] == "0"  # regression: only data.seed was a param
     assert "config.yaml" in [a.path for a in client.list_artifacts(run.info.run_id)]
 
 
@@ -93,9 +94,10 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     assert [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")] == list(range(7))
     # a resume with other hyperparameters cannot log in that run (MLflow keeps a run's parameters): a new one
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "8",
-                                    "--model.lr", "1e-3")]) == 0
+                                    "--model.lr", "1e-3", "--seed_everything", "1")]) == 0
     new = next(r for r in client.search_runs([experiment]) if r.info.run_id != run.info.run_id)
     assert new.data.tags["regnet.resumed_from"] == run.info.run_id and new.data.params["lr"] == "0.001"
+    assert new.data.params["seed_everything"] == "1"
     # regression: the restored optimizer trained on at the checkpoint's lr, 1e-4, while MLflow said 1e-3
     assert torch.load(last, map_location="cpu", weights_only=False)["optimizer_states"][0]["param_groups"][0]["lr"] \
         == pytest.approx(1e-3)

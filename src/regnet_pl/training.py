@@ -75,9 +75,12 @@ class LogConfigToMLflow(SaveConfigCallback):
             tmp = path.with_suffix(".yaml.tmp")
             tmp.write_text(text)
             tmp.replace(path)
+        seed = self.config.get("seed_everything")
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
+                if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
+                    logger.log_hyperparams({"seed_everything": seed})
 
 
 class ModelCheckpoint(_LightningModelCheckpoint):
@@ -298,6 +301,9 @@ class RegNetCLI(LightningCLI):
         for part in (self.model, self.datamodule):
             if part is not None and part._log_hyperparams:
                 params.update(part.hparams_initial)
+        seed = self.config[self.subcommand].get("seed_everything") if self.subcommand else None
+        if seed is not None:
+            params["seed_everything"] = seed  # LogConfigToMLflow's
         return {k: str(v)[:250] for k, v in _flatten_dict(_convert_params(params)).items()}
 
     def _continue_run(self, logger: MLFlowLogger, checkpoint: Path) -> None:
