@@ -4,13 +4,14 @@ run, the protocol's bookkeeping, clear errors, and the shipped perturbation file
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations
+from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations, write_perturbations
 from regnet_pl.evaluation import main
 from regnet_pl.geometry import params_to_se3
 from regnet_pl.metrics import COMPONENTS
@@ -246,6 +247,21 @@ def test_a_cascade_of_one_range_twice_evaluates_with_a_stage_number_per_name_reg
     stages = json.loads(out.read_text())["stages"]
     assert [s["name"] for s in stages] == ["initial", "20deg_1.5m_stage1", "20deg_1.5m_stage2"]
     assert (tmp_path / "results_plots" / "fig5_error_vs_initial_decalibration.png").is_file()
+
+
+def test_decalibrations_beyond_the_first_experts_range_warn_regression(trained, tmp_path, monkeypatch):
+    """A ±5° expert given the ±20° file (or a CSV in cm) ran without a word."""
+    monkeypatch.chdir(tmp_path)
+    wide = tmp_path / "wide.csv"
+    write_perturbations(wide, fixed_decalibrations(4, 30.0, 1.5, seed=0))
+    args = ["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)), "--passes", "1",
+            "--quiet", "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}", "--perturbations"]
+    with pytest.warns(UserWarning, match=r"wide.csv: its decalibrations reach ±[0-9.]+° / ±[0-9.]+ m, beyond the "
+                                         r"first expert's range ±20° / ±1.5 m"):
+        assert main([*args, str(wide)]) == 0
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*beyond the first expert's range")
+        assert main([*args, str(REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv")]) == 0
 
 
 def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(trained, tmp_path, monkeypatch,

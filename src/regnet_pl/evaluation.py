@@ -58,6 +58,7 @@ import math
 import os
 import sys
 import tempfile
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -274,6 +275,21 @@ def _publish_plots(files: Sequence[Path], plot_dir: Path) -> None:
         os.replace(f, plot_dir / f.name)
 
 
+def _warn_beyond_first_range(cascade: Cascade, phis: Tensor, perturbations: Path) -> None:
+    """A warning when the decalibrations reach beyond the first expert's range: a ±5° expert given the ±20° file,
+    or a CSV typed in cm where metres belong, reports errors of inputs no stage was trained on."""
+    first = cascade.experts[0]
+    if first.max_rotation_deg is None or first.max_translation_m is None:
+        return
+    params = se3_to_params(phis)
+    rot, trans = math.degrees(float(params[:, :3].abs().max())), float(params[:, 3:].abs().max())
+    if rot > first.max_rotation_deg * 1.01 or trans > first.max_translation_m * 1.01:
+        warnings.warn(f"{perturbations}: its decalibrations reach ±{rot:.3g}° / ±{trans:.3g} m, beyond the first "
+                      f"expert's range ±{first.max_rotation_deg:g}° / ±{first.max_translation_m:g} m "
+                      f"({first.source}): those frames measure the cascade outside what it was trained on",
+                      stacklevel=2)
+
+
 def _check_outputs(out: Path | None, plots_dir: Path | None, sources: Sequence[Any], files: Sequence[Path]) -> None:
     """Refuse outputs that would replace an input (data, calibration, cascade, checkpoint, perturbations) or
     land in a data folder, before the protocol runs."""
@@ -302,6 +318,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     _check_refine(refine, filter_method)
     _check_window(window)
     phis, rows = _read_passes(perturbations, passes)
+    _warn_beyond_first_range(cascade, phis, perturbations)
     sources = open_sequences(data, cascade.crop)
     _check_outputs(out, plots_dir, sources, [Path(cascade_file), perturbations, *cascade.input_files()])
     swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
