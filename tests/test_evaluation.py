@@ -95,6 +95,8 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
         "cascade.stages": "2", "data.folders": str(trained["data"] / DRIVE.format(2))}
     history = client.get_metric_history(run.info.run_id, "eval/filtered/angle_deg_mean")
     assert sorted(m.step for m in history) == [0, 1, 2]
+    times = client.get_metric_history(run.info.run_id, "eval/time_ms_per_frame")
+    assert sorted(m.step for m in times) == [1, 2]  # regression: stage 0 (no network) was logged as 0.0 ms
     assert {m.step: m.value for m in history}[2] == pytest.approx(stages[2]["filtered"]["angle_deg_mean"])
     assert "eval/single/success_1deg_2.5cm" in run.data.metrics
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "plots")}

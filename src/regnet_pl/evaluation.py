@@ -16,8 +16,8 @@ angle (``angle_deg``) and translation norm (``translation_m``), the per-axis bia
 ``z_m_bias``, the mean signed residual: a bias as large as the mean error is an offset that filtering cannot
 remove), success rates ``success_1deg_2.5cm`` and ``success_2deg_5cm`` (both bounds met), and each stage's
 time per frame. Results go to a JSON file (atomic), a printed table, and one MLflow run: metrics
-``eval/single/<name>`` and ``eval/filtered/<name>`` with step = stage index, ``eval/time_ms_per_frame``; the
-cascade and perturbation files as params and artifacts; the plots of :mod:`regnet_pl.plots`.
+``eval/single/<name>`` and ``eval/filtered/<name>`` with step = stage index, ``eval/time_ms_per_frame`` (stages
+1…S); the cascade and perturbation files as params and artifacts; the plots of :mod:`regnet_pl.plots`.
 
 Classical baselines (``--method edge|mi``, :mod:`regnet_pl.baselines`) run under the same protocol and
 report the same fields, with stage 1 named after the method. They are multi-frame methods, so their

@@ -188,7 +188,8 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
         now = int(time.time() * 1000)
         metrics = []
         for st in results["stages"]:
-            metrics.append(Metric("eval/time_ms_per_frame", st["time_ms_per_frame"], now, st["index"]))
+            if st["index"] > 0:  # stage 0 is H_init: no network ran, and a 0.0 read as a free stage
+                metrics.append(Metric("eval/time_ms_per_frame", st["time_ms_per_frame"], now, st["index"]))
             for mode in ("single", "filtered"):
                 for key, value in (st[mode] or {}).items():
                     if key != "count":
