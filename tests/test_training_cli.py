@@ -313,6 +313,28 @@ def test_version_names_regnet_pl_and_the_libraries_results_depend_on(capsys):
     assert f"torch {torch.__version__}," in out and "opencv-python-headless " in out
 
 
+def test_a_fit_stopped_by_sigterm_exits_143_and_ctrl_c_in_a_tool_130_regression(monkeypatch, capsys):
+    """Lightning's SIGTERMException is a SystemExit of no code: `regnet fit` and `regnet experts` exited 0."""
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from regnet_pl import training
+    from regnet_pl.data import pairing
+
+    def stopped(argv):
+        raise SIGTERMException
+
+    monkeypatch.setattr(training, "run_lightning_cli", stopped)
+    assert main(["fit", "--config", "x.yaml"]) == 143
+    assert "regnet fit: stopped by SIGTERM" in capsys.readouterr().err
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pairing, "main", interrupted)
+    assert main(["pair", "somewhere"]) == 130  # a one-line word, not a traceback
+    assert capsys.readouterr().err == "regnet pair: interrupted\n"
+
+
 def test_unknown_command():
     assert main(["frobnicate"]) == 2
 

@@ -120,6 +120,19 @@ def _main(argv: list[str]) -> int:
 
         run_lightning_cli(argv)
         return 0
+    except SystemExit as exit_:
+        # Lightning ends a fit stopped by SIGTERM (Slurm's preemption, docker stop, timeout) with a SystemExit of
+        # no code, which exited 0: `regnet experts && regnet evaluate` went on with an unfinished expert
+        exceptions = sys.modules.get("lightning.pytorch.utilities.exceptions")
+        if exceptions is not None and isinstance(exit_, exceptions.SIGTERMException):
+            print(f"regnet {command}: stopped by SIGTERM", file=sys.stderr)
+            return 143
+        raise
+    except KeyboardInterrupt:
+        if os.environ.get("REGNET_DEBUG"):
+            raise
+        print(f"regnet {command}: interrupted", file=sys.stderr)
+        return 130
     except Exception as err:
         # bad input (DataError is a ValueError), an unwritable output (OSError names the path) or a trainer
         # setting Lightning refuses: one clear line, not a traceback
