@@ -492,6 +492,28 @@ def test_a_topic_that_is_not_in_the_bag_lists_the_candidates(tmp_path, capsys) -
     assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig"), "--image-topic", "/camera/image_raw"]) == 0
 
 
+def test_another_cameras_camera_info_is_never_taken_regression(tmp_path, capsys) -> None:
+    """With no camera_info beside the chosen image topic, the bag's only one (another camera's) gave K and D."""
+    bag = write_bag(tmp_path / "rec.bag", _drive(), image_topic="/cam_left/image_raw",
+                    extra_image_topic="/cam_front/image_raw")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig"), "--image-topic", "/cam_front/image_raw"], capsys) == (
+        f"{bag}: no /cam_front/camera_info beside /cam_front/image_raw; pass --camera-info-topic with this camera's: "
+        "/cam_left/camera_info (sensor_msgs/msg/CameraInfo, 9 messages)")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_offsets_near_max_offset_are_pointed_out_regression(tmp_path, capsys) -> None:
+    """A LiDAR stamped at its sweep's start and a camera mid-sweep: some scans took the sweep before's image, and
+    the summary read as healthy."""
+    drive = _drive(images=6, scans=6)
+    drive.scan_stamps = [T0 * 10**9 + j * 100_000_000 for j in range(6)]
+    drive.image_stamps = [s + 49_000_000 for s in drive.scan_stamps]
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig")]) == 0
+    assert "note: the median offset is over half of --max-offset: is the LiDAR stamped at the start of its sweep?" \
+        in capsys.readouterr().out
+
+
 def test_no_pair_within_max_offset_is_one_line(tmp_path, capsys) -> None:
     bag = write_bag(tmp_path / "rec.bag", _drive())
     message = _bad([str(bag), "--out", str(tmp_path / "rig"), "--max-offset", "0.001"], capsys)

@@ -177,8 +177,7 @@ def pick_topic(topics: dict, given: str | None, types: Sequence[str], option: st
 
 
 def camera_info_topic(topics: dict, given: str | None, image_topic: str, where: str) -> str:
-    """``given``, else the CameraInfo topic beside the image topic (``/cam/image_raw`` → ``/cam/camera_info``), else
-    the bag's only CameraInfo topic."""
+    """``given``, else the CameraInfo topic beside the image topic (``/cam/image_raw`` → ``/cam/camera_info``)."""
     if given is None:
         namespace = image_topic.removesuffix("/compressed").rsplit("/", 1)[0]
         beside = f"{namespace}/camera_info"
@@ -187,6 +186,10 @@ def camera_info_topic(topics: dict, given: str | None, image_topic: str, where: 
         elif not any(info.msgtype == CAMERA_INFO_TYPE for info in topics.values()):
             raise DataError(f"{where}: no {CAMERA_INFO_TYPE} topic, which gives K, the image size and the distortion "
                             "(record the camera's camera_info topic with its images)")
+        else:
+            # the bag's only CameraInfo may be another camera's: its K would be taken without a word
+            raise DataError(f"{where}: no {beside} beside {image_topic}; pass --camera-info-topic with this "
+                            f"camera's: {_describe(topics, (CAMERA_INFO_TYPE,))}")
     return pick_topic(topics, given, (CAMERA_INFO_TYPE,), "--camera-info-topic", where)
 
 
@@ -650,7 +653,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="sensor_msgs/PointCloud2 topic (default: the bag's only one)")
     parser.add_argument("--camera-info-topic", metavar="TOPIC",
                         help="sensor_msgs/CameraInfo topic giving K, the image size and the distortion (default: "
-                             "camera_info beside the image topic, else the bag's only one)")
+                             "camera_info beside the image topic)")
     parser.add_argument("--max-offset", type=float, default=0.05, metavar="S",
                         help="seconds between an image and its scan at most (default: 0.05, half a 10 Hz sweep)")
     parser.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default: 1)")
@@ -672,8 +675,15 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{result.images} images of {result.image_topic}, {height}x{width} (height x width)")
     print(f"  {RIG_CALIB}: {K_from}, the image size and {lens} from {result.camera_info_topic}; T_cam_velo from "
           f"{result.T_from}")
-    print(f"  {FRAMES_CSV}: image − scan time |offset| median {1000 * offsets[len(offsets) // 2]:.1f} ms, max "
+    median = offsets[len(offsets) // 2]
+    print(f"  {FRAMES_CSV}: image − scan time |offset| median {1000 * median:.1f} ms, max "
           f"{1000 * offsets[-1]:.1f} ms (at most {1000 * args.max_offset:g} ms)")
+    if median > args.max_offset / 2:
+        # a LiDAR stamped at its sweep's start and a camera triggered mid-sweep sit near ±max-offset: some scans
+        # then take the sweep before's image
+        result.notes.append(f"the median offset is over half of --max-offset: is the LiDAR stamped at the start of "
+                            f"its sweep? Pairs near ±{1000 * args.max_offset:g} ms may be a sweep apart; look at "
+                            f"offset_s in {FRAMES_CSV}")
     print(f"  dropped, no partner within {args.max_offset:g} s: {result.images - result.paired} of {result.images} "
           f"images, {result.scans - result.paired} of {result.scans} scans")
     left_out = [f"{n} {what}" for n, what in ((result.thinned, "frames by --every / --max-frames"),
