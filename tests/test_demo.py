@@ -345,7 +345,7 @@ def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_
     crash["expert"] = None
     assert last("interrupted", "e2_10deg_1.0m")["global_step"] == 4
     e1 = (tmp_path / "interrupted" / "e1_20deg_1.5m" / "checkpoints" / "best.ckpt").read_bytes()
-    with pytest.raises(ValueError, match="e1_20deg_1.5m .* other settings .*argument --trainer.max_steps=6"):
+    with pytest.raises(ValueError, match="e1_20deg_1.5m .* other settings .*this command gives --trainer.max_steps=6"):
         train("interrupted", resume=True, extra=("--trainer.max_steps=6",))
     fits.clear()
     train("interrupted", resume=True)
@@ -364,6 +364,17 @@ def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_
     assert e2.info.status == "FINISHED"
     steps = [m.step for m in client.get_metric_history(e2.info.run_id, "train/loss")]
     assert max(steps) >= 4 and len([r for r in runs if r.info.run_name == "e2_10deg_1.0m"]) == 2
+
+
+def test_a_refused_experts_resume_says_what_was_and_what_is_asked_regression():
+    """It read "trained with other settings (argument --trainer.max_steps=8; no argument --trainer.max_steps=6)"
+    for a fit trained with 6 and a command giving 8."""
+    from regnet_pl.experts import _differences
+
+    old = {"configs": {"a.yaml": "1", "b.yaml": "2"}, "argv": ["fit", "--trainer.max_steps=6"]}
+    new = {"configs": {"a.yaml": "1", "b.yaml": "3"}, "argv": ["fit", "--trainer.max_steps=8"]}
+    assert _differences(old, new) == ("config b.yaml changed; it was trained with --trainer.max_steps=6; this command "
+                                      "gives --trainer.max_steps=8")
 
 
 @pytest.mark.parametrize("text", ["{", '{"key": [], "finished": false}', '{"finished": true}'])

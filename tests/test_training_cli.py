@@ -60,7 +60,8 @@ def _record_start_steps(monkeypatch) -> list[int]:
     return starts
 
 
-def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_synthetic_root, tmp_path, monkeypatch):
+def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_synthetic_root, tmp_path, monkeypatch,
+                                                                   capsys):
     monkeypatch.chdir(tmp_path)
     starts = _record_start_steps(monkeypatch)
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path)]) == 0
@@ -104,15 +105,26 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
     # regression: MLflow drew every run's name from the seeded `random`, so all fits of one seed shared one name
     names = {r.info.run_name for r in client.search_runs([experiment])}
     assert len(names) == 2 and all(n.startswith("dual_quaternion 20deg 1.5m 20") for n in names)
+    # regression: an older checkpoint than the run's last logged its steps into the run a second time
+    early = tmp_path / "step6.ckpt"
+    shutil.copy(last, early)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "9",
+                                    "--model.lr", "1e-3", "--seed_everything", "1")]) == 0
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(early), "--trainer.max_steps",
+                                    "9", "--model.lr", "1e-3", "--seed_everything", "1",
+                                    "--checkpoint.dirpath", str(tmp_path / "again"))]) == 0
+    assert "resumes in a new MLflow run, tagged regnet.resumed_from " in capsys.readouterr().out
+    again = [r for r in client.search_runs([experiment]) if r.data.tags.get("regnet.resumed_from") == new.info.run_id]
+    assert len(again) == 1
     # a checkpoint whose run this store does not hold (another tracking URI) resumes in a new run
     other = f"sqlite:///{tmp_path / 'other.db'}"
-    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "9",
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "10",
                                     "--trainer.logger.init_args.tracking_uri", other)]) == 0
     other_client = mlflow.MlflowClient(other)
     (elsewhere,) = other_client.search_runs([other_client.get_experiment_by_name("regnet").experiment_id])
     assert elsewhere.data.tags["regnet.resumed_from"] == new.info.run_id
     # and one of another experiment in a run of that experiment
-    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "10",
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "11",
                                     "--trainer.logger.init_args.tracking_uri", other,
                                     "--trainer.logger.init_args.experiment_name", "other")]) == 0
     (moved,) = other_client.search_runs([other_client.get_experiment_by_name("other").experiment_id])
@@ -159,7 +171,8 @@ def test_bad_config_fails_before_training_naming_the_key(tiny_synthetic_root, tm
     # regression: Lightning's ckpt hyperparameters replaced the configs', training a 20° expert as the e3 config's
     (["--model.max_rotation_deg", "5", "--model.max_translation_m", "0.5"],
      "it was trained with model.max_rotation_deg=20.0, model.max_translation_m=1.5, this fit sets 5.0, 0.5; a resume "
-     "keeps the model's settings (lr, rgb_lr_scale, betas, eps, norm_eval_fraction may change)"),
+     "keeps the model's settings (lr, rgb_lr_scale, betas, eps, norm_eval_fraction may change, rgb_lr_scale not to "
+     "or from 1.0: one optimizer group or two)"),
     # regressions: a traceback from the state dict's size mismatch; a same-size encoding went on silently
     (["--model.representation", "euler"], "model.representation='dual_quaternion', this fit sets 'euler'"),
     (["--model.representation", "quaternion"], "model.representation='dual_quaternion', this fit sets 'quaternion'"),

@@ -148,10 +148,15 @@ def _expert_run(client: Any, experiment: str, name: str, tags: dict[str, str], r
 
 
 def _differences(old: dict, new: dict) -> str:
-    changed = [f"config {c}" for c in sorted(set(old["configs"]) | set(new["configs"]))
+    """What a resume's fit record ``new`` changes of the interrupted one's ``old``, as the user would say it."""
+    changed = [f"config {c} changed" for c in sorted(set(old["configs"]) | set(new["configs"]))
                if old["configs"].get(c) != new["configs"].get(c)]
-    changed += [f"argument {a}" for a in new["argv"] if a not in old["argv"]]
-    changed += [f"no argument {a}" for a in old["argv"] if a not in new["argv"]]
+    before = [a for a in old["argv"] if a not in new["argv"]]
+    now = [a for a in new["argv"] if a not in old["argv"]]
+    if before:
+        changed.append(f"it was trained with {' '.join(before)}")
+    if now:
+        changed.append(f"this command gives {' '.join(now)}")
     return "; ".join(changed) or "the order of the arguments"
 
 

@@ -125,8 +125,10 @@ class ModelCheckpoint(_LightningModelCheckpoint):
         self._refresh_last(trainer)
 
 
-# the key of a checkpoint that holds the MLflow run of the fit that wrote it
+# the key of a checkpoint that holds the MLflow run of the fit that wrote it, and the run's tag of the step of its
+# latest checkpoint
 MLFLOW_RUN_KEY = "regnet_mlflow_run"
+CHECKPOINT_STEP_TAG = "regnet.checkpoint_step"
 
 
 class RecordMLflowRun(Callback):
@@ -137,6 +139,8 @@ class RecordMLflowRun(Callback):
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger) and logger._initialized:
                 checkpoint[MLFLOW_RUN_KEY] = {"run_id": logger.run_id, "experiment": logger._experiment_name}
+                if trainer.is_global_zero:
+                    logger.experiment.set_tag(logger.run_id, CHECKPOINT_STEP_TAG, str(trainer.global_step))
 
 
 def _checkpoint_state(path: Path) -> dict[str, Any]:
@@ -310,7 +314,8 @@ class RegNetCLI(LightningCLI):
         """Log a resumed fit in the MLflow run of the fit that wrote ``checkpoint`` when this store holds it and
         its hyperparameters are the same (MLflow refuses to change a run's parameters); else in a new run tagged
         ``regnet.resumed_from``."""
-        recorded = _checkpoint_state(checkpoint).get(MLFLOW_RUN_KEY)
+        state = _checkpoint_state(checkpoint)
+        recorded = state.get(MLFLOW_RUN_KEY)
         if not isinstance(recorded, dict):
             return
         from mlflow import MlflowClient
@@ -322,15 +327,22 @@ class RegNetCLI(LightningCLI):
             run = client.get_run(run_id)
         except MlflowException:
             run = None  # another store, or the run was deleted for good
-        changed = sorted(k for k, v in self._logged_params().items() if k in run.data.params
-                         and run.data.params[k] != v) if run is not None else []
-        if (run is None or run.info.lifecycle_stage != "active" or changed
-                or client.get_experiment(run.info.experiment_id).name != logger._experiment_name):
+        if run is None or run.info.lifecycle_stage != "active":
+            why = "this store does not hold it"
+        elif client.get_experiment(run.info.experiment_id).name != logger._experiment_name:
+            why = f"it is in experiment {client.get_experiment(run.info.experiment_id).name!r}"
+        elif changed := sorted(k for k, v in self._logged_params().items()
+                               if k in run.data.params and run.data.params[k] != v):
+            why = f"it has other hyperparameters ({', '.join(changed[:5])}{', ...' if len(changed) > 5 else ''})"
+        elif int(run.data.tags.get(CHECKPOINT_STEP_TAG, -1)) > int(state.get("global_step", 0)):
+            # an older checkpoint than the run's last: its steps would be logged a second time, out of order
+            why = f"it went on to step {run.data.tags[CHECKPOINT_STEP_TAG]}"
+        else:
+            why = None
+        if why is not None:
             logger.tags = {**(logger.tags or {}), "regnet.resumed_from": run_id}
-            if changed:
-                print(f"regnet fit: {checkpoint} resumes in a new MLflow run (tagged regnet.resumed_from {run_id}): "
-                      f"run {run.info.run_name!r} has other hyperparameters ({', '.join(changed[:5])}"
-                      f"{', ...' if len(changed) > 5 else ''})", flush=True)
+            print(f"regnet fit: {checkpoint} resumes in a new MLflow run, tagged regnet.resumed_from {run_id} (the "
+                  f"run that wrote it): {why}", flush=True)
             return
         logger._run_id = run_id
         client.update_run(run_id, status="RUNNING")
@@ -378,9 +390,10 @@ class RegNetCLI(LightningCLI):
             was = ", ".join(f"model.{k}={saved[k]!r}" for k in changed)
             asked = ", ".join(f"{now[k]!r}" for k in changed)
             raise ValueError(f"--ckpt_path {path}: it was trained with {was}, this fit sets {asked}; a resume keeps "
-                             f"the model's settings ({', '.join(RESUMABLE)} may change): give the checkpoint's, or "
-                             "start a new fit from its weights with --trainer.callbacks+=regnet_pl.experts."
-                             f"InitFromCheckpoint --trainer.callbacks.path={path} instead of --ckpt_path")
+                             f"the model's settings ({', '.join(RESUMABLE)} may change, rgb_lr_scale not to or from "
+                             "1.0: one optimizer group or two): give the checkpoint's, or start a new fit from its "
+                             "weights with --trainer.callbacks+=regnet_pl.experts.InitFromCheckpoint "
+                             f"--trainer.callbacks.path={path} instead of --ckpt_path")
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list) -> Trainer:
         # the rich bar is always configured (so its options are settable); `trainer.enable_progress_bar:
