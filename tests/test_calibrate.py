@@ -347,8 +347,7 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         raise KeyboardInterrupt
 
     monkeypatch.setattr(calibrate_module, "write_run", broken)
-    with pytest.raises(KeyboardInterrupt):
-        main(args)
+    assert main(args) == 130  # Ctrl-C: one line, no traceback
     assert sorted(p.name for p in out.iterdir()) == ["latest", "run-001", "run-002"]
     assert _hashes(run1) == first
 
