@@ -279,7 +279,7 @@ class RegNetCLI(LightningCLI):
         self._setup_data("fit")  # before a resumed run is marked RUNNING again
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
-                self._continue_run(logger, resumed)
+                self._continue_run(logger, *resumed)
             if logger._run_name is None and logger._run_id is None:
                 # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
                 hp = self.model.hparams
@@ -310,11 +310,10 @@ class RegNetCLI(LightningCLI):
             params["seed_everything"] = seed  # LogConfigToMLflow's
         return {k: str(v)[:250] for k, v in _flatten_dict(_convert_params(params)).items()}
 
-    def _continue_run(self, logger: MLFlowLogger, checkpoint: Path) -> None:
+    def _continue_run(self, logger: MLFlowLogger, checkpoint: Path, state: dict[str, Any]) -> None:
         """Log a resumed fit in the MLflow run of the fit that wrote ``checkpoint`` when this store holds it and
         its hyperparameters are the same (MLflow refuses to change a run's parameters); else in a new run tagged
         ``regnet.resumed_from``."""
-        state = _checkpoint_state(checkpoint)
         recorded = state.get(MLFLOW_RUN_KEY)
         if not isinstance(recorded, dict):
             return
@@ -356,9 +355,9 @@ class RegNetCLI(LightningCLI):
         if self.config.get("subcommand") != "fit":
             super()._parse_ckpt_path()
 
-    def _resumed_checkpoint(self) -> Path | None:
-        """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt); None without one, a
-        ValueError for a file that is not there or not a checkpoint of this model."""
+    def _resumed_checkpoint(self) -> tuple[Path, dict[str, Any]] | None:
+        """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt) and its top-level
+        entries; None without one, a ValueError for a file that is not there or not a checkpoint of this model."""
         ref = self.config[self.subcommand].get("ckpt_path") if self.subcommand else None
         if ref is None or ref in ("best", "hpc", "registry") or str(ref).startswith("registry:"):
             return None  # Lightning's other references; it resolves them
@@ -371,12 +370,13 @@ class RegNetCLI(LightningCLI):
         path = Path(ref)
         if not path.is_file():
             raise ValueError(f"--ckpt_path {path}: no such checkpoint file")
-        hparams = _checkpoint_state(path).get("hyper_parameters")
+        state = _checkpoint_state(path)
+        hparams = state.get("hyper_parameters")
         if not isinstance(hparams, dict) or "representation" not in hparams:
             raise ValueError(f"--ckpt_path {path}: not a checkpoint of a RegNet fit (a Lightning .ckpt with the "
                              "model's hyper_parameters)")
         self._check_resumable(path, hparams)
-        return path
+        return path, state
 
     def _check_resumable(self, path: Path, saved: dict[str, Any]) -> None:
         """A resume may change how the network is trained on (RESUMABLE: the model applies them to the restored
