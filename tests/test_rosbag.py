@@ -434,6 +434,29 @@ def test_an_interrupted_conversion_leaves_no_rig_folder_regression(tmp_path, mon
     _no_leftovers(out)
 
 
+def test_a_failed_conversion_removes_the_folders_it_made_for_out_regression(tmp_path, capsys) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive(), image="yuv422")
+    (tmp_path / "runs").mkdir()
+    out = tmp_path / "runs" / "2026" / "rig"
+    assert _bad([str(bag), "--out", str(out)], capsys).startswith("/camera/image_raw: unsupported image encoding")
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == []  # runs/ was there before: it stays
+
+
+def test_an_out_whose_parent_cannot_take_a_folder_fails_before_the_bag_is_read(tmp_path, capsys,
+                                                                               monkeypatch) -> None:
+    bag = write_bag(tmp_path / "rec.bag", _drive())
+
+    def refuse(*args, **kwargs) -> str:
+        raise PermissionError(13, "Permission denied")  # what a root-squashed NFS share says to mkdir
+
+    monkeypatch.setattr(rosbag.tempfile, "mkdtemp", refuse)
+    monkeypatch.setattr(rosbag, "open_bag", lambda paths: pytest.fail("the bag was read"))
+    out = tmp_path / "new" / "rig"
+    assert _bad([str(bag), "--out", str(out)], capsys) == \
+        f"--out {out}: cannot create a folder in {out.parent}: Permission denied"
+    assert not (tmp_path / "new").exists()
+
+
 def _bad(argv: list[str], capsys) -> str:
     """The one line `regnet bag` says about bad input (exit code 2, no traceback)."""
     assert regnet_main(["bag", *argv]) == 2

@@ -22,6 +22,7 @@ into place at the end, so an interrupted conversion leaves no half-written rig f
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import shutil
 import sys
@@ -441,6 +442,30 @@ def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | 
     check_output_path(out, "--out", folder=True)
     check_not_input(out, "--out", files=[p for p in paths if p.is_file()], folders=[p for p in paths if p.is_dir()])
     where = ", ".join(map(str, paths))
+    # the folder is made before the bag is read, so a parent that cannot take it fails now, not after pass 1
+    created = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
+    except OSError as err:
+        _remove_empty(created)
+        raise ValueError(f"--out {out}: cannot create a folder in {out.parent}: {err.strerror}") from None
+    try:
+        os.chmod(tmp, _new_folder_mode())
+        result = _convert(paths, where, out, tmp, image_topic, points_topic, info_topic, max_offset, every,
+                          max_frames, T_cam_velo, progress)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(created)
+        raise
+    return result
+
+
+def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: str | None, points_topic: str | None,
+             info_topic: str | None, max_offset: float, every: int, max_frames: int | None,
+             T_cam_velo: np.ndarray | None, progress: bool) -> BagConversion:
+    """:func:`convert_bag` once its arguments are checked: reads the bag and writes the rig into ``tmp``, then
+    renames it to ``out``."""
     with open_bag(paths) as reader:
         topics = reader.topics
         image_topic = pick_topic(topics, image_topic, IMAGE_TYPES, "--image-topic", where)
@@ -513,44 +538,37 @@ def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | 
         else:
             T, T_from = _bag_transform(edges, images.frame_ids, scans.frame_ids, image_topic, points_topic, where,
                                        notes)
-        tmp = Path(tempfile.mkdtemp(dir=out.parent if out.parent.exists() else _mkdirs(out.parent),
-                                    prefix=f".{out.name}.", suffix=".partial"))
-        try:
-            os.chmod(tmp, _new_folder_mode())
-            frames = _pair(tmp, images.stamps, scans.stamps, max_offset, image_topic, points_topic, where)
-            kept = frames[::every][:max_frames]
-            write = {image_topic: {p.stem for p, _, _ in kept}, points_topic: {p.stem for _, p, _ in kept}}
-            for path in {*tmp.glob("images/*"), *tmp.glob("points/*")} - {p for f in kept for p in f[:2]}:
-                path.unlink()  # placeholders of messages that are not frames
-            # pass 2: the frames' messages
-            todo = sum(map(len, write.values()))
-            connections = [c for t in (image_topic, points_topic) for c in topics[t].connections]
-            with tqdm(total=todo, unit="file", desc=f"writing {out.name}", disable=not progress) as bar:
-                for connection, _, msg in _messages(reader, connections, where):
-                    topic = connection.topic
-                    name = stamp_name(stamp_ns(msg))
-                    if name not in write[topic] or (topic == points_topic and int(msg.width) * int(msg.height) == 0):
-                        continue
-                    write[topic].discard(name)  # a repeated stamp: its first message only
-                    if topic == image_topic:
-                        _write_image(tmp / "images" / f"{name}.png", decode_image(msg, image_type, topic), image_size,
-                                     f"{topic} at {name}")
-                    else:
-                        _write_points(tmp / "points" / f"{name}.npy", cloud_points(msg, topic), f"{topic} at {name}")
-                    bar.update()
-                    if not any(write.values()):
-                        break
-            if any(write.values()):
-                raise DataError(f"{where}: reading the bag again found {todo - sum(map(len, write.values()))} of the "
-                                f"{todo} paired messages: did the bag change while it was read?")
-            write_frames_csv(tmp / FRAMES_CSV, kept)
-            write_rig_calib(tmp / RIG_CALIB, K, T, image_size, distortion)
-            if out.exists():
-                out.rmdir()  # empty, checked above
-            os.rename(tmp, out)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        frames = _pair(tmp, images.stamps, scans.stamps, max_offset, image_topic, points_topic, where)
+        kept = frames[::every][:max_frames]
+        write = {image_topic: {p.stem for p, _, _ in kept}, points_topic: {p.stem for _, p, _ in kept}}
+        for path in {*tmp.glob("images/*"), *tmp.glob("points/*")} - {p for f in kept for p in f[:2]}:
+            path.unlink()  # placeholders of messages that are not frames
+        # pass 2: the frames' messages
+        todo = sum(map(len, write.values()))
+        connections = [c for t in (image_topic, points_topic) for c in topics[t].connections]
+        with tqdm(total=todo, unit="file", desc=f"writing {out.name}", disable=not progress) as bar:
+            for connection, _, msg in _messages(reader, connections, where):
+                topic = connection.topic
+                name = stamp_name(stamp_ns(msg))
+                if name not in write[topic] or (topic == points_topic and int(msg.width) * int(msg.height) == 0):
+                    continue
+                write[topic].discard(name)  # a repeated stamp: its first message only
+                if topic == image_topic:
+                    _write_image(tmp / "images" / f"{name}.png", decode_image(msg, image_type, topic), image_size,
+                                 f"{topic} at {name}")
+                else:
+                    _write_points(tmp / "points" / f"{name}.npy", cloud_points(msg, topic), f"{topic} at {name}")
+                bar.update()
+                if not any(write.values()):
+                    break
+        if any(write.values()):
+            raise DataError(f"{where}: reading the bag again found {todo - sum(map(len, write.values()))} of the "
+                            f"{todo} paired messages: did the bag change while it was read?")
+        write_frames_csv(tmp / FRAMES_CSV, kept)
+        write_rig_calib(tmp / RIG_CALIB, K, T, image_size, distortion)
+        if out.exists():
+            out.rmdir()  # empty, checked above
+        os.rename(tmp, out)
     return BagConversion(
         out=out, image_topic=image_topic, points_topic=points_topic, camera_info_topic=info_topic,
         frames=[(out / "images" / i.name, out / "points" / p.name, o) for i, p, o in kept], image_size=image_size,
@@ -559,9 +577,13 @@ def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | 
         repeated=images.repeated + scans.repeated, empty=scans.empty, notes=notes)
 
 
-def _mkdirs(folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    return folder
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove the folders a failed conversion made (deepest first), where nothing else was put in them."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 def _bag_transform(edges: dict[str, dict], image_frames: set[str], scan_frames: set[str], image_topic: str,
@@ -624,7 +646,7 @@ def _write_image(path: Path, image: np.ndarray, size: tuple[int, int], what: str
         raise DataError(f"{what}: the image is {image.shape[0]}x{image.shape[1]} (height x width), the camera_info "
                         f"says {size[0]}x{size[1]}")
     if not cv2.imwrite(str(path), image):
-        raise OSError(f"cannot write {path}", path)
+        raise OSError(errno.EIO, "cv2.imwrite could not write the PNG", str(path))
 
 
 def _write_points(path: Path, points: np.ndarray, what: str) -> None:
