@@ -218,6 +218,26 @@ def test_a_truncated_scan_stops_training_before_the_first_step_regression(tmp_pa
         dm.setup("fit")
 
 
+@pytest.mark.filterwarnings("ignore:data.val shares")
+def test_without_a_crop_the_images_keep_their_size_and_two_sizes_are_one_line_regression(tmp_path, capsys):
+    """data.crop: null (its default) ended in an AttributeError inside jsonargparse, and drives of two sizes in
+    torch's collate."""
+    from regnet_pl.data.synthetic import generate
+
+    generate(tmp_path, drives=2, frames=2, seed=0, rig="random", progress=False)  # 397x1258 and 390x1289
+    one, two = "2011_09_26/2011_09_26_drive_0001_sync", "2011_09_27/2011_09_27_drive_0002_sync"
+    dm = CalibrationDataModule(root=str(tmp_path), train=[one], val=[one], scale=0.25, normalization_samples=2)
+    dm.setup("fit")
+    assert dm.input_size == (99, 314)  # round(397 / 4), round(1258 / 4)
+    assert next(iter(dm.train_dataloader()))["image"].shape[-2:] == (99, 314)
+    dm = CalibrationDataModule(root=str(tmp_path), train=[one], val=[two], scale=0.25)
+    with pytest.raises(DataError) as err:
+        dm.setup("fit")
+    assert str(err.value) == (
+        f"data.crop is not set, so the images keep their sizes, but {tmp_path / one} has 397x1258 and "
+        f"{tmp_path / two} 390x1289 (height x width): set data.crop to one size they all hold, e.g. [390, 1258]")
+
+
 def test_empty_split_is_a_clear_error(tmp_path):
     dm = CalibrationDataModule(root=str(tmp_path))
     with pytest.raises(ValueError, match="data.train is empty"):

@@ -450,6 +450,7 @@ class CalibrationDataModule(L.LightningDataModule):
         self.normalization: dict[str, list[float]] | None = None
         self.datasets: dict[str, Dataset] = {}
         self._sources: dict[str, list[FrameSource]] = {}
+        self._sizes: dict[tuple[int, int], Path] = {}  # image size → the first folder of it (without a crop)
 
     # -- sources ----------------------------------------------------------------------------------------
     def sources(self, split: str) -> list[FrameSource]:
@@ -457,16 +458,30 @@ class CalibrationDataModule(L.LightningDataModule):
         if split not in self._sources:
             if not self.entries[split]:
                 raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
-            self._sources[split] = [open_source(p, crop=self.crop)
-                                    for p in resolve_drives(self.root, self.entries[split], f"data.{split}")]
-            for source in self._sources[split]:
+            folders = resolve_drives(self.root, self.entries[split], f"data.{split}")
+            opened = [open_source(p, crop=self.crop) for p in folders]
+            for source in opened:
                 check_point_file_sizes(getattr(source, "point_files", ()))
+            if self.crop is None:
+                self._check_one_size(list(zip(folders, opened, strict=True)))
+            self._sources[split] = opened
         return self._sources[split]
+
+    def _check_one_size(self, new: list[tuple[Path, FrameSource]]) -> None:
+        """Without data.crop every image keeps its size, and a batch (and the network) takes one size only."""
+        for folder, source in new:
+            self._sizes.setdefault(tuple(source.image_size), folder)
+        if len(self._sizes) > 1:
+            (a, a_folder), (b, b_folder) = list(self._sizes.items())[:2]
+            smallest = (min(h for h, _ in self._sizes), min(w for _, w in self._sizes))
+            raise DataError(f"data.crop is not set, so the images keep their sizes, but {a_folder} has {a[0]}x{a[1]} "
+                            f"and {b_folder} {b[0]}x{b[1]} (height x width): set data.crop to one size they all "
+                            f"hold, e.g. [{smallest[0]}, {smallest[1]}]")
 
     @property
     def input_size(self) -> tuple[int, int]:
         """(height, width) of the network input."""
-        size = self.crop if self.crop is not None else self.sources(self._first_split()).image_size
+        size = self.crop if self.crop is not None else self.sources(self._first_split())[0].image_size
         return self.inputs.network_size(tuple(size))
 
     def _first_split(self) -> str:
