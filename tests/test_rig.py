@@ -453,6 +453,24 @@ def test_check_names_a_calibration_that_puts_no_points_in_the_image_regression(r
     assert report.warnings[0].startswith("my_rig: 1 of 3 frames (my_rig/000001) have fewer than 500 LiDAR points")
 
 
+def test_check_warns_of_an_inverted_T_cam_velo_regression(rig: Path, drive: KittiRawDrive) -> None:
+    """T given camera → LiDAR passed `regnet check` ("ok": a 360° LiDAR puts thousands of points into the image
+    under the inverse too), while `regnet synth --rig` refused the same file."""
+    assert inspect_folder(rig).warnings == []
+    write_rig_calib(rig / "calib.yaml", drive.K, np.linalg.inv(drive.T_cam_velo), drive.image_size)
+    report = inspect_folder(rig)
+    assert report.problems == []  # a camera may be mounted rotated on purpose: a warning
+    assert report.warnings == [
+        f"{rig / 'calib.yaml'}: T_cam_velo rolls the camera 90° about its optical axis with the LiDAR upright (at most "
+        "45°; 180° is upside down): is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame (z "
+        "forward, x right, y down)? An inverted T_cam_velo still puts thousands of a 360° LiDAR's points into the "
+        "image: look at the --overlays"]
+    T_body = drive.T_cam_velo.copy()
+    T_body[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ T_body[:3, :3]  # x forward
+    write_rig_calib(rig / "calib.yaml", drive.K, T_body, drive.image_size)
+    assert "T_cam_velo points the camera 89° up with the LiDAR upright" in inspect_folder(rig).warnings[0]
+
+
 # --- regnet check --overlays -------------------------------------------------------------------------
 
 

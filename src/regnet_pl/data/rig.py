@@ -62,6 +62,9 @@ KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
 # No rig's camera sits this far from its LiDAR (KITTI's 0.27 m); a translation in cm or mm puts it tens of metres
 # away, where several hundred points still land in the image and the check of points in view passes
 MAX_CAMERA_DISTANCE_M = 5.0
+# a street camera, seen from an upright LiDAR (or the car): beyond these it does not see the street ahead
+MAX_CAMERA_TILT_DEG = 60.0
+MAX_CAMERA_ROLL_DEG = 45.0
 # what a calibration that puts (almost) no point into the image is most often
 T_CAM_VELO_HINT = ("is T_cam_velo LiDAR → camera, in metres, into the camera's optical frame (z forward, x right, "
                    "y down)?")
@@ -288,6 +291,29 @@ class CheckReport:
 CHECK_MIN_DEPTH = 1.0  # metres: the DataModule's and the shipped experts' min_depth
 
 
+def camera_attitude_deg(R_up_cam: np.ndarray) -> tuple[float, float]:
+    """(tilt, roll) in degrees of a camera whose axes are the columns of ``R_up_cam`` in a frame with z up:
+    tilt is the optical axis's elevation (> 0 up), roll the angle of the image's x axis from the horizontal
+    (0 with the image's y axis down, ±180 upside down)."""
+    tilt = np.degrees(np.arcsin(np.clip(R_up_cam[2, 2], -1.0, 1.0)))
+    roll = np.degrees(np.arctan2(-R_up_cam[2, 0], -R_up_cam[2, 1]))
+    return float(tilt), float(roll)
+
+
+def attitude_problem(R_up_cam: np.ndarray, up: str) -> str | None:
+    """What is implausible about a street camera's attitude (axes: columns of ``R_up_cam``, ``up``: the frame
+    whose z is up), or None: pointed more than MAX_CAMERA_TILT_DEG up or down, or rolled more than
+    MAX_CAMERA_ROLL_DEG. It is what an inverted T_cam_velo or a camera body frame (x forward) looks like."""
+    tilt, roll = camera_attitude_deg(R_up_cam)
+    if abs(tilt) > MAX_CAMERA_TILT_DEG:
+        return (f"T_cam_velo points the camera {abs(tilt):.0f}° {'up' if tilt > 0 else 'down'} with {up} "
+                f"(at most {MAX_CAMERA_TILT_DEG:g}° for a street to be in view)")
+    if abs(roll) > MAX_CAMERA_ROLL_DEG:
+        return (f"T_cam_velo rolls the camera {abs(roll):.0f}° about its optical axis with {up} (at most "
+                f"{MAX_CAMERA_ROLL_DEG:g}°; 180° is upside down)")
+    return None
+
+
 def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
     """What is wrong with ``T_cam_velo`` (LiDAR → camera, metres) whatever the frames show, or None."""
     distance = float(np.linalg.norm(np.asarray(T_cam_velo, dtype=np.float64)[:3, 3]))
@@ -326,8 +352,13 @@ def inspect_folder(
     if source is None:
         return report
     report.source = source
+    calib = input_calibration_files(source)[-1]
     if problem := mounting_problem(source.T_cam_velo):
-        report.problems.append(f"{input_calibration_files(source)[-1]}: {problem}")
+        report.problems.append(f"{calib}: {problem}")
+    # a warning, not a problem: a LiDAR may be mounted tilted, and a camera rotated on purpose
+    if attitude := attitude_problem(np.asarray(source.T_cam_velo, dtype=np.float64)[:3, :3].T, "the LiDAR upright"):
+        report.warnings.append(f"{calib}: {attitude}: {T_CAM_VELO_HINT} An inverted T_cam_velo still puts "
+                               "thousands of a 360° LiDAR's points into the image: look at the --overlays")
     n = len(source) if max_frames is None else min(len(source), max_frames)
     for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
         with warnings.catch_warnings(record=True) as caught:

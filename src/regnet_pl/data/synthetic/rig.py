@@ -21,7 +21,7 @@ import numpy as np
 
 from regnet_pl.data.files import check_principal_point
 from regnet_pl.data.frame import DataError
-from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, read_rig_calib
+from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, attitude_problem, read_rig_calib
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M
 
 # The official 2011_09_26 calibration, byte for byte (calib_time, key order and %e formatting included).
@@ -234,13 +234,11 @@ def rig_from_matrices(K: np.ndarray, image_size: tuple[int, int], T_cam_velo: np
     return Rig.from_texts("\n".join(lines) + "\n", "\n".join(velo) + "\n", "\n".join(imu) + "\n")
 
 
-# Where a user's camera may be for the synthetic streets to show it something: above the road, near the LiDAR,
-# looking no steeper than this up or down (a camera facing the sky or the asphalt sees no street) and upright
-# within this roll. A T in cm puts the camera metres away, an inverted T (camera → LiDAR) rolls it on its side.
+# Where a user's camera may be for the synthetic streets to show it something: above the road and near the LiDAR,
+# and (data.rig.attitude_problem) looking neither at the sky nor at the asphalt, and upright. A T in cm puts the
+# camera metres away, an inverted T (camera → LiDAR) rolls it on its side.
 FILE_RIG_CAMERA_HEIGHT_M = (0.3, 4.0)
 FILE_RIG_MAX_DISTANCE_M = MAX_CAMERA_DISTANCE_M
-FILE_RIG_MAX_TILT_DEG = 60.0
-FILE_RIG_MAX_ROLL_DEG = 45.0
 LIDAR_HEIGHT_M = (0.2, 5.0)  # where --lidar-height may put the LiDAR: a ground robot's to a lorry's
 
 
@@ -281,14 +279,6 @@ def file_rig(path: Path | str, lidar_height_m: float | None = None) -> Rig:
         raise DataError(f"{path}: T_cam_velo puts the camera at a height of {height:.2f} m over the road, with the "
                         f"LiDAR at {lidar_height:.2f} m; expected "
                         f"{low:g}-{high:g} m. {hint}")
-    tilt = np.degrees(np.arcsin(np.clip(T_imu_cam[2, 2], -1.0, 1.0)))  # the optical axis's height per metre
-    if abs(tilt) > FILE_RIG_MAX_TILT_DEG:
-        raise DataError(f"{path}: T_cam_velo points the camera {abs(tilt):.0f}° {'up' if tilt > 0 else 'down'} "
-                        f"with the LiDAR upright (at most {FILE_RIG_MAX_TILT_DEG:g}° for a street to be in view). "
-                        f"{hint}")
-    # roll: the angle of the image's x axis from the horizontal; its y axis must point down, not up
-    roll = np.degrees(np.arctan2(-T_imu_cam[2, 0], -T_imu_cam[2, 1]))
-    if abs(roll) > FILE_RIG_MAX_ROLL_DEG:
-        raise DataError(f"{path}: T_cam_velo rolls the camera {abs(roll):.0f}° about its optical axis with the LiDAR "
-                        f"upright (at most {FILE_RIG_MAX_ROLL_DEG:g}°; 180° is upside down). {hint}")
+    if problem := attitude_problem(T_imu_cam[:3, :3], "the LiDAR upright"):
+        raise DataError(f"{path}: {problem}. {hint}")
     return rig
