@@ -238,6 +238,24 @@ def test_without_a_crop_the_images_keep_their_size_and_two_sizes_are_one_line_re
         f"{tmp_path / two} 390x1289 (height x width): set data.crop to one size they all hold, e.g. [390, 1258]")
 
 
+def test_training_warns_of_a_T_cam_velo_given_camera_to_lidar(tmp_path, kitti_sample_root):
+    """Training takes T_cam_velo as the truth; an inverted one would be learnt without a word."""
+    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
+    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
+    T = np.eye(4)
+    fields = {k: np.array(v.split(), float) for k, v in (line.split(": ", 1) for line in calib.read_text().splitlines())
+              if k in ("R", "T")}
+    T[:3, :3], T[:3, 3] = fields["R"].reshape(3, 3), fields["T"]
+    T = np.linalg.inv(T)
+    calib.write_text("".join(f"{k}: {' '.join(f'{v:.9e}' for v in values)}\n"
+                             for k, values in (("R", T[:3, :3].ravel()), ("T", T[:3, 3]))))
+    drive = "2011_09_26/2011_09_26_drive_unknown_sync"
+    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=[drive], crop=(370, 1224))
+    with pytest.warns(UserWarning, match=r"drive_unknown_sync: T_cam_velo rolls the camera 90° about its optical axis "
+                                         r"with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
+        dm.sources("train")
+
+
 def test_empty_split_is_a_clear_error(tmp_path):
     dm = CalibrationDataModule(root=str(tmp_path))
     with pytest.raises(ValueError, match="data.train is empty"):

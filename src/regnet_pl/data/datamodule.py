@@ -33,7 +33,7 @@ from regnet_pl.data.decalibration import (
 from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
-from regnet_pl.data.rig import open_source, recordings_in
+from regnet_pl.data.rig import T_CAM_VELO_HINT, attitude_problem, open_source, recordings_in
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
 from regnet_pl.projection import densify, project_inverse_depth
@@ -460,8 +460,12 @@ class CalibrationDataModule(L.LightningDataModule):
                 raise ValueError(f"data.{split} is empty: list the {split} drives (folders relative to data.root)")
             folders = resolve_drives(self.root, self.entries[split], f"data.{split}")
             opened = [open_source(p, crop=self.crop) for p in folders]
-            for source in opened:
+            for folder, source in zip(folders, opened, strict=True):
                 check_point_file_sizes(getattr(source, "point_files", ()))
+                if attitude := attitude_problem(np.asarray(source.T_cam_velo)[:3, :3].T, "the LiDAR upright"):
+                    # training takes T_cam_velo as the truth: an inverted one is learnt as it is
+                    warnings.warn(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` "
+                                  "shows it", stacklevel=2)
             if self.crop is None:
                 self._check_one_size(list(zip(folders, opened, strict=True)))
             self._sources[split] = opened
