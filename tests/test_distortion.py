@@ -102,6 +102,27 @@ def test_points_seen_through_the_lens_land_where_the_pinhole_puts_them(name: str
         assert np.hypot(centre[0] - u, centre[1] - v) < 0.15, (name, centre, (u, v), (ud, vd))
 
 
+@pytest.mark.parametrize("name", ["plumb_bob", "rational_polynomial", "equidistant"])
+def test_a_skewed_K_undistorts_by_the_whole_matrix_regression(name: str) -> None:
+    """OpenCV's maps distort with fx, fy, cx, cy alone: with 20 px of skew pixels moved by up to 7 px (found by an
+    own-rig review). Oracle, float64: undistorted pixel → K⁻¹ → the lens (identity K) → K, skew included."""
+    lens, K_skew = LENSES[name], K.copy()
+    K_skew[0, 1] = 20.0
+    D = np.asarray(lens.coefficients)
+    map_u, map_v = cv2.convertMaps(*Undistorter(K_skew, lens, SIZE, "test")._maps, cv2.CV_32FC1)
+    rng = np.random.default_rng(0)
+    u, v = rng.integers(100, SIZE[1] - 100, 50), rng.integers(50, SIZE[0] - 50, 50)
+    rays = (np.linalg.inv(K_skew) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)).T
+    normalized = project_through_lens(rays, lens, np.eye(3))
+    expected = (K_skew @ np.concatenate([normalized, np.ones((len(u), 1))], 1).T).T[:, :2]
+    got = np.stack([map_u[v, u], map_v[v, u]], 1)
+    assert np.abs(got - expected).max() < 1 / 16  # the fixed-point maps' 1/32 px steps
+    no_lens = Distortion("plumb_bob", (0.0,) * 5)
+    map_u, map_v = cv2.convertMaps(*Undistorter(K_skew, no_lens, SIZE, "test")._maps, cv2.CV_32FC1)
+    ys, xs = np.mgrid[0:SIZE[0], 0:SIZE[1]]
+    assert np.abs(map_u - xs).max() < 1 / 16 and np.abs(map_v - ys).max() < 1 / 16  # no lens: no move
+
+
 def _distorted_rig(drive: KittiRawDrive, root: Path, lens: Distortion | None, frames: int = 2) -> Path:
     """An own-rig folder of the sample's frames as seen through ``lens`` (a plumb_bob one; other models: the
     pinhole images, for tests of the calibration file only)."""

@@ -58,6 +58,25 @@ class Distortion:
         return cls(str(model), tuple(float(v) for v in coefficients))
 
 
+def undistortion_maps(K: np.ndarray, model: str, D: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """cv2.remap's fixed-point maps from the pinhole camera K to the camera K with the lens ``model`` / ``D``
+    (as cv2.undistort makes them, with the interpolation table: about 2x faster to remap than float maps)."""
+    height, width = image_size
+    skew = K[0, 1]
+    # OpenCV inverts the whole new camera matrix but distorts with fx, fy, cx, cy alone: a skewed K's pixels
+    # would move by skew·y (7 px at 20 px of skew); u = fx·x + skew·y + cx is put back by hand
+    kind = cv2.CV_16SC2 if skew == 0 else cv2.CV_32FC1
+    if model == "equidistant":
+        maps = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), K, (width, height), kind)
+    else:
+        maps = cv2.initUndistortRectifyMap(K, D, None, K, (width, height), kind)
+    if skew == 0:
+        return maps
+    map_u, map_v = maps
+    map_u += skew * (map_v - K[1, 2]) / K[1, 1]
+    return cv2.convertMaps(map_u, map_v, cv2.CV_16SC2)
+
+
 class Undistorter:
     """Resamples H×W×3 images taken through ``distortion`` with intrinsics ``K`` (3×3, pixels) onto the pinhole
     camera with the same K and ``image_size`` (height, width); the maps are made once, here."""
@@ -67,11 +86,7 @@ class Undistorter:
         self.image_size = height, width = int(image_size[0]), int(image_size[1])
         D = np.asarray(distortion.coefficients, dtype=np.float64)
         K = np.asarray(K, dtype=np.float64)
-        # fixed-point maps with the interpolation table, as cv2.undistort makes them: about 2x faster to remap
-        if distortion.model == "equidistant":
-            self._maps = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), K, (width, height), cv2.CV_16SC2)
-        else:
-            self._maps = cv2.initUndistortRectifyMap(K, D, None, K, (width, height), cv2.CV_16SC2)
+        self._maps = undistortion_maps(K, distortion.model, D, (height, width))
         inside = self(np.full((height, width, 1), 255, np.uint8))
         self.valid_fraction = float(np.count_nonzero(inside) / inside.size)
         if self.valid_fraction < MIN_VALID_FRACTION:
