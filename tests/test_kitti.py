@@ -8,6 +8,7 @@ import warnings
 import zlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from PIL import Image
@@ -301,6 +302,15 @@ def test_12_bit_data_in_a_16_bit_image_warns_and_8_bit_values_in_mode_i_are_kept
     Image.fromarray(grey.astype(np.uint16) * 16).save(image)  # 12-bit values
     with pytest.warns(UserWarning, match=rf"{image}: 16-bit image whose values stay below 4096"):
         KittiRawDrive(tmp_path, DATE, DRIVE)[0]
+    # regression: a colour one (PIL reads it as "RGB", by its top 8 bits) read almost black without a word
+    colour = np.asarray(Image.open(folder / "image_02/data/0000000001.png").convert("RGB"))
+    cv2.imwrite(str(image), colour[..., ::-1].astype(np.uint16) * 16)
+    with pytest.warns(UserWarning, match=rf"{image}: 16-bit image whose values stay below 4096"):
+        assert KittiRawDrive(tmp_path, DATE, DRIVE)[0].image.max() < 16
+    cv2.imwrite(str(image), colour[..., ::-1].astype(np.uint16) * 257)  # full 16 bits: read as the 8-bit image
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(KittiRawDrive(tmp_path, DATE, DRIVE)[0].image, colour)
     # older Pillow reads 16-bit PNGs as 32-bit "I"; one holding 8-bit values keeps them (this Pillow cannot
     # write such a PNG, so the conversion is called directly)
     np.testing.assert_array_equal(_grey_to_rgb8(grey.astype(np.int32), "I", image)[..., 2], grey)

@@ -38,12 +38,16 @@ def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np
                     f"{path}: image is {height}x{width} (height x width) but {size_source} says "
                     f"{expected_size[0]}x{expected_size[1]}"
                 )
+            sixteen_bit = _sixteen_bit(im)  # from the header's tiles, which decoding (and PNG's EXIF) empties
             _check_upright(im, path)
             if im.mode.startswith("I"):
                 return _grey_to_rgb8(np.asarray(im), im.mode, path)
             # As pykitti.utils.load_image (Image.open(...).convert("RGB")), header checked first; np.array
             # (not asarray) so the frame is writable, which torch.from_numpy wants.
-            return np.array(im if im.mode == "RGB" else im.convert("RGB"))
+            rgb = np.array(im if im.mode == "RGB" else im.convert("RGB"))
+            if sixteen_bit and rgb.size and rgb.max() < 4096 >> 8:  # PIL keeps a 16-bit colour PNG's top 8 bits
+                _warn_twelve_bit(path)
+            return rgb
     except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as err:
         raise DataError(f"{path}: unreadable image ({err})") from err
 
@@ -73,10 +77,20 @@ def _grey_to_rgb8(grey: np.ndarray, mode: str, path: Path) -> np.ndarray:
         raise DataError(f"{path}: integer image with values outside 0..65535 (mode {mode!r})")
     if mode.startswith("I;16") or top > 255:
         if top < 4096:
-            warnings.warn(f"{path}: 16-bit image whose values stay below 4096 (12-bit data?) reads almost black "
-                          "by its top 8 bits; save it scaled to the full 16 bits or as 8-bit", stacklevel=4)
+            _warn_twelve_bit(path)
         grey = grey.astype(np.uint16) >> 8
     return np.repeat(grey.astype(np.uint8)[..., None], 3, axis=2)
+
+
+def _sixteen_bit(im: Image.Image) -> bool:
+    """Whether the file stores 16 bits per channel (PNG's rawmode "RGB;16B", TIFF's "RGB;16N", ...)."""
+    rawmodes = [t[3] if isinstance(t[3], str) else (t[3] or ("",))[0] for t in im.tile]
+    return any(isinstance(r, str) and ";16" in r for r in rawmodes)
+
+
+def _warn_twelve_bit(path: Path) -> None:
+    warnings.warn(f"{path}: 16-bit image whose values stay below 4096 (12-bit data?) reads almost black by its top "
+                  "8 bits; save it scaled to the full 16 bits or as 8-bit", stacklevel=4)
 
 
 def image_header_size(path: Path) -> tuple[int, int]:
