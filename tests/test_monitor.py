@@ -272,7 +272,9 @@ def test_a_step_that_is_undone_comes_back_within_tolerance(drive, monkeypatch):
 @pytest.mark.parametrize(
     "check_frames, checked",
     [(3, ["2-4", "4-6"]),  # the first check is complete on the frame the second flag lands on
-     (5, ["2-3", "4-7"])],  # flagged again first: the first check takes the frames up to it; the last, to the end
+     (5, ["2-3", "4-7"]),  # flagged again first: the first check takes the frames up to it; the last, to the end
+     # regression: --check-frames 1 checked no frame at the first flag ("nan -> nan ... of 0 frames" at the second)
+     (1, ["2", "4"])],
 )
 def test_a_second_flag_before_a_cross_check_is_complete(drive, monkeypatch, check_frames, checked):
     # regression: with the second flag on the first check's last frame, that frame was left out of the check
@@ -285,7 +287,13 @@ def test_a_second_flag_before_a_cross_check_is_complete(drive, monkeypatch, chec
     assert [s.exceeded for s in steps] == [False, False, True, False, True, True, True, True]
     flags = [e.split(" (")[0] for e in events if not e.startswith("  ")]
     assert flags == ["DECALIBRATION frame 2", "back within tolerance at frame 3", "DECALIBRATION frame 4"]
-    assert [e.split()[4] for e in events if e.startswith("  edge alignment")] == checked
+    checks = [e for e in events if e.startswith("  edge alignment")]
+    assert [e.split()[4] for e in checks] == checked
+    assert all("nan" not in e for e in checks)
+    if check_frames == 1:  # each right after its flag, on the flagged frame alone
+        assert [e.split(" (")[0] for e in events] == [
+            "DECALIBRATION frame 2", "  edge alignment of frame 2", "back within tolerance at frame 3",
+            "DECALIBRATION frame 4", "  edge alignment of frame 4"]
 
 
 def test_flags_are_cross_checked_with_the_edge_alignment_of_the_frames_after_them(kitti_sample_root, monkeypatch):

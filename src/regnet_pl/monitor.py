@@ -425,6 +425,9 @@ def monitor(
                 events.append(line)
                 sys.stdout.flush()
                 print(line, file=sys.stderr, flush=True)
+                if checking == step.position and check_frames == 1:  # the flagged frame is all it checks
+                    cross_check(checking, step)
+                    checking = None
         if checking is not None:  # the recording ended first: check with the frames there are
             cross_check(checking, steps[-1])
     except BaseException:
@@ -487,7 +490,8 @@ def _cross_check(frames: Sequence[Frame], flag_index: int, last: MonitorStep, T_
     ``last``) under H_init and under the estimate after ``last``."""
     a = compare_alignment(frames, {"initial": T_init, "estimate": last.T_filtered}, min_depth)
     note = _VERDICT_NOTE.get(a["verdict"])
-    return (f"  edge alignment of frames {flag_index}-{last.index} (after the flag): {alignment_line(a)}: "
+    which = f"frame {flag_index}" if flag_index == last.index else f"frames {flag_index}-{last.index}"
+    return (f"  edge alignment of {which} (after the flag): {alignment_line(a)}: "
             f"{a['verdict']}" + (f"; {note}" if note else ""))
 
 
