@@ -515,6 +515,31 @@ def test_init_file_is_the_start(layouts, tmp_path, monkeypatch):
     assert summary["initial_calibration"] == str(init)
 
 
+def test_an_init_through_latest_records_the_run_it_names_and_its_warnings_count_regression(layouts, tmp_path,
+                                                                                           monkeypatch):
+    """docs/calibrate.md's iteration (`--init out/latest/calibration.yaml`) recorded `out/latest/...`, which names
+    the new run once published; and the "another camera?" warning of an init file was in no record and not counted
+    by --strict."""
+    data = layouts["own_rig"]
+    truth = _truth(data)
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    first, _ = calibrate(cascade, data, tmp_path / "out", overlays=0, check_frames=0, progress=False)
+    _, summary = calibrate(cascade, data, tmp_path / "out", init=tmp_path / "out" / "latest" / "calibration.yaml",
+                           overlays=0, check_frames=0, progress=False)
+    assert summary["initial_calibration"] == f"{first / 'calibration.yaml'} (given as " \
+                                             f"{tmp_path / 'out' / 'latest' / 'calibration.yaml'})"
+    rig = open_source(data)
+    K = rig.calib_K.copy()
+    K[0, 0] = K[1, 1] = 800.0
+    other = write_rig_calib(tmp_path / "other_cam.yaml", K, rig.T_cam_velo, rig.calib_image_size)
+    with pytest.warns(UserWarning, match="Is it the calibration of another camera"):
+        folder, summary = calibrate(cascade, data, tmp_path / "out", init=other, overlays=0, check_frames=0,
+                                    progress=False)
+    assert summary["initial_calibration"] == str(other)
+    assert summary["warnings"][0].startswith(f"{other}: its K / image_size differ from those of the data")
+    assert "Is it the calibration of another camera" in (folder / "report.md").read_text()
+
+
 def test_sparse_frames_and_outliers_are_rejected_and_counted(tiny_synthetic_root, tmp_path, monkeypatch):
     rig = make_rig(tiny_synthetic_root, tmp_path / "rig")
     scan = np.fromfile(rig / "points" / "000001.bin", dtype=np.float32).reshape(-1, 4)
@@ -623,14 +648,18 @@ def test_read_calibration_formats(layouts, tmp_path):
         ("R: 1 0 0 0 1 0 0 0 1\nT: 0 0\n", "raw", "init.txt: key 'T' has 2 values, expected 3"),
         # regression: pykitti kept the last T, so an appended line replaced the start without a word
         ("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\nT: 1 2 3\n", "raw", "init.txt: key(s) 'T' appear more than once"),
+        # regression: NumPy's "input contained no data" warning came first, naming a StringIO
+        ("\n", "rig", "init.txt: empty file; expected 16 (or 12) numbers"),
     ],
 )
 def test_bad_calibration_files(layouts, tmp_path, content, source, message):
     path = tmp_path / "init.txt"
     path.write_text(content)
     src = open_source(layouts["own_rig" if source == "rig" else "kitti_raw"])
-    with pytest.raises(DataError, match=re.escape(message)):
-        read_calibration(path, src)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(DataError, match=re.escape(message)):
+            read_calibration(path, src)
     with pytest.raises(DataError, match="calibration file not found"):
         read_calibration(tmp_path / "missing.yaml", src)
 

@@ -430,3 +430,13 @@ def test_norm_eval_fraction_needs_max_steps(tmp_path):
     model = RegNet(norm="batch", norm_eval_fraction=0.5, **SMALL)
     with pytest.raises(ValueError, match="norm_eval_fraction is a fraction of trainer.max_steps"):
         _trainer(tmp_path, max_epochs=1, limit_val_batches=0).fit(model, datamodule=dm)
+
+
+def test_a_file_that_is_not_a_checkpoint_is_one_short_line_regression(tmp_path):
+    """torch's weights-only refusal of a foreign file ran to paragraphs advising weights_only=False."""
+    notes = tmp_path / "notes.ckpt"
+    notes.write_text("# my notes\n")
+    with pytest.raises(ValueError) as err:
+        RegNet.load_expert(notes)
+    assert str(err.value) == (f"{notes}: cannot read as a checkpoint (UnpicklingError: Weights only load failed: "
+                              "Unsupported operand 35)")

@@ -185,6 +185,8 @@ def read_calibration(path: Path | str, source: Any) -> np.ndarray:
         check_numbers(data, f"{where}: T_cam_velo")
         return _matrix(data, f"{where}: T_cam_velo")
     if ":" not in text:
+        if not text.strip():
+            raise DataError(f"{where}: empty file; expected 16 (or 12) numbers of a 4x4 matrix")
         try:
             values = np.loadtxt(io.StringIO(text), dtype=np.float64)
         except ValueError as err:
@@ -1118,8 +1120,18 @@ def calibrate(
                              "--out)") from None
         raise
     T_folder = np.asarray(source.T_cam_velo, dtype=np.float64)
+    init_warnings: list[str] = []
     if init is not None:
-        T_init, description = read_calibration(init, source), f"{init}"
+        # what it says of itself (another camera?) belongs in the run's records and counts for --strict
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            T_init = read_calibration(init, source)
+        for w in caught:
+            warnings.warn(w.message, stacklevel=2)
+        init_warnings = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+        # the file itself: `--init runs/calibrate/x/latest/...` names this run once it is published
+        real = Path(os.path.realpath(init))
+        description = str(real) if real == Path(init).absolute() else f"{real} (given as {init})"
     else:
         T_init, description = (
             T_folder.copy(),
@@ -1167,6 +1179,7 @@ def calibrate(
         alignment=alignment,
         ros_frames=ros_frames,
     )
+    summary["warnings"][:0] = init_warnings
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".run-", suffix=".tmp", dir=out))
     try:
