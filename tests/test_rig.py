@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -183,6 +184,22 @@ def test_an_image_size_given_as_width_x_height_is_named(rig: Path) -> None:
         OwnRigFolder(rig)
 
 
+def test_a_principal_point_far_from_the_centre_warns(rig: Path, drive: KittiRawDrive) -> None:
+    """A K for another image size (or one with cx, cy swapped) puts every point off by much of the image; inside the
+    image, nothing said so."""
+    K = drive.K.copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        OwnRigFolder(rig)  # KITTI's: 1 % from the centre
+    K[1, 2] = 370.0  # inside the image, 49 % of its height below the centre
+    rewrite_calib(rig, K=K.tolist())
+    with pytest.warns(UserWarning, match=r"my_rig: K's principal point \(cx, cy\) = \(609.559, 370\) lies 49% of the "
+                                         r"image's size from the centre of the 375x1242 .*calib.yaml \(image_size\) "
+                                         r"states: is K for another image "
+                                         r"size, or the size given as width x height\?"):
+        OwnRigFolder(rig)
+
+
 def test_rig_image_size_differs_from_calib(rig: Path) -> None:
     rewrite_calib(rig, image_size=[370, 1224])
     with pytest.raises(
@@ -217,6 +234,12 @@ def test_rig_unpaired_stems_name_both_folders(rig: Path) -> None:
         OwnRigFolder(rig)
     assert f"{rig / 'images'} has 3 files, {rig / 'points'} has 2" in str(err.value)
     assert f"only in {rig.name}/images/: 000001" in str(err.value)
+    # regression: images of a type it does not read were "0 files", as if the folder were empty
+    for png in sorted((rig / "images").glob("*.png")):
+        png.rename(png.with_suffix(".bmp"))
+    with pytest.raises(DataError) as err:
+        OwnRigFolder(rig)
+    assert f"{rig / 'images'} has 0 files (and 3 of a type it does not read, e.g. 000000.bmp)" in str(err.value)
 
 
 def test_rig_duplicate_stem(rig: Path) -> None:
@@ -285,6 +308,10 @@ def test_detect_and_open_each_layout(rig: Path, drive: KittiRawDrive, tmp_path: 
     assert detect_layout(seq) == "kitti_odometry"
     odo = open_source(seq)
     assert isinstance(odo, KittiOdometrySequence) and len(odo) == 2 and odo.name == "odometry_03"
+    # regression: a calib.txt of the user's beside calib.yaml, images/ and points/ made it "an odometry sequence
+    # outside a sequences folder"
+    (rig / "calib.txt").write_text("intrinsics from the vendor's sheet\n")
+    assert detect_layout(rig) == "own_rig" and len(open_source(rig)) == 3
 
 
 def test_detect_layout_explains(tmp_path: Path, kitti_sample_root: Path) -> None:

@@ -913,7 +913,8 @@ def _euler_T(yaw_deg: float, pitch_deg: float, t: tuple[float, float, float]) ->
 def _write_calib(path: Path, T: np.ndarray, K: np.ndarray | None = None, size: tuple[int, int] = (720, 1280)) -> str:
     from regnet_pl.data.rig import write_rig_calib
 
-    K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]]) if K is None else K
+    if K is None:  # principal point at the image's centre
+        K = np.array([[1000.0, 0.0, (size[1] - 1) / 2], [0.0, 1000.0, (size[0] - 1) / 2], [0.0, 0.0, 1.0]])
     write_rig_calib(path, K, T, size)
     return str(path)
 

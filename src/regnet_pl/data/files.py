@@ -239,7 +239,14 @@ def pair_by_stem(
         def _some(stems: list[str]) -> str:
             return ", ".join(stems[:5]) + (f" ... (+{len(stems) - 5})" if len(stems) > 5 else "")
 
-        parts = [f"{first_dir} has {len(first)} files, {second_dir} has {len(second)}"]
+        def _ignored(folder: Path, taken: dict[str, Path]) -> str:
+            # a .bmp or .tif is no frame: "0 files" beside a folder full of them read as a wrong path
+            others = sorted(p.name for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")
+                            and p not in taken.values()) if folder.is_dir() else []
+            return f" (and {len(others)} of a type it does not read, e.g. {others[0]})" if others else ""
+
+        parts = [f"{first_dir} has {len(first)} files{_ignored(first_dir, first)}, {second_dir} has "
+                 f"{len(second)}{_ignored(second_dir, second)}"]
         if only_first:
             parts.append(f"only in {first_dir.parent.name}/{first_dir.name}/: {_some(only_first)}")
         if only_second:
@@ -444,6 +451,11 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
     return K
 
 
+# how far (a fraction of the image's width or height) a principal point may lie from the image's centre before a
+# warning: a few percent for most cameras, ~15 % for an off-centre region of interest
+MAX_PRINCIPAL_POINT_OFFSET = 0.25
+
+
 def check_principal_point(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
     """A DataError unless K's principal point lies in the (height, width) image that ``size_source`` states:
     outside it, every point projects far from where the camera saw it (a K for another image size)."""
@@ -453,6 +465,12 @@ def check_principal_point(K: np.ndarray, image_size: tuple[int, int], where: str
                         f"{height}x{width} (height x width) image that {size_source} states"
                         + (": is the size given as width x height?" if 0 <= cx < height and 0 <= cy < width
                            else ""))
+    off = max(abs(cx - (width - 1) / 2) / width, abs(cy - (height - 1) / 2) / height)
+    if off > MAX_PRINCIPAL_POINT_OFFSET:
+        # inside the image, yet where no lens puts it: the K of a larger image, or a size given the wrong way
+        warnings.warn(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies {off:.0%} of the image's "
+                      f"size from the centre of the {height}x{width} (height x width) image that {size_source} "
+                      "states: is K for another image size, or the size given as width x height?", stacklevel=3)
 
 
 def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:

@@ -220,6 +220,9 @@ def detect_layout(path: Path | str) -> str:
             (path / RIG_CALIB).is_file() or (path / "images").is_dir()):
         raise DataError(f"{path}: an own-rig folder ({RIG_CALIB} or images/) with its scans in velodyne/: an own "
                         "rig keeps them in points/ (rename the folder; docs/own_rig.md)")
+    if (path / RIG_CALIB).is_file() and not (path / "velodyne").is_dir() and (
+            (path / "images").is_dir() or (path / "points").is_dir()):
+        return "own_rig"  # a calib.txt beside them is a note of the user's, not an odometry sequence's
     if (path / ODOMETRY_CALIB).is_file() or (path / "velodyne").is_dir():
         return "kitti_odometry"
     if (path / RIG_CALIB).is_file() or (path / "images").is_dir() or (path / "points").is_dir():
