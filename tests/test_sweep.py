@@ -3,6 +3,7 @@ pruned and failed trials, the grid sampler, and strict sweep-file validation."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -128,6 +129,10 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
                                               f"f={trial.params['model.f']:.3g} ")
         assert client.get_metric_history(child.info.run_id, "train/loss")
         assert "val/translation_mae_m" in child.data.metrics
+        # regression: the trial's saved config named its run, so `regnet fit --config` of it logged into the trial
+        saved = yaml.safe_load((work / "runs" / "sweeps" / "smoke" / f"trial-{trial.number:03d}" / "config.yaml")
+                               .read_text())["trainer"]["logger"]["init_args"]
+        assert saved["run_id"] is None and saved["experiment_name"] == "smoke"
 
 
 def test_a_trials_run_name_says_what_it_drew_within_a_length():
@@ -152,6 +157,14 @@ def test_second_invocation_resumes_the_study(work):
     parent, children = runs(work, "resume")
     assert len(children) == 2
     assert parent.data.tags["sweep.n_trials"] == "2"
+    # each trial records the sampler seed that drew it: the file's for the new study, a derived one on resume
+    assert study.trials[0].user_attrs["sampler_seed"] == 2
+    assert study.trials[1].user_attrs["sampler_seed"] == sweep_module.worker_seed(load_sweep(sweep), None, 0, 1)
+    assert {c.data.tags["optuna.sampler_seed"] for c in children} == {
+        str(t.user_attrs["sampler_seed"]) for t in study.trials}
+    # regression: the parent's tag showed the file's seed when --seed replaced it
+    assert run_sweep(work, sweep, "resume", "--n-trials", "3", "--seed", "7") == 0
+    assert json.loads(runs(work, "resume")[0].data.tags["sweep.sampler"])["seed"] == 7
 
 
 def test_workers_and_resumed_runs_draw_seeds_of_their_own(monkeypatch):
@@ -285,6 +298,27 @@ def test_resuming_with_a_different_sweep_is_refused(work, smoke, capsys):
     assert len(load(work, "smoke").trials) == 3
 
 
+def test_a_fit_config_edited_between_runs_of_a_study_is_refused_regression(work):
+    """Only the configs' paths were compared: a study resumed after an edit (lr 1e-4 → 1e-2) ranked both."""
+    import shutil
+
+    config = work / "smoke_edit.yaml"
+    shutil.copy(REPO / "conf" / "smoke.yaml", config)
+    sweep = yaml.safe_load(smoke_sweep(work / "edit.yaml", work / "data").read_text())
+    sweep["fit"]["configs"] = [str(config)]
+    (work / "edit.yaml").write_text(yaml.safe_dump(sweep, sort_keys=False))
+    stored = load_sweep(work / "edit.yaml").identity()
+    assert load_sweep(work / "edit.yaml").differences(stored) == []
+    config.write_text(config.read_text() + "\n# a comment is an edit too: the file is compared byte for byte\n")
+    assert load_sweep(work / "edit.yaml").differences(stored) == [f"{config} was edited since"]
+    # a study created before the contents were recorded is compared as it was
+    old = json.loads(stored)
+    del old["config_sha256"]
+    assert load_sweep(work / "edit.yaml").differences(json.dumps(old)) == []
+    old["metric"] = "val/loss"
+    assert load_sweep(work / "edit.yaml").differences(json.dumps(old)) == ["metric"]
+
+
 def test_pruned_trial_is_recorded_as_pruned(work):
     # any rotation error is above 0°, so the first validation prunes
     sweep = smoke_sweep(work / "prune.yaml", work / "data", n_trials=1,
@@ -308,12 +342,16 @@ def _wide_perturbations(work: Path) -> str:
 
 def test_failed_trial_is_recorded_as_failed(work):
     # the grid runs the seed's own draws (also the preflight's point), then draws beyond the expert's range
-    sweep = smoke_sweep(work / "fail.yaml", work / "data", n_trials=2, sampler={"type": "grid"},
-                        pruner={"type": "none"},
-                        space={"data.val_perturbations": {"choice": [None, _wide_perturbations(work)]}})
+    wide = _wide_perturbations(work)
+    sweep = smoke_sweep(work / "fail.yaml", work / "data", n_trials=3, sampler={"type": "grid"},
+                        pruner={"type": "none"}, space={"data.val_perturbations": {"choice": [None, wide]}})
     assert run_sweep(work, sweep, "fail") == 0
     study = load(work, "fail")
-    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL]
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
+    # regression: the failed point was drawn again and again (it had the fewest trials), so the rest of the grid
+    # never ran; a trial that fails on an error of its own uses its point up
+    assert [t.params["data.val_perturbations"] for t in study.trials] == [None, wide, None]
+    assert "exceed the expert's range" in study.trials[1].user_attrs["error"]
     _, children = runs(work, "fail")
     failed = [c for c in children if c.data.tags["optuna.state"] == "FAIL"]
     assert len(failed) == 1 and failed[0].info.status == "FAILED"
@@ -360,9 +398,9 @@ def test_preflight_tries_every_choice_and_range_end_regression(work, capsys):
         load(work, "pre")  # refused before the study was created
 
 
-def test_grid_reruns_a_point_whose_trial_failed():
+def test_grid_reruns_a_point_whose_trial_was_interrupted():
     # regression: Optuna's GridSampler counts a failed (e.g. interrupted) trial as visited, so a resumed
-    # study never reran that point
+    # study never reran that point. An interrupted trial has no "error" attribute (Objective sets it on errors)
     study = optuna.create_study(sampler=CoverGridSampler({"x": ["a", "b", "c"]}))
     seen = []
 
@@ -409,6 +447,15 @@ def test_malformed_tracking_uri_is_refused_before_the_study_regression(work, cap
     assert "--tracking-uri sqlite:/nowhere/mlflow.db: cannot open the MLflow tracking store" in capsys.readouterr().err
     with pytest.raises(KeyError):
         load(work, "uri")
+
+
+def test_a_study_name_with_a_quote_is_refused_before_the_study_regression(work, capsys):
+    """It broke MLflow's filter string (a traceback) after the Optuna study was created."""
+    sweep = smoke_sweep(work / "quote.yaml", work / "data")
+    assert main(["--config", str(sweep), "--storage", str(work / "quote.journal"), "--study-name", "o'brien"]) == 2
+    assert capsys.readouterr().err == ("regnet sweep: --study-name must be letters, digits, '_', '.', '-', got "
+                                       "\"o'brien\"\n")
+    assert not (work / "quote.journal").exists()
 
 
 def test_sqlite_is_refused_for_several_workers(work, capsys):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import inspect
 import itertools
 import json
@@ -70,6 +71,8 @@ FIG4_METRIC = "val/rotation_mae_deg"
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 # trials that hold (or will hold) a place in the budget: a worker stops when these reach n_trials
 LIVE = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
+STUDY_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"  # a sweep's name and --study-name
+ERROR_ATTR = "error"  # a trial's user attribute: it failed on an error of its own, not interrupted
 
 TOP_KEYS = ("name", "storage", "fit", "objective", "n_trials", "timeout_s", "sampler", "pruner", "space",
             "runs_dir")
@@ -264,15 +267,32 @@ class Sweep:
         return PRUNERS[self.pruner](**self.pruner_args)
 
     def identity(self) -> str:
-        """What a resumed study must share with the one in storage (JSON)."""
+        """What a resumed study must share with the one in storage (JSON): the fit configs by path and by
+        content, overrides, space and objective."""
         space = {k: {"kind": p.kind, "choices": list(p.choices), "low": p.low, "high": p.high}
                  for k, p in self.space.items()}
-        return json.dumps({"configs": list(self.configs), "overrides": dict(self.overrides), "space": space,
-                           "metric": self.metric, "direction": self.direction}, sort_keys=True, default=str)
+        contents = {c: hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in self.configs}
+        return json.dumps({"configs": list(self.configs), "config_sha256": contents, "overrides": dict(self.overrides),
+                           "space": space, "metric": self.metric, "direction": self.direction}, sort_keys=True,
+                          default=str)
 
-    def describe(self) -> dict[str, str]:
+    def differences(self, stored: str) -> list[str]:
+        """What differs between this sweep and the ``stored`` identity of a study (a study created before the
+        configs' contents were recorded is compared without them)."""
+        have, want = json.loads(stored), json.loads(self.identity())
+        if "config_sha256" not in have:
+            want.pop("config_sha256")
+        elif have["configs"] == want["configs"]:
+            changed = [c for c in want["configs"] if have["config_sha256"].get(c) != want["config_sha256"][c]]
+            if changed and all(have[k] == want[k] for k in have if k != "config_sha256"):
+                return [f"{c} was edited since" for c in changed]
+        return [k for k in sorted(want) if have.get(k) != want[k]]
+
+    def describe(self, seed: int | None = None) -> dict[str, str]:
+        """The parent run's tags; ``seed``: --seed, which replaces the file's."""
+        sampler = {"type": self.sampler, **self.sampler_args, **({} if seed is None else {"seed": seed})}
         return {"sweep.file": self.path, "sweep.metric": self.metric, "sweep.direction": self.direction,
-                "sweep.sampler": json.dumps({"type": self.sampler, **self.sampler_args}),
+                "sweep.sampler": json.dumps(sampler),
                 "sweep.pruner": json.dumps({"type": self.pruner, **self.pruner_args})}
 
 
@@ -293,7 +313,7 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
             _fail(path, key, "missing")
 
     name = raw["name"]
-    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+    if not isinstance(name, str) or not re.fullmatch(STUDY_NAME, name):
         _fail(path, "name", f"must be letters, digits, '_', '.', '-', got {name!r}")
 
     fit = raw["fit"]
@@ -397,9 +417,11 @@ def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None
 class CoverGridSampler(optuna.samplers.BaseSampler):
     """Every combination of the choice parameters (the last one varies fastest), then again, fewest first.
 
-    Unlike Optuna's GridSampler a failed trial does not use up its grid point: a study interrupted
-    mid-trial (recorded as failed) reruns that point when it is resumed. Points are chosen from the
-    trials in storage, so workers on one study share the grid.
+    Unlike Optuna's GridSampler an interrupted trial (recorded as failed: Ctrl-C, SIGTERM, a worker killed)
+    does not use up its grid point: the study reruns that point when it is resumed. A trial that failed on an
+    error of its own (it diverged, its data could not be read) does: run again, it fails again, and the rest
+    of the grid would never run. Points are chosen from the trials in storage, so workers on one study share
+    the grid.
     """
 
     def __init__(self, space: Mapping[str, Sequence[Any]]) -> None:
@@ -413,7 +435,8 @@ class CoverGridSampler(optuna.samplers.BaseSampler):
     def sample_relative(self, study: optuna.Study, trial: FrozenTrial, search_space: dict[str, Any]) -> dict:
         if not search_space:
             return {}
-        others = [t for t in study.get_trials(deepcopy=False, states=LIVE) if t.number != trial.number]
+        others = [t for t in study.get_trials(deepcopy=False, states=(*LIVE, TrialState.FAIL))
+                  if t.number != trial.number and (t.state != TrialState.FAIL or ERROR_ATTR in t.user_attrs)]
         taken = Counter(tuple(t.params.get(k) for k in self._names) for t in others if t.params)
         # a trial started a moment before this one has not written its point yet: it takes the first of the
         # least-taken points, so this one the next (two workers released together both took the first)
@@ -620,8 +643,9 @@ class Objective:
     """One trial = one ``regnet fit`` with the trial's values, logged to its own MLflow child run."""
 
     def __init__(self, sweep: Sweep, n_trials: int, study_name: str, tracking_uri: str,
-                 parent_id: str) -> None:
+                 parent_id: str, sampler_seed: int | None = None) -> None:
         self.sweep = sweep
+        self.sampler_seed = sampler_seed  # this worker's (worker_seed): with the trial number, it draws the values
         self.n_trials = n_trials
         self.study_name = study_name
         self.tracking_uri = tracking_uri
@@ -641,12 +665,15 @@ class Objective:
         for name, p in self.sweep.space.items():
             values.update(p.fit_values(chosen[name]))
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        if self.sampler_seed is not None:
+            trial.set_user_attr("sampler_seed", self.sampler_seed)
 
         run = self.client.create_run(
             self.experiment_id, run_name=trial_run_name(trial.number, chosen),
             tags={"mlflow.parentRunId": self.parent_id, "regnet.study": self.study_name,
                   "regnet.role": "trial", "optuna.trial_number": str(trial.number),
-                  "optuna.worker": trial.user_attrs["worker"]},
+                  "optuna.worker": trial.user_attrs["worker"],
+                  **({} if self.sampler_seed is None else {"optuna.sampler_seed": str(self.sampler_seed)})},
         )
         run_id = run.info.run_id
         trial_dir = Path(self.sweep.runs_dir) / self.study_name / f"trial-{trial.number:03d}"
@@ -702,6 +729,7 @@ class Objective:
             raise
         except Exception as err:
             self.client.set_tag(run_id, "error", f"{type(err).__name__}: {err}"[:5000])
+            trial.set_user_attr(ERROR_ATTR, f"{type(err).__name__}: {err}"[:500])  # its grid point is used up
             raise
         finally:
             self.client.set_tag(run_id, "optuna.state", state)
@@ -808,7 +836,8 @@ def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, track
     ``seed``: the sampler's (None: the sweep file's); ``index``: this worker's among those of its command."""
     study = optuna.load_study(study_name=study_name, storage=open_storage(storage, on_stale=_on_stale(tracking_uri)),
                               pruner=sweep.make_pruner())
-    study.sampler = sweep.make_sampler(worker_seed(sweep, seed, index, len(study.get_trials(deepcopy=False))))
+    sampler_seed = worker_seed(sweep, seed, index, len(study.get_trials(deepcopy=False)))
+    study.sampler = sweep.make_sampler(sampler_seed)
     finished = len(study.get_trials(deepcopy=False, states=FINISHED))
     remaining = n_trials - finished
     if remaining <= 0:
@@ -816,7 +845,7 @@ def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, track
               f"{n_trials}); raise --n-trials to run more", file=sys.stderr)
         return
     study.optimize(
-        Objective(sweep, n_trials, study_name, tracking_uri, parent_id),
+        Objective(sweep, n_trials, study_name, tracking_uri, parent_id, sampler_seed),
         n_trials=remaining,  # bounds this worker's attempts when trials keep failing
         timeout=sweep.timeout_s,
         callbacks=[optuna.study.MaxTrialsCallback(n_trials, states=LIVE)],
@@ -1041,6 +1070,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--seed must be in [0, 2**32), got {args.seed}")
         storage = args.storage or sweep.storage
         study_name = args.study_name or sweep.name
+        if not re.fullmatch(STUDY_NAME, study_name):  # it names folders and goes into MLflow's filter strings
+            raise ValueError(f"--study-name must be letters, digits, '_', '.', '-', got {study_name!r}")
         n_trials = args.n_trials or sweep.n_trials
         open_storage(storage, args.workers)  # refuses SQLite for several workers before anything runs
     except (ValueError, FileNotFoundError) as err:
@@ -1072,10 +1103,11 @@ def main(argv: list[str] | None = None) -> int:
     stored = study.user_attrs.get("regnet.sweep")
     if stored is None:
         study.set_user_attr("regnet.sweep", sweep.identity())
-    elif stored != sweep.identity():
+    elif differs := sweep.differences(stored):
+        # the trials of two fit setups ranked in one study (and one Fig. 4) would compare what is not comparable
         print(f"regnet sweep: {sweep.path}: study {study_name!r} in {redact(storage)} was created from a "
-              f"different sweep (configs, overrides, space or objective differ); resume it with the original "
-              f"file or start a new study with --study-name", file=sys.stderr)
+              f"different sweep ({', '.join(differs)}); resume it with the original files or start a new study "
+              f"with --study-name", file=sys.stderr)
         return 2
     if study.direction.name.lower() != sweep.direction:
         print(f"regnet sweep: {sweep.path}: objective.direction: study {study_name!r} already exists with "
@@ -1085,7 +1117,7 @@ def main(argv: list[str] | None = None) -> int:
     fail_dead_trials(study, store, client)
     parent_id = parent_run(client, experiment_id(client, study_name), study_name, study_key)
     client.update_run(parent_id, status="RUNNING")
-    tags = {**sweep.describe(), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
+    tags = {**sweep.describe(args.seed if sweep.sampler != "grid" else None), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
     for key, value in tags.items():
         client.set_tag(parent_id, key, value)
     print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "

@@ -65,7 +65,7 @@ class LogConfigToMLflow(SaveConfigCallback):
     run. MLflow reads a server's credentials from MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD."""
 
     def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
-        text = redact(self.parser.dump(self.config, skip_none=False))
+        text = redact(self.parser.dump(self._as_new_run(trainer), skip_none=False))
         ckpt = trainer.checkpoint_callback
         if trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
             # next to the checkpoints folder rather than in the working directory (MLflow has no log_dir);
@@ -81,6 +81,23 @@ class LogConfigToMLflow(SaveConfigCallback):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
                 if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
                     logger.log_hyperparams({"seed_everything": seed})
+
+
+    def _as_new_run(self, trainer: Trainer) -> Any:
+        """The config with no MLflow ``run_id``: fitting it again is another run. A run given by id (a sweep's
+        trial run) keeps its experiment by name, so the new run lands beside it, not in its config's default."""
+        config = self.config.clone()
+        entries = config.get("trainer.logger")
+        for entry in entries if isinstance(entries, list) else [entries]:
+            args = getattr(entry, "init_args", None)
+            if not str(getattr(entry, "class_path", "")).endswith("MLFlowLogger") or not getattr(args, "run_id", None):
+                continue
+            logger = next((lg for lg in trainer.loggers if isinstance(lg, MLFlowLogger) and lg.run_id == args.run_id),
+                          None)
+            if logger is not None:
+                args.experiment_name = logger.experiment.get_experiment(logger.experiment_id).name
+            args.run_id = None
+        return config
 
 
 class ModelCheckpoint(_LightningModelCheckpoint):
