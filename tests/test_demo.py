@@ -493,3 +493,23 @@ def test_only_an_interrupted_expert_is_advised_to_resume(tmp_path, monkeypatch, 
         experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1",
                               tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", experiment="x")
     assert ("e1_20deg_1.5m did not finish; the same command with --resume" in capsys.readouterr().err) == advised
+
+
+def test_the_cascade_files_take_the_representation_the_experts_were_trained_with_regression(tmp_path):
+    """`regnet experts ... -- --model.representation=quaternion` wrote conf/smoke.yaml's dual_quaternion into the
+    cascade files, and `regnet evaluate` refused the experts it had just trained."""
+    import torch
+
+    from regnet_pl.experts import _representation
+
+    config = REPO / "conf" / "smoke.yaml"
+    assert yaml.safe_load(config.read_text())["model"]["representation"] == "dual_quaternion"
+    ckpts = [tmp_path / "e4.ckpt", tmp_path / "e5.ckpt"]
+    assert _representation(ckpts, [config], []) == "dual_quaternion"  # nothing trained yet: the configs'
+    assert _representation(ckpts, [config], ["--model.representation=quaternion"]) == "quaternion"
+    assert _representation(ckpts, [config], ["--model.representation", "euler", "--seed_everything=1"]) == "euler"
+    for path in ckpts:
+        torch.save({"hyper_parameters": {"representation": "quaternion"}}, path)
+    assert _representation(ckpts, [config], []) == "quaternion"  # trained: the checkpoints'
+    torch.save({"hyper_parameters": {"representation": "euler"}}, ckpts[1])
+    assert _representation(ckpts, [config], []) is None  # they differ: each expert says its own

@@ -258,13 +258,25 @@ def write_cascade_file(path: Path, name: str, checkpoints: Sequence[Path], repre
     return atomic_write_text(path, text)
 
 
-def _representation(configs: Sequence[Path]) -> str | None:
-    """The model.representation the configs set (the last one wins, as in LightningCLI)."""
+def _representation(checkpoints: Sequence[Path], configs: Sequence[Path], overrides: Sequence[str]) -> str | None:
+    """The model.representation of the cascade: the trained checkpoints' (None if they differ), else what the
+    configs and then the command line's overrides set (the last one wins, as in LightningCLI)."""
+    trained = set()
+    for path in checkpoints:
+        if path.is_file():
+            hparams = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("hyper_parameters", {})
+            trained.add(hparams.get("representation"))
+    if trained:
+        return trained.pop() if len(trained) == 1 else None
     value = None
     for c in configs:
         data = load_yaml(c) or {}
         model = data.get("model") if isinstance(data, dict) else None
         value = model.get("representation", value) if isinstance(model, dict) else value
+    for i, arg in enumerate(overrides):  # --model.representation=X or --model.representation X
+        key, eq, given = arg.partition("=")
+        if key == "--model.representation":
+            value = given if eq else (overrides[i + 1] if i + 1 < len(overrides) else value)
     return value
 
 
@@ -354,7 +366,8 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     if not leader:
         return trained
     checkpoints = {n: trained.get(n, out_dir / n / "checkpoints" / "best.ckpt") for n in all_experts}
-    representation = _representation(configs)
+    # the checkpoints' own: `-- --model.representation=quaternion` or an expert's config may set another
+    representation = _representation(list(checkpoints.values()), configs, overrides)
     cascade_dir = cascade_dir or out_dir
     origin = f"written by `regnet experts` from {', '.join(map(str, configs))}"
     if overrides:  # what the configs alone do not say (data.root, data.crop, ...)
