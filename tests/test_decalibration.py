@@ -72,6 +72,10 @@ def test_csv_round_trip(tmp_path):
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,x,4,5,6\n", "p.csv:2: not a number"),
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,nan,4,5,6\n", "NaN"),
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n", "no perturbations"),
+    # regression: pitch 120° was read back as roll/pitch/yaw 180/60/180 and reported as such
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,0,0,0,0,0,0\n1,0,120,0,0,0,0\n",
+     r"p.csv:3: roll and yaw must lie within ±180° and pitch within ±90° \(exclusive\), got roll 0°, pitch 120°"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,190,0,0,0,0,0\n", "p.csv:2: roll and yaw must lie within"),
     ("", "header must be"),
 ])
 def test_bad_csv_names_file_and_fault(tmp_path, text, msg):

@@ -65,9 +65,16 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
         assert s["single"]["count"] == 9 and s["filtered"]["count"] == 3
         assert s["time_ms_per_frame"] >= 0
     final = stages[-1]["filtered"]
+    printed = capsys.readouterr().out
     assert (f"final stage, filtered: the paper's measure (mean of the per-axis errors) "
-            f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm") \
-        in capsys.readouterr().out
+            f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm (the paper: "
+            "0.28° / 6 cm") in printed
+    # regression: the last line gave the geodesic angle / translation norm (about twice the paper's measure) as
+    # "mean", and people compared it with 0.28° / 6 cm
+    assert (f"final (filtered): {final['angle_deg_mean']:.3f}° / {100 * final['translation_m_mean']:.2f} cm mean "
+            f"geodesic angle / translation norm; {final['rotation_axis_mean_deg']:.3f}° / "
+            f"{100 * final['translation_axis_mean_m']:.2f} cm mean of the per-axis errors (the paper's measure)") \
+        in printed
     # stage 0 is H_init = H_gt·φ: its errors are those of the CSV's decalibrations
     phis = read_perturbations(csv)[:3]
     eye = torch.eye(4, dtype=torch.float64).expand(3, 4, 4)

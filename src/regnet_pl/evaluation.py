@@ -496,8 +496,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"regnet evaluate: error: {err}", file=sys.stderr)
         return 1
     final = results["stages"][-1]["filtered" if results["filter"] else "single"]
-    print(f"final: {final['angle_deg_mean']:.3f}° / {100 * final['translation_m_mean']:.2f} cm mean "
-          f"({'filtered' if results['filter'] else 'single-shot'})")
+    # both measures: the geodesic angle / translation norm, and the paper's mean of the per-axis errors (about
+    # half of it), which alone compares with its 0.28° / 6 cm
+    axes = (f"; {final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm mean of the "
+            "per-axis errors (the paper's measure)") if "rotation_axis_mean_deg" in final else ""
+    print(f"final ({'filtered' if results['filter'] else 'single-shot'}): {final['angle_deg_mean']:.3f}° / "
+          f"{100 * final['translation_m_mean']:.2f} cm mean geodesic angle / translation norm{axes}")
     if args.out:
         print(f"results: {args.out}")
     if "mlflow" in results:

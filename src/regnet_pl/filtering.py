@@ -125,7 +125,8 @@ class OnlineFilter:
 
 
 def sliding_filter(T_hat: Tensor, T_ref: Tensor, window: int, method: str = "mean") -> Tensor:
-    """Causal sliding-window filter over a sequence: output i combines frames ``max(0, i-window+1) … i``.
+    """Causal sliding-window filter over a sequence: output i combines the last ``window`` finite estimates up
+    to frame i (frames ``max(0, i-window+1) … i`` when all are finite; a non-finite one is skipped, not counted).
 
     T_hat: F×4×4 estimates in time order; T_ref: 4×4 initial calibration. Returns F×4×4.
     """

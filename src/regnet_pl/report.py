@@ -65,9 +65,13 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
                       + "/".join(f"{100 * final[f'{a}_m_bias']:+.1f}" for a in "xyz") + " cm")
     if final is not None and "rotation_axis_mean_deg" in final:  # format 6 on
         # the table's angle and norm columns are geodesic; the paper reports the mean of the per-axis errors
+        perturbed = results.get("perturbations", {})
+        # the paper's number is a comparison only for its protocol's draws (up to ±20° / ±1.5 m per axis)
+        wide = perturbed.get("max_abs_rotation_deg", 0) > 10 and perturbed.get("max_abs_translation_m", 0) > 1.0
+        paper = " (the paper: 0.28° / 6 cm on KITTI 2011_09_30 drive 0028 from ±20° / ±1.5 m)" if wide else ""
         console.print(f"final stage, {mode}: the paper's measure (mean of the per-axis errors) "
-                      f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm "
-                      f"(the paper: 0.28° / 6 cm on KITTI 2011_09_30 drive 0028 from ±20° / ±1.5 m)")
+                      f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm"
+                      + paper)
     if results.get("image_swap"):
         print_camera_dependence(results, console)
     for stream, stages in dead_streams(results.get("live_channels") or []).items():

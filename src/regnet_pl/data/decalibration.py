@@ -88,6 +88,11 @@ def read_perturbations(path: str | os.PathLike) -> Tensor:
             raise DataError(f"{path}:{line}: not a number ({exc})") from None
         if not all(math.isfinite(v) for v in values):
             raise DataError(f"{path}:{line}: NaN or inf value")
+        # Euler angles name one rotation only within these bounds; beyond them the file's row is read back (and
+        # reported) as other angles than it says
+        if abs(values[1]) >= 90 or max(abs(values[0]), abs(values[2])) > 180:
+            raise DataError(f"{path}:{line}: roll and yaw must lie within ±180° and pitch within ±90° (exclusive), "
+                            f"got roll {values[0]:g}°, pitch {values[1]:g}°, yaw {values[2]:g}°")
         params.append([math.radians(v) for v in values[:3]] + values[3:])
     if not params:
         raise DataError(f"{path}: no perturbations (only a header)")
