@@ -15,6 +15,7 @@ from pathlib import Path
 import mlflow
 import optuna
 import pytest
+import torch
 import yaml
 from optuna.trial import TrialState
 
@@ -133,6 +134,7 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
         saved = yaml.safe_load((work / "runs" / "sweeps" / "smoke" / f"trial-{trial.number:03d}" / "config.yaml")
                                .read_text())["trainer"]["logger"]["init_args"]
         assert saved["run_id"] is None and saved["experiment_name"] == "smoke"
+        assert child.data.tags["regnet.torch_threads"] == str(torch.get_num_threads())  # the weights follow it
 
 
 def test_a_trials_run_name_says_what_it_drew_within_a_length():
@@ -142,6 +144,20 @@ def test_a_trials_run_name_says_what_it_drew_within_a_length():
     assert trial_run_name(3, drawn) == "trial-003 representation=quaternion lr=0.000123 range=20/1.5 seed_everything=1"
     long = trial_run_name(12, {f"model.p{i}": "x" * 20 for i in range(10)})
     assert len(long) == 120 and long.startswith("trial-012 p0=") and long.endswith("…")
+    # euler_range never uses f: its value would tell runs apart that trained the same network
+    assert trial_run_name(4, {"model.representation": "euler_range", "model.f": 1000.0}) == \
+        "trial-004 representation=euler_range"
+    assert trial_run_name(5, {"model.representation": "quaternion", "model.f": 1000.0}) == \
+        "trial-005 representation=quaternion f=1e+03"
+
+
+def test_sweeping_f_over_euler_range_warns(tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    sweep = smoke_sweep(tmp_path / "f.yaml", tmp_path, sampler={"type": "grid"},
+                        space={"model.representation": {"choice": ["euler_range", "quaternion"]},
+                               "model.f": {"choice": [10.0, 1000.0]}})
+    with pytest.warns(UserWarning, match=r"space.model.f: euler_range never uses f .* train the same network"):
+        load_sweep(sweep)
 
 
 def test_second_invocation_resumes_the_study(work):

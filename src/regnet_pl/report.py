@@ -171,7 +171,9 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
                 "cascade.experts": ", ".join(e["source"] for e in experts),
                 "cascade.sha256": results["cascade"].get("sha256"),
                 "cascade.representation": ", ".join(representations),
-                "cascade.f": ", ".join(sorted({f"{e['f']:g}" for e in experts if e.get("f") is not None})),
+                # euler_range divides the angles by the range and never uses f: "unused", not a value to compare
+                "cascade.f": ", ".join(sorted({"unused" if e.get("representation") == "euler_range" else f"{e['f']:g}"
+                                               for e in experts if e.get("f") is not None})),
                 "cascade.ranges": ", ".join(f"{e['max_rotation_deg']:g}deg_{e['max_translation_m']:g}m"
                                             for e in experts if e.get("max_rotation_deg") is not None),
                 "cascade.stages": len(experts)}

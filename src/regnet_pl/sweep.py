@@ -389,6 +389,12 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
     pruner, pruner_args = _component(path, "pruner", raw.get("pruner"), PRUNERS, "none")
     _check_args(path, "pruner", PRUNERS[pruner], pruner_args)
 
+    representations = space["model.representation"].choices if "model.representation" in space else (
+        overrides.get("model.representation"),)
+    if "model.f" in space and "euler_range" in representations:
+        warnings.warn(f"{path}: space.model.f: euler_range never uses f (its angles are divided by the range), so its "
+                      "trials at different f train the same network", stacklevel=2)
+
     storage = raw.get("storage", DEFAULT_STORAGE)
     runs_dir = raw.get("runs_dir", "runs/sweeps")
     for key, value in (("storage", storage), ("runs_dir", runs_dir)):
@@ -746,7 +752,9 @@ def trial_run_name(number: int, chosen: Mapping[str, Any], limit: int = 120) -> 
             return "/".join(map(short, value))
         return str(value)
 
-    name = " ".join([f"trial-{number:03d}", *(f"{k.rsplit('.', 1)[-1]}={short(v)}" for k, v in chosen.items())])
+    unused = {"model.f"} if chosen.get("model.representation") == "euler_range" else set()  # it ignores f
+    name = " ".join([f"trial-{number:03d}", *(f"{k.rsplit('.', 1)[-1]}={short(v)}" for k, v in chosen.items()
+                                             if k not in unused)])
     return name if len(name) <= limit else name[:limit - 1] + "…"
 
 

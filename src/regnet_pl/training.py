@@ -79,6 +79,9 @@ class LogConfigToMLflow(SaveConfigCallback):
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
+                # a tag, not a param (a resume on other cores continues the run): the float sums' order, and so
+                # the trained weights, follow the thread count
+                logger.experiment.set_tag(logger.run_id, "regnet.torch_threads", str(torch.get_num_threads()))
                 if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
                     logger.log_hyperparams({"seed_everything": seed})
 
