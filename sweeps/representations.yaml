@@ -1,7 +1,8 @@
 # The paper's Fig. 4 study (Sec. IV-B): Euler angles + translation, quaternion + translation and dual
 # quaternions, each normalised as in Sec. III-A (Euler: `euler_range`, in [-1, 1] without f; the quaternions'
 # p times f = 100), trained alike; two seeds each so the spread
-# between seeds shows which differences are real. Compare the runs in MLflow (`make ui`): experiment
+# between seeds shows which differences are real. seed_everything seeds the network's initialisation; the
+# decalibrations drawn and the order of the samples follow data.seed, the same in every trial. Compare the runs in MLflow (`make ui`): experiment
 # "representations", tick the trial runs, Compare, val/rotation_mae_deg; the parent run holds
 # rotation_mae_vs_step.png (Fig. 4).
 #   make sweep            (= regnet sweep --config sweeps/representations.yaml)
