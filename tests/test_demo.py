@@ -389,7 +389,7 @@ def test_experts_resume_names_a_broken_fit_record(tmp_path, text):
                               tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", resume=True)
 
 
-def test_experts_resume_without_a_fit_record_keeps_the_old_last_ckpt_aside_and_ends_a_failed_runs_mlflow_run(
+def test_experts_resume_without_a_fit_record_keeps_the_old_checkpoints_aside_and_ends_a_failed_runs_mlflow_run(
         tmp_path, monkeypatch, capsys):
     """A fit that fails before Lightning's logger exists (a bad argument) left its pre-made MLflow run RUNNING
     (found by a review)."""
@@ -412,7 +412,8 @@ def test_experts_resume_without_a_fit_record_keeps_the_old_last_ckpt_aside_and_e
         experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1", tracking_uri=uri,
                               experiment="x", resume=True)
     assert not any(a.startswith("--ckpt_path") for a in seen[0])
-    assert (ckpt / "last-untracked.ckpt").read_bytes() == b"older" and not (ckpt / "last.ckpt").exists()
+    kept = list(ckpt.parent.glob("checkpoints-before-*"))
+    assert len(kept) == 1 and (kept[0] / "last.ckpt").read_bytes() == b"older" and not ckpt.exists()
     out = capsys.readouterr()
     # regression (a training walkthrough): a bad setting got "the same command with --resume goes on with it"
     assert "has no fit record" in out.out and "did not finish" not in out.err
@@ -513,3 +514,48 @@ def test_the_cascade_files_take_the_representation_the_experts_were_trained_with
     assert _representation(ckpts, [config], []) == "quaternion"  # trained: the checkpoints'
     torch.save({"hyper_parameters": {"representation": "euler"}}, ckpts[1])
     assert _representation(ckpts, [config], []) is None  # they differ: each expert says its own
+
+
+def test_a_fresh_fit_keeps_an_earlier_trainings_checkpoints_aside_regression(tiny_synthetic_root, tmp_path,
+                                                                            monkeypatch, capsys):
+    """A fit started afresh left the earlier training's best.ckpt / last.ckpt in place: stopped before its first
+    checkpoint, `--resume` went on from the old last.ckpt and recorded the old weights as finished under the new
+    settings, and a cascade file (or --fine-tune-from) named the old best.ckpt (found by a training review)."""
+    import torch
+
+    from regnet_pl import experts
+    from regnet_pl.models.regnet import RegNet
+
+    stop = {"now": False}
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        if stop["now"]:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(RegNet, "on_train_batch_end", on_train_batch_end)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "out"
+    base = [f"--data.root={tiny_synthetic_root}", "--trainer.max_steps=2", "--trainer.enable_progress_bar=false"]
+
+    def train(*extra: str, resume: bool = False, only: str = "e1") -> dict:
+        return experts.train_experts([REPO / "conf" / "smoke.yaml"], out, only=only, overrides=[*base, *extra],
+                                     tracking_uri=uri, experiment="stale", resume=resume)
+
+    def lr(path) -> float:
+        return torch.load(path, weights_only=False)["hyper_parameters"]["lr"]
+
+    first = train()["e1_20deg_1.5m"]
+    assert lr(first) == 1e-4
+    stop["now"] = True
+    with pytest.raises(SystemExit):  # Lightning's answer to Ctrl-C
+        train("--model.lr=0.01")  # stopped at its first step, before any checkpoint
+    kept = list((out / "e1_20deg_1.5m").glob("checkpoints-before-*"))
+    assert len(kept) == 1 and lr(kept[0] / first.name) == 1e-4
+    assert "the checkpoints of its earlier training are now in" in capsys.readouterr().out
+    stop["now"] = False
+    again = train("--model.lr=0.01", resume=True)["e1_20deg_1.5m"]
+    assert lr(again) == 0.01  # trained, not the earlier training's weights marked finished
+    # an expert that is not trained now is named by the checkpoint its fit recorded
+    train("--trainer.limit_val_batches=0", only="e2")
+    cascade = yaml.safe_load((out / "offline.yaml").read_text())
+    assert cascade["experts"][0] == str(again.relative_to(out))

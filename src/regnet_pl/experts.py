@@ -16,6 +16,7 @@ ready for ``regnet evaluate --cascade``. ``<out-dir>/<expert>/fit.json`` records
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import hashlib
 import json
 import os
@@ -206,11 +207,17 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         return best
     last = ckpt_dir / "last.ckpt"
     resume_from = last if record is not None and last.is_file() else None
-    if resume and resume_from is None and leader and last.is_file():
-        # no rank may take an older fit's last.ckpt for this one's: keep it aside
-        last.replace(last.with_name("last-untracked.ckpt"))
-        print(f"regnet experts: {name} {label} has no fit record in {record_path.parent} (trained before regnet-pl "
-              f"kept one?): training it from scratch; its last.ckpt is now last-untracked.ckpt", flush=True)
+    if resume_from is not None and _checkpoint_run(last) not in (None, record.get("run_id")):
+        # the last.ckpt of an earlier training: this fit was stopped before it wrote its first checkpoint
+        resume_from = None
+    if resume_from is None and leader and any(ckpt_dir.glob("*.ckpt")):
+        # a fit from scratch must not leave an earlier training's best.ckpt / last.ckpt beside its own: a resume
+        # went on from (and a cascade file named) those of the earlier one
+        kept = _keep_aside(ckpt_dir)
+        why = (f"has no fit record in {record_path.parent} (trained before regnet-pl kept one?)" if resume and
+               record is None else "is trained from scratch")
+        print(f"regnet experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
+              flush=True)
     run_id = None
     if leader:
         tags = {"regnet.expert": name, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {}),
@@ -246,6 +253,42 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": True,
                                                    "best": str(best)}, indent=1))
     return best
+
+
+def _checkpoint_run(path: Path) -> str | None:
+    """The MLflow run id a checkpoint was written in (``RecordMLflowRun``), None if it names none."""
+    from regnet_pl.training import MLFLOW_RUN_KEY
+
+    try:
+        recorded = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get(MLFLOW_RUN_KEY)
+    except Exception:  # unreadable: Lightning's restore says what is wrong with it
+        return None
+    return recorded.get("run_id") if isinstance(recorded, dict) else None
+
+
+def _keep_aside(ckpt_dir: Path) -> Path:
+    """Rename ``ckpt_dir`` to a new ``checkpoints-before-<UTC time>`` beside it; → the new name."""
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}-{n}")
+    ckpt_dir.rename(target)
+    return target
+
+
+def expert_checkpoint(folder: Path, name: str) -> Path:
+    """The checkpoint of expert ``name`` that a `regnet experts` run with ``--out-dir folder`` ended with: the one
+    its ``fit.json`` records (``last.ckpt`` when no validation ranked one), by name, so a copied or moved folder
+    still works; else ``best.ckpt``."""
+    ckpt_dir = Path(folder) / name / "checkpoints"
+    try:
+        record = json.loads((Path(folder) / name / FIT_RECORD).read_text())
+        recorded = ckpt_dir / Path(record["best"]).name if record.get("finished") else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        recorded = None
+    return recorded if recorded is not None and recorded.is_file() else ckpt_dir / "best.ckpt"
 
 
 def write_cascade_file(path: Path, name: str, checkpoints: Sequence[Path], representation: str | None,
@@ -312,8 +355,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     if fine_tune_from is not None:
         if warm_start:
             raise ValueError("warm start and fine-tuning both choose each expert's start: give one of them")
-        missing = [str(p) for p in (Path(fine_tune_from) / n / "checkpoints" / "best.ckpt" for n in chosen)
-                   if not p.is_file()]
+        missing = [str(p) for p in (expert_checkpoint(fine_tune_from, n) for n in chosen) if not p.is_file()]
         if missing:
             raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "
                                     f"{', '.join(missing)}")
@@ -343,9 +385,9 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
         for name, cfg in chosen.items():
             extra = [*overrides, *((per_expert_overrides or {}).get(name, ()))]
             before = names[names.index(name) - 1] if names.index(name) > 0 else None
-            init = Path(fine_tune_from) / name / "checkpoints" / "best.ckpt" if fine_tune_from else None
+            init = expert_checkpoint(fine_tune_from, name) if fine_tune_from else None
             if warm_start and before is not None:
-                init = trained.get(before, out_dir / before / "checkpoints" / "best.ckpt")
+                init = trained.get(before, expert_checkpoint(out_dir, before))
             try:
                 trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
                                              parent_run_id, init, resume=resume,
@@ -365,7 +407,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             client.set_terminated(parent_run_id, status)
     if not leader:
         return trained
-    checkpoints = {n: trained.get(n, out_dir / n / "checkpoints" / "best.ckpt") for n in all_experts}
+    checkpoints = {n: trained.get(n, expert_checkpoint(out_dir, n)) for n in all_experts}
     # the checkpoints' own: `-- --model.representation=quaternion` or an expert's config may set another
     representation = _representation(list(checkpoints.values()), configs, overrides)
     cascade_dir = cascade_dir or out_dir
