@@ -205,6 +205,10 @@ def test_a_resume_its_checkpoint_contradicts_is_one_line_before_any_run(smoke_ex
     ("argv", ["--zzz", "1"], "unrecognized arguments: --zzz 1\n"),
     ("yaml", "model:\n  lrr: 0.1\n", "Subcommand 'fit' does not accept option 'model.lrr' (did you mean model.lr?)"),
     ("argv", ["--model.f", "abc"], 'Parser key "model.f":\n  Expected a <class \'float\'>. Got value: abc\n'),
+    # regression: LightningCLI's own optimizer options were taken and then overridden (SGD trained at model.lr) or
+    # ignored (a scheduler without --optimizer); RegNet builds its Adam from model.lr, betas, eps
+    ("argv", ["--optimizer=torch.optim.SGD"], "unrecognized arguments: --optimizer=torch.optim.SGD"),
+    ("argv", ["--lr_scheduler=torch.optim.lr_scheduler.StepLR"], "unrecognized arguments: --lr_scheduler="),
 ])
 def test_a_misspelt_option_is_one_line_with_the_closest_not_a_usage_block_regression(
         tiny_synthetic_root, tmp_path, monkeypatch, capsys, where, option, message):

@@ -469,5 +469,8 @@ def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
             save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
             trainer_defaults=trainer_defaults(),
             seed_everything_default=0,
+            # RegNet.configure_optimizers builds its Adam (model.lr, betas, eps, rgb_lr_scale): LightningCLI's own
+            # --optimizer / --lr_scheduler were accepted and then overridden or ignored without a word
+            auto_configure_optimizers=False,
             **kwargs,
         )
