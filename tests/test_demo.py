@@ -559,3 +559,18 @@ def test_a_fresh_fit_keeps_an_earlier_trainings_checkpoints_aside_regression(tin
     train("--trainer.limit_val_batches=0", only="e2")
     cascade = yaml.safe_load((out / "offline.yaml").read_text())
     assert cascade["experts"][0] == str(again.relative_to(out))
+
+
+@pytest.mark.parametrize("option, instead", [("--checkpoint.dirpath=ck", "give --out-dir"),
+                                             ("--checkpoint.filename=x", "it is best.ckpt"),
+                                             ("--ckpt_path=last", "--resume goes on")])
+def test_the_checkpoint_options_regnet_experts_sets_are_refused_regression(tmp_path, option, instead):
+    """`-- --checkpoint.dirpath=X` made every expert write X/best.ckpt: e1's weights were gone and the cascade
+    named one file five times."""
+    from regnet_pl import experts
+
+    with pytest.raises(ValueError, match=rf"^{option.split('=')[0]} is set for each expert by regnet experts .*"
+                                         rf"{instead}"):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", overrides=[option],
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert not (tmp_path / "out").exists() and not (tmp_path / "mlflow.db").exists()

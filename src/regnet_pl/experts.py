@@ -255,6 +255,11 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     return best
 
 
+# fit options regnet experts sets per expert, and what to give instead
+OWN_OPTIONS = {"--checkpoint.dirpath": "give --out-dir", "--checkpoint.filename": "it is best.ckpt",
+               "--ckpt_path": "--resume goes on with an interrupted run"}
+
+
 def _checkpoint_run(path: Path) -> str | None:
     """The MLflow run id a checkpoint was written in (``RecordMLflowRun``), None if it names none."""
     from regnet_pl.training import MLFLOW_RUN_KEY
@@ -350,6 +355,12 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     for c in configs:
         if not Path(c).is_file():
             raise FileNotFoundError(f"config not found: {c}")
+    for arg in [*overrides, *(a for extra in (per_expert_overrides or {}).values() for a in extra)]:
+        option = arg.split("=", 1)[0]
+        if option in OWN_OPTIONS:
+            # every expert would write (or resume from) the same file, and the cascade would name it five times
+            raise ValueError(f"{option} is set for each expert by regnet experts (<out-dir>/<expert>/checkpoints); "
+                             f"{OWN_OPTIONS[option]}")
     all_experts = expert_configs(expert_dir)
     chosen = select_experts(all_experts, only)
     if fine_tune_from is not None:
