@@ -298,6 +298,35 @@ def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
         InitFromCheckpoint(str(tmp_path / "foreign.ckpt")).on_fit_start(None, target)
 
 
+def test_init_from_checkpoint_refuses_what_would_load_but_mean_another_thing_regression(tmp_path):
+    """A cut-short copy was a 17-frame traceback; a euler checkpoint started a euler_range fit (same output size)
+    without a word; model.rgb_weights was replaced by the checkpoint's RGB stream and still recorded."""
+    import torch
+
+    from regnet_pl.experts import InitFromCheckpoint
+    from regnet_pl.models.regnet import RegNet
+
+    source = RegNet(input_size=(40, 120), width=0.125, representation="euler")
+    path = tmp_path / "e1.ckpt"
+    torch.save({"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}, path)
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(path.read_bytes()[:2000])
+    target = RegNet(input_size=(40, 120), width=0.125, representation="euler")
+    with pytest.raises(ValueError, match=r"^InitFromCheckpoint: .*cut.ckpt: cannot read as a checkpoint \(RuntimeError: "
+                                         r"PytorchStreamReader failed"):
+        InitFromCheckpoint(str(cut)).on_fit_start(None, target)
+    with pytest.raises(ValueError, match=r"e1.ckpt was trained for representation 'euler', this fit is for "
+                                         r"'euler_range': its outputs mean other things"):
+        InitFromCheckpoint(str(path)).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125,
+                                                                representation="euler_range"))
+    with pytest.warns(UserWarning, match=r"e1.ckpt was trained with f = 100, this fit uses f = 40"):
+        InitFromCheckpoint(str(path)).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125,
+                                                                representation="euler", f=40.0))
+    target.hparams.rgb_weights = "rgb.pt"  # as a fit given model.rgb_weights has it
+    with pytest.warns(UserWarning, match=r"the RGB stream of .*e1.ckpt replaces model.rgb_weights \(rgb.pt\)"):
+        InitFromCheckpoint(str(path)).on_fit_start(None, target)
+
+
 def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_one(tiny_synthetic_root, tmp_path,
                                                                                    monkeypatch):
     """An interrupted `regnet experts` run, resumed, ends with the weights of an uninterrupted one: e1 is not
@@ -574,3 +603,31 @@ def test_the_checkpoint_options_regnet_experts_sets_are_refused_regression(tmp_p
         experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", overrides=[option],
                               tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert not (tmp_path / "out").exists() and not (tmp_path / "mlflow.db").exists()
+
+
+def test_a_warm_start_without_the_previous_experts_checkpoint_is_refused_before_any_run(tmp_path):
+    from regnet_pl import experts
+
+    with pytest.raises(FileNotFoundError, match=r"warm start: e3_5deg_0.5m starts from e2_10deg_1.0m, which has no "
+                                                r"checkpoint in .*: train it first, or add it to --only"):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e3", warm_start=True,
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_expert_configs_without_an_online_expert_write_no_online_cascade(tmp_path, monkeypatch, capsys):
+    """It wrote `experts: []`, which no command can load."""
+    import shutil
+
+    from regnet_pl import experts
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    for path in sorted((REPO / "conf" / "experts").glob("e[12]_*.yaml")):
+        shutil.copy(path, mine)
+    monkeypatch.setattr(experts, "train_expert",
+                        lambda name, *a, **k: tmp_path / "out" / name / "checkpoints" / "best.ckpt")
+    experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", expert_dir=mine,
+                          tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert (tmp_path / "out" / "offline.yaml").is_file() and not (tmp_path / "out" / "online.yaml").exists()
+    assert "no online.yaml" in capsys.readouterr().err

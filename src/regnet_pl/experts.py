@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -53,9 +54,22 @@ class InitFromCheckpoint(Callback):
         self.path = path
 
     def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        from regnet_pl.models.regnet import describe_load_error
+
         if not Path(self.path).is_file():
             raise FileNotFoundError(f"InitFromCheckpoint: checkpoint not found: {self.path}")
-        checkpoint = torch.load(self.path, map_location=pl_module.device, weights_only=True)
+        try:
+            checkpoint = torch.load(self.path, map_location=pl_module.device, weights_only=True)
+        except Exception as err:  # a file cut short in a copy, or not a checkpoint
+            raise ValueError(f"InitFromCheckpoint: {self.path}: cannot read as a checkpoint ({type(err).__name__}: "
+                             f"{describe_load_error(err)})") from None
+        if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
+            raise ValueError(f"InitFromCheckpoint: {self.path}: not a RegNet checkpoint (it has no state_dict)")
+        theirs, ours = checkpoint.get("hyper_parameters", {}), pl_module.hparams
+        self._check_outputs(theirs, ours)
+        if ours.get("rgb_weights") and any(k.startswith("network.rgb") for k in checkpoint["state_dict"]):
+            warnings.warn(f"InitFromCheckpoint: the RGB stream of {self.path} replaces model.rgb_weights "
+                          f"({ours['rgb_weights']}), which this fit's hyperparameters still name", stacklevel=2)
         network = {k: v for k, v in checkpoint["state_dict"].items() if k.startswith("network.")}
         try:
             result = pl_module.load_state_dict(network, strict=False)
@@ -63,7 +77,6 @@ class InitFromCheckpoint(Callback):
             def plain(value: Any) -> Any:  # input_size: a list in the checkpoint, a tuple in the model
                 return tuple(value) if isinstance(value, list | tuple) else value
 
-            theirs, ours = checkpoint.get("hyper_parameters", {}), pl_module.hparams
             differ = [f"{k} {plain(theirs[k])} there, {plain(ours[k])} here"
                       for k in ("input_size", "width", "depth_width", "representation")
                       if k in theirs and k in ours and plain(theirs[k]) != plain(ours[k])]
@@ -74,6 +87,18 @@ class InitFromCheckpoint(Callback):
         if missing:
             raise ValueError(f"InitFromCheckpoint: {self.path} lacks {len(missing)} network weights, e.g. "
                              f"{missing[0]}")
+
+    def _check_outputs(self, theirs: dict, ours: Any) -> None:
+        """Refuse a start whose head regresses another representation: with as many outputs it loads, and each
+        output then means another thing; warn when only f (the rotational outputs' scale) differs."""
+        have, want = theirs.get("representation"), ours.get("representation")
+        if have is not None and have != want:
+            raise ValueError(f"InitFromCheckpoint: {self.path} was trained for representation {have!r}, this fit is "
+                             f"for {want!r}: its outputs mean other things; start from a checkpoint of {want!r}")
+        if want != "euler_range" and theirs.get("f") is not None and float(theirs["f"]) != float(ours.get("f")):
+            warnings.warn(f"InitFromCheckpoint: {self.path} was trained with f = {float(theirs['f']):g}, this fit uses "
+                          f"f = {float(ours.get('f')):g}: its rotational outputs start off by their ratio",
+                          stacklevel=3)
 
 
 def expert_configs(expert_dir: Path = EXPERT_DIR) -> dict[str, Path]:
@@ -370,6 +395,13 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
         if missing:
             raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "
                                     f"{', '.join(missing)}")
+    names = list(all_experts)
+    first = names.index(next(iter(chosen)))
+    if warm_start and first > 0 and not expert_checkpoint(out_dir, names[first - 1]).is_file():
+        # found at the fit's start, it left an MLflow run behind
+        raise FileNotFoundError(f"warm start: {next(iter(chosen))} starts from {names[first - 1]}, which has no "
+                                f"checkpoint in {out_dir} ({expert_checkpoint(out_dir, names[first - 1])}): train "
+                                f"it first, or add it to --only")
     # Under DDP (-- --trainer.strategy=ddp) Lightning runs this whole command again in every other rank's
     # process: only rank 0 keeps the MLflow parent run, the cascade files and the messages.
     leader = rank_zero_only.rank == 0
@@ -392,7 +424,6 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     trained: dict[str, Path] = {}
     status = "FAILED"
     try:
-        names = list(all_experts)
         for name, cfg in chosen.items():
             extra = [*overrides, *((per_expert_overrides or {}).get(name, ()))]
             before = names[names.index(name) - 1] if names.index(name) > 0 else None
@@ -428,9 +459,13 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     write_cascade_file(cascade_dir / "offline.yaml", "offline", list(checkpoints.values()), representation,
                        f"Offline cascade (paper Sec. IV-C): all experts, largest range first.\n{origin}")
     online = [p for n, p in checkpoints.items() if n.split("_")[0] in ONLINE]
-    write_cascade_file(cascade_dir / "online.yaml", "online", online, representation,
-                       f"Online cascade (paper Sec. IV-C, Fig. 8): the 2°/0.2 m and 1°/0.1 m experts."
-                       f"\n{origin}")
+    if online:
+        write_cascade_file(cascade_dir / "online.yaml", "online", online, representation,
+                           f"Online cascade (paper Sec. IV-C, Fig. 8): the 2°/0.2 m and 1°/0.1 m experts."
+                           f"\n{origin}")
+    else:  # a file of no experts cannot be loaded
+        print(f"regnet experts: note: no online.yaml: {expert_dir} has no {' or '.join(sorted(ONLINE))} expert",
+              file=sys.stderr)
     missing = [n for n, p in checkpoints.items() if not p.is_file()]
     if missing:
         print(f"regnet experts: note: no checkpoint yet for {', '.join(missing)}; the cascade files name "
@@ -505,5 +540,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     cascade_dir = args.cascade_dir or args.out_dir
     for name, path in trained.items():
         print(f"  {name}: {path}")
-    print(f"cascades: {cascade_dir / 'offline.yaml'}, {cascade_dir / 'online.yaml'}")
+    written = [cascade_dir / f for f in ("offline.yaml", "online.yaml") if (cascade_dir / f).is_file()]
+    print(f"cascades: {', '.join(map(str, written))}")
     return 0

@@ -66,7 +66,7 @@ def fit_metrics(swap_images: bool = False) -> tuple[str, ...]:
     return tuple(names)
 
 
-def _load_error(err: Exception) -> str:
+def describe_load_error(err: Exception) -> str:
     """torch.load's error in a line: its weights-only refusal runs to paragraphs of advice to load with
     weights_only=False, which a foreign file must not get; what it refused is the line after "error:"."""
     lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
@@ -367,8 +367,8 @@ class RegNet(L.LightningModule):
         try:
             checkpoint = torch.load(path, map_location=map_location, weights_only=True)
         except Exception as err:  # unpickling raises many types for a foreign or corrupt file
-            raise ValueError(f"{path}: cannot read as a checkpoint ({type(err).__name__}: {_load_error(err)})") \
-                from err
+            raise ValueError(f"{path}: cannot read as a checkpoint ({type(err).__name__}: "
+                             f"{describe_load_error(err)})") from err
         if not isinstance(checkpoint, Mapping) or not {"hyper_parameters", "state_dict"} <= set(checkpoint):
             raise ValueError(f"{path}: not a RegNet checkpoint (needs 'hyper_parameters' and 'state_dict')")
         saved = dict(checkpoint["hyper_parameters"])
