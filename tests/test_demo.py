@@ -312,8 +312,8 @@ def test_init_from_checkpoint_refuses_what_would_load_but_mean_another_thing_reg
     cut = tmp_path / "cut.ckpt"
     cut.write_bytes(path.read_bytes()[:2000])
     target = RegNet(input_size=(40, 120), width=0.125, representation="euler")
-    with pytest.raises(ValueError, match=r"^InitFromCheckpoint: .*cut.ckpt: cannot read as a checkpoint \(RuntimeError: "
-                                         r"PytorchStreamReader failed"):
+    with pytest.raises(ValueError, match=r"^InitFromCheckpoint: .*cut.ckpt: cannot read as a checkpoint "
+                                         r"\(RuntimeError: PytorchStreamReader failed"):
         InitFromCheckpoint(str(cut)).on_fit_start(None, target)
     with pytest.raises(ValueError, match=r"e1.ckpt was trained for representation 'euler', this fit is for "
                                          r"'euler_range': its outputs mean other things"):

@@ -108,7 +108,6 @@ def test_a_skewed_K_undistorts_by_the_whole_matrix_regression(name: str) -> None
     own-rig review). Oracle, float64: undistorted pixel → K⁻¹ → the lens (identity K) → K, skew included."""
     lens, K_skew = LENSES[name], K.copy()
     K_skew[0, 1] = 20.0
-    D = np.asarray(lens.coefficients)
     map_u, map_v = cv2.convertMaps(*Undistorter(K_skew, lens, SIZE, "test")._maps, cv2.CV_32FC1)
     rng = np.random.default_rng(0)
     u, v = rng.integers(100, SIZE[1] - 100, 50), rng.integers(50, SIZE[0] - 50, 50)

@@ -1125,7 +1125,8 @@ def main(argv: list[str] | None = None) -> int:
     fail_dead_trials(study, store, client)
     parent_id = parent_run(client, experiment_id(client, study_name), study_name, study_key)
     client.update_run(parent_id, status="RUNNING")
-    tags = {**sweep.describe(args.seed if sweep.sampler != "grid" else None), "sweep.storage": redact(storage), "sweep.n_trials": str(n_trials)}
+    tags = {**sweep.describe(args.seed if sweep.sampler != "grid" else None), "sweep.storage": redact(storage),
+            "sweep.n_trials": str(n_trials)}
     for key, value in tags.items():
         client.set_tag(parent_id, key, value)
     print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "
