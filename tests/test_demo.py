@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -322,6 +323,10 @@ def test_init_from_checkpoint_refuses_what_would_load_but_mean_another_thing_reg
     with pytest.warns(UserWarning, match=r"e1.ckpt was trained with f = 100, this fit uses f = 40"):
         InitFromCheckpoint(str(path)).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125,
                                                                 representation="euler", f=40.0))
+    with warnings.catch_warnings():  # a warm start of the next expert: f by range, the accuracy bench's recipe
+        warnings.simplefilter("error")
+        InitFromCheckpoint(str(path)).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125, f=40.0,
+                                                                representation="euler", max_rotation_deg=10))
     target.hparams.rgb_weights = "rgb.pt"  # as a fit given model.rgb_weights has it
     with pytest.warns(UserWarning, match=r"the RGB stream of .*e1.ckpt replaces model.rgb_weights \(rgb.pt\)"):
         InitFromCheckpoint(str(path)).on_fit_start(None, target)
@@ -541,6 +546,9 @@ def test_the_cascade_files_take_the_representation_the_experts_were_trained_with
     for path in ckpts:
         torch.save({"hyper_parameters": {"representation": "quaternion"}}, path)
     assert _representation(ckpts, [config], []) == "quaternion"  # trained: the checkpoints'
+    (tmp_path / "cut.ckpt").write_bytes(b"PK")  # an unreadable one is left to the cascade's loading to name
+    torch.save({"hyper_parameters": {}}, tmp_path / "old.ckpt")  # one that predates the key
+    assert _representation([*ckpts, tmp_path / "cut.ckpt", tmp_path / "old.ckpt"], [config], []) == "quaternion"
     torch.save({"hyper_parameters": {"representation": "euler"}}, ckpts[1])
     assert _representation(ckpts, [config], []) is None  # they differ: each expert says its own
 
@@ -631,3 +639,15 @@ def test_expert_configs_without_an_online_expert_write_no_online_cascade(tmp_pat
                           tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert (tmp_path / "out" / "offline.yaml").is_file() and not (tmp_path / "out" / "online.yaml").exists()
     assert "no online.yaml" in capsys.readouterr().err
+
+
+def test_fine_tuning_into_the_folder_it_starts_from_is_refused_regression(tmp_path):
+    """--out-dir defaults to runs/experts: `--fine-tune-from runs/experts` alone moved the checkpoints it was to
+    start from aside, then failed at the fit's start (found by a review)."""
+    from regnet_pl import experts
+
+    with pytest.raises(ValueError, match=r"--fine-tune-from .* is the --out-dir: give the fine-tuned experts a folder"):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "runs" / "experts",
+                              fine_tune_from=tmp_path / "runs" / ".." / "runs" / "experts",
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert not (tmp_path / "mlflow.db").exists()

@@ -205,10 +205,6 @@ def test_a_resume_its_checkpoint_contradicts_is_one_line_before_any_run(smoke_ex
     ("argv", ["--zzz", "1"], "unrecognized arguments: --zzz 1\n"),
     ("yaml", "model:\n  lrr: 0.1\n", "Subcommand 'fit' does not accept option 'model.lrr' (did you mean model.lr?)"),
     ("argv", ["--model.f", "abc"], 'Parser key "model.f":\n  Expected a <class \'float\'>. Got value: abc\n'),
-    # regression: LightningCLI's own optimizer options were taken and then overridden (SGD trained at model.lr) or
-    # ignored (a scheduler without --optimizer); RegNet builds its Adam from model.lr, betas, eps
-    ("argv", ["--optimizer=torch.optim.SGD"], "unrecognized arguments: --optimizer=torch.optim.SGD"),
-    ("argv", ["--lr_scheduler=torch.optim.lr_scheduler.StepLR"], "unrecognized arguments: --lr_scheduler="),
 ])
 def test_a_misspelt_option_is_one_line_with_the_closest_not_a_usage_block_regression(
         tiny_synthetic_root, tmp_path, monkeypatch, capsys, where, option, message):
@@ -224,6 +220,24 @@ def test_a_misspelt_option_is_one_line_with_the_closest_not_a_usage_block_regres
     assert f"regnet fit: error: {message}" in err or message in err.split("regnet fit: error: ", 1)[1]
     assert err.endswith("(regnet fit --help lists the options)\n") and "usage:" not in err
     assert not (tmp_path / "ckpt").exists()
+
+
+@pytest.mark.parametrize("option, named", [(["--optimizer=torch.optim.SGD", "--optimizer.lr=0.5"], "--optimizer"),
+                                           (["--lr_scheduler=torch.optim.lr_scheduler.StepLR",
+                                             "--lr_scheduler.step_size=1"], "--lr_scheduler")])
+def test_lightnings_optimizer_options_are_refused_and_a_saved_config_with_them_null_loads_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch, capsys, option, named):
+    """They were taken and then overridden (an SGD trained at model.lr) or ignored (a scheduler alone)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *option)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"regnet fit: error: {named}: RegNet trains with its own Adam") and "Traceback" not in err
+    assert not (tmp_path / "ckpt").exists()
+    # every config.yaml saved by a fit holds them as null: it must still load
+    (tmp_path / "saved.yaml").write_text("optimizer: null\nlr_scheduler: null\n")
+    saved = ["--config", str(tmp_path / "saved.yaml")]
+    cli = run_lightning_cli(smoke_args(tiny_synthetic_root, tmp_path, *saved), run=False)
+    assert cli.config["optimizer"] is None
 
 
 def test_regression_a_fit_config_with_a_key_twice_trained_with_the_last(tiny_synthetic_root, tmp_path, monkeypatch,

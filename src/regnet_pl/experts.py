@@ -95,7 +95,11 @@ class InitFromCheckpoint(Callback):
         if have is not None and have != want:
             raise ValueError(f"InitFromCheckpoint: {self.path} was trained for representation {have!r}, this fit is "
                              f"for {want!r}: its outputs mean other things; start from a checkpoint of {want!r}")
-        if want != "euler_range" and theirs.get("f") is not None and float(theirs["f"]) != float(ours.get("f")):
+        # a warm start from the previous expert (another range) may change f on purpose (f by range, the accuracy
+        # bench's recipe); a start of the same range with another f is a fine-tune of other settings
+        same_range = theirs.get("max_rotation_deg") == ours.get("max_rotation_deg")
+        if want != "euler_range" and same_range and theirs.get("f") is not None and \
+                float(theirs["f"]) != float(ours.get("f")):
             warnings.warn(f"InitFromCheckpoint: {self.path} was trained with f = {float(theirs['f']):g}, this fit uses "
                           f"f = {float(ours.get('f')):g}: its rotational outputs start off by their ratio",
                           stacklevel=3)
@@ -236,11 +240,11 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         # the last.ckpt of an earlier training: this fit was stopped before it wrote its first checkpoint
         resume_from = None
     if resume_from is None and leader and any(ckpt_dir.glob("*.ckpt")):
-        # a fit from scratch must not leave an earlier training's best.ckpt / last.ckpt beside its own: a resume
-        # went on from (and a cascade file named) those of the earlier one
+        # a new fit must not leave an earlier training's best.ckpt / last.ckpt beside its own: a resume went on
+        # from (and a cascade file named) those of the earlier one
         kept = _keep_aside(ckpt_dir)
         why = (f"has no fit record in {record_path.parent} (trained before regnet-pl kept one?)" if resume and
-               record is None else "is trained from scratch")
+               record is None else "is trained again")
         print(f"regnet experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
               flush=True)
     run_id = None
@@ -336,9 +340,12 @@ def _representation(checkpoints: Sequence[Path], configs: Sequence[Path], overri
     configs and then the command line's overrides set (the last one wins, as in LightningCLI)."""
     trained = set()
     for path in checkpoints:
-        if path.is_file():
+        try:
             hparams = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("hyper_parameters", {})
-            trained.add(hparams.get("representation"))
+        except Exception:  # missing or unreadable: the cascade file names it, and loading it says what is wrong
+            continue
+        if isinstance(hparams, dict) and hparams.get("representation") is not None:
+            trained.add(hparams["representation"])
     if trained:
         return trained.pop() if len(trained) == 1 else None
     value = None
@@ -391,6 +398,10 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     if fine_tune_from is not None:
         if warm_start:
             raise ValueError("warm start and fine-tuning both choose each expert's start: give one of them")
+        if os.path.realpath(fine_tune_from) == os.path.realpath(out_dir):
+            # each expert would move the checkpoints it starts from aside (and replace them): keep both cascades
+            raise ValueError(f"--fine-tune-from {fine_tune_from} is the --out-dir: give the fine-tuned experts a "
+                             "folder of their own (e.g. --out-dir runs/my_rig)")
         missing = [str(p) for p in (expert_checkpoint(fine_tune_from, n) for n in chosen) if not p.is_file()]
         if missing:
             raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "

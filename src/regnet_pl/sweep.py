@@ -73,6 +73,8 @@ FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 LIVE = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
 STUDY_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"  # a sweep's name and --study-name
 ERROR_ATTR = "error"  # a trial's user attribute: it failed on an error of its own, not interrupted
+# faults of the machine rather than of the trial's values: its grid point runs again when the study is resumed
+TRANSIENT_ERRORS = (torch.OutOfMemoryError, OSError, ConnectionError, MlflowException)
 
 TOP_KEYS = ("name", "storage", "fit", "objective", "n_trials", "timeout_s", "sampler", "pruner", "space",
             "runs_dir")
@@ -423,10 +425,11 @@ def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None
 class CoverGridSampler(optuna.samplers.BaseSampler):
     """Every combination of the choice parameters (the last one varies fastest), then again, fewest first.
 
-    Unlike Optuna's GridSampler an interrupted trial (recorded as failed: Ctrl-C, SIGTERM, a worker killed)
-    does not use up its grid point: the study reruns that point when it is resumed. A trial that failed on an
-    error of its own (it diverged, its data could not be read) does: run again, it fails again, and the rest
-    of the grid would never run. Points are chosen from the trials in storage, so workers on one study share
+    Unlike Optuna's GridSampler an interrupted trial (recorded as failed: Ctrl-C, SIGTERM, a worker killed) or
+    one stopped by a fault of the machine (out of memory, a file or the tracking server out of reach) does not use
+    up its grid point: the study reruns that point when it is resumed. A trial that failed on an error of its
+    own (it diverged, its settings were refused) does: run again, it fails again, and the rest of the grid would
+    never run. Points are chosen from the trials in storage, so workers on one study share
     the grid.
     """
 
@@ -735,7 +738,8 @@ class Objective:
             raise
         except Exception as err:
             self.client.set_tag(run_id, "error", f"{type(err).__name__}: {err}"[:5000])
-            trial.set_user_attr(ERROR_ATTR, f"{type(err).__name__}: {err}"[:500])  # its grid point is used up
+            if not isinstance(err, TRANSIENT_ERRORS):  # its grid point is used up; a passing fault's is not
+                trial.set_user_attr(ERROR_ATTR, f"{type(err).__name__}: {err}"[:500])
             raise
         finally:
             self.client.set_tag(run_id, "optuna.state", state)

@@ -273,9 +273,17 @@ class RegNetCLI(LightningCLI):
         parser.add_lightning_class_args(ProgressBar, "progress_bar")
 
     def before_instantiate_classes(self) -> None:
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        # RegNet.configure_optimizers builds its Adam from model.lr, betas, eps and rgb_lr_scale: LightningCLI's own
+        # options were taken and then overridden (an SGD trained at model.lr) or ignored (a scheduler alone). They
+        # stay in the parser as null, which every saved config.yaml holds
+        given = [f"--{k}" for k in ("optimizer", "lr_scheduler") if config.get(k) is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)}: RegNet trains with its own Adam (model.lr, model.betas, "
+                             "model.eps, model.rgb_lr_scale) and no learning-rate schedule; leave them out")
         # MLflow refuses a path (its old file store) inside jsonargparse's instantiation, whose error is a
         # dozen lines about Union subtypes
-        logger = self.config[self.subcommand].get("trainer", {}).get("logger") if self.subcommand else None
+        logger = config.get("trainer", {}).get("logger") if self.subcommand else None
         for entry in logger if isinstance(logger, list) else [logger]:
             if str(getattr(entry, "class_path", "")).endswith("MLFlowLogger"):
                 uri = entry.init_args.get("tracking_uri")
@@ -469,8 +477,5 @@ def run_lightning_cli(argv: list[str], **kwargs: Any) -> RegNetCLI:
             save_config_kwargs={"overwrite": True, "save_to_log_dir": False},
             trainer_defaults=trainer_defaults(),
             seed_everything_default=0,
-            # RegNet.configure_optimizers builds its Adam (model.lr, betas, eps, rgb_lr_scale): LightningCLI's own
-            # --optimizer / --lr_scheduler were accepted and then overridden or ignored without a word
-            auto_configure_optimizers=False,
             **kwargs,
         )
