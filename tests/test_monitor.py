@@ -551,7 +551,8 @@ IMAGE, XYZ = np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3))
     (IMAGE, XYZ.astype(np.int32), r"cam/0: the points must be N×3 or N×4 floats"),
 ])
 def test_a_bad_live_frame_is_refused_naming_it(cascade_file, image, points, message):
-    live = OnlineMonitor(Cascade.from_yaml(cascade_file), np.eye(4), K=np.diag([700.0, 700.0, 1.0]))
+    K = np.array([[700.0, 0.0, 620.5], [0.0, 700.0, 187.0], [0.0, 0.0, 1.0]])
+    live = OnlineMonitor(Cascade.from_yaml(cascade_file), np.eye(4), K=K)
     with pytest.raises(DataError, match=message):
         live.push(image, points, "cam/0")
     assert live.position == 0
