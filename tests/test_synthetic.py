@@ -150,13 +150,16 @@ def test_oxts_follow_the_trajectory(kitti_out):
     dt = np.diff([t.timestamp() for t in data.timestamps])
     np.testing.assert_allclose(dt, 0.1, atol=1e-6)
     folder = kitti_out / DATE / f"{DATE}_drive_0001_sync"
+    oxts_stamps = (folder / "oxts" / "timestamps.txt").read_text()
     for name in (
         "image_02/timestamps.txt",
         "velodyne_points/timestamps.txt",
         "velodyne_points/timestamps_start.txt",
         "velodyne_points/timestamps_end.txt",
     ):
-        assert len((folder / name).read_text().splitlines()) == FRAMES
+        # regression: KITTI's offsets (camera +0.35 ms, a 100 ms sweep) were written for data rendered at one
+        # instant, so a deskewing by them moved the points of a moving car by up to 0.56 m
+        assert (folder / name).read_text() == oxts_stamps and len(oxts_stamps.splitlines()) == FRAMES
 
 
 def test_random_rig_gives_each_drive_its_date_and_rig(random_out):

@@ -134,12 +134,14 @@ def _write_timestamps(folder: Path, date: str, spec: DriveSpec) -> None:
             oxts.format_timestamp(date, start, k * period + offset_ns) + "\n" for k in range(spec.frames)
         ).encode()
 
-    # The camera is triggered when the spinning LiDAR faces forward, mid-sweep.
-    atomic_write(folder / "oxts" / "timestamps.txt", lines(0))
-    atomic_write(folder / "image_02" / "timestamps.txt", lines(350_000))
-    atomic_write(folder / "velodyne_points" / "timestamps.txt", lines(-500_000))
-    atomic_write(folder / "velodyne_points" / "timestamps_start.txt", lines(-50_500_000))
-    atomic_write(folder / "velodyne_points" / "timestamps_end.txt", lines(49_500_000))
+    # Every sensor is rendered at the OXTS instant and a sweep is instantaneous (no motion distortion): the files
+    # say so (KITTI's camera lags its LiDAR by ~0.85 ms and a sweep lasts 100 ms; stamps that claimed that let a
+    # deskewing move the points of a car at 11 m/s by up to 0.56 m)
+    every = lines(0)
+    atomic_write(folder / "oxts" / "timestamps.txt", every)
+    atomic_write(folder / "image_02" / "timestamps.txt", every)
+    for name in ("timestamps.txt", "timestamps_start.txt", "timestamps_end.txt"):
+        atomic_write(folder / "velodyne_points" / name, every)
     atomic_write(folder / "oxts" / "dataformat.txt", oxts.DATAFORMAT.encode())
 
 
