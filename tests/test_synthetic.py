@@ -781,6 +781,29 @@ class _Stop(Exception):
     pass
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_drive_is_finished_as_soon_as_its_frames_are_written_regression(kitti_out, tmp_path, workers):
+    """An interrupted run left a fully rendered drive "complete": false, without timestamps, until every drive was
+    done: readers refused it."""
+    out = tmp_path / "w"
+    written = []
+
+    def stop_in_the_second_drive() -> None:
+        written.append(1)
+        if len(written) == FRAMES + 1:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        generate(out, drives=2, frames=FRAMES, seed=0, progress=False, on_frame=stop_in_the_second_drive,
+                 workers=workers)
+    # with two workers either drive may be the one written first
+    complete = [n for n in ("0001", "0002")
+                if json.loads((out / DATE / f"{DATE}_drive_{n}_sync" / MANIFEST).read_text())["complete"]]
+    assert len(complete) == 1 and len(pykitti.raw(str(out), DATE, complete[0]).timestamps) == FRAMES
+    generate(out, drives=2, frames=FRAMES, seed=0, progress=False, workers=workers)
+    assert _tree_digest(out) == _tree_digest(kitti_out)  # resumed to the same bytes
+
+
 def test_an_interrupted_run_leaves_no_whole_looking_drive_and_resumes(kitti_out, tmp_path):
     out = tmp_path / "interrupted"
     written = []

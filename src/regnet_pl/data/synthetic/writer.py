@@ -355,29 +355,37 @@ def generate(
                 if on_frame is not None:
                     on_frame()
 
+        # each drive is finished (timestamps, manifest) as soon as its frames are written: an interrupted run keeps
+        # the drives it completed readable, not only resumable
         if workers == 1:
-            for spec, _, folder, todo, _ in plan:
-                drive = Drive(spec)
+            for spec, d, folder, todo, complete in plan:
+                drive = Drive(spec) if todo else None
                 for k in todo:
                     write_frame(drive, folder, k)
                     done(1)
+                if not complete:
+                    _finish(folder, spec, d)
         else:
             _parallel(plan, workers, done)
-    for spec, d, folder, _, complete in plan:
-        if not complete:
-            _finish(folder, spec, d)
     return [folder for _, _, folder, _, _ in plan]
 
 
 def _parallel(plan: Iterable, workers: int, done: Callable[[int], None]) -> None:
-    tasks = [
-        (spec, str(folder), todo[i : i + _CHUNK_FRAMES])
-        for spec, _, folder, todo, _ in plan
-        for i in range(0, len(todo), _CHUNK_FRAMES)
-    ]
+    tasks, left, drives = [], {}, {}
+    for spec, d, folder, todo, complete in plan:
+        chunks = [todo[i : i + _CHUNK_FRAMES] for i in range(0, len(todo), _CHUNK_FRAMES)]
+        tasks += [(spec, str(folder), chunk) for chunk in chunks]
+        left[str(folder)], drives[str(folder)] = len(chunks), (spec, d, folder)
+        if not chunks and not complete:  # its frames were all written by an interrupted run
+            _finish(folder, spec, d)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        pending = {pool.submit(_render_chunk, *task) for task in tasks}
+        pending = {pool.submit(_render_chunk, *task): task[1] for task in tasks}
         while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for f in finished:
                 done(f.result())
+                folder = pending.pop(f)
+                left[folder] -= 1
+                if left[folder] == 0:  # the drive's last chunk
+                    spec, d, path = drives[folder]
+                    _finish(path, spec, d)
