@@ -879,6 +879,8 @@ def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
         ({"lidar": "vlp16"}, "lidar"),
         ({"traffic": "jam"}, "traffic"),
         ({"lidar": 5}, "lidar"),
+        # regression: an OverflowError traceback (each random-rig drive takes the next day)
+        ({"date": "9999_12_31", "rig": "random", "drives": 2}, "date: 9999_12_31 leaves no room for 2 days"),
     ],
 )
 def test_bad_arguments_name_the_key(tmp_path, kwargs, key):
@@ -994,6 +996,10 @@ def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
          r"width\) image that its image_size states: is the size given as width x height\?"),
         ("kitty", "rig: expected one of kitti, random or an own rig's calib.yaml, got 'kitty'"),
         (str(tmp_path), r"got '.*' \(the own-rig folder\? pass .*calib\.yaml\)"),
+        # regression: written to the calib files, but the renderer's rays ignored it (10 px off at the image edge)
+        (_write_calib(tmp_path / "skew.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)),
+                      K=np.array([[1000.0, 30.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]])),
+         r"skew\.yaml: K has a skew of 30 px \(K\[0\]\[1\]\); the synthetic camera renders without skew"),
     )
     _write_calib(tmp_path / "calib.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)))
     for rig, message in cases:

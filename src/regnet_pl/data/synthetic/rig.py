@@ -260,6 +260,10 @@ def file_rig(path: Path | str, lidar_height_m: float | None = None) -> Rig:
     calibration = read_rig_calib(path)
     # what regnet check and the loaders refuse in the drive afterwards (a size given as width x height)
     check_principal_point(calibration.K, calibration.image_size, str(path), "its image_size")
+    if calibration.K[0, 1] != 0:
+        # the renderer's rays take fx, fy, cx, cy: the written K would disagree with the images by skew·y/fy px
+        raise DataError(f"{path}: K has a skew of {calibration.K[0, 1]:g} px (K[0][1]); the synthetic camera renders "
+                        "without skew: give K with 0 there (OpenCV and ROS calibrations have none)")
     T_imu_velo = np.linalg.inv(kitti_rig().T_velo_imu)
     if lidar_height_m is not None:
         check_lidar_height(lidar_height_m)

@@ -97,6 +97,9 @@ def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: in
         ok = False
     if not ok:
         raise ValueError(f"date: expected a date as YYYY_MM_DD (like 2011_09_26), got {date!r}")
+    if rig == "random" and dt.datetime.strptime(date, "%Y_%m_%d") > dt.datetime.max - dt.timedelta(days=drives):
+        # each random-rig drive is a day of its own, after the last one a calendar holds
+        raise ValueError(f"date: {date} leaves no room for {drives} days of random-rig drives; give an earlier one")
 
 
 def _frame_files(folder: Path, k: int) -> tuple[Path, Path, Path]:
