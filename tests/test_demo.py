@@ -651,3 +651,16 @@ def test_fine_tuning_into_the_folder_it_starts_from_is_refused_regression(tmp_pa
                               fine_tune_from=tmp_path / "runs" / ".." / "runs" / "experts",
                               tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert not (tmp_path / "mlflow.db").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--steps-scale", "inf"], "--steps-scale must be a number > 0, got inf"),  # an OverflowError after the drives
+    # regression: -1 was refused after the five experts had trained, 0 silently took the settings' passes
+    (["--passes", "-1"], "--passes must be between 1 and the 100 rows of"),
+    (["--passes", "0"], "--passes must be between 1 and the 100 rows of"),
+])
+def test_bad_demo_arguments_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(REPO)  # the settings' relative paths
+    monkeypatch.setattr("regnet_pl.demo.run_demo", lambda *a, **k: pytest.fail("the demo ran"))
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import math
 import os
 import sys
 import time
@@ -25,6 +26,7 @@ import torch
 
 from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.datamodule import CalibrationDataModule
+from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
@@ -262,7 +264,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
         cascade = Cascade.from_yaml(cascade_file)
         filter_method = ev.get("filter", "median")
         results = evaluate(cascade, cascade_file, [str(data_dir / d) for d in ev["data"]],
-                           Path(ev["perturbations"]), passes=passes or ev.get("passes"),
+                           Path(ev["perturbations"]), passes=ev.get("passes") if passes is None else passes,
                            filter_method=None if filter_method == "none" else filter_method,
                            batch_size=ev.get("batch_size", 16), out=out_dir / "results.json",
                            tracking_uri=uri, experiment=exp_name, run_name="evaluate offline",
@@ -317,12 +319,18 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if not args.steps_scale > 0:
-        print("regnet demo: error: --steps-scale must be > 0", file=sys.stderr)
+    if not 0 < args.steps_scale < math.inf:
+        print(f"regnet demo: error: --steps-scale must be a number > 0, got {args.steps_scale}", file=sys.stderr)
         return 2
     try:
-        return run_demo(load_settings(args.config), args.steps_scale, args.passes, args.tracking_uri,
-                        args.experiment, args.strict, args.resume)
+        settings = load_settings(args.config)
+        if args.passes is not None:  # now, not after the experts have trained for a quarter of an hour
+            rows = len(read_perturbations(settings["evaluate"]["perturbations"]))
+            if not 1 <= args.passes <= rows:
+                raise ValueError(f"--passes must be between 1 and the {rows} rows of "
+                                 f"{settings['evaluate']['perturbations']}, got {args.passes}")
+        return run_demo(settings, args.steps_scale, args.passes, args.tracking_uri, args.experiment, args.strict,
+                        args.resume)
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
         print(f"regnet demo: error: {err}", file=sys.stderr)
         return 2
