@@ -63,7 +63,7 @@ def _parser() -> argparse.ArgumentParser:
         "--traffic",
         choices=TRAFFIC,
         help="light: cars only, 18-90 m apart (default); heavy: denser, 30 %% of the vehicles lorries and buses "
-        "(parked lorries too) and always one 7-23 m ahead, so that the LiDAR's rings meet tall sides close by",
+        "(parked lorries too) and always one 8-28 m ahead, so that the LiDAR's rings meet tall sides close by",
     )
     p.add_argument(
         "--lidar-height",

@@ -412,8 +412,8 @@ def build_scene(rng: np.random.Generator, duration_s: float, traffic: str = "lig
 
     ``traffic``: "light", cars only, 18-90 m apart (centre to centre) in each lane, half the streets with a car
     16-40 m ahead; "heavy", 30 % of the vehicles lorries or buses (parked lorries too, not under trees),
-    at least 2 m apart, and always one whose rear stays 7-23 m ahead. "light" draws exactly what it drew before
-    "heavy" existed, so its drives stay byte for byte the same."""
+    at least 2 m apart, and always one whose rear stays 8-28 m ahead (its speed swings). "light" draws exactly what
+    it drew before "heavy" existed, so its drives stay byte for byte the same."""
     if traffic not in TRAFFIC:
         raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
     heavy = traffic == "heavy"
