@@ -366,6 +366,28 @@ def test_a_fit_stopped_by_sigterm_exits_143_and_ctrl_c_in_a_tool_130_regression(
     assert capsys.readouterr().err == "regnet pair: interrupted\n"
 
 
+def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """Lightning ends a fit it interrupts with SystemExit(1): `regnet fit`, `experts`, `demo` and `pretrain-rgb`
+    stopped by Ctrl-C exited 1, while README promises 130 (found by a docs walkthrough)."""
+    import signal
+
+    def ctrl_c(self, outputs, batch, batch_idx):
+        os.kill(os.getpid(), signal.SIGINT)  # what a terminal sends, through the signal handler
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(RegNet, "on_train_batch_end", ctrl_c)
+    try:
+        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.logger=false")]) == 130
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning ignores further ones after the first
+    assert capsys.readouterr().err.endswith("regnet fit: interrupted\n")
+    # a SystemExit(1) of its own (no Ctrl-C) stays 1
+    monkeypatch.setattr("regnet_pl.training.run_lightning_cli", lambda argv: sys.exit(1))
+    with pytest.raises(SystemExit) as exit_:
+        main(["fit"])
+    assert exit_.value.code == 1
+
+
 def test_unknown_command():
     assert main(["frobnicate"]) == 2
 
