@@ -19,15 +19,17 @@ REPO = Path(__file__).resolve().parents[1]
 
 def kitti_sample_root(arg: str | None = None) -> Path | None:
     """The KITTI raw sample root (holding ``2011_09_26/``): ``arg``, else $REGNET_KITTI_SAMPLE, else
-    ../shared/data/kitti_raw_sample; None when none of them holds it."""
-    candidates = [Path(arg)] if arg else []
-    if os.environ.get("REGNET_KITTI_SAMPLE"):
-        candidates.append(Path(os.environ["REGNET_KITTI_SAMPLE"]))
-    candidates.append(REPO.parent / "shared" / "data" / "kitti_raw_sample")
-    for c in candidates:
-        if (c / "2011_09_26" / "calib_cam_to_cam.txt").is_file():
-            return c
-    return None
+    ../shared/data/kitti_raw_sample; None when the default holds none. A location given (``arg`` or the
+    variable) that holds none stops the bench, naming it: another sample was measured without a word."""
+    given = [(arg, "--root"), (os.environ.get("REGNET_KITTI_SAMPLE"), "$REGNET_KITTI_SAMPLE")]
+    for path, where in given:
+        if path:
+            if not (Path(path) / "2011_09_26" / "calib_cam_to_cam.txt").is_file():
+                sys.exit(f"{Path(sys.argv[0]).stem}: {where} {path} holds no KITTI raw sample (expected "
+                         f"{Path(path) / '2011_09_26' / 'calib_cam_to_cam.txt'})")
+            return Path(path)
+    default = REPO.parent / "shared" / "data" / "kitti_raw_sample"
+    return default if (default / "2011_09_26" / "calib_cam_to_cam.txt").is_file() else None
 
 
 def kitti_sample_drive(arg: str | None = None) -> Path | None:

@@ -38,3 +38,13 @@ def test_help_does_not_rewrite_the_summary_regression(load_bench, tmp_path, monk
         summary.main(["--help"])
     assert exit_.value.code == 0 and "SUMMARY.md" in capsys.readouterr().out
     assert (tmp_path / "SUMMARY.md").read_text() == "kept"
+
+
+def test_a_kitti_sample_location_that_holds_none_stops_the_bench_regression(load_bench, tmp_path, monkeypatch):
+    """A wrong $REGNET_KITTI_SAMPLE was passed over for ../shared/data without a word (found by a docs walkthrough)."""
+    common = load_bench("common")
+    monkeypatch.setenv("REGNET_KITTI_SAMPLE", str(tmp_path / "nope"))
+    with pytest.raises(SystemExit, match=r"\$REGNET_KITTI_SAMPLE .*nope holds no KITTI raw sample"):
+        common.kitti_sample_root()
+    with pytest.raises(SystemExit, match=r"--root .*elsewhere holds no KITTI raw sample"):
+        common.kitti_sample_root(str(tmp_path / "elsewhere"))

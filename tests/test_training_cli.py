@@ -388,6 +388,18 @@ def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_p
     assert exit_.value.code == 1
 
 
+def test_output_into_a_closed_pipe_ends_quietly_regression(monkeypatch, capsys):
+    """`regnet check DIR | head -5` ended in a BrokenPipeError traceback."""
+    from regnet_pl.data import rig
+
+    def broken(argv):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(rig, "main", broken)
+    assert main(["check", "somewhere"]) == 141  # 128 + SIGPIPE, what the shell reports for it
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_unknown_command():
     assert main(["frobnicate"]) == 2
 

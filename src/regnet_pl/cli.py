@@ -124,6 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     replaced = _Interrupts.install()
     try:
         return _main(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:
+        # `regnet check DIR | head`: the reader left; the shell's code for it, not a traceback (and none at exit,
+        # when Python flushes stdout into the closed pipe)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):  # stdout is no file (captured)
+            pass
+        return 141
     finally:
         warnings.formatwarning = previous
         if replaced is not None and signal.getsignal(signal.SIGINT) is _Interrupts.handler:
