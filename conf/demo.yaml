@@ -13,8 +13,8 @@
 # (half the range) in the 5300 steps, with this file (13.7 min) and with conf/demo_bn.yaml (15.4 min).
 # Rotation and z did improve (filtered, drive 0004, per axis: 0.91° / 57 cm against 1.19° / 63 cm here; 1.03° /
 # 37 cm, z 1.9 cm, against 1.70° / 40 cm, z 8.7 cm, with BatchNorm; all before K followed the rounded resize,
-# after which this file ended at 1.47° / 61 cm; with each draw seeded by (seed, epoch, frame) it ends at
-# 1.10° / 59 cm). x/y need the accuracy bench's 42.5k steps.
+# after which this file ended at 1.47° / 61 cm; with each draw seeded by (seed, epoch, frame) at 1.10° / 59 cm,
+# and in the latest run at 1.02° / 66 cm: README "Two commands"). x/y need the accuracy bench's 42.5k steps.
 synthetic:
   out: data/synthetic
   drives: 4
