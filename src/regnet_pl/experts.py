@@ -236,7 +236,9 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         return best
     last = ckpt_dir / "last.ckpt"
     resume_from = last if record is not None and last.is_file() else None
-    if resume_from is not None and _checkpoint_run(last) not in (None, record.get("run_id")):
+    # the MLflow runs of this training (a resume into a store without its run opens another)
+    runs = [*(record or {}).get("earlier_runs", []), (record or {}).get("run_id")]
+    if resume_from is not None and _checkpoint_run(last) not in (None, *runs):
         # the last.ckpt of an earlier training: this fit was stopped before it wrote its first checkpoint
         resume_from = None
     if resume_from is None and leader and any(ckpt_dir.glob("*.ckpt")):
@@ -252,7 +254,9 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         tags = {"regnet.expert": name, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {}),
                 **({"regnet.init_from": str(init_from)} if init_from is not None else {})}
         run_id = _expert_run(client, experiment, name, tags, record.get("run_id") if resume_from else None)
-        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": False}, indent=1))
+        earlier = [r for r in runs if r and r != run_id] if resume_from else []
+        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": False,
+                                                   **({"earlier_runs": earlier} if earlier else {})}, indent=1))
     logger = {"class_path": "lightning.pytorch.loggers.MLFlowLogger",
               "init_args": {"experiment_name": experiment, "tracking_uri": tracking_uri, "run_name": name,
                             "run_id": run_id, "log_model": False}}
