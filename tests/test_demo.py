@@ -664,3 +664,34 @@ def test_bad_demo_arguments_are_refused_before_anything_runs(tmp_path, monkeypat
     monkeypatch.setattr("regnet_pl.demo.run_demo", lambda *a, **k: pytest.fail("the demo ran"))
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_demo_stopped_by_ctrl_c_during_training_says_how_to_resume_regression(monkeypatch, capsys):
+    """Lightning ends a fit it interrupts with SystemExit(1), which passed the demo's KeyboardInterrupt handler:
+    a Ctrl-C'd demo exited 130 without its `--resume` hint (it came only for a Ctrl-C outside training)."""
+    import os
+    import signal
+    import sys
+
+    from regnet_pl.cli import main as regnet
+
+    def stopped_fit(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # what a terminal sends, through the handler regnet installs
+            pytest.fail("no KeyboardInterrupt")
+        except KeyboardInterrupt:
+            sys.exit(1)  # what Lightning's trainer does with it
+
+    monkeypatch.chdir(REPO)
+    monkeypatch.setattr("regnet_pl.demo.run_demo", stopped_fit)
+    assert regnet(["demo"]) == 130
+    assert "the same command with --resume (make demo DEMO_ARGS=--resume)" in capsys.readouterr().err
+
+    def own_exit(*args, **kwargs):
+        sys.exit(1)  # no Ctrl-C: not an interruption, and no hint
+
+    monkeypatch.setattr("regnet_pl.demo.run_demo", own_exit)
+    with pytest.raises(SystemExit) as exit_:
+        regnet(["demo"])
+    assert exit_.value.code == 1
+    assert "--resume" not in capsys.readouterr().err

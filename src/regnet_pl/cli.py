@@ -12,8 +12,9 @@ import importlib.metadata
 import os
 import signal
 import sys
-import threading
 import warnings
+
+from regnet_pl.interrupts import Interrupts, interrupted
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -94,34 +95,9 @@ def _formatwarning(message: Warning | str, category: type[Warning], filename: st
     return _python_formatwarning(message, category, filename, lineno, line)
 
 
-class _Interrupts:
-    """Notes a Ctrl-C before Python turns it into KeyboardInterrupt: Lightning ends a fit it interrupts with
-    SystemExit(1), which would otherwise exit 1 (not 130) from every command that trains."""
-
-    seen = False
-
-    @classmethod
-    def handler(cls, signum: int, frame: object) -> None:
-        cls.seen = True
-        signal.default_int_handler(signum, frame)
-
-    @classmethod
-    def install(cls) -> object | None:
-        """Put the handler in place of Python's default one (never in place of a program's own); → what it replaced,
-        to put back, or None."""
-        cls.seen = False
-        if threading.current_thread() is not threading.main_thread():
-            return None
-        current = signal.getsignal(signal.SIGINT)
-        if current is not signal.default_int_handler:
-            return None
-        signal.signal(signal.SIGINT, cls.handler)
-        return current
-
-
 def main(argv: list[str] | None = None) -> int:
     previous, warnings.formatwarning = warnings.formatwarning, _formatwarning
-    replaced = _Interrupts.install()
+    replaced = Interrupts.install()
     try:
         return _main(list(sys.argv[1:] if argv is None else argv))
     except BrokenPipeError:
@@ -134,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         return 141
     finally:
         warnings.formatwarning = previous
-        if replaced is not None and signal.getsignal(signal.SIGINT) is _Interrupts.handler:
+        if replaced is not None and signal.getsignal(signal.SIGINT) is Interrupts.handler:
             signal.signal(signal.SIGINT, replaced)
 
 
@@ -165,7 +141,7 @@ def _main(argv: list[str]) -> int:
         if exceptions is not None and isinstance(exit_, exceptions.SIGTERMException):
             print(f"regnet {command}: stopped by SIGTERM", file=sys.stderr)
             return 143
-        if _Interrupts.seen and exit_.code == 1:  # Lightning's answer to a Ctrl-C during a fit
+        if interrupted(exit_):
             print(f"regnet {command}: interrupted", file=sys.stderr)
             return 130
         raise

@@ -30,6 +30,7 @@ from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
 from regnet_pl.filtering import METHODS
+from regnet_pl.interrupts import interrupted
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
@@ -334,7 +335,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
         print(f"regnet demo: error: {err}", file=sys.stderr)
         return 2
+    except SystemExit as exit_:
+        if not interrupted(exit_):
+            raise
+        return _interrupted()
     except KeyboardInterrupt:
-        print("regnet demo: interrupted; the same command with --resume (make demo DEMO_ARGS=--resume) goes on "
-              "where it stopped", file=sys.stderr)
-        return 130
+        return _interrupted()
+
+
+def _interrupted() -> int:
+    print("regnet demo: interrupted; the same command with --resume (make demo DEMO_ARGS=--resume) goes on "
+          "where it stopped", file=sys.stderr)
+    return 130
