@@ -356,12 +356,16 @@ def _wide_perturbations(work: Path) -> str:
     return str(path)
 
 
-def test_failed_trial_is_recorded_as_failed(work):
+def test_failed_trial_is_recorded_as_failed(work, capsys):
     # the grid runs the seed's own draws (also the preflight's point), then draws beyond the expert's range
     wide = _wide_perturbations(work)
     sweep = smoke_sweep(work / "fail.yaml", work / "data", n_trials=3, sampler={"type": "grid"},
                         pruner={"type": "none"}, space={"data.val_perturbations": {"choice": [None, wide]}})
-    assert run_sweep(work, sweep, "fail") == 0
+    # regression: it exited 0, so `regnet sweep && ...` went on with a comparison short of a grid point
+    assert run_sweep(work, sweep, "fail") == 1
+    err = capsys.readouterr().err
+    assert "1 trial(s) failed on errors of their own" in err
+    assert f"trial 1 {{'data.val_perturbations': '{wide}'}}: DataError:" in err
     study = load(work, "fail")
     assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
     # regression: the failed point was drawn again and again (it had the fewest trials), so the rest of the grid
@@ -372,6 +376,8 @@ def test_failed_trial_is_recorded_as_failed(work):
     failed = [c for c in children if c.data.tags["optuna.state"] == "FAIL"]
     assert len(failed) == 1 and failed[0].info.status == "FAILED"
     assert "exceed the expert's range" in failed[0].data.tags["error"]
+    parent, _ = runs(work, "fail")
+    assert parent.info.status == "FINISHED"  # the study ran to its end
 
 
 def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys, monkeypatch):

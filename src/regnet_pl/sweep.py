@@ -949,6 +949,17 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
     return notes
 
 
+def failed_on_errors(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    """The trials that failed on an error of their own (their grid points are used up), said on stderr."""
+    failed = [t for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)) if ERROR_ATTR in t.user_attrs]
+    if failed:
+        print(f"regnet sweep: {len(failed)} trial(s) failed on errors of their own; a resumed study does not run "
+              "them again (tracebacks above, each run's error in its MLflow tag `error`):", file=sys.stderr)
+        for t in failed:
+            print(f"  trial {t.number} {t.params}: {t.user_attrs[ERROR_ATTR]}", file=sys.stderr)
+    return failed
+
+
 def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> Counter:
     """Trial counts, the best trial and the artifacts on the parent run; a summary on stderr. → the trial
     counts by state (``complete``, ``pruned``, ``fail``, ...)."""
@@ -1157,9 +1168,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
             counts = summarize(study, sweep, client, parent_id)
+            own_errors = failed_on_errors(study)
             if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
                 # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
                 status, code = "FAILED", 1
+            elif code == 0 and own_errors:
+                # the study is done but incomplete: those points stay used up, and `sweep && evaluate` must not
+                # go on as if the comparison held every one of them
+                code = 1
         except BaseException:
             status = "FAILED"
             raise
