@@ -595,3 +595,28 @@ def test_the_cli_lists_bag_and_its_usage(capsys) -> None:
         regnet_main(["bag", "--help"])
     usage = capsys.readouterr().out
     assert "--image-topic" in usage and "--T-cam-velo" in usage
+
+
+def test_max_frames_reads_only_the_start_of_a_long_bag_and_keeps_the_same_frames(tmp_path, monkeypatch) -> None:
+    """`--max-frames 2` of a long bag read the whole bag once to pair its stamps (pass 1) before writing two
+    frames; it now stops once the first frames are settled, and keeps the frames a full read keeps."""
+    drive = _drive(images=90, scans=30)  # 3 s at 10 Hz
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    full = rosbag.convert_bag([bag], tmp_path / "full", every=2)
+    read = []
+    messages = rosbag._messages
+
+    def counted(reader, connections, where):
+        for item in messages(reader, connections, where):
+            read.append(item[0].topic)
+            yield item
+
+    monkeypatch.setattr(rosbag, "_messages", counted)
+    short = rosbag.convert_bag([bag], tmp_path / "short", every=2, max_frames=2)
+    assert [(i.name, p.name) for i, p, _ in short.frames] == [(i.name, p.name) for i, p, _ in full.frames[:2]]
+    assert short.read_s is not None and short.read_s < 0.5 * short.bag_s
+    assert read.count("/velodyne_points") < 30  # pass 1 stopped early (pass 2 reads up to the second frame)
+    assert full.read_s is None  # no --max-frames: the whole bag
+    # enough pairs only at the end: the whole bag, and the same frames
+    whole = rosbag.convert_bag([bag], tmp_path / "whole", max_frames=30)
+    assert whole.read_s is None and len(whole.frames) == 30

@@ -19,6 +19,7 @@ import warnings
 from collections.abc import Sequence
 from decimal import Decimal
 from pathlib import Path
+from typing import Any
 
 from regnet_pl.data.files import IMAGE_SUFFIXES, POINT_SUFFIXES, atomic_write_text, list_by_stem
 from regnet_pl.data.frame import DataError
@@ -110,13 +111,29 @@ def pair_by_time(folder: Path, max_offset_s: float, stamp_format: str = "seconds
             hint = "are --stamps and --point-stamps right, or do the two clocks differ?"
         raise DataError(f"{folder}: no scan has an image within {max_offset_s:g} s (the nearest pair is "
                         f"{float(closest):.3f} s apart): {hint}")
-    pairs: dict[int, int] = {}  # scan's place -> image's
+    pairs = _nearest_first(candidates)
+    return [(images[k][1], scans[place][1], float(times[k] - scans[place][0])) for place, k in sorted(pairs.items())]
+
+
+def _nearest_first(candidates: list[tuple[Any, int, int]]) -> dict[int, int]:
+    """Scan's place → image's from (|offset|, scan place, image place) candidates, nearest first, one pair each."""
+    pairs: dict[int, int] = {}
     taken: set[int] = set()
     for _, place, k in sorted(candidates):
         if place not in pairs and k not in taken:
             pairs[place] = k
             taken.add(k)
-    return [(images[k][1], scans[place][1], float(times[k] - scans[place][0])) for place, k in sorted(pairs.items())]
+    return pairs
+
+
+def pair_stamps(image_times: Sequence[int], scan_times: Sequence[int], limit: int) -> dict[int, int]:
+    """:func:`pair_by_time`'s pairs of sorted integer stamps (e.g. ns) at most ``limit`` apart: scan's place →
+    image's."""
+    candidates = []
+    for place, t in enumerate(scan_times):
+        lo, hi = bisect.bisect_left(image_times, t - limit), bisect.bisect_right(image_times, t + limit)
+        candidates += [(abs(image_times[k] - t), place, k) for k in range(lo, hi)]
+    return _nearest_first(candidates)
 
 
 def write_frames_csv(path: Path, frames: Sequence[tuple[Path, Path, float]]) -> Path:

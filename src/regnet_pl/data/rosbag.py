@@ -41,7 +41,7 @@ from tqdm import tqdm
 from regnet_pl.data.distortion import MODELS, Distortion
 from regnet_pl.data.files import check_intrinsics, check_not_input, check_output_path, check_rigid, load_yaml
 from regnet_pl.data.frame import DataError
-from regnet_pl.data.pairing import FRAMES_CSV, pair_by_time, write_frames_csv
+from regnet_pl.data.pairing import FRAMES_CSV, pair_by_time, pair_stamps, write_frames_csv
 from regnet_pl.data.pcd import REFLECTANCE_FIELDS
 from regnet_pl.data.rig import RIG_CALIB, write_rig_calib
 
@@ -399,6 +399,8 @@ class BagConversion:
     scans: int
     paired: int
     thinned: int = 0  # paired frames left out by --every / --max-frames
+    read_s: float | None = None  # how much of the bag pass 1 read (s), where --max-frames stopped it early
+    bag_s: float = 0.0  # the bag's length (s)
     repeated: int = 0  # messages whose stamp an earlier one of the topic has
     empty: int = 0  # clouds of no point
     notes: list[str] = field(default_factory=list)
@@ -474,12 +476,18 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         image_type = topics[image_topic].msgtype
         tf_topics = [t for t in TF_TOPICS if t in topics and topics[t].msgtype == TF_TYPE]
         seen = {image_topic: _Topic(image_topic), points_topic: _Topic(points_topic)}
+        images, scans = seen[image_topic], seen[points_topic]
+        limit = Decimal(repr(max_offset)) * 10**9
+        # --max-frames: pass 1 stops once the bag's first frames are settled (a 1 h bag for 50 frames is read
+        # for a few seconds); pairs are looked for again whenever the stamps have grown by a tenth
+        need = None if max_frames is None else (max_frames - 1) * every + 1
+        next_check, read_until = need, None
         info, edges = None, {t: {} for t in tf_topics}
         wanted = [c for t in (image_topic, points_topic, info_topic, *tf_topics) for c in topics[t].connections]
         total = sum(topics[t].msgcount for t in (image_topic, points_topic, info_topic, *tf_topics))
         # pass 1: stamps, frames, calibration and transforms; the first image and cloud decoded (their faults now)
-        for connection, _, msg in tqdm(_messages(reader, wanted, where), total=total, unit="msg",
-                                       desc="reading stamps", disable=not progress):
+        for connection, bag_ns, msg in tqdm(_messages(reader, wanted, where), total=total, unit="msg",
+                                            desc="reading stamps", disable=not progress):
             topic = connection.topic
             if topic in tf_topics:
                 for tf in msg.transforms:
@@ -506,7 +514,11 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
             if record.first is None:
                 record.first = decode_image(msg, image_type, topic) if topic == image_topic \
                     else cloud_points(msg, topic)
-        images, scans = seen[image_topic], seen[points_topic]
+            if need is not None and info is not None and min(len(images.stamps), len(scans.stamps)) >= next_check:
+                if _settled_pairs(images.stamps, scans.stamps, limit) >= need:
+                    read_until = bag_ns
+                    break
+                next_check = int(1.1 * min(len(images.stamps), len(scans.stamps))) + 1
         for record, kind in ((images, "image"), (scans, "scan")):
             if not record.stamps:
                 raise DataError(f"{where}: {record.name} holds no {kind} with points" if kind == "scan" else
@@ -538,7 +550,7 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         else:
             T, T_from = _bag_transform(edges, images.frame_ids, scans.frame_ids, image_topic, points_topic, where,
                                        notes)
-        frames = _pair(tmp, images.stamps, scans.stamps, max_offset, image_topic, points_topic, where)
+        frames = _pair(tmp, images.stamps, scans.stamps, limit, max_offset, image_topic, points_topic, where)
         kept = frames[::every][:max_frames]
         write = {image_topic: {p.stem for p, _, _ in kept}, points_topic: {p.stem for _, p, _ in kept}}
         for path in {*tmp.glob("images/*"), *tmp.glob("points/*")} - {p for f in kept for p in f[:2]}:
@@ -564,6 +576,8 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         if any(write.values()):
             raise DataError(f"{where}: reading the bag again found {todo - sum(map(len, write.values()))} of the "
                             f"{todo} paired messages: did the bag change while it was read?")
+        read_s = None if read_until is None else (read_until - reader.start_time) / 1e9
+        bag_s = reader.duration / 1e9
         write_frames_csv(tmp / FRAMES_CSV, kept)
         write_rig_calib(tmp / RIG_CALIB, K, T, image_size, distortion)
         if out.exists():
@@ -574,6 +588,7 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         frames=[(out / "images" / i.name, out / "points" / p.name, o) for i, p, o in kept], image_size=image_size,
         distortion=distortion, calibration_from=calibration_from, T_from=T_from, images=len(images.stamps),
         scans=len(scans.stamps), paired=len(frames), thinned=len(frames) - len(kept),
+        read_s=read_s, bag_s=bag_s,
         repeated=images.repeated + scans.repeated, empty=scans.empty, notes=notes)
 
 
@@ -619,10 +634,18 @@ def _bag_transform(edges: dict[str, dict], image_frames: set[str], scan_frames: 
                     f"camera's {camera!r} ({image_topic}) in /tf_static or /tf ({known}); {T_OPTION_HINT}")
 
 
-def _pair(tmp: Path, image_stamps: set[int], scan_stamps: set[int], max_offset: float, image_topic: str,
-          points_topic: str, where: str) -> list[tuple[Path, Path, float]]:
+def _settled_pairs(image_stamps: set[int], scan_stamps: set[int], limit: Decimal) -> int:
+    """How many of the first pairs (in scan order) of the stamps read so far no later message can change: those
+    whose scan is older than both topics' newest stamps by ``limit`` (ns) and a second (a message is written some
+    time after its header stamp; LiDAR drivers stamp a sweep's start)."""
+    images, scans = sorted(image_stamps), sorted(scan_stamps)
+    cut = min(images[-1], scans[-1]) - limit - 10**9
+    return sum(1 for place in pair_stamps(images, scans, limit) if scans[place] <= cut)
+
+
+def _pair(tmp: Path, image_stamps: set[int], scan_stamps: set[int], limit: Decimal, max_offset: float,
+          image_topic: str, points_topic: str, where: str) -> list[tuple[Path, Path, float]]:
     """``regnet pair``'s pairs of the stamps, from empty files of their names (written over by the frames)."""
-    limit = Decimal(repr(max_offset)) * 10**9
     times = np.array(sorted(image_stamps), dtype=np.int64)
     nearest = None
     for t in scan_stamps:
@@ -706,6 +729,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         result.notes.append(f"the median offset is over half of --max-offset: is the LiDAR stamped at the start of "
                             f"its sweep? Pairs near ±{1000 * args.max_offset:g} ms may be a sweep apart; look at "
                             f"offset_s in {FRAMES_CSV}")
+    if result.read_s is not None:
+        print(f"  read: the first {result.read_s:.1f} s of the bag's {result.bag_s:.1f} s (enough for --max-frames "
+              f"{args.max_frames}); the counts are of that part")
     print(f"  dropped, no partner within {args.max_offset:g} s: {result.images - result.paired} of {result.images} "
           f"images, {result.scans - result.paired} of {result.scans} scans")
     left_out = [f"{n} {what}" for n, what in ((result.thinned, "frames by --every / --max-frames"),
