@@ -111,6 +111,10 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     inputs = {a.path for a in client.list_artifacts(run.info.run_id, "inputs")}
     assert inputs == {"inputs/cascade.yaml", "inputs/synthetic_test_20deg_1.5m.csv"}
     assert "results.json" in {a.path for a in client.list_artifacts(run.info.run_id)}
+    # regression: the artifact held "run_id": null, the --out file the run's id; now they are the same file
+    (tmp_path / "artifact").mkdir()
+    logged = Path(client.download_artifacts(run.info.run_id, "results.json", str(tmp_path / "artifact")))
+    assert json.loads(logged.read_text()) == results and results["mlflow"]["run_id"] == run.info.run_id
 
 
 CROP = (370, 1224)

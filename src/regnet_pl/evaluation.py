@@ -240,12 +240,9 @@ def _report(results: dict[str, Any], run: ProtocolRun, filtered: tuple[Tensor, T
         failed = None
         if tracking_uri:
             results["mlflow"] = {"tracking_uri": redact(tracking_uri), "experiment": experiment, "run_id": None}
-            json_tmp = Path(tmp) / "results.json"
-            atomic_write_text(json_tmp, json.dumps(results, indent=2) + "\n")
             try:
-                run_id = log_to_mlflow(results, [*files, json_tmp], [p for p in inputs if p.is_file()],
-                                       tracking_uri, experiment, run_name, parent_run_id)
-                results["mlflow"]["run_id"] = run_id
+                log_to_mlflow(results, files, [p for p in inputs if p.is_file()], tracking_uri, experiment,
+                              run_name, parent_run_id, results_json=Path(tmp) / "results.json")
             except Exception as err:  # noqa: BLE001 - a lost server must not lose an hour of evaluation
                 failed = redact(f"{type(err).__name__}: {(str(err).strip().splitlines() or [''])[0]}")
                 results["mlflow"]["error"] = failed

@@ -15,6 +15,7 @@ from torch import Tensor
 
 from regnet_pl import plots
 from regnet_pl.ablation import dead_streams
+from regnet_pl.data.files import atomic_write_text
 from regnet_pl.filtering import estimated_decalibrations
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.nin import STREAMS
@@ -145,8 +146,11 @@ def make_plots(run: ProtocolRun, filtered: tuple[Tensor, Tensor] | None, out_dir
 
 
 def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequence[Path], tracking_uri: str,
-                  experiment: str, run_name: str | None = None, parent_run_id: str | None = None) -> str:
-    """One MLflow run holding the metrics (step = stage index), params, inputs and plots; → its run id."""
+                  experiment: str, run_name: str | None = None, parent_run_id: str | None = None,
+                  results_json: Path | None = None) -> str:
+    """One MLflow run holding the metrics (step = stage index), params, inputs and plots; → its run id.
+    ``results_json``: where to write ``results`` (with ``results["mlflow"]["run_id"]`` this run's) as the run's
+    artifact ``results.json``."""
     from mlflow import MlflowClient
     from mlflow.entities import Metric, Param
 
@@ -214,6 +218,10 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
             client.log_artifact(run_id, str(path), "inputs")
         for path in files:
             client.log_artifact(run_id, str(path), "plots" if path.suffix == ".png" else None)
+        if results_json is not None:  # the artifact says which run it is, as the --out file does
+            results.setdefault("mlflow", {})["run_id"] = run_id
+            atomic_write_text(results_json, json.dumps(results, indent=2) + "\n")
+            client.log_artifact(run_id, str(results_json))
     except BaseException:
         client.set_terminated(run_id, "FAILED")
         raise
