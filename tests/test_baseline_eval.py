@@ -7,6 +7,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -157,6 +158,24 @@ def test_an_estimate_with_nothing_in_view_keeps_its_start(tiny_synthetic_root):
     assert run.kept_start == {"single": 3, "joint": 1}
     torch.testing.assert_close(run.joint_per_frame(), behind.expand(1, 3, 4, 4))
     torch.testing.assert_close(run.T_single, behind.expand(1, 3, 4, 4))
+
+
+def test_a_scan_of_one_point_keeps_its_start_instead_of_stopping_the_run_regression(tiny_synthetic_root, tmp_path):
+    """A frame whose scan held a single point stopped the whole edge run (every earlier window's work lost) with
+    "points: expected N×3 or N×4 with N >= 2", naming no file."""
+    import shutil
+
+    drive = tmp_path / SYNTHETIC_DRIVE.format(1)  # the date folder's calibration files beside it
+    shutil.copytree(tiny_synthetic_root / SYNTHETIC_DRIVE.format(1).split("/")[0], drive.parent)
+    scan = sorted((drive / "velodyne_points" / "data").glob("*.bin"))[1]
+    points = np.fromfile(scan, np.float32).reshape(-1, 4)
+    points[points[:, 0] > 5][:1].tofile(scan)  # one point ahead of the car (in front of the camera)
+    source = open_source(drive)
+    T = torch.from_numpy(source.T_cam_velo)
+    run = run_windows("edge", [source], lambda w, frames: (T.expand(1, len(frames), 4, 4), T[None]), passes=1,
+                      search=REFINE_SEARCH, progress=False)
+    assert run.kept_start == {"single": 1, "joint": 0}  # that frame alone; the window has the others' edges
+    torch.testing.assert_close(run.T_single[0, 1], T)
 
 
 @pytest.mark.parametrize(("args", "message"), [

@@ -487,3 +487,19 @@ def test_the_progress_bar_of_a_run_bounded_by_steps_counts_steps_not_epoch_minus
     assert bar._get_train_description(199).strip() == "Epoch 199 (step 1800 of 2000)"
     bar._trainer = SimpleNamespace(max_epochs=10, max_steps=-1, global_step=0)
     assert bar._get_train_description(3).strip() == "Epoch 3/9"
+
+
+@pytest.mark.parametrize("argv", [
+    ["evaluate", "--method", "edge", "--data", "nowhere", "--perturbations", "none.csv", "--no-mlflow"],
+    ["synth", "--out", "x", "--frames", "0"],
+    ["sweep", "--config", "no_such_sweep.yaml"],
+])
+def test_regnet_debug_shows_the_traceback_of_every_command_regression(argv, tmp_path, monkeypatch, capsys):
+    """`regnet evaluate` (and synth, experts, demo, sweep) said their errors in one line also under REGNET_DEBUG=1,
+    which cli's docstring promises shows the traceback."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert capsys.readouterr().err.count("\n") == 1  # one line
+    monkeypatch.setenv("REGNET_DEBUG", "1")
+    with pytest.raises((ValueError, OSError)):
+        main(argv)

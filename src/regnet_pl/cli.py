@@ -14,7 +14,7 @@ import signal
 import sys
 import warnings
 
-from regnet_pl.interrupts import Interrupts, interrupted
+from regnet_pl.exits import Interrupts, debugging, interrupted
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -146,14 +146,14 @@ def _main(argv: list[str]) -> int:
             return 130
         raise
     except KeyboardInterrupt:
-        if os.environ.get("REGNET_DEBUG"):
+        if debugging():
             raise
         print(f"regnet {command}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:
         # bad input (DataError is a ValueError), an unwritable output (OSError names the path) or a trainer
         # setting Lightning refuses: one clear line, not a traceback
-        if not _is_bad_input(err) or os.environ.get("REGNET_DEBUG"):
+        if not _is_bad_input(err) or debugging():
             raise
         print(f"regnet {command}: error: {_message(err)}", file=sys.stderr)
         return 2

@@ -29,8 +29,8 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
+from regnet_pl.exits import interrupted, say_error
 from regnet_pl.filtering import METHODS
-from regnet_pl.interrupts import interrupted
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
@@ -333,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_demo(settings, args.steps_scale, args.passes, args.tracking_uri, args.experiment, args.strict,
                         args.resume)
     except (CascadeError, DataError, ValueError, FileNotFoundError) as err:
-        print(f"regnet demo: error: {err}", file=sys.stderr)
+        say_error("demo", err)
         return 2
     except SystemExit as exit_:
         if not interrupted(exit_):

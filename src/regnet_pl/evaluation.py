@@ -56,7 +56,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -77,6 +76,7 @@ from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text, check_output_path
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.rig import check_not_source
+from regnet_pl.exits import say_error
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
@@ -487,10 +487,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                         experiment=args.experiment, run_name=args.run_name,
                                         parent_run_id=args.parent_run_id, progress=not args.quiet)
     except (CascadeError, DataError, ValueError, OSError) as err:
-        print(f"regnet evaluate: error: {err}", file=sys.stderr)
+        say_error("evaluate", err)
         return 2
     except TrackingError as err:
-        print(f"regnet evaluate: error: {err}", file=sys.stderr)
+        say_error("evaluate", err)
         return 1
     final = results["stages"][-1]["filtered" if results["filter"] else "single"]
     # both measures: the geodesic angle / translation norm, and the paper's mean of the per-axis errors (about

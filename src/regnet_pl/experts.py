@@ -32,6 +32,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.files import atomic_write_text, load_yaml
+from regnet_pl.exits import say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact
 
@@ -546,7 +547,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 warm_start=args.warm_start, fine_tune_from=args.fine_tune_from,
                                 resume=args.resume)
     except (FileNotFoundError, ValueError) as err:
-        print(f"regnet experts: error: {err}", file=sys.stderr)
+        say_error("experts", err)
         return 2
     except KeyboardInterrupt:
         return 130

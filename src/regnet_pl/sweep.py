@@ -61,6 +61,7 @@ from optuna_integration import PyTorchLightningPruningCallback
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml
+from regnet_pl.exits import say_error
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
@@ -1098,7 +1099,7 @@ def main(argv: list[str] | None = None) -> int:
         n_trials = args.n_trials or sweep.n_trials
         open_storage(storage, args.workers)  # refuses SQLite for several workers before anything runs
     except (ValueError, FileNotFoundError) as err:
-        print(f"regnet sweep: {err}", file=sys.stderr)
+        say_error("sweep", err, label="")
         return 2
     signal.signal(signal.SIGTERM, _raise_interrupt)  # so a terminated sweep records its trial as failed
     if args.parent_run_id is not None:  # a worker spawned by --workers
@@ -1113,13 +1114,13 @@ def main(argv: list[str] | None = None) -> int:
         # before the study is created in its storage: a bad URI found later leaves a study without a run
         check_tracking_uri(args.tracking_uri)
     except ValueError as err:
-        print(f"regnet sweep: {err}", file=sys.stderr)
+        say_error("sweep", err, label="")
         return 2
     client = mlflow.MlflowClient(args.tracking_uri)
     try:
         preflight(sweep, storage)
     except ValueError as err:
-        print(f"regnet sweep: {err}", file=sys.stderr)
+        say_error("sweep", err, label="")
         return 2
     store = open_storage(storage, args.workers)
     study, study_key = open_study(store, study_name, sweep.direction)

@@ -7,7 +7,7 @@ The image's edges should coincide with the scan's depth discontinuities. Per fra
   neighbours along its laser ring and γ = 0.5. Only the near side of a discontinuity gets weight — the
   silhouette point, which lies on an image edge. Gaps below ``min_gap`` (1 m,
   :data:`regnet_pl.alignment.MIN_GAP_M`) are set to 0: range noise and sloped surfaces, not edges; what is
-  left is ~2 % of a KITTI scan.
+  left is ~2 % of a KITTI scan (~3.5 % with the vertical neighbours below, the default).
   Extension (``vertical=True``, the default): the points of nearest azimuth in the rings just above and
   below are neighbours too, with a gap that must also exceed ``relative_gap`` (0.3) × the range, which
   the ground between two rings does not. Along-ring neighbours only see silhouettes that cut the rings —
@@ -96,8 +96,10 @@ def ring_weights(points: np.ndarray, power: float = POWER, min_gap: float = MIN_
     of nearest azimuth in the rings just above and below (see the module docstring). A ring gap counts
     from ``min_gap``, a vertical one from ``max(min_gap, relative_gap · range)``.
     """
-    if points.ndim != 2 or points.shape[1] < 3 or len(points) < 2:
-        raise ValueError(f"points: expected N×3 or N×4 with N >= 2, got shape {points.shape}")
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points: expected N×3 or N×4, got shape {points.shape}")
+    if len(points) < 2:  # no neighbour, no discontinuity: the frame has nothing to align (it keeps its start)
+        return np.zeros(len(points))
     xyz = points[:, :3].astype(np.float64)
     az = np.arctan2(xyz[:, 1], xyz[:, 0])
     r = np.linalg.norm(xyz, axis=1)

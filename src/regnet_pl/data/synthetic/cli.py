@@ -17,6 +17,7 @@ from regnet_pl.data.synthetic.drive import RIGS, is_rig_file
 from regnet_pl.data.synthetic.lidar import LIDARS
 from regnet_pl.data.synthetic.scene import TRAFFIC
 from regnet_pl.data.synthetic.writer import generate
+from regnet_pl.exits import say_error
 
 DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1,
             "lidar": "hdl64e", "traffic": "light", "lidar_height_m": None}
@@ -114,7 +115,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         options.update({k: v for k, v in vars(args).items() if k in DEFAULTS and v is not None})
         folders = generate(args.out, progress=not args.quiet, **options)
     except ValueError as err:
-        print(f"regnet synth: error: {err}", file=sys.stderr)
+        say_error("synth", err)
         return 2
     print(f"regnet synth: {len(folders)} drive(s) of {options['frames']} frames in {args.out}")
     for folder in folders:

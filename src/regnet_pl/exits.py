@@ -1,8 +1,11 @@
-"""Whether a Ctrl-C arrived during a command, also after Lightning has turned it into ``SystemExit(1)``."""
+"""How a command ends: whether a Ctrl-C arrived (also after Lightning turned it into ``SystemExit(1)``), and
+whether ``REGNET_DEBUG`` asks for tracebacks instead of one-line errors."""
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import threading
 
 
@@ -34,3 +37,16 @@ class Interrupts:
 def interrupted(exit_: SystemExit) -> bool:
     """Is this ``SystemExit`` Lightning's answer to a Ctrl-C during a fit (not a bad setting, code 2)?"""
     return Interrupts.seen and exit_.code == 1
+
+
+def debugging() -> bool:
+    """``REGNET_DEBUG`` is set: errors a command would say in one line are raised with their traceback."""
+    return bool(os.environ.get("REGNET_DEBUG"))
+
+
+def say_error(command: str, err: BaseException, label: str = "error: ") -> None:
+    """``regnet <command>: error: <err>`` on stderr, the one line a bad input ends with; under ``REGNET_DEBUG``
+    the error is raised again instead, with its traceback. Call it from an ``except`` clause."""
+    if debugging():
+        raise err
+    print(f"regnet {command}: {label}{err}", file=sys.stderr)
