@@ -137,6 +137,23 @@ def test_mi_with_a_small_search_writes_the_results(tiny_synthetic_root, tmp_path
         assert final["filtered"][key] < 0.5 * initial["filtered"][key], key
 
 
+def test_mi_single_estimates_do_not_depend_on_the_window_regression(tiny_synthetic_root):
+    """MI scaled reflectance by its percentile over the whole window, so a frame's single-shot estimate moved
+    with --window (1.31° → 0.0619° at --window 1, 0.0580° at 3), while docs/baselines.md calls it every frame
+    calibrated on its own."""
+    search = SearchConfig(rotation_step_deg=0.5, translation_step_m=0.05, min_rotation_step_deg=0.25,
+                          min_translation_step_m=0.025, fine=None)
+    source = open_source(tiny_synthetic_root / SYNTHETIC_DRIVE.format(1))
+    start = torch.from_numpy(source.T_cam_velo) @ params_to_se3(torch.tensor([1.0, -1, 0.5, 0.1, 0, -0.1],
+                                                                              dtype=torch.float64))
+
+    def run(window: int) -> torch.Tensor:
+        return run_windows("mi", [source], lambda w, f: (start.expand(1, len(f), 4, 4), start[None]), passes=1,
+                           window=window, search=search, progress=False, max_points=4_000).T_single
+
+    torch.testing.assert_close(run(1), run(3), rtol=0, atol=0)
+
+
 @pytest.mark.slow
 def test_mi_through_the_cli_with_its_default_search(tiny_synthetic_root, tmp_path):
     out = tmp_path / "mi.json"  # ~30 s: 4 estimates of ~6 s

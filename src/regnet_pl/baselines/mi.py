@@ -5,7 +5,8 @@ Where the calibration is right, the reflectance of a surface and its brightness 
 statistically dependent; a wrong calibration pairs points with unrelated pixels. For a candidate
 calibration, every LiDAR point near the view is projected and paired with the grey value there (bilinear),
 the pairs of all frames are pooled into one joint histogram (``bins`` × ``bins``; reflectance scaled to
-[0, 1] by its 99.5th percentile over the frames, grey [0, 255]), and the score is
+[0, 1] by its 99.5th percentile over the frames estimated together, so that a frame's single estimate does
+not depend on the window it was read with; grey [0, 255]), and the score is
 
 ``MI = Σ p(x, y) log(p(x, y) / (p(x) p(y)))``  (nats)
 
@@ -63,7 +64,7 @@ REFLECTANCE_QUANTILE = 0.995
 @dataclass(frozen=True)
 class MIFrame:
     """One frame's precomputed data: grey image H×W float32 in [0, 255]; points M×3 float32 (LiDAR
-    frame, metres); reflectance M float32 in [0, 1]; K 3×3 float64 (pixels)."""
+    frame, metres); reflectance M float32 > 0, as the sensor gives it; K 3×3 float64 (pixels)."""
 
     grey: np.ndarray
     points: np.ndarray
@@ -77,17 +78,15 @@ class MIFrame:
 
 
 def prepare(frames: Sequence[Frame]) -> list[MIFrame]:
-    """Grey images and scaled reflectances of ``frames``, once; frames' ``T_cam_velo`` is not used."""
+    """Grey images and the returns of non-zero reflectance of ``frames``, once; frames' ``T_cam_velo`` is not
+    used."""
     if len(frames) == 0:
         raise ValueError("frames: the MI baseline needs at least one frame")
     for f in frames:
         if f.points.ndim != 2 or f.points.shape[1] < 4:
             raise DataError(f"frame {f.frame_id}: the MI baseline needs reflectance (N×4 points), "
                             f"got shape {f.points.shape}")
-    reflectance = np.concatenate([f.points[:, 3] for f in frames])
-    reflectance = reflectance[reflectance > 0]
-    top = float(np.quantile(reflectance, REFLECTANCE_QUANTILE)) if len(reflectance) else 0.0
-    if not top > 0:
+    if not _reflectance_scale([f.points[:, 3] for f in frames]) > 0:
         raise DataError(f"frames {frames[0].frame_id} …: reflectance is zero for almost every point; "
                         f"mutual information needs a reflectance channel")
     out = []
@@ -96,11 +95,17 @@ def prepare(frames: Sequence[Frame]) -> list[MIFrame]:
         # its resolution, whatever the surface. They would pile into one bin and say nothing.
         keep = f.points[:, 3] > 0
         grey = f.image if f.image.ndim == 2 else cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY)
-        refl = np.clip(f.points[keep, 3] / top, 0, 1).astype(np.float32)
         out.append(MIFrame(grey.astype(np.float32),
-                           np.ascontiguousarray(f.points[keep, :3], np.float32), refl,
+                           np.ascontiguousarray(f.points[keep, :3], np.float32), f.points[keep, 3].astype(np.float32),
                            np.asarray(f.K, np.float64), f.frame_id))
     return out
+
+
+def _reflectance_scale(reflectances: Sequence[np.ndarray]) -> float:
+    """The 99.5th percentile of the non-zero reflectances: what maps to the top bin; 0 where there is none."""
+    values = np.concatenate(reflectances)
+    values = values[values > 0]
+    return float(np.quantile(values, REFLECTANCE_QUANTILE)) if len(values) else 0.0
 
 
 def _kernel(bins: int, bandwidth: float) -> Tensor:
@@ -151,8 +156,11 @@ class MIObjective:
         points = [f.points[i] for f, i in zip(prepared, idx, strict=True)]
         self.stack = FrameStack.build([f.grey for f in prepared], points, [f.K for f in prepared],
                                       [f.frame_id for f in prepared], device)
+        top = _reflectance_scale([f.reflectance for f in prepared])
+        if not top > 0:
+            raise DataError(f"frames {', '.join(f.frame_id for f in prepared)}: no return of non-zero reflectance")
         # reflectance bin times `bins`: the row offset of each point in its candidate's histogram
-        self.rows = pad([np.minimum((f.reflectance[i] * bins).astype(np.int64), bins - 1) * bins
+        self.rows = pad([np.minimum((np.clip(f.reflectance[i] / top, 0, 1) * bins).astype(np.int64), bins - 1) * bins
                          for f, i in zip(prepared, idx, strict=True)], np.int64, device)
 
     def histograms(self, T: Tensor) -> Tensor:
