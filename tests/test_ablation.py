@@ -84,6 +84,7 @@ def test_an_expert_blind_to_the_camera_shows_no_dependence_and_one_that_sees_it_
     for res in results.values():
         swap = res["image_swap"]
         assert [s["name"] for s in swap["stages"]] == [s["name"] for s in res["stages"]]
+        assert swap["wall_s"] > 0  # regression: the swapped run's time was in no field
         # stage 0 is H_init, the same decalibrations in both runs
         assert swap["stages"][0]["single"] == res["stages"][0]["single"]
         dep = swap["camera_dependence"]
@@ -121,3 +122,21 @@ def test_evaluation_reports_the_live_channels_of_each_stream_and_names_a_dead_on
     out = " ".join(capsys.readouterr().out.split())
     assert "dead rgb stream in stage 2 (dead): no channel" in out and "do not depend on the camera image" in out
     assert out.count("dead rgb stream") == 1 and "dead depth stream" not in out
+
+
+def test_the_camera_dependence_table_names_the_stage_it_compares_regression():
+    """With --refine edge the table's "final-stage" errors were the cascade's last stage, not the refine_edge
+    stage printed above it."""
+    import io
+
+    from rich.console import Console
+
+    from regnet_pl.report import print_camera_dependence
+
+    row = {"own": 1.0, "swapped": 2.0, "ratio": 2.0}
+    results = {"method": "cascade", "cascade": {"name": "offline"}, "refine": {"method": "edge"},
+               "image_swap": {"stages": [{"name": "initial"}, {"name": "e5_1deg_0.1m"}],
+                              "camera_dependence": {"single": {"angle_deg": row}, "filtered": None}}}
+    out = io.StringIO()
+    print_camera_dependence(results, Console(file=out, width=400))
+    assert "last cascade stage (`e5_1deg_0.1m`, before refine_edge)" in " ".join(out.getvalue().split())

@@ -205,6 +205,9 @@ def test_a_scan_of_one_point_keeps_its_start_instead_of_stopping_the_run_regress
     ([], "--cascade FILE is required with --method cascade"),
     (["--method", "edge", "--cascade", "c.yaml"], "--cascade names the cascade of --method cascade"),
     (["--method", "edge", "--filter", "mean"], "--filter is the cascade's"),
+    # regression: both were accepted and ignored
+    (["--cascade", "c.yaml", "--window", "3"], "--window sets the frames of a baseline's or a refinement's"),
+    (["--method", "edge", "--batch-size", "8"], "--batch-size sets the frames of a cascade's batch: it needs"),
 ])
 def test_bad_option_combinations_fail_in_one_line_before_loading_anything(args, message, tmp_path, capsys):
     # neither the cascade file nor the data exist: the options are checked first

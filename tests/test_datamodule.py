@@ -535,3 +535,14 @@ def test_a_fit_resumed_inside_an_epoch_trains_on_the_batches_of_the_uninterrupte
     resumed = fit(14, tmp_path / f"step={step}.ckpt")
     assert [epoch for epoch, _ in uninterrupted] == [0] * 5 + [1] * 5 + [2] * 4
     assert resumed == uninterrupted[step:]
+
+
+def test_a_folder_listed_twice_is_read_once_regression(tmp_path):
+    """`regnet evaluate --data $S $S` (or a glob and a folder it matches) counted the drive's frames twice in every
+    mean and success rate, without a word."""
+
+    for name in ("a_sync", "b_sync"):
+        (tmp_path / name).mkdir()
+    with pytest.warns(UserWarning, match=r"test: .*a_sync listed more than once; each folder is read once"):
+        drives = resolve_drives(tmp_path, ["a_sync", "*_sync", "./a_sync"], key="test")
+    assert drives == [tmp_path / "a_sync", tmp_path / "b_sync"]

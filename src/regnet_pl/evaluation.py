@@ -331,7 +331,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
         swapped = run_protocol(cascade, swapped_sources, phis, batch_size=batch_size, progress=progress,
                                fig5_items=0, overlay_frames=0)
         swapped_stages = summarize(swapped, filtered_estimates(swapped, filter_method) if filter_method else None)
-        image_swap = {"swap": SWAP, "stages": swapped_stages,
+        image_swap = {"swap": SWAP, "stages": swapped_stages, "wall_s": swapped.wall_seconds,
                       "camera_dependence": camera_dependence(summarize(run, filtered), swapped_stages)}
     windows = None
     if refine is not None:
@@ -410,7 +410,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --method cascade: one more stage, refine_METHOD, refining the cascade's "
                    "estimates with a small search of a baseline (only edge: --refine edge): single-shot per "
                    "frame, filtered jointly per window from the filtered cascade estimate")
-    p.add_argument("--window", type=int, default=DEFAULT_WINDOW,
+    p.add_argument("--window", type=int,
                    help=f"frames per joint baseline estimate (--method edge|mi, --refine): each sequence "
                    f"split into balanced windows of at most this many consecutive frames (default "
                    f"{DEFAULT_WINDOW})")
@@ -430,7 +430,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     p.add_argument("--device", default="cpu",
                    help="cpu, cuda, cuda:N or auto (default cpu); the baselines score candidates there")
-    p.add_argument("--batch-size", type=int, default=16, help="frames per cascade batch (default 16)")
+    p.add_argument("--batch-size", type=int, help="frames per cascade batch (--method cascade; default 16)")
     add_threads_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -447,15 +447,21 @@ def _check_method_args(args: argparse.Namespace) -> None:
         if args.cascade is None:
             raise ValueError("--cascade FILE is required with --method cascade (the default)")
         _check_refine(args.refine, _filter_method(args))
+        if args.window is not None and args.refine is None:
+            raise ValueError("--window sets the frames of a baseline's or a refinement's joint estimate: it needs "
+                             "--method edge|mi or --refine edge")
     else:
         for flag, value, why in (
                 ("--cascade", args.cascade, "names the cascade of --method cascade"),
                 ("--refine", args.refine, "refines a cascade's estimates"),
                 ("--swap-images", args.swap_images or None, "re-runs a cascade with swapped images"),
+                ("--batch-size", args.batch_size, "sets the frames of a cascade's batch"),
                 ("--filter", args.filter, "is the cascade's; a baseline's filtered row is its joint estimate "
                                           "over each --window")):
             if value is not None:
                 raise ValueError(f"{flag} {why}: it needs --method cascade, not --method {args.method}")
+    args.window = DEFAULT_WINDOW if args.window is None else args.window
+    args.batch_size = 16 if args.batch_size is None else args.batch_size
     _check_window(args.window)
 
 

@@ -86,8 +86,12 @@ def print_camera_dependence(results: dict[str, Any], console: Console) -> None:
     """The final cascade stage's mean errors with each frame's own image and with another frame's."""
     dependence = results["image_swap"]["camera_dependence"]
     mode = "filtered" if dependence["filtered"] is not None else "single"
-    table = Table(title=f"{label(results)}: camera dependence, {mode} final-stage mean errors with each "
-                        f"frame's own image and with another frame's (swapped / own = 1: camera unused)")
+    stage = f"`{results['image_swap']['stages'][-1]['name']}`"
+    if results.get("refine"):  # the refinement is not re-run on the swapped images
+        stage += f", before refine_{results['refine']['method']}"
+    table = Table(title=f"{label(results)}: camera dependence, {mode} mean errors of the last cascade stage "
+                        f"({stage}) with each frame's own image and with another frame's (swapped / own = 1: "
+                        "camera unused)")
     for col in ("error", "own image", "swapped image", "swapped / own"):
         table.add_column(col, justify="left" if col == "error" else "right")
     for component, row in dependence[mode].items():

@@ -314,6 +314,12 @@ def resolve_drives(root: str | os.PathLike, entries: Sequence[str], key: str = "
         if not matches:
             raise DataError(f"{pattern}: no folder matches this data entry")
         out += [Path(m) for m in matches]
+    # a glob and a folder it matches, or one folder twice: its frames would count twice in every mean
+    unique = {os.path.realpath(p): p for p in reversed(out)}
+    if len(unique) < len(out):
+        twice = sorted({str(p) for p in out if unique[os.path.realpath(p)] is not p})
+        warnings.warn(f"{key}: {', '.join(twice)} listed more than once; each folder is read once", stacklevel=2)
+        out = [p for p in out if unique[os.path.realpath(p)] is p]
     missing = [p for p in out if not p.exists()]
     if not missing:
         return out
