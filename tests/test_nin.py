@@ -324,7 +324,17 @@ def test_load_rgb_weights_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.pth"):
         net.load_rgb_weights(tmp_path / "nope.pth")
     (tmp_path / "junk.pth").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match=r"junk.pth: not a torch state-dict file"):
+    # regression: torch's paragraphs advising weights_only=False (which would run the file's code) came with it
+    with pytest.raises(ValueError, match=r"junk.pth: not a torch weights file \(a YAML or other text file\?\); "
+                                         r"model.rgb_weights takes a `regnet pretrain-rgb` file") as err:
         net.load_rgb_weights(tmp_path / "junk.pth")
+    assert "weights_only" not in str(err.value)
+    scripted = tmp_path / "expert.pt"
+    torch.jit.save(torch.jit.script(nn.Linear(2, 2)), scripted)
+    with pytest.raises(ValueError, match=r"expert.pt: a TorchScript program \(regnet export\?\), not a weights"):
+        net.load_rgb_weights(scripted)
+    torch.save({"state_dict": {"network.fc1.weight": torch.zeros(1)}, "hyper_parameters": {}}, path)
+    with pytest.raises(ValueError, match="a checkpoint of a RegNet fit: resume it with --ckpt_path"):
+        net.load_rgb_weights(path)
     with pytest.raises(ValueError, match="input_convention"):
         net.load_rgb_weights(path, input_convention="bgr")

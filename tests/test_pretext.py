@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -95,3 +96,36 @@ def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_synthetic_root):
         main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(tmp_path / "x.pt"),
               "--steps", "0"])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_bad_pretrain_arguments_and_configs_are_refused_before_training_regression(tiny_synthetic_root, tmp_path,
+                                                                                  monkeypatch):
+    """--out naming one of its --config files overwrote it with the weights; a misspelt data.scal trained at the
+    default scale (only the experts' fit found it); --lr -1 and --seed -1 did not name the option."""
+    config = _config(tmp_path, tiny_synthetic_root)
+    monkeypatch.setattr(CalibrationDataModule, "sources", lambda *a: pytest.fail("the data were opened"))
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("data:\n  scal: 0.5\n")
+    for extra, message in [(["--out", str(config)], f"--out {config}: is the input file"),
+                           (["--out", "w.pt", "--config", str(typo)], "typo.yaml: data.scal: RegNet's fit takes no "
+                                                                     "such setting (did you mean data.scale?)"),
+                           (["--out", "w.pt", "--lr", "-1"], "--lr must be a finite number > 0, got -1.0"),
+                           (["--out", "w.pt", "--seed", "-1"], "--seed must be in [0, 2**32), got -1")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            main(["--config", str(config), *extra, "--steps", "1", "--quiet"])
+    assert yaml.safe_load(config.read_text())["data"]["root"] == str(tiny_synthetic_root)
+
+
+def test_the_reported_validation_error_is_of_the_weights_written_regression(tiny_synthetic_root, tmp_path,
+                                                                            monkeypatch):
+    """5 steps validated every 3 reported the step-3 validation beside the step-5 weights."""
+    import lightning as L
+
+    validations = []
+    original = L.Trainer.validate
+    monkeypatch.setattr(L.Trainer, "validate",
+                        lambda self, *a, **k: validations.append(self.global_step) or original(self, *a, **k))
+    assert main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(tmp_path / "w.pt"),
+                 "--steps", "5", "--val-every", "3", "--batch-size", "2", "--workers", "0", "--accelerator", "cpu",
+                 "--quiet"]) == 0
+    assert validations == [5]

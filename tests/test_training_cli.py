@@ -299,6 +299,23 @@ def test_only_errors_about_the_users_input_become_one_line():
     assert not _is_bad_input(KeyError("a bug"))
 
 
+def test_a_value_error_from_outside_the_input_checks_keeps_its_traceback_regression():
+    """ddp_spawn's "bad value(s) in fds_to_keep" (multiprocessing's) was printed as `regnet fit: error: …`, a line
+    that says nothing; only regnet's, Lightning's and jsonargparse's checks speak of the user's input."""
+    import multiprocessing.util
+
+    from regnet_pl.cli import _is_bad_input
+
+    try:
+        multiprocessing.util.spawnv_passfds("/bin/true", ["true"], [-5])
+    except ValueError as err:
+        assert "fds_to_keep" in str(err) and not _is_bad_input(err)
+    try:
+        RegNet(width=-1.0)
+    except ValueError as err:
+        assert _is_bad_input(err)
+
+
 def test_a_bad_frame_in_a_dataloader_worker_is_one_line_not_the_workers_traceback_regression():
     # with data.num_workers >= 1 torch re-raised the DataError with the worker's traceback in its message
     from torch._utils import ExceptionWrapper
@@ -405,6 +422,15 @@ def test_unknown_command():
 
 
 @pytest.mark.slow
+def test_ddp_spawn_on_cpu_trains_regression(tiny_synthetic_root, tmp_path):
+    """The data set up early (to refuse a bad drive before the MLflow run) were pickled into the spawned processes,
+    and `--trainer.strategy=ddp_spawn` always failed with "bad value(s) in fds_to_keep"."""
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.strategy=ddp_spawn",
+                                    "--trainer.accelerator=cpu", "--trainer.devices=2")]) == 0
+    assert (tmp_path / "ckpt" / "last.ckpt").is_file()
+
+
+@pytest.mark.slow
 def test_ddp_two_cpu_processes(tiny_synthetic_root, tmp_path):
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
     cmd = [str(BIN / "regnet"), "fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.strategy", "ddp",
@@ -503,3 +529,93 @@ def test_regnet_debug_shows_the_traceback_of_every_command_regression(argv, tmp_
     monkeypatch.setenv("REGNET_DEBUG", "1")
     with pytest.raises((ValueError, OSError)):
         main(argv)
+
+
+def test_a_new_fit_moves_an_earlier_trainings_checkpoints_aside_and_last_resumes_the_file_checked_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """A second fit into the same checkpoint.dirpath wrote best-v1.ckpt / last-v1.ckpt beside the first's;
+    `--ckpt_path last` was checked against last.ckpt (the 20° expert) while Lightning restored the newest
+    last*.ckpt (the 5° one), which then trained on as a 20° expert."""
+    monkeypatch.chdir(tmp_path)
+    e3 = [str(REPO / "conf" / "experts" / "e3_5deg_0.5m.yaml"), "--checkpoint.dirpath", str(tmp_path / "ckpt")]
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=2")]) == 0
+    first = (tmp_path / "ckpt" / "best.ckpt").read_bytes()
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--config", *e3, "--trainer.max_steps=2")]) == 0
+    assert "the checkpoints of an earlier training in" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["best.ckpt", "last.ckpt"]
+    (kept,) = tmp_path.glob("ckpt-before-*")
+    assert (kept / "best.ckpt").read_bytes() == first and (kept / "config.yaml").is_file()
+    # the e3 checkpoint is what `last` names now, and a 20° resume of it is refused
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=4",
+                                    "--ckpt_path", "last")]) == 2
+    assert "model.max_rotation_deg=5.0" in capsys.readouterr().err
+    restored = []
+    monkeypatch.setattr("lightning.pytorch.Trainer.fit",
+                        lambda self, *a, ckpt_path=None, **k: restored.append(ckpt_path))
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--config", *e3, "--trainer.max_steps=3",
+                                    "--ckpt_path", "last")]) == 0
+    assert restored == [str(tmp_path / "ckpt" / "last.ckpt")]  # the file checked, not Lightning's pick
+
+
+def test_validate_test_and_predict_need_a_fitting_checkpoint_and_leave_the_fit_alone_regression(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """validate/test/predict without --ckpt_path scored an untrained network (exit 0); a foreign file was a
+    traceback; another data.scale crashed in load_state_dict or silently ran at another input size; each wrote its
+    config over the fit's config.yaml (which then no longer started a fit); predict wrote nothing; and every run
+    had the same MLflow name."""
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "expert"
+    ckpt = run / "checkpoints" / "best.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    shutil.copy(smoke_expert_ckpt, ckpt)
+    config = run / "config.yaml"
+    config.write_text("the fit's\n")
+
+    def regnet(command: str, *extra: str) -> int:
+        return main([command, *smoke_args(tiny_synthetic_root, tmp_path, "--checkpoint.dirpath", str(ckpt.parent),
+                                          *extra)])
+
+    for command, extra, message in [
+            ("test", (), "--ckpt_path is required: a fit's checkpoint"),
+            ("validate", ("--ckpt_path", str(REPO / "conf" / "smoke.yaml")), "not a checkpoint of a RegNet fit"),
+            ("predict", ("--ckpt_path", "last", "--checkpoint.dirpath", str(tmp_path / "none")), "no last.ckpt in"),
+            ("validate", ("--ckpt_path", str(ckpt), "--data.scale=0.3"), "set data.crop and data.scale as the fit")]:
+        assert regnet(command, *extra) == 2, command
+        err = capsys.readouterr().err  # (MLflow's lines creating its database)
+        assert message in err.splitlines()[-1] and "Traceback" not in err, err
+    for command in ("validate", "test", "predict"):
+        assert regnet(command, "--ckpt_path", "best") == 0, command
+    assert config.read_text() == "the fit's\n"
+    rows = (run / "predictions.csv").read_text().splitlines()
+    assert rows[0].startswith("frame_id,phi_roll_deg,") and rows[0].endswith(",T_hat_23")
+    assert len(rows) == 1 + 3 and rows[1].startswith("2011_09_26_drive_0002/0000000000,")
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    found = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
+    names = sorted(r.info.run_name.split(" dual_quaternion")[0] for r in found)
+    assert names == ["predict expert/best.ckpt", "test expert/best.ckpt", "validate expert/best.ckpt"]
+    assert {r.data.tags["regnet.ckpt_path"] for r in found} == {str(ckpt)}
+    (predicted,) = [r for r in found if r.data.tags["regnet.subcommand"] == "predict"]
+    assert "predictions.csv" in {a.path for a in client.list_artifacts(predicted.info.run_id)}
+
+
+def test_a_fit_started_from_rgb_weights_resumes_without_the_file_regression(tiny_synthetic_root, tmp_path,
+                                                                            monkeypatch):
+    """The checkpoint holds the trained RGB stream, yet the resume read model.rgb_weights again: once the file was
+    moved it failed ("file not found"), and leaving the option out was refused as another model."""
+    from regnet_pl.pretext import DepthPretext
+
+    monkeypatch.chdir(tmp_path)
+    weights = tmp_path / "rgb.pt"
+    torch.save(DepthPretext((74, 245), width=0.125).rgb_weights(), weights)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=2",
+                                    f"--model.rgb_weights={weights}")]) == 0
+    weights.unlink()
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=4",
+                                    f"--model.rgb_weights={weights}", "--ckpt_path", "last")]) == 0
+    state = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=False)
+    assert state["global_step"] == 4 and state["hyper_parameters"]["rgb_weights"] == str(weights)
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])  # logged on in one run
+    assert run.data.params["rgb_weights"] == str(weights)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=6", "--ckpt_path",
+                                    "last")]) == 0  # without the option: the checkpoint's stream either way

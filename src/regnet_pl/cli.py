@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 import os
+import re
 import signal
 import sys
 import warnings
@@ -62,11 +63,31 @@ def _versions() -> str:
         f"{name} {installed(name)}" for name in libraries) + ")"
 
 
+# where a ValueError says what is wrong with the user's input: regnet's own checks, and the configs' parsers and
+# checks of Lightning and jsonargparse. One from elsewhere (multiprocessing's "bad value(s) in fds_to_keep") is a
+# fault to report, with its traceback
+_INPUT_CHECKERS = tuple(f"{os.sep}{name}{os.sep}" for name in ("regnet_pl", "lightning", "jsonargparse"))
+
+
+def _raised_in(err: BaseException) -> str:
+    """The file of the code that raised ``err`` (a DataLoader worker's, for the error it re-raises)."""
+    text = str(err)
+    if "\nOriginal Traceback" in text:
+        files = re.findall(r'File "([^"]+)"', text)
+        return files[-1] if files else ""
+    tb = err.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb.tb_frame.f_code.co_filename if tb is not None else ""
+
+
 def _is_bad_input(err: Exception) -> bool:
     # an OSError about a path the user gave; a dropped connection or a full disk keeps its traceback
-    if isinstance(err, ValueError | FileNotFoundError | NotADirectoryError) or (
+    if isinstance(err, FileNotFoundError | NotADirectoryError) or (
             isinstance(err, OSError) and err.filename is not None):
         return True
+    if isinstance(err, ValueError):
+        return err.__traceback__ is None or any(place in _raised_in(err) for place in _INPUT_CHECKERS)
     # Lightning is imported only by the commands that train; if it is not loaded, it raised nothing
     lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
     return lightning is not None and isinstance(err, lightning.MisconfigurationException)

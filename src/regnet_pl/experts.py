@@ -16,7 +16,6 @@ ready for ``regnet evaluate --cascade``. ``<out-dir>/<expert>/fit.json`` records
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import hashlib
 import json
 import os
@@ -205,7 +204,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     """
     from mlflow import MlflowClient
 
-    from regnet_pl.training import run_lightning_cli
+    from regnet_pl.training import keep_aside, run_lightning_cli
 
     ckpt_dir = out_dir / name / "checkpoints"
     record_path = out_dir / name / FIT_RECORD
@@ -245,7 +244,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     if resume_from is None and leader and any(ckpt_dir.glob("*.ckpt")):
         # a new fit must not leave an earlier training's best.ckpt / last.ckpt beside its own: a resume went on
         # from (and a cascade file named) those of the earlier one
-        kept = _keep_aside(ckpt_dir)
+        kept = keep_aside(ckpt_dir)
         why = (f"has no fit record in {record_path.parent} (trained before regnet-pl kept one?)" if resume and
                record is None else "is trained again")
         print(f"regnet experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
@@ -303,18 +302,6 @@ def _checkpoint_run(path: Path) -> str | None:
     except Exception:  # unreadable: Lightning's restore says what is wrong with it
         return None
     return recorded.get("run_id") if isinstance(recorded, dict) else None
-
-
-def _keep_aside(ckpt_dir: Path) -> Path:
-    """Rename ``ckpt_dir`` to a new ``checkpoints-before-<UTC time>`` beside it; → the new name."""
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}")
-    n = 1
-    while target.exists():
-        n += 1
-        target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}-{n}")
-    ckpt_dir.rename(target)
-    return target
 
 
 def expert_checkpoint(folder: Path, name: str) -> Path:

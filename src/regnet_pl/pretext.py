@@ -19,6 +19,8 @@ so ``model.rgb_weights: FILE`` loads it like the ImageNet file; ``width`` must m
 from __future__ import annotations
 
 import argparse
+import difflib
+import inspect
 import io
 import math
 import os
@@ -29,13 +31,15 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from torch import Tensor, nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes, check_output_path, load_yaml
+from regnet_pl.data.files import atomic_write_bytes, check_not_input, check_output_path, load_yaml
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
+from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import ProgressBar, quiet_lightning
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
@@ -119,6 +123,28 @@ def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+# what a `regnet fit` config may hold besides model: and data:, which this command does not read
+_FIT_SECTIONS = ("trainer", "checkpoint", "progress_bar", "seed_everything", "ckpt_path", "optimizer", "lr_scheduler")
+
+
+def _check_keys(path: Path, content: Mapping[str, Any]) -> None:
+    """A key no `regnet fit` takes (a typo: data.scal) is refused here too: pretrain-rgb would train at the
+    default scale and only the experts' fit would find it."""
+    takes = {"model": inspect.signature(RegNet).parameters, "data": inspect.signature(CalibrationDataModule).parameters}
+    for section, values in content.items():
+        known = [*takes, *_FIT_SECTIONS]
+        if section not in known:
+            near = difflib.get_close_matches(str(section), known, n=1)
+            raise ValueError(f"{path}: {section}: not a section of a fit config"
+                             + (f" (did you mean {near[0]}?)" if near else ""))
+        if section in takes and isinstance(values, Mapping):
+            for key in values:
+                if key not in takes[section]:
+                    near = difflib.get_close_matches(str(key), list(takes[section]), n=1)
+                    raise ValueError(f"{path}: {section}.{key}: RegNet's fit takes no such setting"
+                                     + (f" (did you mean {section}.{near[0]}?)" if near else ""))
+
+
 def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
     """The training configs merged in order, as ``regnet fit --config A --config B`` reads them."""
     merged: dict[str, Any] = {}
@@ -128,6 +154,7 @@ def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
         content = load_yaml(path) or {}
         if not isinstance(content, Mapping):
             raise ValueError(f"{path}: expected a mapping of sections (model:, data:, …)")
+        _check_keys(path, content)
         merged = _merge(merged, content)
     return merged
 
@@ -138,7 +165,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Pretrain the RGB stream to predict the LiDAR's inverse depth from the image, on the "
         "training drives of the same configs the experts train with; writes a model.rgb_weights file.")
     p.add_argument("--config", type=Path, action="append", required=True,
-                   help="training config(s), merged in order (their data: and model.width / model.init are used)")
+                   help="training config(s), merged in order: their data.root, splits, crop, scale, densify_kernel, "
+                   "min_depth and cache_frames and model.width / model.init are used; --batch-size, --lr, --seed "
+                   "and --workers stand for the rest")
     p.add_argument("--out", type=Path, required=True, help="the rgb_weights file to write (atomically)")
     p.add_argument("--steps", type=int, default=3000, help="training steps (default 3000)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
@@ -159,18 +188,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.workers < 0:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ValueError(f"--lr must be a finite number > 0, got {args.lr}")
+    if not 0 <= args.seed < 2**32:
+        raise ValueError(f"--seed must be in [0, 2**32), got {args.seed}")
+    check_not_input(args.out, "--out", files=args.config)  # it would replace a config with the weights
     config = read_configs(args.config)
     data_cfg, model_cfg = config.get("data") or {}, config.get("model") or {}
     if data_cfg.get("photometric"):
         print("regnet pretrain-rgb: data.photometric is ignored; the pretext trains on the images as recorded",
               file=sys.stderr)
+    if model_cfg.get("norm", "none") != "none":
+        print(f"regnet pretrain-rgb: model.norm {model_cfg['norm']!r} is not used: the pretext stream trains without "
+              "normalisation (in the fit, BatchNorm after each convolution re-centres the pretrained features)",
+              file=sys.stderr)
+    width = model_cfg.get("width", 1.0)
+    if not (isinstance(width, int | float) and math.isfinite(width) and width > 0):
+        raise ValueError(f"model.width must be a finite number > 0, got {width!r}")
     dm = CalibrationDataModule(**{k: data_cfg[k] for k in DATA_KEYS if k in data_cfg})
+    check_input_size(*dm.input_size, key="the network input (data.crop × data.scale)")
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=bool(data_cfg.get("cache_frames")))
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
                             for i in torch.randperm(len(train))[:64].tolist()]).mean(0)
-    model = DepthPretext(dm.input_size, width=float(model_cfg.get("width", 1.0)),
-                         init=model_cfg.get("init", "kaiming"), lr=args.lr, rgb_mean=rgb_mean.tolist())
+    init = model_cfg.get("init", "kaiming")
+    if init not in INITS:
+        raise ValueError(f"model.init must be one of {', '.join(INITS)}, got {init!r}")
+    model = DepthPretext(dm.input_size, width=float(width), init=init, lr=args.lr, rgb_mean=rgb_mean.tolist())
     loader_args = {"batch_size": args.batch_size, "num_workers": args.workers,
                    "persistent_workers": args.workers > 0}
     val = ([DataLoader(CalibratedSamples(dm.sources("val"), dm.inputs, cache=True), **loader_args)]
@@ -179,11 +223,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     schedule = ({"val_check_interval": args.val_every, "check_val_every_n_epoch": None} if val
                 else {"limit_val_batches": 0})
     with quiet_lightning():
-        trainer = L.Trainer(max_steps=args.steps, max_epochs=-1, accelerator=args.accelerator, devices=1,
-                            logger=False, enable_checkpointing=False, enable_model_summary=False,
-                            enable_progress_bar=not args.quiet, num_sanity_val_steps=0,
-                            callbacks=[] if args.quiet else [ProgressBar()], **schedule)
+        try:
+            trainer = L.Trainer(max_steps=args.steps, max_epochs=-1, accelerator=args.accelerator, devices=1,
+                                logger=False, enable_checkpointing=False, enable_model_summary=False,
+                                enable_progress_bar=not args.quiet, num_sanity_val_steps=0,
+                                callbacks=[] if args.quiet else [ProgressBar()], **schedule)
+        except MisconfigurationException as err:
+            raise ValueError(f"--accelerator {args.accelerator}: {err}") from None
         trainer.fit(model, DataLoader(train, shuffle=True, **loader_args), val)
+        if val and args.steps % args.val_every:  # the last validation was of earlier weights than those written
+            trainer.validate(model, val, verbose=False)
     buffer = io.BytesIO()
     torch.save(model.rgb_weights(), buffer)
     atomic_write_bytes(args.out, buffer.getvalue())

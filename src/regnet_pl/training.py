@@ -7,8 +7,10 @@ the network input size flows the other way, from the data (crop × scale) into t
 from __future__ import annotations
 
 import contextlib
+import csv
 import datetime as dt
 import difflib
+import io
 import logging
 import os
 import re
@@ -23,14 +25,16 @@ import torch
 from jsonargparse._common import debug_mode_active
 from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
 from lightning.pytorch import LightningModule, Trainer
-from lightning.pytorch.callbacks import Callback, RichProgressBar
+from lightning.pytorch.callbacks import BasePredictionWriter, Callback, RichProgressBar
 from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_only
+from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import load_yaml
+from regnet_pl.data.files import atomic_write_text, load_yaml
+from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_server, check_uri_form, redact
@@ -67,7 +71,8 @@ class LogConfigToMLflow(SaveConfigCallback):
     def save_config(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
         text = redact(self.parser.dump(self._as_new_run(trainer), skip_none=False))
         ckpt = trainer.checkpoint_callback
-        if trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
+        # the fit's only: a validate/test/predict with another config wrote over it, and it no longer started a fit
+        if stage == "fit" and trainer.is_global_zero and ckpt is not None and ckpt.dirpath:
             # next to the checkpoints folder rather than in the working directory (MLflow has no log_dir);
             # not inside it, where ModelCheckpoint would warn that the folder is not empty
             path = Path(ckpt.dirpath).parent / "config.yaml"
@@ -171,6 +176,93 @@ def _checkpoint_state(path: Path) -> dict[str, Any]:
     except Exception:  # noqa: BLE001
         return {}
     return state if isinstance(state, dict) else {}
+
+
+def keep_aside(ckpt_dir: Path) -> Path:
+    """Rename ``ckpt_dir`` to a new ``<name>-before-<UTC time>`` beside it, with the fit's ``config.yaml`` from
+    beside it (the next fit writes its own there); → the new name."""
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}-{n}")
+    ckpt_dir.rename(target)
+    config = ckpt_dir.parent / "config.yaml"
+    if config.is_file():
+        config.rename(target / "config.yaml")
+    return target
+
+
+def checkpoint_file(ref: str | os.PathLike, dirpath: str | os.PathLike | None, filename: str | None,
+                    purpose: str) -> Path:
+    """The file a ``--ckpt_path`` names: ``last`` / ``best`` are ``last.ckpt`` / ``<checkpoint.filename>.ckpt`` in
+    ``checkpoint.dirpath`` (Lightning's own choice among ``last*.ckpt`` could be an older training's); a
+    ValueError names what is missing. ``purpose``: what the file is for, for the message."""
+    if ref in ("last", "best"):
+        name = "last" if ref == "last" else filename
+        if name is None or "{" in name:
+            raise ValueError(f"--ckpt_path {ref}: checkpoint.filename {filename!r} names no one file; give the "
+                             "checkpoint's path")
+        folder = Path(dirpath) if dirpath else None
+        if folder is None or not (folder / f"{name}.ckpt").is_file():
+            raise ValueError(f"--ckpt_path {ref}: no {name}.ckpt in {folder or 'the checkpoint folder'} "
+                             f"(checkpoint.dirpath) {purpose}")
+        return folder / f"{name}.ckpt"
+    path = Path(ref)
+    if not path.is_file():
+        raise ValueError(f"--ckpt_path {path}: no such checkpoint file")
+    return path
+
+
+def regnet_checkpoint(path: Path) -> dict[str, Any]:
+    """The top-level entries of a checkpoint of a RegNet fit; a ValueError for any other file."""
+    state = _checkpoint_state(path)
+    hparams = state.get("hyper_parameters")
+    if not isinstance(hparams, dict) or "representation" not in hparams:
+        raise ValueError(f"--ckpt_path {path}: not a checkpoint of a RegNet fit (a Lightning .ckpt with the "
+                         "model's hyper_parameters)")
+    return state
+
+
+def _degrees_metres(T: Tensor) -> Tensor:
+    """B×4×4 → B×6 roll, pitch, yaw (degrees), x, y, z (metres)."""
+    p = se3_to_params(T)
+    return torch.cat((p[:, :3].rad2deg(), p[:, 3:]), dim=1)
+
+
+class WritePredictions(BasePredictionWriter):
+    """``regnet predict``'s output: ``path`` (CSV, written whole at the end), one row per frame of the test split
+    with its fixed decalibration φ (data.test_perturbations): φ and the expert's φ̂ (roll, pitch, yaw in degrees,
+    x, y, z in metres, LiDAR frame), the error of T̂ = T_init · φ̂⁻¹ against the recorded T_cam_velo (geodesic
+    angle, translation norm) and T̂'s top three rows. Under DDP each rank writes ``<path>.rank<N>.csv``."""
+
+    def __init__(self, path: str | os.PathLike = "predictions.csv") -> None:
+        super().__init__("epoch")
+        self.path = Path(path)
+
+    def write_on_epoch_end(self, trainer: Trainer, pl_module: LightningModule, predictions: Sequence[Any],
+                           batch_indices: Sequence[Any]) -> None:
+        batches = [b for group in predictions for b in (group if isinstance(group, list) else [group])]
+        axes = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+        header = ["frame_id", *(f"phi_{a}" for a in axes), *(f"phi_hat_{a}" for a in axes), "angle_deg",
+                  "translation_m", *(f"T_hat_{r}{c}" for r in range(3) for c in range(4))]
+        rows = []
+        for b in batches:
+            error = pose_error(b["T_hat"], b["T_gt"])
+            for i, frame in enumerate(b["frame_id"]):
+                values = [*_degrees_metres(b["phi"])[i], *_degrees_metres(b["phi_hat"])[i], error["angle_deg"][i],
+                          error["translation_m"][i], *b["T_hat"][i, :3].reshape(-1)]
+                rows.append([frame, *(f"{float(v):.9g}" for v in values)])
+        path = self.path if trainer.world_size == 1 else self.path.with_suffix(f".rank{trainer.global_rank}.csv")
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerows([header, *rows])
+        atomic_write_text(path, out.getvalue())
+        print(f"regnet predict: wrote {path}: {len(rows)} frames", flush=True)
+        for logger in trainer.loggers:
+            if isinstance(logger, MLFlowLogger) and logger._initialized:
+                logger.experiment.log_artifact(logger.run_id, str(path))
 
 
 class ResumeAtEpochEnd(Callback):
@@ -281,6 +373,14 @@ class RegNetCLI(LightningCLI):
         if given:
             raise ValueError(f"{' and '.join(given)}: RegNet trains with its own Adam (model.lr, model.betas, "
                              "model.eps, model.rgb_lr_scale) and no learning-rate schedule; leave them out")
+        self._unloaded_rgb_weights = None
+        model = config.get("model") if self.subcommand == "fit" else None
+        weights = model.get("rgb_weights") if model is not None else None
+        if config.get("ckpt_path") is not None and weights is not None and not os.path.isfile(weights):
+            # a resume restores the trained RGB stream from its checkpoint: the file it started from, since moved or
+            # deleted, is not read (RegNet would refuse the missing file); before_fit puts the name back
+            model["rgb_weights"] = None
+            self._unloaded_rgb_weights = weights
         # MLflow refuses a path (its old file store) inside jsonargparse's instantiation, whose error is a
         # dozen lines about Union subtypes
         logger = config.get("trainer", {}).get("logger") if self.subcommand else None
@@ -300,31 +400,103 @@ class RegNetCLI(LightningCLI):
         mlflow_loggers = [logger for logger in self.trainer.loggers if isinstance(logger, MLFlowLogger)]
         for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes
             check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+        if self._unloaded_rgb_weights is not None:  # where the stream started, as the checkpoint records it
+            for hparams in (self.model.hparams, self.model._hparams_initial):
+                hparams["rgb_weights"] = self._unloaded_rgb_weights
         resumed = self._resumed_checkpoint()
         for cb in self.trainer.checkpoint_callbacks:
             if isinstance(cb, ModelCheckpoint):
                 cb.resuming = resumed is not None
         self._setup_data("fit")  # before a resumed run is marked RUNNING again
+        if resumed is None:
+            self._clear_checkpoint_folder()
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
                 self._continue_run(logger, *resumed)
-            if logger._run_name is None and logger._run_id is None:
-                # MLflow draws its names from `random`, which seed_everything seeded: every fit was one name
-                hp = self.model.hparams
-                logger._run_name = (f"{hp.representation} {hp.max_rotation_deg:g}deg {hp.max_translation_m:g}m "
-                                    f"{dt.datetime.now():%Y-%m-%d %H:%M:%S} {secrets.token_hex(2)}")
+        self._name_runs("fit", None)
+
+    def _clear_checkpoint_folder(self) -> None:
+        """A fit from scratch moves an earlier training's checkpoints out of its checkpoint.dirpath: Lightning wrote
+        best-v1.ckpt / last-v1.ckpt beside them, `--ckpt_path last` then went on from the other training's, and
+        best.ckpt stayed the earlier one's."""
+        ckpt = self.trainer.checkpoint_callback
+        folder = Path(ckpt.dirpath) if ckpt is not None and ckpt.dirpath else None
+        if folder is None or rank_zero_only.rank != 0 or not any(folder.glob("*.ckpt")):
+            return
+        for cb in self.trainer.callbacks:  # a start checkpoint (InitFromCheckpoint) would be moved away
+            start = getattr(cb, "path", None)
+            if isinstance(start, str | os.PathLike) and Path(start).resolve().parent == folder.resolve():
+                raise ValueError(f"{type(cb).__name__}: its checkpoint {start} lies in checkpoint.dirpath {folder}, "
+                                 "whose checkpoints a new fit moves aside; give the new fit another "
+                                 "checkpoint.dirpath")
+        kept = keep_aside(folder)
+        print(f"regnet fit: the checkpoints of an earlier training in {folder} are now in {kept}", flush=True)
+
+    def _name_runs(self, subcommand: str, checkpoint: Path | None) -> None:
+        """Names (and tags) the MLflow runs about to open: MLflow draws its names from `random`, which
+        seed_everything seeded, so every run was called the same."""
+        hp = self.model.hparams
+        what = "" if checkpoint is None else f"{subcommand} {checkpoint.parent.parent.name}/{checkpoint.name} "
+        fit_run = (_checkpoint_state(checkpoint).get(MLFLOW_RUN_KEY) or {}) if checkpoint is not None else {}
+        for logger in self.trainer.loggers:
+            if not isinstance(logger, MLFlowLogger) or logger._run_id is not None:
+                continue
+            if logger._run_name is None:
+                logger._run_name = (f"{what}{hp.representation} {hp.max_rotation_deg:g}deg "
+                                    f"{hp.max_translation_m:g}m {dt.datetime.now():%Y-%m-%d %H:%M:%S} "
+                                    f"{secrets.token_hex(2)}")
+            tags = {"regnet.subcommand": subcommand}
+            if checkpoint is not None:
+                tags["regnet.ckpt_path"] = str(checkpoint)
+                if isinstance(fit_run, dict) and fit_run.get("run_id"):
+                    tags["regnet.fit_run_id"] = str(fit_run["run_id"])
+            logger.tags = {**(logger.tags or {}), **tags}
 
     def before_validate(self) -> None:
-        self._setup_data("validate")
+        self._before_evaluation("validate")
 
     def before_test(self) -> None:
-        self._setup_data("test")
+        self._before_evaluation("test")
+
+    def before_predict(self) -> None:
+        self._before_evaluation("predict")
+
+    def _before_evaluation(self, subcommand: str) -> None:
+        """validate / test / predict: the checkpoint fits the data, the data opens, the MLflow run says what ran."""
+        checkpoint = Path(self.config[subcommand]["ckpt_path"])
+        state = regnet_checkpoint(checkpoint)
+        data = state.get("datamodule_hyper_parameters") or {}
+        trained = state["hyper_parameters"].get("input_size")
+        now = self.model.hparams.input_size
+        if trained is not None and _differs(trained, now):
+            data = state.get("datamodule_hyper_parameters") or {}
+            was = ", ".join(f"data.{k}={data[k]!r}" for k in ("crop", "scale") if k in data)
+            raise ValueError(f"--ckpt_path {checkpoint}: the network takes {tuple(trained)} (height, width)"
+                             f"{f' ({was})' if was else ''}, these data give {tuple(now)}: set data.crop and "
+                             "data.scale as the fit did")
+        for key in ("densify_kernel", "min_depth"):
+            if key in data and key in self.datamodule.hparams and _differs(data[key], self.datamodule.hparams[key]):
+                warnings.warn(f"--ckpt_path {checkpoint}: trained with data.{key}={data[key]!r}, {subcommand} with "
+                              f"{self.datamodule.hparams[key]!r}: the depth images differ from the trained ones",
+                              stacklevel=2)
+        for logger in self.trainer.loggers:
+            if isinstance(logger, MLFlowLogger):
+                check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+        self._setup_data(subcommand)
+        self._name_runs(subcommand, checkpoint)
 
     def _setup_data(self, stage: str) -> None:
         # Lightning opens the MLflow run before it sets the data up: a bad drive or perturbation file left an
         # empty FAILED run behind. Setting up twice costs nothing (the datasets are kept).
-        if self.datamodule is not None:
-            self.datamodule.setup(stage)
+        if self.datamodule is None:
+            return
+        self.datamodule.setup(stage)
+        launcher = self.trainer.strategy.launcher
+        if getattr(launcher, "_start_method", None) in ("spawn", "forkserver"):
+            # ddp_spawn pickles the data module into its processes, and the open sources' tensors failed it
+            # ("bad value(s) in fds_to_keep"): each process sets the data up again
+            self.datamodule.datasets.clear()
+            self.datamodule._sources.clear()
 
     def _logged_params(self) -> dict[str, str]:
         """The hyperparameters Lightning's fit will log, as MLflow will hold them (flattened, strings of at most
@@ -380,37 +552,42 @@ class RegNetCLI(LightningCLI):
         # Lightning lets a checkpoint's hyperparameters replace the configs' and the command line's: a fit resumed
         # from an e1 checkpoint with the e3 config trained a 20° expert into e3's folder without a word. A fit keeps
         # its configs and refuses a checkpoint they contradict (before_fit); validate/test/predict take its settings.
-        if self.config.get("subcommand") != "fit":
-            super()._parse_ckpt_path()
+        subcommand = self.config.get("subcommand")
+        if subcommand in (None, "fit"):
+            return
+        config = self.config[subcommand]
+        if config.get("ckpt_path") is None:
+            # Lightning would score the untrained network, with the data's normalisation never computed
+            raise ValueError("--ckpt_path is required: a fit's checkpoint (its best.ckpt or "
+                             "last.ckpt), or best / last for those in checkpoint.dirpath")
+        checkpoint = config.get("checkpoint") or {}
+        path = checkpoint_file(config["ckpt_path"], checkpoint.get("dirpath"), checkpoint.get("filename"),
+                               f"to {subcommand}")
+        regnet_checkpoint(path)
+        config["ckpt_path"] = str(path)
+        super()._parse_ckpt_path()
 
     def _resumed_checkpoint(self) -> tuple[Path, dict[str, Any]] | None:
         """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt) and its top-level
         entries; None without one, a ValueError for a file that is not there or not a checkpoint of this model."""
         ref = self.config[self.subcommand].get("ckpt_path") if self.subcommand else None
-        if ref is None or ref in ("best", "hpc", "registry") or str(ref).startswith("registry:"):
+        if ref is None or ref in ("hpc", "registry") or str(ref).startswith("registry:"):
             return None  # Lightning's other references; it resolves them
-        if ref == "last":
-            folder = Path(self.trainer.checkpoint_callback.dirpath or "") if self.trainer.checkpoint_callback else None
-            if folder is None or not (folder / "last.ckpt").is_file():
-                raise ValueError(f"--ckpt_path last: no last.ckpt in {folder or 'the checkpoint folder'} "
-                                 "(checkpoint.dirpath) to resume from; leave the option out to train from scratch")
-            ref = folder / "last.ckpt"
-        path = Path(ref)
-        if not path.is_file():
-            raise ValueError(f"--ckpt_path {path}: no such checkpoint file")
-        state = _checkpoint_state(path)
-        hparams = state.get("hyper_parameters")
-        if not isinstance(hparams, dict) or "representation" not in hparams:
-            raise ValueError(f"--ckpt_path {path}: not a checkpoint of a RegNet fit (a Lightning .ckpt with the "
-                             "model's hyper_parameters)")
-        self._check_resumable(path, hparams)
+        ckpt = self.trainer.checkpoint_callback
+        path = checkpoint_file(ref, getattr(ckpt, "dirpath", None), getattr(ckpt, "filename", None),
+                               "to resume from; leave the option out to train from scratch")
+        state = regnet_checkpoint(path)
+        self._check_resumable(path, state["hyper_parameters"])
+        # the file checked is the file Lightning restores: for `last` it took the newest last*.ckpt
+        self.config_init[self.subcommand]["ckpt_path"] = str(path)
         return path, state
 
     def _check_resumable(self, path: Path, saved: dict[str, Any]) -> None:
         """A resume may change how the network is trained on (RESUMABLE: the model applies them to the restored
         optimizer), never what it is: another representation, range, f, size or width is refused by name."""
         now = self.model.hparams
-        changed = [k for k in saved if k in now and k not in RESUMABLE and _differs(saved[k], now[k])]
+        # rgb_weights says where the RGB stream started; the checkpoint's trained stream replaces it either way
+        changed = [k for k in saved if k in now and k not in (*RESUMABLE, "rgb_weights") and _differs(saved[k], now[k])]
         if ("rgb_lr_scale" in saved and now["rgb_lr_scale"] != saved["rgb_lr_scale"]
                 and 1.0 in (now["rgb_lr_scale"], saved["rgb_lr_scale"])):
             changed.append("rgb_lr_scale")  # one optimizer group or two: the restored state would not fit
@@ -428,7 +605,13 @@ class RegNetCLI(LightningCLI):
         # false` must then drop it rather than make Lightning refuse the bar it was given
         if config.get("enable_progress_bar") is False:
             callbacks = [c for c in callbacks if not isinstance(c, RichProgressBar)]
-        return super()._instantiate_trainer(config, [*callbacks, RecordMLflowRun(), ResumeAtEpochEnd()])
+        extra = [RecordMLflowRun(), ResumeAtEpochEnd()]
+        configured = [*callbacks, *(config.get("callbacks") or [])]
+        if self.subcommand == "predict" and not any(isinstance(c, WritePredictions) for c in configured):
+            # beside the checkpoints' folder, as the fit's config.yaml
+            checkpoint = Path(self.config["predict"]["ckpt_path"])
+            extra.append(WritePredictions(checkpoint.parent.parent / "predictions.csv"))
+        return super()._instantiate_trainer(config, [*callbacks, *extra])
 
 
 def trainer_defaults() -> dict[str, Any]:

@@ -47,6 +47,8 @@ B×D float. The FC input size depends on the input size, so a network is built f
 from __future__ import annotations
 
 import os
+import warnings
+import zipfile
 from collections.abc import Mapping
 
 import torch
@@ -83,6 +85,10 @@ _FUSION_CONV: tuple[int, int, int] = (3, 2, 1)
 
 def _scaled(channels: int, multiplier: float) -> int:
     return max(1, int(round(channels * multiplier)))
+
+
+_TAKES = ("model.rgb_weights takes a `regnet pretrain-rgb` file or converted NiN ImageNet weights "
+          "(docs/pretrained.md)")
 
 
 class NiNBlock(nn.Module):
@@ -309,10 +315,18 @@ class RegNetNetwork(nn.Module):
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"NiN ImageNet weights file not found: {path}")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises several types for a non-torch file
-            raise ValueError(f"{path}: not a torch state-dict file ({type(err).__name__}: {err})") from err
+        if zipfile.is_zipfile(path) and any(n.endswith("/constants.pkl") for n in zipfile.ZipFile(path).namelist()):
+            raise ValueError(f"{path}: a TorchScript program (regnet export?), not a weights file; {_TAKES}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's about TorchScript archives: said above
+            try:
+                state = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception:  # noqa: BLE001 - torch raises several types for a non-torch file, and its text advises
+                # weights_only=False, which would run the file's code
+                raise ValueError(f"{path}: not a torch weights file (a YAML or other text file?); {_TAKES}") from None
+        if isinstance(state, Mapping) and "hyper_parameters" in state and "state_dict" in state:
+            raise ValueError(f"{path}: a checkpoint of a RegNet fit: resume it with --ckpt_path, or start a fit from "
+                             "its weights with regnet experts --fine-tune-from or InitFromCheckpoint; " + _TAKES)
         # a pretrain-rgb file says its width; NiN ImageNet's is 1
         width_hint = (f"the file was pretrained at width {state['width']:g} (model.width must match)"
                       if isinstance(state, Mapping) and isinstance(state.get("width"), int | float)

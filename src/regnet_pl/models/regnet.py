@@ -295,11 +295,14 @@ class RegNet(L.LightningModule):
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         """Dict on CPU: ``output`` B×D raw, ``phi_hat`` B×4×4 float64, and when the batch has them
-        ``T_hat`` = T_init · φ̂⁻¹ (B×4×4 float64) and ``frame_id``."""
+        ``T_hat`` = T_init · φ̂⁻¹ (B×4×4 float64), the sample's true ``phi`` and ``T_gt`` and ``frame_id``."""
         output = self(batch["image"], batch["depth"])
         result: dict[str, Any] = {"output": output.cpu(), "phi_hat": self.decode(output).cpu()}
         if "T_init" in batch:
             result["T_hat"] = self._corrected(output, batch["T_init"]).cpu()
+        for key in ("phi", "T_gt"):
+            if key in batch:
+                result[key] = batch[key].double().cpu()
         if "frame_id" in batch:
             result["frame_id"] = list(batch["frame_id"])
         return result
