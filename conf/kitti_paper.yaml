@@ -7,7 +7,10 @@
 # Caffe's Xavier (`--model.init caffe_xavier`); here both streams start from the project's Kaiming default,
 # because with PyTorch's Xavier (`xavier`) from-scratch experts stayed at the constant prediction's loss for
 # hundreds of steps; Caffe's shrinks the signal at init too, though an 800-step e4 learned as fast with it as with
-# Kaiming (models/nin.py).
+# Kaiming (models/nin.py). Where the paper does not say (its Fig. 2 is not in the text), regnet-pl chose: the
+# matching and FC layout, fc2's bias starting at "no decalibration", the ReLU after the last convolution, q's
+# scale, the 1224×370 crop, min_depth 1 m, the 5×5 densify window and the best val/loss checkpoint: README,
+# "Deviations from the paper".
 seed_everything: 0
 model:
   representation: dual_quaternion

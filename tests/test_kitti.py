@@ -210,6 +210,18 @@ def test_mismatched_counts_name_both_folders(kitti_sample_root: Path, tmp_path: 
     assert "has 3 files" in message and "has 2" in message and "only in image_02/data/: 0000000001" in message
 
 
+def test_a_drive_that_lost_a_few_scans_reads_the_frames_with_both_regression(kitti_sample_root: Path,
+                                                                              tmp_path: Path) -> None:
+    """KITTI raw drives that lost scans (2011_09_26 drive 0009, in the paper's training split) stopped the whole fit
+    at setup: "images and scans do not pair up"."""
+    folder = make_drive(kitti_sample_root, tmp_path, n_frames=10)
+    (folder / "velodyne_points/data/0000000004.bin").unlink()
+    with pytest.warns(UserWarning, match=r"_sync: 1 frame\(s\) of image_02/data/ have no file in "
+                                         r"velodyne_points/data/ .*e\.g\. 0000000004\); the 9 frames with both"):
+        drive = KittiRawDrive(tmp_path, DATE, DRIVE)
+    assert len(drive) == 9 and f"{DATE}_drive_{DRIVE}/0000000004" not in drive.frame_ids
+
+
 def test_bin_size_not_multiple_of_16(kitti_sample_root: Path, tmp_path: Path) -> None:
     folder = make_drive(kitti_sample_root, tmp_path)
     scan = folder / "velodyne_points/data/0000000001.bin"

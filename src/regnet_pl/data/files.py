@@ -229,11 +229,21 @@ def _load_npy(path: Path) -> np.ndarray:
 
 
 def pair_by_stem(
-    first: dict[str, Path], second: dict[str, Path], first_dir: Path, second_dir: Path
+    first: dict[str, Path], second: dict[str, Path], first_dir: Path, second_dir: Path, dropped_ok: bool = False
 ) -> list[str]:
-    """Sorted stems present in both; a stem in only one folder is a DataError naming both folders."""
+    """Sorted stems present in both; a stem in only one folder is a DataError naming both folders. With
+    ``dropped_ok`` (a recording known to have lost frames, e.g. KITTI raw's 2011_09_26 drive 0009), stems in one
+    folder only are left out with a warning, unless they are more than a tenth of the frames."""
     only_first = sorted(set(first) - set(second))
     only_second = sorted(set(second) - set(first))
+    common = sorted(set(first) & set(second))
+    if (only_first or only_second) and dropped_ok and len(common) >= 0.9 * max(len(first), len(second)):
+        root = Path(os.path.commonpath([first_dir, second_dir]))
+        warnings.warn(f"{root}: {len(only_first)} frame(s) of {first_dir.relative_to(root)}/ have no file in "
+                      f"{second_dir.relative_to(root)}/ and {len(only_second)} the other way round (e.g. "
+                      f"{(only_first or only_second)[0]}); the {len(common)} frames with both are read",
+                      stacklevel=2)
+        return common
     if only_first or only_second:
 
         def _some(stems: list[str]) -> str:

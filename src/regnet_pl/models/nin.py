@@ -27,18 +27,19 @@ Layout (channel counts at ``width=1``, ``depth_width=0.5``; spatial sizes for a 
   benchmarks; with it the accuracy bench's cascade uses the camera, README).
 * ReLU placement: the paper adds one "after each convolutional layer but the last"; we read "the last"
   as the network's last layer (fc2), so the last fusion convolution has a ReLU too.
-* Initialisation (``init``), biases zero: ``"kaiming"`` (default) draws every weight followed by a ReLU
-  from He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), so activations keep their
-  scale through the 18 convolutions and 2 FC layers of a path; ``"caffe_xavier"`` is the paper's (Caffe's
-  XavierFiller with its default fan-in norm: U(±√(3/fan_in)), variance 1/fan_in, no ReLU gain);
-  ``"xavier"`` is PyTorch's (Glorot uniform, variance 2/(fan_in + fan_out)). Without the ReLU gain both
-  shrink the signal at every layer: at init, fc1's input has 0.99× the network input's RMS with
-  ``"kaiming"``, 1.1e-3× with ``"caffe_xavier"`` and 3.6e-4× with ``"xavier"`` (``cpu_small``; 1.8×,
-  3.5e-3×, 5.8e-4× at full size). Trained from scratch at e4's range (800 steps, ``cpu_small``, lr 1e-4,
-  one run each), ``"xavier"`` stayed at the constant prediction's val/loss (1.9) until step 400, while
-  ``"caffe_xavier"`` and ``"kaiming"`` had left it by then (1.48, 1.45); all three then learned the
-  rotation (MAE 0.96° → 0.57-0.64°), none the translation. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the
-  RGB stream with NiN ImageNet weights.
+* Initialisation (``init``), biases zero (:class:`~regnet_pl.models.regnet.RegNet` then sets fc2's bias to the
+  encoded identity, "no decalibration", not the paper's zero): ``"kaiming"`` (default) draws every weight
+  followed by a ReLU from He et al.'s N(0, 2/fan_in) and the final FC layer from N(0, 1/fan_in), so
+  activations keep their scale through the 18 convolutions and 2 FC layers of a path; ``"caffe_xavier"`` is
+  the paper's (Caffe's XavierFiller with its default fan-in norm: U(±√(3/fan_in)), variance 1/fan_in, no ReLU
+  gain); ``"xavier"`` is PyTorch's (Glorot uniform, variance 2/(fan_in + fan_out)). Without the ReLU gain both
+  shrink the signal at every layer: at init, fc1's input has 0.99× the network input's RMS with ``"kaiming"``,
+  1.1e-3× with ``"caffe_xavier"`` and 3.6e-4× with ``"xavier"`` (``cpu_small``; 1.8×, 3.5e-3×, 5.8e-4× at full
+  size). Trained from scratch at e4's range (800 steps, ``cpu_small``, lr 1e-4, one run each), ``"xavier"``
+  stayed at the constant prediction's val/loss (1.9) until step 400, while ``"caffe_xavier"`` and
+  ``"kaiming"`` had left it by then (1.48, 1.45); all three then learned the rotation (MAE 0.96° →
+  0.57-0.64°), none the translation. :meth:`RegNetNetwork.load_rgb_weights` then overwrites the RGB stream
+  with NiN ImageNet weights.
 
 Tensors: image B×3×H×W (RGB), depth B×1×H×W (inverse depth, 1/m), both already mean-adjusted; output
 B×D float. The FC input size depends on the input size, so a network is built for one (H, W).
