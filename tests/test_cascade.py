@@ -20,6 +20,8 @@ from regnet_pl.models.regnet import RegNet
 from regnet_pl.projection import densify, project_inverse_depth
 
 REPO = Path(__file__).resolve().parents[1]
+# the oracle tests' scans are a few hundred points (Cascade.run warns below MIN_POINTS_IN_VIEW in the image)
+pytestmark = pytest.mark.filterwarnings("ignore:Cascade.run. frame")
 
 H, W = 64, 200
 K = np.array([[150.0, 0.0, 99.5], [0.0, 150.0, 31.5], [0.0, 0.0, 1.0]])
@@ -508,3 +510,32 @@ def test_cuda_run_matches_cpu():
     gpu = Cascade([Expert.from_model(model, prep)] * 2, device="cuda").run(images, points, K, T_init)
     assert gpu.T.device.type == "cpu"
     torch.testing.assert_close(gpu.T, cpu.T, atol=1e-4, rtol=1e-4)
+
+
+def test_inputs_a_library_user_gets_wrong_are_refused_by_name_regression(monkeypatch):
+    """A float image in [0, 1] or a 16-bit one was divided by 255 like 8-bit data (estimates 0.16 and 89 off, no
+    error), a grey image was a torch permute error, one image without a list was "370 images", a NaN or non-rigid
+    T_init gave a NaN or nonsense estimate, an empty scan an estimate; a frame whose T_init leaves no point in
+    the image (an identity T) was answered without a word."""
+    cascade, _ = _oracle_cascade(ProjectionSpy(monkeypatch), gain=1.0)
+    image, points = _image(0), _points(600, 0)
+    T = T_GT @ PHI
+    for images, message in [([image.astype(np.float32) / 255], r"images\[0\] must be H×W×3 uint8 RGB, got float32"),
+                            ([image.astype(np.uint16)], r"images\[0\] must be H×W×3 uint8 RGB, got uint16"),
+                            ([image[..., 0]], r"images\[0\] must be H×W×3 uint8 RGB, got uint8 \(64, 200\)"),
+                            (image, r"images is one image \(64, 200, 3\); pass a list")]:
+        with pytest.raises(ValueError, match=message):
+            cascade.run(images, [points], K, T)
+    with pytest.raises(ValueError, match=r"points\[0\] holds no point"):
+        cascade.run([image], [np.zeros((0, 4), np.float32)], K, T)
+    for bad, message in [(torch.full((4, 4), math.nan), "T_init contains NaN or inf"),
+                         (2 * T, "T_init is not a rigid transform")]:
+        with pytest.raises(ValueError, match=message):
+            cascade.run([image], [points], K, bad)
+    far = T_GT @ params_to_se3(torch.tensor([0, 0, 0, -100.0, 0, 0], dtype=torch.float64))  # all points behind
+    with pytest.warns(UserWarning, match=r"frame\(s\) \[0\] have fewer than 500 LiDAR points in the image"):
+        cascade.run([image], [points], K, far)
+    with pytest.raises(ValueError, match="run_frames: no frames"):
+        cascade.run_frames([])
+    with pytest.raises(CascadeError, match="stage 1 is a RegNet, not an Expert; wrap a model with Expert.from_model"):
+        Cascade([RegNet(input_size=(32, 100), width=0.125)])

@@ -480,3 +480,23 @@ def test_a_data_config_of_the_wrong_types_is_named_not_a_traceback_regression(tm
     config.write_text(json.dumps({"data": data}))
     with pytest.raises(DataError, match=rf"{config}: {message}"):
         open_sequences([str(config)], None)
+
+
+def test_the_protocol_api_takes_one_folder_or_source_and_names_bad_phis_regression(tiny_synthetic_root):
+    """open_sequences("…/drive") read the path as its characters ("25 of the 26 --data folders are missing: w, o,
+    r, k, …") and a Path was an AttributeError; run_protocol with one source was a TypeError, and float32 or P×6
+    decalibrations were torch errors deep inside the cascade."""
+    from regnet_pl.cascade import Cascade, Expert, Preprocessing
+    from regnet_pl.models.regnet import RegNet
+    from regnet_pl.protocol import open_sequences, run_protocol
+
+    drive = tiny_synthetic_root / DRIVE.format(1)
+    (source,) = open_sequences(str(drive), CROP)
+    assert len(open_sequences(drive, CROP)) == 1 and len(open_sequences([drive], CROP)) == 1
+    prep = Preprocessing(CROP, 0.2, 3, 1.0)
+    cascade = Cascade([Expert.from_model(RegNet(input_size=prep.network_size(CROP), width=0.125).eval(), prep)])
+    phis = fixed_decalibrations(2, 20, 1.5, seed=5)
+    run = run_protocol(cascade, source, phis.float(), progress=False, fig5_items=0, overlay_frames=0)
+    assert run.T.shape[:2] == (2, 3)
+    with pytest.raises(ValueError, match=r"phis: expected P×4×4 decalibrations .*, got \(2, 6\)"):
+        run_protocol(cascade, [source], torch.zeros(2, 6), progress=False)

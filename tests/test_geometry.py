@@ -271,3 +271,23 @@ def test_decode_wrong_width():
 def test_check_rigid_rejects(bad, msg):
     with pytest.raises(ValueError, match=msg):
         g.check_rigid(bad, "T_cam_velo")
+
+
+def test_numpy_inputs_of_a_library_user_are_taken_regression():
+    """NumPy scalars were refused as "not a finite number" (np.float32(20) for a range, np.int64(5) for a window,
+    a TypeError for a densify kernel), and pose_error of a float32 estimate against a float64 truth, or of NumPy
+    arrays, was a torch error."""
+    from regnet_pl.filtering import OnlineFilter, filter_estimates
+    from regnet_pl.projection import densify
+
+    T = g.params_to_se3(torch.tensor([0.1, -0.2, 0.3, 1.0, -0.5, 0.2], dtype=torch.float64))
+    torch.testing.assert_close(g.encode(T, "euler", np.float32(20), 1.5), g.encode(T, "euler", 20.0, 1.5))
+    errors = g.pose_error(T.float(), torch.eye(4, dtype=torch.float64))
+    assert errors["translation_m"].dtype == torch.float64
+    assert g.pose_error(T.numpy(), np.eye(4))["angle_deg"] == pytest.approx(errors["angle_deg"].item(), abs=1e-4)
+    assert OnlineFilter(T.numpy(), np.int64(5)).window == 5
+    torch.testing.assert_close(filter_estimates(T[None].numpy(), T.numpy()), T)
+    depth = torch.rand(8, 8)
+    torch.testing.assert_close(densify(depth, np.int64(3)), densify(depth, 3))
+    with pytest.raises(ValueError, match="max_rotation_deg must be a finite number > 0, got True"):
+        g.encode(T, "euler", True, 1.5)

@@ -560,3 +560,9 @@ def test_an_image_header_over_pillows_pixel_limit_is_a_data_error(kitti_sample_r
     replace_file(image, bytes(png))
     with pytest.raises(DataError, match=rf"{image}: unreadable image"):
         image_header_size(image)
+
+
+def test_a_slice_of_a_source_says_frames_are_read_one_at_a_time(drive: KittiRawDrive) -> None:
+    # regression: source[0:2] was "'<=' not supported between instances of 'int' and 'slice'"
+    with pytest.raises(TypeError, match=r"frames are read one at a time \(source\[i\]\), got slice"):
+        drive[0:2]

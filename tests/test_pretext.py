@@ -72,6 +72,10 @@ def test_pretrain_writes_weights_a_regnet_loads_unchanged(tiny_synthetic_root, t
     with pytest.raises(ValueError, match=r"rgb.pt: conv1.weight has shape .* \(the file was pretrained at width "
                                          r"0.125 \(model.width must match\)\)"):
         RegNet(input_size=(74, 245), width=0.25, rgb_weights=str(out))
+    # regression: weights pretrained at one scale loaded into a fit at another without a word
+    assert saved["input_size"] == [74, 245]
+    with pytest.warns(UserWarning, match=r"rgb.pt: pretrained on a 74×245 input .*, this network takes 92×306"):
+        RegNet(input_size=(92, 306), width=0.125, rgb_weights=str(out))
 
 
 def test_photometric_jitter_is_said_to_be_ignored_not_dropped_silently(tiny_synthetic_root, tmp_path, capsys):

@@ -381,3 +381,16 @@ def test_densify_bad_input(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         densify(**args)
+
+
+def test_batch_mistakes_are_named_regression():
+    """points_in_view of a B×N×4 batch was a torch indexing error, and a batch of 2 K with 3 T a NumPy broadcast
+    error from inside the projection."""
+    from regnet_pl.projection import points_in_view
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 20], [0, 0, 1]])
+    points = torch.rand(2, 10, 4)
+    with pytest.raises(ValueError, match=r"points: expected one scan N×3 or N×4, got shape \(2, 10, 4\)"):
+        points_in_view(points, K, np.eye(4), (40, 100), 1.0)
+    with pytest.raises(ValueError, match="K / T_cam_velo: batches of 2 and 3"):
+        project_inverse_depth(torch.rand(3, 10, 4), np.stack([K, K]), np.stack([np.eye(4)] * 3), (40, 100))

@@ -55,8 +55,8 @@ from torch import Tensor
 from regnet_pl.data.datamodule import network_size, scale_intrinsics
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.geometry import check_representation, se3_inverse
-from regnet_pl.projection import densify, project_inverse_depth
+from regnet_pl.geometry import check_representation, check_rigid, se3_inverse
+from regnet_pl.projection import MIN_POINTS_IN_VIEW, densify, points_in_view, project_inverse_depth
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
 
 __all__ = ["Cascade", "CascadeError", "CascadeResult", "Expert", "PhiPredictor", "PreparedBatch",
@@ -295,6 +295,10 @@ class Cascade:
                  source: str = "<memory>") -> None:
         if not experts:
             raise CascadeError(f"{source}: a cascade needs at least one expert")
+        for i, e in enumerate(experts):
+            if not isinstance(e, Expert):
+                raise CascadeError(f"{source}: stage {i + 1} is a {type(e).__name__}, not an Expert; wrap a model with "
+                                   "Expert.from_model(model, preprocessing) or load one with Expert.from_checkpoint")
         first = experts[0]
         for e in experts[1:]:
             if e.preprocessing.crop != first.preprocessing.crop:
@@ -444,10 +448,18 @@ class Cascade:
         images: B images H×W×3 uint8 RGB (or one B×H×W×3 array), already cropped to :attr:`crop`.
         points: B scans N_i×3 or N_i×4 (LiDAR frame, metres). K: 3×3 or B×3×3 intrinsics of the crop (pixels).
         """
+        if isinstance(images, np.ndarray | Tensor) and images.ndim == 3:
+            raise ValueError(f"prepare: images is one image {tuple(images.shape)}; pass a list of them ([image]) or "
+                             "a B×H×W×3 array")
         batch = len(images)
         if batch == 0 or len(points) != batch:
             raise ValueError(f"prepare: need as many point clouds as images (>= 1), got {len(points)} "
                              f"and {batch}")
+        images = [np.asarray(im) for im in images]
+        for i, im in enumerate(images):
+            # a float image in [0, 1] or a 16-bit one was divided by 255 like 8-bit data: a wrong estimate, no error
+            if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+                raise ValueError(f"prepare: images[{i}] must be H×W×3 uint8 RGB, got {im.dtype} {tuple(im.shape)}")
         sizes = {tuple(int(s) for s in im.shape[:2]) for im in images}
         if len(sizes) != 1:
             raise ValueError(f"prepare: all images of a batch must have one size, got {sorted(sizes)}")
@@ -466,6 +478,9 @@ class Cascade:
         width = {int(p.shape[-1]) for p in clouds}
         if len(width) != 1 or width.pop() not in (3, 4) or any(p.ndim != 2 for p in clouds):
             raise ValueError("prepare: every point cloud must be N×3 or N×4 (the same for the whole batch)")
+        empty = [i for i, p in enumerate(clouds) if len(p) == 0]
+        if empty:
+            raise ValueError(f"prepare: points[{empty[0]}] holds no point: no depth image, no estimate")
         n = max(int(p.shape[0]) for p in clouds)
         padded = torch.zeros(batch, n, clouds[0].shape[1], dtype=torch.float32)
         valid = torch.zeros(batch, n, dtype=torch.bool)
@@ -495,7 +510,7 @@ class Cascade:
     def run_prepared(self, batch: PreparedBatch, T_init: Tensor | np.ndarray) -> CascadeResult:
         """Every stage on a prepared batch, from initial calibrations T_init (4×4 or B×4×4, LiDAR→camera)."""
         B = len(batch)
-        T = _as_batch(T_init, B, "T_init", (4, 4)).to(self.device)
+        T = check_rigid(_as_batch(T_init, B, "T_init", (4, 4)), "T_init").to(self.device)
         estimates, phis, seconds = [T], [], []
         for e in self.experts:
             p = e.preprocessing
@@ -524,7 +539,16 @@ class Cascade:
         t0 = time.perf_counter()
         batch = self.prepare(images, points, K)
         prepare_seconds = time.perf_counter() - t0
-        result = self.run_prepared(batch, T_init)
+        T = check_rigid(_as_batch(T_init, len(batch), "T_init", (4, 4)), "T_init")
+        min_depth = self.experts[0].preprocessing.min_depth
+        blind = [i for i, (p, k, t) in enumerate(zip(points, _as_batch(K, len(batch), "K", (3, 3)), T, strict=True))
+                 if points_in_view(torch.as_tensor(p)[:, :3], k, t, batch.image_size, min_depth) < MIN_POINTS_IN_VIEW]
+        if blind:
+            # the network still answers, from an empty depth image: a T in mm, an inverse or an identity T
+            warnings.warn(f"Cascade.run: frame(s) {blind[:5]} have fewer than {MIN_POINTS_IN_VIEW} LiDAR points in "
+                          "the image under T_init (is it LiDAR → camera, in metres?); their estimates mean nothing",
+                          stacklevel=2)
+        result = self.run_prepared(batch, T)
         result.prepare_seconds = prepare_seconds
         return result
 
@@ -535,6 +559,8 @@ class Cascade:
 
     def run_frames(self, frames: Sequence[Frame], T_init: Tensor | np.ndarray | None = None) -> CascadeResult:
         """The cascade on frames; T_init defaults to each frame's ``T_cam_velo`` (the rig's calibration)."""
+        if not frames:
+            raise ValueError("run_frames: no frames")
         if T_init is None:
             T_init = torch.from_numpy(np.stack([f.T_cam_velo for f in frames]))
         return self.run_prepared(self.prepare_frames(frames), T_init)

@@ -24,6 +24,7 @@ non-finite estimate (a broken network) is left out of the window, so that one ba
 
 from __future__ import annotations
 
+import numbers
 from collections import deque
 
 import roma
@@ -73,6 +74,7 @@ def filter_estimates(T_hat: Tensor, T_ref: Tensor, method: str = "median") -> Te
     ``T_ref`` (``...×4×4``) is the sequence's common initial calibration (see the module docstring).
     """
     reduce = {"median": median_se3, "mean": mean_se3}[_check_method(method)]
+    T_hat, T_ref = torch.as_tensor(T_hat, dtype=torch.float64), torch.as_tensor(T_ref, dtype=torch.float64)
     if T_hat.shape[-2:] != (4, 4) or T_hat.ndim < 3 or T_hat.shape[-3] == 0:
         raise ValueError(f"T_hat: expected ...×F×4×4 with F >= 1, got {tuple(T_hat.shape)}")
     if T_ref.shape != T_hat.shape[:-3] + (4, 4):
@@ -89,10 +91,11 @@ class OnlineFilter:
     """
 
     def __init__(self, T_ref: Tensor, window: int, method: str = "mean") -> None:
-        if not isinstance(window, int) or window < 1:
+        if not isinstance(window, numbers.Integral) or isinstance(window, bool) or window < 1:
             raise ValueError(f"window must be a positive number of frames, got {window!r}")
         self.method = _check_method(method)
-        self.T_ref = T_ref.double()
+        self.T_ref = torch.as_tensor(T_ref, dtype=torch.float64)
+        window = int(window)
         self.window = window
         self._phis: deque[Tensor] = deque(maxlen=window)
 

@@ -11,6 +11,7 @@ Conventions (used everywhere in regnet-pl):
   (roma uses ``(x, y, z, w)``; we convert at that boundary only.)
 * A unit dual quaternion is ``σ = p + ε q`` with real part ``p`` (the rotation quaternion) and dual part
   ``q = ½ t ⊗ p`` (``t`` as a pure quaternion).
+* Arguments are torch tensors (``torch.from_numpy`` for NumPy arrays; :func:`pose_error` takes either).
 
 Regression targets (``encode``), following the paper (Sec. III-A, IV-B): translations are normalised by
 the expert's range to [-1, 1]; the rotational part is multiplied by the factor ``f`` (f = 100 in the paper):
@@ -33,6 +34,7 @@ the expert's range to [-1, 1]; the rotational part is multiplied by the factor `
 from __future__ import annotations
 
 import math
+import numbers
 
 import roma
 import torch
@@ -83,7 +85,9 @@ def check_ranges(max_rotation_deg: float, max_translation_m: float, f: float = 1
     """Raise a ValueError naming the value that is not a finite positive number."""
     for name, value in (("max_rotation_deg", max_rotation_deg), ("max_translation_m", max_translation_m),
                         ("f", f)):
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        # numbers.Real: a NumPy scalar (np.float32(20)) is a number too; a bool is not meant as one
+        if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+                and value > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     if max_rotation_deg > 90:
         # Euler angles beyond ±90° are ambiguous (pitch wraps), so the sampled φ would not round-trip.
@@ -314,7 +318,8 @@ def pose_error(T_est: Tensor, T_gt: Tensor) -> dict[str, Tensor]:
     ``roll_deg, pitch_deg, yaw_deg`` (absolute Euler angles of E), ``x_m, y_m, z_m`` (absolute translation of
     E), ``angle_deg`` (geodesic rotation angle) and ``translation_m`` (norm of E's translation).
     """
-    E = se3_inverse(T_gt) @ T_est
+    # float64 both (an estimate in float32 against a float64 truth was a matmul dtype error), NumPy taken too
+    E = se3_inverse(torch.as_tensor(T_gt, dtype=torch.float64)) @ torch.as_tensor(T_est, dtype=torch.float64)
     R, t = se3_to_Rt(E)
     rpy = torch.rad2deg(matrix_to_euler(R)).abs()
     return {

@@ -113,7 +113,8 @@ class DepthPretext(L.LightningModule):
         state = {f"{name}.{p}": getattr(conv, p).detach().cpu().clone()
                  for name, conv in rgb_convs(self.rgb).items() for p in ("weight", "bias")}
         return {"state_dict": state, "input_convention": "rgb_01", "source": "regnet_pl.pretext",
-                "width": self.hparams.width, "rgb_mean": self.rgb_mean.flatten().tolist()}
+                "width": self.hparams.width, "input_size": [int(s) for s in self.hparams.input_size],
+                "rgb_mean": self.rgb_mean.flatten().tolist()}
 
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:

@@ -26,6 +26,7 @@ private functions below, which ``bench/bench_projection.py`` times one by one.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import cv2
@@ -96,7 +97,10 @@ def project_points(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike) -> tu
 
 def points_in_view(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike, image_size: Sequence[int],
                    min_depth: float) -> int:
-    """How many points land in the image (height, width) under ``T_cam_velo``, ``min_depth`` m or further."""
+    """How many points (N×3 / N×4, one scan) land in the image (height, width) under ``T_cam_velo``, ``min_depth``
+    m or further."""
+    if len(getattr(points, "shape", ())) != 2:
+        raise ValueError(f"points: expected one scan N×3 or N×4, got shape {tuple(getattr(points, 'shape', ()))}")
     uv, z = project_points(points, K, T_cam_velo)
     col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # the pixel convention above
     H, W = image_size
@@ -133,6 +137,8 @@ def _weights(K: ArrayLike, T_cam_velo: ArrayLike, image_size: tuple[int, int], c
     Tiny matrices: NumPy on the host is ~10× cheaper than a dozen torch dispatches.
     """
     K, T = _numpy64(K, "K", (3, 3)), _numpy64(T_cam_velo, "T_cam_velo", (4, 4))
+    if K.ndim == 3 and T.ndim == 3 and len(K) != len(T):
+        raise ValueError(f"K / T_cam_velo: batches of {len(K)} and {len(T)}; give one of each or as many of both")
     M = (K @ T[..., :3, :]).reshape(-1, 3, 4)
     H, W = image_size
     cu, cv, hu, hv = (W - 1) / 2, (H - 1) / 2, W / 2 + 1, H / 2 + 1
@@ -325,10 +331,11 @@ def project_inverse_depth(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike
 
 
 def _kernel_size(kernel: int | Sequence[int]) -> tuple[int, int]:
-    kh, kw = (kernel, kernel) if isinstance(kernel, int) else tuple(kernel)
-    if not all(isinstance(k, int) and k >= 1 and k % 2 == 1 for k in (kh, kw)):
+    kh, kw = (kernel, kernel) if isinstance(kernel, numbers.Integral) else tuple(kernel)
+    if not all(isinstance(k, numbers.Integral) and not isinstance(k, bool) and k >= 1 and k % 2 == 1
+               for k in (kh, kw)):
         raise ValueError(f"kernel: expected an odd positive int or (height, width) pair, got {kernel!r}")
-    return kh, kw
+    return int(kh), int(kw)
 
 
 def densify(depth: Tensor, kernel: int | Sequence[int] = 5, out: Tensor | None = None) -> Tensor:

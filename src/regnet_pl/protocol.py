@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -45,12 +46,16 @@ AXES = COMPONENTS[:6]
 # ------------------------------------------------------------------------------------------ the data
 
 
-def open_sequences(data: Sequence[str], crop: tuple[int, int] | None) -> list[FrameSource]:
+def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
+                   crop: tuple[int, int] | None) -> list[FrameSource]:
     """Test sequences from drive / sequence / own-rig folders (glob patterns allowed) or one data config.
 
     A data config is a LightningCLI YAML file (e.g. ``conf/synthetic.yaml``) whose ``data.root`` with
     ``data.test`` (or the test part of ``data.split``) names the test drives. Frames are cropped to ``crop``.
+    ``data``: one folder or config, or a list of them (str or Path).
     """
+    # a str is a sequence too: one folder was read as its characters ("25 of the 26 folders are missing: w, o, …")
+    data = [os.fspath(d) for d in ([data] if isinstance(data, str | os.PathLike) else data)]
     if len(data) == 1 and data[0].endswith((".yaml", ".yml")):
         path = Path(data[0])
         if not path.is_file():
@@ -121,6 +126,12 @@ def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor,
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
+    if isinstance(sources, FrameSource):
+        sources = [sources]
+    phis = torch.as_tensor(phis, dtype=torch.float64)
+    if phis.ndim != 3 or phis.shape[1:] != (4, 4):
+        raise ValueError(f"phis: expected P×4×4 decalibrations (geometry.params_to_se3 of a perturbation CSV's "
+                         f"rows), got {tuple(phis.shape)}")
     P, S = len(phis), len(cascade)
     F = sum(len(s) for s in sources)
     if F == 0:

@@ -62,6 +62,8 @@ class PairedFrames:
 
     def __getitem__(self, index: int) -> Frame:
         n = len(self)
+        if not isinstance(index, int | np.integer):
+            raise TypeError(f"{self.name}: frames are read one at a time (source[i]), got {type(index).__name__}")
         if not -n <= index < n:
             raise IndexError(f"{self.name}: frame index {index} out of range for {n} frames")
         image_path, point_path = self.image_files[index], self.point_files[index]

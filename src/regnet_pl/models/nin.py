@@ -328,6 +328,12 @@ class RegNetNetwork(nn.Module):
         if isinstance(state, Mapping) and "hyper_parameters" in state and "state_dict" in state:
             raise ValueError(f"{path}: a checkpoint of a RegNet fit: resume it with --ckpt_path, or start a fit from "
                              "its weights with regnet experts --fine-tune-from or InitFromCheckpoint; " + _TAKES)
+        trained_on = state.get("input_size") if isinstance(state, Mapping) else None
+        if isinstance(trained_on, list | tuple) and tuple(trained_on) != self.input_size:
+            # the filters learned the scale of that input: at another scale they see other structure sizes
+            warnings.warn(f"{path}: pretrained on a {trained_on[0]}×{trained_on[1]} input (height×width), this "
+                          f"network takes {self.input_size[0]}×{self.input_size[1]}: pretrain with this fit's "
+                          "data.crop and data.scale", stacklevel=2)
         # a pretrain-rgb file says its width; NiN ImageNet's is 1
         width_hint = (f"the file was pretrained at width {state['width']:g} (model.width must match)"
                       if isinstance(state, Mapping) and isinstance(state.get("width"), int | float)
