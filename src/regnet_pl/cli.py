@@ -34,15 +34,20 @@ TOOLS: dict[str, tuple[str, str]] = {
                      "pretrain the RGB stream on the rig's own data (predict LiDAR depth), for model.rgb_weights"),
     "export": ("regnet_pl.export:main", "export experts or a cascade as TorchScript / torch.export / ONNX"),
 }
-LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test", "predict")
+LIGHTNING_SUBCOMMANDS = {
+    "fit": "train one expert (--config conf/…; --ckpt_path last resumes)",
+    "validate": "val/* metrics of a checkpoint (--ckpt_path FILE | best | last)",
+    "test": "test/* metrics of a checkpoint on the test split (--ckpt_path)",
+    "predict": "φ̂ and T̂ per test frame into predictions.csv (--ckpt_path)",
+}
 
 
 def _usage() -> str:
     lines = ["usage: regnet <command> [options]    (regnet --version: versions for a bug report)", "",
              "training (LightningCLI, see `regnet fit --help`):"]
-    lines += [f"  {c}" for c in LIGHTNING_SUBCOMMANDS]
-    lines += ["", "tools:"]
     width = max(map(len, TOOLS))
+    lines += [f"  {name:<{width}} {help_}" for name, help_ in LIGHTNING_SUBCOMMANDS.items()]
+    lines += ["", "tools:"]
     lines += [f"  {name:<{width}} {help_}" for name, (_, help_) in TOOLS.items()]
     return "\n".join(lines)
 
