@@ -619,3 +619,12 @@ def test_a_fit_started_from_rgb_weights_resumes_without_the_file_regression(tiny
     assert run.data.params["rgb_weights"] == str(weights)
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=6", "--ckpt_path",
                                     "last")]) == 0  # without the option: the checkpoint's stream either way
+
+
+def test_print_config_with_a_checkpoint_says_the_checkpoint_replaces_the_model_settings_regression(capsys):
+    """validate --ckpt_path Q5 --print_config printed the configs' dual_quaternion 20°, and then ran the
+    checkpoint's quaternion 5° without a word."""
+    with pytest.raises(SystemExit):
+        main(["validate", "--config", str(REPO / "conf" / "smoke.yaml"), "--ckpt_path", "q5.ckpt", "--print_config"])
+    assert "note: --print_config shows the configs' model settings; the checkpoint's replace them when validate" \
+        in capsys.readouterr().err

@@ -548,6 +548,15 @@ class RegNetCLI(LightningCLI):
         print(f"regnet fit: logs on in MLflow run {run.info.run_name!r} ({run_id}), which wrote {checkpoint}",
               flush=True)
 
+    def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
+        argv = list(sys.argv[1:] if args is None else args) if not isinstance(args, dict) else []
+        if (argv[:1] != ["fit"] and any(a.startswith("--print_config") for a in argv)
+                and any(a.startswith("--ckpt_path") for a in argv)):
+            # jsonargparse prints while parsing, before the checkpoint's model settings replace the configs'
+            print("note: --print_config shows the configs' model settings; the checkpoint's replace them when "
+                  f"{argv[0] if argv else 'it'} runs", file=sys.stderr)
+        super().parse_arguments(parser, args)
+
     def _parse_ckpt_path(self) -> None:
         # Lightning lets a checkpoint's hyperparameters replace the configs' and the command line's: a fit resumed
         # from an e1 checkpoint with the e3 config trained a 20° expert into e3's folder without a word. A fit keeps
