@@ -447,7 +447,7 @@ def test_experts_resume_without_a_fit_record_keeps_the_old_checkpoints_aside_and
                               experiment="x", resume=True)
     assert not any(a.startswith("--ckpt_path") for a in seen[0])
     kept = list(ckpt.parent.glob("checkpoints-before-*"))
-    assert len(kept) == 1 and (kept[0] / "last.ckpt").read_bytes() == b"older" and not ckpt.exists()
+    assert len(kept) == 1 and (kept[0] / "last.ckpt").read_bytes() == b"older" and not list(ckpt.glob("*.ckpt"))
     out = capsys.readouterr()
     # regression (a training walkthrough): a bad setting got "the same command with --resume goes on with it"
     assert "has no fit record" in out.out and "did not finish" not in out.err

@@ -189,8 +189,9 @@ CAM_FRAME, VELO_FRAME = "camera_optical_frame", "velodyne"
 
 def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", image: str = "rgb8",
               cloud: str = "velodyne", tf_topic: str | None = "/tf_static", image_topic: str = "/camera/image_raw",
-              extra_image_topic: str | None = None, P: np.ndarray | None = None) -> Path:
-    """A bag of ``drive``: images (+ camera_info beside them), scans on /velodyne_points, the tf chain once."""
+              extra_image_topic: str | None = None, P: np.ndarray | None = None, tf_at: int = 0) -> Path:
+    """A bag of ``drive``: images (+ camera_info beside them), scans on /velodyne_points, the tf chain once (at
+    the time of image ``tf_at``)."""
     ts = _store(ros)
     msgs = []  # (bag time, topic, message)
     for stamp, rgb in zip(drive.image_stamps, drive.images, strict=True):
@@ -202,7 +203,7 @@ def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", 
         msgs.append((stamp + 2_000_000, "/velodyne_points", _cloud(ts, stamp, scan, cloud, VELO_FRAME)))
     if tf_topic is not None:  # velodyne → base_link → camera: the walk must invert one of the two
         edges = [("base_link", VELO_FRAME, BASE_VELO), ("/base_link", CAM_FRAME, BASE_CAM)]
-        msgs.append((drive.image_stamps[0], tf_topic, _tf(ts, drive.image_stamps[0], edges)))
+        msgs.append((drive.image_stamps[tf_at], tf_topic, _tf(ts, drive.image_stamps[tf_at], edges)))
     msgs.sort(key=lambda m: m[0])
     if ros == 1:
         writer = Writer1(path)
@@ -620,3 +621,6 @@ def test_max_frames_reads_only_the_start_of_a_long_bag_and_keeps_the_same_frames
     # enough pairs only at the end: the whole bag, and the same frames
     whole = rosbag.convert_bag([bag], tmp_path / "whole", max_frames=30)
     assert whole.read_s is None and len(whole.frames) == 30
+    # a /tf_static recorded late (a state publisher started after the sensors): read on until it came
+    late = rosbag.convert_bag([write_bag(tmp_path / "late.bag", drive, tf_at=60)], tmp_path / "late", max_frames=2)
+    assert late.T_from.startswith("/tf_static") and 0.5 * late.bag_s < late.read_s < late.bag_s

@@ -378,6 +378,9 @@ def test_failed_trial_is_recorded_as_failed(work, capsys):
     assert "exceed the expert's range" in failed[0].data.tags["error"]
     parent, _ = runs(work, "fail")
     assert parent.info.status == "FINISHED"  # the study ran to its end
+    # a run that trains nothing more: the earlier failure is said, and does not fail this run
+    assert run_sweep(work, sweep, "fail", "--n-trials", "2") == 0
+    assert "1 trial(s) of earlier runs of the study failed on errors of their own" in capsys.readouterr().err
 
 
 def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys, monkeypatch):

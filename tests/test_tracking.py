@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import socket
 import time
@@ -99,3 +100,32 @@ def test_a_path_for_a_tracking_uri_is_named_with_its_sqlite_uri_regression(uri, 
         check_uri_form(fine)  # the store says what is wrong with these
     monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
     check_uri_form(uri)
+
+
+def test_secrets_in_any_query_parameter_and_mlflows_own_url_lines_are_hidden_regression(monkeypatch):
+    """`?sslpassword=` and tokens were printed and tagged as given, and MLflow's "View run … at:
+    http://user:password@host/…" line after every run showed the tracking password."""
+    assert redact("postgresql://u@db/optuna?sslpassword=T0p&sslmode=require") == (
+        "postgresql://u@db/optuna?sslpassword=***&sslmode=require")
+    assert redact("https://h/?access_token=abc&x=1") == "https://h/?access_token=***&x=1"
+    monkeypatch.delenv("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", raising=False)
+    monkeypatch.setattr(urllib.request, "urlopen", lambda url, timeout: type("R", (), {"close": lambda self: None})())
+    from regnet_pl.tracking import check_tracking_server
+
+    check_tracking_server("https://mlflow.example.com/")
+    assert "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT" not in os.environ  # no credentials: MLflow's lines
+    check_tracking_server("https://user:secret@mlflow.example.com/")
+    assert os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] == "true"
+
+
+def test_a_store_that_refuses_says_its_status_not_the_last_line_of_an_html_page_regression(monkeypatch):
+    """A 401 from a proxy ended as "cannot open the MLflow tracking store (')": the last line of its HTML body."""
+    def refuse(self, **kwargs):
+        raise RuntimeError("API request to https://h/api/2.0/mlflow/experiments/search failed with code 401 != 200"
+                           "\n<html>\n<body>Unauthorized</body>\n')")
+
+    monkeypatch.setattr(urllib.request, "urlopen", lambda url, timeout: type("R", (), {"close": lambda self: None})())
+    monkeypatch.setattr("mlflow.MlflowClient.search_experiments", refuse)
+    with pytest.raises(ValueError, match=r"cannot open the MLflow tracking store \(API request to .* failed with "
+                                         r"code 401 != 200\)$"):
+        check_tracking_uri("https://user:pw@h/")

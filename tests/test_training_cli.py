@@ -10,6 +10,7 @@ import warnings
 from pathlib import Path
 
 import mlflow
+import numpy as np
 import pytest
 import torch
 from lightning.pytorch.callbacks import RichProgressBar
@@ -628,3 +629,93 @@ def test_print_config_with_a_checkpoint_says_the_checkpoint_replaces_the_model_s
         main(["validate", "--config", str(REPO / "conf" / "smoke.yaml"), "--ckpt_path", "q5.ckpt", "--print_config"])
     assert "note: --print_config shows the configs' model settings; the checkpoint's replace them when validate" \
         in capsys.readouterr().err
+
+
+def test_moving_an_earlier_training_aside_takes_only_its_checkpoints_and_spares_hpc_resumes_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch):
+    """Review of the change that moves an earlier training's checkpoints aside: `--checkpoint.dirpath=.` renamed the
+    whole working directory, and `--ckpt_path hpc` (a requeued Slurm job's resume) moved its own checkpoints."""
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    (work / "notes.txt").write_text("mine\n")
+    torch.save({"old": 1}, work / "old.ckpt")
+    args = [a for a in smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=2")]
+    args[args.index("--checkpoint.dirpath") + 1] = "."
+    assert main(["fit", *args]) == 0
+    assert (work / "notes.txt").read_text() == "mine\n" and (work / "best.ckpt").is_file()
+    (kept,) = tmp_path.glob("work-before-*")
+    assert sorted(p.name for p in kept.iterdir()) == ["old.ckpt"]
+    # hpc: Lightning restores hpc_ckpt_*.ckpt from default_root_dir; the folder's checkpoints are this training's
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(work / "last.ckpt", root / "hpc_ckpt_1.ckpt")
+    assert main(["fit", *args, f"--trainer.default_root_dir={root}", "--trainer.max_steps=3", "--ckpt_path",
+                 "hpc"]) == 0
+    assert len(list(tmp_path.glob("work-before-*"))) == 1
+
+
+def test_validate_and_predict_of_a_checkpoint_whose_rgb_weights_file_is_gone_regression(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """The checkpoint's hyperparameters named a model.rgb_weights file since deleted: validate/test/predict failed
+    ("weights file not found"), though the checkpoint holds the trained stream; predict of a checkpoint outside a
+    checkpoints/ folder wrote its predictions.csv into the folder above."""
+    monkeypatch.chdir(tmp_path)
+    state = torch.load(smoke_expert_ckpt, weights_only=False)
+    state["hyper_parameters"]["rgb_weights"] = str(tmp_path / "gone.pt")
+    models = tmp_path / "models"
+    models.mkdir()
+    torch.save(state, models / "e1.ckpt")
+    for command in ("validate", "predict"):
+        assert main([command, *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path",
+                                          str(models / "e1.ckpt"))]) == 0, capsys.readouterr().err
+    assert (models / "predictions.csv").is_file() and not (tmp_path / "predictions.csv").exists()
+
+
+def test_cascade_run_takes_a_calibration_the_loaders_take(monkeypatch):
+    """check_rigid at float64's 1e-6 refused a calib.yaml rotation rounded to 4 decimals (|R Rᵀ − I| ≈ 1e-4), which
+    every loader accepts: `regnet calibrate` and `regnet evaluate` stopped on "T_init is not a rigid transform"."""
+    from regnet_pl.cascade import Cascade, Expert, Preprocessing
+
+    prep = Preprocessing((370, 1224), 0.2, 3, 1.0)
+    cascade = Cascade([Expert.from_model(RegNet(input_size=prep.network_size((370, 1224)), width=0.125).eval(),
+                                         prep)])
+    T = torch.tensor([[0.0, -1, 0, 0.05], [0, 0, -1, -0.08], [1, 0, 0, -0.27], [0, 0, 0, 1]], dtype=torch.float64)
+    T[:3, :3] = (T[:3, :3] @ torch.tensor([[0.9553, -0.2955, 0], [0.2955, 0.9553, 0], [0, 0, 1.0]],
+                                          dtype=torch.float64)).round(decimals=4)
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(5, 30, 2000), rng.uniform(-5, 5, 2000), rng.uniform(-1, 1, 2000),
+                              np.ones(2000)]).astype(np.float32)
+    K = np.array([[700.0, 0, 612], [0, 700.0, 185], [0, 0, 1]])
+    image = np.zeros((370, 1224, 3), np.uint8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # few points in view: not what is tested
+        assert cascade.run([image], [points], K, T).final.shape == (1, 4, 4)
+
+
+def test_a_tracking_server_lost_mid_run_is_one_line_and_said_once_per_ddp_run_regression(monkeypatch, capsys):
+    """A server killed during a fit gave ~9 minutes of silence and a 272-line traceback; a DDP run's bad setting was
+    printed by every rank."""
+    from mlflow.exceptions import MlflowException
+
+    from regnet_pl import training
+
+    def lost(argv):
+        raise MlflowException("API request to http://u:pw@127.0.0.1:5057/api/2.0/mlflow/runs/log-batch failed with "
+                              "exception HTTPConnectionPool(host='127.0.0.1', port=5057): Max retries exceeded\nmore")
+
+    monkeypatch.setattr(training, "run_lightning_cli", lost)
+    assert main(["fit"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("regnet fit: error: MLflow: API request to http://u:***@127.0.0.1:5057/") and err.count(
+        "\n") == 1 and "pw" not in err
+    assert os.environ["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] == "3"  # regnet's default, where none is set
+
+    def bad(argv):
+        RegNet(width=-1.0)  # a setting regnet refuses
+
+    monkeypatch.setattr(training, "run_lightning_cli", bad)
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("RANK", "1")
+    assert main(["fit"]) == 2
+    assert capsys.readouterr().err == ""  # rank 0 says it

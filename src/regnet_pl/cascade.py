@@ -284,6 +284,12 @@ def _as_batch(x: Tensor | np.ndarray, batch: int, name: str, shape: tuple[int, i
     return t
 
 
+def _rigid_batch(T_init: Tensor | np.ndarray, batch: int) -> Tensor:
+    """A caller's T_init as B×4×4 float64, refused unless rigid to the tolerance the calibration loaders allow (a
+    calib.yaml rotation rounded to 4 decimals passes): a NaN or non-rigid T_init gave a NaN or nonsense estimate."""
+    return check_rigid(_as_batch(T_init, batch, "T_init", (4, 4)), "T_init", atol=1e-4)
+
+
 class Cascade:
     """Experts applied in order, each re-projecting with the estimate of the one before (paper Sec. III-C).
 
@@ -510,7 +516,7 @@ class Cascade:
     def run_prepared(self, batch: PreparedBatch, T_init: Tensor | np.ndarray) -> CascadeResult:
         """Every stage on a prepared batch, from initial calibrations T_init (4×4 or B×4×4, LiDAR→camera)."""
         B = len(batch)
-        T = check_rigid(_as_batch(T_init, B, "T_init", (4, 4)), "T_init").to(self.device)
+        T = _as_batch(T_init, B, "T_init", (4, 4)).to(self.device)
         estimates, phis, seconds = [T], [], []
         for e in self.experts:
             p = e.preprocessing
@@ -539,7 +545,7 @@ class Cascade:
         t0 = time.perf_counter()
         batch = self.prepare(images, points, K)
         prepare_seconds = time.perf_counter() - t0
-        T = check_rigid(_as_batch(T_init, len(batch), "T_init", (4, 4)), "T_init")
+        T = _rigid_batch(T_init, len(batch))
         min_depth = self.experts[0].preprocessing.min_depth
         blind = [i for i, (p, k, t) in enumerate(zip(points, _as_batch(K, len(batch), "K", (3, 3)), T, strict=True))
                  if points_in_view(torch.as_tensor(p)[:, :3], k, t, batch.image_size, min_depth) < MIN_POINTS_IN_VIEW]
@@ -561,8 +567,10 @@ class Cascade:
         """The cascade on frames; T_init defaults to each frame's ``T_cam_velo`` (the rig's calibration)."""
         if not frames:
             raise ValueError("run_frames: no frames")
-        if T_init is None:
+        if T_init is None:  # the sources' own, checked when they were opened
             T_init = torch.from_numpy(np.stack([f.T_cam_velo for f in frames]))
+        else:
+            T_init = _rigid_batch(T_init, len(frames))
         return self.run_prepared(self.prepare_frames(frames), T_init)
 
 

@@ -16,6 +16,7 @@ import sys
 import warnings
 
 from regnet_pl.exits import Interrupts, debugging, interrupted
+from regnet_pl.tracking import first_line, use_http_defaults
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -122,6 +123,7 @@ def _formatwarning(message: Warning | str, category: type[Warning], filename: st
 
 
 def main(argv: list[str] | None = None) -> int:
+    use_http_defaults()
     previous, warnings.formatwarning = warnings.formatwarning, _formatwarning
     replaced = Interrupts.install()
     try:
@@ -179,10 +181,22 @@ def _main(argv: list[str]) -> int:
     except Exception as err:
         # bad input (DataError is a ValueError), an unwritable output (OSError names the path) or a trainer
         # setting Lightning refuses: one clear line, not a traceback
+        tracking = sys.modules.get("mlflow.exceptions")
+        if tracking is not None and isinstance(err, tracking.MlflowException) and not debugging():
+            # a tracking server that went away mid-run (or refuses the credentials): 272 lines of retries before
+            _say(f"regnet {command}: error: MLflow: {first_line(err)} (what was done up to the last checkpoint "
+                 "is kept)")
+            return 1
         if not _is_bad_input(err) or debugging():
             raise
-        print(f"regnet {command}: error: {_message(err)}", file=sys.stderr)
+        _say(f"regnet {command}: error: {_message(err)}")
         return 2
+
+
+def _say(line: str) -> None:
+    # once, not once per DDP rank (each process runs this)
+    if os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0")) in ("0", ""):
+        print(line, file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -849,6 +849,9 @@ def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, track
     ``seed``: the sampler's (None: the sweep file's); ``index``: this worker's among those of its command."""
     study = optuna.load_study(study_name=study_name, storage=open_storage(storage, on_stale=_on_stale(tracking_uri)),
                               pruner=sweep.make_pruner())
+    # an RDB's heartbeats fail a dead worker's trial (another machine's too) only when a trial starts: a study whose
+    # points were all drawn started none, and ended short of its budget with the dead trial RUNNING
+    optuna.storages.fail_stale_trials(study)
     sampler_seed = worker_seed(sweep, seed, index, len(study.get_trials(deepcopy=False)))
     study.sampler = sweep.make_sampler(sampler_seed)
     finished = len(study.get_trials(deepcopy=False, states=FINISHED))
@@ -950,15 +953,20 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
     return notes
 
 
-def failed_on_errors(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
-    """The trials that failed on an error of their own (their grid points are used up), said on stderr."""
+def failed_on_errors(study: optuna.Study, earlier: set[int] = frozenset()) -> list[optuna.trial.FrozenTrial]:
+    """The trials run now (not in ``earlier``) that failed on an error of their own (their grid points are used
+    up), said on stderr; those of earlier runs of the study are counted in one line."""
     failed = [t for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)) if ERROR_ATTR in t.user_attrs]
-    if failed:
-        print(f"regnet sweep: {len(failed)} trial(s) failed on errors of their own; a resumed study does not run "
+    new = [t for t in failed if t.number not in earlier]
+    if new:
+        print(f"regnet sweep: {len(new)} trial(s) failed on errors of their own; a resumed study does not run "
               "them again (tracebacks above, each run's error in its MLflow tag `error`):", file=sys.stderr)
-        for t in failed:
+        for t in new:
             print(f"  trial {t.number} {t.params}: {t.user_attrs[ERROR_ATTR]}", file=sys.stderr)
-    return failed
+    if len(failed) > len(new):
+        print(f"regnet sweep: {len(failed) - len(new)} trial(s) of earlier runs of the study failed on errors of "
+              "their own (not run again)", file=sys.stderr)
+    return new
 
 
 def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, parent_id: str) -> Counter:
@@ -973,8 +981,10 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
     for note in notes:
         print(f"regnet sweep: {note}", file=sys.stderr)
     client.set_tag(parent_id, "artifacts.skipped", "; ".join(notes) or "none")
+    running = (f", {counts['running']} running (another worker's, or a dead worker's until its heartbeat's 3 "
+               "minutes are up: run the command again then)") if counts.get("running") else ""
     print(f"regnet sweep: study {study.study_name!r}: {counts.get('complete', 0)} complete, "
-          f"{counts.get('pruned', 0)} pruned, {counts.get('fail', 0)} failed", file=sys.stderr)
+          f"{counts.get('pruned', 0)} pruned, {counts.get('fail', 0)} failed{running}", file=sys.stderr)
     if counts.get("complete"):
         best = study.best_trial
         client.log_metric(parent_id, f"best/{sweep.metric}", best.value)
@@ -1139,6 +1149,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     fail_dead_trials(study, store, client)
+    earlier = {t.number for t in study.get_trials(deepcopy=False)}  # this command's failures set its exit code
     parent_id = parent_run(client, experiment_id(client, study_name), study_name, study_key)
     client.update_run(parent_id, status="RUNNING")
     tags = {**sweep.describe(args.seed if sweep.sampler != "grid" else None), "sweep.storage": redact(storage),
@@ -1169,7 +1180,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
             counts = summarize(study, sweep, client, parent_id)
-            own_errors = failed_on_errors(study)
+            own_errors = failed_on_errors(study, earlier)
             if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
                 # every trial failed (their tracebacks are above); pruned ones were stopped on purpose
                 status, code = "FAILED", 1

@@ -20,7 +20,9 @@ class TrackingError(RuntimeError):
 # userinfo's password (an empty user too) and a password query parameter; neither can hold an unescaped
 # '@', '/', '&' or white space, so the patterns also find URLs inside a longer text (a dumped config)
 _PASSWORD_IN_USERINFO = re.compile(r"(://[^:/@\s]*):[^@/\s]*@")
-_PASSWORD_IN_QUERY = re.compile(r"([?&](?:password|passwd|pwd)=)[^&\s'\"]*", re.IGNORECASE)
+# any query parameter whose name holds one of these: password, sslpassword, access_token, client_secret, …
+_PASSWORD_IN_QUERY = re.compile(r"([?&][^=&\s]*(?:password|passwd|pwd|secret|token)[^=&\s]*=)[^&\s'\"]*",
+                                re.IGNORECASE)
 
 
 def redact(text: str) -> str:
@@ -41,6 +43,23 @@ def ui_hint(tracking_uri: str) -> str:
 # MLflow's HTTP client retries a refused connection with back-off for minutes, silently
 _PROBE_TIMEOUT_S = 10.0
 
+# MLflow's defaults (7 retries with back-off, a 120 s timeout) kept a fit whose server went away mid-run silent
+# for ~9 minutes: about a minute per request now; a user's own settings win
+HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "3", "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}
+
+
+def use_http_defaults() -> None:
+    """Put :data:`HTTP_DEFAULTS` in the environment where the user has set none."""
+    for key, value in HTTP_DEFAULTS.items():
+        os.environ.setdefault(key, value)
+
+
+def _hide_credentials_from_mlflow(tracking_uri: str) -> None:
+    # MLflow prints "View run … at: http://user:password@host/…" whenever a run ends (its _log_url): regnet's own
+    # lines are redacted, that one is not
+    if _PASSWORD_IN_USERINFO.search(tracking_uri) or _PASSWORD_IN_QUERY.search(tracking_uri):
+        os.environ["MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT"] = "true"
+
 
 def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> None:
     """A tracking server (an http(s) URI) must answer an HTTP request within 10 s, any answer (a proxy's 401 or
@@ -48,6 +67,7 @@ def check_tracking_server(tracking_uri: str, option: str = "--tracking-uri") -> 
     does. Other URIs pass."""
     if not tracking_uri.startswith(("http://", "https://")):
         return
+    _hide_credentials_from_mlflow(tracking_uri)
     url = urllib.parse.urlsplit(tracking_uri)
     # urllib takes user:password@ for part of the host name; the probe needs no credentials
     host = url.netloc.rpartition("@")[2]
@@ -89,6 +109,12 @@ def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> Non
     try:
         MlflowClient(tracking_uri).search_experiments(max_results=1)
     except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
-        message = str(err).strip().splitlines()
         raise ValueError(f"{option} {redact(tracking_uri)}: cannot open the MLflow tracking store "
-                         f"({message[-1] if message else type(err).__name__})") from None
+                         f"({first_line(err)})") from None
+
+
+def first_line(err: BaseException, limit: int = 300) -> str:
+    """An MLflow error in one line: its first (an HTTP error's status; the last line of an HTML body said ')')."""
+    lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+    text = redact(lines[0] if lines else type(err).__name__)
+    return text if len(text) <= limit else text[:limit] + "…"

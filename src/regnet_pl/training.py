@@ -23,6 +23,7 @@ from typing import Any, NoReturn
 
 import torch
 from jsonargparse._common import debug_mode_active
+from lightning.fabric.plugins.environments import SLURMEnvironment
 from lightning.fabric.utilities.logger import _convert_params, _flatten_dict
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import BasePredictionWriter, Callback, RichProgressBar
@@ -33,11 +34,11 @@ from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import atomic_write_text, load_yaml
+from regnet_pl.data.files import atomic_write_text, check_output_path, load_yaml
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_server, check_uri_form, redact
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, check_uri_form, redact
 
 
 class _DropLitLoggerTip(logging.Filter):
@@ -179,18 +180,20 @@ def _checkpoint_state(path: Path) -> dict[str, Any]:
 
 
 def keep_aside(ckpt_dir: Path) -> Path:
-    """Rename ``ckpt_dir`` to a new ``<name>-before-<UTC time>`` beside it, with the fit's ``config.yaml`` from
-    beside it (the next fit writes its own there); → the new name."""
+    """Move the checkpoints (``*.ckpt``) of ``ckpt_dir`` into a new ``<name>-before-<UTC time>`` folder beside it,
+    with the ``config.yaml`` and ``predictions.csv`` beside ``ckpt_dir`` (the fit's, which the next one writes
+    anew); other files stay (a checkpoint.dirpath of ``.`` or ``runs/`` holds more than one fit's). → the folder."""
+    ckpt_dir = ckpt_dir.resolve()
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}")
     n = 1
     while target.exists():
         n += 1
         target = ckpt_dir.with_name(f"{ckpt_dir.name}-before-{stamp}-{n}")
-    ckpt_dir.rename(target)
-    config = ckpt_dir.parent / "config.yaml"
-    if config.is_file():
-        config.rename(target / "config.yaml")
+    target.mkdir()
+    for path in [*ckpt_dir.glob("*.ckpt"), ckpt_dir.parent / "config.yaml", ckpt_dir.parent / "predictions.csv"]:
+        if path.is_file():
+            path.rename(target / path.name)
     return target
 
 
@@ -376,9 +379,9 @@ class RegNetCLI(LightningCLI):
         self._unloaded_rgb_weights = None
         model = config.get("model") if self.subcommand == "fit" else None
         weights = model.get("rgb_weights") if model is not None else None
-        if config.get("ckpt_path") is not None and weights is not None and not os.path.isfile(weights):
-            # a resume restores the trained RGB stream from its checkpoint: the file it started from, since moved or
-            # deleted, is not read (RegNet would refuse the missing file); before_fit puts the name back
+        if config.get("ckpt_path") is not None and weights is not None:
+            # a resume restores the trained RGB stream from its checkpoint: the file it started from is not read
+            # (it may be gone, which RegNet would refuse); before_fit puts the name back
             model["rgb_weights"] = None
             self._unloaded_rgb_weights = weights
         # MLflow refuses a path (its old file store) inside jsonargparse's instantiation, whose error is a
@@ -398,8 +401,8 @@ class RegNetCLI(LightningCLI):
                 raise ValueError(f"checkpoint.monitor: RegNet logs no metric {cb.monitor!r}; one of "
                                  f"{', '.join(logged)} (or Lightning's epoch, step)")
         mlflow_loggers = [logger for logger in self.trainer.loggers if isinstance(logger, MLFlowLogger)]
-        for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes
-            check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+        for logger in mlflow_loggers:  # MLflow's client would retry an absent server for minutes; a 401 was a traceback
+            check_tracking_uri(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
         if self._unloaded_rgb_weights is not None:  # where the stream started, as the checkpoint records it
             for hparams in (self.model.hparams, self.model._hparams_initial):
                 hparams["rgb_weights"] = self._unloaded_rgb_weights
@@ -408,7 +411,11 @@ class RegNetCLI(LightningCLI):
             if isinstance(cb, ModelCheckpoint):
                 cb.resuming = resumed is not None
         self._setup_data("fit")  # before a resumed run is marked RUNNING again
-        if resumed is None:
+        ref = (self.config[self.subcommand] if self.subcommand else self.config).get("ckpt_path")
+        # Lightning resumes from hpc_ckpt_*.ckpt itself when given "hpc", and a requeued Slurm job with none
+        hpc = ref in ("hpc", "registry") or str(ref).startswith("registry:") or (
+            ref is None and SLURMEnvironment.detect() and self.trainer._checkpoint_connector._hpc_resume_path)
+        if resumed is None and not hpc:
             self._clear_checkpoint_folder()
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
@@ -459,6 +466,9 @@ class RegNetCLI(LightningCLI):
         self._before_evaluation("test")
 
     def before_predict(self) -> None:
+        for cb in self.trainer.callbacks:  # before the predictions, not after them
+            if isinstance(cb, WritePredictions):
+                check_output_path(cb.path, "predictions", folder=False)
         self._before_evaluation("predict")
 
     def _before_evaluation(self, subcommand: str) -> None:
@@ -481,7 +491,7 @@ class RegNetCLI(LightningCLI):
                               stacklevel=2)
         for logger in self.trainer.loggers:
             if isinstance(logger, MLFlowLogger):
-                check_tracking_server(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
+                check_tracking_uri(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
         self._setup_data(subcommand)
         self._name_runs(subcommand, checkpoint)
 
@@ -575,6 +585,10 @@ class RegNetCLI(LightningCLI):
         regnet_checkpoint(path)
         config["ckpt_path"] = str(path)
         super()._parse_ckpt_path()
+        # the checkpoint holds the trained RGB stream: the file it once started from (maybe gone) is not read
+        model = self.config[subcommand].get("model")  # a new namespace: super() parsed the checkpoint's into it
+        if model is not None:
+            model["rgb_weights"] = None
 
     def _resumed_checkpoint(self) -> tuple[Path, dict[str, Any]] | None:
         """The file ``--ckpt_path`` resumes from (``last``: the checkpoint folder's last.ckpt) and its top-level
@@ -617,9 +631,10 @@ class RegNetCLI(LightningCLI):
         extra = [RecordMLflowRun(), ResumeAtEpochEnd()]
         configured = [*callbacks, *(config.get("callbacks") or [])]
         if self.subcommand == "predict" and not any(isinstance(c, WritePredictions) for c in configured):
-            # beside the checkpoints' folder, as the fit's config.yaml
-            checkpoint = Path(self.config["predict"]["ckpt_path"])
-            extra.append(WritePredictions(checkpoint.parent.parent / "predictions.csv"))
+            # beside a fit's checkpoints folder, as its config.yaml; else beside the checkpoint
+            checkpoint = Path(self.config["predict"]["ckpt_path"]).resolve()
+            folder = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+            extra.append(WritePredictions(folder / "predictions.csv"))
         return super()._instantiate_trainer(config, [*callbacks, *extra])
 
 

@@ -270,7 +270,7 @@ class KittiOdometrySequence(PairedFrames):
 
         image_dir, velo_dir = self.folder / f"image_{i}", self.folder / "velodyne"
         images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(velo_dir, (".bin",))
-        stems = pair_by_stem(images, scans, image_dir, velo_dir, dropped_ok=True)
+        stems = pair_by_stem(images, scans, image_dir, velo_dir)
         first = images[stems[0]]
         name = f"odometry_{self.sequence}"
         super().__init__(

@@ -515,7 +515,10 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
                 record.first = decode_image(msg, image_type, topic) if topic == image_topic \
                     else cloud_points(msg, topic)
             if need is not None and info is not None and min(len(images.stamps), len(scans.stamps)) >= next_check:
-                if _settled_pairs(images.stamps, scans.stamps, limit) >= need:
+                # and the transform chain is there: a /tf_static recorded late (a state publisher started after
+                # the sensors) would otherwise be "no chain of transforms"
+                if (_settled_pairs(images.stamps, scans.stamps, limit) >= need
+                        and (T_cam_velo is not None or _has_chain(edges, images, scans, image_topic, points_topic))):
                     read_until = bag_ns
                     break
                 next_check = int(1.1 * min(len(images.stamps), len(scans.stamps))) + 1
@@ -632,6 +635,14 @@ def _bag_transform(edges: dict[str, dict], image_frames: set[str], scan_frames: 
     known = f"they hold the frames {', '.join(frames)}" if frames else "the bag has no /tf_static or /tf transforms"
     raise DataError(f"{where}: no chain of transforms from the LiDAR's frame {lidar!r} ({points_topic}) to the "
                     f"camera's {camera!r} ({image_topic}) in /tf_static or /tf ({known}); {T_OPTION_HINT}")
+
+
+def _has_chain(edges: dict[str, dict], images: _Topic, scans: _Topic, image_topic: str, points_topic: str) -> bool:
+    try:
+        _bag_transform(edges, images.frame_ids, scans.frame_ids, image_topic, points_topic, "", [])
+    except DataError:
+        return False
+    return True
 
 
 def _settled_pairs(image_stamps: set[int], scan_stamps: set[int], limit: Decimal) -> int:

@@ -316,8 +316,11 @@ class RegNetNetwork(nn.Module):
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"NiN ImageNet weights file not found: {path}")
-        if zipfile.is_zipfile(path) and any(n.endswith("/constants.pkl") for n in zipfile.ZipFile(path).namelist()):
-            raise ValueError(f"{path}: a TorchScript program (regnet export?), not a weights file; {_TAKES}")
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                scripted = any(n.endswith("/constants.pkl") for n in archive.namelist())
+            if scripted:
+                raise ValueError(f"{path}: a TorchScript program (regnet export?), not a weights file; {_TAKES}")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch's about TorchScript archives: said above
             try:
