@@ -218,6 +218,12 @@ def checkpoint_file(ref: str | os.PathLike, dirpath: str | os.PathLike | None, f
     return path
 
 
+def _run_folder(checkpoint: Path) -> Path:
+    """The folder of the fit a checkpoint is from: the one holding its ``checkpoints/`` folder, else its own."""
+    checkpoint = checkpoint.resolve()
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+
+
 def regnet_checkpoint(path: Path) -> dict[str, Any]:
     """The top-level entries of a checkpoint of a RegNet fit; a ValueError for any other file."""
     state = _checkpoint_state(path)
@@ -420,7 +426,7 @@ class RegNetCLI(LightningCLI):
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
                 self._continue_run(logger, *resumed)
-        self._name_runs("fit", None)
+        self._name_runs("fit")
 
     def _clear_checkpoint_folder(self) -> None:
         """A fit from scratch moves an earlier training's checkpoints out of its checkpoint.dirpath: Lightning wrote
@@ -439,12 +445,12 @@ class RegNetCLI(LightningCLI):
         kept = keep_aside(folder)
         print(f"regnet fit: the checkpoints of an earlier training in {folder} are now in {kept}", flush=True)
 
-    def _name_runs(self, subcommand: str, checkpoint: Path | None) -> None:
+    def _name_runs(self, subcommand: str, checkpoint: Path | None = None, state: dict[str, Any] | None = None) -> None:
         """Names (and tags) the MLflow runs about to open: MLflow draws its names from `random`, which
-        seed_everything seeded, so every run was called the same."""
+        seed_everything seeded, so every run was called the same. ``state``: the checkpoint's entries."""
         hp = self.model.hparams
-        what = "" if checkpoint is None else f"{subcommand} {checkpoint.parent.parent.name}/{checkpoint.name} "
-        fit_run = (_checkpoint_state(checkpoint).get(MLFLOW_RUN_KEY) or {}) if checkpoint is not None else {}
+        what = "" if checkpoint is None else f"{subcommand} {_run_folder(checkpoint).name}/{checkpoint.name} "
+        fit_run = (state or {}).get(MLFLOW_RUN_KEY) or {}
         for logger in self.trainer.loggers:
             if not isinstance(logger, MLFlowLogger) or logger._run_id is not None:
                 continue
@@ -493,7 +499,7 @@ class RegNetCLI(LightningCLI):
             if isinstance(logger, MLFlowLogger):
                 check_tracking_uri(logger._tracking_uri, "trainer.logger.init_args.tracking_uri")
         self._setup_data(subcommand)
-        self._name_runs(subcommand, checkpoint)
+        self._name_runs(subcommand, checkpoint, state)
 
     def _setup_data(self, stage: str) -> None:
         # Lightning opens the MLflow run before it sets the data up: a bad drive or perturbation file left an
@@ -632,9 +638,7 @@ class RegNetCLI(LightningCLI):
         configured = [*callbacks, *(config.get("callbacks") or [])]
         if self.subcommand == "predict" and not any(isinstance(c, WritePredictions) for c in configured):
             # beside a fit's checkpoints folder, as its config.yaml; else beside the checkpoint
-            checkpoint = Path(self.config["predict"]["ckpt_path"]).resolve()
-            folder = checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
-            extra.append(WritePredictions(folder / "predictions.csv"))
+            extra.append(WritePredictions(_run_folder(Path(self.config["predict"]["ckpt_path"])) / "predictions.csv"))
         return super()._instantiate_trainer(config, [*callbacks, *extra])
 
 
