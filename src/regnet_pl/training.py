@@ -259,10 +259,10 @@ class WritePredictions(BasePredictionWriter):
         rows = []
         for b in batches:
             error = pose_error(b["T_hat"], b["T_gt"])
-            for i, frame in enumerate(b["frame_id"]):
-                values = [*_degrees_metres(b["phi"])[i], *_degrees_metres(b["phi_hat"])[i], error["angle_deg"][i],
-                          error["translation_m"][i], *b["T_hat"][i, :3].reshape(-1)]
-                rows.append([frame, *(f"{float(v):.9g}" for v in values)])
+            values = torch.cat((_degrees_metres(b["phi"]), _degrees_metres(b["phi_hat"]), error["angle_deg"][:, None],
+                                error["translation_m"][:, None], b["T_hat"][:, :3].flatten(1)), dim=1)
+            rows += [[frame, *(f"{v:.9g}" for v in row)] for frame, row in zip(b["frame_id"], values.tolist(),
+                                                                                strict=True)]
         path = self.path if trainer.world_size == 1 else self.path.with_suffix(f".rank{trainer.global_rank}.csv")
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
@@ -480,7 +480,7 @@ class RegNetCLI(LightningCLI):
     def _before_evaluation(self, subcommand: str) -> None:
         """validate / test / predict: the checkpoint fits the data, the data opens, the MLflow run says what ran."""
         checkpoint = Path(self.config[subcommand]["ckpt_path"])
-        state = regnet_checkpoint(checkpoint)
+        state = self._checkpoint
         data = state.get("datamodule_hyper_parameters") or {}
         trained = state["hyper_parameters"].get("input_size")
         now = self.model.hparams.input_size
@@ -588,7 +588,7 @@ class RegNetCLI(LightningCLI):
         checkpoint = config.get("checkpoint") or {}
         path = checkpoint_file(config["ckpt_path"], checkpoint.get("dirpath"), checkpoint.get("filename"),
                                f"to {subcommand}")
-        regnet_checkpoint(path)
+        self._checkpoint = regnet_checkpoint(path)  # its entries, for _before_evaluation
         config["ckpt_path"] = str(path)
         super()._parse_ckpt_path()
         # the checkpoint holds the trained RGB stream: the file it once started from (maybe gone) is not read
