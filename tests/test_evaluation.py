@@ -469,7 +469,7 @@ def test_shipped_perturbations_are_their_seeds_draws(name, rot, trans, seed):
     ({"root": ["a"], "test": ["x"]}, r"data.root must be one folder, got \['a'\]"),
     ({"root": ".", "split": 3}, "data.split must be a split file, got 3"),
     # regression: it said "data.test (or data.split's test part) names no drives"
-    ({"root": ".", "tset": ["x"]}, r"data takes no 'tset' \(did you mean 'test'\?\)"),
+    ({"root": ".", "tset": ["x"]}, r"data takes no 'tset' \(did you mean test\?\)"),
 ])
 def test_a_data_config_of_the_wrong_types_is_named_not_a_traceback_regression(tmp_path, data, message):
     # test: 5 gave "TypeError: 'int' object is not iterable", and a string was read one character at a time

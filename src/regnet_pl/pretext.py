@@ -19,7 +19,6 @@ so ``model.rgb_weights: FILE`` loads it like the ImageNet file; ``width`` must m
 from __future__ import annotations
 
 import argparse
-import difflib
 import inspect
 import io
 import math
@@ -37,7 +36,7 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes, check_not_input, check_output_path, load_yaml
+from regnet_pl.data.files import atomic_write_bytes, check_not_input, check_output_path, did_you_mean, load_yaml
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import ProgressBar, quiet_lightning
@@ -135,15 +134,12 @@ def _check_keys(path: Path, content: Mapping[str, Any]) -> None:
     for section, values in content.items():
         known = [*takes, *_FIT_SECTIONS]
         if section not in known:
-            near = difflib.get_close_matches(str(section), known, n=1)
-            raise ValueError(f"{path}: {section}: not a section of a fit config"
-                             + (f" (did you mean {near[0]}?)" if near else ""))
+            raise ValueError(f"{path}: {section}: not a section of a fit config{did_you_mean(section, known)}")
         if section in takes and isinstance(values, Mapping):
             for key in values:
                 if key not in takes[section]:
-                    near = difflib.get_close_matches(str(key), list(takes[section]), n=1)
                     raise ValueError(f"{path}: {section}.{key}: RegNet's fit takes no such setting"
-                                     + (f" (did you mean {section}.{near[0]}?)" if near else ""))
+                                     + did_you_mean(key, list(takes[section]), f"{section}."))
 
 
 def read_configs(paths: Sequence[Path]) -> dict[str, Any]:

@@ -10,7 +10,6 @@ loaded once, in batches, and every pass runs on the batch already in memory (:fu
 
 from __future__ import annotations
 
-import difflib
 import inspect
 import os
 import time
@@ -26,7 +25,7 @@ from tqdm import tqdm
 
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.datamodule import CalibrationDataModule, resolve_drives
-from regnet_pl.data.files import load_yaml
+from regnet_pl.data.files import did_you_mean, load_yaml
 from regnet_pl.data.frame import DataError, FrameSource
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
@@ -68,8 +67,7 @@ def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
         known = list(inspect.signature(CalibrationDataModule).parameters)
         unknown = sorted(set(section) - set(known))
         if unknown:
-            near = {k: difflib.get_close_matches(k, known, n=1) for k in unknown}
-            hints = ", ".join(f"{k!r}" + (f" (did you mean {near[k][0]!r}?)" if near[k] else "") for k in unknown)
+            hints = ", ".join(f"{k!r}" + did_you_mean(k, known) for k in unknown)
             raise DataError(f"{path}: data takes no {hints}")
         root, entries, split = section.get("root", "."), section.get("test") or [], section.get("split")
         if not isinstance(root, str):

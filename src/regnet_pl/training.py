@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import datetime as dt
-import difflib
 import io
 import logging
 import os
@@ -34,7 +33,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import atomic_write_text, check_output_path, load_yaml
+from regnet_pl.data.files import atomic_write_text, check_output_path, did_you_mean, load_yaml
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_WARNING
@@ -328,8 +327,7 @@ def _closest_option(parser: LightningArgumentParser, message: str) -> str:
     if match is None:
         return ""
     known = [a.dest for a in parser._actions if a.dest and a.dest != "help" and not a.dest.startswith("==")]
-    near = difflib.get_close_matches(match["arg"] or match["key"], known, n=1, cutoff=0.6)
-    return f" (did you mean {'--' if match['arg'] else ''}{near[0]}?)" if near else ""
+    return did_you_mean(match["arg"] or match["key"], known, "--" if match["arg"] else "")
 
 
 class ArgumentParser(LightningArgumentParser):

@@ -6,6 +6,7 @@ file never surfaces as a numpy or PIL traceback.
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
@@ -409,6 +410,12 @@ def check_not_input(path: Path | str, option: str, *, files: Sequence[Path | str
         d_real = Path(os.path.realpath(d))
         if real == d_real or d_real in real.parents:
             raise ValueError(f"{option} {path}: lies in the input folder {d}; write results outside the recording")
+
+
+def did_you_mean(name: object, known: Sequence[str], prefix: str = "") -> str:
+    """`` (did you mean <prefix><closest>?)`` for a misspelt key or option close to one of ``known``, else ``""``."""
+    near = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
+    return f" (did you mean {prefix}{near[0]}?)" if near else ""
 
 
 def check_numbers(value: object, where: str) -> None:
