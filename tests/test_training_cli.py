@@ -423,12 +423,14 @@ def test_unknown_command():
 
 
 @pytest.mark.slow
-def test_ddp_spawn_on_cpu_trains_regression(tiny_synthetic_root, tmp_path):
+def test_ddp_spawn_on_cpu_trains_regression(tiny_synthetic_root, tmp_path, capfd):
     """The data set up early (to refuse a bad drive before the MLflow run) were pickled into the spawned processes,
-    and `--trainer.strategy=ddp_spawn` always failed with "bad value(s) in fds_to_keep"."""
+    and `--trainer.strategy=ddp_spawn` always failed with "bad value(s) in fds_to_keep". The processes also
+    printed torch's LeafSpec FutureWarning, which the parent filters."""
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.strategy=ddp_spawn",
                                     "--trainer.accelerator=cpu", "--trainer.devices=2")]) == 0
     assert (tmp_path / "ckpt" / "last.ckpt").is_file()
+    assert "LeafSpec" not in capfd.readouterr().err
 
 
 @pytest.mark.slow
@@ -719,3 +721,21 @@ def test_a_tracking_server_lost_mid_run_is_one_line_and_said_once_per_ddp_run_re
     monkeypatch.setenv("RANK", "1")
     assert main(["fit"]) == 2
     assert capsys.readouterr().err == ""  # rank 0 says it
+
+
+def test_ddp_spawn_processes_print_no_leafspec_warning_regression(monkeypatch):
+    """ddp_spawn's processes start a fresh interpreter, without quiet_lightning's filter: each printed torch's
+    LeafSpec FutureWarning. The filter now reaches them through PYTHONWARNINGS, and the user's entries stay."""
+    from regnet_pl.training import quiet_lightning
+
+    monkeypatch.setenv("PYTHONWARNINGS", "ignore::DeprecationWarning")
+    child = [sys.executable, "-c", "import warnings; warnings.warn('`isinstance(treespec, LeafSpec)` is deprecated, "
+             "use x', FutureWarning); warnings.warn('other', FutureWarning); warnings.warn('d', DeprecationWarning)"]
+    with quiet_lightning():
+        err = subprocess.run(child, capture_output=True, text=True, check=True).stderr
+    assert "LeafSpec" not in err and "other" in err and "DeprecationWarning" not in err
+    assert os.environ["PYTHONWARNINGS"] == "ignore::DeprecationWarning"
+    monkeypatch.delenv("PYTHONWARNINGS")
+    with quiet_lightning():
+        pass
+    assert "PYTHONWARNINGS" not in os.environ

@@ -9,6 +9,9 @@ import torch
 # torch 2.13 deprecates a pytree check that Lightning and torch's own exporters still make: the warning says
 # nothing a regnet user can act on (filtered by training.quiet_lightning and export)
 LEAFSPEC_WARNING = r"`isinstance\(treespec, LeafSpec\)` is deprecated"
+# the same as a PYTHONWARNINGS entry, for processes started afresh: a literal start of the message, which may
+# hold no comma (PYTHONWARNINGS separates its entries by commas)
+LEAFSPEC_PYTHONWARNINGS = "ignore:`isinstance(treespec:FutureWarning"
 
 
 _DEVICES = "cpu, cuda, cuda:N (a GPU's index) or auto"

@@ -36,7 +36,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import atomic_write_text, check_output_path, did_you_mean, load_yaml
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
-from regnet_pl.runtime import LEAFSPEC_WARNING
+from regnet_pl.runtime import LEAFSPEC_PYTHONWARNINGS, LEAFSPEC_WARNING
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, check_uri_form, redact
 
 
@@ -55,12 +55,19 @@ def quiet_lightning() -> Iterator[None]:
     a Trainer is built, and a FutureWarning of its own pytree helper on torch 2.13, during fit."""
     log = logging.getLogger("lightning.pytorch.utilities.rank_zero")
     log.addFilter(_LITLOGGER_TIP)
+    # ddp_spawn's processes start a fresh interpreter, which keeps no filter of this one but reads the environment
+    before = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [before, LEAFSPEC_PYTHONWARNINGS]))
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=LEAFSPEC_WARNING, category=FutureWarning)
             yield
     finally:
         log.removeFilter(_LITLOGGER_TIP)
+        if before is None:
+            os.environ.pop("PYTHONWARNINGS", None)
+        else:
+            os.environ["PYTHONWARNINGS"] = before
 
 
 class LogConfigToMLflow(SaveConfigCallback):
