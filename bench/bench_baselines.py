@@ -160,14 +160,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{s['initial_angle_deg_mean']:12.2f} → {s['final_angle_deg_mean']:<12.2f}"
               f"{s['initial_translation_m_mean']:11.3f} → {s['final_translation_m_mean']:<10.3f}"
               f"{s['final_success_2deg_5cm']:9.0%} {s['seconds_mean']:7.1f}")
-    path = write_result("baselines_quick" if args.quick else "baselines", {
+    path = write_result("baselines", {
         "machine": machine_info(), "pinned_cpu": cpu, "wall_seconds": time.perf_counter() - t_start,
         "config": {"passes": passes, "synthetic_frames": args.synthetic_frames,
                    "synthetic_seed": SYNTHETIC_SEED, "kitti_root": str(root) if root else None,
                    "search": {m: vars(baselines.METHODS[m].SEARCH) for m in methods},
                    "refine_search": vars(baselines.REFINE_SEARCH)},
         "cases": cases,
-    })
+    }, quick=args.quick)
     print(f"wrote {path} ({time.perf_counter() - t_start:.0f} s)")
     return 0
 

@@ -1,7 +1,7 @@
 """Cascade benchmark: the offline cascade (5 experts with re-projection) per frame against 5 × one forward.
 
     .venv/bin/python bench/bench_cascade.py            # writes bench/results/cascade.json
-    .venv/bin/python bench/bench_cascade.py --quick    # few repeats (a smoke run of the script)
+    .venv/bin/python bench/bench_cascade.py --quick    # few repeats (a smoke run), writes cascade_quick.json
 
 On a real KITTI raw frame (../shared/data/kitti_raw_sample, or --root / REGNET_KITTI_SAMPLE), with five
 untrained experts built in memory (the ranges of conf/experts/; weights do not change the time):
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, config in CONFIGS.items():
         result["configs"][name] = bench_config(name, config, drive, repeats, warmup)
     result["machine_end"] = {"load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}
-    path = write_result("cascade", result)
+    path = write_result("cascade", result, quick=args.quick)
     print(f"wrote {path}")
     return 0
 

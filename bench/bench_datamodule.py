@@ -64,7 +64,7 @@ def main() -> None:
     rows = [measure(s, k, c, repeats, ph) for s, k in ((1.0, 5), (0.25, 3))
             for c, ph in ((False, 0.0), (True, 0.0), (True, 1.0))]
     result = {"machine": machine_info(), "pinned_cpu": cpu, "repeats": repeats, "rows": rows}
-    path = write_result("datamodule_quick" if args.quick else "datamodule", result)
+    path = write_result("datamodule", result, quick=args.quick)
     print(f"{'input':>10} {'cache':>6} {'jitter':>6} {'median ms':>10} {'samples/s':>10} {'workers for 300/s':>18}")
     for r in rows:
         print(f"{r['input_size'][0]}x{r['input_size'][1]:<5} {str(r['cache_frames']):>6} {r['photometric']:>6g} "

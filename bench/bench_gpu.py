@@ -37,7 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_cascade import CONFIGS, build  # noqa: E402
-from common import RESULTS, kitti_sample_drive, machine_info, write_result  # noqa: E402
+from common import kitti_sample_drive, machine_info, write_result  # noqa: E402
 
 from regnet_pl.cascade import Preprocessing  # noqa: E402
 from regnet_pl.models.regnet import RegNet, euclidean_loss  # noqa: E402
@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="few repeats: tests the script, not the numbers")
     p.add_argument("--synthetic-frame", action="store_true",
                    help="time the cascade on a synthetic frame even where the KITTI sample is present")
-    p.add_argument("--out", type=Path, default=RESULTS / "gpu.json")
+    p.add_argument("--out", type=Path, help="result file (default bench/results/gpu.json; gpu_quick.json with --quick)")
     args = p.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
     unknown = sorted(set(modes) - set(MODES))
@@ -298,8 +298,8 @@ def main(argv: list[str] | None = None) -> int:
         "cascade_under_5ms": result["cascade"]["cascade"]["median_ms"] < 5.0,
     }
     result["wall_s"] = time.perf_counter() - t0
-    write_result("gpu", result, args.out)
-    print(f"\nwrote {args.out} ({result['wall_s']:.0f} s)\n")
+    out = write_result("gpu", result, args.out, quick=args.quick)
+    print(f"\nwrote {out} ({result['wall_s']:.0f} s)\n")
     print(table(result))
     failed = [m for m, r in result["forward_batch1"].items() if "failed" in r]
     if failed:

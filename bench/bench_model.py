@@ -1,7 +1,7 @@
 """Model benchmark: FLOPs, forward latency vs a measured matmul rate, training throughput, peak memory.
 
     .venv/bin/python bench/bench_model.py            # writes bench/results/model.json
-    .venv/bin/python bench/bench_model.py --quick    # fewer repeats (a smoke run of the script)
+    .venv/bin/python bench/bench_model.py --quick    # fewer repeats (a smoke run), writes model_quick.json
 
 Configurations (dual quaternion head, depth_width 0.5):
 
@@ -36,14 +36,13 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, machine_info, summary, write_result  # noqa: E402
+from common import machine_info, summary, write_result  # noqa: E402
 
 CONFIGS: dict[str, dict] = {
     "paper_1242x375": {"input_size": (375, 1242), "width": 1.0, "batch": 1},
     "paper_crop_1224x370": {"input_size": (370, 1224), "width": 1.0, "batch": 1},
     "cpu_small_306x92": {"input_size": (92, 306), "width": 0.25, "batch": 8},
 }
-RESULT = RESULTS / "model.json"
 
 
 def _timed(fn, min_runs: int, min_seconds: float, warmup: int) -> list[float]:
@@ -149,7 +148,8 @@ def _worker(name: str, quick: bool) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="few repeats: tests the script, not the numbers")
-    parser.add_argument("--out", type=Path, default=RESULT)
+    parser.add_argument("--out", type=Path, help="result file (default bench/results/model.json; model_quick.json "
+                        "with --quick)")
     parser.add_argument("--only", choices=sorted(CONFIGS), action="append", help="run only these configs")
     parser.add_argument("--worker", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -184,8 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "configs": results,
     }
-    write_result("model", payload, args.out)
-    print(f"wrote {args.out}")
+    print(f"wrote {write_result('model', payload, args.out, quick=args.quick)}")
     return 0
 
 

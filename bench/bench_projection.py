@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         "time": single["regnet_pl"]["median_ms"] <= TARGET_MS,
         "speedup": single["speedup_median"] >= TARGET_SPEEDUP,
     }
-    path = write_result("projection_quick" if args.quick else "projection", result)
+    path = write_result("projection", result, quick=args.quick)
 
     m = result["machine"]
     print(f"{m['cpu_model']}, pinned to CPU {cpu}, torch {m['torch']} ({m['torch_threads']} thread), "

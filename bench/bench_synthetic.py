@@ -1,7 +1,7 @@
 """Synthetic data benchmark: full-size frames (image + LiDAR scan, written to disk) per second, one core.
 
     .venv/bin/python bench/bench_synthetic.py            # writes bench/results/synthetic.json
-    .venv/bin/python bench/bench_synthetic.py --quick    # fewer frames (a smoke run of the script)
+    .venv/bin/python bench/bench_synthetic.py --quick    # fewer frames (a smoke run), writes synthetic_quick.json
 
 What is measured, pinned to one CPU core with single-threaded BLAS / OpenCV:
 
@@ -134,7 +134,7 @@ def main() -> None:
         "rays_per_frame": {"camera": 375 * 1242, "lidar": 64 * lidar.N_AZIMUTH},
         "end_to_end": e2e,
     }
-    path = write_result("synthetic", result)
+    path = write_result("synthetic", result, quick=args.quick)
     print(
         f"{result['frames_per_s']['median']:.2f} frames/s median ({frame_ms:.0f} ms/frame; best "
         f"{result['frames_per_s']['best']:.2f}), generate(): {e2e['frames_per_s']:.2f} frames/s; "

@@ -171,9 +171,12 @@ def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
     return times
 
 
-def write_result(name: str, result: dict, path: Path | None = None) -> Path:
-    """Write ``bench/results/<name>.json`` (or ``path``) atomically (temp file + rename); returns its path."""
-    path = path or RESULTS / f"{name}.json"
+def write_result(name: str, result: dict, path: Path | None = None, quick: bool = False) -> Path:
+    """Write ``bench/results/<name>.json`` (or ``path``) atomically (temp file + rename); returns its path.
+
+    A ``quick`` (smoke) run goes to ``<name>_quick.json``, which git and ``summary.py`` ignore: it must not
+    replace the measured result that the README quotes."""
+    path = path or RESULTS / f"{name}{'_quick' if quick else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(result, indent=2, sort_keys=False, default=str) + "\n")

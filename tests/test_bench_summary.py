@@ -48,3 +48,19 @@ def test_a_kitti_sample_location_that_holds_none_stops_the_bench_regression(load
         common.kitti_sample_root()
     with pytest.raises(SystemExit, match=r"--root .*elsewhere holds no KITTI raw sample"):
         common.kitti_sample_root(str(tmp_path / "elsewhere"))
+
+
+def test_a_quick_run_does_not_replace_the_measured_result_regression(load_bench, tmp_path, monkeypatch):
+    """`bench_cascade.py --quick` (and bench_synthetic, bench_model, bench_gpu) wrote cascade.json itself: a smoke
+    run replaced the measured numbers that the README quotes, and summary.py rendered 3 repeats as the result."""
+    common = load_bench("common")
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    assert common.write_result("cascade", {"x": 1}, quick=True) == tmp_path / "cascade_quick.json"
+    assert common.write_result("cascade", {"x": 2}) == tmp_path / "cascade.json"
+    assert common.write_result("gpu", {}, tmp_path / "own.json", quick=True) == tmp_path / "own.json"  # --out wins
+    for script in sorted((REPO / "bench").glob("bench_*.py")):
+        text = script.read_text()
+        if '"--quick"' in text:
+            calls = [line for line in text.splitlines() if "write_result(" in line]
+            body = text[text.index(calls[0]):]
+            assert calls and "quick=args.quick" in body[: body.index("\n\n")], script.name
