@@ -3,7 +3,7 @@
     .venv/bin/python bench/summary.py
 
 Each benchmark writes its own JSON with the machine it ran on; this page shows the headline numbers and
-where each came from. Missing results are listed as not run.
+where each came from. Benchmarks with no result yet are listed at the end, with the command that makes one.
 """
 
 from __future__ import annotations
@@ -197,6 +197,12 @@ FORMATS: dict[str, Callable[[dict], list[str]]] = {
     "photometric": photometric, "lidar": lidar,
 }
 
+# the command that writes each kind of result, for the list of those not run yet
+COMMANDS = {**{k: "`make bench`" for k in ("projection", "model", "synthetic", "datamodule", "cascade")},
+            "accuracy": "`make bench-accuracy`", "gpu": "`make bench-gpu` on a CUDA device",
+            "baselines": "`bench/bench_baselines.py`", "alignment": "`make bench-alignment`",
+            "photometric": "`make bench-photometric`", "lidar": "`make bench-lidar`"}
+
 
 def kind(stem: str) -> str:
     """The formatter's key of a result file: ``accuracy_fscaled_budget0.5`` → ``accuracy``."""
@@ -210,9 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["# Benchmark results", "",
              "Written by `bench/summary.py` from `bench/results/*.json` (`make bench`). Absolute times depend on",
              "the machine named with each result; ratios were measured side by side in one run.", ""]
-    for path in sorted(RESULTS.glob("*.json")):
-        if path.stem.endswith("_quick"):
-            continue
+    results = [p for p in sorted(RESULTS.glob("*.json")) if not p.stem.endswith("_quick")]
+    for path in results:
         data = json.loads(path.read_text())
         m = data.get("machine", {})
         gpu_name = f", GPU {m['cuda']}" if m.get("cuda") else ""
@@ -224,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         except (KeyError, TypeError) as err:
             rows = [f"(unexpected layout: {err!r})", *generic(data)]
         lines += [f"- {r}" for r in rows] + [""]
+    missing = sorted(set(FORMATS) - {kind(p.stem) for p in results})
+    if missing:
+        lines += ["## Not run yet", "", *(f"- {k}: no result; {COMMANDS[k]} writes one" for k in missing), ""]
     out = RESULTS / "SUMMARY.md"
     tmp = out.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines))

@@ -64,3 +64,21 @@ def test_a_quick_run_does_not_replace_the_measured_result_regression(load_bench,
             calls = [line for line in text.splitlines() if "write_result(" in line]
             body = text[text.index(calls[0]):]
             assert calls and "quick=args.quick" in body[: body.index("\n\n")], script.name
+
+
+def test_the_committed_summary_is_what_summary_py_writes_regression(load_bench, tmp_path, monkeypatch, capsys):
+    """SUMMARY.md was written by an older summary.py (76 lines differed: one camera-dependence list where the README
+    quotes the other), and a benchmark never run (gpu) was not listed although the docstring said so."""
+    import shutil
+
+    summary = load_bench("summary")
+    for path in RESULTS:
+        shutil.copy(path, tmp_path)
+    monkeypatch.setattr(summary, "RESULTS", tmp_path)
+    assert summary.main([]) == 0
+    committed = (REPO / "bench" / "results" / "SUMMARY.md").read_text()
+    assert (tmp_path / "SUMMARY.md").read_text() == committed, "run bench/summary.py and commit SUMMARY.md"
+    assert set(summary.FORMATS) == set(summary.COMMANDS)
+    (tmp_path / "gpu.json").unlink(missing_ok=True)
+    summary.main([])
+    assert "- gpu: no result; `make bench-gpu` on a CUDA device writes one" in (tmp_path / "SUMMARY.md").read_text()
