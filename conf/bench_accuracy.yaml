@@ -9,8 +9,9 @@
 #   range, the last 50 %), without which the experts are biased at inference (x +14 cm).
 # 42.5k steps, half the paper recipe's (--budget scales them). Measured on the 2-core AMD EPYC with each draw seeded
 # by (seed, epoch, frame): ±20° / ±1.5 m on the held-out drive 0.15° / 2.8 cm median-filtered, 0.26° / 4.9 cm
-# single-shot, 105 min for the drives, training and the paper's protocol on a shared machine (with the draws before: 0.13° / 1.8 cm
-# in 81 min, 8.5 steps/s; README). On a
+# single-shot, 105 min for the drives, training and the paper's protocol on a shared machine (commit 55f6148,
+# bench/results/accuracy.json; with the draws before: 0.13° / 1.8 cm, 81 min for training and the paper's protocol,
+# accuracy_draws_before_seeding.json, which records no steps/s; README). On a
 # GPU, run the same drives and steps at full size with a copy of this file whose fit_configs leave out
 # conf/cpu_small.yaml.
 extends: conf/bench_accuracy_paper.yaml

@@ -4,8 +4,9 @@
 # one f weighs the rotation ~17× the translation at ±20° and less at ±1°; this keeps the balance the same in
 # every expert. Run: .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_fscaled.yaml
 # (--budget 0.5 for half the steps); the result is bench/results/accuracy_fscaled[_budget0.5].json.
-# Measured at --budget 0.5 (EPYC, 80 min): ±20° / ±1.5 m on the held-out drive 0.11° / 21.5 cm (per-axis means,
-# median-filtered) against 0.25° / 46.3 cm with f = 100, y 66 → 14 cm; worse on the real KITTI sample's z (docs/accuracy.md).
+# Measured at --budget 0.5 (EPYC, 80 min for training and the paper's protocol): ±20° / ±1.5 m on the held-out
+# drive 0.11° / 21.5 cm (per-axis means, median-filtered) against 0.25° / 46.3 cm with f = 100, y 66 → 14 cm;
+# worse on the real KITTI sample's z (docs/accuracy.md).
 extends: conf/bench_accuracy_paper.yaml
 experts:
   e1: {model.f: 10.0}

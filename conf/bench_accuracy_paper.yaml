@@ -7,9 +7,10 @@
 # .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_paper.yaml [--budget 0.5]
 # (bench/results/accuracy_paper[_budget0.5].json). Measured (cpu_small, batch 8, one torch thread + one data
 # worker): the full budget, 85k steps, in 2 h 12 min of training and the paper's protocol on the 2-core AMD EPYC
-# (12.5 steps/s; 2 h 22 min in all without the baselines): ±20° / ±1.5 m on the held-out drive 0.20° / 45.2 cm;
-# --budget 0.5 in 58 min of training on the 2-core Xeon, 82 min in all. On a GPU, run the same drives and steps
-# at full size with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
+# (2 h 22 min in all without the baselines): ±20° / ±1.5 m on the held-out drive 0.20° / 45.2 cm;
+# --budget 0.5 in 68 min of training and the paper's protocol on the 2-core Xeon (accuracy_paper_budget0.5.json is
+# a re-evaluation of those experts with the baselines, 17 min in all, commit cd7a003). On a GPU, run the same drives
+# and steps at full size with a copy of this file whose fit_configs leave out conf/cpu_small.yaml.
 synthetic:
   out: data/synthetic_bench
   workers: 2

@@ -3,7 +3,8 @@
 # sample order do not, since they follow data.seed (0 here, as measured), nor do the drives, steps, validation and
 # test draws. Whether that schedule meets the paper's 0.28° / 6 cm, or one lucky initialisation did. Run:
 # .venv/bin/python bench/bench_accuracy.py --config conf/bench_accuracy_seed1.yaml --no-baselines
-# (the result is bench/results/accuracy_seed1.json). Measured (EPYC, 88 min): ±20° / ±1.5 m on the held-out drive
+# (the result is bench/results/accuracy_seed1.json). Measured (EPYC, 88 min for training and the paper's
+# protocol): ±20° / ±1.5 m on the held-out drive
 # 0.14° / 1.3 cm median-filtered (0.23° / 4.4 cm single-shot) against 0.15° / 2.8 cm with seed 0; the real KITTI
 # sample 1.73° / 46.2 cm (seed 0: 1.80° / 34.8 cm).
 extends: conf/bench_accuracy.yaml
