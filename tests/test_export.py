@@ -387,3 +387,71 @@ def test_the_default_format_is_torch_export_not_the_deprecated_torchscript(exper
     assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["20deg_1.5m.pt2", "20deg_1.5m.pt2.json"]
     assert "TorchScript" not in capsys.readouterr().err
+
+
+def _tiny_expert() -> Expert:
+    prep = Preprocessing((96, 200), 0.5, 3, 1.0)
+    return Expert.from_model(RegNet(input_size=prep.network_size((96, 200)), width=0.125).eval(), prep)
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "export"])
+def test_a_program_refuses_a_uint8_image_and_a_wrong_image_size_regression(tmp_path, fmt):
+    """torch.jit.trace drops Python checks: a .pt expert ran on a 90×300 image, and a .pt or .pt2 one on a uint8
+    0-255 image (the raw output off by 36.7), each giving a meaningless estimate without an error."""
+    expert = _tiny_expert()
+    program = load_program(export_expert(expert, tmp_path, "e", fmt), fmt)
+    image, depth = export_module.expert_inputs(expert.input_size, 2)
+    with torch.no_grad():
+        program(image, depth)
+        with pytest.raises(Exception, match="float32|dtype mismatch"):
+            program((image * 255).to(torch.uint8), depth)
+        h, w = expert.input_size
+        with pytest.raises(Exception, match=rf"image must be B×3×{h}×{w}|Guard failed"):
+            program(image[..., :-2], depth[..., :-2])
+
+
+def test_a_torchscript_cascade_checks_its_inputs_regression(cascade_file, tmp_path):
+    """A traced cascade ran on another image size and said "expected scalar type Double" for float64 points, the
+    reverse of what was passed, or gave the bare TorchScript interpreter error."""
+    cascade = Cascade.from_yaml(cascade_file)
+    program = load_program(export_cascade(cascade, tmp_path, "torchscript"), "torchscript")
+    image, points, valid, K, T = export_module.cascade_inputs(CascadeProgram(cascade), 2)
+    with torch.no_grad():
+        assert program(image, points, valid, K, T).shape == (3, 2, 4, 4)
+        for bad, message in [((image[..., :-2], points, valid, K, T), "image must be B×3×"),
+                             ((image, points.double(), valid, K, T), "points must be float32"),
+                             ((image, points[:1], valid[:1], K, T), "points must be B×N×3 or B×N×4 with B = 2"),
+                             ((image, points, valid[:, :-1], K, T), "valid must be a bool B×N mask"),
+                             ((image, points, valid, K[:1], T), "K must be B×3×3")]:
+            with pytest.raises(Exception, match=message):
+                program(*bad)
+
+
+def test_a_cascade_is_checked_stage_by_stage_not_end_to_end_regression(cascade_file):
+    """`--whole-cascade --format onnx` of five experts failed: onnxruntime's float32 convolutions moved T by 2e-6
+    after stage 1, two points crossed a pixel boundary at stage 2, and the chained estimates parted by 5e-4, over
+    the 1e-4 the check allowed. Each stage is now checked from the written program's own estimate before it."""
+    program = CascadeProgram(Cascade.from_yaml(cascade_file))
+    inputs = export_module.cascade_inputs(program, 2, 3000, seed=1)
+    points, K = program.network_inputs(inputs[1], inputs[3])
+    with torch.no_grad():
+        T = [inputs[4]]
+        T.append(program.step(0, inputs[0], points, inputs[2], K, T[0]) + 2e-6)  # another runtime's rounding
+        T.append(program.step(1, inputs[0], points, inputs[2], K, T[1]))
+        assert export_module._stage_diff(program, inputs, torch.stack(T)) == pytest.approx(2e-6, rel=1e-3)
+        T[2] = T[2] + 1e-3  # a stage that computes something else
+        assert export_module._stage_diff(program, inputs, torch.stack(T)) > 9e-4
+
+
+def test_a_failed_check_is_one_line_and_exit_1_and_formats_add_up_regression(expert_ckpt, tmp_path, capsys,
+                                                                          monkeypatch):
+    """A failed check ended in a 30-line traceback; `--format export --format torchscript` wrote only the .pt."""
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(tmp_path / "a"), "--format", "export",
+                 "--format", "torchscript", "export"]) == 0
+    assert sorted(p.suffix for p in (tmp_path / "a").iterdir()) == [".json", ".json", ".pt", ".pt2"]
+    monkeypatch.setattr(export_module, "VERIFY_ATOL", -1.0)
+    capsys.readouterr()
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(tmp_path / "b")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("regnet export: error: ") and "differs from the model" in err and err.count("\n") == 1
+    assert not any((tmp_path / "b").glob("*.pt2"))

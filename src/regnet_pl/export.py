@@ -27,8 +27,11 @@ experts (one image input). Inputs ``image`` B×3×h×w float32 [0, 1] (as above)
 
 Beside every program a ``<file>.json`` (e.g. ``stage5_1deg_0.1m.onnx.json``) states its inputs, outputs,
 representation, range, f, input size, preprocessing, normalisation, the torch version, its SHA-256, and the
-largest difference between the file, loaded back, and the model it came from on random inputs. Files are
-written under a temporary name and renamed.
+largest difference between the file, loaded back, and the model it came from on random inputs (for the
+cascade: of each stage, started from the program's own estimate before it, with the end-to-end difference
+beside it). Files are written under a temporary name and renamed. The programs check their inputs' shapes
+and dtypes (a uint8 0-255 image is refused), not their values: unlike :meth:`Cascade.run`, they take a NaN
+or non-rigid ``T_init``, or a frame without valid points, and return a meaningless estimate.
 """
 
 from __future__ import annotations
@@ -54,12 +57,14 @@ from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
 from regnet_pl.data.files import atomic_write_text, check_output_path
+from regnet_pl.exits import say_error
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
 
 __all__ = [
     "FORMATS",
     "CascadeProgram",
+    "ExportCheckError",
     "ExpertProgram",
     "export_cascade",
     "export_expert",
@@ -78,6 +83,48 @@ LOADERS = {
 ONNX_OPSET = 18  # ScatterElements with reduction="max", the cascade's z-buffer
 FORMAT_VERSION = 1
 VERIFY_ATOL = 1e-4
+
+
+class ExportCheckError(RuntimeError):
+    """A written program does not compute what the model does (it is not kept)."""
+
+
+# ------------------------------------------------------------------------------------------- checks
+# A program's user feeds it by hand. Python checks of shapes and dtypes vanish when torch.jit.trace records a
+# forward, and torch.export keeps its shape guards but no dtype check: a uint8 0-255 image or a wrong image
+# size ran and gave a meaningless calibration. TorchScript keeps what a scripted function raises; torch.export
+# keeps aten._assert_tensor_metadata (ONNX runtimes check dtypes and sizes themselves).
+
+
+@torch.jit.script
+def _check_image(image: Tensor, channels: int, h: int, w: int, name: str) -> Tensor:
+    if image.dim() != 4 or image.size(1) != channels or image.size(2) != h or image.size(3) != w:
+        raise ValueError(f"{name} must be B×{channels}×{h}×{w}, got {image.size()}")
+    if image.dtype != torch.float32:
+        raise ValueError(f"{name} must be float32 ({'RGB in [0, 1]' if channels == 3 else 'inverse depth, 1/m'}), "
+                         "got another dtype (a uint8 0-255 image? divide it by 255)")
+    return image
+
+
+@torch.jit.script
+def _check_cascade_inputs(image: Tensor, points: Tensor, valid: Tensor, K: Tensor, T_init: Tensor, h: int,
+                          w: int) -> Tensor:
+    image = _check_image(image, 3, h, w, "image")
+    B = image.size(0)
+    if points.dim() != 3 or points.size(0) != B or points.size(2) < 3 or points.size(2) > 4:
+        raise ValueError(f"points must be B×N×3 or B×N×4 with B = {B} (the image's), got {points.size()}")
+    if points.dtype != torch.float32:
+        raise ValueError("points must be float32 (LiDAR frame, metres)")
+    if valid.size() != points.size()[:2] or valid.dtype != torch.bool:
+        raise ValueError(f"valid must be a bool B×N mask like points, got {valid.size()}")
+    if K.size() != [B, 3, 3] or T_init.size() != [B, 4, 4]:
+        raise ValueError(f"K must be B×3×3 and T_init B×4×4 with B = {B}, got {K.size()} and {T_init.size()}")
+    return image
+
+
+def _assert_dtype(x: Tensor, dtype: torch.dtype) -> None:
+    """A dtype check that torch.export keeps in the program ("Tensor dtype mismatch! Expected: Float, ...")."""
+    torch.ops.aten._assert_tensor_metadata.default(x, dtype=dtype)
 
 
 # ------------------------------------------------------------------------------------------ modules
@@ -103,6 +150,13 @@ class ExpertProgram(nn.Module):
         self.eval().requires_grad_(False)
 
     def forward(self, image: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
+        h, w = self.input_size
+        if torch.jit.is_tracing():
+            image = _check_image(image, 3, h, w, "image")
+            depth = _check_image(depth, 1, h, w, "depth")
+        else:
+            _assert_dtype(image, torch.float32)
+            _assert_dtype(depth, torch.float32)
         output = self.network(image - self.rgb_mean, depth - self.depth_mean)
         phi = decode(
             output.double(), self.representation, self.max_rotation_deg, self.max_translation_m, self.f
@@ -202,19 +256,31 @@ class CascadeProgram(nn.Module):
         self.eval().requires_grad_(False)
 
     def forward(self, image: Tensor, points: Tensor, valid: Tensor, K: Tensor, T_init: Tensor) -> Tensor:
-        # x, y, z of an N×3 or N×4 cloud (the reflectance does not enter the depth image); index_select, as
-        # a slice would make torch.export fix the column count
-        points = points.index_select(2, self.xyz)
-        K = self.k_scale @ K.double() + self.k_shift
+        if torch.jit.is_tracing():
+            image = _check_cascade_inputs(image, points, valid, K, T_init, *self.image_size)
+        else:
+            _assert_dtype(points, torch.float32)
+        points, K = self.network_inputs(points, K)
         T = T_init.double()
         estimates = [T]
-        for stage, kernel, min_depth in zip(self.stages, self.kernels, self.min_depths, strict=True):
-            sparse = project_inverse_depth_torch(points, valid, K, T, self.image_size, min_depth, self.grid)
-            depth = F.max_pool2d(sparse.unsqueeze(1), kernel, stride=1, padding=kernel // 2)
-            _, phi = stage(image, depth)
-            T = T @ se3_inverse(phi)  # paper Sec. III-C: Ĥ = H_init · φ̂⁻¹, iterated
+        for k in range(len(self.stages)):
+            T = self.step(k, image, points, valid, K, T)
             estimates.append(T)
         return torch.stack(estimates)
+
+    def network_inputs(self, points: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+        """The points' x, y, z and K at network size, as every stage takes them."""
+        # the reflectance does not enter the depth image; index_select, as a slice would make torch.export fix
+        # the column count
+        return points.index_select(2, self.xyz), self.k_scale @ K.double() + self.k_shift
+
+    def step(self, k: int, image: Tensor, points: Tensor, valid: Tensor, K: Tensor, T: Tensor) -> Tensor:
+        """Stage ``k`` (from 0) from the estimate T (B×4×4 float64), on :meth:`network_inputs` → the next one."""
+        sparse = project_inverse_depth_torch(points, valid, K, T, self.image_size, self.min_depths[k], self.grid)
+        kernel = self.kernels[k]
+        depth = F.max_pool2d(sparse.unsqueeze(1), kernel, stride=1, padding=kernel // 2)
+        _, phi = self.stages[k](image, depth)
+        return T @ se3_inverse(phi)  # paper Sec. III-C: Ĥ = H_init · φ̂⁻¹, iterated
 
 
 # ------------------------------------------------------------------------------------- example inputs
@@ -372,18 +438,43 @@ def _max_diff(a: Tensor | Sequence[Tensor], b: Tensor | Sequence[Tensor]) -> flo
     )
 
 
+def _stage_diff(program: CascadeProgram, inputs: tuple[Tensor, ...], T: Tensor) -> float:
+    """Largest difference between each stage of ``program`` and the stages ``T`` ((S+1)×B×4×4) of a written
+    cascade, each stage started from the written program's own estimate before it.
+
+    End to end the chained stages are not comparable to 1e-4: a float32 convolution that rounds otherwise
+    (onnxruntime's) moves T by ~1e-6, which moves a few points across a pixel boundary at the next stage,
+    and the estimates part by ~5e-4 after five stages (as a batch of frames against one at a time does)."""
+    image, points, valid, K, T_init = inputs
+    points, K = program.network_inputs(points, K)
+    T = T.to(T_init.device)
+    diffs = [_max_diff(T[0], T_init.double())]
+    for k in range(len(program.stages)):
+        diffs.append(_max_diff(program.step(k, image, points, valid, K, T[k]), T[k + 1]))
+    return max(diffs)
+
+
 def _verify(
-    module: nn.Module, path: Path, written: Path, fmt: str, inputs: tuple[Tensor, ...], device: torch.device
+    module: nn.Module, path: Path, written: Path, fmt: str, inputs: tuple[Tensor, ...], device: torch.device,
+    end_to_end: dict[str, float] | None = None,
 ) -> float:
     """Largest difference between ``module`` and the file ``written`` (for ``path``) loaded back on
-    ``inputs`` (another batch size than the traced one)."""
+    ``inputs`` (another batch size than the traced one): of the outputs for an expert, of each stage for a
+    cascade (:func:`_stage_diff`; ``end_to_end`` gets the difference of the final estimates)."""
     if fmt == "onnx" and importlib.util.find_spec("onnxruntime") is None:
         return float("nan")  # nothing to run an ONNX file with here; onnx.checker ran in the exporter
     loaded = load_program(written, fmt, device)
     with torch.no_grad():
-        diff = _max_diff(module(*inputs), loaded(*inputs))
+        theirs = loaded(*inputs)
+        if isinstance(module, CascadeProgram):
+            T = theirs[0] if isinstance(theirs, tuple | list) else theirs
+            diff = _stage_diff(module, inputs, T)
+            if end_to_end is not None:
+                end_to_end["max_abs_diff"] = _max_diff(module(*inputs), T)
+        else:
+            diff = _max_diff(module(*inputs), theirs)
     if not diff <= VERIFY_ATOL:
-        raise RuntimeError(
+        raise ExportCheckError(
             f"{path}: the exported program differs from the model by {diff:.3g} "
             f"(> {VERIFY_ATOL}) on the check inputs; not written"
         )
@@ -495,6 +586,7 @@ def export_cascade(
     path.parent.mkdir(parents=True, exist_ok=True)
     names = ("image", "points", "valid", "K", "T_init")
     check_inputs = cascade_inputs(program, 3, 3000, seed=1, device=device)
+    end_to_end: dict[str, float] = {}
     verified = save_program(
         program,
         cascade_inputs(program, 2, device=device),
@@ -503,10 +595,13 @@ def export_cascade(
         fmt,
         path,
         per_point=("points", "valid"),
-        check=lambda tmp: _verify(program, path, tmp, fmt, check_inputs, device),
+        check=lambda tmp: _verify(program, path, tmp, fmt, check_inputs, device, end_to_end),
     )
     h, w = program.image_size
     body = {
+        "verified": "each stage from the program's own estimate before it (verified_max_abs_diff); "
+        "end to end, the final estimates differ by verified_end_to_end_max_abs_diff",
+        "verified_end_to_end_max_abs_diff": end_to_end.get("max_abs_diff"),
         "name": cascade.name,
         "source": cascade.source,
         "crop": list(program.crop),
@@ -566,10 +661,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--format",
         nargs="+",
-        default=["export"],
+        action="extend",  # --format export --format onnx: both (the last alone was written)
         choices=tuple(FORMATS),
         help="export (torch.export, .pt2; the default), onnx (needs the onnx extra), torchscript (.pt, "
-        "torch.jit.trace: deprecated by torch, kept for libtorch C++ programs)",
+        "torch.jit.trace: deprecated by torch, kept for libtorch C++ programs); several may be given",
     )
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument(
@@ -584,6 +679,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet export``; bad input raises ValueError (``regnet`` prints it as one line, exit 2)."""
     args = _parser().parse_args(argv)
+    args.format = list(dict.fromkeys(args.format or ["export"]))
     check_output_path(args.out, "--out", folder=True)
     device = resolve_device(args.device)
     if "onnx" in args.format:
@@ -607,9 +703,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         # torch warns with a DeprecationWarning, which Python hides from a command's user
         print("note: torch deprecates TorchScript (torch.jit) in favour of torch.export (--format export); "
               "a .pt file serves libtorch (C++) programs for as long as torch keeps it", file=sys.stderr)
-    for fmt in args.format:
-        for name, expert in named:
-            print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")
-        if cascade is not None and args.whole_cascade:
-            print(f"wrote {export_cascade(cascade, args.out, fmt, device)}")
+    try:
+        for fmt in args.format:
+            for name, expert in named:
+                print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")
+            if cascade is not None and args.whole_cascade:
+                print(f"wrote {export_cascade(cascade, args.out, fmt, device)}")
+    except ExportCheckError as err:  # not the user's input: exit 1, but one line
+        say_error("export", err)
+        return 1
     return 0
