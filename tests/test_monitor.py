@@ -110,7 +110,7 @@ def test_a_step_half_way_is_flagged_once_the_window_sees_it(drive, monkeypatch, 
     assert [s.warm for s in steps] == [False] * 3 + [True] * 5
     assert [s.translation_m for s in steps[4:]] == pytest.approx([0.03, 0.06, 0.09, 0.12], abs=1e-6)
     assert events[0] == (
-        "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.400° / 0.060 m exceeds "
+        "DECALIBRATION frame 5 (2011_09_26_drive_0001/0000000005): 0.400° / 0.0600 m exceeds "
         "tolerance 0.5° / 0.05 m"
     )
     # the cross-check waits for 5 frames from the flag on; the recording ends after 3
@@ -484,33 +484,76 @@ def test_monitor_never_writes_its_csv_over_an_input_regression(cascade_file, dri
     assert calib.read_bytes() == before and not (drive / "image_02" / "data" / "log.csv").exists()
 
 
-def test_a_monitor_stopped_by_a_bad_frame_keeps_its_frames_apart_regression(cascade_file, drive, tmp_path, capsys):
-    # a bad frame half-way left a CSV of the frames before it under the --csv name, over any complete one
+def test_a_bad_frame_half_way_is_left_out_and_the_monitoring_goes_on_regression(cascade_file, drive, tmp_path,
+                                                                                capsys):
+    """A bad frame half-way (an unreadable image, an empty scan) ended the monitoring with exit 2: the frames after
+    it were never looked at, and a drift flagged before it came back as exit 2, not 3."""
     data = tmp_path / drive.parent.name
     shutil.copytree(drive.parent, data)
     image = data / drive.name / "image_02" / "data" / "0000000003.png"
     image.write_bytes(b"broken")
     csv = tmp_path / "mon.csv"
-    csv.write_text("an earlier, complete record\n")
     args = ["monitor", "--cascade", str(cascade_file), "--data", str(data / drive.name), "--window", "1",
-            "--tolerance-deg", "90", "--tolerance-m", "10", "--quiet", "--csv", str(csv)]
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    partial = tmp_path / "mon.partial.csv"
-    assert f"wrote the 3 frames seen before the stop to {partial}" in err and "unreadable image" in err
-    assert csv.read_text() == "an earlier, complete record\n"
-    assert len(partial.read_text().splitlines()) == 4
-    image.write_bytes((drive / "image_02" / "data" / "0000000003.png").read_bytes())
+            "--tolerance-deg", "90", "--tolerance-m", "10", "--csv", str(csv)]
     assert main(args) == 0
-    assert len(csv.read_text().splitlines()) == 9 and not partial.exists()
+    out, err = capsys.readouterr()
+    assert "frame 3 2011_09_26_drive_0001/0000000003: " in out and "could not be read, left out: " in out
+    assert "unreadable image" in out and "warning: 1 of 8 frames could not be read" in err
+    rows = csv.read_text().splitlines()
+    assert len(rows) == 9 and rows[0].endswith(",used,problem") and "unreadable image" in rows[4]
+    assert rows[4].split(",")[-2] == "0" and not (tmp_path / "mon.partial.csv").exists()
+    # a flag before the bad frame is exit 3 still
+    assert main([*args[:-6], "--tolerance-deg", "0", "--tolerance-m", "0", "--quiet"]) == EXIT_FLAGGED
+    capsys.readouterr()
     # a truncated scan is refused before the stream starts, as regnet calibrate refuses it before any output
     scan = data / drive.name / "velodyne_points" / "data" / "0000000005.bin"
     scan.write_bytes(scan.read_bytes()[:-6])
-    partial_before = csv.read_text()
+    before = csv.read_text()
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "0000000005.bin: size" in err and "is not a multiple of 16" in err and "wrote the" not in err
-    assert csv.read_text() == partial_before and not partial.exists()
+    assert csv.read_text() == before
+
+
+def test_a_recording_whose_first_frames_cannot_be_read_is_refused_not_monitored(cascade_file, drive, tmp_path,
+                                                                                capsys):
+    data = tmp_path / drive.parent.name
+    shutil.copytree(drive.parent, data)
+    for png in (data / drive.name / "image_02" / "data").glob("*.png"):
+        png.write_bytes(b"broken")
+    assert main(["monitor", "--cascade", str(cascade_file), "--data", str(data / drive.name), "--window", "2",
+                 "--quiet"]) == 2
+    out, err = capsys.readouterr()
+    assert "unreadable image" in err and "regnet check" in err and "left out" not in out
+
+
+def test_a_sigterm_keeps_the_frames_seen_in_the_partial_csv_regression(cascade_file, drive, tmp_path):
+    """systemctl stop / docker stop / timeout ended regnet monitor at once: no CSV, no partial CSV, no message."""
+    import os
+    import signal
+
+    from regnet_pl.exits import terminated_as_exit
+
+    cascade = Cascade.from_yaml(cascade_file)
+    source = open_source(drive, crop=cascade.crop)
+
+    class StoppedAtFrame4:
+        name, K, T_cam_velo, image_size = source.name, source.K, source.T_cam_velo, source.image_size
+
+        def __len__(self):
+            return len(source)
+
+        def __getitem__(self, i):
+            if i == 4:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return source[i]
+
+    csv = tmp_path / "mon.csv"
+    with pytest.raises(SystemExit) as stop, terminated_as_exit():
+        monitor(cascade, StoppedAtFrame4(), source.T_cam_velo, range(8), window=2, csv_path=csv, quiet=True)
+    assert stop.value.code == 143 and not csv.exists()
+    assert len((tmp_path / "mon.partial.csv").read_text().splitlines()) == 1 + 4
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
 # ---------------------------------------------------------------------------------- live frames
@@ -549,6 +592,9 @@ IMAGE, XYZ = np.zeros((375, 1242, 3), np.uint8), np.zeros((10, 3))
     (IMAGE[:300], XYZ, r"cam/0: crop 370x1224 .* is larger than the image, 300x1242"),
     (IMAGE, np.zeros((10, 5)), r"cam/0: the points must be N×3 or N×4 floats"),
     (IMAGE, XYZ.astype(np.int32), r"cam/0: the points must be N×3 or N×4 floats"),
+    # regression: a scan in millimetres was taken, and read as a 3.8° / 22 cm decalibration
+    (IMAGE, np.full((10, 3), 5000.0) * [1, -1, 0.1] + np.arange(10)[:, None] * 1e4,
+     r"cam/0: .* % of the points lie beyond 10000 m; expected float32 metres \(is it float64, or millimetres\?\)"),
 ])
 def test_a_bad_live_frame_is_refused_naming_it(cascade_file, image, points, message):
     K = np.array([[700.0, 0.0, 620.5], [0.0, 700.0, 187.0], [0.0, 0.0, 1.0]])
@@ -567,7 +613,10 @@ def test_live_monitor_bad_arguments(cascade_file):
     with pytest.raises(ValueError, match=r"OnlineMonitor: K's principal point .* lies outside the "
                                          r"375x1242 \(height x width\) image that image_size states"):
         OnlineMonitor(cascade, np.eye(4), K=[[700, 0, 1500], [0, 700, 180], [0, 0, 1]], image_size=(375, 1242))
-    with pytest.raises(ValueError, match=r"--warmup must be >= 1"):
+    # the window's own check, not the warm-up's (which defaults to the window), named as the argument it is
+    with pytest.raises(ValueError, match=r"window \(--window\) must be >= 1 frame, got 0"):
+        OnlineMonitor(cascade, np.eye(4), window=0)
+    with pytest.raises(ValueError, match=r"warmup \(--warmup\) must be >= 1"):
         OnlineMonitor(cascade, np.eye(4), warmup=0)
     with pytest.raises(ValueError, match=r"initial calibration"):
         OnlineMonitor(cascade, np.zeros((4, 4)))
@@ -615,3 +664,15 @@ def test_a_frame_that_cannot_be_used_leaves_the_live_monitor_as_it_was_regressio
     assert [s.warm for s in got] == [s.warm for s in want]
     for a, b in zip(got, want, strict=True):
         np.testing.assert_allclose(a.T_filtered, b.T_filtered, atol=1e-5)
+
+
+def test_an_inverted_initial_calibration_is_said_before_it_is_flagged_as_a_knock_regression(cascade_file, drive,
+                                                                                          tmp_path, capsys):
+    """An --init holding camera → LiDAR was flagged as a plausible 2.9° / 0.18 m knock, with nothing to say the stored
+    transform looks inverted (regnet calibrate and regnet check say so)."""
+    init = tmp_path / "inverted.txt"
+    np.savetxt(init, np.linalg.inv(open_source(drive).T_cam_velo))
+    with pytest.warns(UserWarning, match=r"inverted.txt\): T_cam_velo (points|rolls) the camera"):
+        main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--init", str(init), "--window", "2",
+              "--quiet"])
+    capsys.readouterr()

@@ -3,10 +3,12 @@ whether ``REGNET_DEBUG`` asks for tracebacks instead of one-line errors."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 
 
 class Interrupts:
@@ -50,3 +52,24 @@ def say_error(command: str, err: BaseException, label: str = "error: ") -> None:
     if debugging():
         raise err
     print(f"regnet {command}: {label}{err}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def terminated_as_exit() -> Iterator[None]:
+    """A SIGTERM (systemctl stop, docker stop, timeout) raises ``SystemExit(143)`` in the main thread, so that
+    ``except BaseException`` / ``finally`` clauses keep what was done; Python's default would end the process at
+    once, without them. Outside the main thread, or where a program has its own handler, nothing changes."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) not in (
+            signal.SIG_DFL, None):
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        print("terminated (SIGTERM)", file=sys.stderr, flush=True)
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -10,14 +10,16 @@ last ``window`` per-frame estimates into the current calibration Ĥ. Its estimat
 (``warmup`` frames, default ``window``), a geodesic angle above ``tolerance_deg`` or a translation norm
 above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 
-    DECALIBRATION frame 57 (drive/0000000057): 1.300° / 0.120 m exceeds tolerance 0.5° / 0.05 m
+    DECALIBRATION frame 57 (drive/0000000057): 1.300° / 0.1200 m exceeds tolerance 0.5° / 0.05 m
 
 and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
 throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
 A frame with fewer than ``min_points`` LiDAR points in the image under H_init (as in ``regnet calibrate``),
 or whose estimate is not finite (a network with NaN weights), is left out of the filter and of the warm-up,
 said so on its line and in the CSV, and counted in a warning at the end; when every frame is left out, nothing
-was monitored and the command fails (exit 2): a frame without points would otherwise be read as a drift.
+was monitored and the command fails (exit 2): a frame without points would otherwise be read as a drift. So is
+a frame that cannot be read (its problem in the CSV's ``problem`` column): one bad file of a long recording does
+not end the monitoring, unless none of the first ``max(warmup, 10)`` frames can be read.
 
 Each flag is cross-checked without ground truth: the ``check_frames`` frames from the flagged one on (default
 5; fewer if the recording ends first) are scored with the edge alignment of
@@ -47,6 +49,7 @@ import io
 import math
 import sys
 import time
+import warnings
 from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -77,11 +80,13 @@ from regnet_pl.data.files import (
     check_intrinsics,
     check_output_path,
     check_point_file_sizes,
+    check_point_layout,
     check_principal_point,
     check_rigid,
 )
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.rig import T_CAM_VELO_HINT, check_not_source, input_calibration_files
+from regnet_pl.data.rig import T_CAM_VELO_HINT, attitude_problem, check_not_source, input_calibration_files
+from regnet_pl.exits import terminated_as_exit
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
@@ -93,6 +98,8 @@ __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "OnlineMonitor", "StepDecal
 EXIT_OK = 0
 EXIT_FLAGGED = 3
 CHECK_FRAMES = 5
+# a recording none of whose first max(warmup, this) frames can be read is refused, not monitored frame by frame
+BAD_FRAMES_FIRST = 10
 _VERDICT_NOTE = {
     "better": "the images support the flag",
     "worse": "the images do not support the flag: suspect the cascade (trained on other data?) before the rig",
@@ -140,7 +147,8 @@ class MonitorStep:
     own T_cam_velo (the truth where it is known, e.g. with :class:`StepDecalibration`). estimate_finite:
     whether the cascade's estimate T_frame is finite. points_in_view: LiDAR points in the image under H_init.
     used: finite, with at least ``min_points`` points in view; a frame not used is left out of the filter and
-    does not count towards the warm-up.
+    does not count towards the warm-up. problem: why the frame could not be read (:meth:`OnlineMonitor.skip`),
+    else "".
     """
 
     position: int
@@ -157,6 +165,7 @@ class MonitorStep:
     estimate_finite: bool = True
     points_in_view: int = -1
     used: bool = True
+    problem: str = ""
 
 
 class OnlineMonitor:
@@ -167,9 +176,10 @@ class OnlineMonitor:
     data sources give them, ``open_source(path, crop=cascade.crop)``); :meth:`push` takes the camera's full
     image and the scan as they come and makes such a frame with :meth:`frame`. Both return one
     :class:`MonitorStep` per frame: ``exceeded`` is the flag (once ``warm``). A frame that cannot be used
-    raises a DataError naming it and leaves the monitor as it was. The flag's edge-alignment cross-check
-    (:func:`regnet_pl.calibrate.compare_alignment` on the frames after it) and the log lines are
-    :func:`monitor`'s; a live caller keeps the frames of :meth:`frame` if it wants the check.
+    raises a DataError naming it and leaves the monitor as it was; :meth:`skip` then records it as left out,
+    as ``regnet monitor`` does, if the caller wants its positions to count every frame. The flag's
+    edge-alignment cross-check (:func:`regnet_pl.calibrate.compare_alignment` on the frames after it) and the
+    log lines are :func:`monitor`'s; a live caller keeps the frames of :meth:`frame` if it wants the check.
 
     T_init: the calibration being watched, 4×4 LiDAR → camera (metres). K: 3×3 intrinsics of the camera's
     full image (pixels), image_size its (height, width) and distortion its lens distortion (None: pinhole
@@ -181,15 +191,18 @@ class OnlineMonitor:
                  image_size: tuple[int, int] | None = None, distortion: Distortion | None = None,
                  window: int = 20, tolerance_deg: float = 0.5, tolerance_m: float = 0.05, method: str = "mean",
                  warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW) -> None:
+        # named as arguments and as options: the same checks serve the API and regnet monitor
         if method not in METHODS:
-            raise ValueError(f"--filter must be one of {METHODS}, got {method!r}")
+            raise ValueError(f"method (--filter) must be one of {METHODS}, got {method!r}")
         if not (tolerance_deg >= 0 and tolerance_m >= 0):
             raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
         if min_points < 0:
-            raise ValueError(f"--min-points must be >= 0, got {min_points}")
+            raise ValueError(f"min_points (--min-points) must be >= 0, got {min_points}")
+        if not (isinstance(window, int | np.integer) and window >= 1):
+            raise ValueError(f"window (--window) must be >= 1 frame, got {window!r}")
         warmup = window if warmup is None else warmup
         if warmup < 1:
-            raise ValueError(f"--warmup must be >= 1 frame, got {warmup}")
+            raise ValueError(f"warmup (--warmup) must be >= 1 frame, got {warmup}")
         self.cascade = cascade
         self.K = None if K is None else check_intrinsics(K, "OnlineMonitor")
         self.image_size: tuple[int, int] | None = None
@@ -245,6 +258,23 @@ class OnlineMonitor:
             self.position += 1
         return steps
 
+    def skip(self, frame_id: str, problem: str, index: int | None = None) -> MonitorStep:
+        """A step for a frame that could not be read (``problem`` says why): left out like a frame without points,
+        the filter and the warm-up as they were. What ``regnet monitor`` does with a bad frame of a recording."""
+        T_filtered = self._filter.update(torch.full((1, 4, 4), torch.nan, dtype=torch.float64))
+        phi = se3_inverse(T_filtered) @ self._T0
+        params = se3_to_params(phi).numpy()[0].copy()
+        params[:3] = np.degrees(params[:3])
+        angle = float(torch.rad2deg(rotation_angle(phi[:, :3, :3]))[0])
+        norm = float(phi[0, :3, 3].norm())
+        warm = self._used >= self.warmup
+        exceeded = warm and (angle > self.tolerance_deg or norm > self.tolerance_m)
+        step = MonitorStep(self.position, self.position if index is None else int(index), frame_id,
+                           np.full((4, 4), np.nan), T_filtered[0].numpy(), np.full((4, 4), np.nan), params, angle,
+                           norm, warm, exceeded, True, 0, False, problem)
+        self.position += 1
+        return step
+
     def frame(self, image: np.ndarray, points: np.ndarray, frame_id: str | None = None) -> Frame:
         """A live frame as the data sources make it: ``image`` H×W×3 uint8 RGB, the camera's full image
         (OpenCV and cv_bridge give BGR: convert it), undistorted if the monitor has a distortion, cropped to
@@ -273,6 +303,7 @@ class OnlineMonitor:
         points = points.astype(np.float32)
         if len(points) == 0:
             raise DataError(f"{name}: empty scan (no finite points)")
+        check_point_layout(points, name)  # a scan in millimetres would read as a decalibration
         if points.shape[1] == 3:  # the Frame contract: N×4 (the experts do not use the reflectance)
             points = np.concatenate([points, np.zeros((len(points), 1), np.float32)], axis=1)
         if self.distortion is not None:
@@ -312,22 +343,53 @@ def stream(
     ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read.
     ``recent``: each frame is appended to it before its step is yielded (its maxlen bounds the memory)."""
     if batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+        raise ValueError(f"batch_size (--batch-size) must be >= 1, got {batch_size}")
     online = OnlineMonitor(cascade, T_init, window=window, tolerance_deg=tolerance_deg, tolerance_m=tolerance_m,
                            method=method, warmup=warmup, min_points=min_points)
+    # a bad frame of a long recording is left out, as one without points is, and the monitoring goes on; when
+    # none of the first frames can be read, the recording (or its settings) is what is wrong
+    give_up = max(online.warmup, BAD_FRAMES_FIRST)
+    read_any = False
     for start in range(0, len(indices), batch_size):
         chunk = indices[start : start + batch_size]
-        frames = load_frames(source, chunk, data_hint)
-        for frame, step in zip(frames, online.update(frames, chunk), strict=True):
-            if recent is not None:
-                recent.append(frame)
-            yield step
+        try:
+            loaded: list[Frame | DataError] = list(load_frames(source, chunk))
+        except DataError:
+            loaded = []
+            for i in chunk:
+                try:
+                    loaded.append(source[i])
+                    read_any = True
+                except DataError as err:
+                    if not read_any and online.position + len(loaded) + 1 >= min(give_up, len(indices)):
+                        raise refusal(err, data_hint) from None
+                    loaded.append(err)
+        frames = [f for f in loaded if isinstance(f, Frame)]
+        updates = iter(online.update(frames, [i for i, f in zip(chunk, loaded, strict=True) if isinstance(f, Frame)]))
+        read_any = read_any or bool(frames)  # a chunk that loaded whole
+        for i, item in zip(chunk, loaded, strict=True):
+            if isinstance(item, Frame):
+                if recent is not None:
+                    recent.append(item)
+                yield next(updates)
+            else:
+                if recent is not None:
+                    recent.clear()  # the cross-check takes consecutive frames only
+                yield online.skip(_frame_name(source, i), str(item), i)
+
+
+def _frame_name(source: Any, index: int) -> str:
+    """A frame's id for a frame that could not be read: its image's stem, else its index."""
+    images = getattr(source, "image_files", None)
+    return f"{getattr(source, 'name', 'frame')}/{Path(images[index]).stem if images else index}"
 
 
 def _fmt(step: MonitorStep) -> str:
     d = step.decalibration
     state = "EXCEEDS" if step.exceeded else ("ok" if step.warm else "warming up")
-    if not step.estimate_finite:
+    if step.problem:
+        state += f"; could not be read, left out: {step.problem}"
+    elif not step.estimate_finite:
         state += "; this frame's estimate is not finite, left out"
     elif not step.used:
         state += f"; only {step.points_in_view} LiDAR points in the image under H_init, left out"
@@ -412,15 +474,16 @@ def monitor(
                     if checking is not None:  # flagged again before the last check had all its frames
                         cross_check(checking, steps[-2])
                     checking = step.position if recent is not None else None
-                    # three decimals: at two, 0.499° "back within" a 0.5° tolerance read 0.50°
+                    # three decimals (metres: four, as each frame's line): at fewer, 0.499° "back within" a 0.5°
+                    # tolerance read 0.50°, and 0.0501 m "exceeds" 0.05 m read 0.050
                     line = (
                         f"DECALIBRATION frame {step.index} ({step.frame_id}): {step.angle_deg:.3f}° / "
-                        f"{step.translation_m:.3f} m exceeds tolerance {tolerance_deg:g}° / {tolerance_m:g} m"
+                        f"{step.translation_m:.4f} m exceeds tolerance {tolerance_deg:g}° / {tolerance_m:g} m"
                     )
                 else:
                     line = (
                         f"back within tolerance at frame {step.index} ({step.frame_id}): "
-                        f"{step.angle_deg:.3f}° / {step.translation_m:.3f} m"
+                        f"{step.angle_deg:.3f}° / {step.translation_m:.4f} m"
                     )
                 events.append(line)
                 sys.stdout.flush()
@@ -442,7 +505,8 @@ def monitor(
         partial_csv_path(csv_path).unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
     broken = sum(not s.estimate_finite for s in steps)
-    sparse = [s for s in steps if s.estimate_finite and not s.used]
+    unreadable = [s for s in steps if s.problem]
+    sparse = [s for s in steps if s.estimate_finite and not s.used and not s.problem]
     if steps and broken == len(steps):
         raise ValueError(f"cascade {cascade.name!r}: its estimate was not finite on any of the {len(steps)} "
                          f"frames, so nothing was monitored; do its checkpoints hold NaN weights?")
@@ -454,24 +518,28 @@ def monitor(
     if steps and not any(s.warm for s in steps):
         used = sum(s.used for s in steps)
         raise DataError(f"{getattr(source, 'name', 'the recording')}: only {used} of {len(steps)} frames could be "
-                        f"used ({broken} with a non-finite estimate, {len(sparse)} with {few or 'enough points'}), "
-                        f"fewer than the warm-up of {warmup or window}: nothing could ever be flagged")
+                        f"used ({broken} with a non-finite estimate, {len(sparse)} with {few or 'enough points'}, "
+                        f"{len(unreadable)} unreadable), fewer than the warm-up of {warmup or window}: nothing could "
+                        "ever be flagged" + (f"; the first unreadable: {unreadable[0].problem}" if unreadable else ""))
     if broken:
         print(f"warning: the cascade's estimate was not finite on {broken} of {len(steps)} frames; they were "
               f"left out of the filter", file=sys.stderr, flush=True)
     if sparse:
         print(f"warning: {len(sparse)} of {len(steps)} frames had {few}; they were left out of the filter",
               file=sys.stderr, flush=True)
+    if unreadable:
+        print(f"warning: {len(unreadable)} of {len(steps)} frames could not be read and were left out of the "
+              f"filter (the first: {unreadable[0].problem}); `regnet check {data_hint or 'DATA'}` lists every "
+              "problem", file=sys.stderr, flush=True)
     if steps:
         print(
             f"{len(steps)} frames, {1e3 * seconds / len(steps):.1f} ms/frame; "
             f"{sum(e.startswith('DECALIBRATION') for e in events)} decalibration(s) flagged"
         )
         last = steps[-1]
-        print(
-            "current T_cam_velo (LiDAR -> camera, metres, filtered over the last "
-            f"{min(window, len(steps))} frames):"
-        )
+        used = [s for s in steps if s.used][-window:]
+        stale = f", the last of them frame {used[-1].index}" if used and used[-1] is not last else ""
+        print(f"current T_cam_velo (LiDAR -> camera, metres, filtered over the last {len(used)} frames used{stale}):")
         for row in last.T_filtered:
             print("  " + "  ".join(f"{v: .9f}" for v in row))
     status = EXIT_FLAGGED if any(s.exceeded for s in steps) else EXIT_OK
@@ -500,7 +568,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(
         ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded",
-         "estimate_finite", "points_in_view", "used"]
+         "estimate_finite", "points_in_view", "used", "problem"]
     )
     for s in steps:
         writer.writerow(
@@ -516,6 +584,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
                 int(s.estimate_finite),
                 s.points_in_view,
                 int(s.used),
+                s.problem,
             ]
         )
     return buf.getvalue()
@@ -596,7 +665,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         inputs = [Path(args.cascade), *cascade.input_files(), *([Path(args.init)] if args.init else [])]
         check_not_source(args.csv, "--csv", [source], [p for p in inputs if p.is_file()])
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
-    warn_if_misplaced(T_init, f"the calibration to monitor ({args.init or input_calibration_files(source)[-1]})")
+    described = f"the calibration to monitor ({args.init or input_calibration_files(source)[-1]})"
+    warn_if_misplaced(T_init, described)
+    if attitude := attitude_problem(T_init[:3, :3].T, "the LiDAR upright"):
+        # an inverted T_cam_velo is flagged as a plausible knock of a few degrees, with nothing else to say so
+        warnings.warn(f"{described}: {attitude}: {T_CAM_VELO_HINT}", stacklevel=1)
     indices = select_frames(len(source), args.frames_step, args.max_frames)
     warmup = args.window if args.warmup is None else args.warmup
     if len(indices) < warmup:
@@ -614,24 +687,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as err:
             raise ValueError(f"--inject-step: {err}") from None
         source = StepDecalibration(source, int(frame), step)
-    status, steps, _ = monitor(
-        cascade,
-        source,
-        T_init,
-        indices,
-        window=args.window,
-        tolerance_deg=args.tolerance_deg,
-        tolerance_m=args.tolerance_m,
-        method=args.filter,
-        warmup=args.warmup,
-        batch_size=args.batch_size,
-        min_points=args.min_points,
-        every=args.every,
-        quiet=args.quiet,
-        csv_path=args.csv,
-        data_hint=args.data,
-        check_frames=args.check_frames,
-    )
+    with terminated_as_exit():  # systemctl stop, docker stop, timeout: the frames seen go to the partial CSV
+        status, steps, _ = monitor(
+            cascade,
+            source,
+            T_init,
+            indices,
+            window=args.window,
+            tolerance_deg=args.tolerance_deg,
+            tolerance_m=args.tolerance_m,
+            method=args.filter,
+            warmup=args.warmup,
+            batch_size=args.batch_size,
+            min_points=args.min_points,
+            every=args.every,
+            quiet=args.quiet,
+            csv_path=args.csv,
+            data_hint=args.data,
+            check_frames=args.check_frames,
+        )
     if args.inject_step is not None and steps:
         err = pose_error(torch.from_numpy(steps[-1].T_filtered), torch.from_numpy(steps[-1].T_true))
         print(

@@ -129,7 +129,7 @@ def load_points(path: Path) -> np.ndarray:
         points = points[finite]
     if len(points) == 0:
         raise DataError(f"{path}: empty scan (no finite points)")
-    _check_layout(points, path, reflectance=suffix == ".bin")
+    check_point_layout(points, path, reflectance=suffix == ".bin")
     return points
 
 
@@ -142,7 +142,7 @@ _MAX_MEDIAN_RANGE_M = 200.0
 _MEDIAN_SAMPLE = 1000  # points the median is taken over: within a few % at ~40 µs per load
 
 
-def _check_layout(points: np.ndarray, path: Path, reflectance: bool) -> None:
+def check_point_layout(points: np.ndarray, path: Path | str, reflectance: bool = False) -> None:
     """Refuse a scan whose numbers cannot be x, y, z (metres) and, in a .bin, a reflectance >= 0: float64 values,
     N×3 floats, millimetres or centimetres pass the size checks and would calibrate to nonsense. ``points``
     are finite (load_points drops the others first)."""
