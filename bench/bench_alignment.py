@@ -29,6 +29,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
+    DEFAULT_CASCADE,
     add_kitti_arguments,
     cascade_file_or_exit,
     kitti_drive_or_exit,
@@ -83,10 +84,19 @@ def _tally(cases: list[dict]) -> dict[str, dict[str, int]]:
     return {v: dict(n) for v, n in sorted(counts.items())}
 
 
+def result_name(cascade: str) -> str:
+    """``alignment`` for the reference cascade (what the README quotes); another cascade's counts go beside it,
+    ``alignment_<its folder>`` (a demo's cascade wrote over the reference)."""
+    if cascade == DEFAULT_CASCADE or Path(cascade).resolve() == (REPO / DEFAULT_CASCADE).resolve():
+        return "alignment"
+    return f"alignment_{Path(cascade).resolve().parent.name}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cascade", default="runs/bench_accuracy/offline.yaml",
-                        help="cascade file (default: the one `make bench-accuracy` trains)")
+    parser.add_argument("--cascade", default=DEFAULT_CASCADE,
+                        help="cascade file (default: the one `make bench-accuracy` trains; another one writes "
+                        "bench/results/alignment_<its folder>.json, not the reference alignment.json)")
     add_kitti_arguments(parser, "alignment", 8, "random starts per range")
     args = parser.parse_args(argv)
     drive = kitti_drive_or_exit("bench_alignment", args.root)
@@ -131,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         "cascade_runs": {name: {"tally": _tally(cases), "cases": cases} for name, cases in runs.items()},
         "controls": {name: {"tally": _tally(cases), "cases": cases} for name, cases in controls.items()},
     }
-    path = write_result("alignment", result, args.out)
+    path = write_result(result_name(args.cascade), result, args.out)
     print(f"wrote {path}")
     return 0
 

@@ -26,3 +26,12 @@ def test_the_check_is_measured_against_the_truth_and_summarised(load_bench, kitt
     assert result["controls"]["±10° / ±0.25 m to ±0.5° / ±5 cm"]["tally"] == {"better": {"both improved": 2}}
     rows = load_bench("summary").alignment(result)
     assert len(rows) == 1 + 5 + 4 and "own calibration (1 starts)" in rows[1]
+
+
+def test_another_cascade_does_not_replace_the_reference_result_regression(load_bench):
+    """`bench_alignment.py --cascade runs/demo/offline.yaml` wrote bench/results/alignment.json, the counts the
+    README quotes for the bench-accuracy cascade."""
+    bench = load_bench("bench_alignment")
+    assert bench.result_name("runs/bench_accuracy/offline.yaml") == "alignment"
+    assert bench.result_name(str(bench.REPO / "runs/bench_accuracy/offline.yaml")) == "alignment"
+    assert bench.result_name("runs/demo/offline.yaml") == "alignment_demo"
