@@ -676,3 +676,29 @@ def test_an_inverted_initial_calibration_is_said_before_it_is_flagged_as_a_knock
         main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--init", str(init), "--window", "2",
               "--quiet"])
     capsys.readouterr()
+
+
+def test_a_bad_frame_before_a_flags_cross_check_has_its_frames_checks_those_since_the_flag(cascade_file, drive):
+    """The cross-check scores consecutive frames: a frame that cannot be read ends it with the frames since the flag
+    (its positions counted from the frames kept, not the skipped one)."""
+    cascade = Cascade.from_yaml(cascade_file)
+    source = open_source(drive, crop=cascade.crop)
+
+    class BadFrame3:
+        name, K, T_cam_velo, image_size = source.name, source.K, source.T_cam_velo, source.image_size
+
+        def __len__(self):
+            return len(source)
+
+        def __getitem__(self, i):
+            if i == 3:
+                raise DataError(f"{source.name}/0000000003.png: unreadable image")
+            return source[i]
+
+    status, steps, events = monitor(cascade, BadFrame3(), source.T_cam_velo, range(8), window=2, tolerance_deg=0,
+                                    tolerance_m=0, check_frames=5, quiet=True, batch_size=3)
+    assert status == EXIT_FLAGGED and [s.used for s in steps] == [True] * 3 + [False] + [True] * 4
+    assert steps[3].problem.endswith("unreadable image") and steps[3].warm
+    assert events[0].startswith("DECALIBRATION frame 1 ")
+    assert events[1].startswith("  edge alignment of frames 1-2 (after the flag)")
+    assert len(events) == 2

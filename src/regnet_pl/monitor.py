@@ -341,7 +341,8 @@ def stream(
     """An :class:`OnlineMonitor` on the frames ``indices`` of ``source``, in order, ``batch_size`` at a time.
 
     ``data_hint``: the data folder, named with ``regnet check`` in errors for frames that cannot be read.
-    ``recent``: each frame is appended to it before its step is yielded (its maxlen bounds the memory)."""
+    ``recent``: each frame is appended to it before its step is yielded (its maxlen bounds the memory); a frame
+    that cannot be read is yielded as :meth:`OnlineMonitor.skip`'s step, appending nothing."""
     if batch_size < 1:
         raise ValueError(f"batch_size (--batch-size) must be >= 1, got {batch_size}")
     online = OnlineMonitor(cascade, T_init, window=window, tolerance_deg=tolerance_deg, tolerance_m=tolerance_m,
@@ -373,8 +374,6 @@ def stream(
                     recent.append(item)
                 yield next(updates)
             else:
-                if recent is not None:
-                    recent.clear()  # the cross-check takes consecutive frames only
                 yield online.skip(_frame_name(source, i), str(item), i)
 
 
@@ -462,6 +461,12 @@ def monitor(
             data_hint=data_hint,
             recent=recent,
         ):
+            if step.problem and recent is not None:
+                # the cross-check scores consecutive frames: a pending one runs now, on those since its flag
+                if checking is not None:
+                    cross_check(checking, steps[-1])
+                    checking = None
+                recent.clear()
             steps.append(step)
             if not quiet and step.position % every == 0:
                 print(_fmt(step), flush=True)
