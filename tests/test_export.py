@@ -455,3 +455,15 @@ def test_a_failed_check_is_one_line_and_exit_1_and_formats_add_up_regression(exp
     err = capsys.readouterr().err
     assert err.startswith("regnet export: error: ") and "differs from the model" in err and err.count("\n") == 1
     assert not any((tmp_path / "b").glob("*.pt2"))
+
+
+def test_a_folder_without_room_is_refused_before_torch_aborts_regression(tmp_path, monkeypatch):
+    """torch.jit.save on a full disk aborted the process (SIGABRT, a C++ frame dump) and left its temporary file."""
+    import shutil
+
+    expert = _tiny_expert()
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(export_module.shutil, "disk_usage", lambda p: usage._replace(free=100_000))
+    with pytest.raises(ValueError, match=r"MiB free, too little for e.pt \(about .* MiB\)"):
+        export_expert(expert, tmp_path, "e", "torchscript")
+    assert list(tmp_path.iterdir()) == []

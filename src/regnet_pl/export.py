@@ -45,6 +45,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -366,6 +367,17 @@ def _quiet_exporters() -> Iterator[None]:
         registration.setLevel(level)
 
 
+def _check_space(module: nn.Module, path: Path) -> None:
+    """Refuse a folder without room for the program: torch.jit.save and torch.export.save abort the process
+    (SIGABRT, a C++ frame dump) on a full disk, which leaves the temporary file behind."""
+    weights = sum(t.numel() * t.element_size() for t in module.state_dict().values())
+    need = 2 * weights + (1 << 20)  # the weights, the graph, and a margin
+    free = shutil.disk_usage(path.parent).free
+    if free < need:
+        raise ValueError(f"{path.parent}: {free / 2**20:.1f} MiB free, too little for {path.name} "
+                         f"(about {need / 2**20:.1f} MiB); free some space or choose another --out")
+
+
 def save_program(
     module: nn.Module,
     inputs: tuple[Tensor, ...],
@@ -381,6 +393,7 @@ def save_program(
     ``check`` runs on the written file before it takes the name ``path``, so a failed check leaves an earlier
     program there and its ``.json`` as they were; → what ``check`` returned, NaN without one."""
     tmp = _tmp_name(path)
+    _check_space(module, path)
     verified = float("nan")
     try:
         with torch.no_grad(), _quiet_exporters():
