@@ -702,3 +702,42 @@ def test_a_bad_frame_before_a_flags_cross_check_has_its_frames_checks_those_sinc
     assert events[0].startswith("DECALIBRATION frame 1 ")
     assert events[1].startswith("  edge alignment of frames 1-2 (after the flag)")
     assert len(events) == 2
+
+
+def test_a_bad_frame_inside_a_batch_keeps_its_place_regression(cascade_file, drive):
+    """With --batch-size 4 the readable frames of a chunk were run before its unreadable one: the skipped frame got
+    the position and the state after the chunk (a DECALIBRATION at a frame before the knock), the CSV's positions
+    were out of order. Any batch size gives batch size 1's steps."""
+    cascade = Cascade.from_yaml(cascade_file)
+    source = open_source(drive, crop=cascade.crop)
+
+    class BadFrame1:
+        name, K, T_cam_velo, image_size = source.name, source.K, source.T_cam_velo, source.image_size
+
+        def __len__(self):
+            return len(source)
+
+        def __getitem__(self, i):
+            if i == 1:
+                raise DataError(f"{source.name}/0000000001.png: unreadable image")
+            return source[i]
+
+    T = source.T_cam_velo @ transform_from_params([0.3, 0.0, 0.0, 0.04, 0.0, 0.0])
+    runs = {b: list(stream(cascade, BadFrame1(), T, range(8), window=2, batch_size=b)) for b in (1, 4, 3)}
+    for b, steps in runs.items():
+        assert [(s.position, s.index) for s in steps] == [(k, k) for k in range(8)], b
+        assert [bool(s.problem) for s in steps] == [False, True] + [False] * 6, b
+        for s, s1 in zip(steps, runs[1], strict=True):
+            np.testing.assert_allclose(s.T_filtered, s1.T_filtered, atol=1e-6, err_msg=f"batch {b}")
+            assert (s.warm, s.exceeded) == (s1.warm, s1.exceeded)
+    assert runs[1][1].frame_id == f"{source.name}/1"  # a source without image files: the index
+
+
+def test_an_unreadable_frame_under_inject_step_is_named_as_in_the_recording(cascade_file, drive, tmp_path, capsys):
+    data = tmp_path / drive.parent.name
+    shutil.copytree(drive.parent, data)
+    (data / drive.name / "image_02" / "data" / "0000000003.png").write_bytes(b"broken")
+    main(["monitor", "--cascade", str(cascade_file), "--data", str(data / drive.name), "--window", "1",
+          "--inject-step", "5", "0.8", "0", "0", "0.12", "0", "0"])
+    out = capsys.readouterr().out
+    assert "frame 3 2011_09_26_drive_0001/0000000003: " in out

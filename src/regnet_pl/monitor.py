@@ -365,20 +365,28 @@ def stream(
                     if not read_any and online.position + len(loaded) + 1 >= min(give_up, len(indices)):
                         raise refusal(err, data_hint) from None
                     loaded.append(err)
-        frames = [f for f in loaded if isinstance(f, Frame)]
-        updates = iter(online.update(frames, [i for i, f in zip(chunk, loaded, strict=True) if isinstance(f, Frame)]))
-        read_any = read_any or bool(frames)  # a chunk that loaded whole
-        for i, item in zip(chunk, loaded, strict=True):
+        read_any = read_any or any(isinstance(f, Frame) for f in loaded)
+        # in the chunk's order: each run of readable frames is one batch, a bad frame its own step between them
+        run: list[tuple[int, Frame]] = []
+        for i, item in [*zip(chunk, loaded, strict=True), (None, None)]:
             if isinstance(item, Frame):
-                if recent is not None:
-                    recent.append(item)
-                yield next(updates)
-            else:
+                run.append((i, item))
+                continue
+            if run:
+                frames = [f for _, f in run]
+                for frame, step in zip(frames, online.update(frames, [k for k, _ in run]), strict=True):
+                    if recent is not None:
+                        recent.append(frame)
+                    yield step
+                run = []
+            if item is not None:
                 yield online.skip(_frame_name(source, i), str(item), i)
 
 
 def _frame_name(source: Any, index: int) -> str:
-    """A frame's id for a frame that could not be read: its image's stem, else its index."""
+    """A frame's id for a frame that could not be read: its image's stem, else its index (of the recording under
+    a :class:`StepDecalibration`)."""
+    source = source.source if isinstance(source, StepDecalibration) else source
     images = getattr(source, "image_files", None)
     return f"{getattr(source, 'name', 'frame')}/{Path(images[index]).stem if images else index}"
 
