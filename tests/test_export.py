@@ -467,3 +467,16 @@ def test_a_folder_without_room_is_refused_before_torch_aborts_regression(tmp_pat
     with pytest.raises(ValueError, match=r"MiB free, too little for e.pt \(about .* MiB\)"):
         export_expert(expert, tmp_path, "e", "torchscript")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_cascade_program_that_outputs_nan_fails_its_check_regression(cascade_file):
+    """Python's max() drops a NaN after a number: a program whose later stages gave NaN passed the stage check with
+    verified_max_abs_diff 0.0."""
+    program = CascadeProgram(Cascade.from_yaml(cascade_file))
+    inputs = export_module.cascade_inputs(program, 2, 3000, seed=1)
+    with torch.no_grad():
+        T = program(*inputs).clone()
+    T[1:] = torch.nan
+    assert math.isnan(export_module._stage_diff(program, inputs, T))
+    nan = torch.full((2,), math.nan)
+    assert math.isnan(export_module._max_diff((torch.zeros(2), torch.zeros(2)), (torch.zeros(2), nan)))

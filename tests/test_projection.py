@@ -394,3 +394,18 @@ def test_batch_mistakes_are_named_regression():
         points_in_view(points, K, np.eye(4), (40, 100), 1.0)
     with pytest.raises(ValueError, match="K / T_cam_velo: batches of 2 and 3"):
         project_inverse_depth(torch.rand(3, 10, 4), np.stack([K, K]), np.stack([np.eye(4)] * 3), (40, 100))
+
+
+def test_an_infinite_point_in_view_is_dropped_without_numpy_warnings_regression():
+    """A point at (inf, 0, 0) passes the loose field-of-view test (inf <= inf), and its pixel inf / inf printed
+    NumPy's "invalid value encountered in divide" from every Cascade.run."""
+    import warnings
+
+    points = np.array([[10.0, 1.0, 0.5, 0.1], [np.inf, 0.0, 0.0, 0.1], [np.inf, 1.0, 1.0, 0.2]], np.float32)
+    K = np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        depth = project_inverse_depth(points, K, T, (375, 1242))
+    assert int((depth > 0).sum()) == 1 and float(depth.max()) == pytest.approx(0.1)

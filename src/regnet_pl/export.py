@@ -443,12 +443,17 @@ def load_program(path: Path | str, fmt: str, device: str | torch.device = "cpu")
 
 
 def _max_diff(a: Tensor | Sequence[Tensor], b: Tensor | Sequence[Tensor]) -> float:
+    """The largest absolute difference of the tensors ``a`` and ``b``; NaN if any is (Python's max drops a NaN
+    after a number, and a program that outputs NaN passed its check)."""
     a = a if isinstance(a, tuple | list) else (a,)
     b = b if isinstance(b, tuple | list) else (b,)
-    return max(
-        float((x.detach().cpu().double() - y.detach().cpu().double()).abs().max())
-        for x, y in zip(a, b, strict=True)
-    )
+    diffs = [float((x.detach().cpu().double() - y.detach().cpu().double()).abs().max())
+             for x, y in zip(a, b, strict=True)]
+    return _nan_max(diffs)
+
+
+def _nan_max(values: Sequence[float]) -> float:
+    return math.nan if any(math.isnan(v) for v in values) else max(values)
 
 
 def _stage_diff(program: CascadeProgram, inputs: tuple[Tensor, ...], T: Tensor) -> float:
@@ -464,7 +469,7 @@ def _stage_diff(program: CascadeProgram, inputs: tuple[Tensor, ...], T: Tensor) 
     diffs = [_max_diff(T[0], T_init.double())]
     for k in range(len(program.stages)):
         diffs.append(_max_diff(program.step(k, image, points, valid, K, T[k]), T[k + 1]))
-    return max(diffs)
+    return _nan_max(diffs)
 
 
 def _verify(
@@ -614,7 +619,7 @@ def export_cascade(
     body = {
         "verified": "each stage from the program's own estimate before it (verified_max_abs_diff); "
         "end to end, the final estimates differ by verified_end_to_end_max_abs_diff",
-        "verified_end_to_end_max_abs_diff": end_to_end.get("max_abs_diff"),
+        "verified_end_to_end_max_abs_diff": end_to_end.get("max_abs_diff"),  # finite: the stages passed
         "name": cascade.name,
         "source": cascade.source,
         "crop": list(program.crop),

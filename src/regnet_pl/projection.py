@@ -204,10 +204,12 @@ def _candidate_xy_numpy(points: np.ndarray, A: np.ndarray, idx: np.ndarray, boun
     B, N, C = points.shape
     sel = np.take(points.reshape(B * N, C), idx, axis=0)
     xy = np.empty((2, len(idx)), points.dtype)
-    for b, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        Ab = A[b if A.shape[0] > 1 else 0]
-        np.matmul(Ab[3:, :C], sel[lo:hi].T, out=xy[:, lo:hi])
-        xy[:, lo:hi] += Ab[3:, C:]
+    # an infinite point can pass the loose test (inf <= inf): its NaN pixel fails the exact one, silently
+    with np.errstate(invalid="ignore"):
+        for b, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+            Ab = A[b if A.shape[0] > 1 else 0]
+            np.matmul(Ab[3:, :C], sel[lo:hi].T, out=xy[:, lo:hi])
+            xy[:, lo:hi] += Ab[3:, C:]
     return xy
 
 
@@ -228,7 +230,8 @@ def _pixel_index_numpy(xy: np.ndarray, Z: np.ndarray, bounds: np.ndarray,
     Returns the flat index into B·H·W (int64) and the inverse depth of those inside the image.
     """
     H, W = image_size
-    cr = np.floor(np.divide(xy, Z, out=xy), out=xy)  # (col, row)
+    with np.errstate(invalid="ignore"):  # inf / inf of an infinite point: NaN, which the bounds test drops
+        cr = np.floor(np.divide(xy, Z, out=xy), out=xy)  # (col, row)
     ok = (cr[0] >= 0) & (cr[0] < W) & (cr[1] >= 0) & (cr[1] < H)
     # masked before the cast: a non-finite point that passed the loose test is NaN here, and casting NaN warns
     flat = cr[1][ok].astype(np.int64) * W + cr[0][ok].astype(np.int64)
