@@ -480,3 +480,13 @@ def test_a_cascade_program_that_outputs_nan_fails_its_check_regression(cascade_f
     assert math.isnan(export_module._stage_diff(program, inputs, T))
     nan = torch.full((2,), math.nan)
     assert math.isnan(export_module._max_diff((torch.zeros(2), torch.zeros(2)), (torch.zeros(2), nan)))
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "export"])
+def test_an_exported_program_given_as_a_checkpoint_is_named_as_such_regression(tmp_path, fmt):
+    """A .pt2 given as --checkpoint read "... your checkpoint file is corrupted", a .pt torch's advice to load it
+    with weights_only=False (which runs code from the file)."""
+    path = export_expert(_tiny_expert(), tmp_path, "e", fmt)
+    kind = {"torchscript": "TorchScript", "export": "torch.export"}[fmt]
+    with pytest.raises(ValueError, match=rf"e\.pt2?: a {kind} program \(regnet export\), not a training checkpoint"):
+        Expert.from_checkpoint(path)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import inspect
 import math
 import os
+import zipfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -76,6 +77,23 @@ def describe_load_error(err: Exception) -> str:
         if before.endswith("error:"):
             return f"{lines[0].split('. ')[0]}: {line}"
     return lines[0]
+
+
+def exported_program_kind(path: str | os.PathLike[str]) -> str | None:
+    """``"TorchScript"``, ``"torch.export"`` or ``"ONNX"`` for a file ``regnet export`` writes, else None: such
+    a file is not a checkpoint, and torch.load's errors for it say "corrupted" or advise weights_only=False."""
+    if str(path).endswith(".onnx"):
+        return "ONNX"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return None
+    if any(n.endswith("/archive_format") for n in names):  # torch.export.save's archive (.pt2)
+        return "torch.export"
+    if any(n.endswith("/constants.pkl") for n in names) and any("/code/" in n for n in names):
+        return "TorchScript"
+    return None
 
 
 class RegNet(L.LightningModule):
@@ -367,6 +385,9 @@ class RegNet(L.LightningModule):
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"expert checkpoint not found: {path}")
+        if kind := exported_program_kind(path):  # before torch.load, which hands a TorchScript file to jit.load
+            raise ValueError(f"{path}: a {kind} program (regnet export), not a training checkpoint; give the .ckpt "
+                             "it was exported from (its .json names it as 'source')")
         try:
             checkpoint = torch.load(path, map_location=map_location, weights_only=True)
         except Exception as err:  # unpickling raises many types for a foreign or corrupt file
