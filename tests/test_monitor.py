@@ -678,25 +678,30 @@ def test_an_inverted_initial_calibration_is_said_before_it_is_flagged_as_a_knock
     capsys.readouterr()
 
 
+class UnreadableFrames:
+    """``source`` whose frames ``bad`` raise the DataError of an unreadable image."""
+
+    def __init__(self, source, bad: set[int]) -> None:
+        self.source, self.bad = source, bad
+        self.name, self.K, self.T_cam_velo = source.name, source.K, source.T_cam_velo
+        self.image_size = source.image_size
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i):
+        if i in self.bad:
+            raise DataError(f"{self.name}/{i:010d}.png: unreadable image")
+        return self.source[i]
+
+
 def test_a_bad_frame_before_a_flags_cross_check_has_its_frames_checks_those_since_the_flag(cascade_file, drive):
     """The cross-check scores consecutive frames: a frame that cannot be read ends it with the frames since the flag
     (its positions counted from the frames kept, not the skipped one)."""
     cascade = Cascade.from_yaml(cascade_file)
     source = open_source(drive, crop=cascade.crop)
-
-    class BadFrame3:
-        name, K, T_cam_velo, image_size = source.name, source.K, source.T_cam_velo, source.image_size
-
-        def __len__(self):
-            return len(source)
-
-        def __getitem__(self, i):
-            if i == 3:
-                raise DataError(f"{source.name}/0000000003.png: unreadable image")
-            return source[i]
-
-    status, steps, events = monitor(cascade, BadFrame3(), source.T_cam_velo, range(8), window=2, tolerance_deg=0,
-                                    tolerance_m=0, check_frames=5, quiet=True, batch_size=3)
+    status, steps, events = monitor(cascade, UnreadableFrames(source, {3}), source.T_cam_velo, range(8), window=2,
+                                    tolerance_deg=0, tolerance_m=0, check_frames=5, quiet=True, batch_size=3)
     assert status == EXIT_FLAGGED and [s.used for s in steps] == [True] * 3 + [False] + [True] * 4
     assert steps[3].problem.endswith("unreadable image") and steps[3].warm
     assert events[0].startswith("DECALIBRATION frame 1 ")
@@ -711,19 +716,9 @@ def test_a_bad_frame_inside_a_batch_keeps_its_place_regression(cascade_file, dri
     cascade = Cascade.from_yaml(cascade_file)
     source = open_source(drive, crop=cascade.crop)
 
-    class BadFrame1:
-        name, K, T_cam_velo, image_size = source.name, source.K, source.T_cam_velo, source.image_size
-
-        def __len__(self):
-            return len(source)
-
-        def __getitem__(self, i):
-            if i == 1:
-                raise DataError(f"{source.name}/0000000001.png: unreadable image")
-            return source[i]
-
     T = source.T_cam_velo @ transform_from_params([0.3, 0.0, 0.0, 0.04, 0.0, 0.0])
-    runs = {b: list(stream(cascade, BadFrame1(), T, range(8), window=2, batch_size=b)) for b in (1, 4, 3)}
+    runs = {b: list(stream(cascade, UnreadableFrames(source, {1}), T, range(8), window=2, batch_size=b))
+            for b in (1, 4, 3)}
     for b, steps in runs.items():
         assert [(s.position, s.index) for s in steps] == [(k, k) for k in range(8)], b
         assert [bool(s.problem) for s in steps] == [False, True] + [False] * 6, b
