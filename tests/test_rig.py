@@ -109,6 +109,8 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"K": None}, "missing key 'K'"),
         ({"image_size": None}, "missing key 'image_size'"),
         ({"K": [[700, 0, 600], [0, 700, 180]]}, "K must be a finite 3x3 matrix"),
+        # regression: a NaN in K was said as "got shape (3, 3)", the shape expected
+        ({"K": [[float("nan"), 0, 600], [0, 700, 180], [0, 0, 1]]}, r"K must be a finite 3x3 matrix, got \[\[nan, "),
         ({"K": [[700, 0, 600], [0, 700, 180], [0, 0, 2]]}, r"K must be \[\[fx, s, cx\]"),
         ({"K": [[-700, 0, 600], [0, 700, 180], [0, 0, 1]]}, "K's focal lengths must be positive"),
         ({"T_cam_velo": np.eye(4)[:3].tolist()}, "T_cam_velo: expected a 4x4 transform"),

@@ -1110,3 +1110,19 @@ def test_a_layout_files_min_range_keeps_the_nearest_ring_of_a_low_lidar(tmp_path
     bad.write_text(json.dumps({"elevations_deg": elevations, "min_range_m": 0.0}))
     with pytest.raises(ValueError, match=r"bad\.yaml: LiDAR .*: min_range_m must be a number of metres in 0\.1\.\.10"):
         generate(tmp_path / "x", drives=1, frames=1, seed=0, lidar=str(bad), progress=False)
+
+
+def test_an_image_size_beyond_the_machines_memory_is_refused_before_writing_regression(tmp_path, capsys):
+    """image_size [100000, 100000] ran into numpy's MemoryError (a 33-line traceback) after the drive's folder was
+    made, and the folder then refused the corrected rig as another one."""
+    text = (Path(__file__).resolve().parents[1] / "conf" / "rigs" / "example_720p.yaml").read_text()
+    rig = tmp_path / "huge.yaml"
+    rig.write_text(text.replace("[1000.0, 0.0, 639.5]", "[1000.0, 0.0, 49999.5]")
+                   .replace("[0.0, 1000.0, 359.5]", "[0.0, 1000.0, 49999.5]")
+                   .replace("image_size: [720, 1280]", "image_size: [100000, 100000]"))
+    out = tmp_path / "out"
+    assert synth_main(["--out", str(out), "--drives", "1", "--frames", "1", "--rig", str(rig), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"regnet synth: error: {rig}: image_size 100000x100000 needs about 2794.0 GiB") \
+        and err.count("\n") == 1
+    assert not out.exists()

@@ -458,8 +458,10 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
-    if K.shape != (3, 3) or not np.isfinite(K).all():
+    if K.shape != (3, 3):
         raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
+    if not np.isfinite(K).all():
+        raise DataError(f"{where}: K must be a finite 3x3 matrix, got {K.tolist()}")
     # a tolerance: calibration tools write 1e-13 for a zero and 0.9999999999999999 for a one
     if max(abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1])) > 1e-9 * max(1.0, abs(K[0, 0])) or abs(K[2, 2] - 1) > 1e-9:
         raise DataError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")

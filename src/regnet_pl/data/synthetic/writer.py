@@ -75,6 +75,24 @@ def drive_location(date: str, index: int, rig: str) -> tuple[str, str]:
     return date, f"{index + 1:04d}"
 
 
+# a frame's rendering holds ~275 bytes per pixel at its peak (rays, depth and label buffers; 4K: 2.3 GB)
+BYTES_PER_PIXEL = 300
+
+
+def _check_memory(image_size: tuple[int, int], workers: int, rig: str) -> None:
+    """Refuse an image size whose frames cannot be rendered in this machine's memory: numpy's MemoryError came as
+    a traceback after the drive's folder was made, which then refused the corrected rig as another one."""
+    need = BYTES_PER_PIXEL * image_size[0] * image_size[1] * workers
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not a POSIX system: no bound known
+        return
+    if need > total:
+        raise ValueError(f"{rig}: image_size {image_size[0]}x{image_size[1]} needs about {need / 2**30:.1f} GiB to "
+                         f"render ({BYTES_PER_PIXEL} bytes per pixel{f' × {workers} workers' if workers > 1 else ''}), "
+                         f"more than this machine's {total / 2**30:.1f} GiB")
+
+
 def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int, lidar: str, traffic: str,
            lidar_height_m: float | None) -> None:
     for key, value in (("drives", drives), ("frames", frames), ("workers", workers)):
@@ -87,7 +105,8 @@ def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: in
         raise ValueError(f"lidar_height_m (--lidar-height): only with a calib.yaml rig (--rig my_rig/calib.yaml), "
                          f"not rig={rig!r}")
     if is_rig_file(rig):
-        file_rig(rig, lidar_height_m)  # a missing or bad calib.yaml (or height) is refused before anything is written
+        # a missing or bad calib.yaml (or height) is refused before anything is written
+        _check_memory(file_rig(rig, lidar_height_m).image_size, workers, rig)
     if traffic not in TRAFFIC:
         raise ValueError(f"traffic: expected one of {', '.join(TRAFFIC)}, got {traffic!r}")
     lidar_model(lidar, np.random.default_rng(0))  # a bad name or layout file is refused before anything is written
