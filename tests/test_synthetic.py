@@ -858,7 +858,7 @@ def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
     second = tmp_path / "a" / DATE / f"{DATE}_drive_0002_sync"
     second.mkdir()
     (second / "notes.txt").write_text("mine")
-    with pytest.raises(ValueError, match="drive_0002_sync: exists and was not written by"):
+    with pytest.raises(ValueError, match="drive_0002_sync.*not written by"):
         generate(tmp_path / "a", drives=2, frames=1, seed=0, progress=False)
     assert not (tmp_path / "a" / DATE / f"{DATE}_drive_0001_sync" / MANIFEST).exists()
     (tmp_path / "b" / DATE).mkdir(parents=True)
@@ -1126,3 +1126,15 @@ def test_an_image_size_beyond_the_machines_memory_is_refused_before_writing_regr
     assert err.startswith(f"regnet synth: error: {rig}: image_size 100000x100000 needs about 2794.0 GiB") \
         and err.count("\n") == 1
     assert not out.exists()
+
+
+def test_synth_refuses_a_date_folder_of_recorded_drives_regression(tmp_path, kitti_sample_root, capsys):
+    """`regnet synth --out` a copy of KITTI raw wrote a synthetic drive beside the recorded one (the calibration files
+    are byte for byte KITTI's), and a fit over the folder then mixed synthetic and real drives without a word."""
+    real = tmp_path / "kitti"
+    shutil.copytree(kitti_sample_root, real)
+    date = next(d.name for d in real.iterdir() if d.is_dir())
+    before = sorted(p.name for p in (real / date).iterdir())
+    assert synth_main(["--out", str(real), "--drives", "1", "--frames", "1", "--date", date, "--quiet"]) == 2
+    assert "not written by `regnet synth`" in capsys.readouterr().err
+    assert sorted(p.name for p in (real / date).iterdir()) == before

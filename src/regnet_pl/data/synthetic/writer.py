@@ -276,6 +276,13 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
             f"{folder}: exists and was not written by `regnet synth` (no {MANIFEST}); refusing to "
             "overwrite it, choose another --out"
         )
+    # recorded drives beside it: a fit on the folder would mix synthetic and real drives without a word
+    foreign = sorted(d.name for d in date_dir.glob("*_drive_*_sync")
+                     if d.is_dir() and not (d / MANIFEST).is_file() and any(d.iterdir()))
+    if foreign:
+        more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""
+        raise ValueError(f"{date_dir / foreign[0]}: a drive not written by `regnet synth`{more}; a fit on the folder "
+                         "would train on synthetic and recorded drives together: choose another --out")
     for name, text in _calibration_files(spec).items():
         path = date_dir / name
         if path.is_file() and path.read_bytes() != text.encode():  # bytes: a non-UTF-8 file differs too
