@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from regnet_pl.calibrate import (
     AXES,
@@ -241,37 +242,34 @@ class OnlineMonitor:
         used = [ok and n >= self.min_points for ok, n in zip(finite, in_view, strict=True)]
         # the filter leaves out a non-finite estimate: so is one from a frame with nothing to match
         T_filtered = self._filter.update(torch.where(torch.tensor(used)[:, None, None], T_frame, torch.nan))
-        phi = se3_inverse(T_filtered) @ self._T0
-        params = se3_to_params(phi).numpy().copy()
-        params[:, :3] = np.degrees(params[:, :3])
-        angles = torch.rad2deg(rotation_angle(phi[:, :3, :3])).numpy()
-        norms = phi[:, :3, 3].norm(dim=-1).numpy()
         steps = []
         for k, (index, frame) in enumerate(zip(indices, frames, strict=True)):
             self._used += used[k]
-            # a NaN comparison is False: without the count a broken network would read "ok" forever
-            warm = self._used >= self.warmup
-            exceeded = bool(angles[k] > self.tolerance_deg or norms[k] > self.tolerance_m)
-            steps.append(MonitorStep(self.position, int(index), frame.frame_id, T_frame[k].numpy(),
-                                     T_filtered[k].numpy(), frame.T_cam_velo, params[k], float(angles[k]),
-                                     float(norms[k]), warm, warm and exceeded, finite[k], in_view[k], used[k]))
-            self.position += 1
+            steps.append(self._step(int(index), frame.frame_id, T_frame[k].numpy(), T_filtered[k], frame.T_cam_velo,
+                                    finite[k], in_view[k], used[k]))
         return steps
 
     def skip(self, frame_id: str, problem: str, index: int | None = None) -> MonitorStep:
         """A step for a frame that could not be read (``problem`` says why): left out like a frame without points,
         the filter and the warm-up as they were. What ``regnet monitor`` does with a bad frame of a recording."""
-        T_filtered = self._filter.update(torch.full((1, 4, 4), torch.nan, dtype=torch.float64))
+        T_filtered = self._filter.update(torch.full((1, 4, 4), torch.nan, dtype=torch.float64))[0]
+        nan = np.full((4, 4), np.nan)
+        return self._step(self.position if index is None else int(index), frame_id, nan, T_filtered, nan, True, 0,
+                          False, problem)
+
+    def _step(self, index: int, frame_id: str, T_frame: np.ndarray, T_filtered: Tensor, T_true: np.ndarray,
+              finite: bool, in_view: int, used: bool, problem: str = "") -> MonitorStep:
+        """The step of the next position, from the filter's output after it (4×4)."""
         phi = se3_inverse(T_filtered) @ self._T0
-        params = se3_to_params(phi).numpy()[0].copy()
+        params = se3_to_params(phi).numpy().copy()
         params[:3] = np.degrees(params[:3])
-        angle = float(torch.rad2deg(rotation_angle(phi[:, :3, :3]))[0])
-        norm = float(phi[0, :3, 3].norm())
+        angle = float(torch.rad2deg(rotation_angle(phi[:3, :3])))
+        norm = float(phi[:3, 3].norm())
+        # a NaN comparison is False: without the count a broken network would read "ok" forever
         warm = self._used >= self.warmup
         exceeded = warm and (angle > self.tolerance_deg or norm > self.tolerance_m)
-        step = MonitorStep(self.position, self.position if index is None else int(index), frame_id,
-                           np.full((4, 4), np.nan), T_filtered[0].numpy(), np.full((4, 4), np.nan), params, angle,
-                           norm, warm, exceeded, True, 0, False, problem)
+        step = MonitorStep(self.position, index, frame_id, T_frame, T_filtered.numpy(), T_true, params, angle, norm,
+                           warm, exceeded, finite, in_view, used, problem)
         self.position += 1
         return step
 
