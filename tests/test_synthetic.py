@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -845,6 +846,7 @@ def test_rerun_over_complete_drives_says_so_in_one_line_not_one_per_drive(kitti_
     printed = "".join(capsys.readouterr())
     assert f"2 of 2 drives ({DATE}) already complete, skipped" in printed
     assert "drive_0001_sync" not in printed
+    assert "%|" not in printed  # regression: and a progress bar jumping from 0 to 100 % at millions of frames/s
 
 
 def test_refuses_foreign_folders_and_other_calibrations(tmp_path):
@@ -994,6 +996,10 @@ def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
                       K=np.array([[1000.0, 0.0, 899.5], [0.0, 1000.0, 299.5], [0.0, 0.0, 1.0]])),
          r"swapped\.yaml: K's principal point \(cx, cy\) = \(899.5, 299.5\) lies outside the 1800x600 \(height x "
          r"width\) image that its image_size states: is the size given as width x height\?"),
+        # regression: a 2x2 image was rendered and passed regnet check
+        (_write_calib(tmp_path / "tiny.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)), size=(2, 2),
+                      K=np.array([[1.5, 0.0, 0.5], [0.0, 1.5, 0.5], [0.0, 0.0, 1.0]])),
+         r"tiny\.yaml: its image_size states a 2x2 \(height x width\) image; a camera image is at least 32 px a side"),
         ("kitty", "rig: expected one of kitti, random or an own rig's calib.yaml, got 'kitty'"),
         (str(tmp_path), r"got '.*' \(the own-rig folder\? pass .*calib\.yaml\)"),
         # regression: written to the calib files, but the renderer's rays ignored it (10 px off at the image edge)
@@ -1009,6 +1015,19 @@ def test_a_calib_yaml_rig_is_refused_before_anything_is_written(tmp_path):
     upper = tmp_path / "CALIB.YAML"
     upper.write_text((tmp_path / "calib.yaml").read_text())
     Drive(DriveSpec(0, 0, 1, str(upper))).rig  # noqa: B018 - the suffix in capitals is a calib.yaml too
+
+
+def test_an_off_centre_principal_point_warns_once_not_once_per_drive(tmp_path):
+    """Regression: the calib.yaml's warning was printed by the check before writing and again by every drive."""
+    K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 85.0], [0.0, 0.0, 1.0]])  # cy 39 % of the height off the centre
+    rig = _write_calib(tmp_path / "low.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)), K=K, size=(96, 320))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        generate(tmp_path / "out", drives=2, frames=1, seed=0, rig=rig, progress=False)
+    assert [str(w.message) for w in caught if "principal point" in str(w.message)] == [
+        f"{rig}: K's principal point (cx, cy) = (159.5, 85) lies 39% of the image's size from the centre of the "
+        "96x320 (height x width) image that its image_size states: is K for another image size, or the size given "
+        "as width x height?"]
 
 
 def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(tmp_path):
@@ -1138,3 +1157,7 @@ def test_synth_refuses_a_date_folder_of_recorded_drives_regression(tmp_path, kit
     assert synth_main(["--out", str(real), "--drives", "1", "--frames", "1", "--date", date, "--quiet"]) == 2
     assert "not written by `regnet synth`" in capsys.readouterr().err
     assert sorted(p.name for p in (real / date).iterdir()) == before
+    # regression: under another date the synthetic drives went into a date folder of their own beside the real one
+    assert synth_main(["--out", str(real), "--drives", "1", "--frames", "1", "--date", "2012_01_01", "--quiet"]) == 2
+    assert "_drive_unknown_sync: a drive not written by `regnet synth`" in capsys.readouterr().err
+    assert sorted(p.name for p in real.iterdir()) == [date]

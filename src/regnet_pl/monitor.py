@@ -78,11 +78,11 @@ from regnet_pl.data.crop import CropWindow
 from regnet_pl.data.distortion import Distortion, Undistorter
 from regnet_pl.data.files import (
     atomic_write_text,
+    check_camera,
     check_intrinsics,
     check_output_path,
     check_point_file_sizes,
     check_point_layout,
-    check_principal_point,
     check_rigid,
 )
 from regnet_pl.data.frame import DataError, Frame
@@ -210,7 +210,7 @@ class OnlineMonitor:
         if image_size is not None:
             self.image_size = (int(image_size[0]), int(image_size[1]))
             if self.K is not None:
-                check_principal_point(self.K, self.image_size, "OnlineMonitor", "image_size")
+                check_camera(self.K, self.image_size, "OnlineMonitor", "image_size")
         if distortion is not None and not isinstance(distortion, Distortion):
             raise TypeError(f"distortion: expected a regnet_pl.data.distortion.Distortion(model, coefficients), got "
                             f"{distortion!r}")
@@ -288,7 +288,7 @@ class OnlineMonitor:
             raise DataError(f"{name}: the image must be H×W×3 uint8 RGB, got {image.dtype} {image.shape}")
         size = (int(image.shape[0]), int(image.shape[1]))
         if self.image_size is None:
-            check_principal_point(self.K, size, name, "the first frame")
+            check_camera(self.K, size, name, "the first frame")
         elif size != self.image_size:
             raise DataError(f"{name}: the image is {size[0]}x{size[1]} (height x width), but K is for "
                             f"{self.image_size[0]}x{self.image_size[1]}")

@@ -475,10 +475,19 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
 MAX_PRINCIPAL_POINT_OFFSET = 0.25
 
 
-def check_principal_point(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
-    """A DataError unless K's principal point lies in the (height, width) image that ``size_source`` states:
-    outside it, every point projects far from where the camera saw it (a K for another image size)."""
+# a camera image's smallest side: below it an image_size is a slip (a size in hundreds of pixels, a crop's offset),
+# and the network would see a few pixels blown up to its input size
+MIN_IMAGE_SIDE_PX = 32
+
+
+def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
+    """A DataError unless the (height, width) image that ``size_source`` states is at least
+    :data:`MIN_IMAGE_SIDE_PX` a side and K's principal point lies in it: outside it, every point projects far from
+    where the camera saw it (a K for another image size)."""
     (cx, cy), (height, width) = K[:2, 2], image_size
+    if min(height, width) < MIN_IMAGE_SIDE_PX:
+        raise DataError(f"{where}: {size_source} states a {height}x{width} (height x width) image; a camera image is "
+                        f"at least {MIN_IMAGE_SIDE_PX} px a side")
     if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
         raise DataError(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
                         f"{height}x{width} (height x width) image that {size_source} states"

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from regnet_pl.data.crop import CropWindow, parse_crop_size
-from regnet_pl.data.files import check_principal_point, load_points, load_rgb
+from regnet_pl.data.files import check_camera, load_points, load_rgb
 from regnet_pl.data.frame import DataError, Frame
 
 
@@ -46,7 +46,7 @@ class PairedFrames:
         self.point_files = list(point_files)
         self.calib_K = np.asarray(K, dtype=np.float64)
         self.calib_image_size = (int(image_size[0]), int(image_size[1]))
-        check_principal_point(self.calib_K, self.calib_image_size, name, size_source)
+        check_camera(self.calib_K, self.calib_image_size, name, size_source)
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
         self.undistort = undistort

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from regnet_pl.data.files import check_principal_point
+from regnet_pl.data.files import check_camera
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, attitude_problem, read_rig_calib
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M
@@ -259,7 +259,7 @@ def file_rig(path: Path | str, lidar_height_m: float | None = None) -> Rig:
     """
     calibration = read_rig_calib(path)
     # what regnet check and the loaders refuse in the drive afterwards (a size given as width x height)
-    check_principal_point(calibration.K, calibration.image_size, str(path), "its image_size")
+    check_camera(calibration.K, calibration.image_size, str(path), "its image_size")
     if calibration.K[0, 1] != 0:
         # the renderer's rays take fx, fy, cx, cy: the written K would disagree with the images by skew·y/fy px
         raise DataError(f"{path}: K has a skew of {calibration.K[0, 1]:g} px (K[0][1]); the synthetic camera renders "

@@ -276,12 +276,13 @@ def _inspect(out_dir: Path, spec: DriveSpec, date: str, drive_no: str) -> tuple[
             f"{folder}: exists and was not written by `regnet synth` (no {MANIFEST}); refusing to "
             "overwrite it, choose another --out"
         )
-    # recorded drives beside it: a fit on the folder would mix synthetic and real drives without a word
-    foreign = sorted(d.name for d in date_dir.glob("*_drive_*_sync")
+    # recorded drives beside it, on any date (a KITTI root): a fit on the folder would mix synthetic and real drives
+    # without a word
+    foreign = sorted(d for d in out_dir.glob("*/*_drive_*_sync")
                      if d.is_dir() and not (d / MANIFEST).is_file() and any(d.iterdir()))
     if foreign:
         more = f" (and {len(foreign) - 1} more)" if len(foreign) > 1 else ""
-        raise ValueError(f"{date_dir / foreign[0]}: a drive not written by `regnet synth`{more}; a fit on the folder "
+        raise ValueError(f"{foreign[0]}: a drive not written by `regnet synth`{more}; a fit on the folder "
                          "would train on synthetic and recorded drives together: choose another --out")
     for name, text in _calibration_files(spec).items():
         path = date_dir / name
@@ -367,7 +368,9 @@ def generate(
     ]
 
     total = drives * frames
-    with tqdm(total=total, desc="regnet synth", unit="frame", disable=not progress) as bar:
+    # nothing to write: the line below says so, and a bar would only jump to 100 %
+    nothing = all(not todo for *_, todo, _ in plan)
+    with tqdm(total=total, desc="regnet synth", unit="frame", disable=not progress or nothing) as bar:
         bar.update(sum(frames - len(todo) for *_, todo, _ in plan))
         if progress:
             # one line for all complete drives: a rerun over 400 written drives would otherwise print 400
