@@ -739,3 +739,15 @@ def test_ddp_spawn_processes_print_no_leafspec_warning_regression(monkeypatch):
     with quiet_lightning():
         pass
     assert "PYTHONWARNINGS" not in os.environ
+
+
+def test_lightning_fit_names_itself_in_its_errors_regression(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """`lightning fit --config …` (the design card's spelling) ended its errors with `regnet fit: error: …`."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", [str(tmp_path / "venv" / "bin" / "lightning"), "fit"])
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--optimizer=torch.optim.SGD")]) == 2
+    assert capsys.readouterr().err.startswith("lightning fit: error: --optimizer: RegNet trains with its own Adam")
+    with pytest.raises(SystemExit):
+        main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_stpes", "3")])
+    err = capsys.readouterr().err
+    assert "lightning fit: error: " in err and err.endswith("(lightning fit --help lists the options)\n")

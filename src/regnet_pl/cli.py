@@ -15,7 +15,7 @@ import signal
 import sys
 import warnings
 
-from regnet_pl.exits import Interrupts, debugging, interrupted
+from regnet_pl.exits import Interrupts, debugging, interrupted, program
 from regnet_pl.tracking import first_line, use_http_defaults
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
@@ -150,6 +150,7 @@ def _main(argv: list[str]) -> int:
         print(_versions())
         return 0
     command = argv[0]
+    label = f"{program()} {command}"
     if command not in TOOLS and command not in LIGHTNING_SUBCOMMANDS and not command.startswith("-"):
         print(f"regnet: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         return 2
@@ -167,16 +168,16 @@ def _main(argv: list[str]) -> int:
         # no code, which exited 0: `regnet experts && regnet evaluate` went on with an unfinished expert
         exceptions = sys.modules.get("lightning.pytorch.utilities.exceptions")
         if exceptions is not None and isinstance(exit_, exceptions.SIGTERMException):
-            print(f"regnet {command}: stopped by SIGTERM", file=sys.stderr)
+            print(f"{label}: stopped by SIGTERM", file=sys.stderr)
             return 143
         if interrupted(exit_):
-            print(f"regnet {command}: interrupted", file=sys.stderr)
+            print(f"{label}: interrupted", file=sys.stderr)
             return 130
         raise
     except KeyboardInterrupt:
         if debugging():
             raise
-        print(f"regnet {command}: interrupted", file=sys.stderr)
+        print(f"{label}: interrupted", file=sys.stderr)
         return 130
     except Exception as err:
         # bad input (DataError is a ValueError), an unwritable output (OSError names the path) or a trainer
@@ -184,12 +185,12 @@ def _main(argv: list[str]) -> int:
         tracking = sys.modules.get("mlflow.exceptions")
         if tracking is not None and isinstance(err, tracking.MlflowException) and not debugging():
             # a tracking server that went away mid-run (or refuses the credentials): 272 lines of retries before
-            _say(f"regnet {command}: error: MLflow: {first_line(err)} (what was done up to the last checkpoint "
+            _say(f"{label}: error: MLflow: {first_line(err)} (what was done up to the last checkpoint "
                  "is kept)")
             return 1
         if not _is_bad_input(err) or debugging():
             raise
-        _say(f"regnet {command}: error: {_message(err)}")
+        _say(f"{label}: error: {_message(err)}")
         return 2
 
 

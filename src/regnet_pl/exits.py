@@ -46,6 +46,12 @@ def debugging() -> bool:
     return bool(os.environ.get("REGNET_DEBUG"))
 
 
+def program() -> str:
+    """``lightning`` when run as ``lightning fit --config …`` (the design card's spelling), else ``regnet``: the name
+    a command's messages start with."""
+    return "lightning" if os.path.basename(sys.argv[0]) == "lightning" else "regnet"
+
+
 def say_error(command: str, err: BaseException, label: str = "error: ") -> None:
     """``regnet <command>: error: <err>`` on stderr, the one line a bad input ends with; under ``REGNET_DEBUG``
     the error is raised again instead, with its traceback. Call it from an ``except`` clause."""

@@ -34,6 +34,7 @@ from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import atomic_write_text, check_output_path, did_you_mean, load_yaml
+from regnet_pl.exits import program
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_PYTHONWARNINGS, LEAFSPEC_WARNING
@@ -346,9 +347,8 @@ class ArgumentParser(LightningArgumentParser):
         message += _closest_option(parser, message)
         if not self.exit_on_error or debug_mode_active():
             super().error(message, ex)
-        command, _, sub = parser.prog.replace(" [options]", "").partition(" ")
         # argparse names the program after sys.argv[0]: pytest's, or __main__.py for `python -m regnet_pl`
-        prog = f"{command if command == 'lightning' else 'regnet'} {sub}".strip()
+        prog = f"{program()} {parser.prog.replace(' [options]', '').partition(' ')[2]}".strip()
         sys.stderr.write(f"{prog}: error: {message}\n({prog} --help lists the options)\n")
         parser.exit(2)
 
@@ -448,7 +448,7 @@ class RegNetCLI(LightningCLI):
                                  "whose checkpoints a new fit moves aside; give the new fit another "
                                  "checkpoint.dirpath")
         kept = keep_aside(folder)
-        print(f"regnet fit: the checkpoints of an earlier training in {folder} are now in {kept}", flush=True)
+        print(f"{program()} fit: the checkpoints of an earlier training in {folder} are now in {kept}", flush=True)
 
     def _name_runs(self, subcommand: str, checkpoint: Path | None = None, state: dict[str, Any] | None = None) -> None:
         """Names (and tags) the MLflow runs about to open: MLflow draws its names from `random`, which
@@ -561,12 +561,12 @@ class RegNetCLI(LightningCLI):
             why = None
         if why is not None:
             logger.tags = {**(logger.tags or {}), "regnet.resumed_from": run_id}
-            print(f"regnet fit: {checkpoint} resumes in a new MLflow run, tagged regnet.resumed_from {run_id} (the "
-                  f"run that wrote it): {why}", flush=True)
+            print(f"{program()} fit: {checkpoint} resumes in a new MLflow run, tagged regnet.resumed_from {run_id} "
+                  f"(the run that wrote it): {why}", flush=True)
             return
         logger._run_id = run_id
         client.update_run(run_id, status="RUNNING")
-        print(f"regnet fit: logs on in MLflow run {run.info.run_name!r} ({run_id}), which wrote {checkpoint}",
+        print(f"{program()} fit: logs on in MLflow run {run.info.run_name!r} ({run_id}), which wrote {checkpoint}",
               flush=True)
 
     def parse_arguments(self, parser: LightningArgumentParser, args: Any) -> None:
