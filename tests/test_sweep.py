@@ -160,6 +160,15 @@ def test_sweeping_f_over_euler_range_warns(tmp_path, monkeypatch):
         load_sweep(sweep)
 
 
+def test_a_sweep_gives_no_optuna_experimental_warning_regression(work):
+    """fail_stale_trials's ExperimentalWarning was printed by every worker of every sweep."""
+    sweep = smoke_sweep(work / "quiet.yaml", work / "data", n_trials=1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert run_sweep(work, sweep, "quiet") == 0
+    assert [str(w.message) for w in caught if issubclass(w.category, optuna.exceptions.ExperimentalWarning)] == []
+
+
 def test_second_invocation_resumes_the_study(work):
     sweep = smoke_sweep(work / "resume.yaml", work / "data", n_trials=1)
     assert run_sweep(work, sweep, "resume") == 0

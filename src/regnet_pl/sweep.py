@@ -23,6 +23,7 @@ being the study's own random id) and one child run per trial
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import hashlib
 import inspect
@@ -40,7 +41,7 @@ import time
 import uuid
 import warnings
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NoReturn
@@ -409,6 +410,15 @@ def load_sweep(path: str | os.PathLike[str]) -> Sweep:
                  storage=storage, runs_dir=runs_dir)
 
 
+@contextlib.contextmanager
+def _quiet_experimental() -> Iterator[None]:
+    """Optuna's ExperimentalWarning off: it warns of the features a sweep relies on (heartbeats, stale trials,
+    some samplers and plots) on every use, which tells a user nothing to act on."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        yield
+
+
 def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None:
     known = _init_args(cls)
     for name in args:
@@ -416,8 +426,7 @@ def _check_args(path: str, key: str, cls: type, args: Mapping[str, Any]) -> None
             _fail(path, f"{key}.{name}",
                   f"unknown argument of {cls.__name__} (known: {', '.join(sorted(known))})")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        with _quiet_experimental():
             cls(**args)
     except (TypeError, ValueError) as err:
         _fail(path, key, f"{cls.__name__}({args}) rejected: {err}")
@@ -482,8 +491,7 @@ def open_storage(spec: str, workers: int = 1,
             f"(--storage postgresql://user:password@host:5432/db) for several machines"
         )
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        with _quiet_experimental():
             # heartbeats turn the trials of a killed worker (left RUNNING) into failed ones after the grace
             # period
             return optuna.storages.RDBStorage(spec, heartbeat_interval=60, grace_period=180,
@@ -851,7 +859,8 @@ def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, track
                               pruner=sweep.make_pruner())
     # an RDB's heartbeats fail a dead worker's trial (another machine's too) only when a trial starts: a study whose
     # points were all drawn started none, and ended short of its budget with the dead trial RUNNING
-    optuna.storages.fail_stale_trials(study)
+    with _quiet_experimental():
+        optuna.storages.fail_stale_trials(study)
     sampler_seed = worker_seed(sweep, seed, index, len(study.get_trials(deepcopy=False)))
     study.sampler = sweep.make_sampler(sampler_seed)
     finished = len(study.get_trials(deepcopy=False, states=FINISHED))
@@ -926,8 +935,7 @@ def write_artifacts(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClie
     trials = study.get_trials(deepcopy=False)
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     # rc_context: Optuna's plots switch matplotlib to its own style, for them only
-    with warnings.catch_warnings(), plt.rc_context():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    with _quiet_experimental(), plt.rc_context():
         target = sweep.metric
         plots = {"optimization_history.png": lambda: ovm.plot_optimization_history(study, target_name=target)}
         varied = varied_params(complete)
