@@ -95,8 +95,15 @@ def _header(ts, stamp: int, frame: str):
 
 def _image(ts, stamp: int, rgb: np.ndarray, kind: str, frame: str):
     types = ts.types
-    if kind in ("png", "jpeg"):
-        ok, data = cv2.imencode(f".{kind}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if kind in ("png", "jpeg", "bayer_png"):
+        if kind == "bayer_png":  # compressed_image_transport's way: the RGGB mosaic as a grey PNG
+            mosaic = np.zeros(rgb.shape[:2], np.uint8)
+            for channel, (dy, dx) in ((0, (0, 0)), (1, (0, 1)), (1, (1, 0)), (2, (1, 1))):
+                mosaic[dy::2, dx::2] = rgb[dy::2, dx::2, channel]
+            ok, data = cv2.imencode(".png", mosaic)
+            kind = "bayer_rggb8; png compressed "
+        else:
+            ok, data = cv2.imencode(f".{kind}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         assert ok
         return types["sensor_msgs/msg/CompressedImage"](header=_header(ts, stamp, frame), format=kind,
                                                         data=data.reshape(-1))
@@ -189,21 +196,28 @@ CAM_FRAME, VELO_FRAME = "camera_optical_frame", "velodyne"
 
 def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", image: str = "rgb8",
               cloud: str = "velodyne", tf_topic: str | None = "/tf_static", image_topic: str = "/camera/image_raw",
-              extra_image_topic: str | None = None, P: np.ndarray | None = None, tf_at: int = 0) -> Path:
+              extra_image_topic: str | None = None, P: np.ndarray | None = None, tf_at: int = 0,
+              camera_info: bool = True, image_clock_ns: int = 0, tf_again: tuple | None = None) -> Path:
     """A bag of ``drive``: images (+ camera_info beside them), scans on /velodyne_points, the tf chain once (at
-    the time of image ``tf_at``)."""
+    the time of image ``tf_at``; ``tf_again``: base_link → velodyne as (translation, quaternion) once more at the
+    last image). ``image_clock_ns``: the camera's clock that much ahead of the bag's and the LiDAR's."""
     ts = _store(ros)
     msgs = []  # (bag time, topic, message)
     for stamp, rgb in zip(drive.image_stamps, drive.images, strict=True):
         for topic in filter(None, (image_topic, extra_image_topic)):
-            msgs.append((stamp + 1_000_000, topic, _image(ts, stamp, rgb, image, CAM_FRAME)))
+            msgs.append((stamp + 1_000_000, topic, _image(ts, stamp + image_clock_ns, rgb, image, CAM_FRAME)))
         namespace = image_topic.removesuffix("/compressed").rsplit("/", 1)[0]
-        msgs.append((stamp + 1_000_000, f"{namespace}/camera_info", _camera_info(ts, stamp, drive, CAM_FRAME, P)))
+        if camera_info:
+            msgs.append((stamp + 1_000_000, f"{namespace}/camera_info",
+                         _camera_info(ts, stamp + image_clock_ns, drive, CAM_FRAME, P)))
     for stamp, scan in zip(drive.scan_stamps, drive.scans, strict=True):
         msgs.append((stamp + 2_000_000, "/velodyne_points", _cloud(ts, stamp, scan, cloud, VELO_FRAME)))
     if tf_topic is not None:  # velodyne → base_link → camera: the walk must invert one of the two
         edges = [("base_link", VELO_FRAME, BASE_VELO), ("/base_link", CAM_FRAME, BASE_CAM)]
         msgs.append((drive.image_stamps[tf_at], tf_topic, _tf(ts, drive.image_stamps[tf_at], edges)))
+        if tf_again is not None:
+            msgs.append((drive.image_stamps[-1], tf_topic,
+                         _tf(ts, drive.image_stamps[-1], [("base_link", VELO_FRAME, tf_again)])))
     msgs.sort(key=lambda m: m[0])
     if ros == 1:
         writer = Writer1(path)
@@ -624,3 +638,101 @@ def test_max_frames_reads_only_the_start_of_a_long_bag_and_keeps_the_same_frames
     # a /tf_static recorded late (a state publisher started after the sensors): read on until it came
     late = rosbag.convert_bag([write_bag(tmp_path / "late.bag", drive, tf_at=60)], tmp_path / "late", max_frames=2)
     assert late.T_from.startswith("/tf_static") and 0.5 * late.bag_s < late.read_s < late.bag_s
+
+
+def test_a_compressed_bayer_image_is_demosaiced_not_written_as_its_mosaic_regression(tmp_path) -> None:
+    """compressed_image_transport's "bayer_rggb8; png compressed " was written as a grey checkerboard."""
+    drive = _drive(scans=2)
+    flat = np.zeros((HEIGHT, WIDTH, 3), np.uint8) + np.array([200, 120, 30], np.uint8)  # RGB
+    drive.images = [flat.copy() for _ in drive.images]
+    bag = write_bag(tmp_path / "rec.bag", drive, image="bayer_png", image_topic="/camera/image_raw/compressed")
+    rosbag.convert_bag([bag], tmp_path / "rig")
+    image = cv2.imread(str(next((tmp_path / "rig" / "images").iterdir())), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (HEIGHT, WIDTH, 3)
+    np.testing.assert_array_equal(image[2:-2, 2:-2], np.broadcast_to([30, 120, 200], (HEIGHT - 4, WIDTH - 4, 3)))
+
+
+def test_a_static_transform_published_again_takes_the_last_and_says_so_regression(tmp_path) -> None:
+    """A second /tf_static message moving base_link → velodyne by 30 cm was ignored without a word (tf2 takes it)."""
+    drive = _drive(scans=2)
+    moved = ([BASE_VELO[0][0] + 0.3, *BASE_VELO[0][1:]], BASE_VELO[1])
+    bag = write_bag(tmp_path / "rec.bag", drive, tf_again=moved)
+    result = rosbag.convert_bag([bag], tmp_path / "rig")
+    assert result.notes == ["/tf_static gives base_link → velodyne again, 0.300 m and 0.00° from its first transform: "
+                            "the last is taken, as tf2 takes it"]
+    expected = np.linalg.inv(_matrix(*BASE_CAM)) @ _matrix(*moved)
+    np.testing.assert_allclose(open_source(tmp_path / "rig").T_cam_velo, expected, rtol=0, atol=1e-12)
+
+
+def test_a_camera_clock_a_sweep_ahead_is_pointed_out_regression(tmp_path, capsys) -> None:
+    """Header stamps 0.2 s ahead on the camera paired each scan with the image of two sweeps before, and the summary
+    read as healthy; the record times show it."""
+    drive = _drive(images=18, scans=6)
+    bag = write_bag(tmp_path / "rec.bag", drive, image_clock_ns=200_000_000)
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig")]) == 0
+    out = capsys.readouterr().out
+    assert "note: the bag recorded /camera/image_raw -199 ms and /velodyne_points 2 ms after their header stamps " \
+           "(medians): are the two clocks the same?" in out
+    # by record times the pairs are the true ones
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "by_record"), "--stamps", "record"]) == 0
+    assert "are the two clocks the same" not in capsys.readouterr().out
+    with (tmp_path / "by_record" / "frames.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["points"] for r in rows] == [f"{_name(s + 2_000_000)}.npy" for s in drive.scan_stamps]
+    assert [r["image"] for r in rows] == [f"{_name(drive.image_stamps[i] + 1_000_000)}.png"
+                                          for i, _ in _nearest_pairs(drive)]
+
+
+def test_clocks_seconds_apart_point_to_record_times_not_a_larger_max_offset_regression(tmp_path, capsys) -> None:
+    """A camera stamping from its boot: the error's "a larger --max-offset pairs them" paired every scan with a
+    wrong image."""
+    drive = _drive(scans=3)
+    bag = write_bag(tmp_path / "rec.bag", drive, image_clock_ns=-(T0 - 500) * 10**9)
+    message = _bad([str(bag), "--out", str(tmp_path / "rig")], capsys)
+    assert message.endswith("are the two clocks the same? --stamps record pairs by the bag's record times")
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig"), "--stamps", "record"]) == 0
+    capsys.readouterr()
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "wide"), "--max-offset", "1e10"]) == 0
+    assert "note: images and scans are paired 1699999499.9 s apart (median): are the two clocks the same?" \
+        in capsys.readouterr().out
+
+
+def test_a_bag_without_camera_info_takes_an_ost_yaml_regression(tmp_path, capsys) -> None:
+    """Without a CameraInfo topic the bag could not be converted at all."""
+    drive = _drive(scans=2)
+    bag = write_bag(tmp_path / "rec.bag", drive, camera_info=False)
+    assert "or give --camera-info with its ost.yaml" in _bad([str(bag), "--out", str(tmp_path / "rig")], capsys)
+    ost = tmp_path / "ost.yaml"
+    ost.write_text(f"""image_width: {WIDTH}
+image_height: {HEIGHT}
+camera_name: narrow_stereo
+camera_matrix: {{rows: 3, cols: 3, data: {K.reshape(-1).tolist()}}}
+distortion_model: plumb_bob
+distortion_coefficients: {{rows: 1, cols: 5, data: {PLUMB_BOB}}}
+rectification_matrix: {{rows: 3, cols: 3, data: [1, 0, 0, 0, 1, 0, 0, 0, 1]}}
+projection_matrix: {{rows: 3, cols: 4, data: [40.5, 0, 31.25, 0, 0, 41, 23.75, 0, 0, 0, 1, 0]}}
+""")
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig"), "--camera-info", str(ost)]) == 0
+    assert f"the image size and the plumb_bob distortion (D) from {ost}" in capsys.readouterr().out
+    source = open_source(tmp_path / "rig")
+    np.testing.assert_array_equal(source.K, K)
+    assert (source.distortion.model, list(source.distortion.coefficients)) == ("plumb_bob", PLUMB_BOB)
+    ost.write_text(ost.read_text().replace("data: [1, 0, 0, 0, 1, 0, 0, 0, 1]", "data: [1, 0]"))
+    assert _bad([str(bag), "--out", str(tmp_path / "rig2"), "--camera-info", str(ost)], capsys) == (
+        f"{ost}: rectification_matrix must be a mapping with data: 9 numbers, got {{'rows': 3, 'cols': 3, "
+        "'data': [1, 0]}")
+    _no_leftovers(tmp_path / "rig2")
+
+
+def test_a_cut_recording_gets_the_reindex_hint(tmp_path, capsys) -> None:
+    active = tmp_path / "rec.bag.active"
+    active.write_bytes(b"#ROSBAG V2.0\n")
+    assert _bad([str(active), "--out", str(tmp_path / "rig")], capsys) == (
+        f"{active}: a recording that was cut (rosbag's .active file): rosbag reindex {active}, then pass the rec.bag "
+        "it writes")
+    folder = tmp_path / "rec2"
+    folder.mkdir()
+    (folder / "rec2_0.db3").write_bytes(b"")
+    assert _bad([str(folder), "--out", str(tmp_path / "rig")], capsys) == (
+        f"{folder}: not a ROS 2 bag folder (no metadata.yaml) (a recording that was cut: ros2 bag reindex {folder} "
+        "writes it)")

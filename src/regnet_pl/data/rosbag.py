@@ -4,13 +4,15 @@ or ``.mcap`` files) converted into an own-rig folder (docs/own_rig.md), without 
 
 * ``images/<sec>.<nsec 9 digits>.png``: ``sensor_msgs/msg/Image`` (rgb8, bgr8, rgba8, bgra8, mono8, mono16,
   bayer_*8/16, demosaiced with OpenCV) or ``sensor_msgs/msg/CompressedImage`` (decoded with ``cv2.imdecode``),
-  named by the header stamp in the decimal seconds that ``regnet pair`` reads by default.
+  named by the header stamp (``--stamps record``: the bag's record time) in the decimal seconds that ``regnet pair``
+  reads by default.
 * ``points/<sec>.<nsec>.npy``: N×4 float32 x, y, z, reflectance (the first of intensity, reflectance, i; else 0)
   from ``sensor_msgs/msg/PointCloud2``, as stored (the LiDAR's frame); NaN points, and an organized cloud's
   all-zero ones, are left out as the ``.pcd`` reader leaves them out.
 * ``frames.csv``: each scan with the image nearest in time (:func:`regnet_pl.data.pairing.pair_by_time`); only the
   paired messages are written.
-* ``calib.yaml``: K, the image size and the distortion from ``sensor_msgs/msg/CameraInfo``, ``T_cam_velo`` from
+* ``calib.yaml``: K, the image size and the distortion from ``sensor_msgs/msg/CameraInfo`` (or a camera_info YAML
+  file, ``--camera-info``), ``T_cam_velo`` from
   the chain of ``/tf_static`` (else ``/tf``) transforms between the cloud's and the image's ``header.frame_id``,
   or from ``--T-cam-velo``.
 
@@ -33,6 +35,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -51,6 +54,8 @@ POINTS_TYPE = "sensor_msgs/msg/PointCloud2"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 TF_TOPICS = ("/tf_static", "/tf")  # in this order: a static transform wins over a /tf one of the same two frames
+STAMPS = ("header", "record")  # what pairs and names the messages: their header stamps, or the bag's record times
+CLOCKS_APART_NS = 10**9  # a nearest image this far from a scan: the clocks differ, no tolerance mends it
 T_OPTION_HINT = ("give --T-cam-velo FILE (a 4×4 matrix as 16 numbers, or a calib.yaml) or --T-cam-velo and 16 "
                  "numbers, row by row: LiDAR → camera optical frame (z forward, x right, y down), metres")
 
@@ -107,7 +112,12 @@ def bag_paths(paths: Sequence[Path]) -> list[Path]:
             if not (path / "metadata.yaml").is_file():
                 inside = sorted(p.name for p in path.glob("*.bag"))
                 hint = f"; it holds ROS 1 bags: pass {', '.join(inside[:3])}" if inside else ""
+                if not inside and (any(path.glob("*.db3")) or any(path.glob("*.mcap"))):
+                    hint = f" (a recording that was cut: ros2 bag reindex {path} writes it)"
                 raise DataError(f"{path}: not a ROS 2 bag folder (no metadata.yaml){hint}")
+        elif path.name.endswith(".bag.active"):
+            raise DataError(f"{path}: a recording that was cut (rosbag's .active file): rosbag reindex {path}, then "
+                            f"pass the {path.name.removesuffix('.active')} it writes")
         elif path.suffix != ".bag":
             raise DataError(f"{path}: not a bag (expected a ROS 1 .bag file or a ROS 2 bag folder)")
         out.append(path)
@@ -127,6 +137,8 @@ def open_bag(paths: Sequence[Path]) -> Iterator[object]:
         reader.open()
     except Exception as err:  # rosbags' own errors, and its storages' (sqlite, apsw, mcap, lz4, zstd) on a bad file
         hint = "" if isinstance(err, errors) else ", truncated or corrupt"
+        if any(p.suffix == ".bag" for p in paths) and "index" in str(err).lower():
+            hint += "; rosbag reindex repairs a bag whose recording was cut"
         raise DataError(f"{where}: not a readable bag{hint} ({_reason(err)})") from None
     try:
         yield reader
@@ -186,7 +198,8 @@ def camera_info_topic(topics: dict, given: str | None, image_topic: str, where: 
             given = beside
         elif not any(info.msgtype == CAMERA_INFO_TYPE for info in topics.values()):
             raise DataError(f"{where}: no {CAMERA_INFO_TYPE} topic, which gives K, the image size and the distortion "
-                            "(record the camera's camera_info topic with its images)")
+                            "(record the camera's camera_info topic with its images, or give --camera-info with its "
+                            "ost.yaml)")
         else:
             # the bag's only CameraInfo may be another camera's: its K would be taken without a word
             raise DataError(f"{where}: no {beside} beside {image_topic}; pass --camera-info-topic with this "
@@ -217,6 +230,14 @@ def decode_image(msg: object, msgtype: str, topic: str) -> np.ndarray:
             raise DataError(f"{when}: the compressed image (format {fmt!r}) does not decode")
         if image.ndim == 3 and image.shape[2] == 4:
             image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+        # compressed_image_transport's format is "<encoding>; <png|jpeg> compressed [<its encoding>]": a Bayer
+        # image is compressed as its mosaic, which would be written as a grey checkerboard
+        encoding = fmt.split(";", 1)[0].strip()
+        if encoding.startswith("bayer_") and image.ndim == 2:
+            if encoding not in ENCODINGS:
+                raise DataError(f"{topic}: unsupported image encoding {encoding!r} (format {fmt!r}; supported: "
+                                f"{', '.join(e for e in ENCODINGS if e.startswith('bayer_'))})")
+            image = cv2.cvtColor(image, ENCODINGS[encoding][2])
         return image
     encoding = str(msg.encoding)
     if encoding not in ENCODINGS:
@@ -330,6 +351,42 @@ def _field(msg: object, name: str) -> object:
     return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())  # ROS 1: K, D, R, P
 
 
+def read_camera_info(path: Path) -> tuple[object, str]:
+    """A camera_info YAML file (``camera_calibration``'s ost.yaml, camera_info_manager's format: image_width,
+    image_height, camera_matrix, distortion_model, distortion_coefficients, optionally rectification_matrix and
+    projection_matrix) as a CameraInfo for :func:`camera_calibration`, and its name."""
+    if not path.is_file():
+        raise DataError(f"--camera-info {path}: no such file")
+    data = load_yaml(path)
+    keys = ("image_width", "image_height", "camera_matrix", "distortion_model", "distortion_coefficients")
+    if not isinstance(data, dict) or any(k not in data for k in keys):
+        have = f" (it has {', '.join(map(str, data))})" if isinstance(data, dict) else ""
+        raise DataError(f"{path}: a camera_info YAML holds {', '.join(keys)} (camera_calibration's ost.yaml){have}")
+
+    def matrix(key: str, size: int, default: list[float] | None = None) -> list[float]:
+        entry = data.get(key)
+        values = entry.get("data") if isinstance(entry, dict) else None
+        if entry is None and default is not None:
+            return default
+        try:
+            values = [float(v) for v in values]
+        except (TypeError, ValueError):
+            values = None
+        if values is None or (size and len(values) != size):
+            raise DataError(f"{path}: {key} must be a mapping with data: {size or 'the'} numbers, got {entry!r}")
+        return values
+
+    size = [data["image_height"], data["image_width"]]
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+        raise DataError(f"{path}: image_width and image_height must be positive integers, got {size[1]!r}, {size[0]!r}")
+    k = matrix("camera_matrix", 9)
+    info = SimpleNamespace(k=k, d=matrix("distortion_coefficients", 0), distortion_model=str(data["distortion_model"]),
+                           r=matrix("rectification_matrix", 9, [1.0, 0, 0, 0, 1, 0, 0, 0, 1]),
+                           p=matrix("projection_matrix", 12, [*k[:3], 0.0, *k[3:6], 0.0, *k[6:], 0.0]),
+                           height=size[0], width=size[1])
+    return info, str(path)
+
+
 def camera_calibration(info: object, image_topic: str, where: str) -> tuple[np.ndarray, tuple[int, int],
                                                                              Distortion | None, str]:
     """K, (height, width), the distortion (None: none) and what they were taken from, of a CameraInfo."""
@@ -416,6 +473,7 @@ class _Topic:
     empty: int = 0
     frame_ids: set[str] = field(default_factory=set)
     first: object = None
+    lags: list[int] = field(default_factory=list)  # bag record time − header stamp (ns) of each message
 
 
 def _new_folder_mode() -> int:
@@ -427,11 +485,17 @@ def _new_folder_mode() -> int:
 def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | None = None,
                 points_topic: str | None = None, info_topic: str | None = None, max_offset: float = 0.05,
                 every: int = 1, max_frames: int | None = None, T_cam_velo: np.ndarray | None = None,
-                progress: bool = False) -> BagConversion:
+                progress: bool = False, camera_info: Path | str | None = None, stamps: str = "header"
+                ) -> BagConversion:
     """Convert a bag (ROS 1 ``.bag`` files or a ROS 2 bag folder) into the own-rig folder ``out`` (module
-    docstring); ``T_cam_velo`` (4×4, LiDAR → camera optical frame, metres) replaces the bag's transforms."""
+    docstring); ``T_cam_velo`` (4×4, LiDAR → camera optical frame, metres) replaces the bag's transforms,
+    ``camera_info`` (a camera_info YAML file, :func:`read_camera_info`) the bag's CameraInfo. ``stamps``: what
+    pairs and names the messages, their ``header`` stamps or the bag's ``record`` times."""
     if not 0 < max_offset < float("inf"):
         raise ValueError(f"--max-offset must be a positive number of seconds, got {max_offset}")
+    if stamps not in STAMPS:
+        raise ValueError(f"--stamps must be one of {', '.join(STAMPS)}, got {stamps!r}")
+    info_file = None if camera_info is None else read_camera_info(Path(camera_info))
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
     if max_frames is not None and max_frames < 1:
@@ -455,7 +519,7 @@ def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | 
     try:
         os.chmod(tmp, _new_folder_mode())
         result = _convert(paths, where, out, tmp, image_topic, points_topic, info_topic, max_offset, every,
-                          max_frames, T_cam_velo, progress)
+                          max_frames, T_cam_velo, progress, info_file, stamps)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(created)
@@ -465,14 +529,21 @@ def convert_bag(bags: Sequence[Path | str], out: Path | str, image_topic: str | 
 
 def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: str | None, points_topic: str | None,
              info_topic: str | None, max_offset: float, every: int, max_frames: int | None,
-             T_cam_velo: np.ndarray | None, progress: bool) -> BagConversion:
+             T_cam_velo: np.ndarray | None, progress: bool, info_file: tuple[object, str] | None,
+             stamps: str) -> BagConversion:
     """:func:`convert_bag` once its arguments are checked: reads the bag and writes the rig into ``tmp``, then
     renames it to ``out``."""
     with open_bag(paths) as reader:
         topics = reader.topics
         image_topic = pick_topic(topics, image_topic, IMAGE_TYPES, "--image-topic", where)
         points_topic = pick_topic(topics, points_topic, (POINTS_TYPE,), "--points-topic", where)
-        info_topic = camera_info_topic(topics, info_topic, image_topic, where)
+        if info_file is not None:
+            if info_topic is not None:
+                raise ValueError("--camera-info FILE and --camera-info-topic: give one of them")
+            info, info_topic = info_file
+        else:
+            info, info_topic = None, camera_info_topic(topics, info_topic, image_topic, where)
+        bag_info = [] if info_file is not None else [info_topic]
         image_type = topics[image_topic].msgtype
         tf_topics = [t for t in TF_TOPICS if t in topics and topics[t].msgtype == TF_TYPE]
         seen = {image_topic: _Topic(image_topic), points_topic: _Topic(points_topic)}
@@ -482,9 +553,10 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         # for a few seconds); pairs are looked for again whenever the stamps have grown by a tenth
         need = None if max_frames is None else (max_frames - 1) * every + 1
         next_check, read_until = need, None
-        info, edges = None, {t: {} for t in tf_topics}
-        wanted = [c for t in (image_topic, points_topic, info_topic, *tf_topics) for c in topics[t].connections]
-        total = sum(topics[t].msgcount for t in (image_topic, points_topic, info_topic, *tf_topics))
+        edges: dict[str, dict] = {t: {} for t in tf_topics}
+        first_static: dict[tuple[str, str], np.ndarray] = {}  # each /tf_static edge as first given
+        wanted = [c for t in (image_topic, points_topic, *bag_info, *tf_topics) for c in topics[t].connections]
+        total = sum(topics[t].msgcount for t in (image_topic, points_topic, *bag_info, *tf_topics))
         # pass 1: stamps, frames, calibration and transforms; the first image and cloud decoded (their faults now)
         for connection, bag_ns, msg in tqdm(_messages(reader, wanted, where), total=total, unit="msg",
                                             desc="reading stamps", disable=not progress):
@@ -492,17 +564,23 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
             if topic in tf_topics:
                 for tf in msg.transforms:
                     key = (_frame(tf.header.frame_id), _frame(tf.child_frame_id))
-                    if key not in edges[topic]:
+                    # a static transform published again replaces the one before (tf2 keeps the latest); /tf's
+                    # first one stands for a transform that may move
+                    if key not in edges[topic] or topic == "/tf_static":
                         try:
-                            edges[topic][key] = transform_matrix(tf.transform)
+                            T = transform_matrix(tf.transform)
                         except DataError as err:
                             raise DataError(f"{where}: {topic}: {key[0]} → {key[1]}: {err}") from None
+                        if topic == "/tf_static":
+                            first_static.setdefault(key, T)
+                        edges[topic][key] = T
                 continue
             if topic == info_topic:
                 info = info if info is not None else msg
                 continue
             record = seen[topic]
-            stamp = stamp_ns(msg)
+            stamp = bag_ns if stamps == "record" else stamp_ns(msg)
+            record.lags.append(bag_ns - stamp_ns(msg))
             if topic == points_topic and int(msg.width) * int(msg.height) == 0:
                 record.empty += 1
                 continue
@@ -528,16 +606,24 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
                                 f"{where}: {record.name} holds no images")
             if record.stamps == {0} and record.repeated:
                 raise DataError(f"{where}: every header stamp of {record.name} is 0: its driver did not stamp its "
-                                "messages, and the images and scans cannot be paired in time")
+                                "messages, and the images and scans cannot be paired by them: --stamps record pairs "
+                                "by the bag's record times")
         if info is None:
             raise DataError(f"{where}: no message of {info_topic} could be read")
-        K, image_size, distortion, calibration_from = camera_calibration(info, image_topic, f"{where}: {info_topic}")
+        K, image_size, distortion, calibration_from = camera_calibration(
+            info, image_topic, info_topic if info_file is not None else f"{where}: {info_topic}")
         first_size = tuple(images.first.shape[:2])
         if first_size != image_size:
             raise DataError(f"{where}: the images of {image_topic} are {first_size[0]}x{first_size[1]} (height x "
                             f"width) but {info_topic} says {image_size[0]}x{image_size[1]} (binning or a region of "
                             "interest?)")
-        notes = []
+        notes = [f"/tf_static gives {parent} → {child} again, {metres:.3f} m and {degrees:.2f}° from its first "
+                 "transform: the last is taken, as tf2 takes it"
+                 for (parent, child), first in sorted(first_static.items())
+                 for metres, degrees in [_transform_distance(first, edges["/tf_static"][parent, child])]
+                 if metres > 1e-6 or degrees > 1e-4]
+        if stamps == "header":
+            notes += _clock_notes(images, scans, max_offset)
         if T_cam_velo is not None:
             T, T_from = check_rigid(T_cam_velo, "--T-cam-velo"), "--T-cam-velo"
             try:
@@ -546,14 +632,13 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
             except DataError:
                 pass  # the bag has none: that is what the option is for
             else:
-                cos = np.clip((np.trace(bag_T[:3, :3].T @ T[:3, :3]) - 1) / 2, -1.0, 1.0)
-                notes.append(f"--T-cam-velo replaces the bag's T_cam_velo from {bag_from}, "
-                             f"{np.linalg.norm(bag_T[:3, 3] - T[:3, 3]):.3f} m and {np.degrees(np.arccos(cos)):.2f}° "
-                             "away")
+                metres, degrees = _transform_distance(bag_T, T)
+                notes.append(f"--T-cam-velo replaces the bag's T_cam_velo from {bag_from}, {metres:.3f} m and "
+                             f"{degrees:.2f}° away")
         else:
             T, T_from = _bag_transform(edges, images.frame_ids, scans.frame_ids, image_topic, points_topic, where,
                                        notes)
-        frames = _pair(tmp, images.stamps, scans.stamps, limit, max_offset, image_topic, points_topic, where)
+        frames = _pair(tmp, images.stamps, scans.stamps, limit, max_offset, image_topic, points_topic, where, stamps)
         kept = frames[::every][:max_frames]
         write = {image_topic: {p.stem for p, _, _ in kept}, points_topic: {p.stem for _, p, _ in kept}}
         for path in {*tmp.glob("images/*"), *tmp.glob("points/*")} - {p for f in kept for p in f[:2]}:
@@ -562,9 +647,9 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         todo = sum(map(len, write.values()))
         connections = [c for t in (image_topic, points_topic) for c in topics[t].connections]
         with tqdm(total=todo, unit="file", desc=f"writing {out.name}", disable=not progress) as bar:
-            for connection, _, msg in _messages(reader, connections, where):
+            for connection, bag_ns, msg in _messages(reader, connections, where):
                 topic = connection.topic
-                name = stamp_name(stamp_ns(msg))
+                name = stamp_name(bag_ns if stamps == "record" else stamp_ns(msg))
                 if name not in write[topic] or (topic == points_topic and int(msg.width) * int(msg.height) == 0):
                     continue
                 write[topic].discard(name)  # a repeated stamp: its first message only
@@ -593,6 +678,25 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         scans=len(scans.stamps), paired=len(frames), thinned=len(frames) - len(kept),
         read_s=read_s, bag_s=bag_s,
         repeated=images.repeated + scans.repeated, empty=scans.empty, notes=notes)
+
+
+def _transform_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """How far apart two 4×4 rigid transforms are: their translations (m) and rotations (degrees)."""
+    cos = np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1.0, 1.0)
+    return float(np.linalg.norm(A[:3, 3] - B[:3, 3])), float(np.degrees(np.arccos(cos)))
+
+
+def _clock_notes(images: _Topic, scans: _Topic, max_offset: float) -> list[str]:
+    """A note when the images' and the scans' header stamps lag their record times by amounts a sweep or more apart:
+    one sensor's clock is off, and each scan pairs, within --max-offset, with an image of another moment."""
+    lag_images, lag_scans = (float(np.median(t.lags)) / 1e9 for t in (images, scans))
+    # a LiDAR stamped at its sweep's start is written a sweep later than a camera's image: up to a period is usual
+    period = float(np.median(np.diff(sorted(scans.stamps)))) / 1e9 if len(scans.stamps) > 1 else 0.0
+    if abs(lag_images - lag_scans) <= max(max_offset, period):
+        return []
+    return [f"the bag recorded {images.name} {1000 * lag_images:.0f} ms and {scans.name} {1000 * lag_scans:.0f} ms "
+            "after their header stamps (medians): are the two clocks the same? Pairs by header stamps are then "
+            "moments apart; --stamps record pairs by the bag's record times"]
 
 
 def _remove_empty(folders: list[Path]) -> None:
@@ -655,7 +759,7 @@ def _settled_pairs(image_stamps: set[int], scan_stamps: set[int], limit: Decimal
 
 
 def _pair(tmp: Path, image_stamps: set[int], scan_stamps: set[int], limit: Decimal, max_offset: float,
-          image_topic: str, points_topic: str, where: str) -> list[tuple[Path, Path, float]]:
+          image_topic: str, points_topic: str, where: str, stamps: str) -> list[tuple[Path, Path, float]]:
     """``regnet pair``'s pairs of the stamps, from empty files of their names (written over by the frames)."""
     times = np.array(sorted(image_stamps), dtype=np.int64)
     nearest = None
@@ -665,9 +769,11 @@ def _pair(tmp: Path, image_stamps: set[int], scan_stamps: set[int], limit: Decim
             if 0 <= k < len(times) and (nearest is None or abs(int(times[k]) - t) < nearest):
                 nearest = abs(int(times[k]) - t)
     if nearest is None or nearest > limit:
+        # seconds apart is no tolerance's business: one clock counts from the boot, or the two are not synchronised
+        advice = ("--stamps record pairs by the bag's record times" if stamps == "header" and nearest > CLOCKS_APART_NS
+                  else "a larger --max-offset pairs them")
         raise DataError(f"{where}: no scan of {points_topic} has an image of {image_topic} within {max_offset:g} s "
-                        f"(the nearest pair is {nearest / 1e9:.3f} s apart): are the two clocks the same? A larger "
-                        "--max-offset pairs them")
+                        f"(the nearest pair is {nearest / 1e9:.3f} s apart): are the two clocks the same? {advice}")
     for folder, stamps, suffix in (("images", image_stamps, ".png"), ("points", scan_stamps, ".npy")):
         (tmp / folder).mkdir()
         for stamp in stamps:
@@ -695,7 +801,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="regnet bag",
         usage="regnet bag BAG [BAG ...] --out DIR [--image-topic TOPIC] [--points-topic TOPIC]\n"
               "                  [--camera-info-topic TOPIC] [--max-offset S] [--every N] [--max-frames N]\n"
-              "                  [--T-cam-velo FILE | --T-cam-velo 16 NUMBERS]",
+              "                  [--T-cam-velo FILE | --T-cam-velo 16 NUMBERS] [--camera-info FILE]\n"
+              "                  [--stamps {header,record}]",
         description="Convert a ROS 1 bag or ROS 2 bag folder into an own-rig folder (calib.yaml, images/, points/, "
                     "frames.csv; docs/own_rig.md), without ROS. Each scan is paired with the image nearest in time "
                     "(regnet pair); only paired messages are written.")
@@ -710,6 +817,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--camera-info-topic", metavar="TOPIC",
                         help="sensor_msgs/CameraInfo topic giving K, the image size and the distortion (default: "
                              "camera_info beside the image topic)")
+    parser.add_argument("--camera-info", type=Path, metavar="FILE",
+                        help="a camera_info YAML (camera_calibration's ost.yaml) giving K, the image size and the "
+                             "distortion, for a bag without CameraInfo (replaces --camera-info-topic)")
+    parser.add_argument("--stamps", choices=STAMPS, default="header",
+                        help="pair and name the messages by their header stamps (default) or by the bag's record "
+                             "times: for sensors whose clocks differ (one counting from its boot); record times "
+                             "carry each message's transport delay")
     parser.add_argument("--max-offset", type=float, default=0.05, metavar="S",
                         help="seconds between an image and its scan at most (default: 0.05, half a 10 Hz sweep)")
     parser.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default: 1)")
@@ -721,7 +835,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     T = parse_T_option(args.T_cam_velo) if args.T_cam_velo is not None else None
     result = convert_bag(args.bag, args.out, args.image_topic, args.points_topic, args.camera_info_topic,
-                         args.max_offset, args.every, args.max_frames, T, progress=sys.stderr.isatty())
+                         args.max_offset, args.every, args.max_frames, T, progress=sys.stderr.isatty(),
+                         camera_info=args.camera_info, stamps=args.stamps)
     offsets = sorted(abs(o) for _, _, o in result.frames)
     height, width = result.image_size
     lens = "no distortion" if result.distortion is None else f"the {result.distortion.model} distortion (D)"
@@ -734,7 +849,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     median = offsets[len(offsets) // 2]
     print(f"  {FRAMES_CSV}: image − scan time |offset| median {1000 * median:.1f} ms, max "
           f"{1000 * offsets[-1]:.1f} ms (at most {1000 * args.max_offset:g} ms)")
-    if median > args.max_offset / 2:
+    if median * 1e9 > CLOCKS_APART_NS:
+        result.notes.append(f"images and scans are paired {median:.1f} s apart (median): are the two clocks the "
+                            "same? --stamps record pairs by the bag's record times")
+    elif median > args.max_offset / 2:
         # a LiDAR stamped at its sweep's start and a camera triggered mid-sweep sit near ±max-offset: some scans
         # then take the sweep before's image
         result.notes.append(f"the median offset is over half of --max-offset: is the LiDAR stamped at the start of "
