@@ -695,3 +695,15 @@ def test_a_demo_stopped_by_ctrl_c_during_training_says_how_to_resume_regression(
         regnet(["demo"])
     assert exit_.value.code == 1
     assert "--resume" not in capsys.readouterr().err
+
+
+def test_experts_run_in_another_folder_say_where_the_default_preset_was_looked_for_regression(tmp_path, monkeypatch,
+                                                                                               capsys):
+    """From outside the checkout the default --preset failed as "config not found: conf/cpu_small.yaml"."""
+    from regnet_pl.experts import main as experts_main
+
+    monkeypatch.chdir(tmp_path)
+    assert experts_main(["--data-config", str(REPO / "conf" / "synthetic.yaml"), "--max-steps", "1"]) == 2
+    assert capsys.readouterr().err == (
+        f"regnet experts: error: conf/cpu_small.yaml: config not found in {tmp_path} (conf/ is regnet-pl's own: run "
+        "the command in its checkout, or give the file's path)\n")

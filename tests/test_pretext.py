@@ -94,7 +94,7 @@ def test_a_weights_file_with_an_unknown_input_convention_is_refused(tmp_path):
 
 
 def test_bad_arguments_name_what_is_wrong(tmp_path, tiny_synthetic_root):
-    with pytest.raises(FileNotFoundError, match="config not found: .*missing.yaml"):
+    with pytest.raises(FileNotFoundError, match="missing.yaml: config not found"):
         main(["--config", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "x.pt")])
     with pytest.raises(ValueError, match="--steps must be >= 1, got 0"):
         main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(tmp_path / "x.pt"),

@@ -30,7 +30,7 @@ import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_only
 
-from regnet_pl.data.files import atomic_write_text, load_yaml
+from regnet_pl.data.files import atomic_write_text, load_yaml, not_found
 from regnet_pl.exits import say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact
@@ -109,7 +109,7 @@ def expert_configs(expert_dir: Path = EXPERT_DIR) -> dict[str, Path]:
     """Expert name (file stem, e.g. ``e1_20deg_1.5m``) → its config, in stage order (by name)."""
     files = sorted(Path(expert_dir).glob("e*.yaml"))
     if not files:
-        raise FileNotFoundError(f"{expert_dir}: no expert configs (e*.yaml) found")
+        raise FileNotFoundError(not_found(expert_dir, "expert configs (e*.yaml)"))
     return {f.stem: f for f in files}
 
 
@@ -378,7 +378,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
 
     for c in configs:
         if not Path(c).is_file():
-            raise FileNotFoundError(f"config not found: {c}")
+            raise FileNotFoundError(not_found(c))
     for arg in [*overrides, *(a for extra in (per_expert_overrides or {}).values() for a in extra)]:
         option = arg.split("=", 1)[0]
         if option in OWN_OPTIONS:

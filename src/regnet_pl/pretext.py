@@ -36,7 +36,14 @@ from torch.nn import functional as F
 from torch.utils.data import DataLoader
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes, check_not_input, check_output_path, did_you_mean, load_yaml
+from regnet_pl.data.files import (
+    atomic_write_bytes,
+    check_not_input,
+    check_output_path,
+    did_you_mean,
+    load_yaml,
+    not_found,
+)
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import ProgressBar, quiet_lightning
@@ -147,7 +154,7 @@ def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
     merged: dict[str, Any] = {}
     for path in paths:
         if not path.is_file():
-            raise FileNotFoundError(f"config not found: {path}")
+            raise FileNotFoundError(not_found(path))
         content = load_yaml(path) or {}
         if not isinstance(content, Mapping):
             raise ValueError(f"{path}: expected a mapping of sections (model:, data:, …)")

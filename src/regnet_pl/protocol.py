@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.datamodule import CalibrationDataModule, resolve_drives
-from regnet_pl.data.files import did_you_mean, load_yaml
+from regnet_pl.data.files import did_you_mean, load_yaml, not_found
 from regnet_pl.data.frame import DataError, FrameSource
 from regnet_pl.data.rig import open_source
 from regnet_pl.data.splits import load_split_folders
@@ -58,7 +58,7 @@ def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
     if len(data) == 1 and data[0].endswith((".yaml", ".yml")):
         path = Path(data[0])
         if not path.is_file():
-            raise DataError(f"{path}: data config not found")
+            raise DataError(not_found(path, "data config"))
         config = load_yaml(path) or {}
         section = config.get("data") if isinstance(config, dict) else None
         if not isinstance(section, dict):

@@ -412,6 +412,17 @@ def check_not_input(path: Path | str, option: str, *, files: Sequence[Path | str
             raise ValueError(f"{option} {path}: lies in the input folder {d}; write results outside the recording")
 
 
+def not_found(path: Path | str, what: str = "config") -> str:
+    """``<path>: <what> not found``, and for a path relative to the working folder where regnet-pl's own ``conf/``
+    would be: that it is looked for there (a default such as conf/cpu_small.yaml, run from another folder)."""
+    path = Path(path)
+    where = ""
+    if not path.is_absolute() and path.parts[:1] == ("conf",):
+        where = (f" in {Path.cwd()} (conf/ is regnet-pl's own: run the command in its checkout, or give the "
+                 "file's path)")
+    return f"{path}: {what} not found{where}"
+
+
 def did_you_mean(name: object, known: Sequence[str], prefix: str = "") -> str:
     """`` (did you mean <prefix><closest>?)`` for a misspelt key or option close to one of ``known``, else ``""``."""
     near = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
