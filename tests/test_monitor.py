@@ -269,6 +269,27 @@ def test_a_step_that_is_undone_comes_back_within_tolerance(drive, monkeypatch):
     ]
 
 
+def test_an_estimate_hovering_at_the_tolerance_is_one_flag_regression(drive, monkeypatch):
+    """A knock of about the tolerance's size, its estimate 0.52°, 0.48°, 0.52°, … was one flag per crossing; with the
+    hysteresis it clears only within 80 % of the tolerances (here at frame 7, back to 0°)."""
+    up, down = transform_from_params([0.04, 0, 0, 0, 0, 0]), transform_from_params([-0.04, 0, 0, 0, 0, 0])
+    source = StepDecalibration(open_source(drive, crop=CROP), 2, transform_from_params([0.52, 0, 0, 0, 0, 0]))
+    for k, step in ((3, down), (4, up), (5, down), (6, up), (7, transform_from_params([-0.52, 0, 0, 0, 0, 0]))):
+        source = StepDecalibration(source, k, step)
+    cascade, recording = oracle_setup(monkeypatch, source)
+    _, steps, events = monitor(cascade, recording, source.T_cam_velo, range(8), window=1, warmup=1, quiet=True,
+                               check_frames=0)
+    assert [round(s.angle_deg, 2) for s in steps] == [0, 0, 0.52, 0.48, 0.52, 0.48, 0.52, 0]
+    assert [s.exceeded for s in steps] == [False, False, True, True, True, True, True, False]
+    assert [e.split(" (")[0] for e in events] == ["DECALIBRATION frame 2", "back within tolerance at frame 7"]
+    assert events[-1].endswith("(within 80% of it)")
+    # without it, every crossing
+    cascade, recording = oracle_setup(monkeypatch, source)
+    _, steps, _ = monitor(cascade, recording, source.T_cam_velo, range(8), window=1, warmup=1, quiet=True,
+                          check_frames=0, clear_fraction=1.0)
+    assert [s.exceeded for s in steps] == [False, False, True, False, True, False, True, False]
+
+
 @pytest.mark.parametrize(
     "check_frames, checked",
     [(3, ["2-4", "4-6"]),  # the first check is complete on the frame the second flag lands on

@@ -12,9 +12,10 @@ above ``tolerance_m`` is a decalibration. The command then logs (on stderr)::
 
     DECALIBRATION frame 57 (drive/0000000057): 1.300° / 0.1200 m exceeds tolerance 0.5° / 0.05 m
 
-and, should the estimate come back, ``back within tolerance at frame N``. Exit status: 0 = within tolerance
-throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data folder.
-A frame with fewer than ``min_points`` LiDAR points in the image under H_init (as in ``regnet calibrate``),
+and, should the estimate come back within ``clear_fraction`` (default 0.8) of both tolerances, ``back within
+tolerance at frame N``: the margin keeps an estimate that hovers at the tolerance one flag. Exit status: 0 =
+within tolerance throughout, 3 = a decalibration was flagged, 2 = bad input. Frame numbers are indices in the data
+folder. A frame with fewer than ``min_points`` LiDAR points in the image under H_init (as in ``regnet calibrate``),
 or whose estimate is not finite (a network with NaN weights), is left out of the filter and of the warm-up,
 said so on its line and in the CSV, and counted in a warning at the end; when every frame is left out, nothing
 was monitored and the command fails (exit 2): a frame without points would otherwise be read as a drift. So is
@@ -99,6 +100,8 @@ __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "OnlineMonitor", "StepDecal
 EXIT_OK = 0
 EXIT_FLAGGED = 3
 CHECK_FRAMES = 5
+# a flag clears once the filtered estimate is back within this fraction of both tolerances
+CLEAR_FRACTION = 0.8
 # a recording none of whose first max(warmup, this) frames can be read is refused, not monitored frame by frame
 BAD_FRAMES_FIRST = 10
 _VERDICT_NOTE = {
@@ -191,7 +194,8 @@ class OnlineMonitor:
     def __init__(self, cascade: Cascade, T_init: np.ndarray, *, K: np.ndarray | None = None,
                  image_size: tuple[int, int] | None = None, distortion: Distortion | None = None,
                  window: int = 20, tolerance_deg: float = 0.5, tolerance_m: float = 0.05, method: str = "mean",
-                 warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW) -> None:
+                 warmup: int | None = None, min_points: int = MIN_POINTS_IN_VIEW,
+                 clear_fraction: float = CLEAR_FRACTION) -> None:
         # named as arguments and as options: the same checks serve the API and regnet monitor
         if method not in METHODS:
             raise ValueError(f"method (--filter) must be one of {METHODS}, got {method!r}")
@@ -199,6 +203,8 @@ class OnlineMonitor:
             raise ValueError(f"tolerances must be >= 0, got {tolerance_deg}° / {tolerance_m} m")
         if min_points < 0:
             raise ValueError(f"min_points (--min-points) must be >= 0, got {min_points}")
+        if not 0 < clear_fraction <= 1:
+            raise ValueError(f"clear_fraction (--clear-fraction) must be in (0, 1], got {clear_fraction}")
         if not (isinstance(window, int | np.integer) and window >= 1):
             raise ValueError(f"window (--window) must be >= 1 frame, got {window!r}")
         warmup = window if warmup is None else warmup
@@ -220,7 +226,8 @@ class OnlineMonitor:
         self._undistort: Undistorter | None = None  # made for the image size, with the first frame
         self.T_init = check_rigid(T_init, "initial calibration")
         self.tolerance_deg, self.tolerance_m = tolerance_deg, tolerance_m
-        self.warmup, self.min_points = warmup, min_points
+        self.warmup, self.min_points, self.clear_fraction = warmup, min_points, clear_fraction
+        self._flagged = False
         self._T0 = torch.from_numpy(self.T_init)
         self._filter = OnlineFilter(self._T0, window, method)
         self._min_depth = cascade.experts[0].preprocessing.min_depth
@@ -267,7 +274,11 @@ class OnlineMonitor:
         norm = float(phi[:3, 3].norm())
         # a NaN comparison is False: without the count a broken network would read "ok" forever
         warm = self._used >= self.warmup
-        exceeded = warm and (angle > self.tolerance_deg or norm > self.tolerance_m)
+        over = angle > self.tolerance_deg or norm > self.tolerance_m
+        # hysteresis: a flag clears only well inside both tolerances, so an estimate that hovers at the tolerance
+        # (a knock of about its size, seen through the frames' noise) is one flag, not one per crossing
+        inside = angle <= self.clear_fraction * self.tolerance_deg and norm <= self.clear_fraction * self.tolerance_m
+        exceeded = self._flagged = warm and (over or (self._flagged and not inside))
         step = MonitorStep(self.position, index, frame_id, T_frame, T_filtered.numpy(), T_true, params, angle, norm,
                            warm, exceeded, finite, in_view, used, problem)
         self.position += 1
@@ -333,6 +344,7 @@ def stream(
     warmup: int | None = None,
     batch_size: int = 1,
     min_points: int = MIN_POINTS_IN_VIEW,
+    clear_fraction: float = CLEAR_FRACTION,
     data_hint: Path | str | None = None,
     recent: deque[Frame] | None = None,
 ) -> Iterator[MonitorStep]:
@@ -344,7 +356,7 @@ def stream(
     if batch_size < 1:
         raise ValueError(f"batch_size (--batch-size) must be >= 1, got {batch_size}")
     online = OnlineMonitor(cascade, T_init, window=window, tolerance_deg=tolerance_deg, tolerance_m=tolerance_m,
-                           method=method, warmup=warmup, min_points=min_points)
+                           method=method, warmup=warmup, min_points=min_points, clear_fraction=clear_fraction)
     # a bad frame of a long recording is left out, as one without points is, and the monitoring goes on; when
     # none of the first frames can be read, the recording (or its settings) is what is wrong
     give_up = max(online.warmup, BAD_FRAMES_FIRST)
@@ -418,6 +430,7 @@ def monitor(
     warmup: int | None = None,
     batch_size: int = 1,
     min_points: int = MIN_POINTS_IN_VIEW,
+    clear_fraction: float = CLEAR_FRACTION,
     every: int = 1,
     quiet: bool = False,
     csv_path: Path | None = None,
@@ -464,6 +477,7 @@ def monitor(
             warmup=warmup,
             batch_size=batch_size,
             min_points=min_points,
+            clear_fraction=clear_fraction,
             data_hint=data_hint,
             recent=recent,
         ):
@@ -494,7 +508,7 @@ def monitor(
                 else:
                     line = (
                         f"back within tolerance at frame {step.index} ({step.frame_id}): "
-                        f"{step.angle_deg:.3f}° / {step.translation_m:.4f} m"
+                        f"{step.angle_deg:.3f}° / {step.translation_m:.4f} m (within {clear_fraction:.0%} of it)"
                     )
                 events.append(line)
                 sys.stdout.flush()
@@ -631,6 +645,14 @@ def _parser() -> argparse.ArgumentParser:
         "--tolerance-m", type=float, default=0.05, help="flag a translation above this, metres (default 0.05)"
     )
     p.add_argument("--warmup", type=int, help="frames before anything can be flagged (default: --window)")
+    p.add_argument(
+        "--clear-fraction",
+        type=float,
+        default=CLEAR_FRACTION,
+        metavar="F",
+        help=f"a flag clears once the estimate is within F times both tolerances (default {CLEAR_FRACTION:g}; 1 = "
+        "no hysteresis: an estimate at the tolerance flags on every crossing)",
+    )
     p.add_argument("--every", type=int, default=1, help="print the estimate every K frames (default 1)")
     p.add_argument(
         "--inject-step",
@@ -711,6 +733,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             warmup=args.warmup,
             batch_size=args.batch_size,
             min_points=args.min_points,
+            clear_fraction=args.clear_fraction,
             every=args.every,
             quiet=args.quiet,
             csv_path=args.csv,
