@@ -203,6 +203,9 @@ def test_a_resume_its_checkpoint_contradicts_is_one_line_before_any_run(smoke_ex
 @pytest.mark.parametrize("where, option, message", [
     ("argv", ["--model.lrr", "1e-3"], "unrecognized arguments: --model.lrr 1e-3 (did you mean --model.lr?)"),
     ("argv", ["--trainer.max_stpes", "3"], "(did you mean --trainer.max_steps?)"),
+    # regression: argparse took a prefix for the option it starts (a config file's key of that spelling is refused)
+    ("argv", ["--trainer.max_step", "3"], "unrecognized arguments: --trainer.max_step 3 (did you mean "
+                                          "--trainer.max_steps?)"),
     ("argv", ["--zzz", "1"], "unrecognized arguments: --zzz 1\n"),
     ("yaml", "model:\n  lrr: 0.1\n", "Subcommand 'fit' does not accept option 'model.lrr' (did you mean model.lr?)"),
     ("argv", ["--model.f", "abc"], 'Parser key "model.f":\n  Expected a <class \'float\'>. Got value: abc\n'),
@@ -751,3 +754,55 @@ def test_lightning_fit_names_itself_in_its_errors_regression(tiny_synthetic_root
         main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_stpes", "3")])
     err = capsys.readouterr().err
     assert "lightning fit: error: " in err and err.endswith("(lightning fit --help lists the options)\n")
+
+
+def test_predict_never_writes_into_its_test_drives_regression(smoke_expert_ckpt, tiny_synthetic_root, tmp_path,
+                                                              monkeypatch, capsys):
+    """`--trainer.callbacks.path=<drive>/../calib_velo_to_cam.txt` wrote the CSV over the drive's calibration."""
+    monkeypatch.chdir(tmp_path)
+    data = tmp_path / "data"
+    shutil.copytree(tiny_synthetic_root, data)
+    calib = next(data.glob("*/calib_velo_to_cam.txt"))
+    before = calib.read_bytes()
+    argv = ["predict", *smoke_args(data, tmp_path, "--ckpt_path", str(smoke_expert_ckpt),
+                                   "--trainer.callbacks+=regnet_pl.training.WritePredictions",
+                                   f"--trainer.callbacks.path={calib}")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1] == (f"regnet predict: error: predictions {calib}: is the input file {calib}; choose "
+                                    "another path")
+    assert calib.read_bytes() == before
+
+
+def test_resuming_from_best_writes_over_last_ckpt_and_a_dev_run_leaves_the_checkpoints_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch):
+    """Resumed from best.ckpt, Lightning wrote last-v1.ckpt and `--ckpt_path last` went back to the older step; and
+    `--trainer.fast_dev_run true` moved the fit's checkpoints aside and wrote a one-step last.ckpt."""
+    monkeypatch.chdir(tmp_path)
+    load = lambda name: torch.load(tmp_path / "ckpt" / name, map_location="cpu", weights_only=False)  # noqa: E731
+    args = ("--checkpoint.monitor=step", "--checkpoint.mode=max", "--trainer.logger=false")  # best.ckpt: the last step
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args)]) == 0
+    assert load("best.ckpt")["global_step"] == load("last.ckpt")["global_step"] == 4
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args, "--ckpt_path", "best",
+                                    "--trainer.max_steps", "6")]) == 0
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["best.ckpt", "last.ckpt"]
+    assert load("last.ckpt")["global_step"] == 6
+    before = {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()}
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args, "--trainer.fast_dev_run", "true")]) == 0
+    assert {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("ckpt")) == ["ckpt"]
+
+
+def test_a_model_option_the_checkpoint_replaces_is_said_regression(smoke_expert_ckpt, tiny_synthetic_root, tmp_path,
+                                                                   monkeypatch):
+    """`test --model.max_rotation_deg 5` scored the trained 20° expert as before, without a word."""
+    monkeypatch.chdir(tmp_path)
+    for extra, said in [((), []),
+                        (("--model.max_rotation_deg", "5", "--model.lr", "0.5"),
+                         [f"--ckpt_path {smoke_expert_ckpt}: test runs the trained network with its own settings, "
+                          "not model.max_rotation_deg=5.0 (the checkpoint's 20.0)"])]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert main(["test", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(smoke_expert_ckpt),
+                                             *extra)]) == 0
+        assert [str(w.message) for w in caught if "its own settings" in str(w.message)] == said

@@ -34,6 +34,7 @@ from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import atomic_write_text, check_output_path, did_you_mean, load_yaml
+from regnet_pl.data.rig import check_not_source
 from regnet_pl.exits import program
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
@@ -137,6 +138,11 @@ class ModelCheckpoint(_LightningModelCheckpoint):
             # the checkpoint resumed from holds this step; resumed at an epoch's end, Lightning's epoch-end hook
             # saved it again at once and warned that val/loss was missing ("did you call log?")
             self._last_global_step_saved = trainer.global_step
+            if self.save_last:
+                # the fit's own last.ckpt, written over: resumed from best.ckpt (saved before last.ckpt was
+                # named), Lightning wrote last-v1.ckpt and `--ckpt_path last` went back to the older step
+                self.last_model_path = self.format_checkpoint_name(self._monitor_candidates(trainer),
+                                                                   self.CHECKPOINT_NAME_LAST)
 
     def _refresh_last(self, trainer: Trainer) -> None:
         if (self.save_last and trainer.state.fn == "fit" and not trainer.sanity_checking
@@ -154,6 +160,8 @@ class ModelCheckpoint(_LightningModelCheckpoint):
             self._refresh_last(trainer)
 
     def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.fast_dev_run:  # "checkpointing is suppressed", says Lightning, whose on_train_end wrote last.ckpt
+            return
         super().on_train_end(trainer, pl_module)
         self._refresh_last(trainer)
 
@@ -340,7 +348,12 @@ def _closest_option(parser: LightningArgumentParser, message: str) -> str:
 
 class ArgumentParser(LightningArgumentParser):
     """LightningCLI's parser whose errors end like those of every other regnet tool: one line (with the closest
-    option for a misspelt one) and exit code 2, not after a 111-line usage block."""
+    option for a misspelt one) and exit code 2, not after a 111-line usage block. Options are not abbreviated."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        # argparse took --trainer.max_step for --trainer.max_steps and --model.max_rot for --model.max_rotation_deg,
+        # where a config file's key of the same spelling is refused
+        super().__init__(*args, **{**kwargs, "allow_abbrev": False})
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:
         parser = getattr(ex, "subcommand_parser", None) or self
@@ -426,7 +439,7 @@ class RegNetCLI(LightningCLI):
         # Lightning resumes from hpc_ckpt_*.ckpt itself when given "hpc", and a requeued Slurm job with none
         hpc = ref in ("hpc", "registry") or str(ref).startswith("registry:") or (
             ref is None and SLURMEnvironment.detect() and self.trainer._checkpoint_connector._hpc_resume_path)
-        if resumed is None and not hpc:
+        if resumed is None and not hpc and not self.trainer.fast_dev_run:  # a dev run writes no checkpoint
             self._clear_checkpoint_folder()
         for logger in mlflow_loggers:
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
@@ -477,10 +490,16 @@ class RegNetCLI(LightningCLI):
         self._before_evaluation("test")
 
     def before_predict(self) -> None:
-        for cb in self.trainer.callbacks:  # before the predictions, not after them
-            if isinstance(cb, WritePredictions):
-                check_output_path(cb.path, "predictions", folder=False)
+        writers = [cb for cb in self.trainer.callbacks if isinstance(cb, WritePredictions)]
+        for cb in writers:  # before the predictions, not after them
+            check_output_path(cb.path, "predictions", folder=False)
         self._before_evaluation("predict")
+        if self.datamodule is not None:
+            # a path into the test drives (their calibration file) was written over with the CSV
+            inputs = [Path(self.config["predict"]["ckpt_path"]),
+                      *(Path(f) for f in [self.datamodule.perturbation_files["test"]] if f)]
+            for cb in writers:
+                check_not_source(cb.path, "predictions", self.datamodule.sources("test"), inputs)
 
     def _before_evaluation(self, subcommand: str) -> None:
         """validate / test / predict: the checkpoint fits the data, the data opens, the MLflow run says what ran."""
@@ -595,6 +614,15 @@ class RegNetCLI(LightningCLI):
                                f"to {subcommand}")
         self._checkpoint = regnet_checkpoint(path)  # its entries, for _before_evaluation
         config["ckpt_path"] = str(path)
+        given, saved = config.get("model") or {}, self._checkpoint["hyper_parameters"]
+        kept = (*RESUMABLE, "rgb_weights", "input_size")  # training's own, where it started, checked later
+        replaced = [f"model.{k}={given[k]!r} (the checkpoint's {saved[k]!r})" for k in saved
+                    if k in given and k not in kept and _differs(saved[k], given[k])]
+        if replaced:
+            # taken on purpose (the network is what was trained), but a --model.max_rotation_deg given to test an
+            # expert on another range changed nothing and said nothing
+            warnings.warn(f"--ckpt_path {path}: {subcommand} runs the trained network with its own settings, not "
+                          f"{', '.join(replaced)}", stacklevel=2)
         super()._parse_ckpt_path()
         # the checkpoint holds the trained RGB stream: the file it once started from (maybe gone) is not read
         model = self.config[subcommand].get("model")  # a new namespace: super() parsed the checkpoint's into it
