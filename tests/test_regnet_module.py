@@ -440,3 +440,26 @@ def test_a_file_that_is_not_a_checkpoint_is_one_short_line_regression(tmp_path):
         RegNet.load_expert(notes)
     assert str(err.value) == (f"{notes}: cannot read as a checkpoint (UnpicklingError: Weights only load failed: "
                               "Unsupported operand 35)")
+
+
+@pytest.mark.parametrize("model_kwargs, data_kwargs, message", [
+    ({}, {"max_rotation_deg": 2.0, "max_translation_m": 0.2},
+     r"disagree on max_rotation_deg: model 20.0, data 2.0; max_translation_m: model 1.5, data 0.2"),
+    ({"representation": "euler"}, {}, r"disagree on representation: model 'euler', data 'dual_quaternion'"),
+    ({"f": 10.0}, {}, r"disagree on f: model 10.0, data 100.0"),
+])
+def test_a_model_and_datamodule_of_other_settings_are_refused_regression(tiny_synthetic_root, tmp_path, model_kwargs,
+                                                                        data_kwargs, message):
+    """Given to a Trainer in Python (the CLI links them), a 2°/0.2 m DataModule trained a 20°/1.5 m network: the
+    targets were read 7.5× too large and every metric was wrong without a word; another representation was a size
+    mismatch deep in the loss."""
+    from regnet_pl.data.datamodule import CalibrationDataModule
+
+    drives = ["2011_09_26/2011_09_26_drive_0001_sync"]
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=drives, val=drives, test=drives, scale=0.2,
+                               crop=(370, 1224), batch_size=2, **data_kwargs)
+    model = RegNet(input_size=dm.input_size, width=0.125, **model_kwargs)
+    with pytest.raises(ValueError, match=r"RegNet and CalibrationDataModule " + message):
+        _trainer(tmp_path, fast_dev_run=True).fit(model, datamodule=dm)
+    with pytest.raises(ValueError, match=message):
+        _trainer(tmp_path).test(model, datamodule=dm)

@@ -360,6 +360,26 @@ class RegNet(L.LightningModule):
                 if isinstance(m, nn.modules.batchnorm._BatchNorm):
                     m.eval()
 
+    def setup(self, stage: str) -> None:
+        """Refuse a DataModule whose targets this network would read wrongly: LightningCLI links the two, a Trainer
+        given both in Python did not (a 2°/0.2 m DataModule trained a 20°/1.5 m network, translations read 7.5× too
+        large, and every metric was wrong without a word)."""
+        datamodule = getattr(self.trainer, "datamodule", None)
+        theirs = getattr(datamodule, "hparams", None)
+        if theirs is None:
+            return
+        keys = ["representation", "max_rotation_deg", "max_translation_m"]
+        if self.hparams.representation != "euler_range":  # which never uses f
+            keys.append("f")
+        differ = [f"{k}: model {self.hparams[k]!r}, data {theirs[k]!r}" for k in keys
+                  if k in theirs and theirs[k] != self.hparams[k]]
+        size = getattr(datamodule, "input_size", None)
+        if size is not None and tuple(size) != tuple(self.hparams.input_size):
+            differ.append(f"input_size: model {tuple(self.hparams.input_size)}, data {tuple(size)}")
+        if differ:
+            raise ValueError(f"RegNet and {type(datamodule).__name__} disagree on {'; '.join(differ)}: give both the "
+                             "same (the regnet CLI links them)")
+
     def on_fit_start(self) -> None:
         """Adopt the DataModule's training statistics (``normalization``) when it provides them."""
         datamodule = getattr(self.trainer, "datamodule", None)
