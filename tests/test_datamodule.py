@@ -546,3 +546,10 @@ def test_a_folder_listed_twice_is_read_once_regression(tmp_path):
     with pytest.warns(UserWarning, match=r"test: .*a_sync listed more than once; each folder is read once"):
         drives = resolve_drives(tmp_path, ["a_sync", "*_sync", "./a_sync"], key="test")
     assert drives == [tmp_path / "a_sync", tmp_path / "b_sync"]
+
+
+def test_one_folder_given_as_a_str_is_that_folder_not_its_characters_regression(kitti_sample_root):
+    """`CalibrationDataModule(train="2011_09_26/…_sync")` (Python, not the CLI's list) was read one character at a
+    time: "15 of the 16 data.train folders are missing: 2, 0, 1, _, …"."""
+    dm = make_dm(kitti_sample_root, train=DRIVE, val=DRIVE, test=DRIVE)
+    assert [len(dm.sources(split)) for split in ("train", "val", "test")] == [1, 1, 1]

@@ -388,9 +388,9 @@ class CalibrationDataModule(L.LightningDataModule):
     def __init__(
         self,
         root: str = "data/synthetic",
-        train: list[str] | None = None,
-        val: list[str] | None = None,
-        test: list[str] | None = None,
+        train: list[str] | str | None = None,
+        val: list[str] | str | None = None,
+        test: list[str] | str | None = None,
         split: str | None = None,
         crop: tuple[int, int] | None = None,
         scale: float = 1.0,
@@ -437,7 +437,9 @@ class CalibrationDataModule(L.LightningDataModule):
         _check_placeholders("data.test_perturbations", test_perturbations)
         self.save_hyperparameters()
         self.root = root
-        self.entries = {"train": train or [], "val": val or [], "test": test or []}
+        # one folder given as a str was read as its characters ("15 of the 16 data.train folders are missing: 2, 0")
+        self.entries = {k: [os.fspath(v)] if isinstance(v, str | os.PathLike) else list(v or [])
+                        for k, v in (("train", train), ("val", val), ("test", test))}
         if split is not None:
             for name, folders in load_split_folders(split).items():
                 self.entries[name] = self.entries[name] or folders
