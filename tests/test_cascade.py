@@ -15,6 +15,7 @@ import torch
 import regnet_pl.cascade as cascade_module
 from regnet_pl.cascade import Cascade, CascadeError, Expert, Preprocessing
 from regnet_pl.data.datamodule import CalibrationDataModule, network_size, scale_intrinsics
+from regnet_pl.data.frame import Frame
 from regnet_pl.geometry import params_to_se3, pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.projection import densify, project_inverse_depth
@@ -533,8 +534,17 @@ def test_inputs_a_library_user_gets_wrong_are_refused_by_name_regression(monkeyp
         with pytest.raises(ValueError, match=message):
             cascade.run([image], [points], K, bad)
     far = T_GT @ params_to_se3(torch.tensor([0, 0, 0, -100.0, 0, 0], dtype=torch.float64))  # all points behind
-    with pytest.warns(UserWarning, match=r"frame\(s\) \[0\] have fewer than 500 LiDAR points in the image"):
-        cascade.run([image], [points], K, far)
+    with pytest.warns(UserWarning, match=r"Cascade.run: frame\(s\) \[0\] have fewer than 500 LiDAR points in the "):
+        assert cascade.run([image], [points], K, far).points_in_view == [0]
+    # regression: run_frames (frames of a data source) said nothing of a T_init that puts no point in the image
+    frame = Frame(image, points, K, T_GT.numpy(), "f/0")
+    with pytest.warns(UserWarning, match=r"Cascade.run_frames: frame\(s\) \[0\] have fewer than 500 LiDAR points"):
+        assert cascade.run_frames([frame], far).points_in_view == [0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cascade.run_frames([frame], far, warn=False).points_in_view == [0]
+        assert cascade.run_frames([frame], warn=False).points_in_view == \
+            cascade.run([image], [points], K, T_GT, warn=False).points_in_view != [0]
     with pytest.raises(ValueError, match="run_frames: no frames"):
         cascade.run_frames([])
     with pytest.raises(CascadeError, match="stage 1 is a RegNet, not an Expert; wrap a model with Expert.from_model"):

@@ -96,7 +96,7 @@ from regnet_pl.geometry import (
     se3_inverse,
     se3_to_params,
 )
-from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
+from regnet_pl.projection import MIN_POINTS_IN_VIEW
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
 
@@ -453,7 +453,6 @@ def estimate(
         raise DataError(f"{source.name}: no frames selected")
     T_init = check_rigid(T_init, "initial calibration")
     T0 = torch.from_numpy(T_init)
-    min_depth = cascade.experts[0].preprocessing.min_depth
     picks = (
         set(np.linspace(0, len(indices) - 1, overlays).round().astype(int).tolist())
         if overlays > 0
@@ -468,10 +467,10 @@ def estimate(
         for start in range(0, len(indices), batch_size):
             chunk = range(start, min(start + batch_size, len(indices)))
             frames = load_frames(source, [indices[j] for j in chunk], data_hint)
-            result = cascade.run_frames(frames, T0)
+            result = cascade.run_frames(frames, T0, warn=False)  # too few points: the frame is rejected, and said
             T_stages[chunk.start : chunk.stop] = result.T.transpose(0, 1).numpy()
+            in_view[chunk.start : chunk.stop] = result.points_in_view
             for j, frame in zip(chunk, frames, strict=True):
-                in_view[j] = points_in_view(frame.points, frame.K, T_init, frame.image_size, min_depth)
                 frame_ids.append(frame.frame_id)
                 if j in picks:
                     kept[j] = frame

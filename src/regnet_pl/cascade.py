@@ -250,6 +250,9 @@ class CascadeResult:
     phi: S×B×4×4, each stage's own prediction φ̂ (``T[k] = T[k-1] · φ̂_k⁻¹``).
     seconds: S wall-clock seconds of each stage for the whole batch (projection, densify, forward, update).
     stage_names: S expert names.
+    points_in_view: B counts of LiDAR points in the image under H_init (``min_depth`` of the first expert or
+    farther), from :meth:`Cascade.run` / :meth:`Cascade.run_frames`; under :data:`MIN_POINTS_IN_VIEW` an estimate
+    means nothing.
     """
 
     T: Tensor
@@ -257,6 +260,7 @@ class CascadeResult:
     seconds: list[float]
     stage_names: list[str]
     prepare_seconds: float = 0.0
+    points_in_view: list[int] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -540,38 +544,53 @@ class Cascade:
                              [e.name for e in self.experts])
 
     def run(self, images: Sequence[np.ndarray] | np.ndarray, points: Sequence[np.ndarray | Tensor],
-            K: Tensor | np.ndarray, T_init: Tensor | np.ndarray) -> CascadeResult:
-        """The cascade on a batch of frames (inputs as for :meth:`prepare`) from T_init (4×4 or B×4×4)."""
+            K: Tensor | np.ndarray, T_init: Tensor | np.ndarray, warn: bool = True) -> CascadeResult:
+        """The cascade on a batch of frames (inputs as for :meth:`prepare`) from T_init (4×4 or B×4×4); ``warn``:
+        warn of frames with too few points in view (``points_in_view`` of the result counts them either way)."""
         t0 = time.perf_counter()
         batch = self.prepare(images, points, K)
         prepare_seconds = time.perf_counter() - t0
         T = _rigid_batch(T_init, len(batch))
-        min_depth = self.experts[0].preprocessing.min_depth
-        blind = [i for i, (p, k, t) in enumerate(zip(points, _as_batch(K, len(batch), "K", (3, 3)), T, strict=True))
-                 if points_in_view(torch.as_tensor(p)[:, :3], k, t, batch.image_size, min_depth) < MIN_POINTS_IN_VIEW]
-        if blind:
-            # the network still answers, from an empty depth image: a T in mm, an inverse or an identity T
-            warnings.warn(f"Cascade.run: frame(s) {blind[:5]} have fewer than {MIN_POINTS_IN_VIEW} LiDAR points in "
-                          "the image under T_init (is it LiDAR → camera, in metres?); their estimates mean nothing",
-                          stacklevel=2)
+        counts = self._in_view(points, _as_batch(K, len(batch), "K", (3, 3)), T, [batch.image_size] * len(batch),
+                               "Cascade.run", warn)
         result = self.run_prepared(batch, T)
-        result.prepare_seconds = prepare_seconds
+        result.prepare_seconds, result.points_in_view = prepare_seconds, counts
         return result
+
+    def _in_view(self, points: Sequence[np.ndarray | Tensor], K: Sequence, T: Tensor,
+                 sizes: Sequence[tuple[int, int]], caller: str, warn: bool) -> list[int]:
+        """Each frame's LiDAR points in the image under T; ``warn``: say which frames have too few."""
+        min_depth = self.experts[0].preprocessing.min_depth
+        counts = [points_in_view(torch.as_tensor(p)[:, :3], k, t, size, min_depth)
+                  for p, k, t, size in zip(points, K, T, sizes, strict=True)]
+        blind = [i for i, n in enumerate(counts) if n < MIN_POINTS_IN_VIEW]
+        if blind and warn:
+            # the network still answers, from an empty depth image: a T in mm, an inverse or an identity T
+            warnings.warn(f"{caller}: frame(s) {blind[:5]} have fewer than {MIN_POINTS_IN_VIEW} LiDAR points in "
+                          "the image under T_init (is it LiDAR → camera, in metres?); their estimates mean nothing",
+                          stacklevel=3)
+        return counts
 
     def prepare_frames(self, frames: Sequence[Frame]) -> PreparedBatch:
         """:meth:`prepare` for :class:`~regnet_pl.data.frame.Frame` objects (cropped to :attr:`crop`)."""
         return self.prepare([f.image for f in frames], [f.points for f in frames],
                             np.stack([f.K for f in frames]))
 
-    def run_frames(self, frames: Sequence[Frame], T_init: Tensor | np.ndarray | None = None) -> CascadeResult:
-        """The cascade on frames; T_init defaults to each frame's ``T_cam_velo`` (the rig's calibration)."""
+    def run_frames(self, frames: Sequence[Frame], T_init: Tensor | np.ndarray | None = None,
+                   warn: bool = True) -> CascadeResult:
+        """The cascade on frames; T_init defaults to each frame's ``T_cam_velo`` (the rig's calibration); ``warn``
+        as for :meth:`run`."""
         if not frames:
             raise ValueError("run_frames: no frames")
         if T_init is None:  # the sources' own, checked when they were opened
             T_init = torch.from_numpy(np.stack([f.T_cam_velo for f in frames]))
         else:
             T_init = _rigid_batch(T_init, len(frames))
-        return self.run_prepared(self.prepare_frames(frames), T_init)
+        counts = self._in_view([f.points for f in frames], [f.K for f in frames], T_init,
+                               [f.image_size for f in frames], "Cascade.run_frames", warn)
+        result = self.run_prepared(self.prepare_frames(frames), T_init)
+        result.points_in_view = counts
+        return result
 
 
 class resolve_checkpoint:

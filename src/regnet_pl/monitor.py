@@ -91,7 +91,7 @@ from regnet_pl.data.rig import T_CAM_VELO_HINT, attitude_problem, check_not_sour
 from regnet_pl.exits import terminated_as_exit
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
-from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
+from regnet_pl.projection import MIN_POINTS_IN_VIEW
 from regnet_pl.runtime import resolve_device, set_threads
 
 __all__ = ["EXIT_FLAGGED", "EXIT_OK", "MonitorStep", "OnlineMonitor", "StepDecalibration", "main", "monitor",
@@ -230,7 +230,6 @@ class OnlineMonitor:
         self._flagged = False
         self._T0 = torch.from_numpy(self.T_init)
         self._filter = OnlineFilter(self._T0, window, method)
-        self._min_depth = cascade.experts[0].preprocessing.min_depth
         self.position = 0  # frames seen
         self._used = 0  # of them, frames used by the filter (finite estimate, enough points in view)
 
@@ -243,8 +242,9 @@ class OnlineMonitor:
         if len(indices) != len(frames) or not all(isinstance(i, (int, np.integer)) for i in indices):
             raise ValueError(f"indices: expected {len(frames)} integers, one per frame, got {indices!r}")
         # everything that can fail comes before the filter and the counters change
-        T_frame = self.cascade.run_frames(frames, self._T0).final
-        in_view = [points_in_view(f.points, f.K, self.T_init, f.image_size, self._min_depth) for f in frames]
+        # no warning: a frame with too few points in view is said so on its line and left out
+        result = self.cascade.run_frames(frames, self._T0, warn=False)
+        T_frame, in_view = result.final, result.points_in_view
         finite = torch.isfinite(T_frame).all(dim=-1).all(dim=-1).tolist()
         used = [ok and n >= self.min_points for ok, n in zip(finite, in_view, strict=True)]
         # the filter leaves out a non-finite estimate: so is one from a frame with nothing to match
