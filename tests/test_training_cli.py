@@ -754,6 +754,8 @@ def test_lightning_fit_names_itself_in_its_errors_regression(tiny_synthetic_root
         main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_stpes", "3")])
     err = capsys.readouterr().err
     assert "lightning fit: error: " in err and err.endswith("(lightning fit --help lists the options)\n")
+    assert main(["--help"]) == 0
+    assert capsys.readouterr().out.startswith("usage: lightning <command> [options]    (lightning --version")
 
 
 def test_predict_never_writes_into_its_test_drives_regression(smoke_expert_ckpt, tiny_synthetic_root, tmp_path,

@@ -44,8 +44,9 @@ LIGHTNING_SUBCOMMANDS = {
 
 
 def _usage() -> str:
-    lines = ["usage: regnet <command> [options]    (regnet --version: versions for a bug report)", "",
-             "training (LightningCLI, see `regnet fit --help`):"]
+    prog = program()
+    lines = [f"usage: {prog} <command> [options]    ({prog} --version: versions for a bug report)", "",
+             f"training (LightningCLI, see `{prog} fit --help`):"]
     width = max(map(len, TOOLS))
     lines += [f"  {name:<{width}} {help_}" for name, help_ in LIGHTNING_SUBCOMMANDS.items()]
     lines += ["", "tools:"]
@@ -152,7 +153,7 @@ def _main(argv: list[str]) -> int:
     command = argv[0]
     label = f"{program()} {command}"
     if command not in TOOLS and command not in LIGHTNING_SUBCOMMANDS and not command.startswith("-"):
-        print(f"regnet: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
+        print(f"{program()}: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     try:
         if command in TOOLS:
