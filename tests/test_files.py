@@ -40,6 +40,27 @@ def test_an_atomic_write_replaces_the_file_and_leaves_no_temporary_behind(tmp_pa
     torch.testing.assert_close(read_perturbations(write_perturbations(tmp_path / "p.csv", phis)), phis)
 
 
+def test_an_output_that_is_a_symlink_or_a_device_is_written_through_or_refused_regression(tmp_path):
+    """The rename replaced a symlink by a file (its target kept the old results) and, as root, /dev/full by the
+    monitor's CSV."""
+    real = tmp_path / "results" / "real.json"
+    real.parent.mkdir()
+    real.write_text("{}")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    assert atomic_write_text(link, '{"new": 1}') == link
+    assert link.is_symlink() and real.read_text() == '{"new": 1}'
+    assert sorted(p.name for p in real.parent.iterdir()) == ["real.json"]
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match=r"--csv .*pipe: exists and is not a regular file \(a device or a pipe\?\)"):
+        check_output_path(fifo, "--csv", folder=False)
+    with pytest.raises(ValueError, match=r"pipe: is not a regular file"):
+        atomic_write_text(fifo, "x")
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    check_output_path(link, "--out", folder=False)  # a link to a file is a file
+
+
 def test_check_output_path_refuses_what_cannot_be_written(tmp_path):
     folder, file = tmp_path / "folder", tmp_path / "file"
     folder.mkdir()

@@ -186,6 +186,17 @@ def test_an_image_size_given_as_width_x_height_is_named(rig: Path) -> None:
         OwnRigFolder(rig)
 
 
+def test_a_focal_length_in_millimetres_is_refused_regression(rig: Path, drive: KittiRawDrive) -> None:
+    """fx = fy = 4 (mm) put the whole front half of the scan into a few pixels: regnet check said ok and calibrate
+    gave an estimate."""
+    K = drive.K.copy()
+    K[0, 0] = K[1, 1] = 4.0
+    rewrite_calib(rig, K=K.tolist())
+    with pytest.raises(DataError, match=r"my_rig: K's fx = 4 px gives the 1242-px image a field of view of 179.3°, "
+                                        r"more than a pinhole camera's 170°: is K in millimetres\?"):
+        OwnRigFolder(rig)
+
+
 def test_a_principal_point_far_from_the_centre_warns(rig: Path, drive: KittiRawDrive) -> None:
     """A K for another image size (or one with cx, cy swapped) puts every point off by much of the image; inside the
     image, nothing said so."""

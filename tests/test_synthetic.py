@@ -1136,8 +1136,8 @@ def test_an_image_size_beyond_the_machines_memory_is_refused_before_writing_regr
     made, and the folder then refused the corrected rig as another one."""
     text = (Path(__file__).resolve().parents[1] / "conf" / "rigs" / "example_720p.yaml").read_text()
     rig = tmp_path / "huge.yaml"
-    rig.write_text(text.replace("[1000.0, 0.0, 639.5]", "[1000.0, 0.0, 49999.5]")
-                   .replace("[0.0, 1000.0, 359.5]", "[0.0, 1000.0, 49999.5]")
+    rig.write_text(text.replace("[1000.0, 0.0, 639.5]", "[80000.0, 0.0, 49999.5]")
+                   .replace("[0.0, 1000.0, 359.5]", "[0.0, 80000.0, 49999.5]")
                    .replace("image_size: [720, 1280]", "image_size: [100000, 100000]"))
     out = tmp_path / "out"
     assert synth_main(["--out", str(out), "--drives", "1", "--frames", "1", "--rig", str(rig), "--quiet"]) == 2

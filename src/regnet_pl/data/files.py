@@ -364,17 +364,22 @@ _NEW_FILE_MODE = _new_file_mode()
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename: never half-written.
-    The file gets the permissions of a plainly created one (umask applied)."""
+    The file gets the permissions of a plainly created one (umask applied). A symlink is written through (its
+    target replaced, the link kept); a path that is not a regular file (a device, a pipe) is refused."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # the rename replaced a symlink by a file, and /dev/full (as root) by the results
+    target = Path(os.path.realpath(path))
+    if target.exists() and not target.is_file():
+        raise ValueError(f"{path}: is not a regular file (a device or a pipe?); results go to a file")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, _NEW_FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -387,6 +392,10 @@ def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
     path = Path(path)
     if path.exists() and path.is_dir() != folder:
         raise ValueError(f"{option} {path}: exists and is {'not ' if folder else ''}a folder")
+    if not folder and path.exists() and not path.is_file():
+        # written whole at the end, by a rename that would replace a device (/dev/full as root) by a file
+        raise ValueError(f"{option} {path}: exists and is not a regular file (a device or a pipe?); give a file "
+                         "path")
     parent = next(p for p in path.parents if p.exists())  # the filesystem root always exists
     if not parent.is_dir():
         raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
@@ -489,6 +498,8 @@ MAX_PRINCIPAL_POINT_OFFSET = 0.25
 # a camera image's smallest side: below it an image_size is a slip (a size in hundreds of pixels, a crop's offset),
 # and the network would see a few pixels blown up to its input size
 MIN_IMAGE_SIDE_PX = 32
+# beyond it no pinhole image (an undistorted fisheye's included) is of any use: its corners are stretched without end
+MAX_FIELD_OF_VIEW_DEG = 170.0
 
 
 def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
@@ -499,6 +510,13 @@ def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_so
     if min(height, width) < MIN_IMAGE_SIDE_PX:
         raise DataError(f"{where}: {size_source} states a {height}x{width} (height x width) image; a camera image is "
                         f"at least {MIN_IMAGE_SIDE_PX} px a side")
+    for axis, focal, side in (("fx", K[0, 0], width), ("fy", K[1, 1], height)):
+        view = float(np.degrees(2 * np.arctan2(side / 2, focal)))
+        if view > MAX_FIELD_OF_VIEW_DEG:
+            # a focal length in mm squeezes the whole scan into a few pixels, and every check of points in view passed
+            raise DataError(f"{where}: K's {axis} = {focal:g} px gives the {side}-px image a field of view of "
+                            f"{view:.1f}°, more than a pinhole camera's {MAX_FIELD_OF_VIEW_DEG:g}°: is K in "
+                            "millimetres? (in pixels: the focal length in mm × pixels per mm of the sensor)")
     if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
         raise DataError(f"{where}: K's principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the "
                         f"{height}x{width} (height x width) image that {size_source} states"
