@@ -299,7 +299,9 @@ def test_only_errors_about_the_users_input_become_one_line():
 
     assert _is_bad_input(ValueError("data.crop must be ..."))
     assert _is_bad_input(IsADirectoryError(21, "Is a directory", "results"))  # names the path
-    assert not _is_bad_input(OSError(28, "No space left on device"))  # keeps its traceback
+    # regression: a full disk was a traceback in calibrate, monitor and check --overlays (plots name no file)
+    assert _is_bad_input(OSError(28, "No space left on device"))
+    assert not _is_bad_input(ConnectionResetError(104, "Connection reset by peer"))  # keeps its traceback
     assert not _is_bad_input(KeyError("a bug"))
 
 
@@ -808,3 +810,27 @@ def test_a_model_option_the_checkpoint_replaces_is_said_regression(smoke_expert_
             assert main(["test", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(smoke_expert_ckpt),
                                              *extra)]) == 0
         assert [str(w.message) for w in caught if "its own settings" in str(w.message)] == said
+
+
+def test_a_full_disk_leaves_the_checkpoints_whole_and_says_where_regression(tiny_synthetic_root, tmp_path, monkeypatch,
+                                                                            capsys):
+    """Lightning staged checkpoints in the system's temp folder and moved them across file systems (a copy): a full
+    disk left a truncated best.ckpt, and would have cut a good last.ckpt on a resume."""
+    import errno
+
+    from regnet_pl.data import files
+
+    monkeypatch.chdir(tmp_path)
+    args = ("--trainer.logger=false",)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args)]) == 0
+    before = {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()}
+
+    def full(fd: int) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(files.os, "fsync", full)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args, "--ckpt_path", "last",
+                                    "--trainer.max_steps", "6")]) == 2
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert err.startswith("regnet fit: error: [Errno 28] No space left on device: ") and ".ckpt" in err, err
+    assert {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()} == before  # no temporary file either

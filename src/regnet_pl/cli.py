@@ -7,6 +7,7 @@ Bad input ends with one line naming the file or key and exit code 2 (``REGNET_DE
 
 from __future__ import annotations
 
+import errno
 import importlib
 import importlib.metadata
 import os
@@ -76,6 +77,9 @@ def _versions() -> str:
 _INPUT_CHECKERS = tuple(f"{os.sep}{name}{os.sep}" for name in ("regnet_pl", "lightning", "jsonargparse"))
 
 
+_DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+
+
 def _raised_in(err: BaseException) -> str:
     """The file of the code that raised ``err`` (a DataLoader worker's, for the error it re-raises)."""
     text = str(err)
@@ -89,9 +93,10 @@ def _raised_in(err: BaseException) -> str:
 
 
 def _is_bad_input(err: Exception) -> bool:
-    # an OSError about a path the user gave; a dropped connection or a full disk keeps its traceback
+    # an OSError about a path the user gave, or a full (read-only) disk, which a traceback would not mend; a dropped
+    # connection keeps its traceback
     if isinstance(err, FileNotFoundError | NotADirectoryError) or (
-            isinstance(err, OSError) and err.filename is not None):
+            isinstance(err, OSError) and (err.filename is not None or err.errno in _DISK_ERRNOS)):
         return True
     if isinstance(err, ValueError):
         return err.__traceback__ is None or any(place in _raised_in(err) for place in _INPUT_CHECKERS)

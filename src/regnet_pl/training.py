@@ -29,11 +29,12 @@ from lightning.pytorch.callbacks import BasePredictionWriter, Callback, RichProg
 from lightning.pytorch.callbacks import ModelCheckpoint as _LightningModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import atomic_write_text, check_output_path, did_you_mean, load_yaml
+from regnet_pl.data.files import atomic_write_bytes, atomic_write_text, check_output_path, did_you_mean, load_yaml
 from regnet_pl.data.rig import check_not_source
 from regnet_pl.exits import program
 from regnet_pl.geometry import pose_error, se3_to_params
@@ -164,6 +165,20 @@ class ModelCheckpoint(_LightningModelCheckpoint):
             return
         super().on_train_end(trainer, pl_module)
         self._refresh_last(trainer)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writer, whose local files are written beside their final name and renamed: fsspec's
+    transaction staged them in the system's temp folder and moved them across file systems, which copies, so a
+    full disk left a truncated best.ckpt (and would have cut a good last.ckpt)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        if storage_options is not None or "://" in str(path):  # object stores: Lightning's own
+            super().save_checkpoint(checkpoint, path, storage_options)
+            return
+        buffer = io.BytesIO()
+        torch.save(checkpoint, buffer)
+        atomic_write_bytes(Path(path), buffer.getbuffer())
 
 
 # the key of a checkpoint that holds the MLflow run of the fit that wrote it, and the run's tag of the step of its
@@ -430,6 +445,8 @@ class RegNetCLI(LightningCLI):
         if self._unloaded_rgb_weights is not None:  # where the stream started, as the checkpoint records it
             for hparams in (self.model.hparams, self.model._hparams_initial):
                 hparams["rgb_weights"] = self._unloaded_rgb_weights
+        if type(self.trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # not one a user configured
+            self.trainer.strategy.checkpoint_io = AtomicCheckpointIO()
         resumed = self._resumed_checkpoint()
         for cb in self.trainer.checkpoint_callbacks:
             if isinstance(cb, ModelCheckpoint):

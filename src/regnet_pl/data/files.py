@@ -362,7 +362,7 @@ def _new_file_mode() -> int:
 _NEW_FILE_MODE = _new_file_mode()
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> Path:
+def atomic_write_bytes(path: Path, data: bytes | memoryview) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename: never half-written.
     The file gets the permissions of a plainly created one (umask applied). A symlink is written through (its
     target replaced, the link kept); a path that is not a regular file (a device, a pipe) is refused."""
@@ -380,8 +380,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as err:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.filename is None:  # a full disk said "[Errno 28]" and nothing of where
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     return path
 
