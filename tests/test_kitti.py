@@ -187,8 +187,10 @@ def test_bad_velo_to_cam(kitti_sample_root: Path, tmp_path: Path) -> None:
         KittiRawDrive(tmp_path, DATE, DRIVE)
     edit_calib(folder.parent / "calib_velo_to_cam.txt", "R", "R: 1 0 0 0 1 0 0 0 -1")
     edit_calib(folder.parent / "calib_velo_to_cam.txt", "T", "T: 0 0 0")
+    # regression: a mirrored axis read "not a proper rotation (|R R^T - I| = 0.00e+00)", a rounding error's look
     with pytest.raises(
-        DataError, match=r"calib_velo_to_cam.txt: R, T: rotation part is not a proper rotation"
+        DataError, match=r"calib_velo_to_cam.txt: R, T: rotation part is a reflection \(det = -1.0000\): one axis is "
+                         r"mirrored"
     ):
         KittiRawDrive(tmp_path, DATE, DRIVE)
 
@@ -240,10 +242,19 @@ def test_nan_and_inf_points_dropped_with_warning(kitti_sample_root: Path, tmp_pa
     bad[[3, 50, 700], 0] = np.nan
     bad[9, 2] = np.inf
     bad[11, 3] = -np.inf
+    bad[12, 3] = np.nan
     replace_file(scan, bad.tobytes())
-    with pytest.warns(UserWarning, match=rf"{scan}: dropped 5 of {len(points)} points with NaN/inf"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         frame = KittiRawDrive(tmp_path, DATE, DRIVE)[0]
-    np.testing.assert_array_equal(frame.points, np.delete(points, [3, 9, 11, 50, 700], axis=0))
+    assert [str(w.message) for w in caught] == [
+        f"{scan}: dropped 4 of {len(points)} points with NaN/inf coordinates",
+        # regression: a point whose reflectance alone is not finite was dropped (all of a scan without reflectance,
+        # "empty scan (no finite points)")
+        f"{scan}: the reflectance of 2 of {len(points) - 4} points is NaN/inf, read as 0"]
+    expected = points.copy()
+    expected[[11, 12], 3] = 0.0
+    np.testing.assert_array_equal(frame.points, np.delete(expected, [3, 9, 50, 700], axis=0))
 
 
 def assert_scan_refused(root: Path, scan: Path, data: bytes, message: str) -> None:

@@ -117,7 +117,7 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"T_cam_velo": (2 * np.eye(4)).tolist()}, "T_cam_velo: last row must be 0 0 0 1"),
         (
             {"T_cam_velo": np.diag([1.0, 1.0, -1.0, 1.0]).tolist()},
-            "T_cam_velo: rotation part is not a proper",
+            "T_cam_velo: rotation part is a reflection",
         ),
         ({"image_size": [1242.0, 375]}, r"image_size must be \[height, width\]"),
         ({"image_size": [375]}, r"image_size must be \[height, width\]"),

@@ -834,3 +834,15 @@ def test_a_full_disk_leaves_the_checkpoints_whole_and_says_where_regression(tiny
     err = capsys.readouterr().err.splitlines()[-1]
     assert err.startswith("regnet fit: error: [Errno 28] No space left on device: ") and ".ckpt" in err, err
     assert {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()} == before  # no temporary file either
+
+
+def test_max_steps_0_is_refused_before_the_checkpoints_are_moved_regression(tiny_synthetic_root, tmp_path,
+                                                                         monkeypatch, capsys):
+    """Lightning stopped at once, exit 0, after the earlier checkpoints were moved aside and none written."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "best.ckpt").write_bytes(b"an earlier fit's")
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps", "0")]) == 2
+    assert capsys.readouterr().err.splitlines()[-1] == \
+        "regnet fit: error: trainer.max_steps: 0 trains nothing (-1 for no limit)"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("ckpt")] == ["ckpt"]

@@ -433,6 +433,10 @@ class RegNetCLI(LightningCLI):
                     check_uri_form(uri, "trainer.logger.init_args.tracking_uri")
 
     def before_fit(self) -> None:
+        for key in ("max_steps", "max_epochs"):
+            if getattr(self.trainer, key) == 0:
+                # Lightning stops at once, exit 0, after the earlier checkpoints were moved aside and none written
+                raise ValueError(f"trainer.{key}: 0 trains nothing (-1 for no limit)")
         # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training
         logged = fit_metrics(getattr(self.datamodule, "val_swap_images", False))
         for cb in self.trainer.checkpoint_callbacks:

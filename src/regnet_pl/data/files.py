@@ -107,9 +107,9 @@ def load_points(path: Path) -> np.ndarray:
     """N×4 float32 (x, y, z, reflectance) in the LiDAR frame, metres, from a KITTI ``.bin``, a ``.npy`` or a
     PCL ``.pcd`` (:mod:`regnet_pl.data.pcd`).
 
-    ``.npy`` may be N×3 (reflectance set to 0) or N×4. Non-finite points are dropped with a warning
-    naming the file and the count (an organized ``.pcd``'s pixels without a return silently); an empty
-    scan (before or after dropping) is a DataError.
+    ``.npy`` may be N×3 (reflectance set to 0) or N×4. Points with non-finite coordinates are dropped with a
+    warning naming the file and the count (an organized ``.pcd``'s pixels without a return silently), a non-finite
+    reflectance is read as 0 with one; an empty scan (before or after dropping) is a DataError.
     """
     suffix = path.suffix.lower()
     if suffix == ".bin":
@@ -123,10 +123,18 @@ def load_points(path: Path) -> np.ndarray:
     else:
         raise DataError(f"{path}: unknown point file type {path.suffix!r} (expected one of {POINT_SUFFIXES})")
     if not np.isfinite(points).all():  # the per-point mask costs 25x more: only build it when needed
-        finite = np.isfinite(points).all(axis=1)
-        bad = int((~finite).sum())
-        warnings.warn(f"{path}: dropped {bad} of {len(points)} points with NaN/inf values", stacklevel=2)
-        points = points[finite]
+        finite = np.isfinite(points[:, :3]).all(axis=1)
+        if not finite.all():
+            bad = int((~finite).sum())
+            warnings.warn(f"{path}: dropped {bad} of {len(points)} points with NaN/inf coordinates", stacklevel=2)
+            points = points[finite]
+        reflectance = ~np.isfinite(points[:, 3])
+        if reflectance.any():
+            # a point's place is all the projection needs: a sensor without reflectance was "no finite points"
+            warnings.warn(f"{path}: the reflectance of {int(reflectance.sum())} of {len(points)} points is NaN/inf, "
+                          "read as 0", stacklevel=2)
+            points = points.copy() if not points.flags.writeable else points
+            points[reflectance, 3] = 0.0
     if len(points) == 0:
         raise DataError(f"{path}: empty scan (no finite points)")
     check_point_layout(points, path, reflectance=suffix == ".bin")
@@ -543,6 +551,9 @@ def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:
         raise DataError(f"{what}: last row must be 0 0 0 1, got {T[3].tolist()}")
     R = T[:3, :3]
     err = np.abs(R @ R.T - np.eye(3)).max()
-    if err > tol or np.linalg.det(R) < 0:
+    if err > tol:
         raise DataError(f"{what}: rotation part is not a proper rotation (|R R^T - I| = {err:.2e})")
+    if np.linalg.det(R) < 0:  # orthonormal, yet no rotation: |R R^T - I| alone read as a rounding error
+        raise DataError(f"{what}: rotation part is a reflection (det = {np.linalg.det(R):.4f}): one axis is mirrored, "
+                        "e.g. a left-handed frame or one sign flipped")
     return T
