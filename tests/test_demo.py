@@ -399,6 +399,20 @@ def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_
     steps = [m.step for m in client.get_metric_history(e2.info.run_id, "train/loss")]
     assert max(steps) >= 4 and len([r for r in runs if r.info.run_name == "e2_10deg_1.0m"]) == 2
 
+    # regression: another thread count was resumed without a word, and its experts matched no uninterrupted run
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:
+        with pytest.raises(ValueError, match=rf"trained on {threads} torch threads, this command has {threads + 1}"):
+            train("interrupted", resume=True)
+    finally:
+        torch.set_num_threads(threads)
+    # regression: a fit by hand into an expert's folder was taken as the expert, on the word of its old fit.json
+    e1_best = tmp_path / "interrupted" / "e1_20deg_1.5m" / "checkpoints" / "best.ckpt"
+    e1_best.write_bytes((tmp_path / "uninterrupted" / "e1_20deg_1.5m" / "checkpoints" / "best.ckpt").read_bytes())
+    with pytest.raises(ValueError, match=r"best.ckpt was written by MLflow run \w+, not by the fit .*fit.json records"):
+        train("interrupted", resume=True)
+
 
 def test_a_refused_experts_resume_says_what_was_and_what_is_asked_regression():
     """It read "trained with other settings (argument --trainer.max_steps=8; no argument --trainer.max_steps=6)"

@@ -140,8 +140,10 @@ FIT_RECORD = "fit.json"
 
 
 def _fit_key(argv: Sequence[str], configs: Sequence[Path]) -> dict:
-    """What a resumed fit must share with the interrupted one: its arguments and its config files' contents."""
-    return {"argv": list(argv), "configs": {str(c): hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in configs}}
+    """What a resumed fit must share with the interrupted one: its arguments, its config files' contents and the
+    torch threads (another count trains other weights: the resumed experts matched no uninterrupted run)."""
+    return {"argv": list(argv), "configs": {str(c): hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in configs},
+            "threads": torch.get_num_threads()}
 
 
 def _read_record(path: Path) -> dict:
@@ -181,6 +183,9 @@ def _differences(old: dict, new: dict) -> str:
     """What a resume's fit record ``new`` changes of the interrupted one's ``old``, as the user would say it."""
     changed = [f"config {c} changed" for c in sorted(set(old["configs"]) | set(new["configs"]))
                if old["configs"].get(c) != new["configs"].get(c)]
+    if "threads" in old and "threads" in new and old["threads"] != new["threads"]:  # older records have none
+        changed.append(f"it was trained on {old['threads']} torch threads, this command has {new['threads']} "
+                       "(--threads)")
     before = [a for a in old["argv"] if a not in new["argv"]]
     now = [a for a in new["argv"] if a not in old["argv"]]
     if before:
@@ -221,6 +226,8 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         init = [f"--trainer.callbacks+={json.dumps(callback)}"]
     key = _fit_key(argv + init, (*configs, expert_config))
     record = _read_record(record_path) if resume and record_path.is_file() else None
+    if record is not None and "threads" not in record["key"]:
+        key.pop("threads")
     if record is not None and record["key"] != key:
         raise ValueError(f"--resume: expert {name} in {out_dir} was trained with other settings "
                          f"({_differences(record['key'], key)}); train it again without --resume")
@@ -229,6 +236,12 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         best = Path(record["best"])
         if not best.is_file():
             raise FileNotFoundError(f"--resume: expert {name} finished, but its checkpoint {best} is missing")
+        written_by = _checkpoint_run(best)
+        if written_by is not None and written_by not in (record.get("run_id"), *record.get("earlier_runs", [])):
+            # a fit by hand into the folder: fit.json, left behind when its checkpoints were moved aside, vouched
+            # for weights of another training
+            raise ValueError(f"--resume: {best} was written by MLflow run {written_by}, not by the fit {record_path} "
+                             f"records ({record.get('run_id')}); train {name} again without --resume")
         if leader and parent_run_id and _active_run(client, record.get("run_id")):
             client.set_tag(record["run_id"], "mlflow.parentRunId", parent_run_id)
         if leader:
