@@ -721,3 +721,40 @@ def test_experts_run_in_another_folder_say_where_the_default_preset_was_looked_f
     assert capsys.readouterr().err == (
         f"regnet experts: error: conf/cpu_small.yaml: config not found in {tmp_path} (conf/ is regnet-pl's own: run "
         "the command in its checkout, or give the file's path)\n")
+
+
+def test_the_experts_demo_parent_and_expert_runs_record_the_checkout_and_versions_regression(tmp_path, monkeypatch):
+    """Only a plain fit's run named a git commit (MLflow's own tag): `regnet experts`' and `regnet demo`'s parent
+    runs and the expert runs made beforehand had none, and no run said the library versions."""
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts
+    from regnet_pl.demo import run_demo
+    from regnet_pl.tracking import provenance_tags
+
+    def fake_train(name, cfg, configs, out_dir, *args, **kwargs):
+        return out_dir / name / "checkpoints" / "best.ckpt"
+
+    monkeypatch.setattr(experts, "train_expert", fake_train)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1", tracking_uri=uri,
+                          experiment="x")
+    first = experts._expert_run(client, "x", "e1", {}, None)
+    client.set_tag(first, "regnet.git_commit", "an older checkout's")
+    assert experts._expert_run(client, "x", "e1", {}, first) == first  # a resume goes on with this checkout
+
+    def stop(*args, **kwargs):
+        raise RuntimeError("stop after the parent run is made")
+
+    monkeypatch.setattr(experts, "train_experts", stop)
+    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda *args, **kwargs: None)
+    monkeypatch.chdir(REPO)
+    settings = load_settings(REPO / "conf" / "demo.yaml")
+    settings.pop("torch_threads", None)  # the test's process keeps its own
+    with pytest.raises(RuntimeError, match="stop after"):
+        run_demo(settings, tracking_uri=uri, experiment="demo")
+    runs = client.search_runs([client.get_experiment_by_name(name).experiment_id for name in ("x", "demo")])
+    assert sorted(r.info.run_name for r in runs) == ["demo", "e1", "experts"]
+    for run in runs:
+        assert provenance_tags().items() <= run.data.tags.items(), run.info.run_name

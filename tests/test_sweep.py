@@ -137,6 +137,15 @@ def test_mlflow_holds_parent_and_child_runs(work, smoke):
         assert child.data.tags["regnet.torch_threads"] == str(torch.get_num_threads())  # the weights follow it
 
 
+def test_the_study_and_trial_runs_record_the_checkout_and_versions_regression(work, smoke):
+    """A sweep's parent and trial runs (made before their fits) named no git commit and no library versions."""
+    from regnet_pl.tracking import provenance_tags
+
+    parent, children = runs(work, "smoke")
+    for run in [parent, *children]:
+        assert provenance_tags().items() <= run.data.tags.items()
+
+
 def test_a_trials_run_name_says_what_it_drew_within_a_length():
     from regnet_pl.sweep import trial_run_name
 

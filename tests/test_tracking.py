@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+import subprocess
 import time
 import urllib.error
 import urllib.request
@@ -12,7 +13,19 @@ from pathlib import Path
 
 import pytest
 
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, check_uri_form, redact, ui_hint
+from regnet_pl import tracking
+from regnet_pl.tracking import (
+    DEFAULT_TRACKING_URI,
+    check_tracking_uri,
+    check_uri_form,
+    git_state,
+    provenance,
+    provenance_tags,
+    redact,
+    ui_hint,
+)
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_make_ui_is_offered_for_the_default_store_only_regression():
@@ -129,3 +142,52 @@ def test_a_store_that_refuses_says_its_status_not_the_last_line_of_an_html_page_
     with pytest.raises(ValueError, match=r"cannot open the MLflow tracking store \(API request to .* failed with "
                                          r"code 401 != 200\)$"):
         check_tracking_uri("https://user:pw@h/")
+
+
+def _git(folder: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(folder), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                          check=True, capture_output=True, text=True).stdout.strip()
+
+
+def test_the_git_state_is_the_checkouts_commit_and_its_uncommitted_changes_regression(tmp_path, monkeypatch):
+    """No run but a plain fit named a commit, and none said whether the tree had uncommitted changes."""
+    package = tmp_path / "src" / "pkg"
+    package.mkdir(parents=True)
+    (package / "mod.py").write_text("x = 1\n")
+    (tmp_path / ".gitignore").write_text("venv/\n")
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "add", ".")
+    _git(tmp_path, "commit", "-q", "-m", "one")
+    head = _git(tmp_path, "rev-parse", "HEAD")
+    assert git_state(package) == (head, False)
+    (package / "new.py").write_text("")  # untracked: not part of what ran from the commit's files
+    assert git_state(package) == (head, False)
+    (tmp_path / ".gitignore").write_text("venv/\nother/\n")  # a tracked file anywhere in the checkout
+    assert git_state(package) == (head, True)
+    installed = tmp_path / "venv" / "pkg"  # an installed copy in an ignored folder is not the checkout's
+    installed.mkdir(parents=True)
+    assert git_state(installed) == ("unknown", "unknown")
+    assert git_state(tmp_path.parent) == ("unknown", "unknown")
+    monkeypatch.setenv("PATH", str(tmp_path / "no-git-here"))
+    assert git_state(package) == ("unknown", "unknown")
+
+
+def test_every_record_gets_the_version_commit_and_library_versions_once_per_process_regression(monkeypatch):
+    """No run or result file recorded the library versions; the git state is looked up once, not per run."""
+    import torch
+
+    calls = []
+    run = subprocess.run
+    monkeypatch.setattr(tracking.subprocess, "run", lambda *a, **k: calls.append(a) or run(*a, **k))
+    tracking._provenance.cache_clear()
+    try:
+        found = provenance()
+        assert provenance() == found and provenance_tags() and calls and len(calls) <= 3
+    finally:
+        tracking._provenance.cache_clear()
+    assert found["git_commit"] == _git(REPO, "rev-parse", "HEAD") and isinstance(found["git_dirty"], bool)
+    assert found["versions"]["torch"] == torch.__version__ and set(found["versions"]) == {
+        "python", "torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow"}
+    tags = provenance_tags()
+    assert tags["regnet.git_commit"] == found["git_commit"] and tags["regnet.git_dirty"] in ("true", "false")
+    assert f"torch {torch.__version__}," in tags["regnet.versions"] and tags["regnet.version"] == found["regnet_pl"]

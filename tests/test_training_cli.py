@@ -846,3 +846,22 @@ def test_max_steps_0_is_refused_before_the_checkpoints_are_moved_regression(tiny
     assert capsys.readouterr().err.splitlines()[-1] == \
         "regnet fit: error: trainer.max_steps: 0 trains nothing (-1 for no limit)"
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("ckpt")] == ["ckpt"]
+
+
+def test_a_fit_logging_into_a_run_made_beforehand_records_the_checkout_and_versions_regression(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, monkeypatch):
+    """A run made before the fit (regnet experts' experts, a sweep's trials) and given by id had no git commit, and
+    no run named the library versions or uncommitted changes."""
+    from regnet_pl.tracking import provenance_tags
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = mlflow.MlflowClient(uri)
+    run_id = client.create_run(client.create_experiment("given")).info.run_id
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=1",
+                                    "--trainer.logger.init_args.run_id", run_id)]) == 0
+    assert main(["validate", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", str(smoke_expert_ckpt),
+                                         "--checkpoint.dirpath", str(smoke_expert_ckpt.parent))]) == 0
+    validated = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
+    for run in [client.get_run(run_id), *validated]:
+        assert provenance_tags().items() <= run.data.tags.items()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import errno
 import importlib
-import importlib.metadata
 import os
 import re
 import signal
@@ -17,7 +16,7 @@ import sys
 import warnings
 
 from regnet_pl.exits import Interrupts, debugging, interrupted, program
-from regnet_pl.tracking import first_line, use_http_defaults
+from regnet_pl.tracking import first_line, use_http_defaults, versions_line
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -53,22 +52,6 @@ def _usage() -> str:
     lines += ["", "tools:"]
     lines += [f"  {name:<{width}} {help_}" for name, (_, help_) in TOOLS.items()]
     return "\n".join(lines)
-
-
-def _versions() -> str:
-    """regnet-pl's version and those of the libraries its results depend on, read from the installed
-    metadata: nothing is imported, so it answers at once."""
-    from regnet_pl import __version__
-
-    def installed(name: str) -> str:
-        try:
-            return importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            return "not installed"
-
-    libraries = ("torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow")
-    return f"regnet-pl {__version__} (Python {sys.version.split()[0]}; " + ", ".join(
-        f"{name} {installed(name)}" for name in libraries) + ")"
 
 
 # where a ValueError says what is wrong with the user's input: regnet's own checks, and the configs' parsers and
@@ -153,7 +136,7 @@ def _main(argv: list[str]) -> int:
         print(_usage())
         return 0
     if argv[0] in ("-V", "--version"):
-        print(_versions())
+        print(versions_line())
         return 0
     command = argv[0]
     label = f"{program()} {command}"

@@ -31,7 +31,7 @@ from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
 from regnet_pl.exits import interrupted, say_error
 from regnet_pl.filtering import METHODS
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, new_run, redact, ui_hint
 
 DEFAULT_CONFIG = Path("conf/demo.yaml")
 _KEYS = {"synthetic", "fit_configs", "experts", "warm_start", "fine_tune_from", "out_dir", "evaluate",
@@ -233,9 +233,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
     timings["synthetic_s"] = time.perf_counter() - t0
 
     client = MlflowClient(uri)
-    exp = client.get_experiment_by_name(exp_name)
-    exp_id = exp.experiment_id if exp else client.create_experiment(exp_name)
-    parent = client.create_run(exp_id, run_name="demo", tags={"regnet.kind": "demo"}).info.run_id
+    parent = new_run(client, exp_name, "demo", {"regnet.kind": "demo"})
     status = "FAILED"
     try:
         all_experts = expert_configs()

@@ -33,7 +33,14 @@ from lightning.pytorch.utilities import rank_zero_only
 from regnet_pl.data.files import atomic_write_text, load_yaml, not_found
 from regnet_pl.exits import say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact
+from regnet_pl.tracking import (
+    DEFAULT_TRACKING_URI,
+    MLFLOW_RUN_KEY,
+    check_tracking_uri,
+    new_run,
+    provenance_tags,
+    redact,
+)
 
 __all__ = ["EXPERT_DIR", "ONLINE", "InitFromCheckpoint", "expert_configs", "main", "select_experts",
            "train_expert", "train_experts", "write_cascade_file"]
@@ -170,13 +177,11 @@ def _active_run(client: Any, run_id: str | None) -> bool:
 def _expert_run(client: Any, experiment: str, name: str, tags: dict[str, str], resumed: str | None) -> str:
     """The MLflow run of an expert's fit: ``resumed`` (the interrupted fit's) if the store has it, else a new one."""
     if _active_run(client, resumed):
-        for tag, value in tags.items():
+        for tag, value in {**provenance_tags(), **tags}.items():  # it may go on with another checkout
             client.set_tag(resumed, tag, value)
         client.update_run(resumed, status="RUNNING")
         return resumed
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
-    return client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+    return new_run(client, experiment, name, tags)
 
 
 def _differences(old: dict, new: dict) -> str:
@@ -308,8 +313,6 @@ OWN_OPTIONS = {"--checkpoint.dirpath": "give --out-dir", "--checkpoint.filename"
 
 def _checkpoint_run(path: Path) -> str | None:
     """The MLflow run id a checkpoint was written in (``RecordMLflowRun``), None if it names none."""
-    from regnet_pl.training import MLFLOW_RUN_KEY
-
     try:
         recorded = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get(MLFLOW_RUN_KEY)
     except Exception:  # unreadable: Lightning's restore says what is wrong with it
@@ -425,10 +428,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     client = MlflowClient(tracking_uri)
     own_parent = parent_run_id is None and leader
     if own_parent:
-        exp = client.get_experiment_by_name(experiment)
-        exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
-        run = client.create_run(exp_id, run_name="experts", tags={"regnet.kind": "experts"})
-        parent_run_id = run.info.run_id
+        parent_run_id = new_run(client, experiment, "experts", {"regnet.kind": "experts"})
         client.log_param(parent_run_id, "configs", ", ".join(map(str, configs)))
         client.log_param(parent_run_id, "experts", ", ".join(chosen))
         # what tells two parent runs apart in the UI (an own rig's data.root, --max-steps, a fine-tune)

@@ -20,6 +20,7 @@ from regnet_pl.filtering import estimated_decalibrations
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.models.nin import STREAMS
 from regnet_pl.protocol import ProtocolRun, signed_errors
+from regnet_pl.tracking import new_run
 
 __all__ = ["label", "log_to_mlflow", "make_plots", "print_camera_dependence", "print_tables"]
 
@@ -159,8 +160,6 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
     from mlflow.entities import Metric, Param
 
     client = MlflowClient(tracking_uri)
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
     tags = {"regnet.kind": "evaluation"}
     if parent_run_id:
         tags["mlflow.parentRunId"] = parent_run_id
@@ -169,8 +168,7 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
     # cascades are named "offline")
     representations = list(dict.fromkeys(str(e.get("representation")) for e in experts))
     name = f"evaluate {label(results)}" + (f" {'/'.join(representations)}" if representations else "")
-    run = client.create_run(exp_id, run_name=run_name or name, tags=tags)
-    run_id = run.info.run_id
+    run_id = new_run(client, experiment, run_name or name, tags)
     try:
         params: dict[str, Any] = {"method": results["method"]}
         if results["cascade"] is not None:

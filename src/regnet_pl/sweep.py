@@ -65,7 +65,7 @@ from regnet_pl.data.files import load_yaml
 from regnet_pl.exits import say_error
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, provenance_tags, redact, ui_hint
 from regnet_pl.training import ProgressBar, RegNetCLI, quiet_lightning, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
@@ -690,7 +690,7 @@ class Objective:
             self.experiment_id, run_name=trial_run_name(trial.number, chosen),
             tags={"mlflow.parentRunId": self.parent_id, "regnet.study": self.study_name,
                   "regnet.role": "trial", "optuna.trial_number": str(trial.number),
-                  "optuna.worker": trial.user_attrs["worker"],
+                  "optuna.worker": trial.user_attrs["worker"], **provenance_tags(),
                   **({} if self.sampler_seed is None else {"optuna.sampler_seed": str(self.sampler_seed)})},
         )
         run_id = run.info.run_id
@@ -1160,8 +1160,9 @@ def main(argv: list[str] | None = None) -> int:
     earlier = {t.number for t in study.get_trials(deepcopy=False)}  # this command's failures set its exit code
     parent_id = parent_run(client, experiment_id(client, study_name), study_name, study_key)
     client.update_run(parent_id, status="RUNNING")
+    # a resumed study's parent run is tagged with the checkout and libraries that went on with it
     tags = {**sweep.describe(args.seed if sweep.sampler != "grid" else None), "sweep.storage": redact(storage),
-            "sweep.n_trials": str(n_trials)}
+            "sweep.n_trials": str(n_trials), **provenance_tags()}
     for key, value in tags.items():
         client.set_tag(parent_id, key, value)
     print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "

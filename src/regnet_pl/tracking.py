@@ -1,16 +1,32 @@
-"""MLflow tracking defaults shared by training, the cascade files and the commands that report to MLflow."""
+"""MLflow tracking defaults shared by training, the cascade files and the commands that report to MLflow, and
+the provenance (versions, git commit) every run and result file records."""
 
 from __future__ import annotations
 
+import functools
+import importlib.metadata
 import os
 import re
 import ssl
+import subprocess
+import sys
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+# the key of a checkpoint that holds the MLflow run of the fit that wrote it (training.RecordMLflowRun)
+MLFLOW_RUN_KEY = "regnet_mlflow_run"
+
+# the libraries a result depends on, in `regnet --version` and every record's provenance
+LIBRARIES = ("torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow")
+UNKNOWN = "unknown"
+# a git on a network file system or a huge checkout must not hold up a command
+_GIT_TIMEOUT_S = 5.0
 
 
 class TrackingError(RuntimeError):
@@ -118,3 +134,79 @@ def first_line(err: BaseException, limit: int = 300) -> str:
     lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
     text = redact(lines[0] if lines else type(err).__name__)
     return text if len(text) <= limit else text[:limit] + "…"
+
+
+def library_versions() -> dict[str, str]:
+    """Python's version and those of :data:`LIBRARIES`, read from the installed metadata: nothing is imported, so
+    it answers at once ("not installed" for one that is not)."""
+
+    def installed(name: str) -> str:
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
+
+    return {"python": sys.version.split()[0], **{name: installed(name) for name in LIBRARIES}}
+
+
+def versions_line(versions: Mapping[str, str] | None = None) -> str:
+    """``regnet-pl 0.1.0 (Python 3.12.3; torch 2.5.1, …)`` of ``versions`` (default :func:`library_versions`):
+    what `regnet --version` prints."""
+    from regnet_pl import __version__
+
+    versions = dict(versions or library_versions())
+    python = versions.pop("python")
+    return f"regnet-pl {__version__} (Python {python}; " + ", ".join(f"{n} {v}" for n, v in versions.items()) + ")"
+
+
+def _git(folder: Path, *args: str) -> str | None:
+    """The output of ``git args`` run in ``folder``; None when git is absent, fails or takes over 5 s."""
+    try:
+        # no optional lock: a status beside the user's own git command must not make theirs fail
+        done = subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True,
+                              timeout=_GIT_TIMEOUT_S, env={**os.environ, "GIT_OPTIONAL_LOCKS": "0"})
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout if done.returncode == 0 else None
+
+
+def git_state(folder: Path) -> tuple[str, bool | str]:
+    """(HEAD commit, whether tracked files have uncommitted changes) of the git checkout whose tracked files
+    ``folder`` holds; "unknown" for what cannot be told (no git, no checkout, or an installed copy lying
+    untracked inside some other repository, e.g. its virtual environment)."""
+    if not _git(folder, "ls-files", "--", "."):
+        return UNKNOWN, UNKNOWN
+    commit = (_git(folder, "rev-parse", "HEAD") or "").strip() or UNKNOWN
+    status = _git(folder, "status", "--porcelain", "--untracked-files=no")
+    return commit, UNKNOWN if status is None else bool(status.strip())
+
+
+@functools.cache
+def _provenance() -> dict[str, Any]:
+    from regnet_pl import __version__
+
+    commit, dirty = git_state(Path(__file__).resolve().parent)
+    return {"regnet_pl": __version__, "git_commit": commit, "git_dirty": dirty, "versions": library_versions()}
+
+
+def provenance() -> dict[str, Any]:
+    """What a result was made with, found once per process: regnet-pl's version, the git commit of the source
+    tree regnet_pl is imported from and whether it had uncommitted changes (:func:`git_state`), and
+    :func:`library_versions`. A copy: the caller may change it."""
+    found = _provenance()
+    return {**found, "versions": dict(found["versions"])}
+
+
+def provenance_tags() -> dict[str, str]:
+    """:func:`provenance` as the MLflow tags of every run regnet opens."""
+    found = _provenance()
+    return {"regnet.version": found["regnet_pl"], "regnet.git_commit": found["git_commit"],
+            "regnet.git_dirty": str(found["git_dirty"]).lower(), "regnet.versions": versions_line(found["versions"])}
+
+
+def new_run(client: Any, experiment: str, name: str, tags: Mapping[str, str]) -> str:
+    """A new MLflow run ``name`` in ``experiment`` (created when absent) tagged ``tags`` and
+    :func:`provenance_tags`; → its id."""
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
+    return client.create_run(exp_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id

@@ -40,7 +40,14 @@ from regnet_pl.exits import program
 from regnet_pl.geometry import pose_error, se3_to_params
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.runtime import LEAFSPEC_PYTHONWARNINGS, LEAFSPEC_WARNING
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, check_uri_form, redact
+from regnet_pl.tracking import (
+    DEFAULT_TRACKING_URI,
+    MLFLOW_RUN_KEY,
+    check_tracking_uri,
+    check_uri_form,
+    provenance_tags,
+    redact,
+)
 
 
 class _DropLitLoggerTip(logging.Filter):
@@ -93,10 +100,14 @@ class LogConfigToMLflow(SaveConfigCallback):
         seed = self.config.get("seed_everything")
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger):
+                from mlflow.entities import RunTag  # the logger has imported mlflow
+
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
                 # a tag, not a param (a resume on other cores continues the run): the float sums' order, and so
                 # the trained weights, follow the thread count
                 logger.experiment.set_tag(logger.run_id, "regnet.torch_threads", str(torch.get_num_threads()))
+                # the run of a fit given by id (regnet experts, a sweep's trial) or resumed gets them too
+                logger.experiment.log_batch(logger.run_id, tags=[RunTag(k, v) for k, v in provenance_tags().items()])
                 if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
                     logger.log_hyperparams({"seed_everything": seed})
 
@@ -181,9 +192,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         atomic_write_bytes(Path(path), buffer.getbuffer())
 
 
-# the key of a checkpoint that holds the MLflow run of the fit that wrote it, and the run's tag of the step of its
-# latest checkpoint
-MLFLOW_RUN_KEY = "regnet_mlflow_run"
+# the run's tag of the step of its latest checkpoint
 CHECKPOINT_STEP_TAG = "regnet.checkpoint_step"
 
 
