@@ -7,11 +7,12 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from regnet_pl.tracking import provenance
 
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
@@ -80,18 +81,6 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def git_commit() -> str | None:
-    """HEAD of the repository the benchmark runs from, or None outside git."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                             text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if out.returncode != 0:
-        return None
-    return out.stdout.strip() or None
-
-
 def machine_info() -> dict:
     """Where a number came from: CPU, cores usable by this process, library versions, torch threads."""
     import numpy as np
@@ -107,7 +96,6 @@ def machine_info() -> dict:
         "torch_threads": torch.get_num_threads(),
         "numpy": np.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "git_commit": git_commit(),
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
     }
     try:
@@ -172,14 +160,15 @@ def time_interleaved(fns: dict[str, Callable[[], object]], repeats: int,
 
 
 def write_result(name: str, result: dict, path: Path | None = None, quick: bool = False) -> Path:
-    """Write ``bench/results/<name>.json`` (or ``path``) atomically (temp file + rename); returns its path.
+    """Write ``bench/results/<name>.json`` (or ``path``) atomically (temp file + rename), with the
+    :func:`~regnet_pl.tracking.provenance` of the code that measured it; returns its path.
 
     A ``quick`` (smoke) run goes to ``<name>_quick.json``, which git and ``summary.py`` ignore: it must not
     replace the measured result that the README quotes."""
     path = path or RESULTS / f"{name}{'_quick' if quick else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, sort_keys=False, default=str) + "\n")
+    tmp.write_text(json.dumps({**result, "provenance": provenance()}, indent=2, sort_keys=False, default=str) + "\n")
     os.replace(tmp, path)
     return path
 

@@ -66,6 +66,16 @@ def test_a_quick_run_does_not_replace_the_measured_result_regression(load_bench,
             assert calls and "quick=args.quick" in body[: body.index("\n\n")], script.name
 
 
+def test_a_bench_result_records_the_version_commit_and_libraries_regression(load_bench, tmp_path):
+    """A bench result named the commit (bench's own git call) but not whether the tree had uncommitted changes,
+    nor lightning's, optuna's or mlflow's versions."""
+    from regnet_pl.tracking import provenance
+
+    common = load_bench("common")
+    written = json.loads(common.write_result("cascade", {"x": 1}, tmp_path / "cascade.json").read_text())
+    assert written == {"x": 1, "provenance": provenance()} and "lightning" in written["provenance"]["versions"]
+
+
 def test_the_committed_summary_is_what_summary_py_writes_regression(load_bench, tmp_path, monkeypatch, capsys):
     """SUMMARY.md was written by an older summary.py (76 lines differed: one camera-dependence list where the README
     quotes the other), and a benchmark never run (gpu) was not listed although the docstring said so."""

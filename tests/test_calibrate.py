@@ -503,6 +503,17 @@ def test_without_init_the_folders_calibration_is_the_start_and_there_is_no_refer
     assert summary["correction"]["roll_deg"] == pytest.approx(-0.5, abs=1e-5)  # the folder's is 0.5° off
 
 
+def test_calibration_json_records_the_version_commit_and_libraries_regression(layouts, tmp_path, monkeypatch):
+    """calibration.json named neither the code (commit, uncommitted changes) nor the library versions it came from."""
+    from regnet_pl.tracking import provenance
+
+    cascade, _ = oracle_cascade(monkeypatch, _truth(layouts["own_rig"]))
+    folder, summary = calibrate(cascade, layouts["own_rig"], tmp_path / "out", overlays=0, check_frames=0,
+                                progress=False)
+    assert summary["provenance"] == provenance() and summary["provenance"]["versions"]["torch"] == torch.__version__
+    assert json.loads((folder / "calibration.json").read_text())["provenance"] == provenance()
+
+
 def test_init_file_is_the_start(layouts, tmp_path, monkeypatch):
     data = layouts["kitti_raw"]
     truth = _truth(data)

@@ -306,6 +306,24 @@ def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(tra
     assert all(Path(p).is_file() for p in results["plots"])
 
 
+def test_results_json_and_the_mlflow_run_record_the_version_commit_and_libraries_regression(trained, tmp_path,
+                                                                                          monkeypatch):
+    """results.json and the evaluation's MLflow run named no git commit, no uncommitted changes, no library versions."""
+    from mlflow import MlflowClient
+
+    from regnet_pl.tracking import provenance, provenance_tags
+
+    monkeypatch.chdir(tmp_path)
+    uri, out = f"sqlite:///{tmp_path / 'mlflow.db'}", tmp_path / "results.json"
+    assert main(["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+                 "--perturbations", str(REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"),
+                 "--passes", "1", "--out", str(out), "--tracking-uri", uri, "--quiet"]) == 0
+    results = json.loads(out.read_text())
+    assert results["provenance"] == provenance()
+    tags = MlflowClient(uri).get_run(results["mlflow"]["run_id"]).data.tags
+    assert provenance_tags().items() <= tags.items()
+
+
 def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,0.1,0.2\n")

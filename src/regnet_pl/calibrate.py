@@ -99,6 +99,7 @@ from regnet_pl.geometry import (
 from regnet_pl.projection import MIN_POINTS_IN_VIEW
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
+from regnet_pl.tracking import provenance
 
 __all__ = [
     "AXES",
@@ -713,6 +714,7 @@ def summarize(
     result: dict[str, Any] = {
         "format": FORMAT_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "provenance": provenance(),
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),

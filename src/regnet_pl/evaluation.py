@@ -82,7 +82,7 @@ from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
 from regnet_pl.report import log_to_mlflow, make_plots, print_tables
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, TrackingError, check_tracking_uri, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, TrackingError, check_tracking_uri, provenance, redact, ui_hint
 
 __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
            "refine_cascade", "run_baseline"]
@@ -210,6 +210,7 @@ def _results(method: str, sources: Sequence[FrameSource], run: ProtocolRun, pert
     return {
         "format": FORMAT_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "provenance": provenance(),
         "method": method,
         "data": {"sequences": [{"name": s.name, "folder": str(getattr(s, "folder", "")), "frames": len(s)}
                                for s in sources],
