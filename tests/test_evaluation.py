@@ -3,6 +3,7 @@ run, the protocol's bookkeeping, clear errors, and the shipped perturbation file
 
 from __future__ import annotations
 
+import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -322,6 +323,39 @@ def test_results_json_and_the_mlflow_run_record_the_version_commit_and_libraries
     assert results["provenance"] == provenance()
     tags = MlflowClient(uri).get_run(results["mlflow"]["run_id"]).data.tags
     assert provenance_tags().items() <= tags.items()
+
+
+def test_results_name_each_experts_checkpoint_by_its_sha256_and_fit_run_regression(trained, tmp_path, monkeypatch):
+    """The records named the cascade's weights by path alone (cascade.sha256 hashes only the YAML): two cascades
+    of other weights under the same paths left the same results.json and MLflow params."""
+    from mlflow import MlflowClient
+
+    from regnet_pl.data.files import sha256_file
+    from regnet_pl.tracking import MLFLOW_RUN_KEY
+
+    monkeypatch.chdir(tmp_path)
+    ckpt, cascade = tmp_path / "expert.ckpt", tmp_path / "cascade.yaml"
+    cascade.write_text(f"name: same\nexperts:\n  - {ckpt}\n")
+    state = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    state[MLFLOW_RUN_KEY] = {"run_id": "fit-one", "experiment": "regnet"}
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    recorded = []
+    for run_id in ("fit-one", "fit-two"):  # other weights, written by another fit, under the same path
+        state[MLFLOW_RUN_KEY]["run_id"] = run_id
+        next(iter(state["state_dict"].values())).add_(0.5)
+        torch.save(state, ckpt)
+        out = tmp_path / f"{run_id}.json"
+        assert main(["--cascade", str(cascade), "--data", str(trained["data"] / DRIVE.format(2)), "--perturbations",
+                     str(REPO / "conf" / "perturbations" / "synthetic_test_20deg_1.5m.csv"), "--passes", "1",
+                     "--out", str(out), "--tracking-uri", uri, "--quiet"]) == 0
+        results = json.loads(out.read_text())
+        (expert,) = results["cascade"]["experts"]
+        digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+        assert expert["sha256"] == digest == sha256_file(ckpt, chunk_bytes=4096) and expert["fit_run_id"] == run_id
+        params = MlflowClient(uri).get_run(results["mlflow"]["run_id"]).data.params
+        assert params["cascade.checkpoints_sha256"] == digest and params["cascade.fit_run_ids"] == run_id
+        recorded.append(digest)
+    assert recorded[0] != recorded[1]
 
 
 def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):

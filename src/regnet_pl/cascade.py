@@ -53,11 +53,11 @@ import torch
 from torch import Tensor
 
 from regnet_pl.data.datamodule import network_size, scale_intrinsics
-from regnet_pl.data.files import load_yaml
+from regnet_pl.data.files import load_yaml, sha256_file
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.geometry import check_representation, check_rigid, se3_inverse
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, densify, points_in_view, project_inverse_depth
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, redact
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, checkpoint_run_id, redact
 
 __all__ = ["Cascade", "CascadeError", "CascadeResult", "Expert", "PhiPredictor", "PreparedBatch",
            "Preprocessing", "resolve_checkpoint"]
@@ -156,6 +156,9 @@ class Expert:
     representation: str | None = None
     input_size: tuple[int, int] | None = None
     f: float | None = None  # the rotation's scale factor the expert was trained with
+    # which weights ran: the checkpoint file's SHA-256 and the MLflow run of the fit that wrote it (None if unknown)
+    sha256: str | None = None
+    fit_run_id: str | None = None
 
     @classmethod
     def from_model(cls, model: Any, preprocessing: Preprocessing, name: str | None = None,
@@ -186,7 +189,8 @@ class Expert:
         source = source or path
         model = RegNet.load_expert(path)
         # mmap: reading the DataModule's few values does not load the weights a second time
-        dm = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("datamodule_hyper_parameters")
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        dm = state.get("datamodule_hyper_parameters")
         stored = None
         if isinstance(dm, Mapping) and (preprocessing is None or all(k in dm for k in _PREPROCESSING_KEYS[1:])):
             stored = Preprocessing.from_mapping(dm, f"{source} (datamodule_hyper_parameters)")
@@ -204,6 +208,8 @@ class Expert:
             raise CascadeError(f"{source}: the cascade file's preprocessing {preprocessing} differs from the one "
                                f"the checkpoint was trained with, {stored}; leave 'preprocessing' out")
         expert = cls.from_model(model, preprocessing, name, source)
+        # hashed now: an MLflow URI's download is gone once the cascade is read
+        expert.sha256, expert.fit_run_id = sha256_file(path), checkpoint_run_id(state)
         if expert.input_size is not None and preprocessing.crop is not None:
             expected = preprocessing.network_size(preprocessing.crop)
             if expected != expert.input_size:
@@ -220,7 +226,8 @@ class Expert:
                 "max_rotation_deg": self.max_rotation_deg, "max_translation_m": self.max_translation_m,
                 "input_size": list(self.input_size) if self.input_size else None,
                 "crop": list(p.crop) if p.crop else None, "scale": p.scale,
-                "densify_kernel": p.densify_kernel, "min_depth": p.min_depth}
+                "densify_kernel": p.densify_kernel, "min_depth": p.min_depth, "sha256": self.sha256,
+                "fit_run_id": self.fit_run_id}
 
 
 @dataclass

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import hashlib
 import json
 import math
 import os
@@ -73,7 +72,7 @@ from regnet_pl.ablation import SWAP, SwappedImages, camera_dependence, stream_li
 from regnet_pl.baselines.protocol import DEFAULT_WINDOW, Window, WindowRun, run_windows
 from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.decalibration import read_perturbations
-from regnet_pl.data.files import atomic_write_text, check_output_path
+from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.rig import check_not_source
 from regnet_pl.exits import say_error
@@ -158,12 +157,6 @@ def run_baseline(method: str, sources: Sequence[FrameSource], phis: Tensor, wind
 
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-
-
 def _check_window(window: int) -> None:
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"--window must be a positive number of frames, got {window!r}")
@@ -215,7 +208,7 @@ def _results(method: str, sources: Sequence[FrameSource], run: ProtocolRun, pert
         "data": {"sequences": [{"name": s.name, "folder": str(getattr(s, "folder", "")), "frames": len(s)}
                                for s in sources],
                  "frames": int(run.T.shape[1]), "crop": list(crop) if crop else None},
-        "perturbations": {"file": str(perturbations), "sha256": _sha256(perturbations), "rows": rows,
+        "perturbations": {"file": str(perturbations), "sha256": sha256_file(perturbations), "rows": rows,
                           "passes": len(run.phis),
             "max_abs_rotation_deg": float(torch.rad2deg(params[:, :3]).abs().max()),
             "max_abs_translation_m": float(params[:, 3:].abs().max())},
@@ -342,7 +335,7 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     results = _results(
         "cascade", sources, run, perturbations, rows, cascade.crop,
         cascade={**cascade.describe(), "file": str(cascade_file),
-                 "sha256": _sha256(cascade_file) if cascade_file.is_file() else None},
+                 "sha256": sha256_file(cascade_file) if cascade_file.is_file() else None},
         baseline=None, refine=refine_entry, filter=filter_method, device=str(cascade.device),
         batch_size=batch_size,
         time={"wall_s": run.wall_seconds, "cascade_ms_per_frame": cascade_ms, **baseline_times},

@@ -35,8 +35,8 @@ from regnet_pl.exits import say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import (
     DEFAULT_TRACKING_URI,
-    MLFLOW_RUN_KEY,
     check_tracking_uri,
+    checkpoint_run_id,
     new_run,
     provenance_tags,
     redact,
@@ -314,10 +314,9 @@ OWN_OPTIONS = {"--checkpoint.dirpath": "give --out-dir", "--checkpoint.filename"
 def _checkpoint_run(path: Path) -> str | None:
     """The MLflow run id a checkpoint was written in (``RecordMLflowRun``), None if it names none."""
     try:
-        recorded = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get(MLFLOW_RUN_KEY)
+        return checkpoint_run_id(torch.load(path, map_location="cpu", weights_only=True, mmap=True))
     except Exception:  # unreadable: Lightning's restore says what is wrong with it
         return None
-    return recorded.get("run_id") if isinstance(recorded, dict) else None
 
 
 def expert_checkpoint(folder: Path, name: str) -> Path:

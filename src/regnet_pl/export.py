@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import hashlib
 import importlib.util
 import json
 import logging
@@ -57,7 +56,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
-from regnet_pl.data.files import atomic_write_text, check_output_path
+from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
 from regnet_pl.exits import say_error
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
@@ -499,10 +498,6 @@ def _verify(
     return diff
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
     p = expert.preprocessing
     h, w = program.input_size
@@ -564,7 +559,7 @@ def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified:
         "program": fmt,
         "file": path.name,
         "load": LOADERS[fmt],
-        "sha256": _sha256(path),
+        "sha256": sha256_file(path),
         "torch_version": torch.__version__,
         "verified_max_abs_diff": None if math.isnan(verified) else verified,
         **body,

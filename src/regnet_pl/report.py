@@ -176,6 +176,9 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
                 "cascade.file": results["cascade"]["file"], "cascade.name": results["cascade"]["name"],
                 "cascade.experts": ", ".join(e["source"] for e in experts),
                 "cascade.sha256": results["cascade"].get("sha256"),
+                # the YAML's hash does not change with the weights of the checkpoints it names
+                "cascade.checkpoints_sha256": ", ".join(str(e.get("sha256")) for e in experts),
+                "cascade.fit_run_ids": ", ".join(str(e.get("fit_run_id")) for e in experts),
                 "cascade.representation": ", ".join(representations),
                 # euler_range divides the angles by the range and never uses f: "unused", not a value to compare
                 "cascade.f": ", ".join(sorted({"unused" if e.get("representation") == "euler_range" else f"{e['f']:g}"

@@ -210,3 +210,9 @@ def new_run(client: Any, experiment: str, name: str, tags: Mapping[str, str]) ->
     exp = client.get_experiment_by_name(experiment)
     exp_id = exp.experiment_id if exp else client.create_experiment(experiment)
     return client.create_run(exp_id, run_name=name, tags={**provenance_tags(), **tags}).info.run_id
+
+
+def checkpoint_run_id(state: Mapping[str, Any]) -> str | None:
+    """The MLflow run id of the fit that wrote a checkpoint, from its top-level entries; None if it names none."""
+    recorded = state.get(MLFLOW_RUN_KEY)
+    return recorded.get("run_id") if isinstance(recorded, Mapping) else None

@@ -45,6 +45,7 @@ from regnet_pl.tracking import (
     MLFLOW_RUN_KEY,
     check_tracking_uri,
     check_uri_form,
+    checkpoint_run_id,
     provenance_tags,
     redact,
 )
@@ -498,7 +499,7 @@ class RegNetCLI(LightningCLI):
         seed_everything seeded, so every run was called the same. ``state``: the checkpoint's entries."""
         hp = self.model.hparams
         what = "" if checkpoint is None else f"{subcommand} {_run_folder(checkpoint).name}/{checkpoint.name} "
-        fit_run = (state or {}).get(MLFLOW_RUN_KEY) or {}
+        fit_run_id = checkpoint_run_id(state or {})
         for logger in self.trainer.loggers:
             if not isinstance(logger, MLFlowLogger) or logger._run_id is not None:
                 continue
@@ -509,8 +510,8 @@ class RegNetCLI(LightningCLI):
             tags = {"regnet.subcommand": subcommand}
             if checkpoint is not None:
                 tags["regnet.ckpt_path"] = str(checkpoint)
-                if isinstance(fit_run, dict) and fit_run.get("run_id"):
-                    tags["regnet.fit_run_id"] = str(fit_run["run_id"])
+                if fit_run_id:
+                    tags["regnet.fit_run_id"] = str(fit_run_id)
             logger.tags = {**(logger.tags or {}), **tags}
 
     def before_validate(self) -> None:

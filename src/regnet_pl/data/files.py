@@ -7,6 +7,7 @@ file never surfaces as a numpy or PIL traceback.
 from __future__ import annotations
 
 import difflib
+import hashlib
 import math
 import os
 import re
@@ -352,6 +353,15 @@ def load_yaml(path: Path | str) -> object:
     except (yaml.YAMLError, ValueError, OverflowError) as err:
         # PyYAML's constructors raise a bare ValueError for a date like 2024-02-30
         raise DataError(f"{path}: not valid YAML ({err})") from None
+
+
+def sha256_file(path: Path | str, chunk_bytes: int = 1 << 20) -> str:
+    """The SHA-256 of the file ``path`` (hex), read in chunks: a checkpoint need not fit in memory twice."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(chunk_bytes):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
