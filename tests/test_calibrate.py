@@ -295,6 +295,7 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
         "used": 3,
         "rejected": 0,
         "rejected_by_reason": {},
+        "outlier_rejection": "not applied (3 frames left for it, fewer than 4)",
     }
     assert set(summary["spread"]) == {"roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m"}
     assert set(summary["spread"]["yaw_deg"]) == {"std", "sigma_mad", "iqr", "standard_error"}
@@ -512,6 +513,41 @@ def test_calibration_json_records_the_version_commit_and_libraries_regression(la
                                 progress=False)
     assert summary["provenance"] == provenance() and summary["provenance"]["versions"]["torch"] == torch.__version__
     assert json.loads((folder / "calibration.json").read_text())["provenance"] == provenance()
+
+
+def test_the_records_hold_the_options_that_change_the_estimate_and_the_command_regression(
+    cascade_file, layouts, tmp_path, monkeypatch
+):
+    """calibration.json / report.md recorded neither --outlier-sigma, --min-points, --frames-step, --max-frames,
+    --batch-size nor the command line."""
+    monkeypatch.chdir(tmp_path)
+    args = ["--cascade", str(cascade_file), "--data", str(layouts["kitti_raw"]), "--out", "out", "--quiet",
+            "--outlier-sigma", "2.5", "--min-points", "10", "--frames-step", "2", "--max-frames", "2",
+            "--batch-size", "1", "--overlays", "0", "--check-frames", "0"]
+    assert main(["calibrate", *args]) == 0
+    summary = json.loads((tmp_path / "out" / "latest" / "calibration.json").read_text())
+    assert summary["settings"] == {"frames_step": 2, "max_frames": 2, "min_points": 10, "outlier_sigma": 2.5,
+                                   "batch_size": 1, "check_frames": 0}
+    line = "regnet calibrate " + " ".join(args)
+    assert summary["command"] == {"line": line, "cwd": str(tmp_path)}
+    report = (tmp_path / "out" / "latest" / "report.md").read_text()
+    assert f"`{line}`" in report and "min_points 10" in report and "outlier_sigma 2.5" in report
+    assert summary["provenance"]["git_commit"] in report
+
+
+def test_no_rejected_outlier_says_whether_the_rejection_was_off_or_found_none_regression(layouts, tmp_path,
+                                                                                        monkeypatch):
+    """`rejected: 0` did not tell --outlier-sigma 0 (off), too few frames to test and no frame beyond it apart."""
+    data = layouts["own_rig"]  # 6 frames
+    states = []
+    for sigma, max_frames in ((3.5, None), (0.0, None), (3.5, 3)):
+        cascade, _ = oracle_cascade(monkeypatch, _truth(data))
+        _, summary = calibrate(cascade, data, tmp_path / "out", outlier_sigma=sigma, max_frames=max_frames,
+                               overlays=0, check_frames=0, progress=False)
+        assert summary["frames"]["rejected"] == 0 and summary["command"]["line"] is None
+        states.append(summary["frames"]["outlier_rejection"])
+    assert states == ["applied at 3.5 robust σ", "off (outlier_sigma 0)",
+                      "not applied (3 frames left for it, fewer than 4)"]
 
 
 def test_init_file_is_the_start(layouts, tmp_path, monkeypatch):

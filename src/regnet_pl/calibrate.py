@@ -55,6 +55,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import sys
 import tempfile
@@ -87,6 +88,7 @@ from regnet_pl.data.rig import (
     mounting_problem,
     open_source,
 )
+from regnet_pl.exits import program
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import (
     matrix_to_quaternion,
@@ -99,7 +101,7 @@ from regnet_pl.geometry import (
 from regnet_pl.projection import MIN_POINTS_IN_VIEW
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
-from regnet_pl.tracking import provenance
+from regnet_pl.tracking import UNKNOWN, provenance
 
 __all__ = [
     "AXES",
@@ -356,6 +358,17 @@ class CalibrationRun:
         return _params(
             estimated_decalibrations(torch.from_numpy(self.T_stages[:, -1]), torch.from_numpy(self.T_init))
         )
+
+
+def outlier_rejection(run: CalibrationRun, sigma: float) -> str:
+    """Whether :func:`reject_outliers` ran on ``run`` at ``sigma``: a count of 0 outliers means "none exceeded" only
+    when it did."""
+    if sigma <= 0:
+        return "off (outlier_sigma 0)"
+    checked = sum(s in ("used", "outlier") for s in run.status)
+    if checked < MIN_FRAMES_FOR_OUTLIERS:
+        return f"not applied ({checked} frames left for it, fewer than {MIN_FRAMES_FOR_OUTLIERS})"
+    return f"applied at {sigma:g} robust σ"
 
 
 def transform_from_params(values: Sequence[float]) -> np.ndarray:
@@ -704,17 +717,23 @@ def summarize(
     source: Any,
     T_reference: np.ndarray | None,
     init_description: str,
+    settings: Mapping[str, Any],
+    command: str | None = None,
     alignment: dict[str, Any] | None = None,
     ros_frames: Sequence[str] = ROS_FRAMES,
 ) -> dict[str, Any]:
-    """The contents of calibration.yaml / .json (plain values); ``alignment``: :func:`alignment_check`;
-    ``ros_frames``: (camera optical frame, LiDAR frame) names of the ``ros_tf`` record."""
+    """The contents of calibration.yaml / .json (plain values); ``settings``: the options that change the estimate
+    (frames_step, max_frames, min_points, outlier_sigma, batch_size, …); ``command``: the command line, None
+    when called from Python; ``alignment``: :func:`alignment_check`; ``ros_frames``: (camera optical frame,
+    LiDAR frame) names of the ``ros_tf`` record."""
     used = run.used
     correction = se3_inverse(torch.from_numpy(run.T_final)) @ torch.from_numpy(run.T_init)
     result: dict[str, Any] = {
         "format": FORMAT_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "provenance": provenance(),
+        "command": {"line": command, "cwd": os.getcwd()},
+        "settings": dict(settings),
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),
@@ -730,6 +749,7 @@ def summarize(
             "used": int(used.sum()),
             "rejected": int((~used).sum()),
             "rejected_by_reason": run.rejected(),
+            "outlier_rejection": outlier_rejection(run, settings["outlier_sigma"]),
         },
         "stages": [
             {
@@ -823,6 +843,13 @@ def _alignment_md(a: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _provenance_md(found: Mapping[str, Any]) -> str:
+    """``0.1.0, git 32e9d0e… (uncommitted changes); torch 2.5.1, …`` of a :func:`provenance` record."""
+    dirty = {True: " (uncommitted changes)", False: "", UNKNOWN: " (uncommitted changes unknown)"}[found["git_dirty"]]
+    versions = ", ".join(f"{name} {v}" for name, v in found["versions"].items())
+    return f"{found['regnet_pl']}, git {found['git_commit']}{dirty}; {versions}"
+
+
 def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) -> str:
     fr, corr = summary["frames"], summary["correction"]
     lines = [
@@ -839,7 +866,10 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
             if fr["rejected"]
             else ""
         ),
-        f"* filter: {summary['filter']} over the used frames",
+        f"* filter: {summary['filter']} over the used frames; outlier rejection {fr['outlier_rejection']}",
+        "* settings: " + ", ".join(f"{k} {'all' if v is None else v}" for k, v in summary["settings"].items()),
+        f"* command: `{summary['command']['line'] or 'calibrate() from Python'}` in `{summary['command']['cwd']}`",
+        f"* regnet-pl {_provenance_md(summary['provenance'])}",
         "",
         "## Estimate",
         "",
@@ -1103,8 +1133,10 @@ def calibrate(
     check_frames: int = CHECK_FRAMES,
     ros_frames: Sequence[str] = ROS_FRAMES,
     progress: bool = True,
+    command: str | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """Calibrate the recording ``data`` with ``cascade`` and write a run folder; → (its path, the summary)."""
+    """Calibrate the recording ``data`` with ``cascade`` and write a run folder; → (its path, the summary).
+    ``command``: the command line, for the records."""
     check_ros_frames(ros_frames)  # before the run, not after it
     data = Path(data)
     try:
@@ -1177,6 +1209,9 @@ def calibrate(
         source=source,
         T_reference=T_reference,
         init_description=description,
+        settings={"frames_step": frames_step, "max_frames": max_frames, "min_points": min_points,
+                  "outlier_sigma": outlier_sigma, "batch_size": batch_size, "check_frames": check_frames},
+        command=command,
         alignment=alignment,
         ros_frames=ros_frames,
     )
@@ -1231,6 +1266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``regnet calibrate``; bad input raises ValueError (``regnet`` prints it as one line, exit 2); 0 when
     done, or :data:`EXIT_WARNED` with ``--strict`` when a warning was given (:func:`input_warnings`, the
     alignment check's)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
     set_threads(args.threads)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
@@ -1251,6 +1287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_frames=args.check_frames,
         ros_frames=args.ros_frames,
         progress=not args.quiet,
+        command=shlex.join([program(), "calibrate", *argv]),
     )
     print_summary(summary, folder)
     warned = [*summary["warnings"], *filter(None, [summary.get("alignment", {}).get("warning")])]
