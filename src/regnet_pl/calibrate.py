@@ -27,7 +27,8 @@ to the newest run. A run folder holds:
 * the estimate in the input's own format: ``calib_velo_to_cam.txt`` (KITTI raw), ``calib.txt`` (KITTI
   odometry) or ``calib.yaml`` (own rig), written by the source's ``write_calibration``;
 * ``calibration.yaml`` / ``calibration.json``: T_cam_velo, its parameters, the correction of H_init, the
-  per-axis spread of the per-frame estimates, frames used/rejected, inputs, and — when the initial
+  per-axis spread of the per-frame estimates, frames used/rejected, inputs, the settings, command line and
+  provenance (:func:`regnet_pl.tracking.provenance`), and — when the initial
   calibration is not the folder's own — the error before and after against the folder's calibration;
 * ``estimates.csv``: every frame's φ̂_i, points in view and status;
 * ``overlays/*.png``: the points projected with H_init and with the estimate on a few frames;
