@@ -865,3 +865,25 @@ def test_a_fit_logging_into_a_run_made_beforehand_records_the_checkout_and_versi
     validated = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
     for run in [client.get_run(run_id), *validated]:
         assert provenance_tags().items() <= run.data.tags.items()
+
+
+def test_a_fit_resumed_on_another_thread_count_says_so_and_records_both_regression(tiny_synthetic_root, tmp_path,
+                                                                                   monkeypatch):
+    """The resumed run was tagged with the last count only, and its weights matched neither count's run."""
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path)]) == 0
+    torch.set_num_threads(threads + 1)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last",
+                                            "--trainer.max_steps", "6")]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    assert [str(w.message) for w in caught if "torch threads" in str(w.message)] == [
+        f"this fit goes on on {threads + 1} torch threads, its run began on {threads}: its weights will match no "
+        "uninterrupted run (--threads / OMP_NUM_THREADS as before)"]
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
+    assert run.data.tags["regnet.torch_threads"] == f"{threads}, then {threads + 1}"

@@ -106,7 +106,15 @@ class LogConfigToMLflow(SaveConfigCallback):
                 logger.experiment.log_text(logger.run_id, text, "config.yaml")
                 # a tag, not a param (a resume on other cores continues the run): the float sums' order, and so
                 # the trained weights, follow the thread count
-                logger.experiment.set_tag(logger.run_id, "regnet.torch_threads", str(torch.get_num_threads()))
+                threads = str(torch.get_num_threads())
+                before = logger.experiment.get_run(logger.run_id).data.tags.get("regnet.torch_threads")
+                if before is not None and before.rsplit(" ", 1)[-1] != threads:
+                    # the resumed weights then match neither count's uninterrupted run, and the tag named the last
+                    warnings.warn(f"this fit goes on on {threads} torch threads, its run began on {before}: its "
+                                  "weights will match no uninterrupted run (--threads / OMP_NUM_THREADS as before)",
+                                  stacklevel=2)
+                    threads = f"{before}, then {threads}"
+                logger.experiment.set_tag(logger.run_id, "regnet.torch_threads", threads)
                 # the run of a fit given by id (regnet experts, a sweep's trial) or resumed gets them too
                 logger.experiment.log_batch(logger.run_id, tags=[RunTag(k, v) for k, v in provenance_tags().items()])
                 if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
