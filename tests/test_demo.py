@@ -392,6 +392,9 @@ def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("resume").experiment_id])
     parents = sorted((r for r in runs if r.info.run_name == "experts"), key=lambda r: r.info.start_time)
+    # regression: each resume opened a parent run of its own, and the interrupted one's stayed behind (RUNNING after
+    # a kill): the uninterrupted run's and the interrupted one's, which both resumes went on in
+    assert [r.info.status for r in parents] == ["FINISHED", "FINISHED"]
     children = {r.info.run_name: r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[-1].info.run_id}
     assert sorted(children) == ["e1_20deg_1.5m", "e2_10deg_1.0m"]  # the resumed invocation's parent holds both
     e2 = children["e2_10deg_1.0m"]

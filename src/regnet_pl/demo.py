@@ -211,7 +211,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
 
     from regnet_pl.data.synthetic import generate
     from regnet_pl.evaluation import evaluate
-    from regnet_pl.experts import expert_configs, train_experts
+    from regnet_pl.experts import earlier_parent, expert_configs, train_experts
     from regnet_pl.protocol import falls_stage_by_stage
 
     t0 = time.perf_counter()
@@ -233,7 +233,12 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
     timings["synthetic_s"] = time.perf_counter() - t0
 
     client = MlflowClient(uri)
-    parent = new_run(client, exp_name, "demo", {"regnet.kind": "demo"})
+    # a resumed demo logs on in the interrupted one's run, which would otherwise stay RUNNING beside a new one
+    parent = earlier_parent(client, out_dir / "experts", list(expert_configs()), "demo") if resume else None
+    if parent is not None:
+        client.update_run(parent, status="RUNNING")
+    else:
+        parent = new_run(client, exp_name, "demo", {"regnet.kind": "demo"})
     status = "FAILED"
     try:
         all_experts = expert_configs()

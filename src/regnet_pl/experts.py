@@ -174,6 +174,23 @@ def _active_run(client: Any, run_id: str | None) -> bool:
         return False
 
 
+def earlier_parent(client: Any, out_dir: Path, names: Sequence[str], kind: str) -> str | None:
+    """The parent MLflow run (tagged ``regnet.kind`` ``kind``) of the experts' recorded fits under ``out_dir``, if
+    the store holds it: a resumed command logs on in it, where a new one left the killed one RUNNING beside it."""
+    for name in names:
+        try:
+            record = json.loads((Path(out_dir) / name / FIT_RECORD).read_text())
+        except (OSError, ValueError):
+            continue
+        run_id = record.get("run_id") if isinstance(record, dict) else None
+        if not _active_run(client, run_id):
+            continue
+        parent = client.get_run(run_id).data.tags.get("mlflow.parentRunId")
+        if _active_run(client, parent) and client.get_run(parent).data.tags.get("regnet.kind") == kind:
+            return parent
+    return None
+
+
 def _expert_run(client: Any, experiment: str, name: str, tags: dict[str, str], resumed: str | None) -> str:
     """The MLflow run of an expert's fit: ``resumed`` (the interrupted fit's) if the store has it, else a new one."""
     if _active_run(client, resumed):
@@ -426,7 +443,11 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     check_tracking_uri(tracking_uri)
     client = MlflowClient(tracking_uri)
     own_parent = parent_run_id is None and leader
-    if own_parent:
+    earlier = earlier_parent(client, out_dir, list(chosen), "experts") if own_parent and resume else None
+    if earlier is not None:
+        parent_run_id = earlier
+        client.update_run(parent_run_id, status="RUNNING")
+    elif own_parent:
         parent_run_id = new_run(client, experiment, "experts", {"regnet.kind": "experts"})
         client.log_param(parent_run_id, "configs", ", ".join(map(str, configs)))
         client.log_param(parent_run_id, "experts", ", ".join(chosen))
