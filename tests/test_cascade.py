@@ -368,6 +368,8 @@ def test_a_runs_uri_without_a_store_creates_no_mlflow_db_regression(tmp_path, mo
                                         r"\(64, 180\).*share the crop"),
     ("experts: [nodm.ckpt]\n", r"nodm.ckpt: the checkpoint stores no DataModule hyperparameters"),
     ("experts: [e1.ckpt\n", r"c.yaml: not valid YAML"),
+    # regression: "expert checkpoint not found: …/checkpoints", a folder that is there
+    ("experts: [.]\n", r"c.yaml: \. is a folder, not a checkpoint file; it holds .*\.ckpt"),
     ("experts: []\n", r"c.yaml: 'experts' must be a non-empty list"),
     ("checkpoints: [e1.ckpt]\n", r"c.yaml: a cascade file is a mapping with an 'experts' list"),
     ("experts: [e1.ckpt]\nrepresentaton: euler\n", r"c.yaml: unknown key\(s\) \['representaton'\]"),

@@ -113,6 +113,9 @@ def rewrite_calib(rig: Path, **changes: object) -> None:
         ({"K": [[float("nan"), 0, 600], [0, 700, 180], [0, 0, 1]]}, r"K must be a finite 3x3 matrix, got \[\[nan, "),
         ({"K": [[700, 0, 600], [0, 700, 180], [0, 0, 2]]}, r"K must be \[\[fx, s, cx\]"),
         ({"K": [[-700, 0, 600], [0, 700, 180], [0, 0, 1]]}, "K's focal lengths must be positive"),
+        # regression: a ragged row leaked NumPy's "inhomogeneous shape after 1 dimensions"
+        ({"K": [[700, 0, 600], [0, 700], [0, 0, 1]]}, r"K must be a 3x3 matrix of numbers, three rows of three; got "
+                                                      r"\[\[700, 0, 600\], \[0, 700\], \[0, 0, 1\]\]$"),
         ({"T_cam_velo": np.eye(4)[:3].tolist()}, "T_cam_velo: expected a 4x4 transform"),
         ({"T_cam_velo": (2 * np.eye(4)).tolist()}, "T_cam_velo: last row must be 0 0 0 1"),
         (

@@ -617,6 +617,11 @@ class resolve_checkpoint:
 
     def _local(self) -> Path:
         path = Path(self.ref).expanduser()
+        folder = path if path.is_absolute() or self.base is None else self.base / path
+        if folder.is_dir():  # "not found" of a folder that is there read as a typo
+            found = sorted(p.name for p in folder.glob("*.ckpt"))
+            raise CascadeError(f"{self.where}: {self.ref} is a folder, not a checkpoint file"
+                               + (f"; it holds {', '.join(found[:3])}" if found else ""))
         if path.is_absolute() or self.base is None:
             if not path.is_file():
                 raise CascadeError(f"{self.where}: expert checkpoint not found: {path}")

@@ -496,8 +496,8 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
     check_numbers(K, f"{where}: K")
     try:
         K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{where}: K must be a 3x3 matrix of numbers ({err})") from err
+    except (TypeError, ValueError) as err:  # NumPy's words ("inhomogeneous shape after 1 dimensions") are not a user's
+        raise DataError(f"{where}: K must be a 3x3 matrix of numbers, three rows of three; got {K!r}") from err
     if K.shape != (3, 3):
         raise DataError(f"{where}: K must be a finite 3x3 matrix, got shape {K.shape}")
     if not np.isfinite(K).all():

@@ -117,7 +117,8 @@ def read_rig_calib(path: Path | str) -> RigCalibration:
     try:
         T = np.asarray(data["T_cam_velo"], dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise DataError(f"{path}: T_cam_velo must be a 4x4 matrix of numbers ({err})") from err
+        raise DataError(f"{path}: T_cam_velo must be a 4x4 matrix of numbers, four rows of four; got "
+                        f"{data['T_cam_velo']!r}") from err
     T = check_rigid(T, f"{path}: T_cam_velo")
     distortion = None
     if "distortion" in data:
