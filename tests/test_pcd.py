@@ -318,6 +318,9 @@ def test_bad_ascii_data_and_files_that_are_not_pcd_are_refused(tmp_path: Path) -
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
     with pytest.raises(DataError, match=r"scan.pcd: not a PCD file"):
         load_points(path)
+    path.write_bytes(b"")  # regression: "no DATA line in its first 0 bytes"
+    with pytest.raises(DataError, match=r"scan.pcd: empty file, not a PCD file$"):
+        load_points(path)
     empty = write_pcd(tmp_path / "empty.pcd", {k: v[:0] for k, v in _columns().items()}, "binary")
     with pytest.raises(DataError, match=r"empty.pcd: empty scan"):
         load_points(empty)

@@ -57,7 +57,8 @@ def read_header(path: Path, head: bytes) -> PcdHeader:
     while True:
         end = head.find(b"\n", offset)
         if end < 0:
-            raise DataError(f"{path}: not a PCD file (no DATA line in its first {len(head)} bytes)")
+            raise DataError(f"{path}: empty file, not a PCD file" if not head else
+                            f"{path}: not a PCD file (no DATA line in its first {len(head)} bytes)")
         try:
             line = head[offset:end].decode("ascii").strip()
         except UnicodeDecodeError:
