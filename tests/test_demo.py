@@ -761,3 +761,70 @@ def test_the_experts_demo_parent_and_expert_runs_record_the_checkout_and_version
     assert sorted(r.info.run_name for r in runs) == ["demo", "e1", "experts"]
     for run in runs:
         assert provenance_tags().items() <= run.data.tags.items(), run.info.run_name
+
+
+def test_an_expert_resumed_into_a_new_mlflow_run_is_taken_as_finished_on_the_next_resume_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch):
+    """Resumed into another store (a new run), the finished record kept only the new run, and the next --resume
+    refused the expert's best.ckpt, which the first run had written, as another fit's."""
+    from regnet_pl import experts
+    from regnet_pl.models.regnet import RegNet
+
+    crash = {"on": True}
+
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        if crash["on"] and self.global_step == 5:
+            raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(RegNet, "on_train_batch_end", on_train_batch_end)
+    # best.ckpt stays the first validation's (step 2), written in the first run
+    overrides = [f"--data.root={tiny_synthetic_root}", "--trainer.max_steps=6", "--trainer.val_check_interval=2",
+                 "--trainer.check_val_every_n_epoch=null", "--trainer.enable_progress_bar=false",
+                 "--checkpoint.monitor=step", "--checkpoint.mode=min"]
+
+    def train(store: str, resume: bool) -> dict:
+        return experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1", overrides=overrides,
+                                     tracking_uri=f"sqlite:///{tmp_path / store}", resume=resume)
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        train("a.db", resume=False)
+    crash["on"] = False
+    first = train("b.db", resume=True)  # a store without the interrupted run: a new one goes on
+    assert train("b.db", resume=True) == first
+    # regression: a finished command's parent run was taken over by the next (with another --only, say its params)
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'b.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("regnet-experts").experiment_id])
+    assert [r.info.status for r in runs if r.info.run_name == "experts"] == ["FINISHED", "FINISHED"]
+
+
+def test_every_expert_records_the_commands_thread_count_not_the_one_ddp_left_regression(tiny_synthetic_root, tmp_path,
+                                                                                       monkeypatch):
+    """Lightning's DDP lowers torch's threads in the process during a fit: e2's record read 1 where e1's read 2,
+    and the resume of the same command was refused as one "on other threads"."""
+    import json
+
+    import torch
+
+    from regnet_pl import experts, training
+
+    real = training.run_lightning_cli
+
+    def like_ddp(argv, **kwargs):
+        cli = real(argv, **kwargs)
+        torch.set_num_threads(1)  # what _set_num_threads_if_needed does for DDP when OMP_NUM_THREADS is unset
+        return cli
+
+    monkeypatch.setattr(training, "run_lightning_cli", like_ddp)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1,e2",
+                              overrides=[f"--data.root={tiny_synthetic_root}", "--trainer.max_steps=1",
+                                         "--trainer.enable_progress_bar=false"],
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    finally:
+        torch.set_num_threads(threads)
+    records = [json.loads((tmp_path / "out" / n / "fit.json").read_text()) for n in ("e1_20deg_1.5m", "e2_10deg_1.0m")]
+    assert [r["key"]["threads"] for r in records] == [2, 2]

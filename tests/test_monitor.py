@@ -23,7 +23,7 @@ from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import open_source
-from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, monitor, stream
+from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, _fmt, monitor, stream
 
 REPO = Path(__file__).resolve().parents[1]
 CROP = (370, 1224)
@@ -281,6 +281,8 @@ def test_an_estimate_hovering_at_the_tolerance_is_one_flag_regression(drive, mon
                                check_frames=0)
     assert [round(s.angle_deg, 2) for s in steps] == [0, 0, 0.52, 0.48, 0.52, 0.48, 0.52, 0]
     assert [s.exceeded for s in steps] == [False, False, True, True, True, True, True, False]
+    assert [s.beyond for s in steps] == [False, False, True, False, True, False, True, False]
+    assert _fmt(steps[3]).endswith("[flagged, not yet back]") and _fmt(steps[4]).endswith("[EXCEEDS]")
     assert [e.split(" (")[0] for e in events] == ["DECALIBRATION frame 2", "back within tolerance at frame 7"]
     assert events[-1].endswith("(within 80% of it)")
     # without it, every crossing

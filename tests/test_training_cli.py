@@ -776,6 +776,15 @@ def test_predict_never_writes_into_its_test_drives_regression(smoke_expert_ckpt,
     assert err.splitlines()[-1] == (f"regnet predict: error: predictions {calib}: is the input file {calib}; choose "
                                     "another path")
     assert calib.read_bytes() == before
+    # regression: a perturbation file named with placeholders (conf/synthetic.yaml's way) was written over
+    perturbations = data / "test_p.csv"
+    argv = ["predict", *smoke_args(data, tmp_path, "--ckpt_path", str(smoke_expert_ckpt),
+                                   "--data.test_perturbations={root}/test_p.csv",
+                                   "--trainer.callbacks+=regnet_pl.training.WritePredictions",
+                                   f"--trainer.callbacks.path={perturbations}")]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.splitlines()[-1].endswith(f"is the input file {perturbations}; choose another path")
+    assert not perturbations.read_text().startswith("frame_id,")  # the perturbations, not the predictions
 
 
 def test_resuming_from_best_writes_over_last_ckpt_and_a_dev_run_leaves_the_checkpoints_regression(
@@ -887,3 +896,15 @@ def test_a_fit_resumed_on_another_thread_count_says_so_and_records_both_regressi
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])
     assert run.data.tags["regnet.torch_threads"] == f"{threads}, then {threads + 1}"
+
+
+def test_a_last_ckpt_linked_to_best_ckpt_is_replaced_not_written_through_regression(tmp_path):
+    """With checkpoint.save_last: link, a resumed fit wrote its last.ckpt through the link into best.ckpt."""
+    from regnet_pl.training import AtomicCheckpointIO
+
+    best, last = tmp_path / "best.ckpt", tmp_path / "last.ckpt"
+    torch.save({"global_step": 4}, best)
+    last.symlink_to(best.name)
+    AtomicCheckpointIO().save_checkpoint({"global_step": 6}, last)
+    assert not last.is_symlink() and torch.load(last)["global_step"] == 6 and torch.load(best)["global_step"] == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.ckpt", "last.ckpt"]

@@ -146,11 +146,12 @@ def _relative(path: Path, folder: Path) -> str:
 FIT_RECORD = "fit.json"
 
 
-def _fit_key(argv: Sequence[str], configs: Sequence[Path]) -> dict:
+def _fit_key(argv: Sequence[str], configs: Sequence[Path], threads: int) -> dict:
     """What a resumed fit must share with the interrupted one: its arguments, its config files' contents and the
-    torch threads (another count trains other weights: the resumed experts matched no uninterrupted run)."""
+    command's torch threads (another count trains other weights: the resumed experts matched no uninterrupted
+    run)."""
     return {"argv": list(argv), "configs": {str(c): hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in configs},
-            "threads": torch.get_num_threads()}
+            "threads": threads}
 
 
 def _read_record(path: Path) -> dict:
@@ -186,7 +187,9 @@ def earlier_parent(client: Any, out_dir: Path, names: Sequence[str], kind: str) 
         if not _active_run(client, run_id):
             continue
         parent = client.get_run(run_id).data.tags.get("mlflow.parentRunId")
-        if _active_run(client, parent) and client.get_run(parent).data.tags.get("regnet.kind") == kind:
+        # a finished command's is its own (another --only, later): only an interrupted one is gone on with
+        if _active_run(client, parent) and client.get_run(parent).data.tags.get("regnet.kind") == kind \
+                and client.get_run(parent).info.status != "FINISHED":
             return parent
     return None
 
@@ -220,7 +223,8 @@ def _differences(old: dict, new: dict) -> str:
 def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_dir: Path,
                  overrides: Sequence[str] = (), tracking_uri: str = DEFAULT_TRACKING_URI,
                  experiment: str = DEFAULT_EXPERIMENT, parent_run_id: str | None = None,
-                 init_from: Path | None = None, resume: bool = False, label: str = "") -> Path:
+                 init_from: Path | None = None, resume: bool = False, label: str = "",
+                 threads: int | None = None) -> Path:
     """One LightningCLI fit of expert ``name``; → its best checkpoint (``last.ckpt`` if none was ranked).
 
     ``init_from``: a checkpoint whose network weights the fit starts from (:class:`InitFromCheckpoint`).
@@ -228,6 +232,8 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     whether it finished. ``resume``: a fit that finished with the same arguments and configs is not repeated, an
     interrupted one goes on from its ``last.ckpt`` in its own MLflow run (moved under ``parent_run_id``), and
     one started otherwise is refused (ValueError naming what differs). ``label``: e.g. "(2/5)", for messages.
+    ``threads``: the command's torch threads, as it started (default: now; Lightning's DDP lowers them in the
+    process during a fit, so the next expert's count would read otherwise).
     """
     from mlflow import MlflowClient
 
@@ -246,10 +252,14 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     if init_from is not None:
         callback = {"class_path": "regnet_pl.experts.InitFromCheckpoint", "init_args": {"path": str(init_from)}}
         init = [f"--trainer.callbacks+={json.dumps(callback)}"]
-    key = _fit_key(argv + init, (*configs, expert_config))
+    key = _fit_key(argv + init, (*configs, expert_config), torch.get_num_threads() if threads is None else threads)
     record = _read_record(record_path) if resume and record_path.is_file() else None
-    if record is not None and "threads" not in record["key"]:
-        key.pop("threads")
+    if record is not None and ("threads" not in record["key"] or not leader):
+        # older records have none; and DDP's other ranks start on the threads Lightning gave them (OMP_NUM_THREADS),
+        # not the command's: the leader alone checks them
+        key["threads"] = record["key"].get("threads")
+        if key["threads"] is None:
+            key.pop("threads")
     if record is not None and record["key"] != key:
         raise ValueError(f"--resume: expert {name} in {out_dir} was trained with other settings "
                          f"({_differences(record['key'], key)}); train it again without --resume")
@@ -284,7 +294,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
                record is None else "is trained again")
         print(f"regnet experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
               flush=True)
-    run_id = None
+    run_id, earlier = None, []
     if leader:
         tags = {"regnet.expert": name, **({"mlflow.parentRunId": parent_run_id} if parent_run_id else {}),
                 **({"regnet.init_from": str(init_from)} if init_from is not None else {})}
@@ -317,9 +327,9 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     best = Path(callback.best_model_path) if callback and callback.best_model_path else ckpt_dir / "last.ckpt"
     if not best.is_file():
         raise FileNotFoundError(f"expert {name}: training wrote no checkpoint in {ckpt_dir}")
-    if leader:
-        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": True,
-                                                   "best": str(best)}, indent=1))
+    if leader:  # with the earlier runs, which may have written its checkpoints
+        atomic_write_text(record_path, json.dumps({"key": key, "run_id": run_id, "finished": True, "best": str(best),
+                                                   **({"earlier_runs": earlier} if earlier else {})}, indent=1))
     return best
 
 
@@ -441,6 +451,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
     # process: only rank 0 keeps the MLflow parent run, the cascade files and the messages.
     leader = rank_zero_only.rank == 0
     check_tracking_uri(tracking_uri)
+    threads = torch.get_num_threads()  # before any fit: under DDP, Lightning lowers them during one
     client = MlflowClient(tracking_uri)
     own_parent = parent_run_id is None and leader
     earlier = earlier_parent(client, out_dir, list(chosen), "experts") if own_parent and resume else None
@@ -469,7 +480,7 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             try:
                 trained[name] = train_expert(name, cfg, configs, out_dir, extra, tracking_uri, experiment,
                                              parent_run_id, init, resume=resume,
-                                             label=f"({len(trained) + 1}/{len(chosen)})")
+                                             label=f"({len(trained) + 1}/{len(chosen)})", threads=threads)
             except (ValueError, FileNotFoundError):  # settings, data or files: the error says what to mend
                 raise
             except SystemExit as err:

@@ -152,7 +152,8 @@ class MonitorStep:
     whether the cascade's estimate T_frame is finite. points_in_view: LiDAR points in the image under H_init.
     used: finite, with at least ``min_points`` points in view; a frame not used is left out of the filter and
     does not count towards the warm-up. problem: why the frame could not be read (:meth:`OnlineMonitor.skip`),
-    else "".
+    else "". exceeded: the flag, raised once warm when the estimate goes beyond a tolerance (``beyond``) and held
+    until it is back within ``clear_fraction`` of both.
     """
 
     position: int
@@ -170,6 +171,7 @@ class MonitorStep:
     points_in_view: int = -1
     used: bool = True
     problem: str = ""
+    beyond: bool = False  # the estimate is beyond a tolerance; exceeded (the flag) stays until it is well inside
 
 
 class OnlineMonitor:
@@ -280,7 +282,7 @@ class OnlineMonitor:
         inside = angle <= self.clear_fraction * self.tolerance_deg and norm <= self.clear_fraction * self.tolerance_m
         exceeded = self._flagged = warm and (over or (self._flagged and not inside))
         step = MonitorStep(self.position, index, frame_id, T_frame, T_filtered.numpy(), T_true, params, angle, norm,
-                           warm, exceeded, finite, in_view, used, problem)
+                           warm, exceeded, finite, in_view, used, problem, warm and over)
         self.position += 1
         return step
 
@@ -403,7 +405,9 @@ def _frame_name(source: Any, index: int) -> str:
 
 def _fmt(step: MonitorStep) -> str:
     d = step.decalibration
-    state = "EXCEEDS" if step.exceeded else ("ok" if step.warm else "warming up")
+    # a flag held by the hysteresis: within the tolerance, not yet back within its clear fraction
+    state = "EXCEEDS" if step.beyond else "flagged, not yet back" if step.exceeded else \
+        "ok" if step.warm else "warming up"
     if step.problem:
         state += f"; could not be read, left out: {step.problem}"
     elif not step.estimate_finite:

@@ -198,7 +198,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return
         buffer = io.BytesIO()
         torch.save(checkpoint, buffer)
-        atomic_write_bytes(Path(path), buffer.getbuffer())
+        # a last.ckpt that links to best.ckpt (checkpoint.save_last: link) is replaced, not written through
+        atomic_write_bytes(Path(path), buffer.getbuffer(), follow_symlinks=False)
 
 
 # the run's tag of the step of its latest checkpoint
@@ -536,7 +537,7 @@ class RegNetCLI(LightningCLI):
         if self.datamodule is not None:
             # a path into the test drives (their calibration file) was written over with the CSV
             inputs = [Path(self.config["predict"]["ckpt_path"]),
-                      *(Path(f) for f in [self.datamodule.perturbation_files["test"]] if f)]
+                      *(f for f in [self.datamodule.perturbation_file("test")] if f is not None)]
             for cb in writers:
                 check_not_source(cb.path, "predictions", self.datamodule.sources("test"), inputs)
 

@@ -380,13 +380,14 @@ def _new_file_mode() -> int:
 _NEW_FILE_MODE = _new_file_mode()
 
 
-def atomic_write_bytes(path: Path, data: bytes | memoryview) -> Path:
+def atomic_write_bytes(path: Path, data: bytes | memoryview, follow_symlinks: bool = True) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same folder and a rename: never half-written.
     The file gets the permissions of a plainly created one (umask applied). A symlink is written through (its
-    target replaced, the link kept); a path that is not a regular file (a device, a pipe) is refused."""
+    target replaced, the link kept) unless ``follow_symlinks`` is False (the link replaced); a path that is not a
+    regular file (a device, a pipe) is refused."""
     path = Path(path)
     # the rename replaced a symlink by a file, and /dev/full (as root) by the results
-    target = Path(os.path.realpath(path))
+    target = Path(os.path.realpath(path)) if follow_symlinks else path
     if target.exists() and not target.is_file():
         raise ValueError(f"{path}: is not a regular file (a device or a pipe?); results go to a file")
     target.parent.mkdir(parents=True, exist_ok=True)
