@@ -99,6 +99,9 @@ def test_edge_on_the_kitti_sample_reduces_the_error_like_the_cascade_reports(kit
     assert run.info.status == "FINISHED" and run.info.run_name == "evaluate edge"
     assert run.data.params["method"] == "edge" and run.data.params["baseline.window"] == "10"
     assert "cascade.file" not in run.data.params
+    # regression: the joint estimates' time, the filtered row's cost, was in the JSON only
+    assert run.data.metrics["eval/baseline_joint_ms_per_frame"] == pytest.approx(
+        results["time"]["baseline_joint_ms_per_frame"])
     history = MlflowClient(uri).get_metric_history(run.info.run_id, "eval/filtered/angle_deg_mean")
     assert {m.step: m.value for m in history} == pytest.approx({0: initial["filtered"]["angle_deg_mean"],
                                                                 1: final["filtered"]["angle_deg_mean"]})

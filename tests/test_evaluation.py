@@ -105,6 +105,8 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
     assert sorted(m.step for m in history) == [0, 1, 2]
     times = client.get_metric_history(run.info.run_id, "eval/time_ms_per_frame")
     assert sorted(m.step for m in times) == [1, 2]  # regression: stage 0 (no network) was logged as 0.0 ms
+    # regression: only the last stage's time was the run's, not the whole cascade's, which baselines compare with
+    assert run.data.metrics["eval/cascade_ms_per_frame"] == pytest.approx(results["time"]["cascade_ms_per_frame"])
     assert {m.step: m.value for m in history}[2] == pytest.approx(stages[2]["filtered"]["angle_deg_mean"])
     assert "eval/single/success_1deg_2.5cm" in run.data.metrics
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "plots")}
@@ -289,7 +291,7 @@ def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(tra
     def lost(*args, **kwargs):
         raise MlflowException("API request to http://user:secret@mlflow:5000 failed\nmore")
 
-    monkeypatch.setattr(evaluation, "check_tracking_uri", lambda uri: None)  # the server answered at the start
+    monkeypatch.setattr(evaluation, "check_tracking_uri", lambda uri, **kwargs: None)  # the server answered at the start
     monkeypatch.setattr(evaluation, "log_to_mlflow", lost)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "results.json"
@@ -419,6 +421,26 @@ def test_an_unusable_tracking_uri_is_refused_before_the_protocol_regression(trai
     err = capsys.readouterr().err
     assert "--tracking-uri sqlite:///" in err and "cannot open the MLflow tracking store" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_a_deleted_experiment_or_missing_parent_run_is_refused_before_the_protocol_regression(trained, tmp_path,
+                                                                                             capsys):
+    """An empty or deleted --experiment and an unknown --parent-run-id were found when logging, after the whole
+    evaluation (results lost without --out), or (the parent) never."""
+    import mlflow
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = mlflow.MlflowClient(uri)
+    client.delete_experiment(client.create_experiment("gone"))
+    base = ["--cascade", str(trained["cascade"]), "--data", str(trained["data"] / DRIVE.format(2)),
+            "--perturbations", str(REPO / "conf/perturbations/synthetic_test_20deg_1.5m.csv"), "--passes", "1",
+            "--quiet", "--tracking-uri", uri]
+    for extra, message in [(["--experiment", ""], "--experiment: give a name, got ''"),
+                           (["--experiment", "gone"], "--experiment gone: deleted in sqlite:///"),
+                           (["--parent-run-id", "0123abcd"], "--parent-run-id 0123abcd: no such run in sqlite:///")]:
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err, err
 
 
 def test_a_rerun_into_the_same_out_leaves_no_plots_of_the_earlier_drive_regression(trained, tmp_path):

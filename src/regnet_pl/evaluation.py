@@ -17,7 +17,9 @@ angle (``angle_deg``) and translation norm (``translation_m``), the per-axis bia
 remove), success rates ``success_1deg_2.5cm`` and ``success_2deg_5cm`` (both bounds met), and each stage's
 time per frame. Results go to a JSON file (atomic), a printed table, and one MLflow run: metrics
 ``eval/single/<name>`` and ``eval/filtered/<name>`` with step = stage index, ``eval/time_ms_per_frame`` (stages
-1…S); the cascade and perturbation files as params and artifacts; the plots of :mod:`regnet_pl.plots`.
+1…S), ``eval/cascade_ms_per_frame`` or ``eval/baseline_prepare_ms_per_frame`` and
+``eval/baseline_joint_ms_per_frame`` (step 0: what to compare across methods); the cascade and perturbation files
+as params and artifacts; the plots of :mod:`regnet_pl.plots`.
 
 Classical baselines (``--method edge|mi``, :mod:`regnet_pl.baselines`) run under the same protocol and
 report the same fields, with stage 1 named after the method. They are multi-frame methods, so their
@@ -25,7 +27,10 @@ counterpart of the filtered row is not a median of per-frame estimates but a joi
 sequence is split into windows of at most ``--window`` consecutive frames (balanced,
 :func:`regnet_pl.baselines.protocol.split_windows`), every window of every pass is estimated jointly from
 ``H_init``, and every frame of the window is scored with the window's estimate (``filter: "joint"``;
-counts are P·F). ``single`` is every frame estimated on its own. Each window is prepared once for all
+counts are P·F). So the joint row weighs every frame alike and holds one estimate per window, where the cascade's
+filtered row holds one per sequence and pass (a longer sequence counts no more): the two agree in weighting only
+for sequences of one window each and of equal length, as the KITTI sample (one drive of 10 frames) is.
+``single`` is every frame estimated on its own. Each window is prepared once for all
 passes; that preparation's time is ``time.baseline_prepare_ms_per_frame``, the joint estimates'
 ``time.baseline_joint_ms_per_frame``, the single-frame estimates' the stage's ``time_ms_per_frame``.
 
@@ -81,7 +86,14 @@ from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
 from regnet_pl.report import log_to_mlflow, make_plots, print_tables
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, TrackingError, check_tracking_uri, provenance, redact, ui_hint
+from regnet_pl.tracking import (
+    DEFAULT_TRACKING_URI,
+    TrackingError,
+    check_tracking_uri,
+    provenance,
+    redact,
+    ui_hint,
+)
 
 __all__ = ["DEFAULT_EXPERIMENT", "METHODS_EVALUATED", "REFINE_METHODS", "evaluate", "evaluate_baseline", "main",
            "refine_cascade", "run_baseline"]
@@ -472,7 +484,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if plots_dir is not None:
             check_output_path(plots_dir, "--plots-dir" if args.plots_dir else "--out's plots folder", folder=True)
         if tracking_uri:
-            check_tracking_uri(tracking_uri)
+            check_tracking_uri(tracking_uri, experiment=args.experiment, parent_run_id=args.parent_run_id)
         if args.method == "cascade":
             cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device), tracking_uri=tracking_uri)
             results = evaluate(cascade, args.cascade, args.data, args.perturbations, args.passes,

@@ -209,6 +209,10 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
                 for key, value in (st[mode] or {}).items():
                     if key != "count":
                         metrics.append(Metric(f"eval/{mode}/{key}", value, now, st["index"]))
+        # comparable across methods, unlike the last stage's own time_ms_per_frame: the whole cascade's, and a
+        # baseline's preparation and joint estimates (its filtered row's cost)
+        metrics += [Metric(f"eval/{key}", value, now, 0) for key, value in results["time"].items()
+                    if key.endswith("_ms_per_frame") and value is not None]
         for e in results.get("live_channels") or []:
             for stream in STREAMS:
                 metrics.append(Metric(f"eval/{stream}_live_channels", e[stream], now, e["stage"]))

@@ -114,19 +114,36 @@ def check_uri_form(tracking_uri: str, option: str = "--tracking-uri") -> None:
                      f"give sqlite:///{db.absolute()} for a local store, or http://HOST:5000 for a server")
 
 
-def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri") -> None:
+def check_tracking_uri(tracking_uri: str, option: str = "--tracking-uri", experiment: str | None = None,
+                       parent_run_id: str | None = None) -> None:
     """Open the MLflow tracking store now (a sqlite file is created): a store that cannot be reached is
     refused before the work, not after it (ValueError naming ``option``); a server as
-    :func:`check_tracking_server` says."""
+    :func:`check_tracking_server` says. So are an ``experiment`` runs cannot be logged to (no name, or deleted)
+    and a ``parent_run_id`` the store does not hold: found when logging, after a whole evaluation, they lost it."""
     check_uri_form(tracking_uri, option)
     check_tracking_server(tracking_uri, option)
     from mlflow import MlflowClient  # mlflow's import takes seconds: only when a store is opened
+    from mlflow.exceptions import MlflowException
 
     try:
-        MlflowClient(tracking_uri).search_experiments(max_results=1)
+        client = MlflowClient(tracking_uri)
+        client.search_experiments(max_results=1)
     except Exception as err:  # noqa: BLE001 - MLflow raises many kinds, all mean the same here
         raise ValueError(f"{option} {redact(tracking_uri)}: cannot open the MLflow tracking store "
                          f"({first_line(err)})") from None
+    if experiment is None:
+        return
+    if not isinstance(experiment, str) or not experiment.strip():
+        raise ValueError(f"--experiment: give a name, got {experiment!r}")
+    found = client.get_experiment_by_name(experiment)
+    if found is not None and found.lifecycle_stage == "deleted":
+        raise ValueError(f"--experiment {experiment}: deleted in {redact(tracking_uri)}; restore it (the MLflow UI, "
+                         "`mlflow experiments restore`) or give another name")
+    if parent_run_id is not None:
+        try:
+            client.get_run(parent_run_id)
+        except MlflowException:
+            raise ValueError(f"--parent-run-id {parent_run_id}: no such run in {redact(tracking_uri)}") from None
 
 
 def first_line(err: BaseException, limit: int = 300) -> str:
