@@ -537,6 +537,27 @@ def test_shipped_perturbations_are_their_seeds_draws(name, rot, trans, seed):
     torch.testing.assert_close(phis, fixed_decalibrations(100, rot, trans, seed), atol=1e-10, rtol=0)
 
 
+def test_an_edited_shipped_perturbation_file_is_warned_of_regression(tmp_path):
+    """Row 0 zeroed in place gave an initial error of 0 and the best run of the experiment, without a word."""
+    from regnet_pl.data.files import sha256_file
+    from regnet_pl.evaluation import _read_passes
+
+    shipped = REPO / "conf" / "perturbations"
+    listed = dict(reversed(line.split()) for line in (shipped / "SHA256SUMS").read_text().splitlines())
+    assert listed == {p.name: sha256_file(p) for p in shipped.glob("*.csv")}  # every shipped file, as shipped
+    copy = tmp_path / "synthetic_test_20deg_1.5m.csv"
+    copy.write_bytes((shipped / copy.name).read_bytes())
+    (tmp_path / "SHA256SUMS").write_bytes((shipped / "SHA256SUMS").read_bytes())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _read_passes(copy, 2)
+    lines = copy.read_text().splitlines()
+    lines[1] = "0,0,0,0,0,0,0"
+    copy.write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning, match=r"synthetic_test_20deg_1.5m.csv: differs from the draws .*SHA256SUMS lists"):
+        _read_passes(copy, 2)
+
+
 @pytest.mark.parametrize(("data", "message"), [
     ({"root": ".", "test": 5}, "data.test must be a list of folders, got 5"),
     ({"root": ".", "test": "2011_09_26/2011_09_26_drive_0001_sync"}, "data.test must be a list of folders"),

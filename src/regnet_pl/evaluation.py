@@ -184,8 +184,24 @@ def _check_refine(refine: str | None, filter_method: str | None) -> None:
                          f"{' or '.join(METHODS)}, not none")
 
 
+def _warn_if_edited(perturbations: Path) -> None:
+    """Warn when a perturbation file listed in the ``SHA256SUMS`` beside it (conf/perturbations/: the shipped
+    draws) differs from its listed hash: an edited file's results were logged as those of the shipped draws."""
+    sums = Path(perturbations).parent / "SHA256SUMS"
+    try:
+        listed = dict(reversed(line.split(maxsplit=1)) for line in sums.read_text().splitlines() if line.strip())
+    except (OSError, ValueError):
+        return
+    want = listed.get(Path(perturbations).name)
+    if want is not None and sha256_file(perturbations) != want:
+        warnings.warn(f"{perturbations}: differs from the draws {sums} lists for it (edited?): its results are not "
+                      "comparable with the shipped ones; restore it (git checkout) or copy it elsewhere to use other "
+                      "draws", stacklevel=3)
+
+
 def _read_passes(perturbations: Path, passes: int | None) -> tuple[Tensor, int]:
     """The first ``passes`` decalibrations (P×4×4) of the perturbation CSV (default: all) and its rows."""
+    _warn_if_edited(perturbations)
     phis = read_perturbations(perturbations)
     rows = len(phis)
     passes = rows if passes is None else passes
