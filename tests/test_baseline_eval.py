@@ -92,6 +92,15 @@ def test_edge_on_the_kitti_sample_reduces_the_error_like_the_cascade_reports(kit
     assert final["single"]["angle_deg_mean"] < initial["single"]["angle_deg_mean"]
     assert final["time_ms_per_frame"] > 0 and results["time"]["baseline_prepare_ms_per_frame"] > 0
     assert results["time"]["baseline_joint_ms_per_frame"] > 0 and results["time"]["cascade_ms_per_frame"] is None
+    # regression: estimates that kept their start were in the JSON only, and their rows read as results
+    from rich.console import Console
+
+    from regnet_pl.report import print_tables
+
+    results["baseline"]["kept_start"] = {"single": 3, "joint": 1}
+    console = Console(record=True, force_terminal=True, width=150)
+    print_tables(results, console)
+    assert "edge kept the start (found nothing better) of 3 single, 1 joint estimates" in console.export_text()
     assert {"fig5_error_vs_initial_decalibration.png", "fig7_filtered_errors.png"} <= {
         Path(p).name for p in results["plots"]}
 

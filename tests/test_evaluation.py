@@ -291,7 +291,7 @@ def test_results_are_kept_when_logging_to_mlflow_fails_at_the_end_regression(tra
     def lost(*args, **kwargs):
         raise MlflowException("API request to http://user:secret@mlflow:5000 failed\nmore")
 
-    monkeypatch.setattr(evaluation, "check_tracking_uri", lambda uri, **kwargs: None)  # the server answered at the start
+    monkeypatch.setattr(evaluation, "check_tracking_uri", lambda uri, **kw: None)  # the server answered at the start
     monkeypatch.setattr(evaluation, "log_to_mlflow", lost)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "results.json"
@@ -556,6 +556,14 @@ def test_an_edited_shipped_perturbation_file_is_warned_of_regression(tmp_path):
     copy.write_text("\n".join(lines) + "\n")
     with pytest.warns(UserWarning, match=r"synthetic_test_20deg_1.5m.csv: differs from the draws .*SHA256SUMS lists"):
         _read_passes(copy, 2)
+    # regression: translations ×100 (a file in cm) warned for a cascade only, by its range, not for a baseline
+    cm = tmp_path / "cm.csv"
+    lines = (shipped / "synthetic_test_2deg_0.2m.csv").read_text().splitlines()
+    cm.write_text("\n".join([lines[0], *(",".join([*r.split(",")[:4], *(str(100 * float(v)) for v in r.split(",")[4:])])
+                                         for r in lines[1:])]) + "\n")
+    with pytest.warns(UserWarning, match=r"cm.csv: its decalibrations reach ±19.7 m, farther than a camera sits from "
+                                         r"its LiDAR \(5 m\): a file in cm"):
+        _read_passes(cm, 2)
 
 
 @pytest.mark.parametrize(("data", "message"), [

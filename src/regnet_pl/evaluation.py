@@ -79,7 +79,7 @@ from regnet_pl.cascade import Cascade, CascadeError
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
 from regnet_pl.data.frame import DataError, Frame, FrameSource
-from regnet_pl.data.rig import check_not_source
+from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, check_not_source
 from regnet_pl.exits import say_error
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
@@ -203,6 +203,10 @@ def _read_passes(perturbations: Path, passes: int | None) -> tuple[Tensor, int]:
     """The first ``passes`` decalibrations (P×4×4) of the perturbation CSV (default: all) and its rows."""
     _warn_if_edited(perturbations)
     phis = read_perturbations(perturbations)
+    farthest = float(se3_to_params(phis)[:, 3:].abs().max())
+    if farthest > MAX_CAMERA_DISTANCE_M:  # a baseline has no trained range to warn by, and searched in vain
+        warnings.warn(f"{perturbations}: its decalibrations reach ±{farthest:.3g} m, farther than a camera sits from "
+                      f"its LiDAR ({MAX_CAMERA_DISTANCE_M:g} m): a file in cm where metres belong?", stacklevel=3)
     rows = len(phis)
     passes = rows if passes is None else passes
     if not 1 <= passes <= rows:

@@ -69,11 +69,17 @@ def print_tables(results: dict[str, Any], console: Console | None = None) -> Non
         # the table's angle and norm columns are geodesic; the paper reports the mean of the per-axis errors
         perturbed = results.get("perturbations", {})
         # the paper's number is a comparison only for its protocol's draws (up to ±20° / ±1.5 m per axis)
-        wide = perturbed.get("max_abs_rotation_deg", 0) > 10 and perturbed.get("max_abs_translation_m", 0) > 1.0
+        wide = 10 < perturbed.get("max_abs_rotation_deg", 0) <= 20.2 and \
+            1.0 < perturbed.get("max_abs_translation_m", 0) <= 1.52
         paper = " (the paper: 0.28° / 6 cm on KITTI 2011_09_30 drive 0028 from ±20° / ±1.5 m)" if wide else ""
         console.print(f"final stage, {mode}: the paper's measure (mean of the per-axis errors) "
                       f"{final['rotation_axis_mean_deg']:.3f}° / {100 * final['translation_axis_mean_m']:.2f} cm"
                       + paper)
+    kept = (results.get("baseline") or {}).get("kept_start")
+    if kept and any(kept.values()):
+        # an estimate that found nothing to improve reads as a result in the table
+        console.print(f"{results['baseline']['method']} kept the start (found nothing better) of "
+                      + ", ".join(f"{n} {mode}" for mode, n in kept.items()) + " estimates")
     if results.get("image_swap"):
         print_camera_dependence(results, console)
     for stream, stages in dead_streams(results.get("live_channels") or []).items():
@@ -213,6 +219,8 @@ def log_to_mlflow(results: dict[str, Any], files: Sequence[Path], inputs: Sequen
         # baseline's preparation and joint estimates (its filtered row's cost)
         metrics += [Metric(f"eval/{key}", value, now, 0) for key, value in results["time"].items()
                     if key.endswith("_ms_per_frame") and value is not None]
+        kept = (results.get("baseline") or {}).get("kept_start") or {}
+        metrics += [Metric(f"eval/baseline_kept_start/{mode}", n, now, 0) for mode, n in kept.items()]
         for e in results.get("live_channels") or []:
             for stream in STREAMS:
                 metrics.append(Metric(f"eval/{stream}_live_channels", e[stream], now, e["stage"]))
