@@ -187,9 +187,11 @@ def earlier_parent(client: Any, out_dir: Path, names: Sequence[str], kind: str) 
         if not _active_run(client, run_id):
             continue
         parent = client.get_run(run_id).data.tags.get("mlflow.parentRunId")
+        if not _active_run(client, parent):
+            continue
+        run = client.get_run(parent)
         # a finished command's is its own (another --only, later): only an interrupted one is gone on with
-        if _active_run(client, parent) and client.get_run(parent).data.tags.get("regnet.kind") == kind \
-                and client.get_run(parent).info.status != "FINISHED":
+        if run.data.tags.get("regnet.kind") == kind and run.info.status != "FINISHED":
             return parent
     return None
 
