@@ -365,6 +365,10 @@ def test_a_program_that_fails_its_check_is_not_left_under_its_name_regression(tm
     assert path.read_bytes() == before
     meta = json.loads(path.with_name("e.pt.json").read_text())
     assert meta["sha256"] == hashlib.sha256(before).hexdigest()
+    # regression: the metadata named the torch version only, not what exported it (regnet-pl, its commit)
+    from regnet_pl.tracking import provenance
+
+    assert meta["provenance"] == provenance()
 
 
 def test_export_prints_nothing_of_the_exporters_own_regression(tmp_path, caplog):

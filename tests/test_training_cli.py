@@ -365,6 +365,10 @@ def test_version_names_regnet_pl_and_the_libraries_results_depend_on(capsys):
     out = capsys.readouterr().out
     assert out.startswith(f"regnet-pl {__version__} (Python ")
     assert f"torch {torch.__version__}," in out and "opencv-python-headless " in out
+    # regression: no commit, which a bug report from a checkout needs
+    from regnet_pl.tracking import provenance
+
+    assert out.splitlines()[1].startswith(f"git commit {provenance()['git_commit']}")
 
 
 def test_a_fit_stopped_by_sigterm_exits_143_and_ctrl_c_in_a_tool_130_regression(monkeypatch, capsys):

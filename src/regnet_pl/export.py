@@ -60,6 +60,7 @@ from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_fi
 from regnet_pl.exits import say_error
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
+from regnet_pl.tracking import provenance
 
 __all__ = [
     "FORMATS",
@@ -563,6 +564,7 @@ def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified:
         "torch_version": torch.__version__,
         "verified_max_abs_diff": None if math.isnan(verified) else verified,
         **body,
+        "provenance": provenance(),  # what exported it, as every result file records
     }
     return atomic_write_text(
         path.with_name(path.name + ".json"), json.dumps(meta, indent=2, ensure_ascii=False) + "\n"
