@@ -102,7 +102,7 @@ from regnet_pl.geometry import (
 from regnet_pl.projection import MIN_POINTS_IN_VIEW
 from regnet_pl.protocol import signed_errors
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
-from regnet_pl.tracking import UNKNOWN, provenance
+from regnet_pl.tracking import provenance, provenance_line
 
 __all__ = [
     "AXES",
@@ -844,13 +844,6 @@ def _alignment_md(a: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def _provenance_md(found: Mapping[str, Any]) -> str:
-    """``0.1.0, git 32e9d0e… (uncommitted changes); torch 2.5.1, …`` of a :func:`provenance` record."""
-    dirty = {True: " (uncommitted changes)", False: "", UNKNOWN: " (uncommitted changes unknown)"}[found["git_dirty"]]
-    versions = ", ".join(f"{name} {v}" for name, v in found["versions"].items())
-    return f"{found['regnet_pl']}, git {found['git_commit']}{dirty}; {versions}"
-
-
 def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) -> str:
     fr, corr = summary["frames"], summary["correction"]
     lines = [
@@ -870,7 +863,7 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         f"* filter: {summary['filter']} over the used frames; outlier rejection {fr['outlier_rejection']}",
         "* settings: " + ", ".join(f"{k} {'all' if v is None else v}" for k, v in summary["settings"].items()),
         f"* command: `{summary['command']['line'] or 'calibrate() from Python'}` in `{summary['command']['cwd']}`",
-        f"* regnet-pl {_provenance_md(summary['provenance'])}",
+        "* " + provenance_line(summary["provenance"]).replace("\n", ", "),
         "",
         "## Estimate",
         "",

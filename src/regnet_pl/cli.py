@@ -16,7 +16,7 @@ import sys
 import warnings
 
 from regnet_pl.exits import Interrupts, debugging, interrupted, program
-from regnet_pl.tracking import first_line, provenance, use_http_defaults, versions_line
+from regnet_pl.tracking import first_line, provenance, provenance_line, use_http_defaults
 
 # subcommand -> (module:function, one-line help). Imported lazily so `regnet synth` never loads Lightning.
 TOOLS: dict[str, tuple[str, str]] = {
@@ -136,9 +136,7 @@ def _main(argv: list[str]) -> int:
         print(_usage())
         return 0
     if argv[0] in ("-V", "--version"):
-        found = provenance()  # a bug report names the commit too, and whether the checkout had changes
-        dirty = {True: ", with uncommitted changes", False: ""}.get(found["git_dirty"], "")
-        print(f"{versions_line(found['versions'])}\ngit commit {found['git_commit']}{dirty}")
+        print(provenance_line(provenance()))  # a bug report names the commit too, and whether it had changes
         return 0
     command = argv[0]
     label = f"{program()} {command}"

@@ -176,6 +176,14 @@ def versions_line(versions: Mapping[str, str] | None = None) -> str:
     return f"regnet-pl {__version__} (Python {python}; " + ", ".join(f"{n} {v}" for n, v in versions.items()) + ")"
 
 
+def provenance_line(found: Mapping[str, Any]) -> str:
+    """A :func:`provenance` record in one line: :func:`versions_line`, then ``git commit <sha>`` and whether the
+    checkout had uncommitted changes (what `regnet --version` prints, and calibrate's report.md)."""
+    dirty = {True: ", with uncommitted changes", False: "", UNKNOWN: ", uncommitted changes unknown"}
+    return (f"{versions_line(found['versions'])}\ngit commit {found['git_commit']}"
+            f"{dirty.get(found['git_dirty'], '')}")
+
+
 def _git(folder: Path, *args: str) -> str | None:
     """The output of ``git args`` run in ``folder``; None when git is absent, fails or takes over 5 s."""
     try:

@@ -213,6 +213,11 @@ def stamp_ns(msg: object) -> int:
     return int(stamp.sec) * 10**9 + int(stamp.nanosec)
 
 
+def message_stamp(msg: object, bag_ns: int, stamps: str) -> int:
+    """What pairs and names a message (ns): its header stamp, or under ``stamps`` "record" the bag's record time."""
+    return bag_ns if stamps == "record" else stamp_ns(msg)
+
+
 def stamp_name(ns: int) -> str:
     """The file stem of a stamp: decimal seconds with all 9 digits of nanoseconds (``regnet pair``'s seconds)."""
     return f"{ns // 10**9}.{ns % 10**9:09d}"
@@ -579,7 +584,7 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
                 info = info if info is not None else msg
                 continue
             record = seen[topic]
-            stamp = bag_ns if stamps == "record" else stamp_ns(msg)
+            stamp = message_stamp(msg, bag_ns, stamps)
             record.lags.append(bag_ns - stamp_ns(msg))
             if topic == points_topic and int(msg.width) * int(msg.height) == 0:
                 record.empty += 1
@@ -649,7 +654,7 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
         with tqdm(total=todo, unit="file", desc=f"writing {out.name}", disable=not progress) as bar:
             for connection, bag_ns, msg in _messages(reader, connections, where):
                 topic = connection.topic
-                name = stamp_name(bag_ns if stamps == "record" else stamp_ns(msg))
+                name = stamp_name(message_stamp(msg, bag_ns, stamps))
                 if name not in write[topic] or (topic == points_topic and int(msg.width) * int(msg.height) == 0):
                     continue
                 write[topic].discard(name)  # a repeated stamp: its first message only
