@@ -16,7 +16,6 @@ ready for ``regnet evaluate --cascade``. ``<out-dir>/<expert>/fit.json`` records
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -30,7 +29,7 @@ import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_only
 
-from regnet_pl.data.files import atomic_write_text, load_yaml, not_found
+from regnet_pl.data.files import atomic_write_text, load_yaml, not_found, sha256_file
 from regnet_pl.exits import say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import (
@@ -150,7 +149,7 @@ def _fit_key(argv: Sequence[str], configs: Sequence[Path], threads: int) -> dict
     """What a resumed fit must share with the interrupted one: its arguments, its config files' contents and the
     command's torch threads (another count trains other weights: the resumed experts matched no uninterrupted
     run)."""
-    return {"argv": list(argv), "configs": {str(c): hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in configs},
+    return {"argv": list(argv), "configs": {str(c): sha256_file(c) for c in configs},
             "threads": threads}
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import hashlib
 import inspect
 import itertools
 import json
@@ -61,7 +60,7 @@ from optuna.trial import FrozenTrial, TrialState
 from optuna_integration import PyTorchLightningPruningCallback
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import load_yaml
+from regnet_pl.data.files import load_yaml, sha256_file
 from regnet_pl.exits import say_error
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
@@ -275,7 +274,7 @@ class Sweep:
         content, overrides, space and objective."""
         space = {k: {"kind": p.kind, "choices": list(p.choices), "low": p.low, "high": p.high}
                  for k, p in self.space.items()}
-        contents = {c: hashlib.sha256(Path(c).read_bytes()).hexdigest() for c in self.configs}
+        contents = {c: sha256_file(c) for c in self.configs}
         return json.dumps({"configs": list(self.configs), "config_sha256": contents, "overrides": dict(self.overrides),
                            "space": space, "metric": self.metric, "direction": self.direction}, sort_keys=True,
                           default=str)
