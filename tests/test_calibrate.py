@@ -368,7 +368,7 @@ def test_a_calibration_in_centimetres_is_named_before_the_run_regression(cascade
         warning = next(str(w.message) for w in caught if "puts the camera" in str(w.message))
         assert warning.startswith("the ") and warning.endswith(
             f"{rig / 'calib.yaml'}): T_cam_velo puts the camera {np.linalg.norm(T[:3, 3]):.2f} m from the LiDAR, "
-            "expected at most 5 m (KITTI's: 0.27 m): is its translation in cm or mm? The paper's widest expert "
+            "expected at most 5 m (KITTI's: 0.29 m): is its translation in cm or mm? The paper's widest expert "
             "corrects 1.5 m")
 
 

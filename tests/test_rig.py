@@ -484,7 +484,7 @@ def test_check_names_a_calibration_that_puts_no_points_in_the_image_regression(r
     # regression: with ~700 points in view (a 720p rig) a T in cm passed, and calibrate wrote a 36 m translation
     distance = np.linalg.norm(T[:3, 3])
     assert misplaced == (f"{rig / 'calib.yaml'}: T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected "
-                         "at most 5 m (KITTI's: 0.27 m): is its translation in cm or mm? The paper's widest expert "
+                         "at most 5 m (KITTI's: 0.29 m): is its translation in cm or mm? The paper's widest expert "
                          "corrects 1.5 m")
     assert problem.startswith("my_rig: 3 of 3 frames (my_rig/000000, my_rig/000001, my_rig/000002) have fewer than "
                               "500 LiDAR points in the image under T_cam_velo")
