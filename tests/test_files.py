@@ -88,6 +88,25 @@ def test_check_output_path_refuses_a_read_only_folder(tmp_path, monkeypatch):
         check_output_path(locked, "--out", folder=True)
 
 
+def test_an_output_link_to_a_file_in_a_read_only_folder_is_refused_before_the_work_regression(tmp_path, monkeypatch):
+    """A file is written through a symlink, beside the file it names: a link to a file in a read-only folder passed
+    the check (the link's own folder is writable) and the write failed after the work, `[Errno 30] Read-only file
+    system`, the results lost."""
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    (locked / "real.json").write_text("{}")
+    link = tmp_path / "out" / "link.json"
+    link.parent.mkdir()
+    link.symlink_to(locked / "real.json")
+    access = os.access
+    # root may write anywhere: stand in for a read-only folder (or file system)
+    monkeypatch.setattr(os, "access", lambda path, mode: os.fspath(path) != os.fspath(locked) and access(path, mode))
+    with pytest.raises(ValueError, match=f"--out {link}: {locked} is not writable \\(the folder of "
+                                         f"{locked / 'real.json'}, which the link names\\)"):
+        check_output_path(link, "--out", folder=False)
+    assert check_output_path(link.parent, "--out", folder=True) == link.parent
+
+
 def test_intrinsics_allow_rounding_noise_but_not_a_projective_row():
     from regnet_pl.data.files import check_intrinsics
 

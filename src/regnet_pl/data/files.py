@@ -417,13 +417,17 @@ def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
         # written whole at the end, by a rename that would replace a device (/dev/full as root) by a file
         raise ValueError(f"{option} {path}: exists and is not a regular file (a device or a pipe?); give a file "
                          "path")
-    parent = next(p for p in path.parents if p.exists())  # the filesystem root always exists
+    # a file is written through a symlink (atomic_write_bytes), beside the file the link names: that folder, not the
+    # link's, must be writable, or the results were lost at the end of the work
+    target = Path(os.path.realpath(path)) if not folder and path.is_symlink() else path
+    via = f" (the folder of {target}, which the link names)" if target != path else ""
+    parent = next(p for p in target.parents if p.exists())  # the filesystem root always exists
     if not parent.is_dir():
-        raise ValueError(f"{option} {path}: {parent} is a file, not a folder")
+        raise ValueError(f"{option} {path}: {parent} is a file, not a folder{via}")
     # files are written beside their final name and renamed, so it is the folder that must be writable
     where = path if folder and path.exists() else parent
     if not os.access(where, os.W_OK):
-        raise ValueError(f"{option} {path}: {where} is not writable")
+        raise ValueError(f"{option} {path}: {where} is not writable{via}")
     return path
 
 
