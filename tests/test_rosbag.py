@@ -736,3 +736,21 @@ def test_a_cut_recording_gets_the_reindex_hint(tmp_path, capsys) -> None:
     assert _bad([str(folder), "--out", str(tmp_path / "rig")], capsys) == (
         f"{folder}: not a ROS 2 bag folder (no metadata.yaml) (a recording that was cut: ros2 bag reindex {folder} "
         "writes it)")
+
+
+def test_a_camera_info_every_reader_refuses_is_refused_before_the_bag_is_converted_regression(tmp_path,
+                                                                                             capsys) -> None:
+    """A CameraInfo (or --camera-info file) whose K is in millimetres converted the whole bag, exit 0, into a folder
+    that `regnet check` and every other reader then refused (check_camera: a field of view beyond 170°)."""
+    drive = _drive(scans=2)
+    bag = write_bag(tmp_path / "rec.bag", drive, camera_info=False)
+    mm = K.copy()
+    mm[0, 0] = mm[1, 1] = 0.5
+    ost = tmp_path / "ost.yaml"
+    ost.write_text(f"image_width: {WIDTH}\nimage_height: {HEIGHT}\n"
+                   f"camera_matrix: {{rows: 3, cols: 3, data: {mm.reshape(-1).tolist()}}}\n"
+                   "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig"), "--camera-info", str(ost)], capsys) == (
+        f"{ost}: K's fx = 0.5 px gives the 64-px image a field of view of 178.2°, more than a pinhole camera's 170°: "
+        "is K in millimetres? (in pixels: the focal length in mm × pixels per mm of the sensor)")
+    _no_leftovers(tmp_path / "rig")

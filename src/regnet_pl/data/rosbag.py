@@ -42,7 +42,14 @@ import numpy as np
 from tqdm import tqdm
 
 from regnet_pl.data.distortion import MODELS, Distortion
-from regnet_pl.data.files import check_intrinsics, check_not_input, check_output_path, check_rigid, load_yaml
+from regnet_pl.data.files import (
+    check_camera,
+    check_intrinsics,
+    check_not_input,
+    check_output_path,
+    check_rigid,
+    load_yaml,
+)
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.pairing import FRAMES_CSV, pair_by_time, pair_stamps, write_frames_csv
 from regnet_pl.data.pcd import REFLECTANCE_FIELDS
@@ -615,13 +622,16 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
                                 "by the bag's record times")
         if info is None:
             raise DataError(f"{where}: no message of {info_topic} could be read")
-        K, image_size, distortion, calibration_from = camera_calibration(
-            info, image_topic, info_topic if info_file is not None else f"{where}: {info_topic}")
+        info_where = info_topic if info_file is not None else f"{where}: {info_topic}"
+        K, image_size, distortion, calibration_from = camera_calibration(info, image_topic, info_where)
         first_size = tuple(images.first.shape[:2])
         if first_size != image_size:
             raise DataError(f"{where}: the images of {image_topic} are {first_size[0]}x{first_size[1]} (height x "
                             f"width) but {info_topic} says {image_size[0]}x{image_size[1]} (binning or a region of "
                             "interest?)")
+        # what every reader of the folder refuses (a K in mm, an image of a few pixels, a K for another size): now,
+        # not after the whole bag was written into a folder no command opens
+        check_camera(K, image_size, info_where, "the CameraInfo")
         notes = [f"/tf_static gives {parent} → {child} again, {metres:.3f} m and {degrees:.2f}° from its first "
                  "transform: the last is taken, as tf2 takes it"
                  for (parent, child), first in sorted(first_static.items())
