@@ -828,3 +828,45 @@ def test_every_expert_records_the_commands_thread_count_not_the_one_ddp_left_reg
         torch.set_num_threads(threads)
     records = [json.loads((tmp_path / "out" / n / "fit.json").read_text()) for n in ("e1_20deg_1.5m", "e2_10deg_1.0m")]
     assert [r["key"]["threads"] for r in records] == [2, 2]
+
+
+def test_a_resume_of_other_experts_leaves_the_interrupted_parent_run_unfinished_regression(tmp_path, monkeypatch):
+    """`regnet experts` killed in e3, then `--resume --only e2`: the new command went on in the killed one's parent run
+    (whose immutable param names all five experts) and ended it FINISHED, though e3-e5 never trained; the next full
+    `--resume` then opened a parent of its own."""
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+
+    def fake_train(name, cfg, configs, out_dir, extra, tracking_uri, experiment, parent_run_id, init, resume=False,
+                   **kwargs):
+        # what train_expert leaves behind: fit.json naming the expert's run, which is under the parent run
+        record = out_dir / name / experts.FIT_RECORD
+        if resume and record.is_file():
+            run_id = json.loads(record.read_text())["run_id"]
+            client.set_tag(run_id, "mlflow.parentRunId", parent_run_id)
+        else:
+            run_id = experts.new_run(client, experiment, name, {"mlflow.parentRunId": parent_run_id})
+            record.parent.mkdir(parents=True, exist_ok=True)
+            record.write_text(json.dumps({"key": {}, "run_id": run_id, "finished": False}))
+        if name.startswith("e3") and not resume:
+            raise KeyboardInterrupt
+        return out_dir / name / "checkpoints" / "best.ckpt"
+
+    monkeypatch.setattr(experts, "train_expert", fake_train)
+    train = dict(configs=[REPO / "conf" / "smoke.yaml"], out_dir=tmp_path / "out", tracking_uri=uri, experiment="x")
+    with pytest.raises(KeyboardInterrupt):
+        experts.train_experts(**train)
+    experts.train_experts(**train, only="e2", resume=True)
+
+    def parents() -> dict[str, str]:
+        runs = client.search_runs([client.get_experiment_by_name("x").experiment_id])
+        return {r.data.params["experts"]: r.info.status for r in runs if r.info.run_name == "experts"}
+
+    everyone = ", ".join(experts.expert_configs())
+    assert parents() == {everyone: "FAILED", "e2_10deg_1.0m": "FINISHED"}
+    experts.train_experts(**train, resume=True)  # the same experts: it goes on in the interrupted one's run
+    assert parents() == {everyone: "FINISHED", "e2_10deg_1.0m": "FINISHED"}

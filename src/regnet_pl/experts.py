@@ -176,7 +176,8 @@ def _active_run(client: Any, run_id: str | None) -> bool:
 
 def earlier_parent(client: Any, out_dir: Path, names: Sequence[str], kind: str) -> str | None:
     """The parent MLflow run (tagged ``regnet.kind`` ``kind``) of the experts' recorded fits under ``out_dir``, if
-    the store holds it: a resumed command logs on in it, where a new one left the killed one RUNNING beside it."""
+    the store holds it, it did not finish and it trains the same experts ``names`` (in stage order): a resumed
+    command logs on in it, where a new one left the killed one RUNNING beside it."""
     for name in names:
         try:
             record = json.loads((Path(out_dir) / name / FIT_RECORD).read_text())
@@ -189,8 +190,11 @@ def earlier_parent(client: Any, out_dir: Path, names: Sequence[str], kind: str) 
         if not _active_run(client, parent):
             continue
         run = client.get_run(parent)
-        # a finished command's is its own (another --only, later): only an interrupted one is gone on with
-        if run.data.tags.get("regnet.kind") == kind and run.info.status != "FINISHED":
+        # a finished command's is its own (another --only, later): only an interrupted one is gone on with, and only
+        # by the same experts (its immutable "experts" param; a demo's parent has none): a `--resume --only e2`
+        # ended the interrupted run of all five FINISHED, those after e2 never trained
+        same = run.data.params.get("experts", ", ".join(names)) == ", ".join(names)
+        if run.data.tags.get("regnet.kind") == kind and run.info.status != "FINISHED" and same:
             return parent
     return None
 
