@@ -754,3 +754,17 @@ def test_a_camera_info_every_reader_refuses_is_refused_before_the_bag_is_convert
         f"{ost}: K's fx = 0.5 px gives the 64-px image a field of view of 178.2°, more than a pinhole camera's 170°: "
         "is K in millimetres? (in pixels: the focal length in mm × pixels per mm of the sensor)")
     _no_leftovers(tmp_path / "rig")
+
+
+def test_pairs_seconds_apart_by_record_times_do_not_advise_record_times_regression(tmp_path, capsys) -> None:
+    """`--stamps record --max-offset 10` on topics recorded 3 s apart: the note advised `--stamps record`, the option
+    in use."""
+    drive = _drive(scans=3)
+    drive.scan_stamps = [s + 3 * 10**9 for s in drive.scan_stamps]  # the scans recorded (and stamped) 3 s later
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig"), "--stamps", "record",
+                        "--max-offset", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "--stamps record pairs" not in out
+    assert "note: images and scans are paired 2.9 s apart (median) by the bag's record times: the bag did not record " \
+           "them together; a smaller --max-offset leaves such pairs out" in out

@@ -864,9 +864,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     median = offsets[len(offsets) // 2]
     print(f"  {FRAMES_CSV}: image − scan time |offset| median {1000 * median:.1f} ms, max "
           f"{1000 * offsets[-1]:.1f} ms (at most {1000 * args.max_offset:g} ms)")
-    if median * 1e9 > CLOCKS_APART_NS:
+    if median * 1e9 > CLOCKS_APART_NS and args.stamps == "header":
         result.notes.append(f"images and scans are paired {median:.1f} s apart (median): are the two clocks the "
                             "same? --stamps record pairs by the bag's record times")
+    elif median * 1e9 > CLOCKS_APART_NS:
+        # by record times already: one clock, so no other stamps mend it (it advised the option in use)
+        result.notes.append(f"images and scans are paired {median:.1f} s apart (median) by the bag's record times: "
+                            "the bag did not record them together; a smaller --max-offset leaves such pairs out")
     elif median > args.max_offset / 2:
         # a LiDAR stamped at its sweep's start and a camera triggered mid-sweep sit near ±max-offset: some scans
         # then take the sweep before's image
