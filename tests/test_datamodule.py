@@ -553,3 +553,23 @@ def test_one_folder_given_as_a_str_is_that_folder_not_its_characters_regression(
     time: "15 of the 16 data.train folders are missing: 2, 0, 1, _, …"."""
     dm = make_dm(kitti_sample_root, train=DRIVE, val=DRIVE, test=DRIVE)
     assert [len(dm.sources(split)) for split in ("train", "val", "test")] == [1, 1, 1]
+
+
+def test_folders_given_as_paths_leave_a_checkpoint_the_cascade_reads_regression(tiny_synthetic_root, tmp_path):
+    """`CalibrationDataModule(root=Path(...), train=Path(...))` (Python; a PathLike folder is taken as one folder) kept
+    the PosixPath objects in its hyperparameters: the fit's checkpoint then failed every weights-only load,
+    `regnet evaluate --cascade` included ("Weights only load failed ... pathlib.PosixPath")."""
+    from regnet_pl.cascade import Expert
+    from regnet_pl.models.regnet import RegNet
+
+    drive = Path("2011_09_26") / "2011_09_26_drive_0001_sync"
+    dm = CalibrationDataModule(root=tiny_synthetic_root, train=drive, val=[drive], test=drive, crop=(370, 1224),
+                               scale=0.2, normalization_samples=2)
+    assert (dm.hparams["root"], dm.hparams["train"], dm.hparams["val"]) == (str(tiny_synthetic_root), str(drive),
+                                                                             [str(drive)])
+    trainer = L.Trainer(accelerator="cpu", max_steps=1, limit_val_batches=1, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, default_root_dir=tmp_path)
+    trainer.fit(RegNet(input_size=dm.input_size, width=0.125), datamodule=dm)
+    ckpt = tmp_path / "e.ckpt"
+    trainer.save_checkpoint(ckpt)
+    assert Expert.from_checkpoint(ckpt).input_size == dm.input_size

@@ -356,6 +356,11 @@ def _check_placeholders(key: str, path: str | None) -> None:
                          f"{err}); double a brace, {{{{ or }}}}, for a literal one") from None
 
 
+def _path_str(value: Any) -> Any:
+    """A path-like ``value`` as its str, anything else as it is (checked where it is used)."""
+    return os.fspath(value) if isinstance(value, os.PathLike) else value
+
+
 class CalibrationDataModule(L.LightningDataModule):
     """RegNet training data from any frame source (synthetic and KITTI raw by default, odometry, own rig).
 
@@ -433,12 +438,18 @@ class CalibrationDataModule(L.LightningDataModule):
             # numpy's SeedSequence refuses a negative seed only after the frames are loaded, naming no key
             raise ValueError(f"data.seed must be in [0, 2**63), got {seed!r}")
         PhotometricJitter(photometric)  # refuses a strength out of range before anything is loaded
+        # paths as str before save_hyperparameters reads these arguments: a PosixPath in the hyperparameters left a
+        # checkpoint that no weights-only load (the cascade's, regnet evaluate's) reads
+        root, split, val_perturbations, test_perturbations = (
+            _path_str(v) for v in (root, split, val_perturbations, test_perturbations))
+        train, val, test = (v if v is None or isinstance(v, str) else _path_str(v) if isinstance(v, os.PathLike)
+                            else [_path_str(f) for f in v] for v in (train, val, test))
         _check_placeholders("data.val_perturbations", val_perturbations)
         _check_placeholders("data.test_perturbations", test_perturbations)
         self.save_hyperparameters()
         self.root = root
         # one folder given as a str was read as its characters ("15 of the 16 data.train folders are missing: 2, 0")
-        self.entries = {k: [os.fspath(v)] if isinstance(v, str | os.PathLike) else list(v or [])
+        self.entries = {k: [v] if isinstance(v, str) else list(v or [])
                         for k, v in (("train", train), ("val", val), ("test", test))}
         if split is not None:
             for name, folders in load_split_folders(split).items():
