@@ -360,6 +360,18 @@ def test_results_name_each_experts_checkpoint_by_its_sha256_and_fit_run_regressi
     assert recorded[0] != recorded[1]
 
 
+def test_a_missing_file_listed_in_sha256sums_is_named_as_a_perturbation_file_regression(tmp_path):
+    """The SHA256SUMS check hashed the file before it was read: a listed file that is not there was `[Errno 2] No
+    such file or directory`, not the reader's "perturbation file not found"."""
+    from regnet_pl.data.frame import DataError
+    from regnet_pl.evaluation import _read_passes
+
+    (tmp_path / "SHA256SUMS").write_bytes((REPO / "conf" / "perturbations" / "SHA256SUMS").read_bytes())
+    missing = tmp_path / "synthetic_test_20deg_1.5m.csv"
+    with pytest.raises(DataError, match=f"^{missing}: perturbation file not found$"):
+        _read_passes(missing, 1)
+
+
 def test_wrong_column_count_in_the_perturbation_csv(trained, tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,0.1,0.2\n")

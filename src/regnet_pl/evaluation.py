@@ -201,8 +201,8 @@ def _warn_if_edited(perturbations: Path) -> None:
 
 def _read_passes(perturbations: Path, passes: int | None) -> tuple[Tensor, int]:
     """The first ``passes`` decalibrations (P×4×4) of the perturbation CSV (default: all) and its rows."""
-    _warn_if_edited(perturbations)
     phis = read_perturbations(perturbations)
+    _warn_if_edited(perturbations)  # after the read, which names a missing or bad file as a perturbation file
     farthest = float(se3_to_params(phis)[:, 3:].abs().max())
     if farthest > MAX_CAMERA_DISTANCE_M:  # a baseline has no trained range to warn by, and searched in vain
         warnings.warn(f"{perturbations}: its decalibrations reach ±{farthest:.3g} m, farther than a camera sits from "
