@@ -1030,6 +1030,15 @@ def test_an_off_centre_principal_point_warns_once_not_once_per_drive(tmp_path):
         "as width x height?"]
 
 
+def test_a_drive_of_a_calib_yaml_rig_still_warns_in_python_regression(tmp_path):
+    """Quieted for generate(), which warns once before writing, Drive.rig gave a Python user's own Drive of an
+    off-centre calib.yaml no warning at all."""
+    K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 85.0], [0.0, 0.0, 1.0]])
+    rig = _write_calib(tmp_path / "low.yaml", _euler_T(0, 0, (0.0, -0.1, -0.3)), K=K, size=(96, 320))
+    with pytest.warns(UserWarning, match=r"low\.yaml: K's principal point \(cx, cy\) = \(159.5, 85\) lies 39%"):
+        Drive(DriveSpec(0, 0, 1, str(rig))).rig  # noqa: B018 - the property reads the file
+
+
 def test_a_calib_yaml_rig_resumes_under_another_name_and_refuses_an_edited_file(tmp_path):
     first = _write_calib(tmp_path / "a.yaml", _euler_T(0, 0, (0.0, -0.3, -0.3)), size=(376, 1240))
     out = tmp_path / "out"

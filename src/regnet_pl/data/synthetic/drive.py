@@ -8,7 +8,6 @@ the LiDAR have the same street, rig and camera images.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -78,10 +77,7 @@ class Drive:
             return kitti_rig()
         if self.spec.rig == "random":
             return random_rig(self.spec.rng(_RIG))
-        with warnings.catch_warnings():
-            # generate() gave the file's warnings once, before anything was written; not once more per drive
-            warnings.simplefilter("ignore")
-            return file_rig(self.spec.rig, self.spec.lidar_height_m)
+        return file_rig(self.spec.rig, self.spec.lidar_height_m)
 
     def poses(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(T_street_velo, T_street_cam) 4×4 sensor → street poses at frame ``k``."""

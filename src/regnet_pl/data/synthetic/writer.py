@@ -33,6 +33,7 @@ import json
 import multiprocessing
 import os
 import re
+import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -167,6 +168,17 @@ def _write_timestamps(folder: Path, date: str, spec: DriveSpec) -> None:
     atomic_write(folder / "oxts" / "dataformat.txt", oxts.DATAFORMAT.encode())
 
 
+def _drive(spec: DriveSpec) -> Drive:
+    """``Drive(spec)`` with its rig read quietly: generate() gave a calib.yaml's warnings once, before anything was
+    written, and each drive (and worker) would give them again. Here, not in Drive.rig: a Python user's Drive gave
+    none at all."""
+    drive = Drive(spec)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        drive.rig  # noqa: B018 - a cached_property: read once, here
+    return drive
+
+
 def _manifest(spec: DriveSpec, date: str, complete: bool) -> dict:
     return {
         "generator": "regnet_pl.data.synthetic",
@@ -189,7 +201,7 @@ def _rig_record(spec: DriveSpec) -> str | dict:
     """The rig's name, or for a calib.yaml its file and what was read from it (the file may change later)."""
     if not is_rig_file(spec.rig):
         return spec.rig
-    rig = Drive(spec).rig
+    rig = _drive(spec).rig
     return {"file": os.path.abspath(spec.rig), "K": rig.K.tolist(), "image_size": list(rig.image_size),
             "T_cam_velo": rig.T_cam_velo.tolist(),
             "lidar_height_m": IMU_HEIGHT_M + float(np.linalg.inv(rig.T_velo_imu)[2, 3])}
@@ -231,7 +243,7 @@ def _difference(key: str, have, want) -> str:
 
 
 def _calibration_files(spec: DriveSpec) -> dict[str, str]:
-    rig = Drive(spec).rig
+    rig = _drive(spec).rig
     return {
         "calib_cam_to_cam.txt": rig.cam_to_cam,
         "calib_velo_to_cam.txt": rig.velo_to_cam,
@@ -315,7 +327,7 @@ def _finish(folder: Path, spec: DriveSpec, date: str) -> None:
 
 def _render_chunk(spec: DriveSpec, folder: str, frames: list[int]) -> int:
     cv2.setNumThreads(1)
-    drive = Drive(spec)
+    drive = _drive(spec)
     for k in frames:
         write_frame(drive, Path(folder), k)
     return len(frames)
@@ -391,7 +403,7 @@ def generate(
         # the drives it completed readable, not only resumable
         if workers == 1:
             for spec, d, folder, todo, complete in plan:
-                drive = Drive(spec) if todo else None
+                drive = _drive(spec) if todo else None
                 for k in todo:
                     write_frame(drive, folder, k)
                     done(1)
