@@ -463,3 +463,16 @@ def test_a_model_and_datamodule_of_other_settings_are_refused_regression(tiny_sy
         _trainer(tmp_path, fast_dev_run=True).fit(model, datamodule=dm)
     with pytest.raises(ValueError, match=message):
         _trainer(tmp_path).test(model, datamodule=dm)
+
+
+def test_rgb_weights_given_as_a_path_leaves_a_checkpoint_the_cascade_loads(tmp_path):
+    # a PosixPath in the hyperparameters made the checkpoint one that no weights-only load reads
+    torch.manual_seed(0)
+    weights = Path(_rgb_weights_file(RegNet(**SMALL), tmp_path / "rgb.pt"))
+    model = RegNet(rgb_weights=weights, **SMALL)
+    assert model.hparams.rgb_weights == str(weights)
+    ckpt = ModelCheckpoint(dirpath=tmp_path, save_last=True)
+    _trainer(tmp_path, max_steps=1, limit_val_batches=0, enable_checkpointing=True, callbacks=[ckpt]).fit(
+        model, datamodule=FakeDataModule("dual_quaternion", batch_size=2))
+    loaded = RegNet.load_expert(tmp_path / "last.ckpt")
+    assert loaded.hparams.rgb_weights == str(weights)

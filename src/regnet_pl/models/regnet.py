@@ -138,7 +138,7 @@ class RegNet(L.LightningModule):
         rgb_lr_scale: float = 1.0,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
-        rgb_weights: str | None = None,
+        rgb_weights: str | os.PathLike[str] | None = None,
         init: str = "kaiming",
         freeze_rgb: bool = False,
         norm: str = "none",
@@ -176,6 +176,8 @@ class RegNet(L.LightningModule):
         if norm_eval_fraction and norm != "batch":
             raise ValueError(f"norm_eval_fraction={norm_eval_fraction!r} needs norm='batch' (it freezes BatchNorm "
                              f"statistics), got norm={norm!r}")
+        # a str before save_hyperparameters reads it: a PosixPath in them leaves a checkpoint no weights-only load reads
+        rgb_weights = os.fspath(rgb_weights) if isinstance(rgb_weights, os.PathLike) else rgb_weights
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
