@@ -133,3 +133,22 @@ def test_the_reported_validation_error_is_of_the_weights_written_regression(tiny
                  "--steps", "5", "--val-every", "3", "--batch-size", "2", "--workers", "0", "--accelerator", "cpu",
                  "--quiet"]) == 0
     assert validations == [5]
+
+
+def test_out_over_a_training_drive_file_is_refused_before_training_regression(tiny_synthetic_root, tmp_path):
+    """--out naming the training drives' calibration (or a frame) replaced it with the weights after training:
+    the next fit read a zip archive as calib_velo_to_cam.txt. Only the --config files were protected."""
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_synthetic_root, root)  # a copy: the old code wrote into it
+    config = _config(tmp_path, root)
+    calib = root / "2011_09_26" / "calib_velo_to_cam.txt"
+    frame = root / "2011_09_26" / "2011_09_26_drive_0001_sync" / "image_02" / "data" / "0000000000.png"
+    before = {p: p.read_bytes() for p in (calib, frame)}
+    for out, message in [(calib, f"--out {calib}: is the input file"),
+                         (frame, f"--out {frame}: lies in the input folder")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            main(["--config", str(config), "--out", str(out), "--steps", "1", "--batch-size", "2", "--workers", "0",
+                  "--accelerator", "cpu", "--quiet"])
+    assert {p: p.read_bytes() for p in before} == before

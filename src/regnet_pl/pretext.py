@@ -44,6 +44,7 @@ from regnet_pl.data.files import (
     load_yaml,
     not_found,
 )
+from regnet_pl.data.rig import check_not_source
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.training import ProgressBar, quiet_lightning
@@ -211,6 +212,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ValueError(f"model.width must be a finite number > 0, got {width!r}")
     dm = CalibrationDataModule(**{k: data_cfg[k] for k in DATA_KEYS if k in data_cfg})
     check_input_size(*dm.input_size, key="the network input (data.crop × data.scale)")
+    # the drives' calibration files and frames too, before the training: the weights written over
+    # calib_velo_to_cam.txt (or a frame) broke the drive for every later fit
+    drives = [*dm.sources("train"), *(dm.sources("val") if dm.entries["val"] else [])]
+    check_not_source(args.out, "--out", drives, files=args.config)
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=bool(data_cfg.get("cache_frames")))
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
