@@ -573,3 +573,21 @@ def test_folders_given_as_paths_leave_a_checkpoint_the_cascade_reads_regression(
     ckpt = tmp_path / "e.ckpt"
     trainer.save_checkpoint(ckpt)
     assert Expert.from_checkpoint(ckpt).input_size == dm.input_size
+
+
+def test_training_warns_of_a_T_cam_velo_in_centimetres_that_regnet_check_refuses_regression(tmp_path,
+                                                                                            kitti_sample_root):
+    """A translation in cm (the camera 28.6 m from the LiDAR) is a problem for `regnet check` (exit 1) and a warning
+    in calibrate and monitor, but training took it as the truth without a word."""
+    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
+    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
+    lines = calib.read_text().splitlines()
+    lines = [f"T: {' '.join(f'{100 * float(v):.9e}' for v in line[3:].split())}" if line.startswith("T: ") else line
+             for line in lines]
+    calib.write_text("\n".join(lines) + "\n")
+    drive = "2011_09_26/2011_09_26_drive_unknown_sync"
+    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=[drive], crop=(370, 1224))
+    with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo puts the camera 2\d\.\d\d m from the "
+                                         r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?.*regnet "
+                                         r"check"):
+        dm.sources("train")

@@ -33,7 +33,14 @@ from regnet_pl.data.decalibration import (
 from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
-from regnet_pl.data.rig import T_CAM_VELO_HINT, attitude_problem, open_source, recordings_in
+from regnet_pl.data.rig import (
+    T_CAM_VELO_HINT,
+    attitude_problem,
+    input_calibration_files,
+    mounting_problem,
+    open_source,
+    recordings_in,
+)
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
 from regnet_pl.projection import densify, project_inverse_depth
@@ -481,6 +488,11 @@ class CalibrationDataModule(L.LightningDataModule):
             opened = [open_source(p, crop=self.crop) for p in folders]
             for folder, source in zip(folders, opened, strict=True):
                 check_point_file_sizes(getattr(source, "point_files", ()))
+                if problem := mounting_problem(source.T_cam_velo):
+                    # a problem for `regnet check`, a warning in calibrate and monitor; training learns it as the
+                    # truth, with ~100 points in view per frame, and said nothing
+                    warnings.warn(f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists "
+                                  "it", stacklevel=2)
                 if attitude := attitude_problem(np.asarray(source.T_cam_velo)[:3, :3].T, "the LiDAR upright"):
                     # training takes T_cam_velo as the truth: an inverted one is learnt as it is
                     warnings.warn(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` "
