@@ -571,3 +571,15 @@ def test_check_overlays_refuse_the_data_folder_and_a_file(rig: Path, tmp_path: P
         err = capsys.readouterr().err
         assert err.startswith("regnet check: error: --overlay") and message in err and err.count("\n") == 1
     assert not (rig / "overlays").exists() and not (tmp_path / "o").exists()
+
+
+def test_check_does_not_count_a_frame_that_failed_to_load_as_loaded_regression(
+        rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A frame whose image could not be read was counted: `frames: 3 (3 loaded)` above its own problem."""
+    (rig / "images" / "000002.png").unlink()
+    (rig / "images" / "000002.png").write_bytes(b"broken")
+    assert main([str(rig)]) == 1
+    out = capsys.readouterr().out
+    assert "frames:     3 (3 checked, 2 loaded)" in out and "000002.png: unreadable image" in out
+    assert main([str(rig), "--max-frames", "2"]) == 0
+    assert "frames:     3 (2 loaded)" in capsys.readouterr().out

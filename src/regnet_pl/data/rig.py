@@ -486,7 +486,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if source is not None:
         print(f"name:       {source.name}")
         listed = f", listed in {source.frames_file.name}" if getattr(source, "frames_file", None) else ""
-        print(f"frames:     {len(source)} ({report.frames_checked} loaded{listed})")
+        # a frame that failed is checked, not loaded: "3 loaded" above its own problem said it read well
+        loaded = len(report.in_view)
+        checked = f"{report.frames_checked} checked, " if loaded != report.frames_checked else ""
+        print(f"frames:     {len(source)} ({checked}{loaded} loaded{listed})")
         print(f"image size: {source.image_size[0]}x{source.image_size[1]} (height x width)", end="")
         print(
             f", cropped from {source.calib_image_size[0]}x{source.calib_image_size[1]}" if source.crop else ""
