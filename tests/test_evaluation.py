@@ -615,3 +615,20 @@ def test_the_protocol_api_takes_one_folder_or_source_and_names_bad_phis_regressi
     assert run.T.shape[:2] == (2, 3)
     with pytest.raises(ValueError, match=r"phis: expected P×4×4 decalibrations .*, got \(2, 6\)"):
         run_protocol(cascade, [source], torch.zeros(2, 6), progress=False)
+
+
+def test_evaluate_warns_of_a_ground_truth_T_cam_velo_in_centimetres_regression(tmp_path, kitti_sample_root):
+    """The test drive's T_cam_velo is the ground truth every error is measured from: one in cm (the camera 27 m
+    from the LiDAR), a problem for `regnet check`, was evaluated against without a word (exit 0)."""
+    import shutil
+
+    from regnet_pl.protocol import open_sequences
+
+    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
+    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
+    calib.write_text("\n".join(f"T: {' '.join(f'{100 * float(v):.9e}' for v in line[3:].split())}"
+                               if line.startswith("T: ") else line for line in calib.read_text().splitlines()) + "\n")
+    drive = tmp_path / "raw" / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo puts the camera 2\d\.\d\d m from the "
+                                         r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?"):
+        open_sequences(drive, (370, 1224))
