@@ -152,3 +152,18 @@ def test_out_over_a_training_drive_file_is_refused_before_training_regression(ti
             main(["--config", str(config), "--out", str(out), "--steps", "1", "--batch-size", "2", "--workers", "0",
                   "--accelerator", "cpu", "--quiet"])
     assert {p: p.read_bytes() for p in before} == before
+
+
+def test_the_same_seed_gives_the_same_weights_whatever_the_workers_regression(tiny_synthetic_root, tmp_path):
+    """--seed 0 gave other weights with --workers 0 than with --workers 1: from the second epoch on the shuffle
+    took its order from the global RNG, which a new single-process loader iterator draws from every epoch and
+    persistent workers only once."""
+    config = _config(tmp_path, tiny_synthetic_root)
+    weights = []
+    for workers in ("0", "1"):
+        out = tmp_path / f"w{workers}.pt"
+        # 3 frames in batches of 2: 4 steps are 2 epochs
+        assert main(["--config", str(config), "--out", str(out), "--steps", "4", "--val-every", "4", "--batch-size",
+                     "2", "--workers", workers, "--accelerator", "cpu", "--quiet"]) == 0
+        weights.append(torch.load(out, weights_only=True)["state_dict"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

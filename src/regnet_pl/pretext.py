@@ -33,7 +33,7 @@ import torch
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from torch import Tensor, nn
 from torch.nn import functional as F
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, RandomSampler
 
 from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
 from regnet_pl.data.files import (
@@ -239,7 +239,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 callbacks=[] if args.quiet else [ProgressBar()], **schedule)
         except MisconfigurationException as err:
             raise ValueError(f"--accelerator {args.accelerator}: {err}") from None
-        trainer.fit(model, DataLoader(train, shuffle=True, **loader_args), val)
+        # the order from a generator of its own: with shuffle=True it came from the global RNG, from which a
+        # single-process loader draws a worker seed every epoch and persistent workers once, so --seed gave other
+        # weights with --workers 0 than with --workers 1
+        order = RandomSampler(train, generator=torch.Generator().manual_seed(args.seed))
+        trainer.fit(model, DataLoader(train, sampler=order, **loader_args), val)
         if val and args.steps % args.val_every:  # the last validation was of earlier weights than those written
             trainer.validate(model, val, verbose=False)
     buffer = io.BytesIO()
