@@ -973,3 +973,19 @@ def test_input_warnings_need_both_ranges_of_the_first_expert():
     expert = Expert.from_model(SimpleNamespace(hparams={}), Preprocessing(CROP, 0.2, 3, 1.0), name="x")
     half = Cascade([dc_replace(expert, max_rotation_deg=20.0)])  # no translation range: no range warning
     assert calibrate_module.input_warnings(transform_from_params([30, 0, 0, 0, 0, 0]), half, SimpleNamespace()) == []
+
+
+def test_an_inverted_initial_calibration_is_named_in_calibrates_warnings_regression(cascade_file, tiny_synthetic_root,
+                                                                                    tmp_path):
+    """`regnet check`, `monitor` and training warn of a T_cam_velo given camera → LiDAR (the camera rolled 90°), but
+    calibrate, whose cascade cannot correct a start that far off, wrote an estimate from it without a word unless
+    the cascade's correction happened to leave its range."""
+    rig = make_rig(tiny_synthetic_root, tmp_path / "rig")
+    drive = KittiRawDrive.from_folder(tiny_synthetic_root / DRIVE.format(1))
+    write_rig_calib(rig / "calib.yaml", drive.calib_K, np.linalg.inv(drive.T_cam_velo), drive.calib_image_size)
+    _, summary = calibrate(Cascade.from_yaml(cascade_file), rig, tmp_path / "out", overlays=0, check_frames=0,
+                           progress=False)
+    assert any(w.startswith("the initial calibration: T_cam_velo rolls the camera 90° about its optical axis with "
+                            "the LiDAR upright") and "is T_cam_velo LiDAR → camera" in w for w in summary["warnings"])
+    assert "> **Warning:** the initial calibration: T_cam_velo rolls" in (tmp_path / "out" / "latest" / "report.md") \
+        .read_text()
