@@ -36,8 +36,7 @@ from regnet_pl.data.photometric import PhotometricJitter
 from regnet_pl.data.rig import (
     T_CAM_VELO_HINT,
     attitude_problem,
-    input_calibration_files,
-    mounting_problem,
+    mounting_warning,
     open_source,
     recordings_in,
 )
@@ -488,11 +487,10 @@ class CalibrationDataModule(L.LightningDataModule):
             opened = [open_source(p, crop=self.crop) for p in folders]
             for folder, source in zip(folders, opened, strict=True):
                 check_point_file_sizes(getattr(source, "point_files", ()))
-                if problem := mounting_problem(source.T_cam_velo):
+                if warning := mounting_warning(source, folder):
                     # a problem for `regnet check`, a warning in calibrate and monitor; training learns it as the
                     # truth, with ~100 points in view per frame, and said nothing
-                    warnings.warn(f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists "
-                                  "it", stacklevel=2)
+                    warnings.warn(warning, stacklevel=2)
                 if attitude := attitude_problem(np.asarray(source.T_cam_velo)[:3, :3].T, "the LiDAR upright"):
                     # training takes T_cam_velo as the truth: an inverted one is learnt as it is
                     warnings.warn(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` "

@@ -59,8 +59,8 @@ RIG_CALIB = "calib.yaml"
 RIG_CALIB_KEYS = ("K", "T_cam_velo", "image_size")
 RIG_DISTORTION_KEYS = ("distortion", "distortion_model")
 KINDS = ("kitti_raw", "kitti_odometry", "own_rig")
-# No rig's camera sits this far from its LiDAR (KITTI's camera 2: 0.29 m); a translation in cm or mm puts it tens of metres
-# away, where several hundred points still land in the image and the check of points in view passes
+# No rig's camera sits this far from its LiDAR (KITTI's camera 2: 0.29 m); a translation in cm or mm puts it tens of
+# metres away, where several hundred points still land in the image and the check of points in view passes
 MAX_CAMERA_DISTANCE_M = 5.0
 # a street camera, seen from an upright LiDAR (or the car): beyond these it does not see the street ahead
 MAX_CAMERA_TILT_DEG = 60.0
@@ -325,6 +325,14 @@ def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
         return None
     return (f"T_cam_velo puts the camera {distance:.2f} m from the LiDAR, expected at most {MAX_CAMERA_DISTANCE_M:g} m "
             f"(KITTI's: 0.29 m): is its translation in cm or mm? The paper's widest expert corrects 1.5 m")
+
+
+def mounting_warning(source: PairedFrames, folder: Path | str) -> str | None:
+    """The warning for a source whose ``T_cam_velo`` is taken as the truth (training, evaluation) but which
+    :func:`mounting_problem` finds wrong, naming its calibration file; None if it is not."""
+    if problem := mounting_problem(source.T_cam_velo):
+        return f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists it"
+    return None
 
 
 def inspect_folder(
