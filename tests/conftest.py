@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import shutil
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 import torch
 
@@ -34,6 +36,25 @@ def kitti_sample_root() -> Path:
     if root is None:
         pytest.skip("real KITTI sample not found: set REGNET_KITTI_SAMPLE or provide ../shared/data/kitti_raw_sample")
     return root
+
+
+@pytest.fixture
+def kitti_sample_with_T(tmp_path, kitti_sample_root) -> Callable[[Callable[[np.ndarray], np.ndarray]], Path]:
+    """A copy of the KITTI sample whose calib_velo_to_cam.txt holds ``change(T_cam0_velo)`` (4×4, metres);
+    → the copy's drive folder."""
+
+    def make(change: Callable[[np.ndarray], np.ndarray]) -> Path:
+        shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
+        calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
+        fields = dict(line.split(": ", 1) for line in calib.read_text().splitlines())
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.array(fields["R"].split(), float).reshape(3, 3), np.array(fields["T"].split(), float)
+        T = change(T)
+        calib.write_text("".join(f"{k}: {' '.join(f'{v:.9e}' for v in values)}\n"
+                                 for k, values in (("R", T[:3, :3].ravel()), ("T", T[:3, 3]))))
+        return tmp_path / "raw" / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+
+    return make
 
 
 @pytest.fixture(autouse=True)

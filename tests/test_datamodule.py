@@ -238,19 +238,11 @@ def test_without_a_crop_the_images_keep_their_size_and_two_sizes_are_one_line_re
         f"{tmp_path / two} 390x1289 (height x width): set data.crop to one size they all hold, e.g. [390, 1258]")
 
 
-def test_training_warns_of_a_T_cam_velo_given_camera_to_lidar(tmp_path, kitti_sample_root):
+def test_training_warns_of_a_T_cam_velo_given_camera_to_lidar(kitti_sample_with_T):
     """Training takes T_cam_velo as the truth; an inverted one would be learnt without a word."""
-    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
-    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
-    T = np.eye(4)
-    fields = {k: np.array(v.split(), float) for k, v in (line.split(": ", 1) for line in calib.read_text().splitlines())
-              if k in ("R", "T")}
-    T[:3, :3], T[:3, 3] = fields["R"].reshape(3, 3), fields["T"]
-    T = np.linalg.inv(T)
-    calib.write_text("".join(f"{k}: {' '.join(f'{v:.9e}' for v in values)}\n"
-                             for k, values in (("R", T[:3, :3].ravel()), ("T", T[:3, 3]))))
-    drive = "2011_09_26/2011_09_26_drive_unknown_sync"
-    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=[drive], crop=(370, 1224))
+    drive = kitti_sample_with_T(np.linalg.inv)
+    dm = CalibrationDataModule(root=str(drive.parents[1]), train=[drive.relative_to(drive.parents[1])],
+                               crop=(370, 1224))
     with pytest.warns(UserWarning, match=r"drive_unknown_sync: T_cam_velo rolls the camera 90° about its optical axis "
                                          r"with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
         dm.sources("train")
@@ -575,18 +567,12 @@ def test_folders_given_as_paths_leave_a_checkpoint_the_cascade_reads_regression(
     assert Expert.from_checkpoint(ckpt).input_size == dm.input_size
 
 
-def test_training_warns_of_a_T_cam_velo_in_centimetres_that_regnet_check_refuses_regression(tmp_path,
-                                                                                            kitti_sample_root):
+def test_training_warns_of_a_T_cam_velo_in_centimetres_that_regnet_check_refuses_regression(kitti_sample_with_T):
     """A translation in cm (the camera 28.6 m from the LiDAR) is a problem for `regnet check` (exit 1) and a warning
     in calibrate and monitor, but training took it as the truth without a word."""
-    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
-    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
-    lines = calib.read_text().splitlines()
-    lines = [f"T: {' '.join(f'{100 * float(v):.9e}' for v in line[3:].split())}" if line.startswith("T: ") else line
-             for line in lines]
-    calib.write_text("\n".join(lines) + "\n")
-    drive = "2011_09_26/2011_09_26_drive_unknown_sync"
-    dm = CalibrationDataModule(root=str(tmp_path / "raw"), train=[drive], crop=(370, 1224))
+    drive = kitti_sample_with_T(lambda T: np.block([[T[:3, :3], 100 * T[:3, 3:]], [T[3:]]]))
+    dm = CalibrationDataModule(root=str(drive.parents[1]), train=[drive.relative_to(drive.parents[1])],
+                               crop=(370, 1224))
     with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo puts the camera 2\d\.\d\d m from the "
                                          r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?.*regnet "
                                          r"check"):

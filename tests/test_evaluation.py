@@ -617,18 +617,23 @@ def test_the_protocol_api_takes_one_folder_or_source_and_names_bad_phis_regressi
         run_protocol(cascade, [source], torch.zeros(2, 6), progress=False)
 
 
-def test_evaluate_warns_of_a_ground_truth_T_cam_velo_in_centimetres_regression(tmp_path, kitti_sample_root):
-    """The test drive's T_cam_velo is the ground truth every error is measured from: one in cm (the camera 27 m
+def test_evaluate_warns_of_a_ground_truth_T_cam_velo_in_centimetres_regression(kitti_sample_with_T):
+    """The test drive's T_cam_velo is the ground truth every error is measured from: one in cm (the camera 28.6 m
     from the LiDAR), a problem for `regnet check`, was evaluated against without a word (exit 0)."""
-    import shutil
-
     from regnet_pl.protocol import open_sequences
 
-    shutil.copytree(kitti_sample_root, tmp_path / "raw", symlinks=True)
-    calib = tmp_path / "raw" / "2011_09_26" / "calib_velo_to_cam.txt"
-    calib.write_text("\n".join(f"T: {' '.join(f'{100 * float(v):.9e}' for v in line[3:].split())}"
-                               if line.startswith("T: ") else line for line in calib.read_text().splitlines()) + "\n")
-    drive = tmp_path / "raw" / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    drive = kitti_sample_with_T(lambda T: np.block([[T[:3, :3], 100 * T[:3, 3:]], [T[3:]]]))
     with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo puts the camera 2\d\.\d\d m from the "
                                          r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?"):
+        open_sequences(drive, (370, 1224))
+
+
+def test_evaluate_warns_of_a_ground_truth_T_cam_velo_given_camera_to_lidar_regression(kitti_sample_with_T):
+    """`regnet check`, fit, calibrate and monitor warn of a T_cam_velo given camera → LiDAR; evaluate measured every
+    error from it without a word."""
+    from regnet_pl.protocol import open_sequences
+
+    drive = kitti_sample_with_T(np.linalg.inv)
+    with pytest.warns(UserWarning, match=r"drive_unknown_sync: T_cam_velo rolls the camera 90° about its optical axis "
+                                         r"with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
         open_sequences(drive, (370, 1224))

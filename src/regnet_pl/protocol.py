@@ -28,7 +28,7 @@ from regnet_pl.cascade import Cascade
 from regnet_pl.data.datamodule import CalibrationDataModule, resolve_drives
 from regnet_pl.data.files import did_you_mean, load_yaml, not_found
 from regnet_pl.data.frame import DataError, FrameSource
-from regnet_pl.data.rig import mounting_warning, open_source
+from regnet_pl.data.rig import ground_truth_warnings, open_source
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.filtering import filter_estimates
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
@@ -86,9 +86,9 @@ def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
         folders = resolve_drives(".", data, "--data")
     sources = [open_source(folder, crop=crop) for folder in folders]
     for folder, source in zip(folders, sources, strict=True):
-        if warning := mounting_warning(source, folder):
-            # the ground truth of every error measured: one in cm or mm (a problem for `regnet check`) was
-            # evaluated against without a word
+        # the ground truth of every error measured: one in cm or mm (a problem for `regnet check`) was evaluated
+        # against without a word
+        for warning in ground_truth_warnings(source, folder):
             warnings.warn(warning, stacklevel=2)
     return sources
 

@@ -34,9 +34,7 @@ from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
 from regnet_pl.data.rig import (
-    T_CAM_VELO_HINT,
-    attitude_problem,
-    mounting_warning,
+    ground_truth_warnings,
     open_source,
     recordings_in,
 )
@@ -487,14 +485,10 @@ class CalibrationDataModule(L.LightningDataModule):
             opened = [open_source(p, crop=self.crop) for p in folders]
             for folder, source in zip(folders, opened, strict=True):
                 check_point_file_sizes(getattr(source, "point_files", ()))
-                if warning := mounting_warning(source, folder):
-                    # a problem for `regnet check`, a warning in calibrate and monitor; training learns it as the
-                    # truth, with ~100 points in view per frame, and said nothing
+                # training learns T_cam_velo as the truth: one in cm (~100 points in view per frame) or inverted
+                # as it is
+                for warning in ground_truth_warnings(source, folder):
                     warnings.warn(warning, stacklevel=2)
-                if attitude := attitude_problem(np.asarray(source.T_cam_velo)[:3, :3].T, "the LiDAR upright"):
-                    # training takes T_cam_velo as the truth: an inverted one is learnt as it is
-                    warnings.warn(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` "
-                                  "shows it", stacklevel=2)
             if self.crop is None:
                 self._check_one_size(list(zip(folders, opened, strict=True)))
             self._sources[split] = opened

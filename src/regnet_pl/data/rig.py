@@ -327,12 +327,16 @@ def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
             f"(KITTI's: 0.29 m): is its translation in cm or mm? The paper's widest expert corrects 1.5 m")
 
 
-def mounting_warning(source: PairedFrames, folder: Path | str) -> str | None:
-    """The warning for a source whose ``T_cam_velo`` is taken as the truth (training, evaluation) but which
-    :func:`mounting_problem` finds wrong, naming its calibration file; None if it is not."""
+def ground_truth_warnings(source: PairedFrames, folder: Path | str) -> list[str]:
+    """The warnings for a source whose ``T_cam_velo`` is taken as the truth (training, evaluation): one that
+    :func:`mounting_problem` finds wrong (naming its calibration file) or whose attitude says it is inverted or
+    into a body frame (:func:`attitude_problem`)."""
+    warned = []
     if problem := mounting_problem(source.T_cam_velo):
-        return f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists it"
-    return None
+        warned.append(f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists it")
+    if attitude := attitude_problem(np.asarray(source.T_cam_velo, dtype=np.float64)[:3, :3].T, "the LiDAR upright"):
+        warned.append(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` shows it")
+    return warned
 
 
 def inspect_folder(
