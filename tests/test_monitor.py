@@ -7,6 +7,8 @@ The exact expert (:class:`TruthOracle`) knows each frame's true calibration, so 
 
 from __future__ import annotations
 
+import csv
+import io
 import shutil
 import warnings
 from dataclasses import replace
@@ -23,7 +25,7 @@ from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import open_source
-from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, _fmt, monitor, stream
+from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, _csv, _fmt, monitor, stream
 
 REPO = Path(__file__).resolve().parents[1]
 CROP = (370, 1224)
@@ -283,6 +285,9 @@ def test_an_estimate_hovering_at_the_tolerance_is_one_flag_regression(drive, mon
     assert [s.exceeded for s in steps] == [False, False, True, True, True, True, True, False]
     assert [s.beyond for s in steps] == [False, False, True, False, True, False, True, False]
     assert _fmt(steps[3]).endswith("[flagged, not yet back]") and _fmt(steps[4]).endswith("[EXCEEDS]")
+    # the CSV tells the two apart too: its exceeded column alone read 0.48° as beyond a 0.5° tolerance
+    rows = list(csv.DictReader(io.StringIO(_csv(steps))))
+    assert [(r["exceeded"], r["beyond"]) for r in rows[2:5]] == [("1", "1"), ("1", "0"), ("1", "1")]
     assert [e.split(" (")[0] for e in events] == ["DECALIBRATION frame 2", "back within tolerance at frame 7"]
     assert events[-1].endswith("(within 80% of it)")
     # without it, every crossing
@@ -424,8 +429,6 @@ def test_monitor_command_injects_its_step_from_the_frame_on(drive, tmp_path, mon
     """--inject-step 2 …: frames 0-1 keep the calibration T, frames 2 on carry T·inverse(φ). The exact expert
     (given each frame's true calibration as the command reads it) makes the logged φ̄ that of the truth: 0,
     then half the step while the window of 2 straddles it, then φ; a huge tolerance, so nothing flags."""
-    import csv
-
     import regnet_pl.monitor as monitor_module
 
     step = [1.0, 0.0, 0.0, 0.1, 0.0, 0.0]
@@ -499,10 +502,10 @@ def test_monitor_never_writes_its_csv_over_an_input_regression(cascade_file, dri
     base = ["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--window", "2", "--max-frames", "2"]
     calib = drive.parent / "calib_velo_to_cam.txt"
     before = calib.read_bytes()
-    for csv, message in ((calib, f"--csv {calib}: is the input file"),
+    for out, message in ((calib, f"--csv {calib}: is the input file"),
                          (cascade_file, f"--csv {cascade_file}: is the input file"),
                          (drive / "image_02" / "data" / "log.csv", f"lies in the input folder {drive}")):
-        assert main([*base, "--csv", str(csv)]) == 2
+        assert main([*base, "--csv", str(out)]) == 2
         assert message in capsys.readouterr().err
     assert calib.read_bytes() == before and not (drive / "image_02" / "data" / "log.csv").exists()
 

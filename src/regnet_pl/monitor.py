@@ -597,7 +597,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(
         ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded",
-         "estimate_finite", "points_in_view", "used", "problem"]
+         "beyond", "estimate_finite", "points_in_view", "used", "problem"]
     )
     for s in steps:
         writer.writerow(
@@ -609,7 +609,8 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
                 f"{s.angle_deg:.6g}",
                 f"{s.translation_m:.6g}",
                 int(s.warm),
-                int(s.exceeded),
+                int(s.exceeded),  # the flag, held until the estimate is back well inside (hysteresis)
+                int(s.beyond),
                 int(s.estimate_finite),
                 s.points_in_view,
                 int(s.used),
