@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from regnet_pl.data.files import atomic_write_text
 from regnet_pl.tracking import provenance
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -167,10 +168,8 @@ def write_result(name: str, result: dict, path: Path | None = None, quick: bool 
     replace the measured result that the README quotes."""
     path = path or RESULTS / f"{name}{'_quick' if quick else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({**result, "provenance": provenance()}, indent=2, sort_keys=False, default=str) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps({**result, "provenance": provenance()}, indent=2, sort_keys=False,
+                                              default=str) + "\n")
 
 
 DEFAULT_CASCADE = "runs/bench_accuracy/offline.yaml"  # what `make bench-accuracy` trains
