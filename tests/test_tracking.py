@@ -191,3 +191,25 @@ def test_every_record_gets_the_version_commit_and_library_versions_once_per_proc
     tags = provenance_tags()
     assert tags["regnet.git_commit"] == found["git_commit"] and tags["regnet.git_dirty"] in ("true", "false")
     assert f"torch {torch.__version__}," in tags["regnet.versions"] and tags["regnet.version"] == found["regnet_pl"]
+
+
+def test_opencv_is_named_by_the_distribution_that_provides_cv2_regression(monkeypatch):
+    """With opencv-python installed instead of the headless build, `regnet --version` and every record said
+    "opencv-python-headless not installed" although cv2 ran."""
+    import importlib.metadata
+
+    from regnet_pl.tracking import library_versions
+
+    have = {"opencv-python": "4.10.0.84", "torch": "2.13.0"}
+
+    def version(name):
+        if name in have:
+            return have[name]
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", version)
+    found = library_versions()
+    assert found["opencv-python"] == "4.10.0.84" and "opencv-python-headless" not in found
+    assert found["numpy"] == "not installed"
+    have.clear()
+    assert library_versions()["opencv-python-headless"] == "not installed"

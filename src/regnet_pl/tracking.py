@@ -24,6 +24,9 @@ MLFLOW_RUN_KEY = "regnet_mlflow_run"
 
 # the libraries a result depends on, in `regnet --version` and every record's provenance
 LIBRARIES = ("torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow")
+# cv2 comes from any of these distributions; one installed beside (or instead of) the headless one is what runs
+OPENCV_DISTRIBUTIONS = ("opencv-python-headless", "opencv-python", "opencv-contrib-python-headless",
+                        "opencv-contrib-python")
 UNKNOWN = "unknown"
 # a git on a network file system or a huge checkout must not hold up a command
 _GIT_TIMEOUT_S = 5.0
@@ -155,7 +158,8 @@ def first_line(err: BaseException, limit: int = 300) -> str:
 
 def library_versions() -> dict[str, str]:
     """Python's version and those of :data:`LIBRARIES`, read from the installed metadata: nothing is imported, so
-    it answers at once ("not installed" for one that is not)."""
+    it answers at once ("not installed" for one that is not). OpenCV is named by the distribution that
+    provides cv2 (:data:`OPENCV_DISTRIBUTIONS`)."""
 
     def installed(name: str) -> str:
         try:
@@ -163,7 +167,12 @@ def library_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             return "not installed"
 
-    return {"python": sys.version.split()[0], **{name: installed(name) for name in LIBRARIES}}
+    def entry(name: str) -> tuple[str, str]:
+        candidates = OPENCV_DISTRIBUTIONS if name == OPENCV_DISTRIBUTIONS[0] else (name,)
+        found = [(n, v) for n in candidates if (v := installed(n)) != "not installed"]
+        return found[0] if found else (name, "not installed")
+
+    return {"python": sys.version.split()[0], **dict(entry(name) for name in LIBRARIES)}
 
 
 def versions_line(versions: Mapping[str, str] | None = None) -> str:
