@@ -409,6 +409,14 @@ def test_check_via_regnet_cli(
     assert capsys.readouterr().err.startswith("regnet check: error: ")
 
 
+def test_check_refuses_a_camera_index_for_an_own_rig_regression(rig: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`regnet check RIG --camera 7` checked the rig's one camera and said "ok" (exit 0) of a camera not there."""
+    assert regnet_main(["check", str(rig), "--camera", "7", "--max-frames", "1"]) == 2
+    assert (f"--camera 7: {rig} is an own-rig folder, which has one camera (--camera picks one of a KITTI drive's)"
+            in capsys.readouterr().err)
+    assert regnet_main(["check", str(rig), "--max-frames", "1"]) == 0
+
+
 # --- the paper's split ----------------------------------------------------------------------------
 
 

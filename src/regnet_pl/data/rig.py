@@ -341,12 +341,14 @@ def ground_truth_warnings(source: PairedFrames, folder: Path | str) -> list[str]
 
 def inspect_folder(
     path: Path | str,
-    camera: int = 2,
+    camera: int | None = None,
     crop: Sequence[int] | None = None,
     max_frames: int | None = None,
     progress: bool = False,
 ) -> CheckReport:
-    """Open ``path`` and load every frame (or the first ``max_frames``), collecting each problem found."""
+    """Open ``path`` and load every frame (or the first ``max_frames``), collecting each problem found.
+
+    ``camera``: the KITTI camera (default 2); a ValueError for an own-rig folder, which has one."""
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be >= 1 (leave it out to check every frame), got {max_frames}")
     report = CheckReport(Path(path))
@@ -356,7 +358,11 @@ def inspect_folder(
         warnings.simplefilter("always")
         try:
             report.kind = detect_layout(path)
-            source = open_source(path, camera=camera, crop=crop)
+            if camera is not None and report.kind == "own_rig":
+                # checking the one camera under another's name said "ok" of a camera that is not there
+                raise ValueError(f"--camera {camera}: {path} is an own-rig folder, which has one camera (--camera "
+                                 "picks one of a KITTI drive's)")
+            source = open_source(path, camera=2 if camera is None else camera, crop=crop)
             try:
                 check_point_file_sizes(source.point_files)
             except DataError as err:  # a truncated file: a problem, named once (its frame would name it too)
@@ -463,7 +469,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Check an own-rig folder, KITTI raw drive folder or KITTI odometry sequence folder.",
     )
     parser.add_argument("path", type=Path, help="the folder to check")
-    parser.add_argument("--camera", type=int, default=2, help="KITTI camera index (default: 2)")
+    parser.add_argument("--camera", type=int, help="KITTI camera index (default: 2; an own rig has one camera)")
     parser.add_argument(
         "--crop", type=int, nargs=2, metavar=("HEIGHT", "WIDTH"), help="crop to check, pixels"
     )
