@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 
@@ -64,6 +65,11 @@ def test_pretrain_writes_weights_a_regnet_loads_unchanged(tiny_synthetic_root, t
     assert f"wrote {out}" in capsys.readouterr().out
     saved = torch.load(out, weights_only=True)
     assert saved["input_convention"] == "rgb_01" and saved["width"] == 0.125 and len(saved["rgb_mean"]) == 3
+    # what made them (regression: only the weights, so a file overwritten later went unnoticed)
+    record = saved["pretext"]
+    assert (record["steps"], record["batch_size"], record["seed"]) == (3, 2, 0) and "--out" in record["argv"]
+    assert list(record["configs"].values()) == [hashlib.sha256((tmp_path / "pretext.yaml").read_bytes()).hexdigest()]
+    assert set(record["metrics"]) == {"pretext/val_l1"} and record["provenance"]["git_commit"]
     model = RegNet(input_size=(74, 245), width=0.125, rgb_weights=str(out))
     # rgb_01: copied as they are, not flipped and scaled like the Caffe file
     assert torch.equal(model.network.rgb[0].convs[0].weight, saved["state_dict"]["conv1.weight"])

@@ -13,7 +13,8 @@ absolute error in 1/m over the pixels that hold a LiDAR point. Inputs are mean-a
 images' mean RGB, as in :class:`regnet_pl.models.RegNet`.
 
 The output file holds the stream's weights under the Caffe NiN layer names, with ``input_convention: rgb_01``,
-so ``model.rgb_weights: FILE`` loads it like the ImageNet file; ``width`` must match the experts'.
+so ``model.rgb_weights: FILE`` loads it like the ImageNet file; ``width`` must match the experts'. Its
+``pretext`` entry records the settings, the configs' SHA-256, the final errors and the code's provenance.
 """
 
 from __future__ import annotations
@@ -43,10 +44,12 @@ from regnet_pl.data.files import (
     did_you_mean,
     load_yaml,
     not_found,
+    sha256_file,
 )
 from regnet_pl.data.rig import check_not_source
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
+from regnet_pl.tracking import provenance
 from regnet_pl.training import ProgressBar, quiet_lightning
 
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
@@ -246,10 +249,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         trainer.fit(model, DataLoader(train, sampler=order, **loader_args), val)
         if val and args.steps % args.val_every:  # the last validation was of earlier weights than those written
             trainer.validate(model, val, verbose=False)
-    buffer = io.BytesIO()
-    torch.save(model.rgb_weights(), buffer)
-    atomic_write_bytes(args.out, buffer.getvalue())
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    # what made these weights, in the file itself: a fit records only its path, which a later run may overwrite
+    record = {"argv": list(sys.argv[1:] if argv is None else argv), "steps": args.steps,
+              "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed, "val_every": args.val_every,
+              "configs": {os.fspath(c): sha256_file(c) for c in args.config},
+              "metrics": {k: v for k, v in metrics.items() if k.startswith("pretext/")}, "provenance": provenance()}
+    buffer = io.BytesIO()
+    torch.save({**model.rgb_weights(), "pretext": record}, buffer)
+    atomic_write_bytes(args.out, buffer.getvalue())
     shown = ", ".join(f"{k} {v:.4f} 1/m" for k, v in metrics.items() if k.startswith("pretext/"))
     print(f"wrote {os.fspath(args.out)} (width {model.hparams.width:g}, {args.steps} steps; {shown}); "
           f"train the experts with --model.rgb_weights={os.fspath(args.out)}")
