@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -619,6 +620,7 @@ def test_a_fit_started_from_rgb_weights_resumes_without_the_file_regression(tiny
     monkeypatch.chdir(tmp_path)
     weights = tmp_path / "rgb.pt"
     torch.save(DepthPretext((74, 245), width=0.125).rgb_weights(), weights)
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=2",
                                     f"--model.rgb_weights={weights}")]) == 0
     weights.unlink()
@@ -629,6 +631,8 @@ def test_a_fit_started_from_rgb_weights_resumes_without_the_file_regression(tiny
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     (run,) = client.search_runs([client.get_experiment_by_name("regnet").experiment_id])  # logged on in one run
     assert run.data.params["rgb_weights"] == str(weights)
+    # the parameter names a file a later pretrain-rgb may overwrite: the tag holds what the stream started from
+    assert run.data.tags["regnet.rgb_weights_sha256"] == digest
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.max_steps=6", "--ckpt_path",
                                     "last")]) == 0  # without the option: the checkpoint's stream either way
 

@@ -34,7 +34,14 @@ from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor
 
 from regnet_pl.data.datamodule import CalibrationDataModule
-from regnet_pl.data.files import atomic_write_bytes, atomic_write_text, check_output_path, did_you_mean, load_yaml
+from regnet_pl.data.files import (
+    atomic_write_bytes,
+    atomic_write_text,
+    check_output_path,
+    did_you_mean,
+    load_yaml,
+    sha256_file,
+)
 from regnet_pl.data.rig import check_not_source
 from regnet_pl.exits import program
 from regnet_pl.geometry import pose_error, se3_to_params
@@ -95,9 +102,7 @@ class LogConfigToMLflow(SaveConfigCallback):
             # not inside it, where ModelCheckpoint would warn that the folder is not empty
             path = Path(ckpt.dirpath).parent / "config.yaml"
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".yaml.tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+            atomic_write_text(path, text)
         seed = self.config.get("seed_everything")
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger):
@@ -115,6 +120,12 @@ class LogConfigToMLflow(SaveConfigCallback):
                                   stacklevel=2)
                     threads = f"{before}, then {threads}"
                 logger.experiment.set_tag(logger.run_id, "regnet.torch_threads", threads)
+                rgb_weights = pl_module.hparams.get("rgb_weights")
+                if (rgb_weights and stage == "fit" and os.path.isfile(rgb_weights)
+                        and "regnet.rgb_weights_sha256" not in logger.experiment.get_run(logger.run_id).data.tags):
+                    # the parameter names the file only, which a later pretrain-rgb may overwrite; a resume does not
+                    # read it again, so the first fit's hash stands
+                    logger.experiment.set_tag(logger.run_id, "regnet.rgb_weights_sha256", sha256_file(rgb_weights))
                 # the run of a fit given by id (regnet experts, a sweep's trial) or resumed gets them too
                 logger.experiment.log_batch(logger.run_id, tags=[RunTag(k, v) for k, v in provenance_tags().items()])
                 if seed is not None:  # not a model or data hyperparameter, so Lightning logs none
