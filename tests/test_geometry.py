@@ -291,3 +291,70 @@ def test_numpy_inputs_of_a_library_user_are_taken_regression():
     torch.testing.assert_close(densify(depth, np.int64(3)), densify(depth, 3))
     with pytest.raises(ValueError, match="max_rotation_deg must be a finite number > 0, got True"):
         g.encode(T, "euler", True, 1.5)
+
+
+@pytest.mark.parametrize("pitch,sign", [(math.pi / 2, -1.0), (-math.pi / 2, 1.0)])
+def test_at_gimbal_lock_yaw_is_zero_and_roll_takes_the_defined_combination(pitch, sign):
+    """At ±90° pitch only roll ∓ yaw is defined; the docstring's choice is yaw = 0 with roll = roll ∓ yaw
+    (wrapped), not the atan2 of two rounding-noise entries (which gave yaw ±45°, ±135° at random)."""
+    roll = torch.tensor([0.4, -2.5, 0.3, 1.0], dtype=torch.float64)
+    yaw = torch.tensor([-0.7, 3.0, 0.0, 0.2], dtype=torch.float64)
+    e = torch.stack((roll, torch.full_like(roll, pitch), yaw), -1)
+    back = g.matrix_to_euler(g.euler_to_matrix(e))
+    torch.testing.assert_close(back[:, 2], torch.zeros(4, dtype=torch.float64), atol=0, rtol=0)
+    expected_roll = torch.remainder(e[:, 0] + sign * e[:, 2] + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(back[:, 0], expected_roll, atol=1e-12, rtol=0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(params=params_strategy(20.0, 1.5), scale=st.floats(0.2, 5.0))
+def test_decode_of_a_dual_quaternion_is_invariant_to_its_overall_scale(params, scale):
+    """σ and c·σ are the same rigid transform: decode divides the dual part by the real part's norm, so a
+    network whose p comes out 3× too long still gets the right translation (not 3× it)."""
+    T = as_T(params)
+    y = g.encode(T, "dual_quaternion", 20.0, 1.5, 100.0)
+    torch.testing.assert_close(g.decode(scale * y, "dual_quaternion", 20.0, 1.5, 100.0), T, atol=1e-12, rtol=0)
+
+
+def test_rotation_and_dual_targets_are_the_papers_scaling_hand_computed():
+    """Sec. III-A / IV-B: quaternion targets f·p; dual part q = ½ t ⊗ p over m_t/2 (so a pure translation
+    gives t/m_t). A yaw of 2θ has p = (cos θ, 0, 0, sin θ); with t = (0.3, 0, 0): q = ½ (0, t) ⊗ p =
+    ½ (0, 0.3 cos θ, −0.3 sin θ, 0) (hand-expanded Hamilton product)."""
+    theta = math.radians(5.0)
+    T = g.params_to_se3(torch.tensor([0.0, 0.0, 2 * theta, 0.3, 0.0, 0.0], dtype=torch.float64))
+    c, s = math.cos(theta), math.sin(theta)
+    f, m_t = 100.0, 1.5
+    expected_quat = [f * c, 0.0, 0.0, f * s, 0.3 / m_t, 0.0, 0.0]
+    expected_dual = [f * c, 0.0, 0.0, f * s, 0.0, 0.15 * c / (m_t / 2), -0.15 * s / (m_t / 2), 0.0]
+    for rep, expected in (("quaternion", expected_quat), ("dual_quaternion", expected_dual)):
+        torch.testing.assert_close(g.encode(T, rep, 20.0, m_t, f), torch.tensor(expected, dtype=torch.float64),
+                                   atol=1e-12, rtol=0)
+    # a pure translation: the normalised dual part is exactly the normalised translation
+    t = torch.tensor([0.75, -1.5, 0.3], dtype=torch.float64)
+    y = g.encode(g.se3_from_Rt(torch.eye(3, dtype=torch.float64), t), "dual_quaternion", 20.0, m_t, f)
+    torch.testing.assert_close(y[4:], torch.cat((torch.zeros(1, dtype=torch.float64), t / m_t)), atol=1e-12, rtol=0)
+
+
+def test_the_rotation_range_is_inclusive_up_to_90_degrees():
+    """check_ranges says "must be <= 90": 90° itself is a valid range (the round trip holds at the lock)."""
+    g.check_ranges(90.0, 1.5)
+    g.check_ranges(90, 1.5, 100.0)
+    with pytest.raises(ValueError, match="must be <= 90"):
+        g.check_ranges(90.0 + 1e-9, 1.5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_check_rigid_refuses_a_rotation_a_thousandth_off_but_takes_rounding(dtype):
+    """The default tolerance is rounding (1e-6 in float64, 1e-4 in float32), not a loose one: a 3×3 block
+    scaled by 1.002 (0.2 % off, 2 mm at 1 m) is no rotation, while the same T rounded to float32 is one."""
+    T = as_T([0.3, -0.2, 0.1, 1.0, -0.5, 0.2]).to(dtype)
+    g.check_rigid(T)
+    g.check_rigid(as_T([0.3, -0.2, 0.1, 1.0, -0.5, 0.2]).float())
+    bad = T.clone()
+    bad[:3, :3] *= 1.002
+    with pytest.raises(ValueError, match="orthonormal"):
+        g.check_rigid(bad)
+    bottom = T.clone()
+    bottom[3, 0] = 2e-3
+    with pytest.raises(ValueError, match="last row"):
+        g.check_rigid(bottom)
