@@ -409,3 +409,34 @@ def test_an_infinite_point_in_view_is_dropped_without_numpy_warnings_regression(
         warnings.simplefilter("error")
         depth = project_inverse_depth(points, K, T, (375, 1242))
     assert int((depth > 0).sum()) == 1 and float(depth.max()) == pytest.approx(0.1)
+
+
+def test_points_in_view_uses_the_projections_pixel_convention_and_inclusive_min_depth():
+    """points_in_view gates calibrate / monitor / check (MIN_POINTS_IN_VIEW): it must count exactly the points
+    project_inverse_depth would place — col = floor(u + 0.5) in [0, W), z >= min_depth — hand-placed on the
+    borders (K = I, T = I: u = x / z)."""
+    from regnet_pl.projection import points_in_view
+
+    size, z = (20, 30), 2.0  # H, W
+
+    def count(u: float, v: float, depth: float = z, min_depth: float = 1.0) -> int:
+        return points_in_view(torch.tensor([[u * depth, v * depth, depth]], dtype=torch.float64), np.eye(3),
+                              np.eye(4), size, min_depth)
+
+    assert count(-0.5, 5.0) == 1 and count(-0.51, 5.0) == 0  # the first column covers [-0.5, 0.5)
+    assert count(29.49, 5.0) == 1 and count(29.5, 5.0) == 0  # the last column ends at W - 0.5
+    assert count(5.0, -0.5) == 1 and count(5.0, -0.51) == 0
+    assert count(5.0, 19.49) == 1 and count(5.0, 19.5) == 0
+    assert count(29.7, 19.7) == 0  # nearest centre 30 / 20: out (floor(u) would say 29 / 19, in)
+    assert count(-0.3, -0.3) == 1  # floor(u) = -1 would drop it
+    assert count(5.0, 5.0, depth=1.0, min_depth=1.0) == 1  # min_depth inclusive, as in the projection
+    assert count(5.0, 5.0, depth=0.99, min_depth=1.0) == 0
+    # and on a cloud, the same number as the brute-force rule of the reference
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.uniform(-4, 4, (400, 2)), rng.uniform(-1, 8, (400, 1))], axis=1)
+    cam = pts @ K_SMALL.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        col, row = np.floor(cam[:, 0] / cam[:, 2] + 0.5), np.floor(cam[:, 1] / cam[:, 2] + 0.5)
+    expected = int(((pts[:, 2] >= 0.5) & (col >= 0) & (col < SIZE_SMALL[1]) & (row >= 0) & (row < SIZE_SMALL[0])).sum())
+    assert 0 < expected < 400
+    assert points_in_view(pts, K_SMALL, np.eye(4), SIZE_SMALL, 0.5) == expected
