@@ -109,3 +109,19 @@ def test_missing_csv(tmp_path):
 def test_bad_range():
     with pytest.raises(ValueError, match="max_translation_m"):
         sample_decalibration(1, 20.0, 0.0)
+
+
+@pytest.mark.parametrize("row,ok", [
+    ("0,0,90,0,0,0,0", False), ("0,0,-90,0,0,0,0", False), ("0,0,89.999,0,0,0,0", True),  # pitch: exclusive
+    ("0,180,0,-180,0,0,0", True), ("0,0,0,180.001,0,0,0", False), ("0,0,0,-190,0,0,0", False),  # roll, yaw
+])
+def test_the_angle_bounds_of_a_perturbation_row(tmp_path, row, ok):
+    """Pitch must lie strictly within ±90° (at 90° Euler angles lose yaw), roll and yaw within ±180° inclusive;
+    yaw is checked as well as roll."""
+    path = tmp_path / "p.csv"
+    path.write_text("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n" + row + "\n")
+    if ok:
+        assert read_perturbations(path).shape == (1, 4, 4)
+    else:
+        with pytest.raises(DataError, match="p.csv:2: roll and yaw must lie within"):
+            read_perturbations(path)
