@@ -551,3 +551,69 @@ def test_inputs_a_library_user_gets_wrong_are_refused_by_name_regression(monkeyp
         cascade.run_frames([])
     with pytest.raises(CascadeError, match="stage 1 is a RegNet, not an Expert; wrap a model with Expert.from_model"):
         Cascade([RegNet(input_size=(32, 100), width=0.125)])
+
+
+def test_the_result_records_each_stages_own_phi_not_its_inverse(monkeypatch):
+    """CascadeResult.phi[k] is the φ̂ stage k predicted, T[k] = T[k-1] · φ̂_k⁻¹ (the experts here return the
+    clipped half of the remaining decalibration, so each φ̂ is known independently)."""
+    spy = ProjectionSpy(monkeypatch)
+    cascade, models = _oracle_cascade(spy, gain=0.5)
+    result = _run(cascade, PHI)
+    T = T_GT @ PHI
+    for k, model in enumerate(models):
+        phi = params_to_se3(0.5 * se3_to_params(se3_inverse(T_GT) @ T).clamp(-model.limit, model.limit))
+        torch.testing.assert_close(result.phi[k, 0], phi, atol=1e-12, rtol=0)
+        torch.testing.assert_close(result.T[k + 1], result.T[k] @ se3_inverse(result.phi[k]), atol=1e-12, rtol=0)
+        T = T @ se3_inverse(phi)
+
+
+def test_each_frame_of_a_batch_is_projected_with_its_own_intrinsics():
+    """K may be B×3×3 (frames of two cameras, or a crop per frame): frame i's depth image must use K[i], scaled
+    to the network size, not the first frame's K."""
+    from regnet_pl.projection import points_in_view
+
+    prep = Preprocessing((H, W), 0.5, 3, 1.0)
+    spy = InputSpy()  # identity φ̂
+    cascade = Cascade([Expert.from_model(spy, prep)])
+    K2 = K.copy()
+    K2[0, 0], K2[0, 2], K2[1, 2] = 120.0, 90.0, 36.0
+    Ks = np.stack([K, K2])
+    points = [_points(600, 0), _points(600, 1)]
+    result = cascade.run([_image(0), _image(1)], points, Ks, T_GT)
+    size = network_size((H, W), prep.scale)
+    for i in range(2):
+        K_net = torch.from_numpy(scale_intrinsics(Ks[i], prep.scale, (H, W)))
+        expected = densify(project_inverse_depth(torch.from_numpy(points[i]), K_net, T_GT, size, min_depth=1.0), 3)
+        assert (expected > 0).any()
+        torch.testing.assert_close(spy.depths[0][i, 0], expected, atol=0, rtol=0)
+    other = densify(project_inverse_depth(torch.from_numpy(points[1]), torch.from_numpy(
+        scale_intrinsics(K, prep.scale, (H, W))), T_GT, size, min_depth=1.0), 3)
+    assert not torch.equal(other, spy.depths[0][1, 0])  # the two cameras' images differ
+    # the in-view counts too use each frame's own K (at full size)
+    assert result.points_in_view == [points_in_view(points[i][:, :3], Ks[i], T_GT, (H, W), 1.0) for i in range(2)]
+
+
+def test_points_in_view_counts_with_the_first_experts_min_depth():
+    """CascadeResult.points_in_view: points under H_init at the first expert's min_depth or farther (the one the
+    first stage projects with), not a later expert's."""
+    from regnet_pl.projection import points_in_view
+
+    spies = [InputSpy(), InputSpy()]
+    preps = [Preprocessing((H, W), 0.5, 3, 1.0), Preprocessing((H, W), 0.5, 3, 15.0)]
+    cascade = Cascade([Expert.from_model(s, p) for s, p in zip(spies, preps, strict=True)])
+    points = _points(600, 0)
+    counts = cascade.run([_image(0)], [points], K, T_GT).points_in_view
+    near, far = (points_in_view(points[:, :3], K, T_GT, (H, W), d) for d in (1.0, 15.0))
+    assert far < near  # the scan reaches 4-40 m: the two depths count differently
+    assert counts == [near]
+
+
+def test_a_t_init_rounded_to_4_decimals_is_taken():
+    """_rigid_batch's tolerance is the calibration loaders' (1e-4): a calib.yaml T_init written to 4 decimals is
+    a rigid transform to that precision and must run, not be refused as non-rigid."""
+    cascade = Cascade([Expert.from_model(InputSpy(), Preprocessing((H, W), 0.5, 3, 1.0))])
+    T = T_GT @ params_to_se3(torch.tensor([0.0123, -0.0456, 0.0789, 0.1, -0.05, 0.02], dtype=torch.float64))
+    rounded = torch.round(T * 1e4) / 1e4
+    assert not torch.equal(rounded, T)
+    result = cascade.run([_image(0)], [_points(600, 0)], K, rounded)
+    torch.testing.assert_close(result.T[0, 0], rounded, atol=0, rtol=0)
