@@ -112,3 +112,12 @@ def test_live_channels_rejects_features_of_another_layer():
         LiveChannels(4).update(torch.zeros(2, 3, 5, 5))
     with pytest.raises(ValueError, match="channels must be >= 1"):
         LiveChannels(0)
+
+
+def test_live_channels_counts_a_channel_positive_once_even_if_its_mean_is_negative():
+    """"> 0 at least once": the peak, not the mean (equal for ReLU outputs; not for a LeakyReLU or a BN output)."""
+    features = torch.full((2, 3, 4, 4), -1.0)
+    features[1, 0, 3, 3] = 0.25  # channel 0: one positive value among 31 negatives
+    live = LiveChannels(3)
+    live.update(features)
+    assert live.compute() == pytest.approx(1 / 3)
