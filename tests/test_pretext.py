@@ -173,3 +173,24 @@ def test_the_same_seed_gives_the_same_weights_whatever_the_workers_regression(ti
                      "2", "--workers", workers, "--accelerator", "cpu", "--quiet"]) == 0
         weights.append(torch.load(out, weights_only=True)["state_dict"])
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+@pytest.mark.parametrize("cache", [False, True])
+def test_the_validation_frames_are_cached_as_data_cache_frames_says_regression(tiny_synthetic_root, tmp_path,
+                                                                               monkeypatch, cache):
+    """The validation set was always cached in memory, whatever data.cache_frames said (a fit honours it): a
+    validation set of full-size drives held gigabytes."""
+    import regnet_pl.pretext as pretext
+
+    made = []
+    original = pretext.CalibratedSamples
+
+    def recording(sources, inputs, cache):
+        made.append(cache)
+        return original(sources, inputs, cache)
+
+    monkeypatch.setattr(pretext, "CalibratedSamples", recording)
+    config = _config(tmp_path, tiny_synthetic_root, cache_frames=cache)
+    assert main(["--config", str(config), "--out", str(tmp_path / "rgb.pt"), "--steps", "1", "--batch-size", "2",
+                 "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
+    assert made == [cache, cache]  # training, validation

@@ -220,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     drives = [*dm.sources("train"), *(dm.sources("val") if dm.entries["val"] else [])]
     check_not_source(args.out, "--out", drives, files=args.config)
     L.seed_everything(args.seed, verbose=False)
-    train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=bool(data_cfg.get("cache_frames")))
+    train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=dm.cache_frames)
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
                             for i in torch.randperm(len(train))[:64].tolist()]).mean(0)
     init = model_cfg.get("init", "kaiming")
@@ -229,7 +229,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     model = DepthPretext(dm.input_size, width=float(width), init=init, lr=args.lr, rgb_mean=rgb_mean.tolist())
     loader_args = {"batch_size": args.batch_size, "num_workers": args.workers,
                    "persistent_workers": args.workers > 0}
-    val = ([DataLoader(CalibratedSamples(dm.sources("val"), dm.inputs, cache=True), **loader_args)]
+    # data.cache_frames as in a fit: a cached validation set of full-size drives held gigabytes
+    val = ([DataLoader(CalibratedSamples(dm.sources("val"), dm.inputs, cache=dm.cache_frames), **loader_args)]
            if dm.entries["val"] else None)
     # validation by steps, not epochs: a short-drive set has fewer frames per epoch than val_every steps
     schedule = ({"val_check_interval": args.val_every, "check_val_every_n_epoch": None} if val
