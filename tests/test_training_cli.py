@@ -736,6 +736,54 @@ def test_a_tracking_server_lost_mid_run_is_one_line_and_said_once_per_ddp_run_re
     assert capsys.readouterr().err == ""  # rank 0 says it
 
 
+def test_an_error_of_one_rank_only_is_said_by_that_rank_regression(monkeypatch, capsys, tmp_path):
+    """A frame only rank 1 loaded failed it in silence: its one line was left to rank 0, which saw only its peer's
+    closed connection (a 90-line gloo traceback saying "check the logs of the remote worker", which were empty)."""
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    from regnet_pl import training
+    from regnet_pl.data.files import load_rgb
+
+    bad = tmp_path / "0000000001.png"
+    bad.write_bytes(b"not a png")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)  # the ranks train together
+
+    def unreadable(argv):
+        load_rgb(bad, (4, 4), "test")
+
+    monkeypatch.setattr(training, "run_lightning_cli", unreadable)
+    assert main(["fit"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"[rank: 1] regnet fit: error: {bad}: unreadable image") and err.count("\n") == 1
+
+    def setting(argv):  # a trainer setting every rank refuses alike: rank 0 says it
+        raise MisconfigurationException("`val_check_interval` (9) must be less than the number of training batches")
+
+    monkeypatch.setattr(training, "run_lightning_cli", setting)
+    assert main(["fit"]) == 2
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.slow  # two gloo processes
+def test_a_ddp_fit_names_the_frame_that_failed_a_non_zero_rank_regression(tmp_path):
+    from regnet_pl.data.synthetic import generate
+
+    generate(tmp_path / "data", drives=2, frames=4, seed=0, progress=False)
+    # validation gives rank 1 the odd frames of the val drive (shuffle off)
+    bad = tmp_path / "data" / "2011_09_26" / "2011_09_26_drive_0002_sync" / "image_02" / "data" / "0000000001.png"
+    bad.write_bytes(b"not a png")
+    cmd = [sys.executable, "-m", "regnet_pl", "fit", "--config", str(REPO / "conf" / "smoke.yaml"),
+           f"--data.root={tmp_path / 'data'}", f"--checkpoint.dirpath={tmp_path / 'ckpt'}", "--trainer.logger=false",
+           "--trainer.max_steps=2", "--trainer.enable_progress_bar=false", "--trainer.strategy=ddp",
+           "--trainer.accelerator=cpu", "--trainer.devices=2"]
+    out = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                         env={k: v for k, v in os.environ.items() if k != "REGNET_DEBUG"})
+    assert out.returncode != 0
+    assert f"[rank: 1] regnet fit: error: {bad}: unreadable image" in out.stderr, out.stderr[-3000:]
+
+
 def test_ddp_spawn_processes_print_no_leafspec_warning_regression(monkeypatch):
     """ddp_spawn's processes start a fresh interpreter, without quiet_lightning's filter: each printed torch's
     LeafSpec FutureWarning. The filter now reaches them through PYTHONWARNINGS, and the user's entries stay."""

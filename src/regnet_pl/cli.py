@@ -179,14 +179,29 @@ def _main(argv: list[str]) -> int:
             return 1
         if not _is_bad_input(err) or debugging():
             raise
-        _say(f"{label}: error: {_message(err)}")
+        _say(f"{label}: error: {_message(err)}", err)
         return 2
 
 
-def _say(line: str) -> None:
-    # once, not once per DDP rank (each process runs this)
-    if os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0")) in ("0", ""):
+def _say(line: str, err: Exception | None = None) -> None:
+    """``line`` on stderr once, not once per DDP rank (each process runs this): rank 0 says it. A non-zero rank says
+    ``err`` too (prefixed ``[rank: N]``) when it came up while the ranks trained together (a frame only that rank
+    loads): rank 0 then saw only its peer's closed connection, and nothing named the file. A setting Lightning
+    refuses, or an error before the ranks joined (a config, met alike by every rank), stays rank 0's to say."""
+    rank = os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0"))
+    if rank in ("0", ""):
         print(line, file=sys.stderr)
+    elif err is not None and _during_distributed_run(err):
+        print(f"[rank: {rank}] {line}", file=sys.stderr, flush=True)
+
+
+def _during_distributed_run(err: Exception) -> bool:
+    """Whether ``err`` came up after this process joined its process group, and is no Lightning setting error."""
+    dist = sys.modules.get("torch.distributed")
+    if dist is None or not dist.is_available() or not dist.is_initialized():
+        return False
+    lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
+    return not (lightning is not None and isinstance(err, lightning.MisconfigurationException))
 
 
 if __name__ == "__main__":  # pragma: no cover
