@@ -414,6 +414,25 @@ def test_a_study_whose_every_trial_failed_exits_1_regression(work, capsys, monke
     assert parent.info.status == "FAILED"
 
 
+def test_a_tracking_store_lost_mid_sweep_stops_the_worker_regression(work, caplog, monkeypatch):
+    """A tracking server that went away during a trial failed every trial after it too, each after MLflow's retries
+    and with ~430 lines of traceback (688 lines and 2 minutes for 3 trials), until the worker's attempts were
+    spent. The worker now stops after the trial it was in, whose point runs again on resume."""
+    from mlflow.exceptions import MlflowException
+
+    def training_step(self, batch, batch_idx):  # as an MLFlowLogger's call does when its server is gone
+        raise MlflowException("API request to http://127.0.0.1:5124/api/2.0/mlflow/runs/log-batch failed with "
+                              "exception HTTPConnectionPool(host='127.0.0.1', port=5124): Max retries exceeded")
+
+    monkeypatch.setattr(RegNet, "training_step", training_step)
+    sweep = smoke_sweep(work / "lost.yaml", work / "data", n_trials=3, pruner={"type": "none"})
+    assert run_sweep(work, sweep, "lost") == 1
+    study = load(work, "lost")
+    assert [t.state for t in study.trials] == [TrialState.FAIL]  # not one failing trial per attempt left
+    assert "error" not in study.trials[0].user_attrs  # a fault of the machine: its point is not used up
+    assert "TrackingLost" in caplog.text and "this worker stops: run the same command again" in caplog.text
+
+
 def test_preflight_sets_up_the_first_trials_data(work, capsys):
     """Its validation draws are read (and checked against the expert's range) before the study is created."""
     sweep = smoke_sweep(work / "wide.yaml", work / "data", n_trials=1, pruner={"type": "none"},

@@ -64,7 +64,7 @@ from regnet_pl.data.files import load_yaml, sha256_file
 from regnet_pl.exits import say_error
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
-from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, provenance_tags, redact, ui_hint
+from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, first_line, provenance_tags, redact, ui_hint
 from regnet_pl.training import ProgressBar, RegNetCLI, quiet_lightning, run_lightning_cli
 
 DEFAULT_STORAGE = "optuna.journal"
@@ -656,6 +656,10 @@ def preflight(sweep: Sweep, storage: str) -> None:
                                      f"{type(err).__name__}: {err}") from None
 
 
+class TrackingLost(RuntimeError):
+    """A trial's MLflow calls failed (the tracking store went away): its worker stops."""
+
+
 class Objective:
     """One trial = one ``regnet fit`` with the trial's values, logged to its own MLflow child run."""
 
@@ -671,6 +675,17 @@ class Objective:
         self.experiment_id = self.client.get_run(parent_id).info.experiment_id
 
     def __call__(self, trial: optuna.Trial) -> float:
+        try:
+            return self._trial(trial)
+        except MlflowException as err:
+            # the tracking store is gone (a server that went away): every further trial failed alike, each after
+            # MLflow's retries and with a traceback of hundreds of lines, until the worker's budget of attempts was
+            # spent. This worker stops; the trial is recorded as failed and its grid point runs again on resume
+            trial.study.stop()
+            raise TrackingLost(f"MLflow {redact(self.tracking_uri)}: {first_line(err)}; this worker stops: run the "
+                               "same command again to resume the study once the tracking store answers") from None
+
+    def _trial(self, trial: optuna.Trial) -> float:
         earlier = [t for t in trial.study.get_trials(deepcopy=False, states=LIVE) if t.number < trial.number]
         if len(earlier) >= self.n_trials:
             # another worker took the budget's last place between our check and this trial's start
