@@ -784,6 +784,38 @@ def test_a_ddp_fit_names_the_frame_that_failed_a_non_zero_rank_regression(tmp_pa
     assert f"[rank: 1] regnet fit: error: {bad}: unreadable image" in out.stderr, out.stderr[-3000:]
 
 
+@pytest.mark.slow  # two gloo processes
+def test_a_ddp_fit_sent_sigterm_stops_instead_of_hanging_regression(tmp_path):
+    """Lightning 2.6's SIGTERM handler broadcast from inside the handler: a DDP fit sent SIGTERM (Slurm's preemption,
+    docker stop) printed "[rank: 0] Received SIGTERM" and hung on both ranks, still after 10 minutes."""
+    import signal
+    import time
+
+    from regnet_pl.data.synthetic import generate
+
+    generate(tmp_path / "data", drives=2, frames=8, seed=0, progress=False)
+    cmd = [sys.executable, "-m", "regnet_pl", "fit", "--config", str(REPO / "conf" / "smoke.yaml"),
+           f"--data.root={tmp_path / 'data'}", f"--checkpoint.dirpath={tmp_path / 'ckpt'}", "--trainer.logger=false",
+           "--trainer.max_steps=100000", "--trainer.val_check_interval=2", "--trainer.check_val_every_n_epoch=null",
+           "--trainer.enable_progress_bar=false", "--trainer.strategy=ddp", "--trainer.accelerator=cpu",
+           "--trainer.devices=2"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (tmp_path / "ckpt" / "last.ckpt").is_file():  # the ranks train together
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()[-3000:]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)  # to rank 0, as a scheduler does
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:  # hung: rank 0 and the rank it started
+            subprocess.run(["pkill", "-KILL", "-P", str(proc.pid)], check=False)
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143, out[-3000:]
+    assert "regnet fit: stopped by SIGTERM" in out
+
+
 def test_ddp_spawn_processes_print_no_leafspec_warning_regression(monkeypatch):
     """ddp_spawn's processes start a fresh interpreter, without quiet_lightning's filter: each printed torch's
     LeafSpec FutureWarning. The filter now reaches them through PYTHONWARNINGS, and the user's entries stay."""

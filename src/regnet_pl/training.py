@@ -421,6 +421,23 @@ def _differs(a: Any, b: Any) -> bool:
     return (list(a) != list(b)) if isinstance(a, list | tuple) and isinstance(b, list | tuple) else a != b
 
 
+def _sigterm_without_collective(trainer: Trainer) -> None:
+    """Lightning 2.6's SIGTERM handler broadcasts the signal from inside the handler, in whatever collective the
+    ranks were in: a DDP fit sent SIGTERM (Slurm's preemption, docker stop) hung in a futex on both ranks, past 10
+    minutes. Its handler here forwards the signal and sets the flag only; the training loop's own broadcast of the flag
+    at the start of every step stops all ranks together."""
+    connector = trainer._signal_connector
+
+    def notify(signum: Any, frame: Any) -> None:
+        logging.getLogger("lightning.pytorch.trainer.connectors.signal_connector").info(
+            f"[rank: {trainer.local_rank}] Received SIGTERM: {signum}")
+        if not connector.received_sigterm and trainer.strategy.launcher is not None:
+            trainer.strategy.launcher.kill(signum)
+        connector.received_sigterm = True
+
+    connector._sigterm_notifier_fn = notify
+
+
 class RegNetCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         for key in ("representation", "f", "max_rotation_deg", "max_translation_m"):
@@ -463,6 +480,7 @@ class RegNetCLI(LightningCLI):
                     check_uri_form(uri, "trainer.logger.init_args.tracking_uri")
 
     def before_fit(self) -> None:
+        _sigterm_without_collective(self.trainer)
         for key in ("max_steps", "max_epochs"):
             if getattr(self.trainer, key) == 0:
                 # Lightning stops at once, exit 0, after the earlier checkpoints were moved aside and none written
