@@ -426,7 +426,9 @@ def _sigterm_without_collective(trainer: Trainer) -> None:
     ranks were in: a DDP fit sent SIGTERM (Slurm's preemption, docker stop) hung in a futex on both ranks, past 10
     minutes. Its handler here forwards the signal and sets the flag only; the training loop's own broadcast of the flag
     at the start of every step stops all ranks together."""
-    connector = trainer._signal_connector
+    connector = getattr(trainer, "_signal_connector", None)
+    if not hasattr(connector, "_sigterm_notifier_fn"):  # a Lightning without it (private): its own handling stands
+        return
 
     def notify(signum: Any, frame: Any) -> None:
         logging.getLogger("lightning.pytorch.trainer.connectors.signal_connector").info(
