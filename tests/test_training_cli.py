@@ -922,7 +922,12 @@ def test_a_full_disk_leaves_the_checkpoints_whole_and_says_where_regression(tiny
     assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, *args)]) == 0
     before = {p.name: p.read_bytes() for p in (tmp_path / "ckpt").iterdir()}
 
+    fsync = files.os.fsync
+
     def full(fd: int) -> None:
+        # the checkpoints' writes only: config.yaml, written first, would fail alike with its own name
+        if ".ckpt" not in os.readlink(f"/proc/self/fd/{fd}"):
+            return fsync(fd)
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(files.os, "fsync", full)
