@@ -766,6 +766,25 @@ def test_an_error_of_one_rank_only_is_said_by_that_rank_regression(monkeypatch, 
     assert capsys.readouterr().err == ""
 
 
+def test_an_error_every_rank_meets_in_training_is_said_once_regression(monkeypatch, capsys):
+    """A setting refused after the ranks joined (model.norm_eval_fraction without trainer.max_steps, checked in
+    on_train_start) was said by rank 0 and again by every other rank ("[rank: 1] regnet fit: error: ..."): only an
+    error of the rank's own data (a frame, a file) is the rank's to say."""
+    from regnet_pl import training
+    from regnet_pl.models.regnet import RegNet
+
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)  # the ranks train together
+
+    def refused(argv):  # a ValueError of regnet_pl's own checks, met alike by every rank
+        RegNet(norm_eval_fraction=0.2)
+
+    monkeypatch.setattr(training, "run_lightning_cli", refused)
+    assert main(["fit"]) == 2
+    assert capsys.readouterr().err == ""  # rank 0 says it
+
+
 @pytest.mark.slow  # two gloo processes
 def test_a_ddp_fit_names_the_frame_that_failed_a_non_zero_rank_regression(tmp_path):
     from regnet_pl.data.synthetic import generate

@@ -185,9 +185,11 @@ def _main(argv: list[str]) -> int:
 
 def _say(line: str, err: Exception | None = None) -> None:
     """``line`` on stderr once, not once per DDP rank (each process runs this): rank 0 says it. A non-zero rank says
-    ``err`` too (prefixed ``[rank: N]``) when it came up while the ranks trained together (a frame only that rank
-    loads): rank 0 then saw only its peer's closed connection, and nothing named the file. A setting Lightning
-    refuses, or an error before the ranks joined (a config, met alike by every rank), stays rank 0's to say."""
+    ``err`` too (prefixed ``[rank: N]``) when it is an error of its own data (a DataError or an OSError naming a
+    file: a frame only that rank loads) that came up while the ranks trained together: rank 0 then saw only its
+    peer's closed connection, and nothing named the file. A setting refused (by Lightning, or by a check such as
+    on_train_start's, met alike by every rank after they joined), or an error before the ranks joined, stays rank
+    0's to say."""
     rank = os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0"))
     if rank in ("0", ""):
         print(line, file=sys.stderr)
@@ -196,12 +198,14 @@ def _say(line: str, err: Exception | None = None) -> None:
 
 
 def _during_distributed_run(err: Exception) -> bool:
-    """Whether ``err`` came up after this process joined its process group, and is no Lightning setting error."""
+    """Whether ``err`` came up after this process joined its process group, and is an error of the data this rank
+    read (a DataError, an OSError naming a file), not a setting every rank refuses alike."""
     dist = sys.modules.get("torch.distributed")
     if dist is None or not dist.is_available() or not dist.is_initialized():
         return False
-    lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
-    return not (lightning is not None and isinstance(err, lightning.MisconfigurationException))
+    from regnet_pl.data.frame import DataError
+
+    return isinstance(err, DataError) or (isinstance(err, OSError) and err.filename is not None)
 
 
 if __name__ == "__main__":  # pragma: no cover
