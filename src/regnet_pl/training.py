@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import datetime as dt
+import functools
 import io
 import logging
 import os
@@ -421,6 +422,16 @@ def _differs(a: Any, b: Any) -> bool:
     return (list(a) != list(b)) if isinstance(a, list | tuple) and isinstance(b, list | tuple) else a != b
 
 
+def _notify_sigterm(trainer: Trainer, signum: Any, frame: Any) -> None:
+    """Lightning's SIGTERM notifier without its broadcast: forward the signal to the other ranks, set the flag."""
+    connector = trainer._signal_connector
+    logging.getLogger("lightning.pytorch.trainer.connectors.signal_connector").info(
+        f"[rank: {trainer.local_rank}] Received SIGTERM: {signum}")
+    if not connector.received_sigterm and trainer.strategy.launcher is not None:
+        trainer.strategy.launcher.kill(signum)
+    connector.received_sigterm = True
+
+
 def _sigterm_without_collective(trainer: Trainer) -> None:
     """Lightning 2.6's SIGTERM handler broadcasts the signal from inside the handler, in whatever collective the
     ranks were in: a DDP fit sent SIGTERM (Slurm's preemption, docker stop) hung in a futex on both ranks, past 10
@@ -429,15 +440,8 @@ def _sigterm_without_collective(trainer: Trainer) -> None:
     connector = getattr(trainer, "_signal_connector", None)
     if not hasattr(connector, "_sigterm_notifier_fn"):  # a Lightning without it (private): its own handling stands
         return
-
-    def notify(signum: Any, frame: Any) -> None:
-        logging.getLogger("lightning.pytorch.trainer.connectors.signal_connector").info(
-            f"[rank: {trainer.local_rank}] Received SIGTERM: {signum}")
-        if not connector.received_sigterm and trainer.strategy.launcher is not None:
-            trainer.strategy.launcher.kill(signum)
-        connector.received_sigterm = True
-
-    connector._sigterm_notifier_fn = notify
+    # a partial of a module-level function, not a closure: ddp_spawn pickles the trainer with its connector
+    connector._sigterm_notifier_fn = functools.partial(_notify_sigterm, trainer)
 
 
 class RegNetCLI(LightningCLI):
