@@ -243,8 +243,8 @@ def test_training_warns_of_a_T_cam_velo_given_camera_to_lidar(kitti_sample_with_
     drive = kitti_sample_with_T(np.linalg.inv)
     dm = CalibrationDataModule(root=str(drive.parents[1]), train=[drive.relative_to(drive.parents[1])],
                                crop=(370, 1224))
-    with pytest.warns(UserWarning, match=r"drive_unknown_sync: T_cam_velo rolls the camera 90° about its optical axis "
-                                         r"with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
+    with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo rolls the camera 90° about its optical "
+                                         r"axis with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
         dm.sources("train")
 
 
@@ -565,6 +565,21 @@ def test_folders_given_as_paths_leave_a_checkpoint_the_cascade_reads_regression(
     ckpt = tmp_path / "e.ckpt"
     trainer.save_checkpoint(ckpt)
     assert Expert.from_checkpoint(ckpt).input_size == dm.input_size
+
+
+def test_drives_sharing_a_bad_calibration_file_are_warned_of_once_regression(kitti_sample_with_T):
+    """The drives of a KITTI date share calib_velo_to_cam.txt: a T in cm gave the same warning once per drive (and
+    again for the validation drives)."""
+    drive = kitti_sample_with_T(lambda T: np.block([[T[:3, :3], 100 * T[:3, 3:]], [T[3:]]]))
+    shutil.copytree(drive, drive.with_name("2011_09_26_drive_0002_sync"), symlinks=True)
+    root = drive.parents[1]
+    dm = CalibrationDataModule(root=str(root), train=["2011_09_26/*_sync"], val=["2011_09_26/*_sync"],
+                               crop=(370, 1224))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert len(dm.sources("train")) == len(dm.sources("val")) == 2
+    said = [str(w.message) for w in caught if "puts the camera" in str(w.message)]
+    assert len(said) == 1 and said[0].startswith(f"{root / '2011_09_26' / 'calib_velo_to_cam.txt'}: "), said
 
 
 def test_training_warns_of_a_T_cam_velo_in_centimetres_that_regnet_check_refuses_regression(kitti_sample_with_T):

@@ -634,6 +634,6 @@ def test_evaluate_warns_of_a_ground_truth_T_cam_velo_given_camera_to_lidar_regre
     from regnet_pl.protocol import open_sequences
 
     drive = kitti_sample_with_T(np.linalg.inv)
-    with pytest.warns(UserWarning, match=r"drive_unknown_sync: T_cam_velo rolls the camera 90° about its optical axis "
-                                         r"with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
+    with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo rolls the camera 90° about its optical "
+                                         r"axis with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
         open_sequences(drive, (370, 1224))

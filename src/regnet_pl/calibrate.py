@@ -83,7 +83,7 @@ from regnet_pl.data.rig import (
     RIG_CALIB,
     T_CAM_VELO_HINT,
     OwnRigFolder,
-    attitude_problem,
+    calibration_problems,
     check_not_source,
     detect_layout,
     input_calibration_files,
@@ -632,12 +632,10 @@ def input_warnings(correction: np.ndarray, cascade: Cascade, source: Any,
     correction beyond the range the cascade is made for (its first expert's, per axis), or a crop that
     shows the experts little of the image."""
     warned = []
-    if T_init is not None and (problem := mounting_problem(T_init)):
-        warned.append(f"the initial calibration: {problem}")
-    # regnet check, monitor and training warn of it too; the cascade, made for a start within its range, gives an
+    # regnet check, monitor and training warn of them too; the cascade, made for a start within its range, gives an
     # estimate from a T given camera → LiDAR all the same
-    if T_init is not None and (attitude := attitude_problem(np.asarray(T_init)[:3, :3].T, "the LiDAR upright")):
-        warned.append(f"the initial calibration: {attitude}: {T_CAM_VELO_HINT}")
+    if T_init is not None:
+        warned += [f"the initial calibration: {problem}" for problem in calibration_problems(T_init) if problem]
     first = cascade.experts[0]
     params = _params(torch.from_numpy(correction))
     if first.max_rotation_deg is not None and first.max_translation_m is not None and (

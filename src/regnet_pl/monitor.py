@@ -87,7 +87,7 @@ from regnet_pl.data.files import (
     check_rigid,
 )
 from regnet_pl.data.frame import DataError, Frame
-from regnet_pl.data.rig import T_CAM_VELO_HINT, attitude_problem, check_not_source, input_calibration_files
+from regnet_pl.data.rig import T_CAM_VELO_HINT, calibration_problems, check_not_source, input_calibration_files
 from regnet_pl.exits import terminated_as_exit
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
@@ -705,9 +705,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
     described = f"the calibration to monitor ({args.init or input_calibration_files(source)[-1]})"
     warn_if_misplaced(T_init, described)
-    if attitude := attitude_problem(T_init[:3, :3].T, "the LiDAR upright"):
+    if attitude := calibration_problems(T_init)[1]:
         # an inverted T_cam_velo is flagged as a plausible knock of a few degrees, with nothing else to say so
-        warnings.warn(f"{described}: {attitude}: {T_CAM_VELO_HINT}", stacklevel=1)
+        warnings.warn(f"{described}: {attitude}", stacklevel=1)
     indices = select_frames(len(source), args.frames_step, args.max_frames)
     warmup = args.window if args.warmup is None else args.warmup
     if len(indices) < warmup:

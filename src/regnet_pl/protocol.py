@@ -85,10 +85,11 @@ def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
     else:
         folders = resolve_drives(".", data, "--data")
     sources = [open_source(folder, crop=crop) for folder in folders]
+    said: set[Path] = set()  # the drives of a KITTI date share a calibration file: its warning once
     for folder, source in zip(folders, sources, strict=True):
         # the ground truth of every error measured: one in cm or mm (a problem for `regnet check`) was evaluated
         # against without a word
-        for warning in ground_truth_warnings(source, folder):
+        for warning in ground_truth_warnings(source, folder, said):
             warnings.warn(warning, stacklevel=2)
     return sources
 

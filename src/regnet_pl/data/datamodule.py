@@ -468,6 +468,7 @@ class CalibrationDataModule(L.LightningDataModule):
         self.perturbation_files = {"val": val_perturbations, "test": test_perturbations}
         self.normalization_samples = normalization_samples
         self.cache_frames = cache_frames
+        self._warned_calibrations: set[Path] = set()  # the drives of a KITTI date share a calibration file
         self.val_swap_images = val_swap_images
         self.photometric = photometric
         self.normalization: dict[str, list[float]] | None = None
@@ -487,7 +488,7 @@ class CalibrationDataModule(L.LightningDataModule):
                 check_point_file_sizes(getattr(source, "point_files", ()))
                 # training learns T_cam_velo as the truth: one in cm (~100 points in view per frame) or inverted
                 # as it is
-                for warning in ground_truth_warnings(source, folder):
+                for warning in ground_truth_warnings(source, folder, self._warned_calibrations):
                     warnings.warn(warning, stacklevel=2)
             if self.crop is None:
                 self._check_one_size(list(zip(folders, opened, strict=True)))

@@ -327,16 +327,26 @@ def mounting_problem(T_cam_velo: np.ndarray) -> str | None:
             f"(KITTI's: 0.29 m): is its translation in cm or mm? The paper's widest expert corrects 1.5 m")
 
 
-def ground_truth_warnings(source: PairedFrames, folder: Path | str) -> list[str]:
-    """The warnings for a source whose ``T_cam_velo`` is taken as the truth (training, evaluation): one that
-    :func:`mounting_problem` finds wrong (naming its calibration file) or whose attitude says it is inverted or
-    into a body frame (:func:`attitude_problem`)."""
-    warned = []
-    if problem := mounting_problem(source.T_cam_velo):
-        warned.append(f"{input_calibration_files(source)[-1]}: {problem}; `regnet check {folder}` lists it")
-    if attitude := attitude_problem(np.asarray(source.T_cam_velo, dtype=np.float64)[:3, :3].T, "the LiDAR upright"):
-        warned.append(f"{folder}: {attitude}: {T_CAM_VELO_HINT} `regnet check {folder} --overlays DIR` shows it")
-    return warned
+def calibration_problems(T_cam_velo: np.ndarray) -> tuple[str | None, str | None]:
+    """(mounting, attitude): what :func:`mounting_problem` finds wrong with ``T_cam_velo`` (LiDAR → camera,
+    metres), and what :func:`attitude_problem` says of its camera with the LiDAR upright, with the hint to
+    check the transform's direction and frames; None for each that is fine."""
+    attitude = attitude_problem(np.asarray(T_cam_velo, dtype=np.float64)[:3, :3].T, "the LiDAR upright")
+    return mounting_problem(T_cam_velo), f"{attitude}: {T_CAM_VELO_HINT}" if attitude else None
+
+
+def ground_truth_warnings(source: PairedFrames, folder: Path | str, said: set[Path] | None = None) -> list[str]:
+    """The warnings for a source whose ``T_cam_velo`` is taken as the truth (training, evaluation), naming its
+    calibration file: :func:`calibration_problems`. ``said``: calibration files already warned of (the drives of a
+    KITTI date share one), left out and added to."""
+    calib = input_calibration_files(source)[-1]
+    if said is not None and calib in said:
+        return []
+    if said is not None:
+        said.add(calib)
+    mounting, attitude = calibration_problems(source.T_cam_velo)
+    return ([f"{calib}: {mounting}; `regnet check {folder}` lists it"] * (mounting is not None)
+            + [f"{calib}: {attitude} `regnet check {folder} --overlays DIR` shows it"] * (attitude is not None))
 
 
 def inspect_folder(
@@ -375,12 +385,13 @@ def inspect_folder(
         return report
     report.source = source
     calib = input_calibration_files(source)[-1]
-    if problem := mounting_problem(source.T_cam_velo):
-        report.problems.append(f"{calib}: {problem}")
+    mounting, attitude = calibration_problems(source.T_cam_velo)
+    if mounting:
+        report.problems.append(f"{calib}: {mounting}")
     # a warning, not a problem: a LiDAR may be mounted tilted, and a camera rotated on purpose
-    if attitude := attitude_problem(np.asarray(source.T_cam_velo, dtype=np.float64)[:3, :3].T, "the LiDAR upright"):
-        report.warnings.append(f"{calib}: {attitude}: {T_CAM_VELO_HINT} An inverted T_cam_velo still puts "
-                               "thousands of a 360° LiDAR's points into the image: look at the --overlays")
+    if attitude:
+        report.warnings.append(f"{calib}: {attitude} An inverted T_cam_velo still puts thousands of a 360° LiDAR's "
+                               "points into the image: look at the --overlays")
     n = len(source) if max_frames is None else min(len(source), max_frames)
     for i in tqdm(range(n), desc=f"checking {source.name}", unit="frame", disable=not progress):
         with warnings.catch_warnings(record=True) as caught:
