@@ -762,3 +762,15 @@ def test_an_unreadable_frame_under_inject_step_is_named_as_in_the_recording(casc
           "--inject-step", "5", "0.8", "0", "0", "0.12", "0", "0"])
     out = capsys.readouterr().out
     assert "frame 3 2011_09_26_drive_0001/0000000003: " in out
+
+
+def test_a_symlinked_csv_leaves_its_partial_file_beside_the_file_it_names_regression(tmp_path):
+    """--csv LINK is checked, and written, at the folder of the file the link names; the partial CSV of an
+    interrupted run went beside the link, into a folder nothing had checked."""
+    from regnet_pl.monitor import partial_csv_path
+
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "links").mkdir()
+    (tmp_path / "links" / "mon.csv").symlink_to(tmp_path / "logs" / "run1.csv")
+    assert partial_csv_path(tmp_path / "links" / "mon.csv") == tmp_path / "logs" / "run1.partial.csv"
+    assert partial_csv_path(tmp_path / "mon.csv") == tmp_path / "mon.partial.csv"

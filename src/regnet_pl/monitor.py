@@ -48,6 +48,7 @@ import argparse
 import csv
 import io
 import math
+import os
 import sys
 import time
 import warnings
@@ -576,8 +577,11 @@ def monitor(
 
 
 def partial_csv_path(csv_path: Path) -> Path:
-    """Where an interrupted monitor leaves its frames: ``<name>.partial<suffix>`` beside ``--csv``."""
+    """Where an interrupted monitor leaves its frames: ``<name>.partial<suffix>`` beside ``--csv``, or beside the
+    file a symlinked ``--csv`` names: the folder the up-front check found writable (check_output_path)."""
     csv_path = Path(csv_path)
+    if csv_path.is_symlink():
+        csv_path = Path(os.path.realpath(csv_path))
     return csv_path.with_name(f"{csv_path.stem}.partial{csv_path.suffix}")
 
 
