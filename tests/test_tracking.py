@@ -211,5 +211,7 @@ def test_opencv_is_named_by_the_distribution_that_provides_cv2_regression(monkey
     found = library_versions()
     assert found["opencv-python"] == "4.10.0.84" and "opencv-python-headless" not in found
     assert found["numpy"] == "not installed"
+    have["opencv-python-headless"] = "4.9.0.80"
+    assert library_versions()["opencv-python-headless"] == "4.9.0.80 (also installed: opencv-python 4.10.0.84)"
     have.clear()
     assert library_versions()["opencv-python-headless"] == "not installed"

@@ -24,7 +24,7 @@ MLFLOW_RUN_KEY = "regnet_mlflow_run"
 
 # the libraries a result depends on, in `regnet --version` and every record's provenance
 LIBRARIES = ("torch", "lightning", "numpy", "opencv-python-headless", "optuna", "mlflow")
-# cv2 comes from any of these distributions; one installed beside (or instead of) the headless one is what runs
+# cv2 comes from any of these distributions: one installed instead of the headless one is what runs
 OPENCV_DISTRIBUTIONS = ("opencv-python-headless", "opencv-python", "opencv-contrib-python-headless",
                         "opencv-contrib-python")
 UNKNOWN = "unknown"
@@ -170,6 +170,8 @@ def library_versions() -> dict[str, str]:
     def entry(name: str) -> tuple[str, str]:
         candidates = OPENCV_DISTRIBUTIONS if name == OPENCV_DISTRIBUTIONS[0] else (name,)
         found = [(n, v) for n in candidates if (v := installed(n)) != "not installed"]
+        if len(found) > 1:  # they share the cv2 folder: whichever was installed last is what runs
+            return found[0][0], f"{found[0][1]} (also installed: " + ", ".join(f"{n} {v}" for n, v in found[1:]) + ")"
         return found[0] if found else (name, "not installed")
 
     return {"python": sys.version.split()[0], **dict(entry(name) for name in LIBRARIES)}
