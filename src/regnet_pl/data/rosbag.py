@@ -631,7 +631,7 @@ def _convert(paths: list[Path], where: str, out: Path, tmp: Path, image_topic: s
                             "interest?)")
         # what every reader of the folder refuses (a K in mm, an image of a few pixels, a K for another size): now,
         # not after the whole bag was written into a folder no command opens
-        check_camera(K, image_size, info_where, "the CameraInfo")
+        check_camera(K, image_size, info_where, "the CameraInfo" if info_file is None else "the file")
         notes = [f"/tf_static gives {parent} → {child} again, {metres:.3f} m and {degrees:.2f}° from its first "
                  "transform: the last is taken, as tf2 takes it"
                  for (parent, child), first in sorted(first_static.items())
