@@ -344,14 +344,15 @@ def test_the_rotation_range_is_inclusive_up_to_90_degrees():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_check_rigid_refuses_a_rotation_a_thousandth_off_but_takes_rounding(dtype):
-    """The default tolerance is rounding (1e-6 in float64, 1e-4 in float32), not a loose one: a 3×3 block
-    scaled by 1.002 (0.2 % off, 2 mm at 1 m) is no rotation, while the same T rounded to float32 is one."""
+def test_check_rigid_refuses_a_rotation_off_by_more_than_rounding(dtype):
+    """The default tolerance is rounding (1e-6 in float64, 1e-4 in float32), not a loose one: a 3×3 block scaled by
+    1 + 2e-5 in float64 (R Rᵀ off by 4e-5) or by 1.002 in float32 (0.2 % off, 2 mm at 1 m) is no rotation, while the
+    same T rounded to float32 is one."""
     T = as_T([0.3, -0.2, 0.1, 1.0, -0.5, 0.2]).to(dtype)
     g.check_rigid(T)
     g.check_rigid(as_T([0.3, -0.2, 0.1, 1.0, -0.5, 0.2]).float())
     bad = T.clone()
-    bad[:3, :3] *= 1.002
+    bad[:3, :3] *= 1 + 2e-5 if dtype == torch.float64 else 1.002
     with pytest.raises(ValueError, match="orthonormal"):
         g.check_rigid(bad)
     bottom = T.clone()
