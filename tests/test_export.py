@@ -494,3 +494,22 @@ def test_an_exported_program_given_as_a_checkpoint_is_named_as_such_regression(t
     kind = {"torchscript": "TorchScript", "export": "torch.export"}[fmt]
     with pytest.raises(ValueError, match=rf"e\.pt2?: a {kind} program \(regnet export\), not a training checkpoint"):
         Expert.from_checkpoint(path)
+
+
+def test_the_json_names_the_device_the_undistortion_and_the_crop_window_regression(tmp_path):
+    """A program's .json did not say which device its inputs must be on (a program runs on the one it was exported
+    on), that the image must be undistorted, nor where the crop lies and how K follows it: the uncropped image's K
+    moved a tiny cascade's estimate by 1.2 cm on a KITTI frame, without an error."""
+    from regnet_pl.data.crop import CropWindow
+
+    expert = _tiny_expert()
+    cascade_meta = json.loads(Path(f"{export_cascade(Cascade([expert, expert]), tmp_path, 'export')}.json").read_text())
+    expert_meta = json.loads(Path(f"{export_expert(expert, tmp_path, 'e', 'export')}.json").read_text())
+    assert cascade_meta["device"] == expert_meta["device"] == "cpu"
+    units = {i["name"]: i["unit"] for i in cascade_meta["inputs"]}
+    assert "undistorted" in units["image"] and "undistorted" in units["K"]
+    assert "rows IH - ch to IH - 1" in units["image"] and "left = floor((IW - cw) / 2)" in units["image"]
+    assert "cx - left and cy - (IH - ch)" in units["K"]
+    assert "undistorted" in expert_meta["preprocessing"]["image"]
+    window = CropWindow.fit((375, 1241), (370, 1224), "test")  # what the statement says: 5 and floor(8.5) = 8
+    assert (window.top, window.left) == (375 - 370, (1241 - 1224) // 2)

@@ -84,6 +84,11 @@ LOADERS = {
 ONNX_OPSET = 18  # ScatterElements with reduction="max", the cascade's z-buffer
 FORMAT_VERSION = 1
 VERIFY_ATOL = 1e-4
+# what a program's .json says of its image and K: a caller feeding the distorted image, another window or the
+# uncropped image's K gets an estimate without an error (the loaders undistort, crop and shift K: data.crop)
+CROP_WINDOW = ("cropped to crop [ch, cw]: rows IH - ch to IH - 1 and columns left to left + cw - 1 of the IH×IW "
+               "image, left = floor((IW - cw) / 2) (bottom-aligned, centred horizontally)")
+K_OF_CROP = "the undistorted IH×IW image's K with cx - left and cy - (IH - ch), the crop window of image"
 
 
 class ExportCheckError(RuntimeError):
@@ -515,8 +520,8 @@ def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
             "scale": p.scale,
             "densify_kernel": p.densify_kernel,
             "min_depth": p.min_depth,
-            "image": "the crop (centred horizontally, bottom-aligned) resized by scale with cv2.resize "
-            "INTER_AREA, RGB, /255",
+            "image": f"the undistorted (pinhole) image, {CROP_WINDOW if p.crop else 'uncropped'}, resized by "
+            "scale with cv2.resize INTER_AREA, RGB, /255",
             "depth": "inverse depth 1/m of the LiDAR points projected at network size with K scaled per axis "
             "by the network size over the crop size, sx = w/W and sy = h/H (pixel centres at integer "
             "coordinates: c' = (c + 0.5)·s - 0.5), nearest point per pixel, points nearer than "
@@ -553,7 +558,7 @@ def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
     }
 
 
-def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified: float) -> Path:
+def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified: float, device: torch.device) -> Path:
     meta = {
         "format": FORMAT_VERSION,
         "kind": kind,
@@ -562,6 +567,7 @@ def _write_meta(path: Path, fmt: str, kind: str, body: dict[str, Any], verified:
         "load": LOADERS[fmt],
         "sha256": sha256_file(path),
         "torch_version": torch.__version__,
+        "device": str(device),  # tracing records where tensors are created: the inputs must be there
         "verified_max_abs_diff": None if math.isnan(verified) else verified,
         **body,
         "provenance": provenance(),  # what exported it, as every result file records
@@ -587,7 +593,7 @@ def export_expert(expert: Expert, out: Path, name: str, fmt: str, device: str | 
         path,
         check=lambda tmp: _verify(program, path, tmp, fmt, check_inputs, device),
     )
-    _write_meta(path, fmt, "expert", _expert_meta(expert, program), verified)
+    _write_meta(path, fmt, "expert", _expert_meta(expert, program), verified, device)
     return path
 
 
@@ -631,7 +637,8 @@ def export_cascade(
                 "name": "image",
                 "shape": ["B", 3, h, w],
                 "dtype": "float32",
-                "unit": "RGB in [0, 1], the crop resized by scale with cv2.resize INTER_AREA",
+                "unit": f"RGB in [0, 1]: the undistorted (pinhole) image, {CROP_WINDOW}, resized by scale with "
+                "cv2.resize INTER_AREA",
             },
             {
                 "name": "points",
@@ -640,7 +647,8 @@ def export_cascade(
                 "unit": "LiDAR frame, metres (x, y, z[, reflectance]), zero-padded",
             },
             {"name": "valid", "shape": ["B", "N"], "dtype": "bool", "unit": "False = padding"},
-            {"name": "K", "shape": ["B", 3, 3], "dtype": "float64", "unit": "intrinsics of the crop, pixels"},
+            {"name": "K", "shape": ["B", 3, 3], "dtype": "float64",
+             "unit": f"intrinsics of the crop, pixels: {K_OF_CROP}"},
             {
                 "name": "T_init",
                 "shape": ["B", 4, 4],
@@ -657,7 +665,7 @@ def export_cascade(
             }
         ],
     }
-    _write_meta(path, fmt, "cascade", body, verified)
+    _write_meta(path, fmt, "cascade", body, verified, device)
     return path
 
 
