@@ -515,6 +515,20 @@ def test_calibration_json_records_the_version_commit_and_libraries_regression(la
     assert json.loads((folder / "calibration.json").read_text())["provenance"] == provenance()
 
 
+def test_calibration_json_states_the_direction_frames_and_units_of_t_cam_velo_regression(layouts, tmp_path,
+                                                                                       monkeypatch):
+    """Only calibration.yaml's comment said "LiDAR -> camera": calibration.json, read by a program, named neither
+    the direction of T_cam_velo, its units, the camera frame (optical, z forward) nor what ros_tf's parent is."""
+    cascade, _ = oracle_cascade(monkeypatch, _truth(layouts["own_rig"]))
+    folder, _ = calibrate(cascade, layouts["own_rig"], tmp_path / "out", overlays=0, check_frames=0, progress=False)
+    for record in (json.loads((folder / "calibration.json").read_text()),
+                   yaml.safe_load((folder / "calibration.yaml").read_text())):
+        convention = record["convention"]
+        assert "p_camera = T_cam_velo · [p_lidar; 1], metres" in convention["T_cam_velo"]
+        assert "x right, y down, z forward" in convention["camera_frame"]
+        assert "child_frame (LiDAR) in parent_frame (camera optical)" in convention["ros_tf"]
+
+
 def test_the_records_hold_the_options_that_change_the_estimate_and_the_command_regression(
     cascade_file, layouts, tmp_path, monkeypatch
 ):

@@ -127,6 +127,15 @@ __all__ = [
 AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
 # 2: reference.error_* and stages[].error hold signed per-axis residuals (they were absolute)
 FORMAT_VERSION = 2
+CONVENTION = {
+    "T_cam_velo": "LiDAR -> camera: p_camera = T_cam_velo · [p_lidar; 1], metres",
+    "camera_frame": "the camera's optical frame (OpenCV / ROS optical: x right, y down, z forward), of the "
+    "undistorted image whose K the data states",
+    "lidar_frame": "the LiDAR's own frame, that of its points",
+    "T_cam_velo_params": "roll, pitch, yaw in degrees of R = Rz·Ry·Rx, and the translation in metres",
+    "camera_in_lidar": "the same for inverse(T_cam_velo): the camera's pose in the LiDAR frame",
+    "ros_tf": "the transform of child_frame (LiDAR) in parent_frame (camera optical), as tf2 takes it",
+}
 MAD_TO_SIGMA = 1.4826  # σ of a normal distribution per median absolute deviation
 SIGMA_FLOOR = np.array([0.05, 0.05, 0.05, 0.005, 0.005, 0.005])  # degrees, metres
 MIN_FRAMES_FOR_OUTLIERS = 4
@@ -739,6 +748,8 @@ def summarize(
         "provenance": provenance(),
         "command": {"line": command, "cwd": os.getcwd()},
         "settings": dict(settings),
+        # the .json has no comments: what the .yaml's first line says, and the frames, said as data
+        "convention": CONVENTION,
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),
