@@ -637,3 +637,58 @@ def test_evaluate_warns_of_a_ground_truth_T_cam_velo_given_camera_to_lidar_regre
     with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo rolls the camera 90° about its optical "
                                          r"axis with the LiDAR upright .*: is T_cam_velo LiDAR → camera"):
         open_sequences(drive, (370, 1224))
+
+
+def test_summarize_pairs_each_pass_and_frame_with_that_frames_truth_and_times_per_estimate():
+    """Frames of different calibrations (drives of two KITTI dates in one evaluation): the error of pass p, frame f
+    is against frame f's truth, in the single-shot and the filtered rows, and a stage's ms/frame is its seconds over
+    all P·F estimates. With one truth for every frame, truths paired with the wrong (pass, frame) read the same."""
+    from regnet_pl.protocol import ProtocolRun, summarize
+
+    rng = np.random.default_rng(11)
+    P, F, Q = 3, 4, 2
+    H = np.stack([_transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5])) for _ in range(F)])
+    E = np.stack([[_transform(rng.normal(0, [1, 1, 1, 0.05, 0.05, 0.05])) for _ in range(F)] for _ in range(P)])
+    E_init = np.stack([[_transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5]))] * F for _ in range(P)])
+    gt_f = H[[0, 2]]  # one truth per sequence (frames 0-1, 2-3)
+    E_f = np.stack([[_transform(rng.normal(0, [0.5, 0.5, 0.5, 0.02, 0.02, 0.02])) for _ in range(Q)]
+                    for _ in range(P)])
+    T = torch.from_numpy(np.stack([H[None] @ E_init, H[None] @ E], axis=2))  # P×F×2×4×4
+    run = ProtocolRun(T, torch.from_numpy(H), torch.tensor([0, 0, 1, 1]), np.array([0.024]),
+                      torch.from_numpy(E_init[:, 0]), [("oracle", None, None)], {}, torch.empty(0, 4, 4),
+                      torch.empty(0, 4, 4), [], 1.0)
+    T_f = torch.from_numpy(np.stack([gt_f[None] @ E_f] * 2, axis=2))  # P×Q×2×4×4: both stages the same
+    stages = summarize(run, (T_f, torch.from_numpy(gt_f)))
+    assert [s["time_ms_per_frame"] for s in stages] == [0.0, pytest.approx(0.024e3 / (P * F), rel=1e-12)]
+    for k, residuals in enumerate((E_init, E)):
+        for mode, expected in (("single", _expected_stats(residuals.reshape(-1, 4, 4))),
+                               ("filtered", _expected_stats(E_f.reshape(-1, 4, 4)))):
+            for key, value in expected.items():
+                assert stages[k][mode][key] == pytest.approx(value, rel=1e-9, abs=1e-12), (k, mode, key)
+
+
+def test_an_error_that_stays_the_same_did_not_fall():
+    def stage(i, angle, trans):
+        return {"index": i, "name": f"s{i}", "single": {"angle_deg_mean": angle, "translation_m_mean": trans}}
+
+    bad = falls_stage_by_stage([stage(0, 10, 1), stage(1, 5, 0.5), stage(2, 5, 0.1)])
+    assert len(bad) == 1 and bad[0].startswith("stage 2 (s2): angle_deg_mean")
+
+
+def test_the_success_bounds_are_strict(monkeypatch):
+    """"<1°&2.5cm", "<2°&5cm": an error of exactly 2.5 cm or 5 cm, or of exactly 1° or 2°, is not a success."""
+    import regnet_pl.protocol as protocol
+
+    T = params_to_se3(torch.tensor([[0.0, 0, 0, 0.025, 0, 0], [0.0, 0, 0, 0.05, 0, 0]], dtype=torch.float64))
+    stats = error_stats(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4))
+    assert stats["translation_m_median"] == pytest.approx(0.0375)  # the errors are 2.5 and 5 cm
+    assert stats["success_1deg_2.5cm"] == 0.0 and stats["success_2deg_5cm"] == 0.5
+    real = protocol.pose_error
+
+    def exact_angles(T_est, T_gt):  # geodesic angles of exactly 1° and 2°, translations 0
+        return real(T_est, T_gt) | {"angle_deg": torch.tensor([1.0, 2.0], dtype=torch.float64),
+                                    "translation_m": torch.zeros(2, dtype=torch.float64)}
+
+    monkeypatch.setattr(protocol, "pose_error", exact_angles)
+    stats = error_stats(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4))
+    assert stats["success_1deg_2.5cm"] == 0.0 and stats["success_2deg_5cm"] == 0.5
