@@ -774,3 +774,50 @@ def test_a_symlinked_csv_leaves_its_partial_file_beside_the_file_it_names_regres
     (tmp_path / "links" / "mon.csv").symlink_to(tmp_path / "logs" / "run1.csv")
     assert partial_csv_path(tmp_path / "links" / "mon.csv") == tmp_path / "logs" / "run1.partial.csv"
     assert partial_csv_path(tmp_path / "mon.csv") == tmp_path / "mon.partial.csv"
+
+
+class _FixedCascade:
+    """A cascade stub whose estimate of each frame is given: ``run_frames`` returns the next ``estimates`` with
+    ``points`` LiDAR points in view, so that OnlineMonitor's decision logic is fed exact numbers."""
+
+    def __init__(self, estimates: list[np.ndarray], points: int) -> None:
+        self.estimates, self.points = [np.asarray(T, np.float64) for T in estimates], points
+
+    def run_frames(self, frames, T_init, warn=True):
+        final = torch.from_numpy(np.stack([self.estimates.pop(0) for _ in frames]))
+        return SimpleNamespace(final=final, points_in_view=[self.points] * len(frames))
+
+
+def _translation(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def _fixed_monitor_steps(xs: list[float], points: int = 10**6, **options) -> list:
+    """The steps of an OnlineMonitor from T_init = identity on frames whose estimates are translations by −x (so
+    that φ̄ = inverse(Ĥ)·H_init is a translation by +x: angle exactly 0°, norm exactly |x|), one frame at a time."""
+    online = OnlineMonitor(_FixedCascade([_translation(-x) for x in xs], points), np.eye(4), **options)
+    frame = SimpleNamespace(frame_id="f", T_cam_velo=np.eye(4))
+    return [online.update([frame])[0] for _ in xs]
+
+
+def test_the_tolerances_and_the_clear_fraction_are_compared_at_their_exact_bounds():
+    """A decalibration is an angle or a norm *above* the tolerance, and a flag clears at *within* the clear
+    fraction of both: at exactly 0.5 m of a 0.5 m tolerance no flag; at exactly 0.25 m (clear fraction 0.5) a flag
+    clears. Tolerance 0°: an angle of exactly 0 is within it and within its clear fraction."""
+    options = {"window": 1, "method": "median", "tolerance_deg": 0.0, "tolerance_m": 0.5, "clear_fraction": 0.5}
+    steps = _fixed_monitor_steps([0.5, 0.6, 0.3, 0.25, 0.5], **options)
+    assert [s.translation_m for s in steps] == [0.5, 0.6, 0.3, 0.25, 0.5]
+    assert [s.angle_deg for s in steps] == [0.0] * 5
+    assert [s.beyond for s in steps] == [False, True, False, False, False]
+    assert [s.exceeded for s in steps] == [False, True, True, False, False]
+
+
+def test_a_frame_with_exactly_min_points_in_view_is_used_and_nothing_is_beyond_before_the_warm_up():
+    """``min_points`` is the fewest points a used frame may have; before the window is warm an estimate far beyond
+    the tolerance is neither flagged nor said to exceed it (the CSV's and the log line's EXCEEDS)."""
+    steps = _fixed_monitor_steps([1.0, 1.0, 1.0], points=7, window=3, min_points=7)
+    assert [s.used for s in steps] == [True] * 3 and [s.warm for s in steps] == [False, False, True]
+    assert [s.beyond for s in steps] == [False, False, True] and [s.exceeded for s in steps] == [False, False, True]
+    assert [s.used for s in _fixed_monitor_steps([0.0], points=6, min_points=7)] == [False]
