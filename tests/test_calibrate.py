@@ -1003,3 +1003,55 @@ def test_an_inverted_initial_calibration_is_named_in_calibrates_warnings_regress
                             "the LiDAR upright") and "is T_cam_velo LiDAR → camera" in w for w in summary["warnings"])
     assert "> **Warning:** the initial calibration: T_cam_velo rolls" in (tmp_path / "out" / "latest" / "report.md") \
         .read_text()
+
+
+def test_reject_outliers_at_its_exact_bounds():
+    """Rejected: *more* than ``sigma`` robust σ from the median (here exactly 2 × the 0.05° floor = 0.1° is kept),
+    applied from 4 frames on (4 is enough)."""
+    params = np.zeros((6, 6))
+    params[3, 0] = 0.1
+    assert not reject_outliers(params, 2.0).any()
+    params[3, 0] = 0.2
+    assert reject_outliers(params[:4], 2.0).tolist() == [False, False, False, True]
+    assert not reject_outliers(params[:3], 2.0).any()
+
+
+@pytest.mark.parametrize(
+    "initial, estimate, verdict",
+    [
+        ([0.625] * 3, [0.65625] * 3, "better"),  # exactly +5 %: "moved by at least" the tolerance
+        ([0.625] * 3, [0.59375] * 3, "worse"),  # exactly -5 %
+        ([0.0] * 4, [0.1, 0.1, 0.0, 0.0], "inconclusive"),  # edges on half the frames is not most of them
+    ],
+)
+def test_alignment_verdict_at_its_exact_bounds(initial, estimate, verdict):
+    if initial[0] > 0:
+        assert alignment_verdict(initial, estimate)[1] == pytest.approx(0.05 if verdict == "better" else -0.05,
+                                                                          rel=0, abs=0)
+    assert alignment_verdict(initial, estimate)[0] == verdict
+
+
+class _IdentityCascade:
+    """A one-stage cascade stub: every frame's estimate is T_init, with ``points`` LiDAR points in view."""
+
+    experts = [SimpleNamespace(name="stub")]
+
+    def __init__(self, points: list[int]) -> None:
+        self.points = list(points)
+
+    def __len__(self) -> int:
+        return 1
+
+    def run_frames(self, frames, T_init, warn=True):
+        n = len(frames)
+        in_view, self.points = self.points[:n], self.points[n:]
+        return SimpleNamespace(T=T_init.expand(2, n, 4, 4), points_in_view=in_view)
+
+
+def test_a_frame_with_exactly_min_points_in_view_is_used():
+    """``too_few_points`` is *fewer* than ``min_points``; and with 4 frames left the outlier rejection applies."""
+    frames = [SimpleNamespace(frame_id=f"f{i}") for i in range(5)]
+    run = calibrate_module.estimate(_IdentityCascade([7, 6, 7, 8, 7]), frames, np.eye(4), list(range(5)),
+                                    min_points=7, overlays=0, progress=False)
+    assert run.status == ["used", "too_few_points", "used", "used", "used"]
+    assert calibrate_module.outlier_rejection(run, 3.5) == "applied at 3.5 robust σ"
