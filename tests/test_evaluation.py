@@ -692,3 +692,52 @@ def test_the_success_bounds_are_strict(monkeypatch):
     monkeypatch.setattr(protocol, "pose_error", exact_angles)
     stats = error_stats(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4))
     assert stats["success_1deg_2.5cm"] == 0.0 and stats["success_2deg_5cm"] == 0.5
+
+
+def _stats(angle, trans, rpy, xyz, success, axis_means, bias) -> dict[str, float]:
+    mean_angle, median_angle = angle
+    mean_trans, median_trans = trans
+    out = {"angle_deg_mean": mean_angle, "angle_deg_median": median_angle, "translation_m_mean": mean_trans,
+           "translation_m_median": median_trans, "success_1deg_2.5cm": success[0], "success_2deg_5cm": success[1],
+           "rotation_axis_mean_deg": axis_means[0], "translation_axis_mean_m": axis_means[1], "count": 8}
+    out |= {f"{a}_deg_mean": v for a, v in zip(("roll", "pitch", "yaw"), rpy, strict=True)}
+    out |= {f"{a}_m_mean": v for a, v in zip("xyz", xyz, strict=True)}
+    return out | {f"{a}_bias": v for a, v in zip(COMPONENTS[:6], bias, strict=True)}
+
+
+def test_print_tables_puts_each_number_in_its_column_in_its_unit():
+    """The printed tables: every cell of a stage's row from its own key (° as is, metres as cm, rates as %), roll/
+    pitch/yaw and x/y/z in that order, and the bias and the paper's-measure lines from the filtered row."""
+    from rich.console import Console
+
+    from regnet_pl.report import print_tables
+
+    single = _stats((1.234, 0.987), (0.0456, 0.0321), (0.11, 0.22, 0.33), (0.012, 0.034, 0.056), (0.25, 0.75),
+                    (0.555, 0.0777), (0.1, 0.2, 0.3, 0.01, 0.02, 0.03))
+    filtered = _stats((0.432, 0.345), (0.0234, 0.0123), (0.44, 0.55, 0.66), (0.078, 0.091, 0.023), (0.125, 0.625),
+                      (0.283, 0.06), (-0.4, 0.5, -0.6, 0.04, -0.05, 0.06))
+    initial = {"index": 0, "name": "initial", "time_ms_per_frame": 0.0, "single": single, "filtered": filtered}
+    stage = {"index": 1, "name": "expert1", "time_ms_per_frame": 2.5, "single": single, "filtered": filtered}
+    results = {"filter": "median", "perturbations": {"passes": 2}, "time": {"baseline_joint_ms_per_frame": None},
+               "cascade": {"name": "tiny"}, "refine": None, "stages": [initial, stage]}
+    console = Console(record=True, force_terminal=True, width=200)
+    print_tables(results, console)
+    text = console.export_text()
+    single_part, filtered_part = text.split("temporally filtered (median over each sequence)")
+
+    def row(part: str) -> list[str]:
+        (line,) = [line for line in part.splitlines() if " expert1 " in line]
+        return [cell.strip() for cell in line.split("│")[1:-1]]
+
+    assert row(single_part) == ["1", "expert1", "1.234", "0.987", "4.56", "3.21", "0.11/0.22/0.33", "1.2/3.4/5.6",
+                                "25.0%", "75.0%", "2.50"]
+    assert row(filtered_part) == ["1", "expert1", "0.432", "0.345", "2.34", "1.23", "0.44/0.55/0.66", "7.8/9.1/2.3",
+                                  "12.5%", "62.5%", "2.50"]
+    assert "bias (mean signed error) roll/pitch/yaw -0.400/+0.500/-0.600°, x/y/z +4.0/-5.0/+6.0 cm" in filtered_part
+    assert "the paper's measure (mean of the per-axis errors) 0.283° / 6.00 cm" in filtered_part
+    # a baseline's filtered row is its joint estimate, which has its own cost; its single-shot row keeps the stage's
+    results |= {"filter": "joint", "baseline": {"window": 10}, "time": {"baseline_joint_ms_per_frame": 7.5}}
+    console = Console(record=True, force_terminal=True, width=200)
+    print_tables(results, console)
+    single_part, filtered_part = console.export_text().split("joint estimate over windows of <= 10 frames")
+    assert row(single_part)[-1] == "2.50" and row(filtered_part)[-1] == "7.50"
