@@ -228,3 +228,34 @@ def test_bad_option_combinations_fail_in_one_line_before_loading_anything(args, 
     assert rc == 2
     err = capsys.readouterr().err
     assert message in err and err.startswith("regnet evaluate: error: ") and err.count("\n") == 1
+
+
+def test_a_refinement_starts_from_the_last_cascade_stage_and_its_filtered_estimate(monkeypatch):
+    """refine_cascade's starts: each frame from its last-stage estimate, each window from its sequence's last-stage
+    filtered estimate (a method that keeps its start gives them back as the new stage), not from H_init."""
+    from types import SimpleNamespace
+
+    import regnet_pl.evaluation as evaluation
+    from regnet_pl.baselines.protocol import split_windows
+    from regnet_pl.geometry import params_to_se3
+    from regnet_pl.protocol import ProtocolRun
+
+    P, F = 2, 4
+    rng = np.random.default_rng(5)
+    T = params_to_se3(torch.from_numpy(rng.normal(0, 0.1, (P, F, 3, 6)))).double()  # 2 cascade stages
+    T_f = params_to_se3(torch.from_numpy(rng.normal(0, 0.1, (P, 2, 3, 6)))).double()
+    run = ProtocolRun(T, torch.eye(4, dtype=torch.float64).expand(F, 4, 4), torch.tensor([0, 0, 1, 1]),
+                      np.array([1.0, 1.0]), T[:, 0, 0], [("a", None, None), ("b", None, None)], {},
+                      torch.empty(0, 4, 4), torch.empty(0, 4, 4), [], 1.0)
+
+    def keeps_its_start(method, sources, starts, passes, window, search, progress, desc=None, device=None):
+        windows = split_windows([len(s) for s in sources], window)
+        got = [starts(w, [None] * len(w.frames)) for w in windows]
+        return SimpleNamespace(T_single=torch.cat([g[0] for g in got], 1), windows=windows, wall_seconds=0.0,
+                               T_joint=torch.stack([g[1] for g in got], 1), seconds={"single": 0.0})
+
+    monkeypatch.setattr(evaluation, "run_windows", keeps_its_start)
+    refined, (T_filtered, _), _ = evaluation.refine_cascade(run, (T_f, torch.eye(4).expand(2, 4, 4)), [[0, 1], [2, 3]],
+                                                            "edge", 2, "median", None)
+    torch.testing.assert_close(refined.T[:, :, 3], T[:, :, 2], rtol=0, atol=0)
+    torch.testing.assert_close(T_filtered[:, :, 3], T_f[:, :, 2], rtol=0, atol=1e-12)
