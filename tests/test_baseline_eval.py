@@ -259,3 +259,29 @@ def test_a_refinement_starts_from_the_last_cascade_stage_and_its_filtered_estima
                                                             "edge", 2, "median", None)
     torch.testing.assert_close(refined.T[:, :, 3], T[:, :, 2], rtol=0, atol=0)
     torch.testing.assert_close(T_filtered[:, :, 3], T_f[:, :, 2], rtol=0, atol=1e-12)
+
+
+def test_each_frame_starts_from_its_own_start_and_gets_its_own_windows_joint_estimate(monkeypatch):
+    """run_windows with a method that keeps its start: frame i's single estimate is its own start (not its window's
+    first frame's), and joint_per_frame gives every frame the joint estimate of its window (not of its sequence)."""
+    from types import SimpleNamespace
+
+    import regnet_pl.baselines.protocol as windows_module
+    from regnet_pl.geometry import params_to_se3
+
+    fake = SimpleNamespace(prepare=lambda method, frames: list(frames),
+                           estimate=lambda method, frames, T_init, search, **o: SimpleNamespace(T_hat=T_init.numpy()))
+    monkeypatch.setattr(windows_module, "baselines", fake)
+    P, lengths = 2, (5, 3)
+    starts_single = params_to_se3(torch.from_numpy(np.random.default_rng(2).normal(0, 0.1, (P, 8, 6)))).double()
+    starts_joint = params_to_se3(torch.from_numpy(np.random.default_rng(3).normal(0, 0.1, (P, 5, 6)))).double()
+
+    def starts(w, frames):
+        return starts_single[:, w.frames.start:w.frames.stop], starts_joint[:, w.index]
+
+    sources = [[SimpleNamespace(T_cam_velo=np.eye(4))] * n for n in lengths]
+    run = windows_module.run_windows("stub", sources, starts, P, window=2, progress=False)
+    assert [(w.sequence, list(w.frames)) for w in run.windows] == [(0, [0, 1]), (0, [2, 3]), (0, [4]), (1, [5, 6]),
+                                                                   (1, [7])]
+    torch.testing.assert_close(run.T_single, starts_single, rtol=0, atol=0)
+    torch.testing.assert_close(run.joint_per_frame(), starts_joint[:, [0, 0, 1, 1, 2, 3, 3, 4]], rtol=0, atol=0)
