@@ -327,3 +327,12 @@ def test_bad_inputs_fail_clearly(synthetic_frames, prepared):
         edge.EdgeObjective(edge.prepare([f, small]), f.T_cam_velo)
     with pytest.raises(ValueError, match="expected shape"):
         baselines.estimate_per_frame("edge", prepared[("edge", "synthetic")][:2], f.T_cam_velo)
+
+
+def test_a_ring_gap_of_exactly_min_gap_counts():
+    """A ring gap counts *from* ``min_gap`` (1 m): ranges 10 m then 11 m along a ring weigh the near point 1 ** γ."""
+    az = np.radians(0.1) * np.arange(6)
+    r = np.array([10.0, 11.0, 11.0, 11.0, 11.0, 11.0])
+    points = np.stack([r * np.cos(az), r * np.sin(az), np.zeros(6), np.zeros(6)], 1)
+    assert np.linalg.norm(points[:, :3], axis=1).tolist() == r.tolist()  # exact ranges: the gap is exactly 1 m
+    assert edge.ring_weights(points, vertical=False).tolist() == [1.0, 0, 0, 0, 0, 0]
