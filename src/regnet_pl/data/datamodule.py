@@ -33,11 +33,7 @@ from regnet_pl.data.decalibration import (
 from regnet_pl.data.files import check_point_file_sizes
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
-from regnet_pl.data.rig import (
-    ground_truth_warnings,
-    open_source,
-    recordings_in,
-)
+from regnet_pl.data.rig import ground_truth_warnings, open_source, recordings_in
 from regnet_pl.data.splits import load_split_folders
 from regnet_pl.geometry import check_ranges, check_representation, encode, se3_to_params
 from regnet_pl.projection import densify, project_inverse_depth
@@ -446,8 +442,8 @@ class CalibrationDataModule(L.LightningDataModule):
         # checkpoint that no weights-only load (the cascade's, regnet evaluate's) reads
         root, split, val_perturbations, test_perturbations = (
             _path_str(v) for v in (root, split, val_perturbations, test_perturbations))
-        train, val, test = (v if v is None or isinstance(v, str) else _path_str(v) if isinstance(v, os.PathLike)
-                            else [_path_str(f) for f in v] for v in (train, val, test))
+        train, val, test = (_path_str(v) if v is None or isinstance(v, str | os.PathLike) else [_path_str(f) for f in v]
+                            for v in (train, val, test))
         _check_placeholders("data.val_perturbations", val_perturbations)
         _check_placeholders("data.test_perturbations", test_perturbations)
         self.save_hyperparameters()
