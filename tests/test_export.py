@@ -306,6 +306,9 @@ def test_whole_cascade_as_torch_export_and_onnx(cascade_file, frames, tmp_path, 
         with torch.no_grad():
             got = program(inputs[0], points, *inputs[2:])
         torch.testing.assert_close(got[0] if isinstance(got, tuple) else got, expected, atol=1e-5, rtol=0)
+    if fmt == "export":  # regression: an int mask failed inside ("bitwise_and_cpu" ...), naming no input
+        with torch.no_grad(), pytest.raises(Exception, match="dtype mismatch"):
+            program(inputs[0], inputs[1], inputs[2].long(), *inputs[3:])
 
 
 def test_batch_norm_expert_trained_by_regnet_fit_exports_to_torchscript_and_onnx(tiny_synthetic_root, tmp_path):
@@ -426,7 +429,9 @@ def test_a_torchscript_cascade_checks_its_inputs_regression(cascade_file, tmp_pa
                              ((image, points.double(), valid, K, T), "points must be float32"),
                              ((image, points[:1], valid[:1], K, T), "points must be B×N×3 or B×N×4 with B = 2"),
                              ((image, points, valid[:, :-1], K, T), "valid must be a bool B×N mask"),
-                             ((image, points, valid, K[:1], T), "K must be B×3×3")]:
+                             ((image, points, valid, K[:1], T), "K must be B×3×3"),
+                             # regression: a float32 K ran, though the .json and the other formats say float64
+                             ((image, points, valid, K.float(), T), "K and T_init must be float64")]:
             with pytest.raises(Exception, match=message):
                 program(*bad)
 

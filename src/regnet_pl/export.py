@@ -125,6 +125,9 @@ def _check_cascade_inputs(image: Tensor, points: Tensor, valid: Tensor, K: Tenso
         raise ValueError(f"valid must be a bool B×N mask like points, got {valid.size()}")
     if K.size() != [B, 3, 3] or T_init.size() != [B, 4, 4]:
         raise ValueError(f"K must be B×3×3 and T_init B×4×4 with B = {B}, got {K.size()} and {T_init.size()}")
+    if K.dtype != torch.float64 or T_init.dtype != torch.float64:
+        raise ValueError("K and T_init must be float64 (pixels; LiDAR → camera, metres), as torch.export's and "
+                         "ONNX's programs take them")
     return image
 
 
@@ -266,6 +269,7 @@ class CascadeProgram(nn.Module):
             image = _check_cascade_inputs(image, points, valid, K, T_init, *self.image_size)
         else:
             _assert_dtype(points, torch.float32)
+            _assert_dtype(valid, torch.bool)  # an int mask failed deep inside, naming no input
         points, K = self.network_inputs(points, K)
         T = T_init.double()
         estimates = [T]
