@@ -188,8 +188,8 @@ def versions_line(versions: Mapping[str, str] | None = None) -> str:
 
 
 def provenance_line(found: Mapping[str, Any]) -> str:
-    """A :func:`provenance` record in one line: :func:`versions_line`, then ``git commit <sha>`` and whether the
-    checkout had uncommitted changes (what `regnet --version` prints, and calibrate's report.md)."""
+    """A :func:`provenance` record in two lines: :func:`versions_line`, then ``git commit <sha>`` and whether the
+    checkout had uncommitted changes (what `regnet --version` prints; calibrate's report.md joins them)."""
     dirty = {True: ", with uncommitted changes", False: "", UNKNOWN: ", uncommitted changes unknown"}
     return (f"{versions_line(found['versions'])}\ngit commit {found['git_commit']}"
             f"{dirty.get(found['git_dirty'], '')}")
