@@ -529,6 +529,21 @@ def test_calibration_json_states_the_direction_frames_and_units_of_t_cam_velo_re
         assert "child_frame (LiDAR) in parent_frame (camera optical)" in convention["ros_tf"]
 
 
+@pytest.mark.parametrize("kind", ["kitti_raw", "kitti_odometry", "own_rig"])
+def test_calibration_record_names_the_camera_frame_of_kitti_rectified_camera_regression(kind, layouts, tmp_path,
+                                                                                      monkeypatch):
+    """For KITTI, calibration.yaml's T_cam_velo maps into *rectified* camera 2, which differs from the [R|T] of
+    calib_velo_to_cam.txt by R_rect_00 and camera 2's offset; the record said only "the camera's optical frame"."""
+    cascade, _ = oracle_cascade(monkeypatch, _truth(layouts[kind]))
+    folder, _ = calibrate(cascade, layouts[kind], tmp_path / "out", overlays=0, check_frames=0, progress=False)
+    said = {"kitti_raw": ("rectified camera 2", "R_rect_00", "calib_velo_to_cam.txt"),
+            "kitti_odometry": ("rectified camera 2", "Tr", "calib.txt"),
+            "own_rig": ("the camera of calib.yaml", "calib.yaml")}[kind]
+    for record in (json.loads((folder / "calibration.json").read_text()),
+                   yaml.safe_load((folder / "calibration.yaml").read_text())):
+        assert all(words in record["convention"]["this_camera"] for words in said), record["convention"]
+
+
 def test_the_records_hold_the_options_that_change_the_estimate_and_the_command_regression(
     cascade_file, layouts, tmp_path, monkeypatch
 ):

@@ -46,6 +46,7 @@ class SwappedImages:
         self.K: np.ndarray = source.K
         self.T_cam_velo: np.ndarray = source.T_cam_velo
         self.image_size: tuple[int, int] = source.image_size
+        self.camera_frame: str = source.camera_frame
 
     def __len__(self) -> int:
         return len(self.source)

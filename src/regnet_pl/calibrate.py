@@ -749,7 +749,7 @@ def summarize(
         "command": {"line": command, "cwd": os.getcwd()},
         "settings": dict(settings),
         # the .json has no comments: what the .yaml's first line says, and the frames, said as data
-        "convention": CONVENTION,
+        "convention": {**CONVENTION, "this_camera": source.camera_frame},
         "T_cam_velo": _matrix_list(run.T_final),
         "T_cam_velo_params": _pose(run.T_final),
         "camera_in_lidar": _pose(np.linalg.inv(run.T_final)),

@@ -129,6 +129,7 @@ class StepDecalibration:
         self.phi = check_rigid(phi, "step decalibration")
         self.name = f"{source.name} (step at frame {start})"
         self.K, self.T_cam_velo, self.image_size = source.K, source.T_cam_velo, source.image_size
+        self.camera_frame: str = source.camera_frame
 
     def __len__(self) -> int:
         return len(self.source)

@@ -49,6 +49,7 @@ class FrameSource(Protocol):
     name: str
     K: np.ndarray  # 3×3 float64, after any crop
     T_cam_velo: np.ndarray  # 4×4 float64, LiDAR → camera
+    camera_frame: str  # which camera frame T_cam_velo maps into, in the data's own terms (calibration.yaml says it)
     image_size: tuple[int, int]  # (height, width) after any crop
 
     def __len__(self) -> int: ...

@@ -190,6 +190,11 @@ class KittiRawDrive(PairedFrames):
             pykitti.utils.transform_from_rot_trans(velo["R"], velo["T"]), f"{self.velo_to_cam_file}: R, T"
         )
         self._offset = camera_offset(self.P_rect, f"{self.cam_to_cam_file}: P_rect_0{i}")
+        self.camera_frame = (
+            f"rectified camera {i} (image_0{i}, K = P_rect_0{i}[:, :3]): T_cam_velo = [I | K⁻¹ P_rect_0{i}[:, 3]] "
+            f"· R_rect_00 · [R|T], [R|T] of {VELO_TO_CAM} being LiDAR → unrectified camera 0; the {VELO_TO_CAM} "
+            "written beside holds that [R|T]"
+        )
         width, height = cam[f"S_rect_0{i}"]
         if width != int(width) or height != int(height) or width <= 0 or height <= 0:
             raise DataError(
@@ -267,6 +272,10 @@ class KittiOdometrySequence(PairedFrames):
         check_intrinsics(P[:, :3], f"{self.calib_file}: P{i}[:, :3]")
         self.Tr = check_rigid(_rigid_from_rows(data["Tr"]), f"{self.calib_file}: Tr")
         self._offset = camera_offset(P, f"{self.calib_file}: P{i}")
+        self.camera_frame = (
+            f"rectified camera {i} (image_{i}, K = P{i}[:, :3]): T_cam_velo = [I | K⁻¹ P{i}[:, 3]] · Tr, Tr of "
+            f"{ODOMETRY_CALIB} being LiDAR → rectified camera 0; the {ODOMETRY_CALIB} written beside holds that Tr"
+        )
 
         image_dir, velo_dir = self.folder / f"image_{i}", self.folder / "velodyne"
         images, scans = list_by_stem(image_dir, IMAGE_SUFFIXES), list_by_stem(velo_dir, (".bin",))

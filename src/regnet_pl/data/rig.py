@@ -165,6 +165,10 @@ class OwnRigFolder(PairedFrames):
             raise DataError(f"{self.folder}: missing folder")
         self.calib_file = self.folder / RIG_CALIB
         K, T, image_size, self.distortion = read_rig_calib(self.calib_file)
+        self.camera_frame = f"the camera of {RIG_CALIB}, " + (
+            f"its images undistorted with {RIG_CALIB}'s distortion" if self.distortion is not None
+            else f"its images as they are ({RIG_CALIB} states no distortion)"
+        )
         image_dir, point_dir = self.folder / "images", self.folder / "points"
         self.frames_file = self.folder / FRAMES_CSV if (self.folder / FRAMES_CSV).is_file() else None
         if self.frames_file is not None:  # paired by time stamps (regnet pair)
