@@ -277,6 +277,27 @@ def test_a_new_study_of_an_old_name_gets_its_own_parent_run_regression(tmp_path)
     assert first != second and sweep_module.parent_run(client, exp, "twin", keys[0]) == first
 
 
+def test_a_worker_killed_during_the_command_is_summarised_as_failed_not_running_regression(work, monkeypatch,
+                                                                                         capsys):
+    """With --workers 2, a worker killed mid-trial left it RUNNING; the summary said "1 running (... until its
+    heartbeat's 3 minutes are up: run the command again then)", though its worker was gone and a rerun at once
+    fails it."""
+    sweep = smoke_sweep(work / "died.yaml", work / "data", n_trials=1)
+
+    def killed_worker(argv, workers, parent_id, secrets):
+        study = optuna.load_study(study_name="died", storage=open_storage(str(work / "died.journal")))
+        study.ask().set_user_attr("worker", f"{socket.gethostname()}:{_exited_pid()}")
+        return -9
+
+    monkeypatch.setattr(sweep_module, "_spawn", killed_worker)
+    assert run_sweep(work, sweep, "died", "--workers", "2") == -9
+    err = capsys.readouterr().err
+    assert "0 complete, 0 pruned, 1 failed" in err and "running" not in err.split("study 'died': ")[-1]
+    assert [t.state for t in load(work, "died").trials] == [TrialState.FAIL]
+    parent, _ = runs(work, "died")
+    assert parent.info.status == "FAILED"
+
+
 def test_only_the_trials_of_exited_workers_of_this_machine_are_failed(tmp_path):
     study = optuna.create_study()
     workers = [f"{socket.gethostname()}:{_exited_pid()}", f"{socket.gethostname()}:{os.getpid()}",

@@ -1003,8 +1003,10 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
     for note in notes:
         print(f"regnet sweep: {note}", file=sys.stderr)
     client.set_tag(parent_id, "artifacts.skipped", "; ".join(notes) or "none")
-    running = (f", {counts['running']} running (another worker's, or a dead worker's until its heartbeat's 3 "
-               "minutes are up: run the command again then)") if counts.get("running") else ""
+    # a dead worker of this machine's trial is failed before this summary; another machine's is failed by its
+    # heartbeat (RDB storages) once its grace period is over
+    running = (f", {counts['running']} running (a live worker's, or a dead worker's on another machine until its "
+               "heartbeat's 3 minutes are up: run the command again then)") if counts.get("running") else ""
     print(f"regnet sweep: study {study.study_name!r}: {counts.get('complete', 0)} complete, "
           f"{counts.get('pruned', 0)} pruned, {counts.get('fail', 0)} failed{running}", file=sys.stderr)
     if counts.get("complete"):
@@ -1201,7 +1203,10 @@ def main(argv: list[str] | None = None) -> int:
         raise
     finally:
         try:
-            study = optuna.load_study(study_name=study_name, storage=open_storage(storage, args.workers))
+            store = open_storage(storage, args.workers)
+            study = optuna.load_study(study_name=study_name, storage=store)
+            # a worker of this command killed mid-trial left it RUNNING: say it failed now, not "run again later"
+            fail_dead_trials(study, store, client)
             counts = summarize(study, sweep, client, parent_id)
             own_errors = failed_on_errors(study, earlier)
             if code == 0 and counts.get("fail") and not (counts.get("complete") or counts.get("pruned")):
