@@ -194,3 +194,22 @@ def test_the_validation_frames_are_cached_as_data_cache_frames_says_regression(t
     assert main(["--config", str(config), "--out", str(tmp_path / "rgb.pt"), "--steps", "1", "--batch-size", "2",
                  "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
     assert made == [cache, cache]  # training, validation
+
+
+def test_out_over_the_split_file_is_refused_before_training_regression(tiny_synthetic_root, tmp_path):
+    """--out naming the configs' data.split file (read to find the drives, like the configs) replaced it with the
+    weights after training: every later fit of those configs read a zip archive as the split."""
+    split = tmp_path / "split.yaml"
+    split.write_text(yaml.safe_dump({"root": str(tiny_synthetic_root),
+                                     "train": [{"date": "2011_09_26", "drives": ["0001"]}],
+                                     "val": [{"date": "2011_09_26", "drives": ["0002"]}]}))
+    before = split.read_bytes()
+    config = _config(tmp_path, tiny_synthetic_root, split=str(split))
+    smoke = yaml.safe_load(config.read_text())
+    for key in ("train", "val", "test"):
+        del smoke["data"][key]
+    config.write_text(yaml.safe_dump(smoke))
+    with pytest.raises(ValueError, match=re.escape(f"--out {split}: is the input file")):
+        main(["--config", str(config), "--out", str(split), "--steps", "1", "--batch-size", "2", "--workers", "0",
+              "--accelerator", "cpu", "--quiet"])
+    assert split.read_bytes() == before

@@ -218,7 +218,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the drives' calibration files and frames too, before the training: the weights written over
     # calib_velo_to_cam.txt (or a frame) broke the drive for every later fit
     drives = [*dm.sources("train"), *(dm.sources("val") if dm.entries["val"] else [])]
-    check_not_source(args.out, "--out", drives, files=args.config)
+    # and data.split, read like the configs to find those drives: the weights replaced the split file
+    check_not_source(args.out, "--out", drives, files=[*args.config, *filter(None, [dm.hparams.get("split")])])
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=dm.cache_frames)
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
