@@ -285,3 +285,20 @@ def test_each_frame_starts_from_its_own_start_and_gets_its_own_windows_joint_est
                                                                    (1, [7])]
     torch.testing.assert_close(run.T_single, starts_single, rtol=0, atol=0)
     torch.testing.assert_close(run.joint_per_frame(), starts_joint[:, [0, 0, 1, 1, 2, 3, 3, 4]], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("out", ["config", "split"])
+def test_out_over_the_data_config_or_its_split_is_refused_regression(tiny_synthetic_root, tmp_path, capsys, out):
+    """`--data test.yaml --out test.yaml` (or its data.split file) replaced the config the drives were read from
+    with the results JSON; the cascade's files, the perturbations and the drives were protected, not these."""
+    split = tmp_path / "split.yaml"
+    split.write_text(f"root: {tiny_synthetic_root}\ntest:\n  - date: \"2011_09_26\"\n    drives: [\"0002\"]\n")
+    config = tmp_path / "test.yaml"
+    config.write_text(f"data:\n  root: {tiny_synthetic_root}\n  split: {split}\n")
+    target = {"config": config, "split": split}[out]
+    before = target.read_bytes()
+    rc = cli.main(["evaluate", "--method", "edge", "--data", str(config), "--perturbations",
+                   str(PERTURBATIONS / "synthetic_test_2deg_0.2m.csv"), "--passes", "1", "--window", "3", "--out",
+                   str(target), "--no-mlflow", "--quiet"])
+    assert rc == 2 and f"--out {target}: is the input file" in capsys.readouterr().err
+    assert target.read_bytes() == before

@@ -83,7 +83,15 @@ from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, check_not_source
 from regnet_pl.exits import say_error
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
-from regnet_pl.protocol import SUCCESS, ProtocolRun, filtered_estimates, open_sequences, run_protocol, summarize
+from regnet_pl.protocol import (
+    SUCCESS,
+    ProtocolRun,
+    data_config_files,
+    filtered_estimates,
+    open_sequences,
+    run_protocol,
+    summarize,
+)
 from regnet_pl.report import log_to_mlflow, make_plots, print_tables
 from regnet_pl.runtime import add_threads_argument, resolve_device, set_threads
 from regnet_pl.tracking import (
@@ -314,8 +322,8 @@ def _warn_beyond_first_range(cascade: Cascade, phis: Tensor, perturbations: Path
 
 
 def _check_outputs(out: Path | None, plots_dir: Path | None, sources: Sequence[Any], files: Sequence[Path]) -> None:
-    """Refuse outputs that would replace an input (data, calibration, cascade, checkpoint, perturbations) or
-    land in a data folder, before the protocol runs."""
+    """Refuse outputs that would replace an input (data, its config and split, calibration, cascade, checkpoint,
+    perturbations) or land in a data folder, before the protocol runs."""
     for path, option in ((out, "--out"), (plots_dir or (default_plots_dir(out) if out else None), "--plots-dir")):
         if path is not None:
             check_not_source(path, option, sources, files)
@@ -343,7 +351,8 @@ def evaluate(cascade: Cascade, cascade_file: Path, data: Sequence[str], perturba
     phis, rows = _read_passes(perturbations, passes)
     _warn_beyond_first_range(cascade, phis, perturbations)
     sources = open_sequences(data, cascade.crop)
-    _check_outputs(out, plots_dir, sources, [Path(cascade_file), perturbations, *cascade.input_files()])
+    _check_outputs(out, plots_dir, sources,
+                   [Path(cascade_file), perturbations, *cascade.input_files(), *data_config_files(data)])
     swapped_sources = [SwappedImages(s) for s in sources] if swap_images else None  # fails early on 1 frame
     with stream_liveness(cascade) as live:
         run = run_protocol(cascade, sources, phis, batch_size=batch_size, progress=progress)
@@ -394,7 +403,7 @@ def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, pas
     search = baselines.METHODS[method].SEARCH if search is None else search
     phis, rows = _read_passes(perturbations, passes)
     sources = open_sequences(data, None)
-    _check_outputs(out, plots_dir, sources, [perturbations])
+    _check_outputs(out, plots_dir, sources, [perturbations, *data_config_files(data)])
     run, filtered, windows = run_baseline(method, sources, phis, window, search, device, progress, **options)
     entry, baseline_times = _baseline_fields(method, window, search, windows, options)
     results = _results(

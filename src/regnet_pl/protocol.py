@@ -34,8 +34,8 @@ from regnet_pl.filtering import filter_estimates
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.metrics import COMPONENTS
 
-__all__ = ["AXES", "SUCCESS", "ProtocolRun", "error_stats", "falls_stage_by_stage", "filtered_estimates",
-           "open_sequences", "run_protocol", "signed_errors", "summarize"]
+__all__ = ["AXES", "SUCCESS", "ProtocolRun", "data_config_files", "error_stats", "falls_stage_by_stage",
+           "filtered_estimates", "open_sequences", "run_protocol", "signed_errors", "summarize"]
 
 # (name, max geodesic angle in degrees, max translation error norm in metres): both must hold
 SUCCESS = (("success_1deg_2.5cm", 1.0, 0.025), ("success_2deg_5cm", 2.0, 0.05))
@@ -46,6 +46,21 @@ AXES = COMPONENTS[:6]
 # ------------------------------------------------------------------------------------------ the data
 
 
+def _data_list(data: Sequence[str | os.PathLike] | str | os.PathLike) -> list[str]:
+    # a str is a sequence too: one folder was read as its characters ("25 of the 26 folders are missing: w, o, …")
+    return [os.fspath(d) for d in ([data] if isinstance(data, str | os.PathLike) else data)]
+
+
+def data_config_files(data: Sequence[str | os.PathLike] | str | os.PathLike) -> list[Path]:
+    """The files :func:`open_sequences` reads to find the drives: a data config ``data`` and its ``data.split``
+    file ([] for folders), inputs that no result may replace. Call it after :func:`open_sequences` checked them."""
+    data = _data_list(data)
+    if len(data) != 1 or not data[0].endswith((".yaml", ".yml")):
+        return []
+    split = (load_yaml(Path(data[0]))["data"] or {}).get("split")
+    return [Path(data[0]), *([Path(split)] if isinstance(split, str) else [])]
+
+
 def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
                    crop: tuple[int, int] | None) -> list[FrameSource]:
     """Test sequences from drive / sequence / own-rig folders (glob patterns allowed) or one data config.
@@ -54,8 +69,7 @@ def open_sequences(data: Sequence[str | os.PathLike] | str | os.PathLike,
     ``data.test`` (or the test part of ``data.split``) names the test drives. Frames are cropped to ``crop``.
     ``data``: one folder or config, or a list of them (str or Path).
     """
-    # a str is a sequence too: one folder was read as its characters ("25 of the 26 folders are missing: w, o, …")
-    data = [os.fspath(d) for d in ([data] if isinstance(data, str | os.PathLike) else data)]
+    data = _data_list(data)
     if len(data) == 1 and data[0].endswith((".yaml", ".yml")):
         path = Path(data[0])
         if not path.is_file():
