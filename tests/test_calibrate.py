@@ -1070,3 +1070,13 @@ def test_a_frame_with_exactly_min_points_in_view_is_used():
                                     min_points=7, overlays=0, progress=False)
     assert run.status == ["used", "too_few_points", "used", "used", "used"]
     assert calibrate_module.outlier_rejection(run, 3.5) == "applied at 3.5 robust σ"
+
+
+def test_strict_help_names_the_initial_calibrations_warnings_regression(capsys):
+    """--strict exits 3 on the warnings of an initial calibration (camera > 5 m away, pointed up or down or rolled:
+    given camera → LiDAR), but its --help listed only the alignment check's, the range's and the crop's."""
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--help"])
+    strict = " ".join(capsys.readouterr().out.split("--strict", 1)[1].split())
+    assert "an initial calibration that puts the camera over 5 m from the LiDAR or points it up, down or rolled" \
+        in strict

@@ -80,6 +80,7 @@ from regnet_pl.data.files import atomic_write_text, check_numbers, check_output_
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.kitti import ODOMETRY_CALIB, VELO_TO_CAM, KittiOdometrySequence, KittiRawDrive, read_calib
 from regnet_pl.data.rig import (
+    MAX_CAMERA_DISTANCE_M,
     RIG_CALIB,
     T_CAM_VELO_HINT,
     OwnRigFolder,
@@ -1113,9 +1114,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--strict",
         action="store_true",
-        help=f"exit with status {EXIT_WARNED} when a warning is given (the alignment check's, a correction beyond "
-        f"the cascade's range, a small crop; the run folder is written all the same), so that a script does not "
-        f"deploy the estimate unseen",
+        help=f"exit with status {EXIT_WARNED} when a warning is given (the alignment check's, an initial "
+        f"calibration that puts the camera over {MAX_CAMERA_DISTANCE_M:g} m from the LiDAR or points it up, down or "
+        f"rolled, a correction beyond the cascade's range, a small crop; the run folder is written all the same), "
+        f"so that a script does not deploy the estimate unseen",
     )
     p.add_argument("--ros-frames", nargs=2, metavar=("CAMERA_FRAME", "LIDAR_FRAME"), default=list(ROS_FRAMES),
                    help="the rig's tf frame names (the camera's optical frame, the LiDAR's) for the "
