@@ -48,7 +48,6 @@ import argparse
 import csv
 import io
 import math
-import os
 import sys
 import time
 import warnings
@@ -86,6 +85,7 @@ from regnet_pl.data.files import (
     check_point_file_sizes,
     check_point_layout,
     check_rigid,
+    written_path,
 )
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import T_CAM_VELO_HINT, calibration_problems, check_not_source, input_calibration_files
@@ -580,9 +580,7 @@ def monitor(
 def partial_csv_path(csv_path: Path) -> Path:
     """Where an interrupted monitor leaves its frames: ``<name>.partial<suffix>`` beside ``--csv``, or beside the
     file a symlinked ``--csv`` names: the folder the up-front check found writable (check_output_path)."""
-    csv_path = Path(csv_path)
-    if csv_path.is_symlink():
-        csv_path = Path(os.path.realpath(csv_path))
+    csv_path = written_path(csv_path)
     return csv_path.with_name(f"{csv_path.stem}.partial{csv_path.suffix}")
 
 

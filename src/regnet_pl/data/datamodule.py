@@ -30,7 +30,7 @@ from regnet_pl.data.decalibration import (
     sample_decalibration,
     write_perturbations,
 )
-from regnet_pl.data.files import check_point_file_sizes
+from regnet_pl.data.files import check_point_file_sizes, path_str
 from regnet_pl.data.frame import DataError, Frame, FrameSource, swap_partner
 from regnet_pl.data.photometric import PhotometricJitter
 from regnet_pl.data.rig import ground_truth_warnings, open_source, recordings_in
@@ -356,11 +356,6 @@ def _check_placeholders(key: str, path: str | None) -> None:
                          f"{err}); double a brace, {{{{ or }}}}, for a literal one") from None
 
 
-def _path_str(value: Any) -> Any:
-    """A path-like ``value`` as its str, anything else as it is (checked where it is used)."""
-    return os.fspath(value) if isinstance(value, os.PathLike) else value
-
-
 class CalibrationDataModule(L.LightningDataModule):
     """RegNet training data from any frame source (synthetic and KITTI raw by default, odometry, own rig).
 
@@ -441,8 +436,8 @@ class CalibrationDataModule(L.LightningDataModule):
         # paths as str before save_hyperparameters reads these arguments: a PosixPath in the hyperparameters left a
         # checkpoint that no weights-only load (the cascade's, regnet evaluate's) reads
         root, split, val_perturbations, test_perturbations = (
-            _path_str(v) for v in (root, split, val_perturbations, test_perturbations))
-        train, val, test = (_path_str(v) if v is None or isinstance(v, str | os.PathLike) else [_path_str(f) for f in v]
+            path_str(v) for v in (root, split, val_perturbations, test_perturbations))
+        train, val, test = (path_str(v) if v is None or isinstance(v, str | os.PathLike) else [path_str(f) for f in v]
                             for v in (train, val, test))
         _check_placeholders("data.val_perturbations", val_perturbations)
         _check_placeholders("data.test_perturbations", test_perturbations)

@@ -15,6 +15,7 @@ import tempfile
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pykitti.utils
@@ -407,6 +408,19 @@ def atomic_write_bytes(path: Path, data: bytes | memoryview, follow_symlinks: bo
     return path
 
 
+def path_str(value: Any) -> Any:
+    """A path-like ``value`` as its str, anything else as it is: hparams keep a str, since a PosixPath in them
+    leaves a checkpoint that no weights-only load reads."""
+    return os.fspath(value) if isinstance(value, os.PathLike) else value
+
+
+def written_path(path: Path | str) -> Path:
+    """The file a write to ``path`` lands in: the file a symlink names (atomic writes replace the target, not the
+    link), else ``path``."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
 def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
     """``path`` as a Path, refused (ValueError naming ``option``) before any work when it cannot be written:
     a folder where a file goes, a file where a folder goes, a parent that is a file or a read-only folder."""
@@ -419,7 +433,7 @@ def check_output_path(path: Path | str, option: str, *, folder: bool) -> Path:
                          "path")
     # a file is written through a symlink (atomic_write_bytes), beside the file the link names: that folder, not the
     # link's, must be writable, or the results were lost at the end of the work
-    target = Path(os.path.realpath(path)) if not folder and path.is_symlink() else path
+    target = path if folder else written_path(path)
     via = f" (the folder of {target}, which the link names)" if target != path else ""
     parent = next(p for p in target.parents if p.exists())  # the filesystem root always exists
     if not parent.is_dir():

@@ -41,6 +41,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
+from regnet_pl.data.files import path_str
 from regnet_pl.geometry import check_ranges, check_representation, decode, encode, output_dim, se3_inverse
 from regnet_pl.metrics import METRIC_NAMES, LiveChannels, PoseErrorMetrics
 from regnet_pl.models.nin import STREAMS, RegNetNetwork, check_input_size, stream_channels
@@ -176,8 +177,7 @@ class RegNet(L.LightningModule):
         if norm_eval_fraction and norm != "batch":
             raise ValueError(f"norm_eval_fraction={norm_eval_fraction!r} needs norm='batch' (it freezes BatchNorm "
                              f"statistics), got norm={norm!r}")
-        # a str before save_hyperparameters reads it: a PosixPath in them leaves a checkpoint no weights-only load reads
-        rgb_weights = os.fspath(rgb_weights) if isinstance(rgb_weights, os.PathLike) else rgb_weights
+        rgb_weights = path_str(rgb_weights)  # before save_hyperparameters reads it
         self.save_hyperparameters()
 
         self.network = RegNetNetwork(
