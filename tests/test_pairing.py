@@ -4,6 +4,7 @@ then reads; stamp formats; refusals."""
 from __future__ import annotations
 
 import shutil
+import warnings
 from decimal import Decimal
 from pathlib import Path
 
@@ -141,6 +142,31 @@ def test_bad_frames_files_are_refused_naming_the_line(tmp_path: Path) -> None:
     csv.write_text("image,points\nb.png,a.bin\n")
     assert read_frames_csv(csv, rig / "images", rig / "points") == [(rig / "images" / "b.png",
                                                                      rig / "points" / "a.bin")]
+
+
+def test_frames_csv_rows_out_of_time_order_are_warned_of_regression(tmp_path: Path) -> None:
+    # rows sorted by hand were read in their order without a word: regnet monitor streamed, and --max-frames took,
+    # frames of other moments
+    scans = _names(np.array([0.0, 0.1, 0.2]), ".bin")
+    images = _names(np.array([0.004, 0.104, 0.204]), ".png")
+    rig = _rig(tmp_path / "rig", images, scans)
+    csv = rig / "frames.csv"
+    order = [1, 0, 2]
+    csv.write_text("image,points\n\n" + "".join(f"{images[k]},{scans[k]}\n" for k in order))
+    with pytest.warns(UserWarning, match=rf"frames.csv: the rows are not in time order: line 4's points {scans[0]} "
+                                         rf"is not later than line 3's {scans[1]}; regnet monitor, .*: sort the rows "
+                                         r"by time, or pair again with `regnet pair .*rig --force`"):
+        frames = read_frames_csv(csv, rig / "images", rig / "points")
+    assert [s.name for _, s in frames] == [scans[k] for k in order]  # read as written: the warning only says so
+    csv.write_text("image,points\n" + "".join(f"{i},{s}\n" for i, s in zip(images, scans, strict=True)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_frames_csv(csv, rig / "images", rig / "points")
+        # ROS 2's unpadded sec.nsec names are in order as sec.nsec, names that are no numbers have no order to check
+        ros2 = _rig(tmp_path / "ros2", ["a.png", "b.png", "c.png"], [f"{T0}.{n}.pcd" for n in (5, 60, 123456789)])
+        (ros2 / "frames.csv").write_text("image,points\nc.png,1317384506.5.pcd\na.png,1317384506.60.pcd\n"
+                                         "b.png,1317384506.123456789.pcd\n")
+        assert len(read_frames_csv(ros2 / "frames.csv", ros2 / "images", ros2 / "points")) == 3
 
 
 def test_bad_options_are_refused(tmp_path: Path) -> None:

@@ -25,12 +25,18 @@ from regnet_pl.data.files import IMAGE_SUFFIXES, POINT_SUFFIXES, atomic_write_te
 from regnet_pl.data.frame import DataError
 
 FRAMES_CSV = "frames.csv"
+# what takes a recording's frames in their order: out of time order, each works on frames of other moments
+IN_ORDER = ("regnet monitor, evaluate's --window and calibrate's --max-frames and --frames-step take the frames in "
+            "this order")
 STAMP_FORMATS = ("seconds", "nanoseconds", "sec.nsec")
 # the stamp is the stem's last number: "1317384506.123456789", "frame_000123", "cam0-1629212345123456789"
 _STAMP = re.compile(r"(\d+(?:\.\d+)?)$")
 _SEC_NSEC = re.compile(r"(\d+)[._-](\d{1,9})$")
 # a long number and a separator before the stamp: "1700000002_002000000" is seconds and nanoseconds
 _TWO_NUMBERS = re.compile(r"\d{6,}[_-]$")
+# a prefix and a number (a time stamp or frame number): "1317384506.123456789", "frame_000123"; or sec.nsec
+_NUMBERED = re.compile(r"(.*?)(\d+(?:\.\d+)?)")
+_NUMBERED_SEC_NSEC = re.compile(r"(.*?)(\d+)[._-](\d{1,9})")
 
 
 def stamp_of(stem: str, stamp_format: str, where: Path) -> Decimal:
@@ -56,6 +62,24 @@ def stamp_of(stem: str, stamp_format: str, where: Path) -> Decimal:
             raise DataError(f"{where}: the file name {stem!r} is not a time stamp in nanoseconds (an integer)")
         return Decimal(text) / Decimal(10**9)
     return Decimal(text)
+
+
+def first_step_back(stems: Sequence[str]) -> int | None:
+    """The place of the first of ``stems`` whose number is not later than the one before it, when all are one
+    prefix and a number (time stamps, frame numbers), else None. A number is read as seconds and, for ROS 2's
+    unpadded names, as sec.nsec: stems in order under either reading are in order."""
+    found = []
+    for pattern in (_NUMBERED, _NUMBERED_SEC_NSEC):
+        matches = [pattern.fullmatch(stem) for stem in stems]
+        if any(m is None for m in matches) or len({m[1] for m in matches if m is not None}) > 1:
+            continue  # not all one prefix and a number: nothing to say of their order
+        times = [Decimal(m[2]) + (Decimal(m[3]) / 10**9 if pattern is _NUMBERED_SEC_NSEC else 0)
+                 for m in matches if m is not None]
+        back = next((i for i in range(1, len(times)) if times[i] <= times[i - 1]), None)
+        if back is None:
+            return None
+        found.append(back)
+    return found[0] if found else None
 
 
 def _stamps(folder: Path, suffixes: tuple[str, ...], stamp_format: str) -> list[tuple[Decimal, Path]]:
@@ -156,7 +180,7 @@ def read_frames_csv(path: Path, image_dir: Path, point_dir: Path) -> list[tuple[
     if not rows or [c.strip() for c in rows[0][:2]] != ["image", "points"]:
         hint = " (separated by commas, not semicolons)" if rows and ";" in ",".join(rows[0]) else ""
         raise DataError(f"{path}: the first line must be the header image,points[,offset_s]{hint}")
-    frames, seen = [], set()
+    frames, lines, seen = [], [], set()
     for n, row in enumerate(rows[1:], start=2):
         if not row:
             continue
@@ -175,8 +199,18 @@ def read_frames_csv(path: Path, image_dir: Path, point_dir: Path) -> list[tuple[
                 raise DataError(f"{path}: line {n}: {name} is listed twice")
             seen.add((folder, name))
         frames.append((image_dir / row[0].strip(), point_dir / row[1].strip()))
+        lines.append(n)
     if not frames:
         raise DataError(f"{path}: lists no frames")
+    # the rows are the frames in their order, which regnet monitor streams and --max-frames / --frames-step take:
+    # rows sorted by hand (by name, in a spreadsheet) or merged from two files put them out of time order
+    for column, files in (("points", [s for _, s in frames]), ("image", [i for i, _ in frames])):
+        back = first_step_back([f.stem for f in files])
+        if back is not None:
+            warnings.warn(f"{path}: the rows are not in time order: line {lines[back]}'s {column} {files[back].name} "
+                          f"is not later than line {lines[back - 1]}'s {files[back - 1].name}; {IN_ORDER}: sort "
+                          f"the rows by time, or pair again with `regnet pair {path.parent} --force`", stacklevel=3)
+            break
     return frames
 
 
