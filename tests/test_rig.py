@@ -258,6 +258,27 @@ def test_rig_unpaired_stems_name_both_folders(rig: Path) -> None:
     assert f"{rig / 'images'} has 0 files (and 3 of a type it does not read, e.g. 000000.bmp)" in str(err.value)
 
 
+def test_rig_frame_numbers_not_zero_padded_are_warned_of_regression(tmp_path: Path) -> None:
+    # stems 1, 10, 4 were frames in that order without a word (sorted as strings, as documented)
+    rig = tmp_path / "rig"
+    for folder in ("images", "points"):
+        (rig / folder).mkdir(parents=True)
+    for n in (1, 4, 10):
+        (rig / "images" / f"frame_{n}.png").write_bytes(b"")
+        (rig / "points" / f"frame_{n}.bin").write_bytes(b"")
+    write_rig_calib(rig / "calib.yaml", np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.eye(4), (480, 640))
+    with pytest.warns(UserWarning, match=r"images: frames are ordered by file stem as strings, and frame_10 comes "
+                                         r"before frame_4: zero-pad the numbers \(regnet monitor, "):
+        source = OwnRigFolder(rig)
+    assert source.frame_ids == ["rig/frame_1", "rig/frame_10", "rig/frame_4"]  # the documented order, kept
+    for n in (1, 4, 10):
+        for folder, suffix in (("images", ".png"), ("points", ".bin")):
+            (rig / folder / f"frame_{n}{suffix}").rename(rig / folder / f"frame_{n:03d}{suffix}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert OwnRigFolder(rig).frame_ids == ["rig/frame_001", "rig/frame_004", "rig/frame_010"]
+
+
 def test_rig_duplicate_stem(rig: Path) -> None:
     shutil.copy(rig / "points" / "000000.bin", rig / "points" / "000000.npy")
     with pytest.raises(DataError, match=r"points: two files for frame '000000'"):

@@ -52,7 +52,7 @@ from regnet_pl.data.kitti import (
     KittiRawDrive,
 )
 from regnet_pl.data.paired import PairedFrames
-from regnet_pl.data.pairing import FRAMES_CSV, read_frames_csv
+from regnet_pl.data.pairing import FRAMES_CSV, IN_ORDER, first_step_back, read_frames_csv
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 
 RIG_CALIB = "calib.yaml"
@@ -182,6 +182,10 @@ class OwnRigFolder(PairedFrames):
                     raise DataError(f"{err}; files named by their time stamps pair with `regnet pair "
                                     f"{self.folder}` (docs/own_rig.md)") from None
                 raise
+            back = first_step_back([image.stem for image, _ in pairs])
+            if back is not None:  # "10" sorts before "9": frame numbers that are not zero-padded
+                warnings.warn(f"{image_dir}: frames are ordered by file stem as strings, and {pairs[back - 1][0].stem} "
+                              f"comes before {pairs[back][0].stem}: zero-pad the numbers ({IN_ORDER})", stacklevel=2)
         name = Path(os.path.abspath(self.folder)).name
         super().__init__(
             name=name,
