@@ -216,6 +216,26 @@ def test_a_principal_point_far_from_the_centre_warns(rig: Path, drive: KittiRawD
         OwnRigFolder(rig)
 
 
+def test_the_k_of_the_half_size_stream_warns_regression(tmp_path: Path) -> None:
+    # a centred 1280x720 camera's K halved (its 640x360 stream's) lies 24.96 % from the centre, under the quarter
+    # that warned: `regnet check` said "ok" of a K that squeezes every point into the top-left quarter
+    rig = tmp_path / "rig"
+    for folder in ("images", "points"):
+        (rig / folder).mkdir(parents=True)
+    (rig / "images" / "000000.png").write_bytes(b"")
+    (rig / "points" / "000000.bin").write_bytes(b"")
+    K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]])
+    write_rig_calib(rig / "calib.yaml", K, np.eye(4), (720, 1280))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        OwnRigFolder(rig)
+    K[:2] /= 2
+    write_rig_calib(rig / "calib.yaml", K, np.eye(4), (720, 1280))
+    with pytest.warns(UserWarning, match=r"K's principal point \(cx, cy\) = \(319.75, 179.75\) lies 25% of the "
+                                         r"image's size from the centre .*: is K for another image size"):
+        OwnRigFolder(rig)
+
+
 def test_rig_image_size_differs_from_calib(rig: Path) -> None:
     rewrite_calib(rig, image_size=[370, 1224])
     with pytest.raises(

@@ -530,8 +530,9 @@ def check_intrinsics(K: object, where: str) -> np.ndarray:
 
 
 # how far (a fraction of the image's width or height) a principal point may lie from the image's centre before a
-# warning: a few percent for most cameras, ~15 % for an off-centre region of interest
-MAX_PRINCIPAL_POINT_OFFSET = 0.25
+# warning: a few percent for most cameras, ~15 % for an off-centre region of interest. Not a quarter: the K of the
+# camera's half-size stream puts a centred principal point half a pixel less than a quarter from the centre
+MAX_PRINCIPAL_POINT_OFFSET = 0.2
 
 
 # a camera image's smallest side: below it an image_size is a slip (a size in hundreds of pixels, a crop's offset),
