@@ -299,6 +299,22 @@ def test_init_from_checkpoint_copies_the_network_not_the_statistics(tmp_path):
         InitFromCheckpoint(str(tmp_path / "foreign.ckpt")).on_fit_start(None, target)
 
 
+def test_init_from_checkpoint_refuses_another_input_size_of_the_same_feature_grid_regression(tmp_path):
+    """Experts trained at crop 352×1184 (input 88×296) fine-tuned at 320×1152 (80×288) without a word: both are 1×3
+    after the strides, so fc1 loaded, where the docs say the first expert is refused, naming both sizes."""
+    import torch
+
+    from regnet_pl.experts import InitFromCheckpoint
+    from regnet_pl.models.regnet import RegNet
+
+    source = RegNet(input_size=(88, 296), width=0.125)
+    torch.save({"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}, tmp_path / "e1.ckpt")
+    with pytest.raises(ValueError, match=r"e1.ckpt does not fit this model: input_size \(88, 296\) there, \(80, 288\) "
+                                         r"here \(input_size is data.crop × data.scale\): start from experts"):
+        InitFromCheckpoint(str(tmp_path / "e1.ckpt")).on_fit_start(None, RegNet(input_size=(80, 288), width=0.125))
+    InitFromCheckpoint(str(tmp_path / "e1.ckpt")).on_fit_start(None, RegNet(input_size=(88, 296), width=0.125))
+
+
 def test_init_from_checkpoint_refuses_what_would_load_but_mean_another_thing_regression(tmp_path):
     """A cut-short copy was a 17-frame traceback; a euler checkpoint started a euler_range fit (same output size)
     without a word; model.rgb_weights was replaced by the checkpoint's RGB stream and still recorded."""

@@ -77,18 +77,23 @@ class InitFromCheckpoint(Callback):
             warnings.warn(f"InitFromCheckpoint: the RGB stream of {self.path} replaces model.rgb_weights "
                           f"({ours['rgb_weights']}), which this fit's hyperparameters still name", stacklevel=2)
         network = {k: v for k, v in checkpoint["state_dict"].items() if k.startswith("network.")}
+
+        def plain(value: Any) -> Any:  # input_size: a list in the checkpoint, a tuple in the model
+            return tuple(value) if isinstance(value, list | tuple) else value
+
+        differ = [f"{k} {plain(theirs[k])} there, {plain(ours[k])} here"
+                  for k in ("input_size", "width", "depth_width", "representation")
+                  if k in theirs and k in ours and plain(theirs[k]) != plain(ours[k])]
+        why = (f": {'; '.join(differ)} (input_size is data.crop × data.scale): start from experts trained at "
+               "this crop, scale and width")
+        if any(d.startswith("input_size") for d in differ):
+            # two sizes of one feature grid (88×296 and 80×288: 1×3 after the strides) load without an error
+            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model{why}")
         try:
             result = pl_module.load_state_dict(network, strict=False)
         except RuntimeError as err:
-            def plain(value: Any) -> Any:  # input_size: a list in the checkpoint, a tuple in the model
-                return tuple(value) if isinstance(value, list | tuple) else value
-
-            differ = [f"{k} {plain(theirs[k])} there, {plain(ours[k])} here"
-                      for k in ("input_size", "width", "depth_width", "representation")
-                      if k in theirs and k in ours and plain(theirs[k]) != plain(ours[k])]
-            why = (f": {'; '.join(differ)} (input_size is data.crop × data.scale): start from experts trained at "
-                   "this crop, scale and width") if differ else f" ({err})"
-            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model{why}") from None
+            raise ValueError(f"InitFromCheckpoint: {self.path} does not fit this model"
+                             f"{why if differ else f' ({err})'}") from None
         missing = [k for k in result.missing_keys if k.startswith("network.")]
         if missing:
             raise ValueError(f"InitFromCheckpoint: {self.path} lacks {len(missing)} network weights, e.g. "
