@@ -218,6 +218,21 @@ def test_a_truncated_scan_stops_training_before_the_first_step_regression(tmp_pa
         dm.setup("fit")
 
 
+def test_an_image_of_another_size_stops_training_before_the_first_step_regression(tmp_path, tiny_synthetic_root):
+    # one resized image of an own rig was met only when an epoch read it, steps (or hours) into training
+    from PIL import Image
+
+    shutil.copytree(tiny_synthetic_root / "2011_09_26", tmp_path / "2011_09_26")
+    image = tmp_path / "2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000002.png"
+    with Image.open(image) as im:
+        im.resize((1280, 384)).save(image)
+    dm = CalibrationDataModule(root=str(tmp_path), train=["2011_09_26/2011_09_26_drive_0001_sync"],
+                               val=["2011_09_26/2011_09_26_drive_0002_sync"], crop=(370, 1224), scale=0.25)
+    with pytest.raises(DataError, match=rf"{image}: image is 384x1280 \(height x width\) but .*calib_cam_to_cam.txt "
+                                        r"\(S_rect_02\) says 375x1242"):
+        dm.setup("fit")
+
+
 @pytest.mark.filterwarnings("ignore:data.val shares")
 def test_without_a_crop_the_images_keep_their_size_and_two_sizes_are_one_line_regression(tmp_path, capsys):
     """data.crop: null (its default) ended in an AttributeError inside jsonargparse, and drives of two sizes in

@@ -477,6 +477,8 @@ class CalibrationDataModule(L.LightningDataModule):
             opened = [open_source(p, crop=self.crop) for p in folders]
             for folder, source in zip(folders, opened, strict=True):
                 check_point_file_sizes(getattr(source, "point_files", ()))
+                if hasattr(source, "check_image_sizes"):  # an image of another size stopped training in its epoch
+                    source.check_image_sizes()
                 # training learns T_cam_velo as the truth: one in cm (~100 points in view per frame) or inverted
                 # as it is
                 for warning in ground_truth_warnings(source, folder, self._warned_calibrations):
