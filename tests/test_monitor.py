@@ -704,6 +704,24 @@ def test_an_inverted_initial_calibration_is_said_before_it_is_flagged_as_a_knock
     capsys.readouterr()
 
 
+
+def test_an_initial_calibration_in_cm_and_inverted_is_warned_of_once_each_mounting_first(cascade_file, drive, tmp_path,
+                                                                                       capsys):
+    """The mounting check and the attitude check of --init come from one calibration_problems call (they were two
+    calls, the mounting computed twice): each said once, in that order, with the file named."""
+    init = tmp_path / "inverted_cm.txt"
+    T = np.linalg.inv(open_source(drive).T_cam_velo)
+    T[:3, 3] *= 100
+    np.savetxt(init, T)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        main(["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--init", str(init), "--window", "2",
+              "--quiet", "--check-frames", "0", "--min-points", "0"])
+    said = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    prefix = f"the calibration to monitor ({init}): T_cam_velo "
+    assert [m[: len(prefix) + 10] for m in said] == [prefix + "puts the c", prefix + "rolls the "]
+    capsys.readouterr()
+
 class UnreadableFrames:
     """``source`` whose frames ``bad`` raise the DataError of an unreadable image."""
 

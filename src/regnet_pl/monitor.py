@@ -72,7 +72,6 @@ from regnet_pl.calibrate import (
     refusal,
     select_frames,
     transform_from_params,
-    warn_if_misplaced,
 )
 from regnet_pl.cascade import Cascade
 from regnet_pl.data.crop import CropWindow
@@ -707,10 +706,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_not_source(args.csv, "--csv", [source], [p for p in inputs if p.is_file()])
     T_init = read_calibration(args.init, source) if args.init else np.asarray(source.T_cam_velo, np.float64)
     described = f"the calibration to monitor ({args.init or input_calibration_files(source)[-1]})"
-    warn_if_misplaced(T_init, described)
-    if attitude := calibration_problems(T_init)[1]:
-        # an inverted T_cam_velo is flagged as a plausible knock of a few degrees, with nothing else to say so
-        warnings.warn(f"{described}: {attitude}", stacklevel=1)
+    # the mounting (a T in cm) and the attitude (an inverted T_cam_velo, which the stream would flag as a plausible
+    # knock of a few degrees, with nothing else to say so), from one call; warned of, not refused
+    for problem in calibration_problems(T_init):
+        if problem:
+            warnings.warn(f"{described}: {problem}", stacklevel=1)
     indices = select_frames(len(source), args.frames_step, args.max_frames)
     warmup = args.window if args.warmup is None else args.warmup
     if len(indices) < warmup:
