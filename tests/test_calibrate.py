@@ -17,6 +17,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
@@ -352,6 +353,28 @@ def test_calibrate_writes_every_file_and_reruns_never_touch_earlier_runs(
     assert sorted(p.name for p in out.iterdir()) == ["latest", "run-001", "run-002"]
     assert _hashes(run1) == first
 
+
+
+def test_a_sigterm_while_the_run_folder_is_written_leaves_nothing_regression(cascade_file, layouts, tmp_path,
+                                                                             monkeypatch):
+    """`timeout` / `systemctl stop` during the writing left a hidden .run-*.tmp folder with the files written so far
+    in --out (Python's default SIGTERM ends the process without the clean-up a Ctrl-C gets)."""
+    out = tmp_path / "out"
+    real = calibrate_module.write_run
+
+    def stopped(run, summary, source, folder, *args):
+        real(run, summary, source, folder, *args)
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # would end pytest itself, half-written folder left
+            pytest.fail(f"a SIGTERM now ends the process at once and leaves {folder}")
+        signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(calibrate_module, "write_run", stopped)
+    with pytest.raises(SystemExit) as stop:
+        main(["calibrate", "--cascade", str(cascade_file), "--data", str(layouts["kitti_raw"]), "--out", str(out),
+              "--quiet", "--overlays", "1"])
+    assert stop.value.code == 143
+    assert list(out.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 def test_a_calibration_in_centimetres_is_named_before_the_run_regression(cascade_file, tiny_synthetic_root, tmp_path):
     """A T_cam_velo whose translation was in cm put ~700 points into a 720p rig's images: calibrate ran, called

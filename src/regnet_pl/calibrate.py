@@ -91,7 +91,7 @@ from regnet_pl.data.rig import (
     mounting_problem,
     open_source,
 )
-from regnet_pl.exits import program
+from regnet_pl.exits import program, terminated_as_exit
 from regnet_pl.filtering import METHODS, estimated_decalibrations, filter_estimates
 from regnet_pl.geometry import (
     matrix_to_quaternion,
@@ -1281,25 +1281,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     set_threads(args.threads)
     cascade = Cascade.from_yaml(args.cascade, device=resolve_device(args.device))
-    folder, summary = calibrate(
-        cascade,
-        args.data,
-        args.out,
-        args.init,
-        args.inject_decalibration,
-        cascade_file=str(args.cascade),
-        method=args.filter,
-        batch_size=args.batch_size,
-        max_frames=args.max_frames,
-        frames_step=args.frames_step,
-        min_points=args.min_points,
-        outlier_sigma=args.outlier_sigma,
-        overlays=args.overlays,
-        check_frames=args.check_frames,
-        ros_frames=args.ros_frames,
-        progress=not args.quiet,
-        command=shlex.join([program(), "calibrate", *argv]),
-    )
+    with terminated_as_exit():  # systemctl stop, docker stop, timeout: the half-assembled run folder is removed too
+        folder, summary = calibrate(
+            cascade,
+            args.data,
+            args.out,
+            args.init,
+            args.inject_decalibration,
+            cascade_file=str(args.cascade),
+            method=args.filter,
+            batch_size=args.batch_size,
+            max_frames=args.max_frames,
+            frames_step=args.frames_step,
+            min_points=args.min_points,
+            outlier_sigma=args.outlier_sigma,
+            overlays=args.overlays,
+            check_frames=args.check_frames,
+            ros_frames=args.ros_frames,
+            progress=not args.quiet,
+            command=shlex.join([program(), "calibrate", *argv]),
+        )
     print_summary(summary, folder)
     warned = [*summary["warnings"], *filter(None, [summary.get("alignment", {}).get("warning")])]
     for warning in warned:
