@@ -694,6 +694,24 @@ def test_spread_against_scipy(method):
                                            "standard_error": stderr}, rel=1e-4), axis
 
 
+def test_one_frame_has_an_unknown_spread_not_zero_regression(layouts, tmp_path, monkeypatch, capsys):
+    """calibrate --max-frames 1 recorded std, sigma_mad, iqr and standard_error as 0.0: certainty, from one frame."""
+    from regnet_pl.calibrate import print_summary
+
+    cascade, _ = oracle_cascade(monkeypatch, _truth(layouts["own_rig"]))
+    folder, summary = calibrate(cascade, layouts["own_rig"], tmp_path / "out", max_frames=1, overlays=0,
+                                check_frames=0, progress=False)
+    assert summary["frames"]["used"] == 1
+    for record in (summary, json.loads((folder / "calibration.json").read_text()),
+                   yaml.safe_load((folder / "calibration.yaml").read_text())):
+        assert all(v is None for s in record["spread"].values() for v in s.values()), record["spread"]
+    assert "| roll_deg | n/a (one frame) |" in (folder / "report.md").read_text()
+    print_summary(summary, folder)
+    assert "per-frame spread (σ from MAD): unknown from one frame" in capsys.readouterr().out
+    two = spread(np.array([[0.1] * 6, [0.3] * 6]), "median")
+    assert two["roll_deg"]["std"] == pytest.approx(math.sqrt(0.02))
+
+
 def test_reject_outliers_scales_with_the_median_absolute_deviation_above_the_floor():
     """A cluster wide enough that 1.4826 · MAD, not the floor, is the robust σ: per axis, rows more than
     ``sigma`` of it from the median are rejected, and the other axes' spread does not count."""

@@ -127,7 +127,8 @@ __all__ = [
 
 AXES = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
 # 2: reference.error_* and stages[].error hold signed per-axis residuals (they were absolute)
-FORMAT_VERSION = 2
+# 3: spread is null for a single used frame (it was 0, which read as certainty)
+FORMAT_VERSION = 3
 CONVENTION = {
     "T_cam_velo": "LiDAR -> camera: p_camera = T_cam_velo · [p_lidar; 1], metres",
     "camera_frame": "the camera's optical frame (OpenCV / ROS optical: x right, y down, z forward), of the "
@@ -308,14 +309,17 @@ def reject_outliers(params: np.ndarray, sigma: float) -> np.ndarray:
     return (np.abs(params - median) > sigma * robust).any(axis=1)
 
 
-def spread(params: np.ndarray, method: str) -> dict[str, dict[str, float]]:
+def spread(params: np.ndarray, method: str) -> dict[str, dict[str, float | None]]:
     """Per-axis spread of per-frame estimates (F×6, deg / m): std, MAD-based σ, IQR and standard error.
 
     The standard error of the filtered value assumes independent frames (consecutive frames are not), so
-    it is a lower bound; for the median it is 1.2533 · σ_MAD / √F, for the mean std / √F.
+    it is a lower bound; for the median it is 1.2533 · σ_MAD / √F, for the mean std / √F. All None for one
+    frame: its spread is unknown, not zero.
     """
     n = len(params)
-    std = params.std(axis=0, ddof=1) if n > 1 else np.zeros(6)
+    if n < 2:
+        return {axis: dict.fromkeys(("std", "sigma_mad", "iqr", "standard_error")) for axis in AXES}
+    std = params.std(axis=0, ddof=1)
     sigma = MAD_TO_SIGMA * np.median(np.abs(params - np.median(params, axis=0)), axis=0)
     q25, q75 = np.percentile(params, [25, 75], axis=0)
     stderr = (1.2533 * sigma if method == "median" else std) / math.sqrt(n)
@@ -907,9 +911,9 @@ def _report_md(summary: Mapping[str, Any], files: Sequence[str], native: str) ->
         "| --- | --- | --- | --- | --- |",
     ]
     for axis, s in summary["spread"].items():
-        lines.append(
-            f"| {axis} | {s['std']:.4g} | {s['sigma_mad']:.4g} | {s['iqr']:.4g} | {s['standard_error']:.4g} |"
-        )
+        cells = ("n/a (one frame)" if s[k] is None else f"{s[k]:.4g}" for k in ("std", "sigma_mad", "iqr",
+                                                                              "standard_error"))
+        lines.append(f"| {axis} | {' | '.join(cells)} |")
     lines += [line for w in summary.get("warnings", ()) for line in ("", f"> **Warning:** {w}.")]
     if "alignment" in summary:
         lines += ["", *_alignment_md(summary["alignment"])]
@@ -1256,10 +1260,8 @@ def print_summary(summary: Mapping[str, Any], folder: Path) -> None:
     sig = summary["spread"]
     print(
         "per-frame spread (σ from MAD): "
-        + ", ".join(
-            f"{a.rsplit('_', 1)[0]} {sig[a]['sigma_mad']:.3g}{'°' if a.endswith('deg') else ' m'}"
-            for a in AXES
-        )
+        + (", ".join(f"{a.rsplit('_', 1)[0]} {sig[a]['sigma_mad']:.3g}{'°' if a.endswith('deg') else ' m'}"
+                     for a in AXES) if sig[AXES[0]]["sigma_mad"] is not None else "unknown from one frame")
     )
     if "alignment" in summary:
         a = summary["alignment"]
