@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -918,6 +919,50 @@ def test_cli(tmp_path, capsys):
     bad.write_text("traffic: 3\n")
     assert synth_main(["--out", str(tmp_path / "p"), "--preset", str(bad), "--quiet"]) == 2
     assert "traffic" in capsys.readouterr().err
+
+
+def _session_processes(sid: int) -> list[int]:
+    """The live (not zombie) processes of session ``sid`` (Linux /proc)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.slow  # a run and its two spawned workers
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads the processes from /proc")
+def test_workers_end_when_their_run_is_killed_regression(tmp_path):
+    """A `--workers 2` run killed by SIGKILL (the OOM killer) or SIGTERM left its two workers waiting for work
+    forever, 350 MB each, holding the run's stdout: a script reading it never saw the end."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = ("import sys; from regnet_pl.data.synthetic import generate; "
+              "generate(sys.argv[1], drives=1, frames=40, seed=0, workers=2, progress=False)")
+    out = tmp_path / "out"
+    run = subprocess.Popen([sys.executable, "-c", script, str(out)], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.rglob("*.bin")):  # the workers are past their start
+            assert run.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        assert len(_session_processes(run.pid)) >= 3  # the run, its two workers (and the resource tracker)
+        run.send_signal(signal.SIGKILL)
+        run.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        while _session_processes(run.pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _session_processes(run.pid) == []
+    finally:
+        for pid in _session_processes(run.pid):
+            os.kill(pid, signal.SIGKILL)
 
 
 @pytest.mark.slow

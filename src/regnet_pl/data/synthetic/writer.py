@@ -33,6 +33,8 @@ import json
 import multiprocessing
 import os
 import re
+import threading
+import time
 import warnings
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -325,6 +327,21 @@ def _finish(folder: Path, spec: DriveSpec, date: str) -> None:
     atomic_write(folder / MANIFEST, json.dumps(_manifest(spec, date, complete=True), indent=2).encode())
 
 
+PARENT_POLL_S = 0.5  # how often a worker looks whether the run that started it is still there
+
+
+def _end_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker once process ``parent`` (the run) is gone. A run killed by SIGKILL, SIGTERM
+    or the OOM killer left its workers waiting for work forever, each holding its memory and the run's stdout."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)  # any file it was writing is a hidden temporary, removed by the next run
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
+
+
 def _render_chunk(spec: DriveSpec, folder: str, frames: list[int]) -> int:
     cv2.setNumThreads(1)
     drive = _drive(spec)
@@ -422,7 +439,8 @@ def _parallel(plan: Iterable, workers: int, done: Callable[[int], None]) -> None
         left[str(folder)], drives[str(folder)] = len(chunks), (spec, d, folder)
         if not chunks and not complete:  # its frames were all written by an interrupted run
             _finish(folder, spec, d)
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_end_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(_render_chunk, *task): task[1] for task in tasks}
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
