@@ -965,6 +965,23 @@ def test_workers_end_when_their_run_is_killed_regression(tmp_path):
             os.kill(pid, signal.SIGKILL)
 
 
+@pytest.mark.slow  # two spawned workers
+def test_an_interrupted_run_with_workers_stops_without_rendering_the_rest_regression(tmp_path, monkeypatch):
+    """A Ctrl-C (or an error) in a `--workers` run rendered every chunk not yet started before it stopped: all the
+    drives left, minutes to hours, and then said "interrupted"."""
+    from regnet_pl.data.synthetic import writer
+
+    monkeypatch.setattr(writer, "_CHUNK_FRAMES", 1)  # 12 chunks: 2 under way, 1 queued, the rest not started
+
+    def stop() -> None:
+        raise KeyboardInterrupt
+
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        generate(out, drives=1, frames=12, seed=0, workers=2, progress=False, on_frame=stop)
+    assert 1 <= len(list(out.rglob("*.bin"))) <= 6
+
+
 @pytest.mark.slow
 def test_workers_do_not_change_the_output(kitti_out, tmp_path):
     generate(tmp_path, drives=2, frames=FRAMES, seed=0, workers=2, progress=False)

@@ -442,12 +442,18 @@ def _parallel(plan: Iterable, workers: int, done: Callable[[int], None]) -> None
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_end_with_parent,
                              initargs=(os.getpid(),)) as pool:
         pending = {pool.submit(_render_chunk, *task): task[1] for task in tasks}
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                done(f.result())
-                folder = pending.pop(f)
-                left[folder] -= 1
-                if left[folder] == 0:  # the drive's last chunk
-                    spec, d, path = drives[folder]
-                    _finish(path, spec, d)
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    done(f.result())
+                    folder = pending.pop(f)
+                    left[folder] -= 1
+                    if left[folder] == 0:  # the drive's last chunk
+                        spec, d, path = drives[folder]
+                        _finish(path, spec, d)
+        except BaseException:
+            # a Ctrl-C, SIGTERM or a chunk's error: the pool's exit rendered every chunk not yet started first, all
+            # the drives left (minutes to hours), before the run stopped; only the chunks under way finish now
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
