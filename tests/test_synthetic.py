@@ -132,6 +132,22 @@ def test_kitti_rig_T_cam_velo_is_the_devkit_projection():
     assert rig.image_size == (375, 1242)
 
 
+def test_timestamps_past_midnight_are_the_next_day_regression(tmp_path):
+    """Drive 0096 starts at 23:50: from its 6001st frame on its timestamps said "2011-09-26 24:00:00", which
+    pykitti (and any strptime) refused."""
+    import datetime as dt
+
+    from regnet_pl.data.synthetic.writer import _write_timestamps
+
+    for sub in ("oxts", "image_02", "velodyne_points"):
+        (tmp_path / sub).mkdir()
+    _write_timestamps(tmp_path, DATE, DriveSpec(0, 95, 6002, "kitti"))
+    lines = (tmp_path / "velodyne_points" / "timestamps.txt").read_text().splitlines()
+    times = [dt.datetime.strptime(line[:-3], "%Y-%m-%d %H:%M:%S.%f") for line in lines]  # as pykitti reads them
+    assert lines[0] == "2011-09-26 23:50:00.000000000" and lines[-1] == "2011-09-27 00:00:00.100000000"
+    assert {b - a for a, b in zip(times[:-1], times[1:], strict=True)} == {dt.timedelta(seconds=0.1)}
+
+
 def test_oxts_follow_the_trajectory(kitti_out):
     data = pykitti.raw(str(kitti_out), DATE, "0001")
     traj = Drive(DriveSpec(0, 0, FRAMES, "kitti")).scene.trajectory

@@ -10,6 +10,8 @@ accelerometer measures them.
 
 from __future__ import annotations
 
+import datetime as dt
+
 import numpy as np
 
 from regnet_pl.data.synthetic.scene import FRAME_RATE_HZ, GRAVITY, Scene, rotation_rpy
@@ -163,6 +165,6 @@ def format_timestamp(date: str, start_s: int, offset_ns: int) -> str:
     """KITTI timestamp ``YYYY-MM-DD HH:MM:SS.nnnnnnnnn`` of ``date`` (YYYY_MM_DD) at start_s + offset_ns."""
     total_ns = start_s * 1_000_000_000 + offset_ns
     seconds, ns = divmod(total_ns, 1_000_000_000)
-    hours, rest = divmod(seconds, 3600)
-    minutes, secs = divmod(rest, 60)
-    return f"{date.replace('_', '-')} {hours:02d}:{minutes:02d}:{secs:02d}.{ns:09d}"
+    # past midnight the next day's date (hours counted on, "24:00:00", were refused by pykitti's and any strptime)
+    when = dt.datetime.strptime(date, "%Y_%m_%d") + dt.timedelta(seconds=seconds)
+    return f"{when.year:04d}-{when.month:02d}-{when.day:02d} {when:%H:%M:%S}.{ns:09d}"  # %Y: "999" for 0999
