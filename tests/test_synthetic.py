@@ -1248,3 +1248,21 @@ def test_synth_refuses_a_date_folder_of_recorded_drives_regression(tmp_path, kit
     assert synth_main(["--out", str(real), "--drives", "1", "--frames", "1", "--date", "2012_01_01", "--quiet"]) == 2
     assert "_drive_unknown_sync: a drive not written by `regnet synth`" in capsys.readouterr().err
     assert sorted(p.name for p in real.iterdir()) == [date]
+
+
+def test_synth_refuses_an_out_that_is_a_date_or_drive_folder_regression(tmp_path, kitti_sample_root, capsys):
+    """`regnet synth --out` a KITTI date folder (or a drive's folder) wrote <date>/<date>_drive_0001_sync inside it,
+    among the recording's files, where the refusal of a root with recorded drives did not look."""
+    real = tmp_path / "kitti"
+    shutil.copytree(kitti_sample_root, real)
+    date_dir = next(d for d in real.iterdir() if d.is_dir())
+    drive_dir = next(date_dir.glob("*_drive_*_sync"))
+    before = sorted(map(str, real.rglob("*")))
+    for out, message in ((date_dir, f"{date_dir}: a KITTI date folder (calib_cam_to_cam.txt in it); --out is the "
+                                    f"root above the date folders"),
+                         (drive_dir, f"{drive_dir}: a KITTI drive folder; --out is the root above"),
+                         (drive_dir / "synthetic", f"inside the KITTI drive folder {drive_dir}; --out is the root")):
+        assert synth_main(["--out", str(out), "--drives", "1", "--frames", "1", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("regnet synth: error: ") and message in err and err.count("\n") == 1, err
+    assert sorted(map(str, real.rglob("*"))) == before

@@ -19,7 +19,8 @@ the manifest's ``"complete": true`` come last, so an interrupted drive is never 
 one. Re-running into the same ``out_dir``: drives whose manifest says complete with the same
 parameters are skipped, incomplete ones are resumed (frames already on disk are kept, they are
 deterministic), and a folder holding a different drive, a calibration that differs, or data not
-written by this generator is refused with a ValueError, before anything is written.
+written by this generator is refused with a ValueError, before anything is written; so is an ``out_dir`` that
+is a date folder or lies in a drive folder (the drives would nest inside it).
 
 Determinism: the same arguments give byte-identical files with the same NumPy and OpenCV versions on
 the same kind of CPU (NumPy's SIMD math functions and zlib may round or compress differently
@@ -44,7 +45,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from regnet_pl.data.kitti import SYNTHETIC_MANIFEST
+from regnet_pl.data.kitti import CAM_TO_CAM, RAW_DRIVE_PATTERN, SYNTHETIC_MANIFEST
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_file
 from regnet_pl.data.synthetic.lidar import HDL64E, MIN_RANGE_M, lidar_model
@@ -122,6 +123,20 @@ def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: in
     if rig == "random" and dt.datetime.strptime(date, "%Y_%m_%d") > dt.datetime.max - dt.timedelta(days=drives):
         # each random-rig drive is a day of its own, after the last one a calendar holds
         raise ValueError(f"date: {date} leaves no room for {drives} days of random-rig drives; give an earlier one")
+
+
+def _check_out(out_dir: Path) -> None:
+    """Refuse an ``out_dir`` that is a KITTI date folder or lies in a drive's folder: the drives went inside it
+    (``<date>/<date>/...``, ``<drive>/<date>/...``), beside or among a recording's files, where the refusal of a
+    KITTI root with recorded drives does not look."""
+    root = "--out is the root above the date folders: it gets <date>/<date>_drive_NNNN_sync/"
+    for folder in (out_dir, *out_dir.resolve().parents):
+        if RAW_DRIVE_PATTERN.match(folder.name) and folder.is_dir():
+            where = "a KITTI drive folder" if folder is out_dir else f"inside the KITTI drive folder {folder}"
+            raise ValueError(f"{out_dir}: {where}; {root}")
+    if (out_dir / CAM_TO_CAM).is_file():
+        raise ValueError(f"{out_dir}: a KITTI date folder ({CAM_TO_CAM} in it); {root} (its parent, "
+                         f"{out_dir.resolve().parent}?)")
 
 
 def _frame_files(folder: Path, k: int) -> tuple[Path, Path, Path]:
@@ -382,6 +397,7 @@ def generate(
     """
     _check(drives, frames, seed, date, rig, workers, lidar, traffic, lidar_height_m)
     out_dir = Path(out_dir)
+    _check_out(out_dir)
     plan = []
     for i in range(drives):  # check every drive before writing anything
         spec = DriveSpec(int(seed), i, frames, rig, lidar, traffic,
