@@ -984,7 +984,7 @@ def test_workers_end_when_their_run_is_killed_regression(tmp_path):
 @pytest.mark.slow  # two spawned workers
 def test_an_interrupted_run_with_workers_stops_without_rendering_the_rest_regression(tmp_path, monkeypatch):
     """A Ctrl-C (or an error) in a `--workers` run rendered every chunk not yet started before it stopped: all the
-    drives left, minutes to hours, and then said "interrupted"."""
+    drives left, minutes to hours, and then said "interrupted". Only the chunks under way (and one queued) finish."""
     from regnet_pl.data.synthetic import writer
 
     monkeypatch.setattr(writer, "_CHUNK_FRAMES", 1)  # 12 chunks: 2 under way, 1 queued, the rest not started
@@ -992,10 +992,17 @@ def test_an_interrupted_run_with_workers_stops_without_rendering_the_rest_regres
     def stop() -> None:
         raise KeyboardInterrupt
 
+    import time
+
     out = tmp_path / "out"
     with pytest.raises(KeyboardInterrupt):
         generate(out, drives=1, frames=12, seed=0, workers=2, progress=False, on_frame=stop)
-    assert 1 <= len(list(out.rglob("*.bin"))) <= 6
+    written = len(list(out.rglob("*.bin")))
+    assert 1 <= written <= 6
+    # and nothing goes on rendering after the run ended (shutdown(cancel_futures=True) alone returned at once, and
+    # the pool, its flag reset by the exit's own shutdown, rendered all 12 behind it)
+    time.sleep(8)
+    assert len(list(out.rglob("*.bin"))) == written
 
 
 @pytest.mark.slow

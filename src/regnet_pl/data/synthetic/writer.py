@@ -470,6 +470,9 @@ def _parallel(plan: Iterable, workers: int, done: Callable[[int], None]) -> None
                         _finish(path, spec, d)
         except BaseException:
             # a Ctrl-C, SIGTERM or a chunk's error: the pool's exit rendered every chunk not yet started first, all
-            # the drives left (minutes to hours), before the run stopped; only the chunks under way finish now
-            pool.shutdown(wait=False, cancel_futures=True)
+            # the drives left (minutes to hours), before the run stopped; only the chunks under way finish now.
+            # Cancelled here, not by shutdown(cancel_futures=True): the exit's own shutdown undid that before the
+            # pool's thread read it
+            for f in pending:
+                f.cancel()
             raise
