@@ -1273,3 +1273,13 @@ def test_synth_refuses_an_out_that_is_a_date_or_drive_folder_regression(tmp_path
         err = capsys.readouterr().err
         assert err.startswith("regnet synth: error: ") and message in err and err.count("\n") == 1, err
     assert sorted(map(str, real.rglob("*"))) == before
+
+
+def test_synth_refuses_an_out_that_is_a_file_regression(tmp_path, capsys):
+    """`regnet synth --out afile` said "[Errno 20] Not a directory: 'afile/2011_09_26/…'", naming no option."""
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    assert synth_main(["--out", str(afile), "--drives", "1", "--frames", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{afile}: exists and is not a folder; --out is the root above the date folders" in err, err
+    assert afile.read_text() == "mine"

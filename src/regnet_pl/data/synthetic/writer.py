@@ -130,6 +130,8 @@ def _check_out(out_dir: Path) -> None:
     (``<date>/<date>/...``, ``<drive>/<date>/...``), beside or among a recording's files, where the refusal of a
     KITTI root with recorded drives does not look."""
     root = "--out is the root above the date folders: it gets <date>/<date>_drive_NNNN_sync/"
+    if out_dir.exists() and not out_dir.is_dir():  # "[Errno 20] Not a directory: '<out>/<date>/...'" named no option
+        raise ValueError(f"{out_dir}: exists and is not a folder; {root}")
     for folder in (out_dir, *out_dir.resolve().parents):
         if RAW_DRIVE_PATTERN.match(folder.name) and folder.is_dir():
             where = "a KITTI drive folder" if folder is out_dir else f"inside the KITTI drive folder {folder}"
