@@ -577,3 +577,64 @@ def test_a_slice_of_a_source_says_frames_are_read_one_at_a_time(drive: KittiRawD
     # regression: source[0:2] was "'<=' not supported between instances of 'int' and 'slice'"
     with pytest.raises(TypeError, match=r"frames are read one at a time \(source\[i\]\), got slice"):
         drive[0:2]
+
+
+# --- gaps found by mutation testing ---------------------------------------------------------------
+
+
+def test_a_calibration_key_with_too_many_values_is_refused(kitti_sample_root: Path, tmp_path: Path) -> None:
+    # 13 values (a pasted-on extra) must be named, not fail in reshape(3, 4) as a bare ValueError
+    folder = make_drive(kitti_sample_root, tmp_path)
+    edit_calib(folder.parent / "calib_cam_to_cam.txt", "P_rect_02",
+               "P_rect_02: 721.5 0 609.6 44.86 0 721.5 172.9 0.2164 0 0 1 0.002746 7")
+    with pytest.raises(DataError, match=r"calib_cam_to_cam.txt: key 'P_rect_02' has 13 values, expected 12"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)
+
+
+@pytest.mark.parametrize("values", ["1242.5 375", "1242 0", "-1242 375"])
+def test_an_image_size_that_is_not_whole_positive_pixels_is_refused(kitti_sample_root: Path, tmp_path: Path,
+                                                                   values: str) -> None:
+    # 1242.5 would be truncated to 1242 without a word; 0 must be named as S_rect's fault, not the camera's
+    folder = make_drive(kitti_sample_root, tmp_path)
+    edit_calib(folder.parent / "calib_cam_to_cam.txt", "S_rect_02", f"S_rect_02: {values}")
+    with pytest.raises(DataError, match=r"calib_cam_to_cam.txt: S_rect_02 = \[.*\] is not a size"):
+        KittiRawDrive(tmp_path, DATE, DRIVE)
+
+
+@pytest.mark.parametrize("manifest", [{}, {"complete": "true"}, {"complete": 1}, []])
+def test_a_synthetic_manifest_that_does_not_say_complete_true_is_refused(tiny_synthetic_root: Path, tmp_path: Path,
+                                                                         manifest: object) -> None:
+    # only `complete: true` is a finished drive (regnet synth writes true or false); anything else is refused
+    shutil.copytree(tiny_synthetic_root / DATE, tmp_path / DATE)
+    folder = sorted((tmp_path / DATE).glob("*_sync"))[0]
+    (folder / "synthetic.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=r"synthetic.json"):
+        KittiRawDrive.from_folder(folder)
+
+
+def test_an_odometry_sequence_outside_a_sequences_folder_is_refused(kitti_sample_root: Path, tmp_path: Path) -> None:
+    # from_folder rebuilds <root>/sequences/<NN>: a copy in scratch/ would silently read the original's frames
+    seq = make_odometry(kitti_sample_root, tmp_path)
+    stray = tmp_path / "scratch" / seq.name
+    shutil.copytree(seq, stray, symlinks=True)
+    with pytest.raises(DataError, match=rf"{stray}: a KITTI odometry sequence must sit in a 'sequences' folder"):
+        KittiOdometrySequence.from_folder(stray)
+
+
+@pytest.mark.parametrize("write", [
+    lambda path: write_velo_to_cam(path, np.eye(4)),
+    lambda path: write_odometry_calib(path, {"P0": np.hstack([np.eye(3), np.zeros((3, 1))])}, np.eye(4)),
+])
+def test_a_calibration_write_that_fails_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                           write) -> None:
+    # the calibration files are written by a rename: a write that fails midway leaves the old file whole
+    target = tmp_path / "calib.txt"
+    target.write_text("old\n")
+
+    def full_disk(fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("regnet_pl.data.files.os.fsync", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        write(target)
+    assert target.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["calib.txt"]
