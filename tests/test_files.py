@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import re
 import stat
+import warnings
 
 import numpy as np
 import pytest
@@ -153,3 +154,102 @@ def test_load_yaml_reads_merges_json_and_empty_files_and_names_the_file_otherwis
         load_yaml(path)
     with pytest.raises(DataError, match=rf"^{tmp_path}: cannot read \(Is a directory\)$"):
         load_yaml(tmp_path)
+
+
+# --- gaps found by mutation testing: hand-made files and matrices ---------------------------------------------
+
+
+def _scan(n: int = 1000, seed: int = 0) -> np.ndarray:
+    """N×4 float32 points 2..20 m away (metres, as a KITTI .bin), reflectance in 0..1."""
+    rng = np.random.default_rng(seed)
+    return np.hstack([rng.uniform(2.0, 20.0, (n, 1)), rng.uniform(-5.0, 5.0, (n, 2)),
+                      rng.uniform(0.0, 1.0, (n, 1))]).astype(np.float32)
+
+
+def test_a_dark_8_bit_image_is_not_warned_about_as_12_bit_data(tmp_path):
+    from PIL import Image
+
+    from regnet_pl.data.files import load_rgb
+
+    # only a 16-bit file read by its top 8 bits is "12-bit data?"; a night-time 8-bit frame is just dark
+    path = tmp_path / "dark.png"
+    dark = np.full((40, 50, 3), 9, np.uint8)
+    Image.fromarray(dark).save(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(load_rgb(path, (40, 50), "test"), dark)
+
+
+@pytest.mark.parametrize("negative, refused", [(5, False), (30, True), (600, True)])
+def test_a_bin_whose_reflectances_are_more_than_a_percent_negative_is_refused(tmp_path, negative, refused):
+    from regnet_pl.data.files import load_points
+
+    # 0.5 % negative is a sensor's glitch; 3 % is another layout (N×3 floats read as x, y, z, r)
+    points = _scan()
+    points[:negative, 3] = -0.5
+    path = tmp_path / "scan.bin"
+    points.tofile(path)
+    if refused:
+        with pytest.raises(DataError, match=rf"{path}: {round(negative / 10)} % of the points have a negative "
+                                            "reflectance"):
+            load_points(path)
+    else:
+        np.testing.assert_array_equal(load_points(path), points)
+
+
+def test_the_size_check_names_the_first_truncated_scan(tmp_path):
+    from regnet_pl.data.files import check_point_file_sizes
+
+    paths = []
+    for i, cut in enumerate((0, 6, 10)):
+        path = tmp_path / f"{i:06d}.bin"
+        path.write_bytes(_scan(10).tobytes()[:160 - cut])
+        paths.append(path)
+    with pytest.raises(DataError, match=rf"^{paths[1]}: size 154 bytes is not a multiple of 16"):
+        check_point_file_sizes(paths)
+
+
+def test_pair_by_stem_gives_sorted_stems_and_two_empty_folders_hold_no_frames(tmp_path):
+    from regnet_pl.data.files import pair_by_stem
+
+    files = {"0000000010": tmp_path / "b", "0000000002": tmp_path / "a"}
+    assert pair_by_stem(files, dict(files), tmp_path / "a", tmp_path / "b") == ["0000000002", "0000000010"]
+    with pytest.raises(DataError, match=rf"{tmp_path / 'a'} and {tmp_path / 'b'} hold no frames"):
+        pair_by_stem({}, {}, tmp_path / "a", tmp_path / "b")
+
+
+def test_intrinsics_refuse_a_projective_bottom_row_in_either_column():
+    from regnet_pl.data.files import check_intrinsics
+
+    for row, col in ((1, 0), (2, 0), (2, 1)):
+        K = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 170.0], [0.0, 0.0, 1.0]])
+        K[row, col] = 0.01
+        with pytest.raises(DataError, match=r"calib: K must be \[\[fx, s, cx\], \[0, fy, cy\], \[0, 0, 1\]\]"):
+            check_intrinsics(K, "calib")
+
+
+def test_check_camera_looks_at_fy_and_cy_as_well_as_fx_and_cx():
+    from regnet_pl.data.files import check_camera
+
+    K = np.array([[700.0, 0.0, 620.5], [0.0, 700.0, 187.0], [0.0, 0.0, 1.0]])
+    check_camera(K, (375, 1242), "rig", "calib")
+    K_mm = K.copy()
+    K_mm[1, 1] = 3.0  # fy in millimetres
+    with pytest.raises(DataError, match=r"rig: K's fy = 3 px gives the 375-px image a field of view of 178\.2°"):
+        check_camera(K_mm, (375, 1242), "rig", "calib")
+    K_low = K.copy()
+    K_low[1, 2] = 400.0  # cy below the bottom row
+    with pytest.raises(DataError, match=r"rig: K's principal point \(cx, cy\) = \(620.5, 400\) lies outside the "
+                                        r"375x1242"):
+        check_camera(K_low, (375, 1242), "rig", "calib")
+
+
+@pytest.mark.parametrize("where", [(0, 3), (3, 3), (1, 1)])
+def test_a_transform_with_nan_is_refused_not_passed_on(where):
+    from regnet_pl.data.files import check_rigid
+
+    # NaN passes every comparison that follows (NaN > tol is False): only the finiteness check stops it
+    T = np.eye(4)
+    T[where] = np.nan
+    with pytest.raises(DataError, match=r"^T_cam_velo: transform has NaN/inf entries$"):
+        check_rigid(T, "T_cam_velo")
