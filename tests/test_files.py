@@ -253,3 +253,19 @@ def test_a_transform_with_nan_is_refused_not_passed_on(where):
     T[where] = np.nan
     with pytest.raises(DataError, match=r"^T_cam_velo: transform has NaN/inf entries$"):
         check_rigid(T, "T_cam_velo")
+
+
+def test_a_16_bit_grey_image_is_read_by_its_top_8_bits_even_when_its_values_fit_in_8(tmp_path):
+    from PIL import Image
+
+    from regnet_pl.data.files import _grey_to_rgb8, load_rgb
+
+    # mode I;16 says 16 bits whatever the values: 200 of 65535 is near black, and the 12-bit warning says so
+    path = tmp_path / "grey16.png"
+    Image.fromarray(np.full((40, 50), 200, np.uint16)).save(path)
+    assert Image.open(path).mode.startswith("I;16")
+    with pytest.warns(UserWarning, match=rf"{path}: 16-bit image whose values stay below 4096"):
+        assert not load_rgb(path, (40, 50), "test").any()
+    # a signed integer image's negative values would wrap to white in uint8
+    with pytest.raises(DataError, match=rf"{path}: integer image with values outside 0..65535 \(mode 'I'\)"):
+        _grey_to_rgb8(np.array([[-1, 5]], np.int32), "I", path)
