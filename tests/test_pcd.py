@@ -250,6 +250,10 @@ def _header_edit(tmp_path: Path, old: str, new: str, encoding: str = "binary") -
     ("COUNT 1 1 1 1 1", "COUNT 3 1 1 1 1", "field 'x' has COUNT 3, expected 1"),
     ("DATA binary", "DATA binary_lz4", "unknown PCD DATA encoding 'binary_lz4'"),
     ("VIEWPOINT 0 0 0 1 0 0 0", "VIEWPOINT 0 0 0 1 0 0", "VIEWPOINT must be 7 numbers"),
+    # one too many is as wrong as one too few (zip(strict=True) failed as a bare ValueError)
+    ("SIZE 4 4 4 1 2", "SIZE 4 4 4 1 2 2", "PCD header has 5 FIELDS but 6 SIZE values"),
+    ("POINTS 200", "POINTS 199", r"PCD header says POINTS 199 but WIDTH × HEIGHT = 200"),
+    ("VIEWPOINT 0 0 0 1 0 0 0", "VIEWPOINT 0 0 0 1 0 0 0 0", "VIEWPOINT must be 7 numbers"),
     ("FIELDS x y z", "FIELDS x y h", "PCD file has no 'z' field \\(it has x y h intensity ring\\)"),
     ("DATA binary\n", "", "not a PCD file"),
 ])
@@ -349,3 +353,111 @@ def test_check_with_max_frames_names_a_truncated_scan_after_them(kitti_sample_ro
     report = inspect_folder(rig, max_frames=2)
     assert len(report.problems) == 1 and "000002.bin: size" in report.problems[0]
     assert len(inspect_folder(rig).problems) == 1  # named once when its frame is checked too
+
+
+# --- gaps found by mutation testing ------------------------------------------------------------------------
+
+
+def _padded_pcd(path: Path, encoding: str, xyz: np.ndarray, pad: np.ndarray, intensity: np.ndarray) -> Path:
+    """x y z as float32, a 3-byte ``_`` field of COUNT 3 (PCL's padding), intensity float32: hand-laid bytes."""
+    n = len(xyz)
+    head = (f"VERSION 0.7\nFIELDS x y z _ intensity\nSIZE 4 4 4 1 4\nTYPE F F F U F\nCOUNT 1 1 1 3 1\nWIDTH {n}\n"
+            f"HEIGHT 1\nPOINTS {n}\nDATA {encoding}\n").encode()
+    if encoding == "ascii":
+        body = "".join(" ".join(repr(float(v)) for v in (*p, *q, r)) + "\n"
+                       for p, q, r in zip(xyz, pad, intensity, strict=True)).encode()
+    elif encoding == "binary":
+        record = np.dtype([("xyz", "<f4", 3), ("_", "u1", 3), ("i", "<f4")])  # 19 bytes, unaligned as PCL's
+        table = np.empty(n, record)
+        table["xyz"], table["_"], table["i"] = xyz, pad, intensity
+        body = table.tobytes()
+    else:
+        raw = b"".join([*(xyz[:, k].astype("<f4").tobytes() for k in range(3)), pad.astype("u1").tobytes(),
+                        intensity.astype("<f4").tobytes()])
+        packed = lzf_compress(raw)
+        body = np.array([len(packed), len(raw)], "<u4").tobytes() + packed
+    path.write_bytes(head + body)
+    return path
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_a_field_of_count_3_before_the_intensity_is_skipped_in_every_encoding(tmp_path: Path, encoding: str) -> None:
+    # the record size, the field offsets and an ascii line's value positions count COUNT values per field
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(2, 30, (40, 3)).astype(np.float32)
+    pad = rng.integers(0, 255, (40, 3))
+    intensity = rng.uniform(0, 100, 40).astype(np.float32)
+    points = load_points(_padded_pcd(tmp_path / "scan.pcd", encoding, xyz, pad, intensity))
+    np.testing.assert_array_equal(points, np.c_[xyz, intensity])
+
+
+def test_header_keys_types_and_encodings_in_lower_case_are_read(tmp_path: Path) -> None:
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), "binary")
+    head, _, body = path.read_bytes().partition(b"DATA binary\n")
+    lower = b"\n".join(line.split(b" ", 1)[0].lower() + b" " + line.split(b" ", 1)[1].replace(b"F", b"f")
+                       if not line.startswith(b"#") else line for line in head.rstrip(b"\n").split(b"\n"))
+    path.write_bytes(lower + b"\ndata Binary\n" + body)
+    c = _columns()
+    np.testing.assert_array_equal(load_points(path), np.c_[c["x"], c["y"], c["z"], c["intensity"]].astype(np.float32))
+
+
+def test_a_version_0_5_cloud_is_one_row_and_keeps_its_zero_points(tmp_path: Path) -> None:
+    # only an organized cloud (HEIGHT > 1) reads an all-zero point as a pixel without a return
+    path = tmp_path / "old.pcd"
+    path.write_text("VERSION .5\nCOLUMNS x y z i\nPOINTS 3\nDATA ascii\n1.5 2 3 7\n0 0 0 1\n4 5 6.25 8\n")
+    np.testing.assert_array_equal(load_points(path), np.array([[1.5, 2, 3, 7], [0, 0, 0, 1], [4, 5, 6.25, 8]],
+                                                              np.float32))
+
+
+def test_a_signed_16_bit_intensity_keeps_its_sign(tmp_path: Path) -> None:
+    c = _columns()
+    intensity = np.arange(-100, 100, dtype=np.int16)
+    points = load_points(write_pcd(tmp_path / "scan.pcd", {"x": c["x"], "y": c["y"], "z": c["z"],
+                                                           "intensity": intensity}, "binary"))
+    np.testing.assert_array_equal(points[:, 3], intensity.astype(np.float32))
+
+
+def test_intensity_is_taken_before_reflectance(tmp_path: Path) -> None:
+    c = _columns()
+    cols = {"x": c["x"], "y": c["y"], "z": c["z"], "reflectance": c["ring"].astype(np.float32),
+            "intensity": c["intensity"]}
+    np.testing.assert_array_equal(load_points(write_pcd(tmp_path / "scan.pcd", cols, "ascii"))[:, 3], c["intensity"])
+
+
+def test_a_header_of_20_kib_passes_the_size_check(tmp_path: Path) -> None:
+    # the check reads 4 KiB, then up to the 64 KiB the loader reads
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), "binary")
+    path.write_bytes(b"".join(b"# a comment line of about sixty bytes, " + b"x" * 20 + b"\n" for _ in range(340))
+                     + path.read_bytes())
+    assert path.read_bytes().index(b"DATA") > 20_000
+    assert check_point_file_sizes([path]) is None and len(load_points(path)) == 200
+
+
+@pytest.mark.parametrize("encoding", ["binary", "binary_compressed"])
+def test_a_pcd_one_byte_short_is_refused_by_the_size_check_and_the_loader(tmp_path: Path, encoding: str) -> None:
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), encoding)
+    path.write_bytes(path.read_bytes()[:-1])
+    for read in (load_points, lambda p: check_point_file_sizes([p])):
+        with pytest.raises(DataError, match=r"scan.pcd: truncated PCD file"):
+            read(path)
+
+
+def test_ascii_lines_that_all_hold_one_value_too_many_are_refused(tmp_path: Path) -> None:
+    # every line alike, so loadtxt reads them: their count must still be the header's
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), "ascii")
+    head, _, body = path.read_text().partition("DATA ascii\n")
+    path.write_text(head + "DATA ascii\n" + "".join(f"{line} 0\n" for line in body.splitlines()))
+    with pytest.raises(DataError, match=r"scan.pcd: ascii PCD point 0 \(data line 1\) holds 6 values, the header "
+                                        r"says 5 per point"):
+        load_points(path)
+
+
+def test_compressed_data_that_unpack_to_more_than_the_points_are_refused(tmp_path: Path) -> None:
+    path = write_pcd(tmp_path / "scan.pcd", _columns(), "binary_compressed")
+    data = bytearray(path.read_bytes())
+    start = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+    data[start + 4:start + 8] = (int.from_bytes(data[start + 4:start + 8], "little") + 5).to_bytes(4, "little")
+    path.write_bytes(bytes(data))
+    with pytest.raises(DataError, match=r"scan.pcd: binary_compressed data unpack to 3005 bytes, the header's 200 "
+                                        r"points of 15 bytes are 3000"):
+        load_points(path)
