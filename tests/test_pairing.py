@@ -14,7 +14,7 @@ import pytest
 from regnet_pl.cli import main as regnet_main
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.kitti import KittiRawDrive
-from regnet_pl.data.pairing import pair_by_time, read_frames_csv, stamp_of
+from regnet_pl.data.pairing import pair_by_time, pair_stamps, read_frames_csv, stamp_of
 from regnet_pl.data.rig import OwnRigFolder, write_rig_calib
 from regnet_pl.data.rig import main as check_main
 
@@ -84,6 +84,7 @@ def test_time_stamps_in_file_names(stem: str, fmt: str, seconds: str) -> None:
     ("1317384506.5", "nanoseconds", "is not a time stamp in nanoseconds"),
     ("1317384506", "sec.nsec", "is not a time stamp in sec.nsec"),
     ("1317384506.1234567890", "sec.nsec", "is not a time stamp in sec.nsec"),
+    ("170000_002000000", "nanoseconds", "ends in two numbers"),  # six digits already make a number of seconds
 ])
 def test_names_that_are_not_stamps_are_refused(stem: str, fmt: str, message: str) -> None:
     with pytest.raises(DataError, match=rf"images/{stem}.png: the file name '{stem}' {message}"):
@@ -251,3 +252,38 @@ def test_pair_on_a_folder_without_images_says_what_it_pairs_regression(tmp_path,
     assert "no images/ folder; regnet pair pairs an own-rig folder's time-stamped images/ and points/" in err
     assert "a KITTI drive or sequence is paired by its frame numbers already" in err
     assert not (drive / "frames.csv").exists()
+
+
+# --- gaps found by mutation testing ------------------------------------------------------------------------
+
+
+def test_an_image_exactly_max_offset_from_its_scan_is_paired_on_either_side(tmp_path: Path, capsys) -> None:
+    # "within" is inclusive, and 0.3 s is the decimal 0.3, not the float just below it
+    rig = _rig(tmp_path / "rig", [f"{T0}.700000.png", f"{T0 + 10}.300000.png", f"{T0 + 20}.000000.png"],
+               [f"{T0 + 1}.000000.bin", f"{T0 + 10}.000000.bin", f"{T0 + 20}.100000.bin"])
+    frames = pair_by_time(rig, 0.3)
+    assert [(i.name, s.name, o) for i, s, o in frames] == [
+        (f"{T0}.700000.png", f"{T0 + 1}.000000.bin", -0.3), (f"{T0 + 10}.300000.png", f"{T0 + 10}.000000.bin", 0.3),
+        (f"{T0 + 20}.000000.png", f"{T0 + 20}.100000.bin", -0.1)]
+    assert pair_stamps([600, 1050], [300, 1000], 300) == {0: 0, 1: 1}  # the image exactly the limit after
+    assert regnet_main(["pair", str(rig), "--max-offset", "0.3"]) == 0
+    assert "|offset| median 300.0 ms, max 300.0 ms" in capsys.readouterr().out
+    assert (rig / "frames.csv").read_text().splitlines()[1:] == [
+        f"{T0}.700000.png,{T0 + 1}.000000.bin,-0.300000", f"{T0 + 10}.300000.png,{T0 + 10}.000000.bin,0.300000",
+        f"{T0 + 20}.000000.png,{T0 + 20}.100000.bin,-0.100000"]
+
+
+def test_images_named_in_nanoseconds_read_as_seconds_are_named(tmp_path: Path) -> None:
+    images = [f"{int((T0 + s) * 10**9)}.png" for s in (0.0, 0.1)]
+    rig = _rig(tmp_path / "rig", images, _names(np.array([0.0, 0.1]), ".bin"))
+    with pytest.raises(DataError, match=r"the images' stamps are ~10⁹ times the scans': are they nanoseconds "
+                                        r"\(--stamps nanoseconds, with --point-stamps for the scans' own\)\?$"):
+        pair_by_time(rig, 0.05)
+
+
+def test_frames_csv_names_with_spaces_after_the_commas_are_read_stripped(tmp_path: Path) -> None:
+    rig = _rig(tmp_path / "rig", ["a.png"], ["a.bin"])
+    csv = rig / "frames.csv"
+    csv.write_text("image, points\n a.png , a.bin\n")
+    assert read_frames_csv(csv, rig / "images", rig / "points") == [(rig / "images" / "a.png",
+                                                                     rig / "points" / "a.bin")]
