@@ -768,3 +768,39 @@ def test_pairs_seconds_apart_by_record_times_do_not_advise_record_times_regressi
     assert "--stamps record pairs" not in out
     assert "note: images and scans are paired 2.9 s apart (median) by the bag's record times: the bag did not record " \
            "them together; a smaller --max-offset leaves such pairs out" in out
+
+
+# --- gaps found by mutation testing ------------------------------------------------------------------------
+
+
+def _hand_cloud(xyz: np.ndarray, height: int, point_step: int = 12, row_step: int | None = None,
+           z_offset: int = 8) -> SimpleNamespace:
+    """A float32 x, y, z PointCloud2 of ``xyz`` (N×3) as ``height`` rows, hand-laid."""
+    width = len(xyz) // height
+    row_step = width * point_step if row_step is None else row_step
+    data = np.zeros(height * row_step, np.uint8)
+    for k, p in enumerate(xyz.astype("<f4")):
+        start = (k // width) * row_step + (k % width) * point_step
+        data[start:start + 8] = np.frombuffer(p[:2].tobytes(), np.uint8)
+        data[start + z_offset:start + z_offset + 4] = np.frombuffer(p[2:].tobytes(), np.uint8)
+    fields = [SimpleNamespace(name=n, offset=o, datatype=7, count=1) for n, o in (("x", 0), ("y", 4), ("z", z_offset))]
+    return SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2)), fields=fields,
+                           is_bigendian=False, height=height, width=width, point_step=point_step, row_step=row_step,
+                           data=data)
+
+
+def test_an_unorganized_cloud_keeps_its_zero_points_and_an_organized_one_drops_them() -> None:
+    xyz = np.array([[1, 2, 3], [0, 0, 0], [4, 5, 6], [7, 8, 9]], np.float32)
+    np.testing.assert_array_equal(rosbag.cloud_points(_hand_cloud(xyz, 1), "/p"), np.c_[xyz, np.zeros(4)])
+    np.testing.assert_array_equal(rosbag.cloud_points(_hand_cloud(xyz, 2), "/p"), np.c_[xyz[[0, 2, 3]], np.zeros(3)])
+
+
+def test_a_cloud_whose_fields_or_rows_overlap_is_refused() -> None:
+    xyz = np.ones((4, 3), np.float32)
+    with pytest.raises(DataError, match=r"/p: field 'z' at byte 10 lies outside the point_step of 12"):
+        # z's 4 bytes at 10..13 cross the 12-byte point into the next one
+        crossing = SimpleNamespace(**{**vars(_hand_cloud(xyz, 1, point_step=14, z_offset=10)), "point_step": 12})
+        rosbag.cloud_points(crossing, "/p")
+    short = SimpleNamespace(**{**vars(_hand_cloud(xyz, 2)), "row_step": 12})  # rows of 2 points in 12 bytes
+    with pytest.raises(DataError, match=r"/p at 1.000000002: a 2x2 cloud of point_step 12 and row_step 12 needs"):
+        rosbag.cloud_points(short, "/p")
