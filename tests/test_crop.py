@@ -63,7 +63,18 @@ def test_crop_larger_than_image_names_the_file() -> None:
         CropWindow.fit((375, 1242), (370, 1224), "calib").image(np.zeros((100, 100, 3), np.uint8), "img.png")
 
 
-@pytest.mark.parametrize("bad", [(370,), (370, 0), (-1, 5), ("a", 5), (370.5, 1224), 370])
+def test_a_crop_too_wide_is_refused_as_one_too_tall() -> None:
+    """Each axis on its own: a crop or an image that fits in height but not in width (a window with a negative
+    left edge would slice a wrong strip without a word)."""
+    with pytest.raises(DataError, match="calib.yaml: crop 370x1243 .* larger than the image, 375x1242"):
+        CropWindow.fit((375, 1242), (370, 1243), "calib.yaml")
+    window = CropWindow.fit((375, 1242), (370, 1224), "calib")
+    with pytest.raises(DataError, match="img.png: image 375x1232 is smaller than crop 370x1224"):
+        window.image(np.zeros((375, 1232, 3), np.uint8), "img.png")
+    assert window.image(np.zeros((375, 1242, 3), np.uint8), "img.png").shape == (370, 1224, 3)
+
+
+@pytest.mark.parametrize("bad", [(370,), (370, 0), (0, 1224), (-1, 5), ("a", 5), (370.5, 1224), 370])
 def test_parse_crop_size_rejects(bad: object) -> None:
     with pytest.raises(ValueError, match="crop"):
         parse_crop_size(bad)  # type: ignore[arg-type]
