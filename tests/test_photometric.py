@@ -151,3 +151,18 @@ def test_jittered_contrast_spreads_both_ways():
     jitter, gen = PhotometricJitter(1.0), torch.Generator().manual_seed(0)
     ratios = np.array([jitter(image, gen).std().item() / image.std().item() for _ in range(200)])
     assert (ratios < 0.7).mean() > 0.15 and (ratios > 1.4).mean() > 0.15
+
+
+@pytest.mark.parametrize("strength", [0.5, 1.0, 2.0])
+def test_blur_is_drawn_with_probability_half_at_most(monkeypatch, strength):
+    """The blur is drawn when (u₇ + 1) / 2 < BLUR_P · min(s, 1): strength above 1 widens the other ranges but
+    blurs no more often than half the samples (every image blurred would be a new camera, not a jitter)."""
+    for name in ("CONTRAST", "BRIGHTNESS", "GAMMA", "SATURATION", "WHITE_BALANCE", "NOISE"):
+        monkeypatch.setattr(photometric, name, 0.0)
+    image, jitter, drawn = _image(4), PhotometricJitter(strength), []
+    for seed in range(200):
+        u7 = (torch.rand(10, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 2 - 1)[7].item()
+        blurred = not torch.allclose(jitter(image, torch.Generator().manual_seed(seed)), image, atol=1e-6, rtol=0)
+        assert blurred == ((u7 + 1) / 2 < photometric.BLUR_P * min(strength, 1.0)), seed
+        drawn.append(blurred)
+    assert np.mean(drawn) == pytest.approx(photometric.BLUR_P * min(strength, 1.0), abs=0.1)  # 200 draws: σ ≤ 0.035
