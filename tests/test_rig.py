@@ -486,6 +486,12 @@ def test_paper_split() -> None:
         ),
         ("tran: []", "unknown keys \\['tran'\\]"),
         ("train: [{date: '2011_09_26'}]", "expected \\{date: ..., drives: \\[...\\]\\}"),
+        # each check on its own (found by mutation testing: these could go without a failing test)
+        ("- train\n- val", "expected a mapping with keys root, train, val, test"),
+        ("train: {date: '2011_09_26', drives: ['0001']}", "train must be a list of \\{date, drives\\} entries"),
+        ("train: [{date: '2011_09_26', drives: ['0001'], drive: ['0002']}]", "train\\[0\\]: expected \\{date: "),
+        ("train: [{date: '2011_09_26_', drives: ['0001']}]", "train\\[0\\].date: expected a quoted YYYY_MM_DD"),
+        ("val: [{date: '2011_09_26', drives: []}]", "val\\[0\\].drives: expected a non-empty list"),
     ],
 )
 def test_bad_split_files(tmp_path: Path, text: str, message: str) -> None:
@@ -494,6 +500,15 @@ def test_bad_split_files(tmp_path: Path, text: str, message: str) -> None:
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         load_split(path)
+
+
+def test_split_root_is_none_when_unnamed_and_must_be_a_path(tmp_path: Path) -> None:
+    path = tmp_path / "split.yaml"
+    path.write_text("train: [{date: '2011_09_26', drives: ['0001']}]\n")
+    assert split_root(path) is None
+    path.write_text("root: 5\ntrain: [{date: '2011_09_26', drives: ['0001']}]\n")
+    with pytest.raises(ValueError, match=r"split.yaml: root must be a path string, got 5"):
+        split_root(path)
 
 
 def test_write_rig_calib_refuses_bad_values_without_writing(tmp_path: Path) -> None:
