@@ -102,12 +102,13 @@ def test_points_seen_through_the_lens_land_where_the_pinhole_puts_them(name: str
         assert np.hypot(centre[0] - u, centre[1] - v) < 0.15, (name, centre, (u, v), (ud, vd))
 
 
+@pytest.mark.parametrize("fy", [700.0, 640.0])  # fy ≠ fx: the skew term is skew · y with y = (v − cy) / fy
 @pytest.mark.parametrize("name", ["plumb_bob", "rational_polynomial", "equidistant"])
-def test_a_skewed_K_undistorts_by_the_whole_matrix_regression(name: str) -> None:
+def test_a_skewed_K_undistorts_by_the_whole_matrix_regression(name: str, fy: float) -> None:
     """OpenCV's maps distort with fx, fy, cx, cy alone: with 20 px of skew pixels moved by up to 7 px (found by an
     own-rig review). Oracle, float64: undistorted pixel → K⁻¹ → the lens (identity K) → K, skew included."""
     lens, K_skew = LENSES[name], K.copy()
-    K_skew[0, 1] = 20.0
+    K_skew[0, 1], K_skew[1, 1] = 20.0, fy
     map_u, map_v = cv2.convertMaps(*Undistorter(K_skew, lens, SIZE, "test")._maps, cv2.CV_32FC1)
     rng = np.random.default_rng(0)
     u, v = rng.integers(100, SIZE[1] - 100, 50), rng.integers(50, SIZE[0] - 50, 50)
@@ -242,6 +243,9 @@ def test_a_distortion_made_in_code_is_checked_as_one_read_from_a_file() -> None:
         Distortion.parse("plumb_bob", [0.0] * 8, "x")
     with pytest.raises(DataError, match="x: distortion_model must be one of .*, got \\['plumb_bob'\\]"):
         Distortion.parse(["plumb_bob"], [0.0] * 4, "x")
+    # a YAML true is not the number 1 (found by mutation testing: the bool check could go without a failing test)
+    with pytest.raises(DataError, match=r"x: distortion must be a list of finite numbers, got \[True, 0.0, 0.0, 0.0\]"):
+        Distortion.parse("plumb_bob", [True, 0.0, 0.0, 0.0], "x")
 
 
 def test_the_docs_ros_calibration_snippet_writes_the_rigs_calib(drive: KittiRawDrive, tmp_path: Path,
