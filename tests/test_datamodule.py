@@ -607,3 +607,187 @@ def test_training_warns_of_a_T_cam_velo_in_centimetres_that_regnet_check_refuses
                                          r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?.*regnet "
                                          r"check"):
         dm.sources("train")
+
+
+# --- found by mutation testing: each of these could change without a failing test -------------------------------
+
+
+def test_min_depth_drops_the_points_nearer_than_it(kitti_sample_root):
+    """data.min_depth reaches the projection: at 8 m no pixel holds an inverse depth above 1/8 m⁻¹."""
+    near, far = (make_dm(kitti_sample_root, densify_kernel=1, min_depth=d) for d in (1.0, 8.0))
+    for dm in (near, far):
+        dm.setup("fit")
+    depth = [dm.datasets["train"].draw(0)["depth"] for dm in (near, far)]
+    assert depth[0].max() > 0.2 and 0 < depth[1].max() <= 1 / 8 + 1e-6
+
+
+def test_the_order_and_the_draws_follow_data_seed_and_the_epoch():
+    """Every epoch is a new permutation, from seed + epoch, and every (seed, epoch, frame) its own draw: another
+    data.seed is another order and other decalibrations, not the same run again."""
+    from regnet_pl.data.datamodule import DrawSampler, draw_seed
+
+    def epoch(seed: int, n: int) -> list[tuple[int, int]]:
+        sampler = DrawSampler(list(range(20)), seed=seed)
+        sampler.set_epoch(n)
+        return list(sampler)
+
+    a, b, c = epoch(0, 0), epoch(0, 1), epoch(1, 0)
+    assert sorted(i for i, _ in a) == list(range(20)) and [i for i, _ in a] != list(range(20))
+    assert [i for i, _ in a] != [i for i, _ in b] and [i for i, _ in a] != [i for i, _ in c]
+    assert all(s == draw_seed(0, 0, i) for i, s in a) and all(s == draw_seed(1, 0, i) for i, s in c)
+    draws = {draw_seed(seed, n, i) for seed in (0, 1) for n in (0, 1) for i in range(20)}
+    assert len(draws) == 80
+
+
+def test_only_perturbations_beyond_the_rotation_or_the_translation_range_are_refused(kitti_sample_root, tmp_path):
+    """Each bound on its own, the rotation one in degrees: ±10° draws for a ±2° / ±0.5 m expert, ±0.5 m draws for a
+    ±10° / ±0.2 m one."""
+    n = 10
+    for (rot, trans), expert in (((10.0, 0.2), (2.0, 0.5)), ((2.0, 0.5), (10.0, 0.2))):
+        path = tmp_path / f"val_{rot:g}_{trans:g}.csv"
+        write_perturbations(path, fixed_decalibrations(n, rot, trans, seed=0))
+        dm = make_dm(kitti_sample_root, val_perturbations=str(path), max_rotation_deg=expert[0],
+                     max_translation_m=expert[1])
+        with pytest.raises(DataError, match=rf"{path.name}: perturbations exceed the expert's range"):
+            dm.setup("validate")
+
+
+def test_a_perturbation_file_of_the_experts_range_is_read_without_a_warning(kitti_sample_root, tmp_path):
+    path = tmp_path / "val.csv"
+    write_perturbations(path, fixed_decalibrations(10, 10.0, 0.5, seed=3))
+    dm = make_dm(kitti_sample_root, val_perturbations=str(path))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*under half the expert's range")
+        dm.setup("validate")
+    torch.testing.assert_close(dm.datasets["val"][4]["phi"], read_perturbations(path)[4], atol=0, rtol=0)
+
+
+def test_validation_and_test_draw_from_data_seed_plus_one_and_two(kitti_sample_root):
+    """Without CSVs the fixed φ come from data.seed + 1 (val) and + 2 (test): two splits, two sets of draws, and
+    another data.seed other ones."""
+    dm = make_dm(kitti_sample_root, seed=5)
+    dm.setup(None)
+    for split, offset in (("val", 1), ("test", 2)):
+        expected = fixed_decalibrations(10, 10.0, 0.5, seed=5 + offset)
+        torch.testing.assert_close(torch.stack([dm.datasets[split][i]["phi"] for i in range(10)]), expected,
+                                   atol=0, rtol=0)
+
+
+def test_more_normalization_samples_than_frames_use_every_frame(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, normalization_samples=64)  # 10 frames
+    dm.setup("fit")
+    every = make_dm(kitti_sample_root, normalization_samples=10)
+    every.setup("fit")
+    assert dm.normalization == every.normalization
+
+
+def test_validation_on_ranks_loads_every_frame_once(kitti_sample_root):
+    """10 frames on 3 ranks: DistributedSampler would pad to 12, counting two frames twice in the metrics."""
+    shares = []
+    for rank in range(3):
+        dm = make_dm(kitti_sample_root)
+        dm.trainer = _fake_trainer(3, rank, batches=0)
+        dm.setup("validate")
+        shares += list(dm.val_dataloader().sampler)
+    assert sorted(shares) == list(range(10))
+
+
+def test_persistent_workers_without_workers_is_not_an_error(kitti_sample_root):
+    dm = make_dm(kitti_sample_root, persistent_workers=True, num_workers=0)
+    dm.setup("fit")
+    assert dm.train_dataloader().persistent_workers is False
+
+
+def test_only_validation_samples_carry_the_swapped_image(tiny_synthetic_root):
+    drives = ["2011_09_26/*_sync"]
+    dm = CalibrationDataModule(root=str(tiny_synthetic_root), train=drives, val=drives, test=drives, crop=(370, 1224),
+                               scale=0.25, normalization_samples=2, val_swap_images=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dm.setup(None)
+    assert "image_swapped" in dm.datasets["val"][0] and "image_swapped" not in dm.datasets["test"][0]
+
+
+def test_val_and_test_drives_shared_with_training_are_warned_of(tiny_synthetic_root):
+    one, two = "2011_09_26/2011_09_26_drive_0001_sync", "2011_09_26/2011_09_26_drive_0002_sync"
+    kw = dict(root=str(tiny_synthetic_root), crop=(370, 1224), scale=0.25, normalization_samples=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        CalibrationDataModule(train=[one], val=[one, two], test=[one], **kw).setup("fit")
+    said = [str(w.message) for w in caught if "drive(s) with data.train" in str(w.message)]
+    assert len(said) == 2 and said[0].startswith("data.val shares 1 drive(s)") and said[1].startswith("data.test")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*drive\\(s\\) with data.train")
+        CalibrationDataModule(train=[one], val=[two], test=[two], **kw).setup("fit")
+
+
+def test_a_split_file_fills_only_the_entries_left_empty(tmp_path, kitti_sample_root):
+    split = tmp_path / "split.yaml"
+    split.write_text('train: [{date: "2011_09_26", drives: ["0001"]}]\nval: [{date: "2011_09_26", drives: ["0005"]}]\n')
+    dm = CalibrationDataModule(root=str(kitti_sample_root), split=str(split), train=[DRIVE])
+    assert dm.entries == {"train": [DRIVE], "val": ["2011_09_26/2011_09_26_drive_0005_sync"], "test": []}
+
+
+@pytest.mark.parametrize("kw,key", [
+    ({"num_workers": -1}, "data.num_workers must be >= 0"),
+    ({"min_depth": 0.0}, "data.min_depth must be > 0"),
+    ({"crop": (0, 1224)}, "data.crop must be"),
+    ({"normalization_samples": 0}, "data.normalization_samples must be >= 1"),
+    ({"scale": 4.5}, r"data.scale must be in \(0, 4\]"),
+    ({"densify_kernel": -1}, "data.densify_kernel must be a positive odd number"),
+])
+def test_more_bad_values_name_the_key(tmp_path, kw, key):
+    with pytest.raises(ValueError, match=key):
+        CalibrationDataModule(root=str(tmp_path), train=["x"], **kw)
+
+
+def test_the_jitter_stream_is_not_the_decalibration_stream(kitti_sample_root):
+    """Seeded alike, the jitter's ten uniforms would be φ's: a sample's contrast and white balance would follow its
+    decalibration."""
+    dm = make_dm(kitti_sample_root, photometric=1.0)
+    dm.setup("fit")
+    data = dm.datasets["train"]
+    for seed in (0, 11, 2**40):
+        data.reseed(seed)
+        phi_uniforms = torch.rand(10, generator=data.generator)
+        assert not torch.equal(phi_uniforms, torch.rand(10, generator=data.jitter_generator))
+
+
+def test_a_restored_loader_state_serves_one_iteration_only(kitti_sample_root):
+    """The state restores the epoch it was saved in; a later iteration that Lightning starts inside an epoch
+    without one (a resume from a checkpoint without the state) warns again."""
+    dm = make_dm(kitti_sample_root, batch_size=1, num_workers=0)
+    dm.trainer = _fake_trainer(1, 0, batches=3)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    loader.load_state_dict({"epoch": 0, "batches": 3, "batch_size": 1, "ranks": 1})
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="resumed inside epoch")
+        assert len(list(loader)) == 7
+    with pytest.warns(UserWarning, match="resumed inside epoch 0 after 3 batches, from a checkpoint without"):
+        assert len(list(loader)) == 10
+
+
+def test_perturbations_just_beyond_the_range_are_refused_and_at_it_accepted(kitti_sample_root, tmp_path):
+    """The bound's tolerance is for rounding only: 10.1° (0.0017 rad over) is beyond a ±10° expert's range."""
+    from regnet_pl.geometry import params_to_se3
+
+    for roll_deg, refused in ((10.0, False), (10.1, True)):
+        params = torch.zeros(10, 6, dtype=torch.float64)
+        params[0, 0], params[1, 3] = math.radians(roll_deg), 0.5
+        path = tmp_path / f"val_{roll_deg:g}.csv"
+        write_perturbations(path, params_to_se3(params))
+        dm = make_dm(kitti_sample_root, val_perturbations=str(path))
+        if refused:
+            with pytest.raises(DataError, match="exceed the expert's range"):
+                dm.setup("validate")
+        else:
+            dm.setup("validate")
+
+
+def test_the_training_generator_follows_data_seed(kitti_sample_root):
+    """dataset[i] (and the normalization's draws) come from the generator seeded with data.seed."""
+    dm = make_dm(kitti_sample_root, seed=7)
+    dm.setup("fit")
+    expected = sample_decalibration(1, 10.0, 0.5, generator=torch.Generator().manual_seed(7))[0]
+    torch.testing.assert_close(dm.datasets["train"].draw(0)["phi"], expected, atol=0, rtol=0)
