@@ -804,3 +804,19 @@ def test_a_cloud_whose_fields_or_rows_overlap_is_refused() -> None:
     short = SimpleNamespace(**{**vars(_hand_cloud(xyz, 2)), "row_step": 12})  # rows of 2 points in 12 bytes
     with pytest.raises(DataError, match=r"/p at 1.000000002: a 2x2 cloud of point_step 12 and row_step 12 needs"):
         rosbag.cloud_points(short, "/p")
+
+
+def _mono8(rows: np.ndarray, width: int, step: int, size: int | None = None) -> SimpleNamespace:
+    """A mono8 Image of ``rows`` (each ``step`` bytes, the first ``width`` the pixels), cut to ``size`` bytes."""
+    data = np.asarray(rows, np.uint8).reshape(-1)[:size]
+    return SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2)), height=len(rows),
+                           width=width, encoding="mono8", is_bigendian=0, step=step, data=data)
+
+
+def test_an_image_whose_step_is_shorter_than_a_row_is_refused_regression() -> None:
+    """A step of 2 bytes for rows of 4 mono8 pixels read overlapping rows, or was refused as "needs 6 bytes, the
+    message holds 8": the step is what is wrong."""
+    rows = np.arange(8, dtype=np.uint8).reshape(2, 4)
+    with pytest.raises(DataError, match=r"^/cam at 1.000000002: a 2x4 mono8 image of step 2 bytes, shorter than a "
+                                        r"row of 4 bytes$"):
+        rosbag.decode_image(_mono8(rows, 4, 2), "sensor_msgs/msg/Image", "/cam")

@@ -259,7 +259,10 @@ def decode_image(msg: object, msgtype: str, topic: str) -> np.ndarray:
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     data = np.asarray(msg.data, dtype=np.uint8)
     row = width * channels * dtype.itemsize
-    if height == 0 or width == 0 or step < row or data.size < (height - 1) * step + row:
+    if step < row:  # rows would overlap: read, each would repeat the one before's pixels
+        raise DataError(f"{when}: a {height}x{width} {encoding} image of step {step} bytes, shorter than a row of "
+                        f"{row} bytes")
+    if height == 0 or width == 0 or data.size < (height - 1) * step + row:
         raise DataError(f"{when}: a {height}x{width} {encoding} image of step {step} needs "
                         f"{(height - 1) * step + row if height else 0} bytes, the message holds {data.size}")
     rows = np.ndarray((height, width * channels), dtype=dtype, buffer=data, strides=(step, dtype.itemsize))
