@@ -9,6 +9,7 @@ import csv
 import sqlite3
 import sys
 from dataclasses import dataclass, field
+from decimal import Decimal
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -197,10 +198,12 @@ CAM_FRAME, VELO_FRAME = "camera_optical_frame", "velodyne"
 def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", image: str = "rgb8",
               cloud: str = "velodyne", tf_topic: str | None = "/tf_static", image_topic: str = "/camera/image_raw",
               extra_image_topic: str | None = None, P: np.ndarray | None = None, tf_at: int = 0,
-              camera_info: bool = True, image_clock_ns: int = 0, tf_again: tuple | None = None) -> Path:
+              camera_info: bool = True, image_clock_ns: int = 0, tf_again: tuple | None = None,
+              tf_moving: tuple | None = None) -> Path:
     """A bag of ``drive``: images (+ camera_info beside them), scans on /velodyne_points, the tf chain once (at
     the time of image ``tf_at``; ``tf_again``: base_link → velodyne as (translation, quaternion) once more at the
-    last image). ``image_clock_ns``: the camera's clock that much ahead of the bag's and the LiDAR's."""
+    last image; ``tf_moving``: (parent, child, (translation, quaternion)) on /tf as well, at the first image).
+    ``image_clock_ns``: the camera's clock that much ahead of the bag's and the LiDAR's."""
     ts = _store(ros)
     msgs = []  # (bag time, topic, message)
     for stamp, rgb in zip(drive.image_stamps, drive.images, strict=True):
@@ -218,6 +221,8 @@ def write_bag(path: Path, drive: Drive, ros: int = 1, storage: str = "sqlite3", 
         if tf_again is not None:
             msgs.append((drive.image_stamps[-1], tf_topic,
                          _tf(ts, drive.image_stamps[-1], [("base_link", VELO_FRAME, tf_again)])))
+    if tf_moving is not None:
+        msgs.append((drive.image_stamps[0], "/tf", _tf(ts, drive.image_stamps[0], [tf_moving])))
     msgs.sort(key=lambda m: m[0])
     if ros == 1:
         writer = Writer1(path)
@@ -820,3 +825,212 @@ def test_an_image_whose_step_is_shorter_than_a_row_is_refused_regression() -> No
     with pytest.raises(DataError, match=r"^/cam at 1.000000002: a 2x4 mono8 image of step 2 bytes, shorter than a "
                                         r"row of 4 bytes$"):
         rosbag.decode_image(_mono8(rows, 4, 2), "sensor_msgs/msg/Image", "/cam")
+
+
+
+def test_an_image_whose_last_row_has_no_padding_decodes() -> None:
+    rows = np.arange(3 * 6, dtype=np.uint8).reshape(3, 6)  # 4 pixels and 2 bytes of padding a row
+    decoded = rosbag.decode_image(_mono8(rows, 4, 6, size=2 * 6 + 4), "sensor_msgs/msg/Image", "/cam")
+    np.testing.assert_array_equal(decoded, rows[:, :4])
+
+
+def test_a_later_image_of_another_size_than_the_camera_info_is_refused(tmp_path, capsys) -> None:
+    # pass 1 checks the first image's size only: a paired image of another size must not be written
+    drive = _drive(scans=2)
+    i = _nearest_pairs(drive)[-1][0]
+    assert i != 0
+    drive.images[i] = drive.images[i][:40]
+    bag = write_bag(tmp_path / "rec.bag", drive, image="png", image_topic="/camera/image_raw/compressed")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        f"/camera/image_raw/compressed at {_name(drive.image_stamps[i])}: the image is 40x64 (height x width), the "
+        "camera_info says 48x64")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_a_compressed_image_with_alpha_is_written_without_it() -> None:
+    bgra = np.random.default_rng(5).integers(0, 256, (6, 8, 4), dtype=np.uint8)
+    ok, data = cv2.imencode(".png", bgra)
+    assert ok
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2)), format="png",
+                          data=data.reshape(-1))
+    np.testing.assert_array_equal(rosbag.decode_image(msg, "sensor_msgs/msg/CompressedImage", "/cam"), bgra[..., :3])
+
+
+def test_a_compressed_depth_image_is_refused_as_not_a_cameras() -> None:
+    depth = np.full((6, 8), 1500, np.uint16)
+    ok, data = cv2.imencode(".png", depth)
+    assert ok
+    header = np.zeros(12, np.uint8)  # compressed_depth_image_transport's header before the PNG
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=2)),
+                          format="16UC1; compressedDepth png", data=np.concatenate([header, data.reshape(-1)]))
+    with pytest.raises(DataError, match=r"^/depth: a depth image \(format '16UC1; compressedDepth png'\), not a "
+                                        r"camera's; pass the camera's image topic$"):
+        rosbag.decode_image(msg, "sensor_msgs/msg/CompressedImage", "/depth")
+
+
+def test_a_tf_edge_never_overrides_the_static_transform_of_the_same_two_frames() -> None:
+    # /tf_static first; /tf adds only the pairs of frames it lacks (here base → cam), whichever way round it states
+    # the others
+    moved = _matrix([1.0, 2.0, 3.0], BASE_VELO[1])
+    edges = {"/tf_static": {("base", "velo"): _matrix(*BASE_VELO)},
+             "/tf": {("base", "velo"): moved, ("velo", "base"): np.linalg.inv(moved), ("base", "cam_optical"):
+                     _matrix(*BASE_CAM)}}
+    notes: list[str] = []
+    T, source = rosbag._bag_transform(edges, {"cam_optical"}, {"velo"}, "/i", "/p", "bag", notes)
+    np.testing.assert_allclose(T, T_CAM_VELO, rtol=0, atol=1e-12)
+    assert source == "/tf_static and /tf (velo → base → cam_optical)"
+    assert notes == ["T_cam_velo from the first transforms on /tf (no /tf_static chain): right for sensors fixed to "
+                     "the vehicle"]
+
+
+def test_a_cloud_whose_last_row_has_no_padding_decodes() -> None:
+    xyz = np.arange(12, dtype=np.float32).reshape(4, 3) + 1
+    padded = _hand_cloud(xyz, 2, row_step=30)  # 2 points of 12 bytes and 6 bytes of padding a row
+    cut = SimpleNamespace(**{**vars(padded), "data": padded.data[:30 + 24]})
+    np.testing.assert_array_equal(rosbag.cloud_points(cut, "/p"), np.c_[xyz, np.zeros(4)])
+
+
+def test_a_point_with_any_nan_coordinate_is_left_out() -> None:
+    xyz = np.array([[np.nan, 2, 3], [1, np.nan, 3], [1, 2, np.nan], [4, 5, 6]], np.float32)
+    np.testing.assert_array_equal(rosbag.cloud_points(_hand_cloud(xyz, 1), "/p"), [[4, 5, 6, 0]])
+
+
+@pytest.mark.parametrize("x", [np.nan, np.inf])
+def test_a_quaternion_of_nan_or_inf_is_not_a_rotation(x: float) -> None:
+    with pytest.raises(DataError, match=r"^quaternion \(x, y, z, w\) = \((nan|inf), 0.0, 0.0, 1.0\) is not a "
+                                        r"rotation$"):
+        rosbag.quaternion_matrix(x, 0.0, 0.0, 1.0)
+
+
+def test_tf_keeps_the_first_transform_of_two_frames(tmp_path) -> None:
+    # /tf's first transform stands for one that may move ("the first transforms on /tf"); a later one is not taken
+    drive = _drive(scans=2)
+    moved = ([BASE_VELO[0][0] + 0.3, *BASE_VELO[0][1:]], BASE_VELO[1])
+    bag = write_bag(tmp_path / "rec.bag", drive, tf_topic="/tf", tf_again=moved)
+    rosbag.convert_bag([bag], tmp_path / "rig")
+    np.testing.assert_allclose(open_source(tmp_path / "rig").T_cam_velo, T_CAM_VELO, rtol=0, atol=1e-12)
+
+
+def test_a_tf_transform_stated_against_a_static_one_is_not_taken(tmp_path) -> None:
+    # /tf gives velodyne → base_link (the static base_link → velodyne the other way round) 3.7 m off: the static wins
+    drive = _drive(scans=2)
+    inverse = np.linalg.inv(_matrix([1.0, 2.0, 3.0], BASE_VELO[1]))
+    reverse = (VELO_FRAME, "base_link", (inverse[:3, 3], Rotation.from_matrix(inverse[:3, :3]).as_quat()))
+    bag = write_bag(tmp_path / "rec.bag", drive, tf_moving=reverse)
+    result = rosbag.convert_bag([bag], tmp_path / "rig")
+    assert result.T_from == "/tf_static (velodyne → base_link → camera_optical_frame)"
+    np.testing.assert_allclose(open_source(tmp_path / "rig").T_cam_velo, T_CAM_VELO, rtol=0, atol=1e-12)
+
+
+def test_an_empty_cloud_is_left_out_and_counted(tmp_path, capsys) -> None:
+    drive = _drive(scans=3)
+    drive.scans[1] = np.zeros((0, 4))
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    assert regnet_main(["bag", str(bag), "--out", str(tmp_path / "rig")]) == 0
+    out = capsys.readouterr().out
+    assert "2 frames from 2 scans of /velodyne_points" in out and "left out: 1 empty clouds" in out
+    assert [p.name for p in sorted((tmp_path / "rig" / "points").iterdir())] == [
+        f"{_name(drive.scan_stamps[j])}.npy" for j in (0, 2)]
+
+
+def test_max_frames_with_a_large_every_reads_on_until_its_every_th_frames_are_settled(tmp_path) -> None:
+    # --every 15 --max-frames 2 takes pairs 0 and 15: pass 1 may stop once 16 pairs are settled, not 2
+    drive = _drive(images=90, scans=30)
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    full = rosbag.convert_bag([bag], tmp_path / "full", every=15)
+    short = rosbag.convert_bag([bag], tmp_path / "short", every=15, max_frames=2)
+    assert len(full.frames) == 2
+    assert [(i.name, p.name) for i, p, _ in short.frames] == [(i.name, p.name) for i, p, _ in full.frames]
+
+
+def _info(D: list[float], model: str) -> SimpleNamespace:
+    return SimpleNamespace(k=K.reshape(-1), d=D, distortion_model=model, r=np.eye(3).reshape(-1),
+                           p=np.hstack([K, np.zeros((3, 1))]).reshape(-1), height=HEIGHT, width=WIDTH)
+
+
+def test_a_driver_s_zero_padded_d_is_cut_and_a_short_rational_d_filled_with_zeros() -> None:
+    _, _, padded, _ = rosbag.camera_calibration(_info([*PLUMB_BOB, 0.0, 0.0, 0.0], "plumb_bob"), "/cam/image_raw", "c")
+    assert (padded.model, padded.coefficients) == ("plumb_bob", tuple(PLUMB_BOB))
+    _, _, short, _ = rosbag.camera_calibration(_info(list(PLUMB_BOB), "rational_polynomial"), "/cam/image_raw", "c")
+    assert (short.model, short.coefficients) == ("rational_polynomial", (*PLUMB_BOB, 0.0, 0.0, 0.0))
+
+
+def test_an_all_nan_cloud_among_the_frames_is_refused(tmp_path, capsys) -> None:
+    # pass 1 decodes the first cloud only: a later paired one of no finite point must not be written as an empty file
+    drive = _drive(scans=2)
+    drive.scans[1][:, :3] = np.nan
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        f"/velodyne_points at {_name(drive.scan_stamps[1])}: the cloud holds no point with finite coordinates")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_images_of_another_size_than_the_camera_info_are_refused_before_any_is_written(tmp_path, capsys) -> None:
+    drive = _drive(scans=2)
+    drive.images = [image[:40] for image in drive.images]
+    bag = write_bag(tmp_path / "rec.bag", drive, image="png", image_topic="/camera/image_raw/compressed")
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        f"{bag}: the images of /camera/image_raw/compressed are 40x64 (height x width) but /camera/camera_info says "
+        "48x64 (binning or a region of interest?)")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_a_stereo_pairs_left_rectified_images_are_refused_by_their_r() -> None:
+    # the left camera of a stereo pair has P's Tx = 0, but its rectified frame is turned by R from the optical frame
+    info = _info(list(PLUMB_BOB), "plumb_bob")
+    info.r = Rotation.from_euler("y", 0.02).as_matrix().reshape(-1)
+    with pytest.raises(DataError, match=r"^c: /cam/image_rect holds a stereo pair's rectified images"):
+        rosbag.camera_calibration(info, "/cam/image_rect", "c")
+
+
+def test_an_ost_yaml_without_projection_matrix_takes_k_for_rectified_images(tmp_path) -> None:
+    path = tmp_path / "ost.yaml"
+    path.write_text(f"image_width: {WIDTH}\nimage_height: {HEIGHT}\ncamera_matrix: {{rows: 3, cols: 3, data: "
+                    f"{K.reshape(-1).tolist()}}}\ndistortion_model: plumb_bob\ndistortion_coefficients: {{rows: 1, "
+                    f"cols: 5, data: {PLUMB_BOB}}}\n")
+    info, _ = rosbag.read_camera_info(path)
+    got, size, distortion, source = rosbag.camera_calibration(info, "/cam/image_rect", str(path))
+    np.testing.assert_array_equal(got, K)
+    assert (size, distortion, source) == ((HEIGHT, WIDTH), None, "P (rectified images)")
+
+
+def test_a_lidar_stamped_a_sweep_before_it_is_recorded_is_no_clock_note() -> None:
+    # the camera recorded 10 ms after its stamps, the 10 Hz LiDAR 90 ms (a sweep's start): within a period, usual
+    stamps = {k * 100_000_000 for k in range(5)}
+    images = rosbag._Topic("/cam", stamps=set(stamps), lags=[10_000_000] * 5)
+    scans = rosbag._Topic("/lidar", stamps=set(stamps), lags=[90_000_000] * 5)
+    assert rosbag._clock_notes(images, scans, 0.05) == []
+    scans.lags = [130_000_000] * 5  # more than a sweep apart: one clock is off
+    assert rosbag._clock_notes(images, scans, 0.05)[0].startswith("the bag recorded /cam 10 ms and /lidar 130 ms")
+
+
+def test_a_ros2_bag_folder_with_other_bags_is_refused(tmp_path) -> None:
+    (tmp_path / "a.bag").touch()
+    (tmp_path / "ros2").mkdir()
+    (tmp_path / "ros2" / "metadata.yaml").touch()
+    with pytest.raises(ValueError, match=r"^several bags are the parts of one ROS 1 recording \(.bag files\); give a "
+                                         r"ROS 2 bag folder alone$"):
+        rosbag.bag_paths([tmp_path / "a.bag", tmp_path / "ros2"])
+
+
+def test_a_lidar_that_stamps_every_scan_0_is_pointed_to_record_times(tmp_path, capsys) -> None:
+    drive = _drive(scans=3)
+    drive.scan_stamps = [0, 0, 0]
+    bag = write_bag(tmp_path / "rec.bag", drive)
+    assert _bad([str(bag), "--out", str(tmp_path / "rig")], capsys) == (
+        f"{bag}: every header stamp of /velodyne_points is 0: its driver did not stamp its messages, and the images "
+        "and scans cannot be paired by them: --stamps record pairs by the bag's record times")
+    _no_leftovers(tmp_path / "rig")
+
+
+def test_a_topic_whose_messages_name_two_frames_has_no_bag_transform() -> None:
+    with pytest.raises(DataError, match=r"^bag: the messages of /i name 2 frames \(cam_a, cam_b\); give --T-cam-velo"):
+        rosbag._bag_transform({}, {"cam_b", "cam_a"}, {"velo"}, "/i", "/p", "bag", [])
+
+
+def test_pass_1_settles_pairs_by_the_topic_whose_stamps_end_first() -> None:
+    # scans recorded to 5 s, images to 2 s: an image still to come may pair with any scan after 2 s − 0.05 s − 1 s
+    images = {k * 100_000_000 for k in range(21)}
+    scans = {k * 100_000_000 for k in range(51)}
+    assert rosbag._settled_pairs(images, scans, Decimal(50_000_000)) == 10
+    assert rosbag._settled_pairs(scans, images, Decimal(50_000_000)) == 10
