@@ -807,7 +807,9 @@ def test_a_cloud_whose_fields_or_rows_overlap_is_refused() -> None:
         crossing = SimpleNamespace(**{**vars(_hand_cloud(xyz, 1, point_step=14, z_offset=10)), "point_step": 12})
         rosbag.cloud_points(crossing, "/p")
     short = SimpleNamespace(**{**vars(_hand_cloud(xyz, 2)), "row_step": 12})  # rows of 2 points in 12 bytes
-    with pytest.raises(DataError, match=r"/p at 1.000000002: a 2x2 cloud of point_step 12 and row_step 12 needs"):
+    # regression: it said "needs 36 bytes, the message holds 48", as if the message were fine
+    with pytest.raises(DataError, match=r"/p at 1.000000002: a 2x2 cloud of point_step 12 and row_step 12, shorter "
+                                        r"than a row of 24 bytes$"):
         rosbag.cloud_points(short, "/p")
 
 

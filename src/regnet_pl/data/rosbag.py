@@ -300,7 +300,10 @@ def cloud_points(msg: object, topic: str) -> np.ndarray:
     if n == 0:
         return np.zeros((0, 4), np.float32)
     need = (height - 1) * row_step + width * point_step
-    if row_step < width * point_step or data.size < need:
+    if row_step < width * point_step:  # rows would overlap, each repeating points of the one before
+        raise DataError(f"{topic} at {stamp_name(stamp_ns(msg))}: a {height}x{width} cloud of point_step {point_step} "
+                        f"and row_step {row_step}, shorter than a row of {width * point_step} bytes")
+    if data.size < need:
         raise DataError(f"{topic} at {stamp_name(stamp_ns(msg))}: a {height}x{width} cloud of point_step {point_step} "
                         f"and row_step {row_step} needs {need} bytes, the message holds {data.size}")
     points = np.zeros((n, 4), np.float32)
