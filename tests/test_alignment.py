@@ -175,3 +175,60 @@ def test_bad_input_is_named():
     image, points, T = synthetic_scene()
     with pytest.raises(ValueError, match="idt"):
         alignment_score(image, points, K_SYN, T, idt=np.zeros((10, 10), np.float32))
+
+
+def test_idt_of_one_bright_pixel_is_levinsons_chessboard_decay_up_to_the_truncation():
+    """float64 oracle: one white pixel on black gives E = 1 on it and its 8 neighbours (a diagonal neighbour differs
+    by 255 too), then ``(1 - α) γ^d`` at chessboard distance d from that 3×3 block, kept while d <= 44 (the first d
+    with γ^d < 0.01: ceil(log 0.01 / log 0.9) rounds) and 0 beyond."""
+    n, c = 101, 50
+    image = np.zeros((n, n), np.uint8)
+    image[c, c] = 255
+    rows, cols = np.mgrid[:n, :n]
+    d = np.maximum(np.abs(rows - c), np.abs(cols - c)) - 1  # chessboard distance to the 3×3 block of E = 1
+    expected = np.where(d <= 0, 1.0, np.where(d <= 44, (1 - ALPHA) * GAMMA ** d.astype(np.float64), 0.0))
+    np.testing.assert_allclose(image_edge_idt(image), expected, rtol=1e-5, atol=1e-7)
+
+
+def test_idt_edge_magnitude_is_of_the_rgb_images_grey_value():
+    """E is of the grey value 0.299 R + 0.587 G + 0.114 B of an RGB image: a pure red half (76 grey) and a pure blue
+    block (29 grey) on black, farther apart than the IDT reaches: on each one's vertical step edge, IDT = E."""
+    image = np.zeros((120, 40, 3), np.uint8)
+    image[:10, 20:, 0] = 255  # red
+    image[60:, 20:, 2] = 255  # blue
+    idt = image_edge_idt(image)
+    np.testing.assert_allclose(idt[2:5, 19:21], round(0.299 * 255) / 255, rtol=1e-6)
+    np.testing.assert_allclose(idt[100:110, 19:21], round(0.114 * 255) / 255, rtol=1e-6)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 1.0])
+def test_idt_alpha_weighs_the_edge_against_its_decay(alpha):
+    """α = 0: D is the decay alone, α = 1: the edge magnitude alone; both ends of [0, 1] are accepted."""
+    image = np.zeros((20, 40), np.uint8)
+    image[:, 20:] = 255
+    idt = image_edge_idt(image, alpha=alpha)
+    np.testing.assert_allclose(idt[:, 19:21], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(idt[:, 23], 0.0 if alpha == 1 else GAMMA**3, rtol=1e-5)  # 3 px from column 20
+
+
+def test_a_depth_gap_of_exactly_min_gap_counts():
+    """``gap >= min_gap`` weighs: points at 2 m and 4 m (inverse depths 0.5, 0.25, exact in binary) differ by 2 m."""
+    depth = np.zeros((5, 5))
+    depth[:, :2], depth[:, 2:] = 0.5, 0.25
+    w = depth_edge_weights(depth, window=3, min_gap=2.0)
+    np.testing.assert_array_equal(w[:, 1], math.sqrt(2))
+    assert (w[:, [0, 2, 3, 4]] == 0).all()
+
+
+def test_points_closer_than_min_depth_do_not_count():
+    """A depth edge at 5 cm in front of the camera counts with ``min_depth=0.01`` but not with the default 0.1 m."""
+    K = np.array([[10.0, 0, 9.5], [0, 10.0, 9.5], [0, 0, 1]])
+    pixels = {(5, 5): 4.0, (5, 6): 8.0, (14, 14): 0.05, (14, 15): 18.0}  # (row, col): depth, metres
+    points = np.array([[(c - 9.5) * z / 10, (r - 9.5) * z / 10, z] for (r, c), z in pixels.items()])
+    idt = np.zeros((20, 20))
+    idt[5, 5], idt[14, 14] = 0.3, 0.9
+    image = np.zeros((20, 20), np.uint8)
+    assert alignment_score(image, points, K, np.eye(4), idt=idt) == pytest.approx(0.3, rel=1e-12)
+    gap = 18.0 - 0.05
+    assert alignment_score(image, points, K, np.eye(4), idt=idt, min_depth=0.01) == pytest.approx(
+        (2 * 0.3 + math.sqrt(gap) * 0.9) / (2 + math.sqrt(gap)), rel=1e-9)
