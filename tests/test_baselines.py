@@ -56,23 +56,25 @@ def T_gt(synthetic_frames, kitti_frames) -> dict[str, torch.Tensor]:
             "kitti": torch.from_numpy(kitti_frames[0].T_cam_velo)}
 
 
-def ring_scan(box_range: float = 10.0, shuffle: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Four rings (elevations -3°, -1°, 1°, 3°; 0.2° azimuth steps, each -180° → 180°) seeing a wall at
-    20 m, and in the lower two rings a box at ``box_range`` for azimuths 10°-20°. Returns the points and
-    the oracle weights of ring_weights (defaults): with gap g = 20 - box_range, sqrt(g) at the box's two
-    side points on each of its rings if g >= 1 m, and at every box point of the upper box ring (the wall
-    lies above it) if also g >= 0.3 · box_range."""
-    az = np.radians(np.arange(-180, 180, 0.2) + 0.1)
+def ring_scan(box_range: float = 10.0, shuffle: bool = False, box_rings: tuple[int, ...] = (0, 1),
+              stagger_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Four rings (elevations -3°, -1°, 1°, 3°; 0.2° azimuth steps, each -180° → 180°, the odd rings shifted by
+    ``stagger_deg``) seeing a wall at 20 m, and in the ``box_rings`` (two adjacent ones) a box at ``box_range`` for
+    azimuths 10°-20°. Returns the points and the oracle weights of ring_weights (defaults): with gap
+    g = 20 - box_range, sqrt(g) at the box's two side points on each of its rings if g >= 1 m, and at every box
+    point of a box ring next to a wall ring (above or below) if also g >= 0.3 · box_range."""
     gap = 20.0 - box_range
     points, weights = [], []
     for k, el in enumerate(np.radians([-3.0, -1.0, 1.0, 3.0])):
-        box = (az > np.radians(10)) & (az < np.radians(20)) & (k < 2)
+        az = np.radians(np.arange(-180, 180, 0.2) + 0.1 + stagger_deg * (k % 2))
+        box = (az > np.radians(10)) & (az < np.radians(20)) & (k in box_rings)
         r = np.where(box, box_range, 20.0)
         points.append(np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1))
         w = np.zeros(len(az))
-        if k < 2 and gap >= 1:
+        if k in box_rings and gap >= 1:
             w[np.flatnonzero(box)[[0, -1]]] = math.sqrt(gap)
-        if k == 1 and gap >= max(1, 0.3 * box_range):
+        next_to_wall = any(0 <= k + s <= 3 and k + s not in box_rings for s in (-1, 1))
+        if k in box_rings and next_to_wall and gap >= max(1, 0.3 * box_range):
             w[box] = math.sqrt(gap)
         weights.append(w)
     points, weights = np.concatenate(points), np.concatenate(weights)
@@ -98,6 +100,24 @@ def test_ring_weights_match_the_oracle(box_range, shuffle):
     # ordered: rings from the azimuth wraps; shuffled: from elevation bands — the same weights
     points, expected = ring_scan(box_range, shuffle)
     np.testing.assert_allclose(edge.ring_weights(points), expected, atol=1e-4)
+
+
+# box at 15 m: gap 5 m >= 0.3 × 15 m (the near point's range), < 0.3 × 20 m (the far one's)
+@pytest.mark.parametrize("box_range", [10.0, 15.0, 16.0])
+@pytest.mark.parametrize("box_rings", [(0, 1), (1, 2), (2, 3)], ids=["bottom", "middle", "top"])
+@pytest.mark.parametrize("stagger_deg", [0.0, 0.07])  # rings' azimuths 0.07° apart: still vertical neighbours
+def test_vertical_neighbours_above_and_below_match_the_oracle(box_range, box_rings, stagger_deg):
+    points, expected = ring_scan(box_range, box_rings=box_rings, stagger_deg=stagger_deg)
+    np.testing.assert_allclose(edge.ring_weights(points), expected, atol=1e-4)
+
+
+def test_a_ring_end_is_not_the_next_rings_neighbour():
+    """Along-ring neighbours stay within a ring: a ring of 10 m beside one of 20 m has no along-ring discontinuity."""
+    az = np.radians(np.arange(-180, 180, 0.2) + 0.1)
+    points = np.concatenate([np.stack([r * np.cos(az), r * np.sin(az), np.full(len(az), z)], 1)
+                             for r, z in ((10.0, -0.2), (20.0, 0.2))])
+    assert len(np.unique(edge.ring_labels(points))) == 2
+    assert (edge.ring_weights(points, vertical=False) == 0).all()
 
 
 def test_levinson_weights_are_along_ring_only():
@@ -194,6 +214,22 @@ def test_maximize_finds_a_known_optimum_and_composes_on_the_right():
         np.testing.assert_allclose(params_to_se3(torch.from_numpy(result.delta)).numpy(),
                                    se3_inverse(phi).numpy(), atol=translation)
         assert result.score > result.score_init and result.n_evals > 729
+
+
+def test_nelder_mead_stops_on_two_percent_of_a_step_not_only_on_the_score():
+    """Scores near 1e6 make the relative score tolerance (1e-6) 1 score unit, met from the start; the simplex must
+    still shrink to 2 % of the grid's last step (0.125° / 1.25 cm): measured 0.0006° / 0.04 mm, where stopping at
+    the start's one step leaves the grid's 0.07° / 5 mm."""
+    T_gt = params_to_se3(torch.tensor([0.1, -1.4, 1.6, 0.3, -0.1, -0.2], dtype=torch.float64))
+    phi = params_to_se3(torch.tensor([math.radians(1.5), -math.radians(1), math.radians(2), 0.15, -0.1, 0.12],
+                                     dtype=torch.float64))
+    scale = torch.tensor([180 / math.pi] * 3 + [10.0] * 3, dtype=torch.float64)
+
+    def objective(T: torch.Tensor) -> torch.Tensor:
+        return 1e6 - ((se3_to_params(se3_inverse(T_gt) @ T) * scale) ** 2).sum(-1)
+
+    err = pose_error(torch.from_numpy(maximize(objective, T_gt @ phi, SearchConfig()).T_hat), T_gt)
+    assert float(err["angle_deg"]) < 0.005 and float(err["translation_m"]) < 0.0005, err
 
 
 def test_search_config_rejects_bad_values():
@@ -336,3 +372,250 @@ def test_a_ring_gap_of_exactly_min_gap_counts():
     points = np.stack([r * np.cos(az), r * np.sin(az), np.zeros(6), np.zeros(6)], 1)
     assert np.linalg.norm(points[:, :3], axis=1).tolist() == r.tolist()  # exact ranges: the gap is exactly 1 m
     assert edge.ring_weights(points, vertical=False).tolist() == [1.0, 0, 0, 0, 0, 0]
+
+
+# ------------------------------------------------------------------ hand-made frames, float64 oracles
+
+# Camera frame = LiDAR frame (T_init = I), 8 px focal length, principal point (4, 4), a 20×30 image; a point
+# (x, y, z) lands on pixel u = 8 x / z + 4, v = 8 y / z + 4, exact in binary for the values used below.
+K_TINY = np.array([[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]])
+SIZE_TINY = (20, 30)
+# (x, y, z, value): on pixel (row 3, col 6), (8, 12), one pixel right of the image (col 30, row 4: within the
+# 150 px margin), 300 px right of it (outside the margin), and on (4, 6) but 0.25 m deep (closer than 0.5 m)
+POINTS_TINY = np.array([[0.25, -0.125, 1, 2.0], [1.0, 0.5, 1, 1.0], [3.25, 0, 1, 3.0], [40, 0, 1, 5.0],
+                        [0.0625, 0, 0.25, 7.0]])
+
+
+def shift_x(*dx: float) -> torch.Tensor:
+    """Candidates T_init · S(δ) with T_init = I and δ a shift along x (metres): 8 px per 1 m at depth 1 m."""
+    delta = np.zeros((len(dx), 6))
+    delta[:, 3] = dx
+    return candidates(torch.eye(4, dtype=torch.float64), delta)
+
+
+def tiny_edge_frame() -> edge.EdgeFrame:
+    idt = np.random.default_rng(4).uniform(0, 1, SIZE_TINY).astype(np.float32)
+    return edge.EdgeFrame(idt, POINTS_TINY[:, :3].astype(np.float32), POINTS_TINY[:, 3].astype(np.float32),
+                          K_TINY, "tiny")
+
+
+def test_edge_score_is_the_weighted_mean_idt_over_the_edge_points_near_the_view():
+    """J = Σ X D / Σ X, the sum over the points within the margin of the image under T_init and deeper than 0.5 m:
+    the one just outside the image counts in the total (weight 3) and scores once a candidate brings it in."""
+    f = tiny_edge_frame()
+    D = f.idt.astype(np.float64)
+    J = edge.EdgeObjective([f], np.eye(4))(shift_x(0.0, -0.25)).numpy()  # -0.25 m: 2 px left
+    np.testing.assert_allclose(J, [(2 * D[3, 6] + D[8, 12]) / 6, (2 * D[3, 4] + D[8, 10] + 3 * D[4, 28]) / 6],
+                               rtol=1e-5)
+    J0 = edge.EdgeObjective([f], np.eye(4), margin_px=0)(shift_x(0.0, -0.25)).numpy()  # in the image only
+    np.testing.assert_allclose(J0, [(2 * D[3, 6] + D[8, 12]) / 3, (2 * D[3, 4] + D[8, 10]) / 3], rtol=1e-5)
+
+
+def test_scores_do_not_depend_on_how_candidates_are_chunked(monkeypatch):
+    f = tiny_edge_frame()
+    T = shift_x(0.0, -0.125, -0.25, 0.125, 0.25)
+    objective = edge.EdgeObjective([f], np.eye(4))
+    whole = objective(T)
+    monkeypatch.setattr(edge, "CHUNK", 2 * objective.stack.n_points)  # two candidates per chunk
+    torch.testing.assert_close(objective(T), whole, rtol=0, atol=0)
+    torch.testing.assert_close(whole, torch.cat([objective(t[None]) for t in T]), rtol=0, atol=0)
+
+
+def test_estimates_score_with_their_own_options():
+    """estimate's score is its objective's at T_hat, with the options it was given (one evaluation, no search)."""
+    T, once = np.eye(4), SearchConfig(max_grid_iterations=0, fine=None)
+    f = tiny_edge_frame()
+    r = edge.estimate([f], T, once, margin_px=0)
+    assert r.n_evals == 1 and r.score == float(edge.EdgeObjective([f], T, margin_px=0)(shift_x(0.0)))
+    m = tiny_mi_frames()
+    r = mi.estimate(m, T, once, bins=4, bandwidth=2.0, max_points=3)
+    assert r.score == float(mi.MIObjective(m, T, bins=4, bandwidth=2.0, max_points=3)(shift_x(0.0)))
+
+
+def test_edge_prepare_passes_its_options_on(synthetic_frames):
+    f = synthetic_frames[0]
+    p = edge.prepare([f], alpha=0.5, gamma=0.8, power=1.0, min_gap=2.0, vertical=False)[0]
+    from regnet_pl.alignment import image_edge_idt
+
+    np.testing.assert_array_equal(p.idt, image_edge_idt(f.image, 0.5, 0.8))
+    w = edge.ring_weights(f.points, power=1.0, min_gap=2.0, vertical=False)
+    np.testing.assert_array_equal(p.weights, w[w > 0].astype(np.float32))
+    np.testing.assert_array_equal(p.points, f.points[w > 0, :3])
+
+
+def test_in_view_bounds_are_inclusive_of_the_margin_and_exclusive_of_min_depth():
+    """K = I, T = I: a point (x, y, 1) lands on u = x, v = y. A 7×11 image with a 2 px margin keeps u in [-2, 12]
+    and v in [-2, 8], and depths above 0.5 m."""
+    from regnet_pl.baselines.optimize import in_view
+
+    pts = np.array([[12, 0, 1], [12.5, 0, 1], [-2, 0, 1], [-2.5, 0, 1], [0, 8, 1], [0, 8.5, 1], [0, -2, 1],
+                    [0, -2.5, 1], [0, 0, 0.5], [0, 0, 0.5001]])
+    keep = in_view(pts, np.eye(3), torch.eye(4, dtype=torch.float64), (7, 11), 2.0, 0.5)
+    assert keep.tolist() == [True, False, True, False, True, False, True, False, False, True]
+
+
+def test_padding_never_lands_in_the_image_even_with_the_lidar_in_front_of_the_camera():
+    """The zero columns that pad a frame with fewer points stay outside the image (grid 4) for any candidate —
+    here one that puts the LiDAR's origin 5 m in front of the camera, in the middle of the image."""
+    image = np.ones((7, 11), np.float32)
+    K = np.array([[9.0, 0, 5.0], [0, 8.0, 3.0], [0, 0, 1]])
+    stack = FrameStack.build([image, image], [np.array([[0, 0, 1.0], [0.1, 0, 1], [0, 0.1, 1]], np.float32),
+                                             np.array([[0, 0, 1.0]], np.float32)], [K, K], ["a", "b"])
+    T = torch.eye(4, dtype=torch.float64)[None].clone()
+    T[0, 2, 3] = 5.0
+    grid = stack.grid(T, min_depth=0.5)
+    assert (grid[1, 0, :, 1:] == 4).all() and (grid[:, 0, :, :1].abs() <= 1).all()
+    assert stack.sample(grid)[1, 0].tolist() == [1.0, 0.0, 0.0]
+
+
+def test_grid_puts_points_closer_than_min_depth_outside():
+    """A point 0.3 m in front of the camera on pixel (row 4, col 6) is in the image with min_depth 0.1 m and at 4
+    (outside, sampled 0) with 0.5 m, whichever candidate brought it there."""
+    stack = FrameStack.build([np.ones(SIZE_TINY, np.float32)], [np.array([[0.075, 0, 0.3]], np.float32)], [K_TINY],
+                             ["tiny"])
+    T = torch.eye(4, dtype=torch.float64)[None]
+    np.testing.assert_allclose(stack.grid(T, 0.1)[0, 0, :, 0].numpy(), [2 * 6 / 29 - 1, 2 * 4 / 19 - 1], rtol=1e-6)
+    assert (stack.grid(T, 0.5) == 4).all() and stack.sample(stack.grid(T, 0.5)).item() == 0
+
+
+# ------------------------------------------------------------------------- grid search bookkeeping
+
+
+def test_search_steps_are_radians_then_metres():
+    s = SearchConfig(rotation_step_deg=2.0, translation_step_m=0.3, min_rotation_step_deg=0.5,
+                     min_translation_step_m=0.01)
+    np.testing.assert_array_equal(s.steps(), [math.radians(2.0)] * 3 + [0.3] * 3)
+    np.testing.assert_array_equal(s.min_steps(), [math.radians(0.5)] * 3 + [0.01] * 3)
+
+
+def test_a_flat_objective_halves_the_steps_until_both_are_below_their_minimum():
+    """Ties keep the current δ and halve the steps, 728 neighbours per iteration. Rotation 1° (min 1°) is below its
+    minimum after one halving, translation 0.1 m (min 0.0125 m, reached, not passed, after three) after four:
+    four grid iterations, then the search stops; ``max_grid_iterations`` caps them."""
+    flat = SearchConfig(rotation_step_deg=1.0, min_rotation_step_deg=1.0, translation_step_m=0.1,
+                        min_translation_step_m=0.0125, fine=None)
+    r = maximize(lambda T: torch.zeros(len(T), dtype=torch.float64), np.eye(4), flat)
+    assert r.n_evals == 1 + 4 * 728 and r.delta.tolist() == [0.0] * 6 and r.score == r.score_init == 0
+    r = maximize(lambda T: torch.zeros(len(T), dtype=torch.float64), np.eye(4), replace(flat, max_grid_iterations=2))
+    assert r.n_evals == 1 + 2 * 728
+
+
+def test_search_config_rejects_zero_and_non_finite_steps_and_counts():
+    for bad in ({"min_translation_step_m": 0.0}, {"translation_step_m": math.inf}, {"rotation_step_deg": math.nan},
+                {"max_grid_iterations": -1}, {"fine_max_evals": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SearchConfig(**bad)
+
+
+# ------------------------------------------------------------------------------------------------ MI
+
+
+def tiny_mi_frames() -> list[mi.MIFrame]:
+    """Two frames of the tiny rig: grey values chosen at the points' pixels; reflectances 0.1-2.0."""
+    grey = np.zeros(SIZE_TINY, np.float32)
+    grey[3, 6], grey[8, 12], grey[3, 4], grey[8, 10], grey[4, 28] = 96, 112, 255, 200, 30
+    pts = POINTS_TINY[:, :3].astype(np.float32)
+    a = mi.MIFrame(grey, pts, np.array([0.1, 0.4, 0.8, 1.0, 0.2], np.float32), K_TINY, "a")
+    b = mi.MIFrame(grey[::-1].copy(), pts[:3], np.array([0.3, 2.0, 1.5], np.float32), K_TINY, "b")
+    return [a, b]
+
+
+def mi_histogram_oracle(frames: list[mi.MIFrame], dx: float, B: int) -> np.ndarray:
+    """The module docstring's histogram by hand, float64: reflectance bin floor(r / top · B) (at most B - 1) with
+    top the 99.5th percentile over the frames; grey g at g · B / 256 - 0.5 in bins (centres at integers, clamped to
+    [0, B - 1]), its count split linearly between the two nearest; only points in the image and deeper than 0.5 m."""
+    top = np.quantile(np.concatenate([f.reflectance for f in frames]).astype(np.float64), 0.995)
+    H = np.zeros((B, B))
+    for f in frames:
+        for (x, y, z), r in zip(f.points.astype(np.float64), f.reflectance.astype(np.float64), strict=True):
+            u, v = 8 * (x + dx) / z + 4, 8 * y / z + 4
+            if z <= 0.5 or not (0 <= u <= SIZE_TINY[1] - 1 and 0 <= v <= SIZE_TINY[0] - 1):
+                continue
+            row = min(int(np.clip(r / top, 0, 1) * B), B - 1)
+            g = min(max(f.grey[int(v), int(u)] * B / 256 - 0.5, 0), B - 1)
+            low = math.floor(g)
+            H[row, low] += 1 - (g - low)
+            if g > low:
+                H[row, low + 1] += g - low
+    return H
+
+
+def test_mi_histograms_match_the_oracle():
+    frames = tiny_mi_frames()
+    objective = mi.MIObjective(frames, np.eye(4), bins=4)
+    H = objective.histograms(shift_x(0.0, -0.25)).numpy()
+    for c, dx in enumerate((0.0, -0.25)):
+        expected = mi_histogram_oracle(frames, dx, 4)
+        np.testing.assert_allclose(H[c], expected, atol=1e-5)
+    assert H[0].sum() == 4 and H[1].sum() == 6  # in the image: 2 points of each frame, then 3 of each
+
+
+def gaussian_smoother(B: int, bandwidth: float) -> np.ndarray:
+    i = np.arange(B, dtype=np.float64)
+    G = np.exp(-0.5 * ((i[:, None] - i[None]) / bandwidth) ** 2)
+    return G / G.sum(1, keepdims=True)
+
+
+def mi_oracle(joint: np.ndarray) -> float:
+    p = joint / joint.sum()
+    px, py = p.sum(1), p.sum(0)
+    return float(sum(p[i, j] * math.log(p[i, j] / (px[i] * py[j])) for i in range(p.shape[0])
+                     for j in range(p.shape[1]) if p[i, j] > 0))
+
+
+@pytest.mark.parametrize("bandwidth", [None, 0.7, 2.0])
+def test_mi_score_is_the_mi_of_the_smoothed_histogram(bandwidth):
+    """MI (nats) of K H Kᵀ, K the row-normalised Gaussian of ``bandwidth`` bins, applied on both axes."""
+    frames = tiny_mi_frames()
+    scores = mi.MIObjective(frames, np.eye(4), bins=4, bandwidth=bandwidth)(shift_x(0.0, -0.25)).numpy()
+    for c, dx in enumerate((0.0, -0.25)):
+        H = mi_histogram_oracle(frames, dx, 4)
+        if bandwidth is not None:
+            G = gaussian_smoother(4, bandwidth)
+            H = G @ H @ G.T
+        assert scores[c] == pytest.approx(mi_oracle(H), rel=1e-5, abs=1e-9)
+
+
+def test_mutual_information_of_a_small_joint_by_hand():
+    joint = torch.tensor([[1.0, 2.0, 0.0], [3.0, 4.0, 5.0]], dtype=torch.float64)
+    expected = mi_oracle(joint.numpy())
+    assert float(mi.mutual_information(joint)) == pytest.approx(expected, rel=1e-12)
+    assert float(mi.mutual_information(joint.T)) == pytest.approx(expected, rel=1e-12)
+    # by hand: p = joint / 15, rows 3/15 and 12/15, columns 4/15, 6/15, 5/15
+    assert expected == pytest.approx(sum(n / 15 * math.log(n * 15 / (r * c)) for n, r, c in
+                                         ((1, 3, 4), (2, 3, 6), (3, 12, 4), (4, 12, 6), (5, 12, 5))), rel=1e-12)
+
+
+def test_mi_spreads_max_points_as_every_kth_point():
+    """stride = ceil(points within the margin / max_points), every stride-th of each frame's: 3 + 3 points here."""
+    frames = tiny_mi_frames()
+    all_of_them = mi.MIObjective(frames, np.eye(4), max_points=6).stack.points_h
+    torch.testing.assert_close(all_of_them[0, :3].T, torch.from_numpy(frames[0].points[:3]))
+    torch.testing.assert_close(all_of_them[1, :3].T, torch.from_numpy(frames[1].points[:3]))
+    every_2nd = mi.MIObjective(frames, np.eye(4), max_points=5).stack.points_h
+    torch.testing.assert_close(every_2nd[0, :3].T, torch.from_numpy(frames[0].points[[0, 2]]))
+    torch.testing.assert_close(every_2nd[1, :3].T, torch.from_numpy(frames[1].points[[0, 2]]))
+
+
+def test_mi_prepare_keeps_the_returns_of_non_zero_reflectance_and_the_rgb_grey(synthetic_frames):
+    f = synthetic_frames[0]
+    points = f.points.copy()
+    points[::3, 3] = 0
+    image = np.zeros_like(f.image)
+    image[..., 0], image[..., 2] = 255, 100  # grey 0.299 · 255 + 0.114 · 100 = 87.6
+    p = mi.prepare([Frame(image, points, f.K, f.T_cam_velo, "x")])[0]
+    assert len(p.points) == (points[:, 3] > 0).sum() and (p.reflectance > 0).all()
+    np.testing.assert_array_equal(p.points, points[points[:, 3] > 0, :3])
+    assert np.all(np.abs(p.grey - 0.299 * 255 - 0.114 * 100) <= 0.5)
+    # a scan whose returns are nearly all of reflectance 0 still has a channel: its 99.5th percentile is of the rest
+    sparse = points.copy()
+    sparse[:, 3] = 0
+    sparse[:10, 3] = 0.5
+    assert len(mi.prepare([Frame(f.image, sparse, f.K, f.T_cam_velo, "sparse")])[0].points) == 10
+
+
+def test_mi_objective_rejects_bad_options():
+    frames = tiny_mi_frames()
+    for options, name in (({"bins": 1}, "bins"), ({"bandwidth": 0.0}, "bandwidth"), ({"max_points": 0}, "max_points")):
+        with pytest.raises(ValueError, match=name):
+            mi.MIObjective(frames, np.eye(4), **options)
