@@ -302,3 +302,42 @@ def test_out_over_the_data_config_or_its_split_is_refused_regression(tiny_synthe
                    str(target), "--no-mlflow", "--quiet"])
     assert rc == 2 and f"--out {target}: is the input file" in capsys.readouterr().err
     assert target.read_bytes() == before
+
+
+def test_run_windows_bookkeeping_per_frame_window_and_kind(monkeypatch):
+    """run_windows with a stub method: each frame's own T_gt and sequence index, the first ``overlay_frames`` frames
+    across windows, seconds summed per kind (the stub's single estimates take 20 ms, its joint ones no time, its
+    preparation 10 ms per window), and a run over no frame refused."""
+    import time as clock
+    from types import SimpleNamespace
+
+    import regnet_pl.baselines.protocol as windows_module
+    from regnet_pl.data.frame import DataError
+    from regnet_pl.geometry import params_to_se3
+
+    def estimate(method, frames, T_init, search, **options):
+        if len(frames) == 1:
+            clock.sleep(0.02)
+        return SimpleNamespace(T_hat=T_init.numpy())
+
+    def prepare(method, frames):
+        clock.sleep(0.01)
+        return list(frames)
+
+    monkeypatch.setattr(windows_module, "baselines", SimpleNamespace(prepare=prepare, estimate=estimate))
+    T = params_to_se3(torch.from_numpy(np.random.default_rng(7).normal(0, 0.1, (6, 6)))).double()
+    sources = [[SimpleNamespace(T_cam_velo=T[i].numpy()) for i in range(4)],
+               [SimpleNamespace(T_cam_velo=T[i].numpy()) for i in range(4, 6)]]
+    I4 = torch.eye(4, dtype=torch.float64)
+
+    def starts(w, frames):
+        return I4.expand(1, len(frames), 4, 4), I4[None]
+
+    run = windows_module.run_windows("stub", sources, starts, 1, window=2, progress=False, overlay_frames=3)
+    torch.testing.assert_close(run.T_gt, T, rtol=0, atol=0)
+    assert run.sequence.tolist() == [0, 0, 0, 0, 1, 1]
+    assert [i for i, _ in run.overlay_frames] == [0, 1, 2] and run.overlay_frames[2][1] is sources[0][2]
+    assert run.seconds["single"] >= 6 * 0.02 and run.seconds["prepare"] >= 3 * 0.01
+    assert run.seconds["joint"] < run.seconds["single"] / 2
+    with pytest.raises(DataError, match="hold no frames"):
+        windows_module.run_windows("stub", [[]], starts, 1, progress=False)
