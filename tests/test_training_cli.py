@@ -792,7 +792,8 @@ def test_a_ddp_fit_names_the_frame_that_failed_a_non_zero_rank_regression(tmp_pa
     generate(tmp_path / "data", drives=2, frames=4, seed=0, progress=False)
     # validation gives rank 1 the odd frames of the val drive (shuffle off)
     bad = tmp_path / "data" / "2011_09_26" / "2011_09_26_drive_0002_sync" / "image_02" / "data" / "0000000001.png"
-    bad.write_bytes(b"not a png")
+    # a sound header (training reads every image's header before the ranks join) and truncated pixels
+    bad.write_bytes(bad.read_bytes()[:200])
     cmd = [sys.executable, "-m", "regnet_pl", "fit", "--config", str(REPO / "conf" / "smoke.yaml"),
            f"--data.root={tmp_path / 'data'}", f"--checkpoint.dirpath={tmp_path / 'ckpt'}", "--trainer.logger=false",
            "--trainer.max_steps=2", "--trainer.enable_progress_bar=false", "--trainer.strategy=ddp",
