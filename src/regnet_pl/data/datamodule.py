@@ -476,9 +476,8 @@ class CalibrationDataModule(L.LightningDataModule):
             folders = resolve_drives(self.root, self.entries[split], f"data.{split}")
             opened = [open_source(p, crop=self.crop) for p in folders]
             for folder, source in zip(folders, opened, strict=True):
-                check_point_file_sizes(getattr(source, "point_files", ()))
-                if hasattr(source, "check_image_sizes"):  # an image of another size stopped training in its epoch
-                    source.check_image_sizes()
+                check_point_file_sizes(source.point_files)
+                source.check_image_sizes()  # an image of another size stopped training in its epoch
                 # training learns T_cam_velo as the truth: one in cm (~100 points in view per frame) or inverted
                 # as it is
                 for warning in ground_truth_warnings(source, folder, self._warned_calibrations):

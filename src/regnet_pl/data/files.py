@@ -30,17 +30,20 @@ POINT_SUFFIXES = (".bin", ".npy", ".pcd")
 _BYTES_PER_POINT = 16  # KITTI .bin: float32 x, y, z, reflectance
 
 
+def check_image_size(path: Path, size: tuple[int, int], expected_size: tuple[int, int], size_source: str) -> None:
+    """A DataError unless image ``path``'s (height, width) ``size`` is the ``expected_size`` that ``size_source``
+    states."""
+    if tuple(size) != tuple(expected_size):
+        raise DataError(f"{path}: image is {size[0]}x{size[1]} (height x width) but {size_source} says "
+                        f"{expected_size[0]}x{expected_size[1]}")
+
+
 def load_rgb(path: Path, expected_size: tuple[int, int], size_source: str) -> np.ndarray:
     """H×W×3 uint8 RGB image; its (height, width) must equal ``expected_size`` (stated by ``size_source``)."""
     try:
         with Image.open(path) as im:
             # The size is in the header: compare it before paying for the decode.
-            width, height = im.size
-            if (height, width) != tuple(expected_size):
-                raise DataError(
-                    f"{path}: image is {height}x{width} (height x width) but {size_source} says "
-                    f"{expected_size[0]}x{expected_size[1]}"
-                )
+            check_image_size(path, (im.size[1], im.size[0]), expected_size, size_source)
             sixteen_bit = _sixteen_bit(im)  # from the header's tiles, which decoding (and PNG's EXIF) empties
             _check_upright(im, path)
             if im.mode.startswith("I"):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from regnet_pl.data.crop import CropWindow, parse_crop_size
-from regnet_pl.data.files import check_camera, image_header_size, load_points, load_rgb
+from regnet_pl.data.files import check_camera, check_image_size, image_header_size, load_points, load_rgb
 from regnet_pl.data.frame import DataError, Frame
 
 
@@ -61,10 +61,7 @@ class PairedFrames:
         """Refuse the first image whose header's (height, width) is not the calibration's, reading headers only:
         training checks its folders so before the first step instead of meeting the image in an epoch."""
         for path in self.image_files:
-            height, width = image_header_size(path)
-            if (height, width) != self.calib_image_size:
-                raise DataError(f"{path}: image is {height}x{width} (height x width) but {self._size_source} says "
-                                f"{self.calib_image_size[0]}x{self.calib_image_size[1]}")
+            check_image_size(path, image_header_size(path), self.calib_image_size, self._size_source)
 
     def __len__(self) -> int:
         return len(self.image_files)
