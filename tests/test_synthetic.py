@@ -37,7 +37,7 @@ from regnet_pl.data.synthetic.raycast import (
 )
 from regnet_pl.data.synthetic.rig import KITTI_CAM_TO_CAM, KITTI_VELO_TO_CAM, random_rig
 from regnet_pl.data.synthetic.scene import Mat, Primitives, build_scene
-from regnet_pl.data.synthetic.writer import MANIFEST
+from regnet_pl.data.synthetic.writer import MANIFEST, frame_bytes
 
 DATE = "2011_09_26"
 FRAMES = 3
@@ -1283,3 +1283,37 @@ def test_synth_refuses_an_out_that_is_a_file_regression(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"{afile}: exists and is not a folder; --out is the root above the date folders" in err, err
     assert afile.read_text() == "mine"
+
+
+def test_frame_bytes_bounds_the_written_frames(kitti_out, random_out):
+    """The disk check's bound is above every frame written (KITTI and random rigs) and within 50 % of the largest (the
+    PNGs compress to 53-90 % of the raw pixels)."""
+    for root in (kitti_out, random_out):
+        for manifest in root.glob(f"*/*/{MANIFEST}"):
+            have = json.loads(manifest.read_text())
+            rig = "random" if root == random_out else "kitti"
+            bound = frame_bytes(Drive(DriveSpec(have["seed"], have["drive_index"], have["frames"], rig)))
+            folder = manifest.parent
+            sizes = [sum(f.stat().st_size for f in folder.glob(f"*/data/{k:010d}.*")) for k in range(have["frames"])]
+            assert max(sizes) < bound < 1.5 * max(sizes), (folder, sizes, bound)
+
+
+def test_a_run_beyond_the_free_disk_is_refused_before_writing_regression(tmp_path, monkeypatch, capsys):
+    """`regnet synth --frames 100000` started rendering for hours and ended with a full disk; it is refused at once,
+    naming what it needs and what is free, and a rerun of complete drives needs no space."""
+    out = tmp_path / "out"
+    generate(out, drives=1, frames=1, seed=0, progress=False)
+    bound = frame_bytes(Drive(DriveSpec(0, 0, 1, "kitti")))
+    free = int(1.5 * bound)
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(free * 10, free * 9, free))
+    assert generate(out, drives=1, frames=1, seed=0, progress=False)  # nothing to write
+    before = sorted(map(str, tmp_path.rglob("*")))
+    for where, args in ((out, ["--drives", "3", "--frames", "1"]),
+                        (tmp_path / "new", ["--drives", "1", "--frames", "2"])):
+        assert synth_main(["--out", str(where), *args, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err == (f"regnet synth: error: {where}: the 2 frames to write need up to {2 * bound / 2**20:.1f} MiB, "
+                       f"and its disk has {free / 2**20:.1f} MiB free; give fewer --frames or --drives, or another "
+                       "--out\n")
+        assert sorted(map(str, tmp_path.rglob("*"))) == before
+    assert synth_main(["--out", str(tmp_path / "new" / "deeper"), "--drives", "1", "--frames", "1", "--quiet"]) == 0

@@ -411,6 +411,11 @@ def atomic_write_bytes(path: Path, data: bytes | memoryview, follow_symlinks: bo
     return path
 
 
+def byte_size(n: float) -> str:
+    """``n`` bytes for a message: in GiB from 1 GiB up, else in MiB."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
 def path_str(value: Any) -> Any:
     """A path-like ``value`` as its str, anything else as it is: hparams keep a str, since a PosixPath in them
     leaves a checkpoint that no weights-only load reads."""

@@ -20,7 +20,8 @@ one. Re-running into the same ``out_dir``: drives whose manifest says complete w
 parameters are skipped, incomplete ones are resumed (frames already on disk are kept, they are
 deterministic), and a folder holding a different drive, a calibration that differs, or data not
 written by this generator is refused with a ValueError, before anything is written; so is an ``out_dir`` that
-is a date folder or lies in a drive folder (the drives would nest inside it).
+is a date folder or lies in a drive folder (the drives would nest inside it), and a run whose frames need more
+than its disk has free (an upper bound, :func:`frame_bytes`).
 
 Determinism: the same arguments give byte-identical files with the same NumPy and OpenCV versions on
 the same kind of CPU (NumPy's SIMD math functions and zlib may round or compress differently
@@ -34,6 +35,7 @@ import json
 import multiprocessing
 import os
 import re
+import shutil
 import threading
 import time
 import warnings
@@ -45,6 +47,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from regnet_pl.data.files import byte_size
 from regnet_pl.data.kitti import CAM_TO_CAM, RAW_DRIVE_PATTERN, SYNTHETIC_MANIFEST
 from regnet_pl.data.synthetic import oxts
 from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_file
@@ -95,6 +98,31 @@ def _check_memory(image_size: tuple[int, int], workers: int, rig: str) -> None:
         raise ValueError(f"{rig}: image_size {image_size[0]}x{image_size[1]} needs about {need / 2**30:.1f} GiB to "
                          f"render ({BYTES_PER_PIXEL} bytes per pixel{f' × {workers} workers' if workers > 1 else ''}), "
                          f"more than this machine's {total / 2**30:.1f} GiB")
+
+
+# a frame's files on disk at most: the PNG of a textured image hardly compresses (KITTI's rig: 1.26 MB of 1.40 MB raw),
+# the scan holds at most a point per ray (1.97 MB of 2.29 MB), and each of its three files ends in a partial block
+_FILE_BLOCK = 4096
+
+
+def frame_bytes(drive: Drive) -> int:
+    """An upper bound of one frame's bytes on disk (PNG, scan, OXTS packet) for ``drive``'s rig and LiDAR."""
+    h, w = drive.rig.image_size
+    return 3 * h * w + 16 * drive.lidar.beams * drive.lidar.azimuth_steps + 3 * _FILE_BLOCK
+
+
+def _check_space(out_dir: Path, plan: Iterable) -> None:
+    """Refuse a run whose frames cannot fit on ``out_dir``'s disk, before anything is written: a huge --frames
+    started rendering for hours and ended with a full disk (other programs' writes failing with it)."""
+    need = sum(len(todo) * frame_bytes(_drive(spec)) for spec, _, _, todo, _ in plan if todo)
+    if not need:
+        return
+    existing = next(p for p in (out_dir, *out_dir.absolute().parents) if p.exists())
+    free = shutil.disk_usage(existing).free
+    if need > free:
+        frames = sum(len(todo) for *_, todo, _ in plan)
+        raise ValueError(f"{out_dir}: the {frames} frames to write need up to {byte_size(need)}, and its disk has "
+                         f"{byte_size(free)} free; give fewer --frames or --drives, or another --out")
 
 
 def _check(drives: int, frames: int, seed: int, date: str, rig: str, workers: int, lidar: str, traffic: str,
@@ -406,13 +434,14 @@ def generate(
                          None if lidar_height_m is None else float(lidar_height_m))
         d, number = drive_location(date, i, rig)
         plan.append((spec, d, *_inspect(out_dir, spec, d, number)))
-    for spec, d, folder, complete in plan:
-        if not complete:
-            _setup(spec, d, folder)
     plan = [
         (spec, d, folder, [] if complete else _missing(folder, frames), complete)
         for spec, d, folder, complete in plan
     ]
+    _check_space(out_dir, plan)
+    for spec, d, folder, _, complete in plan:
+        if not complete:
+            _setup(spec, d, folder)
 
     total = drives * frames
     # nothing to write: the line below says so, and a bar would only jump to 100 %
