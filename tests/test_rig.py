@@ -182,6 +182,23 @@ def test_calib_not_yaml_or_missing(rig: Path) -> None:
         OwnRigFolder(rig)
 
 
+def test_a_rotation_rounded_to_three_decimals_is_named_regression(rig: Path, drive: KittiRawDrive) -> None:
+    """A T_cam_velo copied with 3 decimals was refused as "not a proper rotation (|R R^T - I| = 2.21e-04)", which does
+    not say what to do; the message now names the rounding (and a matrix that is no rotation at all does not)."""
+    rewrite_calib(rig, T_cam_velo=np.round(drive.T_cam_velo, 3).tolist())
+    with pytest.raises(DataError, match=r"calib.yaml: T_cam_velo: rotation part is not a proper rotation "
+                                        r"\(\|R R\^T - I\| = \d\.\d\de-0[34]\); its entries look rounded: write them "
+                                        r"with 6 or more decimals \(the limit is 0.0001\)$"):
+        OwnRigFolder(rig)
+    rewrite_calib(rig, T_cam_velo=np.round(drive.T_cam_velo, 6).tolist())
+    OwnRigFolder(rig)
+    shear = np.eye(4)
+    shear[0, 1] = 0.5
+    rewrite_calib(rig, T_cam_velo=shear.tolist())
+    with pytest.raises(DataError, match=r"not a proper rotation \(\|R R\^T - I\| = 5.00e-01\)$"):
+        OwnRigFolder(rig)
+
+
 def test_an_image_size_given_as_width_x_height_is_named(rig: Path) -> None:
     rewrite_calib(rig, image_size=[1242, 375])
     with pytest.raises(DataError, match=r"lies outside the 1242x375 \(height x width\) image that .*calib.yaml "

@@ -590,7 +590,10 @@ def check_rigid(T: np.ndarray, what: str, tol: float = 1e-4) -> np.ndarray:
     R = T[:3, :3]
     err = np.abs(R @ R.T - np.eye(3)).max()
     if err > tol:
-        raise DataError(f"{what}: rotation part is not a proper rotation (|R R^T - I| = {err:.2e})")
+        # a rotation copied with 3 decimals is off by ~1e-3: say what to do, not only that it is no rotation
+        rounded = (f"; its entries look rounded: write them with 6 or more decimals (the limit is {tol:g})"
+                   if err < 1e-2 else "")
+        raise DataError(f"{what}: rotation part is not a proper rotation (|R R^T - I| = {err:.2e}){rounded}")
     if np.linalg.det(R) < 0:  # orthonormal, yet no rotation: |R R^T - I| alone read as a rounding error
         raise DataError(f"{what}: rotation part is a reflection (det = {np.linalg.det(R):.4f}): one axis is mirrored, "
                         "e.g. a left-handed frame or one sign flipped")
