@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pickle
 import shutil
+import warnings
 from pathlib import Path
 
 import cv2
@@ -191,6 +192,30 @@ def test_check_names_the_distortion_and_warns_about_coefficients_that_are_not_th
     assert "warnings (1):" in out and "% of the undistorted 375x1242 image with camera pixels" in out
     with pytest.warns(UserWarning, match=r"calib.yaml: the plumb_bob distortion \[25.0, 0.0, 0.0, 0.0\] leaves"):
         OwnRigFolder(rig)
+
+
+@pytest.mark.parametrize("model", ["plumb_bob", "rational_polynomial"])
+def test_coefficients_in_matlabs_order_are_warned_of_regression(drive: KittiRawDrive, tmp_path: Path, model: str,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """KITTI camera 0's k1, k2, k3 followed by p1, p2 (MATLAB's RadialDistortion and TangentialDistortion joined)
+    passed `regnet check` without a word, its undistorted image off by 40-76 px at the edges (15 px in the median)."""
+    k1, k2, p1, p2, k3 = -0.3728755, 0.2037299, 0.002219027, 0.001383707, -0.07233722
+    rest = (0.0, 0.0, 0.0) if model == "rational_polynomial" else ()
+    right = _distorted_rig(drive, tmp_path / "rig", None, frames=1)
+    write_rig_calib(right / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size,
+                    Distortion(model, (k1, k2, p1, p2, k3, *rest)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        OwnRigFolder(right)
+    write_rig_calib(right / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size,
+                    Distortion(model, (k1, k2, k3, p1, p2, *rest)))
+    assert main([str(right)]) == 0
+    out = capsys.readouterr().out
+    assert "warnings (1):" in out and (f"tangential coefficients p1, p2 = {k3:g}, {p1:g}, where lenses have a few "
+                                       "1e-3: is the order k1, k2, p1, p2, k3 (OpenCV's; MATLAB lists k3 with k1, "
+                                       "k2)?") in out, out
+    with pytest.warns(UserWarning, match=rf"calib.yaml: the {model} distortion .* has tangential coefficients"):
+        OwnRigFolder(right)
 
 
 def test_online_monitor_undistorts_live_frames_as_the_folder_does(drive: KittiRawDrive, tmp_path: Path,

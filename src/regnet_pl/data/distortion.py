@@ -28,6 +28,9 @@ from regnet_pl.data.frame import DataError
 MODELS: dict[str, tuple[int, ...]] = {"plumb_bob": (4, 5), "rational_polynomial": (8,), "equidistant": (4,)}
 # below this share of the undistorted image holding camera pixels the coefficients are not this camera's
 MIN_VALID_FRACTION = 0.5
+# a lens's decentring gives |p1|, |p2| of a few 1e-3 (KITTI's cameras: 2e-3); 0.03 moves a 90° camera's edge by
+# ~100 px, what a k3 in p1's place does (MATLAB lists k1, k2, k3 and p1, p2 apart: joined, k3 lands third)
+MAX_TANGENTIAL = 0.03
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,11 @@ class Undistorter:
                           f"{100 * self.valid_fraction:.0f} % of the undistorted {height}x{width} image with camera "
                           "pixels: are the coefficients this camera's, for this image size and in OpenCV's order?",
                           stacklevel=2)
+        tangential = distortion.coefficients[2:4] if distortion.model != "equidistant" else ()
+        if any(abs(p) > MAX_TANGENTIAL for p in tangential):
+            warnings.warn(f"{where}: the {distortion.model} distortion {list(distortion.coefficients)} has tangential "
+                          f"coefficients p1, p2 = {tangential[0]:g}, {tangential[1]:g}, where lenses have a few 1e-3: "
+                          "is the order k1, k2, p1, p2, k3 (OpenCV's; MATLAB lists k3 with k1, k2)?", stacklevel=2)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """The undistorted image (same shape and dtype)."""
