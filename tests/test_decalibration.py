@@ -30,6 +30,9 @@ def test_sampler_bounds_and_uniformity(max_rot, max_t):
     for k in range(6):  # each parameter uniform on [-max, max]
         assert stats.kstest(u[:, k].numpy(), "uniform", args=(-1, 2)).pvalue > 1e-3
     assert torch.corrcoef(u.T).sub(torch.eye(6, dtype=torch.float64)).abs().max() < 0.05
+    # the whole range is drawn, up to ±max (the paper's [-20°, 20°] / [-1.5 m, 1.5 m]), not a narrower one: of 20000
+    # uniform draws the largest misses 1 by more than 1e-3 with probability e^-10
+    assert (u.amax(dim=0) > 0.999).all() and (u.amin(dim=0) < -0.999).all()
 
 
 def _oracle_T(params: np.ndarray) -> np.ndarray:
@@ -53,6 +56,12 @@ def test_sampled_transforms_carry_the_sampled_parameters(max_rot, max_t):
     torch.testing.assert_close(fixed_decalibrations(500, max_rot, max_t, seed=3), phis, atol=0, rtol=0)
 
 
+def test_the_requested_dtype_is_drawn():
+    phis = sample_decalibration(10, 5.0, 0.5, torch.Generator().manual_seed(0), dtype=torch.float32)
+    assert phis.dtype == torch.float32 and phis.shape == (10, 4, 4)
+    assert sample_params(10, 5.0, 0.5, dtype=torch.float32).dtype == torch.float32
+
+
 def test_same_seed_same_perturbations_other_seed_other():
     a = fixed_decalibrations(50, 10.0, 0.25, seed=7)
     torch.testing.assert_close(a, fixed_decalibrations(50, 10.0, 0.25, seed=7), atol=0, rtol=0)
@@ -64,6 +73,23 @@ def test_csv_round_trip(tmp_path):
     path = write_perturbations(tmp_path / "p.csv", phis)
     torch.testing.assert_close(read_perturbations(path), phis, atol=1e-10, rtol=0)
     assert [p.name for p in tmp_path.iterdir()] == ["p.csv"]  # no temp file left behind
+    assert [line.split(",")[0] for line in path.read_text().splitlines()] == ["id", *map(str, range(20))]
+
+
+def test_csv_with_spaces_after_the_commas_and_blank_lines_is_read(tmp_path):
+    """What a hand edit or a spreadsheet leaves: ", " in the header, an empty line between rows and at the end."""
+    path = tmp_path / "p.csv"
+    path.write_text("id, roll_deg, pitch_deg, yaw_deg, x_m, y_m, z_m\n"
+                    "0, 1, -2, 3, 0.1, -0.2, 0.3\n\n1,0,0,0,0,0,0.5\n\n")
+    phis = read_perturbations(path)
+    expected = torch.tensor([[1.0, -2.0, 3.0, 0.1, -0.2, 0.3], [0, 0, 0, 0, 0, 0.5]], dtype=torch.float64)
+    expected[:, :3] = torch.deg2rad(expected[:, :3])
+    torch.testing.assert_close(se3_to_params(phis), expected, atol=1e-12, rtol=0)
+
+
+def test_a_directory_is_named_as_not_found(tmp_path):
+    with pytest.raises(DataError, match="perturbation file not found"):
+        read_perturbations(tmp_path)
 
 
 @pytest.mark.parametrize("text,msg", [
@@ -71,6 +97,8 @@ def test_csv_round_trip(tmp_path):
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,4,5\n", r"p.csv:2: expected 7 columns, got 6"),
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,x,4,5,6\n", "p.csv:2: not a number"),
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,nan,4,5,6\n", "NaN"),
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,4,5,inf\n", r"p.csv:2: NaN or inf value"),  # a translation too
+    ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,1,2,3,4,5,6,7\n", r"p.csv:2: expected 7 columns, got 8"),
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n", "no perturbations"),
     # regression: pitch 120° was read back as roll/pitch/yaw 180/60/180 and reported as such
     ("id,roll_deg,pitch_deg,yaw_deg,x_m,y_m,z_m\n0,0,0,0,0,0,0\n1,0,120,0,0,0,0\n",

@@ -174,3 +174,34 @@ def test_bad_arguments():
         OnlineFilter(T_REF, 0)
     with pytest.raises(ValueError, match="T_ref: expected"):
         filter_estimates(T_REF[None, None], T_REF, "median")
+
+
+def test_defaults_are_the_papers_median_offline_and_moving_average_online():
+    """filter_estimates defaults to the per-parameter median (the paper's best over a sequence), the online filters
+    to the mean (its moving average); on data with an outlier the two differ, so a swapped default would show."""
+    phis = torch.stack([_T(1, 0, 0, 0.1, 0, 0), _T(2, 0, 0, 0.2, 0, 0), _T(30, 0, 0, 2.0, 0, 0)])
+    T_hat = _estimates(phis)
+    median, mean = (filter_estimates(T_hat, T_REF, m) for m in ("median", "mean"))
+    assert pose_error(median, mean)["translation_m"] > 0.5
+    torch.testing.assert_close(filter_estimates(T_hat, T_REF), median, atol=0, rtol=0)
+    torch.testing.assert_close(sliding_filter(T_hat, T_REF, 3), sliding_filter(T_hat, T_REF, 3, "mean"), atol=0, rtol=0)
+    assert OnlineFilter(T_REF, 3).method == "mean"
+    torch.testing.assert_close(OnlineFilter(T_REF, 3).update(T_hat)[-1], mean, atol=1e-12, rtol=0)
+
+
+def test_median_of_float32_transforms_is_computed_in_float64():
+    phis = torch.stack([_T(1, -2, 3, 0.1, 0.2, -0.3), _T(2, -1, 5, 0.3, 0.1, -0.1), _T(4, -3, 4, 0.2, 0.5, -0.2)])
+    out = median_se3(phis.float())
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out, median_se3(phis), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("window", [True, 2.5, -1])
+def test_a_window_that_is_not_a_positive_whole_number_of_frames_is_refused(window):
+    with pytest.raises(ValueError, match="window must be a positive number of frames"):
+        OnlineFilter(T_REF, window)
+
+
+def test_an_empty_sequence_is_refused():
+    with pytest.raises(ValueError, match=r"T_hat: expected ...×F×4×4 with F >= 1, got \(0, 4, 4\)"):
+        filter_estimates(T_REF[None][:0], T_REF, "median")

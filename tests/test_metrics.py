@@ -121,3 +121,60 @@ def test_live_channels_counts_a_channel_positive_once_even_if_its_mean_is_negati
     live = LiveChannels(3)
     live.update(features)
     assert live.compute() == pytest.approx(1 / 3)
+
+
+def test_random_residuals_against_a_float64_oracle():
+    """Per-axis MAEs, geodesic angle and translation norm of inverse(T_gt) · T_est, written independently: the
+    angle as arccos((tr R - 1) / 2), the Euler angles by scipy (R = Rz(yaw) Ry(pitch) Rx(roll), extrinsic xyz)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    T_gt, T_est = _random_rigid(6, seed=5), _random_rigid(6, seed=6)
+    E = np.linalg.inv(T_gt.numpy()) @ T_est.numpy()
+    R, t = E[:, :3, :3], E[:, :3, 3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    rpy = np.abs(Rotation.from_matrix(R).as_euler("xyz", degrees=True))
+    assert angle.min() > 5  # residuals far from the identity
+    metric = PoseErrorMetrics()
+    metric.update(T_est, T_gt)
+    out = metric.compute()
+    expected = {"roll_deg": rpy[:, 0].mean(), "pitch_deg": rpy[:, 1].mean(), "yaw_deg": rpy[:, 2].mean(),
+                "x_m": np.abs(t[:, 0]).mean(), "y_m": np.abs(t[:, 1]).mean(), "z_m": np.abs(t[:, 2]).mean(),
+                "angle_deg": angle.mean(), "translation_m": np.linalg.norm(t, axis=1).mean(),
+                "rotation_mae_deg": rpy.mean(), "translation_mae_m": np.abs(t).mean()}
+    for name, value in expected.items():
+        assert out[name].item() == pytest.approx(value, abs=1e-9), name
+
+
+def test_nan_before_any_update_and_leading_dimensions_count_every_item():
+    assert all(torch.isnan(v) for v in PoseErrorMetrics().compute().values())
+    T_gt, T_est = _random_rigid(6, seed=7), _random_rigid(6, seed=8)
+    flat, nested = PoseErrorMetrics(), PoseErrorMetrics()
+    flat.update(T_est, T_gt)
+    nested.update(T_est.view(2, 3, 4, 4), T_gt.view(2, 3, 4, 4))  # P×B items, as the protocol's passes
+    a, b = flat.compute(), nested.compute()
+    for name in METRIC_NAMES:
+        torch.testing.assert_close(a[name], b[name])
+
+
+def test_a_batch_of_3x3_rotations_is_refused_with_the_shapes():
+    with pytest.raises(ValueError, match=r"T_est and T_gt must both be B×4×4, got \(2, 3, 3\) and \(2, 3, 3\)"):
+        PoseErrorMetrics().update(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(2, 3, 3))
+
+
+def test_live_channels_watch_updates_on_each_forward_until_removed():
+    layer = torch.nn.ReLU()
+    live = LiveChannels(4)
+    handle = live.watch(layer)
+    x = torch.full((1, 4, 2, 2), -1.0)
+    x[0, 1] = 1.0
+    layer(x)
+    assert live.compute() == pytest.approx(0.25)
+    handle.remove()
+    layer(torch.ones(1, 4, 2, 2))  # no longer watched
+    assert live.compute() == pytest.approx(0.25)
+
+
+def test_live_channels_refuses_features_without_a_batch_dimension():
+    with pytest.raises(ValueError, match=r"expected B×4×H×W, got \(2, 4, 5\)"):
+        LiveChannels(4).update(torch.zeros(2, 4, 5))

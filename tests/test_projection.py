@@ -220,7 +220,8 @@ def test_cuda_matches_cpu(kitti):
         assert ((cpu > 0) != (gpu > 0)).sum() <= 1e-3 * (cpu > 0).sum()
         both = (cpu > 0) & (gpu > 0)
         torch.testing.assert_close(gpu[both], cpu[both], rtol=1e-5, atol=0)
-        torch.testing.assert_close(densify(gpu.cuda()).cpu(), densify(gpu))
+        for kernel in (5, (7, 3)):  # a non-square window: max_pool2d's padding is (height, width) too
+            torch.testing.assert_close(densify(gpu.cuda(), kernel).cpu(), densify(gpu, kernel))
 
 
 # -------------------------------------------------------------------------------- z-buffer semantics
@@ -304,6 +305,36 @@ def test_random_clouds_equal_the_reference_and_ignore_order(seed, n):
         np.testing.assert_array_equal(shuffled, ours)
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 40))
+def test_batched_random_clouds_equal_the_per_frame_reference(seed, n):
+    """Every frame of a B×N batch is projected with its own T and only its own valid points: a point at a frame's
+    end (all are in view here) attributed to the next frame would show. Oracle: the float64 brute force per frame."""
+    rng = np.random.default_rng(seed)
+    B = 3
+    points = np.concatenate([rng.uniform(-1, 1, (B, n, 2)), rng.uniform(1.5, 4, (B, n, 1)),
+                             rng.uniform(0, 1, (B, n, 1))], axis=2)
+    Ts = np.tile(np.eye(4), (B, 1, 1))
+    Ts[:, :3, 3] = rng.uniform(-0.3, 0.3, (B, 3))
+    valid = rng.uniform(size=(B, n)) < 0.8
+    valid[:, -1] = True  # each frame's last point counts
+    for fast in (True, False):
+        projection._CPU_FAST_PATH = fast
+        try:
+            ours = project_inverse_depth(points, K_SMALL, Ts, SIZE_SMALL, min_depth=0.2, valid=valid).numpy()
+        finally:
+            projection._CPU_FAST_PATH = True
+        for b in range(B):
+            ref = reference_inverse_depth(points[b][valid[b]], K_SMALL, Ts[b], SIZE_SMALL, min_depth=0.2)
+            np.testing.assert_array_equal(ours[b] > 0, ref > 0)
+            np.testing.assert_allclose(ours[b], ref, rtol=1e-12, atol=0)
+
+
+def test_the_default_min_depth_is_10_cm(path):
+    image = project_small([at_pixel(2, 2, 0.1), at_pixel(6, 5, 0.0999)])
+    assert image[2, 2] == 10.0 and image[5, 6] == 0
+
+
 def test_project_points_matches_the_pinhole_model(kitti):
     K, T, _, scans, _ = kitti
     p = scans[0][:1000]
@@ -325,6 +356,7 @@ def test_project_points_matches_the_pinhole_model(kitti):
     ({"T_cam_velo": np.eye(3)}, "^T_cam_velo: "),
     ({"image_size": (0, 10)}, "image_size"),
     ({"image_size": (8, 10, 3)}, "image_size"),
+    ({"image_size": (8.5, 10)}, "image_size"),  # not truncated to 8 rows
     ({"min_depth": 0.0}, "min_depth"),
     ({"valid": np.ones(4, bool)}, "valid"),
     ({"valid": np.ones(5, np.float32)}, "valid"),
@@ -431,6 +463,12 @@ def test_points_in_view_uses_the_projections_pixel_convention_and_inclusive_min_
     assert count(-0.3, -0.3) == 1  # floor(u) = -1 would drop it
     assert count(5.0, 5.0, depth=1.0, min_depth=1.0) == 1  # min_depth inclusive, as in the projection
     assert count(5.0, 5.0, depth=0.99, min_depth=1.0) == 0
+
+    def count_odd(u: float, v: float) -> int:  # an odd size (KITTI's 375 rows): halves round up, not to even
+        return points_in_view(torch.tensor([[u, v, 1.0]], dtype=torch.float64), np.eye(3), np.eye(4), (21, 31), 0.5)
+
+    assert count_odd(30.5, 5.0) == 0 and count_odd(5.0, 20.5) == 0  # round-half-to-even would say col 30 / row 20
+    assert count_odd(29.5, 19.5) == 1
     # and on a cloud, the same number as the brute-force rule of the reference
     rng = np.random.default_rng(0)
     pts = np.concatenate([rng.uniform(-4, 4, (400, 2)), rng.uniform(-1, 8, (400, 1))], axis=1)
