@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from regnet_pl import projection
-from regnet_pl.projection import densify, project_inverse_depth, project_points
+from regnet_pl.projection import densify, points_in_view, project_inverse_depth, project_points
 
 DATE = "2011_09_26"
 DRIVE = "2011_09_26_drive_unknown_sync"
@@ -418,7 +418,6 @@ def test_densify_bad_input(kwargs, match):
 def test_batch_mistakes_are_named_regression():
     """points_in_view of a B×N×4 batch was a torch indexing error, and a batch of 2 K with 3 T a NumPy broadcast
     error from inside the projection."""
-    from regnet_pl.projection import points_in_view
 
     K = np.array([[100.0, 0, 50], [0, 100.0, 20], [0, 0, 1]])
     points = torch.rand(2, 10, 4)
@@ -443,11 +442,27 @@ def test_an_infinite_point_in_view_is_dropped_without_numpy_warnings_regression(
     assert int((depth > 0).sum()) == 1 and float(depth.max()) == pytest.approx(0.1)
 
 
+def test_points_in_view_does_not_count_a_point_with_a_nan_reflectance_regression():
+    """A point with finite x, y, z and a NaN or inf reflectance is not drawn (any non-finite column drops a point),
+    yet points_in_view counted it: 3 in view for an image that shows 1."""
+    K = np.array([[10.0, 0, 4.5], [0, 10.0, 3.5], [0, 0, 1]])
+    pts = np.array([[0.0, 0.0, 2.0, np.nan], [0.2, 0.0, 2.0, np.inf], [0.4, 0.0, 2.0, 0.5]])
+    for fast in (True, False):
+        projection._CPU_FAST_PATH = fast
+        try:
+            shown = int((project_inverse_depth(pts, K, np.eye(4), (8, 10)) > 0).sum())
+        finally:
+            projection._CPU_FAST_PATH = True
+        assert shown == 1
+    assert points_in_view(pts, K, np.eye(4), (8, 10), 0.1) == 1
+    assert points_in_view(torch.from_numpy(pts), K, np.eye(4), (8, 10), 0.1) == 1
+    assert int((project_inverse_depth(pts[:, :3], K, np.eye(4), (8, 10)) > 0).sum()) == 3  # as documented
+
+
 def test_points_in_view_uses_the_projections_pixel_convention_and_inclusive_min_depth():
     """points_in_view gates calibrate / monitor / check (MIN_POINTS_IN_VIEW): it must count exactly the points
     project_inverse_depth would place — col = floor(u + 0.5) in [0, W), z >= min_depth — hand-placed on the
     borders (K = I, T = I: u = x / z)."""
-    from regnet_pl.projection import points_in_view
 
     size, z = (20, 30), 2.0  # H, W
 

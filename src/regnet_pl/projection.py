@@ -98,13 +98,15 @@ def project_points(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike) -> tu
 def points_in_view(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike, image_size: Sequence[int],
                    min_depth: float) -> int:
     """How many points (N×3 / N×4, one scan) land in the image (height, width) under ``T_cam_velo``, ``min_depth``
-    m or further."""
+    m or further: those :func:`project_inverse_depth` draws before the z-buffer."""
     if len(getattr(points, "shape", ())) != 2:
         raise ValueError(f"points: expected one scan N×3 or N×4, got shape {tuple(getattr(points, 'shape', ()))}")
     uv, z = project_points(points, K, T_cam_velo)
     col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # the pixel convention above
     H, W = image_size
-    ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    # a NaN reflectance drops the point from the image, so it must not count here either
+    finite = torch.as_tensor(points).isfinite().all(-1).to(z.device)
+    ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H) & finite
     return int(ok.sum())
 
 
@@ -294,7 +296,8 @@ def project_inverse_depth(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike
     K: 3×3 or B×3×3 (pixels); T_cam_velo: 4×4 or B×4×4 (LiDAR → camera, metres). A single K or T is
         shared by the whole batch.
     image_size: (height, width) in pixels. min_depth: points with camera depth below it (metres) are
-        dropped, as are points behind the camera and non-finite ones.
+        dropped, as are points behind the camera and non-finite ones (NaN or inf in any column: a NaN
+        reflectance too, which the loaders set to 0; pass ``points[..., :3]`` to keep such points).
     Returns H×W (B×H×W when batched) in the dtype and on the device of ``points``. Each pixel holds the
     inverse depth of the nearest point whose projection rounds to it (see the module docstring). The
     image is not differentiable with respect to the inputs.
