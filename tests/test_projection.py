@@ -459,6 +459,16 @@ def test_points_in_view_does_not_count_a_point_with_a_nan_reflectance_regression
     assert int((project_inverse_depth(pts[:, :3], K, np.eye(4), (8, 10)) > 0).sum()) == 3  # as documented
 
 
+def test_reversed_numpy_points_are_projected_regression():
+    """points[::-1] (a negative stride) ended in torch's "At least one stride in the given numpy array is negative"
+    ValueError, naming no argument; it projects as its copy does."""
+    K = np.array([[10.0, 0, 4.5], [0, 10.0, 3.5], [0, 0, 1]])
+    pts = np.array([[0.0, 0.0, 2.0, 0.1], [0.2, 0.0, 2.0, 0.2], [0.4, 0.1, 2.5, 0.5]])
+    expected = project_inverse_depth(pts[::-1].copy(), K, np.eye(4), (8, 10))
+    torch.testing.assert_close(project_inverse_depth(pts[::-1], K, np.eye(4), (8, 10)), expected, rtol=0, atol=0)
+    assert points_in_view(pts[::-1], K, np.eye(4), (8, 10), 0.1) == 3
+
+
 def test_points_in_view_uses_the_projections_pixel_convention_and_inclusive_min_depth():
     """points_in_view gates calibrate / monitor / check (MIN_POINTS_IN_VIEW): it must count exactly the points
     project_inverse_depth would place — col = floor(u + 0.5) in [0, W), z >= min_depth — hand-placed on the

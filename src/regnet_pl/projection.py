@@ -48,7 +48,8 @@ ArrayLike = Tensor | np.ndarray
 
 def _as_tensor(x: ArrayLike, name: str) -> Tensor:
     if isinstance(x, np.ndarray):
-        return torch.from_numpy(x)
+        # torch refuses negative strides (points[::-1]) with an error that names no argument: copy those
+        return torch.from_numpy(x if min(x.strides, default=0) >= 0 else np.ascontiguousarray(x))
     if not isinstance(x, Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
     return x
@@ -105,7 +106,7 @@ def points_in_view(points: ArrayLike, K: ArrayLike, T_cam_velo: ArrayLike, image
     col, row = torch.floor(uv[:, 0] + 0.5), torch.floor(uv[:, 1] + 0.5)  # the pixel convention above
     H, W = image_size
     # a NaN reflectance drops the point from the image, so it must not count here either
-    finite = torch.as_tensor(points).isfinite().all(-1).to(z.device)
+    finite = _as_tensor(points, "points").isfinite().all(-1).to(z.device)
     ok = (z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H) & finite
     return int(ok.sum())
 
