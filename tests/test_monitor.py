@@ -222,6 +222,23 @@ def test_no_frame_with_points_in_view_is_an_error_naming_the_calibration(drive, 
         monitor(cascade, recording, T_mm, range(8), window=3, quiet=True)
 
 
+def test_a_run_that_monitored_nothing_keeps_an_earlier_csv_regression(drive, monkeypatch, capsys, tmp_path):
+    """A run that fails at the end (no frame with points in view: exit 2) replaced an earlier --csv log with its own
+    rows; its frames go to the partial CSV, as an interrupted run's do."""
+    source = open_source(drive, crop=CROP)
+    cascade, recording = oracle_setup(monkeypatch, source)
+    T_mm = source.T_cam_velo.copy()
+    T_mm[:3, 3] *= 1000
+    log = tmp_path / "mon.csv"
+    log.write_text("the earlier run's log\n")
+    with pytest.raises(ValueError, match="all 8 frames have fewer than 500 LiDAR points"):
+        monitor(cascade, recording, T_mm, range(8), window=3, quiet=True, csv_path=log)
+    assert log.read_text() == "the earlier run's log\n"
+    rows = list(csv.DictReader((tmp_path / "mon.partial.csv").read_text().splitlines()))
+    assert len(rows) == 8 and {r["used"] for r in rows} == {"0"}
+    assert f"wrote the 8 frames seen before the error to {tmp_path / 'mon.partial.csv'}" in capsys.readouterr().err
+
+
 def test_a_recording_whose_used_frames_never_fill_the_warm_up_is_an_error_not_ok_regression(drive, monkeypatch):
     """With frames left out, a monitor that could never flag anything exited 0 (found by a review)."""
     source = open_source(drive, crop=CROP)

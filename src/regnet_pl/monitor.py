@@ -523,34 +523,37 @@ def monitor(
                     checking = None
         if checking is not None:  # the recording ended first: check with the frames there are
             cross_check(checking, steps[-1])
-    except BaseException:
+        # a run that monitored nothing fails here, before --csv is written: it must not replace an earlier log
+        broken = sum(not s.estimate_finite for s in steps)
+        unreadable = [s for s in steps if s.problem]
+        sparse = [s for s in steps if s.estimate_finite and not s.used and not s.problem]
+        if steps and broken == len(steps):
+            raise ValueError(f"cascade {cascade.name!r}: its estimate was not finite on any of the {len(steps)} "
+                             f"frames, so nothing was monitored; do its checkpoints hold NaN weights?")
+        few = (f"fewer than {min_points} LiDAR points in the image under the initial calibration (at most "
+               f"{max(s.points_in_view for s in sparse)}; --min-points)" if sparse else "")
+        if steps and len(sparse) == len(steps):
+            raise DataError(f"{getattr(source, 'name', 'the recording')}: all {len(steps)} frames have {few}, so "
+                            f"nothing was monitored: {T_CAM_VELO_HINT}")
+        if steps and not any(s.warm for s in steps):
+            used = sum(s.used for s in steps)
+            raise DataError(f"{getattr(source, 'name', 'the recording')}: only {used} of {len(steps)} frames could "
+                            f"be used ({broken} with a non-finite estimate, {len(sparse)} with "
+                            f"{few or 'enough points'}, {len(unreadable)} unreadable), fewer than the warm-up of "
+                            f"{warmup or window}: nothing could ever be flagged"
+                            + (f"; the first unreadable: {unreadable[0].problem}" if unreadable else ""))
+    except BaseException as stop:
         # the frames seen so far are worth keeping, but never under the name of a complete record
         if csv_path is not None and steps:
             partial = partial_csv_path(csv_path)
             atomic_write_text(partial, _csv(steps))
-            print(f"wrote the {len(steps)} frames seen before the stop to {partial}", file=sys.stderr, flush=True)
+            why = "error" if isinstance(stop, Exception) else "stop"  # KeyboardInterrupt, SIGTERM's SystemExit
+            print(f"wrote the {len(steps)} frames seen before the {why} to {partial}", file=sys.stderr, flush=True)
         raise
     if csv_path is not None and steps:
         atomic_write_text(csv_path, _csv(steps))
         partial_csv_path(csv_path).unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
-    broken = sum(not s.estimate_finite for s in steps)
-    unreadable = [s for s in steps if s.problem]
-    sparse = [s for s in steps if s.estimate_finite and not s.used and not s.problem]
-    if steps and broken == len(steps):
-        raise ValueError(f"cascade {cascade.name!r}: its estimate was not finite on any of the {len(steps)} "
-                         f"frames, so nothing was monitored; do its checkpoints hold NaN weights?")
-    few = (f"fewer than {min_points} LiDAR points in the image under the initial calibration (at most "
-           f"{max(s.points_in_view for s in sparse)}; --min-points)" if sparse else "")
-    if steps and len(sparse) == len(steps):
-        raise DataError(f"{getattr(source, 'name', 'the recording')}: all {len(steps)} frames have {few}, so nothing "
-                        f"was monitored: {T_CAM_VELO_HINT}")
-    if steps and not any(s.warm for s in steps):
-        used = sum(s.used for s in steps)
-        raise DataError(f"{getattr(source, 'name', 'the recording')}: only {used} of {len(steps)} frames could be "
-                        f"used ({broken} with a non-finite estimate, {len(sparse)} with {few or 'enough points'}, "
-                        f"{len(unreadable)} unreadable), fewer than the warm-up of {warmup or window}: nothing could "
-                        "ever be flagged" + (f"; the first unreadable: {unreadable[0].problem}" if unreadable else ""))
     if broken:
         print(f"warning: the cascade's estimate was not finite on {broken} of {len(steps)} frames; they were "
               f"left out of the filter", file=sys.stderr, flush=True)
