@@ -25,7 +25,17 @@ from regnet_pl.cascade import Cascade, Expert, Preprocessing
 from regnet_pl.cli import main
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import open_source
-from regnet_pl.monitor import EXIT_FLAGGED, EXIT_OK, OnlineMonitor, StepDecalibration, _csv, _fmt, monitor, stream
+from regnet_pl.monitor import (
+    EXIT_FLAGGED,
+    EXIT_OK,
+    OnlineMonitor,
+    StepDecalibration,
+    _cross_check,
+    _csv,
+    _fmt,
+    monitor,
+    stream,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 CROP = (370, 1224)
@@ -365,6 +375,18 @@ def test_flags_are_cross_checked_with_the_edge_alignment_of_the_frames_after_the
     assert status == EXIT_FLAGGED and events[0].startswith("DECALIBRATION frame 3 ")
     assert events[1].startswith("  edge alignment of frames 3-7 (after the flag): ")
     assert events[1].endswith("of 5 frames): better; the images support the flag")
+
+    # regression: frames left out (too few points in view) were scored too, at 0 under both calibrations: "higher
+    # on 2 of 5 frames): inconclusive" for the knock the two frames that can be scored support
+    cascade, recording = oracle_setup(monkeypatch, FewPoints(source, {5, 6, 7}))
+    status, steps, events = monitor(cascade, recording, source.T_cam_velo, range(10), window=2, quiet=True)
+    assert status == EXIT_FLAGGED and [s.used for s in steps[3:8]] == [True, True, False, False, False]
+    assert events[1].startswith("  edge alignment of frames 3-7 (after the flag; 3 left out, not used by the "
+                                "filter): ")
+    assert events[1].endswith("higher on 2 of 2 frames): better; the images support the flag")
+    assert _cross_check([], 3, steps[3], source.T_cam_velo, 1.0, left_out=1) == (
+        "  edge alignment of frame 3 (after the flag; 1 left out, not used by the filter): not checked, no frame to "
+        "score")
 
     # --check-frames 0: no cross-check
     cascade, recording = oracle_setup(monkeypatch, source)

@@ -32,9 +32,11 @@ and a second line gives the verdict::
       data?) before the rig
 
 Frames from the flag on, because a knock happened before the flag, so those frames all see the new
-calibration; the window before it mixes both. A cascade that does not know the rig (trained on another one,
-or on synthetic drives) flags a calibration that is fine; this line says so. It is evidence, not ground
-truth (see :mod:`regnet_pl.calibrate`: below ~1° / 5 cm it is ``inconclusive``), so the exit status stays 3.
+calibration; the window before it mixes both. Of them, those left out of the filter are not scored (the line says
+how many): a frame without points in view scores 0 under both calibrations. A cascade that does not know the
+rig (trained on another one, or on synthetic drives) flags a calibration that is fine; this line says so. It is
+evidence, not ground truth (see :mod:`regnet_pl.calibrate`: below ~1° / 5 cm it is ``inconclusive``), so the exit
+status stays 3.
 
 ``--inject-step FRAME ROLL PITCH YAW X Y Z`` (degrees, metres) is for demos and tests: from frame FRAME on
 the LiDAR is moved by φ (:class:`StepDecalibration`), i.e. its points become ``φ · p``, so that the true
@@ -463,7 +465,11 @@ def monitor(
         """Log the cross-check of the flag at position ``first`` over the frames up to ``last``."""
         oldest = steps[-1].position - len(recent) + 1  # the position of recent[0]
         frames = list(recent)[first - oldest : last.position - oldest + 1]
-        line = _cross_check(frames, steps[first].index, last, T_init, min_depth)
+        # only the frames the filter used, as regnet calibrate's check: one without points in view scores 0 under
+        # both calibrations and would pull the verdict towards inconclusive
+        used = [s.used for s in steps[first : last.position + 1]]
+        line = _cross_check([f for f, u in zip(frames, used, strict=True) if u], steps[first].index, last, T_init,
+                            min_depth, left_out=used.count(False))
         events.append(line)
         sys.stdout.flush()
         print(line, file=sys.stderr, flush=True)
@@ -587,13 +593,17 @@ def partial_csv_path(csv_path: Path) -> Path:
 
 
 def _cross_check(frames: Sequence[Frame], flag_index: int, last: MonitorStep, T_init: np.ndarray,
-                 min_depth: float) -> str:
-    """A flag's cross-check line: the edge alignment of ``frames`` (from the flagged frame ``flag_index`` to
-    ``last``) under H_init and under the estimate after ``last``."""
+                 min_depth: float, left_out: int = 0) -> str:
+    """A flag's cross-check line: the edge alignment of ``frames`` (the used ones from the flagged frame
+    ``flag_index`` to ``last``; ``left_out`` others, not used, between them) under H_init and under the estimate
+    after ``last``."""
+    which = f"frame {flag_index}" if flag_index == last.index else f"frames {flag_index}-{last.index}"
+    skipped = f"; {left_out} left out, not used by the filter" if left_out else ""
+    if not frames:
+        return f"  edge alignment of {which} (after the flag{skipped}): not checked, no frame to score"
     a = compare_alignment(frames, {"initial": T_init, "estimate": last.T_filtered}, min_depth)
     note = _VERDICT_NOTE.get(a["verdict"])
-    which = f"frame {flag_index}" if flag_index == last.index else f"frames {flag_index}-{last.index}"
-    return (f"  edge alignment of {which} (after the flag): {alignment_line(a)}: "
+    return (f"  edge alignment of {which} (after the flag{skipped}): {alignment_line(a)}: "
             f"{a['verdict']}" + (f"; {note}" if note else ""))
 
 
