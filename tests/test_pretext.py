@@ -160,6 +160,33 @@ def test_out_over_a_training_drive_file_is_refused_before_training_regression(ti
     assert {p: p.read_bytes() for p in before} == before
 
 
+def test_out_in_a_test_only_drive_is_refused_before_training_regression(tiny_synthetic_root, tmp_path):
+    """--out naming a frame (or the calibration) of a drive only data.test lists replaced it with the weights after
+    training: the next fit's test read a zip archive as an image. Only the train and val drives were protected."""
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_synthetic_root / "2011_09_26", root / "2011_09_26")
+    # a test-only drive in a date folder of its own
+    shutil.copytree(tiny_synthetic_root / "2011_09_26", root / "2011_09_28", ignore=shutil.ignore_patterns("*_0002_*"))
+    (root / "2011_09_28" / "2011_09_26_drive_0001_sync").rename(root / "2011_09_28" / "2011_09_28_drive_0003_sync")
+    config = _config(tmp_path, root, test=["2011_09_28/2011_09_28_drive_0003_sync", "2011_09_30/*_sync"])
+    drive = root / "2011_09_28" / "2011_09_28_drive_0003_sync"
+    calib = root / "2011_09_28" / "calib_velo_to_cam.txt"
+    frame = drive / "image_02" / "data" / "0000000000.png"
+    before = {p: p.read_bytes() for p in (calib, frame)}
+    for out, message in [(calib, f"--out {calib}: is the input file"),
+                         (frame, f"--out {frame}: lies in the input folder {drive}"),
+                         (drive / "rgb.pt", f"--out {drive / 'rgb.pt'}: lies in the input folder {drive}")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            main(["--config", str(config), "--out", str(out), "--steps", "1", "--batch-size", "2", "--workers", "0",
+                  "--accelerator", "cpu", "--quiet"])
+    assert {p: p.read_bytes() for p in before} == before and not (drive / "rgb.pt").exists()
+    # a test entry that matches nothing (2011_09_30) is the fit's to report: the pretext does not read it
+    assert main(["--config", str(config), "--out", str(tmp_path / "rgb.pt"), "--steps", "1", "--batch-size", "2",
+                 "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
+
+
 def test_the_same_seed_gives_the_same_weights_whatever_the_workers_regression(tiny_synthetic_root, tmp_path):
     """--seed 0 gave other weights with --workers 0 than with --workers 1: from the second epoch on the shuffle
     took its order from the global RNG, which a new single-process loader iterator draws from every epoch and

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, RandomSampler
 
-from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule
+from regnet_pl.data.datamodule import CalibratedSamples, CalibrationDataModule, resolve_drives
 from regnet_pl.data.files import (
     atomic_write_bytes,
     check_not_input,
@@ -46,7 +46,8 @@ from regnet_pl.data.files import (
     not_found,
     sha256_file,
 )
-from regnet_pl.data.rig import check_not_source
+from regnet_pl.data.frame import DataError
+from regnet_pl.data.rig import check_not_source, input_calibration_files, open_source
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.tracking import provenance
@@ -153,6 +154,25 @@ def _check_keys(path: Path, content: Mapping[str, Any]) -> None:
                                      + did_you_mean(key, list(takes[section]), f"{section}."))
 
 
+def _test_inputs(root: str | os.PathLike, entries: Sequence[str]) -> tuple[list[Path], list[Path]]:
+    """The folders of the data.test drives ``entries`` (relative to ``root``) and their calibration files, as far as
+    they exist and open: the pretext does not read them, so a missing or broken one is the fit's to report."""
+    folders: list[Path] = []
+    calib: list[Path] = []
+    for entry in entries:
+        try:
+            found = resolve_drives(root, [entry], "data.test")
+        except DataError:
+            continue
+        for folder in found:
+            folders.append(folder)
+            try:
+                calib += input_calibration_files(open_source(folder))
+            except DataError:
+                pass
+    return folders, calib
+
+
 def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
     """The training configs merged in order, as ``regnet fit --config A --config B`` reads them."""
     merged: dict[str, Any] = {}
@@ -220,6 +240,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     drives = [*dm.sources("train"), *(dm.sources("val") if dm.entries["val"] else [])]
     # and data.split, read like the configs to find those drives: the weights replaced the split file
     check_not_source(args.out, "--out", drives, files=[*args.config, *filter(None, [dm.hparams.get("split")])])
+    # and the test drives, which a fit of these configs evaluates on: the weights replaced a test frame with a zip
+    test = data_cfg.get("test") or dm.entries["test"]
+    folders, calib = _test_inputs(dm.root, [test] if isinstance(test, str) else list(test))
+    check_not_input(args.out, "--out", files=calib, folders=folders)
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=dm.cache_frames)
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
