@@ -187,6 +187,21 @@ def test_out_in_a_test_only_drive_is_refused_before_training_regression(tiny_syn
                  "--workers", "0", "--accelerator", "cpu", "--quiet"]) == 0
 
 
+def test_out_over_a_perturbation_csv_is_refused_before_training_regression(tiny_synthetic_root, tmp_path):
+    """--out naming data.val_perturbations (or test_perturbations, placeholders filled in as the fit fills them)
+    replaced the CSV with the weights: every later fit of the config read a zip archive as its perturbations."""
+    val, test = tmp_path / "val_2deg.csv", tmp_path / "test.csv"
+    for path in (val, test):
+        path.write_text("roll,pitch,yaw,x,y,z\n")
+    config = _config(tmp_path, tiny_synthetic_root, max_rotation_deg=2.0, test_perturbations=str(test),
+                     val_perturbations=str(tmp_path / "val_{max_rotation_deg}deg.csv"))
+    for out in (val, test):
+        with pytest.raises(ValueError, match=re.escape(f"--out {out}: is the input file")):
+            main(["--config", str(config), "--out", str(out), "--steps", "1", "--batch-size", "2", "--workers", "0",
+                  "--accelerator", "cpu", "--quiet"])
+        assert out.read_text() == "roll,pitch,yaw,x,y,z\n"
+
+
 def test_the_same_seed_gives_the_same_weights_whatever_the_workers_regression(tiny_synthetic_root, tmp_path):
     """--seed 0 gave other weights with --workers 0 than with --workers 1: from the second epoch on the shuffle
     took its order from the global RNG, which a new single-process loader iterator draws from every epoch and

@@ -242,8 +242,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_not_source(args.out, "--out", drives, files=[*args.config, *filter(None, [dm.hparams.get("split")])])
     # and the test drives, which a fit of these configs evaluates on: the weights replaced a test frame with a zip
     test = data_cfg.get("test") or dm.entries["test"]
-    folders, calib = _test_inputs(dm.root, [test] if isinstance(test, str) else list(test))
-    check_not_input(args.out, "--out", files=calib, folders=folders)
+    folders, inputs = _test_inputs(dm.root, [test] if isinstance(test, str) else list(test))
+    # and the perturbation CSVs its validation and test read: the weights replaced data.val_perturbations
+    keys = ("root", "val_perturbations", "test_perturbations", "max_rotation_deg", "max_translation_m")
+    perturbed = CalibrationDataModule(**{k: data_cfg[k] for k in keys if k in data_cfg})
+    inputs += filter(None, [perturbed.perturbation_file(split) for split in ("val", "test")])
+    check_not_input(args.out, "--out", files=inputs, folders=folders)
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=dm.cache_frames)
     rgb_mean = torch.stack([train[i]["image"].double().mean(dim=(1, 2))
