@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import shutil
 import warnings
 from dataclasses import replace
@@ -878,3 +879,231 @@ def test_a_frame_with_exactly_min_points_in_view_is_used_and_nothing_is_beyond_b
     assert [s.used for s in steps] == [True] * 3 and [s.warm for s in steps] == [False, False, True]
     assert [s.beyond for s in steps] == [False, False, True] and [s.exceeded for s in steps] == [False, False, True]
     assert [s.used for s in _fixed_monitor_steps([0.0], points=6, min_points=7)] == [False]
+
+
+# ---------------------------------------------------------------------------------- oracles from mutation testing
+
+
+def _decalibrated(params: list[float]) -> np.ndarray:
+    """The estimate Ĥ whose φ̄ from H_init = identity is ``params`` (roll, pitch, yaw °, x, y, z m): Ĥ = φ⁻¹."""
+    return np.linalg.inv(transform_from_params(params))
+
+
+def _steps_of(estimates: list[np.ndarray], points: int = 10**6, **options) -> list:
+    online = OnlineMonitor(_FixedCascade(estimates, points), np.eye(4), **options)
+    frame = SimpleNamespace(frame_id="f", T_cam_velo=np.eye(4))
+    return [online.update([frame])[0] for _ in range(len(estimates))]
+
+
+def test_a_rotation_alone_is_a_decalibration_in_degrees_and_the_norm_is_of_all_three_axes():
+    """φ̄ in degrees for every rotation axis; a geodesic angle above the tolerance flags with no translation; the
+    translation is the norm of x, y and z (5.025 cm: above 5 cm, though x, y alone are 3.6 cm)."""
+    steps = _steps_of([_decalibrated([0.2, -0.3, 0.7, 0, 0, 0]), _decalibrated([0, 0, 0, 0.03, 0.02, 0.035])],
+                      window=1, warmup=1, tolerance_deg=0.5, tolerance_m=0.05)
+    np.testing.assert_allclose(steps[0].decalibration, [0.2, -0.3, 0.7, 0, 0, 0], atol=1e-9)
+    R = transform_from_params([0.2, -0.3, 0.7, 0, 0, 0])[:3, :3]
+    assert steps[0].angle_deg == pytest.approx(np.degrees(np.arccos((np.trace(R) - 1) / 2)), abs=1e-9)
+    assert steps[0].translation_m == pytest.approx(0, abs=1e-12) and steps[0].beyond and steps[0].exceeded
+    assert steps[1].translation_m == pytest.approx(math.sqrt(0.03**2 + 0.02**2 + 0.035**2), abs=1e-12)
+    assert steps[1].angle_deg == pytest.approx(0, abs=1e-9) and steps[1].beyond
+
+
+def test_the_hysteresis_holds_a_rotation_flag_until_within_the_clear_fraction_of_the_angle():
+    """Yaw 0.6° flags a 0.5° tolerance; 0.45° (within the tolerance, not within 0.8 of it) holds the flag; 0.39°
+    (within 0.4°) clears it; 0.41° stays clear."""
+    steps = _steps_of([_decalibrated([0, 0, a, 0, 0, 0]) for a in (0.6, 0.45, 0.39, 0.41)], window=1,
+                      tolerance_deg=0.5, tolerance_m=0.05, clear_fraction=0.8)
+    assert [s.beyond for s in steps] == [True, False, False, False]
+    assert [s.exceeded for s in steps] == [True, True, False, False]
+
+
+def test_the_window_is_a_sliding_median_or_mean_of_its_last_frames():
+    """Translations x 0, 0, 0.9, 0.9 m through a window of 3: the median 0, 0, 0, 0.9; the mean 0, 0, 0.3, 0.6."""
+    xs = [0.0, 0.0, 0.9, 0.9]
+    median = _fixed_monitor_steps(xs, window=3, method="median", tolerance_m=10)
+    mean = _fixed_monitor_steps(xs, window=3, tolerance_m=10)
+    assert [s.translation_m for s in median] == pytest.approx([0, 0, 0, 0.9], abs=1e-9)
+    assert [s.translation_m for s in mean] == pytest.approx([0, 0, 0.3, 0.6], abs=1e-9)
+
+
+def test_an_estimate_with_one_non_finite_entry_is_left_out_and_an_unreadable_frame_leaves_the_filter_as_it_was():
+    """One NaN entry makes the estimate not finite (left out); a frame that cannot be read (skip) counts neither
+    towards the filter nor the warm-up: window 2 over x 0.1, (NaN), (unreadable), 0.3 is the mean of 0.1 and 0.3."""
+    bad = _translation(-0.5)
+    bad[1, 2] = np.nan
+    online = OnlineMonitor(_FixedCascade([_translation(-0.1), bad, _translation(-0.3)], 10**6), np.eye(4),
+                           window=2, tolerance_m=10)
+    frame = SimpleNamespace(frame_id="f", T_cam_velo=np.eye(4))
+    first, broken = online.update([frame])[0], online.update([frame])[0]
+    skipped = online.skip("d/0000000002", "d/0000000002.png: unreadable image")
+    last = online.update([frame])[0]
+    assert (broken.estimate_finite, broken.used, broken.warm) == (False, False, False)
+    assert broken.translation_m == pytest.approx(0.1, abs=1e-12)
+    assert (skipped.position, skipped.index, skipped.estimate_finite, skipped.used, skipped.points_in_view) == (
+        2, 2, True, False, 0)
+    assert skipped.translation_m == pytest.approx(0.1, abs=1e-12) and not skipped.warm
+    assert (last.position, last.warm) == (3, True) and last.translation_m == pytest.approx(0.2, abs=1e-12)
+    assert first.used and np.isnan(skipped.T_true).all()
+
+
+def test_live_monitor_option_checks_at_their_bounds():
+    cascade = _FixedCascade([], 0)
+    for ok in ({"min_points": 0}, {"clear_fraction": 1.0}, {"tolerance_deg": 0.0, "tolerance_m": 0.0},
+               {"window": 1, "warmup": 1}):
+        OnlineMonitor(cascade, np.eye(4), **ok)
+    for bad, message in [({"min_points": -1}, r"min_points \(--min-points\) must be >= 0"),
+                         ({"clear_fraction": 0.0}, r"clear_fraction \(--clear-fraction\) must be in \(0, 1\]"),
+                         ({"clear_fraction": 1.01}, r"must be in \(0, 1\], got 1.01"),
+                         ({"tolerance_deg": -0.1}, r"tolerances must be >= 0, got -0.1° / 0.05 m"),
+                         ({"tolerance_m": -0.1}, r"tolerances must be >= 0, got 0.5° / -0.1 m"),
+                         ({"method": "avg"}, r"method \(--filter\) must be one of")]:
+        with pytest.raises(ValueError, match=message):
+            OnlineMonitor(cascade, np.eye(4), **bad)
+    assert OnlineMonitor(cascade, np.eye(4), window=7).warmup == 7
+
+
+def test_the_csv_columns_hold_each_steps_fields_in_their_units():
+    """One row per step, columns by name: φ̄ in degrees and metres to 6 significant digits, the flag (exceeded),
+    beyond, used and estimate_finite apart, points in view as counted, position and index apart."""
+    from regnet_pl.monitor import MonitorStep
+
+    step = MonitorStep(position=7, index=12, frame_id="d/0000000012", T_frame=np.eye(4), T_filtered=np.eye(4),
+                       T_true=np.eye(4), decalibration=np.array([0.1234567, -1.5e-3, 2.0, 0.0123456, -0.5, 3e-7]),
+                       angle_deg=1.23456789, translation_m=0.0654321, warm=True, exceeded=True, estimate_finite=True,
+                       points_in_view=4321, used=False, problem="d/0000000012.png: unreadable image", beyond=False)
+    (row,) = csv.DictReader(_csv([step]).splitlines())
+    assert row == {"position": "7", "index": "12", "frame_id": "d/0000000012", "roll_deg": "0.123457",
+                   "pitch_deg": "-0.0015", "yaw_deg": "2", "x_m": "0.0123456", "y_m": "-0.5", "z_m": "3e-07",
+                   "angle_deg": "1.23457", "translation_m": "0.0654321", "warm": "1", "exceeded": "1", "beyond": "0",
+                   "estimate_finite": "1", "points_in_view": "4321", "used": "0",
+                   "problem": "d/0000000012.png: unreadable image"}
+    assert list(row) == ["position", "index", "frame_id", *AXES, "angle_deg", "translation_m", "warm", "exceeded",
+                         "beyond", "estimate_finite", "points_in_view", "used", "problem"]
+
+
+def test_the_command_passes_every_option_to_the_monitor_with_the_documented_defaults(cascade_file, drive, tmp_path,
+                                                                                     monkeypatch):
+    import regnet_pl.monitor as monitor_module
+
+    given = []
+    monkeypatch.setattr(monitor_module, "monitor", lambda *args, **kwargs: given.append((args, kwargs)) or (0, [], []))
+    base = ["monitor", "--cascade", str(cascade_file), "--data", str(drive)]
+    assert main([*base, "--warmup", "2"]) == 0
+    defaults = given[-1][1]
+    assert {k: defaults[k] for k in ("window", "tolerance_deg", "tolerance_m", "method", "warmup", "batch_size",
+                                     "min_points", "clear_fraction", "every", "quiet", "csv_path", "check_frames")} == {
+        "window": 20, "tolerance_deg": 0.5, "tolerance_m": 0.05, "method": "mean", "warmup": 2, "batch_size": 1,
+        "min_points": 500, "clear_fraction": 0.8, "every": 1, "quiet": False, "csv_path": None, "check_frames": 5}
+    log = tmp_path / "mon.csv"
+    assert main([*base, "--window", "3", "--filter", "median", "--tolerance-deg", "0.7", "--tolerance-m", "0.07",
+                 "--warmup", "4", "--batch-size", "2", "--min-points", "123", "--clear-fraction", "0.6", "--every",
+                 "2", "--quiet", "--csv", str(log), "--check-frames", "2", "--max-frames", "6"]) == 0
+    args, kwargs = given[-1]
+    assert list(args[3]) == list(range(6))
+    assert kwargs == {"window": 3, "tolerance_deg": 0.7, "tolerance_m": 0.07, "method": "median", "warmup": 4,
+                      "batch_size": 2, "min_points": 123, "clear_fraction": 0.6, "every": 2, "quiet": True,
+                      "csv_path": log, "data_hint": drive, "check_frames": 2}
+
+
+class _FrameList:
+    """A recording of tiny frames ``d/<i>``; the frames ``bad`` cannot be read."""
+
+    name = "d"
+
+    def __init__(self, n: int, bad: set[int] = frozenset()) -> None:
+        self.n, self.bad = n, bad
+        self.K, self.T_cam_velo, self.image_size = np.diag([10.0, 10.0, 1.0]), np.eye(4), (4, 4)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        if i in self.bad:
+            raise DataError(f"d/{i}.png: unreadable image")
+        from regnet_pl.data.frame import Frame
+
+        return Frame(np.zeros((4, 4, 3), np.uint8), np.ones((5, 4), np.float32), self.K, np.eye(4), f"d/{i}")
+
+
+@pytest.mark.parametrize("check_frames", [3, 2])
+def test_a_flags_cross_check_scores_the_frames_from_it_under_the_filtered_estimate(monkeypatch, capsys, check_frames):
+    """Window 2 over x 0, 0.2, 0.3, (unreadable), 0, 0, 0.3, 0.4, 0.5 m: flags at frames 1 and 6, back within at 5.
+    Each check scores the frames from its flag on (until the unreadable frame, or check_frames of them) under the
+    filtered estimate after the last of them (not that frame's own), at the first expert's min_depth."""
+    import regnet_pl.monitor as monitor_module
+
+    scored = []
+
+    def compare_alignment(frames, calibrations, min_depth):
+        scored.append(([f.frame_id for f in frames], calibrations["estimate"][0, 3], min_depth))
+        return {"initial": 0.2, "estimate": 0.3, "change": 0.5, "estimate_higher_on": len(frames),
+                "frames": len(frames), "verdict": "better"}
+
+    monkeypatch.setattr(monitor_module, "compare_alignment", compare_alignment)
+    xs = [0, 0.2, 0.3, 0, 0, 0.3, 0.4, 0.5]  # the readable frames' estimates
+    cascade = _FixedCascade([_translation(-x) for x in xs], 10**6)
+    cascade.experts = [SimpleNamespace(preprocessing=SimpleNamespace(min_depth=1.3))]
+    status, steps, events = monitor(cascade, _FrameList(9, {3}), np.eye(4), range(9), window=2, warmup=1,
+                                    check_frames=check_frames)
+    assert status == EXIT_FLAGGED
+    assert [s.exceeded for s in steps] == [False, True, True, True, True, False, True, True, True]
+    if check_frames == 3:  # the first check ends at the unreadable frame, the second has its 3 frames
+        assert scored == [(["d/1", "d/2"], pytest.approx(-0.25), 1.3),
+                          (["d/6", "d/7", "d/8"], pytest.approx(-0.45), 1.3)]
+    else:
+        assert scored == [(["d/1", "d/2"], pytest.approx(-0.25), 1.3), (["d/6", "d/7"], pytest.approx(-0.35), 1.3)]
+    assert [e.split(" (")[0] for e in events] == [
+        "DECALIBRATION frame 1", "  edge alignment of frames 1-2", "back within tolerance at frame 5",
+        "DECALIBRATION frame 6", f"  edge alignment of frames 6-{5 + check_frames}"]
+    out, err = capsys.readouterr()
+    assert "9 frames, " in out and "; 2 decalibration(s) flagged" in out
+    assert "filtered over the last 2 frames used)" in out
+    assert "warning: 1 of 9 frames could not be read" in err and "fewer than" not in err and "not finite" not in err
+
+
+def test_an_interrupt_before_the_first_frame_leaves_no_partial_csv(tmp_path):
+    class Stopped(_FrameList):
+        def __getitem__(self, i):
+            raise KeyboardInterrupt
+
+    cascade = _FixedCascade([], 10**6)
+    cascade.experts = [SimpleNamespace(preprocessing=SimpleNamespace(min_depth=1.3))]
+    with pytest.raises(KeyboardInterrupt):
+        monitor(cascade, Stopped(4), np.eye(4), range(4), window=1, csv_path=tmp_path / "mon.csv", quiet=True)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_recording_is_refused_only_when_none_of_its_first_max_warmup_10_frames_can_be_read():
+    """12 frames with a window of 2: the first 9 unreadable and the 10th readable is monitored on (its frames
+    after the 9 bad ones are used); the first 10 unreadable is refused; the same with one readable frame among
+    the first 10 is monitored on, whatever the batch size; 4 frames all unreadable are refused."""
+    cascade = _FixedCascade([], 10**6)
+    cascade.experts = [SimpleNamespace(preprocessing=SimpleNamespace(min_depth=1.3))]
+
+    def run(bad, batch_size=1, n=12):
+        cascade.estimates = [np.eye(4)] * n
+        return list(stream(cascade, _FrameList(n, bad), np.eye(4), range(n), window=2, batch_size=batch_size))
+
+    steps = run(set(range(9)))
+    assert [s.used for s in steps] == [False] * 9 + [True] * 3 and steps[-1].warm
+    with pytest.raises(DataError, match=r"d/9.png: unreadable image"):
+        run(set(range(10)))
+    for batch_size in (1, 5, 12):
+        steps = run({0, *range(2, 12)}, batch_size)
+        assert [s.used for s in steps] == [False, True] + [False] * 10, batch_size
+    # a recording shorter than that: refused at its last frame
+    with pytest.raises(DataError, match=r"d/3.png: unreadable image"):
+        run(set(range(4)), n=4)
+
+
+def test_the_last_selected_frame_may_take_the_injected_step_and_a_short_recording_is_refused_before_the_stream(
+        cascade_file, drive, capsys):
+    base = ["monitor", "--cascade", str(cascade_file), "--data", str(drive), "--window", "1", "--quiet"]
+    assert main([*base, "--max-frames", "4", "--inject-step", "3", "1", "0", "0", "0.1", "0", "0"]) in (0, 3)
+    assert "injected step at frame 3; " in capsys.readouterr().out
+    # a warm-up of exactly the frames selected can flag (at the last); one more is refused before any frame is run
+    assert main([*base, "--warmup", "8", "--tolerance-deg", "0", "--tolerance-m", "0"]) == EXIT_FLAGGED
+    assert "DECALIBRATION frame 7 " in capsys.readouterr().err
+    assert main([*base, "--warmup", "9"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and "8 frame(s) selected, fewer than the warm-up of 9" in err
