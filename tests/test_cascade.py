@@ -617,3 +617,196 @@ def test_a_t_init_rounded_to_4_decimals_is_taken():
     assert not torch.equal(rounded, T)
     result = cascade.run([_image(0)], [_points(600, 0)], K, rounded)
     torch.testing.assert_close(result.T[0, 0], rounded, atol=0, rtol=0)
+
+
+def test_final_is_the_last_stages_estimate_when_every_stage_moves_it(monkeypatch):
+    """CascadeResult.final is T[S], after the last expert: with experts that halve the remaining error every stage
+    moves the estimate, so the estimate before the last stage (T[S-1]) differs from it."""
+    spy = ProjectionSpy(monkeypatch)
+    cascade, models = _oracle_cascade(spy, gain=0.5)
+    result = _run(cascade, PHI)
+    T = T_GT @ PHI
+    for model in models:  # the recursion written out, as in test_stages_compose_in_order_and_strictly_improve
+        params = se3_to_params(se3_inverse(T_GT) @ T).clamp(-model.limit, model.limit)
+        T = T @ se3_inverse(params_to_se3(0.5 * params))
+    torch.testing.assert_close(result.final[0], T, atol=1e-12, rtol=0)
+    assert not torch.allclose(result.T[-2, 0], T, atol=1e-6)
+    # the estimated decalibration after the last stage: inverse(Ĥ)·H_init
+    torch.testing.assert_close(result.decalibration()[-1, 0], se3_inverse(T) @ T_GT @ PHI, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize(("values", "message"), [
+    ({"scale": 0.0, "densify_kernel": 3, "min_depth": 1.0}, "needs a finite scale > 0"),
+    ({"scale": 0.5, "densify_kernel": 3, "min_depth": 0.0}, "a finite min_depth > 0"),
+    ({"scale": 0.5, "densify_kernel": 4, "min_depth": 1.0}, "an odd densify_kernel"),
+    ({"scale": 0.5, "densify_kernel": 0, "min_depth": 1.0}, "an odd densify_kernel"),
+    ({"crop": [0, 200], "scale": 0.5, "densify_kernel": 3, "min_depth": 1.0}, r"crop must be \[height, width\]"),
+    ({"crop": [64, 200, 3], "scale": 0.5, "densify_kernel": 3, "min_depth": 1.0}, r"crop must be \[height, width\]"),
+    ({"crop": "64,200", "scale": 0.5, "densify_kernel": 3, "min_depth": 1.0}, r"crop must be \[height, width\]"),
+    ({"scale": 0.5, "min_depth": 1.0}, "preprocessing lacks densify_kernel"),
+])
+def test_preprocessing_out_of_its_bounds_is_refused_by_name(values, message):
+    """Preprocessing.from_mapping: a scale or min_depth of 0, an even or zero densify kernel and a crop that is not
+    two positive whole numbers are refused, naming where they came from; the bounds themselves are taken."""
+    with pytest.raises(CascadeError, match=f"^here: .*{message}"):
+        Preprocessing.from_mapping(values, "here")
+    assert Preprocessing.from_mapping({"crop": [1, 1], "scale": 1e-3, "densify_kernel": 1, "min_depth": 1e-3},
+                                      "here") == Preprocessing((1, 1), 1e-3, 1, 1e-3)
+
+
+def test_an_uncropped_expert_of_another_input_size_is_refused_when_the_frames_come():
+    """An expert trained without a crop (crop None) can only be checked against the frames: images whose network
+    size at its scale is not the model's input_size are refused by name, not fed to it."""
+    model = InputSpy()
+    model.hparams = {"input_size": (32, 99)}  # 64×200 at 0.5 is 32×100
+    cascade = Cascade([Expert.from_model(model, Preprocessing(None, 0.5, 3, 1.0), name="wide")])
+    with pytest.raises(ValueError, match=r"images of 64×200 at scale 0.5 give \(32, 100\), but expert 'wide' "
+                                         r"\(<memory>\) takes \(32, 99\)"):
+        cascade.run([_image(0)], [_points(600, 0)], K, T_GT)
+    assert model.depths == []
+    model.hparams = {"input_size": (32, 100)}
+    Cascade([Expert.from_model(model, Preprocessing(None, 0.5, 3, 1.0))]).run([_image(0)], [_points(600, 0)], K, T_GT,
+                                                                              warn=False)
+    assert len(model.depths) == 1
+
+
+def test_a_checkpoint_whose_input_size_does_not_match_its_crop_and_scale_is_refused(tmp_path):
+    """from_checkpoint: a model of input_size 32×100 whose DataModule says crop 64×180 at 0.5 (32×90) is refused,
+    naming the file, the model's size and the one its preprocessing gives."""
+    path = _save_expert(tmp_path / "e.ckpt")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    state["datamodule_hyper_parameters"]["crop"] = [H, 180]
+    torch.save(state, path)
+    with pytest.raises(CascadeError, match=rf"{path}: model input_size \(32, 100\) does not match its preprocessing "
+                                           r"\(crop \(64, 180\) × scale 0.5 = \(32, 90\)\)"):
+        Expert.from_checkpoint(path)
+
+
+def test_a_larger_translation_range_after_a_smaller_one_is_warned_of(monkeypatch):
+    """Experts go from large to small ranges: a later expert of a larger rotation or a larger translation range (the
+    stages swapped in the cascade file) is warned of; equal ranges are not."""
+    spy = ProjectionSpy(monkeypatch)
+    with pytest.warns(UserWarning, match=r"expert '5deg_1m' has a larger range \(5.0, 1.0\) than the stage before it "
+                                         r"\(10.0, 0.5\)"):
+        _oracle_cascade(spy, 1.0, ranges=[(10.0, 0.5), (5.0, 1.0)])
+    with pytest.warns(UserWarning, match=r"larger range \(20.0, 0.2\) than the stage before it \(10.0, 0.5\)"):
+        _oracle_cascade(spy, 1.0, ranges=[(10.0, 0.5), (20.0, 0.2)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _oracle_cascade(spy, 1.0, ranges=[(10.0, 0.5), (10.0, 0.5), (5.0, 0.2)])
+
+
+def test_run_frames_refuses_a_nan_or_non_rigid_t_init_by_name():
+    """run_frames with a caller's T_init checks it as run does: a NaN or scaled T_init gave a NaN or nonsense
+    estimate; the frames' own T_cam_velo (the default) is taken."""
+    cascade = Cascade([Expert.from_model(InputSpy(), Preprocessing((H, W), 0.5, 3, 1.0))])
+    frame = Frame(_image(0), _points(600, 0), K, T_GT.numpy(), "f/0")
+    for bad, message in [(torch.full((4, 4), math.nan), "T_init contains NaN or inf"),
+                         (2 * T_GT, "T_init is not a rigid transform")]:
+        with pytest.raises(ValueError, match=message):
+            cascade.run_frames([frame], bad, warn=False)
+    torch.testing.assert_close(cascade.run_frames([frame], warn=False).T[0, 0], T_GT, atol=0, rtol=0)
+
+
+def test_a_frame_with_exactly_min_points_in_view_is_not_warned_of():
+    """The warning is for fewer than MIN_POINTS_IN_VIEW points in the image: exactly that many is enough, one
+    fewer is not."""
+    from regnet_pl.projection import MIN_POINTS_IN_VIEW
+
+    cascade = Cascade([Expert.from_model(InputSpy(), Preprocessing((H, W), 0.5, 3, 1.0))])
+    rng = np.random.default_rng(0)
+    # points straight ahead of the camera (LiDAR +x), 10-20 m: all in view under T_GT
+    ahead = np.stack([rng.uniform(10, 20, MIN_POINTS_IN_VIEW), rng.uniform(-0.5, 0.5, MIN_POINTS_IN_VIEW),
+                      rng.uniform(-0.2, 0.2, MIN_POINTS_IN_VIEW), np.zeros(MIN_POINTS_IN_VIEW)], 1).astype(np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cascade.run([_image(0)], [ahead], K, T_GT).points_in_view == [MIN_POINTS_IN_VIEW]
+    with pytest.warns(UserWarning, match=rf"frame\(s\) \[0\] have fewer than {MIN_POINTS_IN_VIEW}"):
+        assert cascade.run([_image(0)], [ahead[1:]], K, T_GT).points_in_view == [MIN_POINTS_IN_VIEW - 1]
+
+
+def test_run_frames_starts_each_frame_from_its_own_t_cam_velo_and_k():
+    """Frames of two rigs in one batch: without T_init each frame starts from, is projected with and is counted in
+    view with its own T_cam_velo and K, not the first frame's."""
+    from regnet_pl.projection import points_in_view
+
+    spy = InputSpy()  # identity φ̂: the estimate stays T_init
+    cascade = Cascade([Expert.from_model(spy, Preprocessing((H, W), 0.5, 3, 1.0))])
+    other = T_GT @ params_to_se3(torch.tensor([0.0, 0.0, 0.4, 0.3, -0.2, 0.1], dtype=torch.float64))
+    K2 = K.copy()
+    K2[0, 0], K2[0, 2], K2[1, 2] = 120.0, 90.0, 36.0
+    frames = [Frame(_image(0), _points(600, 0), K, T_GT.numpy(), "f/0"),
+              Frame(_image(1), _points(600, 1), K2, other.numpy(), "f/1")]
+    result = cascade.run_frames(frames, warn=False)
+    torch.testing.assert_close(result.T[0], torch.stack([T_GT, other]), atol=0, rtol=0)
+    torch.testing.assert_close(result.T[-1], torch.stack([T_GT, other]), atol=0, rtol=0)
+    K_net = torch.from_numpy(scale_intrinsics(K2, 0.5, (H, W)))
+    expected = densify(project_inverse_depth(torch.from_numpy(frames[1].points), K_net, other, (32, 100),
+                                             min_depth=1.0), 3)
+    torch.testing.assert_close(spy.depths[0][1, 0], expected, atol=0, rtol=0)
+    own = points_in_view(frames[1].points[:, :3], K2, other, (H, W), 1.0)
+    assert result.points_in_view == [points_in_view(frames[0].points[:, :3], K, T_GT, (H, W), 1.0), own]
+    assert own != points_in_view(frames[1].points[:, :3], K2, T_GT, (H, W), 1.0)  # the rig's T shows in the count
+
+
+def test_a_batch_of_mismatched_or_mixed_size_inputs_is_refused_by_name(monkeypatch):
+    """prepare: fewer point clouds than images, or images of two sizes in one batch, are refused with what is
+    wrong, not a zip or stack error deep inside; an expert returning φ̂ of the wrong shape is named."""
+    cascade = Cascade([Expert.from_model(InputSpy(), Preprocessing(None, 0.5, 3, 1.0), name="one")])
+    with pytest.raises(ValueError, match=r"need as many point clouds as images \(>= 1\), got 1 and 2"):
+        cascade.run([_image(0), _image(1)], [_points(600, 0)], K, T_GT)
+    small = np.zeros((H, W - 2, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"all images of a batch must have one size, got \[\(64, 198\), \(64, 200\)\]"):
+        cascade.run([_image(0), small], [_points(600, 0), _points(600, 1)], K, T_GT)
+
+    class Flat(InputSpy):
+        def predict_phi(self, image, depth):
+            return torch.zeros(image.shape[0], 6, dtype=torch.float64)
+
+    bad = Cascade([Expert.from_model(Flat(), Preprocessing((H, W), 0.5, 3, 1.0), name="flat")])
+    with pytest.raises(ValueError, match=r"expert 'flat' \(<memory>\) returned φ̂ of shape \(1, 6\), "
+                                         r"expected \(1, 4, 4\)"):
+        bad.run([_image(0)], [_points(600, 0)], K, T_GT, warn=False)
+
+
+def test_describe_reports_each_experts_own_range_and_preprocessing():
+    """Expert.describe / Cascade.describe (the results JSON and MLflow params): every field from its own value, the
+    ranges in ° and m, the preprocessing the stage ran with."""
+    model = InputSpy()
+    model.hparams = {"max_rotation_deg": 10, "max_translation_m": 0.25, "representation": "euler_range", "f": 50,
+                     "input_size": [16, 50]}
+    expert = Expert.from_model(model, Preprocessing((H, W), 0.25, 5, 2.0), source="e.ckpt")
+    assert Cascade([expert], name="c").describe() == {"name": "c", "file": "<memory>", "crop": [H, W], "experts": [{
+        "name": "10deg_0.25m", "source": "e.ckpt", "representation": "euler_range", "f": 50.0,
+        "max_rotation_deg": 10.0, "max_translation_m": 0.25, "input_size": [16, 50], "crop": [H, W], "scale": 0.25,
+        "densify_kernel": 5, "min_depth": 2.0, "sha256": None, "fit_run_id": None}]}
+
+
+def test_the_cascade_files_tracking_uri_fetches_its_experts_and_a_download_must_hold_one_checkpoint(tmp_path,
+                                                                                                   monkeypatch):
+    """runs:/ URIs are fetched from the file's own tracking_uri (not the caller's, nor ./mlflow.db), and a download
+    that is a folder (an MLflow model) holding two .ckpt files is refused, not read as the first of them."""
+    import mlflow.artifacts
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "store").mkdir()
+    (tmp_path / "store" / "m.db").write_bytes(b"")
+    (tmp_path / "mlflow.db").write_bytes(b"")  # the default store, which must not be asked
+    asked, ckpts = [], ["a.ckpt"]
+
+    def download(artifact_uri, dst_path, tracking_uri):
+        asked.append(tracking_uri)
+        folder = Path(dst_path) / "model"
+        folder.mkdir()
+        for name in ckpts:
+            _save_expert(folder / name)
+        return str(folder)
+
+    monkeypatch.setattr(mlflow.artifacts, "download_artifacts", download)
+    path = _write(tmp_path / "c.yaml", f"tracking_uri: sqlite:///{tmp_path / 'store' / 'm.db'}\n"
+                                       "experts: ['models:/e1/1']\n")
+    cascade = Cascade.from_yaml(path, tracking_uri="sqlite:///elsewhere.db")
+    assert asked == [f"sqlite:///{tmp_path / 'store' / 'm.db'}"] and cascade.experts[0].source == "models:/e1/1"
+    ckpts.append("b.ckpt")
+    with pytest.raises(CascadeError, match=r"c.yaml: models:/e1/1 holds 2 .ckpt files, expected exactly one"):
+        Cascade.from_yaml(path)
