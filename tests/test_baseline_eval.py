@@ -261,6 +261,96 @@ def test_a_refinement_starts_from_the_last_cascade_stage_and_its_filtered_estima
     torch.testing.assert_close(T_filtered[:, :, 3], T_f[:, :, 2], rtol=0, atol=1e-12)
 
 
+def _oracle_params(T: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw rad, x, y, z m) of a 4×4 with R = Rz·Ry·Rx (|pitch| < 90°), independent of geometry."""
+    R = T[:3, :3]
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])),
+                     np.arctan2(R[1, 0], R[0, 0]), *T[:3, 3]])
+
+
+def _oracle_transform(p: np.ndarray) -> np.ndarray:
+    """4×4 of (roll, pitch, yaw rad, x, y, z m), R = Rz·Ry·Rx."""
+    (cr, cp, cy), (sr, sp, sy) = np.cos(p[:3]), np.sin(p[:3])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) \
+        @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    T[:3, 3] = p[3:]
+    return T
+
+
+def test_a_refinements_windows_are_combined_per_sequence_by_the_filter_relative_to_h_init(monkeypatch):
+    """refine_cascade's filtered row: the joint estimates Ĥ_w of a sequence's windows are combined by --filter
+    relative to the sequence's H_init (stage 0, not the last cascade stage): φ̂_w = inverse(Ĥ_w)·H_init, the
+    per-parameter median φ̄, Ĥ = H_init·inverse(φ̄). Three windows per sequence, so the median is one of them and
+    differs from the mean."""
+    from types import SimpleNamespace
+
+    import regnet_pl.evaluation as evaluation
+    from regnet_pl.protocol import ProtocolRun
+
+    P, F, rng = 2, 6, np.random.default_rng(8)
+    sequence = [0, 0, 0, 1, 1, 1]
+    H_init = params_to_se3(torch.from_numpy(rng.normal(0, 0.2, (P, 2, 6))))  # per pass and sequence
+    T = params_to_se3(torch.from_numpy(rng.normal(0, 0.1, (P, F, 3, 6))))  # 2 cascade stages
+    T[:, :, 0] = H_init[:, sequence]
+    T_f = params_to_se3(torch.from_numpy(rng.normal(0, 0.1, (P, 2, 3, 6))))
+    run = ProtocolRun(T, torch.eye(4, dtype=torch.float64).expand(F, 4, 4), torch.tensor(sequence),
+                      np.array([1.0, 1.0]), H_init[:, 0], [("a", None, None), ("b", None, None)], {},
+                      torch.empty(0, 4, 4), torch.empty(0, 4, 4), [], 1.0)
+    T_joint = params_to_se3(torch.from_numpy(rng.normal(0, [0.1] * 3 + [0.3] * 3, (P, F, 6))))
+
+    def joint_estimates(method, sources, starts, passes, window, search, progress, desc=None, device=None):
+        windows = split_windows([len(s) for s in sources], window)
+        assert len(windows) == F  # one frame per window: three per sequence
+        return SimpleNamespace(T_single=T[:, :, -1], windows=windows, wall_seconds=0.0, T_joint=T_joint,
+                               seconds={"single": 0.0})
+
+    monkeypatch.setattr(evaluation, "run_windows", joint_estimates)
+    _, (T_filtered, _), _ = evaluation.refine_cascade(run, (T_f, torch.eye(4).expand(2, 4, 4)), [[0, 1, 2], [3, 4, 5]],
+                                                      "edge", 1, "median", None)
+    assert T_filtered.shape == (P, 2, 4, 4, 4)
+    for p in range(P):
+        for q in range(2):
+            H = H_init[p, q].numpy()
+            phis = [_oracle_params(np.linalg.inv(T_joint[p, w].numpy()) @ H) for w in range(3 * q, 3 * q + 3)]
+            expected = H @ np.linalg.inv(_oracle_transform(np.median(phis, axis=0)))
+            np.testing.assert_allclose(T_filtered[p, q, 3].numpy(), expected, atol=1e-9, rtol=0)
+
+
+def test_a_baseline_starts_every_frame_and_window_from_h_gt_times_phi(monkeypatch):
+    """run_baseline: pass p starts frame f from H_init = H_gt,f · φ_p (φ acts in the LiDAR frame, on the right) and
+    each window from its sequence's H_gt · φ_p; the run's stage 0 and Fig. 5's init are those H_init and its
+    "filtered" row every frame's window estimate. Two rigs, so a truth paired with the wrong frame shows; a method
+    that keeps its start makes every estimate its start."""
+    from types import SimpleNamespace
+
+    import regnet_pl.baselines.protocol as windows_module
+    import regnet_pl.evaluation as evaluation
+
+    fake = SimpleNamespace(prepare=lambda method, frames: list(frames),
+                           estimate=lambda method, frames, T_init, search, **o: SimpleNamespace(T_hat=T_init.numpy()))
+    monkeypatch.setattr(windows_module, "baselines", fake)
+    rng = np.random.default_rng(4)
+    truths = [_oracle_transform(rng.normal(0, [0.3] * 3 + [1.0] * 3)) for _ in range(2)]
+    phis = np.stack([_oracle_transform(rng.normal(0, [0.2] * 3 + [0.5] * 3)) for _ in range(2)])
+    sources = [[SimpleNamespace(T_cam_velo=truths[0])] * 3, [SimpleNamespace(T_cam_velo=truths[1])] * 2]
+    run, (T_filtered, gts), _ = evaluation.run_baseline("stub", sources, torch.from_numpy(phis), window=2,
+                                                        progress=False)
+    T_gt = np.stack([truths[0]] * 3 + [truths[1]] * 2)
+    H_init = np.einsum("fij,pjk->pfik", T_gt, phis)  # H_gt,f · φ_p
+    np.testing.assert_allclose(run.T[:, :, 0].numpy(), H_init, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(run.T[:, :, 1].numpy(), H_init, atol=1e-12, rtol=0)  # kept their start
+    np.testing.assert_allclose(run.T_gt.numpy(), T_gt, atol=0, rtol=0)
+    np.testing.assert_allclose(run.single_expert_init.numpy(), H_init.reshape(-1, 4, 4), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(run.single_expert_gt.numpy(), np.broadcast_to(T_gt, (2, 5, 4, 4)).reshape(-1, 4, 4),
+                               atol=0, rtol=0)
+    # windows [0, 1], [2], [3, 4]: each from its sequence's truth, every frame scored with its window's estimate
+    np.testing.assert_allclose(T_filtered[:, :, 1].numpy(), H_init, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(T_filtered[:, :, 0].numpy(), H_init, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(gts.numpy(), T_gt, atol=0, rtol=0)
+    assert not np.allclose(np.einsum("pij,fjk->pfik", phis, T_gt), H_init, atol=1e-3)  # the order shows
+
+
 def test_each_frame_starts_from_its_own_start_and_gets_its_own_windows_joint_estimate(monkeypatch):
     """run_windows with a method that keeps its start: frame i's single estimate is its own start (not its window's
     first frame's), and joint_per_frame gives every frame the joint estimate of its window (not of its sequence)."""
