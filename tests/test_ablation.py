@@ -140,3 +140,29 @@ def test_the_camera_dependence_table_names_the_stage_it_compares_regression():
     out = io.StringIO()
     print_camera_dependence(results, Console(file=out, width=400))
     assert "last cascade stage (`e5_1deg_0.1m`, before refine_edge)" in " ".join(out.getvalue().split())
+
+
+def test_the_camera_dependence_table_shows_the_filtered_errors_when_there_are_some():
+    """The filtered row is the table's whenever the run filtered (the single-shot one only otherwise), in degrees and
+    centimetres (mutation testing: forcing the single-shot row went without a failing test)."""
+    import io
+
+    from rich.console import Console
+
+    from regnet_pl.report import print_camera_dependence
+
+    def rows(own: float) -> dict:
+        return {"angle_deg": {"own": own, "swapped": 2 * own, "ratio": 2.0},
+                "translation_m": {"own": own / 10, "swapped": own / 5, "ratio": None}}
+
+    for filtered, mode, shown in ((rows(0.25), "filtered", ("0.250°", "2.50 cm", "5.00 cm")),
+                                  (None, "single", ("1.500°", "3.000°", "15.00 cm"))):
+        results = {"method": "cascade", "cascade": {"name": "offline"}, "refine": None,
+                   "image_swap": {"stages": [{"name": "initial"}, {"name": "e5"}],
+                                  "camera_dependence": {"single": rows(1.5), "filtered": filtered}}}
+        out = io.StringIO()
+        print_camera_dependence(results, Console(file=out, width=400))
+        text = " ".join(out.getvalue().split())
+        assert f"camera dependence, {mode} mean errors of the last cascade stage (`e5`)" in text, text
+        assert all(value in text for value in shown), text
+        assert ("1.500°" in text) == (mode == "single"), text
