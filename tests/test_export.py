@@ -518,3 +518,28 @@ def test_the_json_names_the_device_the_undistortion_and_the_crop_window_regressi
     assert "undistorted" in expert_meta["preprocessing"]["image"]
     window = CropWindow.fit((375, 1241), (370, 1224), "test")  # what the statement says: 5 and floor(8.5) = 8
     assert (window.top, window.left) == (375 - 370, (1241 - 1224) // 2)
+
+
+def test_a_sigterm_while_a_program_is_written_leaves_no_temporary_file_regression(expert_ckpt, tmp_path,
+                                                                                   monkeypatch):
+    """`timeout` / `systemctl stop` during the writing left a hidden .<name>.tmp-<pid>.pt2 in --out (Python's
+    default SIGTERM ends the process without the clean-up a Ctrl-C gets)."""
+    import signal
+
+    out = tmp_path / "out"
+    real = export_module._verify
+
+    def stopped(*args, **kwargs):
+        diff = real(*args, **kwargs)  # the temporary file is written and loaded back
+        assert any(out.glob(".*.tmp-*"))
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # would end pytest itself, the file left behind
+            pytest.fail("a SIGTERM now ends the process at once and leaves the temporary file")
+        signal.raise_signal(signal.SIGTERM)
+        return diff
+
+    monkeypatch.setattr(export_module, "_verify", stopped)
+    with pytest.raises(SystemExit) as stop:
+        main(["export", "--checkpoint", str(expert_ckpt), "--out", str(out)])
+    assert stop.value.code == 143
+    assert list(out.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

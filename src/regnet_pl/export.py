@@ -57,7 +57,7 @@ from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
 from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
-from regnet_pl.exits import say_error
+from regnet_pl.exits import say_error, terminated_as_exit
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
 from regnet_pl.tracking import provenance
@@ -730,12 +730,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         # torch warns with a DeprecationWarning, which Python hides from a command's user
         print("note: torch deprecates TorchScript (torch.jit) in favour of torch.export (--format export); "
               "a .pt file serves libtorch (C++) programs for as long as torch keeps it", file=sys.stderr)
+    # systemctl stop, docker stop, timeout: the program being written goes with its temporary file too
     try:
-        for fmt in args.format:
-            for name, expert in named:
-                print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")
-            if cascade is not None and args.whole_cascade:
-                print(f"wrote {export_cascade(cascade, args.out, fmt, device)}")
+        with terminated_as_exit():
+            for fmt in args.format:
+                for name, expert in named:
+                    print(f"wrote {export_expert(expert, args.out, name, fmt, device)}")
+                if cascade is not None and args.whole_cascade:
+                    print(f"wrote {export_cascade(cascade, args.out, fmt, device)}")
     except ExportCheckError as err:  # not the user's input: exit 1, but one line
         say_error("export", err)
         return 1
