@@ -29,7 +29,7 @@ from regnet_pl.export import (
     load_program,
     project_inverse_depth_torch,
 )
-from regnet_pl.geometry import params_to_se3
+from regnet_pl.geometry import check_rigid, params_to_se3
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.projection import project_inverse_depth
 
@@ -543,3 +543,70 @@ def test_a_sigterm_while_a_program_is_written_leaves_no_temporary_file_regressio
     assert stop.value.code == 143
     assert list(out.iterdir()) == []
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+FORMATS_ONNX_SLOW = ["torchscript", "export", pytest.param("onnx", marks=pytest.mark.slow)]
+
+
+def _skip_without_onnx(fmt):
+    if fmt == "onnx" and not (HAS_ONNX and HAS_ORT):
+        pytest.skip("needs the onnx extra (onnx, onnxscript) and onnxruntime")
+
+
+@pytest.mark.parametrize("fmt", FORMATS_ONNX_SLOW)
+def test_an_expert_program_answers_nan_for_an_empty_depth_image_regression(tmp_path, fmt):
+    """An all-zero depth image (no LiDAR point in view) gave a plausible φ̂ (0.38 m on a KITTI frame) in every
+    format; the program cannot raise on values, so that frame's φ̂ is NaN, and the other frame's is the model's."""
+    _skip_without_onnx(fmt)
+    expert = _tiny_expert()
+    program = load_program(export_expert(expert, tmp_path, "e", fmt), fmt)
+    image, depth = export_module.expert_inputs(expert.input_size, 2)
+    depth[1] = 0
+    with torch.no_grad():
+        raw, phi = program(image, depth)
+        expected = expert.model.predict_phi(image[:1], depth[:1])
+    assert bool(torch.isnan(phi[1]).all())
+    torch.testing.assert_close(phi[:1], expected, atol=1e-5, rtol=0)
+    assert bool(torch.isfinite(raw).all())
+
+
+@pytest.mark.parametrize("fmt", FORMATS_ONNX_SLOW)
+def test_a_cascade_program_answers_nan_for_a_bad_t_init_or_no_point_in_view_regression(cascade_file, frames,
+                                                                                       tmp_path, fmt):
+    """A NaN T_init gave NaN in some entries of T and numbers in others; a non-rigid or reflected T_init, one in mm
+    (no point in view) or a frame of padding only gave a plausible T in every format, where Cascade.run refuses or
+    warns. Such a frame's T[1:] is now NaN, the others of the batch are unaffected, T[0] is T_init still."""
+    _skip_without_onnx(fmt)
+    cascade = Cascade.from_yaml(cascade_file)
+    program = load_program(export_cascade(cascade, tmp_path, fmt), fmt)
+    base = torch.from_numpy(frames[0].T_cam_velo) @ params_to_se3(
+        torch.tensor([0.05, -0.03, 0.02, 0.3, -0.2, 0.1], dtype=torch.float64))
+    rounded = base.numpy().round(4)  # a calib.yaml rotation to 4 decimals: Cascade.run accepts it
+    good = torch.stack([base, torch.from_numpy(rounded)])
+    nan_t, inf_t, scaled, reflected, bottom, mm = (base.clone() for _ in range(6))
+    nan_t[0, 3] = math.nan
+    inf_t[1, 3] = math.inf
+    scaled[:3, :3] *= 1.01
+    reflected[:3, 0] *= -1
+    bottom[3, 2] = 1e-3
+    mm[:3, 3] *= 1000
+    bad = torch.stack([nan_t, inf_t, scaled, reflected, bottom, mm, base])
+    n = len(good) + len(bad)
+    _, inputs = _cascade_inputs(cascade, [frames[0]] * n, torch.eye(4, dtype=torch.float64))
+    image, points, valid, K, _ = inputs
+    valid = valid.clone()
+    valid[-1] = False  # a frame of padding only
+    T_init = torch.cat([good, bad])
+    with torch.no_grad():
+        got = program(image, points, valid, K, T_init)
+    got = got[0] if isinstance(got, tuple) else got
+    expected = cascade.run_prepared(cascade.prepare_frames([frames[0]] * len(good)), good).T
+    torch.testing.assert_close(got[:, : len(good)], expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(got[0], T_init, atol=0, rtol=0, equal_nan=True)
+    for i in range(len(good), n):
+        assert bool(torch.isnan(got[1:, i]).all()), i
+    for T in bad[:5]:  # what Cascade.run refuses
+        with pytest.raises(ValueError, match="T_init"):
+            check_rigid(T[None], "T_init", atol=1e-4)
+    with pytest.warns(UserWarning, match="fewer than"):  # and what it warns of
+        cascade.run_frames(frames[:1], mm[None])

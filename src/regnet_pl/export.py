@@ -30,8 +30,12 @@ representation, range, f, input size, preprocessing, normalisation, the torch ve
 largest difference between the file, loaded back, and the model it came from on random inputs (for the
 cascade: of each stage, started from the program's own estimate before it, with the end-to-end difference
 beside it). Files are written under a temporary name and renamed. The programs check their inputs' shapes
-and dtypes (a uint8 0-255 image is refused), not their values: unlike :meth:`Cascade.run`, they take a NaN
-or non-rigid ``T_init``, or a frame without valid points, and return a meaningless estimate.
+and dtypes (a uint8 0-255 image is refused); they cannot raise on values, so where :meth:`Cascade.run` refuses a
+frame or warns that its estimate means nothing, they answer NaN for that frame (the others of a batch are
+unaffected): an expert's ``phi`` is NaN for an all-zero ``depth`` (no point in view), and the cascade's ``T[1:]``
+is NaN for a NaN or non-rigid ``T_init`` (to :func:`regnet_pl.geometry.check_rigid`'s ``atol=1e-4``) and from
+the first stage that sees no point (all padding, a ``T_init`` in mm). A handful of points in view still gives
+a number: count them yourself as ``regnet calibrate`` does (``--min-points``).
 """
 
 from __future__ import annotations
@@ -170,7 +174,24 @@ class ExpertProgram(nn.Module):
         phi = decode(
             output.double(), self.representation, self.max_rotation_deg, self.max_translation_m, self.f
         )
-        return output, phi
+        # an all-zero depth image (no LiDAR point in view: a T in mm, all padding) still gave a plausible φ̂; a
+        # program cannot raise on values, so it answers NaN (Cascade.run warns, regnet calibrate drops the frame)
+        return output, torch.where((depth.amax(dim=(1, 2, 3)) > 0)[:, None, None], phi, math.nan)
+
+
+def _rigid(T: Tensor, atol: float = 1e-4) -> Tensor:
+    """B bool: whether each of the B×4×4 ``T`` is a rigid transform, as :func:`regnet_pl.geometry.check_rigid`
+    with ``atol`` (what :meth:`Cascade.run` accepts) decides it — finite, last row [0, 0, 0, 1], R·Rᵀ = I to
+    10·atol, det R > 0 — in element-wise ops and reductions that every format keeps."""
+    R = T[:, :3, :3]
+    eye = torch.eye(4, dtype=T.dtype, device=T.device)
+    # torch.allclose(a, b, atol): |a - b| <= atol + 1e-5·|b|
+    bottom = ((T[:, 3] - eye[3]).abs() - atol - 1e-5 * eye[3]).amax(1) <= 0
+    orthonormal = ((R @ R.mT - eye[:3, :3]).abs() - 10 * atol - 1e-5 * eye[:3, :3]).amax((1, 2)) <= 0
+    det = (R[:, 0, 0] * (R[:, 1, 1] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 1])
+           - R[:, 0, 1] * (R[:, 1, 0] * R[:, 2, 2] - R[:, 1, 2] * R[:, 2, 0])
+           + R[:, 0, 2] * (R[:, 1, 0] * R[:, 2, 1] - R[:, 1, 1] * R[:, 2, 0]))
+    return (T.abs().amax((1, 2)) < math.inf) & bottom & orthonormal & (det > 0)
 
 
 def pixel_map(image_size: tuple[int, int]) -> Tensor:
@@ -273,6 +294,8 @@ class CascadeProgram(nn.Module):
         points, K = self.network_inputs(points, K)
         T = T_init.double()
         estimates = [T]
+        # Cascade.run refuses a NaN or non-rigid T_init; a program cannot raise on values, so its estimates are NaN
+        T = torch.where(_rigid(T)[:, None, None], T, math.nan)
         for k in range(len(self.stages)):
             T = self.step(k, image, points, valid, K, T)
             estimates.append(T)
@@ -556,7 +579,8 @@ def _expert_meta(expert: Expert, program: ExpertProgram) -> dict[str, Any]:
                 "name": "phi",
                 "shape": ["B", 4, 4],
                 "dtype": "float64",
-                "meaning": "decalibration φ̂ (LiDAR frame); corrected T_cam_velo = T_init · inverse(φ̂)",
+                "meaning": "decalibration φ̂ (LiDAR frame); corrected T_cam_velo = T_init · inverse(φ̂); "
+                "NaN for a frame whose depth is all zero (no point in view)",
             },
         ],
     }
@@ -665,7 +689,8 @@ def export_cascade(
                 "name": "T",
                 "shape": ["S+1", "B", 4, 4],
                 "dtype": "float64",
-                "meaning": "T_cam_velo estimates: T[0] = T_init, T[k] after stage k",
+                "meaning": "T_cam_velo estimates: T[0] = T_init, T[k] after stage k; NaN for a frame whose T_init "
+                "is NaN or not rigid, and from the first stage that sees no point of it",
             }
         ],
     }
