@@ -610,3 +610,129 @@ def test_a_cascade_program_answers_nan_for_a_bad_t_init_or_no_point_in_view_regr
             check_rigid(T[None], "T_init", atol=1e-4)
     with pytest.warns(UserWarning, match="fewer than"):  # and what it warns of
         cascade.run_frames(frames[:1], mm[None])
+
+
+def test_the_traced_checks_refuse_larger_inputs_and_every_wrong_dtype(cascade_file, tmp_path):
+    """What torch.jit.trace would drop without the scripted checks, each input on its own: a size larger than the
+    program's (an RGBA image, 2 rows or columns more, 5 point columns, more clouds than images), a mask or T_init
+    of another dtype or shape, each named in the error."""
+    expert = _tiny_expert()
+    program = load_program(export_expert(expert, tmp_path, "e", "torchscript"), "torchscript")
+    image, depth = export_module.expert_inputs(expert.input_size, 2)
+    bigger = torch.nn.functional.pad
+    with torch.no_grad():
+        for bad, message in [((torch.cat([image, image[:, :1]], 1), depth), "image must be B×3×"),
+                             ((bigger(image, (0, 0, 0, 2)), bigger(depth, (0, 0, 0, 2))), "image must be B×3×"),
+                             ((bigger(image, (0, 2)), bigger(depth, (0, 2))), "image must be B×3×"),
+                             ((image, torch.cat([depth, depth], 1)), "depth must be B×1×"),
+                             ((image, bigger(depth, (0, 2))), "depth must be B×1×"),
+                             ((image, depth.double()), "depth must be float32")]:
+            with pytest.raises(Exception, match=message):
+                program(*bad)
+    cascade = Cascade.from_yaml(cascade_file)
+    program = load_program(export_cascade(cascade, tmp_path, "torchscript"), "torchscript")
+    image, points, valid, K, T = export_module.cascade_inputs(CascadeProgram(cascade), 2)
+    with torch.no_grad():
+        for bad, message in [((image, torch.cat([points, points[..., :1]], -1), valid, K, T), "points must be B×N×3"),
+                             ((image, points[..., :2].contiguous(), valid, K, T), "points must be B×N×3"),
+                             ((image, torch.cat([points, points]), torch.cat([valid, valid]), K, T), "with B = 2"),
+                             ((image, points, valid.to(torch.uint8), K, T), "valid must be a bool"),
+                             ((image, points, valid, K, T[:, :3]), "T_init B×4×4"),
+                             ((image, points, valid, K, T.float()), "K and T_init must be float64")]:
+            with pytest.raises(Exception, match=message):
+                program(*bad)
+
+
+def test_a_torch_export_program_refuses_every_wrong_dtype(cascade_file, tmp_path):
+    """torch.export keeps shape guards but no dtype check: each input of another dtype is refused by the
+    program's aten._assert_tensor_metadata, not run."""
+    expert = _tiny_expert()
+    program = load_program(export_expert(expert, tmp_path, "e", "export"), "export")
+    image, depth = export_module.expert_inputs(expert.input_size, 2)
+    cascade = Cascade.from_yaml(cascade_file)
+    whole = load_program(export_cascade(cascade, tmp_path, "export"), "export")
+    inputs = export_module.cascade_inputs(CascadeProgram(cascade), 2)
+    with torch.no_grad():
+        for bad in [(image.double(), depth), (image, depth.double())]:
+            with pytest.raises(Exception, match="dtype mismatch"):
+                program(*bad)
+        for i, dtype in [(0, torch.float64), (1, torch.float64), (2, torch.uint8)]:
+            bad = list(inputs)
+            bad[i] = bad[i].to(dtype)
+            with pytest.raises(Exception, match="dtype mismatch"):
+                whole(*bad)
+
+
+def test_the_programs_rigidity_test_is_cascade_runs_at_its_tolerance():
+    """The in-graph test of T_init (export._rigid) accepts and refuses what Cascade.run's check_rigid(atol=1e-4) does,
+    on either side of each bound: R·Rᵀ = I to 1e-3, the last row to 1e-4, det > 0, finite."""
+    base = params_to_se3(torch.tensor([0.3, -0.2, 0.1, 1.0, -2.0, 0.5], dtype=torch.float64))
+    cases = []
+    for s in (1 + 4e-4, 1 + 6e-4, 1 - 4e-4, 1 - 6e-4):  # R·Rᵀ's diagonal off by about 2(s - 1)
+        T = base.clone()
+        T[:3, :3] *= s
+        cases.append(T)
+    for i, e in [(0, 9e-5), (2, 1.2e-4), (3, -9e-5), (3, 1.2e-4)]:
+        T = base.clone()
+        T[3, i] += e
+        cases.append(T)
+    for i, j, v in [(0, 3, 1e6), (0, 3, math.nan), (1, 3, math.inf), (2, 2, -math.inf), (0, 1, math.nan)]:
+        T = base.clone()
+        T[i, j] = v
+        cases.append(T)
+    reflected = base.clone()
+    reflected[:3, 2] *= -1
+    cases += [base, reflected]
+    expected = []
+    for T in cases:
+        try:
+            check_rigid(T[None], "T_init", atol=1e-4)
+            expected.append(True)
+        except ValueError:
+            expected.append(False)
+    assert expected == [True, False, True, False, True, False, True, False, True, False, False, False, False, True,
+                        False]
+    assert export_module._rigid(torch.stack(cases)).tolist() == expected
+
+
+def test_torch_projection_drops_points_nearer_than_min_depth_as_the_fast_one():
+    """Points in view nearer than min_depth (and one at the camera centre, Z = 0) are dropped, one at exactly
+    min_depth is kept, as regnet_pl.projection does: a real scan has none in front of the camera to show it."""
+    K = torch.tensor([[[50.0, 0, 39.5], [0, 50.0, 19.5], [0, 0, 1]]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)[None]
+    z = torch.tensor([0.0, 0.5, 0.99, 1.0, 2.0, 3.0])
+    xy = torch.tensor([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [-0.1, 0.05], [0.3, -0.2], [0.0, 0.0]])
+    points = torch.cat([xy * z.clamp(min=1)[:, None], z[:, None]], dim=1)[None].float()
+    valid = torch.ones(1, len(z), dtype=torch.bool)
+    got = project_inverse_depth_torch(points, valid, K, T, (40, 80), 1.0)
+    ref = project_inverse_depth(points, K, T, (40, 80), min_depth=1.0)
+    torch.testing.assert_close(got, ref, atol=0, rtol=0)
+    assert sorted(got[got > 0].tolist()) == pytest.approx([1 / 3, 0.5, 1.0])
+
+
+def test_a_whole_cascade_needs_a_crop():
+    expert = Expert.from_model(RegNet(input_size=(48, 100), width=0.125).eval(), Preprocessing(None, 0.5, 3, 1.0))
+    with pytest.raises(ValueError, match="state no crop.*needs the crop"):
+        CascadeProgram(Cascade([expert]))
+
+
+def test_each_stage_of_a_cascade_program_uses_its_own_expert_kernel_and_min_depth():
+    """Two different experts with different densify kernels and minimum depths: the program's stages give
+    Cascade.run's estimates, stage by stage (the test cascade file repeats one expert and one preprocessing)."""
+    torch.manual_seed(5)
+    experts = []
+    for kernel, min_depth in ((3, 1.0), (7, 6.0)):
+        prep = Preprocessing((96, 200), 0.5, kernel, min_depth)
+        model = RegNet(input_size=prep.network_size((96, 200)), width=0.125).eval()
+        with torch.no_grad():
+            model.network.fc2.weight.mul_(5)  # a φ̂ away from the identity
+        experts.append(Expert.from_model(model, prep))
+    cascade = Cascade(experts)
+    program = CascadeProgram(cascade)
+    _, points, valid, K, T_init = export_module.cascade_inputs(program, 1, 3000)
+    image = np.random.default_rng(0).integers(0, 256, (96, 200, 3), dtype=np.uint8)
+    expected = cascade.run([image], [points[0]], K[0], T_init[0], warn=False).T
+    with torch.no_grad():
+        got = program(Cascade._image_tensor([image], 0.5, (96, 200)), points, valid, K, T_init)
+    assert (expected[2] - expected[1]).abs().max() > 1e-3
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
