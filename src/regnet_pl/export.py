@@ -60,7 +60,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
-from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
+from regnet_pl.data.files import atomic_write_text, byte_size, check_output_path, sha256_file
 from regnet_pl.exits import say_error, terminated_as_exit
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
@@ -406,8 +406,8 @@ def _check_space(module: nn.Module, path: Path) -> None:
     need = 2 * weights + (1 << 20)  # the weights, the graph, and a margin
     free = shutil.disk_usage(path.parent).free
     if free < need:
-        raise ValueError(f"{path.parent}: {free / 2**20:.1f} MiB free, too little for {path.name} "
-                         f"(about {need / 2**20:.1f} MiB); free some space or choose another --out")
+        raise ValueError(f"{path.parent}: {byte_size(free)} free, too little for {path.name} "
+                         f"(about {byte_size(need)}); free some space or choose another --out")
 
 
 def save_program(
