@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from oracles import pose_params, transform
 
 from regnet_pl.data.decalibration import fixed_decalibrations, read_perturbations, write_perturbations
 from regnet_pl.evaluation import main
@@ -123,32 +124,9 @@ def test_evaluate_writes_every_field_and_an_mlflow_run(trained, tmp_path, monkey
 CROP = (370, 1224)
 
 
-def _rotation(rpy_deg: np.ndarray) -> np.ndarray:
-    """Rz(yaw)·Ry(pitch)·Rx(roll), written out here (float64), independent of regnet_pl.geometry."""
-    r, p, y = np.radians(rpy_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _transform(params: np.ndarray) -> np.ndarray:
-    """4×4 from (roll, pitch, yaw °, x, y, z m)."""
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = _rotation(params[:3]), params[3:]
-    return T
-
-
-def _params(T: np.ndarray) -> np.ndarray:
-    """(roll, pitch, yaw °, x, y, z m) of a 4×4, the inverse of :func:`_transform` (|pitch| < 90°)."""
-    R = T[:3, :3]
-    rpy = [np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])), np.arctan2(R[1, 0], R[0, 0])]
-    return np.concatenate([np.degrees(rpy), T[:3, 3]])
-
-
 def _expected_stats(residuals: np.ndarray) -> dict[str, float]:
     """The statistics of N×4×4 residuals inverse(H_gt)·Ĥ, computed here from their definitions."""
-    signed = np.stack([_params(E) for E in residuals])
+    signed = np.stack([pose_params(E) for E in residuals])
     cos = (np.trace(residuals[:, :3, :3], axis1=1, axis2=2) - 1) / 2
     errors = dict(zip(COMPONENTS[:6], np.abs(signed).T, strict=True))
     errors["angle_deg"] = np.degrees(np.arccos(np.clip(cos, -1, 1)))
@@ -199,7 +177,7 @@ def test_protocol_stores_and_summarizes_every_stage_pass_and_frame(tiny_syntheti
     # E[k][p, f]: the residual after stage k (stage 0: H_init = H·φ_p); stage 2 nearer the truth
     E = [np.broadcast_to(phis.numpy()[:, None], (P, F, 4, 4))]
     for scale in ([1.0] * 3 + [0.03] * 3, [0.3] * 3 + [0.01] * 3):
-        E.append(np.stack([[_transform(rng.normal(0, scale)) for _ in range(F)] for _ in range(P)]))
+        E.append(np.stack([[transform(rng.normal(0, scale)) for _ in range(F)] for _ in range(P)]))
     projected: list[torch.Tensor] = []
     real = cascade_module.project_inverse_depth
 
@@ -231,8 +209,8 @@ def test_protocol_stores_and_summarizes_every_stage_pass_and_frame(tiny_syntheti
         for p in range(P):
             phi_p = phis[p].numpy()
             for q in (0, 1):
-                estimates = [_params(np.linalg.inv(E[k][p, f]) @ phi_p) for f in np.flatnonzero(sequence == q)]
-                filtered[k, p, q] = phi_p @ np.linalg.inv(_transform(np.median(estimates, axis=0)))
+                estimates = [pose_params(np.linalg.inv(E[k][p, f]) @ phi_p) for f in np.flatnonzero(sequence == q)]
+                filtered[k, p, q] = phi_p @ np.linalg.inv(transform(np.median(estimates, axis=0)))
     np.testing.assert_allclose(T_filtered.numpy(), H @ filtered.transpose(1, 2, 0, 3, 4), atol=1e-6, rtol=0)
 
     stages = summarize(run, (T_filtered, gts))
@@ -647,11 +625,11 @@ def test_summarize_pairs_each_pass_and_frame_with_that_frames_truth_and_times_pe
 
     rng = np.random.default_rng(11)
     P, F, Q = 3, 4, 2
-    H = np.stack([_transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5])) for _ in range(F)])
-    E = np.stack([[_transform(rng.normal(0, [1, 1, 1, 0.05, 0.05, 0.05])) for _ in range(F)] for _ in range(P)])
-    E_init = np.stack([[_transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5]))] * F for _ in range(P)])
+    H = np.stack([transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5])) for _ in range(F)])
+    E = np.stack([[transform(rng.normal(0, [1, 1, 1, 0.05, 0.05, 0.05])) for _ in range(F)] for _ in range(P)])
+    E_init = np.stack([[transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5]))] * F for _ in range(P)])
     gt_f = H[[0, 2]]  # one truth per sequence (frames 0-1, 2-3)
-    E_f = np.stack([[_transform(rng.normal(0, [0.5, 0.5, 0.5, 0.02, 0.02, 0.02])) for _ in range(Q)]
+    E_f = np.stack([[transform(rng.normal(0, [0.5, 0.5, 0.5, 0.02, 0.02, 0.02])) for _ in range(Q)]
                     for _ in range(P)])
     T = torch.from_numpy(np.stack([H[None] @ E_init, H[None] @ E], axis=2))  # P×F×2×4×4
     run = ProtocolRun(T, torch.from_numpy(H), torch.tensor([0, 0, 1, 1]), np.array([0.024]),

@@ -8,33 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from oracles import pose_params, transform
 
 import regnet_pl.report as report
 from regnet_pl.data.frame import Frame
 from regnet_pl.protocol import ProtocolRun
-
-
-def _rotation(rpy_deg: np.ndarray) -> np.ndarray:
-    """Rz(yaw)·Ry(pitch)·Rx(roll), independent of regnet_pl.geometry."""
-    r, p, y = np.radians(rpy_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
-def _transform(params: np.ndarray) -> np.ndarray:
-    """4×4 from (roll, pitch, yaw °, x, y, z m)."""
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = _rotation(params[:3]), params[3:]
-    return T
-
-
-def _params(T: np.ndarray) -> np.ndarray:
-    """(roll, pitch, yaw °, x, y, z m) of a 4×4 (|pitch| < 90°), the inverse of :func:`_transform`."""
-    R = T[:3, :3]
-    rpy = [np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], np.hypot(R[0, 0], R[1, 0])), np.arctan2(R[1, 0], R[0, 0])]
-    return np.concatenate([np.degrees(rpy), T[:3, 3]])
 
 
 def _angle_deg(E: np.ndarray) -> float:
@@ -61,25 +39,25 @@ def _run_with_filtered(rng: np.random.Generator):
     """P = 2 passes over F = 3 frames of 2 sequences (frames 0-1, frame 2) of two rigs, 2 stages, every (pass,
     frame, stage) estimate different, and a P×Q×(S+1) filtered estimate per (pass, sequence, stage)."""
     P, F, S1 = 2, 3, 3
-    truths = [_transform(rng.normal(0, [3, 3, 3, 0.3, 0.3, 0.3])) for _ in range(2)]
+    truths = [transform(rng.normal(0, [3, 3, 3, 0.3, 0.3, 0.3])) for _ in range(2)]
     T_gt = np.stack([truths[0], truths[0], truths[1]])
-    phis = np.stack([_transform(rng.normal(0, [8, 8, 8, 0.8, 0.8, 0.8])) for _ in range(P)])
+    phis = np.stack([transform(rng.normal(0, [8, 8, 8, 0.8, 0.8, 0.8])) for _ in range(P)])
     T = np.empty((P, F, S1, 4, 4))
     for p in range(P):
         for f in range(F):
             T[p, f, 0] = T_gt[f] @ phis[p]  # H_init = H_gt · φ_p
             for k, spread in ((1, 2.0), (2, 0.5)):
-                T[p, f, k] = T_gt[f] @ _transform(rng.normal(0, [spread] * 3 + [spread / 10] * 3))
+                T[p, f, k] = T_gt[f] @ transform(rng.normal(0, [spread] * 3 + [spread / 10] * 3))
     T_f = np.empty((P, 2, S1, 4, 4))
     for p in range(P):
         for q in range(2):
             T_f[p, q, 0] = truths[q] @ phis[p]
             for k in (1, 2):
-                T_f[p, q, k] = truths[q] @ _transform(rng.normal(0, [1.0] * 3 + [0.1] * 3))
+                T_f[p, q, k] = truths[q] @ transform(rng.normal(0, [1.0] * 3 + [0.1] * 3))
     image = np.zeros((4, 6, 3), np.uint8)
     frames = [Frame(image, np.zeros((1, 4), np.float32), np.eye(3), T_gt[i], f"drive/{i:04d}") for i in range(F)]
     fig5_init, fig5_gt = T[:, :, 0].reshape(-1, 4, 4), np.broadcast_to(T_gt, (P, F, 4, 4)).reshape(-1, 4, 4)
-    fig5_est = np.stack([g @ _transform(rng.normal(0, [1.5] * 3 + [0.15] * 3)) for g in fig5_gt])
+    fig5_est = np.stack([g @ transform(rng.normal(0, [1.5] * 3 + [0.15] * 3)) for g in fig5_gt])
     run = ProtocolRun(torch.from_numpy(T), torch.from_numpy(T_gt), torch.tensor([0, 0, 1]), np.array([1.0, 2.0]),
                       torch.from_numpy(phis), [("e1", 20.0, 1.5), ("e2", 10.0, 1.0)],
                       {"e1": torch.from_numpy(fig5_est)}, torch.from_numpy(fig5_init),
@@ -115,16 +93,16 @@ def test_make_plots_gives_each_figure_the_right_pass_frame_stage_and_units(monke
                                atol=1e-12, rtol=0)
 
     ((signed, _, title), _), = plots.calls["plot_filtered_boxplots"]
-    expected = [_params(np.linalg.inv(truths[q]) @ T_f[p, q, -1]) for p in range(2) for q in range(2)]
+    expected = [pose_params(np.linalg.inv(truths[q]) @ T_f[p, q, -1]) for p in range(2) for q in range(2)]
     np.testing.assert_allclose(signed, expected, atol=1e-9, rtol=0)
     assert title == "Filtered errors after 2 stage(s), 2 passes × 2 estimates"
 
     ((estimates, truth, filtered_phi, _, title), _), = plots.calls["plot_sequence_distribution"]
     H_init = T[0, 0, 0]  # pass 0's, sequence 0's
-    np.testing.assert_allclose(estimates, [_params(np.linalg.inv(T[0, f, -1]) @ H_init) for f in (0, 1)],
+    np.testing.assert_allclose(estimates, [pose_params(np.linalg.inv(T[0, f, -1]) @ H_init) for f in (0, 1)],
                                atol=1e-9, rtol=0)
-    np.testing.assert_allclose(truth, _params(phis[0]), atol=1e-9, rtol=0)
-    np.testing.assert_allclose(filtered_phi, _params(np.linalg.inv(T_f[0, 0, -1]) @ H_init), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(truth, pose_params(phis[0]), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(filtered_phi, pose_params(np.linalg.inv(T_f[0, 0, -1]) @ H_init), atol=1e-9, rtol=0)
     assert title == "Pass 0: estimated decalibrations over 2 frames"
 
     overlays = plots.calls["draw_overlays"]
