@@ -56,7 +56,9 @@ from regnet_pl.training import ProgressBar, quiet_lightning
 __all__ = ["DATA_KEYS", "DepthPretext", "main", "masked_l1"]
 
 # the data settings of a training config that the pretext reads (the rest describe decalibrations)
-DATA_KEYS = ("root", "train", "val", "split", "crop", "scale", "densify_kernel", "min_depth", "cache_frames")
+# the perturbation CSVs and the range that fills their placeholders: read only to keep --out off them
+DATA_KEYS = ("root", "train", "val", "split", "crop", "scale", "densify_kernel", "min_depth", "cache_frames",
+             "val_perturbations", "test_perturbations", "max_rotation_deg", "max_translation_m")
 
 
 def masked_l1(pred: Tensor, target: Tensor) -> Tensor:
@@ -244,9 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     test = data_cfg.get("test") or dm.entries["test"]
     folders, inputs = _test_inputs(dm.root, [test] if isinstance(test, str) else list(test))
     # and the perturbation CSVs its validation and test read: the weights replaced data.val_perturbations
-    keys = ("root", "val_perturbations", "test_perturbations", "max_rotation_deg", "max_translation_m")
-    perturbed = CalibrationDataModule(**{k: data_cfg[k] for k in keys if k in data_cfg})
-    inputs += filter(None, [perturbed.perturbation_file(split) for split in ("val", "test")])
+    inputs += filter(None, [dm.perturbation_file(split) for split in ("val", "test")])
     check_not_input(args.out, "--out", files=inputs, folders=folders)
     L.seed_everything(args.seed, verbose=False)
     train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=dm.cache_frames)
