@@ -113,7 +113,7 @@ def frame_bytes(drive: Drive) -> int:
 
 def _check_space(out_dir: Path, plan: Iterable) -> None:
     """Refuse a run whose frames cannot fit on ``out_dir``'s disk, before anything is written: a huge --frames
-    started rendering for hours and ended with a full disk (other programs' writes failing with it)."""
+    was taken without a check and would render for hours into a full disk (other programs' writes failing too)."""
     need = sum(len(todo) * frame_bytes(_drive(spec)) for spec, _, _, todo, _ in plan if todo)
     if not need:
         return
