@@ -387,6 +387,20 @@ def test_densify_equals_max_pool2d(kernel, shape):
     assert torch.equal(in_place, expected)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_densify_nan_spreads_as_max_pool2d_regression(dtype):
+    """cv2.dilate moved a NaN pixel (a depth map with holes as NaN) one pixel off its window and dropped it from
+    its neighbours, where max_pool2d (the GPU's densify) spreads it over the window: CPU and GPU disagreed."""
+    depth = torch.zeros(2, 7, 9, dtype=dtype)
+    depth[0, 3, 3], depth[0, 3, 5], depth[1, 2, 2] = math.nan, 2.0, 0.5
+    expected = F.max_pool2d(depth[:, None], 3, 1, 1)[:, 0]
+    assert expected[0, 2:5, 2:5].isnan().all() and expected[1].isfinite().all()  # the oracle's own meaning
+    torch.testing.assert_close(densify(depth, 3), expected, equal_nan=True)
+    in_place = depth.clone()
+    assert densify(in_place, 3, out=in_place) is in_place
+    torch.testing.assert_close(in_place, expected, equal_nan=True)
+
+
 def test_densify_keeps_the_nearest_point_and_the_real_frame(kitti):
     depth = torch.zeros(9, 9)
     depth[4, 4], depth[4, 6] = 0.1, 0.5  # far (10 m) and near (2 m) neighbours

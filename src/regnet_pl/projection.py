@@ -355,7 +355,8 @@ def densify(depth: Tensor, kernel: int | Sequence[int] = 5, out: Tensor | None =
     out: optional contiguous tensor like ``depth`` for the result; it may be ``depth`` itself, which
     saves an image-sized allocation when the sparse image is not needed any more.
 
-    Equals ``max_pool2d(depth, kernel, stride=1, padding=kernel // 2)`` on every device. On CPU it runs
+    Equals ``max_pool2d(depth, kernel, stride=1, padding=kernel // 2)`` on every device, NaN included (it spreads
+    over its window, as a NaN depth gives a NaN estimate rather than a wrong one). On CPU it runs
     as OpenCV's separable dilation, ~40× faster there than torch's single-channel max_pool2d (0.24 ms
     against 11 ms for 1242×375 float32 on one core).
     """
@@ -371,7 +372,9 @@ def densify(depth: Tensor, kernel: int | Sequence[int] = 5, out: Tensor | None =
                          f"{depth.device}, got {out.dtype} {tuple(out.shape)} on {out.device}")
     kh, kw = _kernel_size(kernel)
     H, W = depth.shape[-2:]
-    if depth.device.type != "cpu":
+    # cv2.dilate drops a NaN or moves it off its window (a user's depth map with holes as NaN): such an image
+    # takes max_pool2d, which spreads it over its window as on the GPU. NumPy's max finds one in ~5 % of a dilation
+    if depth.device.type != "cpu" or np.isnan(depth.detach().numpy().max(initial=0)):
         pooled = F.max_pool2d(depth.reshape(-1, 1, H, W), (kh, kw), stride=1, padding=(kh // 2, kw // 2))
         return pooled.view(depth.shape) if out is None else out.copy_(pooled.view(depth.shape))
     # cv2.dilate's default border is -inf-like, i.e. max_pool2d's padding; it may work in place
