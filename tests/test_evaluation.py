@@ -227,6 +227,84 @@ def test_protocol_stores_and_summarizes_every_stage_pass_and_frame(tiny_syntheti
     assert stages[1]["filtered"]["angle_deg_mean"] < stages[1]["single"]["angle_deg_mean"]
 
 
+class FixedPhi:
+    """An expert that answers the same φ̂ (4×4) for every frame."""
+
+    def __init__(self, phi: np.ndarray) -> None:
+        from regnet_pl.cascade import Preprocessing
+
+        self.phi = torch.from_numpy(phi)
+        self.hparams = {"input_size": Preprocessing(CROP, 0.2, 3, 1.0).network_size(CROP)}
+
+    def predict_phi(self, image: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        return self.phi.expand(len(image), 4, 4)
+
+
+def test_protocol_sums_each_stages_seconds_and_runs_each_expert_alone_on_each_passs_h_init(tiny_synthetic_root,
+                                                                                          monkeypatch):
+    """Mutation testing: the stages' seconds summed in reverse order, Fig. 5's experts all run on pass 0's H_init,
+    more items than fig5_items, or a batch_size of 0 (a bare "range() arg 3 must not be zero") went unnoticed."""
+    from regnet_pl.cascade import Cascade, CascadeResult, Expert, Preprocessing
+    from regnet_pl.data.rig import open_source
+    from regnet_pl.protocol import run_protocol
+
+    sources = [open_source(tiny_synthetic_root / DRIVE.format(d), crop=CROP) for d in (1, 2)]
+    H = torch.from_numpy(sources[0].T_cam_velo)
+    rng = np.random.default_rng(4)
+    A = [transform(rng.normal(0, [2, 2, 2, 0.1, 0.1, 0.1])) for _ in range(2)]
+    cascade = Cascade([Expert.from_model(FixedPhi(a), Preprocessing(CROP, 0.2, 3, 1.0), name=f"e{k}")
+                       for k, a in enumerate(A)])
+    real = Cascade.run_prepared
+
+    def clocked(self, batch, T_init):  # stage k of the whole cascade takes 10^k s per call; a subset 100 s
+        result = real(self, batch, T_init)
+        whole = len(self) == len(cascade)
+        return CascadeResult(result.T, result.phi, [10.0**k if whole else 100.0 for k in range(len(self))],
+                             result.stage_names)
+
+    monkeypatch.setattr(Cascade, "run_prepared", clocked)
+    phis = fixed_decalibrations(3, 20, 1.5, seed=5)
+    # batches of 3 frames: the first holds 2 passes of 3 of the 7 items; the second has room for none
+    run = run_protocol(cascade, sources, phis, batch_size=3, progress=False, fig5_items=7, overlay_frames=0)
+    calls = len(phis) * 2  # passes × batches
+    np.testing.assert_array_equal(run.seconds, [calls * 1.0, calls * 10.0])
+    init = torch.stack([H @ phis[0]] * 3 + [H @ phis[1]] * 3)
+    torch.testing.assert_close(run.single_expert_init, init, rtol=0, atol=1e-12)
+    torch.testing.assert_close(run.single_expert_gt, H.expand(6, 4, 4), rtol=0, atol=0)
+    for k, a in enumerate(A):  # each expert alone: Ĥ = H_init · inverse(φ̂)
+        torch.testing.assert_close(run.single_expert[f"e{k}"], init @ torch.from_numpy(np.linalg.inv(a)),
+                                   rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
+        run_protocol(cascade, sources, phis, batch_size=0, progress=False)
+    # the overlay plots' frames, kept across batches of 2: each with its own index into the run's frames
+    run = run_protocol(cascade, sources, phis[:1], batch_size=2, progress=False, fig5_items=0, overlay_frames=3)
+    assert [i for i, _ in run.overlay_frames] == [0, 1, 2]
+    for i, frame in run.overlay_frames:
+        assert np.array_equal(frame.image, sources[0][i].image)
+
+
+def test_filtered_estimates_take_each_sequences_own_truth_and_h_init():
+    """Mutation testing: every sequence filtered against the first frame's truth, or from another frame's H_init,
+    went unnoticed while all test drives shared one calibration. Two sequences of two frames, their own truths."""
+    from regnet_pl.filtering import filter_estimates
+    from regnet_pl.protocol import ProtocolRun, filtered_estimates
+
+    rng = np.random.default_rng(8)
+    P, sequence = 2, torch.tensor([0, 0, 1, 1])
+    H = np.stack([transform(rng.normal(0, [5, 5, 5, 0.5, 0.5, 0.5]))] * 2 + [transform(rng.normal(0, 5, 6))] * 2)
+    init = np.stack([[H[f] @ transform(rng.normal(0, 5, 6)) for f in range(4)] for _ in range(P)])
+    init[:, 1], init[:, 3] = init[:, 0], init[:, 2]  # one H_init per pass and sequence, as in the protocol
+    est = np.stack([[H[f] @ transform(rng.normal(0, 1, 6)) for f in range(4)] for _ in range(P)])
+    T = torch.from_numpy(np.stack([init, est], axis=2))  # P×F×2×4×4
+    run = ProtocolRun(T, torch.from_numpy(H), sequence, np.zeros(1), torch.zeros(P, 4, 4), [("e", None, None)],
+                      {}, torch.empty(0, 4, 4), torch.empty(0, 4, 4), [], 0.0)
+    T_f, gts = filtered_estimates(run, "median")
+    torch.testing.assert_close(gts, torch.from_numpy(H[[0, 2]]), rtol=0, atol=0)
+    for q, frames in enumerate(([0, 1], [2, 3])):
+        T_ref = T[:, frames[0], 0][:, None].expand(P, 2, 4, 4)
+        torch.testing.assert_close(T_f[:, q], filter_estimates(T[:, frames].transpose(1, 2), T_ref, "median"))
+
+
 def test_a_cascade_of_one_range_twice_evaluates_with_a_stage_number_per_name_regression(trained, tmp_path,
                                                                                         monkeypatch):
     """Stages are keyed by name: two unnamed experts of one range crashed in the plots, after the tables."""
