@@ -255,3 +255,161 @@ def test_out_over_the_split_file_is_refused_before_training_regression(tiny_synt
         main(["--config", str(config), "--out", str(split), "--steps", "1", "--batch-size", "2", "--workers", "0",
               "--accelerator", "cpu", "--quiet"])
     assert split.read_bytes() == before
+
+
+# ------------------------------------------------- oracles that mutation testing showed missing
+
+
+def test_masked_l1_is_the_mean_over_the_points_not_their_sum():
+    """Mean |pred − target| over the pixels with a point, against a float64 sum / count."""
+    gen = torch.Generator().manual_seed(0)
+    target = torch.rand(2, 1, 5, 7, generator=gen, dtype=torch.float64)
+    target[target < 0.4] = 0.0
+    pred = torch.rand(2, 1, 5, 7, generator=gen, dtype=torch.float64)
+    points = target > 0
+    expected = ((pred - target).abs() * points).sum() / points.sum()
+    assert 10 < int(points.sum()) < 70
+    assert masked_l1(pred, target).item() == pytest.approx(expected.item(), rel=1e-12)
+
+
+def _bilinear_matrix(n_out: int, n_in: int) -> torch.Tensor:
+    """n_out × n_in float64 weights of a half-pixel-centre (align_corners=False) linear resampling."""
+    m = torch.zeros(n_out, n_in, dtype=torch.float64)
+    for i in range(n_out):
+        src = max((i + 0.5) * n_in / n_out - 0.5, 0.0)
+        lo = min(int(src), n_in - 1)
+        hi = min(lo + 1, n_in - 1)
+        frac = src - lo
+        m[i, lo] += 1.0 - frac
+        m[i, hi] += frac
+    return m
+
+
+def test_the_prediction_is_the_sum_of_each_blocks_head_upsampled_bilinearly_from_the_mean_adjusted_image():
+    """forward against a hand oracle in float64: the image less rgb_mean through the stream, one 1×1 head per NiN
+    block, each resampled to the input size with half-pixel centres, summed."""
+    from regnet_pl.models.nin import NiNBlock
+
+    torch.manual_seed(0)
+    size = (74, 245)
+    mean = (0.25, 0.5, 0.75)  # exact in the float32 buffer
+    model = DepthPretext(size, width=0.125, rgb_mean=mean).double().eval()
+    for head in model.heads:  # nonzero biases, so a head left out or added twice shows
+        torch.nn.init.uniform_(head.bias, -1.0, 1.0)
+    image = torch.rand(2, 3, *size, dtype=torch.float64)
+    x = image - torch.tensor(mean, dtype=torch.float64).reshape(1, 3, 1, 1)
+    expected = torch.zeros(2, 1, *size, dtype=torch.float64)
+    heads = iter(model.heads)
+    with torch.no_grad():
+        for layer in model.rgb:
+            x = layer(x)
+            if isinstance(layer, NiNBlock):
+                h = next(heads)(x)[:, 0]
+                rows, cols = _bilinear_matrix(size[0], h.shape[-2]), _bilinear_matrix(size[1], h.shape[-1])
+                expected[:, 0] += rows @ h @ cols.T
+        got = model(image)
+    assert got.shape == (2, 1, *size)
+    torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-10)
+
+
+def test_the_heads_are_drawn_without_the_relu_gain_and_every_bias_starts_at_zero():
+    """kaiming: the stream's convolutions (a ReLU follows) N(0, 2/fan_in), the linear 1×1 heads N(0, 1/fan_in)."""
+    torch.manual_seed(0)
+    model = DepthPretext((74, 245), width=1.0)
+    assert all(bool((m.bias == 0).all()) for m in model.modules() if isinstance(m, torch.nn.Conv2d))
+    heads = torch.cat([h.weight.flatten() * h.weight[0].numel() ** 0.5 for h in model.heads])
+    assert heads.numel() > 500 and 0.9 < heads.std().item() < 1.1
+    conv = model.rgb[0].convs[1].weight
+    assert 0.9 < (conv.std() * (conv[0].numel() / 2) ** 0.5).item() < 1.1
+
+
+def test_the_optimizer_takes_the_learning_rate_given():
+    model = DepthPretext((74, 245), width=0.125, lr=0.02)
+    (group,) = model.configure_optimizers().param_groups
+    assert group["lr"] == 0.02 and len(group["params"]) == len(list(model.parameters()))
+
+
+def test_pretrain_uses_the_configs_data_and_model_settings_and_the_lr_it_records(tiny_synthetic_root, tmp_path,
+                                                                                   monkeypatch):
+    """data.densify_kernel / min_depth, model.init / width and --lr reach the data module and the network, and the
+    written rgb_mean is the training frames' mean colour (float64 oracle over every frame)."""
+    import functools
+
+    import regnet_pl.pretext as pretext
+    from regnet_pl.data.datamodule import CalibratedSamples
+
+    made: dict[str, dict] = {}
+
+    data_init = CalibrationDataModule.__init__
+
+    @functools.wraps(data_init)  # the signature stays the module's: read_configs checks the keys by it
+    def recording(self, **kwargs):
+        made["data"] = kwargs
+        data_init(self, **kwargs)
+
+    class Pretext(DepthPretext):
+        def __init__(self, *args, **kwargs):
+            made["model"] = kwargs
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(CalibrationDataModule, "__init__", recording)
+    monkeypatch.setattr(pretext, "DepthPretext", Pretext)
+    config = _config(tmp_path, tiny_synthetic_root, densify_kernel=5, min_depth=2.5)
+    raw = yaml.safe_load(config.read_text())
+    raw["model"] |= {"init": "xavier", "width": 0.25}
+    config.write_text(yaml.safe_dump(raw))
+    out = tmp_path / "rgb.pt"
+    assert main(["--config", str(config), "--out", str(out), "--steps", "1", "--batch-size", "2", "--workers", "0",
+                 "--lr", "0.02", "--accelerator", "cpu", "--quiet"]) == 0
+    assert (made["data"]["densify_kernel"], made["data"]["min_depth"]) == (5, 2.5)
+    assert (made["model"]["init"], made["model"]["width"], made["model"]["lr"]) == ("xavier", 0.25, 0.02)
+    saved = torch.load(out, weights_only=True)
+    assert saved["pretext"]["lr"] == 0.02 and saved["width"] == 0.25
+    dm = CalibrationDataModule(**{k: raw["data"][k] for k in pretext.DATA_KEYS if k in raw["data"]})
+    train = CalibratedSamples(dm.sources("train"), dm.inputs, cache=False)
+    assert 1 < len(train) <= 64  # every frame is in the mean
+    expected = torch.stack([train[i]["image"].double().mean(dim=(1, 2)) for i in range(len(train))]).mean(0)
+    assert saved["rgb_mean"] == pytest.approx(expected.tolist(), rel=1e-6)
+
+
+def test_configs_merge_key_by_key_and_the_later_one_wins(tmp_path):
+    """As `regnet fit --config A --config B`: B's data.scale replaces A's, A's other data keys stay."""
+    from regnet_pl.pretext import read_configs
+
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(yaml.safe_dump({"data": {"root": "x", "scale": 0.2}, "model": {"width": 0.125}}))
+    b.write_text(yaml.safe_dump({"data": {"scale": 0.5}}))
+    assert read_configs([a, b]) == {"data": {"root": "x", "scale": 0.5}, "model": {"width": 0.125}}
+
+
+def test_pretrain_validates_every_val_every_steps(tiny_synthetic_root, tmp_path, monkeypatch):
+    """--steps 4 --val-every 2: validations after steps 2 and 4 (the last of the weights written), no more."""
+    seen = []
+    monkeypatch.setattr(DepthPretext, "on_validation_epoch_start", lambda self: seen.append(self.global_step),
+                        raising=False)
+    assert main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(tmp_path / "w.pt"),
+                 "--steps", "4", "--val-every", "2", "--batch-size", "2", "--workers", "0", "--accelerator", "cpu",
+                 "--quiet"]) == 0
+    assert seen == [2, 4]
+
+
+@pytest.mark.parametrize(("extra", "message"), [(["--val-every", "0"], "--val-every must be >= 1, got 0"),
+                                                (["--workers", "-1"], "--workers must be >= 0, got -1"),
+                                                (["--batch-size", "0"], "--batch-size must be >= 1, got 0")])
+def test_bad_schedule_and_loader_arguments_name_the_option(tiny_synthetic_root, tmp_path, extra, message):
+    out = tmp_path / "x.pt"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        main(["--config", str(_config(tmp_path, tiny_synthetic_root)), "--out", str(out), "--steps", "1", *extra])
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"width": float("inf")}, "width must be a finite number > 0, got inf"),
+    ({"width": float("nan")}, "width must be a finite number > 0, got nan"),
+    ({"lr": 0.0}, "lr must be a finite number > 0, got 0.0"),
+    ({"lr": float("inf")}, "lr must be a finite number > 0, got inf"),
+    ({"init": "he"}, "init must be one of"),
+])
+def test_the_pretext_module_refuses_settings_it_cannot_train_with(kwargs, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        DepthPretext((74, 245), **kwargs)
