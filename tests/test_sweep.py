@@ -385,6 +385,9 @@ def test_pruned_trial_is_recorded_as_pruned(work):
     parent, (child,) = runs(work, "prune")
     assert child.info.status == "KILLED"
     assert child.data.tags["optuna.state"] == "PRUNED"
+    # the pruner saw the objective's value of that validation, not another metric's
+    (logged,) = mlflow.MlflowClient(tracking(work)).get_metric_history(child.info.run_id, "val/rotation_mae_deg")
+    assert trial.intermediate_values == {0: pytest.approx(logged.value)}
     assert parent.data.metrics["trials_pruned"] == 1
 
 
@@ -668,6 +671,8 @@ def _malformed(raw: dict, key: str, value) -> dict:
         (("space", "model.representation"), {"choice": "quaternion"},
          "model.representation.choice: must be a list of values, got 'quaternion' (one value: ['quaternion'])"),
         (("space", "model.lr"), {"log_uniform": [1e-3, 1e-4]}, "model.lr.log_uniform: low must be < high"),
+        (("space", "model.lr"), {"uniform": [1e-3, 1e-3]}, "model.lr.uniform: low must be < high"),
+        (("space", "model.lr"), {"log_uniform": [0.0, 1e-3]}, "model.lr.log_uniform: log_uniform needs low > 0"),
         (("space", "model.lr"), {"normal": [0, 1]}, "space.model.lr: must be a mapping with exactly one of"),
         (("space", "range"), {"choice": [[20, -1.5]]}, "space.range.choice[0]"),
         (("objective", "direction"), "minimise", "objective.direction: must be minimize or maximize"),
