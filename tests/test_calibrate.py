@@ -413,6 +413,10 @@ def test_a_calibration_in_centimetres_is_named_before_the_run_regression(cascade
         ("negative_overlays", "--overlays must be >= 0, got -1"),
         ("negative_check_frames", "--check-frames must be >= 0 (0 = off), got -2"),
         ("out_below_a_file", "is a file, not a folder"),
+        # mutation testing: these refusals had no test (a batch size of 0 fails deep in range())
+        ("zero_batch_size", "--batch-size must be >= 1, got 0"),
+        ("zero_frames_step", "--frames-step must be >= 1, got 0"),
+        ("zero_max_frames", "--max-frames must be >= 1, got 0"),
     ],
 )
 def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_path, capsys, kind, message):
@@ -427,11 +431,13 @@ def test_bad_inputs_give_one_clear_line(cascade_file, tiny_synthetic_root, tmp_p
     elif kind == "no_usable_frame":
         extra = ["--min-points", "1000000000"]
     elif kind in ("nan_sigma", "negative_sigma", "negative_min_points", "negative_overlays",
-                  "negative_check_frames"):
+                  "negative_check_frames", "zero_batch_size", "zero_frames_step", "zero_max_frames"):
         option, value = {"nan_sigma": ("--outlier-sigma", "nan"), "negative_sigma": ("--outlier-sigma", "-1"),
                          "negative_min_points": ("--min-points", "-5"),
                          "negative_overlays": ("--overlays", "-1"),
-                         "negative_check_frames": ("--check-frames", "-2")}[kind]
+                         "negative_check_frames": ("--check-frames", "-2"),
+                         "zero_batch_size": ("--batch-size", "0"), "zero_frames_step": ("--frames-step", "0"),
+                         "zero_max_frames": ("--max-frames", "0")}[kind]
         extra = [option, value]
     out = rig if kind == "out_is_input" else tmp_path / "out"
     if kind == "out_below_a_file":
@@ -1121,3 +1127,326 @@ def test_strict_help_names_the_initial_calibrations_warnings_regression(capsys):
     strict = " ".join(capsys.readouterr().out.split("--strict", 1)[1].split())
     assert "an initial calibration that puts the camera over 5 m from the LiDAR or points it up, down or rolled" \
         in strict
+
+
+# ------------------------------------------------------------------ float64 oracle of every reported number
+
+
+def _chordal_mean(R: np.ndarray) -> np.ndarray:
+    """The rotation nearest the sum of rotations F×3×3 (SVD projection onto SO(3))."""
+    U, _, Vt = np.linalg.svd(R.sum(axis=0))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def _rigid_inv(T: np.ndarray) -> np.ndarray:
+    """The inverse of a 4×4 as a rigid transform ([Rᵀ | −Rᵀt]), as the pipeline takes it: the synthetic rig's
+    R_rect_00, like KITTI's, is orthonormal only to ~1e-7."""
+    inv = np.eye(4)
+    inv[:3, :3], inv[:3, 3] = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
+    return inv
+
+
+def _angle_deg(T: np.ndarray) -> float:
+    R = T[:3, :3]  # atan2, not acos: well conditioned at the small angles of a residual
+    return math.degrees(math.atan2(np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2,
+                                   (np.trace(R) - 1) / 2))
+
+
+def _in_view(frame, T: np.ndarray, min_depth: float) -> int:
+    """LiDAR points of ``frame`` in its (cropped) image under T, ``min_depth`` m or further, pixel = floor(u + 0.5)."""
+    p = frame.points[:, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (p @ np.asarray(frame.K, np.float64).T)[:, :2] / z[:, None]
+    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    H, W = frame.image_size
+    return int(np.sum((z >= min_depth) & (col >= 0) & (col < W) & (row >= 0) & (row < H)))
+
+
+def keyed_cascade(monkeypatch, truth: np.ndarray, noise: dict[str, np.ndarray]) -> Cascade:
+    """An exact expert whose final estimate of the frame ``frame_id`` is ``truth · transform(noise[frame_id])``
+    (noise: roll, pitch, yaw °, x, y, z m): tied to the frame itself, not to the order the frames come in."""
+    from oracles import transform
+
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    real = cascade.run_frames
+
+    def run_frames(frames, T_init, warn=True):
+        result = real(frames, T_init, warn)
+        T = result.T.clone()
+        for b, f in enumerate(frames):
+            T[-1, b] = torch.from_numpy(truth @ transform(noise[f.frame_id]))
+        result.T = T
+        return result
+
+    monkeypatch.setattr(cascade, "run_frames", run_frames)
+    return cascade
+
+
+@pytest.mark.parametrize("method", ["median", "mean"])
+def test_every_reported_number_against_a_float64_oracle(tiny_synthetic_root, tmp_path, monkeypatch, capsys, method):
+    """Mutation testing showed these unchecked: the per-frame rows of estimates.csv (index, points in view, φ̂_i, its
+    angle and norm, the error columns), camera_in_lidar and T_cam_velo_params, the spread of the used frames only and
+    its standard error per filter, the filter a CLI --filter chose, --outlier-sigma's default 3.5, ms_per_frame, the
+    printed correction / spread / error lines with their units, and report.md's correction, Before and After.
+    Every number here is computed again in float64 from each frame's known estimate (tests/oracles.py)."""
+    from oracles import pose_params, transform
+
+    # a rig whose rotation is orthonormal to the last bit, so that every inverse and Euler angle is exact
+    data = make_rig(tiny_synthetic_root, tmp_path / "rig")
+    drive = KittiRawDrive.from_folder(tiny_synthetic_root / DRIVE.format(1))
+    U, _, Vt = np.linalg.svd(drive.T_cam_velo[:3, :3])
+    exact = drive.T_cam_velo.copy()
+    exact[:3, :3] = U @ Vt
+    write_rig_calib(data / "calib.yaml", drive.calib_K, exact, drive.calib_image_size)
+    truth = _truth(data)
+    source = open_source(data, crop=CROP)
+    frames = [source[i] for i in range(len(source))]
+    # per axis a spread of its own (frames in another order on each), well above the robust σ's floor
+    steps = np.array([[-1, 0.5, 0, 1, -0.5], [0.5, -1, 1, 0, -0.5], [0, 1, -0.5, -1, 0.5], [1, 0, -1, 0.5, -0.5],
+                      [-0.5, 0.5, 1, -1, 0], [0, -0.5, 0.5, 1, -1]]).T * [0.3, 0.2, 0.4, 0.02, 0.03, 0.01]
+    noise = {f.frame_id: steps[k - (k > 3)] for k, f in enumerate(frames) if k != 3}
+    noise[frames[3].frame_id] = np.array([0.1, -0.1, 6.0, 0.005, 0.0, -0.005])  # a gross yaw error: an outlier at
+    # the default 3.5 σ, left out of the filter and the spread
+    cascade = keyed_cascade(monkeypatch, truth, noise)
+    monkeypatch.setattr(calibrate_module.Cascade, "from_yaml", classmethod(lambda cls, *a, **k: cascade))
+    out = tmp_path / "out"
+    args = ["calibrate", "--cascade", "any.yaml", "--data", str(data), "--out", str(out), "--quiet", "--overlays",
+            "0", "--check-frames", "0", "--inject-decalibration", *map(str, PHI), *(["--filter", "mean"] if method ==
+                                                                                    "mean" else [])]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    folder = out / "run-001"
+    summary = json.loads((folder / "calibration.json").read_text())
+
+    T_init = truth @ transform(np.array(PHI))
+    phis = {f.frame_id: _rigid_inv(truth @ transform(noise[f.frame_id])) @ T_init for f in frames}
+    used = [f.frame_id for k, f in enumerate(frames) if k != 3]
+    P = np.array([pose_params(phis[i]) for i in used])
+    if method == "median":
+        phi_bar = transform(np.median(P, axis=0))
+    else:
+        phi_bar = np.eye(4)
+        phi_bar[:3, :3] = _chordal_mean(np.array([phis[i][:3, :3] for i in used]))
+        phi_bar[:3, 3] = np.mean([phis[i][:3, 3] for i in used], axis=0)
+    T = T_init @ _rigid_inv(phi_bar)
+
+    assert summary["filter"] == method
+    assert summary["settings"]["outlier_sigma"] == 3.5
+    assert summary["frames"]["outlier_rejection"] == "applied at 3.5 robust σ"
+    assert summary["frames"]["rejected_by_reason"] == {"outlier": 1} and summary["frames"]["used"] == 5
+    np.testing.assert_allclose(np.array(summary["T_cam_velo"]), T, atol=1e-12)
+    np.testing.assert_allclose(np.array(summary["T_init"]), T_init, atol=1e-12)
+    assert [summary["T_cam_velo_params"][a] for a in AXES] == pytest.approx(pose_params(T), abs=1e-9)
+    assert [summary["camera_in_lidar"][a] for a in AXES] == pytest.approx(pose_params(_rigid_inv(T)), abs=1e-9)
+    corr = summary["correction"]
+    assert [corr[a] for a in AXES] == pytest.approx(pose_params(phi_bar), abs=1e-9)
+    assert corr["angle_deg"] == pytest.approx(_angle_deg(phi_bar), abs=1e-9)
+    assert corr["translation_m"] == pytest.approx(np.linalg.norm(phi_bar[:3, 3]), abs=1e-12)
+    n = len(used)
+    for k, axis in enumerate(AXES):
+        x = P[:, k]
+        sigma = 1.4826 * np.median(np.abs(x - np.median(x)))
+        std = np.std(x, ddof=1)
+        q25, q75 = np.percentile(x, [25, 75])
+        stderr = (math.sqrt(math.pi / 2) * sigma if method == "median" else std) / math.sqrt(n)
+        assert summary["spread"][axis] == pytest.approx(
+            {"std": std, "sigma_mad": sigma, "iqr": q75 - q25, "standard_error": stderr}, rel=1e-4), axis
+    ms = summary["time"]["ms_per_frame"]
+    assert ms == pytest.approx(1e3 * summary["time"]["seconds"] / 6, rel=1e-12)
+    before, after = summary["reference"]["error_before"], summary["reference"]["error_after"]
+    assert [before[a] for a in AXES] == pytest.approx(PHI, abs=1e-9)  # the signed residual: the injected φ
+    assert [after[a] for a in AXES] == pytest.approx(pose_params(_rigid_inv(truth) @ T), abs=1e-9)
+    assert after["angle_deg"] == pytest.approx(_angle_deg(_rigid_inv(truth) @ T), abs=1e-9)
+    # the stage table: stage 0 is the start, the last stage the estimate
+    assert [s["error"]["translation_m"] for s in summary["stages"]] == pytest.approx(
+        [math.dist(PHI[3:], [0, 0, 0]), np.linalg.norm((_rigid_inv(truth) @ T)[:3, 3])], abs=1e-9)
+    assert summary["stages"][-1]["correction"]["angle_deg"] == pytest.approx(_angle_deg(phi_bar), abs=1e-9)
+    assert [summary["stages"][-1]["error"][a] for a in AXES] == pytest.approx(
+        pose_params(_rigid_inv(truth) @ T), abs=1e-9)  # signed, inverse(reference) · T as error_after
+
+    # estimates.csv: one row per frame in frame order, each with its own φ̂_i
+    with open(folder / "estimates.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["frame_id"] for r in rows] == [f.frame_id for f in frames]
+    assert [int(r["index"]) for r in rows] == list(range(6))
+    assert [r["status"] for r in rows] == ["used", "used", "used", "outlier", "used", "used"]
+    for r, f in zip(rows, frames, strict=True):
+        phi = phis[f.frame_id]
+        assert int(r["points_in_view"]) == _in_view(f, T_init, 1.0), f.frame_id
+        assert [float(r[a]) for a in AXES] == pytest.approx(pose_params(phi), rel=1e-5, abs=1e-9), f.frame_id
+        assert float(r["angle_deg"]) == pytest.approx(_angle_deg(phi), rel=1e-5)
+        assert float(r["translation_m"]) == pytest.approx(np.linalg.norm(phi[:3, 3]), rel=1e-5)
+        E = transform(noise[f.frame_id])  # inverse(truth) · Ĥ_i
+        assert float(r["error_angle_deg"]) == pytest.approx(_angle_deg(E), rel=1e-5)
+        assert float(r["error_translation_m"]) == pytest.approx(np.linalg.norm(E[:3, 3]), rel=1e-5)
+
+    # the printed lines, in their units: degrees and metres, the spread's σ from the MAD
+    def fmt(p):
+        return (f"roll {p[0]:+.3f}°, pitch {p[1]:+.3f}°, yaw {p[2]:+.3f}°, x {p[3]:+.4f} m, y {p[4]:+.4f} m, "
+                f"z {p[5]:+.4f} m")
+
+    assert (f"correction of the initial calibration: {fmt(pose_params(phi_bar))} ({_angle_deg(phi_bar):.3f}° / "
+            f"{np.linalg.norm(phi_bar[:3, 3]):.4f} m)") in printed
+    sig = [1.4826 * np.median(np.abs(P[:, k] - np.median(P[:, k]))) for k in range(6)]
+    assert ("per-frame spread (σ from MAD): " + ", ".join(
+        f"{a} {s:.3g}{u}" for a, s, u in zip(("roll", "pitch", "yaw", "x", "y", "z"), sig, ["°"] * 3 + [" m"] * 3,
+                                             strict=True))) in printed
+    E_after = _rigid_inv(truth) @ T
+    assert (f"error against the data folder's calibration: before {_angle_deg(transform(np.array(PHI))):.3f}° / "
+            f"{math.dist(PHI[3:], [0, 0, 0]):.4f} m, after {_angle_deg(E_after):.3f}° / "
+            f"{np.linalg.norm(E_after[:3, 3]):.4f} m") in printed
+    for row in T:
+        assert "  " + "  ".join(f"{v: .9f}" for v in row) in printed
+    assert f"6 frames, 5 used, 1 rejected (1 outlier); {method} filter; {ms:.1f} ms/frame" in printed
+    report = (folder / "report.md").read_text()
+    assert f"{fmt(pose_params(phi_bar))} — {_angle_deg(phi_bar):.3f}° / {np.linalg.norm(phi_bar[:3, 3]):.4f} m." \
+        in report
+    assert f"Before: {fmt(np.array(PHI))}." in report and f"After: {fmt(pose_params(E_after))}." in report
+    assert f"| 1 oracle | {_angle_deg(E_after):.3f} | {np.linalg.norm(E_after[:3, 3]):.4f} |" in report
+
+
+def test_frames_step_picks_every_kth_frame_and_records_its_index(layouts, tmp_path, monkeypatch):
+    """With --frames-step the CSV's index column, the per-frame rows and the frames the alignment check scores are
+    the selected frames of the recording (0, 2, 4), not positions 0, 1, 2 of the selection; the filter uses those
+    frames' estimates only."""
+    from oracles import pose_params, transform
+
+    data = layouts["own_rig"]
+    truth = _truth(data)
+    source = open_source(data, crop=CROP)
+    ids = [source[i].frame_id for i in range(len(source))]
+    noise = {fid: np.array([0.1 * k, 0, 0, 0, 0.01 * k, 0]) for k, fid in enumerate(ids)}
+    cascade = keyed_cascade(monkeypatch, truth, noise)
+    folder, summary = calibrate(cascade, data, tmp_path / "out", frames_step=2, batch_size=2, overlays=0,
+                                check_frames=3, progress=False)
+    with open(folder / "estimates.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(int(r["index"]), r["frame_id"]) for r in rows] == [(0, ids[0]), (2, ids[2]), (4, ids[4])]
+    assert [f["frame_id"] for f in summary["alignment"]["per_frame"]] == [ids[0], ids[2], ids[4]]
+    # φ̂_i = inverse(truth · N_i) · truth = N_i⁻¹: the median of frames 0, 2, 4 is frame 2's
+    assert [summary["correction"][a] for a in AXES] == pytest.approx(
+        pose_params(_rigid_inv(transform(noise[ids[2]]))), abs=1e-6)  # the rig's R_rect: orthonormal to ~1e-7
+    assert summary["frames"]["selected"] == 3 and summary["frames"]["total"] == 6
+    # calibrate()'s own defaults are the command's (docs/calibrate.md): the median, 3.5 robust σ
+    assert summary["filter"] == "median" and summary["settings"]["outlier_sigma"] == 3.5
+
+
+class _StubCascade(_IdentityCascade):
+    """A one-stage cascade stub whose estimate of frame k is ``estimates[k]`` (4×4), all points in view."""
+
+    def __init__(self, estimates: list[np.ndarray]) -> None:
+        super().__init__([10**6] * len(estimates))
+        self.estimates = list(estimates)
+
+    def run_frames(self, frames, T_init, warn=True):
+        result = super().run_frames(frames, T_init, warn)
+        mine, self.estimates = self.estimates[: len(frames)], self.estimates[len(frames):]
+        result.T = torch.stack([T_init.expand(len(frames), 4, 4), torch.from_numpy(np.stack(mine))])
+        return result
+
+
+def test_a_frame_with_a_non_finite_estimate_is_rejected_not_filtered():
+    """``not_finite``: a NaN estimate (a network with NaN weights) is counted and left out of the median, which the
+    other frames give (a NaN in the median would have made the written T_cam_velo NaN)."""
+    from oracles import pose_params, transform
+
+    good = [transform(np.array([0.1 * k, 0, 0, 0, 0, 0.01 * k])) for k in range(5)]
+    estimates = [*good[:2], np.full((4, 4), np.nan), *good[2:]]
+    frames = [SimpleNamespace(frame_id=f"f{i}") for i in range(6)]
+    run = calibrate_module.estimate(_StubCascade(estimates), frames, np.eye(4), list(range(6)), overlays=0,
+                                    progress=False)
+    assert run.status == ["used", "used", "not_finite", "used", "used", "used"]
+    assert run.rejected() == {"not_finite": 1}
+    assert pose_params(run.T_final) == pytest.approx([0.2, 0, 0, 0, 0, 0.02], abs=1e-12)  # frame good[2]
+
+
+def test_estimate_refuses_an_initial_calibration_that_is_no_rigid_transform():
+    """estimate() (public, as calibrate() is) is given T_init by a caller: a scaled rotation would give every frame's
+    φ̂_i = inverse(Ĥ_i) · T_init a scale the Euler angles read as rotation, without a word."""
+    frames = [SimpleNamespace(frame_id=f"f{i}") for i in range(2)]
+    with pytest.raises(DataError, match=r"initial calibration: rotation part is not a proper rotation"):
+        calibrate_module.estimate(_IdentityCascade([10**6] * 2), frames, np.diag([2.0, 2.0, 2.0, 1.0]), [0, 1],
+                                  overlays=0, progress=False)
+
+
+def test_select_frames_takes_every_kth_frame_then_the_first_n_of_them():
+    """--frames-step K, then --max-frames N of those, from the start of the recording (docs/calibrate.md)."""
+    from regnet_pl.calibrate import select_frames
+
+    assert select_frames(10) == list(range(10))
+    assert select_frames(10, 3) == [0, 3, 6, 9]
+    assert select_frames(10, 3, 2) == [0, 3]  # the step first: not range(0, 2, 3)
+    assert select_frames(10, 2, 3) == [0, 2, 4]  # the first three, not the last
+    assert select_frames(3, 1, 5) == [0, 1, 2]
+
+
+def test_outliers_are_judged_on_the_cascades_last_stage():
+    """φ̂_i of the final estimate decides: a frame that only the last stage sends astray is an outlier, one that only
+    an earlier stage got wrong is not (its last stage agrees with the others)."""
+    from oracles import transform
+
+    class TwoStages(_StubCascade):
+        experts = [SimpleNamespace(name="a"), SimpleNamespace(name="b")]
+
+        def __init__(self, first, last):
+            super().__init__(last)
+            self.first = list(first)
+
+        def __len__(self):
+            return 2
+
+        def run_frames(self, frames, T_init, warn=True):
+            result = super().run_frames(frames, T_init, warn)
+            mine, self.first = self.first[: len(frames)], self.first[len(frames):]
+            result.T = torch.stack([result.T[0], torch.from_numpy(np.stack(mine)), result.T[1]])
+            return result
+
+    small = [transform(np.array([0.01 * k, 0, 0, 0, 0, 0])) for k in range(6)]
+    first, last = list(small), list(small)
+    first[1] = transform(np.array([0, 0, 8.0, 0, 0, 0]))  # stage 1 astray, stage 2 back with the others
+    last[4] = transform(np.array([0, 0, 8.0, 0, 0, 0]))  # only the last stage astray
+    frames = [SimpleNamespace(frame_id=f"f{i}") for i in range(6)]
+    run = calibrate_module.estimate(TwoStages(first, last), frames, np.eye(4), list(range(6)), overlays=0,
+                                    progress=False)
+    assert run.status == ["used", "used", "used", "used", "outlier", "used"]
+
+
+def test_no_usable_frame_asks_about_t_cam_velo_only_when_every_frame_lacked_points():
+    """The hint "is T_cam_velo LiDAR → camera, in metres" is for a start that puts no frame's points in view; when
+    the cascade's estimates are NaN it would point the user at the wrong file."""
+    class Frames(list):
+        name = "stub"
+
+    frames = Frames(SimpleNamespace(frame_id=f"f{i}") for i in range(3))
+    stub = _StubCascade([np.full((4, 4), np.nan)] * 3)
+    stub.points = [0, 10**6, 10**6]
+    with pytest.raises(DataError) as err:
+        calibrate_module.estimate(stub, frames, np.eye(4), [0, 1, 2], overlays=0, progress=False)
+    assert "no usable frame among 3 (2 not_finite, 1 too_few_points; --min-points is 500)" in str(err.value)
+    assert "LiDAR → camera" not in str(err.value)
+    stub = _StubCascade([np.eye(4)] * 3)
+    stub.points = [0, 0, 0]
+    with pytest.raises(DataError, match="is T_cam_velo LiDAR → camera"):
+        calibrate_module.estimate(stub, frames, np.eye(4), [0, 1, 2], overlays=0, progress=False)
+
+
+def test_a_small_injected_decalibration_keeps_the_reference_and_the_overlays_draw_all_three(layouts, tmp_path,
+                                                                                           monkeypatch):
+    """A start 0.01° / 0.5 mm from the folder's calibration still differs from it: the folder's is the reference;
+    and each overlay draws the start, the estimate and the reference, in that order (the panels' labels say so)."""
+    data = layouts["own_rig"]
+    truth = _truth(data)
+    cascade, _ = oracle_cascade(monkeypatch, truth)
+    drawn = []
+    monkeypatch.setattr(calibrate_module.plots, "draw_overlays",
+                        lambda image, points, K, stages, labels, *a, **k: drawn.append((stages, labels)))
+    inject = [0.01, 0, 0, 0, 0, 0.0005]
+    _, summary = calibrate(cascade, data, tmp_path / "out", inject=inject, overlays=1, check_frames=0,
+                           progress=False)
+    assert "reference" in summary
+    T_init = truth @ transform_from_params(inject)
+    (stages, labels), = drawn
+    assert [label.split(":")[0] for label in labels] == ["initial", "estimate", "data folder's calibration"]
+    for got, want in zip(stages, [T_init, np.array(summary["T_cam_velo"]), truth], strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-12)
