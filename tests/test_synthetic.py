@@ -676,6 +676,11 @@ def test_camera_cast_matches_float64_oracle_and_culling_loses_nothing(
     elif kind == CYLINDER:
         assume(abs(np.hypot(rel[0], rel[1]) - size[0]) > 0.1 and abs(rel[2]) > 0.1)
         assume(abs(rel[2] + size[2]) > 0.1 and np.hypot(rel[0], rel[1]) > size[0])
+        # nor a pixel column tangent to the side (radius 1 at y = 1 before a level camera, a case hypothesis found):
+        # float32 misses the whole column of rays that float64 grazes
+        d = dirs.reshape(-1, 3)
+        axis = np.abs(d[:, 0] * rel[1] - d[:, 1] * rel[0]) / np.hypot(d[:, 0], d[:, 1])
+        assume((np.abs(axis - size[0]) < 1e-5).mean() < 1e-3)
     else:
         assume(np.sum((rel / (np.array(size) + 0.1)) ** 2) > 1.0)
     prim = _one(c, size, yaw if kind == BOX else 0.0)
