@@ -1,7 +1,7 @@
 """float64 oracles of the synthetic drives' geometry, on tiny scenes: the camera's pixel rays (fx ≠ fy, off-centre
 principal point) and where shadows fall, the LiDAR's returns in its own frame on a known road (range noise,
 reflectance), the range culling, a random rig's mounting, the OXTS poses and rates pykitti reads back, and the files
-read back being the frames rendered."""
+read back being the frames rendered; and which folder the disk-space check asks."""
 
 from __future__ import annotations
 
@@ -224,3 +224,26 @@ def test_a_calib_yaml_with_a_skew_of_either_sign_is_refused(tmp_path, skew):
     calib.write_text(text.replace("[1000.0, 0.0, 639.5]", f"[1000.0, {skew}, 639.5]"))
     with pytest.raises(DataError, match=rf"calib\.yaml: K has a skew of {skew:g} px"):
         file_rig(calib)
+
+
+def test_the_free_space_is_asked_of_out_or_its_nearest_existing_parent(tmp_path, monkeypatch):
+    """The disk-space check asks the folder the frames go to: --out itself when it exists (a mount point of its own),
+    else its nearest existing parent (--out a/b/c with none of them made yet)."""
+    import shutil
+
+    from regnet_pl.data.synthetic.writer import _check_space
+
+    asked = []
+
+    def disk_usage(path):
+        assert Path(path).is_dir(), path
+        asked.append(Path(path))
+        return shutil._ntuple_diskusage(1 << 50, 0, 1 << 50)
+
+    monkeypatch.setattr(shutil, "disk_usage", disk_usage)
+    plan = [(DriveSpec(0, 0, 1, "kitti"), DATE, tmp_path, [0], False)]
+    mount = tmp_path / "mount"
+    mount.mkdir()
+    for out, nearest in ((tmp_path / "a" / "b" / "c", tmp_path), (mount, mount)):
+        _check_space(out, plan)
+        assert asked[-1] == nearest
