@@ -1021,3 +1021,29 @@ def test_a_last_ckpt_linked_to_best_ckpt_is_replaced_not_written_through_regress
     AtomicCheckpointIO().save_checkpoint({"global_step": 6}, last)
     assert not last.is_symlink() and torch.load(last)["global_step"] == 6 and torch.load(best)["global_step"] == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["best.ckpt", "last.ckpt"]
+
+
+def test_a_fit_started_from_another_checkpoint_resumes_from_its_own_not_the_start_regression(
+        smoke_expert_ckpt, tiny_synthetic_root, tmp_path, monkeypatch):
+    """A fit started with InitFromCheckpoint (README: "To train a new range from an expert's weights"), resumed with
+    `--ckpt_path last` added to its command, loaded the start checkpoint's weights over the restored ones at fit
+    start: it trained on from step 0's weights at the resumed step and optimizer, without a word."""
+    start = ["--trainer.callbacks+=regnet_pl.experts.InitFromCheckpoint",
+             f"--trainer.callbacks.path={smoke_expert_ckpt}", "--trainer.logger=false",
+             "--trainer.enable_progress_bar=false"]
+    args = ["fit", "--config", str(REPO / "conf" / "smoke.yaml"), "--data.root", str(tiny_synthetic_root),
+            "--checkpoint.dirpath", str(tmp_path / "ckpt"), *start]
+    run_lightning_cli([*args, "--trainer.max_steps=2"])
+    saved = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+    began = torch.load(smoke_expert_ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    seen = {}
+    original = RegNet.on_train_start
+
+    def on_train_start(self: RegNet) -> None:
+        seen.update({f"network.{k}": v.detach().clone() for k, v in self.network.state_dict().items()})
+        original(self)
+
+    monkeypatch.setattr(RegNet, "on_train_start", on_train_start)
+    run_lightning_cli([*args, "--trainer.max_steps=3", "--ckpt_path=last"])
+    assert seen and [k for k in seen if not torch.equal(seen[k], saved[k])] == []  # the resumed weights
+    assert any(not torch.equal(seen[k], began[k]) for k in seen)  # not the start's again

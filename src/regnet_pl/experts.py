@@ -52,7 +52,8 @@ DEFAULT_EXPERIMENT = "regnet-experts"
 class InitFromCheckpoint(Callback):
     """Start a fit from the network weights of another checkpoint (not its optimizer, step or statistics).
 
-    The mean-adjustment buffers are left to the model (it takes them from this fit's DataModule), so only
+    A resumed fit (``--ckpt_path``) keeps the weights of its checkpoint: the callback starts fits only. The
+    mean-adjustment buffers are left to the model (it takes them from this fit's DataModule), so only
     the network weights carry over; the architecture (input size, width, representation) must match.
     """
 
@@ -62,6 +63,10 @@ class InitFromCheckpoint(Callback):
     def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         from regnet_pl.models.regnet import describe_load_error
 
+        if getattr(trainer, "ckpt_path", None):
+            # a resume (--ckpt_path): Lightning restored the trained weights before this hook, and loading the
+            # start checkpoint here would train on from it, with the resumed step and optimizer
+            return
         if not Path(self.path).is_file():
             raise FileNotFoundError(f"InitFromCheckpoint: checkpoint not found: {self.path}")
         try:
