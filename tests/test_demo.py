@@ -656,6 +656,27 @@ def test_a_warm_start_without_the_previous_experts_checkpoint_is_refused_before_
     assert not (tmp_path / "mlflow.db").exists()
 
 
+def test_a_warm_start_whose_later_expert_lacks_its_previous_checkpoint_is_refused_before_any_run_regression(
+        tmp_path, monkeypatch):
+    """`regnet experts --only e1,e3 --warm-start` without e2's checkpoint trained e1 in full, then failed at e3's fit
+    start (InitFromCheckpoint: checkpoint not found) and left a FAILED run: only the first expert's start was
+    checked beforehand."""
+    from regnet_pl import experts
+
+    trained = []
+    monkeypatch.setattr(experts, "train_expert", lambda name, *a, **k: trained.append(name) or tmp_path / "x.ckpt")
+    with pytest.raises(FileNotFoundError, match=r"warm start: e3_5deg_0.5m starts from e2_10deg_1.0m, which has no "
+                                                r"checkpoint in .*: train it first, or add it to --only"):
+        experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1,e3", warm_start=True,
+                              tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert trained == [] and not (tmp_path / "mlflow.db").exists()
+    (tmp_path / "out" / "e2_10deg_1.0m" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "out" / "e2_10deg_1.0m" / "checkpoints" / "best.ckpt").write_bytes(b"")
+    experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1,e3", warm_start=True,
+                          tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert trained == ["e1_20deg_1.5m", "e3_5deg_0.5m"]
+
+
 def test_expert_configs_without_an_online_expert_write_no_online_cascade(tmp_path, monkeypatch, capsys):
     """It wrote `experts: []`, which no command can load."""
     import shutil

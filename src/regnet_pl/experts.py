@@ -456,12 +456,14 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
             raise FileNotFoundError(f"fine-tuning needs every chosen expert's checkpoint; missing: "
                                     f"{', '.join(missing)}")
     names = list(all_experts)
-    first = names.index(next(iter(chosen)))
-    if warm_start and first > 0 and not expert_checkpoint(out_dir, names[first - 1]).is_file():
-        # found at the fit's start, it left an MLflow run behind
-        raise FileNotFoundError(f"warm start: {next(iter(chosen))} starts from {names[first - 1]}, which has no "
-                                f"checkpoint in {out_dir} ({expert_checkpoint(out_dir, names[first - 1])}): train "
-                                f"it first, or add it to --only")
+    for name in chosen if warm_start else ():
+        # every expert whose previous one is not trained now (--only e1,e3: e3's e2), not the first alone: found at
+        # the fit's start, it failed after the experts before it had trained, and left an MLflow run behind
+        i = names.index(name)
+        before = names[i - 1] if i > 0 else None
+        if before is not None and before not in chosen and not expert_checkpoint(out_dir, before).is_file():
+            raise FileNotFoundError(f"warm start: {name} starts from {before}, which has no checkpoint in {out_dir} "
+                                    f"({expert_checkpoint(out_dir, before)}): train it first, or add it to --only")
     # Under DDP (-- --trainer.strategy=ddp) Lightning runs this whole command again in every other rank's
     # process: only rank 0 keeps the MLflow parent run, the cascade files and the messages.
     leader = rank_zero_only.rank == 0
