@@ -348,6 +348,23 @@ def test_init_from_checkpoint_refuses_what_would_load_but_mean_another_thing_reg
         InitFromCheckpoint(str(path)).on_fit_start(None, target)
 
 
+def test_a_warm_start_from_a_batchnorm_expert_into_norm_none_is_refused_regression(tmp_path):
+    """A model.norm=batch checkpoint started a norm=none fit without a word: its 135 BatchNorm weights were left out
+    (unexpected keys) and the convolutions, trained to be followed by them, loaded; the other way was refused."""
+    import torch
+
+    from regnet_pl.experts import InitFromCheckpoint
+    from regnet_pl.models.regnet import RegNet
+
+    source = RegNet(input_size=(40, 120), width=0.125, norm="batch")
+    torch.save({"state_dict": source.state_dict(), "hyper_parameters": dict(source.hparams)}, tmp_path / "bn.ckpt")
+    with pytest.raises(ValueError, match=r"bn.ckpt has \d+ network weights this model lacks, e.g. network\..*norms.* "
+                                         r"\(norm batch there, none here\)"):
+        InitFromCheckpoint(str(tmp_path / "bn.ckpt")).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125))
+    InitFromCheckpoint(str(tmp_path / "bn.ckpt")).on_fit_start(None, RegNet(input_size=(40, 120), width=0.125,
+                                                                            norm="batch"))
+
+
 def test_experts_resume_skips_finished_experts_and_goes_on_with_the_interrupted_one(tiny_synthetic_root, tmp_path,
                                                                                    monkeypatch):
     """An interrupted `regnet experts` run, resumed, ends with the weights of an uninterrupted one: e1 is not

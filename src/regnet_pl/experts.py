@@ -87,7 +87,7 @@ class InitFromCheckpoint(Callback):
             return tuple(value) if isinstance(value, list | tuple) else value
 
         differ = [f"{k} {plain(theirs[k])} there, {plain(ours[k])} here"
-                  for k in ("input_size", "width", "depth_width", "representation")
+                  for k in ("input_size", "width", "depth_width", "norm", "representation")
                   if k in theirs and k in ours and plain(theirs[k]) != plain(ours[k])]
         why = (f": {'; '.join(differ)} (input_size is data.crop × data.scale): start from experts trained at "
                "this crop, scale and width")
@@ -103,6 +103,12 @@ class InitFromCheckpoint(Callback):
         if missing:
             raise ValueError(f"InitFromCheckpoint: {self.path} lacks {len(missing)} network weights, e.g. "
                              f"{missing[0]}")
+        # weights this network has no place for (a norm=batch expert's BatchNorm layers, into norm=none): the rest
+        # loaded, and the fit started from convolutions trained to be followed by the layers left out
+        unexpected = [k for k in result.unexpected_keys if k.startswith("network.")]
+        if unexpected:
+            raise ValueError(f"InitFromCheckpoint: {self.path} has {len(unexpected)} network weights this model lacks, "
+                             f"e.g. {unexpected[0]}" + (f" ({'; '.join(differ)})" if differ else ""))
 
     def _check_outputs(self, theirs: dict, ours: Any) -> None:
         """Refuse a start whose head regresses another representation: with as many outputs it loads, and each
