@@ -1047,3 +1047,21 @@ def test_a_fit_started_from_another_checkpoint_resumes_from_its_own_not_the_star
     run_lightning_cli([*args, "--trainer.max_steps=3", "--ckpt_path=last"])
     assert seen and [k for k in seen if not torch.equal(seen[k], saved[k])] == []  # the resumed weights
     assert any(not torch.equal(seen[k], began[k]) for k in seen)  # not the start's again
+
+
+def test_a_config_yaml_given_to_fit_is_never_written_over_by_the_resolved_config_regression(
+        tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+    """`regnet fit --config config.yaml --checkpoint.dirpath checkpoints` replaced the user's config.yaml with the
+    resolved config written beside the checkpoints folder (its comments and layout gone); a second fit first moved it
+    into checkpoints-before-*/."""
+    monkeypatch.chdir(tmp_path)
+    config = tmp_path / "config.yaml"
+    config.write_text("# my rig's settings\n" + (REPO / "conf" / "smoke.yaml").read_text())
+    before = config.read_bytes()
+    assert main(["fit", "--config", "config.yaml", "--data.root", str(tiny_synthetic_root), "--checkpoint.dirpath",
+                 "checkpoints", "--trainer.logger=false", "--trainer.max_steps=1"]) == 2
+    assert capsys.readouterr().err.endswith(
+        f"regnet fit: error: checkpoint.dirpath {tmp_path / 'checkpoints'}: the fit writes its resolved config to "
+        f"{config}, which is the --config file config.yaml; give the checkpoints a folder of their own "
+        "(e.g. runs/<name>/checkpoints)\n")
+    assert config.read_bytes() == before and not list(tmp_path.glob("checkpoints*/*"))

@@ -491,6 +491,7 @@ class RegNetCLI(LightningCLI):
             if getattr(self.trainer, key) == 0:
                 # Lightning stops at once, exit 0, after the earlier checkpoints were moved aside and none written
                 raise ValueError(f"trainer.{key}: 0 trains nothing (-1 for no limit)")
+        self._check_config_not_written_over()
         # ModelCheckpoint finds an unknown monitor only at the first validation, after an epoch of training
         logged = fit_metrics(getattr(self.datamodule, "val_swap_images", False))
         for cb in self.trainer.checkpoint_callbacks:
@@ -520,6 +521,20 @@ class RegNetCLI(LightningCLI):
             if resumed is not None and logger._run_id is None and rank_zero_only.rank == 0:
                 self._continue_run(logger, *resumed)
         self._name_runs("fit")
+
+    def _check_config_not_written_over(self) -> None:
+        """Refuse a checkpoint.dirpath beside a ``--config`` named config.yaml: LogConfigToMLflow writes the resolved
+        config there (a new fit first moves the one there aside), so `--config config.yaml --checkpoint.dirpath
+        checkpoints` replaced the user's file, its comments and layout gone."""
+        ckpt = self.trainer.checkpoint_callback
+        if ckpt is None or not ckpt.dirpath or "://" in str(ckpt.dirpath):
+            return
+        written = Path(ckpt.dirpath).parent / "config.yaml"
+        for given in self.config[self.subcommand].get("config") or []:
+            if os.path.realpath(written) == os.path.realpath(str(given)):
+                raise ValueError(f"checkpoint.dirpath {ckpt.dirpath}: the fit writes its resolved config to {written}, "
+                                 f"which is the --config file {given}; give the checkpoints a folder of their own "
+                                 "(e.g. runs/<name>/checkpoints)")
 
     def _clear_checkpoint_folder(self) -> None:
         """A fit from scratch moves an earlier training's checkpoints out of its checkpoint.dirpath: Lightning wrote
