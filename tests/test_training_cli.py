@@ -1065,3 +1065,9 @@ def test_a_config_yaml_given_to_fit_is_never_written_over_by_the_resolved_config
         f"{config}, which is the --config file config.yaml; give the checkpoints a folder of their own "
         "(e.g. runs/<name>/checkpoints)\n")
     assert config.read_bytes() == before and not list(tmp_path.glob("checkpoints*/*"))
+    # a fit's own saved config.yaml (LightningCLI's header) goes on in its folder: a resume from it is the same fit
+    run = tmp_path / "run"
+    assert main(["fit", "--config", "config.yaml", "--data.root", str(tiny_synthetic_root), "--checkpoint.dirpath",
+                 str(run / "checkpoints"), "--trainer.logger=false", "--trainer.max_steps=1"]) == 0
+    assert main(["fit", "--config", str(run / "config.yaml"), "--ckpt_path", "last", "--trainer.max_steps=2"]) == 0
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 2

@@ -523,18 +523,22 @@ class RegNetCLI(LightningCLI):
         self._name_runs("fit")
 
     def _check_config_not_written_over(self) -> None:
-        """Refuse a checkpoint.dirpath beside a ``--config`` named config.yaml: LogConfigToMLflow writes the resolved
-        config there (a new fit first moves the one there aside), so `--config config.yaml --checkpoint.dirpath
-        checkpoints` replaced the user's file, its comments and layout gone."""
+        """Refuse a checkpoint.dirpath beside a ``--config`` named config.yaml that no fit wrote: LogConfigToMLflow
+        writes the resolved config there (a new fit first moves the one there aside), so `--config config.yaml
+        --checkpoint.dirpath checkpoints` replaced the user's file, its comments and layout gone. A fit's own saved
+        config (a resume with `--config runs/x/config.yaml --ckpt_path last`) is written anew, as before."""
         ckpt = self.trainer.checkpoint_callback
         if ckpt is None or not ckpt.dirpath or "://" in str(ckpt.dirpath):
             return
         written = Path(ckpt.dirpath).parent / "config.yaml"
         for given in self.config[self.subcommand].get("config") or []:
-            if os.path.realpath(written) == os.path.realpath(str(given)):
-                raise ValueError(f"checkpoint.dirpath {ckpt.dirpath}: the fit writes its resolved config to {written}, "
-                                 f"which is the --config file {given}; give the checkpoints a folder of their own "
-                                 "(e.g. runs/<name>/checkpoints)")
+            if os.path.realpath(written) != os.path.realpath(str(given)):
+                continue
+            if Path(str(given)).read_text(errors="replace").startswith("# lightning.pytorch=="):
+                continue  # a fit's own (LightningCLI's header): the same config, written anew
+            raise ValueError(f"checkpoint.dirpath {ckpt.dirpath}: the fit writes its resolved config to {written}, "
+                             f"which is the --config file {given}; give the checkpoints a folder of their own "
+                             "(e.g. runs/<name>/checkpoints)")
 
     def _clear_checkpoint_folder(self) -> None:
         """A fit from scratch moves an earlier training's checkpoints out of its checkpoint.dirpath: Lightning wrote
