@@ -680,8 +680,14 @@ def test_a_warm_start_whose_later_expert_lacks_its_previous_checkpoint_is_refuse
     checked beforehand."""
     from regnet_pl import experts
 
-    trained = []
-    monkeypatch.setattr(experts, "train_expert", lambda name, *a, **k: trained.append(name) or tmp_path / "x.ckpt")
+    trained, starts = [], {}
+
+    def fake_train(name, cfg, configs, out_dir, extra, uri, experiment, parent, init, **kwargs):
+        trained.append(name)
+        starts[name] = init
+        return out_dir / name / "checkpoints" / "best.ckpt"
+
+    monkeypatch.setattr(experts, "train_expert", fake_train)
     with pytest.raises(FileNotFoundError, match=r"warm start: e3_5deg_0.5m starts from e2_10deg_1.0m, which has no "
                                                 r"checkpoint in .*: train it first, or add it to --only"):
         experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1,e3", warm_start=True,
@@ -692,6 +698,9 @@ def test_a_warm_start_whose_later_expert_lacks_its_previous_checkpoint_is_refuse
     experts.train_experts([REPO / "conf" / "smoke.yaml"], tmp_path / "out", only="e1,e3", warm_start=True,
                           tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")
     assert trained == ["e1_20deg_1.5m", "e3_5deg_0.5m"]
+    # the first expert starts from scratch, e3 from e2's checkpoint (not from e1, trained just now)
+    assert starts == {"e1_20deg_1.5m": None, "e3_5deg_0.5m": tmp_path / "out" / "e2_10deg_1.0m" / "checkpoints" /
+                      "best.ckpt"}
 
 
 def test_expert_configs_without_an_online_expert_write_no_online_cascade(tmp_path, monkeypatch, capsys):
