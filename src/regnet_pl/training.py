@@ -531,7 +531,7 @@ class RegNetCLI(LightningCLI):
         if ckpt is None or not ckpt.dirpath or "://" in str(ckpt.dirpath):
             return
         written = Path(ckpt.dirpath).parent / "config.yaml"
-        for given in self.config[self.subcommand].get("config") or []:
+        for given in (self.config[self.subcommand] if self.subcommand else self.config).get("config") or []:
             if os.path.realpath(written) != os.path.realpath(str(given)):
                 continue
             if Path(str(given)).read_text(errors="replace").startswith("# lightning.pytorch=="):
