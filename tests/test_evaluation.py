@@ -243,8 +243,10 @@ class FixedPhi:
 def test_protocol_sums_each_stages_seconds_and_runs_each_expert_alone_on_each_passs_h_init(tiny_synthetic_root,
                                                                                           monkeypatch):
     """Mutation testing: the stages' seconds summed in reverse order, Fig. 5's experts all run on pass 0's H_init,
-    more items than fig5_items, or a batch_size of 0 (a bare "range() arg 3 must not be zero") went unnoticed."""
+    more items than fig5_items, a batch_size of 0 (a bare "range() arg 3 must not be zero") or sources of no frames
+    went unnoticed."""
     from regnet_pl.cascade import Cascade, CascadeResult, Expert, Preprocessing
+    from regnet_pl.data.frame import DataError
     from regnet_pl.data.rig import open_source
     from regnet_pl.protocol import run_protocol
 
@@ -276,6 +278,8 @@ def test_protocol_sums_each_stages_seconds_and_runs_each_expert_alone_on_each_pa
                                    rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
         run_protocol(cascade, sources, phis, batch_size=0, progress=False)
+    with pytest.raises(DataError, match="the test sequences hold no frames"):
+        run_protocol(cascade, [[]], phis, progress=False)  # a source of no frames
     # the overlay plots' frames, kept across batches of 2: each with its own index into the run's frames
     run = run_protocol(cascade, sources, phis[:1], batch_size=2, progress=False, fig5_items=0, overlay_frames=3)
     assert [i for i, _ in run.overlay_frames] == [0, 1, 2]
@@ -673,6 +677,28 @@ def test_the_protocol_api_takes_one_folder_or_source_and_names_bad_phis_regressi
         run_protocol(cascade, [source], torch.zeros(2, 6), progress=False)
 
 
+@pytest.mark.parametrize("suffix", [".yaml", ".yml"])
+def test_a_data_configs_test_drives_and_the_files_no_output_may_replace(tiny_synthetic_root, tmp_path, suffix):
+    """Mutation testing: a .yml data config left out of the files no result may replace, its split file left out
+    too, or data.split's test drives read over the config's own data.test, went without a failing test."""
+    from regnet_pl.protocol import data_config_files, open_sequences
+
+    split = tmp_path / "split.yaml"
+    split.write_text('test: [{date: "2011_09_26", drives: ["0002"]}]\n')
+    config = tmp_path / f"data{suffix}"
+    config.write_text(f"data:\n  root: {tiny_synthetic_root}\n  test: [{DRIVE.format(1)}]\n  split: {split}\n")
+    (source,) = open_sequences(str(config), CROP)  # data.test wins over the split's test part
+    assert source.folder.resolve() == (tiny_synthetic_root / DRIVE.format(1)).resolve()
+    assert data_config_files(str(config)) == [config, split]
+    config.write_text(f"data:\n  root: {tiny_synthetic_root}\n  split: {split}\n")
+    (source,) = open_sequences(config, CROP)  # without data.test, the split's
+    assert source.folder.resolve() == (tiny_synthetic_root / DRIVE.format(2)).resolve()
+    assert data_config_files([config]) == [config, split]
+    config.write_text(f"data:\n  root: {tiny_synthetic_root}\n  test: [{DRIVE.format(1)}]\n")
+    assert data_config_files(config) == [config]
+    assert data_config_files([str(tiny_synthetic_root / DRIVE.format(1))]) == []
+
+
 def test_evaluate_warns_of_a_ground_truth_T_cam_velo_in_centimetres_regression(kitti_sample_with_T):
     """The test drive's T_cam_velo is the ground truth every error is measured from: one in cm (the camera 28.6 m
     from the LiDAR), a problem for `regnet check`, was evaluated against without a word (exit 0)."""
@@ -682,6 +708,22 @@ def test_evaluate_warns_of_a_ground_truth_T_cam_velo_in_centimetres_regression(k
     with pytest.warns(UserWarning, match=r"calib_velo_to_cam.txt: T_cam_velo puts the camera 2\d\.\d\d m from the "
                                          r"LiDAR, expected at most 5 m .*is its translation in cm or mm\?"):
         open_sequences(drive, (370, 1224))
+
+
+def test_drives_sharing_a_calibration_file_are_warned_of_it_once(kitti_sample_with_T):
+    """Mutation testing: without the set of files already warned of, every drive of a KITTI date repeated its
+    date's warning, and no test saw it."""
+    from regnet_pl.protocol import open_sequences
+
+    drive = kitti_sample_with_T(lambda T: np.block([[T[:3, :3], 100 * T[:3, 3:]], [T[3:]]]))
+    other = drive.with_name("2011_09_26_drive_other_sync")
+    other.mkdir()  # another drive of that date, with the same frames
+    for child in drive.iterdir():
+        (other / child.name).symlink_to(child.resolve())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert len(open_sequences([drive, other], (370, 1224))) == 2
+    assert [str(w.message).count("calib_velo_to_cam.txt: T_cam_velo puts the camera") for w in caught] == [1]
 
 
 def test_evaluate_warns_of_a_ground_truth_T_cam_velo_given_camera_to_lidar_regression(kitti_sample_with_T):
