@@ -148,3 +148,51 @@ def test_regnet_experts_passes_its_options_on(monkeypatch, tmp_path):
     assert experts.main(["--data-config", str(data), "--fine-tune-from", str(tmp_path / "f")]) == 0
     assert seen[0][0][0] == [data, Path("conf/cpu_small.yaml")]  # the default preset, after the data config
     assert seen[0][1] == {"warm_start": False, "fine_tune_from": tmp_path / "f", "resume": False}
+
+
+def test_a_fits_checkpoints_keep_the_lowest_validation_loss_and_the_last_step(tiny_synthetic_root, tmp_path):
+    """Mutation testing: ``checkpoint.mode`` max (best.ckpt the worst validation: the cascade files name it), another
+    monitored metric, no last.ckpt or a seed other than 0 by default went without a failing test."""
+    from regnet_pl.training import run_lightning_cli
+
+    cli = run_lightning_cli(["--config", str(REPO / "conf" / "smoke.yaml"), f"--data.root={tiny_synthetic_root}",
+                             f"--checkpoint.dirpath={tmp_path / 'ckpt'}", "--trainer.logger=false"], run=False)
+    ckpt = cli.trainer.checkpoint_callback
+    assert (ckpt.monitor, ckpt.mode, ckpt.filename, ckpt.save_last) == ("val/loss", "min", "best", True)
+    assert cli.parser.get_defaults()["seed_everything"] == 0  # conf/smoke.yaml sets its own
+
+
+def test_predictions_csv_holds_each_frames_phi_estimate_error_and_t_hat_against_float64(tmp_path, capsys):
+    """Mutation testing: φ in radians, φ̂ written for φ or T_gt for T̂ went without a failing test: only the header
+    and row count were checked. (The error of the truth against the estimate is the same: an inverse keeps the
+    angle and the translation norm.)"""
+    import csv
+
+    import numpy as np
+    from oracles import pose_params, transform
+
+    from regnet_pl.training import WritePredictions
+
+    rng = np.random.default_rng(2)
+    n = 3
+    phi, phi_hat = ([transform(rng.normal(0, [5, 5, 5, 0.3, 0.3, 0.3])) for _ in range(n)] for _ in range(2))
+    T_gt = [transform(rng.normal(0, [30, 30, 30, 1, 1, 1])) for _ in range(n)]
+    T_hat = [g @ transform(rng.normal(0, [2, 2, 2, 0.2, 0.2, 0.2])) for g in T_gt]
+    batch = {k: torch.from_numpy(np.stack(v)) for k, v in
+             {"phi": phi, "phi_hat": phi_hat, "T_hat": T_hat, "T_gt": T_gt}.items()}
+    batch["frame_id"] = [f"drive/{i:010d}" for i in range(n)]
+    writer = WritePredictions(tmp_path / "predictions.csv")
+    writer.write_on_epoch_end(SimpleNamespace(world_size=1, loggers=[]), None, [[batch]], [])
+    rows = list(csv.DictReader((tmp_path / "predictions.csv").open()))
+    axes = ("roll_deg", "pitch_deg", "yaw_deg", "x_m", "y_m", "z_m")
+    for i, row in enumerate(rows):
+        assert row["frame_id"] == batch["frame_id"][i]
+        for name, T in (("phi", phi[i]), ("phi_hat", phi_hat[i])):
+            np.testing.assert_allclose([float(row[f"{name}_{a}"]) for a in axes], pose_params(T), rtol=1e-7, atol=1e-9)
+        E = np.linalg.inv(T_gt[i]) @ T_hat[i]  # the estimate's residual, in the truth's camera frame
+        angle = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+        assert float(row["angle_deg"]) == pytest.approx(angle, rel=1e-7)
+        assert float(row["translation_m"]) == pytest.approx(np.linalg.norm(E[:3, 3]), rel=1e-7)
+        np.testing.assert_allclose([float(row[f"T_hat_{r}{c}"]) for r in range(3) for c in range(4)],
+                                   T_hat[i][:3].ravel(), rtol=1e-7, atol=1e-9)
+    assert len(rows) == n and "wrote" in capsys.readouterr().out
