@@ -459,8 +459,13 @@ class RegNetCLI(LightningCLI):
         })
         parser.add_lightning_class_args(ProgressBar, "progress_bar")
 
+    @property
+    def _command_config(self) -> Any:
+        """The parsed config of this command (a CLI built with ``run=False`` has no subcommand level)."""
+        return self.config[self.subcommand] if self.subcommand else self.config
+
     def before_instantiate_classes(self) -> None:
-        config = self.config[self.subcommand] if self.subcommand else self.config
+        config = self._command_config
         # RegNet.configure_optimizers builds its Adam from model.lr, betas, eps and rgb_lr_scale: LightningCLI's own
         # options were taken and then overridden (an SGD trained at model.lr) or ignored (a scheduler alone). They
         # stay in the parser as null, which every saved config.yaml holds
@@ -511,7 +516,7 @@ class RegNetCLI(LightningCLI):
             if isinstance(cb, ModelCheckpoint):
                 cb.resuming = resumed is not None
         self._setup_data("fit")  # before a resumed run is marked RUNNING again
-        ref = (self.config[self.subcommand] if self.subcommand else self.config).get("ckpt_path")
+        ref = self._command_config.get("ckpt_path")
         # Lightning resumes from hpc_ckpt_*.ckpt itself when given "hpc", and a requeued Slurm job with none
         hpc = ref in ("hpc", "registry") or str(ref).startswith("registry:") or (
             ref is None and SLURMEnvironment.detect() and self.trainer._checkpoint_connector._hpc_resume_path)
@@ -524,14 +529,14 @@ class RegNetCLI(LightningCLI):
 
     def _check_config_not_written_over(self) -> None:
         """Refuse a checkpoint.dirpath beside a ``--config`` named config.yaml that no fit wrote: LogConfigToMLflow
-        writes the resolved config there (a new fit first moves the one there aside), so `--config config.yaml
+        writes the resolved config there (or moves it aside with earlier checkpoints), so `--config config.yaml
         --checkpoint.dirpath checkpoints` replaced the user's file, its comments and layout gone. A fit's own saved
         config (a resume with `--config runs/x/config.yaml --ckpt_path last`) is written anew, as before."""
         ckpt = self.trainer.checkpoint_callback
         if ckpt is None or not ckpt.dirpath or "://" in str(ckpt.dirpath):
             return
         written = Path(ckpt.dirpath).parent / "config.yaml"
-        for given in (self.config[self.subcommand] if self.subcommand else self.config).get("config") or []:
+        for given in self._command_config.get("config") or []:
             if os.path.realpath(written) != os.path.realpath(str(given)):
                 continue
             if Path(str(given)).read_text(errors="replace").startswith("# lightning.pytorch=="):
