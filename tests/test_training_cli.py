@@ -131,6 +131,15 @@ def test_regnet_fit_checkpoint_carries_inference_state_and_resumes(tiny_syntheti
                                     "--trainer.logger.init_args.experiment_name", "other")]) == 0
     (moved,) = other_client.search_runs([other_client.get_experiment_by_name("other").experiment_id])
     assert moved.data.tags["regnet.resumed_from"] == elsewhere.info.run_id
+    # another seed_everything alone is other hyperparameters too (LogConfigToMLflow logs it)
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--ckpt_path", "last", "--trainer.max_steps", "12",
+                                    "--trainer.logger.init_args.tracking_uri", other,
+                                    "--trainer.logger.init_args.experiment_name", "other",
+                                    "--seed_everything", "7")]) == 0
+    reseeded = next(r for r in other_client.search_runs([other_client.get_experiment_by_name("other").experiment_id])
+                    if r.info.run_id != moved.info.run_id)
+    assert reseeded.data.tags["regnet.resumed_from"] == moved.info.run_id
+    assert reseeded.data.params["seed_everything"] == "7"
 
 
 @pytest.mark.parametrize("override,message", [
@@ -512,6 +521,9 @@ def test_a_fit_resumed_from_last_ckpt_trains_the_weights_of_the_uninterrupted_on
     assert a["global_step"] == b["global_step"] == 10
     assert starts == ([0, 0, stop] if ranks == 1 else [])
     assert a["epoch"] == b["epoch"]
+    # the step the loggers log at: one too many after an epoch-end validation's checkpoint, without the rewrite
+    assert b["loops"]["fit_loop"]["epoch_loop.state_dict"]["_batches_that_stepped"] \
+        == a["loops"]["fit_loop"]["epoch_loop.state_dict"]["_batches_that_stepped"]
     assert [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])] == []
 
 
