@@ -413,3 +413,17 @@ def test_bad_schedule_and_loader_arguments_name_the_option(tiny_synthetic_root, 
 def test_the_pretext_module_refuses_settings_it_cannot_train_with(kwargs, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         DepthPretext((74, 245), **kwargs)
+
+
+def test_every_parameter_gets_a_gradient_and_one_step_moves_it():
+    """Every block's head and every stream conv take part in the loss; one left out would keep its start."""
+    torch.manual_seed(0)
+    model = DepthPretext((40, 120), width=0.125, lr=1e-2)
+    image = torch.rand(2, 3, 40, 120, dtype=torch.float32)
+    depth = torch.rand(2, 1, 40, 120) * (torch.rand(2, 1, 40, 120) > 0.7)
+    optimizer = model.configure_optimizers()
+    before = {k: v.detach().clone() for k, v in model.named_parameters()}
+    masked_l1(model(image), depth).backward()
+    assert [k for k, p in model.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)] == []
+    optimizer.step()
+    assert [k for k, p in model.named_parameters() if torch.equal(p.detach(), before[k])] == []
