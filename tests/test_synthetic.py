@@ -225,6 +225,7 @@ def test_scans_have_hdl64_point_counts_ranges_and_reflectance(kitti_out):
             assert 95_000 <= len(points) <= 135_000, len(points)
             r = np.linalg.norm(points[:, :3], axis=1)
             assert np.isfinite(points).all() and r.min() >= 1.9 and r.max() <= MAX_RANGE_M + 0.2
+            assert r.max() > 110  # the HDL-64E's 120 m: far facades still return, not cut off nearer
             assert points[:, 3].min() >= 0 and points[:, 3].max() <= 1
             np.testing.assert_allclose(points[:, 3] * 100, np.round(points[:, 3] * 100), atol=1e-3)
 
