@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import shutil
+import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -61,6 +62,16 @@ def kitti_sample_with_T(tmp_path, kitti_sample_root) -> Callable[[Callable[[np.n
 def _seed_torch():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture
+def terminal_sigint():
+    """Python's own SIGINT handler, as a program started from a terminal has, for tests that send themselves a
+    Ctrl-C: a job started in the background of a script ignores SIGINT, and regnet rightly keeps it ignored then.
+    Whatever the test leaves (Lightning ignores further Ctrl-Cs after the first) is put back."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 @pytest.fixture(scope="session")

@@ -746,7 +746,7 @@ def test_bad_demo_arguments_are_refused_before_anything_runs(tmp_path, monkeypat
     assert message in capsys.readouterr().err
 
 
-def test_a_demo_stopped_by_ctrl_c_during_training_says_how_to_resume_regression(monkeypatch, capsys):
+def test_a_demo_stopped_by_ctrl_c_during_training_says_how_to_resume_regression(monkeypatch, capsys, terminal_sigint):
     """Lightning ends a fit it interrupts with SystemExit(1), which passed the demo's KeyboardInterrupt handler:
     a Ctrl-C'd demo exited 130 without its `--resume` hint (it came only for a Ctrl-C outside training)."""
     import os
@@ -933,3 +933,88 @@ def test_a_resume_of_other_experts_leaves_the_interrupted_parent_run_unfinished_
     assert parents() == {everyone: "FAILED", "e2_10deg_1.0m": "FINISHED"}
     experts.train_experts(**train, resume=True)  # the same experts: it goes on in the interrupted one's run
     assert parents() == {everyone: "FINISHED", "e2_10deg_1.0m": "FINISHED"}
+
+
+def _stages(angles: list[float]) -> list[dict]:
+    return [{"index": i, "name": f"s{i}", "single": {"angle_deg_mean": a, "translation_m_mean": a},
+             "filtered": None} for i, a in enumerate(angles)]
+
+
+@pytest.mark.parametrize("case", ["plain", "scaled"])
+def test_run_demo_hands_each_setting_to_its_step_and_logs_under_one_parent_run(tmp_path, monkeypatch, capsys, case):
+    """The demo's wiring with its three steps stubbed: what each is called with, the parent run and its metrics,
+    and --strict's verdict (the slow end-to-end test runs the steps for real)."""
+    from mlflow import MlflowClient
+
+    from regnet_pl import experts
+    from regnet_pl.cascade import Cascade
+    from regnet_pl.demo import run_demo
+
+    calls: dict[str, list] = {"generate": [], "train": [], "evaluate": []}
+    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda out, **kw: calls["generate"].append((out, kw)))
+    monkeypatch.setattr(experts, "train_experts", lambda *a, **kw: calls["train"].append((a, kw)))
+    monkeypatch.setattr(Cascade, "from_yaml", classmethod(lambda cls, path: ("cascade", path)))
+    falls = case == "plain"
+
+    def evaluate(cascade, cascade_file, data, perturbations, **kw):
+        calls["evaluate"].append((cascade, cascade_file, data, perturbations, kw))
+        return {"stages": _stages([3.0, 2.0, 1.0] if falls else [3.0, 4.0, 1.0])}
+
+    monkeypatch.setattr("regnet_pl.evaluation.evaluate", evaluate)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    settings = {
+        "synthetic": {"out": str(tmp_path / "data"), "workers": 2,
+                      "sets": [{"drives": 3, "date": "2011_09_26"}, {"frames": 7, "date": "2011_09_28"}]},
+        "fit_configs": ["a.yaml", "b.yaml"],
+        "experts": {"e1": {"trainer.max_steps": 17}, "e2": {"trainer.max_steps": 4}, "e3_5deg_0.5m": None},
+        "warm_start": True, "fine_tune_from": "old/experts",
+        "out_dir": str(tmp_path / "out"),
+        "evaluate": {"data": ["d1", "d2"], "perturbations": "p.csv", "passes": 4,
+                     "filter": "none" if case == "plain" else "mean"},
+        "tracking_uri": "sqlite:///not-this.db", "experiment": "not-this",
+    }
+    if case == "scaled":
+        settings["evaluate"]["batch_size"] = 5
+    scale, passes = (1.0, None) if case == "plain" else (0.1, 2)
+    code = run_demo(settings, steps_scale=scale, passes=passes, tracking_uri=uri, experiment="demo-x", strict=True)
+    assert code == (0 if falls else 1)
+    assert ("did NOT fall" in capsys.readouterr().out) is not falls
+    data = tmp_path / "data"
+    assert calls["generate"] == [(data, {"progress": True, "workers": 2, "drives": 3, "date": "2011_09_26"}),
+                                 (data, {"progress": True, "workers": 2, "frames": 7, "date": "2011_09_28"})]
+    client = MlflowClient(uri)
+    (parent,) = client.search_runs([client.get_experiment_by_name("demo-x").experiment_id])
+    assert parent.info.run_name == "demo" and parent.info.status == "FINISHED"
+    assert {f"demo/{k}" for k in ("synthetic_s", "training_s", "evaluation_s", "total_s")} <= set(parent.data.metrics)
+    ((args, kw),) = calls["train"]
+    assert args == ([Path("a.yaml"), Path("b.yaml")], tmp_path / "out" / "experts")
+    e1, e2 = (17, 4) if case == "plain" else (2, 1)  # rounded, and at least one step
+    assert kw == {"only": "e1_20deg_1.5m,e2_10deg_1.0m,e3_5deg_0.5m", "cascade_dir": tmp_path / "out",
+                  "tracking_uri": uri, "experiment": "demo-x", "parent_run_id": parent.info.run_id,
+                  "per_expert_overrides": {"e1_20deg_1.5m": [f"--trainer.max_steps={e1}"],
+                                           "e2_10deg_1.0m": [f"--trainer.max_steps={e2}"], "e3_5deg_0.5m": []},
+                  "warm_start": True, "fine_tune_from": "old/experts", "resume": False}
+    ((cascade, cascade_file, drives, perturbations, kw),) = calls["evaluate"]
+    offline = tmp_path / "out" / "offline.yaml"
+    assert cascade == ("cascade", offline) and cascade_file == offline
+    assert drives == [str(data / "d1"), str(data / "d2")] and perturbations == Path("p.csv")
+    assert kw == {"passes": 4 if passes is None else passes, "filter_method": None if case == "plain" else "mean",
+                  "batch_size": 16 if case == "plain" else 5, "out": tmp_path / "out" / "results.json",
+                  "tracking_uri": uri, "experiment": "demo-x", "run_name": "evaluate offline",
+                  "parent_run_id": parent.info.run_id}
+
+
+def test_run_demo_ends_its_parent_run_failed_when_a_step_fails_and_names_an_unknown_expert(tmp_path, monkeypatch):
+    from mlflow import MlflowClient
+
+    from regnet_pl.demo import run_demo
+
+    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda out, **kw: None)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    settings = {"synthetic": {"out": "d"}, "fit_configs": ["a.yaml"], "experts": {"e9": {}}, "out_dir": "o",
+                "evaluate": {"data": ["x"], "perturbations": "p.csv"}}
+    with pytest.raises(ValueError, match="experts: no expert 'e9'; known: e1_20deg_1.5m, e2_10deg_1.0m"):
+        run_demo(settings, tracking_uri=uri, experiment="demo-x")
+    client = MlflowClient(uri)
+    (parent,) = client.search_runs([client.get_experiment_by_name("demo-x").experiment_id])
+    assert parent.info.status == "FAILED"

@@ -403,7 +403,8 @@ def test_a_fit_stopped_by_sigterm_exits_143_and_ctrl_c_in_a_tool_130_regression(
     assert capsys.readouterr().err == "regnet pair: interrupted\n"
 
 
-def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_path, monkeypatch, capsys):
+def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_path, monkeypatch, capsys,
+                                                     terminal_sigint):
     """Lightning ends a fit it interrupts with SystemExit(1): `regnet fit`, `experts`, `demo` and `pretrain-rgb`
     stopped by Ctrl-C exited 1, while README promises 130 (found by a docs walkthrough)."""
     import signal
@@ -413,10 +414,7 @@ def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_p
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(RegNet, "on_train_batch_end", ctrl_c)
-    try:
-        assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.logger=false")]) == 130
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning ignores further ones after the first
+    assert main(["fit", *smoke_args(tiny_synthetic_root, tmp_path, "--trainer.logger=false")]) == 130
     assert capsys.readouterr().err.endswith("regnet fit: interrupted\n")
     # a SystemExit(1) of its own (no Ctrl-C) stays 1
     monkeypatch.setattr("regnet_pl.training.run_lightning_cli", lambda argv: sys.exit(1))
