@@ -734,10 +734,12 @@ def test_fine_tuning_into_the_folder_it_starts_from_is_refused_regression(tmp_pa
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--steps-scale", "inf"], "--steps-scale must be a number > 0, got inf"),  # an OverflowError after the drives
+    (["--steps-scale", "inf"], "--steps-scale must be a number > 0, got inf"),
+    (["--steps-scale", "0"], "--steps-scale must be a number > 0, got 0.0"),  # an OverflowError after the drives
     # regression: -1 was refused after the five experts had trained, 0 silently took the settings' passes
     (["--passes", "-1"], "--passes must be between 1 and the 100 rows of"),
     (["--passes", "0"], "--passes must be between 1 and the 100 rows of"),
+    (["--passes", "101"], "--passes must be between 1 and the 100 rows of"),
 ])
 def test_bad_demo_arguments_are_refused_before_anything_runs(tmp_path, monkeypatch, capsys, argv, message):
     monkeypatch.chdir(REPO)  # the settings' relative paths
@@ -970,21 +972,31 @@ def test_run_demo_hands_each_setting_to_its_step_and_logs_under_one_parent_run(t
         "warm_start": True, "fine_tune_from": "old/experts",
         "out_dir": str(tmp_path / "out"),
         "evaluate": {"data": ["d1", "d2"], "perturbations": "p.csv", "passes": 4,
-                     "filter": "none" if case == "plain" else "mean"},
+                     **({"filter": "none"} if case == "plain" else {})},
         "tracking_uri": "sqlite:///not-this.db", "experiment": "not-this",
     }
     if case == "scaled":
         settings["evaluate"]["batch_size"] = 5
     scale, passes = (1.0, None) if case == "plain" else (0.1, 2)
-    code = run_demo(settings, steps_scale=scale, passes=passes, tracking_uri=uri, experiment="demo-x", strict=True)
+    resume = case == "scaled"
+    client = MlflowClient(uri)
+    if resume:  # logs on in the interrupted demo's parent run
+        interrupted = experts.new_run(client, "demo-x", "demo", {"regnet.kind": "demo"})
+        client.set_terminated(interrupted, "KILLED")
+        monkeypatch.setattr(experts, "earlier_parent", lambda client, out, names, kind: calls.setdefault(
+            "earlier", []).append((out, names, kind)) or interrupted)
+    code = run_demo(settings, steps_scale=scale, passes=passes, tracking_uri=uri, experiment="demo-x", strict=True,
+                    resume=resume)
     assert code == (0 if falls else 1)
     assert ("did NOT fall" in capsys.readouterr().out) is not falls
     data = tmp_path / "data"
     assert calls["generate"] == [(data, {"progress": True, "workers": 2, "drives": 3, "date": "2011_09_26"}),
                                  (data, {"progress": True, "workers": 2, "frames": 7, "date": "2011_09_28"})]
-    client = MlflowClient(uri)
     (parent,) = client.search_runs([client.get_experiment_by_name("demo-x").experiment_id])
     assert parent.info.run_name == "demo" and parent.info.status == "FINISHED"
+    if resume:
+        assert parent.info.run_id == interrupted
+        assert calls["earlier"] == [(tmp_path / "out" / "experts", EXPERTS, "demo")]
     assert {f"demo/{k}" for k in ("synthetic_s", "training_s", "evaluation_s", "total_s")} <= set(parent.data.metrics)
     ((args, kw),) = calls["train"]
     assert args == ([Path("a.yaml"), Path("b.yaml")], tmp_path / "out" / "experts")
@@ -993,15 +1005,17 @@ def test_run_demo_hands_each_setting_to_its_step_and_logs_under_one_parent_run(t
                   "tracking_uri": uri, "experiment": "demo-x", "parent_run_id": parent.info.run_id,
                   "per_expert_overrides": {"e1_20deg_1.5m": [f"--trainer.max_steps={e1}"],
                                            "e2_10deg_1.0m": [f"--trainer.max_steps={e2}"], "e3_5deg_0.5m": []},
-                  "warm_start": True, "fine_tune_from": "old/experts", "resume": False}
+                  "warm_start": True, "fine_tune_from": "old/experts", "resume": resume}
     ((cascade, cascade_file, drives, perturbations, kw),) = calls["evaluate"]
     offline = tmp_path / "out" / "offline.yaml"
     assert cascade == ("cascade", offline) and cascade_file == offline
     assert drives == [str(data / "d1"), str(data / "d2")] and perturbations == Path("p.csv")
-    assert kw == {"passes": 4 if passes is None else passes, "filter_method": None if case == "plain" else "mean",
+    assert kw == {"passes": 4 if passes is None else passes, "filter_method": None if case == "plain" else "median",
                   "batch_size": 16 if case == "plain" else 5, "out": tmp_path / "out" / "results.json",
                   "tracking_uri": uri, "experiment": "demo-x", "run_name": "evaluate offline",
                   "parent_run_id": parent.info.run_id}
+    if not falls:  # only --strict makes an error that does not fall a failure
+        assert run_demo(settings, steps_scale=scale, passes=passes, tracking_uri=uri, experiment="demo-x") == 0
 
 
 def test_run_demo_ends_its_parent_run_failed_when_a_step_fails_and_names_an_unknown_expert(tmp_path, monkeypatch):
