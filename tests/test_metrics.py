@@ -178,3 +178,17 @@ def test_live_channels_watch_updates_on_each_forward_until_removed():
 def test_live_channels_refuses_features_without_a_batch_dimension():
     with pytest.raises(ValueError, match=r"expected B×4×H×W, got \(2, 4, 5\)"):
         LiveChannels(4).update(torch.zeros(2, 4, 5))
+
+
+def test_live_channels_watch_reads_the_layer_output_not_its_input():
+    """The hook updates with the layer's output: a 1×1 convolution that negates its input makes the channels that
+    were negative the live ones (for a ReLU both have the same positive entries, so it cannot tell them apart)."""
+    layer = torch.nn.Conv2d(4, 4, 1, bias=False)
+    with torch.no_grad():
+        layer.weight.copy_(-torch.eye(4).view(4, 4, 1, 1))
+    live = LiveChannels(4)
+    live.watch(layer)
+    x = torch.full((1, 4, 2, 2), -1.0)
+    x[0, 1] = 1.0
+    layer(x)
+    assert live.compute() == pytest.approx(0.75)  # channels 0, 2, 3 (the input has only channel 1 positive)
