@@ -7,6 +7,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from regnet_pl.data.synthetic.rig import file_rig
@@ -963,13 +964,14 @@ def test_run_demo_hands_each_setting_to_its_step_and_logs_under_one_parent_run(t
         return {"stages": _stages([3.0, 2.0, 1.0] if falls else [3.0, 4.0, 1.0])}
 
     monkeypatch.setattr("regnet_pl.evaluation.evaluate", evaluate)
+    monkeypatch.setattr(torch, "set_num_threads", calls.setdefault("threads", []).append)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     settings = {
         "synthetic": {"out": str(tmp_path / "data"), "workers": 2,
                       "sets": [{"drives": 3, "date": "2011_09_26"}, {"frames": 7, "date": "2011_09_28"}]},
         "fit_configs": ["a.yaml", "b.yaml"],
         "experts": {"e1": {"trainer.max_steps": 17}, "e2": {"trainer.max_steps": 4}, "e3_5deg_0.5m": None},
-        "warm_start": True, "fine_tune_from": "old/experts",
+        "warm_start": True, "fine_tune_from": "old/experts", "torch_threads": 3,
         "out_dir": str(tmp_path / "out"),
         "evaluate": {"data": ["d1", "d2"], "perturbations": "p.csv", "passes": 4,
                      **({"filter": "none"} if case == "plain" else {})},
@@ -989,6 +991,7 @@ def test_run_demo_hands_each_setting_to_its_step_and_logs_under_one_parent_run(t
                     resume=resume)
     assert code == (0 if falls else 1)
     assert ("did NOT fall" in capsys.readouterr().out) is not falls
+    assert calls["threads"] == [3]
     data = tmp_path / "data"
     assert calls["generate"] == [(data, {"progress": True, "workers": 2, "drives": 3, "date": "2011_09_26"}),
                                  (data, {"progress": True, "workers": 2, "frames": 7, "date": "2011_09_28"})]
@@ -1023,10 +1026,14 @@ def test_run_demo_ends_its_parent_run_failed_when_a_step_fails_and_names_an_unkn
 
     from regnet_pl.demo import run_demo
 
-    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda out, **kw: None)
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda out, **kw: pytest.fail("drives made"))
     settings = {"synthetic": {"out": "d"}, "fit_configs": ["a.yaml"], "experts": {"e9": {}}, "out_dir": "o",
                 "evaluate": {"data": ["x"], "perturbations": "p.csv"}}
+    (tmp_path / "a-file").touch()
+    with pytest.raises(ValueError, match="cannot open the MLflow tracking store"):  # before the drives
+        run_demo(settings, tracking_uri=f"sqlite:///{tmp_path / 'a-file' / 'mlflow.db'}")
+    monkeypatch.setattr("regnet_pl.data.synthetic.generate", lambda out, **kw: None)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     with pytest.raises(ValueError, match="experts: no expert 'e9'; known: e1_20deg_1.5m, e2_10deg_1.0m"):
         run_demo(settings, tracking_uri=uri, experiment="demo-x")
     client = MlflowClient(uri)
