@@ -233,13 +233,13 @@ def dual_quaternion_from_se3(T: Tensor) -> tuple[Tensor, Tensor]:
 def dual_quaternion_to_se3(p: Tensor, q: Tensor, eps: float = 1e-12) -> Tensor:
     """Any dual quaternion ``(p, q)`` → the nearest rigid transform.
 
-    ``p`` is normalised, ``q`` divided by the same norm and its component along ``p`` removed (a unit dual
-    quaternion has ``p·q = 0``); then ``t = 2 q ⊗ p*``.
+    ``p`` is normalised and ``q`` divided by the same norm; then ``t = 2 q ⊗ p*``. A unit dual quaternion has
+    ``p·q = 0``, but ``q``'s component along ``p`` needs no removing: it reaches only the scalar part of
+    ``q ⊗ p*`` (``p ⊗ p* = 1``), which is dropped.
     """
     norm = p.norm(dim=-1, keepdim=True).clamp_min(eps)
     p = p / norm
     q = q / norm
-    q = q - (p * q).sum(-1, keepdim=True) * p
     t = 2.0 * quaternion_multiply(q, quaternion_conjugate(p))[..., 1:]
     return se3_from_Rt(quaternion_to_matrix(p), t)
 
