@@ -569,3 +569,17 @@ def test_the_note_counts_the_files_frames_csv_leaves_out(tmp_path: Path) -> None
         f"2 files in images/ and points/ are not in frames.csv (e.g. 000002.png); `regnet pair "
         f"{rig} --force` pairs again"
     ]
+
+
+@pytest.mark.parametrize("size", [(48.9, 64), (True, 64), ("48", "64"), 48])
+def test_write_rig_calib_refuses_an_image_size_it_would_truncate_regression(tmp_path: Path, size: object) -> None:
+    # int() wrote (48.9, 64) as [48, 64], True as 1 and "48" as 48: a calib.yaml other than the one asked for, from
+    # values read_rig_calib refuses
+    with pytest.raises(DataError, match=r"calib.yaml: image_size: image_size must be \[height, width\] in pixels"):
+        write_rig_calib(tmp_path / "calib.yaml", K_SMALL, T_AXES, size)
+    assert list(tmp_path.iterdir()) == []
+    # NumPy's integers (an image's shape) are integers
+    path = write_rig_calib(tmp_path / "calib.yaml", K_SMALL, T_AXES, np.array([48, 64], dtype=np.int64))
+    assert read_rig_calib(path).image_size == (48, 64) and "image_size: [48, 64]\n" in path.read_text()
+    path = write_rig_calib(tmp_path / "calib.yaml", K_SMALL, T_AXES, (np.uint16(48), np.int32(64)))
+    assert read_rig_calib(path).image_size == (48, 64)

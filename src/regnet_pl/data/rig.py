@@ -16,6 +16,7 @@ sequence folder, whichever ``path`` is.
 from __future__ import annotations
 
 import argparse
+import numbers
 import os
 import sys
 import warnings
@@ -136,7 +137,11 @@ def write_rig_calib(
     path = Path(path)
     K = check_intrinsics(K, f"{path}: K")
     T = check_rigid(T_cam_velo, f"{path}: T_cam_velo")
-    height, width = _check_image_size([int(v) for v in image_size], f"{path}: image_size")
+    # NumPy's integers are ints here; a float, bool or text is refused as read_rig_calib refuses it (int() wrote
+    # 48.9 as 48, True as 1)
+    size = ([int(v) if isinstance(v, numbers.Integral) and not isinstance(v, bool) else v for v in image_size]
+            if isinstance(image_size, list | tuple | np.ndarray) else image_size)
+    height, width = _check_image_size(size, f"{path}: image_size")
 
     def rows(M: np.ndarray) -> str:
         return "".join("  - [" + ", ".join(yaml_float(v) for v in row) + "]\n" for row in M)
