@@ -68,6 +68,10 @@ def test_extends_merges_the_base_file_key_by_key(tmp_path, monkeypatch):
     assert variant["out_dir"] == "runs/bench_fscaled"
     assert {k: v for k, v in variant.items() if k not in ("experts", "out_dir")} == \
         {k: v for k, v in base.items() if k not in ("experts", "out_dir")}
+    # a mapping the base file lacks is taken as it is
+    _write(tmp_path / "base.yaml", "".join(line for line in valid().splitlines(True) if not line.startswith("synth")))
+    added = _write(tmp_path / "added.yaml", f"extends: {tmp_path / 'base.yaml'}\nsynthetic: {{out: data/synthetic}}\n")
+    assert load_settings(added)["synthetic"] == {"out": "data/synthetic"}
     loop = _write(tmp_path / "loop.yaml", f"extends: {tmp_path / 'loop.yaml'}\n")
     with pytest.raises(ValueError, match="loop.yaml: extends itself"):
         load_settings(loop)
@@ -88,6 +92,7 @@ def test_synthetic_sets_share_out_and_workers():
 
 @pytest.mark.parametrize(("text", "message"), [
     ("synthetic: {}\n", "missing key\\(s\\) fit_configs, experts, out_dir, evaluate"),
+    ("", "missing key\\(s\\) synthetic, fit_configs, experts, out_dir, evaluate"),  # an empty file
     (BASE + "evaluate: {passes: 2}\nextra: 1\n", "unknown key\\(s\\) extra"),
     (BASE + "evaluate: {passes: 2, filtr: mean}\n", "unknown key\\(s\\) evaluate.filtr"),
     ("[1, 2\n", "not valid YAML"),
@@ -104,6 +109,11 @@ def test_synthetic_sets_share_out_and_workers():
     (valid(warm_start='"false"'), "warm_start must be true or false \\(unquoted\\), got 'false'"),
     (valid(fine_tune_from="[runs/x]"), "fine_tune_from must be a folder of experts"),
     (valid(torch_threads="two"), "torch_threads must be an integer >= 1 or null, got 'two'"),
+    (valid(torch_threads="true"), "torch_threads must be an integer >= 1 or null, got True"),  # not 1
+    (valid(torch_threads="0"), "torch_threads must be an integer >= 1 or null, got 0"),
+    (valid(out_dir="[a]"), "out_dir must be a folder, got \\['a'\\]"),
+    (valid(evaluate="{data: [1], perturbations: x.csv}"), "evaluate.data must be a non-empty list of drives"),
+    (valid(evaluate="{data: [a], perturbations: 3}"), "evaluate.perturbations must be a perturbation CSV file, got 3"),
     (valid(evaluate="{data: [a], perturbations: nope.csv}"), "evaluate.perturbations: nope.csv not found"),
     (valid(evaluate="{data: a, perturbations: x.csv}"), "evaluate.data must be a non-empty list of drives"),
     (valid(evaluate="{data: [a], perturbations: x.csv, filter: medain}"), "evaluate.filter must be one of median"),
