@@ -88,6 +88,9 @@ def test_synthetic_sets_share_out_and_workers():
                                                 {"drives": 9, "frames": 4, "seed": 8, "date": "2011_09_28"}]}
     assert synthetic_sets(sets) == [{"workers": 2, "drives": 2, "frames": 40, "seed": 7},
                                     {"workers": 2, "drives": 9, "frames": 4, "seed": 8, "date": "2011_09_28"}]
+    # a set's own value wins over the section's
+    assert synthetic_sets({"out": "d", "frames": 5, "sets": [{"frames": 40}, {"date": "2011_09_28"}]}) == \
+        [{"frames": 40}, {"frames": 5, "date": "2011_09_28"}]
 
 
 @pytest.mark.parametrize(("text", "message"), [
@@ -98,6 +101,7 @@ def test_synthetic_sets_share_out_and_workers():
     ("[1, 2\n", "not valid YAML"),
     ("synthetic: {drives: 2}\nfit_configs: []\nexperts: {}\nout_dir: x\nevaluate: {}\n", "synthetic must be"),
     (SETS.format("[{drives: 2, seed: 0}, {drives: 9, seed: 1}]"), "synthetic.sets: each set needs its own date"),
+    (SETS.format('[{drives: 2}, {drives: 9, date: "2011_09_26"}]'), "synthetic.sets: each set needs its own date"),
     (SETS.format("[{drives: 2, seeds: 0}]"), "synthetic.sets: unknown key\\(s\\) seeds"),
     (SETS.format("[]"), "synthetic.sets must be a non-empty list"),
     ("synthetic: {out: d, drive: 2}\nfit_configs: []\nexperts: {}\nout_dir: x\nevaluate: {}\n",
