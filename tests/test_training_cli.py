@@ -423,6 +423,26 @@ def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_p
     assert exit_.value.code == 1
 
 
+def test_main_puts_back_the_sigint_handler_and_the_warning_format_it_replaced_regression(monkeypatch):
+    """main compared the SIGINT handler with `is Interrupts.handler`, a new bound method at each look-up: the
+    comparison never held, and regnet's handler stayed installed after main returned (a program or a test calling
+    main kept it)."""
+    import signal
+    import warnings
+
+    from regnet_pl.data import rig
+
+    monkeypatch.setattr(rig, "main", lambda argv: 0)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # the handler Interrupts replaces
+    try:
+        before = warnings.formatwarning
+        assert main(["check", "somewhere"]) == 0
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert warnings.formatwarning is before
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def test_output_into_a_closed_pipe_ends_quietly_regression(monkeypatch, capsys):
     """`regnet check DIR | head -5` ended in a BrokenPipeError traceback."""
     from regnet_pl.data import rig

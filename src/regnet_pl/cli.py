@@ -127,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         return 141
     finally:
         warnings.formatwarning = previous
-        if replaced is not None and signal.getsignal(signal.SIGINT) is Interrupts.handler:
+        # ==, not is: each look-up of a classmethod makes a new bound method, so `is` never held and the handler
+        # stayed after main returned
+        if replaced is not None and signal.getsignal(signal.SIGINT) == Interrupts.handler:
             signal.signal(signal.SIGINT, replaced)
 
 
