@@ -433,9 +433,11 @@ def test_main_puts_back_the_sigint_handler_and_the_warning_format_it_replaced_re
     from regnet_pl.data import rig
 
     monkeypatch.setattr(rig, "main", lambda argv: 0)
+    # one no earlier main can have left in place
+    monkeypatch.setattr(warnings, "formatwarning", lambda *args, **kwargs: "theirs\n")
+    before = warnings.formatwarning
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # the handler Interrupts replaces
     try:
-        before = warnings.formatwarning
         assert main(["check", "somewhere"]) == 0
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
         assert warnings.formatwarning is before
