@@ -423,7 +423,8 @@ def test_a_fit_stopped_by_ctrl_c_exits_130_regression(tiny_synthetic_root, tmp_p
     assert exit_.value.code == 1
 
 
-def test_main_puts_back_the_sigint_handler_and_the_warning_format_it_replaced_regression(monkeypatch):
+def test_main_puts_back_the_sigint_handler_and_the_warning_format_it_replaced_regression(monkeypatch,
+                                                                                        terminal_sigint):
     """main compared the SIGINT handler with `is Interrupts.handler`, a new bound method at each look-up: the
     comparison never held, and regnet's handler stayed installed after main returned (a program or a test calling
     main kept it)."""
@@ -436,13 +437,9 @@ def test_main_puts_back_the_sigint_handler_and_the_warning_format_it_replaced_re
     # one no earlier main can have left in place
     monkeypatch.setattr(warnings, "formatwarning", lambda *args, **kwargs: "theirs\n")
     before = warnings.formatwarning
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # the handler Interrupts replaces
-    try:
-        assert main(["check", "somewhere"]) == 0
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        assert warnings.formatwarning is before
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    assert main(["check", "somewhere"]) == 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # terminal_sigint's, which regnet replaces
+    assert warnings.formatwarning is before
 
 
 def test_output_into_a_closed_pipe_ends_quietly_regression(monkeypatch, capsys):
