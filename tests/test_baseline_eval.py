@@ -431,3 +431,25 @@ def test_run_windows_bookkeeping_per_frame_window_and_kind(monkeypatch):
     assert run.seconds["joint"] < run.seconds["single"] / 2
     with pytest.raises(DataError, match="hold no frames"):
         windows_module.run_windows("stub", [[]], starts, 1, progress=False)
+
+
+def test_run_windows_times_each_prepare_and_estimate_once_within_its_wall_clock(monkeypatch):
+    """With a clock that ticks one second per reading, every timed call takes exactly 1 s: ``prepare`` once per
+    window, a single estimate per pass and frame, a joint one per pass and window, all inside ``wall_seconds``."""
+    from itertools import count
+    from types import SimpleNamespace
+
+    import regnet_pl.baselines.protocol as windows_module
+
+    ticks = count()
+    monkeypatch.setattr(windows_module, "time", SimpleNamespace(perf_counter=lambda: float(next(ticks))))
+    fake = SimpleNamespace(prepare=lambda method, frames: list(frames),
+                           estimate=lambda method, frames, T_init, search, **o: SimpleNamespace(T_hat=T_init.numpy()))
+    monkeypatch.setattr(windows_module, "baselines", fake)
+    sources = [[SimpleNamespace(T_cam_velo=np.eye(4))] * n for n in (5, 3)]  # windows of 2: 3 + 2 = 5 windows
+    I4 = torch.eye(4, dtype=torch.float64)
+    P, F, W = 2, 8, 5
+    run = windows_module.run_windows("stub", sources, lambda w, f: (I4.expand(P, len(f), 4, 4), I4.expand(P, 4, 4)),
+                                     P, window=2, progress=False)
+    assert run.seconds == {"prepare": float(W), "single": float(P * F), "joint": float(P * W)}
+    assert run.wall_seconds >= sum(run.seconds.values())
