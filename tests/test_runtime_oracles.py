@@ -114,6 +114,15 @@ def test_say_error_prints_one_line_on_stderr_and_raises_under_regnet_debug(monke
     assert raised.value is err and capsys.readouterr().err == ""
 
 
+def test_say_error_under_the_lightning_name_starts_its_line_with_lightning_regression(monkeypatch, capsys):
+    """`lightning evaluate --threads 0` said "regnet evaluate: error: ..." while a missing file in the same command
+    (said by the cli) began "lightning evaluate: error: ...": one command, two program names."""
+    monkeypatch.delenv("REGNET_DEBUG", raising=False)
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/lightning", "evaluate"])
+    say_error("evaluate", ValueError("--threads must be >= 1, got 0"))
+    assert capsys.readouterr().err == "lightning evaluate: error: --threads must be >= 1, got 0\n"
+
+
 def test_a_sigterm_is_system_exit_143_with_a_word_and_the_handler_is_put_back(capsys):
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     with pytest.raises(SystemExit) as stop, terminated_as_exit():

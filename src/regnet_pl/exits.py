@@ -53,11 +53,12 @@ def program() -> str:
 
 
 def say_error(command: str, err: BaseException, label: str = "error: ") -> None:
-    """``regnet <command>: error: <err>`` on stderr, the one line a bad input ends with; under ``REGNET_DEBUG``
-    the error is raised again instead, with its traceback. Call it from an ``except`` clause."""
+    """``<program> <command>: error: <err>`` on stderr (``regnet``, or ``lightning`` as :func:`program` says, like
+    every other line of the command's), the one line a bad input ends with; under ``REGNET_DEBUG`` the error is
+    raised again instead, with its traceback. Call it from an ``except`` clause."""
     if debugging():
         raise err
-    print(f"regnet {command}: {label}{err}", file=sys.stderr)
+    print(f"{program()} {command}: {label}{err}", file=sys.stderr)
 
 
 @contextlib.contextmanager
