@@ -382,6 +382,7 @@ def test_detect_and_open_each_layout(rig: Path, drive: KittiRawDrive, tmp_path: 
     assert detect_layout(seq) == "kitti_odometry"
     odo = open_source(seq)
     assert isinstance(odo, KittiOdometrySequence) and len(odo) == 2 and odo.name == "odometry_03"
+    assert open_source(seq, crop=(352, 1216)).image_size == (352, 1216)  # the crop reaches a sequence too
     # regression: a calib.txt of the user's beside calib.yaml, images/ and points/ made it "an odometry sequence
     # outside a sequences folder"
     (rig / "calib.txt").write_text("intrinsics from the vendor's sheet\n")

@@ -336,20 +336,6 @@ def test_open_source_passes_camera_and_crop(sample_with_camera_3: Path, tmp_path
     assert open_source(rig, crop=(40, 56)).image_size == (40, 56)
 
 
-def test_open_source_crops_an_odometry_sequence(drive: KittiRawDrive, tmp_path: Path) -> None:
-    seq = tmp_path / "sequences" / "00"
-    (seq / "velodyne").mkdir(parents=True)
-    (seq / "image_2").mkdir()
-    (seq / "calib.txt").write_text(
-        "P2: "
-        + " ".join(map(str, np.hstack([drive.K, np.zeros((3, 1))]).ravel()))
-        + "\nTr: 0 -1 0 0 0 0 -1 0 1 0 0 0\n"
-    )
-    (seq / "image_2" / "000000.png").symlink_to(drive.image_files[0])
-    (seq / "velodyne" / "000000.bin").symlink_to(drive.point_files[0])
-    assert open_source(seq, crop=(352, 1216)).image_size == (352, 1216)
-
-
 def test_check_not_source_refuses_a_drives_calibration_file_and_folder(drive: KittiRawDrive, tmp_path: Path) -> None:
     # the calibration files of a KITTI drive lie outside its folder, in the date folder
     with pytest.raises(ValueError, match=r"--out .*calib_velo_to_cam.txt: is the input file"):
