@@ -310,3 +310,35 @@ def test_a_principal_point_outside_the_stated_image_is_refused_when_the_source_o
     K[0, 2] = W + 5.0
     with pytest.raises(DataError, match=r"rig: K's principal point \(cx, cy\) = \(65, 19\.5\) lies outside"):
         _paired(tmp_path, [AHEAD], K=K)
+
+
+def test_a_commands_own_lines_start_with_the_name_it_was_run_as_regression(tmp_path, monkeypatch, capsys):
+    """`lightning synth` printed "regnet synth: 1 drive(s) ..." (and a rerun "regnet synth: ... already complete")
+    while its errors began "lightning synth: error: ...": the notes of synth, demo, experts, sweep, calibrate,
+    predict and pretrain-rgb hard-coded "regnet"."""
+    from regnet_pl.data.synthetic.cli import main as synth_main
+
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/lightning", "synth"])
+    argv = ["--out", str(tmp_path / "s"), "--preset", "tiny", "--drives", "1", "--frames", "1"]
+    assert synth_main(argv) == 0 and synth_main(argv) == 0  # the second run finds the drive complete
+    out = capsys.readouterr()
+    said = [line for line in (out.out + out.err).splitlines() if " synth: " in line]
+    assert len(said) >= 2 and any("already complete" in line for line in said), said
+    assert all(line.startswith("lightning synth: ") for line in said), said
+    with pytest.raises(SystemExit):  # argparse's own usage line and error
+        synth_main(["--frames", "x"])
+    err = capsys.readouterr().err
+    assert err.startswith("usage: lightning synth ") and "\nlightning synth: error: argument --frames" in err, err
+
+
+def test_no_message_in_the_source_hard_codes_the_program_name_regression():
+    # the behavioural test above reaches synth only; this holds the other commands' notes, argparse's prog (its
+    # usage and errors) and the progress bars' labels to program() too
+    import pathlib
+
+    import regnet_pl
+
+    pattern = re.compile(r"""["']regnet [a-z][a-z-]*(["':]| --)""")
+    found = [f"{path.name}:{n}" for path in pathlib.Path(regnet_pl.__file__).parent.rglob("*.py")
+             for n, line in enumerate(path.read_text().splitlines(), 1) if pattern.search(line)]
+    assert not found, found

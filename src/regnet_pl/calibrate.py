@@ -493,7 +493,7 @@ def estimate(
     frame_ids: list[str] = []
     kept: dict[int, Frame] = {}
     t0 = time.perf_counter()
-    with tqdm(total=len(indices), desc="regnet calibrate", unit="frame", disable=not progress) as bar:
+    with tqdm(total=len(indices), desc=f"{program()} calibrate", unit="frame", disable=not progress) as bar:
         for start in range(0, len(indices), batch_size):
             chunk = range(start, min(start + batch_size, len(indices)))
             frames = load_frames(source, [indices[j] for j in chunk], data_hint)
@@ -1043,7 +1043,7 @@ def publish(tmp: Path, out: Path) -> Path:
         os.replace(link, out / "latest")
     except OSError as err:  # e.g. a file system without symlinks, or 'latest' is a real folder
         link.unlink(missing_ok=True)
-        print(f"regnet calibrate: note: could not update {out / 'latest'} ({err})", file=sys.stderr)
+        print(f"{program()} calibrate: note: could not update {out / 'latest'} ({err})", file=sys.stderr)
     return final
 
 
@@ -1067,7 +1067,7 @@ def add_recording_arguments(p: argparse.ArgumentParser, cascade_example: str, in
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet calibrate",
+        prog=f"{program()} calibrate",
         description="Estimate T_cam_velo of a KITTI raw drive, KITTI odometry sequence or own-rig folder "
         "with "
         "a cascade, filtered over the sequence; no ground truth needed. Writes a new DIR/run-NNN folder "
@@ -1306,5 +1306,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     print_summary(summary, folder)
     warned = [*summary["warnings"], *filter(None, [summary.get("alignment", {}).get("warning")])]
     for warning in warned:
-        print(f"regnet calibrate: warning: {warning}", file=sys.stderr)
+        print(f"{program()} calibrate: warning: {warning}", file=sys.stderr)
     return EXIT_WARNED if warned and args.strict else 0

@@ -29,7 +29,7 @@ from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import load_yaml
 from regnet_pl.data.frame import DataError
-from regnet_pl.exits import interrupted, say_error
+from regnet_pl.exits import interrupted, program, say_error
 from regnet_pl.filtering import METHODS
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, new_run, redact, ui_hint
 
@@ -303,7 +303,7 @@ def run_demo(settings: dict[str, Any], steps_scale: float = 1.0, passes: int | N
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet demo",
+        prog=f"{program()} demo",
         description="Generate synthetic drives, train the five experts briefly on the CPU, evaluate the "
         "cascade with the paper's protocol, log everything to MLflow and print the per-stage table.")
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
@@ -324,7 +324,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not 0 < args.steps_scale < math.inf:
-        print(f"regnet demo: error: --steps-scale must be a number > 0, got {args.steps_scale}", file=sys.stderr)
+        print(f"{program()} demo: error: --steps-scale must be a number > 0, got {args.steps_scale}", file=sys.stderr)
         return 2
     try:
         settings = load_settings(args.config)
@@ -347,6 +347,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _interrupted() -> int:
-    print("regnet demo: interrupted; the same command with --resume (make demo DEMO_ARGS=--resume) goes on "
+    print(f"{program()} demo: interrupted; the same command with --resume (make demo DEMO_ARGS=--resume) goes on "
           "where it stopped", file=sys.stderr)
     return 130

@@ -80,7 +80,7 @@ from regnet_pl.data.decalibration import read_perturbations
 from regnet_pl.data.files import atomic_write_text, check_output_path, sha256_file
 from regnet_pl.data.frame import DataError, Frame, FrameSource
 from regnet_pl.data.rig import MAX_CAMERA_DISTANCE_M, check_not_source
-from regnet_pl.exits import say_error
+from regnet_pl.exits import program, say_error
 from regnet_pl.filtering import METHODS, filter_estimates
 from regnet_pl.geometry import se3_to_params
 from regnet_pl.protocol import (
@@ -166,7 +166,7 @@ def run_baseline(method: str, sources: Sequence[FrameSource], phis: Tensor, wind
         return T_gt[None] @ phis[:, None], T_gt[0] @ phis
 
     windows = run_windows(method, sources, starts, P, window, search, progress, overlay_frames=3,
-                          desc=f"regnet evaluate --method {method}", device=device, **options)
+                          desc=f"{program()} evaluate --method {method}", device=device, **options)
     H_init = windows.T_gt[None] @ phis[:, None]
     gt = windows.T_gt.expand(P, -1, 4, 4).reshape(-1, 4, 4)
     run = ProtocolRun(torch.stack([H_init, windows.T_single], dim=2), windows.T_gt, windows.sequence,
@@ -420,7 +420,7 @@ def evaluate_baseline(method: str, data: Sequence[str], perturbations: Path, pas
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet evaluate",
+        prog=f"{program()} evaluate",
         description="Evaluate a cascade, or a classical baseline, with the paper's protocol: each "
         "perturbation-CSV row is a decalibration fixed for one pass over the test sequence(s); errors "
         "single-shot and temporally filtered after each stage; a table, a JSON file and an MLflow run with "

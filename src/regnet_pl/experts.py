@@ -30,7 +30,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_only
 
 from regnet_pl.data.files import atomic_write_text, load_yaml, not_found, sha256_file
-from regnet_pl.exits import say_error
+from regnet_pl.exits import program, say_error
 from regnet_pl.runtime import add_threads_argument, set_threads
 from regnet_pl.tracking import (
     DEFAULT_TRACKING_URI,
@@ -298,7 +298,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         if leader and parent_run_id and _active_run(client, record.get("run_id")):
             client.set_tag(record["run_id"], "mlflow.parentRunId", parent_run_id)
         if leader:
-            print(f"regnet experts: {name} {label} finished before with these settings: {best}", flush=True)
+            print(f"{program()} experts: {name} {label} finished before with these settings: {best}", flush=True)
         return best
     last = ckpt_dir / "last.ckpt"
     resume_from = last if record is not None and last.is_file() else None
@@ -313,7 +313,7 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
         kept = keep_aside(ckpt_dir)
         why = (f"has no fit record in {record_path.parent} (trained before regnet-pl kept one?)" if resume and
                record is None else "is trained again")
-        print(f"regnet experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
+        print(f"{program()} experts: {name} {label} {why}: the checkpoints of its earlier training are now in {kept}",
               flush=True)
     run_id, earlier = None, []
     if leader:
@@ -330,11 +330,11 @@ def train_expert(name: str, expert_config: Path, configs: Sequence[Path], out_di
     if resume_from is not None:
         # the checkpoint holds the weights; InitFromCheckpoint (at fit start, after the restore) would undo them
         if leader:
-            print(f"regnet experts: {name} {label} goes on from {resume_from}", flush=True)
+            print(f"{program()} experts: {name} {label} goes on from {resume_from}", flush=True)
         argv.append(f"--ckpt_path={resume_from}")
     else:
         if leader:
-            print(f"regnet experts: training {name} {label}" + (f", starting from {init_from}" if init else ""),
+            print(f"{program()} experts: training {name} {label}" + (f", starting from {init_from}" if init else ""),
                   flush=True)
         argv += init
     try:
@@ -417,7 +417,7 @@ def _representation(checkpoints: Sequence[Path], configs: Sequence[Path], overri
 
 def _say_resume(name: str, leader: bool) -> None:
     if leader:
-        print(f"regnet experts: {name} did not finish; the same command with --resume goes on with it (from its "
+        print(f"{program()} experts: {name} did not finish; the same command with --resume goes on with it (from its "
               "last.ckpt, if it wrote one)", file=sys.stderr, flush=True)
 
 
@@ -534,18 +534,18 @@ def train_experts(configs: Sequence[Path], out_dir: Path, only: str | None = Non
                            f"Online cascade (paper Sec. IV-C, Fig. 8): the 2°/0.2 m and 1°/0.1 m experts."
                            f"\n{origin}")
     else:  # a file of no experts cannot be loaded
-        print(f"regnet experts: note: no online.yaml: {expert_dir} has no {' or '.join(sorted(ONLINE))} expert",
+        print(f"{program()} experts: note: no online.yaml: {expert_dir} has no {' or '.join(sorted(ONLINE))} expert",
               file=sys.stderr)
     missing = [n for n, p in checkpoints.items() if not p.is_file()]
     if missing:
-        print(f"regnet experts: note: no checkpoint yet for {', '.join(missing)}; the cascade files name "
+        print(f"{program()} experts: note: no checkpoint yet for {', '.join(missing)}; the cascade files name "
               f"where they will be", file=sys.stderr)
     return trained
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet experts",
+        prog=f"{program()} experts",
         description="Train the five RegNet experts (conf/experts/e*.yaml) one after the other with "
         "LightningCLI, then write the offline (all five) and online (e4, e5) cascade files. Arguments "
         "after -- go to every `fit` (e.g. -- --trainer.accelerator=gpu).")

@@ -61,7 +61,7 @@ from torch import Tensor, nn
 
 from regnet_pl.cascade import Cascade, Expert
 from regnet_pl.data.files import atomic_write_text, byte_size, check_output_path, sha256_file
-from regnet_pl.exits import say_error, terminated_as_exit
+from regnet_pl.exits import program, say_error, terminated_as_exit
 from regnet_pl.geometry import decode, se3_inverse
 from regnet_pl.runtime import LEAFSPEC_WARNING, resolve_device
 from regnet_pl.tracking import provenance
@@ -703,7 +703,7 @@ def export_cascade(
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet export",
+        prog=f"{program()} export",
         description="Export trained experts (or a whole cascade with its re-projection) as TorchScript, "
         "torch.export or ONNX programs that need nothing but torch (ONNX: an ONNX runtime).",
     )

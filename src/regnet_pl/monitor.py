@@ -90,7 +90,7 @@ from regnet_pl.data.files import (
 )
 from regnet_pl.data.frame import DataError, Frame
 from regnet_pl.data.rig import T_CAM_VELO_HINT, calibration_problems, check_not_source, input_calibration_files
-from regnet_pl.exits import terminated_as_exit
+from regnet_pl.exits import program, terminated_as_exit
 from regnet_pl.filtering import METHODS, OnlineFilter
 from regnet_pl.geometry import pose_error, rotation_angle, se3_inverse, se3_to_params
 from regnet_pl.projection import MIN_POINTS_IN_VIEW
@@ -637,7 +637,7 @@ def _csv(steps: Sequence[MonitorStep]) -> str:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet monitor",
+        prog=f"{program()} monitor",
         description="Stream frames in order through the online cascade, filter over a sliding window and "
         "flag "
         "a decalibration beyond the tolerance. Exit status 0: within tolerance throughout; 3: flagged; "

@@ -48,6 +48,7 @@ from regnet_pl.data.files import (
 )
 from regnet_pl.data.frame import DataError
 from regnet_pl.data.rig import check_not_source, input_calibration_files, open_source
+from regnet_pl.exits import program
 from regnet_pl.models.nin import INITS, NiNBlock, check_input_size, init_weight, nin_stream, rgb_convs
 from regnet_pl.models.regnet import RegNet
 from regnet_pl.tracking import provenance
@@ -191,7 +192,7 @@ def read_configs(paths: Sequence[Path]) -> dict[str, Any]:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet pretrain-rgb",
+        prog=f"{program()} pretrain-rgb",
         description="Pretrain the RGB stream to predict the LiDAR's inverse depth from the image, on the "
         "training drives of the same configs the experts train with; writes a model.rgb_weights file.")
     p.add_argument("--config", type=Path, action="append", required=True,
@@ -226,11 +227,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = read_configs(args.config)
     data_cfg, model_cfg = config.get("data") or {}, config.get("model") or {}
     if data_cfg.get("photometric"):
-        print("regnet pretrain-rgb: data.photometric is ignored; the pretext trains on the images as recorded",
+        print(f"{program()} pretrain-rgb: data.photometric is ignored; the pretext trains on the images as recorded",
               file=sys.stderr)
     if model_cfg.get("norm", "none") != "none":
-        print(f"regnet pretrain-rgb: model.norm {model_cfg['norm']!r} is not used: the pretext stream trains without "
-              "normalisation (in the fit, BatchNorm after each convolution re-centres the pretrained features)",
+        print(f"{program()} pretrain-rgb: model.norm {model_cfg['norm']!r} is not used: the pretext stream trains "
+              "without normalisation (in the fit, BatchNorm after each convolution re-centres the pretrained features)",
               file=sys.stderr)
     width = model_cfg.get("width", 1.0)
     if not (isinstance(width, int | float) and math.isfinite(width) and width > 0):

@@ -30,6 +30,7 @@ from regnet_pl.data.files import did_you_mean, load_yaml, not_found
 from regnet_pl.data.frame import DataError, FrameSource
 from regnet_pl.data.rig import ground_truth_warnings, open_source
 from regnet_pl.data.splits import load_split_folders
+from regnet_pl.exits import program
 from regnet_pl.filtering import filter_estimates
 from regnet_pl.geometry import pose_error, se3_inverse, se3_to_params
 from regnet_pl.metrics import COMPONENTS
@@ -166,7 +167,7 @@ def run_protocol(cascade: Cascade, sources: Sequence[FrameSource], phis: Tensor,
     kept = []
     t_start = time.perf_counter()
     offset = 0
-    with tqdm(total=P * F, desc="regnet evaluate", unit="frame", disable=not progress) as bar:
+    with tqdm(total=P * F, desc=f"{program()} evaluate", unit="frame", disable=not progress) as bar:
         for s_index, source in enumerate(sources):
             for start in range(0, len(source), batch_size):
                 frames = [source[i] for i in range(start, min(start + batch_size, len(source)))]

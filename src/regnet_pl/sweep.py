@@ -61,7 +61,7 @@ from optuna_integration import PyTorchLightningPruningCallback
 
 from regnet_pl.data.datamodule import CalibrationDataModule
 from regnet_pl.data.files import load_yaml, sha256_file
-from regnet_pl.exits import say_error
+from regnet_pl.exits import program, say_error
 from regnet_pl.geometry import REPRESENTATIONS, check_ranges
 from regnet_pl.models.regnet import RegNet, fit_metrics
 from regnet_pl.tracking import DEFAULT_TRACKING_URI, check_tracking_uri, first_line, provenance_tags, redact, ui_hint
@@ -832,7 +832,7 @@ def fail_dead_trials(study: optuna.Study, storage: optuna.storages.BaseStorage,
         except optuna.exceptions.UpdateFinishedTrialError:
             continue  # it ended meanwhile
         dead.append(t.number)
-        print(f"regnet sweep: trial {t.number} was left running by worker {worker}, which has exited: "
+        print(f"{program()} sweep: trial {t.number} was left running by worker {worker}, which has exited: "
               f"recorded as failed", file=sys.stderr)
         _fail_run(client, t, f"worker {worker} exited during the trial")
     return dead
@@ -853,7 +853,7 @@ def _fail_run(client: mlflow.MlflowClient, trial: FrozenTrial, error: str) -> No
 
 def _end_stale_run(tracking_uri: str, study: optuna.Study, trial: FrozenTrial) -> None:
     worker = trial.user_attrs.get("worker", "?")
-    print(f"regnet sweep: trial {trial.number} of worker {worker} sent no heartbeat for the grace period: "
+    print(f"{program()} sweep: trial {trial.number} of worker {worker} sent no heartbeat for the grace period: "
           f"recorded as failed", file=sys.stderr)
     _fail_run(mlflow.MlflowClient(tracking_uri), trial, f"worker {worker} stopped sending heartbeats")
 
@@ -880,7 +880,7 @@ def run_worker(sweep: Sweep, storage: str, study_name: str, n_trials: int, track
     finished = len(study.get_trials(deepcopy=False, states=FINISHED))
     remaining = n_trials - finished
     if remaining <= 0:
-        print(f"regnet sweep: study {study_name!r} already has {finished} finished trials (n_trials "
+        print(f"{program()} sweep: study {study_name!r} already has {finished} finished trials (n_trials "
               f"{n_trials}); raise --n-trials to run more", file=sys.stderr)
         return
     study.optimize(
@@ -981,12 +981,12 @@ def failed_on_errors(study: optuna.Study, earlier: set[int] = frozenset()) -> li
     failed = [t for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)) if ERROR_ATTR in t.user_attrs]
     new = [t for t in failed if t.number not in earlier]
     if new:
-        print(f"regnet sweep: {len(new)} trial(s) failed on errors of their own; a resumed study does not run "
+        print(f"{program()} sweep: {len(new)} trial(s) failed on errors of their own; a resumed study does not run "
               "them again (tracebacks above, each run's error in its MLflow tag `error`):", file=sys.stderr)
         for t in new:
             print(f"  trial {t.number} {t.params}: {t.user_attrs[ERROR_ATTR]}", file=sys.stderr)
     if len(failed) > len(new):
-        print(f"regnet sweep: {len(failed) - len(new)} trial(s) of earlier runs of the study failed on errors of "
+        print(f"{program()} sweep: {len(failed) - len(new)} trial(s) of earlier runs of the study failed on errors of "
               "their own (not run again)", file=sys.stderr)
     return new
 
@@ -1001,13 +1001,13 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
     with tempfile.TemporaryDirectory() as tmp:
         notes = write_artifacts(study, sweep, client, parent_id, Path(tmp))
     for note in notes:
-        print(f"regnet sweep: {note}", file=sys.stderr)
+        print(f"{program()} sweep: {note}", file=sys.stderr)
     client.set_tag(parent_id, "artifacts.skipped", "; ".join(notes) or "none")
     # a dead worker of this machine's trial is failed before this summary; another machine's is failed by its
     # heartbeat (RDB storages) once its grace period is over
     running = (f", {counts['running']} running (a live worker's, or a dead worker's on another machine until its "
                "heartbeat's 3 minutes are up: run the command again then)") if counts.get("running") else ""
-    print(f"regnet sweep: study {study.study_name!r}: {counts.get('complete', 0)} complete, "
+    print(f"{program()} sweep: study {study.study_name!r}: {counts.get('complete', 0)} complete, "
           f"{counts.get('pruned', 0)} pruned, {counts.get('fail', 0)} failed{running}", file=sys.stderr)
     if counts.get("complete"):
         best = study.best_trial
@@ -1015,7 +1015,7 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
         client.set_tag(parent_id, "best_trial", str(best.number))
         client.set_tag(parent_id, "best_run_id", best.user_attrs.get("mlflow_run_id", ""))
         client.set_tag(parent_id, "best_checkpoint", best.user_attrs.get("checkpoint", ""))
-        print(f"regnet sweep: best trial {best.number}: {sweep.metric} = {best.value:.4g} with {best.params}"
+        print(f"{program()} sweep: best trial {best.number}: {sweep.metric} = {best.value:.4g} with {best.params}"
               f"\n  checkpoint {best.user_attrs.get('checkpoint', '-')}", file=sys.stderr)
     return counts
 
@@ -1025,7 +1025,7 @@ def summarize(study: optuna.Study, sweep: Sweep, client: mlflow.MlflowClient, pa
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet sweep",
+        prog=f"{program()} sweep",
         description="Run (or resume) an Optuna study described by a sweep file; each trial is a `regnet fit` "
                     "logged as an MLflow child run of the study's parent run.",
     )
@@ -1090,7 +1090,7 @@ def _spawn(argv: list[str], workers: int, parent_id: str, secrets: Mapping[str, 
         if gpus is not None:
             # the inherited set made every worker's first device (trainer.devices: 1) GPU 0
             env["CUDA_VISIBLE_DEVICES"] = gpus
-            print(f"regnet sweep: worker {i} on GPU {gpus}", file=sys.stderr)
+            print(f"{program()} sweep: worker {i} on GPU {gpus}", file=sys.stderr)
         procs.append(subprocess.Popen([sys.executable, "-m", "regnet_pl", "sweep", *argv, "--workers", "1",
                                        "--parent-run-id", parent_id, "--worker-index", str(i)], env=env))
     try:
@@ -1105,7 +1105,7 @@ def _spawn(argv: list[str], workers: int, parent_id: str, secrets: Mapping[str, 
         raise
     failed = [i for i, c in enumerate(codes) if c != 0]
     if failed:
-        print(f"regnet sweep: worker(s) {failed} exited with {[codes[i] for i in failed]}", file=sys.stderr)
+        print(f"{program()} sweep: worker(s) {failed} exited with {[codes[i] for i in failed]}", file=sys.stderr)
     return 1 if failed else 0
 
 
@@ -1163,12 +1163,12 @@ def main(argv: list[str] | None = None) -> int:
         study.set_user_attr("regnet.sweep", sweep.identity())
     elif differs := sweep.differences(stored):
         # the trials of two fit setups ranked in one study (and one Fig. 4) would compare what is not comparable
-        print(f"regnet sweep: {sweep.path}: study {study_name!r} in {redact(storage)} was created from a "
+        print(f"{program()} sweep: {sweep.path}: study {study_name!r} in {redact(storage)} was created from a "
               f"different sweep ({', '.join(differs)}); resume it with the original files or start a new study "
               f"with --study-name", file=sys.stderr)
         return 2
     if study.direction.name.lower() != sweep.direction:
-        print(f"regnet sweep: {sweep.path}: objective.direction: study {study_name!r} already exists with "
+        print(f"{program()} sweep: {sweep.path}: objective.direction: study {study_name!r} already exists with "
               f"direction {study.direction.name.lower()}", file=sys.stderr)
         return 2
 
@@ -1181,7 +1181,7 @@ def main(argv: list[str] | None = None) -> int:
             "sweep.n_trials": str(n_trials), **provenance_tags()}
     for key, value in tags.items():
         client.set_tag(parent_id, key, value)
-    print(f"regnet sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "
+    print(f"{program()} sweep: study {study_name!r} in {redact(storage)}, MLflow {redact(args.tracking_uri)} "
           f"experiment {study_name!r} (parent run {parent_id})", file=sys.stderr)
 
     status, code = "FINISHED", 0
@@ -1196,7 +1196,7 @@ def main(argv: list[str] | None = None) -> int:
             status = "FAILED" if code else status
     except KeyboardInterrupt:
         status, code = "KILLED", 130
-        print(f"regnet sweep: interrupted; run the same command again to resume study {study_name!r}",
+        print(f"{program()} sweep: interrupted; run the same command again to resume study {study_name!r}",
               file=sys.stderr)
     except BaseException:
         status = "FAILED"
@@ -1221,7 +1221,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         finally:
             client.set_terminated(parent_id, status)
-    print(f"regnet sweep: compare the trials of experiment {study_name!r}: {ui_hint(args.tracking_uri)}",
+    print(f"{program()} sweep: compare the trials of experiment {study_name!r}: {ui_hint(args.tracking_uri)}",
           file=sys.stderr)
     return code
 

@@ -329,7 +329,7 @@ class WritePredictions(BasePredictionWriter):
         writer = csv.writer(out, lineterminator="\n")
         writer.writerows([header, *rows])
         atomic_write_text(path, out.getvalue())
-        print(f"regnet predict: wrote {path}: {len(rows)} frames", flush=True)
+        print(f"{program()} predict: wrote {path}: {len(rows)} frames", flush=True)
         for logger in trainer.loggers:
             if isinstance(logger, MLFlowLogger) and logger._initialized:
                 logger.experiment.log_artifact(logger.run_id, str(path))

@@ -23,6 +23,7 @@ from typing import Any
 
 from regnet_pl.data.files import IMAGE_SUFFIXES, POINT_SUFFIXES, atomic_write_text, list_by_stem
 from regnet_pl.data.frame import DataError
+from regnet_pl.exits import program
 
 FRAMES_CSV = "frames.csv"
 # what takes a recording's frames in their order: out of time order, each works on frames of other moments
@@ -217,7 +218,7 @@ def read_frames_csv(path: Path, image_dir: Path, point_dir: Path) -> list[tuple[
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet pair DIR``: pair an own rig's time-stamped images and scans, write DIR/frames.csv."""
     parser = argparse.ArgumentParser(
-        prog="regnet pair",
+        prog=f"{program()} pair",
         description="Pair each scan of an own-rig folder with the image nearest in time (file names are time "
                     f"stamps) and write {FRAMES_CSV}, which the folder's readers then use.")
     parser.add_argument("path", type=Path, help="the own-rig folder (images/, points/)")

@@ -54,6 +54,7 @@ from regnet_pl.data.kitti import (
 )
 from regnet_pl.data.paired import PairedFrames
 from regnet_pl.data.pairing import FRAMES_CSV, IN_ORDER, first_step_back, read_frames_csv
+from regnet_pl.exits import program
 from regnet_pl.projection import MIN_POINTS_IN_VIEW, points_in_view
 
 RIG_CALIB = "calib.yaml"
@@ -489,7 +490,7 @@ def _print_some(title: str, lines: list[str], limit: int = 20) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet check PATH``: say what the folder is and what is wrong with it; exit 1 on problems."""
     parser = argparse.ArgumentParser(
-        prog="regnet check",
+        prog=f"{program()} check",
         description="Check an own-rig folder, KITTI raw drive folder or KITTI odometry sequence folder.",
     )
     parser.add_argument("path", type=Path, help="the folder to check")

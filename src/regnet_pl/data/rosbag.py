@@ -54,6 +54,7 @@ from regnet_pl.data.frame import DataError
 from regnet_pl.data.pairing import FRAMES_CSV, pair_by_time, pair_stamps, write_frames_csv
 from regnet_pl.data.pcd import REFLECTANCE_FIELDS
 from regnet_pl.data.rig import RIG_CALIB, write_rig_calib
+from regnet_pl.exits import program
 
 INSTALL_HINT = "pip install 'regnet-pl[ros]'"
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -819,7 +820,7 @@ def _write_points(path: Path, points: np.ndarray, what: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """``regnet bag BAG --out DIR``: a ROS 1 or ROS 2 bag → an own-rig folder."""
     parser = argparse.ArgumentParser(
-        prog="regnet bag",
+        prog=f"{program()} bag",
         usage="regnet bag BAG [BAG ...] --out DIR [--image-topic TOPIC] [--points-topic TOPIC]\n"
               "                  [--camera-info-topic TOPIC] [--max-offset S] [--every N] [--max-frames N]\n"
               "                  [--T-cam-velo FILE | --T-cam-velo 16 NUMBERS] [--camera-info FILE]\n"

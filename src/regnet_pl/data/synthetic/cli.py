@@ -17,7 +17,7 @@ from regnet_pl.data.synthetic.drive import RIGS, is_rig_file
 from regnet_pl.data.synthetic.lidar import LIDARS
 from regnet_pl.data.synthetic.scene import TRAFFIC
 from regnet_pl.data.synthetic.writer import generate
-from regnet_pl.exits import say_error
+from regnet_pl.exits import program, say_error
 
 DEFAULTS = {"drives": 4, "frames": 40, "seed": 0, "date": "2011_09_26", "rig": "kitti", "workers": 1,
             "lidar": "hdl64e", "traffic": "light", "lidar_height_m": None}
@@ -28,7 +28,7 @@ PRESET_DIRS = (Path("conf") / "synthetic", Path(__file__).resolve().parents[4] /
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="regnet synth",
+        prog=f"{program()} synth",
         description="Generate synthetic street drives (camera 2 + HDL-64E-like LiDAR + OXTS) in the KITTI "
         "raw layout, readable by pykitti.raw and regnet's KITTI loader. Same seed -> identical files. "
         "Complete drives already in --out are skipped, interrupted ones resumed.",
@@ -117,12 +117,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         say_error("synth", err)
         return 2
-    print(f"regnet synth: {len(folders)} drive(s) of {options['frames']} frames in {args.out}")
+    print(f"{program()} synth: {len(folders)} drive(s) of {options['frames']} frames in {args.out}")
     for folder in folders:
         print(f"  {folder}")
     if is_rig_file(options["rig"]) and read_rig_calib(options["rig"]).distortion is not None:
-        print(f"regnet synth: note: the lens distortion in {options['rig']} is not rendered; the images are those of "
-              "its pinhole K, as the rig's recordings are after undistortion")
+        print(f"{program()} synth: note: the lens distortion in {options['rig']} is not rendered; the images are "
+              "those of its pinhole K, as the rig's recordings are after undistortion")
     return 0
 
 

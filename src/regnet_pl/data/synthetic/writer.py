@@ -54,6 +54,7 @@ from regnet_pl.data.synthetic.drive import Drive, DriveSpec, check_rig, is_rig_f
 from regnet_pl.data.synthetic.lidar import HDL64E, MIN_RANGE_M, lidar_model
 from regnet_pl.data.synthetic.rig import file_rig
 from regnet_pl.data.synthetic.scene import IMU_HEIGHT_M, TRAFFIC
+from regnet_pl.exits import program
 
 FORMAT_VERSION = 1
 MANIFEST = SYNTHETIC_MANIFEST  # the KITTI raw reader refuses a drive whose manifest is not complete
@@ -446,16 +447,17 @@ def generate(
     total = drives * frames
     # nothing to write: the line below says so, and a bar would only jump to 100 %
     nothing = all(not todo for *_, todo, _ in plan)
-    with tqdm(total=total, desc="regnet synth", unit="frame", disable=not progress or nothing) as bar:
+    with tqdm(total=total, desc=f"{program()} synth", unit="frame", disable=not progress or nothing) as bar:
         bar.update(sum(frames - len(todo) for *_, todo, _ in plan))
         if progress:
             # one line for all complete drives: a rerun over 400 written drives would otherwise print 400
             skipped = sum(complete for *_, complete in plan)
             if skipped:
-                bar.write(f"regnet synth: {out_dir}: {skipped} of {drives} drives ({date}) already complete, skipped")
+                bar.write(f"{program()} synth: {out_dir}: {skipped} of {drives} drives ({date}) already complete, "
+                          "skipped")
             for _, _, folder, todo, complete in plan:
                 if not complete and len(todo) < frames:
-                    bar.write(f"regnet synth: {folder}: resumed ({frames - len(todo)} frames kept)")
+                    bar.write(f"{program()} synth: {folder}: resumed ({frames - len(todo)} frames kept)")
 
         def done(n: int) -> None:
             bar.update(n)
