@@ -192,3 +192,25 @@ def test_live_channels_watch_reads_the_layer_output_not_its_input():
     x[0, 1] = 1.0
     layer(x)
     assert live.compute() == pytest.approx(0.75)  # channels 0, 2, 3 (the input has only channel 1 positive)
+
+
+
+def test_torchmetrics_tracker_keeps_the_epoch_with_the_most_live_channels():
+    """``higher_is_better`` is what torchmetrics' MetricTracker (and a user's tooling on it) picks the best epoch
+    by: the live fraction is best high."""
+    from torchmetrics.wrappers import MetricTracker
+
+    live = MetricTracker(LiveChannels(4))
+    for alive in (1, 3, 2):  # epoch 1 has the most live channels
+        live.increment()
+        x = -torch.ones(1, 4, 1, 1)
+        x[0, :alive] = 1.0
+        live.update(x)
+    best, which = live.best_metric(return_step=True)
+    assert which == 1 and best == pytest.approx(0.75)
+
+
+def test_pose_errors_declare_lower_is_better():
+    # MetricTracker cannot track a metric whose compute() is a dict, so the declaration torchmetrics' tools read
+    # is pinned as it stands: errors are best low
+    assert PoseErrorMetrics.higher_is_better is False and LiveChannels.higher_is_better is True
