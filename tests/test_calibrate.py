@@ -202,6 +202,7 @@ def test_the_estimate_as_a_ros_tf_maps_lidar_points_as_t_cam_velo_does() -> None
         ros_transform(T, ("cam0_optical", "my lidar"))
 
 
+@pytest.mark.slow  # ~105 s on 2 cores, most of it the fixture's 800 training steps: a ninth of the default run
 @pytest.mark.parametrize("phi", [[6.0, -5.0, 3.0, 0.1, -0.1, 0.25], [-5.0, 4.0, -4.0, -0.15, 0.1, -0.2]])
 def test_quickly_trained_cascade_reduces_the_rotation_of_an_injected_decalibration(quick_cascade, tmp_path, capsys,
                                                                                    phi):
