@@ -461,6 +461,18 @@ def test_odometry_write_round_trip(kitti_sample_root: Path, tmp_path: Path) -> N
         write_odometry_calib(seq / "calib.txt", odo.projections, np.eye(3))
 
 
+def test_an_odometry_field_of_view_error_names_calib_txt_regression(kitti_sample_root: Path,
+                                                                     tmp_path: Path) -> None:
+    """A P2 with a focal length in millimetres was refused as 'odometry_00: K's fx = 4 px ...', naming neither
+    calib.txt nor P2, where the K came from."""
+    seq = make_odometry(kitti_sample_root, tmp_path)
+    edit_calib(seq / "calib.txt", "P2", "P2: 4 0 609.6 44.86 0 721.5 172.9 0.2164 0 0 1 0.002746")
+    # 2·atan(621 / 4) = 179.3°: beyond the 170° of any pinhole camera
+    with pytest.raises(DataError, match=r"odometry_00: K's fx = 4 px \(.*calib\.txt, P2\) gives the 1242-px image a "
+                                        r"field of view of 179\.3°"):
+        KittiOdometrySequence(tmp_path, 0)
+
+
 def test_odometry_bad_input(kitti_sample_root: Path, tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"sequences/07: missing folder"):
         KittiOdometrySequence(tmp_path, 7)

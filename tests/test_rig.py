@@ -212,9 +212,21 @@ def test_a_focal_length_in_millimetres_is_refused_regression(rig: Path, drive: K
     K = drive.K.copy()
     K[0, 0] = K[1, 1] = 4.0
     rewrite_calib(rig, K=K.tolist())
-    with pytest.raises(DataError, match=r"my_rig: K's fx = 4 px gives the 1242-px image a field of view of 179.3°, "
-                                        r"more than a pinhole camera's 170°: is K in millimetres\?"):
+    with pytest.raises(DataError, match=r"my_rig: K's fx = 4 px \(.*my_rig/calib\.yaml\) gives the 1242-px image a "
+                                        r"field of view of 179.3°, more than a pinhole camera's 170°: is K in "
+                                        r"millimetres\?"):
         OwnRigFolder(rig)
+
+
+def test_a_field_of_view_error_names_the_calib_yaml_regression(rig: Path, drive: KittiRawDrive) -> None:
+    """The error for a K in millimetres began with the folder's name alone ('my_rig: K's fx = 4 px ...'), the one
+    check of calib.yaml's K whose message did not name the file to edit."""
+    K = drive.K.copy()
+    K[1, 1] = 3.0  # fy alone: 2·atan(187.5 / 3) = 178.2°
+    rewrite_calib(rig, K=K.tolist())
+    with pytest.raises(DataError) as err:
+        OwnRigFolder(rig)
+    assert f"({rig / 'calib.yaml'})" in str(err.value) and "K's fy = 3 px" in str(err.value)
 
 
 def test_a_principal_point_far_from_the_centre_warns(rig: Path, drive: KittiRawDrive) -> None:

@@ -550,10 +550,12 @@ MIN_IMAGE_SIDE_PX = 32
 MAX_FIELD_OF_VIEW_DEG = 170.0
 
 
-def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str) -> None:
+def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_source: str,
+                 K_source: str | None = None) -> None:
     """A DataError unless the (height, width) image that ``size_source`` states is at least
     :data:`MIN_IMAGE_SIDE_PX` a side and K's principal point lies in it: outside it, every point projects far from
-    where the camera saw it (a K for another image size)."""
+    where the camera saw it (a K for another image size). ``K_source``: the file K was read from, for the
+    message when ``where`` does not name it."""
     (cx, cy), (height, width) = K[:2, 2], image_size
     if min(height, width) < MIN_IMAGE_SIDE_PX:
         raise DataError(f"{where}: {size_source} states a {height}x{width} (height x width) image; a camera image is "
@@ -562,7 +564,8 @@ def check_camera(K: np.ndarray, image_size: tuple[int, int], where: str, size_so
         view = float(np.degrees(2 * np.arctan2(side / 2, focal)))
         if view > MAX_FIELD_OF_VIEW_DEG:
             # a focal length in mm squeezes the whole scan into a few pixels, and every check of points in view passed
-            raise DataError(f"{where}: K's {axis} = {focal:g} px gives the {side}-px image a field of view of "
+            of = f" ({K_source})" if K_source else ""
+            raise DataError(f"{where}: K's {axis} = {focal:g} px{of} gives the {side}-px image a field of view of "
                             f"{view:.1f}°, more than a pinhole camera's {MAX_FIELD_OF_VIEW_DEG:g}°: is K in "
                             "millimetres? (in pixels: the focal length in mm × pixels per mm of the sensor)")
     if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):

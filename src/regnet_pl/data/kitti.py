@@ -216,6 +216,7 @@ class KittiRawDrive(PairedFrames):
             image_size=(int(height), int(width)),
             size_source=f"{self.cam_to_cam_file} (S_rect_0{i})",
             crop=crop,
+            K_source=f"{self.cam_to_cam_file}, P_rect_0{i}",
         )
 
     @classmethod
@@ -292,6 +293,7 @@ class KittiOdometrySequence(PairedFrames):
             image_size=image_header_size(first),
             size_source=f"the sequence's first image {first}",
             crop=crop,
+            K_source=f"{self.calib_file}, P{i}",
         )
 
     @classmethod

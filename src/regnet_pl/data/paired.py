@@ -21,8 +21,8 @@ class PairedFrames:
 
     ``calib_K`` / ``calib_image_size`` are the calibration as stated by its file (before any crop);
     ``K`` / ``image_size`` are what every frame has after the crop. ``size_source`` names the file that
-    states the image size, for error messages. ``undistort`` maps each image as read to the pinhole image of
-    ``K`` (:class:`~regnet_pl.data.distortion.Undistorter`), before the crop.
+    states the image size, ``K_source`` the file K comes from, for error messages. ``undistort`` maps each image
+    as read to the pinhole image of ``K`` (:class:`~regnet_pl.data.distortion.Undistorter`), before the crop.
     """
 
     def __init__(
@@ -37,6 +37,7 @@ class PairedFrames:
         size_source: str,
         crop: Sequence[int] | None = None,
         undistort: Callable[[np.ndarray], np.ndarray] | None = None,
+        K_source: str | None = None,
     ) -> None:
         if not (len(frame_ids) == len(image_files) == len(point_files)):
             raise ValueError("frame_ids, image_files and point_files must have the same length")
@@ -46,7 +47,7 @@ class PairedFrames:
         self.point_files = list(point_files)
         self.calib_K = np.asarray(K, dtype=np.float64)
         self.calib_image_size = (int(image_size[0]), int(image_size[1]))
-        check_camera(self.calib_K, self.calib_image_size, name, size_source)
+        check_camera(self.calib_K, self.calib_image_size, name, size_source, K_source)
         self.T_cam_velo = np.asarray(T_cam_velo, dtype=np.float64)
         self._size_source = size_source
         self.undistort = undistort

@@ -203,6 +203,7 @@ class OwnRigFolder(PairedFrames):
             image_size=image_size,
             size_source=f"{self.calib_file} (image_size)",
             crop=crop,
+            K_source=str(self.calib_file),
             undistort=None if self.distortion is None else Undistorter(K, self.distortion, image_size,
                                                                        str(self.calib_file)),
         )
