@@ -1,0 +1,147 @@
+"""The user documentation against the code: every ``regnet`` command line in the docs' console and shell blocks
+parses with the command's own options, and the defaults the docs state are the code's."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import yaml
+
+from regnet_pl.cli import LIGHTNING_SUBCOMMANDS, TOOLS
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DOCS = ("README.md", "docs/own_rig.md", "docs/calibrate.md", "docs/pretrained.md")
+
+
+def documented_commands(text: str) -> list[str]:
+    """The ``regnet`` command lines of a Markdown text's fenced blocks: a console block's ``$ regnet …`` lines and
+    a shell block's ``regnet …`` lines, continuation lines joined."""
+    commands = []
+    for language, block in re.findall(r"^```(console|bash|sh|shell)\n(.*?)^```", text, re.S | re.M):
+        # a console block's other lines are output, which may begin with the program's name too
+        prompt = "$ regnet " if language == "console" else "regnet "
+        for line in block.replace("\\\n", " ").splitlines():
+            if line.strip().startswith(prompt):
+                commands.append(line.strip().removeprefix("$ "))
+    return commands
+
+
+def _cases() -> list[tuple[str, str]]:
+    return [(doc, line) for doc in DOCS for line in documented_commands((REPO_ROOT / doc).read_text())]
+
+
+class _Parsed(Exception):
+    def __init__(self, namespace: argparse.Namespace) -> None:
+        self.namespace = namespace
+
+
+def parse_only(command: str, monkeypatch: pytest.MonkeyPatch) -> argparse.Namespace:
+    """``command``'s options as its tool parses them, the tool stopped before it does anything."""
+    argv = shlex.split(command, comments=True)[1:]
+    module, function = TOOLS[argv[0]][0].split(":")
+    parse = argparse.ArgumentParser.parse_args
+
+    def stop(self: argparse.ArgumentParser, args: list[str] | None = None, namespace: object = None) -> object:
+        raise _Parsed(parse(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", stop)
+    with pytest.raises(_Parsed) as parsed:
+        getattr(importlib.import_module(module), function)(argv[1:])
+    return parsed.value.namespace
+
+
+def test_the_docs_show_commands_of_every_tool_they_document() -> None:
+    """The extraction below is what the next test runs on: an empty list would pass it vacuously."""
+    tools = {shlex.split(line, comments=True)[1] for _, line in _cases()}
+    assert {"check", "pair", "bag", "synth", "calibrate", "monitor", "export", "pretrain-rgb"} <= tools
+
+
+@pytest.mark.parametrize(("doc", "command"), _cases())
+def test_documented_command_lines_parse(doc: str, command: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A documented flag the command does not take (or spells otherwise), or a wrong number of values, ends the
+    parse with SystemExit: the line fails as written."""
+    name = shlex.split(command, comments=True)[1]
+    if name in LIGHTNING_SUBCOMMANDS:
+        pytest.skip("LightningCLI parses (and checks) the configs themselves: tests/test_training_cli.py")
+    parse_only(command, monkeypatch)
+
+
+def _defaults(command: str, monkeypatch: pytest.MonkeyPatch) -> dict[str, object]:
+    return vars(parse_only(command, monkeypatch))
+
+
+def test_calibrate_defaults_are_the_documented_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/calibrate.md: median filter, batches of 8, 20 check frames, 500 points, 3.5 robust σ, every frame, cpu;
+    the default --out is runs/calibrate/<data name> (None here: chosen once the data's name is known)."""
+    args = _defaults("regnet calibrate --cascade c.yaml --data d", monkeypatch)
+    assert {k: args[k] for k in ("filter", "batch_size", "check_frames", "min_points", "outlier_sigma",
+                                 "frames_step", "max_frames", "device", "overlays", "out", "strict")} == {
+        "filter": "median", "batch_size": 8, "check_frames": 20, "min_points": 500, "outlier_sigma": 3.5,
+        "frames_step": 1, "max_frames": None, "device": "cpu", "overlays": 3, "out": None, "strict": False}
+
+
+def test_monitor_defaults_are_the_documented_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/calibrate.md: a moving average over 20 frames, 0.5° / 5 cm, warm-up = the window (None: resolved to
+    --window), hysteresis 0.8, 5 cross-check frames, one line per frame, 500 points."""
+    args = _defaults("regnet monitor --cascade c.yaml --data d", monkeypatch)
+    assert {k: args[k] for k in ("window", "filter", "tolerance_deg", "tolerance_m", "warmup", "clear_fraction",
+                                 "check_frames", "every", "min_points", "csv")} == {
+        "window": 20, "filter": "mean", "tolerance_deg": 0.5, "tolerance_m": 0.05, "warmup": None,
+        "clear_fraction": 0.8, "check_frames": 5, "every": 1, "min_points": 500, "csv": None}
+
+
+def test_pair_and_bag_defaults_are_the_documented_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/own_rig.md: pairs within 0.05 s (half a 10 Hz sweep), names read as seconds, the scans' as the
+    images'; the bag by its header stamps, every pair, all of them."""
+    pair = _defaults("regnet pair DIR", monkeypatch)
+    assert (pair["max_offset"], pair["stamps"], pair["point_stamps"]) == (0.05, "seconds", None)
+    bag = _defaults("regnet bag rec.bag --out my_rig", monkeypatch)
+    assert (bag["max_offset"], bag["stamps"], bag["every"], bag["max_frames"]) == (0.05, "header", 1, None)
+
+
+def test_check_draws_three_overlays_spread_over_the_sequence_by_default(kitti_sample_root: Path,
+                                                                        tmp_path: Path) -> None:
+    """docs/own_rig.md: ``--overlays DIR`` draws ``--overlay-frames`` images (default 3, spread over the sequence),
+    one ``DIR/<frame id>.png`` each, the id's ``/`` as ``_``."""
+    from regnet_pl.data.rig import main
+
+    drive = kitti_sample_root / "2011_09_26" / "2011_09_26_drive_unknown_sync"
+    assert main([str(drive), "--overlays", str(tmp_path / "ov")]) == 0
+    # 10 frames: the first, the last and one between
+    pngs = sorted(p.name for p in (tmp_path / "ov").iterdir())
+    assert len(pngs) == 3 and pngs[0] == "2011_09_26_drive_unknown_0000000000.png"
+    assert pngs[-1] == "2011_09_26_drive_unknown_0000000009.png"
+
+
+def test_lidar_layout_defaults_and_limits_are_the_documented_ones(tmp_path: Path) -> None:
+    """docs/own_rig.md's mine.yaml: 2240 firings a revolution (the HDL-64E's 0.161°) and 2 m by default; at most
+    256 beams, strictly descending, a multiple of 32 in 320..8192 firings, 0.1..10 m."""
+    from regnet_pl.data.synthetic.lidar import load_lidar
+
+    example = re.search(r"```yaml\n(# mine\.yaml.*?)```", (REPO_ROOT / "docs/own_rig.md").read_text(), re.S)
+    (tmp_path / "mine.yaml").write_text(example.group(1))
+    mine = load_lidar(tmp_path / "mine.yaml")
+    assert (len(mine.elevations_deg), mine.azimuth_steps, mine.min_range_m) == (16, 1792, 2.0)
+    (tmp_path / "bare.yaml").write_text("elevations_deg: [2.0, -24.8]\n")
+    bare = load_lidar(tmp_path / "bare.yaml")
+    assert (bare.azimuth_steps, bare.min_range_m) == (2240, 2.0)
+    assert 360 / bare.azimuth_steps == pytest.approx(0.161, abs=5e-4)
+    good = {"elevations_deg": [2.0, -24.8]}
+    for change, ok in (({"azimuth_steps": 320}, True), ({"azimuth_steps": 8192}, True),
+                       ({"azimuth_steps": 288}, False), ({"azimuth_steps": 8224}, False),
+                       ({"azimuth_steps": 1000}, False), ({"min_range_m": 0.1}, True), ({"min_range_m": 10}, True),
+                       ({"min_range_m": 0.09}, False), ({"min_range_m": 10.5}, False),
+                       ({"elevations_deg": [10 - 0.1 * i for i in range(256)]}, True),
+                       ({"elevations_deg": [10 - 0.1 * i for i in range(257)]}, False),
+                       ({"elevations_deg": [-24.8, 2.0]}, False)):
+        (tmp_path / "l.yaml").write_text(yaml.safe_dump({**good, **change}))
+        if ok:
+            load_lidar(tmp_path / "l.yaml")
+        else:
+            with pytest.raises(ValueError, match=r"l\.yaml: "):
+                load_lidar(tmp_path / "l.yaml")
