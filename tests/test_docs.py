@@ -64,10 +64,13 @@ def test_the_docs_show_commands_of_every_tool_they_document() -> None:
 @pytest.mark.parametrize(("doc", "command"), _cases())
 def test_documented_command_lines_parse(doc: str, command: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """A documented flag the command does not take (or spells otherwise), or a wrong number of values, ends the
-    parse with SystemExit: the line fails as written."""
-    name = shlex.split(command, comments=True)[1]
-    if name in LIGHTNING_SUBCOMMANDS:
+    parse with SystemExit: the line fails as written. Each flag is also one of the tool's own, spelt out: argparse
+    would take an abbreviation, which a later option could make ambiguous."""
+    argv = shlex.split(command, comments=True)
+    if argv[1] in LIGHTNING_SUBCOMMANDS:
         pytest.skip("LightningCLI parses (and checks) the configs themselves: tests/test_training_cli.py")
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    assert {a.partition("=")[0] for a in own if a.startswith("--")} <= tool_options(argv[1])
     parse_only(command, monkeypatch)
 
 
@@ -145,3 +148,48 @@ def test_lidar_layout_defaults_and_limits_are_the_documented_ones(tmp_path: Path
         else:
             with pytest.raises(ValueError, match=r"l\.yaml: "):
                 load_lidar(tmp_path / "l.yaml")
+
+
+class _Grabbed(Exception):
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        self.parser = parser
+
+
+def tool_options(name: str) -> set[str]:
+    """The option strings ``regnet <name>`` takes, from its own parser."""
+    module, function = TOOLS[name][0].split(":")
+
+    def grab(self: argparse.ArgumentParser, args: object = None, namespace: object = None) -> object:
+        raise _Grabbed(self)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(argparse.ArgumentParser, "parse_args", grab)
+        with pytest.raises(_Grabbed) as grabbed:
+            getattr(importlib.import_module(module), function)([])
+    return set(grabbed.value.parser._option_string_actions)
+
+
+def documented_inline_flags() -> list[tuple[str, str, str]]:
+    """(doc, tool, flag) of every ``--flag`` in an inline ``regnet <tool> …`` code span; what follows a bare ``--``
+    goes to LightningCLI (``regnet experts -- --data.root=…``), not to the tool."""
+    found = []
+    for doc in DOCS:
+        text = re.sub(r"^```.*?^```", "", (REPO_ROOT / doc).read_text(), flags=re.S | re.M)
+        for span in re.findall(r"`(regnet [a-z-]+[^`]*)`", text):
+            tool, _, rest = span.removeprefix("regnet ").partition(" ")
+            if tool in TOOLS:
+                own = re.split(r"(?:^|\s)--(?:\s|$)", rest)[0]
+                found += [(doc, tool, flag) for flag in re.findall(r"(?<![\w-])--[a-zA-Z][\w-]*", own)]
+    return found
+
+
+def test_the_docs_name_tool_flags_inline() -> None:
+    """The extraction the next test runs on finds the flags of the docs' prose."""
+    found = {(tool, flag) for _, tool, flag in documented_inline_flags()}
+    assert {("check", "--overlays"), ("synth", "--rig"), ("pair", "--force")} <= found
+
+
+@pytest.mark.parametrize(("doc", "tool", "flag"), sorted(set(documented_inline_flags())))
+def test_inline_documented_flags_exist(doc: str, tool: str, flag: str) -> None:
+    """A flag the prose gives a command (``regnet pair --force``) is one that command takes, spelt so."""
+    assert flag in tool_options(tool), f"{doc}: `regnet {tool} … {flag}`: regnet {tool} has no such option"
