@@ -193,3 +193,35 @@ def test_the_docs_name_tool_flags_inline() -> None:
 def test_inline_documented_flags_exist(doc: str, tool: str, flag: str) -> None:
     """A flag the prose gives a command (``regnet pair --force``) is one that command takes, spelt so."""
     assert flag in tool_options(tool), f"{doc}: `regnet {tool} … {flag}`: regnet {tool} has no such option"
+
+
+def test_the_own_rig_data_config_example_trains_on_own_rig_folders(kitti_sample_root: Path, tmp_path: Path) -> None:
+    """docs/own_rig.md's my_rig.yaml (globs relative to data.root, an empty test split, no test perturbations)
+    is a data config the experts' fits take, composed as `regnet experts --data-config my_rig.yaml` composes it."""
+    import textwrap
+
+    from regnet_pl.data.kitti import KittiRawDrive
+    from regnet_pl.data.rig import write_rig_calib
+    from regnet_pl.training import run_lightning_cli
+
+    text = (REPO_ROOT / "docs/own_rig.md").read_text()
+    example = re.search(r"```yaml\n( *seed_everything: 0\n *data:\n *root: recordings.*?)^ *```", text, re.S | re.M)
+    config = yaml.safe_load(textwrap.dedent(example.group(1)))
+    drive = KittiRawDrive(kitti_sample_root, "2011_09_26", "unknown")
+    folder = drive.folder
+    for day in ("my_rig_day1", "my_rig_day2", "my_rig_day3"):
+        rig = tmp_path / "recordings" / day
+        rig.mkdir(parents=True)
+        (rig / "images").symlink_to(folder / "image_02" / "data")
+        (rig / "points").symlink_to(folder / "velodyne_points" / "data")
+        write_rig_calib(rig / "calib.yaml", drive.K, drive.T_cam_velo, drive.image_size)
+    config["data"]["root"] = str(tmp_path / "recordings")
+    config["data"]["crop"] = [370, 1224]  # the example's 704×1280 is a 720p camera's; the sample is 375×1242
+    (tmp_path / "my_rig.yaml").write_text(yaml.safe_dump(config))
+    configs = [tmp_path / "my_rig.yaml", REPO_ROOT / "conf" / "cpu_small.yaml",
+               REPO_ROOT / "conf" / "experts" / "e1_20deg_1.5m.yaml"]
+    cli = run_lightning_cli([*(a for c in configs for a in ("--config", str(c))), "--trainer.logger=false"], run=False)
+    cli.datamodule.setup("fit")
+    # ten frames a day: days 1 and 2 train, day 3 validates with perturbations drawn once into data.root
+    assert [len(cli.datamodule.datasets[split]) for split in ("train", "val")] == [20, 10]
+    assert (tmp_path / "recordings" / "val_20deg_1.5m.csv").is_file()
