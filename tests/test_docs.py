@@ -9,6 +9,7 @@ import re
 import shlex
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -225,3 +226,43 @@ def test_the_own_rig_data_config_example_trains_on_own_rig_folders(kitti_sample_
     # ten frames a day: days 1 and 2 train, day 3 validates with perturbations drawn once into data.root
     assert [len(cli.datamodule.datasets[split]) for split in ("train", "val")] == [20, 10]
     assert (tmp_path / "recordings" / "val_20deg_1.5m.csv").is_file()
+
+
+def _calib_text(path: Path) -> dict[str, np.ndarray]:
+    """A KITTI calibration file's numeric entries (its calib_time line is text)."""
+    entries = {}
+    for line in path.read_text().splitlines():
+        key, _, values = line.partition(":")
+        try:
+            entries[key] = np.array(values.split(), float)
+        except ValueError:
+            continue
+    return entries
+
+
+def test_kittis_camera_2_sits_0_29_m_from_the_lidar_0_27_m_of_it_forward(kitti_sample_root: Path) -> None:
+    """docs/own_rig.md's yardstick for the 5 m check: on 2011_09_26, T_cam_velo = [I | K⁻¹ P_rect_02[:, 3]] ·
+    R_rect_00 · [R|T] puts camera 2 0.29 m from the LiDAR, 0.27 m ahead of it; computed from the text files."""
+    from regnet_pl.data.kitti import KittiRawDrive
+
+    date = kitti_sample_root / "2011_09_26"
+    cam, velo = _calib_text(date / "calib_cam_to_cam.txt"), _calib_text(date / "calib_velo_to_cam.txt")
+    P = cam["P_rect_02"].reshape(3, 4)
+    offset, rect, rigid = np.eye(4), np.eye(4), np.eye(4)
+    offset[:3, 3] = np.linalg.solve(P[:, :3], P[:, 3])
+    rect[:3, :3] = cam["R_rect_00"].reshape(3, 3)
+    rigid[:3, :3], rigid[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
+    T = offset @ rect @ rigid
+    np.testing.assert_allclose(KittiRawDrive(kitti_sample_root, "2011_09_26", "unknown").T_cam_velo, T,
+                               rtol=0, atol=1e-12)
+    camera_in_lidar = -T[:3, :3].T @ T[:3, 3]
+    assert round(float(np.linalg.norm(camera_in_lidar)), 2) == 0.29 and round(float(camera_in_lidar[0]), 2) == 0.27
+
+
+def test_pykittis_camera_2_offset_keeps_only_x_and_differs_by_the_documented_mm(kitti_sample_root: Path) -> None:
+    """docs/own_rig.md: pykitti's T_cam2_velo takes t = (P_rect_02[0, 3] / fx, 0, 0); K⁻¹ P_rect_02[:, 3] differs
+    from it by 2.3 mm in x, 0.4 mm in y and 2.7 mm in z on 2011_09_26."""
+    P = _calib_text(kitti_sample_root / "2011_09_26" / "calib_cam_to_cam.txt")["P_rect_02"].reshape(3, 4)
+    t = np.linalg.solve(P[:, :3], P[:, 3])
+    pykitti = np.array([P[0, 3] / P[0, 0], 0.0, 0.0])
+    np.testing.assert_allclose(np.round(np.abs(t - pykitti) * 1e3, 1), [2.3, 0.4, 2.7], rtol=0, atol=0)
