@@ -25,8 +25,7 @@ not end the monitoring, unless none of the first ``max(warmup, 10)`` frames can 
 Each flag is cross-checked without ground truth: the ``check_frames`` frames from the flagged one on (default
 5; fewer if the recording ends first, a frame cannot be read or the monitor flags again) are scored with the
 edge alignment of :func:`regnet_pl.calibrate.compare_alignment` under H_init and under the estimate after the last
-of them,
-and a second line gives the verdict::
+of them, and a second line gives the verdict::
 
       edge alignment of frames 4-8 (after the flag): initial 0.276 -> estimate 0.217 (-21.1 %, higher on 0
       of 5 frames): worse; the images do not support the flag: suspect the cascade (trained on other
