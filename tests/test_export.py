@@ -258,6 +258,23 @@ def test_whole_cascade_needs_a_cascade_file(expert_ckpt, tmp_path, capsys):
     assert "--whole-cascade needs --cascade" in capsys.readouterr().err
 
 
+def test_checkpoints_that_share_an_expert_name_get_their_place_in_the_list(expert_ckpt, tmp_path, capsys,
+                                                                           monkeypatch):
+    """docs/calibrate.md: ``--checkpoint`` files are named ``<expert name>.<ext>``, and ``<expert name>_<k>`` (k from
+    1, the checkpoint's place) for a name two of them share, so that neither program overwrites the other."""
+    written = []
+
+    def record(expert, out, name, fmt, device):
+        written.append((name, fmt))
+        return Path(out) / f"{name}.pt2"
+
+    monkeypatch.setattr(export_module, "export_expert", record)
+    assert main(["export", "--checkpoint", str(expert_ckpt), "--out", str(tmp_path / "one")]) == 0
+    assert main(["export", "--checkpoint", str(expert_ckpt), str(expert_ckpt), "--out", str(tmp_path / "two")]) == 0
+    assert written == [("20deg_1.5m", "export"), ("20deg_1.5m_1", "export"), ("20deg_1.5m_2", "export")]
+    assert f"wrote {tmp_path / 'two' / '20deg_1.5m_2.pt2'}" in capsys.readouterr().out
+
+
 def test_out_that_is_a_file_is_refused_before_exporting_regression(expert_ckpt, tmp_path, capsys):
     """--out read as a file name: FileExistsError from mkdir, as a traceback."""
     target = tmp_path / "model.pt"
