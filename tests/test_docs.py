@@ -33,7 +33,9 @@ def documented_commands(text: str) -> list[str]:
 
 
 def _cases() -> list[tuple[str, str]]:
-    return [(doc, line) for doc in DOCS for line in documented_commands((REPO_ROOT / doc).read_text())]
+    # "--config ..." stands for the configs of the line before: a template, not a command line
+    return [(doc, line) for doc in DOCS for line in documented_commands((REPO_ROOT / doc).read_text())
+            if " ... " not in line]
 
 
 class _Parsed(Exception):
@@ -69,7 +71,14 @@ def test_documented_command_lines_parse(doc: str, command: str, monkeypatch: pyt
     would take an abbreviation, which a later option could make ambiguous."""
     argv = shlex.split(command, comments=True)
     if argv[1] in LIGHTNING_SUBCOMMANDS:
-        pytest.skip("LightningCLI parses (and checks) the configs themselves: tests/test_training_cli.py")
+        # LightningCLI's own parser, with the docs' config files: --print_config stops it after the parse
+        from regnet_pl.training import run_lightning_cli
+
+        monkeypatch.chdir(REPO_ROOT)
+        with pytest.raises(SystemExit) as stop:
+            run_lightning_cli([*argv[1:], "--print_config"])
+        assert stop.value.code in (0, None)
+        return
     own = argv[: argv.index("--")] if "--" in argv else argv
     assert {a.partition("=")[0] for a in own if a.startswith("--")} <= tool_options(argv[1])
     parse_only(command, monkeypatch)
