@@ -35,6 +35,7 @@ from regnet_pl.calibrate import (
     SIGMA_FLOOR,
     alignment_verdict,
     calibrate,
+    check_ros_frames,
     read_calibration,
     reject_outliers,
     ros_transform,
@@ -200,6 +201,28 @@ def test_the_estimate_as_a_ros_tf_maps_lidar_points_as_t_cam_velo_does() -> None
     assert named["ros1"].endswith(" cam0_optical velodyne") and named["parent_frame"] == "cam0_optical"
     with pytest.raises(ValueError, match="--ros-frames: 'my lidar' is not a ROS frame name"):
         ros_transform(T, ("cam0_optical", "my lidar"))
+
+
+def test_ros_frames_that_name_one_frame_twice_are_refused_regression() -> None:
+    """docs/calibrate.md: ``--ros-frames CAMERA_FRAME LIDAR_FRAME`` names the two frames of the tf that
+    ``calibration.yaml`` and ``report.md`` give as static_transform_publisher commands. ``--ros-frames velodyne
+    velodyne`` was taken, and its commands publish a transform from a frame to itself, which tf2 ignores
+    (TF_SELF_TRANSFORM): the rig's tree never gets the estimate."""
+    assert check_ros_frames(["camera_color_optical_frame", "velodyne"]) == ("camera_color_optical_frame", "velodyne")
+    with pytest.raises(ValueError, match=r"--ros-frames: the camera's optical frame and the LiDAR's frame must "
+                                         r"differ, got 'velodyne' twice"):
+        check_ros_frames(["velodyne", "velodyne"])
+    with pytest.raises(ValueError, match="got 'velodyne' twice"):
+        ros_transform(np.eye(4), ("velodyne", "velodyne"))
+
+
+def test_a_ros_frame_name_with_a_leading_slash_is_refused_regression() -> None:
+    """``--ros-frames /camera_optical velodyne`` was taken: tf2 refuses a frame id that starts with "/" in every
+    lookup ("frame_ids cannot start with a '/'"), so the published estimate was never found under that name."""
+    with pytest.raises(ValueError, match=r"--ros-frames: '/camera_optical' starts with '/', which tf2 frame ids "
+                                         r"cannot \(give camera_optical\)"):
+        check_ros_frames(["/camera_optical", "velodyne"])
+    assert check_ros_frames(["rig/camera_optical", "rig/velodyne"]) == ("rig/camera_optical", "rig/velodyne")
 
 
 @pytest.mark.slow  # ~105 s on 2 cores, most of it the fixture's 800 training steps: a ninth of the default run

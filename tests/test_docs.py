@@ -275,19 +275,3 @@ def test_pykittis_camera_2_offset_keeps_only_x_and_differs_by_the_documented_mm(
     t = np.linalg.solve(P[:, :3], P[:, 3])
     pykitti = np.array([P[0, 3] / P[0, 0], 0.0, 0.0])
     np.testing.assert_allclose(np.round(np.abs(t - pykitti) * 1e3, 1), [2.3, 0.4, 2.7], rtol=0, atol=0)
-
-
-def test_ros_frames_that_name_one_frame_twice_are_refused_regression() -> None:
-    """docs/calibrate.md: ``--ros-frames CAMERA_FRAME LIDAR_FRAME`` names the two frames of the tf that
-    ``calibration.yaml`` and ``report.md`` give as static_transform_publisher commands. ``--ros-frames velodyne
-    velodyne`` was taken, and its commands publish a transform from a frame to itself, which tf2 ignores
-    (TF_SELF_TRANSFORM): the rig's tree never gets the estimate. (Here, not in tests/test_calibrate.py, which
-    others are changing.)"""
-    from regnet_pl.calibrate import check_ros_frames, ros_transform
-
-    assert check_ros_frames(["camera_color_optical_frame", "velodyne"]) == ("camera_color_optical_frame", "velodyne")
-    with pytest.raises(ValueError, match=r"--ros-frames: the camera's optical frame and the LiDAR's frame must "
-                                         r"differ, got 'velodyne' twice"):
-        check_ros_frames(["velodyne", "velodyne"])
-    with pytest.raises(ValueError, match="got 'velodyne' twice"):
-        ros_transform(np.eye(4), ("velodyne", "velodyne"))

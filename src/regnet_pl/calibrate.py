@@ -703,6 +703,10 @@ def check_ros_frames(frames: Sequence[str]) -> tuple[str, str]:
     for name in frames:
         if not re.fullmatch(r"[A-Za-z_/][A-Za-z0-9_/]*", name):
             raise ValueError(f"--ros-frames: {name!r} is not a ROS frame name (letters, digits, _ and /)")
+        if name.startswith("/"):
+            # tf1's names; tf2 refuses them in every lookup, so the published estimate would never be found
+            raise ValueError(f"--ros-frames: {name!r} starts with '/', which tf2 frame ids cannot (give "
+                             f"{name.lstrip('/')})")
     if frames[0] == frames[1]:
         # tf2 ignores a transform whose frame_id and child_frame_id are the same (TF_SELF_TRANSFORM)
         raise ValueError(f"--ros-frames: the camera's optical frame and the LiDAR's frame must differ, got "
