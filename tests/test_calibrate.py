@@ -843,8 +843,9 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
     rig = open_source(src)
     lens = Distortion("plumb_bob", (-0.05, 0.01, 0.0, 0.0, 0.0))
     other = write_rig_calib(tmp_path / "lens.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size, lens)
-    with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob / rational_polynomial "
-                                         r"\[-0.05, 0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0\]\) differs from the data's "
+    # the coefficients as the file writes them (not padded to rational_polynomial's 8, as they are compared)
+    with pytest.warns(UserWarning, match=rf"{other}: its lens distortion \(plumb_bob \[-0.05, 0.01, 0.0, 0.0, "
+                                         r"0.0\]\) differs from the data's "
                                          r"\(none, rig\); only its T_cam_velo is used, with the data's images as "
                                          r"they are"):
         read_calibration(other, rig)
@@ -867,7 +868,8 @@ def test_an_init_calib_yaml_with_another_lens_distortion_warns(layouts, tmp_path
         # this command's calibration.yaml states no camera: nothing to compare
         (tmp_path / "calibration.yaml").write_text(yaml.safe_dump({"T_cam_velo": rig.T_cam_velo.tolist()}))
         read_calibration(tmp_path / "calibration.yaml", open_source(lensed))
-    with pytest.warns(UserWarning, match=r"its lens distortion \(none\) differs from the data's \(plumb_bob.*"
+    with pytest.warns(UserWarning, match=r"its lens distortion \(none\) differs from the data's \(plumb_bob "
+                                         r"\[-0.05, 0.01, 0.0, 0.0, 0.0\], lensed\).*"
                                          r"with the data's undistortion"):
         read_calibration(tmp_path / "zeros.yaml", open_source(lensed))
     fisheye = write_rig_calib(tmp_path / "fisheye.yaml", rig.calib_K, rig.T_cam_velo, rig.calib_image_size,

@@ -259,19 +259,25 @@ def _warn_other_camera(data: Mapping, where: str, source: Any) -> None:
     if "K" not in data:  # this command's calibration.yaml states no camera, and so no lens either
         return
     try:
-        have = _lens(Distortion.parse(data.get("distortion_model", "plumb_bob"), data["distortion"], where)
+        file_lens = (Distortion.parse(data.get("distortion_model", "plumb_bob"), data["distortion"], where)
                      if "distortion" in data else None)
+        have = _lens(file_lens)
     except DataError:
-        have = ("unreadable", np.zeros(0))
-    want = _lens(getattr(source, "distortion", None))
+        file_lens, have = None, ("unreadable", np.zeros(0))
+    data_lens = getattr(source, "distortion", None)
+    want = _lens(data_lens)
     same = (have is None and want is None) or (
         have is not None and want is not None and have[0] == want[0] and have[1].shape == want[1].shape
         and np.allclose(have[1], want[1], rtol=1e-6, atol=1e-9))
     if not same:
-        def say(lens: tuple[str, np.ndarray] | None) -> str:
-            return "none" if lens is None else f"{lens[0]} {[float(v) for v in lens[1]]}"
+        def say(lens: Distortion | None, compared: tuple[str, np.ndarray] | None) -> str:
+            # as its file writes it, not as compared (plumb_bob padded to rational_polynomial's 8)
+            if compared is None or lens is None:
+                return "none" if compared is None else compared[0]
+            return f"{lens.model} {list(lens.coefficients)}"
         used = "the data's undistortion" if want is not None else "the data's images as they are (no distortion)"
-        warnings.warn(f"{where}: its lens distortion ({say(have)}) differs from the data's ({say(want)}, "
+        warnings.warn(f"{where}: its lens distortion ({say(file_lens, have)}) differs from the data's "
+                      f"({say(data_lens, want)}, "
                       f"{source.name}); only its T_cam_velo is used, with {used}. Is it the calibration of another "
                       "camera, or one before the lens was calibrated?", stacklevel=3)
 
