@@ -741,3 +741,19 @@ def test_preflight_opens_the_first_points_train_and_val_drives_then_builds_every
     assert built == [["--model.width=0.125", "--data.batch_size=2"], ["--model.width=0.25", "--data.batch_size=2"],
                      ["--model.width=0.5", "--data.batch_size=2"], ["--model.width=0.125", "--data.batch_size=4"]]
     assert [c for c in calls if c[0] != "build"] == [("before_fit",), ("sources", "train"), ("sources", "val")]
+
+
+def test_a_study_refused_for_its_direction_keeps_no_identity_of_the_refused_sweep_regression(
+        tmp_path, client, monkeypatch, capsys, sigterm):
+    """A study without a stored sweep (made elsewhere, or by an earlier regnet-pl) refused for its direction was
+    given the refused sweep's identity first, so the sweep of its own direction was then refused as "created from a
+    different sweep (direction)" and the study could not be resumed at all."""
+    storage = open_storage(str(tmp_path / "updown2.journal"))
+    optuna.create_study(study_name="updown2", storage=storage, direction="maximize").set_user_attr(
+        sweep_module.STUDY_KEY, "made-elsewhere")
+    assert _main_with_workers(tmp_path, client, monkeypatch, "updown2", [])[0] == 2
+    assert "regnet.sweep" not in optuna.load_study(study_name="updown2", storage=storage).user_attrs
+    capsys.readouterr()
+    rc, spawned = _main_with_workers(tmp_path, client, monkeypatch, "updown2", [], objective={"direction": "maximize"})
+    assert "different sweep" not in capsys.readouterr().err
+    assert rc == 0 and len(spawned) == 1

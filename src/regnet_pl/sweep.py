@@ -1159,9 +1159,7 @@ def main(argv: list[str] | None = None) -> int:
     store = open_storage(storage, args.workers)
     study, study_key = open_study(store, study_name, sweep.direction)
     stored = study.user_attrs.get("regnet.sweep")
-    if stored is None:
-        study.set_user_attr("regnet.sweep", sweep.identity())
-    elif differs := sweep.differences(stored):
+    if stored is not None and (differs := sweep.differences(stored)):
         # the trials of two fit setups ranked in one study (and one Fig. 4) would compare what is not comparable
         print(f"{program()} sweep: {sweep.path}: study {study_name!r} in {redact(storage)} was created from a "
               f"different sweep ({', '.join(differs)}); resume it with the original files or start a new study "
@@ -1171,6 +1169,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{program()} sweep: {sweep.path}: objective.direction: study {study_name!r} already exists with "
               f"direction {study.direction.name.lower()}", file=sys.stderr)
         return 2
+    if stored is None:
+        # only once the study is this sweep's: a refused sweep's identity refused the study's own sweep after it
+        study.set_user_attr("regnet.sweep", sweep.identity())
 
     fail_dead_trials(study, store, client)
     earlier = {t.number for t in study.get_trials(deepcopy=False)}  # this command's failures set its exit code
