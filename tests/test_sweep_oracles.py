@@ -221,6 +221,11 @@ def test_a_checkpoint_mode_of_another_monitored_metric_is_not_the_objectives(tmp
     args = sweep_module.fit_args(sweep, {"model.width": 0.125}, tmp_path, False)
     assert [a for a in args if a.startswith("--checkpoint.mo")] == ["--checkpoint.monitor=val/loss",
                                                                     "--checkpoint.mode=max"]
+    # without a mode of the user's, the checkpoint keeps its config's: the objective's direction ranks another metric
+    monitor = {"checkpoint.monitor": "val/loss"}
+    sweep = load_sweep(_write(tmp_path, _raw(fit={"configs": [SMOKE_CONFIG], "overrides": monitor})))
+    args = sweep_module.fit_args(sweep, {"model.width": 0.125}, tmp_path, False)
+    assert [a for a in args if a.startswith("--checkpoint.mo")] == ["--checkpoint.monitor=val/loss"]
 
 
 # ------------------------------------------------------------------------------ identity / differences
