@@ -112,7 +112,7 @@ def test_the_objective_defaults_to_minimizing_the_rotation_mae(tmp_path):
     assert "--checkpoint.monitor=val/rotation_mae_deg" in args and "--checkpoint.mode=min" in args
 
 
-def test_a_swept_range_drops_the_configs_perturbation_files_unless_an_override_names_one(tmp_path):
+def test_a_swept_range_drops_the_configs_perturbation_files(tmp_path):
     """A perturbation CSV holds draws of one range: a trial of another range validates on draws of its own."""
     space = {"range": {"choice": [[20, 1.5], [10, 1.0]]}}
     sweep = load_sweep(_sweep(tmp_path, space))
@@ -123,11 +123,7 @@ def test_a_swept_range_drops_the_configs_perturbation_files_unless_an_override_n
     # no range swept: the configs' files stay
     plain = load_sweep(_sweep(tmp_path, {"model.width": {"choice": [0.125]}}))
     assert not any("perturbations" in a for a in sweep_module.fit_args(plain, {"model.width": 0.125}, tmp_path, False))
-    # an override names one: the user's file, for every range
-    named = load_sweep(_sweep(tmp_path, space, fit={"configs": [str(REPO / "conf" / "smoke.yaml")],
-                                                     "overrides": {"data.val_perturbations": "v.csv"}}))
-    args = sweep_module.fit_args(named, values, tmp_path, False)
-    assert "--data.val_perturbations=v.csv" in args and not any(a.endswith("perturbations=null") for a in args)
+    # an override's file: test_an_overridden_perturbation_file_still_drops_the_configs_other_one_regression
 
 
 # ---------------------------------------------------------------------- second round
@@ -296,11 +292,15 @@ def test_one_swept_range_end_drops_the_configs_perturbation_files_too(tmp_path):
     assert "--data.val_perturbations=null" in args and "--data.test_perturbations=null" in args
 
 
-def test_a_test_perturbations_override_keeps_both_files_for_every_range(tmp_path):
-    fit = {"configs": [SMOKE_CONFIG], "overrides": {"data.test_perturbations": "t.csv"}}
+@pytest.mark.parametrize("given, dropped", [("data.test_perturbations", "data.val_perturbations"),
+                                            ("data.val_perturbations", "data.test_perturbations")])
+def test_an_overridden_perturbation_file_still_drops_the_configs_other_one_regression(tmp_path, given, dropped):
+    """Overriding data.test_perturbations kept the config's data.val_perturbations too: a file drawn for one range
+    validated (and ranked) every swept range. The override is the user's; the other file is dropped."""
+    fit = {"configs": [SMOKE_CONFIG], "overrides": {given: "t.csv"}}
     sweep = load_sweep(_write(tmp_path, _raw(fit=fit, space={"range": {"choice": [[20, 1.5], [10, 1.0]]}})))
     args = sweep_module.fit_args(sweep, sweep.space["range"].fit_values("10deg/1m"), tmp_path, False)
-    assert "--data.test_perturbations=t.csv" in args and not any(a.endswith("perturbations=null") for a in args)
+    assert f"--{given}=t.csv" in args and f"--{dropped}=null" in args and f"--{given}=null" not in args
 
 
 # ------------------------------------------------------------------------------------ names and params

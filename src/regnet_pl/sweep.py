@@ -582,12 +582,12 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
     """The ``regnet fit`` arguments of one trial (``values``: fit key → value, after the space)."""
     args = [a for c in sweep.configs for a in ("--config", c)]
     args += [_arg(k, v) for k, v in sweep.overrides.items()]
-    if any(k in values for k in RANGE_KEYS) and not any(
-        k in sweep.overrides for k in ("data.val_perturbations", "data.test_perturbations")
-    ):
-        # a perturbation file holds draws for one range: each range validates on draws from its own
-        # range, fixed by data.seed
-        args += [_arg("data.val_perturbations", None), _arg("data.test_perturbations", None)]
+    if any(k in values for k in RANGE_KEYS):
+        # a config's perturbation file holds draws for one range: each range validates on draws from its own
+        # range, fixed by data.seed. Each file the sweep's overrides do not give is dropped on its own: an
+        # overridden test file left the config's val file, of one range, validating every range
+        args += [_arg(k, None) for k in ("data.val_perturbations", "data.test_perturbations")
+                 if k not in sweep.overrides]
     args += [_arg(k, v) for k, v in values.items()]
     args += [_arg("trainer.logger", logger), _arg("trainer.default_root_dir", str(trial_dir)),
              _arg("checkpoint.dirpath", str(trial_dir / "checkpoints"))]
