@@ -647,3 +647,24 @@ def test_read_calibration_takes_yml_and_upper_case_suffixes(rig, tmp_path):
     (tmp_path / "T.npy").rename(tmp_path / "T.NPY")
     for name in ("T.yml", "T.JSON", "T.NPY"):
         np.testing.assert_allclose(read_calibration(tmp_path / name, source), T, atol=1e-12, err_msg=name)
+
+
+def test_an_init_files_own_warnings_come_before_those_of_the_calibration_it_holds(rig, tmp_path):
+    """What the --init file says of itself (another camera's K) is the first warning, then what its T_cam_velo does
+    (the camera 7 m from the LiDAR): the file's words came after the derived ones before, when both were given."""
+    source = open_source(rig)
+    K = source.calib_K.copy()
+    K[0, 0] = K[1, 1] = 800.0
+    T = source.T_cam_velo.copy()
+    T[:3, 3] = [0.0, 0.0, 7.0]
+    init = write_rig_calib(tmp_path / "other.yaml", K, T, source.calib_image_size)
+    with pytest.warns(UserWarning) as caught:
+        _, summary = calibrate(
+            still_cascade(), rig, tmp_path / "out", init=init, overlays=0, check_frames=0, min_points=0, progress=False
+        )
+    assert [str(w.message) for w in caught][:1] == [summary["warnings"][0]]
+    assert len(summary["warnings"]) == 2
+    assert summary["warnings"][0].startswith(f"{init}: its K / image_size differ from those of the data")
+    assert summary["warnings"][1].startswith(
+        "the initial calibration: T_cam_velo puts the camera 7.00 m from the LiDAR"
+    )
