@@ -192,7 +192,7 @@ def test_check_ros_frames_refuses_what_is_no_pair_of_tf_frame_names(frames):
 
 
 def test_check_ros_frames_takes_names_with_slashes_digits_and_underscores():
-    assert check_ros_frames(["/cam2_optical", "base/velodyne_64"]) == ("/cam2_optical", "base/velodyne_64")
+    assert check_ros_frames(["rig/cam2_optical", "base/velodyne_64"]) == ("rig/cam2_optical", "base/velodyne_64")
     assert check_ros_frames(("_c", "L1")) == ("_c", "L1")
 
 
