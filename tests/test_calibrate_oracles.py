@@ -90,6 +90,11 @@ def use_cascade(monkeypatch):
     return use
 
 
+def _options(rig: Path, out: Path, *extra: str) -> list[str]:
+    """``regnet calibrate``'s options for the cascade of :func:`use_cascade` on ``rig``, into ``out``."""
+    return ["--cascade", "any.yaml", "--data", str(rig), "--out", str(out), *extra]
+
+
 # ------------------------------------------------------------------------------------------- stubs
 
 
@@ -325,23 +330,8 @@ def test_the_command_writes_a_whole_run_folder_and_records_it(rig, tmp_path, use
     warning. The command line is recorded shell-quoted (an --out with a space)."""
     use_cascade(still_cascade())
     out = tmp_path / "my out"
-    args = [
-        "--cascade",
-        "any.yaml",
-        "--data",
-        str(rig),
-        "--out",
-        str(out),
-        "--quiet",
-        "--strict",
-        "--overlays",
-        "2",
-        "--check-frames",
-        "0",
-        "--ros-frames",
-        "cam_optical",
-        "velodyne",
-    ]
+    args = _options(rig, out, "--quiet", "--strict", "--overlays", "2", "--check-frames", "0", "--ros-frames",
+                    "cam_optical", "velodyne")
     before = os.umask(0o027)
     try:
         assert main(["calibrate", *args]) == 0
@@ -403,24 +393,7 @@ def test_the_command_writes_a_whole_run_folder_and_records_it(rig, tmp_path, use
 
 def test_without_quiet_the_progress_bar_goes_to_stderr(rig, tmp_path, use_cascade, capsys):
     use_cascade(still_cascade())
-    assert (
-        main(
-            [
-                "calibrate",
-                "--cascade",
-                "any.yaml",
-                "--data",
-                str(rig),
-                "--out",
-                str(tmp_path / "out"),
-                "--overlays",
-                "0",
-                "--check-frames",
-                "0",
-            ]
-        )
-        == 0
-    )
+    assert main(["calibrate", *_options(rig, tmp_path / "out", "--overlays", "0", "--check-frames", "0")]) == 0
     err = capsys.readouterr().err
     assert "regnet calibrate" in err and "6/6" in err
 
@@ -462,18 +435,7 @@ def test_the_alignment_checks_warning_counts_for_strict_and_goes_to_stderr(
     for it alone; the report's score table has 4 decimals; without a warning the report has none."""
     use_cascade(still_cascade())
     monkeypatch.setattr(calibrate_module, "alignment_check", lambda *a, **k: _alignment("it got worse"))
-    args = [
-        "calibrate",
-        "--cascade",
-        "any.yaml",
-        "--data",
-        str(rig),
-        "--out",
-        str(tmp_path / "out"),
-        "--quiet",
-        "--overlays",
-        "0",
-    ]
+    args = ["calibrate", *_options(rig, tmp_path / "out", "--quiet", "--overlays", "0")]
     assert main(args) == 0
     assert main([*args, "--strict"]) == calibrate_module.EXIT_WARNED == 3
     captured = capsys.readouterr()
