@@ -584,8 +584,7 @@ def fit_args(sweep: Sweep, values: Mapping[str, Any], trial_dir: Path, logger: A
     args += [_arg(k, v) for k, v in sweep.overrides.items()]
     if any(k in values for k in RANGE_KEYS):
         # a config's perturbation file holds draws for one range: each range validates on draws from its own
-        # range, fixed by data.seed. Each file the sweep's overrides do not give is dropped on its own: an
-        # overridden test file left the config's val file, of one range, validating every range
+        # range, fixed by data.seed. An overridden file is the user's choice; the other one is still the config's
         args += [_arg(k, None) for k in ("data.val_perturbations", "data.test_perturbations")
                  if k not in sweep.overrides]
     args += [_arg(k, v) for k, v in values.items()]
